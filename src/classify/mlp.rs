@@ -1,0 +1,1 @@
+//! 3-layer perceptron trained incrementally by back-propagation. (To be written.)

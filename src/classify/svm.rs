@@ -1,0 +1,1 @@
+//! RBF-kernel C-SVC trained by SMO. (To be written.)

@@ -1,0 +1,1 @@
+//! CPU feature extraction (reference for the GPU shaders). (To be written.)

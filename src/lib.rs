@@ -1,0 +1,12 @@
+//! volpaint: painting-based, high-dimensional classification of volume data,
+//! after Tzeng, Lum & Ma, "An Intelligent System Approach to Higher-Dimensional
+//! Classification of Volume Data" (IEEE TVCG 2005).
+//!
+//! Data flows one way: [`volume`] → [`features`] → ([`paint`] → samples →
+//! [`classify`] training) → classify a whole volume → certainty volume.
+
+pub mod classify;
+pub mod features;
+pub mod paint;
+pub mod progress;
+pub mod volume;

@@ -1,0 +1,3 @@
+fn main() {
+    println!("volpaint: CLI to be written");
+}

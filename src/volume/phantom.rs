@@ -1,0 +1,1 @@
+//! The procedural default data set. (To be written.)
