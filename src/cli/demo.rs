@@ -1,0 +1,130 @@
+//! `volpaint demo`: the main job on the embedded default. Generates the
+//! phantom, paints its built-in strokes, trains both learners, classifies the
+//! whole volume, scores against the truth next to the best 1-D transfer
+//! function, reports timings and writes the certainty volumes.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Args;
+
+use crate::classify::apply::classify_volume;
+use crate::classify::metrics;
+use crate::classify::mlp::MlpParams;
+use crate::classify::svm::SvmParams;
+use crate::classify::train::{train_material, LearnerChoice};
+use crate::features::{FeatureSpec, Inputs};
+use crate::paint::PaintSession;
+use crate::volume::nifti;
+use crate::volume::phantom::{self, PhantomParams};
+
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Folder for the certainty volumes and the phantom.
+    #[arg(long, default_value = "volpaint-demo")]
+    pub out: PathBuf,
+    /// Phantom edge length in voxels.
+    #[arg(long, default_value_t = 128)]
+    pub size: usize,
+    /// Use the RGB ("colour cryosection") phantom.
+    #[arg(long)]
+    pub rgb: bool,
+}
+
+/// One learner's result in the demo table.
+pub struct DemoRow {
+    pub name: String,
+    pub samples: usize,
+    pub train_s: f64,
+    pub classify_s: f64,
+    pub dice: f64,
+}
+
+pub fn run(args: DemoArgs) -> Result<()> {
+    let t = Instant::now();
+    let params = PhantomParams {
+        size: args.size,
+        rgb: args.rgb,
+        ..PhantomParams::default()
+    };
+    let ph = phantom::generate(&params);
+    let v = &ph.volume;
+    println!(
+        "phantom {}x{}x{} ({}) generated in {:.2} s",
+        v.dims()[0],
+        v.dims()[1],
+        v.dims()[2],
+        if args.rgb { "RGB" } else { "scalar" },
+        t.elapsed().as_secs_f64()
+    );
+    let mut paint = PaintSession::new(v.dims(), v.spacing_mm());
+    for s in &ph.strokes {
+        paint.apply(s);
+    }
+    let spec = FeatureSpec::for_volume(v, Inputs::all(v.channels()))?;
+    let truth = ph.truth_mask(phantom::BRAIN);
+    println!(
+        "{} built-in strokes, {} painted voxels, {} inputs: {}",
+        ph.strokes.len(),
+        paint.labels().painted_count(),
+        spec.len(),
+        spec.names().join(", ")
+    );
+
+    let learners = [
+        (format!("MLP {}-8-1", spec.len()), LearnerChoice::Mlp(MlpParams::default())),
+        ("RBF-SVM".to_string(), LearnerChoice::Svm(SvmParams::default())),
+    ];
+    let mut rows = Vec::new();
+    for (i, (name, learner)) in learners.iter().enumerate() {
+        let trained = train_material(v, paint.labels(), &spec, 1, learner, None)?;
+        let tc = Instant::now();
+        let certainty = classify_volume(trained.material.classifier.as_classifier(), &spec, v, true)?;
+        let classify_s = tc.elapsed().as_secs_f64();
+        let dice = metrics::dice(&metrics::certainty_to_mask(&certainty, 0.5), &truth);
+        let file = args.out.join(format!("certainty_{}.nii.gz", ["mlp", "svm"][i]));
+        std::fs::create_dir_all(&args.out)?;
+        nifti::write_f32_channels(&file, v.dims(), v.spacing_mm(), v.world_from_voxel(), &[&certainty])?;
+        rows.push(DemoRow {
+            name: format!("{name} ({})", trained.material.classifier.summary()),
+            samples: trained.set.len(),
+            train_s: trained.material.training_seconds,
+            classify_s,
+            dice,
+        });
+    }
+    let values: Vec<f32> = if v.channels() == 1 {
+        (0..v.voxel_count()).map(|i| v.data().get_f32(i)).collect()
+    } else {
+        // Luminance: the best a 1-D transfer function on colour data can see.
+        (0..v.voxel_count())
+            .map(|i| {
+                let d = v.data();
+                0.299 * d.get_f32(3 * i) + 0.587 * d.get_f32(3 * i + 1) + 0.114 * d.get_f32(3 * i + 2)
+            })
+            .collect()
+    };
+    let (best, lo, hi) = metrics::best_interval_dice(&values, &truth);
+
+    println!();
+    println!("{:<48} {:>8} {:>9} {:>11} {:>7}", "classifier (brain vs rest)", "samples", "train s", "classify s", "Dice");
+    for r in &rows {
+        println!(
+            "{:<48} {:>8} {:>9.3} {:>11.3} {:>7.4}",
+            r.name, r.samples, r.train_s, r.classify_s, r.dice
+        );
+    }
+    println!(
+        "{:<48} {:>8} {:>9} {:>11} {:>7.4}",
+        format!("best single intensity interval [{lo:.1}, {hi:.1}]"),
+        "-",
+        "-",
+        "-",
+        best
+    );
+    nifti::write(&args.out.join("phantom.nii.gz"), v)?;
+    println!("\nwrote certainty volumes and phantom.nii.gz to {}", args.out.display());
+    println!("(the interactive viewer is not part of this build yet; this is the headless demo)");
+    Ok(())
+}

@@ -1,0 +1,165 @@
+//! Command-line interface (stable: scripts depend on it; see DESIGN.md).
+
+mod classify_cmd;
+mod demo;
+mod info;
+mod phantom_cmd;
+mod train_cmd;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+
+use crate::volume::{RawParams, Volume};
+
+#[derive(Debug, Parser)]
+#[command(name = "volpaint", version, about = "Paint-based high-dimensional classification of volume data")]
+pub struct Cli {
+    /// More log output (-v info, -vv debug).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Train on the built-in phantom from its built-in strokes, report Dice vs truth and timings.
+    Demo(demo::DemoArgs),
+    /// Train a classifier from painted labels.
+    Train(train_cmd::TrainArgs),
+    /// Classify a whole volume with a saved model into a certainty volume.
+    Classify(classify_cmd::ClassifyArgs),
+    /// Show a volume's header and statistics, or a model file's summary.
+    Info(info::InfoArgs),
+    /// Write the procedural phantom, its ground truth and its built-in strokes.
+    Phantom(phantom_cmd::PhantomArgs),
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Demo(a) => demo::run(a),
+        Command::Train(a) => train_cmd::run(a),
+        Command::Classify(a) => classify_cmd::run(a),
+        Command::Info(a) => info::run(a),
+        Command::Phantom(a) => phantom_cmd::run(a),
+    }
+}
+
+pub fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_env("VOLPAINT_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// How to read a headerless raw volume (all three needed for .raw files).
+#[derive(Debug, Clone, Args, Default)]
+pub struct RawArgs {
+    /// Dimensions of a raw volume, e.g. 256x256x128.
+    #[arg(long, value_parser = parse_dims)]
+    pub raw_dims: Option<[usize; 3]>,
+    /// Element type of a raw volume: u8, i16, u16, i32, f32, f64.
+    #[arg(long)]
+    pub raw_dtype: Option<String>,
+    /// Voxel spacing of a raw volume in mm, e.g. 1,1,2.5 (default 1,1,1).
+    #[arg(long, value_parser = parse_spacing)]
+    pub raw_spacing: Option<[f32; 3]>,
+    /// Raw volume is big-endian.
+    #[arg(long)]
+    pub raw_big_endian: bool,
+    /// Bytes to skip at the start of a raw volume.
+    #[arg(long, default_value_t = 0)]
+    pub raw_header_bytes: u64,
+    /// Raw volume is interleaved RGB (u8).
+    #[arg(long)]
+    pub raw_rgb: bool,
+}
+
+pub fn parse_dims(s: &str) -> Result<[usize; 3], String> {
+    let parts: Vec<&str> = s.split(['x', 'X', ',']).collect();
+    if parts.len() != 3 {
+        return Err(format!("expected three dimensions like 256x256x128, got '{s}'"));
+    }
+    let mut dims = [0usize; 3];
+    for (d, p) in dims.iter_mut().zip(parts) {
+        *d = p
+            .trim()
+            .parse()
+            .map_err(|_| format!("'{p}' is not a dimension"))?;
+        if *d == 0 {
+            return Err("dimensions must be at least 1".into());
+        }
+    }
+    Ok(dims)
+}
+
+pub fn parse_spacing(s: &str) -> Result<[f32; 3], String> {
+    let parts: Vec<&str> = s.split([',', 'x']).collect();
+    if parts.len() != 3 {
+        return Err(format!("expected three spacings like 1,1,2.5, got '{s}'"));
+    }
+    let mut sp = [0f32; 3];
+    for (d, p) in sp.iter_mut().zip(parts) {
+        *d = p
+            .trim()
+            .parse()
+            .map_err(|_| format!("'{p}' is not a number"))?;
+        if !(d.is_finite() && *d > 0.0) {
+            return Err(format!("spacing must be a finite number > 0, got {d}"));
+        }
+    }
+    Ok(sp)
+}
+
+/// Loads a volume by file type; raw files need the raw options.
+pub fn load_volume(path: &Path, raw: &RawArgs) -> Result<Volume> {
+    let is_raw = raw.raw_dims.is_some()
+        || path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("raw") || e.eq_ignore_ascii_case("bin"));
+    let volume = if is_raw {
+        let dims = raw
+            .raw_dims
+            .context("a raw volume needs --raw-dims (e.g. 256x256x128) and --raw-dtype")?;
+        let dtype = raw
+            .raw_dtype
+            .as_deref()
+            .context("a raw volume needs --raw-dtype (u8, i16, u16, i32, f32, f64)")?
+            .parse()?;
+        let params = RawParams {
+            dims,
+            dtype,
+            spacing_mm: raw.raw_spacing.unwrap_or([1.0; 3]),
+            channels: if raw.raw_rgb { 3 } else { 1 },
+            big_endian: raw.raw_big_endian,
+            header_bytes: raw.raw_header_bytes,
+        };
+        crate::volume::raw::read(path, &params)?
+    } else {
+        crate::volume::load(path)?
+    };
+    tracing::info!(
+        "loaded {}: {:?} voxels, spacing {:?} mm, {:?}, {} channel(s)",
+        path.display(),
+        volume.dims(),
+        volume.spacing_mm(),
+        volume.dtype(),
+        volume.channels()
+    );
+    Ok(volume)
+}
+
+/// `dir/name`, creating `dir`.
+pub fn out_path(dir: &Path, name: &str) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(dir.join(name))
+}

@@ -1,0 +1,60 @@
+//! `volpaint phantom`: write the default data set, its truth and its strokes.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+
+use crate::paint::PaintSession;
+use crate::volume::nifti;
+use crate::volume::phantom::{self, PhantomParams};
+
+#[derive(Debug, Args)]
+pub struct PhantomArgs {
+    /// Output folder (phantom.nii.gz, truth.nii.gz, labels.nii.gz).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Edge length in voxels.
+    #[arg(long, default_value_t = 128)]
+    pub size: usize,
+    /// The RGB ("colour cryosection") variant.
+    #[arg(long)]
+    pub rgb: bool,
+    #[arg(long, default_value_t = PhantomParams::default().seed)]
+    pub seed: u64,
+}
+
+pub fn run(args: PhantomArgs) -> Result<()> {
+    let params = PhantomParams {
+        size: args.size,
+        seed: args.seed,
+        rgb: args.rgb,
+        ..PhantomParams::default()
+    };
+    let ph = phantom::generate(&params);
+    let v = &ph.volume;
+    let volume_path = super::out_path(&args.out, "phantom.nii.gz")?;
+    nifti::write(&volume_path, v)?;
+    let truth_path = super::out_path(&args.out, "truth.nii.gz")?;
+    nifti::write_u8_labels(&truth_path, v.dims(), v.spacing_mm(), v.world_from_voxel(), &ph.truth)?;
+    let mut paint = PaintSession::new(v.dims(), v.spacing_mm());
+    for stroke in &ph.strokes {
+        paint.apply(stroke);
+    }
+    let labels_path = super::out_path(&args.out, "labels.nii.gz")?;
+    nifti::write_u8_labels(
+        &labels_path,
+        v.dims(),
+        v.spacing_mm(),
+        v.world_from_voxel(),
+        paint.labels().data(),
+    )?;
+    println!("wrote {}", volume_path.display());
+    println!("wrote {} (truth: {})", truth_path.display(), phantom::TRUTH_LEGEND);
+    println!(
+        "wrote {} ({} built-in strokes; 1 = out, 2 = brain, 3 = lesion)",
+        labels_path.display(),
+        ph.strokes.len()
+    );
+    Ok(())
+}
