@@ -1,0 +1,189 @@
+//! Real data: the Colin27 T1 MRI (Debian's mricron-data, fetched by
+//! tools/fetch_colin27.sh). Brain vs everything else, truth = ch2bet > 0.
+//! A few dozen simulated brush strokes on the three mid slices train both
+//! learners with the 11 features; each must reach Dice >= 0.93 (scikit-learn's
+//! SVC with the same features and strokes reaches about 0.93; the best single
+//! intensity interval about 0.78 — asserted to stay below both).
+//!
+//! Skipped with a loud message only when the Debian package cannot be had.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use volpaint::classify::apply::classify_volume;
+use volpaint::classify::metrics::{best_interval_dice, certainty_to_mask, dice};
+use volpaint::classify::mlp::MlpParams;
+use volpaint::classify::svm::SvmParams;
+use volpaint::classify::train::{train_material, LearnerChoice};
+use volpaint::features::{FeatureSpec, Inputs};
+use volpaint::paint::{Axis, PaintSession, Stroke, LABEL_OUT};
+use volpaint::volume::{nifti, Volume};
+
+fn fetch() -> Option<PathBuf> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new("bash")
+        .arg(root.join("tools/fetch_colin27.sh"))
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        eprintln!(
+            "\n\n**** SKIPPING Colin27 test: tools/fetch_colin27.sh failed: {} ****\n\n",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return None;
+    }
+    Some(PathBuf::from(String::from_utf8_lossy(&out.stdout).trim()))
+}
+
+/// Voxels of `mask` on slice `slice` of `axis` whose whole disk of radius
+/// `r` (in voxels) lies inside `mask` — where a careful user would paint.
+fn eroded_points(mask: &[bool], dims: [usize; 3], axis: Axis, slice: usize, r: i64) -> Vec<[f32; 2]> {
+    let (nu, nv) = match axis {
+        Axis::X => (dims[1], dims[2]),
+        Axis::Y => (dims[0], dims[2]),
+        Axis::Z => (dims[0], dims[1]),
+    };
+    let idx = |u: usize, v: usize| -> usize {
+        let (x, y, z) = match axis {
+            Axis::X => (slice, u, v),
+            Axis::Y => (u, slice, v),
+            Axis::Z => (u, v, slice),
+        };
+        (z * dims[1] + y) * dims[0] + x
+    };
+    let mut pts = Vec::new();
+    for v in 0..nv as i64 {
+        for u in 0..nu as i64 {
+            let inside = (-r..=r).all(|dv| {
+                (-r..=r).all(|du| {
+                    if du * du + dv * dv > r * r {
+                        return true;
+                    }
+                    let (uu, vv) = (u + du, v + dv);
+                    uu >= 0 && vv >= 0 && (uu as usize) < nu && (vv as usize) < nv && mask[idx(uu as usize, vv as usize)]
+                })
+            });
+            if inside {
+                pts.push([u as f32, v as f32]);
+            }
+        }
+    }
+    pts
+}
+
+/// Short strokes: a random start in `points`, a few steps of a random walk
+/// that stays on `points` (so strokes never cross the boundary).
+fn strokes_in(points: &[[f32; 2]], axis: Axis, slice: usize, label: u8, count: usize, rng: &mut Pcg64) -> Vec<Stroke> {
+    let set: std::collections::HashSet<(i32, i32)> = points.iter().map(|p| (p[0] as i32, p[1] as i32)).collect();
+    (0..count)
+        .map(|_| {
+            let mut p = points[rng.random_range(0..points.len())];
+            let mut pts = vec![p];
+            let (dx, dy) = (rng.random_range(-3..=3), rng.random_range(-3..=3));
+            for _ in 0..6 {
+                let q = [p[0] + dx as f32, p[1] + dy as f32];
+                if !set.contains(&(q[0] as i32, q[1] as i32)) {
+                    break;
+                }
+                pts.push(q);
+                p = q;
+            }
+            Stroke { axis, slice, points: pts, radius_vox: 2.0, label }
+        })
+        .collect()
+}
+
+#[test]
+fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
+    let Some(dir) = fetch() else { return };
+    let volume: Volume = nifti::read(&dir.join("ch2.nii.gz")).expect("ch2.nii.gz loads");
+    let bet: Volume = nifti::read(&dir.join("ch2bet.nii.gz")).expect("ch2bet.nii.gz loads");
+    assert_eq!(volume.dims(), [181, 217, 181]);
+    assert_eq!(bet.dims(), volume.dims());
+    let dims = volume.dims();
+    let truth: Vec<bool> = (0..bet.voxel_count()).map(|i| bet.data().get_f32(i) > 0.0).collect();
+    let not_truth: Vec<bool> = truth.iter().map(|t| !t).collect();
+    // "Near the brain" out region: within 12 voxels of the brain but outside
+    // it (skull, scalp, CSF) — where the hard decisions are.
+    let near: Vec<bool> = {
+        let mut near = vec![false; truth.len()];
+        let r = 12i64;
+        for z in 0..dims[2] {
+            for y in 0..dims[1] {
+                for x in 0..dims[0] {
+                    let i = (z * dims[1] + y) * dims[0] + x;
+                    if truth[i] {
+                        continue;
+                    }
+                    'search: for dz in [-r, 0, r] {
+                        for dy in (-r..=r).step_by(4) {
+                            for dx in (-r..=r).step_by(4) {
+                                let (xx, yy, zz) = (x as i64 + dx, y as i64 + dy, z as i64 + dz);
+                                if xx >= 0 && yy >= 0 && zz >= 0 && (xx as usize) < dims[0] && (yy as usize) < dims[1] && (zz as usize) < dims[2] {
+                                    if truth[(zz as usize * dims[1] + yy as usize) * dims[0] + xx as usize] {
+                                        near[i] = true;
+                                        break 'search;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        near
+    };
+
+    let mut rng = Pcg64::seed_from_u64(27);
+    let mut strokes = Vec::new();
+    for (axis, slice) in [(Axis::X, dims[0] / 2), (Axis::Y, dims[1] / 2), (Axis::Z, dims[2] / 2)] {
+        let inside = eroded_points(&truth, dims, axis, slice, 3);
+        let outside_near = eroded_points(&near, dims, axis, slice, 2);
+        let outside_any = eroded_points(&not_truth, dims, axis, slice, 3);
+        assert!(!inside.is_empty() && !outside_near.is_empty());
+        strokes.extend(strokes_in(&inside, axis, slice, 2, 10, &mut rng));
+        strokes.extend(strokes_in(&outside_near, axis, slice, LABEL_OUT, 8, &mut rng));
+        strokes.extend(strokes_in(&outside_any, axis, slice, LABEL_OUT, 4, &mut rng));
+    }
+    let mut paint = PaintSession::new(dims, volume.spacing_mm());
+    for s in &strokes {
+        paint.apply(s);
+    }
+    // Every painted voxel agrees with the truth: the strokes are careful.
+    let labels = paint.labels().data();
+    for (i, &l) in labels.iter().enumerate() {
+        if l == 2 {
+            assert!(truth[i], "an 'in' stroke left the brain at voxel {i}");
+        } else if l == LABEL_OUT {
+            assert!(!truth[i], "an 'out' stroke entered the brain at voxel {i}");
+        }
+    }
+    println!("{} strokes, {} painted voxels", strokes.len(), paint.labels().painted_count());
+
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    assert_eq!(spec.len(), 11);
+    let values: Vec<f32> = (0..volume.voxel_count()).map(|i| volume.data().get_f32(i)).collect();
+    let (baseline, lo, hi) = best_interval_dice(&values, &truth);
+    println!("best single intensity interval [{lo}, {hi}]: Dice {baseline:.4}");
+
+    for learner in [LearnerChoice::Mlp(MlpParams::default()), LearnerChoice::Svm(SvmParams::default())] {
+        let t = Instant::now();
+        let trained = train_material(&volume, paint.labels(), &spec, 1, &learner, None).unwrap();
+        let train_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let certainty = classify_volume(trained.material.classifier.as_classifier(), &spec, &volume, false).unwrap();
+        let d = dice(&certainty_to_mask(&certainty, 0.5), &truth);
+        println!(
+            "{}: {} samples, train {:.2} s, classify {:.2} s, Dice {d:.4}",
+            trained.material.classifier.summary(),
+            trained.set.len(),
+            train_s,
+            t.elapsed().as_secs_f64()
+        );
+        assert!(d >= 0.93, "{}: Dice {d:.4} < 0.93", trained.material.classifier.summary());
+        assert!(d > baseline + 0.05, "learner must clearly beat the best interval ({baseline:.4})");
+    }
+}
