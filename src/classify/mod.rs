@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+pub mod metrics;
 pub mod mlp;
 pub mod svm;
 
