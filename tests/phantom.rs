@@ -100,6 +100,23 @@ fn default_phantom_is_fast_and_well_formed() {
     let scalp = mean_where(&values, &p.truth_mask(Tissue::Scalp));
     println!("mean brain {brain:.1}, mean scalp {scalp:.1}");
     assert!((brain - scalp).abs() < 0.05 * brain);
+    // The documented tissue means, within 10 %: bias and texture average out
+    // over a tissue; partial-volume rims pull thin layers towards their
+    // neighbours by a few percent.
+    for (tissue, documented) in [
+        (Tissue::Brain, 105.0),
+        (Tissue::Lesion, 160.0),
+        (Tissue::Skull, 215.0),
+        (Tissue::Scalp, 105.0),
+        (Tissue::Background, 12.0),
+    ] {
+        let m = mean_where(&values, &p.truth_mask(tissue));
+        println!("{tissue:?}: mean {m:.1} (documented {documented})");
+        assert!(
+            (m - documented).abs() <= 0.1 * documented,
+            "{tissue:?} mean {m}"
+        );
+    }
 }
 
 #[test]

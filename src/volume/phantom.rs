@@ -10,7 +10,7 @@
 //!
 //! | tissue     | truth | scalar mean | RGB mean        | what sets it apart                 |
 //! |------------|-------|-------------|-----------------|------------------------------------|
-//! | lesion     | 2     | 160         | (170, 110, 105) | flat blob, overlaps brain and skull |
+//! | lesion     | 2     | 160         | (170, 110, 105) | uniform blob, overlaps brain and skull |
 //! | brain      | 1     | 105         | (200, 150, 140) | strong smooth-noise texture, inside |
 //! | skull      | 3     | 215         | (225, 215, 190) | thin bright shell of varying width  |
 //! | scalp      | 4     | 105         | (200, 165, 125) | same mean as brain, little texture  |
@@ -20,8 +20,8 @@
 //! so any single intensity interval that captures the brain captures the
 //! scalp too; the partial-volume rim between brain and skull passes through
 //! the lesion's intensities. Position, the neighbourhood and the gradient
-//! tell them apart. On top come a smooth multiplicative bias field (about
-//! ±12 % inside the head) and additive Gaussian noise (σ = 7 scalar, 6 per
+//! tell them apart. On top come a smooth multiplicative bias field (up to
+//! about ±13 % inside the head) and additive Gaussian noise (σ = 7 scalar, 6 per
 //! RGB channel), then rounding and clamping to u8. Boundaries are partial-
 //! volume blended over one voxel; the truth label is the tissue at the voxel
 //! centre.
@@ -487,6 +487,11 @@ impl TruthSlice {
         }
     }
 
+    /// (u, v) of in-slice linear index `i`.
+    fn uv(&self, i: usize) -> [f32; 2] {
+        [(i % self.nu) as f32, (i / self.nu) as f32]
+    }
+
     /// Voxels from which a brush of `radius_vox` (in units of the smaller
     /// in-plane spacing) centred anywhere within half a voxel paints only
     /// `tissue`, even for a rasteriser that includes voxels up to half a voxel
@@ -563,9 +568,20 @@ fn place_strokes(
             };
             let mut rng = Pcg64::seed_from_u64(mix64(seed ^ ((ai as u64) << 8 | ti as u64)));
             let candidates: Vec<usize> = (0..safe.len()).filter(|&i| safe[i]).collect();
+            let mut placed: Vec<[f32; 2]> = Vec::new();
             for _ in 0..count {
-                let start = candidates[rng.random_range(0..candidates.len())];
+                // Best of a few random starts, farthest from the strokes
+                // already placed, spreads the samples over the tissue.
+                let start = (0..8)
+                    .map(|_| candidates[rng.random_range(0..candidates.len())])
+                    .max_by(|&a, &b| {
+                        let da = nearest_sq(&placed, slice.uv(a));
+                        let db = nearest_sq(&placed, slice.uv(b));
+                        da.total_cmp(&db).then(b.cmp(&a))
+                    })
+                    .unwrap_or(candidates[0]);
                 let points = walk(&slice, &safe, start, step_vox, &mut rng);
+                placed.extend_from_slice(&points);
                 strokes.push(Stroke {
                     axis,
                     slice: k,
@@ -577,6 +593,14 @@ fn place_strokes(
         }
     }
     strokes
+}
+
+/// Squared distance (voxels²) from `p` to the nearest of `points` (∞ if none).
+fn nearest_sq(points: &[[f32; 2]], p: [f32; 2]) -> f32 {
+    points
+        .iter()
+        .map(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2))
+        .fold(f32::INFINITY, f32::min)
 }
 
 /// A random polyline of up to 5 segments from `start` that stays on `safe`.
@@ -603,7 +627,7 @@ fn walk(
             is_safe([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])])
         })
     };
-    let mut points = vec![[(start % slice.nu) as f32, (start / slice.nu) as f32]];
+    let mut points = vec![slice.uv(start)];
     let mut heading = rng.random_range(0.0..std::f32::consts::TAU);
     let segments = rng.random_range(2..=5);
     for _ in 0..segments {
