@@ -260,6 +260,7 @@ const SALT_BRAIN_FINE: u64 = 0x85EB_CA77_C2B2_AE63;
 const SALT_SCALP_TEX: u64 = 0xFF51_AFD7_ED55_8CCD;
 const SALT_SKULL_TEX: u64 = 0xC4CE_B9FE_1A85_EC53;
 const SALT_LESION: u64 = 0x2545_F491_4F6C_DD1D;
+const SALT_LESION_TEX: u64 = 0x94D0_49BB_1331_11EB;
 const SALT_BIAS: u64 = 0x5851_F42D_4C95_7F2D;
 const SALT_NOISE: u64 = 0x1405_7B7E_F767_814F;
 
@@ -363,7 +364,9 @@ impl Anatomy {
             1.0 + 0.18 * self.noise(SALT_BRAIN_TEX, q, 8.0)
                 + 0.12 * self.noise(SALT_BRAIN_FINE, q, 20.0)
         });
-        let t_lesion = tex(f_lesion, &|| 1.0 + 0.08 * self.noise(SALT_LESION, q, 15.0));
+        let t_lesion = tex(f_lesion, &|| {
+            1.0 + 0.08 * self.noise(SALT_LESION_TEX, q, 15.0)
+        });
 
         // Smooth multiplicative bias: a tilt plus a very low-frequency wobble.
         let bias = 1.0
