@@ -2,6 +2,7 @@
 //! geometry (spacing, `world_from_voxel`) and the intensity statistics the
 //! feature normalisation needs. Loaders live in submodules, one per format.
 
+mod decode;
 pub mod nifti;
 pub mod nrrd;
 pub mod phantom;
@@ -150,6 +151,17 @@ impl VoxelData {
 /// Validated voxel count for `dims` with `channels`, refusing zero dims,
 /// overflow and payloads above [`max_bytes`].
 pub fn checked_len(dims: [usize; 3], channels: usize, dtype: DType) -> Result<usize> {
+    checked_len_with_limit(dims, channels, dtype, max_bytes())
+}
+
+/// [`checked_len`] with an explicit payload limit in bytes (loaders take the
+/// limit as an argument so tests need not touch the process environment).
+pub fn checked_len_with_limit(
+    dims: [usize; 3],
+    channels: usize,
+    dtype: DType,
+    limit: u64,
+) -> Result<usize> {
     let as_i64 = || dims.iter().map(|&d| d as i64).collect::<Vec<_>>();
     if dims.contains(&0) {
         return Err(VolumeError::BadDims {
@@ -166,7 +178,6 @@ pub fn checked_len(dims: [usize; 3], channels: usize, dtype: DType) -> Result<us
             reason: "the voxel count overflows".into(),
         })?;
     let bytes = (n as u64).saturating_mul(dtype.size_bytes() as u64);
-    let limit = max_bytes();
     if bytes > limit {
         return Err(VolumeError::TooLarge {
             needed: bytes,
