@@ -133,16 +133,19 @@ pub(crate) fn stream_error(
     e: std::io::Error,
 ) -> VolumeError {
     use std::io::ErrorKind;
-    if gzip
-        && matches!(
-            e.kind(),
-            ErrorKind::InvalidData | ErrorKind::InvalidInput | ErrorKind::UnexpectedEof
-        )
-    {
+    let reason = match e.kind() {
+        // flate2 cannot tell a cut-off stream from a garbled one.
+        ErrorKind::UnexpectedEof if gzip => format!("corrupt or truncated gzip data: {e}"),
+        ErrorKind::InvalidData | ErrorKind::InvalidInput if gzip => {
+            format!("corrupt gzip data: {e}")
+        }
+        _ => String::new(),
+    };
+    if !reason.is_empty() {
         VolumeError::Format {
             path: path.to_string(),
             format,
-            reason: format!("corrupt gzip data: {e}"),
+            reason,
         }
     } else {
         VolumeError::Io {
@@ -241,4 +244,16 @@ pub(crate) fn decode_f32(
         });
     }
     Ok(out)
+}
+
+/// Reads a gzip stream to its end so the decoder checks every member's CRC
+/// and length (reading just the payload would stop before the trailer).
+pub(crate) fn verify_gzip_tail<R: Read>(
+    reader: &mut R,
+    path: &str,
+    format: &'static str,
+) -> Result<()> {
+    skip(reader, u64::MAX)
+        .map(|_| ())
+        .map_err(|e| stream_error(path, format, true, e))
 }

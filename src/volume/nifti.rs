@@ -747,6 +747,9 @@ fn read_payload(path: &Path, open: OpenHeader, layout: &Layout) -> Result<Vec<u8
             found: bytes.len() as u64,
         });
     }
+    if gzip {
+        decode::verify_gzip_tail(&mut stream, &p, FORMAT)?;
+    }
     Ok(bytes)
 }
 

@@ -203,7 +203,7 @@ fn required<'a>(path: &Path, v: &'a Option<String>, name: &str) -> Result<&'a st
         .ok_or_else(|| format_err(path, format!("missing required field '{name}'")))
 }
 
-fn elem_type(path: &Path, name: &str) -> Result<ElemType> {
+fn elem_type(name: &str) -> Result<ElemType> {
     let n = name.to_ascii_lowercase();
     Ok(match n.as_str() {
         "uchar" | "unsigned char" | "uint8" | "uint8_t" => ElemType::U8,
@@ -216,10 +216,7 @@ fn elem_type(path: &Path, name: &str) -> Result<ElemType> {
         "uint" | "unsigned int" | "uint32" | "uint32_t" => ElemType::U32,
         "float" => ElemType::F32,
         "double" => ElemType::F64,
-        _ => {
-            let _ = path;
-            return Err(VolumeError::UnsupportedDtype(format!("NRRD type {name:?}")));
-        }
+        _ => return Err(VolumeError::UnsupportedDtype(format!("NRRD type {name:?}"))),
     })
 }
 
@@ -307,9 +304,8 @@ fn space_to_ras(path: &Path, space: &str) -> Result<DVec3> {
 }
 
 fn interpret(path: &Path, h: &Header) -> Result<Interpreted> {
-    let elem = elem_type(path, required(path, &h.r#type, "type")?)?;
-    let enc = encoding(path, h)?;
-    let _ = enc;
+    let elem = elem_type(required(path, &h.r#type, "type")?)?;
+    encoding(path, h)?; // validated here, used when reading the data
     let dimension: usize = {
         let d = required(path, &h.dimension, "dimension")?;
         d.parse()
@@ -652,7 +648,9 @@ fn read_data(data_path: &Path, start: u64, h: &Header, need: u64) -> Result<Vec<
                     format!("byte skip {byte_skip} is past the end of the decompressed data"),
                 ));
             }
-            read_exactly(&mut gz, need, false, &p, true)
+            let bytes = read_exactly(&mut gz, need, false, &p, true)?;
+            decode::verify_gzip_tail(&mut gz, &p, FORMAT)?;
+            Ok(bytes)
         }
     }
 }

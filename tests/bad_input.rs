@@ -1,0 +1,75 @@
+//! Malformed input: every file of the generated corpus must be refused with
+//! an error naming the problem — never a panic, never a huge allocation.
+
+mod common;
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::time::{Duration, Instant};
+
+use common::{bad_corpus, Reader, CORPUS_LIMIT_BYTES};
+use volpaint::volume::{nifti, nrrd, raw};
+
+/// Each case must fail this fast: no case should read or allocate more than
+/// a few hundred bytes, so even a slow machine finishes in far less.
+const MAX_CASE_TIME: Duration = Duration::from_secs(2);
+
+#[test]
+fn every_bad_file_is_refused_with_a_clear_message() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let cases = bad_corpus(dir.path());
+    assert!(cases.len() > 80, "corpus unexpectedly small: {}", cases.len());
+    let mut failures = Vec::new();
+    for case in &cases {
+        let start = Instant::now();
+        let result = catch_unwind(AssertUnwindSafe(|| match &case.reader {
+            Reader::Nifti => nifti::read_with_limit(&case.path, CORPUS_LIMIT_BYTES).map(|_| ()),
+            Reader::Nrrd => nrrd::read_with_limit(&case.path, CORPUS_LIMIT_BYTES).map(|_| ()),
+            Reader::Raw(p) => raw::read_with_limit(&case.path, p, CORPUS_LIMIT_BYTES).map(|_| ()),
+        }));
+        let elapsed = start.elapsed();
+        match result {
+            Err(_) => failures.push(format!("{}: panicked", case.name)),
+            Ok(Ok(())) => failures.push(format!("{}: was accepted", case.name)),
+            Ok(Err(e)) => {
+                let msg = e.to_string();
+                if !msg.contains(&case.expect) {
+                    failures.push(format!(
+                        "{}: message {msg:?} does not contain {:?}",
+                        case.name, case.expect
+                    ));
+                }
+            }
+        }
+        if elapsed > MAX_CASE_TIME {
+            failures.push(format!("{}: took {elapsed:?}", case.name));
+        }
+    }
+    assert!(failures.is_empty(), "{} failures:\n{}", failures.len(), failures.join("\n"));
+}
+
+/// The default limit (not the corpus's 1 MiB) must also stop a header that
+/// claims 2^45 voxels before any allocation.
+#[test]
+fn huge_header_fails_fast_under_the_default_limit() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut h = common::NiftiHeader::new([i16::MAX; 3], common::DT_FLOAT32, 32);
+    h.vox_offset = 352.0;
+    let path = common::put(dir.path(), "huge.nii.gz", &common::gzip(&h.file(&[0; 64], false)));
+    let start = Instant::now();
+    let err = nifti::read_with_limit(&path, volpaint::volume::DEFAULT_MAX_BYTES)
+        .expect_err("a 2^45-voxel header must be refused");
+    assert!(err.to_string().contains("more than the limit"), "{err}");
+    assert!(start.elapsed() < MAX_CASE_TIME);
+}
+
+/// A gzip file that claims a payload just under the limit but holds almost
+/// nothing must not allocate the claimed size up front: it fails as truncated.
+#[test]
+fn small_gzip_claiming_large_payload_is_truncated_not_allocated() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    // 1024^3 u8 = 1 GiB claimed; limit 2 GiB so the size check passes.
+    let h = common::NiftiHeader::new([1024, 1024, 1024], common::DT_UINT8, 8);
+    let path = common::put(dir.path(), "liar.nii.gz", &common::gzip(&h.file(&[7; 100], false)));
+    let err = nifti::read_with_limit(&path, 2 << 30).expect_err("must be truncated");
+    assert!(err.to_string().contains("found 100"), "{err}");
+}
