@@ -17,7 +17,11 @@ const MAX_CASE_TIME: Duration = Duration::from_secs(2);
 fn every_bad_file_is_refused_with_a_clear_message() {
     let dir = tempfile::tempdir().expect("temp dir");
     let cases = bad_corpus(dir.path());
-    assert!(cases.len() > 80, "corpus unexpectedly small: {}", cases.len());
+    assert!(
+        cases.len() > 80,
+        "corpus unexpectedly small: {}",
+        cases.len()
+    );
     let mut failures = Vec::new();
     for case in &cases {
         let start = Instant::now();
@@ -44,7 +48,12 @@ fn every_bad_file_is_refused_with_a_clear_message() {
             failures.push(format!("{}: took {elapsed:?}", case.name));
         }
     }
-    assert!(failures.is_empty(), "{} failures:\n{}", failures.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} failures:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
 }
 
 /// The default limit (not the corpus's 1 MiB) must also stop a header that
@@ -54,7 +63,11 @@ fn huge_header_fails_fast_under_the_default_limit() {
     let dir = tempfile::tempdir().expect("temp dir");
     let mut h = common::NiftiHeader::new([i16::MAX; 3], common::DT_FLOAT32, 32);
     h.vox_offset = 352.0;
-    let path = common::put(dir.path(), "huge.nii.gz", &common::gzip(&h.file(&[0; 64], false)));
+    let path = common::put(
+        dir.path(),
+        "huge.nii.gz",
+        &common::gzip(&h.file(&[0; 64], false)),
+    );
     let start = Instant::now();
     let err = nifti::read_with_limit(&path, volpaint::volume::DEFAULT_MAX_BYTES)
         .expect_err("a 2^45-voxel header must be refused");
@@ -69,7 +82,11 @@ fn small_gzip_claiming_large_payload_is_truncated_not_allocated() {
     let dir = tempfile::tempdir().expect("temp dir");
     // 1024^3 u8 = 1 GiB claimed; limit 2 GiB so the size check passes.
     let h = common::NiftiHeader::new([1024, 1024, 1024], common::DT_UINT8, 8);
-    let path = common::put(dir.path(), "liar.nii.gz", &common::gzip(&h.file(&[7; 100], false)));
+    let path = common::put(
+        dir.path(),
+        "liar.nii.gz",
+        &common::gzip(&h.file(&[7; 100], false)),
+    );
     let err = nifti::read_with_limit(&path, 2 << 30).expect_err("must be truncated");
     assert!(err.to_string().contains("found 100"), "{err}");
 }

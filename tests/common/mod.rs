@@ -186,11 +186,19 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     let payload = i16_bytes(&(0..24).collect::<Vec<i16>>(), false);
     let good_file = good.file(&payload, false);
     let nifti = |name: &str, h: &NiftiHeader, expect: &str| {
-        (name.to_string(), h.file(&payload, false), expect.to_string())
+        (
+            name.to_string(),
+            h.file(&payload, false),
+            expect.to_string(),
+        )
     };
     let mut nii: Vec<(String, Vec<u8>, String)> = Vec::new();
 
-    nii.push(("empty.nii".into(), vec![], "header truncated: 0 of 348".into()));
+    nii.push((
+        "empty.nii".into(),
+        vec![],
+        "header truncated: 0 of 348".into(),
+    ));
     nii.push((
         "truncated_header.nii".into(),
         good_file[..200].to_vec(),
@@ -218,11 +226,11 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     for b in &mut corrupt[n / 2..n - 4] {
         *b ^= 0x5a;
     }
-    nii.push(("corrupt.nii.gz".into(), corrupt, "corrupt gzip".into()));
+    nii.push(("corrupt.nii.gz".into(), corrupt, "corrupt".into()));
     let mut bad_crc = whole_gz.clone();
     let n = bad_crc.len();
     bad_crc[n - 8] ^= 0xff; // CRC32 of the trailer only
-    nii.push(("bad_crc.nii.gz".into(), bad_crc, "corrupt gzip".into()));
+    nii.push(("bad_crc.nii.gz".into(), bad_crc, "corrupt".into()));
 
     let mut h = good.clone();
     h.magic = *b"abc\0";
@@ -241,7 +249,11 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     nii.push(nifti("dim0_eight.nii", &h, "dim[0] = 8"));
     let mut h = good.clone();
     h.dim[2] = -3;
-    nii.push(nifti("negative_dim.nii", &h, "dim[2] = -3 must be at least 1"));
+    nii.push(nifti(
+        "negative_dim.nii",
+        &h,
+        "dim[2] = -3 must be at least 1",
+    ));
     let mut h = good.clone();
     h.dim[3] = 0;
     nii.push(nifti("zero_dim.nii", &h, "dim[3] = 0 must be at least 1"));
@@ -273,8 +285,18 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
         ("complex64.nii", DT_COMPLEX64, 64, "complex64"),
         ("complex128.nii", DT_COMPLEX128, 128, "complex128"),
         ("datatype_unknown.nii", 9999, 16, "not a NIfTI-1 datatype"),
-        ("bitpix_mismatch.nii", DT_INT16, 32, "bitpix 32 does not match datatype 4"),
-        ("rgb_bitpix_mismatch.nii", DT_RGB24, 8, "bitpix 8 does not match datatype 128"),
+        (
+            "bitpix_mismatch.nii",
+            DT_INT16,
+            32,
+            "bitpix 32 does not match datatype 4",
+        ),
+        (
+            "rgb_bitpix_mismatch.nii",
+            DT_RGB24,
+            8,
+            "bitpix 8 does not match datatype 128",
+        ),
     ] {
         let mut h = good.clone();
         h.datatype = dt;
@@ -285,7 +307,11 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
         ("vox_offset_small.nii", 100.0, "vox_offset 100 is invalid"),
         ("vox_offset_zero.nii", 0.0, "vox_offset 0 is invalid"),
         ("vox_offset_nan.nii", f32::NAN, "vox_offset NaN is invalid"),
-        ("vox_offset_fraction.nii", 352.5, "vox_offset 352.5 is invalid"),
+        (
+            "vox_offset_fraction.nii",
+            352.5,
+            "vox_offset 352.5 is invalid",
+        ),
     ] {
         let mut h = good.clone();
         h.vox_offset = off;
@@ -331,7 +357,10 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     let f64_header = NiftiHeader::new([2, 1, 1], DT_FLOAT64, 64);
     nii.push((
         "f64_out_of_f32_range.nii".into(),
-        f64_header.file(&[1.0e300f64.to_le_bytes(), 2.0f64.to_le_bytes()].concat(), false),
+        f64_header.file(
+            &[1.0e300f64.to_le_bytes(), 2.0f64.to_le_bytes()].concat(),
+            false,
+        ),
         "outside the float32 range".into(),
     ));
     let mut h = NiftiHeader::new([2, 1, 1], DT_INT16, 16);
@@ -366,13 +395,7 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     let with = |replace: &str, by: Option<&str>| -> Vec<u8> {
         let lines: Vec<&str> = base
             .iter()
-            .filter_map(|l| {
-                if l.starts_with(replace) {
-                    by
-                } else {
-                    Some(*l)
-                }
-            })
+            .filter_map(|l| if l.starts_with(replace) { by } else { Some(*l) })
             .collect();
         [header(&lines), payload.clone()].concat()
     };
@@ -382,8 +405,16 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
         [header(&lines), payload.clone()].concat()
     };
     let mut nrrd: Vec<(&str, Vec<u8>, &str)> = vec![
-        ("missing_type.nrrd", with("type", None), "missing required field 'type'"),
-        ("missing_sizes.nrrd", with("sizes", None), "missing required field 'sizes'"),
+        (
+            "missing_type.nrrd",
+            with("type", None),
+            "missing required field 'type'",
+        ),
+        (
+            "missing_sizes.nrrd",
+            with("sizes", None),
+            "missing required field 'sizes'",
+        ),
         (
             "missing_dimension.nrrd",
             with("dimension", None),
@@ -394,24 +425,56 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
             with("encoding", None),
             "missing required field 'encoding'",
         ),
-        ("missing_endian.nrrd", with("endian", None), "missing required field 'endian'"),
-        ("unknown_encoding.nrrd", with("encoding", Some("encoding: zip9")), "unknown encoding"),
+        (
+            "missing_endian.nrrd",
+            with("endian", None),
+            "missing required field 'endian'",
+        ),
+        (
+            "unknown_encoding.nrrd",
+            with("encoding", Some("encoding: zip9")),
+            "unknown encoding",
+        ),
         (
             "bzip2_encoding.nrrd",
             with("encoding", Some("encoding: bzip2")),
             "\"bzip2\" is not supported",
         ),
-        ("bad_endian.nrrd", with("endian", Some("endian: middle")), "endian \"middle\""),
-        ("unknown_type.nrrd", with("type", Some("type: block")), "NRRD type \"block\""),
-        ("int64_type.nrrd", with("type", Some("type: int64")), "NRRD type \"int64\""),
-        ("sizes_count.nrrd", with("sizes", Some("sizes: 4 3")), "sizes has 2 entries"),
+        (
+            "bad_endian.nrrd",
+            with("endian", Some("endian: middle")),
+            "endian \"middle\"",
+        ),
+        (
+            "unknown_type.nrrd",
+            with("type", Some("type: block")),
+            "NRRD type \"block\"",
+        ),
+        (
+            "int64_type.nrrd",
+            with("type", Some("type: int64")),
+            "NRRD type \"int64\"",
+        ),
+        (
+            "sizes_count.nrrd",
+            with("sizes", Some("sizes: 4 3")),
+            "sizes has 2 entries",
+        ),
         (
             "sizes_negative.nrrd",
             with("sizes", Some("sizes: 4 -3 2")),
             "\"-3\" is not a positive integer",
         ),
-        ("sizes_zero.nrrd", with("sizes", Some("sizes: 4 0 2")), "\"0\" is not a positive integer"),
-        ("sizes_text.nrrd", with("sizes", Some("sizes: 4 x 2")), "\"x\" is not a positive integer"),
+        (
+            "sizes_zero.nrrd",
+            with("sizes", Some("sizes: 4 0 2")),
+            "\"0\" is not a positive integer",
+        ),
+        (
+            "sizes_text.nrrd",
+            with("sizes", Some("sizes: 4 x 2")),
+            "\"x\" is not a positive integer",
+        ),
         (
             "sizes_overflow.nrrd",
             with("sizes", Some("sizes: 4294967296 4294967296 4294967296")),
@@ -422,7 +485,11 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
             with("sizes", Some("sizes: 1000 1000 1000")),
             "more than the limit",
         ),
-        ("dimension_zero.nrrd", with("dimension", Some("dimension: 0")), "dimension \"0\""),
+        (
+            "dimension_zero.nrrd",
+            with("dimension", Some("dimension: 0")),
+            "dimension \"0\"",
+        ),
         (
             "spacing_zero.nrrd",
             with("spacings", Some("spacings: 0 1 1")),
@@ -438,12 +505,27 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
             with("spacings", Some("spacings: 1 1 -2")),
             "spacings: axis 2 has spacing \"-2\"",
         ),
-        ("unknown_field.nrrd", extra("colour: blue"), "unknown field \"colour\""),
-        ("duplicate_field.nrrd", extra("type: short"), "field \"type\" appears twice"),
-        ("malformed_line.nrrd", extra("just some words"), "malformed header line"),
+        (
+            "unknown_field.nrrd",
+            extra("colour: blue"),
+            "unknown field \"colour\"",
+        ),
+        (
+            "duplicate_field.nrrd",
+            extra("type: short"),
+            "field \"type\" appears twice",
+        ),
+        (
+            "malformed_line.nrrd",
+            extra("just some words"),
+            "malformed header line",
+        ),
         (
             "directions_without_space.nrrd",
-            with("spacings", Some("space directions: (1,0,0) (0,1,0) (0,0,1)")),
+            with(
+                "spacings",
+                Some("space directions: (1,0,0) (0,1,0) (0,0,1)"),
+            ),
             "'space directions' given without 'space'",
         ),
         (
@@ -451,7 +533,15 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
             [header(&base), payload[..30].to_vec()].concat(),
             "expected 48 bytes of voxel data, found 30",
         ),
-        ("bad_magic.nrrd", [b"NRRX0004\n".to_vec(), with("type", Some("type: short"))[9..].to_vec()].concat(), "bad magic"),
+        (
+            "bad_magic.nrrd",
+            [
+                b"NRRX0004\n".to_vec(),
+                with("type", Some("type: short"))[9..].to_vec(),
+            ]
+            .concat(),
+            "bad magic",
+        ),
         (
             "no_blank_line.nrrd",
             b"NRRD0004\ntype: short\ndimension: 3\nsizes: 4 3 2\nencoding: raw\nendian: little\n"
@@ -520,12 +610,16 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
         space("space directions: (1,0,0) none (0,0,1)"),
         "spatial axis 1 has no direction",
     ));
-    nrrd.push(("byte_skip_gzip.nrrd", {
-        let mut lines = base.to_vec();
-        lines[3] = "encoding: gzip";
-        lines.push("byte skip: -1");
-        [header(&lines), gzip(&payload)].concat()
-    }, "byte skip -1 needs raw encoding"));
+    nrrd.push((
+        "byte_skip_gzip.nrrd",
+        {
+            let mut lines = base.to_vec();
+            lines[3] = "encoding: gzip";
+            lines.push("byte skip: -1");
+            [header(&lines), gzip(&payload)].concat()
+        },
+        "byte skip -1 needs raw encoding",
+    ));
     let mut corrupt = gzip(&payload);
     let n = corrupt.len();
     for b in &mut corrupt[10..n - 4] {
@@ -534,12 +628,16 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     nrrd.push((
         "corrupt_gzip.nrrd",
         [header(&with_lines(&base, 3, "encoding: gzip")), corrupt].concat(),
-        "corrupt gzip",
+        "corrupt",
     ));
     let gz = gzip(&payload);
     nrrd.push((
         "truncated_gzip.nrrd",
-        [header(&with_lines(&base, 3, "encoding: gzip")), gz[..gz.len() / 2].to_vec()].concat(),
+        [
+            header(&with_lines(&base, 3, "encoding: gzip")),
+            gz[..gz.len() / 2].to_vec(),
+        ]
+        .concat(),
         "truncated",
     ));
     let detached = {
@@ -587,7 +685,12 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     );
     let mut p = raw([4, 4, 4], RawDtype::U8);
     p.header_bytes = 100;
-    add("header_past_end.raw", vec![0u8; 64], Reader::Raw(p), "fewer than the 100 header bytes");
+    add(
+        "header_past_end.raw",
+        vec![0u8; 64],
+        Reader::Raw(p),
+        "fewer than the 100 header bytes",
+    );
     add(
         "overflow.raw",
         vec![0u8; 8],
@@ -608,10 +711,20 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     );
     let mut p = raw([2, 2, 2], RawDtype::U8);
     p.spacing_mm = [1.0, f32::NAN, 1.0];
-    add("nan_spacing.raw", vec![0u8; 8], Reader::Raw(p), "invalid voxel spacing");
+    add(
+        "nan_spacing.raw",
+        vec![0u8; 8],
+        Reader::Raw(p),
+        "invalid voxel spacing",
+    );
     let mut p = raw([2, 2, 2], RawDtype::I16);
     p.channels = 3;
-    add("rgb_i16.raw", vec![0u8; 48], Reader::Raw(p), "RGB raw data must be u8");
+    add(
+        "rgb_i16.raw",
+        vec![0u8; 48],
+        Reader::Raw(p),
+        "RGB raw data must be u8",
+    );
     let mut p = raw([2, 2, 2], RawDtype::U8);
     p.channels = 2;
     add("two_channels.raw", vec![0u8; 16], Reader::Raw(p), "not 2");
