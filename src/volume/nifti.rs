@@ -557,15 +557,16 @@ fn qform_affine(path: &Path, h: &Header, spacing_mm: [f64; 3]) -> Result<DMat4> 
     let a = (1.0 - norm2).max(0.0).sqrt();
     // The standard says a qfac other than ±1 is taken as 1; 0 is common in
     // the wild. Any other value is a corrupt header.
-    let qfac = match h.pixdim[0] {
-        q if q == -1.0 => -1.0,
-        q if q == 1.0 || q == 0.0 => 1.0,
-        q => {
-            return Err(format_err(
-                path,
-                format!("pixdim[0] (qfac) = {q}, expected 1 or -1"),
-            ))
-        }
+    let q = h.pixdim[0];
+    let qfac = if q == -1.0 {
+        -1.0
+    } else if q == 1.0 || q == 0.0 {
+        1.0
+    } else {
+        return Err(format_err(
+            path,
+            format!("pixdim[0] (qfac) = {q}, expected 1 or -1"),
+        ));
     };
     let r = DMat3::from_cols(
         DVec3::new(

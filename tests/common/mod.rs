@@ -192,28 +192,28 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
             expect.to_string(),
         )
     };
-    let mut nii: Vec<(String, Vec<u8>, String)> = Vec::new();
-
-    nii.push((
-        "empty.nii".into(),
-        vec![],
-        "header truncated: 0 of 348".into(),
-    ));
-    nii.push((
-        "truncated_header.nii".into(),
-        good_file[..200].to_vec(),
-        "header truncated: 200 of 348".into(),
-    ));
-    nii.push((
-        "truncated_data.nii".into(),
-        good_file[..352 + 20].to_vec(),
-        "expected 48 bytes of voxel data, found 20".into(),
-    ));
-    nii.push((
-        "truncated_data.nii.gz".into(),
-        gzip(&good_file[..352 + 20]),
-        "expected 48 bytes of voxel data, found 20".into(),
-    ));
+    let mut nii: Vec<(String, Vec<u8>, String)> = vec![
+        (
+            "empty.nii".into(),
+            vec![],
+            "header truncated: 0 of 348".into(),
+        ),
+        (
+            "truncated_header.nii".into(),
+            good_file[..200].to_vec(),
+            "header truncated: 200 of 348".into(),
+        ),
+        (
+            "truncated_data.nii".into(),
+            good_file[..352 + 20].to_vec(),
+            "expected 48 bytes of voxel data, found 20".into(),
+        ),
+        (
+            "truncated_data.nii.gz".into(),
+            gzip(&good_file[..352 + 20]),
+            "expected 48 bytes of voxel data, found 20".into(),
+        ),
+    ];
     let whole_gz = gzip(&good_file);
     nii.push((
         "truncated_gzip_stream.nii.gz".into(),
