@@ -640,3 +640,55 @@ fn unknown_extension_is_refused() {
         .to_string();
     assert!(err.contains("unknown file type"), "{err}");
 }
+
+/// Writes one file per writer entry point and has nibabel check them
+/// (tools/check_with_nibabel.py). Needs python3 with nibabel, hence ignored:
+/// `cargo test --test volume_io -- --ignored written_files_open_in_nibabel`.
+#[test]
+#[ignore]
+fn written_files_open_in_nibabel() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut spec = serde_json::Map::new();
+    let mut record = |path: &Path, affine: DMat4, shape: Vec<usize>, values: Vec<f64>| {
+        let rows: Vec<Vec<f64>> = (0..4).map(|r| affine.row(r).to_array().to_vec()).collect();
+        spec.insert(
+            path.display().to_string(),
+            serde_json::json!({ "affine": rows, "shape": shape, "values": values }),
+        );
+    };
+    for (i, dtype) in [DType::U8, DType::I16, DType::U16, DType::F32].into_iter().enumerate() {
+        let affine = oblique_affine([0.7, 1.1, 2.5], i % 2 == 1);
+        let v = volume_of(dtype, [5, 4, 3], 1, affine);
+        let path = dir.path().join(format!("{dtype:?}.nii.gz"));
+        nifti::write(&path, &v).unwrap();
+        let vals = (0..60).map(|k| v.data().get_f32(k) as f64).collect();
+        record(&path, affine, vec![5, 4, 3], vals);
+    }
+    let affine = oblique_affine([1.0, 1.0, 1.5], true);
+    let v = volume_of(DType::U8, [3, 4, 2], 3, affine);
+    let path = dir.path().join("rgb.nii");
+    nifti::write(&path, &v).unwrap();
+    record(&path, affine, vec![3, 4, 2], (0..72).map(|k| v.data().get_f32(k) as f64).collect());
+    let a: Vec<f32> = (0..24).map(|i| i as f32 / 23.0).collect();
+    let b: Vec<f32> = a.iter().map(|x| 1.0 - x).collect();
+    let affine = oblique_affine([1.0, 2.0, 3.0], false);
+    let path = dir.path().join("certainty.nii.gz");
+    nifti::write_f32_channels(&path, [4, 3, 2], [1.0, 2.0, 3.0], affine, &[&a, &b]).unwrap();
+    record(&path, affine, vec![4, 3, 2, 2], a.iter().chain(&b).map(|&x| x as f64).collect());
+    let labels: Vec<u8> = (0..24).map(|i| (i % 4) as u8).collect();
+    let path = dir.path().join("labels.nii");
+    nifti::write_u8_labels(&path, [4, 3, 2], [1.0, 2.0, 3.0], affine, &labels).unwrap();
+    record(&path, affine, vec![4, 3, 2], labels.iter().map(|&x| x as f64).collect());
+
+    let spec_path = dir.path().join("expected.json");
+    std::fs::write(&spec_path, serde_json::to_string(&spec).unwrap()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/check_with_nibabel.py");
+    let out = std::process::Command::new("python3")
+        .arg(script)
+        .arg(&spec_path)
+        .output()
+        .expect("run python3");
+    let text = String::from_utf8_lossy(&out.stdout);
+    println!("{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "nibabel disagrees:\n{text}");
+}
