@@ -656,7 +656,10 @@ fn written_files_open_in_nibabel() {
             serde_json::json!({ "affine": rows, "shape": shape, "values": values }),
         );
     };
-    for (i, dtype) in [DType::U8, DType::I16, DType::U16, DType::F32].into_iter().enumerate() {
+    for (i, dtype) in [DType::U8, DType::I16, DType::U16, DType::F32]
+        .into_iter()
+        .enumerate()
+    {
         let affine = oblique_affine([0.7, 1.1, 2.5], i % 2 == 1);
         let v = volume_of(dtype, [5, 4, 3], 1, affine);
         let path = dir.path().join(format!("{dtype:?}.nii.gz"));
@@ -668,17 +671,32 @@ fn written_files_open_in_nibabel() {
     let v = volume_of(DType::U8, [3, 4, 2], 3, affine);
     let path = dir.path().join("rgb.nii");
     nifti::write(&path, &v).unwrap();
-    record(&path, affine, vec![3, 4, 2], (0..72).map(|k| v.data().get_f32(k) as f64).collect());
+    record(
+        &path,
+        affine,
+        vec![3, 4, 2],
+        (0..72).map(|k| v.data().get_f32(k) as f64).collect(),
+    );
     let a: Vec<f32> = (0..24).map(|i| i as f32 / 23.0).collect();
     let b: Vec<f32> = a.iter().map(|x| 1.0 - x).collect();
     let affine = oblique_affine([1.0, 2.0, 3.0], false);
     let path = dir.path().join("certainty.nii.gz");
     nifti::write_f32_channels(&path, [4, 3, 2], [1.0, 2.0, 3.0], affine, &[&a, &b]).unwrap();
-    record(&path, affine, vec![4, 3, 2, 2], a.iter().chain(&b).map(|&x| x as f64).collect());
+    record(
+        &path,
+        affine,
+        vec![4, 3, 2, 2],
+        a.iter().chain(&b).map(|&x| x as f64).collect(),
+    );
     let labels: Vec<u8> = (0..24).map(|i| (i % 4) as u8).collect();
     let path = dir.path().join("labels.nii");
     nifti::write_u8_labels(&path, [4, 3, 2], [1.0, 2.0, 3.0], affine, &labels).unwrap();
-    record(&path, affine, vec![4, 3, 2], labels.iter().map(|&x| x as f64).collect());
+    record(
+        &path,
+        affine,
+        vec![4, 3, 2],
+        labels.iter().map(|&x| x as f64).collect(),
+    );
 
     let spec_path = dir.path().join("expected.json");
     std::fs::write(&spec_path, serde_json::to_string(&spec).unwrap()).unwrap();
@@ -691,4 +709,61 @@ fn written_files_open_in_nibabel() {
     let text = String::from_utf8_lossy(&out.stdout);
     println!("{text}{}", String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "nibabel disagrees:\n{text}");
+}
+
+/// Less common layouts: u8 RGB stored as planes along dim[4] (intent
+/// RGB_VECTOR), int8 and uint32 voxels, and 2-D images (one slice).
+#[test]
+fn nifti_planar_rgb_int8_uint32_and_2d() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut h = NiftiHeader::new([2, 2, 1], common::DT_UINT8, 8);
+    h.dim[0] = 4;
+    h.dim[4] = 3;
+    h.intent_code = 2003;
+    let planes: Vec<u8> = vec![1, 2, 3, 4, 11, 12, 13, 14, 21, 22, 23, 24];
+    let v = nifti::read(&put(dir.path(), "planar.nii", &h.file(&planes, false))).unwrap();
+    assert_eq!(v.channels(), 3);
+    assert_eq!(
+        v.data(),
+        &VoxelData::U8(vec![1, 11, 21, 2, 12, 22, 3, 13, 23, 4, 14, 24])
+    );
+
+    let h = NiftiHeader::new([4, 1, 1], 256, 8);
+    let v = nifti::read(&put(
+        dir.path(),
+        "i8.nii",
+        &h.file(&[0x80, 0xFF, 0, 0x7F], false),
+    ))
+    .unwrap();
+    assert_eq!(v.data(), &VoxelData::I16(vec![-128, -1, 0, 127]));
+
+    let h = NiftiHeader::new([2, 1, 1], 768, 32);
+    let bytes = [u32::MAX.to_le_bytes(), 5u32.to_le_bytes()].concat();
+    let v = nifti::read(&put(dir.path(), "u32.nii", &h.file(&bytes, false))).unwrap();
+    assert_eq!(v.data(), &VoxelData::F32(vec![u32::MAX as f32, 5.0]));
+
+    let mut h = NiftiHeader::new([3, 2, 1], common::DT_INT16, 16);
+    h.dim[0] = 2;
+    h.pixdim[3] = 0.0; // unused axis: its spacing is not checked
+    let v = nifti::read(&put(
+        dir.path(),
+        "slice.nii",
+        &h.file(&i16_bytes(&[1, 2, 3, 4, 5, 6], false), false),
+    ))
+    .unwrap();
+    assert_eq!((v.dims(), v.spacing_mm()), ([3, 2, 1], [1.0, 1.0, 1.0]));
+
+    let file = [
+        nrrd_header(&[
+            "type: uchar",
+            "dimension: 2",
+            "sizes: 3 2",
+            "spacings: 0.5 0.25",
+            "encoding: raw",
+        ]),
+        vec![9u8; 6],
+    ]
+    .concat();
+    let v = nrrd::read(&put(dir.path(), "slice.nrrd", &file)).unwrap();
+    assert_eq!((v.dims(), v.spacing_mm()), ([3, 2, 1], [0.5, 0.25, 1.0]));
 }

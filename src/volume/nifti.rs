@@ -885,7 +885,7 @@ fn quaternion_from_linear(m: DMat3) -> Result<([f64; 3], f32)> {
     // r[i][j]: row i, column j.
     let r = |i: usize, j: usize| q.col(j)[i];
     let trace = r(0, 0) + r(1, 1) + r(2, 2) + 1.0;
-    let (mut a, mut b, mut c, mut d);
+    let (a, b, c, d);
     if trace > 0.5 {
         a = 0.5 * trace.sqrt();
         b = 0.25 * (r(2, 1) - r(1, 2)) / a;
@@ -912,11 +912,10 @@ fn quaternion_from_linear(m: DMat3) -> Result<([f64; 3], f32)> {
             a = 0.25 * (r(1, 0) - r(0, 1)) / d;
         }
     }
-    if a < 0.0 {
-        (a, b, c, d) = (-a, -b, -c, -d);
-    }
-    let _ = a;
-    Ok(([b, c, d], qfac))
+    // q and -q are the same rotation; NIfTI stores the one with a ≥ 0
+    // (a itself is implied by b, c, d).
+    let sign = if a < 0.0 { -1.0 } else { 1.0 };
+    Ok(([sign * b, sign * c, sign * d], qfac))
 }
 
 /// Appends the payload, gzips for `.gz` names, and writes atomically.
