@@ -90,3 +90,69 @@ fn small_gzip_claiming_large_payload_is_truncated_not_allocated() {
     let err = nifti::read_with_limit(&path, 2 << 30).expect_err("must be truncated");
     assert!(err.to_string().contains("found 100"), "{err}");
 }
+
+/// Random corruption of valid files (bytes flipped in the header region,
+/// random truncation, plain and gzip): the readers may accept or refuse,
+/// but must never panic. Seeded, so a failure reproduces.
+#[test]
+fn random_corruption_never_panics() {
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().expect("temp dir");
+    let mut h = common::NiftiHeader::new([4, 3, 2], common::DT_INT16, 16);
+    h.qform_code = 1;
+    h.sform_code = 1;
+    h.quatern = [0.1, 0.2, 0.3];
+    h.srow = [
+        [1.0, 0.0, 0.0, 5.0],
+        [0.0, 1.0, 0.0, 6.0],
+        [0.0, 0.0, 1.0, 7.0],
+    ];
+    let nii = h.file(
+        &common::i16_bytes(&(0..24).collect::<Vec<_>>(), false),
+        false,
+    );
+    let nrrd = [
+        b"NRRD0004\ntype: short\ndimension: 3\nsizes: 4 3 2\nspace: LPS\n\
+          space directions: (1,0,0) (0,1,0) (0,0,1)\nspace origin: (1,2,3)\n\
+          endian: little\nencoding: raw\n\n"
+            .to_vec(),
+        vec![1u8; 48],
+    ]
+    .concat();
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(0x5eed);
+    let mut outcomes = [0usize; 2]; // [accepted, refused]
+    for i in 0..2000 {
+        let (base, is_nifti) = if i % 2 == 0 {
+            (&nii, true)
+        } else {
+            (&nrrd, false)
+        };
+        let mut bytes = base.clone();
+        for _ in 0..rng.random_range(1..=4) {
+            let at = rng.random_range(0..bytes.len().min(360));
+            bytes[at] = rng.random();
+        }
+        if rng.random_bool(0.2) {
+            bytes.truncate(rng.random_range(0..bytes.len()));
+        }
+        let gz = is_nifti && rng.random_bool(0.3);
+        if gz {
+            bytes = common::gzip(&bytes);
+        }
+        let name = if is_nifti { "m.nii" } else { "m.nrrd" };
+        let path = common::put(dir.path(), name, &bytes);
+        let result = catch_unwind(AssertUnwindSafe(|| {
+            if is_nifti {
+                nifti::read_with_limit(&path, CORPUS_LIMIT_BYTES).is_ok()
+            } else {
+                nrrd::read_with_limit(&path, CORPUS_LIMIT_BYTES).is_ok()
+            }
+        }));
+        match result {
+            Ok(ok) => outcomes[usize::from(!ok)] += 1,
+            Err(_) => panic!("case {i} ({name}, gzip {gz}) panicked; bytes: {bytes:?}"),
+        }
+    }
+    // Both outcomes must occur, or the mutations are not exercising the readers.
+    assert!(outcomes[0] > 0 && outcomes[1] > 0, "{outcomes:?}");
+}
