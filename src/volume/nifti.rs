@@ -67,7 +67,15 @@ pub fn read_with_limit(path: &Path, limit_bytes: u64) -> Result<Volume> {
 /// Reads a scalar 3-D or 4-D image as f32 channels (the 4th axis is the
 /// channel, e.g. one certainty volume per material). Scaling is applied.
 pub fn read_f32_channels(path: &Path) -> Result<(NiftiGeometry, Vec<Vec<f32>>)> {
-    let (open, layout) = open_header(path, true, max_bytes())?;
+    read_f32_channels_with_limit(path, max_bytes())
+}
+
+/// [`read_f32_channels`] with an explicit payload limit in bytes.
+pub fn read_f32_channels_with_limit(
+    path: &Path,
+    limit_bytes: u64,
+) -> Result<(NiftiGeometry, Vec<Vec<f32>>)> {
+    let (open, layout) = open_header(path, true, limit_bytes)?;
     let big_endian = open.header.big_endian;
     let elem = match layout.kind {
         Kind::Scalar(e) => e,
