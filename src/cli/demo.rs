@@ -17,7 +17,7 @@ use crate::classify::train::{train_material, LearnerChoice};
 use crate::features::{FeatureSpec, Inputs};
 use crate::paint::PaintSession;
 use crate::volume::nifti;
-use crate::volume::phantom::{self, PhantomParams};
+use crate::volume::phantom::{self, PhantomParams, Tissue};
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {
@@ -48,7 +48,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         rgb: args.rgb,
         ..PhantomParams::default()
     };
-    let ph = phantom::generate(&params);
+    let ph = phantom::generate(&params)?;
     let v = &ph.volume;
     println!(
         "phantom {}x{}x{} ({}) generated in {:.2} s",
@@ -63,7 +63,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         paint.apply(s);
     }
     let spec = FeatureSpec::for_volume(v, Inputs::all(v.channels()))?;
-    let truth = ph.truth_mask(phantom::BRAIN);
+    let truth = ph.truth_mask(Tissue::Brain);
     println!(
         "{} built-in strokes, {} painted voxels, {} inputs: {}",
         ph.strokes.len(),

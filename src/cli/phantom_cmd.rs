@@ -31,7 +31,7 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         rgb: args.rgb,
         ..PhantomParams::default()
     };
-    let ph = phantom::generate(&params);
+    let ph = phantom::generate(&params)?;
     let v = &ph.volume;
     let volume_path = super::out_path(&args.out, "phantom.nii.gz")?;
     nifti::write(&volume_path, v)?;
@@ -50,7 +50,7 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         paint.labels().data(),
     )?;
     println!("wrote {}", volume_path.display());
-    println!("wrote {} (truth: {})", truth_path.display(), phantom::TRUTH_LEGEND);
+    println!("wrote {} (truth: {})", truth_path.display(), "0 background, 1 brain, 2 lesion, 3 skull, 4 scalp");
     println!(
         "wrote {} ({} built-in strokes; 1 = out, 2 = brain, 3 = lesion)",
         labels_path.display(),
