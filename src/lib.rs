@@ -6,6 +6,7 @@
 //! [`classify`] training) → classify a whole volume → certainty volume.
 
 pub mod classify;
+pub mod cli;
 pub mod features;
 pub mod paint;
 pub mod progress;

@@ -6,8 +6,11 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 pub mod metrics;
+pub mod apply;
 pub mod mlp;
+pub mod model;
 pub mod svm;
+pub mod train;
 
 /// Training samples: `x` row-major (`n × n_features`), `y` 1 for "in", 0 for "out".
 #[derive(Debug, Clone, Default, PartialEq)]
