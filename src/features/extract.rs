@@ -1,1 +1,463 @@
-//! CPU feature extraction (reference for the GPU shaders). (To be written.)
+//! CPU feature extraction: the scalar reference ([`FeatureSpec::extract_voxel`])
+//! and the batched structure-of-arrays path over a pre-normalised copy of the
+//! volume ([`NormalisedVolume`]) used to classify whole volumes. Both run
+//! the same f32 operations in the same order, so they agree bit for bit.
+
+use glam::DMat4;
+use rayon::prelude::*;
+
+use super::{ChannelNorm, FeatureError, FeatureSpec, Layout, PositionMode, LUMINANCE};
+use crate::volume::{Volume, VoxelData};
+
+/// Rows per chunk that [`NormalisedVolume::par_apply`] callers should use by
+/// default. Measured on 256³ (2 cores): 1 row per chunk pays rayon's task
+/// overhead; 8 to 64 rows are equally fast; larger chunks stop fitting the
+/// feature buffer in L2.
+pub const DEFAULT_CHUNK_ROWS: usize = 16;
+
+/// The per-volume constants feature extraction needs besides the spec (the
+/// GPU shader receives the same numbers as uniforms).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GridConstants {
+    pub dims: [usize; 3],
+    /// `0.5 / spacing_mm` per axis, in f32: the central-difference factor.
+    pub half_inv_spacing: [f32; 3],
+    /// Position features from voxel indices: feature a =
+    /// `((m[a][0] * x + m[a][1] * y) + m[a][2] * z) + m[a][3]` in f32.
+    /// `Grid`: diag(1 / (dim - 1)) (0 for a dimension of 1); `WorldMm`:
+    /// `world_scale_per_mm * (world_from_voxel - world_offset_mm)`, composed
+    /// in f64 and rounded to f32.
+    pub position_from_voxel: [[f32; 4]; 3],
+}
+
+impl FeatureSpec {
+    /// The constants for extracting features from `volume` with this spec.
+    pub fn grid_constants(&self, volume: &Volume) -> GridConstants {
+        let dims = volume.dims();
+        let spacing = volume.spacing_mm();
+        let mut m = [[0.0f32; 4]; 3];
+        match self.inputs.position {
+            Some(PositionMode::WorldMm) => {
+                let w: DMat4 = volume.world_from_voxel();
+                let s = self.world_scale_per_mm as f64;
+                for (a, row) in m.iter_mut().enumerate() {
+                    let r = w.row(a);
+                    *row = [
+                        (r.x * s) as f32,
+                        (r.y * s) as f32,
+                        (r.z * s) as f32,
+                        ((r.w - self.world_offset_mm[a] as f64) * s) as f32,
+                    ];
+                }
+            }
+            // Grid (also used, unread, when position is off).
+            _ => {
+                for (a, row) in m.iter_mut().enumerate() {
+                    row[a] = if dims[a] > 1 {
+                        1.0 / (dims[a] - 1) as f32
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+        GridConstants {
+            dims,
+            half_inv_spacing: spacing.map(|s| 0.5 / s),
+            position_from_voxel: m,
+        }
+    }
+
+    /// Features of voxel (x, y, z) into `out` (`out.len() == self.len()`):
+    /// the scalar reference implementation.
+    ///
+    /// # Panics
+    /// If the voxel is outside the volume, `out` has the wrong length, or the
+    /// volume does not pass [`FeatureSpec::check_volume`].
+    pub fn extract_voxel(&self, vol: &Volume, x: usize, y: usize, z: usize, out: &mut [f32]) {
+        assert_eq!(vol.channels(), self.channels, "check_volume first");
+        let consts = self.grid_constants(vol);
+        let fetch =
+            |x: usize, y: usize, z: usize, c: usize| self.norm[c].apply(vol.get(x, y, z, c));
+        voxel_features(self, &self.layout(), &consts, fetch, [x, y, z], out);
+    }
+
+    /// Features of the voxels at linear `voxel_indices`, row-major
+    /// (`indices.len() × self.len()`), for training sets.
+    pub fn extract_samples(
+        &self,
+        vol: &Volume,
+        voxel_indices: &[usize],
+    ) -> Result<Vec<f32>, FeatureError> {
+        self.check_volume(vol)?;
+        let count = vol.voxel_count();
+        if let Some(&index) = voxel_indices.iter().find(|&&i| i >= count) {
+            return Err(FeatureError::VoxelOutOfRange { index, count });
+        }
+        let (layout, consts) = (self.layout(), self.grid_constants(vol));
+        let [nx, ny, _] = vol.dims();
+        let fetch =
+            |x: usize, y: usize, z: usize, c: usize| self.norm[c].apply(vol.get(x, y, z, c));
+        let mut out = vec![0.0f32; voxel_indices.len() * layout.len];
+        for (&i, row) in voxel_indices
+            .iter()
+            .zip(out.chunks_exact_mut(layout.len.max(1)))
+        {
+            let voxel = [i % nx, (i / nx) % ny, i / (nx * ny)];
+            voxel_features(self, &layout, &consts, fetch, voxel, row);
+        }
+        Ok(out)
+    }
+
+    /// The gradient used for shading at (x, y, z): of n for scalar data, of
+    /// the luminance `(0.299 n_r + 0.587 n_g) + 0.114 n_b` for RGB; central
+    /// differences as for the gradient feature, times `gradient_scale`.
+    ///
+    /// # Panics
+    /// As [`FeatureSpec::extract_voxel`].
+    pub fn shading_gradient(&self, vol: &Volume, x: usize, y: usize, z: usize) -> [f32; 3] {
+        assert_eq!(vol.channels(), self.channels, "check_volume first");
+        let consts = self.grid_constants(vol);
+        let lum = |x: usize, y: usize, z: usize| {
+            if self.channels == 1 {
+                self.norm[0].apply(vol.get(x, y, z, 0))
+            } else {
+                let n = |c: usize| self.norm[c].apply(vol.get(x, y, z, c));
+                (LUMINANCE[0] * n(0) + LUMINANCE[1] * n(1)) + LUMINANCE[2] * n(2)
+            }
+        };
+        let g = gradient_vector(&consts, |x, y, z, _| lum(x, y, z), [x, y, z]);
+        g.map(|v| v * self.gradient_scale)
+    }
+}
+
+/// Clamp-to-edge neighbour indices (below, above) of `i` on an axis of `n`.
+#[inline(always)]
+fn clamp_pair(i: usize, n: usize) -> (usize, usize) {
+    (i.saturating_sub(1), (i + 1).min(n - 1))
+}
+
+#[inline(always)]
+fn gradient_vector(
+    consts: &GridConstants,
+    fetch: impl Fn(usize, usize, usize, usize) -> f32,
+    [x, y, z]: [usize; 3],
+) -> [f32; 3] {
+    let [nx, ny, nz] = consts.dims;
+    let h = consts.half_inv_spacing;
+    let ((xm, xp), (ym, yp), (zm, zp)) = (clamp_pair(x, nx), clamp_pair(y, ny), clamp_pair(z, nz));
+    [
+        (fetch(xp, y, z, 0) - fetch(xm, y, z, 0)) * h[0],
+        (fetch(x, yp, z, 0) - fetch(x, ym, z, 0)) * h[1],
+        (fetch(x, y, zp, 0) - fetch(x, y, zm, 0)) * h[2],
+    ]
+}
+
+#[inline(always)]
+fn gradient_magnitude(g: [f32; 3], gradient_scale: f32) -> f32 {
+    (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt() * gradient_scale
+}
+
+#[inline(always)]
+fn position(m: &[f32; 4], x: f32, y: f32, z: f32) -> f32 {
+    ((m[0] * x + m[1] * y) + m[2] * z) + m[3]
+}
+
+/// The one scalar implementation of the feature vector; `fetch(x, y, z, c)`
+/// returns the normalised value of channel `c` at an in-range voxel.
+#[inline(always)]
+fn voxel_features(
+    spec: &FeatureSpec,
+    layout: &Layout,
+    consts: &GridConstants,
+    fetch: impl Fn(usize, usize, usize, usize) -> f32,
+    [x, y, z]: [usize; 3],
+    out: &mut [f32],
+) {
+    assert_eq!(out.len(), layout.len, "output length must equal spec.len()");
+    let [nx, ny, nz] = consts.dims;
+    assert!(x < nx && y < ny && z < nz, "voxel outside the volume");
+    let ch = spec.channels;
+    if let Some(s) = layout.value {
+        for c in 0..ch {
+            out[s + c] = fetch(x, y, z, c);
+        }
+    }
+    if let Some(s) = layout.gradient {
+        out[s] = gradient_magnitude(
+            gradient_vector(consts, &fetch, [x, y, z]),
+            spec.gradient_scale,
+        );
+    }
+    if let Some(s) = layout.neighbors {
+        let ((xm, xp), (ym, yp), (zm, zp)) =
+            (clamp_pair(x, nx), clamp_pair(y, ny), clamp_pair(z, nz));
+        let at = [
+            [xm, y, z],
+            [xp, y, z],
+            [x, ym, z],
+            [x, yp, z],
+            [x, y, zm],
+            [x, y, zp],
+        ];
+        for (j, [a, b, d]) in at.into_iter().enumerate() {
+            for c in 0..ch {
+                out[s + j * ch + c] = fetch(a, b, d, c);
+            }
+        }
+    }
+    if let Some(s) = layout.position {
+        let (xf, yf, zf) = (x as f32, y as f32, z as f32);
+        for a in 0..3 {
+            out[s + a] = position(&consts.position_from_voxel[a], xf, yf, zf);
+        }
+    }
+}
+
+/// A normalised f32 copy of a volume (one plane per channel) with the spec
+/// and grid constants: neighbour fetches become plain slice reads, and rows
+/// of features come out in structure-of-arrays layout for `predict_soa`.
+/// Costs 4 bytes per voxel and channel.
+#[derive(Debug, Clone)]
+pub struct NormalisedVolume {
+    spec: FeatureSpec,
+    layout: Layout,
+    consts: GridConstants,
+    planes: Vec<Vec<f32>>,
+}
+
+impl NormalisedVolume {
+    /// Normalises `vol` with `spec` (in parallel).
+    pub fn new(spec: &FeatureSpec, vol: &Volume) -> Result<NormalisedVolume, FeatureError> {
+        spec.check_volume(vol)?;
+        let ch = spec.channels;
+        let n = vol.voxel_count();
+        let planes = (0..ch)
+            .map(|c| {
+                let mut plane = vec![0.0f32; n];
+                normalise_channel(vol.data(), ch, c, spec.norm[c], &mut plane);
+                plane
+            })
+            .collect();
+        Ok(NormalisedVolume {
+            spec: spec.clone(),
+            layout: spec.layout(),
+            consts: spec.grid_constants(vol),
+            planes,
+        })
+    }
+
+    pub fn spec(&self) -> &FeatureSpec {
+        &self.spec
+    }
+    pub fn dims(&self) -> [usize; 3] {
+        self.consts.dims
+    }
+    pub fn grid_constants(&self) -> &GridConstants {
+        &self.consts
+    }
+    pub fn voxel_count(&self) -> usize {
+        self.planes[0].len()
+    }
+    /// Number of x-rows (ny · nz); row r is (y, z) = (r % ny, r / ny).
+    pub fn rows(&self) -> usize {
+        self.consts.dims[1] * self.consts.dims[2]
+    }
+    /// The normalised value of channel `c` at (x, y, z).
+    pub fn value(&self, x: usize, y: usize, z: usize, c: usize) -> f32 {
+        let [nx, ny, _] = self.consts.dims;
+        self.planes[c][(z * ny + y) * nx + x]
+    }
+
+    /// Features of one voxel (same numbers as [`FeatureSpec::extract_voxel`]).
+    ///
+    /// # Panics
+    /// If the voxel is outside the volume or `out.len() != spec.len()`.
+    pub fn extract_voxel(&self, x: usize, y: usize, z: usize, out: &mut [f32]) {
+        let fetch = |x: usize, y: usize, z: usize, c: usize| self.value(x, y, z, c);
+        voxel_features(
+            &self.spec,
+            &self.layout,
+            &self.consts,
+            fetch,
+            [x, y, z],
+            out,
+        );
+    }
+
+    /// Features of the x-row (y, z), feature-major: `out[f * nx + x]`.
+    pub fn extract_row_soa(&self, y: usize, z: usize, out: &mut [f32]) {
+        self.extract_rows_soa(z * self.consts.dims[1] + y, 1, out);
+    }
+
+    /// Features of `n_rows` consecutive x-rows starting at row `first_row`
+    /// (see [`NormalisedVolume::rows`]), i.e. of the voxels
+    /// `first_row * nx .. (first_row + n_rows) * nx`, feature-major:
+    /// `out[f * n + i]` with `n = n_rows * nx`.
+    ///
+    /// # Panics
+    /// If the rows are outside the volume or `out.len() != spec.len() * n`.
+    pub fn extract_rows_soa(&self, first_row: usize, n_rows: usize, out: &mut [f32]) {
+        let [nx, ny, nz] = self.consts.dims;
+        let n = n_rows * nx;
+        assert!(first_row + n_rows <= ny * nz, "rows outside the volume");
+        assert_eq!(out.len(), self.layout.len * n, "output length");
+        let ch = self.spec.channels;
+        let row_start = |y: usize, z: usize| (z * ny + y) * nx;
+        for k in 0..n_rows {
+            let r = first_row + k;
+            let (y, z) = (r % ny, r / ny);
+            let ((ym, yp), (zm, zp)) = (clamp_pair(y, ny), clamp_pair(z, nz));
+            // Centre row, then the rows of the -y, +y, -z, +z neighbours.
+            let starts = [
+                row_start(y, z),
+                row_start(ym, z),
+                row_start(yp, z),
+                row_start(y, zm),
+                row_start(y, zp),
+            ];
+            let i0 = k * nx;
+            // The span of feature `f` for this row.
+            macro_rules! dst {
+                ($f:expr) => {{
+                    let at = $f * n + i0;
+                    &mut out[at..at + nx]
+                }};
+            }
+            for (c, plane) in self.planes.iter().enumerate() {
+                let src = |j: usize| &plane[starts[j]..starts[j] + nx];
+                let centre = src(0);
+                if let Some(s) = self.layout.value {
+                    dst!(s + c).copy_from_slice(centre);
+                }
+                if let Some(s) = self.layout.neighbors {
+                    let d = dst!(s + c); // -x: clamp at x = 0
+                    d[0] = centre[0];
+                    d[1..].copy_from_slice(&centre[..nx - 1]);
+                    let d = dst!(s + ch + c); // +x: clamp at x = nx - 1
+                    d[..nx - 1].copy_from_slice(&centre[1..]);
+                    d[nx - 1] = centre[nx - 1];
+                    for j in 1..5 {
+                        dst!(s + (j + 1) * ch + c).copy_from_slice(src(j));
+                    }
+                }
+                if let (Some(s), 0) = (self.layout.gradient, c) {
+                    self.gradient_row(centre, [src(1), src(2), src(3), src(4)], dst!(s));
+                }
+            }
+            if let Some(s) = self.layout.position {
+                let (yf, zf) = (y as f32, z as f32);
+                for a in 0..3 {
+                    let m = &self.consts.position_from_voxel[a];
+                    for (i, o) in dst!(s + a).iter_mut().enumerate() {
+                        *o = position(m, i as f32, yf, zf);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Gradient magnitudes of one row from the centre row and the -y, +y,
+    /// -z, +z rows: the interior in a loop the compiler vectorises, the two
+    /// x borders through the clamped scalar formula.
+    #[inline(always)]
+    fn gradient_row(&self, c: &[f32], [ym, yp, zm, zp]: [&[f32]; 4], out: &mut [f32]) {
+        let nx = c.len();
+        let [hx, hy, hz] = self.consts.half_inv_spacing;
+        let gs = self.spec.gradient_scale;
+        let at = |i: usize| {
+            let (l, r) = clamp_pair(i, nx);
+            let g = [
+                (c[r] - c[l]) * hx,
+                (yp[i] - ym[i]) * hy,
+                (zp[i] - zm[i]) * hz,
+            ];
+            gradient_magnitude(g, gs)
+        };
+        out[0] = at(0);
+        out[nx - 1] = at(nx - 1);
+        if nx > 2 {
+            let m = nx - 2;
+            let (cl, cr) = (&c[..m], &c[2..]);
+            let (ym, yp, zm, zp) = (&ym[1..=m], &yp[1..=m], &zm[1..=m], &zp[1..=m]);
+            for (i, o) in out[1..=m].iter_mut().enumerate() {
+                let g = [
+                    (cr[i] - cl[i]) * hx,
+                    (yp[i] - ym[i]) * hy,
+                    (zp[i] - zm[i]) * hz,
+                ];
+                *o = gradient_magnitude(g, gs);
+            }
+        }
+    }
+
+    /// Applies `f(features, n, out_chunk)` to the whole volume in parallel:
+    /// `out` (one element per voxel) is cut into chunks of `rows_per_chunk`
+    /// x-rows; each chunk's features are extracted feature-major into a
+    /// per-thread buffer (reused, so no allocation per chunk) and handed to
+    /// `f` with `n = out_chunk.len()` voxels, e.g. a classifier's `predict_soa`.
+    ///
+    /// # Panics
+    /// If `out.len() != voxel_count()`.
+    pub fn par_apply<T, F>(&self, rows_per_chunk: usize, out: &mut [T], f: F)
+    where
+        T: Send,
+        F: Fn(&[f32], usize, &mut [T]) + Sync,
+    {
+        assert_eq!(out.len(), self.voxel_count(), "one output per voxel");
+        let nx = self.consts.dims[0];
+        let rows = rows_per_chunk.max(1);
+        let nf = self.layout.len;
+        out.par_chunks_mut(rows * nx).enumerate().for_each_init(
+            Vec::new,
+            |buf: &mut Vec<f32>, (i, chunk)| {
+                let n = chunk.len();
+                buf.resize(nf * n, 0.0);
+                self.extract_rows_soa(i * rows, n / nx, &mut buf[..nf * n]);
+                f(&buf[..nf * n], n, chunk);
+            },
+        );
+    }
+}
+
+/// Voxels per parallel task when normalising (large enough to amortise
+/// rayon's overhead, small enough to balance two to many cores).
+const NORMALISE_CHUNK: usize = 1 << 16;
+
+fn normalise_channel(
+    data: &VoxelData,
+    channels: usize,
+    c: usize,
+    norm: ChannelNorm,
+    out: &mut [f32],
+) {
+    fn go<T: Copy + Sync>(
+        v: &[T],
+        channels: usize,
+        c: usize,
+        out: &mut [f32],
+        f: impl Fn(T) -> f32 + Sync,
+    ) {
+        out.par_chunks_mut(NORMALISE_CHUNK)
+            .enumerate()
+            .for_each(|(k, chunk)| {
+                let start = k * NORMALISE_CHUNK;
+                if channels == 1 {
+                    let src = &v[start..start + chunk.len()];
+                    for (o, &x) in chunk.iter_mut().zip(src) {
+                        *o = f(x);
+                    }
+                } else {
+                    for (j, o) in chunk.iter_mut().enumerate() {
+                        *o = f(v[(start + j) * channels + c]);
+                    }
+                }
+            });
+    }
+    match data {
+        VoxelData::U8(v) => go(v, channels, c, out, |x| norm.apply(f32::from(x))),
+        VoxelData::I16(v) => go(v, channels, c, out, |x| norm.apply(f32::from(x))),
+        VoxelData::U16(v) => go(v, channels, c, out, |x| norm.apply(f32::from(x))),
+        VoxelData::F32(v) => go(v, channels, c, out, |x| norm.apply(x)),
+    }
+}

@@ -1,31 +1,63 @@
 //! Per-voxel feature vectors: which inputs the classifier sees, in which
 //! order, and how they are normalised. The same definition is implemented
-//! once more in `shaders/lib/features.glsl`; both must agree exactly.
+//! once more in `shaders/lib/features.glsl`; both must agree exactly. All
+//! arithmetic below is f32 in the order written (no fused multiply-add).
 //!
 //! Order (scalar, up to 11): value, gradient magnitude, the six face
 //! neighbours (-x, +x, -y, +y, -z, +z), position (x, y, z).
 //! Order (RGB, up to 24): r, g, b of the voxel, then r, g, b of each of the
-//! six neighbours in the same order, then position (x, y, z). For RGB data
-//! the gradient (used for shading) comes from luminance and is not an input.
+//! six neighbours in the same order (neighbour-major: `n-x.r, n-x.g, n-x.b,
+//! n+x.r, ...`), then position (x, y, z). For RGB data the gradient (used
+//! for shading) comes from luminance and is not an input. Inputs that are
+//! switched off are left out; the others keep this relative order.
 //!
-//! Normalisation: n = clamp((v - offset) * scale, NORM_MIN, NORM_MAX), with
-//! offset/scale per channel from the training volume's 1st/99th percentiles
-//! and recorded in the spec. NaN voxels normalise to 0, ±Inf to the clamp
-//! limits, so no feature is ever non-finite. Edges clamp to the border voxel.
-//! Gradient: central differences of n in world units (per mm, using the real
-//! spacing; one-sided at the borders through the clamp), magnitude times
-//! `gradient_scale` (the training volume's smallest spacing, so a unit step
-//! between neighbours gives ~0.5 whatever the units).
+//! Normalisation: t = (v - offset) * scale, n = clamp(t, NORM_MIN, NORM_MAX),
+//! with offset/scale per channel recorded in the spec. From the training
+//! volume's statistics (finite voxels only): offset = p01 and
+//! scale = 1 / (p99 - p01) (computed in f64, then rounded to f32); when
+//! p99 == p01 (or the f32 scale would be 0 or infinite) the same from
+//! min/max; when the volume is constant, offset = min and scale = 1, so every
+//! finite voxel normalises to 0. NaN voxels normalise to 0, +Inf to NORM_MAX
+//! and -Inf to NORM_MIN (as do finite values so large that t overflows), so
+//! no feature is ever non-finite.
+//!
+//! Neighbours: the six face neighbours with clamp-to-edge addressing (a
+//! neighbour outside the grid is the border voxel itself).
+//!
+//! Gradient: central differences of n in world units per axis,
+//! g_a = (n[a+1] - n[a-1]) * (0.5 / spacing_a) with the factor
+//! `0.5 / spacing_a` computed in f32 from the volume's spacing in mm and the
+//! same clamp-to-edge addressing. At the border this makes
+//! g = (n[1] - n[0]) * (0.5 / spacing): half the one-sided difference; along
+//! an axis of size 1 it is 0. The feature is
+//! sqrt((g_x * g_x + g_y * g_y) + g_z * g_z) * gradient_scale, where
+//! `gradient_scale` is the training volume's smallest spacing in mm: a step
+//! of 1 between two neighbours along the finest axis gives 0.5 at the voxel
+//! beside it, whatever the units.
+//!
+//! Position: `Grid`: index as f32 / (dim - 1) as f32 (0 when dim is 1).
+//! `WorldMm`: p = world_from_voxel * (x, y, z, 1) in f64, then
+//! ((p - world_offset_mm) * world_scale_per_mm) per axis in f64, rounded to
+//! f32. `world_offset_mm` is the world position of the centre of the
+//! training grid (voxel ((nx-1)/2, (ny-1)/2, (nz-1)/2)) and
+//! `world_scale_per_mm` = 1 / (largest field of view in mm, i.e. the maximum
+//! over grid axes a of dims_a * |column a of world_from_voxel|), so an
+//! axis-aligned training volume maps to [-0.5, 0.5].
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::volume::Volume;
+use crate::volume::{IntensityStats, Volume};
+
+pub use extract::NormalisedVolume;
 
 /// Normalised values are clamped to this range (robust to outliers and to
 /// models applied to volumes with other statistics).
 pub const NORM_MIN: f32 = -0.5;
 pub const NORM_MAX: f32 = 1.5;
+
+/// Luminance weights (ITU-R BT.601) for the RGB shading gradient.
+pub const LUMINANCE: [f32; 3] = [0.299, 0.587, 0.114];
 
 #[derive(Debug, Error)]
 pub enum FeatureError {
@@ -37,6 +69,10 @@ pub enum FeatureError {
     ChannelMismatch { expected: usize, found: usize },
     #[error("unknown input '{0}' (expected value, gradient, neighbors, position or position-mm)")]
     UnknownInput(String),
+    #[error("invalid feature specification: {0}")]
+    InvalidSpec(String),
+    #[error("voxel index {index} is outside the volume ({count} voxels)")]
+    VoxelOutOfRange { index: usize, count: usize },
 }
 
 /// Where the position inputs come from.
@@ -95,11 +131,52 @@ impl Inputs {
     }
 }
 
-/// Affine normalisation of one channel: n = (v - offset) * scale.
+impl Inputs {
+    /// True when no input is selected.
+    pub fn is_empty(&self) -> bool {
+        !self.value && !self.gradient && !self.neighbors && self.position.is_none()
+    }
+}
+
+/// Affine normalisation of one channel: n = (v - offset) * scale, clamped.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ChannelNorm {
     pub offset: f32,
     pub scale: f32,
+}
+
+impl ChannelNorm {
+    /// The robust normalisation of a channel with these statistics (see the
+    /// module doc for the fallbacks).
+    pub fn from_stats(stats: &IntensityStats) -> ChannelNorm {
+        for (lo, hi) in [(stats.p01, stats.p99), (stats.min, stats.max)] {
+            if hi > lo {
+                let offset = lo as f32;
+                let scale = (1.0 / (hi - lo)) as f32;
+                if offset.is_finite() && scale.is_finite() && scale > 0.0 {
+                    return ChannelNorm { offset, scale };
+                }
+            }
+        }
+        // Constant channel (or no finite voxel): every finite value maps to 0.
+        let offset = stats.min as f32;
+        ChannelNorm {
+            offset: if offset.is_finite() { offset } else { 0.0 },
+            scale: 1.0,
+        }
+    }
+
+    /// Normalises one value: never NaN or infinite (NaN → 0, ±Inf → the
+    /// clamp limits).
+    #[inline(always)]
+    pub fn apply(self, v: f32) -> f32 {
+        let t = (v - self.offset) * self.scale;
+        if t.is_nan() {
+            0.0
+        } else {
+            t.clamp(NORM_MIN, NORM_MAX)
+        }
+    }
 }
 
 /// Everything needed to reproduce the feature vectors exactly (CPU, GPU,
@@ -112,6 +189,179 @@ pub struct FeatureSpec {
     pub gradient_scale: f32,
     pub world_offset_mm: [f32; 3],
     pub world_scale_per_mm: f32,
+}
+
+/// Where each input group starts in the feature vector (None when off).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Layout {
+    pub value: Option<usize>,
+    pub gradient: Option<usize>,
+    pub neighbors: Option<usize>,
+    pub position: Option<usize>,
+    pub len: usize,
+}
+
+impl FeatureSpec {
+    /// The spec for a training volume: normalisation from its percentiles,
+    /// gradient scale and world frame from its geometry.
+    pub fn for_volume(volume: &Volume, inputs: Inputs) -> Result<FeatureSpec, FeatureError> {
+        let channels = volume.channels();
+        if inputs.is_empty() {
+            return Err(FeatureError::Empty);
+        }
+        if inputs.gradient && channels != 1 {
+            return Err(FeatureError::GradientOnRgb);
+        }
+        let norm = volume
+            .all_stats()
+            .iter()
+            .map(ChannelNorm::from_stats)
+            .collect();
+        let spacing = volume.spacing_mm();
+        let gradient_scale = spacing[0].min(spacing[1]).min(spacing[2]);
+        let dims = volume.dims();
+        let m = volume.world_from_voxel();
+        let centre = glam::DVec3::new(
+            (dims[0] - 1) as f64 / 2.0,
+            (dims[1] - 1) as f64 / 2.0,
+            (dims[2] - 1) as f64 / 2.0,
+        );
+        let c = m.transform_point3(centre);
+        let fov_mm = (0..3)
+            .map(|a| dims[a] as f64 * m.col(a).truncate().length())
+            .fold(0.0f64, f64::max);
+        // The affine is invertible, so every column is non-zero and fov_mm > 0.
+        let world_scale_per_mm = (1.0 / fov_mm) as f32;
+        let spec = FeatureSpec {
+            inputs,
+            channels,
+            norm,
+            gradient_scale,
+            world_offset_mm: [c.x as f32, c.y as f32, c.z as f32],
+            world_scale_per_mm,
+        };
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    pub(crate) fn layout(&self) -> Layout {
+        let mut k = 0;
+        let mut take = |on: bool, n: usize| {
+            on.then(|| {
+                k += n;
+                k - n
+            })
+        };
+        let value = take(self.inputs.value, self.channels);
+        let gradient = take(self.inputs.gradient, 1);
+        let neighbors = take(self.inputs.neighbors, 6 * self.channels);
+        let position = take(self.inputs.position.is_some(), 3);
+        Layout {
+            value,
+            gradient,
+            neighbors,
+            position,
+            len: k,
+        }
+    }
+
+    /// Number of features per voxel.
+    pub fn len(&self) -> usize {
+        self.layout().len
+    }
+
+    /// True when the spec selects no input (never for a validated spec).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Feature names in order, e.g. `value, gradient, n-x, ..., pos-z`;
+    /// RGB: `r, g, b, n-x.r, n-x.g, ...`.
+    pub fn names(&self) -> Vec<String> {
+        const NEIGHBOURS: [&str; 6] = ["n-x", "n+x", "n-y", "n+y", "n-z", "n+z"];
+        const RGB: [&str; 3] = ["r", "g", "b"];
+        let mut names = Vec::with_capacity(self.len());
+        if self.inputs.value {
+            if self.channels == 1 {
+                names.push("value".to_string());
+            } else {
+                names.extend(RGB.iter().take(self.channels).map(|c| c.to_string()));
+            }
+        }
+        if self.inputs.gradient {
+            names.push("gradient".to_string());
+        }
+        if self.inputs.neighbors {
+            for n in NEIGHBOURS {
+                if self.channels == 1 {
+                    names.push(n.to_string());
+                } else {
+                    names.extend(RGB.iter().take(self.channels).map(|c| format!("{n}.{c}")));
+                }
+            }
+        }
+        if self.inputs.position.is_some() {
+            names.extend(["pos-x", "pos-y", "pos-z"].map(String::from));
+        }
+        names
+    }
+
+    /// Checks the spec itself (a model file may have been edited or corrupted).
+    pub fn validate(&self) -> Result<(), FeatureError> {
+        let bad = |why: String| Err(FeatureError::InvalidSpec(why));
+        if self.inputs.is_empty() {
+            return Err(FeatureError::Empty);
+        }
+        if self.channels != 1 && self.channels != 3 {
+            return bad(format!("{} channels (expected 1 or 3)", self.channels));
+        }
+        if self.inputs.gradient && self.channels != 1 {
+            return Err(FeatureError::GradientOnRgb);
+        }
+        if self.norm.len() != self.channels {
+            return bad(format!(
+                "{} normalisations for {} channel(s)",
+                self.norm.len(),
+                self.channels
+            ));
+        }
+        if let Some(n) = self
+            .norm
+            .iter()
+            .find(|n| !(n.offset.is_finite() && n.scale.is_finite() && n.scale > 0.0))
+        {
+            return bad(format!(
+                "normalisation offset {} / scale {} (need finite, scale > 0)",
+                n.offset, n.scale
+            ));
+        }
+        if !(self.gradient_scale.is_finite() && self.gradient_scale > 0.0) {
+            return bad(format!("gradient scale {}", self.gradient_scale));
+        }
+        if !(self.world_offset_mm.iter().all(|v| v.is_finite())
+            && self.world_scale_per_mm.is_finite()
+            && self.world_scale_per_mm > 0.0)
+        {
+            return bad(format!(
+                "world offset {:?} mm / scale {} per mm",
+                self.world_offset_mm, self.world_scale_per_mm
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks that features can be extracted from `volume` with this spec
+    /// (a valid spec and the same channel count).
+    pub fn check_volume(&self, volume: &Volume) -> Result<(), FeatureError> {
+        self.validate()?;
+        if volume.channels() != self.channels {
+            return Err(FeatureError::ChannelMismatch {
+                expected: self.channels,
+                found: volume.channels(),
+            });
+        }
+        Ok(())
+    }
 }
 
 pub mod extract;
