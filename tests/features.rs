@@ -8,7 +8,8 @@ use glam::{DMat4, DQuat, DVec3};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use volpaint::features::{
-    FeatureError, FeatureSpec, Inputs, NormalisedVolume, PositionMode, NORM_MAX, NORM_MIN,
+    FeatureError, FeatureSpec, Inputs, NormalisedVolume, PositionMode, DEFAULT_CHUNK_ROWS,
+    NORM_MAX, NORM_MIN,
 };
 use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
 
@@ -104,10 +105,22 @@ fn assert_soa_matches_reference(vol: &Volume, spec: &FeatureSpec) {
 
 #[test]
 fn soa_rows_match_scalar_reference_on_random_volumes() {
-    let shapes = [[13, 7, 5], [1, 1, 9], [1, 1, 1], [2, 3, 1], [5, 1, 4], [1, 6, 1]];
+    let shapes = [
+        [13, 7, 5],
+        [1, 1, 9],
+        [1, 1, 1],
+        [2, 3, 1],
+        [5, 1, 4],
+        [1, 6, 1],
+    ];
     for (s, &dims) in shapes.iter().enumerate() {
         for kind in 0..4u8 {
-            let vol = random_volume(dims, [0.7, 1.3, 2.9], kind, 100 + s as u64 * 4 + kind as u64);
+            let vol = random_volume(
+                dims,
+                [0.7, 1.3, 2.9],
+                kind,
+                100 + s as u64 * 4 + kind as u64,
+            );
             for inputs in input_subsets(1) {
                 let spec = FeatureSpec::for_volume(&vol, inputs).unwrap();
                 assert_soa_matches_reference(&vol, &spec);
@@ -150,7 +163,11 @@ fn soa_matches_reference_with_rotated_world_position() {
         // f32 rounding of the composed affine (entries ≤ 1e2 before scaling,
         // features ≤ 1): 1e-5 is a few hundred ulps of headroom.
         for (a, w) in [want.x, want.y, want.z].into_iter().enumerate() {
-            assert!((out[8 + a] as f64 - w).abs() < 1e-5, "{a}: {} vs {w}", out[8 + a]);
+            assert!(
+                (out[8 + a] as f64 - w).abs() < 1e-5,
+                "{a}: {} vs {w}",
+                out[8 + a]
+            );
         }
     }
 }
@@ -167,7 +184,9 @@ fn gradient_of_linear_ramp_with_anisotropic_spacing() {
         for y in 0..dims[1] {
             for x in 0..dims[0] {
                 let p = [x, y, z].map(|i| i as f64);
-                let v: f64 = (0..3).map(|a| p[a] * spacing[a] as f64 * slope_per_mm[a]).sum();
+                let v: f64 = (0..3)
+                    .map(|a| p[a] * spacing[a] as f64 * slope_per_mm[a])
+                    .sum();
                 values.push(v as f32);
             }
         }
@@ -184,7 +203,9 @@ fn gradient_of_linear_ramp_with_anisotropic_spacing() {
                 // clamped central difference spans one voxel over 2 spacings).
                 let factor = |i: usize, n: usize| if i == 0 || i == n - 1 { 0.5 } else { 1.0 };
                 let f = [factor(x, dims[0]), factor(y, dims[1]), factor(z, dims[2])];
-                let g2: f64 = (0..3).map(|a| (slope_per_mm[a] * scale * f[a]).powi(2)).sum();
+                let g2: f64 = (0..3)
+                    .map(|a| (slope_per_mm[a] * scale * f[a]).powi(2))
+                    .sum();
                 let want = g2.sqrt() * 0.1;
                 spec.extract_voxel(&vol, x, y, z, &mut out);
                 // Normalised values are ≈1 and differ by ≈0.05 between
@@ -237,7 +258,10 @@ fn neighbour_order_and_clamp_to_edge() {
     let names = spec.names();
     assert_eq!(
         names,
-        ["value", "gradient", "n-x", "n+x", "n-y", "n+y", "n-z", "n+z", "pos-x", "pos-y", "pos-z"]
+        [
+            "value", "gradient", "n-x", "n+x", "n-y", "n+y", "n-z", "n+z", "pos-x", "pos-y",
+            "pos-z"
+        ]
     );
     let mut out = vec![0.0; spec.len()];
     let n = |x: usize, y: usize, z: usize| spec.norm[0].apply(vol.get(x, y, z, 0));
@@ -313,7 +337,15 @@ fn non_finite_and_extreme_voxels_give_finite_features() {
     // 600 voxels, so the 1st/99th percentiles (ranks 6 and 594) stay among
     // the ordinary values whatever the 7 specials do.
     let mut values: Vec<f32> = (0..600).map(|_| r.random_range(0.0..100.0)).collect();
-    let specials = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 1e-30, f32::MAX];
+    let specials = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        1e30,
+        -1e30,
+        1e-30,
+        f32::MAX,
+    ];
     for (k, &v) in specials.iter().enumerate() {
         values[k * 17] = v;
     }
@@ -344,7 +376,10 @@ fn rgb_has_24_features_and_refuses_gradient() {
     assert_eq!(spec.len(), 24);
     let names = spec.names();
     assert_eq!(&names[..6], &["r", "g", "b", "n-x.r", "n-x.g", "n-x.b"]);
-    assert_eq!(&names[18..], &["n+z.r", "n+z.g", "n+z.b", "pos-x", "pos-y", "pos-z"]);
+    assert_eq!(
+        &names[18..],
+        &["n+z.r", "n+z.g", "n+z.b", "pos-x", "pos-y", "pos-z"]
+    );
     let mut with_gradient = Inputs::all(3);
     with_gradient.gradient = true;
     assert!(matches!(
@@ -354,14 +389,25 @@ fn rgb_has_24_features_and_refuses_gradient() {
     let scalar = random_volume([5, 4, 3], [1.0; 3], 1, 4);
     assert!(matches!(
         spec.check_volume(&scalar),
-        Err(FeatureError::ChannelMismatch { expected: 3, found: 1 })
+        Err(FeatureError::ChannelMismatch {
+            expected: 3,
+            found: 1
+        })
     ));
     // Channel c of neighbour j is the neighbour's channel c.
     let mut out = vec![0.0; 24];
     spec.extract_voxel(&vol, 2, 1, 1, &mut out);
     for c in 0..3 {
-        assert_eq!(out[3 + 3 + c], spec.norm[c].apply(vol.get(3, 1, 1, c)), "n+x");
-        assert_eq!(out[3 + 12 + c], spec.norm[c].apply(vol.get(2, 1, 0, c)), "n-z");
+        assert_eq!(
+            out[3 + 3 + c],
+            spec.norm[c].apply(vol.get(3, 1, 1, c)),
+            "n+x"
+        );
+        assert_eq!(
+            out[3 + 12 + c],
+            spec.norm[c].apply(vol.get(2, 1, 0, c)),
+            "n-z"
+        );
     }
 }
 
@@ -375,7 +421,14 @@ fn rgb_shading_gradient_follows_luminance() {
         data[3 * i + 1] = (40 * (i % 6)) as u8;
         data[3 * i] = 17; // constant red
     }
-    let vol = Volume::new(dims, [2.0; 3], axis_aligned_affine([2.0; 3]), 3, VoxelData::U8(data)).unwrap();
+    let vol = Volume::new(
+        dims,
+        [2.0; 3],
+        axis_aligned_affine([2.0; 3]),
+        3,
+        VoxelData::U8(data),
+    )
+    .unwrap();
     let spec = FeatureSpec::for_volume(&vol, Inputs::all(3)).unwrap();
     let g = spec.shading_gradient(&vol, 2, 1, 1);
     let want = 0.587 * 40.0 * spec.norm[1].scale; // per voxel step of n_g → per 2 mm, × 2 mm
@@ -440,7 +493,10 @@ fn extract_samples_matches_voxels_and_checks_indices() {
     }
     assert!(matches!(
         spec.extract_samples(&vol, &[72]),
-        Err(FeatureError::VoxelOutOfRange { index: 72, count: 72 })
+        Err(FeatureError::VoxelOutOfRange {
+            index: 72,
+            count: 72
+        })
     ));
 }
 
@@ -453,7 +509,14 @@ fn spec_serde_round_trip_is_exact_and_validated() {
         DQuat::from_rotation_z(0.123),
         DVec3::new(1.0 / 3.0, -7.77, 1e5),
     );
-    let vol = Volume::new([10, 6, 5], [0.3, 0.7, 1.1], affine, 1, VoxelData::F32(values)).unwrap();
+    let vol = Volume::new(
+        [10, 6, 5],
+        [0.3, 0.7, 1.1],
+        affine,
+        1,
+        VoxelData::F32(values),
+    )
+    .unwrap();
     let mut inputs = Inputs::all(1);
     inputs.position = Some(PositionMode::WorldMm);
     let spec = FeatureSpec::for_volume(&vol, inputs).unwrap();
@@ -461,11 +524,17 @@ fn spec_serde_round_trip_is_exact_and_validated() {
     let back: FeatureSpec = serde_json::from_str(&json).unwrap();
     assert_eq!(back, spec);
     assert_eq!(back.norm[0].scale.to_bits(), spec.norm[0].scale.to_bits());
-    assert_eq!(back.world_scale_per_mm.to_bits(), spec.world_scale_per_mm.to_bits());
+    assert_eq!(
+        back.world_scale_per_mm.to_bits(),
+        spec.world_scale_per_mm.to_bits()
+    );
     // A corrupted spec is refused before extraction.
     let mut bad = spec.clone();
     bad.norm[0].scale = 0.0;
-    assert!(matches!(bad.check_volume(&vol), Err(FeatureError::InvalidSpec(_))));
+    assert!(matches!(
+        bad.check_volume(&vol),
+        Err(FeatureError::InvalidSpec(_))
+    ));
     bad = spec.clone();
     bad.norm.push(bad.norm[0]);
     assert!(matches!(bad.validate(), Err(FeatureError::InvalidSpec(_))));
@@ -480,25 +549,47 @@ fn whole_volume_features_256_cubed_timing() {
         let (x, y, z) = (i % d, (i / d) % d, i / (d * d));
         *v = ((x * 7 + y * 3 + z * 5) ^ (x * y)) as u8;
     }
-    let vol = Volume::new([d; 3], [1.0; 3], axis_aligned_affine([1.0; 3]), 1, VoxelData::U8(data)).unwrap();
+    let vol = Volume::new(
+        [d; 3],
+        [1.0; 3],
+        axis_aligned_affine([1.0; 3]),
+        1,
+        VoxelData::U8(data),
+    )
+    .unwrap();
     let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).unwrap();
     let mut out = vec![0.0f32; d * d * d];
+    let t = Instant::now();
+    let nv = NormalisedVolume::new(&spec, &vol).unwrap();
+    println!(
+        "256³ u8: normalised copy in {:.1} ms ({} threads)",
+        t.elapsed().as_secs_f64() * 1e3,
+        rayon::current_num_threads()
+    );
     for rows in [1, 4, 16, 64, 256] {
         let t = Instant::now();
-        let nv = NormalisedVolume::new(&spec, &vol).unwrap();
-        let t_norm = t.elapsed();
-        // A consumer that reads every feature (like predict_soa would).
+        // A consumer that reads every feature (like predict_soa would),
+        // feature-major so it vectorises.
         nv.par_apply(rows, &mut out, |x, n, o| {
-            for (i, v) in o.iter_mut().enumerate() {
-                *v = (0..11).map(|f| x[f * n + i]).sum();
+            o.copy_from_slice(&x[..n]);
+            for f in 1..11 {
+                for (v, &a) in o.iter_mut().zip(&x[f * n..(f + 1) * n]) {
+                    *v += a;
+                }
             }
         });
         println!(
-            "256³, 11 features, {rows:>3} rows/chunk, {} threads: normalise {:.1} ms, total {:.1} ms",
-            rayon::current_num_threads(),
-            t_norm.as_secs_f64() * 1e3,
+            "256³, 11 features, {rows:>3} rows/chunk: extract + sum {:.1} ms",
             t.elapsed().as_secs_f64() * 1e3
         );
     }
+    let t = Instant::now();
+    nv.par_apply(DEFAULT_CHUNK_ROWS, &mut out, |x, n, o| {
+        o.copy_from_slice(&x[..n])
+    });
+    println!(
+        "256³, 11 features, {DEFAULT_CHUNK_ROWS} rows/chunk: extract only {:.1} ms",
+        t.elapsed().as_secs_f64() * 1e3
+    );
     assert!(out.iter().all(|v| v.is_finite()));
 }

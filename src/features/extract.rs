@@ -6,7 +6,7 @@
 use glam::DMat4;
 use rayon::prelude::*;
 
-use super::{ChannelNorm, FeatureError, FeatureSpec, Layout, PositionMode, LUMINANCE};
+use super::{ChannelNorm, FeatureError, FeatureSpec, Inputs, Layout, PositionMode, LUMINANCE};
 use crate::volume::{Volume, VoxelData};
 
 /// Rows per chunk that [`NormalisedVolume::par_apply`] callers should use by
@@ -35,32 +35,8 @@ impl FeatureSpec {
     pub fn grid_constants(&self, volume: &Volume) -> GridConstants {
         let dims = volume.dims();
         let spacing = volume.spacing_mm();
-        let mut m = [[0.0f32; 4]; 3];
-        match self.inputs.position {
-            Some(PositionMode::WorldMm) => {
-                let w: DMat4 = volume.world_from_voxel();
-                let s = self.world_scale_per_mm as f64;
-                for (a, row) in m.iter_mut().enumerate() {
-                    let r = w.row(a);
-                    *row = [
-                        (r.x * s) as f32,
-                        (r.y * s) as f32,
-                        (r.z * s) as f32,
-                        ((r.w - self.world_offset_mm[a] as f64) * s) as f32,
-                    ];
-                }
-            }
-            // Grid (also used, unread, when position is off).
-            _ => {
-                for (a, row) in m.iter_mut().enumerate() {
-                    row[a] = if dims[a] > 1 {
-                        1.0 / (dims[a] - 1) as f32
-                    } else {
-                        0.0
-                    };
-                }
-            }
-        }
+        let mode = self.inputs.position.unwrap_or(PositionMode::Grid);
+        let m = position_matrix(self, mode, dims, &volume.world_from_voxel());
         GridConstants {
             dims,
             half_inv_spacing: spacing.map(|s| 0.5 / s),
@@ -129,6 +105,40 @@ impl FeatureSpec {
         let g = gradient_vector(&consts, |x, y, z, _| lum(x, y, z), [x, y, z]);
         g.map(|v| v * self.gradient_scale)
     }
+}
+
+/// See [`GridConstants::position_from_voxel`].
+fn position_matrix(
+    spec: &FeatureSpec,
+    mode: PositionMode,
+    dims: [usize; 3],
+    world_from_voxel: &DMat4,
+) -> [[f32; 4]; 3] {
+    let mut m = [[0.0f32; 4]; 3];
+    match mode {
+        PositionMode::WorldMm => {
+            let s = spec.world_scale_per_mm as f64;
+            for (a, row) in m.iter_mut().enumerate() {
+                let r = world_from_voxel.row(a);
+                *row = [
+                    (r.x * s) as f32,
+                    (r.y * s) as f32,
+                    (r.z * s) as f32,
+                    ((r.w - spec.world_offset_mm[a] as f64) * s) as f32,
+                ];
+            }
+        }
+        PositionMode::Grid => {
+            for (a, row) in m.iter_mut().enumerate() {
+                row[a] = if dims[a] > 1 {
+                    1.0 / (dims[a] - 1) as f32
+                } else {
+                    0.0
+                };
+            }
+        }
+    }
+    m
 }
 
 /// Clamp-to-edge neighbour indices (below, above) of `i` on an axis of `n`.
@@ -224,6 +234,9 @@ pub struct NormalisedVolume {
     layout: Layout,
     consts: GridConstants,
     planes: Vec<Vec<f32>>,
+    /// 0.0, 1.0, ..., (nx - 1) as f32.
+    x_f32: Vec<f32>,
+    world_from_voxel: DMat4,
 }
 
 impl NormalisedVolume {
@@ -244,7 +257,24 @@ impl NormalisedVolume {
             layout: spec.layout(),
             consts: spec.grid_constants(vol),
             planes,
+            x_f32: (0..vol.dims()[0]).map(|x| x as f32).collect(),
+            world_from_voxel: vol.world_from_voxel(),
         })
+    }
+
+    /// Switches to other inputs (e.g. the user toggled one) without
+    /// normalising again: the normalisation does not depend on the inputs.
+    pub fn set_inputs(&mut self, inputs: Inputs) -> Result<(), FeatureError> {
+        let mut spec = self.spec.clone();
+        spec.inputs = inputs;
+        spec.validate()?;
+        if let Some(mode) = inputs.position {
+            self.consts.position_from_voxel =
+                position_matrix(&spec, mode, self.consts.dims, &self.world_from_voxel);
+        }
+        self.layout = spec.layout();
+        self.spec = spec;
+        Ok(())
     }
 
     pub fn spec(&self) -> &FeatureSpec {
@@ -349,8 +379,9 @@ impl NormalisedVolume {
                 let (yf, zf) = (y as f32, z as f32);
                 for a in 0..3 {
                     let m = &self.consts.position_from_voxel[a];
-                    for (i, o) in dst!(s + a).iter_mut().enumerate() {
-                        *o = position(m, i as f32, yf, zf);
+                    // x as f32 from a table: usize → f32 does not vectorise.
+                    for (o, &xf) in dst!(s + a).iter_mut().zip(&self.x_f32) {
+                        *o = position(m, xf, yf, zf);
                     }
                 }
             }
@@ -377,16 +408,19 @@ impl NormalisedVolume {
         out[0] = at(0);
         out[nx - 1] = at(nx - 1);
         if nx > 2 {
+            // Every slice has exactly m elements, so the loop has no bounds
+            // checks and vectorises.
             let m = nx - 2;
-            let (cl, cr) = (&c[..m], &c[2..]);
-            let (ym, yp, zm, zp) = (&ym[1..=m], &yp[1..=m], &zm[1..=m], &zp[1..=m]);
-            for (i, o) in out[1..=m].iter_mut().enumerate() {
+            let (cl, cr) = (&c[..m], &c[2..2 + m]);
+            let (ym, yp, zm, zp) = (&ym[1..1 + m], &yp[1..1 + m], &zm[1..1 + m], &zp[1..1 + m]);
+            let o = &mut out[1..1 + m];
+            for i in 0..m {
                 let g = [
                     (cr[i] - cl[i]) * hx,
                     (yp[i] - ym[i]) * hy,
                     (zp[i] - zm[i]) * hz,
                 ];
-                *o = gradient_magnitude(g, gs);
+                o[i] = gradient_magnitude(g, gs);
             }
         }
     }

@@ -49,7 +49,7 @@ use thiserror::Error;
 
 use crate::volume::{IntensityStats, Volume};
 
-pub use extract::NormalisedVolume;
+pub use extract::{GridConstants, NormalisedVolume, DEFAULT_CHUNK_ROWS};
 
 /// Normalised values are clamped to this range (robust to outliers and to
 /// models applied to volumes with other statistics).
