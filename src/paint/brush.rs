@@ -164,6 +164,8 @@ pub fn paint_stroke(
             }
         }
     }
+    // History memory is exactly proportional to the changed voxels.
+    diff.changes.shrink_to_fit();
     Ok(diff)
 }
 
