@@ -41,7 +41,10 @@ fn disk_area_is_pi_r_squared() {
     let mut rng = Pcg64Mcg::seed_from_u64(1);
     for _ in 0..40 {
         let r: f64 = rng.random_range(FRAC_1_SQRT_2..20.0);
-        let c = [rng.random_range(25.0f32..39.0), rng.random_range(25.0f32..39.0)];
+        let c = [
+            rng.random_range(25.0f32..39.0),
+            rng.random_range(25.0f32..39.0),
+        ];
         let mut labels = LabelVolume::new([64, 64, 3]).unwrap();
         let s = stroke(Axis::Z, 1, &[c], r as f32, 2);
         let diff = paint_stroke(&mut labels, &s, [1.0; 3]).unwrap();
@@ -49,8 +52,14 @@ fn disk_area_is_pi_r_squared() {
         assert_eq!(diff.len() as f64, n);
         // Lattice points within r: their unit squares lie inside the disk of
         // radius r + √2/2 and cover the disk of radius r − √2/2.
-        let (lo, hi) = (PI * (r - FRAC_1_SQRT_2).powi(2), PI * (r + FRAC_1_SQRT_2).powi(2));
-        assert!(lo <= n && n <= hi, "r {r}: {n} voxels, expected [{lo}, {hi}]");
+        let (lo, hi) = (
+            PI * (r - FRAC_1_SQRT_2).powi(2),
+            PI * (r + FRAC_1_SQRT_2).powi(2),
+        );
+        assert!(
+            lo <= n && n <= hi,
+            "r {r}: {n} voxels, expected [{lo}, {hi}]"
+        );
         // Nothing outside the slice.
         assert_eq!(labels.count(0), 64 * 64 * 3 - n as usize);
     }
@@ -77,7 +86,10 @@ fn anisotropic_spacing_gives_an_ellipse_in_voxels() {
     let px = painted_xy(&labels, 0, 3);
     let (xmin, xmax) = (px.iter().map(|p| p.0).min(), px.iter().map(|p| p.0).max());
     let (ymin, ymax) = (px.iter().map(|p| p.1).min(), px.iter().map(|p| p.1).max());
-    assert_eq!((xmin, xmax, ymin, ymax), (Some(12), Some(28), Some(18), Some(22)));
+    assert_eq!(
+        (xmin, xmax, ymin, ymax),
+        (Some(12), Some(28), Some(18), Some(22))
+    );
     // Area in mm² against π r² with the cell's half-diagonal as slack.
     let area_mm2 = px.len() as f64 * 0.5 * 2.0;
     let h = (0.25f64.powi(2) + 1.0f64.powi(2)).sqrt();
@@ -98,19 +110,34 @@ fn strokes_on_each_axis_land_on_the_right_voxels() {
         (Axis::Z, 6, [1, 2, 6]),
     ] {
         let mut labels = LabelVolume::new(dims).unwrap();
-        paint_stroke(&mut labels, &stroke(axis, slice, &[[1.0, 2.0]], 0.0, 9), [1.0; 3]).unwrap();
+        paint_stroke(
+            &mut labels,
+            &stroke(axis, slice, &[[1.0, 2.0]], 0.0, 9),
+            [1.0; 3],
+        )
+        .unwrap();
         assert_eq!(labels.count(9), 1, "{axis:?}");
         assert_eq!(labels.get(want[0], want[1], want[2]), Some(9), "{axis:?}");
     }
     // In-plane spacing comes from the slice's axes: an X slice of a volume
     // with spacing (9, 1, 4) has (u, v) = (y, z) spacing (1, 4).
     let mut labels = LabelVolume::new([3, 30, 30]).unwrap();
-    paint_stroke(&mut labels, &stroke(Axis::X, 1, &[[15.0, 15.0]], 8.0, 2), [9.0, 1.0, 4.0]).unwrap();
+    paint_stroke(
+        &mut labels,
+        &stroke(Axis::X, 1, &[[15.0, 15.0]], 8.0, 2),
+        [9.0, 1.0, 4.0],
+    )
+    .unwrap();
     let mut extent = [usize::MAX, 0, usize::MAX, 0];
     for z in 0..30 {
         for y in 0..30 {
             if labels.get(1, y, z) == Some(2) {
-                extent = [extent[0].min(y), extent[1].max(y), extent[2].min(z), extent[3].max(z)];
+                extent = [
+                    extent[0].min(y),
+                    extent[1].max(y),
+                    extent[2].min(z),
+                    extent[3].max(z),
+                ];
             }
         }
     }
@@ -129,7 +156,12 @@ fn painted_count_on_x_slice(labels: &LabelVolume, x: usize) -> usize {
 #[test]
 fn strokes_are_clipped_to_the_volume() {
     let mut labels = LabelVolume::new([20, 20, 2]).unwrap();
-    paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[[0.0, 0.0]], 5.0, 2), [1.0; 3]).unwrap();
+    paint_stroke(
+        &mut labels,
+        &stroke(Axis::Z, 0, &[[0.0, 0.0]], 5.0, 2),
+        [1.0; 3],
+    )
+    .unwrap();
     // Quarter disk: lattice points i, j ≥ 0 with i² + j² ≤ 25.
     let want = (0..20)
         .flat_map(|i| (0..20).map(move |j| (i, j)))
@@ -148,7 +180,12 @@ fn strokes_are_clipped_to_the_volume() {
         assert!(d.is_empty(), "{pts:?}");
     }
     // A line through the whole slice paints exactly one row.
-    let d = paint_stroke(&mut labels, &stroke(Axis::Z, 1, &[[-100.0, 5.0], [100.0, 5.0]], 0.0, 4), [1.0; 3]).unwrap();
+    let d = paint_stroke(
+        &mut labels,
+        &stroke(Axis::Z, 1, &[[-100.0, 5.0], [100.0, 5.0]], 0.0, 4),
+        [1.0; 3],
+    )
+    .unwrap();
     assert_eq!(d.len(), 20);
     assert!(painted_xy(&labels, 1, 4).iter().all(|&(_, y)| y == 5));
 }
@@ -157,7 +194,12 @@ fn strokes_are_clipped_to_the_volume() {
 fn fast_drags_leave_no_gaps() {
     // A thin stroke with two far-apart points is a connected line.
     let mut labels = LabelVolume::new([64, 64, 1]).unwrap();
-    paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[[2.0, 3.0], [55.0, 41.0]], 0.0, 2), [1.0; 3]).unwrap();
+    paint_stroke(
+        &mut labels,
+        &stroke(Axis::Z, 0, &[[2.0, 3.0], [55.0, 41.0]], 0.0, 2),
+        [1.0; 3],
+    )
+    .unwrap();
     let painted = painted_xy(&labels, 0, 2);
     let is_painted = |x: i64, y: i64| painted.contains(&(x as usize, y as usize));
     // Breadth-first search over 4-neighbours from one end reaches the other.
@@ -183,12 +225,18 @@ fn fast_drags_leave_no_gaps() {
     // A thick drag covers every voxel within the radius of the segment.
     let mut labels = LabelVolume::new([64, 64, 1]).unwrap();
     let (a, b, r) = ([5.0f64, 50.0], [60.0f64, 8.0], 3.0f64);
-    paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[[5.0, 50.0], [60.0, 8.0]], r as f32, 2), [1.0; 3]).unwrap();
+    paint_stroke(
+        &mut labels,
+        &stroke(Axis::Z, 0, &[[5.0, 50.0], [60.0, 8.0]], r as f32, 2),
+        [1.0; 3],
+    )
+    .unwrap();
     for y in 0..64 {
         for x in 0..64 {
             let p = [x as f64, y as f64];
             let d = [b[0] - a[0], b[1] - a[1]];
-            let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / (d[0] * d[0] + d[1] * d[1])).clamp(0.0, 1.0);
+            let t = (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / (d[0] * d[0] + d[1] * d[1]))
+                .clamp(0.0, 1.0);
             let dist = ((a[0] + t * d[0] - p[0]).powi(2) + (a[1] + t * d[1] - p[1]).powi(2)).sqrt();
             let painted = labels.get(x, y, 0) == Some(2);
             // Inside the capsule → painted; painted → inside the capsule or
@@ -197,7 +245,10 @@ fn fast_drags_leave_no_gaps() {
                 assert!(painted, "gap at ({x},{y}), distance {dist}");
             }
             if painted {
-                assert!(dist <= r + FRAC_1_SQRT_2, "stray ({x},{y}), distance {dist}");
+                assert!(
+                    dist <= r + FRAC_1_SQRT_2,
+                    "stray ({x},{y}), distance {dist}"
+                );
             }
         }
     }
@@ -206,12 +257,27 @@ fn fast_drags_leave_no_gaps() {
 #[test]
 fn eraser_removes_paint() {
     let mut labels = LabelVolume::new([30, 30, 1]).unwrap();
-    paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[[15.0, 15.0]], 8.0, 2), [1.0; 3]).unwrap();
+    paint_stroke(
+        &mut labels,
+        &stroke(Axis::Z, 0, &[[15.0, 15.0]], 8.0, 2),
+        [1.0; 3],
+    )
+    .unwrap();
     let big = labels.count(2);
     let mut probe = LabelVolume::new([30, 30, 1]).unwrap();
-    paint_stroke(&mut probe, &stroke(Axis::Z, 0, &[[15.0, 15.0]], 3.0, 2), [1.0; 3]).unwrap();
+    paint_stroke(
+        &mut probe,
+        &stroke(Axis::Z, 0, &[[15.0, 15.0]], 3.0, 2),
+        [1.0; 3],
+    )
+    .unwrap();
     let small = probe.count(2);
-    let d = paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[[15.0, 15.0]], 3.0, 0), [1.0; 3]).unwrap();
+    let d = paint_stroke(
+        &mut labels,
+        &stroke(Axis::Z, 0, &[[15.0, 15.0]], 3.0, 0),
+        [1.0; 3],
+    )
+    .unwrap();
     assert_eq!(d.len(), small);
     assert!(d.changes.iter().all(|c| c.old == 2 && c.new == 0));
     assert_eq!(labels.count(2), big - small);
@@ -249,7 +315,10 @@ fn undo_redo_restore_exact_bytes_over_random_strokes() {
                 let before = session.labels().data().to_vec();
                 let changed = session.apply(&s).unwrap().len();
                 let after = session.labels().data().to_vec();
-                assert_eq!(changed, before.iter().zip(&after).filter(|(a, b)| a != b).count());
+                assert_eq!(
+                    changed,
+                    before.iter().zip(&after).filter(|(a, b)| a != b).count()
+                );
                 if changed > 0 {
                     states.truncate(cursor + 1);
                     total_changes.truncate(cursor + 1);
@@ -294,23 +363,43 @@ fn bad_strokes_and_grids_are_clear_errors() {
     ];
     for s in &cases {
         let e = paint_stroke(&mut labels, s, [1.0; 3]).unwrap_err();
-        assert!(matches!(e, PaintError::SliceOutOfRange { .. } | PaintError::BadStroke(_)), "{e}");
+        assert!(
+            matches!(
+                e,
+                PaintError::SliceOutOfRange { .. } | PaintError::BadStroke(_)
+            ),
+            "{e}"
+        );
     }
     assert!(matches!(
-        paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[[1.0, 1.0]], 1.0, 2), [1.0, 0.0, 1.0]),
+        paint_stroke(
+            &mut labels,
+            &stroke(Axis::Z, 0, &[[1.0, 1.0]], 1.0, 2),
+            [1.0, 0.0, 1.0]
+        ),
         Err(PaintError::BadSpacing(_))
     ));
     assert_eq!(labels.count(0), 64, "failed strokes change nothing");
-    assert!(paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[], 1.0, 2), [1.0; 3]).unwrap().is_empty());
+    assert!(
+        paint_stroke(&mut labels, &stroke(Axis::Z, 0, &[], 1.0, 2), [1.0; 3])
+            .unwrap()
+            .is_empty()
+    );
 
     assert!(LabelVolume::new([0, 4, 4]).is_err());
     assert!(LabelVolume::new([usize::MAX, 2, 2]).is_err());
     assert!(LabelVolume::from_data([2, 2, 2], vec![0; 7]).is_err());
-    assert!(matches!(labels.set(4, 0, 0, 1), Err(PaintError::OutOfBounds { .. })));
+    assert!(matches!(
+        labels.set(4, 0, 0, 1),
+        Err(PaintError::OutOfBounds { .. })
+    ));
     assert_eq!(labels.get(0, 4, 0), None);
     let vol = Volume::from_f32([4, 4, 5], [1.0; 3], vec![0.0; 80]).unwrap();
     let e = labels.check_grid(&vol).unwrap_err();
-    assert!(e.to_string().contains("[4, 4, 4]") && e.to_string().contains("[4, 4, 5]"), "{e}");
+    assert!(
+        e.to_string().contains("[4, 4, 4]") && e.to_string().contains("[4, 4, 5]"),
+        "{e}"
+    );
 }
 
 fn sample_volume() -> (Volume, FeatureSpec) {
@@ -337,12 +426,23 @@ fn gather_samples_labels_in_out_and_other_materials() {
         let x = spec.extract_samples(&vol, &painted).unwrap();
         assert_eq!(set.x, x, "rows in voxel order");
         for (k, &i) in painted.iter().enumerate() {
-            assert_eq!(set.y[k] == 1, data[i] == material + 1, "voxel {i} label {}", data[i]);
+            assert_eq!(
+                set.y[k] == 1,
+                data[i] == material + 1,
+                "voxel {i} label {}",
+                data[i]
+            );
         }
         assert_eq!(set.count_in(), labels.count(material + 1));
     }
-    assert!(matches!(gather_sample_indices(&labels, 0, None), Err(PaintError::BadMaterial(0))));
-    assert!(matches!(gather_sample_indices(&labels, 255, None), Err(PaintError::BadMaterial(255))));
+    assert!(matches!(
+        gather_sample_indices(&labels, 0, None),
+        Err(PaintError::BadMaterial(0))
+    ));
+    assert!(matches!(
+        gather_sample_indices(&labels, 255, None),
+        Err(PaintError::BadMaterial(255))
+    ));
     let other = LabelVolume::new([8, 8, 3]).unwrap();
     assert!(matches!(
         gather_samples(&other, &vol, &spec, 1, None),
@@ -372,7 +472,10 @@ fn subsampling_is_deterministic_and_balanced() {
     assert_eq!(a, b, "deterministic");
     assert_eq!((a.inside.len(), a.outside.len()), (250, 251));
     for (sub, full) in [(&a.inside, &all.inside), (&a.outside, &all.outside)] {
-        assert!(sub.windows(2).all(|w| w[0] < w[1]), "ascending, no duplicates");
+        assert!(
+            sub.windows(2).all(|w| w[0] < w[1]),
+            "ascending, no duplicates"
+        );
         assert!(sub.iter().all(|i| full.binary_search(i).is_ok()), "subset");
         // Spread over the whole volume, not the first voxels: the largest
         // pick lies in the last tenth of the class (chance of failure for a
@@ -384,5 +487,8 @@ fn subsampling_is_deterministic_and_balanced() {
     assert_eq!(c.inside.len(), n_in);
     assert_eq!(c.outside.len(), n_in + 100);
     // A budget above the total keeps all.
-    assert_eq!(gather_sample_indices(&labels, 1, Some(n_in + n_out)).unwrap(), all);
+    assert_eq!(
+        gather_sample_indices(&labels, 1, Some(n_in + n_out)).unwrap(),
+        all
+    );
 }

@@ -173,7 +173,7 @@ pub fn paint_stroke(
 fn clip_range(lo: f64, hi: f64, n: usize) -> Option<(usize, usize)> {
     let lo = lo.floor().max(0.0);
     let hi = hi.ceil().min(n as f64 - 1.0);
-    (lo <= hi).then(|| (lo as usize, hi as usize))
+    (lo <= hi).then_some((lo as usize, hi as usize))
 }
 
 /// Squared distance from `p` to the segment `a`–`b`.

@@ -46,7 +46,8 @@ pub fn gather_sample_indices(
     for (i, &l) in labels.data().iter().enumerate() {
         if l == label_in {
             set.inside.push(i);
-        } else if l == LABEL_OUT || l > LABEL_OUT {
+        } else if l >= LABEL_OUT {
+            // "out" paint, or another material's paint.
             set.outside.push(i);
         }
     }
