@@ -479,6 +479,31 @@ fn input_subsets_select_consistent_columns() {
 }
 
 #[test]
+fn set_inputs_matches_a_fresh_normalised_volume() {
+    let vol = random_volume([6, 5, 4], [0.5, 1.0, 2.0], 2, 51);
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).unwrap();
+    let mut nv = NormalisedVolume::new(&spec, &vol).unwrap();
+    for inputs in input_subsets(1) {
+        nv.set_inputs(inputs).unwrap();
+        let fresh_spec = FeatureSpec::for_volume(&vol, inputs).unwrap();
+        let fresh = NormalisedVolume::new(&fresh_spec, &vol).unwrap();
+        assert_eq!(nv.spec(), &fresh_spec);
+        let n = fresh_spec.len() * 6;
+        let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+        nv.extract_row_soa(4, 3, &mut a);
+        fresh.extract_row_soa(4, 3, &mut b);
+        assert_eq!(a, b, "{inputs:?}");
+    }
+    let empty = Inputs {
+        value: false,
+        gradient: false,
+        neighbors: false,
+        position: None,
+    };
+    assert!(matches!(nv.set_inputs(empty), Err(FeatureError::Empty)));
+}
+
+#[test]
 fn extract_samples_matches_voxels_and_checks_indices() {
     let vol = random_volume([6, 4, 3], [1.0; 3], 2, 31);
     let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).unwrap();
@@ -558,38 +583,44 @@ fn whole_volume_features_256_cubed_timing() {
     )
     .unwrap();
     let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).unwrap();
-    let mut out = vec![0.0f32; d * d * d];
-    let t = Instant::now();
-    let nv = NormalisedVolume::new(&spec, &vol).unwrap();
-    println!(
-        "256³ u8: normalised copy in {:.1} ms ({} threads)",
-        t.elapsed().as_secs_f64() * 1e3,
-        rayon::current_num_threads()
-    );
+    // Output already touched, as a caller's certainty buffer would be.
+    let mut out = vec![1.0f32; d * d * d];
+    let threads = rayon::current_num_threads();
+    // Best of 3 runs: the build machine is shared, the minimum is the least
+    // disturbed measurement.
+    let best_ms = |f: &mut dyn FnMut()| {
+        (0..3)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let mut nv = None;
+    let ms = best_ms(&mut || nv = Some(NormalisedVolume::new(&spec, &vol).unwrap()));
+    let nv = nv.unwrap();
+    println!("256³ u8, {threads} threads: normalised copy {ms:.1} ms (fresh 64 MiB)");
     for rows in [1, 4, 16, 64, 256] {
-        let t = Instant::now();
         // A consumer that reads every feature (like predict_soa would),
         // feature-major so it vectorises.
-        nv.par_apply(rows, &mut out, |x, n, o| {
-            o.copy_from_slice(&x[..n]);
-            for f in 1..11 {
-                for (v, &a) in o.iter_mut().zip(&x[f * n..(f + 1) * n]) {
-                    *v += a;
+        let ms = best_ms(&mut || {
+            nv.par_apply(rows, &mut out, |x, n, o| {
+                o.copy_from_slice(&x[..n]);
+                for f in 1..11 {
+                    for (v, &a) in o.iter_mut().zip(&x[f * n..(f + 1) * n]) {
+                        *v += a;
+                    }
                 }
-            }
+            })
         });
-        println!(
-            "256³, 11 features, {rows:>3} rows/chunk: extract + sum {:.1} ms",
-            t.elapsed().as_secs_f64() * 1e3
-        );
+        println!("256³, 11 features, {rows:>3} rows/chunk: extract + sum {ms:.1} ms");
     }
-    let t = Instant::now();
-    nv.par_apply(DEFAULT_CHUNK_ROWS, &mut out, |x, n, o| {
-        o.copy_from_slice(&x[..n])
+    let ms = best_ms(&mut || {
+        nv.par_apply(DEFAULT_CHUNK_ROWS, &mut out, |x, n, o| {
+            o.copy_from_slice(&x[..n])
+        })
     });
-    println!(
-        "256³, 11 features, {DEFAULT_CHUNK_ROWS} rows/chunk: extract only {:.1} ms",
-        t.elapsed().as_secs_f64() * 1e3
-    );
+    println!("256³, 11 features, {DEFAULT_CHUNK_ROWS} rows/chunk: extract only {ms:.1} ms");
     assert!(out.iter().all(|v| v.is_finite()));
 }

@@ -294,7 +294,18 @@ impl NormalisedVolume {
         self.consts.dims[1] * self.consts.dims[2]
     }
     /// The normalised value of channel `c` at (x, y, z).
+    ///
+    /// # Panics
+    /// If the voxel is outside the volume.
     pub fn value(&self, x: usize, y: usize, z: usize, c: usize) -> f32 {
+        let [nx, ny, nz] = self.consts.dims;
+        assert!(x < nx && y < ny && z < nz, "voxel outside the volume");
+        self.fetch(x, y, z, c)
+    }
+
+    /// `value` for voxels already known to be inside.
+    #[inline(always)]
+    fn fetch(&self, x: usize, y: usize, z: usize, c: usize) -> f32 {
         let [nx, ny, _] = self.consts.dims;
         self.planes[c][(z * ny + y) * nx + x]
     }
@@ -304,7 +315,7 @@ impl NormalisedVolume {
     /// # Panics
     /// If the voxel is outside the volume or `out.len() != spec.len()`.
     pub fn extract_voxel(&self, x: usize, y: usize, z: usize, out: &mut [f32]) {
-        let fetch = |x: usize, y: usize, z: usize, c: usize| self.value(x, y, z, c);
+        let fetch = |x: usize, y: usize, z: usize, c: usize| self.fetch(x, y, z, c);
         voxel_features(
             &self.spec,
             &self.layout,
@@ -316,8 +327,13 @@ impl NormalisedVolume {
     }
 
     /// Features of the x-row (y, z), feature-major: `out[f * nx + x]`.
+    ///
+    /// # Panics
+    /// If the row is outside the volume or `out.len() != spec.len() * nx`.
     pub fn extract_row_soa(&self, y: usize, z: usize, out: &mut [f32]) {
-        self.extract_rows_soa(z * self.consts.dims[1] + y, 1, out);
+        let [_, ny, nz] = self.consts.dims;
+        assert!(y < ny && z < nz, "row outside the volume");
+        self.extract_rows_soa(z * ny + y, 1, out);
     }
 
     /// Features of `n_rows` consecutive x-rows starting at row `first_row`
