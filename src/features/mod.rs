@@ -25,24 +25,32 @@
 //! neighbour outside the grid is the border voxel itself).
 //!
 //! Gradient: central differences of n in world units per axis,
-//! g_a = (n[a+1] - n[a-1]) * (0.5 / spacing_a) with the factor
+//! `g_a = (n[a+1] - n[a-1]) * (0.5 / spacing_a)` with the factor
 //! `0.5 / spacing_a` computed in f32 from the volume's spacing in mm and the
 //! same clamp-to-edge addressing. At the border this makes
-//! g = (n[1] - n[0]) * (0.5 / spacing): half the one-sided difference; along
+//! `g = (n[1] - n[0]) * (0.5 / spacing)`: half the one-sided difference; along
 //! an axis of size 1 it is 0. The feature is
 //! sqrt((g_x * g_x + g_y * g_y) + g_z * g_z) * gradient_scale, where
 //! `gradient_scale` is the training volume's smallest spacing in mm: a step
 //! of 1 between two neighbours along the finest axis gives 0.5 at the voxel
 //! beside it, whatever the units.
 //!
-//! Position: `Grid`: index as f32 / (dim - 1) as f32 (0 when dim is 1).
-//! `WorldMm`: p = world_from_voxel * (x, y, z, 1) in f64, then
-//! ((p - world_offset_mm) * world_scale_per_mm) per axis in f64, rounded to
-//! f32. `world_offset_mm` is the world position of the centre of the
-//! training grid (voxel ((nx-1)/2, (ny-1)/2, (nz-1)/2)) and
-//! `world_scale_per_mm` = 1 / (largest field of view in mm, i.e. the maximum
-//! over grid axes a of dims_a * |column a of world_from_voxel|), so an
-//! axis-aligned training volume maps to [-0.5, 0.5].
+//! Position: one affine from voxel indices per axis a, applied in f32 as
+//! `pos_a = ((m[a][0] * x + m[a][1] * y) + m[a][2] * z) + m[a][3]` (see
+//! [`GridConstants::position_from_voxel`]). `Grid`: m = diag(1 / (dim - 1))
+//! with the reciprocal rounded to f32 (0 when dim is 1), i.e. index / (dim - 1)
+//! in [0, 1]. `WorldMm`: m = world_scale_per_mm · (world_from_voxel − world_offset_mm),
+//! composed in f64 from the volume's affine and rounded to f32.
+//! `world_offset_mm` is the world position of the centre of the training
+//! grid (voxel ((nx-1)/2, (ny-1)/2, (nz-1)/2)) and `world_scale_per_mm` =
+//! 1 / (largest field of view in mm, i.e. the maximum over grid axes a of
+//! dims_a · |column a of world_from_voxel|), so an axis-aligned training
+//! volume maps into [-0.5, 0.5].
+//!
+//! Code: [`FeatureSpec::extract_voxel`] is the scalar reference;
+//! [`NormalisedVolume`] (a normalised f32 copy of the volume) extracts rows
+//! feature-major for `Classifier::predict_soa` and whole volumes in
+//! parallel ([`NormalisedVolume::par_apply`]); both give identical bits.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
