@@ -8,8 +8,8 @@ use glam::{DMat4, DQuat, DVec3};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use volpaint::features::{
-    FeatureError, FeatureSpec, Inputs, NormalisedVolume, PositionMode, DEFAULT_CHUNK_ROWS,
-    NORM_MAX, NORM_MIN,
+    FeatureError, FeatureSpec, Inputs, NormalisedVolume, PositionMode, RowExtractor,
+    DEFAULT_CHUNK_ROWS, NORM_MAX, NORM_MIN,
 };
 use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
 
@@ -66,9 +66,11 @@ fn voxel(vol: &Volume, i: usize) -> (usize, usize, usize) {
     (i % nx, (i / nx) % ny, i / (nx * ny))
 }
 
-/// SoA rows (in chunks of varying size) vs the scalar reference, bit for bit.
+/// SoA rows (in chunks of varying size, from the normalised copy and on the
+/// fly) vs the scalar reference, bit for bit; whole-volume `par_apply` too.
 fn assert_soa_matches_reference(vol: &Volume, spec: &FeatureSpec) {
     let nv = NormalisedVolume::new(spec, vol).unwrap();
+    let mut on_the_fly = RowExtractor::new(spec, vol).unwrap();
     let nf = spec.len();
     let [nx, ny, nz] = vol.dims();
     let mut reference = vec![0.0f32; nf];
@@ -80,6 +82,13 @@ fn assert_soa_matches_reference(vol: &Volume, spec: &FeatureSpec) {
             let n = rows * nx;
             let mut out = vec![f32::NAN; nf * n];
             nv.extract_rows_soa(first, rows, &mut out);
+            let mut out2 = vec![f32::NAN; nf * n];
+            on_the_fly.extract_rows_soa(first, rows, &mut out2);
+            assert_eq!(
+                out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                out2.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "on-the-fly rows differ"
+            );
             for i in 0..n {
                 let (x, y, z) = voxel(vol, first * nx + i);
                 spec.extract_voxel(vol, x, y, z, &mut reference);
@@ -100,6 +109,21 @@ fn assert_soa_matches_reference(vol: &Volume, spec: &FeatureSpec) {
             }
             first += rows;
         }
+    }
+    // Whole volume, both paths: the sum of a voxel's features per voxel.
+    let sum = |x: &[f32], n: usize, o: &mut [f32]| {
+        for (i, v) in o.iter_mut().enumerate() {
+            *v = (0..nf).map(|f| x[f * n + i]).sum();
+        }
+    };
+    let (mut a, mut b) = (vec![0.0; nx * ny * nz], vec![0.0; nx * ny * nz]);
+    nv.par_apply(2, &mut a, sum);
+    spec.par_apply(vol, 5, &mut b, sum).unwrap();
+    for (i, (&a, &b)) in a.iter().zip(&b).enumerate() {
+        let (x, y, z) = voxel(vol, i);
+        spec.extract_voxel(vol, x, y, z, &mut reference);
+        let want: f32 = reference.iter().sum();
+        assert_eq!((a.to_bits(), b.to_bits()), (want.to_bits(), want.to_bits()));
     }
 }
 
@@ -493,6 +517,9 @@ fn set_inputs_matches_a_fresh_normalised_volume() {
         nv.extract_row_soa(4, 3, &mut a);
         fresh.extract_row_soa(4, 3, &mut b);
         assert_eq!(a, b, "{inputs:?}");
+        let mut c = vec![0.0; n];
+        fresh_spec.extract_row_soa(&vol, 4, 3, &mut c);
+        assert_eq!(b, c, "{inputs:?}");
     }
     let empty = Inputs {
         value: false,
@@ -622,5 +649,14 @@ fn whole_volume_features_256_cubed_timing() {
         })
     });
     println!("256³, 11 features, {DEFAULT_CHUNK_ROWS} rows/chunk: extract only {ms:.1} ms");
+    for rows in [4, 16, 64] {
+        let ms = best_ms(&mut || {
+            spec.par_apply(&vol, rows, &mut out, |x, n, o| o.copy_from_slice(&x[..n]))
+                .unwrap()
+        });
+        println!(
+            "256³, 11 features, {rows:>3} rows/chunk, on the fly (no copy): extract only {ms:.1} ms"
+        );
+    }
     assert!(out.iter().all(|v| v.is_finite()));
 }

@@ -224,181 +224,115 @@ fn voxel_features(
     }
 }
 
-/// A normalised f32 copy of a volume (one plane per channel) with the spec
-/// and grid constants: neighbour fetches become plain slice reads, and rows
-/// of features come out in structure-of-arrays layout for `predict_soa`.
-/// Costs 4 bytes per voxel and channel.
+/// Row assembly: everything besides the normalised source rows that the
+/// structure-of-arrays paths need.
 #[derive(Debug, Clone)]
-pub struct NormalisedVolume {
-    spec: FeatureSpec,
+struct RowPlan {
+    channels: usize,
+    gradient_scale: f32,
     layout: Layout,
     consts: GridConstants,
-    planes: Vec<Vec<f32>>,
-    /// 0.0, 1.0, ..., (nx - 1) as f32.
+    /// 0.0, 1.0, ..., (nx - 1) as f32 (usize → f32 does not vectorise).
     x_f32: Vec<f32>,
-    world_from_voxel: DMat4,
 }
 
-impl NormalisedVolume {
-    /// Normalises `vol` with `spec` (in parallel).
-    pub fn new(spec: &FeatureSpec, vol: &Volume) -> Result<NormalisedVolume, FeatureError> {
-        spec.check_volume(vol)?;
-        let ch = spec.channels;
-        let n = vol.voxel_count();
-        let planes = (0..ch)
-            .map(|c| {
-                let mut plane = vec![0.0f32; n];
-                normalise_channel(vol.data(), ch, c, spec.norm[c], &mut plane);
-                plane
-            })
-            .collect();
-        Ok(NormalisedVolume {
-            spec: spec.clone(),
+impl RowPlan {
+    fn new(spec: &FeatureSpec, consts: GridConstants) -> RowPlan {
+        RowPlan {
+            channels: spec.channels,
+            gradient_scale: spec.gradient_scale,
             layout: spec.layout(),
-            consts: spec.grid_constants(vol),
-            planes,
-            x_f32: (0..vol.dims()[0]).map(|x| x as f32).collect(),
-            world_from_voxel: vol.world_from_voxel(),
-        })
-    }
-
-    /// Switches to other inputs (e.g. the user toggled one) without
-    /// normalising again: the normalisation does not depend on the inputs.
-    pub fn set_inputs(&mut self, inputs: Inputs) -> Result<(), FeatureError> {
-        let mut spec = self.spec.clone();
-        spec.inputs = inputs;
-        spec.validate()?;
-        if let Some(mode) = inputs.position {
-            self.consts.position_from_voxel =
-                position_matrix(&spec, mode, self.consts.dims, &self.world_from_voxel);
+            x_f32: (0..consts.dims[0]).map(|x| x as f32).collect(),
+            consts,
         }
-        self.layout = spec.layout();
-        self.spec = spec;
-        Ok(())
     }
 
-    pub fn spec(&self) -> &FeatureSpec {
-        &self.spec
-    }
-    pub fn dims(&self) -> [usize; 3] {
-        self.consts.dims
-    }
-    pub fn grid_constants(&self) -> &GridConstants {
-        &self.consts
-    }
-    pub fn voxel_count(&self) -> usize {
-        self.planes[0].len()
-    }
-    /// Number of x-rows (ny · nz); row r is (y, z) = (r % ny, r / ny).
-    pub fn rows(&self) -> usize {
+    fn rows(&self) -> usize {
         self.consts.dims[1] * self.consts.dims[2]
     }
-    /// The normalised value of channel `c` at (x, y, z).
-    ///
-    /// # Panics
-    /// If the voxel is outside the volume.
-    pub fn value(&self, x: usize, y: usize, z: usize, c: usize) -> f32 {
-        let [nx, ny, nz] = self.consts.dims;
-        assert!(x < nx && y < ny && z < nz, "voxel outside the volume");
-        self.fetch(x, y, z, c)
-    }
 
-    /// `value` for voxels already known to be inside.
-    #[inline(always)]
-    fn fetch(&self, x: usize, y: usize, z: usize, c: usize) -> f32 {
-        let [nx, ny, _] = self.consts.dims;
-        self.planes[c][(z * ny + y) * nx + x]
-    }
-
-    /// Features of one voxel (same numbers as [`FeatureSpec::extract_voxel`]).
-    ///
-    /// # Panics
-    /// If the voxel is outside the volume or `out.len() != spec.len()`.
-    pub fn extract_voxel(&self, x: usize, y: usize, z: usize, out: &mut [f32]) {
-        let fetch = |x: usize, y: usize, z: usize, c: usize| self.fetch(x, y, z, c);
-        voxel_features(
-            &self.spec,
-            &self.layout,
-            &self.consts,
-            fetch,
-            [x, y, z],
-            out,
+    /// Checks a request for `n_rows` rows from `first_row` into `out_len`
+    /// floats; returns the voxel count n.
+    fn check(&self, first_row: usize, n_rows: usize, out_len: usize) -> usize {
+        let n = n_rows * self.consts.dims[0];
+        assert!(
+            first_row
+                .checked_add(n_rows)
+                .is_some_and(|end| end <= self.rows()),
+            "rows outside the volume"
         );
+        assert_eq!(out_len, self.layout.len * n, "output length");
+        n
     }
 
-    /// Features of the x-row (y, z), feature-major: `out[f * nx + x]`.
-    ///
-    /// # Panics
-    /// If the row is outside the volume or `out.len() != spec.len() * nx`.
-    pub fn extract_row_soa(&self, y: usize, z: usize, out: &mut [f32]) {
-        let [_, ny, nz] = self.consts.dims;
-        assert!(y < ny && z < nz, "row outside the volume");
-        self.extract_rows_soa(z * ny + y, 1, out);
-    }
-
-    /// Features of `n_rows` consecutive x-rows starting at row `first_row`
-    /// (see [`NormalisedVolume::rows`]), i.e. of the voxels
-    /// `first_row * nx .. (first_row + n_rows) * nx`, feature-major:
-    /// `out[f * n + i]` with `n = n_rows * nx`.
-    ///
-    /// # Panics
-    /// If the rows are outside the volume or `out.len() != spec.len() * n`.
-    pub fn extract_rows_soa(&self, first_row: usize, n_rows: usize, out: &mut [f32]) {
+    /// (y, z) of row `r` and the first voxel index of its centre, -y, +y,
+    /// -z and +z rows (clamp-to-edge).
+    fn row_starts(&self, r: usize) -> (usize, usize, [usize; 5]) {
         let [nx, ny, nz] = self.consts.dims;
-        let n = n_rows * nx;
-        assert!(first_row + n_rows <= ny * nz, "rows outside the volume");
-        assert_eq!(out.len(), self.layout.len * n, "output length");
-        let ch = self.spec.channels;
-        let row_start = |y: usize, z: usize| (z * ny + y) * nx;
-        for k in 0..n_rows {
-            let r = first_row + k;
-            let (y, z) = (r % ny, r / ny);
-            let ((ym, yp), (zm, zp)) = (clamp_pair(y, ny), clamp_pair(z, nz));
-            // Centre row, then the rows of the -y, +y, -z, +z neighbours.
-            let starts = [
-                row_start(y, z),
-                row_start(ym, z),
-                row_start(yp, z),
-                row_start(y, zm),
-                row_start(y, zp),
-            ];
-            let i0 = k * nx;
-            // The span of feature `f` for this row.
-            macro_rules! dst {
-                ($f:expr) => {{
-                    let at = $f * n + i0;
-                    &mut out[at..at + nx]
-                }};
+        let (y, z) = (r % ny, r / ny);
+        let ((ym, yp), (zm, zp)) = (clamp_pair(y, ny), clamp_pair(z, nz));
+        let start = |y: usize, z: usize| (z * ny + y) * nx;
+        (
+            y,
+            z,
+            [
+                start(y, z),
+                start(ym, z),
+                start(yp, z),
+                start(y, zm),
+                start(y, zp),
+            ],
+        )
+    }
+
+    /// Writes the features of row (y, z) at voxels `i0 .. i0 + nx` of a
+    /// feature-major chunk of `n` voxels, from each channel's normalised
+    /// centre, -y, +y, -z, +z rows.
+    #[inline(always)]
+    fn assemble(
+        &self,
+        src: &[[&[f32]; 5]],
+        y: usize,
+        z: usize,
+        out: &mut [f32],
+        n: usize,
+        i0: usize,
+    ) {
+        let nx = self.consts.dims[0];
+        let ch = self.channels;
+        // The span of feature `f` for this row.
+        macro_rules! dst {
+            ($f:expr) => {{
+                let at = $f * n + i0;
+                &mut out[at..at + nx]
+            }};
+        }
+        for (c, rows) in src.iter().enumerate() {
+            let centre = rows[0];
+            if let Some(s) = self.layout.value {
+                dst!(s + c).copy_from_slice(centre);
             }
-            for (c, plane) in self.planes.iter().enumerate() {
-                let src = |j: usize| &plane[starts[j]..starts[j] + nx];
-                let centre = src(0);
-                if let Some(s) = self.layout.value {
-                    dst!(s + c).copy_from_slice(centre);
-                }
-                if let Some(s) = self.layout.neighbors {
-                    let d = dst!(s + c); // -x: clamp at x = 0
-                    d[0] = centre[0];
-                    d[1..].copy_from_slice(&centre[..nx - 1]);
-                    let d = dst!(s + ch + c); // +x: clamp at x = nx - 1
-                    d[..nx - 1].copy_from_slice(&centre[1..]);
-                    d[nx - 1] = centre[nx - 1];
-                    for j in 1..5 {
-                        dst!(s + (j + 1) * ch + c).copy_from_slice(src(j));
-                    }
-                }
-                if let (Some(s), 0) = (self.layout.gradient, c) {
-                    self.gradient_row(centre, [src(1), src(2), src(3), src(4)], dst!(s));
+            if let Some(s) = self.layout.neighbors {
+                let d = dst!(s + c); // -x: clamp at x = 0
+                d[0] = centre[0];
+                d[1..].copy_from_slice(&centre[..nx - 1]);
+                let d = dst!(s + ch + c); // +x: clamp at x = nx - 1
+                d[..nx - 1].copy_from_slice(&centre[1..]);
+                d[nx - 1] = centre[nx - 1];
+                for j in 1..5 {
+                    dst!(s + (j + 1) * ch + c).copy_from_slice(rows[j]);
                 }
             }
-            if let Some(s) = self.layout.position {
-                let (yf, zf) = (y as f32, z as f32);
-                for a in 0..3 {
-                    let m = &self.consts.position_from_voxel[a];
-                    // x as f32 from a table: usize → f32 does not vectorise.
-                    for (o, &xf) in dst!(s + a).iter_mut().zip(&self.x_f32) {
-                        *o = position(m, xf, yf, zf);
-                    }
+            if let (Some(s), 0) = (self.layout.gradient, c) {
+                self.gradient_row(centre, [rows[1], rows[2], rows[3], rows[4]], dst!(s));
+            }
+        }
+        if let Some(s) = self.layout.position {
+            let (yf, zf) = (y as f32, z as f32);
+            for a in 0..3 {
+                let m = &self.consts.position_from_voxel[a];
+                for (o, &xf) in dst!(s + a).iter_mut().zip(&self.x_f32) {
+                    *o = position(m, xf, yf, zf);
                 }
             }
         }
@@ -411,7 +345,7 @@ impl NormalisedVolume {
     fn gradient_row(&self, c: &[f32], [ym, yp, zm, zp]: [&[f32]; 4], out: &mut [f32]) {
         let nx = c.len();
         let [hx, hy, hz] = self.consts.half_inv_spacing;
-        let gs = self.spec.gradient_scale;
+        let gs = self.gradient_scale;
         let at = |i: usize| {
             let (l, r) = clamp_pair(i, nx);
             let g = [
@@ -440,6 +374,174 @@ impl NormalisedVolume {
             }
         }
     }
+}
+
+/// Runs `extract(first_row, n_rows, buf)` and `f` over `out` in parallel
+/// chunks of `rows_per_chunk` rows with one reusable buffer per thread.
+fn par_apply_rows<T, S, E, F>(
+    plan: &RowPlan,
+    rows_per_chunk: usize,
+    out: &mut [T],
+    init: impl Fn() -> S + Sync + Send,
+    extract: E,
+    f: F,
+) where
+    T: Send,
+    E: Fn(&mut S, usize, usize, &mut [f32]) + Sync,
+    F: Fn(&[f32], usize, &mut [T]) + Sync,
+{
+    let nx = plan.consts.dims[0];
+    assert_eq!(out.len(), plan.rows() * nx, "one output per voxel");
+    let rows = rows_per_chunk.max(1);
+    let nf = plan.layout.len;
+    out.par_chunks_mut(rows * nx).enumerate().for_each_init(
+        || (init(), Vec::new()),
+        |(state, buf): &mut (S, Vec<f32>), (i, chunk)| {
+            let n = chunk.len();
+            buf.resize(nf * n, 0.0);
+            extract(state, i * rows, n / nx, &mut buf[..nf * n]);
+            f(&buf[..nf * n], n, chunk);
+        },
+    );
+}
+
+/// A normalised f32 copy of a volume (one plane per channel) with the spec
+/// and grid constants: neighbour fetches become plain slice reads, and rows
+/// of features come out in structure-of-arrays layout for `predict_soa`.
+/// Costs 4 bytes per voxel and channel; worth it when features are
+/// extracted more than once (the live slice view while training, repeated
+/// whole-volume classification). For a single pass, [`RowExtractor`]
+/// normalises on the fly instead.
+#[derive(Debug, Clone)]
+pub struct NormalisedVolume {
+    spec: FeatureSpec,
+    plan: RowPlan,
+    planes: Vec<Vec<f32>>,
+    world_from_voxel: DMat4,
+}
+
+impl NormalisedVolume {
+    /// Normalises `vol` with `spec` (in parallel).
+    pub fn new(spec: &FeatureSpec, vol: &Volume) -> Result<NormalisedVolume, FeatureError> {
+        spec.check_volume(vol)?;
+        let ch = spec.channels;
+        let n = vol.voxel_count();
+        let planes = (0..ch)
+            .map(|c| {
+                let mut plane = vec![0.0f32; n];
+                plane
+                    .par_chunks_mut(NORMALISE_CHUNK)
+                    .enumerate()
+                    .for_each(|(k, chunk)| {
+                        normalise_run(vol.data(), ch, c, k * NORMALISE_CHUNK, spec.norm[c], chunk)
+                    });
+                plane
+            })
+            .collect();
+        Ok(NormalisedVolume {
+            spec: spec.clone(),
+            plan: RowPlan::new(spec, spec.grid_constants(vol)),
+            planes,
+            world_from_voxel: vol.world_from_voxel(),
+        })
+    }
+
+    /// Switches to other inputs (e.g. the user toggled one) without
+    /// normalising again: the normalisation does not depend on the inputs.
+    pub fn set_inputs(&mut self, inputs: Inputs) -> Result<(), FeatureError> {
+        let mut spec = self.spec.clone();
+        spec.inputs = inputs;
+        spec.validate()?;
+        let mut consts = self.plan.consts;
+        if let Some(mode) = inputs.position {
+            consts.position_from_voxel =
+                position_matrix(&spec, mode, consts.dims, &self.world_from_voxel);
+        }
+        self.plan = RowPlan::new(&spec, consts);
+        self.spec = spec;
+        Ok(())
+    }
+
+    pub fn spec(&self) -> &FeatureSpec {
+        &self.spec
+    }
+    pub fn dims(&self) -> [usize; 3] {
+        self.plan.consts.dims
+    }
+    pub fn grid_constants(&self) -> &GridConstants {
+        &self.plan.consts
+    }
+    pub fn voxel_count(&self) -> usize {
+        self.planes[0].len()
+    }
+    /// Number of x-rows (ny · nz); row r is (y, z) = (r % ny, r / ny).
+    pub fn rows(&self) -> usize {
+        self.plan.rows()
+    }
+
+    /// The normalised value of channel `c` at (x, y, z).
+    ///
+    /// # Panics
+    /// If the voxel is outside the volume.
+    pub fn value(&self, x: usize, y: usize, z: usize, c: usize) -> f32 {
+        let [nx, ny, nz] = self.dims();
+        assert!(x < nx && y < ny && z < nz, "voxel outside the volume");
+        self.fetch(x, y, z, c)
+    }
+
+    /// `value` for voxels already known to be inside.
+    #[inline(always)]
+    fn fetch(&self, x: usize, y: usize, z: usize, c: usize) -> f32 {
+        let [nx, ny, _] = self.plan.consts.dims;
+        self.planes[c][(z * ny + y) * nx + x]
+    }
+
+    /// Features of one voxel (same numbers as [`FeatureSpec::extract_voxel`]).
+    ///
+    /// # Panics
+    /// If the voxel is outside the volume or `out.len() != spec.len()`.
+    pub fn extract_voxel(&self, x: usize, y: usize, z: usize, out: &mut [f32]) {
+        let fetch = |x: usize, y: usize, z: usize, c: usize| self.fetch(x, y, z, c);
+        voxel_features(
+            &self.spec,
+            &self.plan.layout,
+            &self.plan.consts,
+            fetch,
+            [x, y, z],
+            out,
+        );
+    }
+
+    /// Features of the x-row (y, z), feature-major: `out[f * nx + x]`.
+    ///
+    /// # Panics
+    /// If the row is outside the volume or `out.len() != spec.len() * nx`.
+    pub fn extract_row_soa(&self, y: usize, z: usize, out: &mut [f32]) {
+        let [_, ny, nz] = self.dims();
+        assert!(y < ny && z < nz, "row outside the volume");
+        self.extract_rows_soa(z * ny + y, 1, out);
+    }
+
+    /// Features of `n_rows` consecutive x-rows starting at row `first_row`
+    /// (see [`NormalisedVolume::rows`]), i.e. of the voxels
+    /// `first_row * nx .. (first_row + n_rows) * nx`, feature-major:
+    /// `out[f * n + i]` with `n = n_rows * nx`.
+    ///
+    /// # Panics
+    /// If the rows are outside the volume or `out.len() != spec.len() * n`.
+    pub fn extract_rows_soa(&self, first_row: usize, n_rows: usize, out: &mut [f32]) {
+        let n = self.plan.check(first_row, n_rows, out.len());
+        let nx = self.dims()[0];
+        for k in 0..n_rows {
+            let (y, z, starts) = self.plan.row_starts(first_row + k);
+            let mut src: [[&[f32]; 5]; 3] = [[&[]; 5]; 3];
+            for (rows, plane) in src.iter_mut().zip(&self.planes) {
+                *rows = starts.map(|s| &plane[s..s + nx]);
+            }
+            self.plan
+                .assemble(&src[..self.plan.channels], y, z, out, n, k * nx);
+        }
+    }
 
     /// Applies `f(features, n, out_chunk)` to the whole volume in parallel:
     /// `out` (one element per voxel) is cut into chunks of `rows_per_chunk`
@@ -454,19 +556,112 @@ impl NormalisedVolume {
         T: Send,
         F: Fn(&[f32], usize, &mut [T]) + Sync,
     {
-        assert_eq!(out.len(), self.voxel_count(), "one output per voxel");
-        let nx = self.consts.dims[0];
-        let rows = rows_per_chunk.max(1);
-        let nf = self.layout.len;
-        out.par_chunks_mut(rows * nx).enumerate().for_each_init(
-            Vec::new,
-            |buf: &mut Vec<f32>, (i, chunk)| {
-                let n = chunk.len();
-                buf.resize(nf * n, 0.0);
-                self.extract_rows_soa(i * rows, n / nx, &mut buf[..nf * n]);
-                f(&buf[..nf * n], n, chunk);
-            },
+        par_apply_rows(
+            &self.plan,
+            rows_per_chunk,
+            out,
+            || (),
+            |_, first, n_rows, buf| self.extract_rows_soa(first, n_rows, buf),
+            f,
         );
+    }
+}
+
+/// Structure-of-arrays extraction straight from a [`Volume`], normalising
+/// the five source rows of each output row on the fly into a reusable
+/// scratch buffer: no copy of the volume, five times the normalisation work.
+/// Same numbers as [`FeatureSpec::extract_voxel`].
+#[derive(Debug, Clone)]
+pub struct RowExtractor<'a> {
+    spec: &'a FeatureSpec,
+    vol: &'a Volume,
+    plan: RowPlan,
+    /// Channel c, source row j (centre, -y, +y, -z, +z) at (c * 5 + j) * nx.
+    scratch: Vec<f32>,
+}
+
+impl<'a> RowExtractor<'a> {
+    /// An extractor for `vol` (checked against `spec`).
+    pub fn new(spec: &'a FeatureSpec, vol: &'a Volume) -> Result<RowExtractor<'a>, FeatureError> {
+        spec.check_volume(vol)?;
+        let plan = RowPlan::new(spec, spec.grid_constants(vol));
+        let scratch = vec![0.0; spec.channels * 5 * vol.dims()[0]];
+        Ok(RowExtractor {
+            spec,
+            vol,
+            plan,
+            scratch,
+        })
+    }
+
+    /// Number of x-rows (ny · nz); row r is (y, z) = (r % ny, r / ny).
+    pub fn rows(&self) -> usize {
+        self.plan.rows()
+    }
+
+    /// As [`NormalisedVolume::extract_rows_soa`].
+    pub fn extract_rows_soa(&mut self, first_row: usize, n_rows: usize, out: &mut [f32]) {
+        let n = self.plan.check(first_row, n_rows, out.len());
+        let nx = self.plan.consts.dims[0];
+        let ch = self.plan.channels;
+        for k in 0..n_rows {
+            let (y, z, starts) = self.plan.row_starts(first_row + k);
+            for (cj, dst) in self.scratch.chunks_exact_mut(nx).enumerate() {
+                let (c, j) = (cj / 5, cj % 5);
+                normalise_run(self.vol.data(), ch, c, starts[j], self.spec.norm[c], dst);
+            }
+            let mut src: [[&[f32]; 5]; 3] = [[&[]; 5]; 3];
+            for (c, rows) in src.iter_mut().take(ch).enumerate() {
+                for (j, row) in rows.iter_mut().enumerate() {
+                    let at = (c * 5 + j) * nx;
+                    *row = &self.scratch[at..at + nx];
+                }
+            }
+            self.plan.assemble(&src[..ch], y, z, out, n, k * nx);
+        }
+    }
+}
+
+impl FeatureSpec {
+    /// Features of the x-row (y, z) of `vol`, feature-major
+    /// (`out[f * nx + x]`), normalising on the fly. For many rows keep a
+    /// [`RowExtractor`] (or a [`NormalisedVolume`]) to reuse its buffers.
+    ///
+    /// # Panics
+    /// As [`FeatureSpec::extract_voxel`], or if `out.len() != len() * nx`.
+    pub fn extract_row_soa(&self, vol: &Volume, y: usize, z: usize, out: &mut [f32]) {
+        let mut ex = RowExtractor::new(self, vol).expect("check_volume first");
+        let [_, ny, nz] = vol.dims();
+        assert!(y < ny && z < nz, "row outside the volume");
+        ex.extract_rows_soa(z * ny + y, 1, out);
+    }
+
+    /// [`NormalisedVolume::par_apply`] without the normalised copy: one pass
+    /// over `vol`, normalising rows on the fly.
+    ///
+    /// # Panics
+    /// If `out.len() != vol.voxel_count()`.
+    pub fn par_apply<T, F>(
+        &self,
+        vol: &Volume,
+        rows_per_chunk: usize,
+        out: &mut [T],
+        f: F,
+    ) -> Result<(), FeatureError>
+    where
+        T: Send,
+        F: Fn(&[f32], usize, &mut [T]) + Sync,
+    {
+        let proto = RowExtractor::new(self, vol)?;
+        par_apply_rows(
+            &proto.plan,
+            rows_per_chunk,
+            out,
+            || proto.clone(),
+            |ex, first, n_rows, buf| ex.extract_rows_soa(first, n_rows, buf),
+            f,
+        );
+        Ok(())
     }
 }
 
@@ -474,40 +669,42 @@ impl NormalisedVolume {
 /// rayon's overhead, small enough to balance two to many cores).
 const NORMALISE_CHUNK: usize = 1 << 16;
 
-fn normalise_channel(
+/// Normalises `out.len()` consecutive voxels of channel `c` starting at
+/// voxel `start` of interleaved `data` with `channels` channels.
+#[inline(always)]
+fn normalise_run(
     data: &VoxelData,
     channels: usize,
     c: usize,
+    start: usize,
     norm: ChannelNorm,
     out: &mut [f32],
 ) {
-    fn go<T: Copy + Sync>(
+    #[inline(always)]
+    fn go<T: Copy>(
         v: &[T],
         channels: usize,
         c: usize,
+        start: usize,
         out: &mut [f32],
-        f: impl Fn(T) -> f32 + Sync,
+        f: impl Fn(T) -> f32,
     ) {
-        out.par_chunks_mut(NORMALISE_CHUNK)
-            .enumerate()
-            .for_each(|(k, chunk)| {
-                let start = k * NORMALISE_CHUNK;
-                if channels == 1 {
-                    let src = &v[start..start + chunk.len()];
-                    for (o, &x) in chunk.iter_mut().zip(src) {
-                        *o = f(x);
-                    }
-                } else {
-                    for (j, o) in chunk.iter_mut().enumerate() {
-                        *o = f(v[(start + j) * channels + c]);
-                    }
-                }
-            });
+        let n = out.len();
+        if channels == 1 {
+            for (o, &x) in out.iter_mut().zip(&v[start..start + n]) {
+                *o = f(x);
+            }
+        } else {
+            let src = &v[start * channels..(start + n) * channels];
+            for (o, px) in out.iter_mut().zip(src.chunks_exact(channels)) {
+                *o = f(px[c]);
+            }
+        }
     }
     match data {
-        VoxelData::U8(v) => go(v, channels, c, out, |x| norm.apply(f32::from(x))),
-        VoxelData::I16(v) => go(v, channels, c, out, |x| norm.apply(f32::from(x))),
-        VoxelData::U16(v) => go(v, channels, c, out, |x| norm.apply(f32::from(x))),
-        VoxelData::F32(v) => go(v, channels, c, out, |x| norm.apply(x)),
+        VoxelData::U8(v) => go(v, channels, c, start, out, |x| norm.apply(f32::from(x))),
+        VoxelData::I16(v) => go(v, channels, c, start, out, |x| norm.apply(f32::from(x))),
+        VoxelData::U16(v) => go(v, channels, c, start, out, |x| norm.apply(f32::from(x))),
+        VoxelData::F32(v) => go(v, channels, c, start, out, |x| norm.apply(x)),
     }
 }
