@@ -319,8 +319,9 @@ impl RowPlan {
                 let d = dst!(s + ch + c); // +x: clamp at x = nx - 1
                 d[..nx - 1].copy_from_slice(&centre[1..]);
                 d[nx - 1] = centre[nx - 1];
-                for j in 1..5 {
-                    dst!(s + (j + 1) * ch + c).copy_from_slice(rows[j]);
+                // -y, +y, -z, +z are source rows 1..5, neighbour slots 2..6.
+                for (j, row) in rows.iter().enumerate().skip(1) {
+                    dst!(s + (j + 1) * ch + c).copy_from_slice(row);
                 }
             }
             if let (Some(s), 0) = (self.layout.gradient, c) {
