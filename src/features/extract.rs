@@ -93,6 +93,8 @@ impl FeatureSpec {
     /// As [`FeatureSpec::extract_voxel`].
     pub fn shading_gradient(&self, vol: &Volume, x: usize, y: usize, z: usize) -> [f32; 3] {
         assert_eq!(vol.channels(), self.channels, "check_volume first");
+        let [nx, ny, nz] = vol.dims();
+        assert!(x < nx && y < ny && z < nz, "voxel outside the volume");
         let consts = self.grid_constants(vol);
         let lum = |x: usize, y: usize, z: usize| {
             if self.channels == 1 {
