@@ -9,10 +9,11 @@ use rayon::prelude::*;
 use super::{ChannelNorm, FeatureError, FeatureSpec, Inputs, Layout, PositionMode, LUMINANCE};
 use crate::volume::{Volume, VoxelData};
 
-/// Rows per chunk that [`NormalisedVolume::par_apply`] callers should use by
-/// default. Measured on 256³ (2 cores): 1 row per chunk pays rayon's task
-/// overhead; 8 to 64 rows are equally fast; larger chunks stop fitting the
-/// feature buffer in L2.
+/// Rows per chunk that the `par_apply` callers should use by default.
+/// Measured on 256³ u8 with 2 threads (tests/features.rs, best of 3): 1 to
+/// 64 rows per chunk are within noise (23–28 ms with a summing consumer),
+/// 256 rows (an 11 MiB feature buffer, far beyond L2) are ~50% slower. 16
+/// rows keep the buffer in L2 and give `predict_soa` batches of 16 · nx voxels.
 pub const DEFAULT_CHUNK_ROWS: usize = 16;
 
 /// The per-volume constants feature extraction needs besides the spec (the
