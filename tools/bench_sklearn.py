@@ -535,7 +535,8 @@ def run_volume(args) -> dict:
         models[name] = (model, entry)
         print(f"{name}: {inside.size} in + {outside.size} out samples, trained in "
               f"{fit_s:.2f} s" + (f", {entry['support_vectors']} SVs" if name == "svc" else
-                                  f", {entry['iterations']} iterations"))
+                                  f", {entry['iterations']} iterations")
+              + ("" if converged else " (not converged)"))
 
     svc, svc_entry = models["svc"]
     limit = args.classify_limit_voxels
