@@ -75,6 +75,7 @@ CHUNK_VOXELS = 1 << 20
 # Rows per chunk in the numpy RBF evaluation: the chunk's kernel matrix is
 # rows x n_SV float32 (32768 x 1000 SVs = 131 MB).
 RBF_CHUNK_ROWS = 1 << 15
+SVC_NUMPY_NOTE = "float32 BLAS matmul + exp"
 SUBSAMPLE_SEED = 0x766F_6C70_6169_6E74  # "volpaint", as in src/paint/samples.rs
 DEFAULT_MAX_SAMPLES_MLP = 20_000  # volpaint's LearnerChoice::default_max_samples
 DEFAULT_MAX_SAMPLES_SVM = 4_000
@@ -358,30 +359,37 @@ def mlp_numpy_proba(mlp: MLPClassifier, x: np.ndarray) -> np.ndarray:
 
 def classify(ext: FeatureExtractor, fn, limit: int | None = None):
     """Applies fn(features) -> per-voxel values to the first `limit` voxels
-    (all without), in chunks. Returns (values, feature_s, classify_s)."""
+    (all without), in chunks. Returns (values, feature_s, classify_s,
+    classify_cpu_s): wall seconds, and the process's CPU seconds for fn (all
+    threads; on a shared machine CPU time is the steadier number for
+    single-threaded code)."""
     total = ext.voxel_count if limit is None else min(limit, ext.voxel_count)
     values = np.empty(total, dtype=np.float32)
-    feature_s = classify_s = 0.0
+    feature_s = classify_s = classify_cpu_s = 0.0
     for start, stop in ext.chunks(limit):
         t0 = time.perf_counter()
         x = ext.range(start, stop)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         values[start:stop] = fn(x)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         feature_s += t1 - t0
         classify_s += t2 - t1
-    return values, feature_s, classify_s
+        classify_cpu_s += c2 - c1
+    return values, feature_s, classify_s, classify_cpu_s
 
 
-def timing_entry(name, seconds, voxels, total_voxels, note=""):
-    extrapolated = voxels < total_voxels
-    whole = seconds * total_voxels / voxels if voxels else float("nan")
+def timing_entry(name, seconds, voxels, total_voxels, note="", cpu_s=None):
+    """Wall (and CPU) seconds for `voxels` voxels, scaled linearly to the
+    whole volume when fewer were measured ("extrapolated")."""
+    factor = total_voxels / voxels if voxels else float("nan")
     return {
         "name": name,
         "measured_voxels": int(voxels),
         "measured_s": seconds,
-        "whole_volume_s": whole,
-        "extrapolated": extrapolated,
+        "measured_cpu_s": cpu_s,
+        "whole_volume_s": seconds * factor,
+        "whole_volume_cpu_s": None if cpu_s is None else cpu_s * factor,
+        "extrapolated": voxels < total_voxels,
         "mvoxels_per_s": voxels / seconds / 1e6 if seconds > 0 else float("nan"),
         "note": note,
     }
@@ -398,13 +406,12 @@ def time_svc(ext, svc, limit, label):
     """sklearn decision_function (limited + extrapolated when `limit`), the
     numpy evaluation of the same model, and their agreement."""
     total = ext.voxel_count
-    sk_vals, _, sk_s = classify(ext, lambda x: svc.decision_function(x), limit)
+    sk_vals, _, sk_s, sk_cpu = classify(ext, lambda x: svc.decision_function(x), limit)
     sk_entry = timing_entry(f"sklearn SVC {label} decision_function", sk_s, sk_vals.size,
-                            total, "libsvm, single-threaded")
-    np_limit = limit
-    np_vals, _, np_s = classify(ext, lambda x: svc_numpy_decision(svc, x), np_limit)
+                            total, "libsvm, single-threaded", sk_cpu)
+    np_vals, _, np_s, np_cpu = classify(ext, lambda x: svc_numpy_decision(svc, x), limit)
     np_entry = timing_entry(f"numpy RBF {label} (same model)", np_s, np_vals.size, total,
-                            "float32 BLAS matmul + exp")
+                            SVC_NUMPY_NOTE, np_cpu)
     n = sk_vals.size
     agree = {
         "compared_voxels": int(n),
@@ -416,11 +423,12 @@ def time_svc(ext, svc, limit, label):
 
 def time_mlp(ext, mlp, limit=None):
     total = ext.voxel_count
-    sk_vals, _, sk_s = classify(ext, lambda x: mlp.predict_proba(x)[:, 1], limit)
-    sk = timing_entry("sklearn MLP 11-8-1 predict_proba", sk_s, sk_vals.size, total)
-    np_vals, _, np_s = classify(ext, lambda x: mlp_numpy_proba(mlp, x), limit)
+    sk_vals, _, sk_s, sk_cpu = classify(ext, lambda x: mlp.predict_proba(x)[:, 1], limit)
+    sk = timing_entry("sklearn MLP 11-8-1 predict_proba", sk_s, sk_vals.size, total,
+                      "float32 input, BLAS", sk_cpu)
+    np_vals, _, np_s, np_cpu = classify(ext, lambda x: mlp_numpy_proba(mlp, x), limit)
     npe = timing_entry("numpy MLP 11-8-1 forward", np_s, np_vals.size, total,
-                       "float32 x@W1 -> sigmoid -> @W2 -> sigmoid")
+                       "float32 x@W1 -> sigmoid -> @W2 -> sigmoid", np_cpu)
     agree = {
         "compared_voxels": int(sk_vals.size),
         "max_abs_diff": float(np.max(np.abs(sk_vals - np_vals))),
@@ -470,11 +478,16 @@ def machine_info() -> dict:
 
 def print_table(title: str, rows: list[dict]) -> None:
     print(f"\n{title}")
-    print(f"  {'what':<46} {'measured':>16} {'whole volume':>14} {'Mvox/s':>8}")
+    print(f"  {'what':<44} {'measured wall':>17} {'whole vol. wall':>16} "
+          f"{'whole vol. CPU':>14} {'Mvox/s':>7}")
     for r in rows:
         meas = f"{r['measured_s']:.3f} s/{r['measured_voxels'] / 1e6:.2f}M"
-        whole = f"{r['whole_volume_s']:.2f} s" + (" (extr.)" if r["extrapolated"] else "")
-        print(f"  {r['name']:<46} {meas:>16} {whole:>14} {r['mvoxels_per_s']:>8.2f}")
+        extr = " (extr.)" if r["extrapolated"] else ""
+        whole = f"{r['whole_volume_s']:.2f} s{extr}"
+        cpu = "-" if r["whole_volume_cpu_s"] is None else f"{r['whole_volume_cpu_s']:.2f} s"
+        print(f"  {r['name']:<44} {meas:>17} {whole:>16} {cpu:>14} {r['mvoxels_per_s']:>7.2f}")
+    print("  (extr.: measured on the first voxels, scaled linearly to the whole volume;"
+          " CPU: all threads)")
 
 
 def write_json(path: str | None, result: dict) -> None:
@@ -544,9 +557,9 @@ def run_volume(args) -> dict:
     if sk_vals.size < total:
         # The rest of the volume from the numpy evaluation of the same model.
         if np_vals.size < total:
-            rest, _, rest_s = classify(ext, lambda x: svc_numpy_decision(svc, x))
+            rest, _, rest_s, rest_cpu = classify(ext, lambda x: svc_numpy_decision(svc, x))
             svc_rows[1] = timing_entry(svc_rows[1]["name"], rest_s, total, total,
-                                       svc_rows[1]["note"])
+                                       SVC_NUMPY_NOTE, rest_cpu)
             np_vals = rest
         svc_pred = np_vals > 0
         svc_entry["dice_source"] = "numpy evaluation of the fitted SVC (sklearn ran on a prefix)"
@@ -560,7 +573,7 @@ def run_volume(args) -> dict:
     mlp_entry["numpy_vs_sklearn"] = mlp_agree
     mlp_pred = mlp_vals > 0.5
 
-    _, feature_s, _ = classify(ext, lambda x: x[:, 0])
+    _, feature_s, _, _ = classify(ext, lambda x: x[:, 0])
     rows = [timing_entry("feature extraction (numpy gather)", feature_s, total, total)]
     rows += svc_rows + mlp_rows
     if truth is not None:
@@ -713,7 +726,7 @@ def run_synthetic(args) -> dict:
     y_pool = (truth.ravel(order="F")[pool] == 1).astype(np.int8)
 
     rows = []
-    _, feature_s, _ = classify(ext, lambda x: x[:, 0])
+    _, feature_s, _, _ = classify(ext, lambda x: x[:, 0])
     rows.append(timing_entry("feature extraction (numpy gather)", feature_s, total, total))
 
     mlp = make_mlp()
