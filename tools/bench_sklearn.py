@@ -230,14 +230,16 @@ def load_volume(path: str):
     """(data [x, y, z] float32, spacing_mm, image) with NIfTI scaling applied."""
     try:
         img = nib.load(path)
-    except Exception as e:  # nibabel raises several unrelated types
-        raise BenchError(f"{path}: cannot read ({e})") from e
-    shape = img.shape
-    while len(shape) > 3 and shape[-1] == 1:
-        shape = shape[:-1]
-    if len(shape) != 3:
-        raise BenchError(f"{path}: expected a 3-D scalar volume, got shape {img.shape}")
-    data = np.asarray(img.get_fdata(dtype=np.float32)).reshape(shape, order="A")
+        shape = img.shape
+        while len(shape) > 3 and shape[-1] == 1:
+            shape = shape[:-1]
+        if len(shape) != 3:
+            raise BenchError(f"{path}: expected a 3-D scalar volume, got shape {img.shape}")
+        data = np.asarray(img.get_fdata(dtype=np.float32)).reshape(shape)
+    except BenchError:
+        raise
+    except Exception as e:  # nibabel raises several unrelated types (RGB, I/O, format)
+        raise BenchError(f"{path}: cannot read as a scalar volume ({e})") from e
     units = img.header.get_xyzt_units()[0]
     unit_mm = {"meter": 1000.0, "micron": 0.001}.get(units, 1.0)
     spacing = [float(z) * unit_mm for z in img.header.get_zooms()[:3]]
