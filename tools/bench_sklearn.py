@@ -302,9 +302,9 @@ def make_svc() -> SVC:
     return SVC(kernel="rbf", C=1.0, gamma="scale")
 
 
-def make_mlp() -> MLPClassifier:
+def make_mlp(max_iter: int = 500) -> MLPClassifier:
     return MLPClassifier(hidden_layer_sizes=(8,), activation="logistic",
-                         max_iter=500, random_state=0)
+                         max_iter=max_iter, random_state=0)
 
 
 def fit_timed(model, x, y):
@@ -531,7 +531,8 @@ def run_volume(args) -> dict:
               "normalise_s": normalise_s}
     models = {}
     for name, make, max_samples in (("svc", make_svc, args.max_samples_svm),
-                                    ("mlp", make_mlp, args.max_samples_mlp)):
+                                    ("mlp", lambda: make_mlp(args.mlp_max_iter),
+                                     args.max_samples_mlp)):
         inside, outside = gather_sample_indices(labels, args.material, max_samples)
         if inside.size == 0:
             raise BenchError(f"no 'in' paint (label {args.material + 1}) in {args.labels}")
@@ -547,6 +548,7 @@ def run_volume(args) -> dict:
             entry["gamma"] = float(model._gamma)
         else:
             entry["iterations"] = int(model.n_iter_)
+            entry["max_iter"] = args.mlp_max_iter
         models[name] = (model, entry)
         print(f"{name}: {inside.size} in + {outside.size} out samples, trained in "
               f"{fit_s:.2f} s" + (f", {entry['support_vectors']} SVs" if name == "svc" else
@@ -815,6 +817,8 @@ def parse_args(argv):
     p.add_argument("--material", type=int, default=1)
     p.add_argument("--max-samples-svm", type=int, default=DEFAULT_MAX_SAMPLES_SVM)
     p.add_argument("--max-samples-mlp", type=int, default=DEFAULT_MAX_SAMPLES_MLP)
+    p.add_argument("--mlp-max-iter", type=int, default=500,
+                   help="MLPClassifier max_iter (epochs); 500 is the baseline")
     p.add_argument("--classify-limit-voxels", type=int,
                    help="run the SVC on the first N voxels only and extrapolate")
     p.add_argument("--json")
@@ -826,7 +830,8 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if not 1 <= args.material <= 254:
         p.error("--material must be 1..254")
-    for name in ("max_samples_svm", "max_samples_mlp", "classify_limit_voxels", "synthetic"):
+    for name in ("max_samples_svm", "max_samples_mlp", "mlp_max_iter", "classify_limit_voxels",
+                 "synthetic"):
         v = getattr(args, name)
         if v is not None and v < 2:
             p.error(f"--{name.replace('_', '-')} must be at least 2")
