@@ -26,7 +26,10 @@ fn fails(args: &[&str]) -> String {
     let out = volpaint(args);
     assert!(!out.status.success(), "volpaint {args:?} should fail");
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(stderr.starts_with("error: "), "one clear message expected, got:\n{stderr}");
+    assert!(
+        stderr.starts_with("error: "),
+        "one clear message expected, got:\n{stderr}"
+    );
     assert!(!stderr.contains("panicked"), "must not panic:\n{stderr}");
     stderr
 }
@@ -57,20 +60,43 @@ fn phantom_train_classify_info_round_trip() {
     for kind in ["mlp", "svm"] {
         let model = dir.path().join(format!("{kind}.json"));
         let out = ok(&[
-            "train", "--volume", s(&volume), "--labels", s(&labels), "--classifier", kind,
-            "--material", "1", "--out", s(&model),
+            "train",
+            "--volume",
+            s(&volume),
+            "--labels",
+            s(&labels),
+            "--classifier",
+            kind,
+            "--material",
+            "1",
+            "--out",
+            s(&model),
         ]);
         assert!(out.contains("wrote"), "{out}");
         let bytes = std::fs::metadata(&model).unwrap().len();
         if kind == "mlp" {
-            assert!(bytes < 30_000, "an 11-8-1 model file must stay under 30 KB, is {bytes}");
+            assert!(
+                bytes < 30_000,
+                "an 11-8-1 model file must stay under 30 KB, is {bytes}"
+            );
         }
         let info = ok(&["info", s(&model)]);
         assert!(info.contains("inputs     11"), "{info}");
         let cert = dir.path().join(format!("{kind}.nii.gz"));
         let out = ok(&[
-            "classify", "--model", s(&model), "--volume", s(&volume), "--out", s(&cert),
-            "--device", "cpu", "--truth", s(&truth), "--truth-label", "1",
+            "classify",
+            "--model",
+            s(&model),
+            "--volume",
+            s(&volume),
+            "--out",
+            s(&cert),
+            "--device",
+            "cpu",
+            "--truth",
+            s(&truth),
+            "--truth-label",
+            "1",
         ]);
         let d = dice_of(&out);
         // The 64³ phantom is coarse; the 128³ demo and tests/phantom_learners.rs hold the
@@ -91,9 +117,26 @@ fn bad_input_gives_one_clear_error() {
     fails(&["info", s(&dir.path().join("volume.xyz"))]);
     let raw = dir.path().join("v.raw");
     std::fs::write(&raw, vec![0u8; 100]).unwrap();
-    let e = fails(&["info", s(&raw), "--raw-dims", "10x10x10", "--raw-dtype", "u8"]);
-    assert!(e.contains("1000") && e.contains("100"), "says expected vs found bytes: {e}");
-    fails(&["info", s(&raw), "--raw-dims", "0x10x10", "--raw-dtype", "u8"]);
+    let e = fails(&[
+        "info",
+        s(&raw),
+        "--raw-dims",
+        "10x10x10",
+        "--raw-dtype",
+        "u8",
+    ]);
+    assert!(
+        e.contains("1000") && e.contains("100"),
+        "says expected vs found bytes: {e}"
+    );
+    fails(&[
+        "info",
+        s(&raw),
+        "--raw-dims",
+        "0x10x10",
+        "--raw-dtype",
+        "u8",
+    ]);
     let model = dir.path().join("m.json");
     std::fs::write(&model, br#"{"format":"volpaint-model","version":99}"#).unwrap();
     let e = fails(&["info", s(&model)]);
@@ -110,8 +153,13 @@ fn labels_on_another_grid_are_refused() {
     ok(&["phantom", "--out", s(&a), "--size", "32"]);
     ok(&["phantom", "--out", s(&b), "--size", "40"]);
     let e = fails(&[
-        "train", "--volume", s(&a.join("phantom.nii.gz")), "--labels", s(&b.join("labels.nii.gz")),
-        "--out", s(&dir.path().join("m.json")),
+        "train",
+        "--volume",
+        s(&a.join("phantom.nii.gz")),
+        "--labels",
+        s(&b.join("labels.nii.gz")),
+        "--out",
+        s(&dir.path().join("m.json")),
     ]);
     assert!(e.contains("different grid"), "{e}");
 }

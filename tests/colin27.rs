@@ -40,7 +40,13 @@ fn fetch() -> Option<PathBuf> {
 
 /// Voxels of `mask` on slice `slice` of `axis` whose whole disk of radius
 /// `r` (in voxels) lies inside `mask` — where a careful user would paint.
-fn eroded_points(mask: &[bool], dims: [usize; 3], axis: Axis, slice: usize, r: i64) -> Vec<[f32; 2]> {
+fn eroded_points(
+    mask: &[bool],
+    dims: [usize; 3],
+    axis: Axis,
+    slice: usize,
+    r: i64,
+) -> Vec<[f32; 2]> {
     let (nu, nv) = match axis {
         Axis::X => (dims[1], dims[2]),
         Axis::Y => (dims[0], dims[2]),
@@ -63,7 +69,11 @@ fn eroded_points(mask: &[bool], dims: [usize; 3], axis: Axis, slice: usize, r: i
                         return true;
                     }
                     let (uu, vv) = (u + du, v + dv);
-                    uu >= 0 && vv >= 0 && (uu as usize) < nu && (vv as usize) < nv && mask[idx(uu as usize, vv as usize)]
+                    uu >= 0
+                        && vv >= 0
+                        && (uu as usize) < nu
+                        && (vv as usize) < nv
+                        && mask[idx(uu as usize, vv as usize)]
                 })
             });
             if inside {
@@ -76,8 +86,16 @@ fn eroded_points(mask: &[bool], dims: [usize; 3], axis: Axis, slice: usize, r: i
 
 /// Short strokes: a random start in `points`, a few steps of a random walk
 /// that stays on `points` (so strokes never cross the boundary).
-fn strokes_in(points: &[[f32; 2]], axis: Axis, slice: usize, label: u8, count: usize, rng: &mut Pcg64) -> Vec<Stroke> {
-    let set: std::collections::HashSet<(i32, i32)> = points.iter().map(|p| (p[0] as i32, p[1] as i32)).collect();
+fn strokes_in(
+    points: &[[f32; 2]],
+    axis: Axis,
+    slice: usize,
+    label: u8,
+    count: usize,
+    rng: &mut Pcg64,
+) -> Vec<Stroke> {
+    let set: std::collections::HashSet<(i32, i32)> =
+        points.iter().map(|p| (p[0] as i32, p[1] as i32)).collect();
     (0..count)
         .map(|_| {
             let mut p = points[rng.random_range(0..points.len())];
@@ -91,7 +109,13 @@ fn strokes_in(points: &[[f32; 2]], axis: Axis, slice: usize, label: u8, count: u
                 pts.push(q);
                 p = q;
             }
-            Stroke { axis, slice, points: pts, radius_vox: 2.0, label }
+            Stroke {
+                axis,
+                slice,
+                points: pts,
+                radius_vox: 2.0,
+                label,
+            }
         })
         .collect()
 }
@@ -104,7 +128,9 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
     assert_eq!(volume.dims(), [181, 217, 181]);
     assert_eq!(bet.dims(), volume.dims());
     let dims = volume.dims();
-    let truth: Vec<bool> = (0..bet.voxel_count()).map(|i| bet.data().get_f32(i) > 0.0).collect();
+    let truth: Vec<bool> = (0..bet.voxel_count())
+        .map(|i| bet.data().get_f32(i) > 0.0)
+        .collect();
     let not_truth: Vec<bool> = truth.iter().map(|t| !t).collect();
     // "Near the brain" out region: within 12 voxels of the brain but outside
     // it (skull, scalp, CSF) — where the hard decisions are.
@@ -122,8 +148,16 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
                         for dy in (-r..=r).step_by(4) {
                             for dx in (-r..=r).step_by(4) {
                                 let (xx, yy, zz) = (x as i64 + dx, y as i64 + dy, z as i64 + dz);
-                                if xx >= 0 && yy >= 0 && zz >= 0 && (xx as usize) < dims[0] && (yy as usize) < dims[1] && (zz as usize) < dims[2] {
-                                    if truth[(zz as usize * dims[1] + yy as usize) * dims[0] + xx as usize] {
+                                if xx >= 0
+                                    && yy >= 0
+                                    && zz >= 0
+                                    && (xx as usize) < dims[0]
+                                    && (yy as usize) < dims[1]
+                                    && (zz as usize) < dims[2]
+                                {
+                                    if truth[(zz as usize * dims[1] + yy as usize) * dims[0]
+                                        + xx as usize]
+                                    {
                                         near[i] = true;
                                         break 'search;
                                     }
@@ -139,18 +173,36 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
 
     let mut rng = Pcg64::seed_from_u64(27);
     let mut strokes = Vec::new();
-    for (axis, slice) in [(Axis::X, dims[0] / 2), (Axis::Y, dims[1] / 2), (Axis::Z, dims[2] / 2)] {
+    for (axis, slice) in [
+        (Axis::X, dims[0] / 2),
+        (Axis::Y, dims[1] / 2),
+        (Axis::Z, dims[2] / 2),
+    ] {
         let inside = eroded_points(&truth, dims, axis, slice, 3);
         let outside_near = eroded_points(&near, dims, axis, slice, 2);
         let outside_any = eroded_points(&not_truth, dims, axis, slice, 3);
         assert!(!inside.is_empty() && !outside_near.is_empty());
         strokes.extend(strokes_in(&inside, axis, slice, 2, 10, &mut rng));
-        strokes.extend(strokes_in(&outside_near, axis, slice, LABEL_OUT, 8, &mut rng));
-        strokes.extend(strokes_in(&outside_any, axis, slice, LABEL_OUT, 4, &mut rng));
+        strokes.extend(strokes_in(
+            &outside_near,
+            axis,
+            slice,
+            LABEL_OUT,
+            8,
+            &mut rng,
+        ));
+        strokes.extend(strokes_in(
+            &outside_any,
+            axis,
+            slice,
+            LABEL_OUT,
+            4,
+            &mut rng,
+        ));
     }
-    let mut paint = PaintSession::new(dims, volume.spacing_mm());
+    let mut paint = PaintSession::for_volume(&volume);
     for s in &strokes {
-        paint.apply(s);
+        paint.apply(s).unwrap();
     }
     // Every painted voxel agrees with the truth: the strokes are careful.
     let labels = paint.labels().data();
@@ -161,20 +213,35 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
             assert!(!truth[i], "an 'out' stroke entered the brain at voxel {i}");
         }
     }
-    println!("{} strokes, {} painted voxels", strokes.len(), paint.labels().painted_count());
+    println!(
+        "{} strokes, {} painted voxels",
+        strokes.len(),
+        paint.labels().painted_count()
+    );
 
     let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
     assert_eq!(spec.len(), 11);
-    let values: Vec<f32> = (0..volume.voxel_count()).map(|i| volume.data().get_f32(i)).collect();
+    let values: Vec<f32> = (0..volume.voxel_count())
+        .map(|i| volume.data().get_f32(i))
+        .collect();
     let (baseline, lo, hi) = best_interval_dice(&values, &truth);
     println!("best single intensity interval [{lo}, {hi}]: Dice {baseline:.4}");
 
-    for learner in [LearnerChoice::Mlp(MlpParams::default()), LearnerChoice::Svm(SvmParams::default())] {
+    for learner in [
+        LearnerChoice::Mlp(MlpParams::default()),
+        LearnerChoice::Svm(SvmParams::default()),
+    ] {
         let t = Instant::now();
         let trained = train_material(&volume, paint.labels(), &spec, 1, &learner, None).unwrap();
         let train_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let certainty = classify_volume(trained.material.classifier.as_classifier(), &spec, &volume, false).unwrap();
+        let certainty = classify_volume(
+            trained.material.classifier.as_classifier(),
+            &spec,
+            &volume,
+            false,
+        )
+        .unwrap();
         let d = dice(&certainty_to_mask(&certainty, 0.5), &truth);
         println!(
             "{}: {} samples, train {:.2} s, classify {:.2} s, Dice {d:.4}",
@@ -183,7 +250,14 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
             train_s,
             t.elapsed().as_secs_f64()
         );
-        assert!(d >= 0.93, "{}: Dice {d:.4} < 0.93", trained.material.classifier.summary());
-        assert!(d > baseline + 0.05, "learner must clearly beat the best interval ({baseline:.4})");
+        assert!(
+            d >= 0.93,
+            "{}: Dice {d:.4} < 0.93",
+            trained.material.classifier.summary()
+        );
+        assert!(
+            d > baseline + 0.05,
+            "learner must clearly beat the best interval ({baseline:.4})"
+        );
     }
 }

@@ -5,8 +5,8 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-pub mod metrics;
 pub mod apply;
+pub mod metrics;
 pub mod mlp;
 pub mod model;
 pub mod svm;

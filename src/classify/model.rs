@@ -40,7 +40,9 @@ pub enum ModelError {
     },
     #[error("{path}: not a volpaint model file: {reason}")]
     Parse { path: String, reason: String },
-    #[error("{path}: model format version {found} is newer than this volpaint understands ({VERSION})")]
+    #[error(
+        "{path}: model format version {found} is newer than this volpaint understands ({VERSION})"
+    )]
     Version { path: String, found: u32 },
     #[error("{path}: model file is {bytes} bytes, over the {MAX_MODEL_BYTES}-byte limit")]
     TooLarge { path: String, bytes: u64 },
@@ -197,7 +199,11 @@ impl std::fmt::Display for ApplyWarning {
 }
 
 impl ModelFile {
-    pub fn new(features: FeatureSpec, materials: Vec<MaterialModel>, source: SourceInfo) -> ModelFile {
+    pub fn new(
+        features: FeatureSpec,
+        materials: Vec<MaterialModel>,
+        source: SourceInfo,
+    ) -> ModelFile {
         let created_unix_s = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
@@ -251,9 +257,11 @@ impl ModelFile {
 
     /// Writes the model atomically (temporary file, then rename).
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
-        crate::volume::write_atomic(path, self.to_json().as_bytes()).map_err(|source| ModelError::Io {
-            path: path.display().to_string(),
-            source,
+        crate::volume::write_atomic(path, self.to_json().as_bytes()).map_err(|source| {
+            ModelError::Io {
+                path: path.display().to_string(),
+                source,
+            }
         })
     }
 
@@ -307,10 +315,19 @@ impl ModelFile {
     pub fn check_volume(&self, volume: &Volume) -> Result<Vec<ApplyWarning>, ModelError> {
         self.features.check_volume(volume)?;
         let mut warnings = Vec::new();
-        for (c, trained) in self.provenance.source.stats.iter().enumerate().take(volume.channels()) {
+        for (c, trained) in self
+            .provenance
+            .source
+            .stats
+            .iter()
+            .enumerate()
+            .take(volume.channels())
+        {
             let found = volume.stats(c);
             let range = (trained.p99 - trained.p01).abs().max(f64::MIN_POSITIVE);
-            let shift = (found.p01 - trained.p01).abs().max((found.p99 - trained.p99).abs());
+            let shift = (found.p01 - trained.p01)
+                .abs()
+                .max((found.p99 - trained.p99).abs());
             if !(shift <= 0.1 * range) {
                 warnings.push(ApplyWarning::IntensityShift {
                     channel: c,
@@ -356,6 +373,10 @@ pub fn percentile_norm(stats: &IntensityStats) -> ChannelNorm {
     let scale = 1.0 / (hi - lo);
     ChannelNorm {
         offset: lo as f32,
-        scale: if scale.is_finite() && scale > 0.0 { scale as f32 } else { 1.0 },
+        scale: if scale.is_finite() && scale > 0.0 {
+            scale as f32
+        } else {
+            1.0
+        },
     }
 }

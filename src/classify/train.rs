@@ -62,7 +62,7 @@ pub fn train_material(
 ) -> Result<Trained, TrainError> {
     labels.check_grid(volume)?;
     let max = max_samples.unwrap_or_else(|| learner.default_max_samples());
-    let set = gather_samples(labels, volume, spec, material, Some(max));
+    let set = gather_samples(labels, volume, spec, material, Some(max))?;
     let n_in = set.count_in();
     if n_in == 0 {
         return Err(TrainError::NoInPaint {

@@ -58,9 +58,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
         if args.rgb { "RGB" } else { "scalar" },
         t.elapsed().as_secs_f64()
     );
-    let mut paint = PaintSession::new(v.dims(), v.spacing_mm());
+    let mut paint = PaintSession::for_volume(v);
     for s in &ph.strokes {
-        paint.apply(s);
+        paint.apply(s)?;
     }
     let spec = FeatureSpec::for_volume(v, Inputs::all(v.channels()))?;
     let truth = ph.truth_mask(Tissue::Brain);
@@ -73,19 +73,34 @@ pub fn run(args: DemoArgs) -> Result<()> {
     );
 
     let learners = [
-        (format!("MLP {}-8-1", spec.len()), LearnerChoice::Mlp(MlpParams::default())),
-        ("RBF-SVM".to_string(), LearnerChoice::Svm(SvmParams::default())),
+        (
+            format!("MLP {}-8-1", spec.len()),
+            LearnerChoice::Mlp(MlpParams::default()),
+        ),
+        (
+            "RBF-SVM".to_string(),
+            LearnerChoice::Svm(SvmParams::default()),
+        ),
     ];
     let mut rows = Vec::new();
     for (i, (name, learner)) in learners.iter().enumerate() {
         let trained = train_material(v, paint.labels(), &spec, 1, learner, None)?;
         let tc = Instant::now();
-        let certainty = classify_volume(trained.material.classifier.as_classifier(), &spec, v, true)?;
+        let certainty =
+            classify_volume(trained.material.classifier.as_classifier(), &spec, v, true)?;
         let classify_s = tc.elapsed().as_secs_f64();
         let dice = metrics::dice(&metrics::certainty_to_mask(&certainty, 0.5), &truth);
-        let file = args.out.join(format!("certainty_{}.nii.gz", ["mlp", "svm"][i]));
+        let file = args
+            .out
+            .join(format!("certainty_{}.nii.gz", ["mlp", "svm"][i]));
         std::fs::create_dir_all(&args.out)?;
-        nifti::write_f32_channels(&file, v.dims(), v.spacing_mm(), v.world_from_voxel(), &[&certainty])?;
+        nifti::write_f32_channels(
+            &file,
+            v.dims(),
+            v.spacing_mm(),
+            v.world_from_voxel(),
+            &[&certainty],
+        )?;
         rows.push(DemoRow {
             name: format!("{name} ({})", trained.material.classifier.summary()),
             samples: trained.set.len(),
@@ -101,14 +116,19 @@ pub fn run(args: DemoArgs) -> Result<()> {
         (0..v.voxel_count())
             .map(|i| {
                 let d = v.data();
-                0.299 * d.get_f32(3 * i) + 0.587 * d.get_f32(3 * i + 1) + 0.114 * d.get_f32(3 * i + 2)
+                0.299 * d.get_f32(3 * i)
+                    + 0.587 * d.get_f32(3 * i + 1)
+                    + 0.114 * d.get_f32(3 * i + 2)
             })
             .collect()
     };
     let (best, lo, hi) = metrics::best_interval_dice(&values, &truth);
 
     println!();
-    println!("{:<48} {:>8} {:>9} {:>11} {:>7}", "classifier (brain vs rest)", "samples", "train s", "classify s", "Dice");
+    println!(
+        "{:<48} {:>8} {:>9} {:>11} {:>7}",
+        "classifier (brain vs rest)", "samples", "train s", "classify s", "Dice"
+    );
     for r in &rows {
         println!(
             "{:<48} {:>8} {:>9.3} {:>11.3} {:>7.4}",
@@ -124,7 +144,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
         best
     );
     nifti::write(&args.out.join("phantom.nii.gz"), v)?;
-    println!("\nwrote certainty volumes and phantom.nii.gz to {}", args.out.display());
+    println!(
+        "\nwrote certainty volumes and phantom.nii.gz to {}",
+        args.out.display()
+    );
     println!("(the interactive viewer is not part of this build yet; this is the headless demo)");
     Ok(())
 }

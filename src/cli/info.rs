@@ -37,7 +37,10 @@ pub fn run(args: InfoArgs) -> Result<()> {
     println!("world_from_voxel:");
     for r in 0..3 {
         let row = m.row(r);
-        println!("           [{:10.4} {:10.4} {:10.4} {:10.4}]", row.x, row.y, row.z, row.w);
+        println!(
+            "           [{:10.4} {:10.4} {:10.4} {:10.4}]",
+            row.x, row.y, row.z, row.w
+        );
     }
     for (c, st) in v.all_stats().iter().enumerate() {
         println!(
@@ -59,8 +62,15 @@ pub fn run(args: InfoArgs) -> Result<()> {
 }
 
 fn print_model(model: &ModelFile, bytes: u64) {
-    println!("model      {} v{} ({bytes} bytes)", model.format, model.version);
-    println!("inputs     {} : {}", model.features.len(), model.features.names().join(", "));
+    println!(
+        "model      {} v{} ({bytes} bytes)",
+        model.format, model.version
+    );
+    println!(
+        "inputs     {} : {}",
+        model.features.len(),
+        model.features.names().join(", ")
+    );
     let src = &model.provenance.source;
     println!(
         "trained on {:?} voxels, spacing {:?} mm{}",

@@ -14,7 +14,11 @@ use clap::{Args, Parser, Subcommand};
 use crate::volume::{RawParams, Volume};
 
 #[derive(Debug, Parser)]
-#[command(name = "volpaint", version, about = "Paint-based high-dimensional classification of volume data")]
+#[command(
+    name = "volpaint",
+    version,
+    about = "Paint-based high-dimensional classification of volume data"
+)]
 pub struct Cli {
     /// More log output (-v info, -vv debug).
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
@@ -87,7 +91,9 @@ pub struct RawArgs {
 pub fn parse_dims(s: &str) -> Result<[usize; 3], String> {
     let parts: Vec<&str> = s.split(['x', 'X', ',']).collect();
     if parts.len() != 3 {
-        return Err(format!("expected three dimensions like 256x256x128, got '{s}'"));
+        return Err(format!(
+            "expected three dimensions like 256x256x128, got '{s}'"
+        ));
     }
     let mut dims = [0usize; 3];
     for (d, p) in dims.iter_mut().zip(parts) {

@@ -36,10 +36,16 @@ pub fn run(args: PhantomArgs) -> Result<()> {
     let volume_path = super::out_path(&args.out, "phantom.nii.gz")?;
     nifti::write(&volume_path, v)?;
     let truth_path = super::out_path(&args.out, "truth.nii.gz")?;
-    nifti::write_u8_labels(&truth_path, v.dims(), v.spacing_mm(), v.world_from_voxel(), &ph.truth)?;
-    let mut paint = PaintSession::new(v.dims(), v.spacing_mm());
+    nifti::write_u8_labels(
+        &truth_path,
+        v.dims(),
+        v.spacing_mm(),
+        v.world_from_voxel(),
+        &ph.truth,
+    )?;
+    let mut paint = PaintSession::for_volume(v);
     for stroke in &ph.strokes {
-        paint.apply(stroke);
+        paint.apply(stroke)?;
     }
     let labels_path = super::out_path(&args.out, "labels.nii.gz")?;
     nifti::write_u8_labels(
@@ -50,7 +56,11 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         paint.labels().data(),
     )?;
     println!("wrote {}", volume_path.display());
-    println!("wrote {} (truth: {})", truth_path.display(), "0 background, 1 brain, 2 lesion, 3 skull, 4 scalp");
+    println!(
+        "wrote {} (truth: {})",
+        truth_path.display(),
+        "0 background, 1 brain, 2 lesion, 3 skull, 4 scalp"
+    );
     println!(
         "wrote {} ({} built-in strokes; 1 = out, 2 = brain, 3 = lesion)",
         labels_path.display(),

@@ -98,7 +98,8 @@ pub struct TrainArgs {
 
 /// Loads a label volume and checks it lies on `volume`'s grid.
 pub fn load_labels(path: &Path, volume: &Volume) -> Result<LabelVolume> {
-    let lv = crate::volume::nifti::read(path).with_context(|| format!("reading labels {}", path.display()))?;
+    let lv = crate::volume::nifti::read(path)
+        .with_context(|| format!("reading labels {}", path.display()))?;
     if lv.channels() != 1 {
         bail!("{}: a label volume has one channel", path.display());
     }
@@ -118,7 +119,10 @@ pub fn load_labels(path: &Path, volume: &Volume) -> Result<LabelVolume> {
                 if (0.0..=255.0).contains(&v) && v.fract() == 0.0 {
                     Ok(v as u8)
                 } else {
-                    bail!("{}: label value {v} is not an integer in 0..=255", path.display())
+                    bail!(
+                        "{}: label value {v} is not an integer in 0..=255",
+                        path.display()
+                    )
                 }
             })
             .collect::<Result<_>>()?,
@@ -145,7 +149,14 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     let mut trained = Vec::new();
     for &m in &materials {
-        let t = train_material(&volume, &labels, &spec, m, &learner, args.learner.max_samples)?;
+        let t = train_material(
+            &volume,
+            &labels,
+            &spec,
+            m,
+            &learner,
+            args.learner.max_samples,
+        )?;
         println!(
             "material {m}: {} — {} in / {} out samples, {} iterations, training error {:.4}, {:.2} s",
             t.material.classifier.summary(),

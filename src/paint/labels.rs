@@ -88,6 +88,23 @@ impl LabelVolume {
         self.data.iter().filter(|&&l| l == label).count()
     }
 
+    /// Number of painted voxels (any label but 0).
+    pub fn painted_count(&self) -> usize {
+        self.data.iter().filter(|&&l| l != 0).count()
+    }
+
+    /// Materials (1-based) that have at least one painted voxel, ascending.
+    pub fn materials_present(&self) -> Vec<u8> {
+        let mut seen = [false; 256];
+        for &l in &self.data {
+            seen[l as usize] = true;
+        }
+        (2..=255u8)
+            .filter(|&l| seen[l as usize])
+            .map(|l| l - 1)
+            .collect()
+    }
+
     /// Checks that the labels lie on `vol`'s grid.
     pub fn check_grid(&self, vol: &Volume) -> Result<(), PaintError> {
         if self.dims != vol.dims() {
