@@ -1,6 +1,107 @@
-//! Build script. Shader compilation (shaderc, shaders/ -> SPIR-V) arrives with
-//! the Vulkan compute issue; until then it only tracks the shaders folder.
+//! Build script: compiles every shader under `shaders/` (`*.comp`, `*.vert`,
+//! `*.frag`; `shaders/lib/` holds `#include`-only GLSL) to SPIR-V with shaderc
+//! and writes `$OUT_DIR/<file name>.spv`, e.g. `copy_test.comp.spv`, which
+//! `src/gpu/shaders.rs` embeds. GLSL 450, Vulkan 1.2 target, optimised,
+//! warnings are errors: a shader problem fails the build, never the run.
+//!
+//! shaderc is linked statically from the distribution's archives; the
+//! glslang/SPIRV-Tools half of that link comes from `tools/shaderc-link`.
+use shaderc_link as _;
+
+use std::path::{Path, PathBuf};
+
+const SHADER_DIR: &str = "shaders";
+const INCLUDE_DIR: &str = "shaders/lib";
+
 fn main() {
-    println!("cargo:rerun-if-changed=shaders");
     println!("cargo:rerun-if-changed=build.rs");
+    if let Err(message) = run() {
+        // A build script reports failure by exiting non-zero; cargo prints stderr.
+        eprintln!("{message}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<(), String> {
+    let manifest_dir =
+        PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").map_err(|e| e.to_string())?);
+    let out_dir = PathBuf::from(std::env::var("OUT_DIR").map_err(|e| e.to_string())?);
+    let shader_dir = manifest_dir.join(SHADER_DIR);
+    let include_dir = manifest_dir.join(INCLUDE_DIR);
+
+    // Watch the folders (new files) and every file (edits).
+    println!("cargo:rerun-if-changed={}", shader_dir.display());
+    println!("cargo:rerun-if-changed={}", include_dir.display());
+    for lib in list_files(&include_dir)? {
+        println!("cargo:rerun-if-changed={}", lib.display());
+    }
+
+    let compiler = shaderc::Compiler::new().map_err(|e| format!("shaderc: {e}"))?;
+    let mut compiled = 0;
+    for path in list_files(&shader_dir)? {
+        println!("cargo:rerun-if-changed={}", path.display());
+        let Some(kind) = shader_kind(&path) else {
+            continue;
+        };
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .ok_or_else(|| format!("non-UTF-8 shader file name {}", path.display()))?;
+        let source = std::fs::read_to_string(&path)
+            .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        let options = compile_options(include_dir.clone())?;
+        let artifact = compiler
+            .compile_into_spirv(&source, kind, &path.display().to_string(), "main", Some(&options))
+            .map_err(|e| format!("shader {name} failed to compile:\n{e}"))?;
+        let spv = out_dir.join(format!("{name}.spv"));
+        std::fs::write(&spv, artifact.as_binary_u8())
+            .map_err(|e| format!("cannot write {}: {e}", spv.display()))?;
+        compiled += 1;
+    }
+    if compiled == 0 {
+        return Err(format!("no shaders found under {}", shader_dir.display()));
+    }
+    Ok(())
+}
+
+/// Sorted regular files directly inside `dir` (the shader tree is flat).
+fn list_files(dir: &Path) -> Result<Vec<PathBuf>, String> {
+    let entries =
+        std::fs::read_dir(dir).map_err(|e| format!("cannot list {}: {e}", dir.display()))?;
+    let mut files = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(|e| format!("cannot list {}: {e}", dir.display()))?.path();
+        if path.is_file() {
+            files.push(path);
+        }
+    }
+    files.sort();
+    Ok(files)
+}
+
+fn shader_kind(path: &Path) -> Option<shaderc::ShaderKind> {
+    match path.extension()?.to_str()? {
+        "comp" => Some(shaderc::ShaderKind::Compute),
+        "vert" => Some(shaderc::ShaderKind::Vertex),
+        "frag" => Some(shaderc::ShaderKind::Fragment),
+        _ => None,
+    }
+}
+
+fn compile_options(include_dir: PathBuf) -> Result<shaderc::CompileOptions<'static>, String> {
+    let mut options = shaderc::CompileOptions::new().map_err(|e| format!("shaderc: {e}"))?;
+    options.set_source_language(shaderc::SourceLanguage::GLSL);
+    options.set_forced_version_profile(450, shaderc::GlslProfile::None);
+    options.set_target_env(shaderc::TargetEnv::Vulkan, shaderc::EnvVersion::Vulkan1_2 as u32);
+    options.set_optimization_level(shaderc::OptimizationLevel::Performance);
+    options.set_warnings_as_errors();
+    // Both `#include "x.glsl"` and `#include <x.glsl>` resolve in shaders/lib only,
+    // so a shader cannot accidentally pick up a file from elsewhere.
+    options.set_include_callback(move |requested, _kind, _requester, _depth| {
+        let path = include_dir.join(requested);
+        let content = std::fs::read_to_string(&path)
+            .map_err(|e| format!("#include \"{requested}\": cannot read {}: {e}", path.display()))?;
+        Ok(shaderc::ResolvedInclude { resolved_name: path.display().to_string(), content })
+    });
+    Ok(options)
 }
