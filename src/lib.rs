@@ -7,6 +7,7 @@
 
 pub mod classify;
 pub mod features;
+pub mod gpu;
 pub mod paint;
 pub mod progress;
 pub mod volume;

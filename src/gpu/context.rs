@@ -1,0 +1,764 @@
+//! Vulkan instance, device, queue, allocator and validation bookkeeping.
+//!
+//! One [`GpuContext`] per process is the norm; it is shared as
+//! `Arc<GpuContext>` and every GPU resource ([`super::Buffer`],
+//! [`super::Image3d`], pipelines) holds a clone, so the context (and with it
+//! the device and instance) is destroyed only after the last resource.
+//! Headless: no surface or swapchain extension is requested here.
+
+use std::ffi::{c_void, CStr, CString};
+use std::mem::ManuallyDrop;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use ash::vk;
+use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
+
+/// Environment variable selecting the adapter by a substring of its name
+/// (case-insensitive), e.g. `VOLPAINT_ADAPTER=llvmpipe`.
+pub const ADAPTER_ENV: &str = "VOLPAINT_ADAPTER";
+
+const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
+/// Keep at most this many validation messages; the count keeps going.
+const MAX_STORED_MESSAGES: usize = 256;
+
+/// Errors from the GPU layer. Each message says what the user can do.
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    #[error("no Vulkan loader (libvulkan.so.1) could be loaded: {0}; run tools/setup.sh to install the Vulkan loader and Mesa drivers")]
+    LoaderMissing(String),
+    #[error("no usable Vulkan device (Vulkan 1.2 with a compute queue){detail}; run tools/setup.sh (installs mesa-vulkan-drivers for the lavapipe CPU driver) or check VK_DRIVER_FILES")]
+    NoDevice { detail: String },
+    #[error("no Vulkan adapter name contains {wanted:?} (set by {origin}); available: {available}")]
+    AdapterNotFound {
+        wanted: String,
+        origin: &'static str,
+        available: String,
+    },
+    #[error("the GPU device was lost during {during} (driver crash, GPU reset or a shader that ran too long); restart the program, or use --device cpu")]
+    DeviceLost { during: String },
+    #[error("out of GPU or host memory during {during}; use a smaller volume or --device cpu")]
+    OutOfMemory { during: String },
+    #[error("Vulkan call {call} failed: {result}")]
+    Vulkan { call: String, result: vk::Result },
+    #[error("GPU memory allocation for {name:?} failed: {source}")]
+    Allocation {
+        name: String,
+        source: gpu_allocator::AllocationError,
+    },
+    #[error("{format:?} cannot be used as {usage} on {adapter}")]
+    FormatUnsupported {
+        format: vk::Format,
+        usage: String,
+        adapter: String,
+    },
+    #[error("{what} exceeds a device limit: {detail}")]
+    LimitExceeded { what: String, detail: String },
+    #[error("{what}: expected {expected} bytes, got {actual}")]
+    SizeMismatch {
+        what: String,
+        expected: usize,
+        actual: usize,
+    },
+    #[error("the queue family does not support timestamp queries on {adapter}")]
+    TimestampsUnsupported { adapter: String },
+}
+
+impl GpuError {
+    /// Maps a failed Vulkan call, giving device loss and memory exhaustion
+    /// their own variants so that callers (and users) can tell them apart.
+    pub fn from_vk(call: &str, result: vk::Result) -> Self {
+        match result {
+            vk::Result::ERROR_DEVICE_LOST => GpuError::DeviceLost {
+                during: call.to_owned(),
+            },
+            vk::Result::ERROR_OUT_OF_DEVICE_MEMORY
+            | vk::Result::ERROR_OUT_OF_HOST_MEMORY
+            | vk::Result::ERROR_OUT_OF_POOL_MEMORY => GpuError::OutOfMemory {
+                during: call.to_owned(),
+            },
+            _ => GpuError::Vulkan {
+                call: call.to_owned(),
+                result,
+            },
+        }
+    }
+
+    pub(crate) fn from_allocation(name: &str, source: gpu_allocator::AllocationError) -> Self {
+        match source {
+            gpu_allocator::AllocationError::OutOfMemory => GpuError::OutOfMemory {
+                during: format!("allocation of {name:?}"),
+            },
+            source => GpuError::Allocation {
+                name: name.to_owned(),
+                source,
+            },
+        }
+    }
+}
+
+/// Shorthand: `.map_err(vk_err("vkCreateBuffer"))`.
+pub(crate) fn vk_err(call: &'static str) -> impl Fn(vk::Result) -> GpuError {
+    move |result| GpuError::from_vk(call, result)
+}
+
+/// How to create a [`GpuContext`].
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Enable `VK_LAYER_KHRONOS_validation` (with synchronization validation)
+    /// when installed. Messages are counted in [`GpuContext::validation_log`].
+    pub validation: bool,
+    /// Substring of the adapter name to use (case-insensitive). Takes
+    /// precedence over the `VOLPAINT_ADAPTER` environment variable.
+    pub adapter: Option<String>,
+}
+
+/// Warnings and errors reported by the debug messenger (validation layer,
+/// loader, driver). Tests assert the count is zero.
+#[derive(Debug, Default)]
+pub struct ValidationLog {
+    count: AtomicUsize,
+    messages: Mutex<Vec<String>>,
+}
+
+impl ValidationLog {
+    /// Number of warning- or error-severity messages received so far.
+    pub fn count(&self) -> usize {
+        self.count.load(Ordering::SeqCst)
+    }
+
+    /// The stored messages (at most the first 256).
+    pub fn messages(&self) -> Vec<String> {
+        lock_ignoring_poison(&self.messages).clone()
+    }
+
+    fn record(&self, message: String) {
+        self.count.fetch_add(1, Ordering::SeqCst);
+        let mut messages = lock_ignoring_poison(&self.messages);
+        if messages.len() < MAX_STORED_MESSAGES {
+            messages.push(message);
+        }
+    }
+}
+
+/// What the chosen adapter is and the limits the compute code depends on.
+#[derive(Clone, Debug)]
+pub struct AdapterInfo {
+    pub name: String,
+    pub device_type: vk::PhysicalDeviceType,
+    /// Vulkan version the device supports, as `(major, minor, patch)`.
+    pub api_version: (u32, u32, u32),
+    pub driver_name: String,
+    pub driver_info: String,
+    pub max_push_constants_size_bytes: u32,
+    pub max_storage_buffer_range_bytes: u32,
+    pub max_uniform_buffer_range_bytes: u32,
+    pub max_image_dimension_3d: u32,
+    pub max_compute_work_group_invocations: u32,
+    pub max_compute_work_group_count: [u32; 3],
+    /// Nanoseconds per timestamp tick.
+    pub timestamp_period_ns: f32,
+    /// Valid bits of timestamps on the chosen queue family; 0 = unsupported.
+    pub timestamp_valid_bits: u32,
+}
+
+/// The queue and the pool its one-shot command buffers come from; both need
+/// external synchronisation, so they share one lock.
+pub(crate) struct Submission {
+    pub(crate) queue: vk::Queue,
+    pub(crate) pool: vk::CommandPool,
+}
+
+pub struct GpuContext {
+    // Field order is not relied on for destruction: Drop below is explicit.
+    allocator: ManuallyDrop<Mutex<Allocator>>,
+    submission: Mutex<Submission>,
+    nearest_sampler: vk::Sampler,
+    device_debug: Option<ash::ext::debug_utils::Device>,
+    device: ash::Device,
+    queue_family_index: u32,
+    physical_device: vk::PhysicalDevice,
+    adapter: AdapterInfo,
+    messenger: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+    instance: ash::Instance,
+    validation_enabled: bool,
+    validation: Arc<ValidationLog>,
+    _entry: ash::Entry,
+}
+
+impl std::fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.adapter.name)
+            .field("validation_enabled", &self.validation_enabled)
+            .finish_non_exhaustive()
+    }
+}
+
+impl GpuContext {
+    /// Loads libvulkan, creates the instance (with validation when asked and
+    /// installed), picks an adapter and creates the device, one queue and the
+    /// allocator.
+    pub fn new(options: &GpuOptions) -> Result<Arc<Self>, GpuError> {
+        // SAFETY: loading libvulkan runs its initialisers; that is the
+        // documented way to use the loader and has no preconditions.
+        let entry =
+            unsafe { ash::Entry::load() }.map_err(|e| GpuError::LoaderMissing(e.to_string()))?;
+        let validation = Arc::new(ValidationLog::default());
+
+        let layer_available = unsafe { entry.enumerate_instance_layer_properties() }
+            .map_err(vk_err("vkEnumerateInstanceLayerProperties"))?
+            .iter()
+            .any(|layer| layer.layer_name_as_c_str() == Ok(VALIDATION_LAYER));
+        let validation_enabled = options.validation && layer_available;
+        if options.validation && !layer_available {
+            tracing::warn!("validation requested but VK_LAYER_KHRONOS_validation is not installed (tools/setup.sh installs vulkan-validationlayers)");
+        }
+
+        let instance_extensions = instance_extension_names(&entry, validation_enabled)?;
+        let has_debug_utils = instance_extensions.contains(&ash::ext::debug_utils::NAME);
+        let has_validation_features =
+            instance_extensions.contains(&ash::ext::validation_features::NAME);
+        let mut enabled_extensions = Vec::new();
+        if has_debug_utils {
+            enabled_extensions.push(ash::ext::debug_utils::NAME.as_ptr());
+        }
+        if validation_enabled && has_validation_features {
+            enabled_extensions.push(ash::ext::validation_features::NAME.as_ptr());
+        }
+        let layers = if validation_enabled {
+            vec![VALIDATION_LAYER.as_ptr()]
+        } else {
+            Vec::new()
+        };
+
+        let app_info = vk::ApplicationInfo::default()
+            .application_name(c"volpaint")
+            .application_version(vk::make_api_version(0, 0, 1, 0))
+            .engine_name(c"volpaint")
+            .api_version(vk::API_VERSION_1_2);
+        let user_data = Arc::as_ptr(&validation) as *mut c_void;
+        let mut messenger_info = messenger_create_info(user_data);
+        let sync_validation = [vk::ValidationFeatureEnableEXT::SYNCHRONIZATION_VALIDATION];
+        let mut validation_features =
+            vk::ValidationFeaturesEXT::default().enabled_validation_features(&sync_validation);
+        let mut instance_info = vk::InstanceCreateInfo::default()
+            .application_info(&app_info)
+            .enabled_layer_names(&layers)
+            .enabled_extension_names(&enabled_extensions);
+        if has_debug_utils {
+            // Also report problems during vkCreateInstance/vkDestroyInstance.
+            instance_info = instance_info.push_next(&mut messenger_info);
+        }
+        if validation_enabled && has_validation_features {
+            instance_info = instance_info.push_next(&mut validation_features);
+        }
+        // SAFETY: every pointer in instance_info outlives the call.
+        let instance = unsafe { entry.create_instance(&instance_info, None) }
+            .map_err(vk_err("vkCreateInstance"))?;
+
+        // From here on, failures must destroy what was created; `Partial`
+        // does it in its Drop.
+        let mut partial = Partial {
+            instance: Some(instance.clone()),
+            messenger: None,
+        };
+        if has_debug_utils {
+            let loader = ash::ext::debug_utils::Instance::new(&entry, &instance);
+            let info = messenger_create_info(user_data);
+            // SAFETY: user_data points into `validation`, which the context
+            // keeps alive until after the messenger is destroyed.
+            let messenger = unsafe { loader.create_debug_utils_messenger(&info, None) }
+                .map_err(vk_err("vkCreateDebugUtilsMessengerEXT"))?;
+            partial.messenger = Some((loader, messenger));
+        }
+
+        let (wanted, origin) = match (&options.adapter, std::env::var(ADAPTER_ENV)) {
+            (Some(name), _) => (Some(name.clone()), "the adapter option"),
+            (None, Ok(name)) if !name.is_empty() => (Some(name), ADAPTER_ENV),
+            _ => (None, ""),
+        };
+        let chosen = choose_physical_device(&instance, wanted.as_deref(), origin)?;
+        let adapter = chosen.info;
+        tracing::info!(
+            adapter = %adapter.name,
+            device_type = ?adapter.device_type,
+            api = ?adapter.api_version,
+            driver = %adapter.driver_name,
+            driver_info = %adapter.driver_info,
+            "Vulkan adapter selected"
+        );
+        tracing::info!(
+            max_push_constants_size_bytes = adapter.max_push_constants_size_bytes,
+            max_storage_buffer_range_bytes = adapter.max_storage_buffer_range_bytes,
+            max_image_dimension_3d = adapter.max_image_dimension_3d,
+            max_compute_work_group_invocations = adapter.max_compute_work_group_invocations,
+            "Vulkan limits"
+        );
+
+        // Optional features that later shaders may want (e.g. imageStore to
+        // r16 storage images); enabled only where supported.
+        let supported = unsafe { instance.get_physical_device_features(chosen.physical_device) };
+        let features = vk::PhysicalDeviceFeatures::default()
+            .shader_storage_image_extended_formats(
+                supported.shader_storage_image_extended_formats == vk::TRUE,
+            )
+            .shader_storage_image_write_without_format(
+                supported.shader_storage_image_write_without_format == vk::TRUE,
+            );
+        let priorities = [1.0f32];
+        let queue_infos = [vk::DeviceQueueCreateInfo::default()
+            .queue_family_index(chosen.queue_family_index)
+            .queue_priorities(&priorities)];
+        let device_info = vk::DeviceCreateInfo::default()
+            .queue_create_infos(&queue_infos)
+            .enabled_features(&features);
+        // SAFETY: physical_device comes from this instance; infos outlive the call.
+        let device =
+            unsafe { instance.create_device(chosen.physical_device, &device_info, None) }
+                .map_err(vk_err("vkCreateDevice"))?;
+        // SAFETY: the queue family and index 0 were requested above.
+        let queue = unsafe { device.get_device_queue(chosen.queue_family_index, 0) };
+
+        let device_debug = has_debug_utils
+            .then(|| ash::ext::debug_utils::Device::new(&instance, &device));
+        let cleanup_device = |device: &ash::Device| unsafe { device.destroy_device(None) };
+
+        let pool_info = vk::CommandPoolCreateInfo::default()
+            .queue_family_index(chosen.queue_family_index)
+            .flags(vk::CommandPoolCreateFlags::TRANSIENT);
+        let pool = match unsafe { device.create_command_pool(&pool_info, None) } {
+            Ok(pool) => pool,
+            Err(e) => {
+                cleanup_device(&device);
+                return Err(GpuError::from_vk("vkCreateCommandPool", e));
+            }
+        };
+        // texelFetch ignores filtering; clamp-to-edge matches the CPU feature
+        // extraction for any normalised-coordinate lookups.
+        let sampler_info = vk::SamplerCreateInfo::default()
+            .mag_filter(vk::Filter::NEAREST)
+            .min_filter(vk::Filter::NEAREST)
+            .mipmap_mode(vk::SamplerMipmapMode::NEAREST)
+            .address_mode_u(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .address_mode_v(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .address_mode_w(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .max_lod(0.0);
+        let nearest_sampler = match unsafe { device.create_sampler(&sampler_info, None) } {
+            Ok(sampler) => sampler,
+            Err(e) => unsafe {
+                device.destroy_command_pool(pool, None);
+                cleanup_device(&device);
+                return Err(GpuError::from_vk("vkCreateSampler", e));
+            },
+        };
+        let allocator = match Allocator::new(&AllocatorCreateDesc {
+            instance: instance.clone(),
+            device: device.clone(),
+            physical_device: chosen.physical_device,
+            debug_settings: Default::default(),
+            buffer_device_address: false,
+            allocation_sizes: Default::default(),
+        }) {
+            Ok(allocator) => allocator,
+            Err(e) => unsafe {
+                device.destroy_sampler(nearest_sampler, None);
+                device.destroy_command_pool(pool, None);
+                cleanup_device(&device);
+                return Err(GpuError::from_allocation("allocator", e));
+            },
+        };
+
+        let messenger = partial.messenger.take();
+        let instance = partial.instance.take().unwrap_or(instance);
+        let context = GpuContext {
+            allocator: ManuallyDrop::new(Mutex::new(allocator)),
+            submission: Mutex::new(Submission { queue, pool }),
+            nearest_sampler,
+            device_debug,
+            device,
+            queue_family_index: chosen.queue_family_index,
+            physical_device: chosen.physical_device,
+            adapter,
+            messenger,
+            instance,
+            validation_enabled,
+            validation,
+            _entry: entry,
+        };
+        context.set_name(context.device.handle(), "volpaint device");
+        context.set_name(queue, "volpaint queue");
+        context.set_name(pool, "one-shot command pool");
+        context.set_name(nearest_sampler, "nearest clamp-to-edge sampler");
+        Ok(Arc::new(context))
+    }
+
+    pub fn device(&self) -> &ash::Device {
+        &self.device
+    }
+
+    pub fn instance(&self) -> &ash::Instance {
+        &self.instance
+    }
+
+    pub fn physical_device(&self) -> vk::PhysicalDevice {
+        self.physical_device
+    }
+
+    pub fn queue_family_index(&self) -> u32 {
+        self.queue_family_index
+    }
+
+    pub fn adapter(&self) -> &AdapterInfo {
+        &self.adapter
+    }
+
+    /// Whether the validation layer is active (requested and installed).
+    pub fn validation_enabled(&self) -> bool {
+        self.validation_enabled
+    }
+
+    /// Counted debug-messenger warnings and errors.
+    pub fn validation_log(&self) -> &Arc<ValidationLog> {
+        &self.validation
+    }
+
+    /// Nearest-filter, clamp-to-edge sampler for `texelFetch`-style reads.
+    pub fn nearest_sampler(&self) -> vk::Sampler {
+        self.nearest_sampler
+    }
+
+    pub(crate) fn allocator(&self) -> MutexGuard<'_, Allocator> {
+        lock_ignoring_poison(&self.allocator)
+    }
+
+    /// Names a Vulkan object for validation messages and debuggers (RenderDoc).
+    /// A no-op without VK_EXT_debug_utils; naming failures are only logged,
+    /// since names are diagnostics.
+    pub fn set_name<H: vk::Handle>(&self, handle: H, name: &str) {
+        let Some(debug) = &self.device_debug else {
+            return;
+        };
+        let name = CString::new(name.replace('\0', " ")).unwrap_or_default();
+        let info = vk::DebugUtilsObjectNameInfoEXT::default()
+            .object_handle(handle)
+            .object_name(&name);
+        // SAFETY: the handle belongs to this device (callers name their own objects).
+        if let Err(e) = unsafe { debug.set_debug_utils_object_name(&info) } {
+            tracing::debug!("vkSetDebugUtilsObjectNameEXT failed: {e}");
+        }
+    }
+
+    /// Injects a message into the debug-messenger stream, as the validation
+    /// layer would. Used to prove that the counting works.
+    pub fn submit_debug_message(&self, severity: vk::DebugUtilsMessageSeverityFlagsEXT, text: &str) {
+        let Some((loader, _)) = &self.messenger else {
+            return;
+        };
+        let text = CString::new(text.replace('\0', " ")).unwrap_or_default();
+        let data = vk::DebugUtilsMessengerCallbackDataEXT::default().message(&text);
+        // SAFETY: data and its string outlive the call.
+        unsafe {
+            loader.submit_debug_utils_message(
+                severity,
+                vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION,
+                &data,
+            )
+        };
+    }
+
+    /// Records commands with `record`, submits them and waits for them to
+    /// finish. Holds the queue lock for the duration, so one-shot submissions
+    /// from several threads serialise.
+    pub fn submit_one_shot<R>(
+        &self,
+        label: &str,
+        record: impl FnOnce(vk::CommandBuffer) -> R,
+    ) -> Result<R, GpuError> {
+        let submission = lock_ignoring_poison(&self.submission);
+        let alloc_info = vk::CommandBufferAllocateInfo::default()
+            .command_pool(submission.pool)
+            .level(vk::CommandBufferLevel::PRIMARY)
+            .command_buffer_count(1);
+        // SAFETY: the pool belongs to this device and is locked.
+        let cmd = unsafe { self.device.allocate_command_buffers(&alloc_info) }
+            .map_err(vk_err("vkAllocateCommandBuffers"))?[0];
+        self.set_name(cmd, label);
+        let fence = match unsafe {
+            self.device
+                .create_fence(&vk::FenceCreateInfo::default(), None)
+        } {
+            Ok(fence) => fence,
+            Err(e) => {
+                unsafe { self.device.free_command_buffers(submission.pool, &[cmd]) };
+                return Err(GpuError::from_vk("vkCreateFence", e));
+            }
+        };
+        self.set_name(fence, label);
+
+        let result = (|| {
+            let begin = vk::CommandBufferBeginInfo::default()
+                .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
+            // SAFETY: cmd is freshly allocated from the locked pool.
+            unsafe { self.device.begin_command_buffer(cmd, &begin) }
+                .map_err(vk_err("vkBeginCommandBuffer"))?;
+            let value = record(cmd);
+            unsafe { self.device.end_command_buffer(cmd) }
+                .map_err(vk_err("vkEndCommandBuffer"))?;
+            let cmds = [cmd];
+            let submit = vk::SubmitInfo::default().command_buffers(&cmds);
+            // SAFETY: the queue is externally synchronised by the lock.
+            unsafe { self.device.queue_submit(submission.queue, &[submit], fence) }
+                .map_err(|e| GpuError::from_vk(&format!("vkQueueSubmit ({label})"), e))?;
+            unsafe { self.device.wait_for_fences(&[fence], true, u64::MAX) }
+                .map_err(|e| GpuError::from_vk(&format!("vkWaitForFences ({label})"), e))?;
+            Ok(value)
+        })();
+        // SAFETY: either the fence signalled (work done) or the submission
+        // never happened / the device is lost; in all cases nothing pending
+        // references cmd or fence any more.
+        unsafe {
+            if result.is_err() {
+                // Best effort: make sure nothing still runs before freeing.
+                let _ = self.device.queue_wait_idle(submission.queue);
+            }
+            self.device.destroy_fence(fence, None);
+            self.device.free_command_buffers(submission.pool, &[cmd]);
+        }
+        result
+    }
+}
+
+impl Drop for GpuContext {
+    fn drop(&mut self) {
+        // SAFETY: every resource holds an Arc to the context, so none is
+        // alive now; after device_wait_idle nothing is executing. Order:
+        // allocator (frees device memory) -> device objects -> device ->
+        // messenger -> instance.
+        unsafe {
+            let _ = self.device.device_wait_idle();
+            ManuallyDrop::drop(&mut self.allocator);
+            let submission = lock_ignoring_poison(&self.submission);
+            self.device.destroy_command_pool(submission.pool, None);
+            drop(submission);
+            self.device.destroy_sampler(self.nearest_sampler, None);
+            self.device.destroy_device(None);
+            if let Some((loader, messenger)) = self.messenger.take() {
+                loader.destroy_debug_utils_messenger(messenger, None);
+            }
+            self.instance.destroy_instance(None);
+        }
+    }
+}
+
+/// Destroys a half-built instance when `GpuContext::new` fails early.
+struct Partial {
+    instance: Option<ash::Instance>,
+    messenger: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+}
+
+impl Drop for Partial {
+    fn drop(&mut self) {
+        // SAFETY: only objects not yet handed to a GpuContext remain here.
+        unsafe {
+            if let Some((loader, messenger)) = self.messenger.take() {
+                loader.destroy_debug_utils_messenger(messenger, None);
+            }
+            if let Some(instance) = self.instance.take() {
+                instance.destroy_instance(None);
+            }
+        }
+    }
+}
+
+struct ChosenDevice {
+    physical_device: vk::PhysicalDevice,
+    queue_family_index: u32,
+    info: AdapterInfo,
+}
+
+fn instance_extension_names(
+    entry: &ash::Entry,
+    with_validation_layer: bool,
+) -> Result<Vec<&'static CStr>, GpuError> {
+    let mut available = unsafe { entry.enumerate_instance_extension_properties(None) }
+        .map_err(vk_err("vkEnumerateInstanceExtensionProperties"))?;
+    if with_validation_layer {
+        available.extend(
+            unsafe { entry.enumerate_instance_extension_properties(Some(VALIDATION_LAYER)) }
+                .map_err(vk_err("vkEnumerateInstanceExtensionProperties"))?,
+        );
+    }
+    let has = |name: &CStr| {
+        available
+            .iter()
+            .any(|ext| ext.extension_name_as_c_str() == Ok(name))
+    };
+    Ok([ash::ext::debug_utils::NAME, ash::ext::validation_features::NAME]
+        .into_iter()
+        .filter(|name| has(name))
+        .collect())
+}
+
+/// Discrete > integrated > virtual > CPU > other; among equals the first.
+fn type_rank(device_type: vk::PhysicalDeviceType) -> u32 {
+    match device_type {
+        vk::PhysicalDeviceType::DISCRETE_GPU => 4,
+        vk::PhysicalDeviceType::INTEGRATED_GPU => 3,
+        vk::PhysicalDeviceType::VIRTUAL_GPU => 2,
+        vk::PhysicalDeviceType::CPU => 1,
+        _ => 0,
+    }
+}
+
+fn choose_physical_device(
+    instance: &ash::Instance,
+    wanted: Option<&str>,
+    origin: &'static str,
+) -> Result<ChosenDevice, GpuError> {
+    let devices = unsafe { instance.enumerate_physical_devices() }
+        .map_err(vk_err("vkEnumeratePhysicalDevices"))?;
+    let mut candidates = Vec::new();
+    let mut rejected = Vec::new();
+    for physical_device in devices {
+        let mut driver = vk::PhysicalDeviceDriverProperties::default();
+        let mut props2 = vk::PhysicalDeviceProperties2::default().push_next(&mut driver);
+        // SAFETY: the device comes from this instance; Vulkan 1.1+ core call.
+        unsafe { instance.get_physical_device_properties2(physical_device, &mut props2) };
+        let props = props2.properties;
+        let name = props
+            .device_name_as_c_str()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|_| "<unnamed>".into());
+        if props.api_version < vk::API_VERSION_1_2 {
+            rejected.push(format!("{name} (Vulkan < 1.2)"));
+            continue;
+        }
+        let families =
+            unsafe { instance.get_physical_device_queue_family_properties(physical_device) };
+        // Prefer a family that does graphics too, so a renderer can share it.
+        let family = families
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| f.queue_flags.contains(vk::QueueFlags::COMPUTE))
+            .max_by_key(|(_, f)| f.queue_flags.contains(vk::QueueFlags::GRAPHICS));
+        let Some((family_index, family)) = family else {
+            rejected.push(format!("{name} (no compute queue)"));
+            continue;
+        };
+        let limits = props.limits;
+        let info = AdapterInfo {
+            name,
+            device_type: props.device_type,
+            api_version: (
+                vk::api_version_major(props.api_version),
+                vk::api_version_minor(props.api_version),
+                vk::api_version_patch(props.api_version),
+            ),
+            driver_name: driver
+                .driver_name_as_c_str()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            driver_info: driver
+                .driver_info_as_c_str()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            max_push_constants_size_bytes: limits.max_push_constants_size,
+            max_storage_buffer_range_bytes: limits.max_storage_buffer_range,
+            max_uniform_buffer_range_bytes: limits.max_uniform_buffer_range,
+            max_image_dimension_3d: limits.max_image_dimension3_d,
+            max_compute_work_group_invocations: limits.max_compute_work_group_invocations,
+            max_compute_work_group_count: limits.max_compute_work_group_count,
+            timestamp_period_ns: limits.timestamp_period,
+            timestamp_valid_bits: family.timestamp_valid_bits,
+        };
+        candidates.push(ChosenDevice {
+            physical_device,
+            // Queue family counts are u32 in Vulkan, so the index fits.
+            queue_family_index: family_index as u32,
+            info,
+        });
+    }
+    if let Some(wanted) = wanted {
+        let needle = wanted.to_lowercase();
+        let available = candidates
+            .iter()
+            .map(|c| c.info.name.clone())
+            .chain(rejected.iter().cloned())
+            .collect::<Vec<_>>()
+            .join(", ");
+        return candidates
+            .into_iter()
+            .find(|c| c.info.name.to_lowercase().contains(&needle))
+            .ok_or_else(|| GpuError::AdapterNotFound {
+                wanted: wanted.to_owned(),
+                origin,
+                available: if available.is_empty() {
+                    "none".into()
+                } else {
+                    available
+                },
+            });
+    }
+    // max_by_key returns the last maximum; reverse so the first listed wins ties.
+    candidates
+        .into_iter()
+        .rev()
+        .max_by_key(|c| type_rank(c.info.device_type))
+        .ok_or_else(|| GpuError::NoDevice {
+            detail: if rejected.is_empty() {
+                String::new()
+            } else {
+                format!(" (found but unusable: {})", rejected.join(", "))
+            },
+        })
+}
+
+fn messenger_create_info<'a>(user_data: *mut c_void) -> vk::DebugUtilsMessengerCreateInfoEXT<'a> {
+    vk::DebugUtilsMessengerCreateInfoEXT::default()
+        .message_severity(
+            vk::DebugUtilsMessageSeverityFlagsEXT::WARNING
+                | vk::DebugUtilsMessageSeverityFlagsEXT::ERROR,
+        )
+        .message_type(
+            vk::DebugUtilsMessageTypeFlagsEXT::GENERAL
+                | vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
+                | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE,
+        )
+        .pfn_user_callback(Some(debug_callback))
+        .user_data(user_data)
+}
+
+/// Counts and stores every warning/error, and logs it. Must not unwind.
+unsafe extern "system" fn debug_callback(
+    severity: vk::DebugUtilsMessageSeverityFlagsEXT,
+    message_type: vk::DebugUtilsMessageTypeFlagsEXT,
+    data: *const vk::DebugUtilsMessengerCallbackDataEXT<'_>,
+    user_data: *mut c_void,
+) -> vk::Bool32 {
+    // SAFETY: the loader passes valid callback data for the duration of the
+    // call; user_data is the ValidationLog the context keeps alive.
+    let text = unsafe {
+        data.as_ref()
+            .and_then(|d| d.message_as_c_str())
+            .map(|m| m.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let message = format!("[{severity:?} {message_type:?}] {text}");
+    if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
+        tracing::error!(target: "vulkan", "{message}");
+    } else {
+        tracing::warn!(target: "vulkan", "{message}");
+    }
+    if let Some(log) = unsafe { (user_data as *const ValidationLog).as_ref() } {
+        log.record(message);
+    }
+    // VK_FALSE: do not abort the call that triggered the message.
+    vk::FALSE
+}
+
+fn lock_ignoring_poison<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic while holding one of these locks leaves no broken invariant
+    // (the data is handles / a message list), so keep going.
+    mutex.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}

@@ -1,0 +1,21 @@
+//! Vulkan compute (ash + gpu-allocator): context, memory, pipelines and the
+//! embedded shaders. Headless; libvulkan is loaded at run time, so a machine
+//! without Vulkan still runs the CPU paths and gets a clear [`GpuError`].
+//!
+//! Typical flow: [`GpuContext::new`] → [`Image3d::new`] + [`Staging::upload_image_3d`]
+//! → [`ComputePipeline::new`] / [`ComputePipeline::create_set`] →
+//! [`GpuContext::submit_one_shot`] with [`ComputePipeline::cmd_dispatch`] →
+//! [`Staging::readback_image_3d`].
+
+pub mod context;
+pub mod gpu_data;
+pub mod memory;
+pub mod pipeline;
+pub mod shaders;
+
+pub use context::{AdapterInfo, GpuContext, GpuError, GpuOptions, ValidationLog, ADAPTER_ENV};
+pub use memory::{
+    Buffer, Image3d, ImageState, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
+};
+pub use pipeline::{workgroup_count, BindingKind, ComputePipeline, Descriptor};
+pub use shaders::Spirv;

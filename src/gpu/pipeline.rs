@@ -1,0 +1,312 @@
+//! Compute pipelines: shader module, descriptor set layout, push-constant
+//! range, pipeline, and a small descriptor pool for its sets.
+
+use std::sync::Arc;
+
+use ash::vk;
+
+use super::context::{vk_err, GpuContext, GpuError};
+use super::memory::{Buffer, Image3d};
+use super::shaders::Spirv;
+
+/// What one binding of set 0 holds (binding numbers are the slice indices).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BindingKind {
+    /// `sampler3D`, read in SHADER_READ_ONLY_OPTIMAL with the context's
+    /// nearest clamp-to-edge sampler.
+    SampledImage,
+    /// `image3D`, accessed in GENERAL layout.
+    StorageImage,
+    StorageBuffer,
+    UniformBuffer,
+}
+
+impl BindingKind {
+    fn descriptor_type(self) -> vk::DescriptorType {
+        match self {
+            BindingKind::SampledImage => vk::DescriptorType::COMBINED_IMAGE_SAMPLER,
+            BindingKind::StorageImage => vk::DescriptorType::STORAGE_IMAGE,
+            BindingKind::StorageBuffer => vk::DescriptorType::STORAGE_BUFFER,
+            BindingKind::UniformBuffer => vk::DescriptorType::UNIFORM_BUFFER,
+        }
+    }
+}
+
+/// A resource for one binding, in binding order.
+#[derive(Clone, Copy, Debug)]
+pub enum Descriptor<'a> {
+    SampledImage(&'a Image3d),
+    StorageImage(&'a Image3d),
+    StorageBuffer(&'a Buffer),
+    UniformBuffer(&'a Buffer),
+}
+
+impl Descriptor<'_> {
+    fn kind(&self) -> BindingKind {
+        match self {
+            Descriptor::SampledImage(_) => BindingKind::SampledImage,
+            Descriptor::StorageImage(_) => BindingKind::StorageImage,
+            Descriptor::StorageBuffer(_) => BindingKind::StorageBuffer,
+            Descriptor::UniformBuffer(_) => BindingKind::UniformBuffer,
+        }
+    }
+}
+
+pub struct ComputePipeline {
+    ctx: Arc<GpuContext>,
+    name: String,
+    bindings: Vec<BindingKind>,
+    push_constant_bytes: u32,
+    set_layout: vk::DescriptorSetLayout,
+    layout: vk::PipelineLayout,
+    pipeline: vk::Pipeline,
+    pool: vk::DescriptorPool,
+}
+
+impl std::fmt::Debug for ComputePipeline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ComputePipeline")
+            .field("name", &self.name)
+            .field("bindings", &self.bindings)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ComputePipeline {
+    /// Builds a pipeline for `shader` (entry point `main`) whose set 0 has
+    /// `bindings` and whose push-constant block is `push_constant_bytes`
+    /// long (0 = none). `max_sets` descriptor sets can be allocated.
+    pub fn new(
+        ctx: &Arc<GpuContext>,
+        name: &str,
+        shader: &Spirv,
+        bindings: &[BindingKind],
+        push_constant_bytes: u32,
+        max_sets: u32,
+    ) -> Result<Self, GpuError> {
+        let limit = ctx.adapter().max_push_constants_size_bytes;
+        if push_constant_bytes > limit || push_constant_bytes % 4 != 0 {
+            return Err(GpuError::LimitExceeded {
+                what: format!("push constants of pipeline {name:?} ({push_constant_bytes} bytes)"),
+                detail: format!("must be a multiple of 4 and at most maxPushConstantsSize = {limit}"),
+            });
+        }
+        let mut pipeline = ComputePipeline {
+            ctx: Arc::clone(ctx),
+            name: name.to_owned(),
+            bindings: bindings.to_vec(),
+            push_constant_bytes,
+            set_layout: vk::DescriptorSetLayout::null(),
+            layout: vk::PipelineLayout::null(),
+            pipeline: vk::Pipeline::null(),
+            pool: vk::DescriptorPool::null(),
+        };
+        // Objects are stored as they are made so Drop cleans up on failure.
+        let device = ctx.device();
+        let layout_bindings: Vec<_> = bindings
+            .iter()
+            .enumerate()
+            .map(|(i, kind)| {
+                vk::DescriptorSetLayoutBinding::default()
+                    .binding(i as u32)
+                    .descriptor_type(kind.descriptor_type())
+                    .descriptor_count(1)
+                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
+            })
+            .collect();
+        let info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&layout_bindings);
+        // SAFETY (all calls below): create infos are valid and outlive the calls.
+        pipeline.set_layout = unsafe { device.create_descriptor_set_layout(&info, None) }
+            .map_err(vk_err("vkCreateDescriptorSetLayout"))?;
+        ctx.set_name(pipeline.set_layout, &format!("{name} set layout"));
+
+        let ranges = [vk::PushConstantRange::default()
+            .stage_flags(vk::ShaderStageFlags::COMPUTE)
+            .offset(0)
+            .size(push_constant_bytes)];
+        let set_layouts = [pipeline.set_layout];
+        let mut layout_info = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
+        if push_constant_bytes > 0 {
+            layout_info = layout_info.push_constant_ranges(&ranges);
+        }
+        pipeline.layout = unsafe { device.create_pipeline_layout(&layout_info, None) }
+            .map_err(vk_err("vkCreatePipelineLayout"))?;
+        ctx.set_name(pipeline.layout, &format!("{name} layout"));
+
+        let module_info = vk::ShaderModuleCreateInfo::default().code(shader.words());
+        let module = unsafe { device.create_shader_module(&module_info, None) }
+            .map_err(vk_err("vkCreateShaderModule"))?;
+        ctx.set_name(module, shader.name);
+        let stage = vk::PipelineShaderStageCreateInfo::default()
+            .stage(vk::ShaderStageFlags::COMPUTE)
+            .module(module)
+            .name(c"main");
+        let create = vk::ComputePipelineCreateInfo::default()
+            .stage(stage)
+            .layout(pipeline.layout);
+        let created = unsafe {
+            device.create_compute_pipelines(vk::PipelineCache::null(), &[create], None)
+        };
+        // The module is only needed during pipeline creation.
+        unsafe { device.destroy_shader_module(module, None) };
+        pipeline.pipeline = created
+            .map_err(|(_, e)| GpuError::from_vk("vkCreateComputePipelines", e))?[0];
+        ctx.set_name(pipeline.pipeline, name);
+
+        let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
+        for kind in bindings {
+            let ty = kind.descriptor_type();
+            match sizes.iter_mut().find(|s| s.ty == ty) {
+                Some(size) => size.descriptor_count += max_sets,
+                None => sizes.push(vk::DescriptorPoolSize { ty, descriptor_count: max_sets }),
+            }
+        }
+        if !sizes.is_empty() {
+            let pool_info = vk::DescriptorPoolCreateInfo::default()
+                .max_sets(max_sets.max(1))
+                .pool_sizes(&sizes);
+            pipeline.pool = unsafe { device.create_descriptor_pool(&pool_info, None) }
+                .map_err(vk_err("vkCreateDescriptorPool"))?;
+            ctx.set_name(pipeline.pool, &format!("{name} descriptor pool"));
+        }
+        Ok(pipeline)
+    }
+
+    /// Allocates a set and points its bindings at `resources` (in binding
+    /// order; kinds must match the pipeline's bindings).
+    pub fn create_set(&self, resources: &[Descriptor<'_>]) -> Result<vk::DescriptorSet, GpuError> {
+        let kinds: Vec<_> = resources.iter().map(Descriptor::kind).collect();
+        if kinds != self.bindings {
+            return Err(GpuError::LimitExceeded {
+                what: format!("descriptor set for pipeline {:?}", self.name),
+                detail: format!("resources {kinds:?} do not match bindings {:?}", self.bindings),
+            });
+        }
+        let layouts = [self.set_layout];
+        let info = vk::DescriptorSetAllocateInfo::default()
+            .descriptor_pool(self.pool)
+            .set_layouts(&layouts);
+        // SAFETY: pool and layout belong to this pipeline.
+        let set = unsafe { self.ctx.device().allocate_descriptor_sets(&info) }
+            .map_err(vk_err("vkAllocateDescriptorSets"))?[0];
+        self.ctx.set_name(set, &format!("{} set", self.name));
+
+        let image_infos: Vec<_> = resources
+            .iter()
+            .map(|r| match r {
+                Descriptor::SampledImage(image) => vk::DescriptorImageInfo {
+                    sampler: self.ctx.nearest_sampler(),
+                    image_view: image.view(),
+                    image_layout: vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL,
+                },
+                Descriptor::StorageImage(image) => vk::DescriptorImageInfo {
+                    sampler: vk::Sampler::null(),
+                    image_view: image.view(),
+                    image_layout: vk::ImageLayout::GENERAL,
+                },
+                _ => vk::DescriptorImageInfo::default(),
+            })
+            .collect();
+        let buffer_infos: Vec<_> = resources
+            .iter()
+            .map(|r| match r {
+                Descriptor::StorageBuffer(buffer) | Descriptor::UniformBuffer(buffer) => {
+                    vk::DescriptorBufferInfo {
+                        buffer: buffer.raw(),
+                        offset: 0,
+                        range: vk::WHOLE_SIZE,
+                    }
+                }
+                _ => vk::DescriptorBufferInfo::default(),
+            })
+            .collect();
+        let writes: Vec<_> = resources
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let write = vk::WriteDescriptorSet::default()
+                    .dst_set(set)
+                    .dst_binding(i as u32)
+                    .descriptor_type(r.kind().descriptor_type());
+                match r {
+                    Descriptor::SampledImage(_) | Descriptor::StorageImage(_) => {
+                        write.image_info(std::slice::from_ref(&image_infos[i]))
+                    }
+                    _ => write.buffer_info(std::slice::from_ref(&buffer_infos[i])),
+                }
+            })
+            .collect();
+        // SAFETY: the infos outlive the call; resources belong to this device.
+        unsafe { self.ctx.device().update_descriptor_sets(&writes, &[]) };
+        Ok(set)
+    }
+
+    /// Binds the pipeline and `set`, pushes `push_constants` (exactly the
+    /// declared size) and dispatches `groups` workgroups.
+    pub fn cmd_dispatch(
+        &self,
+        cmd: vk::CommandBuffer,
+        set: vk::DescriptorSet,
+        push_constants: &[u8],
+        groups: [u32; 3],
+    ) -> Result<(), GpuError> {
+        if push_constants.len() != self.push_constant_bytes as usize {
+            return Err(GpuError::SizeMismatch {
+                what: format!("push constants of pipeline {:?}", self.name),
+                expected: self.push_constant_bytes as usize,
+                actual: push_constants.len(),
+            });
+        }
+        let limit = self.ctx.adapter().max_compute_work_group_count;
+        if groups.iter().zip(limit).any(|(&g, max)| g > max) {
+            return Err(GpuError::LimitExceeded {
+                what: format!("dispatch of {groups:?} workgroups ({})", self.name),
+                detail: format!("maxComputeWorkGroupCount = {limit:?}"),
+            });
+        }
+        let device = self.ctx.device();
+        // SAFETY: cmd is recording; all handles belong to this device.
+        unsafe {
+            device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, self.pipeline);
+            device.cmd_bind_descriptor_sets(
+                cmd,
+                vk::PipelineBindPoint::COMPUTE,
+                self.layout,
+                0,
+                &[set],
+                &[],
+            );
+            if !push_constants.is_empty() {
+                device.cmd_push_constants(
+                    cmd,
+                    self.layout,
+                    vk::ShaderStageFlags::COMPUTE,
+                    0,
+                    push_constants,
+                );
+            }
+            device.cmd_dispatch(cmd, groups[0], groups[1], groups[2]);
+        }
+        Ok(())
+    }
+}
+
+/// Workgroups needed to cover `dims` voxels with `local_size` invocations per
+/// group in each axis (the shader discards the overhang).
+pub fn workgroup_count(dims: [u32; 3], local_size: [u32; 3]) -> [u32; 3] {
+    [0, 1, 2].map(|i| dims[i].div_ceil(local_size[i].max(1)))
+}
+
+impl Drop for ComputePipeline {
+    fn drop(&mut self) {
+        // SAFETY: no submission using these objects is pending; destroying
+        // null handles is a no-op.
+        unsafe {
+            let device = self.ctx.device();
+            device.destroy_descriptor_pool(self.pool, None);
+            device.destroy_pipeline(self.pipeline, None);
+            device.destroy_pipeline_layout(self.layout, None);
+            device.destroy_descriptor_set_layout(self.set_layout, None);
+        }
+    }
+}

@@ -1,0 +1,43 @@
+//! SPIR-V compiled by build.rs from shaders/, embedded in the binary.
+
+/// One compiled shader. The bytes are 4-byte aligned so they can be handed
+/// to Vulkan as `u32` words without a copy.
+#[derive(Clone, Copy, Debug)]
+pub struct Spirv {
+    /// Source file name under shaders/, e.g. `copy_test.comp`.
+    pub name: &'static str,
+    bytes: &'static [u8],
+}
+
+impl Spirv {
+    /// The SPIR-V words.
+    pub fn words(&self) -> &'static [u32] {
+        // Cannot fail: the bytes are 4-aligned (Aligned below) and SPIR-V is
+        // a whole number of words (build.rs writes shaderc's word output).
+        bytemuck::cast_slice(self.bytes)
+    }
+}
+
+#[repr(C, align(4))]
+struct Aligned<T: ?Sized>(T);
+
+macro_rules! embed_spirv {
+    ($(#[$doc:meta])* $ident:ident, $file:literal) => {
+        $(#[$doc])*
+        pub static $ident: Spirv = {
+            static ALIGNED: &Aligned<[u8]> =
+                &Aligned(*include_bytes!(concat!(env!("OUT_DIR"), "/", $file, ".spv")));
+            Spirv { name: $file, bytes: &ALIGNED.0 }
+        };
+    };
+}
+
+embed_spirv!(
+    /// Infrastructure test: `out = volume[channel] * scale` (see
+    /// [`super::gpu_data::CopyParams`]).
+    COPY_TEST,
+    "copy_test.comp"
+);
+
+/// Every embedded shader, for tests that check them all.
+pub static ALL: &[&Spirv] = &[&COPY_TEST];
