@@ -51,7 +51,13 @@ fn run() -> Result<(), String> {
             .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
         let options = compile_options(include_dir.clone())?;
         let artifact = compiler
-            .compile_into_spirv(&source, kind, &path.display().to_string(), "main", Some(&options))
+            .compile_into_spirv(
+                &source,
+                kind,
+                &path.display().to_string(),
+                "main",
+                Some(&options),
+            )
             .map_err(|e| format!("shader {name} failed to compile:\n{e}"))?;
         let spv = out_dir.join(format!("{name}.spv"));
         std::fs::write(&spv, artifact.as_binary_u8())
@@ -70,7 +76,9 @@ fn list_files(dir: &Path) -> Result<Vec<PathBuf>, String> {
         std::fs::read_dir(dir).map_err(|e| format!("cannot list {}: {e}", dir.display()))?;
     let mut files = Vec::new();
     for entry in entries {
-        let path = entry.map_err(|e| format!("cannot list {}: {e}", dir.display()))?.path();
+        let path = entry
+            .map_err(|e| format!("cannot list {}: {e}", dir.display()))?
+            .path();
         if path.is_file() {
             files.push(path);
         }
@@ -92,16 +100,26 @@ fn compile_options(include_dir: PathBuf) -> Result<shaderc::CompileOptions<'stat
     let mut options = shaderc::CompileOptions::new().map_err(|e| format!("shaderc: {e}"))?;
     options.set_source_language(shaderc::SourceLanguage::GLSL);
     options.set_forced_version_profile(450, shaderc::GlslProfile::None);
-    options.set_target_env(shaderc::TargetEnv::Vulkan, shaderc::EnvVersion::Vulkan1_2 as u32);
+    options.set_target_env(
+        shaderc::TargetEnv::Vulkan,
+        shaderc::EnvVersion::Vulkan1_2 as u32,
+    );
     options.set_optimization_level(shaderc::OptimizationLevel::Performance);
     options.set_warnings_as_errors();
     // Both `#include "x.glsl"` and `#include <x.glsl>` resolve in shaders/lib only,
     // so a shader cannot accidentally pick up a file from elsewhere.
     options.set_include_callback(move |requested, _kind, _requester, _depth| {
         let path = include_dir.join(requested);
-        let content = std::fs::read_to_string(&path)
-            .map_err(|e| format!("#include \"{requested}\": cannot read {}: {e}", path.display()))?;
-        Ok(shaderc::ResolvedInclude { resolved_name: path.display().to_string(), content })
+        let content = std::fs::read_to_string(&path).map_err(|e| {
+            format!(
+                "#include \"{requested}\": cannot read {}: {e}",
+                path.display()
+            )
+        })?;
+        Ok(shaderc::ResolvedInclude {
+            resolved_name: path.display().to_string(),
+            content,
+        })
     });
     Ok(options)
 }

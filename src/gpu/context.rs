@@ -29,7 +29,9 @@ pub enum GpuError {
     LoaderMissing(String),
     #[error("no usable Vulkan device (Vulkan 1.2 with a compute queue){detail}; run tools/setup.sh (installs mesa-vulkan-drivers for the lavapipe CPU driver) or check VK_DRIVER_FILES")]
     NoDevice { detail: String },
-    #[error("no Vulkan adapter name contains {wanted:?} (set by {origin}); available: {available}")]
+    #[error(
+        "no Vulkan adapter name contains {wanted:?} (set by {origin}); available: {available}"
+    )]
     AdapterNotFound {
         wanted: String,
         origin: &'static str,
@@ -314,14 +316,13 @@ impl GpuContext {
             .queue_create_infos(&queue_infos)
             .enabled_features(&features);
         // SAFETY: physical_device comes from this instance; infos outlive the call.
-        let device =
-            unsafe { instance.create_device(chosen.physical_device, &device_info, None) }
-                .map_err(vk_err("vkCreateDevice"))?;
+        let device = unsafe { instance.create_device(chosen.physical_device, &device_info, None) }
+            .map_err(vk_err("vkCreateDevice"))?;
         // SAFETY: the queue family and index 0 were requested above.
         let queue = unsafe { device.get_device_queue(chosen.queue_family_index, 0) };
 
-        let device_debug = has_debug_utils
-            .then(|| ash::ext::debug_utils::Device::new(&instance, &device));
+        let device_debug =
+            has_debug_utils.then(|| ash::ext::debug_utils::Device::new(&instance, &device));
         let cleanup_device = |device: &ash::Device| unsafe { device.destroy_device(None) };
 
         let pool_info = vk::CommandPoolCreateInfo::default()
@@ -451,7 +452,11 @@ impl GpuContext {
 
     /// Injects a message into the debug-messenger stream, as the validation
     /// layer would. Used to prove that the counting works.
-    pub fn submit_debug_message(&self, severity: vk::DebugUtilsMessageSeverityFlagsEXT, text: &str) {
+    pub fn submit_debug_message(
+        &self,
+        severity: vk::DebugUtilsMessageSeverityFlagsEXT,
+        text: &str,
+    ) {
         let Some((loader, _)) = &self.messenger else {
             return;
         };
@@ -503,8 +508,7 @@ impl GpuContext {
             unsafe { self.device.begin_command_buffer(cmd, &begin) }
                 .map_err(vk_err("vkBeginCommandBuffer"))?;
             let value = record(cmd);
-            unsafe { self.device.end_command_buffer(cmd) }
-                .map_err(vk_err("vkEndCommandBuffer"))?;
+            unsafe { self.device.end_command_buffer(cmd) }.map_err(vk_err("vkEndCommandBuffer"))?;
             let cmds = [cmd];
             let submit = vk::SubmitInfo::default().command_buffers(&cmds);
             // SAFETY: the queue is externally synchronised by the lock.
@@ -594,10 +598,13 @@ fn instance_extension_names(
             .iter()
             .any(|ext| ext.extension_name_as_c_str() == Ok(name))
     };
-    Ok([ash::ext::debug_utils::NAME, ash::ext::validation_features::NAME]
-        .into_iter()
-        .filter(|name| has(name))
-        .collect())
+    Ok([
+        ash::ext::debug_utils::NAME,
+        ash::ext::validation_features::NAME,
+    ]
+    .into_iter()
+    .filter(|name| has(name))
+    .collect())
 }
 
 /// Discrete > integrated > virtual > CPU > other; among equals the first.
@@ -760,5 +767,7 @@ unsafe extern "system" fn debug_callback(
 fn lock_ignoring_poison<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     // A panic while holding one of these locks leaves no broken invariant
     // (the data is handles / a message list), so keep going.
-    mutex.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    mutex
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
 }

@@ -57,7 +57,8 @@ mod tests {
             .iter()
             .find(|i| {
                 i.class.opcode == Op::Variable
-                    && i.operands.first() == Some(&Operand::StorageClass(StorageClass::PushConstant))
+                    && i.operands.first()
+                        == Some(&Operand::StorageClass(StorageClass::PushConstant))
             })
             .expect("shader has a push-constant block");
         let pointer = find(var.result_type.expect("variable has a type"));
@@ -85,7 +86,8 @@ mod tests {
         match ty.class.opcode {
             Op::TypeInt | Op::TypeFloat => ty.operands[0].unwrap_literal_bit32() / 8,
             Op::TypeVector => {
-                type_size(find, ty.operands[0].unwrap_id_ref()) * ty.operands[1].unwrap_literal_bit32()
+                type_size(find, ty.operands[0].unwrap_id_ref())
+                    * ty.operands[1].unwrap_literal_bit32()
             }
             other => panic!("type_size: extend for {other:?}"),
         }

@@ -108,7 +108,10 @@ impl Buffer {
 
     pub fn mapped_mut(&mut self) -> Option<&mut [u8]> {
         let size = usize::try_from(self.size_bytes).ok()?;
-        self.allocation.as_mut()?.mapped_slice_mut()?.get_mut(..size)
+        self.allocation
+            .as_mut()?
+            .mapped_slice_mut()?
+            .get_mut(..size)
     }
 
     /// Copies `data` into a host-visible buffer at `offset_bytes`.
@@ -123,7 +126,10 @@ impl Buffer {
             .checked_add(data.len())
             .and_then(|end| mapped.get_mut(offset_bytes..end))
             .ok_or_else(|| GpuError::SizeMismatch {
-                what: format!("write of {} bytes at {offset_bytes} into buffer {name:?}", data.len()),
+                what: format!(
+                    "write of {} bytes at {offset_bytes} into buffer {name:?}",
+                    data.len()
+                ),
                 expected: usize::try_from(size).unwrap_or(usize::MAX),
                 actual: offset_bytes.saturating_add(data.len()),
             })?;
@@ -420,10 +426,26 @@ fn check_format(
     };
     let have = props.optimal_tiling_features;
     let needed = [
-        (vk::ImageUsageFlags::SAMPLED, vk::FormatFeatureFlags::SAMPLED_IMAGE, "sampled image"),
-        (vk::ImageUsageFlags::STORAGE, vk::FormatFeatureFlags::STORAGE_IMAGE, "storage image"),
-        (vk::ImageUsageFlags::TRANSFER_DST, vk::FormatFeatureFlags::TRANSFER_DST, "transfer destination"),
-        (vk::ImageUsageFlags::TRANSFER_SRC, vk::FormatFeatureFlags::TRANSFER_SRC, "transfer source"),
+        (
+            vk::ImageUsageFlags::SAMPLED,
+            vk::FormatFeatureFlags::SAMPLED_IMAGE,
+            "sampled image",
+        ),
+        (
+            vk::ImageUsageFlags::STORAGE,
+            vk::FormatFeatureFlags::STORAGE_IMAGE,
+            "storage image",
+        ),
+        (
+            vk::ImageUsageFlags::TRANSFER_DST,
+            vk::FormatFeatureFlags::TRANSFER_DST,
+            "transfer destination",
+        ),
+        (
+            vk::ImageUsageFlags::TRANSFER_SRC,
+            vk::FormatFeatureFlags::TRANSFER_SRC,
+            "transfer source",
+        ),
     ];
     for (flag, feature, what) in needed {
         if usage.contains(flag) && !have.contains(feature) {
@@ -460,7 +482,12 @@ fn plan_slabs(dims: [u32; 3], bytes_per_texel: usize, staging_bytes: u64) -> Vec
         let mut z = 0;
         while z < dims[2] {
             let slices = per_slab.min(dims[2] - z);
-            slabs.push(Slab { y: 0, z, rows: dims[1], slices });
+            slabs.push(Slab {
+                y: 0,
+                z,
+                rows: dims[1],
+                slices,
+            });
             z += slices;
         }
     } else {
@@ -469,7 +496,12 @@ fn plan_slabs(dims: [u32; 3], bytes_per_texel: usize, staging_bytes: u64) -> Vec
             let mut y = 0;
             while y < dims[1] {
                 let rows = per_slab.min(dims[1] - y);
-                slabs.push(Slab { y, z, rows, slices: 1 });
+                slabs.push(Slab {
+                    y,
+                    z,
+                    rows,
+                    slices: 1,
+                });
                 y += rows;
             }
         }
@@ -536,13 +568,25 @@ impl Staging {
     }
 
     fn buffer(&mut self, upload: bool, min_bytes: u64) -> Result<&mut Buffer, GpuError> {
-        let slot = if upload { &mut self.upload } else { &mut self.readback };
+        let slot = if upload {
+            &mut self.upload
+        } else {
+            &mut self.readback
+        };
         let size = self.size_bytes.max(min_bytes);
         if slot.as_ref().is_none_or(|b| b.size_bytes() < size) {
             let (name, usage, location) = if upload {
-                ("staging upload", vk::BufferUsageFlags::TRANSFER_SRC, MemoryLocation::CpuToGpu)
+                (
+                    "staging upload",
+                    vk::BufferUsageFlags::TRANSFER_SRC,
+                    MemoryLocation::CpuToGpu,
+                )
             } else {
-                ("staging readback", vk::BufferUsageFlags::TRANSFER_DST, MemoryLocation::GpuToCpu)
+                (
+                    "staging readback",
+                    vk::BufferUsageFlags::TRANSFER_DST,
+                    MemoryLocation::GpuToCpu,
+                )
             };
             *slot = Some(Buffer::new(&self.ctx, name, size, usage, location)?);
         }
@@ -644,7 +688,10 @@ impl Staging {
         let end = offset_bytes.checked_add(data.len() as u64);
         if end.is_none_or(|end| end > dst.size_bytes()) {
             return Err(GpuError::SizeMismatch {
-                what: format!("upload at offset {offset_bytes} into buffer {:?}", dst.name()),
+                what: format!(
+                    "upload at offset {offset_bytes} into buffer {:?}",
+                    dst.name()
+                ),
                 expected: usize::try_from(dst.size_bytes()).unwrap_or(usize::MAX),
                 actual: data.len(),
             });
@@ -694,6 +741,68 @@ impl Staging {
             })?;
         }
         Ok(())
+    }
+
+    /// Reads `len_bytes` of `src` from `offset_bytes`, after earlier shader
+    /// writes to it (any stage) have finished.
+    pub fn readback_buffer(
+        &mut self,
+        src: &Buffer,
+        offset_bytes: u64,
+        len_bytes: usize,
+    ) -> Result<Vec<u8>, GpuError> {
+        let end = offset_bytes.checked_add(len_bytes as u64);
+        if end.is_none_or(|end| end > src.size_bytes()) {
+            return Err(GpuError::SizeMismatch {
+                what: format!(
+                    "readback at offset {offset_bytes} from buffer {:?}",
+                    src.name()
+                ),
+                expected: usize::try_from(src.size_bytes()).unwrap_or(usize::MAX),
+                actual: len_bytes,
+            });
+        }
+        let ctx = Arc::clone(&self.ctx);
+        let chunk = usize::try_from(self.size_bytes).unwrap_or(usize::MAX);
+        let mut out = vec![0u8; len_bytes];
+        let count = len_bytes.div_ceil(chunk);
+        for (i, piece) in out.chunks_mut(chunk).enumerate() {
+            let staging_raw = self.buffer(false, 0)?.raw();
+            let region = vk::BufferCopy {
+                src_offset: offset_bytes + (i * chunk) as u64,
+                dst_offset: 0,
+                size: piece.len() as u64,
+            };
+            let label = format!("readback {} chunk {}/{}", src.name(), i + 1, count);
+            ctx.submit_one_shot(&label, |cmd| unsafe {
+                // SAFETY: the region was bounds-checked above.
+                let device = ctx.device();
+                let before = vk::MemoryBarrier::default()
+                    .src_access_mask(
+                        vk::AccessFlags::SHADER_WRITE | vk::AccessFlags::TRANSFER_WRITE,
+                    )
+                    .dst_access_mask(vk::AccessFlags::TRANSFER_READ);
+                device.cmd_pipeline_barrier(
+                    cmd,
+                    vk::PipelineStageFlags::ALL_COMMANDS,
+                    vk::PipelineStageFlags::TRANSFER,
+                    vk::DependencyFlags::empty(),
+                    &[before],
+                    &[],
+                    &[],
+                );
+                device.cmd_copy_buffer(cmd, src.raw(), staging_raw, &[region]);
+                cmd_transfer_to_host(&ctx, cmd, staging_raw);
+            })?;
+            let mapped = self
+                .buffer(false, 0)?
+                .mapped()
+                .ok_or_else(|| GpuError::OutOfMemory {
+                    during: "mapping the readback staging buffer".into(),
+                })?;
+            piece.copy_from_slice(&mapped[..piece.len()]);
+        }
+        Ok(out)
     }
 }
 
@@ -756,7 +865,11 @@ impl Timestamps {
     /// Resets all slots; record before the first `cmd_write` in a submission.
     pub fn cmd_reset(&self, cmd: vk::CommandBuffer) {
         // SAFETY: cmd is recording; the range is the whole pool.
-        unsafe { self.ctx.device().cmd_reset_query_pool(cmd, self.pool, 0, self.count) };
+        unsafe {
+            self.ctx
+                .device()
+                .cmd_reset_query_pool(cmd, self.pool, 0, self.count)
+        };
     }
 
     /// Writes slot `index` once all earlier work reaches `stage`.
@@ -785,7 +898,11 @@ impl Timestamps {
         }
         .map_err(vk_err("vkGetQueryPoolResults"))?;
         let bits = self.ctx.adapter().timestamp_valid_bits;
-        let mask = if bits >= 64 { u64::MAX } else { (1u64 << bits) - 1 };
+        let mask = if bits >= 64 {
+            u64::MAX
+        } else {
+            (1u64 << bits) - 1
+        };
         let period = f64::from(self.ctx.adapter().timestamp_period_ns);
         Ok(ticks.iter().map(|t| (t & mask) as f64 * period).collect())
     }
@@ -812,7 +929,10 @@ mod tests {
             assert!(range.len() as u64 <= staging.max(dims[0] as u64 * texel as u64));
             next = range.end;
         }
-        assert_eq!(next, dims.iter().map(|&d| d as usize).product::<usize>() * texel);
+        assert_eq!(
+            next,
+            dims.iter().map(|&d| d as usize).product::<usize>() * texel
+        );
     }
 
     #[test]

@@ -88,7 +88,9 @@ impl ComputePipeline {
         if push_constant_bytes > limit || push_constant_bytes % 4 != 0 {
             return Err(GpuError::LimitExceeded {
                 what: format!("push constants of pipeline {name:?} ({push_constant_bytes} bytes)"),
-                detail: format!("must be a multiple of 4 and at most maxPushConstantsSize = {limit}"),
+                detail: format!(
+                    "must be a multiple of 4 and at most maxPushConstantsSize = {limit}"
+                ),
             });
         }
         let mut pipeline = ComputePipeline {
@@ -144,13 +146,12 @@ impl ComputePipeline {
         let create = vk::ComputePipelineCreateInfo::default()
             .stage(stage)
             .layout(pipeline.layout);
-        let created = unsafe {
-            device.create_compute_pipelines(vk::PipelineCache::null(), &[create], None)
-        };
+        let created =
+            unsafe { device.create_compute_pipelines(vk::PipelineCache::null(), &[create], None) };
         // The module is only needed during pipeline creation.
         unsafe { device.destroy_shader_module(module, None) };
-        pipeline.pipeline = created
-            .map_err(|(_, e)| GpuError::from_vk("vkCreateComputePipelines", e))?[0];
+        pipeline.pipeline =
+            created.map_err(|(_, e)| GpuError::from_vk("vkCreateComputePipelines", e))?[0];
         ctx.set_name(pipeline.pipeline, name);
 
         let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
@@ -158,7 +159,10 @@ impl ComputePipeline {
             let ty = kind.descriptor_type();
             match sizes.iter_mut().find(|s| s.ty == ty) {
                 Some(size) => size.descriptor_count += max_sets,
-                None => sizes.push(vk::DescriptorPoolSize { ty, descriptor_count: max_sets }),
+                None => sizes.push(vk::DescriptorPoolSize {
+                    ty,
+                    descriptor_count: max_sets,
+                }),
             }
         }
         if !sizes.is_empty() {
@@ -179,7 +183,10 @@ impl ComputePipeline {
         if kinds != self.bindings {
             return Err(GpuError::LimitExceeded {
                 what: format!("descriptor set for pipeline {:?}", self.name),
-                detail: format!("resources {kinds:?} do not match bindings {:?}", self.bindings),
+                detail: format!(
+                    "resources {kinds:?} do not match bindings {:?}",
+                    self.bindings
+                ),
             });
         }
         let layouts = [self.set_layout];

@@ -1,0 +1,425 @@
+//! GPU infrastructure on lavapipe: context creation, staged 3-D upload and
+//! readback in slabs, a compute dispatch end to end, timestamps, and the
+//! validation-message accounting the other GPU tests rely on.
+
+mod gpu_support;
+
+use std::sync::Arc;
+
+use ash::vk;
+use gpu_allocator::MemoryLocation;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use volpaint::gpu::gpu_data::CopyParams;
+use volpaint::gpu::{
+    shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
+    GpuError, GpuOptions, Image3d, ImageState, Staging, TexelFormat, Timestamps,
+    DEFAULT_STAGING_BYTES,
+};
+
+use gpu_support::{assert_no_validation_messages, context};
+
+/// Odd sizes: not multiples of the 8×8×2 workgroup, a single-voxel column,
+/// and a slice larger than the small staging sizes below.
+const SHAPES: [[u32; 3]; 3] = [[181, 217, 3], [1, 1, 37], [5, 3, 2]];
+/// Staging sizes: smaller than a row of the big shape (one row per slab, or
+/// rows split across slabs), a few rows, and the default (one slab).
+const STAGING_BYTES: [u64; 3] = [64, 1000, DEFAULT_STAGING_BYTES];
+const COPY_TEST_LOCAL_SIZE: [u32; 3] = [8, 8, 2];
+
+fn random_bytes(len: usize, seed: u64) -> Vec<u8> {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    (0..len).map(|_| rng.random()).collect()
+}
+
+/// Finite, normal f32 values of both signs, so `× 2` is exact and no
+/// denormal flushing can interfere.
+fn random_f32(len: usize, seed: u64) -> Vec<f32> {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    (0..len)
+        .map(|_| rng.random_range(-1000.0f32..1000.0))
+        .collect()
+}
+
+fn voxel_count(dims: [u32; 3]) -> usize {
+    dims.iter().map(|&d| d as usize).product()
+}
+
+#[test]
+fn context_selects_lavapipe_and_reports_limits() {
+    let ctx = context();
+    let adapter = ctx.adapter().clone();
+    if std::env::var_os("VOLPAINT_REAL_GPU").is_none() {
+        assert!(
+            adapter.name.contains("llvmpipe"),
+            "adapter {:?}",
+            adapter.name
+        );
+        assert!(
+            gpu_support::logs().contains("llvmpipe"),
+            "adapter name not logged"
+        );
+    }
+    assert!(
+        adapter.api_version >= (1, 2, 0),
+        "{:?}",
+        adapter.api_version
+    );
+    // The Vulkan spec's guaranteed minimums.
+    assert!(adapter.max_push_constants_size_bytes >= 128);
+    assert!(adapter.max_storage_buffer_range_bytes >= 1 << 27);
+    assert!(adapter.max_image_dimension_3d >= 256);
+    assert!(adapter.max_compute_work_group_invocations >= 128);
+    let logs = gpu_support::logs();
+    for limit in [
+        "max_push_constants_size_bytes",
+        "max_storage_buffer_range_bytes",
+        "max_image_dimension_3d",
+        "max_compute_work_group_invocations",
+    ] {
+        assert!(logs.contains(limit), "{limit} not logged");
+    }
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    // Destruction (device, messenger, instance) is validation-clean too.
+    assert_no_validation_messages(&log);
+}
+
+#[test]
+fn validation_messages_are_counted() {
+    // Proves the messenger counts what the layer would report, so the
+    // zero-message assertions in the other tests mean something.
+    let ctx = context();
+    assert_eq!(ctx.validation_log().count(), 0);
+    ctx.submit_debug_message(
+        vk::DebugUtilsMessageSeverityFlagsEXT::WARNING,
+        "injected warning",
+    );
+    ctx.submit_debug_message(
+        vk::DebugUtilsMessageSeverityFlagsEXT::ERROR,
+        "injected error",
+    );
+    assert_eq!(ctx.validation_log().count(), 2);
+    let messages = ctx.validation_log().messages();
+    assert!(messages[0].contains("injected warning"), "{messages:?}");
+    assert!(messages[1].contains("injected error"), "{messages:?}");
+}
+
+#[test]
+fn unknown_adapter_is_a_clear_error() {
+    gpu_support::init();
+    let options = GpuOptions {
+        validation: true,
+        adapter: Some("no-such-adapter-xyz".into()),
+    };
+    match GpuContext::new(&options) {
+        Err(e @ GpuError::AdapterNotFound { .. }) => {
+            let text = e.to_string();
+            assert!(text.contains("no-such-adapter-xyz"), "{text}");
+            if std::env::var_os("VOLPAINT_REAL_GPU").is_none() {
+                assert!(
+                    text.contains("llvmpipe"),
+                    "available adapters not listed: {text}"
+                );
+            }
+        }
+        other => panic!("expected AdapterNotFound, got {other:?}"),
+    }
+    // Choosing by a substring works, case-insensitively.
+    let name = context().adapter().name.clone();
+    let wanted = name[..name.len().min(4)].to_uppercase();
+    let ctx = GpuContext::new(&GpuOptions {
+        validation: true,
+        adapter: Some(wanted),
+    })
+    .expect("adapter chosen by name prefix");
+    assert_eq!(ctx.adapter().name, name);
+}
+
+#[test]
+fn image_upload_and_readback_round_trip_in_slabs() {
+    let ctx = context();
+    let formats = [
+        TexelFormat::R8Unorm,
+        TexelFormat::R16Unorm,
+        TexelFormat::R32Float,
+        TexelFormat::Rgba8Unorm,
+    ];
+    for (f, format) in formats.into_iter().enumerate() {
+        for (s, dims) in SHAPES.into_iter().enumerate() {
+            for staging_bytes in STAGING_BYTES {
+                let len = voxel_count(dims) * format.bytes_per_texel();
+                let data = random_bytes(len, (f * 10 + s) as u64);
+                let mut image = Image3d::new(
+                    &ctx,
+                    "round trip",
+                    format,
+                    dims,
+                    vk::ImageUsageFlags::SAMPLED,
+                )
+                .expect("image");
+                let mut staging = Staging::new(&ctx, staging_bytes);
+                staging.upload_image_3d(&mut image, &data).expect("upload");
+                assert_eq!(image.state(), ImageState::SHADER_READ);
+                let back = staging.readback_image_3d(&mut image).expect("readback");
+                // Transfers copy bits: exact equality.
+                assert!(
+                    back == data,
+                    "{format:?} {dims:?} staging {staging_bytes}: round trip differs"
+                );
+            }
+        }
+    }
+    let wrong = Image3d::new(
+        &ctx,
+        "size check",
+        TexelFormat::R8Unorm,
+        [4, 4, 4],
+        vk::ImageUsageFlags::SAMPLED,
+    )
+    .and_then(|mut image| Staging::new(&ctx, 1024).upload_image_3d(&mut image, &[0; 63]));
+    assert!(
+        matches!(wrong, Err(GpuError::SizeMismatch { .. })),
+        "{wrong:?}"
+    );
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+}
+
+#[test]
+fn buffer_upload_and_readback_round_trip_in_chunks() {
+    let ctx = context();
+    let data = random_bytes(10_007, 7);
+    let buffer = Buffer::new(
+        &ctx,
+        "ssbo round trip",
+        data.len() as u64 + 16,
+        vk::BufferUsageFlags::STORAGE_BUFFER
+            | vk::BufferUsageFlags::TRANSFER_DST
+            | vk::BufferUsageFlags::TRANSFER_SRC,
+        MemoryLocation::GpuOnly,
+    )
+    .expect("buffer");
+    let mut staging = Staging::new(&ctx, 1000);
+    staging.upload_buffer(&buffer, 16, &data).expect("upload");
+    let back = staging
+        .readback_buffer(&buffer, 16, data.len())
+        .expect("readback");
+    assert!(back == data, "buffer round trip differs");
+    let past_end = staging.upload_buffer(&buffer, 17, &data);
+    assert!(
+        matches!(past_end, Err(GpuError::SizeMismatch { .. })),
+        "{past_end:?}"
+    );
+    let log = Arc::clone(ctx.validation_log());
+    drop((buffer, staging, ctx));
+    assert_no_validation_messages(&log);
+}
+
+/// Uploads `data` as a `format` volume, runs copy_test.comp (out = texel[channel]
+/// × 2) and returns the R32F result plus the dispatch time in ns.
+fn run_copy_test(
+    ctx: &Arc<GpuContext>,
+    format: TexelFormat,
+    dims: [u32; 3],
+    data: &[u8],
+    channel: i32,
+    staging_bytes: u64,
+) -> (Vec<f32>, f64) {
+    let mut volume = Image3d::new(
+        ctx,
+        "copy test volume",
+        format,
+        dims,
+        vk::ImageUsageFlags::SAMPLED,
+    )
+    .expect("volume image");
+    let mut out = Image3d::new(
+        ctx,
+        "copy test output",
+        TexelFormat::R32Float,
+        dims,
+        vk::ImageUsageFlags::STORAGE,
+    )
+    .expect("output image");
+    let mut staging = Staging::new(ctx, staging_bytes);
+    staging.upload_image_3d(&mut volume, data).expect("upload");
+
+    let pipeline = ComputePipeline::new(
+        ctx,
+        "copy test",
+        &shaders::COPY_TEST,
+        &[BindingKind::SampledImage, BindingKind::StorageImage],
+        std::mem::size_of::<CopyParams>() as u32,
+        1,
+    )
+    .expect("pipeline");
+    let set = pipeline
+        .create_set(&[
+            Descriptor::SampledImage(&volume),
+            Descriptor::StorageImage(&out),
+        ])
+        .expect("descriptor set");
+    let params = CopyParams {
+        dims: dims.map(|d| d as i32),
+        scale: 2.0,
+        channel,
+    };
+    let timestamps = Timestamps::new(ctx, "copy test timestamps", 2).expect("timestamps");
+    ctx.submit_one_shot("copy test dispatch", |cmd| {
+        timestamps.cmd_reset(cmd);
+        out.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
+        timestamps.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
+        let groups = workgroup_count(dims, COPY_TEST_LOCAL_SIZE);
+        pipeline.cmd_dispatch(cmd, set, bytemuck::bytes_of(&params), groups)?;
+        timestamps.cmd_write(cmd, vk::PipelineStageFlags::COMPUTE_SHADER, 1);
+        Ok::<_, GpuError>(())
+    })
+    .expect("submit")
+    .expect("record");
+    let ns = timestamps.read_ns().expect("timestamps");
+    let bytes = staging.readback_image_3d(&mut out).expect("readback");
+    let values = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    (values, ns[1] - ns[0])
+}
+
+#[test]
+fn dispatch_doubles_r32f_volume_exactly() {
+    let ctx = context();
+    for (s, dims) in SHAPES.into_iter().enumerate() {
+        let values = random_f32(voxel_count(dims), 100 + s as u64);
+        let (out, dispatch_ns) = run_copy_test(
+            &ctx,
+            TexelFormat::R32Float,
+            dims,
+            bytemuck::cast_slice(&values),
+            0,
+            1000,
+        );
+        assert!(dispatch_ns > 0.0, "dispatch time {dispatch_ns} ns");
+        eprintln!("copy_test {dims:?}: dispatch {:.3} ms", dispatch_ns * 1e-6);
+        for (i, (&o, &v)) in out.iter().zip(&values).enumerate() {
+            // texelFetch of R32F returns the stored bits; × 2 is exact for
+            // normal floats far from overflow. Bitwise equality.
+            assert_eq!(
+                o.to_bits(),
+                (v * 2.0).to_bits(),
+                "{dims:?} voxel {i}: {o} vs 2×{v}"
+            );
+        }
+    }
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+}
+
+#[test]
+fn dispatch_reads_unorm_volumes_and_channels() {
+    let ctx = context();
+    let dims = [181, 217, 3];
+    let n = voxel_count(dims);
+    let mut max_rel_err = 0.0f64;
+    let cases: [(TexelFormat, i32, f64); 3] = [
+        (TexelFormat::R8Unorm, 0, 255.0),
+        (TexelFormat::R16Unorm, 0, 65535.0),
+        (TexelFormat::Rgba8Unorm, 2, 255.0),
+    ];
+    for (format, channel, max_code) in cases {
+        let data = random_bytes(n * format.bytes_per_texel(), 200);
+        let (out, _) = run_copy_test(&ctx, format, dims, &data, channel, 4096);
+        for (i, &o) in out.iter().enumerate() {
+            let code = match format {
+                TexelFormat::R8Unorm => f64::from(data[i]),
+                TexelFormat::R16Unorm => {
+                    f64::from(u16::from_le_bytes([data[2 * i], data[2 * i + 1]]))
+                }
+                _ => f64::from(data[4 * i + channel as usize]),
+            };
+            let expected = 2.0 * code / max_code;
+            let err = (f64::from(o) - expected).abs();
+            if expected > 0.0 {
+                max_rel_err = max_rel_err.max(err / expected);
+            }
+            // The spec defines UNORM → float as c / (2^b − 1); a driver may
+            // compute it as c × (1 / (2^b − 1)), two f32 roundings, so allow
+            // 2 ulp of the result (× 2 itself is exact). Zero maps exactly.
+            let tolerance = 2.0 * f64::from(f32::EPSILON) * expected;
+            assert!(err <= tolerance, "{format:?} voxel {i}: {o} vs {expected}");
+        }
+    }
+    eprintln!("UNORM conversion: max relative error {max_rel_err:e}");
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+}
+
+#[test]
+fn synchronization_validation_reports_a_missing_barrier() {
+    // Two copies into the same image region with no barrier between them:
+    // a write-after-write hazard that only synchronization validation sees.
+    // Proves it is enabled (the other tests' zero counts include it).
+    let ctx = context();
+    let mut image = Image3d::new(
+        &ctx,
+        "hazard",
+        TexelFormat::R8Unorm,
+        [4, 4, 4],
+        vk::ImageUsageFlags::SAMPLED,
+    )
+    .expect("image");
+    let mut source = Buffer::new(
+        &ctx,
+        "hazard source",
+        64,
+        vk::BufferUsageFlags::TRANSFER_SRC,
+        MemoryLocation::CpuToGpu,
+    )
+    .expect("buffer");
+    source.write(0, &[7; 64]).expect("write");
+    let to_transfer = ImageState {
+        layout: vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+        stage: vk::PipelineStageFlags::TRANSFER,
+        access: vk::AccessFlags::TRANSFER_WRITE,
+    };
+    let region = vk::BufferImageCopy {
+        image_subresource: vk::ImageSubresourceLayers {
+            aspect_mask: vk::ImageAspectFlags::COLOR,
+            mip_level: 0,
+            base_array_layer: 0,
+            layer_count: 1,
+        },
+        image_extent: vk::Extent3D {
+            width: 4,
+            height: 4,
+            depth: 4,
+        },
+        ..Default::default()
+    };
+    ctx.submit_one_shot("hazard", |cmd| {
+        image.cmd_transition(cmd, to_transfer);
+        for _ in 0..2 {
+            // SAFETY: valid handles and region; the missing barrier is the point.
+            unsafe {
+                ctx.device().cmd_copy_buffer_to_image(
+                    cmd,
+                    source.raw(),
+                    image.raw(),
+                    vk::ImageLayout::TRANSFER_DST_OPTIMAL,
+                    &[region],
+                )
+            };
+        }
+    })
+    .expect("submit");
+    let messages = ctx.validation_log().messages();
+    assert!(
+        messages
+            .iter()
+            .any(|m| m.contains("SYNC-HAZARD-WRITE-AFTER-WRITE") && m.contains("hazard")),
+        "expected a named write-after-write hazard, got {messages:?}"
+    );
+}
