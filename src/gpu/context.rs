@@ -256,8 +256,16 @@ impl GpuContext {
             instance_info = instance_info.push_next(&mut validation_features);
         }
         // SAFETY: every pointer in instance_info outlives the call.
-        let instance = unsafe { entry.create_instance(&instance_info, None) }
-            .map_err(vk_err("vkCreateInstance"))?;
+        let instance = unsafe { entry.create_instance(&instance_info, None) }.map_err(|e| {
+            if e == vk::Result::ERROR_INCOMPATIBLE_DRIVER {
+                // The loader's way of saying "no driver (ICD) found".
+                GpuError::NoDevice {
+                    detail: " (the Vulkan loader found no driver)".into(),
+                }
+            } else {
+                GpuError::from_vk("vkCreateInstance", e)
+            }
+        })?;
 
         // From here on, failures must destroy what was created; `Partial`
         // does it in its Drop.

@@ -85,7 +85,7 @@ impl ComputePipeline {
         max_sets: u32,
     ) -> Result<Self, GpuError> {
         let limit = ctx.adapter().max_push_constants_size_bytes;
-        if push_constant_bytes > limit || push_constant_bytes % 4 != 0 {
+        if push_constant_bytes > limit || !push_constant_bytes.is_multiple_of(4) {
             return Err(GpuError::LimitExceeded {
                 what: format!("push constants of pipeline {name:?} ({push_constant_bytes} bytes)"),
                 detail: format!(
