@@ -162,6 +162,8 @@ fn image_upload_and_readback_round_trip_in_slabs() {
                 staging.upload_image_3d(&mut image, &data).expect("upload");
                 assert_eq!(image.state(), ImageState::SHADER_READ);
                 let back = staging.readback_image_3d(&mut image).expect("readback");
+                // Readback restores the layout, so sampled descriptors stay valid.
+                assert_eq!(image.state(), ImageState::SHADER_READ);
                 // Transfers copy bits: exact equality.
                 assert!(
                     back == data,
@@ -272,7 +274,7 @@ fn run_copy_test(
         out.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
         timestamps.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
         let groups = workgroup_count(dims, COPY_TEST_LOCAL_SIZE);
-        pipeline.cmd_dispatch(cmd, set, bytemuck::bytes_of(&params), groups)?;
+        pipeline.cmd_dispatch(cmd, Some(set), bytemuck::bytes_of(&params), groups)?;
         timestamps.cmd_write(cmd, vk::PipelineStageFlags::COMPUTE_SHADER, 1);
         Ok::<_, GpuError>(())
     })
@@ -422,4 +424,57 @@ fn synchronization_validation_reports_a_missing_barrier() {
             .any(|m| m.contains("SYNC-HAZARD-WRITE-AFTER-WRITE") && m.contains("hazard")),
         "expected a named write-after-write hazard, got {messages:?}"
     );
+}
+
+/// Not a pass/fail test: prints upload, dispatch and readback times for a
+/// 256³ volume. `cargo test --test gpu_context -- --ignored --nocapture`.
+#[test]
+#[ignore = "timing report, run explicitly"]
+fn timing_256_cubed() {
+    let ctx = context();
+    let dims = [256, 256, 256];
+    let data = random_bytes(voxel_count(dims) * 2, 300);
+    // Warm-up: the first dispatch after pipeline creation is slow on lavapipe.
+    let _ = run_copy_test(
+        &ctx,
+        TexelFormat::R16Unorm,
+        [8, 8, 8],
+        &data[..1024],
+        0,
+        DEFAULT_STAGING_BYTES,
+    );
+    let mut volume = Image3d::new(
+        &ctx,
+        "timing volume",
+        TexelFormat::R16Unorm,
+        dims,
+        vk::ImageUsageFlags::SAMPLED,
+    )
+    .expect("image");
+    let mut staging = Staging::new(&ctx, DEFAULT_STAGING_BYTES);
+    let start = std::time::Instant::now();
+    staging.upload_image_3d(&mut volume, &data).expect("upload");
+    let upload_s = start.elapsed().as_secs_f64();
+    let start = std::time::Instant::now();
+    let (out, dispatch_ns) = run_copy_test(
+        &ctx,
+        TexelFormat::R16Unorm,
+        dims,
+        &data,
+        0,
+        DEFAULT_STAGING_BYTES,
+    );
+    let total_s = start.elapsed().as_secs_f64();
+    assert_eq!(out.len(), voxel_count(dims));
+    eprintln!(
+        "256³ on {}: R16 upload (32 MiB) {:.3} s; copy_test dispatch {:.3} s (GPU timestamps); \
+         upload + dispatch + R32F readback (64 MiB) {:.3} s wall",
+        ctx.adapter().name,
+        upload_s,
+        dispatch_ns * 1e-9,
+        total_s
+    );
+    let log = Arc::clone(ctx.validation_log());
+    drop((volume, staging, ctx));
+    assert_no_validation_messages(&log);
 }

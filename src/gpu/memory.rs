@@ -18,6 +18,14 @@ use super::context::{vk_err, GpuContext, GpuError};
 /// in two slabs, small enough not to matter next to the volume itself.
 pub const DEFAULT_STAGING_BYTES: u64 = 16 << 20;
 
+// Resources are shared across threads together with the context.
+const _: () = {
+    const fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Buffer>();
+    assert_send_sync::<Image3d>();
+    assert_send_sync::<GpuContext>();
+};
+
 /// A Vulkan buffer with its memory. Freed on drop.
 pub struct Buffer {
     ctx: Arc<GpuContext>,
@@ -639,9 +647,11 @@ impl Staging {
         Ok(())
     }
 
-    /// Reads a whole image back (tightly packed, x fastest). The image is
-    /// left in a transfer-source layout; the next `cmd_transition` moves it on.
+    /// Reads a whole image back (tightly packed, x fastest). Afterwards the
+    /// image is back in the layout it had (so descriptors stay valid), unless
+    /// it had none yet (UNDEFINED), in which case it stays a transfer source.
     pub fn readback_image_3d(&mut self, image: &mut Image3d) -> Result<Vec<u8>, GpuError> {
+        let restore = image.state();
         let dims = image.dims();
         let texel = image.format().bytes_per_texel();
         let row_bytes = dims[0] as u64 * texel as u64;
@@ -666,6 +676,9 @@ impl Staging {
                         &[slab.copy_region(dims)],
                     );
                     cmd_transfer_to_host(&ctx, cmd, staging_raw);
+                }
+                if i + 1 == count && restore.layout != vk::ImageLayout::UNDEFINED {
+                    image.cmd_transition(cmd, restore);
                 }
             })?;
             let staging = self.buffer(false, row_bytes)?;

@@ -177,8 +177,16 @@ impl ComputePipeline {
     }
 
     /// Allocates a set and points its bindings at `resources` (in binding
-    /// order; kinds must match the pipeline's bindings).
+    /// order; kinds must match the pipeline's bindings). Sets live as long as
+    /// the pipeline; at most `max_sets` (see [`ComputePipeline::new`]) can be
+    /// created. The resources must outlive every dispatch that uses the set.
     pub fn create_set(&self, resources: &[Descriptor<'_>]) -> Result<vk::DescriptorSet, GpuError> {
+        if self.bindings.is_empty() {
+            return Err(GpuError::LimitExceeded {
+                what: format!("descriptor set for pipeline {:?}", self.name),
+                detail: "the pipeline declares no bindings; dispatch with set None".into(),
+            });
+        }
         let kinds: Vec<_> = resources.iter().map(Descriptor::kind).collect();
         if kinds != self.bindings {
             return Err(GpuError::LimitExceeded {
@@ -248,12 +256,13 @@ impl ComputePipeline {
         Ok(set)
     }
 
-    /// Binds the pipeline and `set`, pushes `push_constants` (exactly the
-    /// declared size) and dispatches `groups` workgroups.
+    /// Binds the pipeline and `set` (required when the pipeline has
+    /// bindings), pushes `push_constants` (exactly the declared size) and
+    /// dispatches `groups` workgroups.
     pub fn cmd_dispatch(
         &self,
         cmd: vk::CommandBuffer,
-        set: vk::DescriptorSet,
+        set: Option<vk::DescriptorSet>,
         push_constants: &[u8],
         groups: [u32; 3],
     ) -> Result<(), GpuError> {
@@ -262,6 +271,16 @@ impl ComputePipeline {
                 what: format!("push constants of pipeline {:?}", self.name),
                 expected: self.push_constant_bytes as usize,
                 actual: push_constants.len(),
+            });
+        }
+        if set.is_none() != self.bindings.is_empty() {
+            return Err(GpuError::LimitExceeded {
+                what: format!("dispatch of pipeline {:?}", self.name),
+                detail: format!(
+                    "descriptor set given: {}, bindings declared: {}",
+                    set.is_some(),
+                    self.bindings.len()
+                ),
             });
         }
         let limit = self.ctx.adapter().max_compute_work_group_count;
@@ -275,14 +294,16 @@ impl ComputePipeline {
         // SAFETY: cmd is recording; all handles belong to this device.
         unsafe {
             device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, self.pipeline);
-            device.cmd_bind_descriptor_sets(
-                cmd,
-                vk::PipelineBindPoint::COMPUTE,
-                self.layout,
-                0,
-                &[set],
-                &[],
-            );
+            if let Some(set) = set {
+                device.cmd_bind_descriptor_sets(
+                    cmd,
+                    vk::PipelineBindPoint::COMPUTE,
+                    self.layout,
+                    0,
+                    &[set],
+                    &[],
+                );
+            }
             if !push_constants.is_empty() {
                 device.cmd_push_constants(
                     cmd,
