@@ -8,6 +8,7 @@
 pub mod classify;
 pub mod cli;
 pub mod features;
+pub mod gpu;
 pub mod paint;
 pub mod progress;
 pub mod volume;
