@@ -5,6 +5,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
+pub mod fastmath;
 pub mod mlp;
 pub mod svm;
 

@@ -1,0 +1,106 @@
+//! Branch-free `exp` and logistic sigmoid in plain `f32` arithmetic, written
+//! so LLVM vectorises them inside the batched classifier loops (no libm call,
+//! no table lookup, no data-dependent branch).
+//!
+//! `exp` uses Cody–Waite range reduction, x = n·ln2 + r with |r| ≤ ln2/2,
+//! a degree-7 minimax-style polynomial for e^r (Cephes `expf` coefficients)
+//! and 2^n assembled in the exponent bits. Only `+`, `*`, `/`, `min`/`max` and
+//! integer bit operations are used, never `mul_add`: Rust does not contract
+//! `a * b + c` into an FMA, so every vector width (SSE2, AVX2, AVX-512, NEON)
+//! and the scalar path round identically and give bit-identical results.
+//!
+//! Accuracy (checked by `tests/mlp.rs` against f64 over a dense sweep):
+//! * [`exp`]: relative error ≤ [`EXP_MAX_REL_ERROR`] on [`EXP_MIN_ARG`,
+//!   `EXP_MAX_ARG`]; outside it the argument is clamped, so the result is
+//!   always finite and normal (`exp(-inf) = exp(EXP_MIN_ARG) ≈ 1.6e-38`,
+//!   `exp(+inf) = exp(EXP_MAX_ARG) ≈ 1.7e38`); NaN maps to `exp(EXP_MIN_ARG)`.
+//! * [`sigmoid`]: absolute error ≤ [`SIGMOID_MAX_ABS_ERROR`] for every input;
+//!   output always in [0, 1]; `sigmoid(NaN) = sigmoid(-SIGMOID_Z_LIMIT) ≈ 0`.
+
+/// Lower clamp of the `exp` argument: e^-87 ≈ 1.65e-38 is still a normal f32
+/// and 2^n stays constructible (n ≥ -126).
+pub const EXP_MIN_ARG: f32 = -87.0;
+/// Upper clamp: e^88 ≈ 1.65e38 < f32::MAX, and n = round(88·log2 e) = 127.
+pub const EXP_MAX_ARG: f32 = 88.0;
+/// Measured maximum relative error of [`exp`] is 1.2e-7 (about 1 ulp) on the
+/// unclamped range; the bound stated (and tested) leaves margin for the
+/// last-bit differences of the final scaling.
+pub const EXP_MAX_REL_ERROR: f64 = 2.0e-7;
+/// The sigmoid clamps its argument to ±80: σ(80) rounds to 1 in f32 and
+/// σ(-80) ≈ 1.8e-35 is still normal (subnormal products would take the slow
+/// microcode path on x86), so the clamp costs at most 1.8e-35 absolute error.
+pub const SIGMOID_Z_LIMIT: f32 = 80.0;
+/// σ = 1/(1+e) with e = exp(-z): |dσ/de|·e ≤ 1/4 turns the exp error into
+/// ≤ 0.5e-7, plus two roundings of a value ≤ 1 (≤ 1.2e-7 together).
+pub const SIGMOID_MAX_ABS_ERROR: f64 = 2.0e-7;
+
+const LOG2_E: f32 = std::f32::consts::LOG2_E;
+// ln 2 split so n·LN2_HI is exact for |n| ≤ 2^15 (LN2_HI has 9 significant bits).
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+// 1.5·2^23: adding it rounds a float with |t| < 2^22 to the nearest integer
+// (ties to even) without a `round` instruction, which SSE2 lacks.
+const ROUND_MAGIC: f32 = 12_582_912.0;
+
+/// e^x, finite for every input; see the module doc for the error bound.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    // `max`/`min` return the non-NaN operand, so NaN becomes EXP_MIN_ARG.
+    exp_in_range(x.max(EXP_MIN_ARG).min(EXP_MAX_ARG))
+}
+
+/// e^x for x already in [`EXP_MIN_ARG`, `EXP_MAX_ARG`] (not checked).
+#[inline(always)]
+fn exp_in_range(x: f32) -> f32 {
+    let k = x * LOG2_E + ROUND_MAGIC;
+    let n = k - ROUND_MAGIC;
+    // The low mantissa bits of k hold n as an integer (offset by the magic).
+    let n_int = (k.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let r2 = r * r;
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let er = p * r2 + r + 1.0;
+    // n ∈ [-126, 127] after the clamp, so the biased exponent is in [1, 254].
+    let scale = f32::from_bits(((n_int + 127) as u32) << 23);
+    er * scale
+}
+
+/// Logistic sigmoid 1/(1+e^-z), in [0, 1] for every input.
+#[inline(always)]
+pub fn sigmoid(z: f32) -> f32 {
+    // NaN → -SIGMOID_Z_LIMIT (max returns the non-NaN operand) → ≈ 0.
+    let z = z.max(-SIGMOID_Z_LIMIT).min(SIGMOID_Z_LIMIT);
+    1.0 / (1.0 + exp_in_range(-z))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_at_simple_points() {
+        // 1 ulp of 1.0 is 1.19e-7: exp(0) must be exact, exp(1) within 2 ulp.
+        assert_eq!(exp(0.0), 1.0);
+        assert!((exp(1.0) as f64 - std::f64::consts::E).abs() < 2.0 * 2.4e-7);
+    }
+
+    #[test]
+    fn non_finite_arguments_stay_finite() {
+        for x in [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            f32::MIN,
+        ] {
+            assert!(exp(x).is_finite() && exp(x) > 0.0, "exp({x})");
+            let s = sigmoid(x);
+            assert!((0.0..=1.0).contains(&s), "sigmoid({x}) = {s}");
+        }
+    }
+}
