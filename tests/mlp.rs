@@ -84,13 +84,26 @@ fn random_net(n_inputs: usize, hidden: usize, scale: f32, seed: u64) -> Mlp {
 
 // ---------------------------------------------------------------- fastmath
 
+type Variant = (&'static str, fn(f32) -> f32);
+const EXP_VARIANTS: [Variant; 2] = [("plain", fastmath::exp), ("fused", fastmath::exp_fused)];
+const SIGMOID_VARIANTS: [Variant; 2] = [
+    ("plain", fastmath::sigmoid),
+    ("fused", fastmath::sigmoid_fused),
+];
+
 #[test]
 fn exp_relative_error_is_within_the_stated_bound() {
+    for (name, exp) in EXP_VARIANTS {
+        exp_error_sweep(name, exp);
+    }
+}
+
+fn exp_error_sweep(name: &str, exp: fn(f32) -> f32) {
     let (lo, hi) = (fastmath::EXP_MIN_ARG, fastmath::EXP_MAX_ARG);
     let mut worst = (0.0f64, 0.0f32);
     let mut check = |x: f32| {
         let want = (x as f64).exp();
-        let got = fastmath::exp(x) as f64;
+        let got = exp(x) as f64;
         let rel = ((got - want) / want).abs();
         if rel > worst.0 {
             worst = (rel, x);
@@ -116,32 +129,43 @@ fn exp_relative_error_is_within_the_stated_bound() {
             check(f32::from_bits((x.to_bits() as i32 + k) as u32));
         }
     }
-    println!("exp: max relative error {:.3e} at x = {}", worst.0, worst.1);
+    println!(
+        "exp ({name}): max relative error {:.3e} at x = {}",
+        worst.0, worst.1
+    );
     assert!(worst.0 <= EXP_MAX_REL_ERROR, "{worst:?}");
 }
 
 #[test]
 fn exp_is_finite_and_clamped_outside_its_range() {
-    let lo = fastmath::exp(fastmath::EXP_MIN_ARG);
-    let hi = fastmath::exp(fastmath::EXP_MAX_ARG);
-    for x in [-1e30f32, -88.5, f32::NEG_INFINITY, f32::MIN, f32::NAN] {
-        assert_eq!(fastmath::exp(x), lo, "exp({x})");
+    for (name, exp) in EXP_VARIANTS {
+        let lo = exp(fastmath::EXP_MIN_ARG);
+        let hi = exp(fastmath::EXP_MAX_ARG);
+        for x in [-1e30f32, -88.5, f32::NEG_INFINITY, f32::MIN, f32::NAN] {
+            assert_eq!(exp(x), lo, "{name} exp({x})");
+        }
+        for x in [1e30f32, 88.5, f32::INFINITY, f32::MAX] {
+            assert_eq!(exp(x), hi, "{name} exp({x})");
+        }
+        assert!(lo.is_normal() && hi.is_finite());
     }
-    for x in [1e30f32, 88.5, f32::INFINITY, f32::MAX] {
-        assert_eq!(fastmath::exp(x), hi, "exp({x})");
-    }
-    assert!(lo.is_normal() && hi.is_finite());
 }
 
 #[test]
 fn sigmoid_absolute_error_is_within_the_stated_bound() {
+    for (name, sigmoid) in SIGMOID_VARIANTS {
+        sigmoid_error_sweep(name, sigmoid);
+    }
+}
+
+fn sigmoid_error_sweep(name: &str, sigmoid: fn(f32) -> f32) {
     let mut worst = (0.0f64, 0.0f32);
     let steps = 1 << 22;
     for i in 0..=steps {
         // [-120, 120] covers both clamps (±80) and well beyond.
         let z = -120.0 + 240.0 * (i as f32 / steps as f32);
         let want = 1.0 / (1.0 + (-(z as f64)).exp());
-        let got = fastmath::sigmoid(z) as f64;
+        let got = sigmoid(z) as f64;
         let err = (got - want).abs();
         if err > worst.0 {
             worst = (err, z);
@@ -149,7 +173,7 @@ fn sigmoid_absolute_error_is_within_the_stated_bound() {
         assert!((0.0..=1.0).contains(&got));
     }
     println!(
-        "sigmoid: max absolute error {:.3e} at z = {}",
+        "sigmoid ({name}): max absolute error {:.3e} at z = {}",
         worst.0, worst.1
     );
     assert!(worst.0 <= SIGMOID_MAX_ABS_ERROR, "{worst:?}");
@@ -212,28 +236,41 @@ fn class_weights_protect_the_minority_class() {
 
 #[test]
 fn train_step_lowers_the_error_and_new_samples_refine() {
-    let set = gaussian_set(100, 4, 6);
-    let mut m = Mlp::new(11, params(8)).unwrap();
+    // XOR needs hundreds of epochs; with a small step (0.002) even a fast,
+    // idle machine has not converged after the first 20 ms calls.
+    let set = xor_set(4000, 6);
+    let slow = MlpParams {
+        learning_rate: 0.002,
+        ..params(8)
+    };
+    let mut m = Mlp::new(2, slow).unwrap();
     let mut errors = Vec::new();
-    for _ in 0..8 {
+    for _ in 0..6 {
         let r = m.train_step(&set, Duration::from_millis(20));
         assert!(r.iterations >= 1 && r.samples == set.len(), "{r:?}");
-        // 20 ms budget; one 500-sample epoch is well under a millisecond, so
-        // 100 ms means the budget was ignored (generous for a loaded CI box).
-        assert!(r.elapsed < Duration::from_millis(100), "{r:?}");
+        // One 4000-sample epoch takes well under 1 ms, so overrunning the
+        // 20 ms budget tenfold means it was ignored (slack for a loaded box).
+        assert!(r.elapsed < Duration::from_millis(200), "{r:?}");
         errors.push(r.error);
     }
     println!("train_step errors: {errors:?}");
-    assert!(errors[0] < 0.25, "first call already learns: {errors:?}");
-    assert!(errors[7] < 0.5 * errors[0], "{errors:?}");
+    // Resumed training keeps descending while it makes progress (the first
+    // calls); at a plateau (~3e-4 for this set) Adam's mini-batch noise moves the
+    // error by ~10 %, so later calls only must not lose ground (25 %).
+    assert!(errors[1] < errors[0] && errors[2] < errors[1], "{errors:?}");
+    let mut best = errors[0];
+    for &e in &errors[1..] {
+        assert!(e <= 1.25 * best, "{errors:?}");
+        best = best.min(e);
+    }
+    assert!(errors[5] < 0.1 * errors[0], "{errors:?}");
 
-    // New paint: more samples of the same problem. The weights must carry
-    // over: a few mini-batches of Adam (step ≤ ~0.01 each) move them little,
-    // while a restart would redraw them (typical |Δw| ≈ 0.5).
+    // New paint: more samples of the same problem. The weights carry over: a
+    // mini-batch of Adam (step ≤ ~0.01) moves them little, a restart would
+    // redraw them (typical |Δw| ≈ 0.5) and bring back a fresh net's error.
     let before = m.parameters().to_vec();
-    let err_before = *errors.last().unwrap();
     let mut bigger = set.clone();
-    let extra = gaussian_set(100, 4, 7);
+    let extra = xor_set(1000, 7);
     bigger.x.extend_from_slice(&extra.x);
     bigger.y.extend_from_slice(&extra.y);
     let r = m.train_step(&bigger, Duration::ZERO);
@@ -243,12 +280,17 @@ fn train_step_lowers_the_error_and_new_samples_refine() {
         .zip(&before)
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
-    println!("after adding samples: {r:?}, max |Δw| {max_change:.2e}");
+    let fresh = Mlp::new(2, params(8))
+        .unwrap()
+        .train_step(&bigger, Duration::ZERO);
+    println!(
+        "after adding samples: {r:?}, max |dw| {max_change:.2e}, fresh net error {:.3}",
+        fresh.error
+    );
     assert!(max_change < 0.05, "{max_change}");
-    // Same distribution: the old weights already fit the new samples.
-    assert!(r.error < 2.0 * err_before + 0.01, "{r:?} vs {err_before}");
+    assert!(r.error < 0.25 * fresh.error, "{r:?} vs fresh {fresh:?}");
     let r2 = m.train_step(&bigger, Duration::from_millis(20));
-    assert!(r2.error <= r.error + 0.01, "{r2:?} vs {r:?}");
+    assert!(r2.error <= r.error * 1.05, "{r2:?} vs {r:?}");
 }
 
 #[test]

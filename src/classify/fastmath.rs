@@ -4,12 +4,15 @@
 //!
 //! `exp` uses Cody–Waite range reduction, x = n·ln2 + r with |r| ≤ ln2/2,
 //! a degree-7 minimax-style polynomial for e^r (Cephes `expf` coefficients)
-//! and 2^n assembled in the exponent bits. Only `+`, `*`, `/`, `min`/`max` and
-//! integer bit operations are used, never `mul_add`: Rust does not contract
-//! `a * b + c` into an FMA, so every vector width (SSE2, AVX2, AVX-512, NEON)
-//! and the scalar path round identically and give bit-identical results.
+//! and 2^n assembled in the exponent bits. Only `+`, `*`, `/`, `min`/`max`,
+//! integer bit operations and (in the `_fused` variants) `mul_add` are used.
+//! Rust never contracts `a * b + c` into an FMA on its own, so each variant
+//! rounds identically at every vector width (SSE2, AVX2, AVX-512, NEON) and
+//! in scalar code: results are bit-identical across paths on one machine.
+//! The plain and fused variants differ from each other in the last bits.
 //!
-//! Accuracy (checked by `tests/mlp.rs` against f64 over a dense sweep):
+//! Accuracy (checked by `tests/mlp.rs` against f64 over a dense sweep; the
+//! same bounds hold for the plain and the fused variants):
 //! * [`exp`]: relative error ≤ [`EXP_MAX_REL_ERROR`] on [`EXP_MIN_ARG`,
 //!   `EXP_MAX_ARG`]; outside it the argument is clamped, so the result is
 //!   always finite and normal (`exp(-inf) = exp(EXP_MIN_ARG) ≈ 1.6e-38`,
@@ -22,17 +25,17 @@
 pub const EXP_MIN_ARG: f32 = -87.0;
 /// Upper clamp: e^88 ≈ 1.65e38 < f32::MAX, and n = round(88·log2 e) = 127.
 pub const EXP_MAX_ARG: f32 = 88.0;
-/// Measured maximum relative error of [`exp`] is 1.2e-7 (about 1 ulp) on the
-/// unclamped range; the bound stated (and tested) leaves margin for the
-/// last-bit differences of the final scaling.
-pub const EXP_MAX_REL_ERROR: f64 = 2.0e-7;
+/// Measured maximum relative error of [`exp`] on the unclamped range is
+/// 8.1e-8 (0.68 ulp at 1.19e-7); the bound stated and tested is 1 ulp.
+pub const EXP_MAX_REL_ERROR: f64 = 1.2e-7;
 /// The sigmoid clamps its argument to ±80: σ(80) rounds to 1 in f32 and
 /// σ(-80) ≈ 1.8e-35 is still normal (subnormal products would take the slow
 /// microcode path on x86), so the clamp costs at most 1.8e-35 absolute error.
 pub const SIGMOID_Z_LIMIT: f32 = 80.0;
 /// σ = 1/(1+e) with e = exp(-z): |dσ/de|·e ≤ 1/4 turns the exp error into
-/// ≤ 0.5e-7, plus two roundings of a value ≤ 1 (≤ 1.2e-7 together).
-pub const SIGMOID_MAX_ABS_ERROR: f64 = 2.0e-7;
+/// ≤ 0.3e-7, plus two roundings of a value ≤ 1 (≤ 1.2e-7 together); measured
+/// 8.9e-8.
+pub const SIGMOID_MAX_ABS_ERROR: f64 = 1.5e-7;
 
 const LOG2_E: f32 = std::f32::consts::LOG2_E;
 // ln 2 split so n·LN2_HI is exact for |n| ≤ 2^15 (LN2_HI has 9 significant bits).
@@ -45,37 +48,90 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 /// e^x, finite for every input; see the module doc for the error bound.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    // `max`/`min` return the non-NaN operand, so NaN becomes EXP_MIN_ARG.
-    exp_in_range(x.max(EXP_MIN_ARG).min(EXP_MAX_ARG))
+    exp_with::<false>(x)
 }
 
-/// e^x for x already in [`EXP_MIN_ARG`, `EXP_MAX_ARG`] (not checked).
+/// [`exp`] with fused multiply-adds (one rounding per step instead of two).
+/// Exact wherever it runs, but without hardware FMA each `mul_add` is a slow
+/// libm call: use it only where [`fma_available`] (the `Mlp` kernels do).
 #[inline(always)]
-fn exp_in_range(x: f32) -> f32 {
-    let k = x * LOG2_E + ROUND_MAGIC;
-    let n = k - ROUND_MAGIC;
-    // The low mantissa bits of k hold n as an integer (offset by the magic).
-    let n_int = (k.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let r2 = r * r;
-    let mut p = 1.987_569_1e-4_f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
-    let er = p * r2 + r + 1.0;
-    // n ∈ [-126, 127] after the clamp, so the biased exponent is in [1, 254].
-    let scale = f32::from_bits(((n_int + 127) as u32) << 23);
-    er * scale
+pub fn exp_fused(x: f32) -> f32 {
+    exp_with::<true>(x)
 }
 
 /// Logistic sigmoid 1/(1+e^-z), in [0, 1] for every input.
 #[inline(always)]
 pub fn sigmoid(z: f32) -> f32 {
+    sigmoid_with::<false>(z)
+}
+
+/// [`sigmoid`] with fused multiply-adds; see [`exp_fused`].
+#[inline(always)]
+pub fn sigmoid_fused(z: f32) -> f32 {
+    sigmoid_with::<true>(z)
+}
+
+/// Whether this CPU has hardware FMA (cached by `std` after the first call).
+pub fn fma_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        true // FMA is part of the AArch64 base ISA.
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        false
+    }
+}
+
+/// `a * b + c`, fused (one rounding) when `FUSED`.
+#[inline(always)]
+pub fn madd<const FUSED: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FUSED {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+// `clamp` would propagate NaN; `max`/`min` map it to a bound.
+#[allow(clippy::manual_clamp)]
+#[inline(always)]
+pub fn exp_with<const FUSED: bool>(x: f32) -> f32 {
+    // `max`/`min` return the non-NaN operand, so NaN becomes EXP_MIN_ARG.
+    exp_in_range::<FUSED>(x.max(EXP_MIN_ARG).min(EXP_MAX_ARG))
+}
+
+/// e^x for x already in [`EXP_MIN_ARG`, `EXP_MAX_ARG`] (not checked).
+#[inline(always)]
+fn exp_in_range<const FUSED: bool>(x: f32) -> f32 {
+    let k = madd::<FUSED>(x, LOG2_E, ROUND_MAGIC);
+    let n = k - ROUND_MAGIC;
+    // The low mantissa bits of k hold n as an integer (offset by the magic).
+    let n_int = (k.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
+    let r = madd::<FUSED>(-n, LN2_LO, madd::<FUSED>(-n, LN2_HI, x));
+    let r2 = r * r;
+    let mut p = 1.987_569_1e-4_f32;
+    p = madd::<FUSED>(p, r, 1.398_199_9e-3);
+    p = madd::<FUSED>(p, r, 8.333_452e-3);
+    p = madd::<FUSED>(p, r, 4.166_579_6e-2);
+    p = madd::<FUSED>(p, r, 1.666_666_5e-1);
+    p = madd::<FUSED>(p, r, 0.5); // Cephes: 5.0000001201e-1, which is 0.5 in f32
+    let er = madd::<FUSED>(p, r2, r) + 1.0;
+    // n ∈ [-126, 127] after the clamp, so the biased exponent is in [1, 254].
+    let scale = f32::from_bits(((n_int + 127) as u32) << 23);
+    er * scale
+}
+
+#[allow(clippy::manual_clamp)] // NaN handling, as in `exp_with`
+#[inline(always)]
+pub fn sigmoid_with<const FUSED: bool>(z: f32) -> f32 {
     // NaN → -SIGMOID_Z_LIMIT (max returns the non-NaN operand) → ≈ 0.
     let z = z.max(-SIGMOID_Z_LIMIT).min(SIGMOID_Z_LIMIT);
-    1.0 / (1.0 + exp_in_range(-z))
+    1.0 / (1.0 + exp_in_range::<FUSED>(-z))
 }
 
 #[cfg(test)]
