@@ -610,3 +610,11 @@ fn bad_sets_and_params_are_errors_not_panics() {
         assert!(Mlp::new(3, bad.clone()).is_err(), "{bad:?}");
     }
 }
+
+#[test]
+#[should_panic(expected = "predict_soa")]
+fn predict_soa_rejects_short_buffers() {
+    let m = random_net(11, 8, 1.0, 20);
+    let mut out = vec![0.0; 10];
+    m.predict_soa(&[0.0; 11 * 9], 10, &mut out);
+}

@@ -846,11 +846,11 @@ fn n_params(n_inputs: usize, hidden: usize) -> usize {
 }
 
 fn check_soa(n_inputs: usize, x: &[f32], n: usize, out: &[f32]) {
+    let need = n_inputs.checked_mul(n);
     assert!(
-        x.len() >= n_inputs * n && out.len() >= n,
-        "predict_soa: {} inputs × {n} voxels need {} values and {n} outputs, got {} and {}",
-        n_inputs,
-        n_inputs * n,
+        need.is_some_and(|need| x.len() >= need) && out.len() >= n,
+        "predict_soa: {n_inputs} inputs × {n} voxels need {need:?} values and {n} outputs, \
+         got {} and {}",
         x.len(),
         out.len()
     );
