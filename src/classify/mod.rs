@@ -6,6 +6,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 pub mod apply;
+pub mod fastmath;
 pub mod metrics;
 pub mod mlp;
 pub mod model;
