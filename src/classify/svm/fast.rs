@@ -1,0 +1,314 @@
+//! Fast batched RBF decision over feature-major (SoA) voxels, plus the small
+//! vectorisable `exp2` it needs.
+//!
+//! Layout: lanes are voxels (16 per block, contiguous in the SoA input), and
+//! each pass over the features updates 4 support vectors at once, so one load
+//! of a voxel row feeds 4 FMAs (register blocking). The distance uses the
+//! expanded form with everything folded into base-2 exponents:
+//! log2 K(x, s) = −γ log2(e) (‖x'‖² + ‖s'‖² − 2 x'·s') where x' = x − c and
+//! s' = s − c are taken relative to the support-vector centroid c (smaller
+//! norms, less cancellation in f32). The exponent is clamped at 0 so a
+//! rounding-negative distance can never give K > 1.
+//!
+//! Accuracy: f32 throughout; the exponent carries an absolute rounding error of
+//! about 4 ε_f32 · γ · (‖x'‖² + ‖s'‖²), so for normalised features and
+//! moderate γ the decision agrees with the f64 reference to ~1e-5 relative.
+//! For extreme γ (≫ 1/‖x'‖²) only finiteness is guaranteed; the f64
+//! [`super::SvmModel::decision_one`] is the reference.
+
+use multiversion::multiversion;
+use multiversion::target::target_cfg_f;
+use rayon::prelude::*;
+
+/// Voxels per register block.
+const W: usize = 16;
+/// Support vectors per register block.
+const SB: usize = 4;
+/// Voxels per rayon task (a multiple of `W`).
+const CHUNK: usize = 4096;
+
+// ---------------------------------------------------------------------------
+// fastmath (private to the SVM for now; the lead may move it to a shared
+// module). exp2 for non-positive arguments.
+// ---------------------------------------------------------------------------
+
+/// 1.5 · 2²³: adding it rounds an f32 in (−2²², 2²²) to the nearest integer
+/// (ties to even) and leaves that integer in the low mantissa bits.
+const ROUND_MAGIC: f32 = 12_582_912.0;
+/// Below this the result is flushed to exactly 0 (avoids subnormals, which
+/// are slow on some CPUs; 2⁻¹²⁵ ≈ 2.4e-38 is negligible next to any kernel sum).
+const EXP2_MIN_ARG: f32 = -125.0;
+
+/// 2^x for x ≤ 0 (positive x is not supported; callers clamp). Maximum
+/// relative error 3e-7 over [−125, 0] (measured in the test below, against
+/// f64); 0 for x < −125; NaN in, NaN out. Range reduction x = n + r with
+/// n = round(x), |r| ≤ ½, then 2^r from the degree-6 minimax polynomial of
+/// Moshier's Cephes `exp2f`, and 2^n built from the exponent bits.
+#[inline(always)]
+pub(crate) fn exp2_nonpos(x: f32) -> f32 {
+    let xc = if x < EXP2_MIN_ARG { EXP2_MIN_ARG } else { x };
+    let t = xc + ROUND_MAGIC;
+    let n_int = (t.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
+    let r = xc - (t - ROUND_MAGIC);
+    let p = 1.535_336_2e-4_f32;
+    let p = p * r + 1.339_887_4e-3;
+    let p = p * r + 9.618_437_4e-3;
+    let p = p * r + 5.550_332_5e-2;
+    let p = p * r + 2.402_264_8e-1;
+    let p = p * r + 6.931_472e-1;
+    let p = p * r + 1.0;
+    let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
+    if x < EXP2_MIN_ARG {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// Next f32 above 0.5 and next below it: a positive decision must map to a
+/// certainty strictly above 0.5 even when the logistic rounds to 0.5.
+/// (ulp(0.5) = ε/2 above, ε/4 below, with ε = `f32::EPSILON` = 2⁻²³.)
+pub(crate) const HALF_UP: f32 = 0.5 + f32::EPSILON / 2.0;
+pub(crate) const HALF_DOWN: f32 = 0.5 - f32::EPSILON / 4.0;
+
+/// Logistic certainty 1/(1 + exp(−slope·f)) in f32 with the sign guarantee
+/// (certainty > 0.5 ⇔ f > 0, = 0.5 ⇔ f = 0) and NaN mapped to 0.
+#[inline(always)]
+fn certainty_f32(f: f32, slope_log2e: f32) -> f32 {
+    let t = f * slope_log2e;
+    let neg_abs = if t > 0.0 { -t } else { t };
+    let e = exp2_nonpos(neg_abs);
+    let inv = 1.0 / (1.0 + e);
+    let pos = if inv > HALF_UP { inv } else { HALF_UP };
+    let neg_v = e * inv;
+    let neg = if neg_v < HALF_DOWN { neg_v } else { HALF_DOWN };
+    if f > 0.0 {
+        pos
+    } else if f < 0.0 {
+        neg
+    } else if f == 0.0 {
+        0.5
+    } else {
+        0.0
+    }
+}
+
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// Support vectors pre-scaled and blocked for [`decide_chunk`].
+#[derive(Debug, Clone, Default)]
+pub(crate) struct FastDecision {
+    n_features: usize,
+    n_blocks: usize,
+    /// Support-vector centroid, `n_features`.
+    center: Vec<f32>,
+    /// Block-major: block b, feature f, lane k at `(b·nf + f)·SB + k`; holds
+    /// 2γ log2(e) (s − c), zero for padding.
+    sv: Vec<f32>,
+    /// −γ log2(e) ‖s − c‖² per (padded) support vector.
+    sv_const: Vec<f32>,
+    /// α_i y_i per (padded) support vector; 0 for padding.
+    coef: Vec<f32>,
+    neg_gamma_log2e: f32,
+    bias: f32,
+}
+
+impl FastDecision {
+    pub(crate) fn new(
+        n_features: usize,
+        support_vectors: &[f32],
+        dual_coef: &[f64],
+        gamma: f64,
+        bias: f64,
+    ) -> FastDecision {
+        let nf = n_features;
+        let n_sv = dual_coef.len();
+        let n_blocks = n_sv.div_ceil(SB);
+        let mut center = vec![0.0f64; nf];
+        for row in support_vectors.chunks_exact(nf.max(1)) {
+            for (c, &v) in center.iter_mut().zip(row) {
+                *c += f64::from(v);
+            }
+        }
+        for c in &mut center {
+            *c /= n_sv.max(1) as f64;
+        }
+        let log2e = std::f64::consts::LOG2_E;
+        let mut sv = vec![0.0f32; n_blocks * nf * SB];
+        let mut sv_const = vec![0.0f32; n_blocks * SB];
+        let mut coef = vec![0.0f32; n_blocks * SB];
+        for (i, row) in support_vectors.chunks_exact(nf.max(1)).enumerate() {
+            let (b, k) = (i / SB, i % SB);
+            let mut sq = 0.0f64;
+            for (f, (&v, &c)) in row.iter().zip(&center).enumerate() {
+                let d = f64::from(v) - c;
+                sq += d * d;
+                sv[(b * nf + f) * SB + k] = (2.0 * gamma * log2e * d) as f32;
+            }
+            sv_const[i] = (-gamma * log2e * sq) as f32;
+            coef[i] = dual_coef[i] as f32;
+        }
+        FastDecision {
+            n_features: nf,
+            n_blocks,
+            center: center.iter().map(|&c| c as f32).collect(),
+            sv,
+            sv_const,
+            coef,
+            neg_gamma_log2e: (-gamma * log2e) as f32,
+            bias: bias as f32,
+        }
+    }
+
+    /// Decision values (`slope = None`) or certainties for `n` SoA voxels.
+    /// Callers check `x.len() ≥ n_features · n` and `out.len() ≥ n`.
+    pub(crate) fn run(&self, x: &[f32], n: usize, out: &mut [f32], slope: Option<f64>) {
+        let map = slope.map(|s| (s * std::f64::consts::LOG2_E) as f32);
+        out[..n]
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, o)| decide_chunk(self, x, n, c * CHUNK, o, map));
+    }
+}
+
+/// Sum over all support vectors for one block of `W` centred voxels
+/// (`xb[f·W + l]`), starting from the per-voxel exponent term `kx`.
+#[inline(always)]
+fn block_sum<const FMA: bool>(fd: &FastDecision, xb: &[[f32; W]], kx: &[f32; W]) -> [f32; W] {
+    let nf = fd.n_features;
+    let mut sum = [0.0f32; W];
+    let (sv_blocks, _) = fd.sv.as_chunks::<SB>();
+    let (ks_blocks, _) = fd.sv_const.as_chunks::<SB>();
+    let (cf_blocks, _) = fd.coef.as_chunks::<SB>();
+    for b in 0..fd.n_blocks {
+        let svb = &sv_blocks[b * nf..(b + 1) * nf];
+        let ks = &ks_blocks[b];
+        let mut acc = [[0.0f32; W]; SB];
+        for k in 0..SB {
+            for l in 0..W {
+                acc[k][l] = kx[l] + ks[k];
+            }
+        }
+        for (xf, s) in xb.iter().zip(svb) {
+            for k in 0..SB {
+                for l in 0..W {
+                    acc[k][l] = madd::<FMA>(xf[l], s[k], acc[k][l]);
+                }
+            }
+        }
+        let cf = &cf_blocks[b];
+        for k in 0..SB {
+            for l in 0..W {
+                // Guard: a distance that rounds negative must not give K > 1.
+                let a = if acc[k][l] > 0.0 { 0.0 } else { acc[k][l] };
+                sum[l] = madd::<FMA>(cf[k], exp2_nonpos(a), sum[l]);
+            }
+        }
+    }
+    sum
+}
+
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "x86_64+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "aarch64+neon",
+))]
+fn decide_chunk(
+    fd: &FastDecision,
+    x: &[f32],
+    n: usize,
+    start: usize,
+    out: &mut [f32],
+    slope_log2e: Option<f32>,
+) {
+    const FMA: bool = target_cfg_f!(any(target_feature = "fma", target_feature = "neon"));
+    let nf = fd.n_features;
+    let mut xb = vec![[0.0f32; W]; nf];
+    for (blk, ob) in out.chunks_mut(W).enumerate() {
+        let i0 = start + blk * W;
+        let m = ob.len();
+        let mut kx = [0.0f32; W];
+        for (f, xf) in xb.iter_mut().enumerate() {
+            let src = &x[f * n + i0..f * n + i0 + m];
+            let c = fd.center[f];
+            for l in 0..W {
+                let v = if l < m { src[l] - c } else { 0.0 };
+                xf[l] = v;
+                kx[l] = madd::<FMA>(v, v, kx[l]);
+            }
+        }
+        for v in &mut kx {
+            *v *= fd.neg_gamma_log2e;
+        }
+        let sum = block_sum::<FMA>(fd, &xb, &kx);
+        for (l, o) in ob.iter_mut().enumerate() {
+            let f = sum[l] + fd.bias;
+            *o = match slope_log2e {
+                Some(s) => certainty_f32(f, s),
+                None => f,
+            };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp2_relative_error_bound() {
+        // Dense sweep of [−125, 0] plus the reduction boundaries ±½ around
+        // every integer; the documented bound is 3e-7 (≈ 2.5 ulp).
+        let mut worst = 0.0f64;
+        let mut k = 0u32;
+        while k <= 2_000_000 {
+            let x = -125.0 * (k as f32) / 2_000_000.0;
+            let got = f64::from(exp2_nonpos(x));
+            let want = f64::from(x).exp2();
+            worst = worst.max(((got - want) / want).abs());
+            k += 1;
+        }
+        for n in 0..125 {
+            for d in [-0.5f32, -0.499_999_97, 0.499_999_97, 0.5] {
+                let x = -(n as f32) + d;
+                if x <= 0.0 && x >= -125.0 {
+                    let want = f64::from(x).exp2();
+                    let got = f64::from(exp2_nonpos(x));
+                    worst = worst.max(((got - want) / want).abs());
+                }
+            }
+        }
+        assert!(worst < 3e-7, "max relative error {worst:e}");
+        assert_eq!(exp2_nonpos(0.0), 1.0);
+        assert_eq!(exp2_nonpos(-126.0), 0.0);
+        assert_eq!(exp2_nonpos(f32::NEG_INFINITY), 0.0);
+        assert!(exp2_nonpos(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn certainty_sign_and_saturation() {
+        for &f in &[1e-30f32, 1e-8, 0.3, 50.0, 1e30, f32::INFINITY] {
+            assert!(certainty_f32(f, 1.0) > 0.5, "f={f}");
+            assert!(certainty_f32(-f, 1.0) < 0.5, "f={f}");
+            assert!((0.0..=1.0).contains(&certainty_f32(f, 1.0)));
+        }
+        assert_eq!(certainty_f32(0.0, 1.0), 0.5);
+        assert_eq!(certainty_f32(f32::NAN, 1.0), 0.0);
+        assert_eq!(certainty_f32(1e30, 1.0), 1.0);
+        assert_eq!(certainty_f32(-1e30, 1.0), 0.0);
+        // Matches the f64 logistic to 1e-6 absolute.
+        for i in -100..=100 {
+            let f = i as f32 * 0.1;
+            let want = 1.0 / (1.0 + (-(f64::from(f)) * 1.7).exp());
+            let got = certainty_f32(f, (1.7 * std::f64::consts::LOG2_E) as f32);
+            assert!((f64::from(got) - want).abs() < 1e-6, "f={f}");
+        }
+    }
+}

@@ -1,0 +1,463 @@
+//! SMO solver for the C-SVC dual with an RBF kernel, following the
+//! decomposition method of libsvm (Chang & Lin): second-order working-set
+//! selection (WSS2, Fan, Chen & Lin, JMLR 2005), an LRU cache of kernel
+//! columns, and libsvm's rule for the offset ρ.
+//!
+//! Dual problem (y ∈ {−1, +1}, Q_ij = y_i y_j K_ij):
+//! min ½ αᵀQα − eᵀα  s.t.  yᵀα = 0,  0 ≤ α_i ≤ C.
+//! The solver keeps the gradient G = Qα − e for every sample (no shrinking),
+//! so the training decision values come for free at the end:
+//! f(x_i) = y_i (G_i + 1) − ρ.
+
+use std::time::Instant;
+
+/// libsvm's guard for non-positive curvature (duplicate samples with opposite
+/// labels give a quadratic coefficient of exactly 0).
+const TAU: f64 = 1e-12;
+
+/// How often (in iterations) the deadline is checked; `Instant::now` is cheap
+/// but not free compared with one SMO step on a few dozen samples.
+const DEADLINE_CHECK_EVERY: usize = 256;
+
+/// RBF kernel over row-major `f32` samples, computed in `f64` with the
+/// expanded form ‖a‖² + ‖b‖² − 2a·b (squared norms precomputed), clamped at 0.
+pub(crate) struct RbfKernel<'a> {
+    x: &'a [f32],
+    n_features: usize,
+    sq_norm: Vec<f64>,
+    gamma: f64,
+}
+
+impl<'a> RbfKernel<'a> {
+    pub(crate) fn new(x: &'a [f32], n_features: usize, gamma: f64) -> RbfKernel<'a> {
+        let sq_norm = x
+            .chunks_exact(n_features.max(1))
+            .map(|r| r.iter().map(|&v| f64::from(v) * f64::from(v)).sum())
+            .collect();
+        RbfKernel {
+            x,
+            n_features,
+            sq_norm,
+            gamma,
+        }
+    }
+
+    fn row(&self, i: usize) -> &[f32] {
+        &self.x[i * self.n_features..(i + 1) * self.n_features]
+    }
+
+    pub(crate) fn eval(&self, i: usize, j: usize) -> f64 {
+        let dot: f64 = self
+            .row(i)
+            .iter()
+            .zip(self.row(j))
+            .map(|(&a, &b)| f64::from(a) * f64::from(b))
+            .sum();
+        let d2 = (self.sq_norm[i] + self.sq_norm[j] - 2.0 * dot).max(0.0);
+        (-self.gamma * d2).exp()
+    }
+
+    /// Column `i` of Q: `out[j] = y_i y_j K(x_i, x_j)`.
+    fn q_column(&self, i: usize, y: &[f64], out: &mut [f32]) {
+        let yi = y[i];
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = (yi * y[j] * self.eval(i, j)) as f32;
+        }
+    }
+}
+
+/// LRU cache of Q columns under a byte budget (always room for two columns:
+/// one SMO step needs columns i and j at the same time).
+struct ColumnCache {
+    len: usize,
+    max_cols: usize,
+    cols: Vec<Option<Box<[f32]>>>,
+    // Intrusive doubly linked LRU list over sample indices; head = most recent.
+    prev: Vec<usize>,
+    next: Vec<usize>,
+    head: usize,
+    tail: usize,
+    n_cached: usize,
+    hits: u64,
+    misses: u64,
+}
+
+const NIL: usize = usize::MAX;
+
+impl ColumnCache {
+    fn new(len: usize, budget_bytes: usize) -> ColumnCache {
+        let col_bytes = (len * std::mem::size_of::<f32>()).max(1);
+        let max_cols = (budget_bytes / col_bytes).clamp(2, len.max(2));
+        ColumnCache {
+            len,
+            max_cols,
+            cols: (0..len).map(|_| None).collect(),
+            prev: vec![NIL; len],
+            next: vec![NIL; len],
+            head: NIL,
+            tail: NIL,
+            n_cached: 0,
+            hits: 0,
+            misses: 0,
+        }
+    }
+
+    fn unlink(&mut self, i: usize) {
+        let (p, n) = (self.prev[i], self.next[i]);
+        if p != NIL {
+            self.next[p] = n;
+        } else {
+            self.head = n;
+        }
+        if n != NIL {
+            self.prev[n] = p;
+        } else {
+            self.tail = p;
+        }
+        self.prev[i] = NIL;
+        self.next[i] = NIL;
+    }
+
+    fn push_front(&mut self, i: usize) {
+        self.prev[i] = NIL;
+        self.next[i] = self.head;
+        if self.head != NIL {
+            self.prev[self.head] = i;
+        }
+        self.head = i;
+        if self.tail == NIL {
+            self.tail = i;
+        }
+    }
+
+    /// Makes column `i` resident (computing it on a miss), never evicting
+    /// `pinned`.
+    fn ensure(&mut self, i: usize, pinned: usize, compute: impl FnOnce(&mut [f32])) {
+        if self.cols[i].is_some() {
+            self.hits += 1;
+            self.unlink(i);
+            self.push_front(i);
+            return;
+        }
+        self.misses += 1;
+        let mut buf = None;
+        if self.n_cached >= self.max_cols {
+            let mut victim = self.tail;
+            if victim == pinned {
+                victim = self.prev[victim];
+            }
+            if victim != NIL {
+                self.unlink(victim);
+                buf = self.cols[victim].take();
+                self.n_cached -= 1;
+            }
+        }
+        let mut col = buf.unwrap_or_else(|| vec![0.0; self.len].into_boxed_slice());
+        compute(&mut col);
+        self.cols[i] = Some(col);
+        self.n_cached += 1;
+        self.push_front(i);
+    }
+
+    fn get(&self, i: usize) -> &[f32] {
+        self.cols[i].as_deref().unwrap_or(&[])
+    }
+}
+
+pub(crate) struct SmoConfig {
+    pub c: f64,
+    pub eps: f64,
+    pub max_iter: usize,
+    pub cache_bytes: usize,
+    pub deadline: Option<Instant>,
+}
+
+/// Why the solver stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Stop {
+    /// Maximal violating pair below `eps` (libsvm's stopping rule).
+    Converged,
+    MaxIter,
+    Deadline,
+}
+
+pub(crate) struct SmoSolution {
+    pub alpha: Vec<f64>,
+    /// Offset: decision f(x) = Σ α_i y_i K(x_i, x) − ρ.
+    pub rho: f64,
+    /// f(x_i) on the training samples.
+    pub train_decision: Vec<f64>,
+    pub iterations: usize,
+    pub stop: Stop,
+    pub cache_hits: u64,
+    pub cache_misses: u64,
+}
+
+/// Solves the C-SVC dual. `y` holds ±1; `init_alpha`, when given, must be
+/// feasible (0 ≤ α ≤ C, yᵀα = 0) and warm-starts the solver.
+pub(crate) fn solve(
+    kernel: &RbfKernel<'_>,
+    y: &[f64],
+    init_alpha: Option<&[f64]>,
+    cfg: &SmoConfig,
+) -> SmoSolution {
+    let l = y.len();
+    let c = cfg.c;
+    let mut alpha = match init_alpha {
+        Some(a) if a.len() == l => a.iter().map(|&v| v.clamp(0.0, c)).collect(),
+        _ => vec![0.0; l],
+    };
+    let mut cache = ColumnCache::new(l, cfg.cache_bytes);
+    let mut grad = vec![-1.0f64; l];
+    for j in 0..l {
+        if alpha[j] > 0.0 {
+            cache.ensure(j, NIL, |out| kernel.q_column(j, y, out));
+            let (aj, col) = (alpha[j], cache.get(j));
+            for (g, &q) in grad.iter_mut().zip(col) {
+                *g += aj * f64::from(q);
+            }
+        }
+    }
+
+    let is_upper = |a: f64| a >= c;
+    let is_lower = |a: f64| a <= 0.0;
+
+    let mut iterations = 0usize;
+    let stop = loop {
+        if iterations >= cfg.max_iter {
+            break Stop::MaxIter;
+        }
+        if iterations % DEADLINE_CHECK_EVERY == 0 {
+            if let Some(d) = cfg.deadline {
+                if Instant::now() >= d {
+                    break Stop::Deadline;
+                }
+            }
+        }
+
+        // WSS2, first index: maximal violation among I_up.
+        let mut gmax = f64::NEG_INFINITY;
+        let mut i_sel = NIL;
+        for t in 0..l {
+            if y[t] > 0.0 {
+                if !is_upper(alpha[t]) && -grad[t] >= gmax {
+                    gmax = -grad[t];
+                    i_sel = t;
+                }
+            } else if !is_lower(alpha[t]) && grad[t] >= gmax {
+                gmax = grad[t];
+                i_sel = t;
+            }
+        }
+        if i_sel == NIL {
+            break Stop::Converged;
+        }
+        let i = i_sel;
+        cache.ensure(i, NIL, |out| kernel.q_column(i, y, out));
+
+        // Second index: the largest decrease of the objective under a
+        // second-order model, among I_low.
+        let mut gmax2 = f64::NEG_INFINITY;
+        let mut j_sel = NIL;
+        let mut obj_diff_min = f64::INFINITY;
+        {
+            let q_i = cache.get(i);
+            let yi = y[i];
+            for j in 0..l {
+                let (viol, quad) = if y[j] > 0.0 {
+                    if is_lower(alpha[j]) {
+                        continue;
+                    }
+                    gmax2 = gmax2.max(grad[j]);
+                    (gmax + grad[j], 2.0 - 2.0 * yi * f64::from(q_i[j]))
+                } else {
+                    if is_upper(alpha[j]) {
+                        continue;
+                    }
+                    gmax2 = gmax2.max(-grad[j]);
+                    (gmax - grad[j], 2.0 + 2.0 * yi * f64::from(q_i[j]))
+                };
+                if viol > 0.0 {
+                    let obj_diff = -(viol * viol) / if quad > 0.0 { quad } else { TAU };
+                    if obj_diff <= obj_diff_min {
+                        obj_diff_min = obj_diff;
+                        j_sel = j;
+                    }
+                }
+            }
+        }
+        if gmax + gmax2 < cfg.eps || j_sel == NIL {
+            break Stop::Converged;
+        }
+        let j = j_sel;
+        cache.ensure(j, i, |out| kernel.q_column(j, y, out));
+        iterations += 1;
+
+        // Analytic two-variable update with clipping to the box (libsvm).
+        let q_ij = f64::from(cache.get(i)[j]);
+        let (old_ai, old_aj) = (alpha[i], alpha[j]);
+        let (mut ai, mut aj) = (old_ai, old_aj);
+        if y[i] != y[j] {
+            let quad = (2.0 + 2.0 * q_ij).max(TAU);
+            let delta = (-grad[i] - grad[j]) / quad;
+            let diff = ai - aj;
+            ai += delta;
+            aj += delta;
+            if diff > 0.0 {
+                if aj < 0.0 {
+                    aj = 0.0;
+                    ai = diff;
+                }
+            } else if ai < 0.0 {
+                ai = 0.0;
+                aj = -diff;
+            }
+            if diff > 0.0 {
+                if ai > c {
+                    ai = c;
+                    aj = c - diff;
+                }
+            } else if aj > c {
+                aj = c;
+                ai = c + diff;
+            }
+        } else {
+            let quad = (2.0 - 2.0 * q_ij).max(TAU);
+            let delta = (grad[i] - grad[j]) / quad;
+            let sum = ai + aj;
+            ai -= delta;
+            aj += delta;
+            if sum > c {
+                if ai > c {
+                    ai = c;
+                    aj = sum - c;
+                }
+            } else if aj < 0.0 {
+                aj = 0.0;
+                ai = sum;
+            }
+            if sum > c {
+                if aj > c {
+                    aj = c;
+                    ai = sum - c;
+                }
+            } else if ai < 0.0 {
+                ai = 0.0;
+                aj = sum;
+            }
+        }
+        alpha[i] = ai;
+        alpha[j] = aj;
+        let (d_i, d_j) = (ai - old_ai, aj - old_aj);
+        let (q_i, q_j) = (cache.get(i), cache.get(j));
+        for ((g, &qi), &qj) in grad.iter_mut().zip(q_i).zip(q_j) {
+            *g += f64::from(qi) * d_i + f64::from(qj) * d_j;
+        }
+    };
+
+    let rho = compute_rho(&alpha, &grad, y, c);
+    let train_decision = (0..l).map(|t| y[t] * (grad[t] + 1.0) - rho).collect();
+    SmoSolution {
+        alpha,
+        rho,
+        train_decision,
+        iterations,
+        stop,
+        cache_hits: cache.hits,
+        cache_misses: cache.misses,
+    }
+}
+
+/// libsvm's ρ: the mean of y_i G_i over free α, else the midpoint of the
+/// feasible interval given by the bounded ones.
+fn compute_rho(alpha: &[f64], grad: &[f64], y: &[f64], c: f64) -> f64 {
+    let (mut ub, mut lb) = (f64::INFINITY, f64::NEG_INFINITY);
+    let (mut n_free, mut sum_free) = (0usize, 0.0f64);
+    for t in 0..alpha.len() {
+        let yg = y[t] * grad[t];
+        if alpha[t] >= c {
+            if y[t] < 0.0 {
+                ub = ub.min(yg);
+            } else {
+                lb = lb.max(yg);
+            }
+        } else if alpha[t] <= 0.0 {
+            if y[t] > 0.0 {
+                ub = ub.min(yg);
+            } else {
+                lb = lb.max(yg);
+            }
+        } else {
+            n_free += 1;
+            sum_free += yg;
+        }
+    }
+    if n_free > 0 {
+        sum_free / n_free as f64
+    } else if ub.is_finite() && lb.is_finite() {
+        (ub + lb) / 2.0
+    } else if ub.is_finite() {
+        ub
+    } else if lb.is_finite() {
+        lb
+    } else {
+        0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cache_keeps_pinned_and_evicts_lru() {
+        // Budget for exactly 2 columns of 3 floats.
+        let mut cache = ColumnCache::new(3, 2 * 3 * 4);
+        let mut computed = Vec::new();
+        for &(i, pin) in &[(0, NIL), (1, 0), (0, NIL), (2, 0), (1, NIL)] {
+            cache.ensure(i, pin, |out| {
+                computed.push(i);
+                out.fill(i as f32);
+            });
+            assert_eq!(cache.get(i), &[i as f32; 3]);
+        }
+        // 0 and 1 computed; 0 hit; 2 evicts 1 (LRU, 0 pinned); 1 recomputed.
+        assert_eq!(computed, vec![0, 1, 2, 1]);
+        assert_eq!(cache.hits, 1);
+    }
+
+    #[test]
+    fn kkt_conditions_hold_at_convergence() {
+        // Two overlapping 1-D classes: some α at C, some free.
+        let x: Vec<f32> = (0..30).map(|i| (i as f32) * 0.1).collect();
+        let y: Vec<f64> = (0..30)
+            .map(|i| if (i * 7919) % 30 < 15 + i / 3 { 1.0 } else { -1.0 })
+            .collect();
+        let kernel = RbfKernel::new(&x, 1, 2.0);
+        let cfg = SmoConfig {
+            c: 1.0,
+            eps: 1e-3,
+            max_iter: 100_000,
+            cache_bytes: 1 << 20,
+            deadline: None,
+        };
+        let sol = solve(&kernel, &y, None, &cfg);
+        assert_eq!(sol.stop, Stop::Converged);
+        let sum: f64 = sol.alpha.iter().zip(&y).map(|(a, y)| a * y).sum();
+        // yᵀα = 0 is kept exactly by the pairwise updates, up to rounding.
+        assert!(sum.abs() < 1e-9, "yᵀα = {sum}");
+        // KKT with the libsvm tolerance: y f ≥ 1 − eps at α = 0,
+        // y f ≤ 1 + eps at α = C, |y f − 1| ≤ eps when free.
+        for t in 0..30 {
+            let m = y[t] * sol.train_decision[t];
+            let a = sol.alpha[t];
+            if a <= 0.0 {
+                assert!(m >= 1.0 - 1e-3, "t={t} α=0 margin {m}");
+            } else if a >= cfg.c {
+                assert!(m <= 1.0 + 1e-3, "t={t} α=C margin {m}");
+            } else {
+                assert!((m - 1.0).abs() <= 1e-3, "t={t} free margin {m}");
+            }
+        }
+    }
+}
