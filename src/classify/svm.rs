@@ -40,7 +40,9 @@ pub enum SvmError {
     InvalidParam { name: &'static str, value: f64 },
     #[error("training set has {got} features per sample, the classifier expects {expected}")]
     FeatureMismatch { expected: usize, got: usize },
-    #[error("training set is inconsistent: {x_len} feature values for {n} samples of {n_features}")]
+    #[error(
+        "training set is inconsistent: {x_len} feature values for {n} samples of {n_features}"
+    )]
     BadTrainingSet {
         x_len: usize,
         n: usize,
@@ -200,7 +202,10 @@ impl TryFrom<SvmModelData> for SvmModel {
             return bad(format!("gamma {} is not finite and > 0", d.gamma));
         }
         if !(d.platt_slope.is_finite() && d.platt_slope > 0.0) {
-            return bad(format!("Platt slope {} is not finite and > 0", d.platt_slope));
+            return bad(format!(
+                "Platt slope {} is not finite and > 0",
+                d.platt_slope
+            ));
         }
         if !d.bias.is_finite()
             || d.dual_coef.iter().any(|c| !c.is_finite())

@@ -46,17 +46,23 @@ const EXP2_MIN_ARG: f32 = -125.0;
 /// Moshier's Cephes `exp2f`, and 2^n built from the exponent bits.
 #[inline(always)]
 pub(crate) fn exp2_nonpos(x: f32) -> f32 {
+    exp2_nonpos_impl::<false>(x)
+}
+
+/// [`exp2_nonpos`] with the polynomial in fused multiply-adds when `FMA`.
+#[inline(always)]
+fn exp2_nonpos_impl<const FMA: bool>(x: f32) -> f32 {
     let xc = if x < EXP2_MIN_ARG { EXP2_MIN_ARG } else { x };
     let t = xc + ROUND_MAGIC;
     let n_int = (t.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
     let r = xc - (t - ROUND_MAGIC);
     let p = 1.535_336_2e-4_f32;
-    let p = p * r + 1.339_887_4e-3;
-    let p = p * r + 9.618_437_4e-3;
-    let p = p * r + 5.550_332_5e-2;
-    let p = p * r + 2.402_264_8e-1;
-    let p = p * r + 6.931_472e-1;
-    let p = p * r + 1.0;
+    let p = madd::<FMA>(p, r, 1.339_887_4e-3);
+    let p = madd::<FMA>(p, r, 9.618_437_4e-3);
+    let p = madd::<FMA>(p, r, 5.550_332_5e-2);
+    let p = madd::<FMA>(p, r, 2.402_264_8e-1);
+    let p = madd::<FMA>(p, r, 6.931_472e-1);
+    let p = madd::<FMA>(p, r, 1.0);
     let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
     if x < EXP2_MIN_ARG {
         0.0
@@ -75,9 +81,14 @@ pub(crate) const HALF_DOWN: f32 = 0.5 - f32::EPSILON / 4.0;
 /// (certainty > 0.5 ⇔ f > 0, = 0.5 ⇔ f = 0) and NaN mapped to 0.
 #[inline(always)]
 fn certainty_f32(f: f32, slope_log2e: f32) -> f32 {
+    certainty_impl::<false>(f, slope_log2e)
+}
+
+#[inline(always)]
+fn certainty_impl<const FMA: bool>(f: f32, slope_log2e: f32) -> f32 {
     let t = f * slope_log2e;
     let neg_abs = if t > 0.0 { -t } else { t };
-    let e = exp2_nonpos(neg_abs);
+    let e = exp2_nonpos_impl::<FMA>(neg_abs);
     let inv = 1.0 / (1.0 + e);
     let pos = if inv > HALF_UP { inv } else { HALF_UP };
     let neg_v = e * inv;
@@ -180,10 +191,21 @@ impl FastDecision {
 
 /// Sum over all support vectors for one block of `W` centred voxels
 /// (`xb[f·W + l]`), starting from the per-voxel exponent term `kx`.
-#[inline(always)]
-fn block_sum<const FMA: bool>(fd: &FastDecision, xb: &[[f32; W]], kx: &[f32; W]) -> [f32; W] {
+///
+/// Multiversioned on its own (dispatch once per block of 16 voxels, i.e. per
+/// 16 × n_SV kernel evaluations): inlined into a larger caller, LLVM's
+/// vectoriser gave up on it.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "x86_64+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "aarch64+neon",
+))]
+fn block_sum(fd: &FastDecision, xb: &[[f32; W]], kx: &[f32; W]) -> [f32; W] {
+    const FMA: bool =
+        target_cfg_f!(target_feature = "fma") || target_cfg_f!(target_feature = "neon");
     let nf = fd.n_features;
-    let mut sum = [0.0f32; W];
+    // One accumulator per SV lane: no serial FMA dependency chain.
+    let mut sums = [[0.0f32; W]; SB];
     let (sv_blocks, _) = fd.sv.as_chunks::<SB>();
     let (ks_blocks, _) = fd.sv_const.as_chunks::<SB>();
     let (cf_blocks, _) = fd.coef.as_chunks::<SB>();
@@ -208,18 +230,19 @@ fn block_sum<const FMA: bool>(fd: &FastDecision, xb: &[[f32; W]], kx: &[f32; W])
             for l in 0..W {
                 // Guard: a distance that rounds negative must not give K > 1.
                 let a = if acc[k][l] > 0.0 { 0.0 } else { acc[k][l] };
-                sum[l] = madd::<FMA>(cf[k], exp2_nonpos(a), sum[l]);
+                sums[k][l] = madd::<FMA>(cf[k], exp2_nonpos_impl::<FMA>(a), sums[k][l]);
             }
+        }
+    }
+    let mut sum = [0.0f32; W];
+    for part in &sums {
+        for l in 0..W {
+            sum[l] += part[l];
         }
     }
     sum
 }
 
-#[multiversion(targets(
-    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
-    "x86_64+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
-    "aarch64+neon",
-))]
 fn decide_chunk(
     fd: &FastDecision,
     x: &[f32],
@@ -228,34 +251,77 @@ fn decide_chunk(
     out: &mut [f32],
     slope_log2e: Option<f32>,
 ) {
-    const FMA: bool = target_cfg_f!(any(target_feature = "fma", target_feature = "neon"));
-    let nf = fd.n_features;
-    let mut xb = vec![[0.0f32; W]; nf];
+    let mut xb = vec![[0.0f32; W]; fd.n_features];
     for (blk, ob) in out.chunks_mut(W).enumerate() {
-        let i0 = start + blk * W;
-        let m = ob.len();
-        let mut kx = [0.0f32; W];
-        for (f, xf) in xb.iter_mut().enumerate() {
-            let src = &x[f * n + i0..f * n + i0 + m];
-            let c = fd.center[f];
+        let kx = load_block(fd, x, n, start + blk * W, ob.len(), &mut xb);
+        let sum = block_sum(fd, &xb, &kx);
+        finish_block(&sum, fd.bias, slope_log2e, ob);
+    }
+}
+
+/// Copies `m ≤ W` voxels starting at `i0` into `xb`, centred (padding lanes
+/// 0), and returns −γ log2(e) ‖x − c‖² per lane.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "x86_64+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "aarch64+neon",
+))]
+fn load_block(
+    fd: &FastDecision,
+    x: &[f32],
+    n: usize,
+    i0: usize,
+    m: usize,
+    xb: &mut [[f32; W]],
+) -> [f32; W] {
+    let mut kx = [0.0f32; W];
+    for (f, xf) in xb.iter_mut().enumerate() {
+        let c = fd.center[f];
+        if m == W {
+            let src: &[f32; W] = x[f * n + i0..][..W].try_into().unwrap_or(&[0.0; W]);
             for l in 0..W {
-                let v = if l < m { src[l] - c } else { 0.0 };
-                xf[l] = v;
-                kx[l] = madd::<FMA>(v, v, kx[l]);
+                xf[l] = src[l] - c;
+            }
+        } else {
+            *xf = [0.0; W];
+            for (d, &v) in xf.iter_mut().zip(&x[f * n + i0..f * n + i0 + m]) {
+                *d = v - c;
             }
         }
-        for v in &mut kx {
-            *v *= fd.neg_gamma_log2e;
-        }
-        let sum = block_sum::<FMA>(fd, &xb, &kx);
-        for (l, o) in ob.iter_mut().enumerate() {
-            let f = sum[l] + fd.bias;
-            *o = match slope_log2e {
-                Some(s) => certainty_f32(f, s),
-                None => f,
-            };
+        for l in 0..W {
+            kx[l] += xf[l] * xf[l];
         }
     }
+    for v in &mut kx {
+        *v *= fd.neg_gamma_log2e;
+    }
+    kx
+}
+
+/// Adds the bias and writes decisions or certainties for one block.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "x86_64+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "aarch64+neon",
+))]
+fn finish_block(sum: &[f32; W], bias: f32, slope_log2e: Option<f32>, out: &mut [f32]) {
+    const FMA: bool =
+        target_cfg_f!(target_feature = "fma") || target_cfg_f!(target_feature = "neon");
+    let mut v = [0.0f32; W];
+    match slope_log2e {
+        Some(s) => {
+            for l in 0..W {
+                v[l] = certainty_impl::<FMA>(sum[l] + bias, s);
+            }
+        }
+        None => {
+            for l in 0..W {
+                v[l] = sum[l] + bias;
+            }
+        }
+    }
+    let m = out.len().min(W);
+    out[..m].copy_from_slice(&v[..m]);
 }
 
 #[cfg(test)]

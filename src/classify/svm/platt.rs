@@ -41,10 +41,7 @@ pub(crate) fn fit_slope(dec: &[f64], positive: &[bool]) -> f64 {
     let n_neg = positive.len() as f64 - n_pos;
     let hi = (n_pos + 1.0) / (n_pos + 2.0);
     let lo = 1.0 / (n_neg + 2.0);
-    let target: Vec<f64> = positive
-        .iter()
-        .map(|&p| if p { hi } else { lo })
-        .collect();
+    let target: Vec<f64> = positive.iter().map(|&p| if p { hi } else { lo }).collect();
 
     let mut a = 0.0f64;
     let mut fval = objective(a, dec, &target);

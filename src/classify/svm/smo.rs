@@ -431,7 +431,13 @@ mod tests {
         // Two overlapping 1-D classes: some α at C, some free.
         let x: Vec<f32> = (0..30).map(|i| (i as f32) * 0.1).collect();
         let y: Vec<f64> = (0..30)
-            .map(|i| if (i * 7919) % 30 < 15 + i / 3 { 1.0 } else { -1.0 })
+            .map(|i| {
+                if (i * 7919) % 30 < 15 + i / 3 {
+                    1.0
+                } else {
+                    -1.0
+                }
+            })
             .collect();
         let kernel = RbfKernel::new(&x, 1, 2.0);
         let cfg = SmoConfig {

@@ -1,0 +1,534 @@
+//! RBF C-SVC: agreement with scikit-learn (libsvm) on stored fixtures, fast
+//! vs reference decision, serde, certainty/sign consistency, edge cases, the
+//! Classifier contract, and (ignored by default) timings.
+//!
+//! Fixtures: `python3 tools/gen_svm_fixtures.py` (scikit-learn SVC, tol 1e-3,
+//! no shrinking).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use serde::Deserialize;
+use volpaint::classify::svm::{gamma_scale, Gamma, Svm, SvmError, SvmModel, SvmParams};
+use volpaint::classify::{Classifier, TrainingSet};
+
+#[derive(Deserialize)]
+struct Fixture {
+    n_features: usize,
+    c: f64,
+    gamma_param: serde_json::Value,
+    gamma: f64,
+    x: Vec<f32>,
+    y: Vec<u8>,
+    support: Vec<usize>,
+    dual_coef: Vec<f64>,
+    intercept: f64,
+    train_decision: Vec<f64>,
+    test_x: Vec<f32>,
+    test_decision: Vec<f64>,
+}
+
+const FIXTURES: &[&str] = &["xor2d", "xor2d_c100", "blobs11", "duplicates"];
+
+fn load(name: &str) -> Fixture {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/svm")
+        .join(format!("{name}.json"));
+    let text = std::fs::read_to_string(&path).expect("fixture readable");
+    serde_json::from_str(&text).expect("fixture parses")
+}
+
+fn set_from(nf: usize, x: &[f32], y: &[u8]) -> TrainingSet {
+    let mut set = TrainingSet::new(nf);
+    for (row, &label) in x.chunks_exact(nf).zip(y) {
+        set.push(row, label == 1);
+    }
+    set
+}
+
+fn fit_fixture(fx: &Fixture) -> (SvmModel, volpaint::classify::svm::FitInfo) {
+    let params = SvmParams {
+        c: fx.c,
+        gamma: Gamma::Value(fx.gamma),
+        ..SvmParams::default()
+    };
+    SvmModel::fit(&set_from(fx.n_features, &fx.x, &fx.y), &params).expect("fit")
+}
+
+/// Row-major rows → feature-major SoA.
+fn to_soa(rows: &[f32], nf: usize) -> Vec<f32> {
+    let n = rows.len() / nf;
+    let mut soa = vec![0.0; rows.len()];
+    for i in 0..n {
+        for f in 0..nf {
+            soa[f * n + i] = rows[i * nf + f];
+        }
+    }
+    soa
+}
+
+#[test]
+fn gamma_scale_matches_sklearn() {
+    for name in FIXTURES {
+        let fx = load(name);
+        if fx.gamma_param == "scale" {
+            let g = gamma_scale(&fx.x, fx.n_features);
+            // Same two-pass f64 variance of the same values: rounding only.
+            assert!(
+                (g - fx.gamma).abs() <= 1e-12 * fx.gamma,
+                "{name}: {g} vs {}",
+                fx.gamma
+            );
+        }
+    }
+    // Zero variance falls back to 1 / n_features.
+    assert_eq!(gamma_scale(&[0.5; 12], 3), 1.0 / 3.0);
+}
+
+#[test]
+fn agrees_with_sklearn_fixtures() {
+    for name in FIXTURES {
+        let fx = load(name);
+        let (model, info) = fit_fixture(&fx);
+        assert!(info.converged, "{name}: not converged");
+        let nf = fx.n_features;
+        let range = {
+            let (lo, hi) = fx
+                .train_decision
+                .iter()
+                .chain(&fx.test_decision)
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+                    (l.min(v), h.max(v))
+                });
+            hi - lo
+        };
+        // Both solvers stop once the maximal KKT violation is below eps = 1e-3
+        // (in units of the decision value, since |y f − 1| measures it), but
+        // at different points along different paths (libsvm groups samples by
+        // class, so ties break differently): decisions then differ by O(eps).
+        // 1e-3 of the decision range (≈ 4e-3 here; observed ≤ 8e-4) allows
+        // that and still catches any real error (a wrong sign, γ or offset
+        // moves decisions by O(range)).
+        let tol = 1e-3 * range;
+        let mut worst = 0.0f64;
+        for (row, &want) in fx.test_x.chunks_exact(nf).zip(&fx.test_decision) {
+            let got = model.decision_one(row);
+            worst = worst.max((got - want).abs());
+        }
+        for (row, &want) in fx.x.chunks_exact(nf).zip(&fx.train_decision) {
+            worst = worst.max((model.decision_one(row) - want).abs());
+        }
+        println!(
+            "{name}: {} SVs (sklearn {}), worst |Δf| = {worst:.3e} (range {range:.3}), \
+             b = {:.6} (sklearn {:.6}), {} iterations",
+            model.n_support(),
+            fx.support.len(),
+            model.bias(),
+            fx.intercept,
+            info.iterations
+        );
+        assert!(worst <= tol, "{name}: decision off by {worst} > {tol}");
+        assert!(
+            (model.bias() - fx.intercept).abs() <= tol,
+            "{name}: intercept"
+        );
+
+        // Support sets: a sample may be a support vector in one solution and
+        // not the other only if it lies on the margin (|y f − 1| small), where
+        // α = 0 and a tiny α > 0 are both within the stopping tolerance.
+        let ours: Vec<usize> = (0..fx.y.len()).filter(|&i| info.alpha[i] > 0.0).collect();
+        let sk: std::collections::BTreeSet<usize> = fx.support.iter().copied().collect();
+        let ours_set: std::collections::BTreeSet<usize> = ours.iter().copied().collect();
+        for &i in sk.symmetric_difference(&ours_set) {
+            let yi = if fx.y[i] == 1 { 1.0 } else { -1.0 };
+            let margin = yi * fx.train_decision[i];
+            // 1e-2: a margin sample's y f is within the eps-scale agreement
+            // above of 1.
+            assert!(
+                (margin - 1.0).abs() <= 1e-2,
+                "{name}: sample {i} SV in only one solution, y f = {margin}"
+            );
+        }
+        // Coefficients of common support vectors: α ∈ [0, C], compare on the
+        // scale of C with the same 1e-2 margin as the decision values.
+        for (k, &i) in fx.support.iter().enumerate() {
+            if ours_set.contains(&i) {
+                let yi = if fx.y[i] == 1 { 1.0 } else { -1.0 };
+                let ours_coef = info.alpha[i] * yi;
+                let d = (ours_coef - fx.dual_coef[k]).abs();
+                assert!(d <= 1e-2 * fx.c.max(1.0), "{name}: α_{i} differs by {d}");
+            }
+        }
+    }
+}
+
+#[test]
+fn fast_soa_matches_reference() {
+    let mut rng = Pcg64::seed_from_u64(7);
+    for name in FIXTURES {
+        let fx = load(name);
+        let (model, _) = fit_fixture(&fx);
+        let nf = fx.n_features;
+        // 1037 voxels: not a multiple of the 16-lane block, tails included.
+        let n = 1037;
+        let (lo, hi) =
+            fx.x.iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
+                    (l.min(v), h.max(v))
+                });
+        let rows: Vec<f32> = (0..n * nf)
+            .map(|_| rng.random_range(lo - 0.2..hi + 0.2))
+            .collect();
+        let soa = to_soa(&rows, nf);
+        let mut dec = vec![0.0; n];
+        let mut cert = vec![0.0; n];
+        model.decision_soa(&soa, n, &mut dec);
+        model.predict_soa(&soa, n, &mut cert);
+        let scale = model.dual_coef().iter().map(|c| c.abs()).sum::<f64>() + model.bias().abs();
+        // f32 path: ~11-term dot products and a sum over SVs in f32 (relative
+        // rounding ~1e-6 each) and exp2 with relative error 3e-7 → 1e-5 of
+        // the coefficient mass is a safe bound.
+        let tol_f = 1e-5 * scale;
+        // The logistic has slope ≤ s/4, plus f32 rounding of the certainty.
+        let tol_c = model.platt_slope() / 4.0 * tol_f + 1e-6;
+        for i in 0..n {
+            let row = &rows[i * nf..(i + 1) * nf];
+            let f_ref = model.decision_one(row);
+            let c_ref = model.certainty(f_ref);
+            assert!(
+                (f64::from(dec[i]) - f_ref).abs() <= tol_f,
+                "{name} voxel {i}: fast {} vs {f_ref}",
+                dec[i]
+            );
+            assert!(
+                (f64::from(cert[i]) - f64::from(c_ref)).abs() <= tol_c,
+                "{name} voxel {i}: certainty {} vs {c_ref}",
+                cert[i]
+            );
+            // Sign consistency within each path.
+            assert_eq!(cert[i] > 0.5, dec[i] > 0.0, "{name} voxel {i} fast path");
+            assert_eq!(c_ref > 0.5, f_ref > 0.0, "{name} voxel {i} reference path");
+            assert!((0.0..=1.0).contains(&cert[i]));
+        }
+    }
+}
+
+#[test]
+fn serde_round_trip_is_exact_and_validated() {
+    let fx = load("blobs11");
+    let (model, _) = fit_fixture(&fx);
+    let text = serde_json::to_string(&model).expect("serialise");
+    let back: SvmModel = serde_json::from_str(&text).expect("deserialise");
+    assert_eq!(back, model);
+    assert_eq!(back.dual_coef(), model.dual_coef());
+    assert_eq!(back.support_vectors(), model.support_vectors());
+    assert_eq!(back.bias().to_bits(), model.bias().to_bits());
+    assert_eq!(back.gamma().to_bits(), model.gamma().to_bits());
+    let n = fx.test_x.len() / fx.n_features;
+    let soa = to_soa(&fx.test_x, fx.n_features);
+    let (mut a, mut b) = (vec![0.0f32; n], vec![0.0f32; n]);
+    model.predict_soa(&soa, n, &mut a);
+    back.predict_soa(&soa, n, &mut b);
+    assert_eq!(a, b);
+
+    // Inconsistent lengths and non-finite values are rejected on load.
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["dual_coef"].as_array_mut().unwrap().pop();
+    assert!(serde_json::from_value::<SvmModel>(v).is_err());
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["gamma"] = serde_json::json!(-1.0);
+    assert!(serde_json::from_value::<SvmModel>(v).is_err());
+}
+
+#[test]
+fn params_serde_and_validation() {
+    let p = SvmParams {
+        c: 3.5,
+        gamma: Gamma::Value(0.25),
+        ..SvmParams::default()
+    };
+    let back: SvmParams = serde_json::from_str(&serde_json::to_string(&p).unwrap()).unwrap();
+    assert_eq!(back, p);
+    let d: SvmParams = serde_json::from_str("{}").unwrap();
+    assert_eq!(d, SvmParams::default());
+    for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let p = SvmParams {
+            c: bad,
+            ..SvmParams::default()
+        };
+        assert!(matches!(p.validate(), Err(SvmError::InvalidParam { .. })));
+        assert!(Svm::new(2, p).is_err());
+    }
+}
+
+/// Trains and checks the model is finite and usable on a probe grid.
+fn check_finite(set: &TrainingSet, params: &SvmParams, what: &str) -> SvmModel {
+    let t = Instant::now();
+    let (model, info) = SvmModel::fit(set, params).unwrap_or_else(|e| panic!("{what}: {e}"));
+    let max_iter = params.max_iter.unwrap_or(10_000_000);
+    assert!(info.iterations <= max_iter, "{what}: iteration guard");
+    assert!(model.bias().is_finite(), "{what}: bias");
+    assert!(
+        model.dual_coef().iter().all(|c| c.is_finite()),
+        "{what}: coef"
+    );
+    assert!(model.platt_slope().is_finite() && model.platt_slope() > 0.0);
+    let nf = set.n_features;
+    let mut rng = Pcg64::seed_from_u64(3);
+    let n = 257;
+    let rows: Vec<f32> = (0..n * nf).map(|_| rng.random_range(-2.0..2.0)).collect();
+    let soa = to_soa(&rows, nf);
+    let (mut dec, mut cert) = (vec![0.0; n], vec![0.0; n]);
+    model.decision_soa(&soa, n, &mut dec);
+    model.predict_soa(&soa, n, &mut cert);
+    for i in 0..n {
+        let f = model.decision_one(&rows[i * nf..(i + 1) * nf]);
+        let c = model.certainty(f);
+        assert!(f.is_finite() && dec[i].is_finite(), "{what}: decision");
+        assert!(
+            (0.0..=1.0).contains(&c) && (0.0..=1.0).contains(&cert[i]),
+            "{what}"
+        );
+        assert_eq!(c > 0.5, f > 0.0, "{what}");
+        assert_eq!(cert[i] > 0.5, dec[i] > 0.0, "{what}");
+    }
+    println!(
+        "{what}: {} SVs, {} iterations, converged {}, {:?}",
+        model.n_support(),
+        info.iterations,
+        info.converged,
+        t.elapsed()
+    );
+    model
+}
+
+fn two_blobs(n: usize, nf: usize, sep: f32, seed: u64) -> TrainingSet {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let mut set = TrainingSet::new(nf);
+    for i in 0..n {
+        let label = i % 2 == 1;
+        let c = if label {
+            0.5 + sep / 2.0
+        } else {
+            0.5 - sep / 2.0
+        };
+        let row: Vec<f32> = (0..nf)
+            .map(|_| {
+                // Sum of uniforms: cheap, bounded, roughly Gaussian (σ ≈ 0.12).
+                let u: f32 = (0..3).map(|_| rng.random::<f32>()).sum::<f32>() / 3.0 - 0.5;
+                c + 0.7 * u
+            })
+            .collect();
+        set.push(&row, label);
+    }
+    set
+}
+
+#[test]
+fn one_class_gives_constant_model() {
+    let mut set = TrainingSet::new(2);
+    for i in 0..5 {
+        set.push(&[i as f32, 1.0], true);
+    }
+    let model = check_finite(&set, &SvmParams::default(), "all in");
+    assert_eq!(model.n_support(), 0);
+    assert_eq!(model.certainty(model.decision_one(&[9.0, -3.0])), 1.0);
+    let mut out = [0.0f32; 3];
+    model.predict_soa(&[0.0, 1.0, 2.0, 0.0, 1.0, 2.0], 3, &mut out);
+    assert_eq!(out, [1.0; 3]);
+
+    let mut set = TrainingSet::new(2);
+    set.push(&[0.0, 0.0], false);
+    let model = check_finite(&set, &SvmParams::default(), "all out");
+    assert_eq!(model.certainty(model.decision_one(&[0.0, 0.0])), 0.0);
+
+    // An untrained classifier answers "out"; an empty set keeps it so.
+    let mut svm = Svm::new(2, SvmParams::default()).unwrap();
+    assert_eq!(svm.predict_one(&[0.3, 0.3]), 0.0);
+    let report = svm.train(&TrainingSet::new(2));
+    assert!(report.converged);
+    assert_eq!(svm.predict_one(&[0.3, 0.3]), 0.0);
+}
+
+#[test]
+fn degenerate_data_stays_finite() {
+    let p = SvmParams::default();
+    // Every sample duplicated with the opposite label.
+    let mut set = TrainingSet::new(2);
+    for i in 0..10 {
+        let row = [(i as f32) * 0.1, 1.0 - (i as f32) * 0.07];
+        set.push(&row, true);
+        set.push(&row, false);
+    }
+    check_finite(&set, &p, "all duplicates, opposite labels");
+    // All samples identical (zero variance → γ = 1/n_features).
+    let mut set = TrainingSet::new(3);
+    for i in 0..8 {
+        set.push(&[0.25, 0.25, 0.25], i % 3 == 0);
+    }
+    let m = check_finite(&set, &p, "identical samples");
+    assert_eq!(m.gamma(), 1.0 / 3.0);
+    // One constant feature among informative ones.
+    let mut set = two_blobs(60, 3, 0.4, 1);
+    for i in 0..set.len() {
+        set.x[i * 3 + 1] = 7.0;
+    }
+    check_finite(&set, &p, "constant feature");
+    // One sample per class.
+    let mut set = TrainingSet::new(2);
+    set.push(&[0.0, 0.0], false);
+    set.push(&[1.0, 1.0], true);
+    let m = check_finite(&set, &p, "1 sample per class");
+    assert!(m.decision_one(&[1.0, 1.0]) > 0.0 && m.decision_one(&[0.0, 0.0]) < 0.0);
+}
+
+#[test]
+fn extreme_parameters_stay_finite_and_terminate() {
+    let set = two_blobs(120, 4, 0.1, 2); // heavily overlapping
+    for &gamma in &[1e-9, 1e9] {
+        for &c in &[1e-6, 1.0, 1e9] {
+            let p = SvmParams {
+                c,
+                gamma: Gamma::Value(gamma),
+                max_iter: Some(200_000),
+                ..SvmParams::default()
+            };
+            check_finite(&set, &p, &format!("gamma {gamma:e}, C {c:e}"));
+        }
+    }
+    for &c in &[1e-6, 1e9] {
+        let p = SvmParams {
+            c,
+            max_iter: Some(200_000),
+            ..SvmParams::default()
+        };
+        check_finite(&set, &p, &format!("gamma scale, C {c:e}"));
+    }
+}
+
+#[test]
+fn nan_inputs_give_finite_certainty() {
+    let fx = load("xor2d");
+    let (model, _) = fit_fixture(&fx);
+    let x = [
+        f32::NAN,
+        0.0,
+        f32::INFINITY,
+        0.5,
+        f32::NEG_INFINITY,
+        0.1,
+        0.0,
+        0.2,
+    ];
+    let mut out = [0.5f32; 4];
+    model.predict_soa(&x, 4, &mut out);
+    assert!(out.iter().all(|c| (0.0..=1.0).contains(c)), "{out:?}");
+    let c = model.certainty(model.decision_one(&[f32::NAN, 0.0]));
+    assert!((0.0..=1.0).contains(&c));
+}
+
+#[test]
+fn classifier_resumes_and_warm_starts() {
+    let full = two_blobs(400, 5, 0.25, 4);
+    let params = SvmParams {
+        gamma: Gamma::Value(2.0),
+        ..SvmParams::default()
+    };
+    let (cold, _) = SvmModel::fit(&full, &params).unwrap();
+
+    // A zero budget stops at once; the next steps resume to convergence.
+    let mut svm = Svm::new(5, params.clone()).unwrap();
+    let r = svm.train_step(&full, Duration::ZERO);
+    assert!(!r.converged);
+    let r = svm.train_step(&full, Duration::from_secs(60));
+    assert!(r.converged && r.iterations > 0);
+    let again = svm.train_step(&full, Duration::from_secs(60));
+    assert!(again.converged);
+    assert_eq!(again.iterations, 0, "unchanged converged set needs no work");
+
+    // Train on a prefix, then append: the warm start must reach the cold
+    // solution (same KKT tolerance, so decisions agree to ~eps; 1e-2 as in
+    // the fixture comparison).
+    let mut half = TrainingSet::new(5);
+    for i in 0..200 {
+        half.push(full.row(i), full.y[i] == 1);
+    }
+    let mut svm = Svm::new(5, params).unwrap();
+    let r1 = svm.train(&half);
+    let r2 = svm.train(&full);
+    assert!(r1.converged && r2.converged);
+    assert_eq!(r2.samples, 400);
+    for i in 0..full.len() {
+        let (a, b) = (
+            svm.model().decision_one(full.row(i)),
+            cold.decision_one(full.row(i)),
+        );
+        assert!((a - b).abs() < 1e-2, "sample {i}: warm {a} vs cold {b}");
+    }
+    println!(
+        "train error {:.3}, {} warm iterations",
+        r2.error, r2.iterations
+    );
+
+    // Non-finite samples are skipped, mismatched sets rejected.
+    let mut dirty = full.clone();
+    dirty.push(&[f32::NAN, 0.0, 0.0, 0.0, 0.0], true);
+    assert_eq!(svm.train(&dirty).samples, 400);
+    let r = svm.train(&TrainingSet::new(3));
+    assert!(!r.converged);
+}
+
+// ---------------------------------------------------------------------------
+// Timings (print only): cargo test --test svm -- --ignored --nocapture
+// ---------------------------------------------------------------------------
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture"]
+fn timing_smo_8000() {
+    let set = two_blobs(8000, 11, 0.3, 5);
+    let t = Instant::now();
+    let (model, info) = SvmModel::fit(&set, &SvmParams::default()).unwrap();
+    println!(
+        "SMO 8000 × 11: {:.3} s, {} iterations, {} SVs, converged {}, train error {:.3}, \
+         cache hits/misses {}/{}",
+        t.elapsed().as_secs_f64(),
+        info.iterations,
+        model.n_support(),
+        info.converged,
+        info.train_error,
+        info.cache_hits,
+        info.cache_misses
+    );
+}
+
+#[test]
+#[ignore = "timing; run with --ignored --nocapture"]
+fn timing_predict_soa_256_cubed() {
+    let nf = 11;
+    let n = 256 * 256 * 256;
+    let mut rng = Pcg64::seed_from_u64(6);
+    let x: Vec<f32> = (0..n * nf).map(|_| rng.random::<f32>()).collect();
+    let mut out = vec![0.0f32; n];
+    for &n_sv in &[100usize, 800] {
+        // Enough overlap that SMO keeps about n_sv support vectors.
+        let mut set = two_blobs(4 * n_sv, nf, 0.05, 7);
+        let mut model = SvmModel::fit(&set, &SvmParams::default()).unwrap().0;
+        while model.n_support() > n_sv {
+            set.x.truncate(set.x.len() * 9 / 10 / nf * nf);
+            set.y.truncate(set.x.len() / nf);
+            model = SvmModel::fit(&set, &SvmParams::default()).unwrap().0;
+        }
+        model.predict_soa(&x[..nf * 4096], 4096, &mut out[..4096]); // warm-up
+        let t = Instant::now();
+        model.predict_soa(&x, n, &mut out);
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "predict_soa 256³ × {nf} features, {} SVs, {} threads: {s:.3} s ({:.2} ns/voxel/SV)",
+            model.n_support(),
+            rayon::current_num_threads(),
+            s * 1e9 / (n as f64 * model.n_support() as f64)
+        );
+    }
+}
