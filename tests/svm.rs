@@ -487,20 +487,24 @@ fn classifier_resumes_and_warm_starts() {
 #[test]
 #[ignore = "timing; run with --ignored --nocapture"]
 fn timing_smo_8000() {
-    let set = two_blobs(8000, 11, 0.3, 5);
-    let t = Instant::now();
-    let (model, info) = SvmModel::fit(&set, &SvmParams::default()).unwrap();
-    println!(
-        "SMO 8000 × 11: {:.3} s, {} iterations, {} SVs, converged {}, train error {:.3}, \
-         cache hits/misses {}/{}",
-        t.elapsed().as_secs_f64(),
-        info.iterations,
-        model.n_support(),
-        info.converged,
-        info.train_error,
-        info.cache_hits,
-        info.cache_misses
-    );
+    // Well separated (few SVs) and heavily overlapping (thousands of SVs,
+    // many at the bound C: the slow case for SMO).
+    for &sep in &[0.3f32, 0.08] {
+        let set = two_blobs(8000, 11, sep, 5);
+        let t = Instant::now();
+        let (model, info) = SvmModel::fit(&set, &SvmParams::default()).unwrap();
+        println!(
+            "SMO 8000 × 11 (blob separation {sep}): {:.3} s, {} iterations, {} SVs, \
+             converged {}, train error {:.3}, cache hits/misses {}/{}",
+            t.elapsed().as_secs_f64(),
+            info.iterations,
+            model.n_support(),
+            info.converged,
+            info.train_error,
+            info.cache_hits,
+            info.cache_misses
+        );
+    }
 }
 
 #[test]

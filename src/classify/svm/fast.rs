@@ -51,7 +51,7 @@ pub(crate) fn exp2_nonpos(x: f32) -> f32 {
 
 /// [`exp2_nonpos`] with the polynomial in fused multiply-adds when `FMA`.
 #[inline(always)]
-fn exp2_nonpos_impl<const FMA: bool>(x: f32) -> f32 {
+pub(crate) fn exp2_nonpos_impl<const FMA: bool>(x: f32) -> f32 {
     let xc = if x < EXP2_MIN_ARG { EXP2_MIN_ARG } else { x };
     let t = xc + ROUND_MAGIC;
     let n_int = (t.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
@@ -105,7 +105,7 @@ fn certainty_impl<const FMA: bool>(f: f32, slope_log2e: f32) -> f32 {
 }
 
 #[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
     if FMA {
         a.mul_add(b, c)
     } else {

@@ -11,6 +11,11 @@
 
 use std::time::Instant;
 
+use multiversion::multiversion;
+use multiversion::target::target_cfg_f;
+
+use super::fast::exp2_nonpos_impl;
+
 /// libsvm's guard for non-positive curvature (duplicate samples with opposite
 /// labels give a quadratic coefficient of exactly 0).
 const TAU: f64 = 1e-12;
@@ -19,50 +24,102 @@ const TAU: f64 = 1e-12;
 /// but not free compared with one SMO step on a few dozen samples.
 const DEADLINE_CHECK_EVERY: usize = 256;
 
-/// RBF kernel over row-major `f32` samples, computed in `f64` with the
-/// expanded form ‖a‖² + ‖b‖² − 2a·b (squared norms precomputed), clamped at 0.
-pub(crate) struct RbfKernel<'a> {
-    x: &'a [f32],
+/// RBF kernel over `f32` samples. Distances use the expanded form
+/// ‖a‖² + ‖b‖² − 2a·b in f64 (squared norms precomputed), clamped at 0; the
+/// exponential is the f32 [`exp2_nonpos_impl`] (relative error 3e-7), since
+/// columns are cached as f32 anyway (as libsvm's `Qfloat`).
+pub(crate) struct RbfKernel {
+    n: usize,
     n_features: usize,
+    /// Feature-major copy of the samples: feature f of sample j at `f·n + j`.
+    xt: Vec<f32>,
     sq_norm: Vec<f64>,
-    gamma: f64,
+    neg_gamma_log2e: f64,
 }
 
-impl<'a> RbfKernel<'a> {
-    pub(crate) fn new(x: &'a [f32], n_features: usize, gamma: f64) -> RbfKernel<'a> {
+impl RbfKernel {
+    pub(crate) fn new(x: &[f32], n_features: usize, gamma: f64) -> RbfKernel {
+        let nf = n_features.max(1);
+        let n = x.len() / nf;
+        let mut xt = vec![0.0f32; n * nf];
+        for (j, row) in x.chunks_exact(nf).enumerate() {
+            for (f, &v) in row.iter().enumerate() {
+                xt[f * n + j] = v;
+            }
+        }
         let sq_norm = x
-            .chunks_exact(n_features.max(1))
+            .chunks_exact(nf)
             .map(|r| r.iter().map(|&v| f64::from(v) * f64::from(v)).sum())
             .collect();
         RbfKernel {
-            x,
-            n_features,
+            n,
+            n_features: nf,
+            xt,
             sq_norm,
-            gamma,
+            neg_gamma_log2e: -gamma * std::f64::consts::LOG2_E,
         }
-    }
-
-    fn row(&self, i: usize) -> &[f32] {
-        &self.x[i * self.n_features..(i + 1) * self.n_features]
-    }
-
-    pub(crate) fn eval(&self, i: usize, j: usize) -> f64 {
-        let dot: f64 = self
-            .row(i)
-            .iter()
-            .zip(self.row(j))
-            .map(|(&a, &b)| f64::from(a) * f64::from(b))
-            .sum();
-        let d2 = (self.sq_norm[i] + self.sq_norm[j] - 2.0 * dot).max(0.0);
-        (-self.gamma * d2).exp()
     }
 
     /// Column `i` of Q: `out[j] = y_i y_j K(x_i, x_j)`.
     fn q_column(&self, i: usize, y: &[f64], out: &mut [f32]) {
+        let xi: Vec<f32> = (0..self.n_features)
+            .map(|f| self.xt[f * self.n + i])
+            .collect();
+        rbf_column(self, &xi, self.sq_norm[i], out);
         let yi = y[i];
-        for (j, o) in out.iter_mut().enumerate() {
-            *o = (yi * y[j] * self.eval(i, j)) as f32;
+        for (o, &yj) in out.iter_mut().zip(y) {
+            if yi != yj {
+                *o = -*o;
+            }
         }
+    }
+}
+
+/// Lanes per step of [`rbf_column`].
+const COL_LANES: usize = 16;
+
+/// `out[j] = K(x_i, x_j)` for all j, vectorised over j.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "x86_64+avx2+fma+bmi1+bmi2+lzcnt+popcnt",
+    "aarch64+neon",
+))]
+fn rbf_column(k: &RbfKernel, xi: &[f32], sq_i: f64, out: &mut [f32]) {
+    const FMA: bool =
+        target_cfg_f!(target_feature = "fma") || target_cfg_f!(target_feature = "neon");
+    let n = k.n;
+    let lanes_end = n / COL_LANES * COL_LANES;
+    let exponent = |dot: f64, sq_j: f64| {
+        let d2 = sq_i + sq_j - 2.0 * dot;
+        let d2 = if d2 > 0.0 { d2 } else { 0.0 };
+        exp2_nonpos_impl::<FMA>((d2 * k.neg_gamma_log2e) as f32)
+    };
+    for j0 in (0..lanes_end).step_by(COL_LANES) {
+        let mut dot = [0.0f64; COL_LANES];
+        for (f, &a) in xi.iter().enumerate() {
+            let a = f64::from(a);
+            let col: &[f32; COL_LANES] = k.xt[f * n + j0..][..COL_LANES]
+                .try_into()
+                .unwrap_or(&[0.0; COL_LANES]);
+            for t in 0..COL_LANES {
+                dot[t] += a * f64::from(col[t]);
+            }
+        }
+        let sq: &[f64; COL_LANES] = k.sq_norm[j0..][..COL_LANES]
+            .try_into()
+            .unwrap_or(&[0.0; COL_LANES]);
+        let o: &mut [f32] = &mut out[j0..j0 + COL_LANES];
+        for t in 0..COL_LANES {
+            o[t] = exponent(dot[t], sq[t]);
+        }
+    }
+    for j in lanes_end..n {
+        let dot: f64 = xi
+            .iter()
+            .enumerate()
+            .map(|(f, &a)| f64::from(a) * f64::from(k.xt[f * n + j]))
+            .sum();
+        out[j] = exponent(dot, k.sq_norm[j]);
     }
 }
 
@@ -196,7 +253,7 @@ pub(crate) struct SmoSolution {
 /// Solves the C-SVC dual. `y` holds ±1; `init_alpha`, when given, must be
 /// feasible (0 ≤ α ≤ C, yᵀα = 0) and warm-starts the solver.
 pub(crate) fn solve(
-    kernel: &RbfKernel<'_>,
+    kernel: &RbfKernel,
     y: &[f64],
     init_alpha: Option<&[f64]>,
     cfg: &SmoConfig,
