@@ -44,12 +44,15 @@ const EXP2_MIN_ARG: f32 = -125.0;
 /// f64); 0 for x < −125; NaN in, NaN out. Range reduction x = n + r with
 /// n = round(x), |r| ≤ ½, then 2^r from the degree-6 minimax polynomial of
 /// Moshier's Cephes `exp2f`, and 2^n built from the exponent bits.
+#[cfg(test)]
 #[inline(always)]
 pub(crate) fn exp2_nonpos(x: f32) -> f32 {
     exp2_nonpos_impl::<false>(x)
 }
 
 /// [`exp2_nonpos`] with the polynomial in fused multiply-adds when `FMA`.
+// Coefficients quoted as published (Cephes), rounded to f32 by the compiler.
+#[allow(clippy::excessive_precision)]
 #[inline(always)]
 pub(crate) fn exp2_nonpos_impl<const FMA: bool>(x: f32) -> f32 {
     let xc = if x < EXP2_MIN_ARG { EXP2_MIN_ARG } else { x };
@@ -79,6 +82,7 @@ pub(crate) const HALF_DOWN: f32 = 0.5 - f32::EPSILON / 4.0;
 
 /// Logistic certainty 1/(1 + exp(−slope·f)) in f32 with the sign guarantee
 /// (certainty > 0.5 ⇔ f > 0, = 0.5 ⇔ f = 0) and NaN mapped to 0.
+#[cfg(test)]
 #[inline(always)]
 fn certainty_f32(f: f32, slope_log2e: f32) -> f32 {
     certainty_impl::<false>(f, slope_log2e)
@@ -201,8 +205,7 @@ impl FastDecision {
     "aarch64+neon",
 ))]
 fn block_sum(fd: &FastDecision, xb: &[[f32; W]], kx: &[f32; W]) -> [f32; W] {
-    const FMA: bool =
-        target_cfg_f!(target_feature = "fma") || target_cfg_f!(target_feature = "neon");
+    const FMA: bool = target_cfg_f!(target_feature = "fma") || cfg!(target_arch = "aarch64");
     let nf = fd.n_features;
     // One accumulator per SV lane: no serial FMA dependency chain.
     let mut sums = [[0.0f32; W]; SB];
@@ -305,8 +308,7 @@ fn load_block(
     "aarch64+neon",
 ))]
 fn finish_block(sum: &[f32; W], bias: f32, slope_log2e: Option<f32>, out: &mut [f32]) {
-    const FMA: bool =
-        target_cfg_f!(target_feature = "fma") || target_cfg_f!(target_feature = "neon");
+    const FMA: bool = target_cfg_f!(target_feature = "fma") || cfg!(target_arch = "aarch64");
     let mut v = [0.0f32; W];
     match slope_log2e {
         Some(s) => {
@@ -344,7 +346,7 @@ mod tests {
         for n in 0..125 {
             for d in [-0.5f32, -0.499_999_97, 0.499_999_97, 0.5] {
                 let x = -(n as f32) + d;
-                if x <= 0.0 && x >= -125.0 {
+                if (-125.0..=0.0).contains(&x) {
                     let want = f64::from(x).exp2();
                     let got = f64::from(exp2_nonpos(x));
                     worst = worst.max(((got - want) / want).abs());

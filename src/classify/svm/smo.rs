@@ -85,8 +85,7 @@ const COL_LANES: usize = 16;
     "aarch64+neon",
 ))]
 fn rbf_column(k: &RbfKernel, xi: &[f32], sq_i: f64, out: &mut [f32]) {
-    const FMA: bool =
-        target_cfg_f!(target_feature = "fma") || target_cfg_f!(target_feature = "neon");
+    const FMA: bool = target_cfg_f!(target_feature = "fma") || cfg!(target_arch = "aarch64");
     let n = k.n;
     let lanes_end = n / COL_LANES * COL_LANES;
     let exponent = |dot: f64, sq_j: f64| {
@@ -113,13 +112,13 @@ fn rbf_column(k: &RbfKernel, xi: &[f32], sq_i: f64, out: &mut [f32]) {
             o[t] = exponent(dot[t], sq[t]);
         }
     }
-    for j in lanes_end..n {
+    for (j, o) in out.iter_mut().enumerate().take(n).skip(lanes_end) {
         let dot: f64 = xi
             .iter()
             .enumerate()
             .map(|(f, &a)| f64::from(a) * f64::from(k.xt[f * n + j]))
             .sum();
-        out[j] = exponent(dot, k.sq_norm[j]);
+        *o = exponent(dot, k.sq_norm[j]);
     }
 }
 
@@ -266,11 +265,10 @@ pub(crate) fn solve(
     };
     let mut cache = ColumnCache::new(l, cfg.cache_bytes);
     let mut grad = vec![-1.0f64; l];
-    for j in 0..l {
-        if alpha[j] > 0.0 {
+    for (j, &aj) in alpha.iter().enumerate() {
+        if aj > 0.0 {
             cache.ensure(j, NIL, |out| kernel.q_column(j, y, out));
-            let (aj, col) = (alpha[j], cache.get(j));
-            for (g, &q) in grad.iter_mut().zip(col) {
+            for (g, &q) in grad.iter_mut().zip(cache.get(j)) {
                 *g += aj * f64::from(q);
             }
         }
@@ -284,7 +282,7 @@ pub(crate) fn solve(
         if iterations >= cfg.max_iter {
             break Stop::MaxIter;
         }
-        if iterations % DEADLINE_CHECK_EVERY == 0 {
+        if iterations.is_multiple_of(DEADLINE_CHECK_EVERY) {
             if let Some(d) = cfg.deadline {
                 if Instant::now() >= d {
                     break Stop::Deadline;
@@ -511,9 +509,13 @@ mod tests {
         assert!(sum.abs() < 1e-9, "yᵀα = {sum}");
         // KKT with the libsvm tolerance: y f ≥ 1 − eps at α = 0,
         // y f ≤ 1 + eps at α = C, |y f − 1| ≤ eps when free.
-        for t in 0..30 {
-            let m = y[t] * sol.train_decision[t];
-            let a = sol.alpha[t];
+        for (t, ((&yt, &ft), &a)) in y
+            .iter()
+            .zip(&sol.train_decision)
+            .zip(&sol.alpha)
+            .enumerate()
+        {
+            let m = yt * ft;
             if a <= 0.0 {
                 assert!(m >= 1.0 - 1e-3, "t={t} α=0 margin {m}");
             } else if a >= cfg.c {
