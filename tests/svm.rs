@@ -171,8 +171,9 @@ fn fast_soa_matches_reference() {
         let fx = load(name);
         let (model, _) = fit_fixture(&fx);
         let nf = fx.n_features;
-        // 1037 voxels: not a multiple of the 16-lane block, tails included.
-        let n = 1037;
+        // Not a multiple of the 16-lane block (tails) and more than one
+        // 4096-voxel parallel chunk (offsets).
+        let n = 2 * 4096 + 1037;
         let (lo, hi) =
             fx.x.iter()
                 .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
@@ -516,18 +517,31 @@ fn timing_predict_soa_256_cubed() {
     let x: Vec<f32> = (0..n * nf).map(|_| rng.random::<f32>()).collect();
     let mut out = vec![0.0f32; n];
     for &n_sv in &[100usize, 800] {
-        // Enough overlap that SMO keeps about n_sv support vectors.
-        let mut set = two_blobs(4 * n_sv, nf, 0.05, 7);
-        let mut model = SvmModel::fit(&set, &SvmParams::default()).unwrap().0;
-        while model.n_support() > n_sv {
-            set.x.truncate(set.x.len() * 9 / 10 / nf * nf);
-            set.y.truncate(set.x.len() / nf);
-            model = SvmModel::fit(&set, &SvmParams::default()).unwrap().0;
-        }
+        // Decision cost depends only on the SV count: build a model with
+        // exactly n_sv random SVs (through serde, which validates it).
+        let sv: Vec<f32> = (0..n_sv * nf).map(|_| rng.random::<f32>()).collect();
+        let coef: Vec<f64> = (0..n_sv)
+            .map(|i| if i % 2 == 0 { 0.5 } else { -0.5 })
+            .collect();
+        let model: SvmModel = serde_json::from_value(serde_json::json!({
+            "n_features": nf,
+            "gamma": 1.0 / (nf as f64 * 1.0 / 12.0),
+            "support_vectors": sv,
+            "dual_coef": coef,
+            "bias": 0.1,
+            "platt_slope": 2.0,
+        }))
+        .expect("valid model");
         model.predict_soa(&x[..nf * 4096], 4096, &mut out[..4096]); // warm-up
-        let t = Instant::now();
-        model.predict_soa(&x, n, &mut out);
-        let s = t.elapsed().as_secs_f64();
+                                                                    // Best of 3: the build machine is shared, the minimum is the least
+                                                                    // disturbed run.
+        let s = (0..3)
+            .map(|_| {
+                let t = Instant::now();
+                model.predict_soa(&x, n, &mut out);
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min);
         println!(
             "predict_soa 256³ × {nf} features, {} SVs, {} threads: {s:.3} s ({:.2} ns/voxel/SV)",
             model.n_support(),

@@ -2,8 +2,9 @@
 //! vectorisable `exp2` it needs.
 //!
 //! Layout: lanes are voxels (16 per block, contiguous in the SoA input), and
-//! each pass over the features updates 4 support vectors at once, so one load
-//! of a voxel row feeds 4 FMAs (register blocking). The distance uses the
+//! each pass over the features updates 8 support vectors at once, so one load
+//! of a voxel row feeds 8 FMAs (register blocking; 8 accumulators of 16 lanes
+//! fill 8 AVX-512 or 16 AVX2 registers). The distance uses the
 //! expanded form with everything folded into base-2 exponents:
 //! log2 K(x, s) = −γ log2(e) (‖x'‖² + ‖s'‖² − 2 x'·s') where x' = x − c and
 //! s' = s − c are taken relative to the support-vector centroid c (smaller
@@ -22,8 +23,8 @@ use rayon::prelude::*;
 
 /// Voxels per register block.
 const W: usize = 16;
-/// Support vectors per register block.
-const SB: usize = 4;
+/// Support vectors per register block (8 measured faster than 4 at 800 SVs).
+const SB: usize = 8;
 /// Voxels per rayon task (a multiple of `W`).
 const CHUNK: usize = 4096;
 
@@ -35,13 +36,15 @@ const CHUNK: usize = 4096;
 /// 1.5 · 2²³: adding it rounds an f32 in (−2²², 2²²) to the nearest integer
 /// (ties to even) and leaves that integer in the low mantissa bits.
 const ROUND_MAGIC: f32 = 12_582_912.0;
-/// Below this the result is flushed to exactly 0 (avoids subnormals, which
-/// are slow on some CPUs; 2⁻¹²⁵ ≈ 2.4e-38 is negligible next to any kernel sum).
-const EXP2_MIN_ARG: f32 = -125.0;
+/// Below this the result is flushed to exactly 0: 2⁻¹⁰⁰ ≈ 7.9e-31 is
+/// negligible in any kernel sum, and the margin above f32's smallest normal
+/// (2⁻¹²⁶) keeps products with coefficients down to ~1e-8 out of the
+/// subnormal range, which costs ~100 cycles per operation on x86.
+const EXP2_MIN_ARG: f32 = -100.0;
 
 /// 2^x for x ≤ 0 (positive x is not supported; callers clamp). Maximum
-/// relative error 3e-7 over [−125, 0] (measured in the test below, against
-/// f64); 0 for x < −125; NaN in, NaN out. Range reduction x = n + r with
+/// relative error 3e-7 over [−100, 0] (measured in the test below, against
+/// f64); exactly 0 for x < −100; NaN in, NaN out. Range reduction x = n + r with
 /// n = round(x), |r| ≤ ½, then 2^r from the degree-6 minimax polynomial of
 /// Moshier's Cephes `exp2f`, and 2^n built from the exponent bits.
 #[cfg(test)]
@@ -332,21 +335,21 @@ mod tests {
 
     #[test]
     fn exp2_relative_error_bound() {
-        // Dense sweep of [−125, 0] plus the reduction boundaries ±½ around
+        // Dense sweep of [−100, 0] plus the reduction boundaries ±½ around
         // every integer; the documented bound is 3e-7 (≈ 2.5 ulp).
         let mut worst = 0.0f64;
         let mut k = 0u32;
         while k <= 2_000_000 {
-            let x = -125.0 * (k as f32) / 2_000_000.0;
+            let x = -100.0 * (k as f32) / 2_000_000.0;
             let got = f64::from(exp2_nonpos(x));
             let want = f64::from(x).exp2();
             worst = worst.max(((got - want) / want).abs());
             k += 1;
         }
-        for n in 0..125 {
+        for n in 0..100 {
             for d in [-0.5f32, -0.499_999_97, 0.499_999_97, 0.5] {
                 let x = -(n as f32) + d;
-                if (-125.0..=0.0).contains(&x) {
+                if (-100.0..=0.0).contains(&x) {
                     let want = f64::from(x).exp2();
                     let got = f64::from(exp2_nonpos(x));
                     worst = worst.max(((got - want) / want).abs());
@@ -355,7 +358,8 @@ mod tests {
         }
         assert!(worst < 3e-7, "max relative error {worst:e}");
         assert_eq!(exp2_nonpos(0.0), 1.0);
-        assert_eq!(exp2_nonpos(-126.0), 0.0);
+        assert_eq!(exp2_nonpos(-100.5), 0.0);
+        assert!(exp2_nonpos(-100.0) > 0.0);
         assert_eq!(exp2_nonpos(f32::NEG_INFINITY), 0.0);
         assert!(exp2_nonpos(f32::NAN).is_nan());
     }
