@@ -241,6 +241,16 @@ fn serde_round_trip_is_exact_and_validated() {
     let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
     v["gamma"] = serde_json::json!(-1.0);
     assert!(serde_json::from_value::<SvmModel>(v).is_err());
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["platt_slope"] = serde_json::json!(0.0);
+    assert!(serde_json::from_value::<SvmModel>(v).is_err());
+
+    // Zero features cannot be trained.
+    assert!(matches!(
+        SvmModel::fit(&TrainingSet::new(0), &SvmParams::default()),
+        Err(SvmError::NoFeatures)
+    ));
+    assert!(Svm::new(0, SvmParams::default()).is_err());
 }
 
 #[test]
@@ -472,6 +482,23 @@ fn classifier_resumes_and_warm_starts() {
         "train error {:.3}, {} warm iterations",
         r2.error, r2.iterations
     );
+
+    // An infeasible warm start (yᵀα ≠ 0) is ignored, not trusted.
+    let bad_alpha: Vec<f64> = full
+        .y
+        .iter()
+        .map(|&y| if y == 1 { 0.5 } else { 0.0 })
+        .collect();
+    let (m, info) = SvmModel::fit_warm(&full, svm.params(), Some(&bad_alpha), None).unwrap();
+    assert!(info.converged);
+    let sum: f64 = info
+        .alpha
+        .iter()
+        .zip(&full.y)
+        .map(|(a, &y)| if y == 1 { *a } else { -*a })
+        .sum();
+    assert!(sum.abs() < 1e-9, "yᵀα = {sum}");
+    assert!((m.bias() - cold.bias()).abs() < 1e-2);
 
     // Non-finite samples are skipped, mismatched sets rejected.
     let mut dirty = full.clone();

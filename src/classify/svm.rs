@@ -48,6 +48,8 @@ pub enum SvmError {
         n: usize,
         n_features: usize,
     },
+    #[error("an SVM needs at least one feature")]
+    NoFeatures,
     #[error("training sample {index} has a non-finite feature")]
     NonFinite { index: usize },
     #[error("invalid SVM model: {0}")]
@@ -190,6 +192,9 @@ impl TryFrom<SvmModelData> for SvmModel {
     type Error = SvmError;
     fn try_from(d: SvmModelData) -> Result<SvmModel, SvmError> {
         let bad = |m: String| Err(SvmError::InvalidModel(m));
+        if d.n_features == 0 && !d.dual_coef.is_empty() {
+            return bad("support vectors with 0 features".into());
+        }
         if d.support_vectors.len() != d.dual_coef.len().saturating_mul(d.n_features) {
             return bad(format!(
                 "{} support-vector values for {} coefficients of {} features",
@@ -252,8 +257,8 @@ impl SvmModel {
     }
 
     /// Trains on `set`, starting from `init_alpha` (one α per sample, feasible:
-    /// 0 ≤ α ≤ C and Σ αᵢyᵢ = 0, e.g. a previous solution padded with zeros)
-    /// and stopping early at `deadline` (the model is then built from the
+    /// 0 ≤ α ≤ C and Σ αᵢyᵢ = 0, e.g. a previous solution padded with zeros;
+    /// an infeasible or mis-sized one is ignored) and stopping early at `deadline` (the model is then built from the
     /// current, feasible but unconverged α).
     pub fn fit_warm(
         set: &TrainingSet,
@@ -263,6 +268,9 @@ impl SvmModel {
     ) -> Result<(SvmModel, FitInfo), SvmError> {
         params.validate()?;
         let nf = set.n_features;
+        if nf == 0 {
+            return Err(SvmError::NoFeatures);
+        }
         let n = set.y.len();
         if set.x.len() != n.saturating_mul(nf) {
             return Err(SvmError::BadTrainingSet {
@@ -296,6 +304,14 @@ impl SvmModel {
             .iter()
             .map(|&v| if v == 1 { 1.0 } else { -1.0 })
             .collect();
+        // A warm start must be feasible (the pairwise SMO updates keep it so);
+        // anything else starts cold.
+        let init_alpha = init_alpha.filter(|a| {
+            a.len() == n
+                && a.iter().all(|&v| (0.0..=params.c).contains(&v))
+                && a.iter().zip(&y).map(|(a, y)| a * y).sum::<f64>().abs()
+                    <= 1e-9 * params.c * n as f64
+        });
         let kernel = smo::RbfKernel::new(&set.x, nf, gamma);
         let cfg = smo::SmoConfig {
             c: params.c,
@@ -474,6 +490,9 @@ impl Svm {
     /// An untrained SVM (certainty 0 everywhere) for `n_inputs` features.
     pub fn new(n_inputs: usize, params: SvmParams) -> Result<Svm, SvmError> {
         params.validate()?;
+        if n_inputs == 0 {
+            return Err(SvmError::NoFeatures);
+        }
         Ok(Svm {
             params,
             model: SvmModel::constant(n_inputs, false, 1.0),
