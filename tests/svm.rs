@@ -151,16 +151,24 @@ fn agrees_with_sklearn_fixtures() {
                 "{name}: sample {i} SV in only one solution, y f = {margin}"
             );
         }
-        // Coefficients of common support vectors: α ∈ [0, C], compare on the
-        // scale of C with the same 1e-2 margin as the decision values.
+        // Coefficients of common support vectors. α is less well determined
+        // than f (a direction of near-zero curvature in the dual moves α but
+        // barely f), so compare on the scale of the largest |α| with 2e-2
+        // (observed ≤ 6e-3 relative); a wrong sign or a wrong C fails this.
+        let alpha_scale = fx.dual_coef.iter().fold(0.0f64, |m, c| m.max(c.abs()));
+        let mut worst_alpha = 0.0f64;
         for (k, &i) in fx.support.iter().enumerate() {
             if ours_set.contains(&i) {
                 let yi = if fx.y[i] == 1 { 1.0 } else { -1.0 };
-                let ours_coef = info.alpha[i] * yi;
-                let d = (ours_coef - fx.dual_coef[k]).abs();
-                assert!(d <= 1e-2 * fx.c.max(1.0), "{name}: α_{i} differs by {d}");
+                let d = (info.alpha[i] * yi - fx.dual_coef[k]).abs();
+                worst_alpha = worst_alpha.max(d / alpha_scale);
             }
         }
+        println!("{name}: worst relative |Δα| = {worst_alpha:.3e}");
+        assert!(
+            worst_alpha <= 2e-2,
+            "{name}: α differs by {worst_alpha} of max |α|"
+        );
     }
 }
 
