@@ -43,17 +43,11 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 const EXP2_MIN_ARG: f32 = -100.0;
 
 /// 2^x for x ≤ 0 (positive x is not supported; callers clamp). Maximum
-/// relative error 3e-7 over [−100, 0] (measured in the test below, against
-/// f64); exactly 0 for x < −100; NaN in, NaN out. Range reduction x = n + r with
-/// n = round(x), |r| ≤ ½, then 2^r from the degree-6 minimax polynomial of
-/// Moshier's Cephes `exp2f`, and 2^n built from the exponent bits.
-#[cfg(test)]
-#[inline(always)]
-pub(crate) fn exp2_nonpos(x: f32) -> f32 {
-    exp2_nonpos_impl::<false>(x)
-}
-
-/// [`exp2_nonpos`] with the polynomial in fused multiply-adds when `FMA`.
+/// relative error 3e-7 over [−100, 0] (measured in the test below against
+/// f64, with and without FMA); exactly 0 for x < −100; NaN in, NaN out.
+/// Range reduction x = n + r with n = round(x), |r| ≤ ½, then 2^r from the
+/// degree-6 minimax polynomial of Moshier's Cephes `exp2f` (in fused
+/// multiply-adds when `FMA`), and 2^n built from the exponent bits.
 // Coefficients quoted as published (Cephes), rounded to f32 by the compiler.
 #[allow(clippy::excessive_precision)]
 #[inline(always)]
@@ -335,6 +329,11 @@ mod tests {
 
     #[test]
     fn exp2_relative_error_bound() {
+        check_exp2(exp2_nonpos_impl::<false>);
+        check_exp2(exp2_nonpos_impl::<true>);
+    }
+
+    fn check_exp2(exp2_nonpos: fn(f32) -> f32) {
         // Dense sweep of [−100, 0] plus the reduction boundaries ±½ around
         // every integer; the documented bound is 3e-7 (≈ 2.5 ulp).
         let mut worst = 0.0f64;
