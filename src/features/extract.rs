@@ -34,10 +34,23 @@ pub struct GridConstants {
 impl FeatureSpec {
     /// The constants for extracting features from `volume` with this spec.
     pub fn grid_constants(&self, volume: &Volume) -> GridConstants {
-        let dims = volume.dims();
-        let spacing = volume.spacing_mm();
+        self.grid_constants_for(
+            volume.dims(),
+            volume.spacing_mm(),
+            &volume.world_from_voxel(),
+        )
+    }
+
+    /// [`FeatureSpec::grid_constants`] from the geometry alone (e.g. of a
+    /// volume that now lives on the GPU).
+    pub fn grid_constants_for(
+        &self,
+        dims: [usize; 3],
+        spacing: [f32; 3],
+        world_from_voxel: &DMat4,
+    ) -> GridConstants {
         let mode = self.inputs.position.unwrap_or(PositionMode::Grid);
-        let m = position_matrix(self, mode, dims, &volume.world_from_voxel());
+        let m = position_matrix(self, mode, dims, world_from_voxel);
         GridConstants {
             dims,
             half_inv_spacing: spacing.map(|s| 0.5 / s),

@@ -84,6 +84,22 @@ impl ComputePipeline {
         push_constant_bytes: u32,
         max_sets: u32,
     ) -> Result<Self, GpuError> {
+        Self::new_specialized(ctx, name, shader, bindings, push_constant_bytes, max_sets, &[])
+    }
+
+    /// As [`ComputePipeline::new`], with 32-bit specialization constants:
+    /// `constant_id = i` gets `specialization[i]` (ints and bools as 0/1;
+    /// floats as their bits). Lets one shader be compiled for a fixed
+    /// feature layout / network size, so the driver can unroll and fold.
+    pub fn new_specialized(
+        ctx: &Arc<GpuContext>,
+        name: &str,
+        shader: &Spirv,
+        bindings: &[BindingKind],
+        push_constant_bytes: u32,
+        max_sets: u32,
+        specialization: &[u32],
+    ) -> Result<Self, GpuError> {
         let limit = ctx.adapter().max_push_constants_size_bytes;
         if push_constant_bytes > limit || !push_constant_bytes.is_multiple_of(4) {
             return Err(GpuError::LimitExceeded {
@@ -139,10 +155,23 @@ impl ComputePipeline {
         let module = unsafe { device.create_shader_module(&module_info, None) }
             .map_err(vk_err("vkCreateShaderModule"))?;
         ctx.set_name(module, shader.name);
-        let stage = vk::PipelineShaderStageCreateInfo::default()
+        let entries: Vec<vk::SpecializationMapEntry> = (0..specialization.len() as u32)
+            .map(|i| vk::SpecializationMapEntry {
+                constant_id: i,
+                offset: 4 * i,
+                size: 4,
+            })
+            .collect();
+        let spec_info = vk::SpecializationInfo::default()
+            .map_entries(&entries)
+            .data(bytemuck::cast_slice(specialization));
+        let mut stage = vk::PipelineShaderStageCreateInfo::default()
             .stage(vk::ShaderStageFlags::COMPUTE)
             .module(module)
             .name(c"main");
+        if !specialization.is_empty() {
+            stage = stage.specialization_info(&spec_info);
+        }
         let create = vk::ComputePipelineCreateInfo::default()
             .stage(stage)
             .layout(pipeline.layout);

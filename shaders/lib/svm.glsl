@@ -1,0 +1,40 @@
+// RBF-SVM decision, the GLSL twin of classify::svm's fast path: expanded
+// distance relative to the support-vector centroid c, in base-2 exponents,
+//   log2 K = kx + ks_i + x'.s'_i,  x' = x - c,  kx = -γ log2(e) |x'|²,
+//   s'_i = 2γ log2(e) (s_i - c),  ks_i = -γ log2(e) |s_i - c|²,
+// clamped at 0 (a rounding-negative distance never gives K > 1).
+//
+// Storage layout (mirrored by gpu::gpu_data::SVM_* constants): each support
+// vector is SV_VEC4 vec4s: lanes 0..N_FEATURES-1 hold s', lane N_FEATURES
+// holds ks (the voxel vector has 1 there, so the dot product adds it), lane
+// N_FEATURES+1 holds αᵢyᵢ (the voxel vector has 0 there). The list is padded
+// with zero records to a multiple of SVM_TILE (coefficient 0: no effect).
+#ifndef VOLPAINT_SVM_GLSL
+#define VOLPAINT_SVM_GLSL
+
+const int SVM_TILE = 128;     // support vectors per shared-memory tile
+const int SVM_MAX_VEC4 = 7;   // ceil((24 + 2) / 4)
+const int SV_VEC4 = (N_FEATURES + 2 + 3) / 4;
+const int KS_LANE = N_FEATURES;
+const int COEF_LANE = N_FEATURES + 1;
+
+// Next f32 above / below 0.5 (svm::fast::HALF_UP / HALF_DOWN): a positive
+// decision maps strictly above 0.5 even where the logistic rounds to 0.5.
+const float HALF_UP = 0.500000059604644775390625;
+const float HALF_DOWN = 0.4999999701976776123046875;
+
+// 1 / (1 + exp(-slope f)) with the sign guarantee; NaN -> 0.
+float svm_certainty(float f, float slope_log2e) {
+    float t = f * slope_log2e;
+    float e = exp2(-abs(t));
+    float inv = 1.0 / (1.0 + e);
+    if (f > 0.0) {
+        return max(inv, HALF_UP);
+    }
+    if (f < 0.0) {
+        return min(e * inv, HALF_DOWN);
+    }
+    return f == 0.0 ? 0.5 : 0.0;
+}
+
+#endif
