@@ -85,8 +85,8 @@ impl AnyClassifier {
             AnyClassifier::Mlp(m) => format!("MLP {}-{}-1", m.n_inputs(), m.hidden()),
             AnyClassifier::Svm(s) => format!(
                 "RBF-SVM, {} support vectors, gamma {:.4e}",
-                s.n_support(),
-                s.gamma()
+                s.model().n_support(),
+                s.model().gamma()
             ),
         }
     }

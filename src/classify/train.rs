@@ -21,6 +21,10 @@ pub enum TrainError {
     NoOutPaint { material: u8 },
     #[error(transparent)]
     Paint(#[from] crate::paint::PaintError),
+    #[error(transparent)]
+    Mlp(#[from] super::mlp::MlpError),
+    #[error(transparent)]
+    Svm(#[from] super::svm::SvmError),
 }
 
 /// Which learner to train and its size.
@@ -75,8 +79,8 @@ pub fn train_material(
     }
     let start = Instant::now();
     let mut classifier = match learner {
-        LearnerChoice::Mlp(p) => AnyClassifier::Mlp(Mlp::new(spec.len(), p.clone())),
-        LearnerChoice::Svm(p) => AnyClassifier::Svm(Svm::new(spec.len(), p.clone())),
+        LearnerChoice::Mlp(p) => AnyClassifier::Mlp(Mlp::new(spec.len(), p.clone())?),
+        LearnerChoice::Svm(p) => AnyClassifier::Svm(Svm::new(spec.len(), p.clone())?),
     };
     let report = classifier.train(&set);
     let training_seconds = start.elapsed().as_secs_f64();

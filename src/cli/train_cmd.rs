@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 use super::RawArgs;
 use crate::classify::mlp::MlpParams;
 use crate::classify::model::{ModelFile, SourceInfo};
-use crate::classify::svm::SvmParams;
+use crate::classify::svm::{Gamma, SvmParams};
 use crate::classify::train::{train_material, LearnerChoice};
 use crate::features::{FeatureSpec, Inputs};
 use crate::paint::LabelVolume;
@@ -69,7 +69,7 @@ impl LearnerArgs {
                 }
                 LearnerChoice::Svm(SvmParams {
                     c: self.c,
-                    gamma: self.gamma,
+                    gamma: self.gamma.map(Gamma::Value).unwrap_or(Gamma::Scale),
                     ..SvmParams::default()
                 })
             }
