@@ -517,8 +517,24 @@ fn classifier_resumes_and_warm_starts() {
 }
 
 // ---------------------------------------------------------------------------
-// Timings (print only): cargo test --test svm -- --ignored --nocapture
+// Timings (print only):
+//   cargo test --test svm -- --ignored --nocapture --test-threads=1
+// (one at a time: run in parallel they compete for the cores)
 // ---------------------------------------------------------------------------
+
+/// CPU time (user + system) of this process in seconds, from
+/// /proc/self/stat (Linux; None elsewhere). On a shared machine wall time
+/// includes waiting for a core; CPU time / threads is what dedicated cores
+/// would take.
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are the
+    // 14th and 15th fields overall, in clock ticks (USER_HZ = 100 on Linux).
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
 
 #[test]
 #[ignore = "timing; run with --ignored --nocapture"]
@@ -527,11 +543,17 @@ fn timing_smo_8000() {
     // many at the bound C: the slow case for SMO).
     for &sep in &[0.3f32, 0.08] {
         let set = two_blobs(8000, 11, sep, 5);
+        let c0 = process_cpu_s();
         let t = Instant::now();
         let (model, info) = SvmModel::fit(&set, &SvmParams::default()).unwrap();
+        let cpu = match (c0, process_cpu_s()) {
+            (Some(a), Some(b)) => b - a,
+            _ => f64::NAN,
+        };
         println!(
-            "SMO 8000 × 11 (blob separation {sep}): {:.3} s, {} iterations, {} SVs, \
-             converged {}, train error {:.3}, cache hits/misses {}/{}",
+            "SMO 8000 × 11 (blob separation {sep}): wall {:.3} s, CPU {cpu:.2} s \
+             (single-threaded), {} iterations, {} SVs, converged {}, train error {:.3}, \
+             cache hits/misses {}/{}",
             t.elapsed().as_secs_f64(),
             info.iterations,
             model.n_support(),
@@ -560,7 +582,7 @@ fn timing_predict_soa_256_cubed() {
             .collect();
         let model: SvmModel = serde_json::from_value(serde_json::json!({
             "n_features": nf,
-            "gamma": 1.0 / (nf as f64 * 1.0 / 12.0),
+            "gamma": 12.0 / nf as f64,
             "support_vectors": sv,
             "dual_coef": coef,
             "bias": 0.1,
@@ -568,20 +590,26 @@ fn timing_predict_soa_256_cubed() {
         }))
         .expect("valid model");
         model.predict_soa(&x[..nf * 4096], 4096, &mut out[..4096]); // warm-up
-                                                                    // Best of 3: the build machine is shared, the minimum is the least
-                                                                    // disturbed run.
-        let s = (0..3)
-            .map(|_| {
-                let t = Instant::now();
-                model.predict_soa(&x, n, &mut out);
-                t.elapsed().as_secs_f64()
-            })
-            .fold(f64::INFINITY, f64::min);
+
+        // Best of 3: the build machine is shared, the minimum is the least
+        // disturbed run; CPU time is printed alongside.
+        let (mut wall, mut cpu) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..3 {
+            let c0 = process_cpu_s();
+            let t = Instant::now();
+            model.predict_soa(&x, n, &mut out);
+            wall = wall.min(t.elapsed().as_secs_f64());
+            if let (Some(c0), Some(c1)) = (c0, process_cpu_s()) {
+                cpu = cpu.min(c1 - c0);
+            }
+        }
+        let threads = rayon::current_num_threads();
         println!(
-            "predict_soa 256³ × {nf} features, {} SVs, {} threads: {s:.3} s ({:.2} ns/voxel/SV)",
+            "predict_soa 256³ × {nf} features, {} SVs, {threads} threads: wall {wall:.3} s \
+             ({:.2} ns/voxel/SV), CPU {cpu:.2} s (CPU/threads {:.3} s)",
             model.n_support(),
-            rayon::current_num_threads(),
-            s * 1e9 / (n as f64 * model.n_support() as f64)
+            wall * 1e9 / (n as f64 * model.n_support() as f64),
+            cpu / threads as f64
         );
     }
 }

@@ -203,34 +203,55 @@ impl FastDecision {
 ))]
 fn block_sum(fd: &FastDecision, xb: &[[f32; W]], kx: &[f32; W]) -> [f32; W] {
     const FMA: bool = target_cfg_f!(target_feature = "fma") || cfg!(target_arch = "aarch64");
+    // 8 SVs × 16 lanes = 8 accumulators on AVX-512 (32 registers); with 16
+    // registers (AVX2, NEON's 128-bit lanes) 8 would spill, so use halves.
+    const WIDE: bool = target_cfg_f!(target_feature = "avx512f");
+    if WIDE {
+        block_sum_impl::<FMA, SB>(fd, xb, kx)
+    } else {
+        block_sum_impl::<FMA, { SB / 2 }>(fd, xb, kx)
+    }
+}
+
+/// [`block_sum`] processing `SUB` (dividing `SB`) support vectors per pass
+/// over the features.
+#[inline(always)]
+fn block_sum_impl<const FMA: bool, const SUB: usize>(
+    fd: &FastDecision,
+    xb: &[[f32; W]],
+    kx: &[f32; W],
+) -> [f32; W] {
     let nf = fd.n_features;
     // One accumulator per SV lane: no serial FMA dependency chain.
-    let mut sums = [[0.0f32; W]; SB];
+    let mut sums = [[0.0f32; W]; SUB];
     let (sv_blocks, _) = fd.sv.as_chunks::<SB>();
     let (ks_blocks, _) = fd.sv_const.as_chunks::<SB>();
     let (cf_blocks, _) = fd.coef.as_chunks::<SB>();
     for b in 0..fd.n_blocks {
         let svb = &sv_blocks[b * nf..(b + 1) * nf];
-        let ks = &ks_blocks[b];
-        let mut acc = [[0.0f32; W]; SB];
-        for k in 0..SB {
-            for l in 0..W {
-                acc[k][l] = kx[l] + ks[k];
-            }
-        }
-        for (xf, s) in xb.iter().zip(svb) {
-            for k in 0..SB {
+        for h in (0..SB).step_by(SUB) {
+            let ks = &ks_blocks[b][h..h + SUB];
+            let mut acc = [[0.0f32; W]; SUB];
+            for k in 0..SUB {
                 for l in 0..W {
-                    acc[k][l] = madd::<FMA>(xf[l], s[k], acc[k][l]);
+                    acc[k][l] = kx[l] + ks[k];
                 }
             }
-        }
-        let cf = &cf_blocks[b];
-        for k in 0..SB {
-            for l in 0..W {
-                // Guard: a distance that rounds negative must not give K > 1.
-                let a = if acc[k][l] > 0.0 { 0.0 } else { acc[k][l] };
-                sums[k][l] = madd::<FMA>(cf[k], exp2_nonpos_impl::<FMA>(a), sums[k][l]);
+            for (xf, s) in xb.iter().zip(svb) {
+                let s = &s[h..h + SUB];
+                for k in 0..SUB {
+                    for l in 0..W {
+                        acc[k][l] = madd::<FMA>(xf[l], s[k], acc[k][l]);
+                    }
+                }
+            }
+            let cf = &cf_blocks[b][h..h + SUB];
+            for k in 0..SUB {
+                for l in 0..W {
+                    // Guard: a distance that rounds negative must not give K > 1.
+                    let a = if acc[k][l] > 0.0 { 0.0 } else { acc[k][l] };
+                    sums[k][l] = madd::<FMA>(cf[k], exp2_nonpos_impl::<FMA>(a), sums[k][l]);
+                }
             }
         }
     }
