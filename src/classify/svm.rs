@@ -16,6 +16,12 @@
 //! * One-class data (all labels equal) gives a constant model with no support
 //!   vectors whose certainty is exactly 1 ("in") or 0 ("out"); so does an empty
 //!   training set (constant "out").
+//! * [`SvmModel::decision_one`] is the f64 reference (direct ‖x − s‖²);
+//!   [`SvmModel::predict_soa`] is the fast f32 path (see `fast.rs`:
+//!   expanded-form distances in register blocks of 16 voxels × 8 SVs, a
+//!   private vectorisable exp2, AVX-512/AVX2 chosen at run time).
+//! * As a [`Classifier`], [`Svm`] retrains globally when the samples change,
+//!   warm-started from the previous α and interruptible at the time budget.
 
 mod fast;
 mod platt;
