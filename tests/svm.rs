@@ -49,9 +49,14 @@ fn set_from(nf: usize, x: &[f32], y: &[u8]) -> TrainingSet {
 }
 
 fn fit_fixture(fx: &Fixture) -> (SvmModel, volpaint::classify::svm::FitInfo) {
+    fit_fixture_with(fx, true)
+}
+
+fn fit_fixture_with(fx: &Fixture, shrinking: bool) -> (SvmModel, volpaint::classify::svm::FitInfo) {
     let params = SvmParams {
         c: fx.c,
         gamma: Gamma::Value(fx.gamma),
+        shrinking,
         ..SvmParams::default()
     };
     SvmModel::fit(&set_from(fx.n_features, &fx.x, &fx.y), &params).expect("fit")
@@ -89,9 +94,10 @@ fn gamma_scale_matches_sklearn() {
 
 #[test]
 fn agrees_with_sklearn_fixtures() {
-    for name in FIXTURES {
+    for (name, shrinking) in FIXTURES.iter().flat_map(|n| [(n, false), (n, true)]) {
         let fx = load(name);
-        let (model, info) = fit_fixture(&fx);
+        let (model, info) = fit_fixture_with(&fx, shrinking);
+        let name = format!("{name} (shrinking {shrinking})");
         assert!(info.converged, "{name}: not converged");
         let nf = fx.n_features;
         let range = {
@@ -346,6 +352,48 @@ fn two_blobs(n: usize, nf: usize, sep: f32, seed: u64) -> TrainingSet {
 }
 
 #[test]
+fn shrinking_reaches_the_same_solution() {
+    // Overlapping classes, C = 10: several thousand iterations, so shrinking
+    // (every 1000) and the final gradient rebuild are both exercised.
+    let set = two_blobs(1500, 5, 0.1, 9);
+    let fit = |shrinking| {
+        let p = SvmParams {
+            c: 10.0,
+            shrinking,
+            ..SvmParams::default()
+        };
+        SvmModel::fit(&set, &p).unwrap()
+    };
+    let (plain, info_plain) = fit(false);
+    let (shrunk, info_shrunk) = fit(true);
+    assert!(info_plain.converged && info_shrunk.converged);
+    assert!(
+        info_shrunk.iterations > 2000,
+        "{} iterations",
+        info_shrunk.iterations
+    );
+    // The paths differ (the stopping test and ties see only the active
+    // set), so the two solutions agree to the stopping tolerance: the same
+    // 1e-3 of the decision range as against scikit-learn.
+    let (mut worst, mut lo, mut hi) = (0.0f64, f64::INFINITY, f64::NEG_INFINITY);
+    for i in 0..set.len() {
+        let f = plain.decision_one(set.row(i));
+        worst = worst.max((f - shrunk.decision_one(set.row(i))).abs());
+        lo = lo.min(f);
+        hi = hi.max(f);
+    }
+    println!(
+        "shrinking: {} vs {} iterations, worst |Δf| {worst:.2e}",
+        info_shrunk.iterations, info_plain.iterations
+    );
+    assert!(
+        worst <= 1e-3 * (hi - lo),
+        "decisions differ by {worst} (range {})",
+        hi - lo
+    );
+}
+
+#[test]
 fn one_class_gives_constant_model() {
     let mut set = TrainingSet::new(2);
     for i in 0..5 {
@@ -541,17 +589,21 @@ fn process_cpu_s() -> Option<f64> {
 fn timing_smo_8000() {
     // Well separated (few SVs) and heavily overlapping (thousands of SVs,
     // many at the bound C: the slow case for SMO).
-    for &sep in &[0.3f32, 0.08] {
+    for (sep, shrinking) in [(0.3f32, true), (0.08, false), (0.08, true)] {
         let set = two_blobs(8000, 11, sep, 5);
+        let params = SvmParams {
+            shrinking,
+            ..SvmParams::default()
+        };
         let c0 = process_cpu_s();
         let t = Instant::now();
-        let (model, info) = SvmModel::fit(&set, &SvmParams::default()).unwrap();
+        let (model, info) = SvmModel::fit(&set, &params).unwrap();
         let cpu = match (c0, process_cpu_s()) {
             (Some(a), Some(b)) => b - a,
             _ => f64::NAN,
         };
         println!(
-            "SMO 8000 × 11 (blob separation {sep}): wall {:.3} s, CPU {cpu:.2} s \
+            "SMO 8000 × 11 (blob separation {sep}, shrinking {shrinking}): wall {:.3} s, CPU {cpu:.2} s \
              (single-threaded), {} iterations, {} SVs, converged {}, train error {:.3}, \
              cache hits/misses {}/{}",
             t.elapsed().as_secs_f64(),

@@ -3,9 +3,9 @@
 //!
 //! * Training ([`SvmModel::fit`]): SMO with second-order working-set selection
 //!   (Fan, Chen & Lin 2005), an LRU kernel-column cache under a byte budget,
-//!   libsvm's stopping rule (maximal violating pair < `eps`, default 1e-3) and
-//!   an iteration guard. No shrinking (every gradient stays exact, which also
-//!   gives the training decision values for free).
+//!   libsvm's stopping rule (maximal violating pair < `eps`, default 1e-3),
+//!   libsvm's shrinking heuristic (optional, on by default) and an iteration
+//!   guard.
 //! * Kernel: K(a, b) = exp(−γ‖a − b‖²); γ = [`Gamma::Scale`] resolves to
 //!   1 / (n_features · var(X)) over all feature values, as scikit-learn does,
 //!   or 1 / n_features when that variance is 0 (scikit-learn uses 1 there).
@@ -85,6 +85,9 @@ pub struct SvmParams {
     pub cache_bytes: usize,
     /// Iteration guard; `None` = max(100 000, 100·n) capped at 10⁷.
     pub max_iter: Option<usize>,
+    /// libsvm's shrinking heuristic (same solution, fewer operations per
+    /// iteration once many α sit at a bound).
+    pub shrinking: bool,
 }
 
 impl Default for SvmParams {
@@ -95,6 +98,7 @@ impl Default for SvmParams {
             eps: 1e-3,
             cache_bytes: 256 << 20,
             max_iter: None,
+            shrinking: true,
         }
     }
 }
@@ -325,6 +329,7 @@ impl SvmModel {
             max_iter: params.max_iter_for(n),
             cache_bytes: params.cache_bytes,
             deadline,
+            shrinking: params.shrinking,
         };
         let sol = smo::solve(&kernel, &y, init_alpha, &cfg);
 

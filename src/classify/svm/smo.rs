@@ -5,9 +5,10 @@
 //!
 //! Dual problem (y ∈ {−1, +1}, Q_ij = y_i y_j K_ij):
 //! min ½ αᵀQα − eᵀα  s.t.  yᵀα = 0,  0 ≤ α_i ≤ C.
-//! The solver keeps the gradient G = Qα − e for every sample (no shrinking),
-//! so the training decision values come for free at the end:
-//! f(x_i) = y_i (G_i + 1) − ρ.
+//! The solver keeps the gradient G = Qα − e (rebuilt in full after
+//! shrinking), so the training decision values come for free at the end:
+//! f(x_i) = y_i (G_i + 1) − ρ. Kernel columns always span all samples (the
+//! cache needs no reindexing when the active set changes).
 
 use std::time::Instant;
 
@@ -226,6 +227,10 @@ pub(crate) struct SmoConfig {
     pub max_iter: usize,
     pub cache_bytes: usize,
     pub deadline: Option<Instant>,
+    /// libsvm's shrinking heuristic: variables stuck at a bound are left out
+    /// of selection and gradient updates until the end (or until close to
+    /// convergence), then the full gradient is rebuilt and re-checked.
+    pub shrinking: bool,
 }
 
 /// Why the solver stopped.
@@ -249,112 +254,107 @@ pub(crate) struct SmoSolution {
     pub cache_misses: u64,
 }
 
-/// Solves the C-SVC dual. `y` holds ±1; `init_alpha`, when given, must be
-/// feasible (0 ≤ α ≤ C, yᵀα = 0) and warm-starts the solver.
-pub(crate) fn solve(
-    kernel: &RbfKernel,
-    y: &[f64],
-    init_alpha: Option<&[f64]>,
-    cfg: &SmoConfig,
-) -> SmoSolution {
-    let l = y.len();
-    let c = cfg.c;
-    let mut alpha = match init_alpha {
-        Some(a) if a.len() == l => a.iter().map(|&v| v.clamp(0.0, c)).collect(),
-        _ => vec![0.0; l],
-    };
-    let mut cache = ColumnCache::new(l, cfg.cache_bytes);
-    let mut grad = vec![-1.0f64; l];
-    for (j, &aj) in alpha.iter().enumerate() {
-        if aj > 0.0 {
-            cache.ensure(j, NIL, |out| kernel.q_column(j, y, out));
-            for (g, &q) in grad.iter_mut().zip(cache.get(j)) {
-                *g += aj * f64::from(q);
-            }
-        }
+struct Solver<'a> {
+    kernel: &'a RbfKernel,
+    y: &'a [f64],
+    c: f64,
+    eps: f64,
+    alpha: Vec<f64>,
+    /// G = Qα − e, exact on the active set (all of it without shrinking).
+    grad: Vec<f64>,
+    /// Ḡ_i = C Σ_{α_j = C} Q_ij (maintained only when shrinking), so that
+    /// inactive gradients can be rebuilt from the free α alone.
+    g_bar: Vec<f64>,
+    /// Indices taking part in selection and updates.
+    active: Vec<usize>,
+    shrinking: bool,
+    unshrunk: bool,
+    cache: ColumnCache,
+}
+
+impl Solver<'_> {
+    fn is_upper(&self, t: usize) -> bool {
+        self.alpha[t] >= self.c
+    }
+    fn is_lower(&self, t: usize) -> bool {
+        self.alpha[t] <= 0.0
     }
 
-    let is_upper = |a: f64| a >= c;
-    let is_lower = |a: f64| a <= 0.0;
+    fn column(&mut self, i: usize, pinned: usize) {
+        let (kernel, y) = (self.kernel, self.y);
+        self.cache
+            .ensure(i, pinned, |out| kernel.q_column(i, y, out));
+    }
 
-    let mut iterations = 0usize;
-    let stop = loop {
-        if iterations >= cfg.max_iter {
-            break Stop::MaxIter;
-        }
-        if iterations.is_multiple_of(DEADLINE_CHECK_EVERY) {
-            if let Some(d) = cfg.deadline {
-                if Instant::now() >= d {
-                    break Stop::Deadline;
-                }
-            }
-        }
-
-        // WSS2, first index: maximal violation among I_up.
+    /// WSS2 over the active set: i maximises the violation in I_up, j the
+    /// second-order decrease in I_low. None when the maximal violating pair
+    /// is below eps.
+    fn select(&mut self) -> Option<(usize, usize)> {
         let mut gmax = f64::NEG_INFINITY;
         let mut i_sel = NIL;
-        for t in 0..l {
-            if y[t] > 0.0 {
-                if !is_upper(alpha[t]) && -grad[t] >= gmax {
-                    gmax = -grad[t];
+        for &t in &self.active {
+            let g = self.grad[t];
+            if self.y[t] > 0.0 {
+                if !self.is_upper(t) && -g >= gmax {
+                    gmax = -g;
                     i_sel = t;
                 }
-            } else if !is_lower(alpha[t]) && grad[t] >= gmax {
-                gmax = grad[t];
+            } else if !self.is_lower(t) && g >= gmax {
+                gmax = g;
                 i_sel = t;
             }
         }
         if i_sel == NIL {
-            break Stop::Converged;
+            return None;
         }
         let i = i_sel;
-        cache.ensure(i, NIL, |out| kernel.q_column(i, y, out));
+        self.column(i, NIL);
 
-        // Second index: the largest decrease of the objective under a
-        // second-order model, among I_low.
         let mut gmax2 = f64::NEG_INFINITY;
         let mut j_sel = NIL;
         let mut obj_diff_min = f64::INFINITY;
-        {
-            let q_i = cache.get(i);
-            let yi = y[i];
-            for j in 0..l {
-                let (viol, quad) = if y[j] > 0.0 {
-                    if is_lower(alpha[j]) {
-                        continue;
-                    }
-                    gmax2 = gmax2.max(grad[j]);
-                    (gmax + grad[j], 2.0 - 2.0 * yi * f64::from(q_i[j]))
-                } else {
-                    if is_upper(alpha[j]) {
-                        continue;
-                    }
-                    gmax2 = gmax2.max(-grad[j]);
-                    (gmax - grad[j], 2.0 + 2.0 * yi * f64::from(q_i[j]))
-                };
-                if viol > 0.0 {
-                    let obj_diff = -(viol * viol) / if quad > 0.0 { quad } else { TAU };
-                    if obj_diff <= obj_diff_min {
-                        obj_diff_min = obj_diff;
-                        j_sel = j;
-                    }
+        let q_i = self.cache.get(i);
+        let yi = self.y[i];
+        for &t in &self.active {
+            let g = self.grad[t];
+            let (viol, quad) = if self.y[t] > 0.0 {
+                if self.alpha[t] <= 0.0 {
+                    continue;
+                }
+                gmax2 = gmax2.max(g);
+                (gmax + g, 2.0 - 2.0 * yi * f64::from(q_i[t]))
+            } else {
+                if self.alpha[t] >= self.c {
+                    continue;
+                }
+                gmax2 = gmax2.max(-g);
+                (gmax - g, 2.0 + 2.0 * yi * f64::from(q_i[t]))
+            };
+            if viol > 0.0 {
+                let obj_diff = -(viol * viol) / if quad > 0.0 { quad } else { TAU };
+                if obj_diff <= obj_diff_min {
+                    obj_diff_min = obj_diff;
+                    j_sel = t;
                 }
             }
         }
-        if gmax + gmax2 < cfg.eps || j_sel == NIL {
-            break Stop::Converged;
+        if gmax + gmax2 < self.eps || j_sel == NIL {
+            return None;
         }
-        let j = j_sel;
-        cache.ensure(j, i, |out| kernel.q_column(j, y, out));
-        iterations += 1;
+        Some((i, j_sel))
+    }
 
-        // Analytic two-variable update with clipping to the box (libsvm).
-        let q_ij = f64::from(cache.get(i)[j]);
-        let (old_ai, old_aj) = (alpha[i], alpha[j]);
+    /// Analytic two-variable update with clipping to the box (libsvm).
+    fn update(&mut self, i: usize, j: usize) {
+        self.column(j, i);
+        let c = self.c;
+        let q_ij = f64::from(self.cache.get(i)[j]);
+        let (old_ai, old_aj) = (self.alpha[i], self.alpha[j]);
         let (mut ai, mut aj) = (old_ai, old_aj);
-        if y[i] != y[j] {
+        let (gi, gj) = (self.grad[i], self.grad[j]);
+        if self.y[i] != self.y[j] {
             let quad = (2.0 + 2.0 * q_ij).max(TAU);
-            let delta = (-grad[i] - grad[j]) / quad;
+            let delta = (-gi - gj) / quad;
             let diff = ai - aj;
             ai += delta;
             aj += delta;
@@ -378,7 +378,7 @@ pub(crate) fn solve(
             }
         } else {
             let quad = (2.0 - 2.0 * q_ij).max(TAU);
-            let delta = (grad[i] - grad[j]) / quad;
+            let delta = (gi - gj) / quad;
             let sum = ai + aj;
             ai -= delta;
             aj += delta;
@@ -401,25 +401,194 @@ pub(crate) fn solve(
                 aj = sum;
             }
         }
-        alpha[i] = ai;
-        alpha[j] = aj;
+        self.alpha[i] = ai;
+        self.alpha[j] = aj;
         let (d_i, d_j) = (ai - old_ai, aj - old_aj);
-        let (q_i, q_j) = (cache.get(i), cache.get(j));
-        for ((g, &qi), &qj) in grad.iter_mut().zip(q_i).zip(q_j) {
-            *g += f64::from(qi) * d_i + f64::from(qj) * d_j;
+        let (q_i, q_j) = (self.cache.get(i), self.cache.get(j));
+        if self.active.len() == self.grad.len() {
+            for ((g, &qi), &qj) in self.grad.iter_mut().zip(q_i).zip(q_j) {
+                *g += f64::from(qi) * d_i + f64::from(qj) * d_j;
+            }
+        } else {
+            for &t in &self.active {
+                self.grad[t] += f64::from(q_i[t]) * d_i + f64::from(q_j[t]) * d_j;
+            }
         }
-    };
+        if self.shrinking {
+            for (t, old) in [(i, old_ai), (j, old_aj)] {
+                let (was, is) = (old >= c, self.alpha[t] >= c);
+                if was != is {
+                    let sign = if is { c } else { -c };
+                    let q_t = self.cache.get(t);
+                    for (gb, &q) in self.g_bar.iter_mut().zip(q_t) {
+                        *gb += sign * f64::from(q);
+                    }
+                }
+            }
+        }
+    }
 
-    let rho = compute_rho(&alpha, &grad, y, c);
-    let train_decision = (0..l).map(|t| y[t] * (grad[t] + 1.0) - rho).collect();
-    SmoSolution {
+    /// Rebuilds the gradient of inactive variables and reactivates all.
+    fn unshrink_all(&mut self) {
+        let l = self.grad.len();
+        if self.active.len() == l {
+            return;
+        }
+        let mut is_active = vec![false; l];
+        for &t in &self.active {
+            is_active[t] = true;
+        }
+        let inactive: Vec<usize> = (0..l).filter(|&t| !is_active[t]).collect();
+        for &t in &inactive {
+            self.grad[t] = self.g_bar[t] - 1.0;
+        }
+        for j in 0..l {
+            let aj = self.alpha[j];
+            if aj > 0.0 && aj < self.c {
+                self.column(j, NIL);
+                let q_j = self.cache.get(j);
+                for &t in &inactive {
+                    self.grad[t] += aj * f64::from(q_j[t]);
+                }
+            }
+        }
+        self.active = (0..l).collect();
+    }
+
+    /// libsvm's shrinking: drop bounded variables whose gradient says they
+    /// will stay at their bound; unshrink once near convergence.
+    fn shrink(&mut self) {
+        let (mut gmax1, mut gmax2) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for &t in &self.active {
+            let g = self.grad[t];
+            if self.y[t] > 0.0 {
+                if !self.is_upper(t) {
+                    gmax1 = gmax1.max(-g);
+                }
+                if !self.is_lower(t) {
+                    gmax2 = gmax2.max(g);
+                }
+            } else {
+                if !self.is_upper(t) {
+                    gmax2 = gmax2.max(-g);
+                }
+                if !self.is_lower(t) {
+                    gmax1 = gmax1.max(g);
+                }
+            }
+        }
+        if !self.unshrunk && gmax1 + gmax2 <= self.eps * 10.0 {
+            self.unshrunk = true;
+            self.unshrink_all();
+        }
+        let mut active = std::mem::take(&mut self.active);
+        active.retain(|&t| {
+            let g = self.grad[t];
+            let pos = self.y[t] > 0.0;
+            if self.is_upper(t) {
+                !(if pos { -g > gmax1 } else { -g > gmax2 })
+            } else if self.is_lower(t) {
+                !(if pos { g > gmax2 } else { g > gmax1 })
+            } else {
+                true
+            }
+        });
+        self.active = active;
+    }
+}
+
+/// Solves the C-SVC dual. `y` holds ±1; `init_alpha`, when given, must be
+/// feasible (0 ≤ α ≤ C, yᵀα = 0) and warm-starts the solver.
+pub(crate) fn solve(
+    kernel: &RbfKernel,
+    y: &[f64],
+    init_alpha: Option<&[f64]>,
+    cfg: &SmoConfig,
+) -> SmoSolution {
+    let l = y.len();
+    let c = cfg.c;
+    let alpha: Vec<f64> = match init_alpha {
+        Some(a) if a.len() == l => a.iter().map(|&v| v.clamp(0.0, c)).collect(),
+        _ => vec![0.0; l],
+    };
+    let mut s = Solver {
+        kernel,
+        y,
+        c,
+        eps: cfg.eps,
         alpha,
+        grad: vec![-1.0; l],
+        g_bar: vec![0.0; l],
+        active: (0..l).collect(),
+        shrinking: cfg.shrinking,
+        unshrunk: false,
+        cache: ColumnCache::new(l, cfg.cache_bytes),
+    };
+    for j in 0..l {
+        let aj = s.alpha[j];
+        if aj > 0.0 {
+            s.column(j, NIL);
+            let q_j = s.cache.get(j);
+            for (g, &q) in s.grad.iter_mut().zip(q_j) {
+                *g += aj * f64::from(q);
+            }
+            if aj >= c {
+                for (gb, &q) in s.g_bar.iter_mut().zip(q_j) {
+                    *gb += c * f64::from(q);
+                }
+            }
+        }
+    }
+
+    let shrink_every = l.clamp(1, 1000);
+    let mut countdown = shrink_every;
+    let mut iterations = 0usize;
+    let stop = loop {
+        if iterations >= cfg.max_iter {
+            break Stop::MaxIter;
+        }
+        if iterations.is_multiple_of(DEADLINE_CHECK_EVERY) {
+            if let Some(d) = cfg.deadline {
+                if Instant::now() >= d {
+                    break Stop::Deadline;
+                }
+            }
+        }
+        if s.shrinking {
+            countdown -= 1;
+            if countdown == 0 {
+                countdown = shrink_every;
+                s.shrink();
+            }
+        }
+        let (i, j) = match s.select() {
+            Some(p) => p,
+            None if s.active.len() < l => {
+                // Optimal on the shrunk problem: re-check on the full one.
+                s.unshrink_all();
+                countdown = 1;
+                match s.select() {
+                    Some(p) => p,
+                    None => break Stop::Converged,
+                }
+            }
+            None => break Stop::Converged,
+        };
+        iterations += 1;
+        s.update(i, j);
+    };
+    s.unshrink_all();
+
+    let rho = compute_rho(&s.alpha, &s.grad, y, c);
+    let train_decision = (0..l).map(|t| y[t] * (s.grad[t] + 1.0) - rho).collect();
+    SmoSolution {
+        alpha: s.alpha,
         rho,
         train_decision,
         iterations,
         stop,
-        cache_hits: cache.hits,
-        cache_misses: cache.misses,
+        cache_hits: s.cache.hits,
+        cache_misses: s.cache.misses,
     }
 }
 
@@ -483,6 +652,11 @@ mod tests {
 
     #[test]
     fn kkt_conditions_hold_at_convergence() {
+        kkt_check(false);
+        kkt_check(true);
+    }
+
+    fn kkt_check(shrinking: bool) {
         // Two overlapping 1-D classes: some α at C, some free.
         let x: Vec<f32> = (0..30).map(|i| (i as f32) * 0.1).collect();
         let y: Vec<f64> = (0..30)
@@ -501,6 +675,7 @@ mod tests {
             max_iter: 100_000,
             cache_bytes: 1 << 20,
             deadline: None,
+            shrinking,
         };
         let sol = solve(&kernel, &y, None, &cfg);
         assert_eq!(sol.stop, Stop::Converged);
