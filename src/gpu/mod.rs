@@ -7,12 +7,17 @@
 //! [`GpuContext::submit_one_shot`] with [`ComputePipeline::cmd_dispatch`] →
 //! [`Staging::readback_image_3d`].
 
+pub mod classify;
 pub mod context;
 pub mod gpu_data;
 pub mod memory;
 pub mod pipeline;
 pub mod shaders;
 
+pub use classify::{
+    CertaintyFormat, GpuCertainty, GpuCertaintyImage, GpuClassifier, GpuClassifyError,
+    GpuClassifyOptions, GpuTiming, ShaderPath, WeightSource,
+};
 pub use context::{AdapterInfo, GpuContext, GpuError, GpuOptions, ValidationLog, ADAPTER_ENV};
 pub use memory::{
     Buffer, Image3d, ImageState, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,

@@ -84,7 +84,15 @@ impl ComputePipeline {
         push_constant_bytes: u32,
         max_sets: u32,
     ) -> Result<Self, GpuError> {
-        Self::new_specialized(ctx, name, shader, bindings, push_constant_bytes, max_sets, &[])
+        Self::new_specialized(
+            ctx,
+            name,
+            shader,
+            bindings,
+            push_constant_bytes,
+            max_sets,
+            &[],
+        )
     }
 
     /// As [`ComputePipeline::new`], with 32-bit specialization constants:

@@ -39,5 +39,37 @@ embed_spirv!(
     "copy_test.comp"
 );
 
+embed_spirv!(
+    /// MLP preclassification with the weights in push constants
+    /// ([`super::gpu_data::MlpPushWeights`]).
+    CLASSIFY_MLP_PUSH,
+    "classify_mlp_push.comp"
+);
+
+embed_spirv!(
+    /// MLP preclassification with the weights in a uniform block
+    /// ([`super::gpu_data::MLP_UNIFORM_VEC4S`]).
+    CLASSIFY_MLP_UNIFORM,
+    "classify_mlp_uniform.comp"
+);
+
+embed_spirv!(
+    /// MLP preclassification with the weights in a storage buffer (any size).
+    CLASSIFY_MLP_STORAGE,
+    "classify_mlp_storage.comp"
+);
+
+embed_spirv!(
+    /// RBF-SVM preclassification (support vectors in a storage buffer).
+    CLASSIFY_SVM,
+    "classify_svm.comp"
+);
+
 /// Every embedded shader, for tests that check them all.
-pub static ALL: &[&Spirv] = &[&COPY_TEST];
+pub static ALL: &[&Spirv] = &[
+    &COPY_TEST,
+    &CLASSIFY_MLP_PUSH,
+    &CLASSIFY_MLP_UNIFORM,
+    &CLASSIFY_MLP_STORAGE,
+    &CLASSIFY_SVM,
+];

@@ -1,0 +1,686 @@
+//! Whole-volume preclassification on the GPU: the volume goes up once into a
+//! 3-D image, each classify call runs one compute dispatch (features computed
+//! in the shader, see shaders/lib/features.glsl) into a certainty image, which
+//! is read back or handed to the renderer.
+//!
+//! Volume texel formats, chosen so the shader reconstructs the stored value
+//! exactly (`raw = round(texel × scale) + offset` for UNORM, then the same
+//! f32 normalisation as the CPU):
+//! * U8 → R8_UNORM (scale 255), U16 → R16_UNORM (scale 65535);
+//! * I16 → R16_UNORM of `v + 32768` (scale 65535, offset −32768): half the
+//!   memory of R32F and still exact;
+//! * F32 → R32_SFLOAT (bits as stored, NaN/Inf included);
+//! * RGB u8 → R8G8B8A8_UNORM (alpha 255, unused).
+//!
+//! MLP weights come from one of three places ([`WeightSource`]): push
+//! constants when the net has at most [`MLP_PUSH_WEIGHTS`] parameters (128
+//! bytes, the guaranteed `maxPushConstantsSize`; lavapipe offers exactly
+//! 128, so an 11-8-1 net with 105 parameters does not fit), else a uniform
+//! block (up to 4096 parameters: the fast path on lavapipe, which hoists
+//! uniform reads but not storage-buffer reads), else a storage buffer (any
+//! size). Feature layout and hidden size are specialization constants, so the
+//! driver unrolls both loops.
+//!
+//! Certainty: R16_UNORM by default (quantisation error ≤ 0.5 / 65535, i.e.
+//! 7.6e-6), R32_SFLOAT on request ([`CertaintyFormat`]).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use ash::vk;
+use gpu_allocator::MemoryLocation;
+
+use super::gpu_data::{
+    svm_record_vec4s, ClassifySpecialization, FeatureParams, MlpPushWeights, SvmParams,
+    MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_CENTER_VEC4S, SVM_TILE,
+};
+use super::{
+    shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
+    GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
+};
+use crate::classify::mlp::Mlp;
+use crate::classify::model::AnyClassifier;
+use crate::classify::svm::SvmModel;
+use crate::classify::Classifier;
+use crate::features::{FeatureError, FeatureSpec};
+use crate::volume::{Volume, VoxelData};
+
+/// Default workgroup: 256 invocations as 8×8×4. Measured on lavapipe (MLP
+/// 11-8-1, 128³, see `bench_gpu`): within noise of 256×1×1 and 8×8×8.
+pub const DEFAULT_LOCAL_SIZE: [u32; 3] = [8, 8, 4];
+/// Longest feature vector the shaders hold (`MAX_FEATURES`): 24 for RGB.
+pub const MAX_GPU_FEATURES: usize = 24;
+
+#[derive(Debug, thiserror::Error)]
+pub enum GpuClassifyError {
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    #[error("no volume has been uploaded to the GPU classifier")]
+    NoVolume,
+    #[error("GPU classification: {0}")]
+    Unsupported(String),
+}
+
+/// Texel format of the certainty image.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CertaintyFormat {
+    /// 16-bit UNORM: quantisation error ≤ 0.5/65535; half the memory.
+    #[default]
+    R16Unorm,
+    R32Float,
+}
+
+impl CertaintyFormat {
+    fn texel(self) -> TexelFormat {
+        match self {
+            CertaintyFormat::R16Unorm => TexelFormat::R16Unorm,
+            CertaintyFormat::R32Float => TexelFormat::R32Float,
+        }
+    }
+}
+
+/// Where MLP weights are read from (SVMs always use a storage buffer).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WeightSource {
+    /// Push constants if the net fits, else uniform block, else storage buffer.
+    #[default]
+    Auto,
+    PushConstants,
+    Uniform,
+    Storage,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct GpuClassifyOptions {
+    pub format: CertaintyFormat,
+    pub weights: WeightSource,
+    /// Workgroup size; the product must not exceed
+    /// maxComputeWorkGroupInvocations.
+    pub local_size: [u32; 3],
+}
+
+impl Default for GpuClassifyOptions {
+    fn default() -> Self {
+        GpuClassifyOptions {
+            format: CertaintyFormat::default(),
+            weights: WeightSource::Auto,
+            local_size: DEFAULT_LOCAL_SIZE,
+        }
+    }
+}
+
+/// Which shader variant ran.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ShaderPath {
+    MlpPushConstants,
+    MlpUniform,
+    MlpStorage,
+    Svm,
+}
+
+/// Seconds spent per stage. `dispatch_s` comes from GPU timestamps around the
+/// dispatch; transfers are timed on the host around their (fenced)
+/// submissions, so they include the host-side copy into staging memory.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GpuTiming {
+    /// Volume upload (of the last [`GpuClassifier::upload`]).
+    pub upload_s: f64,
+    /// Model buffers, descriptor set and pipeline creation (host wall time).
+    pub setup_s: f64,
+    /// The classify dispatch; `None` where the queue has no timestamps.
+    pub dispatch_s: Option<f64>,
+    /// Certainty image readback and conversion to f32.
+    pub readback_s: f64,
+}
+
+/// A certainty volume read back from the GPU.
+#[derive(Debug, Clone)]
+pub struct GpuCertainty {
+    /// One value in [0, 1] per voxel, x fastest.
+    pub values: Vec<f32>,
+    pub path: ShaderPath,
+    pub timing: GpuTiming,
+}
+
+/// The certainty still on the GPU (for the renderer).
+#[derive(Debug)]
+pub struct GpuCertaintyImage {
+    pub image: Image3d,
+    pub path: ShaderPath,
+    pub timing: GpuTiming,
+}
+
+/// The uploaded volume and what the shader needs to decode its texels.
+#[derive(Debug)]
+struct GpuVolume {
+    image: Image3d,
+    dims: [usize; 3],
+    spacing_mm: [f32; 3],
+    world_from_voxel: glam::DMat4,
+    channels: usize,
+    decode_scale: f32,
+    decode_offset: f32,
+    decode_round: bool,
+}
+
+/// Uploads a volume once and classifies it with any number of models.
+pub struct GpuClassifier {
+    ctx: Arc<GpuContext>,
+    staging: Staging,
+    volume: Option<GpuVolume>,
+    upload_s: f64,
+}
+
+impl std::fmt::Debug for GpuClassifier {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuClassifier")
+            .field("adapter", &self.ctx.adapter().name)
+            .field("volume", &self.volume.as_ref().map(|v| v.dims))
+            .finish_non_exhaustive()
+    }
+}
+
+impl GpuClassifier {
+    pub fn new(ctx: &Arc<GpuContext>) -> GpuClassifier {
+        GpuClassifier {
+            ctx: Arc::clone(ctx),
+            staging: Staging::new(ctx, DEFAULT_STAGING_BYTES),
+            volume: None,
+            upload_s: 0.0,
+        }
+    }
+
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Uploads `volume` (replacing any earlier one); returns the seconds taken.
+    pub fn upload(&mut self, volume: &Volume) -> Result<f64, GpuClassifyError> {
+        let start = Instant::now();
+        let dims = volume.dims();
+        let dims_u32 = dims.map(|d| u32::try_from(d).unwrap_or(u32::MAX));
+        let channels = volume.channels();
+        // The bytes in the texel format; borrowed where the layout already is.
+        let (format, bytes, scale, offset, round): (_, std::borrow::Cow<'_, [u8]>, _, _, _) =
+            match (volume.data(), channels) {
+                (VoxelData::U8(v), 1) => {
+                    (TexelFormat::R8Unorm, v.as_slice().into(), 255.0, 0.0, true)
+                }
+                (VoxelData::U16(v), 1) => (
+                    TexelFormat::R16Unorm,
+                    bytemuck::cast_slice::<u16, u8>(v).into(),
+                    65535.0,
+                    0.0,
+                    true,
+                ),
+                (VoxelData::I16(v), 1) => {
+                    // v + 32768 in 0..=65535: exact as u16.
+                    let shifted: Vec<u16> =
+                        v.iter().map(|&x| (i32::from(x) + 32768) as u16).collect();
+                    (
+                        TexelFormat::R16Unorm,
+                        bytemuck::cast_slice::<u16, u8>(&shifted).to_vec().into(),
+                        65535.0,
+                        -32768.0,
+                        true,
+                    )
+                }
+                (VoxelData::F32(v), 1) => (
+                    TexelFormat::R32Float,
+                    bytemuck::cast_slice::<f32, u8>(v).into(),
+                    1.0,
+                    0.0,
+                    false,
+                ),
+                (VoxelData::U8(v), 3) => {
+                    let mut rgba = Vec::with_capacity(v.len() / 3 * 4);
+                    for px in v.chunks_exact(3) {
+                        rgba.extend_from_slice(&[px[0], px[1], px[2], 255]);
+                    }
+                    (TexelFormat::Rgba8Unorm, rgba.into(), 255.0, 0.0, true)
+                }
+                (data, c) => {
+                    return Err(GpuClassifyError::Unsupported(format!(
+                        "{c}-channel {:?} volumes (scalar u8/u16/i16/f32 and RGB u8 are supported)",
+                        data.dtype()
+                    )))
+                }
+            };
+        self.volume = None; // free the old image first
+        let mut image = Image3d::new(
+            &self.ctx,
+            "classify volume",
+            format,
+            dims_u32,
+            vk::ImageUsageFlags::SAMPLED,
+        )?;
+        self.staging.upload_image_3d(&mut image, &bytes)?;
+        self.volume = Some(GpuVolume {
+            image,
+            dims,
+            spacing_mm: volume.spacing_mm(),
+            world_from_voxel: volume.world_from_voxel(),
+            channels,
+            decode_scale: scale,
+            decode_offset: offset,
+            decode_round: round,
+        });
+        self.upload_s = start.elapsed().as_secs_f64();
+        Ok(self.upload_s)
+    }
+
+    /// Classifies the uploaded volume and reads the certainty back as f32.
+    pub fn classify(
+        &mut self,
+        classifier: &AnyClassifier,
+        spec: &FeatureSpec,
+        options: &GpuClassifyOptions,
+    ) -> Result<GpuCertainty, GpuClassifyError> {
+        let mut out = self.classify_to_image(classifier, spec, options)?;
+        let start = Instant::now();
+        let bytes = self.staging.readback_image_3d(&mut out.image)?;
+        let values = match options.format {
+            CertaintyFormat::R16Unorm => bytes
+                .chunks_exact(2)
+                .map(|b| f32::from(u16::from_ne_bytes([b[0], b[1]])) / 65535.0)
+                .collect(),
+            CertaintyFormat::R32Float => bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        };
+        out.timing.readback_s = start.elapsed().as_secs_f64();
+        Ok(GpuCertainty {
+            values,
+            path: out.path,
+            timing: out.timing,
+        })
+    }
+
+    /// Classifies the uploaded volume into a certainty image left in
+    /// [`ImageState::COMPUTE_WRITE`] (GENERAL layout).
+    pub fn classify_to_image(
+        &mut self,
+        classifier: &AnyClassifier,
+        spec: &FeatureSpec,
+        options: &GpuClassifyOptions,
+    ) -> Result<GpuCertaintyImage, GpuClassifyError> {
+        let setup_start = Instant::now();
+        let volume = self.volume.as_ref().ok_or(GpuClassifyError::NoVolume)?;
+        spec.validate()?;
+        if spec.channels != volume.channels {
+            return Err(FeatureError::ChannelMismatch {
+                expected: spec.channels,
+                found: volume.channels,
+            }
+            .into());
+        }
+        let n_features = spec.len();
+        if classifier.n_inputs() != n_features {
+            return Err(FeatureError::InvalidSpec(format!(
+                "the classifier takes {} inputs, the feature spec defines {n_features}",
+                classifier.n_inputs()
+            ))
+            .into());
+        }
+        if n_features > MAX_GPU_FEATURES {
+            return Err(GpuClassifyError::Unsupported(format!(
+                "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
+            )));
+        }
+        let invocations: u64 = options.local_size.iter().map(|&s| u64::from(s)).product();
+        let max_invocations = self.ctx.adapter().max_compute_work_group_invocations;
+        if invocations == 0 || invocations > u64::from(max_invocations) {
+            return Err(GpuError::LimitExceeded {
+                what: format!("workgroup {:?}", options.local_size),
+                detail: format!(
+                    "1..={max_invocations} invocations (maxComputeWorkGroupInvocations)"
+                ),
+            }
+            .into());
+        }
+
+        let params = feature_params(spec, volume);
+        let mut params_buffer = Buffer::new(
+            &self.ctx,
+            "classify feature params",
+            std::mem::size_of::<FeatureParams>() as u64,
+            vk::BufferUsageFlags::UNIFORM_BUFFER,
+            MemoryLocation::CpuToGpu,
+        )?;
+        params_buffer.write(0, bytemuck::bytes_of(&params))?;
+
+        let mut spec_consts = ClassifySpecialization {
+            channels: spec.channels as u32,
+            use_value: spec.inputs.value.into(),
+            use_gradient: spec.inputs.gradient.into(),
+            use_neighbors: spec.inputs.neighbors.into(),
+            use_position: spec.inputs.position.is_some().into(),
+            decode_round: volume.decode_round.into(),
+            local_size: options.local_size,
+            hidden: 0,
+        };
+
+        let model = match classifier {
+            AnyClassifier::Mlp(mlp) => {
+                spec_consts.hidden = mlp.hidden() as u32;
+                mlp_model(&self.ctx, &mut self.staging, mlp, options.weights)?
+            }
+            AnyClassifier::Svm(svm) => svm_model(&self.ctx, &mut self.staging, svm.model())?,
+        };
+
+        let dims_u32 = volume.image.dims();
+        let mut out = Image3d::new(
+            &self.ctx,
+            "certainty",
+            options.format.texel(),
+            dims_u32,
+            vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
+        )?;
+        let mut bindings = vec![
+            BindingKind::SampledImage,
+            BindingKind::StorageImage,
+            BindingKind::UniformBuffer,
+        ];
+        let mut resources = vec![
+            Descriptor::SampledImage(&volume.image),
+            Descriptor::StorageImage(&out),
+            Descriptor::UniformBuffer(&params_buffer),
+        ];
+        match &model.buffer {
+            Some((buffer, true)) => {
+                bindings.push(BindingKind::UniformBuffer);
+                resources.push(Descriptor::UniformBuffer(buffer));
+            }
+            Some((buffer, false)) => {
+                bindings.push(BindingKind::StorageBuffer);
+                resources.push(Descriptor::StorageBuffer(buffer));
+            }
+            None => {}
+        }
+        let pipeline = ComputePipeline::new_specialized(
+            &self.ctx,
+            model.shader.name,
+            model.shader,
+            &bindings,
+            model.push.len() as u32,
+            1,
+            spec_consts.words(),
+        )?;
+        let set = pipeline.create_set(&resources)?;
+        drop(resources);
+        let timestamps = match Timestamps::new(&self.ctx, "classify timestamps", 2) {
+            Ok(t) => Some(t),
+            Err(GpuError::TimestampsUnsupported { .. }) => None,
+            Err(e) => return Err(e.into()),
+        };
+        let setup_s = setup_start.elapsed().as_secs_f64();
+
+        let groups = workgroup_count(dims_u32, options.local_size);
+        self.ctx.submit_one_shot("classify dispatch", |cmd| {
+            if let Some(t) = &timestamps {
+                t.cmd_reset(cmd);
+            }
+            out.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
+            if let Some(t) = &timestamps {
+                t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
+            }
+            pipeline.cmd_dispatch(cmd, Some(set), &model.push, groups)?;
+            if let Some(t) = &timestamps {
+                t.cmd_write(cmd, vk::PipelineStageFlags::COMPUTE_SHADER, 1);
+            }
+            Ok::<_, GpuError>(())
+        })??;
+        let dispatch_s = match &timestamps {
+            Some(t) => {
+                let ns = t.read_ns()?;
+                Some((ns[1] - ns[0]) * 1e-9)
+            }
+            None => None,
+        };
+        // Buffers and pipeline are dropped here, after the fenced submission.
+        Ok(GpuCertaintyImage {
+            image: out,
+            path: model.path,
+            timing: GpuTiming {
+                upload_s: self.upload_s,
+                setup_s,
+                dispatch_s,
+                readback_s: 0.0,
+            },
+        })
+    }
+}
+
+fn mlp_model(
+    ctx: &Arc<GpuContext>,
+    staging: &mut Staging,
+    mlp: &Mlp,
+    source: WeightSource,
+) -> Result<Model, GpuClassifyError> {
+    let theta = mlp.parameters();
+    let n = theta.len();
+    let source = match source {
+        WeightSource::Auto if n <= MLP_PUSH_WEIGHTS => WeightSource::PushConstants,
+        WeightSource::Auto if n <= 4 * MLP_UNIFORM_VEC4S => WeightSource::Uniform,
+        WeightSource::Auto => WeightSource::Storage,
+        forced => forced,
+    };
+    match source {
+        WeightSource::PushConstants => {
+            if n > MLP_PUSH_WEIGHTS {
+                return Err(GpuClassifyError::Unsupported(format!(
+                    "MLP {}-{}-1 has {n} parameters; push constants hold {MLP_PUSH_WEIGHTS}",
+                    mlp.n_inputs(),
+                    mlp.hidden()
+                )));
+            }
+            let mut push = MlpPushWeights {
+                w: [0.0; MLP_PUSH_WEIGHTS],
+            };
+            push.w[..n].copy_from_slice(theta);
+            Ok(Model {
+                shader: &shaders::CLASSIFY_MLP_PUSH,
+                path: ShaderPath::MlpPushConstants,
+                push: bytemuck::bytes_of(&push).to_vec(),
+                buffer: None,
+            })
+        }
+        WeightSource::Uniform => {
+            if n > 4 * MLP_UNIFORM_VEC4S {
+                return Err(GpuClassifyError::Unsupported(format!(
+                    "MLP {}-{}-1 has {n} parameters; the uniform block holds {}",
+                    mlp.n_inputs(),
+                    mlp.hidden(),
+                    4 * MLP_UNIFORM_VEC4S
+                )));
+            }
+            // The whole declared block, so the binding covers it.
+            let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
+            padded[..n].copy_from_slice(theta);
+            let buffer = device_buffer(
+                ctx,
+                staging,
+                "MLP uniform weights",
+                bytemuck::cast_slice(&padded),
+                vk::BufferUsageFlags::UNIFORM_BUFFER,
+            )?;
+            Ok(Model {
+                shader: &shaders::CLASSIFY_MLP_UNIFORM,
+                path: ShaderPath::MlpUniform,
+                push: Vec::new(),
+                buffer: Some((buffer, true)),
+            })
+        }
+        WeightSource::Storage | WeightSource::Auto => {
+            let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
+            if n * 4 > limit {
+                return Err(GpuError::LimitExceeded {
+                    what: format!("MLP weights ({} bytes)", n * 4),
+                    detail: format!("maxStorageBufferRange = {limit}"),
+                }
+                .into());
+            }
+            let buffer = device_buffer(
+                ctx,
+                staging,
+                "MLP storage weights",
+                bytemuck::cast_slice(theta),
+                vk::BufferUsageFlags::STORAGE_BUFFER,
+            )?;
+            Ok(Model {
+                shader: &shaders::CLASSIFY_MLP_STORAGE,
+                path: ShaderPath::MlpStorage,
+                push: Vec::new(),
+                buffer: Some((buffer, false)),
+            })
+        }
+    }
+}
+
+fn svm_model(
+    ctx: &Arc<GpuContext>,
+    staging: &mut Staging,
+    svm: &SvmModel,
+) -> Result<Model, GpuClassifyError> {
+    let data = svm_buffer_contents(svm);
+    let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
+    if data.bytes.len() > limit {
+        return Err(GpuError::LimitExceeded {
+            what: format!(
+                "{} support vectors ({} bytes)",
+                svm.n_support(),
+                data.bytes.len()
+            ),
+            detail: format!("maxStorageBufferRange = {limit}"),
+        }
+        .into());
+    }
+    let buffer = device_buffer(
+        ctx,
+        staging,
+        "SVM support vectors",
+        &data.bytes,
+        vk::BufferUsageFlags::STORAGE_BUFFER,
+    )?;
+    let log2e = std::f64::consts::LOG2_E;
+    let push = SvmParams {
+        neg_gamma_log2e: (-svm.gamma() * log2e) as f32,
+        bias: svm.bias() as f32,
+        slope_log2e: (svm.platt_slope() * log2e) as f32,
+        n_records: data.n_records,
+    };
+    Ok(Model {
+        shader: &shaders::CLASSIFY_SVM,
+        path: ShaderPath::Svm,
+        push: bytemuck::bytes_of(&push).to_vec(),
+        buffer: Some((buffer, false)),
+    })
+}
+
+/// A device-local buffer holding `data`, uploaded through staging.
+fn device_buffer(
+    ctx: &Arc<GpuContext>,
+    staging: &mut Staging,
+    name: &str,
+    data: &[u8],
+    usage: vk::BufferUsageFlags,
+) -> Result<Buffer, GpuError> {
+    let buffer = Buffer::new(
+        ctx,
+        name,
+        data.len() as u64,
+        usage | vk::BufferUsageFlags::TRANSFER_DST,
+        MemoryLocation::GpuOnly,
+    )?;
+    staging.upload_buffer(&buffer, 0, data)?;
+    Ok(buffer)
+}
+
+/// One classifier, ready for the dispatch.
+struct Model {
+    shader: &'static Spirv,
+    path: ShaderPath,
+    push: Vec<u8>,
+    /// The model buffer (binding 3) and whether it is a uniform buffer.
+    buffer: Option<(Buffer, bool)>,
+}
+
+fn feature_params(spec: &FeatureSpec, volume: &GpuVolume) -> FeatureParams {
+    let consts = spec.grid_constants_for(volume.dims, volume.spacing_mm, &volume.world_from_voxel);
+    let mut norm_offset = [0.0; 4];
+    let mut norm_scale = [0.0; 4];
+    for (c, norm) in spec.norm.iter().enumerate().take(4) {
+        norm_offset[c] = norm.offset;
+        norm_scale[c] = norm.scale;
+    }
+    let [hx, hy, hz] = consts.half_inv_spacing;
+    FeatureParams {
+        // Dims fit i32: Image3d::new checked them against max3DImageDimension.
+        dims: [
+            consts.dims[0] as i32,
+            consts.dims[1] as i32,
+            consts.dims[2] as i32,
+            0,
+        ],
+        half_inv_spacing: [hx, hy, hz, spec.gradient_scale],
+        position_from_voxel: consts.position_from_voxel,
+        norm_offset,
+        norm_scale,
+        decode: [volume.decode_scale, volume.decode_offset, 0.0, 0.0],
+    }
+}
+
+/// The `SvmModel` storage buffer of classify_svm.comp.
+struct SvmBuffer {
+    bytes: Vec<u8>,
+    n_records: u32,
+}
+
+/// Centroid, then one record per support vector (see shaders/lib/svm.glsl),
+/// zero-padded to a multiple of [`SVM_TILE`]. Same f64 → f32 preparation as
+/// the CPU fast path (`classify::svm` fast.rs), so both see the same numbers.
+fn svm_buffer_contents(svm: &SvmModel) -> SvmBuffer {
+    let nf = svm.n_features();
+    let n_sv = svm.n_support();
+    let rec = 4 * svm_record_vec4s(nf);
+    let n_records = n_sv.div_ceil(SVM_TILE) * SVM_TILE;
+    let mut center = vec![0.0f64; nf];
+    for row in svm.support_vectors().chunks_exact(nf.max(1)) {
+        for (c, &v) in center.iter_mut().zip(row) {
+            *c += f64::from(v);
+        }
+    }
+    for c in &mut center {
+        *c /= n_sv.max(1) as f64;
+    }
+    let gamma = svm.gamma();
+    let log2e = std::f64::consts::LOG2_E;
+    let mut floats = vec![0.0f32; 4 * SVM_CENTER_VEC4S + n_records * rec];
+    for (f, &c) in center.iter().enumerate() {
+        floats[f] = c as f32;
+    }
+    let records = &mut floats[4 * SVM_CENTER_VEC4S..];
+    for (i, (row, &coef)) in svm
+        .support_vectors()
+        .chunks_exact(nf.max(1))
+        .zip(svm.dual_coef())
+        .enumerate()
+    {
+        let r = &mut records[i * rec..(i + 1) * rec];
+        let mut sq = 0.0f64;
+        for (f, (&v, &c)) in row.iter().zip(&center).enumerate() {
+            let d = f64::from(v) - c;
+            sq += d * d;
+            r[f] = (2.0 * gamma * log2e * d) as f32;
+        }
+        r[nf] = (-gamma * log2e * sq) as f32;
+        r[nf + 1] = coef as f32;
+    }
+    SvmBuffer {
+        bytes: bytemuck::cast_slice(&floats).to_vec(),
+        n_records: u32::try_from(n_records).unwrap_or(u32::MAX),
+    }
+}

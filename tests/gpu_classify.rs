@@ -1,0 +1,611 @@
+//! GPU preclassification on lavapipe against the CPU reference
+//! (`classify::apply::classify_volume`): MLP with weights from push
+//! constants, a uniform block and a storage buffer; RBF-SVM with 0 to 5000
+//! support vectors; scalar and RGB volumes of every dtype; input subsets,
+//! anisotropic spacing, odd dims, 1×1×N columns, NaN/Inf voxels, saturated
+//! weights and extreme γ. Validation is on and any message fails the test.
+//!
+//! Tolerances (max abs certainty difference, GPU vs CPU):
+//! * R32F: 1e-4. Both sides compute the same f32 features (the shader marks
+//!   the CPU's separate roundings `precise`); the differences left are the
+//!   shader's `exp`/`exp2` (Vulkan allows ~3 ulp relative) against the CPU's
+//!   polynomials (≤ 1 ulp) and FMA contraction in the dot products, i.e.
+//!   relative errors of a few 1e-7 in the logits. For nets and SVMs with
+//!   O(1..100) logits and a logistic slope ≤ 1/4 that stays far below 1e-4;
+//!   the measured maxima are printed (typically ~1e-6).
+//! * R16: 1e-4 + 1/65535: the above plus UNORM16 quantisation (round to
+//!   nearest, ≤ 0.5/65535; one full step allowed for a driver that
+//!   truncates).
+
+mod gpu_support;
+
+use std::sync::Arc;
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use volpaint::classify::apply::classify_volume;
+use volpaint::classify::mlp::{Mlp, MlpParams};
+use volpaint::classify::model::AnyClassifier;
+use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
+use volpaint::features::{FeatureSpec, Inputs, PositionMode};
+use volpaint::gpu::classify::GpuClassifyError;
+use volpaint::gpu::{
+    CertaintyFormat, GpuClassifier, GpuClassifyOptions, GpuContext, ShaderPath, WeightSource,
+};
+use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
+
+use gpu_support::{assert_no_validation_messages, context};
+
+const TOL_R32F: f32 = 1e-4;
+const TOL_R16: f32 = 1e-4 + 1.0 / 65535.0;
+
+fn rng(seed: u64) -> Pcg64 {
+    Pcg64::seed_from_u64(seed)
+}
+
+/// A smooth blob plus noise, so gradients and neighbours vary.
+fn pattern(dims: [usize; 3], seed: u64) -> Vec<f64> {
+    let mut r = rng(seed);
+    let c = dims.map(|d| (d as f64 - 1.0) / 2.0);
+    let mut out = Vec::with_capacity(dims.iter().product());
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let d2 = [x, y, z]
+                    .iter()
+                    .zip(c)
+                    .zip(dims)
+                    .map(|((&p, c), d)| ((p as f64 - c) / d as f64).powi(2))
+                    .sum::<f64>();
+                out.push((-4.0 * d2).exp() * 0.8 + r.random_range(0.0..0.2));
+            }
+        }
+    }
+    out
+}
+
+fn volume_u16(dims: [usize; 3], spacing: [f32; 3], seed: u64) -> Volume {
+    let v = pattern(dims, seed)
+        .iter()
+        .map(|&p| (p * 4000.0) as u16)
+        .collect();
+    Volume::new(
+        dims,
+        spacing,
+        axis_aligned_affine(spacing),
+        1,
+        VoxelData::U16(v),
+    )
+    .unwrap()
+}
+
+fn volume_u8(dims: [usize; 3], seed: u64) -> Volume {
+    let v = pattern(dims, seed)
+        .iter()
+        .map(|&p| (p * 255.0) as u8)
+        .collect();
+    Volume::new(
+        dims,
+        [1.0; 3],
+        axis_aligned_affine([1.0; 3]),
+        1,
+        VoxelData::U8(v),
+    )
+    .unwrap()
+}
+
+fn mlp(n_inputs: usize, hidden: usize, scale: f32, seed: u64) -> AnyClassifier {
+    let mut r = rng(seed);
+    let mut draw = |n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|_| r.random_range(-1.0f32..1.0) * scale)
+            .collect()
+    };
+    let w1 = draw(hidden * n_inputs);
+    let b1 = draw(hidden);
+    let w2 = draw(hidden);
+    let b2 = draw(1)[0];
+    AnyClassifier::Mlp(
+        Mlp::from_weights(n_inputs, &w1, &b1, &w2, b2, MlpParams::default()).unwrap(),
+    )
+}
+
+/// An SVM with `n_sv` random support vectors in the normalised feature box.
+fn svm(n_features: usize, n_sv: usize, gamma: f64, seed: u64) -> AnyClassifier {
+    let mut r = rng(seed);
+    let support_vectors: Vec<f32> = (0..n_sv * n_features)
+        .map(|_| r.random_range(-0.3f32..1.2))
+        .collect();
+    let dual_coef: Vec<f64> = (0..n_sv).map(|_| r.random_range(-1.0..1.0)).collect();
+    let json = serde_json::json!({
+        "n_features": n_features,
+        "gamma": gamma,
+        "support_vectors": support_vectors,
+        "dual_coef": dual_coef,
+        "bias": r.random_range(-0.3..0.3),
+        "platt_slope": 2.5,
+    });
+    let model: SvmModel = serde_json::from_value(json).unwrap();
+    AnyClassifier::Svm(Svm::from_model(model, SvmParams::default()).unwrap())
+}
+
+fn options(format: CertaintyFormat, weights: WeightSource) -> GpuClassifyOptions {
+    GpuClassifyOptions {
+        format,
+        weights,
+        ..GpuClassifyOptions::default()
+    }
+}
+
+/// Classifies on both devices and checks the difference; returns it.
+fn check(
+    gpu: &mut GpuClassifier,
+    volume: &Volume,
+    classifier: &AnyClassifier,
+    spec: &FeatureSpec,
+    options: &GpuClassifyOptions,
+    expected_path: ShaderPath,
+    label: &str,
+) -> f32 {
+    let cpu = classify_volume(classifier.as_classifier(), spec, volume, false).unwrap();
+    let out = gpu
+        .classify(classifier, spec, options)
+        .unwrap_or_else(|e| panic!("{label}: {e}"));
+    assert_eq!(out.path, expected_path, "{label}");
+    assert_eq!(out.values.len(), cpu.len(), "{label}");
+    let mut max = 0.0f32;
+    let mut at = 0;
+    for (i, (&g, &c)) in out.values.iter().zip(&cpu).enumerate() {
+        assert!((0.0..=1.0).contains(&g), "{label}: voxel {i} certainty {g}");
+        let d = (g - c).abs();
+        if d > max {
+            max = d;
+            at = i;
+        }
+    }
+    let tol = match options.format {
+        CertaintyFormat::R16Unorm => TOL_R16,
+        CertaintyFormat::R32Float => TOL_R32F,
+    };
+    eprintln!(
+        "{label}: {:?} {:?}, max |gpu - cpu| = {max:.3e} (voxel {at}), dispatch {:.2} ms",
+        out.path,
+        options.format,
+        out.timing.dispatch_s.unwrap_or(f64::NAN) * 1e3
+    );
+    assert!(
+        max <= tol,
+        "{label}: max diff {max:e} > {tol:e} at voxel {at} (gpu {}, cpu {})",
+        out.values[at],
+        cpu[at]
+    );
+    max
+}
+
+fn finish(ctx: Arc<GpuContext>, gpu: GpuClassifier) {
+    let log = Arc::clone(ctx.validation_log());
+    drop((gpu, ctx));
+    assert_no_validation_messages(&log);
+}
+
+const FORMATS: [CertaintyFormat; 2] = [CertaintyFormat::R32Float, CertaintyFormat::R16Unorm];
+
+#[test]
+fn mlp_every_weight_source_matches_cpu() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    // Anisotropic spacing, odd dims.
+    let volume = volume_u16([37, 23, 11], [0.7, 1.3, 2.1], 1);
+    gpu.upload(&volume).unwrap();
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    assert_eq!(spec.len(), 11);
+    let small = mlp(11, 2, 2.0, 10); // 27 parameters: push constants
+    let medium = mlp(11, 8, 2.0, 11); // 105: uniform block
+    let large = mlp(11, 64, 1.0, 12); // 833
+    for format in FORMATS {
+        let auto = options(format, WeightSource::Auto);
+        let storage = options(format, WeightSource::Storage);
+        check(
+            &mut gpu,
+            &volume,
+            &small,
+            &spec,
+            &auto,
+            ShaderPath::MlpPushConstants,
+            "11-2-1 auto",
+        );
+        check(
+            &mut gpu,
+            &volume,
+            &small,
+            &spec,
+            &storage,
+            ShaderPath::MlpStorage,
+            "11-2-1 storage",
+        );
+        check(
+            &mut gpu,
+            &volume,
+            &medium,
+            &spec,
+            &auto,
+            ShaderPath::MlpUniform,
+            "11-8-1 auto",
+        );
+        check(
+            &mut gpu,
+            &volume,
+            &medium,
+            &spec,
+            &storage,
+            ShaderPath::MlpStorage,
+            "11-8-1 storage",
+        );
+        check(
+            &mut gpu,
+            &volume,
+            &large,
+            &spec,
+            &auto,
+            ShaderPath::MlpUniform,
+            "11-64-1 auto",
+        );
+        check(
+            &mut gpu,
+            &volume,
+            &large,
+            &spec,
+            &storage,
+            ShaderPath::MlpStorage,
+            "11-64-1 storage",
+        );
+    }
+    let uniform = options(CertaintyFormat::R32Float, WeightSource::Uniform);
+    check(
+        &mut gpu,
+        &volume,
+        &small,
+        &spec,
+        &uniform,
+        ShaderPath::MlpUniform,
+        "11-2-1 uniform",
+    );
+    // Forcing push constants for a net that does not fit is an error, not a truncation.
+    let push = options(CertaintyFormat::R32Float, WeightSource::PushConstants);
+    match gpu.classify(&medium, &spec, &push) {
+        Err(GpuClassifyError::Unsupported(m)) => assert!(m.contains("105"), "{m}"),
+        other => panic!("expected Unsupported, got {other:?}"),
+    }
+    finish(ctx, gpu);
+}
+
+#[test]
+fn mlp_input_subsets_and_world_position() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let volume = volume_u16([21, 17, 13], [1.5, 0.5, 3.0], 2);
+    gpu.upload(&volume).unwrap();
+    let r32 = options(CertaintyFormat::R32Float, WeightSource::Auto);
+    let cases: [(&str, Inputs); 4] = [
+        (
+            "value,gradient",
+            Inputs::parse("value,gradient", 1).unwrap(),
+        ),
+        ("neighbors", Inputs::parse("neighbors", 1).unwrap()),
+        (
+            "gradient,position-mm",
+            Inputs::parse("gradient,position-mm", 1).unwrap(),
+        ),
+        (
+            "value,neighbors,position",
+            Inputs::parse("value,neighbors,position", 1).unwrap(),
+        ),
+    ];
+    for (k, (name, inputs)) in cases.into_iter().enumerate() {
+        let spec = FeatureSpec::for_volume(&volume, inputs).unwrap();
+        let net = mlp(spec.len(), 6, 3.0, 20 + k as u64);
+        let expected = if spec.len() * 6 + 13 <= 32 {
+            ShaderPath::MlpPushConstants
+        } else {
+            ShaderPath::MlpUniform
+        };
+        check(&mut gpu, &volume, &net, &spec, &r32, expected, name);
+    }
+    let spec = FeatureSpec::for_volume(&volume, cases_world()).unwrap();
+    assert_eq!(spec.inputs.position, Some(PositionMode::WorldMm));
+    finish(ctx, gpu);
+}
+
+fn cases_world() -> Inputs {
+    Inputs::parse("all,position-mm", 1).unwrap()
+}
+
+#[test]
+fn rgb_24_features() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let dims = [19, 13, 7];
+    let mut r = rng(3);
+    let data: Vec<u8> = pattern(dims, 3)
+        .iter()
+        .flat_map(|&p| {
+            let base = (p * 200.0) as u8;
+            [base, base / 2 + r.random_range(0..50u8), 255 - base]
+        })
+        .collect();
+    let volume = Volume::new(
+        dims,
+        [0.9, 1.0, 1.8],
+        axis_aligned_affine([0.9, 1.0, 1.8]),
+        3,
+        VoxelData::U8(data),
+    )
+    .unwrap();
+    gpu.upload(&volume).unwrap();
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(3)).unwrap();
+    assert_eq!(spec.len(), 24);
+    let net = mlp(24, 20, 1.0, 30);
+    for format in FORMATS {
+        check(
+            &mut gpu,
+            &volume,
+            &net,
+            &spec,
+            &options(format, WeightSource::Auto),
+            ShaderPath::MlpUniform,
+            "rgb 24-20-1",
+        );
+        check(
+            &mut gpu,
+            &volume,
+            &net,
+            &spec,
+            &options(format, WeightSource::Storage),
+            ShaderPath::MlpStorage,
+            "rgb 24-20-1 storage",
+        );
+    }
+    let svm24 = svm(24, 37, 0.2, 31);
+    check(
+        &mut gpu,
+        &volume,
+        &svm24,
+        &spec,
+        &options(CertaintyFormat::R32Float, WeightSource::Auto),
+        ShaderPath::Svm,
+        "rgb svm 37",
+    );
+    let subset =
+        FeatureSpec::for_volume(&volume, Inputs::parse("neighbors,position", 3).unwrap()).unwrap();
+    assert_eq!(subset.len(), 21);
+    let net = mlp(21, 5, 2.0, 32);
+    check(
+        &mut gpu,
+        &volume,
+        &net,
+        &subset,
+        &options(CertaintyFormat::R32Float, WeightSource::Auto),
+        ShaderPath::MlpUniform,
+        "rgb neighbors,position",
+    );
+    finish(ctx, gpu);
+}
+
+#[test]
+fn svm_from_one_to_thousands_of_support_vectors() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let volume = volume_u8([24, 20, 9], 4);
+    gpu.upload(&volume).unwrap();
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    for format in FORMATS {
+        let o = options(format, WeightSource::Auto);
+        for (n_sv, gamma) in [(0usize, 1.0), (1, 1.0), (10, 1.0), (129, 0.5), (5000, 1.0)] {
+            let model = svm(11, n_sv, gamma, 40 + n_sv as u64);
+            check(
+                &mut gpu,
+                &volume,
+                &model,
+                &spec,
+                &o,
+                ShaderPath::Svm,
+                &format!("svm {n_sv} SVs"),
+            );
+        }
+    }
+    let subset =
+        FeatureSpec::for_volume(&volume, Inputs::parse("value,gradient", 1).unwrap()).unwrap();
+    let model = svm(2, 50, 3.0, 49);
+    check(
+        &mut gpu,
+        &volume,
+        &model,
+        &subset,
+        &options(CertaintyFormat::R32Float, WeightSource::Auto),
+        ShaderPath::Svm,
+        "svm value,gradient",
+    );
+    finish(ctx, gpu);
+}
+
+#[test]
+fn svm_extreme_gamma_stays_finite_and_matches() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let volume = volume_u16([15, 11, 6], [1.0, 1.0, 1.0], 5);
+    gpu.upload(&volume).unwrap();
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    for gamma in [1e-9, 1e9] {
+        let model = svm(11, 40, gamma, 50);
+        for format in FORMATS {
+            check(
+                &mut gpu,
+                &volume,
+                &model,
+                &spec,
+                &options(format, WeightSource::Auto),
+                ShaderPath::Svm,
+                &format!("svm gamma {gamma:e}"),
+            );
+        }
+    }
+    finish(ctx, gpu);
+}
+
+#[test]
+fn odd_shapes_and_columns() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let net = mlp(11, 8, 2.0, 60);
+    let o = options(CertaintyFormat::R32Float, WeightSource::Auto);
+    for dims in [[181, 217, 9], [1, 1, 37], [1, 29, 1], [5, 1, 1], [1, 1, 1]] {
+        let volume = volume_u8(dims, 6);
+        gpu.upload(&volume).unwrap();
+        let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+        check(
+            &mut gpu,
+            &volume,
+            &net,
+            &spec,
+            &o,
+            ShaderPath::MlpUniform,
+            &format!("{dims:?}"),
+        );
+        if dims[0] * dims[1] * dims[2] < 100 {
+            let model = svm(11, 20, 1.0, 61);
+            check(
+                &mut gpu,
+                &volume,
+                &model,
+                &spec,
+                &o,
+                ShaderPath::Svm,
+                &format!("{dims:?} svm"),
+            );
+        }
+    }
+    finish(ctx, gpu);
+}
+
+#[test]
+fn f32_nan_inf_and_i16_volumes() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let dims = [17, 9, 5];
+    let mut values: Vec<f32> = pattern(dims, 7)
+        .iter()
+        .map(|&p| (p * 300.0 - 100.0) as f32)
+        .collect();
+    for (i, v) in values.iter_mut().enumerate() {
+        *v = match i % 23 {
+            0 => f32::NAN,
+            5 => f32::INFINITY,
+            11 => f32::NEG_INFINITY,
+            17 => 3e38,
+            19 => -3e38,
+            _ => *v,
+        };
+    }
+    let volume = Volume::from_f32(dims, [1.0, 2.0, 0.5], values).unwrap();
+    gpu.upload(&volume).unwrap();
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    let o = options(CertaintyFormat::R32Float, WeightSource::Auto);
+    check(
+        &mut gpu,
+        &volume,
+        &mlp(11, 8, 2.0, 70),
+        &spec,
+        &o,
+        ShaderPath::MlpUniform,
+        "f32 nan/inf mlp",
+    );
+    check(
+        &mut gpu,
+        &volume,
+        &svm(11, 30, 1.0, 71),
+        &spec,
+        &o,
+        ShaderPath::Svm,
+        "f32 nan/inf svm",
+    );
+
+    let i16s: Vec<i16> = pattern(dims, 8)
+        .iter()
+        .map(|&p| (p * 60000.0 - 30000.0) as i16)
+        .collect();
+    let volume = Volume::new(
+        dims,
+        [1.0; 3],
+        axis_aligned_affine([1.0; 3]),
+        1,
+        VoxelData::I16(i16s),
+    )
+    .unwrap();
+    gpu.upload(&volume).unwrap();
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    check(
+        &mut gpu,
+        &volume,
+        &mlp(11, 8, 2.0, 72),
+        &spec,
+        &o,
+        ShaderPath::MlpUniform,
+        "i16 mlp",
+    );
+    finish(ctx, gpu);
+}
+
+#[test]
+fn saturated_weights_never_give_nan() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let volume = volume_u8([23, 19, 7], 9);
+    gpu.upload(&volume).unwrap();
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    for (k, hidden) in [2usize, 8].into_iter().enumerate() {
+        let net = mlp(11, hidden, 1e4, 80 + k as u64);
+        for format in FORMATS {
+            let path = if hidden == 2 {
+                ShaderPath::MlpPushConstants
+            } else {
+                ShaderPath::MlpUniform
+            };
+            check(
+                &mut gpu,
+                &volume,
+                &net,
+                &spec,
+                &options(format, WeightSource::Auto),
+                path,
+                &format!("11-{hidden}-1 weights ±1e4"),
+            );
+        }
+    }
+    finish(ctx, gpu);
+}
+
+#[test]
+fn misuse_is_a_clear_error() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let volume = volume_u8([4, 4, 4], 10);
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    let net = mlp(11, 2, 1.0, 90);
+    let o = GpuClassifyOptions::default();
+    assert!(matches!(
+        gpu.classify(&net, &spec, &o),
+        Err(GpuClassifyError::NoVolume)
+    ));
+    gpu.upload(&volume).unwrap();
+    let wrong = mlp(10, 2, 1.0, 91);
+    assert!(matches!(
+        gpu.classify(&wrong, &spec, &o),
+        Err(GpuClassifyError::Features(_))
+    ));
+    let big_group = GpuClassifyOptions {
+        local_size: [64, 64, 64],
+        ..o
+    };
+    assert!(gpu.classify(&net, &spec, &big_group).is_err());
+    finish(ctx, gpu);
+}
