@@ -153,70 +153,258 @@ mod tests {
     use rspirv::dr::{Instruction, Module, Operand};
     use rspirv::spirv::{Decoration, Op, StorageClass};
 
-    /// Offsets and byte size of the struct behind the module's push-constant
-    /// variable, from its OpMemberDecorate Offset decorations and member types.
-    fn push_constant_layout(words: &[u32]) -> (Vec<u32>, u32) {
-        let module: Module = rspirv::dr::load_words(words).expect("valid SPIR-V");
-        let find = |id: u32| -> &Instruction {
-            module
+    /// Layout facts read from a compiled shader.
+    struct Reflection {
+        module: Module,
+    }
+
+    impl Reflection {
+        fn new(words: &[u32]) -> Reflection {
+            Reflection {
+                module: rspirv::dr::load_words(words).expect("valid SPIR-V"),
+            }
+        }
+
+        fn def(&self, id: u32) -> &Instruction {
+            self.module
                 .types_global_values
                 .iter()
                 .find(|i| i.result_id == Some(id))
                 .unwrap_or_else(|| panic!("no definition for %{id}"))
-        };
-        let var = module
-            .types_global_values
-            .iter()
-            .find(|i| {
-                i.class.opcode == Op::Variable
-                    && i.operands.first()
-                        == Some(&Operand::StorageClass(StorageClass::PushConstant))
+        }
+
+        /// The struct type behind the push-constant variable or the
+        /// variable at `binding` of set 0. (Optimised SPIR-V carries no
+        /// OpName, so blocks are found by their interface.)
+        fn block(&self, block: Block) -> u32 {
+            let var = self
+                .module
+                .types_global_values
+                .iter()
+                .find(|i| {
+                    i.class.opcode == Op::Variable
+                        && match block {
+                            Block::Push => {
+                                i.operands.first()
+                                    == Some(&Operand::StorageClass(StorageClass::PushConstant))
+                            }
+                            Block::Binding(b) => {
+                                self.decoration(i.result_id.unwrap_or(0), Decoration::Binding)
+                                    == Some(b)
+                            }
+                        }
+                })
+                .unwrap_or_else(|| panic!("no variable for {block:?}"));
+            let pointer = self.def(var.result_type.expect("variable has a type"));
+            pointer.operands[1].unwrap_id_ref()
+        }
+
+        fn decoration(&self, id: u32, decoration: Decoration) -> Option<u32> {
+            self.module.annotations.iter().find_map(|a| {
+                (a.class.opcode == Op::Decorate
+                    && a.operands[0].unwrap_id_ref() == id
+                    && a.operands[1] == Operand::Decoration(decoration))
+                .then(|| a.operands[2].unwrap_literal_bit32())
             })
-            .expect("shader has a push-constant block");
-        let pointer = find(var.result_type.expect("variable has a type"));
-        let struct_id = pointer.operands[1].unwrap_id_ref();
-        let members = find(struct_id).operands.len();
-        let mut offsets = vec![u32::MAX; members];
-        for a in &module.annotations {
-            if a.class.opcode == Op::MemberDecorate
-                && a.operands[0].unwrap_id_ref() == struct_id
-                && a.operands[2] == Operand::Decoration(Decoration::Offset)
-            {
-                offsets[a.operands[1].unwrap_literal_bit32() as usize] =
-                    a.operands[3].unwrap_literal_bit32();
+        }
+
+        /// Member type ids and Offset decorations of the struct `block`.
+        fn members(&self, block: Block) -> Vec<(u32, u32)> {
+            let id = self.block(block);
+            let ty = self.def(id);
+            assert_eq!(ty.class.opcode, Op::TypeStruct, "{block:?} is a struct");
+            let mut offsets = vec![u32::MAX; ty.operands.len()];
+            for a in &self.module.annotations {
+                if a.class.opcode == Op::MemberDecorate
+                    && a.operands[0].unwrap_id_ref() == id
+                    && a.operands[2] == Operand::Decoration(Decoration::Offset)
+                {
+                    offsets[a.operands[1].unwrap_literal_bit32() as usize] =
+                        a.operands[3].unwrap_literal_bit32();
+                }
+            }
+            ty.operands
+                .iter()
+                .map(|o| o.unwrap_id_ref())
+                .zip(offsets)
+                .collect()
+        }
+
+        fn offsets(&self, block: Block) -> Vec<u32> {
+            self.members(block).iter().map(|&(_, o)| o).collect()
+        }
+
+        /// End of the last member (std140/std430 add no tail padding a Rust
+        /// mirror would need for these blocks).
+        fn size(&self, block: Block) -> u32 {
+            let members = self.members(block);
+            let &(ty, offset) = members.last().expect("non-empty block");
+            offset + self.type_size(ty)
+        }
+
+        /// (length, stride) of an array member (length 0: runtime array).
+        fn array(&self, block: Block, member: usize) -> (u32, u32) {
+            let ty = self.members(block)[member].0;
+            let def = self.def(ty);
+            let stride = self
+                .decoration(ty, Decoration::ArrayStride)
+                .expect("arrays in blocks have an ArrayStride");
+            match def.class.opcode {
+                Op::TypeArray => (self.constant(def.operands[1].unwrap_id_ref()), stride),
+                Op::TypeRuntimeArray => (0, stride),
+                other => panic!("member {member} of {block:?} is {other:?}, not an array"),
             }
         }
-        // Size = end of the last member (std430 push constants: no tail padding
-        // that a Rust mirror would need).
-        let last_type = find(struct_id).operands[members - 1].unwrap_id_ref();
-        let size = offsets[members - 1] + type_size(&find, last_type);
-        (offsets, size)
+
+        fn constant(&self, id: u32) -> u32 {
+            let c = self.def(id);
+            assert_eq!(c.class.opcode, Op::Constant);
+            c.operands[0].unwrap_literal_bit32()
+        }
+
+        fn type_size(&self, id: u32) -> u32 {
+            let ty = self.def(id);
+            match ty.class.opcode {
+                Op::TypeInt | Op::TypeFloat => ty.operands[0].unwrap_literal_bit32() / 8,
+                Op::TypeVector => {
+                    self.type_size(ty.operands[0].unwrap_id_ref())
+                        * ty.operands[1].unwrap_literal_bit32()
+                }
+                Op::TypeArray => {
+                    let stride = self
+                        .decoration(id, Decoration::ArrayStride)
+                        .expect("array stride");
+                    stride * self.constant(ty.operands[1].unwrap_id_ref())
+                }
+                Op::TypeRuntimeArray => 0,
+                other => panic!("type_size: extend for {other:?}"),
+            }
+        }
+
+        /// SpecId → default value of every scalar specialization constant.
+        fn spec_constants(&self) -> Vec<(u32, u32)> {
+            let mut out: Vec<(u32, u32)> = self
+                .module
+                .types_global_values
+                .iter()
+                .filter(|i| i.class.opcode == Op::SpecConstant)
+                .filter_map(|i| {
+                    let id = self.decoration(i.result_id?, Decoration::SpecId)?;
+                    Some((id, i.operands[0].unwrap_literal_bit32()))
+                })
+                .collect();
+            out.sort();
+            out
+        }
     }
 
-    fn type_size<'m>(find: &impl Fn(u32) -> &'m Instruction, id: u32) -> u32 {
-        let ty = find(id);
-        match ty.class.opcode {
-            Op::TypeInt | Op::TypeFloat => ty.operands[0].unwrap_literal_bit32() / 8,
-            Op::TypeVector => {
-                type_size(find, ty.operands[0].unwrap_id_ref())
-                    * ty.operands[1].unwrap_literal_bit32()
-            }
-            other => panic!("type_size: extend for {other:?}"),
-        }
+    #[derive(Clone, Copy, Debug)]
+    enum Block {
+        Push,
+        Binding(u32),
     }
 
     #[test]
     fn copy_params_matches_spirv() {
-        let (offsets, size) = push_constant_layout(shaders::COPY_TEST.words());
+        let r = Reflection::new(shaders::COPY_TEST.words());
         assert_eq!(
-            offsets,
+            r.offsets(Block::Push),
             vec![
                 offset_of!(CopyParams, dims) as u32,
                 offset_of!(CopyParams, scale) as u32,
                 offset_of!(CopyParams, channel) as u32,
             ]
         );
-        assert_eq!(size as usize, size_of::<CopyParams>());
+        assert_eq!(r.size(Block::Push) as usize, size_of::<CopyParams>());
+    }
+
+    /// Binding of `uniform FeatureParams` in every classify shader.
+    const FEATURES: Block = Block::Binding(2);
+
+    const CLASSIFY_SHADERS: [&shaders::Spirv; 4] = [
+        &shaders::CLASSIFY_MLP_PUSH,
+        &shaders::CLASSIFY_MLP_UNIFORM,
+        &shaders::CLASSIFY_MLP_STORAGE,
+        &shaders::CLASSIFY_SVM,
+    ];
+
+    #[test]
+    fn feature_params_and_specialization_match_spirv() {
+        for shader in CLASSIFY_SHADERS {
+            let r = Reflection::new(shader.words());
+            assert_eq!(
+                r.offsets(FEATURES),
+                vec![
+                    offset_of!(FeatureParams, dims) as u32,
+                    offset_of!(FeatureParams, half_inv_spacing) as u32,
+                    offset_of!(FeatureParams, position_from_voxel) as u32,
+                    offset_of!(FeatureParams, norm_offset) as u32,
+                    offset_of!(FeatureParams, norm_scale) as u32,
+                    offset_of!(FeatureParams, decode) as u32,
+                ],
+                "{}",
+                shader.name
+            );
+            assert_eq!(r.array(FEATURES, 2), (3, 16), "{}", shader.name);
+            assert_eq!(
+                r.size(FEATURES) as usize,
+                size_of::<FeatureParams>(),
+                "{}",
+                shader.name
+            );
+            // ClassifySpecialization's field order is the constant_id order:
+            // ids 0..=8 everywhere (5 = DECODE_ROUND defaults to 0, the others
+            // of 0..=4 to 1), 9 = N_HIDDEN (default 8) in the MLP shaders.
+            let spec = r.spec_constants();
+            let mut expected = vec![(0, 1), (1, 1), (2, 1), (3, 1), (4, 1), (5, 0)];
+            expected.extend([(6, 1), (7, 1), (8, 1)]);
+            if shader.name.contains("mlp") {
+                expected.push((9, 8));
+            }
+            assert_eq!(spec, expected, "{}", shader.name);
+        }
+        assert_eq!(offset_of!(ClassifySpecialization, decode_round), 5 * 4);
+        assert_eq!(offset_of!(ClassifySpecialization, local_size), 6 * 4);
+        assert_eq!(offset_of!(ClassifySpecialization, hidden), 9 * 4);
+    }
+
+    #[test]
+    fn mlp_weight_blocks_match_spirv() {
+        let r = Reflection::new(shaders::CLASSIFY_MLP_PUSH.words());
+        assert_eq!(r.array(Block::Push, 0), (MLP_PUSH_WEIGHTS as u32, 4));
+        assert_eq!(r.size(Block::Push) as usize, size_of::<MlpPushWeights>());
+        let r = Reflection::new(shaders::CLASSIFY_MLP_UNIFORM.words());
+        assert_eq!(
+            r.array(Block::Binding(3), 0),
+            (MLP_UNIFORM_VEC4S as u32, 16)
+        );
+        let r = Reflection::new(shaders::CLASSIFY_MLP_STORAGE.words());
+        assert_eq!(r.array(Block::Binding(3), 0), (0, 4));
+    }
+
+    #[test]
+    fn svm_blocks_match_spirv() {
+        let r = Reflection::new(shaders::CLASSIFY_SVM.words());
+        assert_eq!(
+            r.offsets(Block::Push),
+            vec![
+                offset_of!(SvmParams, neg_gamma_log2e) as u32,
+                offset_of!(SvmParams, bias) as u32,
+                offset_of!(SvmParams, slope_log2e) as u32,
+                offset_of!(SvmParams, n_records) as u32,
+            ]
+        );
+        assert_eq!(r.size(Block::Push) as usize, size_of::<SvmParams>());
+        assert_eq!(
+            r.offsets(Block::Binding(3)),
+            vec![0, SVM_RECORD_OFFSET as u32]
+        );
+        assert_eq!(r.array(Block::Binding(3), 0), (SVM_CENTER_VEC4S as u32, 16));
+        assert_eq!(r.array(Block::Binding(3), 1), (0, 16));
+        // The shared tile holds SVM_TILE records of the widest layout.
+        assert_eq!(svm_record_vec4s(24), 7);
+        assert_eq!(svm_record_vec4s(11), 4);
+        assert_eq!(svm_record_vec4s(2), 1);
     }
 
     #[test]
