@@ -609,3 +609,61 @@ fn misuse_is_a_clear_error() {
     assert!(gpu.classify(&net, &spec, &big_group).is_err());
     finish(ctx, gpu);
 }
+
+/// Not a pass/fail test: GPU vs CPU timings.
+/// `VOLPAINT_BENCH_DIMS=256 cargo test --release --test gpu_classify bench -- --ignored --nocapture`
+#[test]
+#[ignore = "timing report, run explicitly"]
+fn bench_report() {
+    let ctx = context();
+    let side: usize = std::env::var("VOLPAINT_BENCH_DIMS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(128);
+    let models: Vec<volpaint::gpu::bench::BenchModel> = match std::env::var("VOLPAINT_BENCH_MODELS")
+    {
+        Ok(s) if s == "mlp" => volpaint::gpu::bench::STANDARD_MODELS[..3].to_vec(),
+        Ok(s) if s == "svm" => volpaint::gpu::bench::STANDARD_MODELS[3..].to_vec(),
+        Ok(s) if s.starts_with("hidden=") => s["hidden=".len()..]
+            .split(',')
+            .filter_map(|h| h.parse().ok())
+            .map(|hidden| volpaint::gpu::bench::BenchModel::Mlp {
+                hidden,
+                weights: WeightSource::Auto,
+            })
+            .collect(),
+        _ => volpaint::gpu::bench::STANDARD_MODELS.to_vec(),
+    };
+    let with_cpu = std::env::var_os("VOLPAINT_BENCH_NO_CPU").is_none();
+    let rows = volpaint::gpu::bench::bench_gpu(
+        &ctx,
+        [side; 3],
+        std::env::var("VOLPAINT_BENCH_INPUTS")
+            .ok()
+            .and_then(|s| Inputs::parse(&s, 1).ok())
+            .unwrap_or(Inputs::all(1)),
+        &models,
+        &bench_options(),
+        with_cpu,
+    )
+    .unwrap();
+    eprintln!(
+        "{}",
+        volpaint::gpu::bench::format_rows(&ctx.adapter().name, &rows)
+    );
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+}
+
+/// `VOLPAINT_BENCH_LOCAL=x,y,z` overrides the workgroup size.
+fn bench_options() -> GpuClassifyOptions {
+    let mut o = GpuClassifyOptions::default();
+    if let Ok(s) = std::env::var("VOLPAINT_BENCH_LOCAL") {
+        let v: Vec<u32> = s.split(',').filter_map(|t| t.trim().parse().ok()).collect();
+        if let [x, y, z] = v[..] {
+            o.local_size = [x, y, z];
+        }
+    }
+    o
+}

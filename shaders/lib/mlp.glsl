@@ -20,14 +20,26 @@ float sigmoid_safe(float z) {
     return 1.0 / (1.0 + exp(-zc));
 }
 
+// x[f] * w[h * N_FEATURES + f] summed over f with literal indices: after
+// specialization the `f < N_FEATURES` tests fold, so the feature array
+// stays in registers even where the driver does not unroll a loop (on
+// lavapipe a loop over f made 11-input nets ~2.5x slower per hidden unit).
+#define MLP_TERM(f) if (f < N_FEATURES) { acc = fma(mlp_weight(row + f), x[f], acc); }
+
+float mlp_hidden_sum(int h, float x[MAX_FEATURES]) {
+    int row = h * N_FEATURES;
+    float acc = mlp_weight(MLP_B1 + h);
+    MLP_TERM(0) MLP_TERM(1) MLP_TERM(2) MLP_TERM(3) MLP_TERM(4) MLP_TERM(5)
+    MLP_TERM(6) MLP_TERM(7) MLP_TERM(8) MLP_TERM(9) MLP_TERM(10) MLP_TERM(11)
+    MLP_TERM(12) MLP_TERM(13) MLP_TERM(14) MLP_TERM(15) MLP_TERM(16) MLP_TERM(17)
+    MLP_TERM(18) MLP_TERM(19) MLP_TERM(20) MLP_TERM(21) MLP_TERM(22) MLP_TERM(23)
+    return acc;
+}
+
 float mlp_forward(float x[MAX_FEATURES]) {
     float o = mlp_weight(MLP_B2);
     for (int h = 0; h < N_HIDDEN; ++h) {
-        float acc = mlp_weight(MLP_B1 + h);
-        for (int f = 0; f < N_FEATURES; ++f) {
-            acc = fma(mlp_weight(h * N_FEATURES + f), x[f], acc);
-        }
-        o = fma(mlp_weight(MLP_W2 + h), sigmoid_safe(acc), o);
+        o = fma(mlp_weight(MLP_W2 + h), sigmoid_safe(mlp_hidden_sum(h, x)), o);
     }
     return sigmoid_safe(o);
 }

@@ -7,6 +7,7 @@
 //! [`GpuContext::submit_one_shot`] with [`ComputePipeline::cmd_dispatch`] →
 //! [`Staging::readback_image_3d`].
 
+pub mod bench;
 pub mod classify;
 pub mod context;
 pub mod gpu_data;
