@@ -10,12 +10,33 @@ use super::RawArgs;
 use crate::classify::apply::classify_volume;
 use crate::classify::metrics;
 use crate::classify::model::ModelFile;
+use crate::gpu::{
+    CertaintyFormat, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, WeightSource,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Device {
     Cpu,
     Gpu,
     Auto,
+}
+
+/// Texel format of the GPU certainty image (the output file is f32 either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CertaintyFormatArg {
+    /// 16-bit UNORM: quantisation error ≤ 0.5/65535 (7.6e-6).
+    R16,
+    /// 32-bit float.
+    R32f,
+}
+
+/// Where the GPU MLP shader reads its weights from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum GpuWeightsArg {
+    Auto,
+    Push,
+    Uniform,
+    Storage,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -35,8 +56,21 @@ pub struct ClassifyArgs {
     /// Certainty volume to write (float32 NIfTI, 4-D when several materials).
     #[arg(long)]
     pub out: PathBuf,
+    /// cpu, gpu (Vulkan compute), or auto: a hardware GPU when there is
+    /// one, else the CPU (a software Vulkan driver such as lavapipe is slower
+    /// than the CPU path, so auto does not pick it; --device gpu does).
     #[arg(long, value_enum, default_value_t = Device::Auto)]
     pub device: Device,
+    /// Vulkan adapter to use (substring of its name; also VOLPAINT_ADAPTER).
+    #[arg(long)]
+    pub adapter: Option<String>,
+    /// Certainty image format on the GPU.
+    #[arg(long, value_enum, default_value_t = CertaintyFormatArg::R16)]
+    pub certainty_format: CertaintyFormatArg,
+    /// Where the GPU MLP reads its weights (auto: push constants if they fit,
+    /// else a uniform block, else a storage buffer).
+    #[arg(long, value_enum, default_value_t = GpuWeightsArg::Auto)]
+    pub gpu_weights: GpuWeightsArg,
     #[arg(long, value_enum, default_value_t = Normalise::Trained)]
     pub normalise: Normalise,
     /// Ground truth (NIfTI) to score the first material against.
@@ -52,6 +86,14 @@ pub struct ClassifyArgs {
     pub raw: RawArgs,
 }
 
+/// A Vulkan context without validation (the user's run, not a test).
+fn open_gpu(adapter: Option<&str>) -> Result<std::sync::Arc<GpuContext>> {
+    Ok(GpuContext::new(&GpuOptions {
+        validation: false,
+        adapter: adapter.map(str::to_owned),
+    })?)
+}
+
 pub fn run(args: ClassifyArgs) -> Result<()> {
     let model = ModelFile::load(&args.model)?;
     let volume = super::load_volume(&args.volume, &args.raw)?;
@@ -62,25 +104,90 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         Normalise::Trained => model.features.clone(),
         Normalise::Percentile => model.spec_with_percentile_normalisation(&volume),
     };
-    match args.device {
-        Device::Gpu => bail!(
-            "--device gpu: the Vulkan classification path is not part of this build yet; use --device cpu"
-        ),
-        Device::Auto => eprintln!("device: cpu (auto; the GPU path is not built yet)"),
-        Device::Cpu => eprintln!("device: cpu"),
-    }
+    let gpu = match args.device {
+        Device::Cpu => {
+            eprintln!("device: cpu");
+            None
+        }
+        Device::Gpu => {
+            let ctx = open_gpu(args.adapter.as_deref())
+                .context("--device gpu (use --device cpu to classify without Vulkan)")?;
+            eprintln!("device: gpu ({})", ctx.adapter().name);
+            Some(ctx)
+        }
+        Device::Auto => match open_gpu(args.adapter.as_deref()) {
+            Ok(ctx) if ctx.adapter().device_type != ash::vk::PhysicalDeviceType::CPU => {
+                eprintln!("device: gpu ({}, auto)", ctx.adapter().name);
+                Some(ctx)
+            }
+            Ok(ctx) => {
+                eprintln!(
+                    "device: cpu (auto: the only Vulkan adapter, {}, is a CPU driver and slower than the CPU path; --device gpu forces it)",
+                    ctx.adapter().name
+                );
+                None
+            }
+            Err(e) => {
+                eprintln!("device: cpu (auto: no GPU: {e})");
+                None
+            }
+        },
+    };
     let mut channels = Vec::new();
-    for m in &model.materials {
-        let t = Instant::now();
-        let c = classify_volume(m.classifier.as_classifier(), &spec, &volume, true)?;
-        println!(
-            "material '{}' ({}): classified {} voxels in {:.3} s",
-            m.name,
-            m.classifier.summary(),
-            volume.voxel_count(),
-            t.elapsed().as_secs_f64()
-        );
-        channels.push(c);
+    match gpu {
+        None => {
+            for m in &model.materials {
+                let t = Instant::now();
+                let c = classify_volume(m.classifier.as_classifier(), &spec, &volume, true)?;
+                println!(
+                    "material '{}' ({}): classified {} voxels in {:.3} s",
+                    m.name,
+                    m.classifier.summary(),
+                    volume.voxel_count(),
+                    t.elapsed().as_secs_f64()
+                );
+                channels.push(c);
+            }
+        }
+        Some(ctx) => {
+            let options = GpuClassifyOptions {
+                format: match args.certainty_format {
+                    CertaintyFormatArg::R16 => CertaintyFormat::R16Unorm,
+                    CertaintyFormatArg::R32f => CertaintyFormat::R32Float,
+                },
+                weights: match args.gpu_weights {
+                    GpuWeightsArg::Auto => WeightSource::Auto,
+                    GpuWeightsArg::Push => WeightSource::PushConstants,
+                    GpuWeightsArg::Uniform => WeightSource::Uniform,
+                    GpuWeightsArg::Storage => WeightSource::Storage,
+                },
+                ..GpuClassifyOptions::default()
+            };
+            let mut classifier = GpuClassifier::new(&ctx);
+            let upload_s = classifier.upload(&volume)?;
+            println!(
+                "uploaded {} voxels in {upload_s:.3} s",
+                volume.voxel_count()
+            );
+            for m in &model.materials {
+                let t = Instant::now();
+                let out = classifier.classify(&m.classifier, &spec, &options)?;
+                let dispatch = out
+                    .timing
+                    .dispatch_s
+                    .map_or("n/a".to_string(), |s| format!("{s:.3} s"));
+                println!(
+                    "material '{}' ({}): classified {} voxels in {:.3} s on the GPU ({:?}; dispatch {dispatch}, readback {:.3} s)",
+                    m.name,
+                    m.classifier.summary(),
+                    volume.voxel_count(),
+                    t.elapsed().as_secs_f64(),
+                    out.path,
+                    out.timing.readback_s
+                );
+                channels.push(out.values);
+            }
+        }
     }
     let refs: Vec<&[f32]> = channels.iter().map(|c| c.as_slice()).collect();
     crate::volume::nifti::write_f32_channels(
