@@ -365,15 +365,15 @@ fn rgb_24_features() {
             "rgb 24-20-1 storage",
         );
     }
-    let svm24 = svm(24, 37, 0.2, 31);
+    let svm24 = svm(24, 300, 0.2, 31); // 3 uniform chunks of 145
     check(
         &mut gpu,
         &volume,
         &svm24,
         &spec,
         &options(CertaintyFormat::R32Float, WeightSource::Auto),
-        ShaderPath::Svm,
-        "rgb svm 37",
+        ShaderPath::SvmUniform,
+        "rgb svm 300",
     );
     let subset =
         FeatureSpec::for_volume(&volume, Inputs::parse("neighbors,position", 3).unwrap()).unwrap();
@@ -400,15 +400,32 @@ fn svm_from_one_to_thousands_of_support_vectors() {
     let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
     for format in FORMATS {
         let o = options(format, WeightSource::Auto);
-        for (n_sv, gamma) in [(0usize, 1.0), (1, 1.0), (10, 1.0), (129, 0.5), (5000, 1.0)] {
+        for (n_sv, gamma) in [
+            (0usize, 1.0),
+            (1, 1.0),
+            (10, 1.0),
+            (129, 0.5),
+            (255, 0.5),
+            (5000, 1.0),
+        ] {
             let model = svm(11, n_sv, gamma, 40 + n_sv as u64);
+            let storage = options(format, WeightSource::Storage);
+            check(
+                &mut gpu,
+                &volume,
+                &model,
+                &spec,
+                &storage,
+                ShaderPath::SvmStorage,
+                &format!("svm {n_sv} SVs storage"),
+            );
             check(
                 &mut gpu,
                 &volume,
                 &model,
                 &spec,
                 &o,
-                ShaderPath::Svm,
+                ShaderPath::SvmUniform,
                 &format!("svm {n_sv} SVs"),
             );
         }
@@ -422,7 +439,7 @@ fn svm_from_one_to_thousands_of_support_vectors() {
         &model,
         &subset,
         &options(CertaintyFormat::R32Float, WeightSource::Auto),
-        ShaderPath::Svm,
+        ShaderPath::SvmUniform,
         "svm value,gradient",
     );
     finish(ctx, gpu);
@@ -444,7 +461,7 @@ fn svm_extreme_gamma_stays_finite_and_matches() {
                 &model,
                 &spec,
                 &options(format, WeightSource::Auto),
-                ShaderPath::Svm,
+                ShaderPath::SvmUniform,
                 &format!("svm gamma {gamma:e}"),
             );
         }
@@ -479,7 +496,7 @@ fn odd_shapes_and_columns() {
                 &model,
                 &spec,
                 &o,
-                ShaderPath::Svm,
+                ShaderPath::SvmUniform,
                 &format!("{dims:?} svm"),
             );
         }
@@ -525,7 +542,7 @@ fn f32_nan_inf_and_i16_volumes() {
         &svm(11, 30, 1.0, 71),
         &spec,
         &o,
-        ShaderPath::Svm,
+        ShaderPath::SvmUniform,
         "f32 nan/inf svm",
     );
 

@@ -23,6 +23,15 @@ const int COEF_LANE = N_FEATURES + 1;
 const float HALF_UP = 0.500000059604644775390625;
 const float HALF_DOWN = 0.4999999701976776123046875;
 
+// x'[f] = feat[f] - c[f] into x (vec4 lanes) and |x'|² into kx, with literal
+// indices (registers; see mlp.glsl). Needs `feat`, `x`, `kx` and a `center`
+// array expression SVM_CENTER_ARRAY in scope.
+#define SVM_CENTRE(f) if (f < N_FEATURES) { \
+        float d = feat[f] - SVM_CENTER_ARRAY[f >> 2][f & 3]; \
+        x[f >> 2][f & 3] = d; \
+        kx = fma(d, d, kx); \
+    }
+
 // 1 / (1 + exp(-slope f)) with the sign guarantee; NaN -> 0.
 float svm_certainty(float f, float slope_log2e) {
     float t = f * slope_log2e;

@@ -31,8 +31,9 @@ use ash::vk;
 use gpu_allocator::MemoryLocation;
 
 use super::gpu_data::{
-    svm_record_vec4s, ClassifySpecialization, FeatureParams, MlpPushWeights, SvmParams,
-    MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_CENTER_VEC4S, SVM_TILE,
+    svm_record_vec4s, ClassifySpecialization, FeatureParams, MlpPushWeights, SvmChunkParams,
+    SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_CENTER_VEC4S, SVM_TILE,
+    SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
 };
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
@@ -81,10 +82,11 @@ impl CertaintyFormat {
     }
 }
 
-/// Where MLP weights are read from (SVMs always use a storage buffer).
+/// Where MLP weights / SVM support vectors are read from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum WeightSource {
-    /// Push constants if the net fits, else uniform block, else storage buffer.
+    /// MLP: push constants if the net fits, else a uniform block, else a
+    /// storage buffer. SVM: uniform-block chunks.
     #[default]
     Auto,
     PushConstants,
@@ -117,7 +119,10 @@ pub enum ShaderPath {
     MlpPushConstants,
     MlpUniform,
     MlpStorage,
-    Svm,
+    /// Support vectors in uniform-block chunks, one dispatch per chunk.
+    SvmUniform,
+    /// Support vectors in one storage buffer, staged via shared memory.
+    SvmStorage,
 }
 
 /// Seconds spent per stage. `dispatch_s` comes from GPU timestamps around the
@@ -368,7 +373,9 @@ impl GpuClassifier {
                 spec_consts.hidden = mlp.hidden() as u32;
                 mlp_model(&self.ctx, &mut self.staging, mlp, options.weights)?
             }
-            AnyClassifier::Svm(svm) => svm_model(&self.ctx, &mut self.staging, svm.model())?,
+            AnyClassifier::Svm(svm) => {
+                svm_model(&self.ctx, &mut self.staging, svm.model(), options.weights)?
+            }
         };
 
         let dims_u32 = volume.image.dims();
@@ -379,38 +386,59 @@ impl GpuClassifier {
             dims_u32,
             vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
         )?;
+        // Running sums between SVM chunk dispatches (1 voxel when unused:
+        // the binding must still hold an image).
+        let mut partial = match model.partial {
+            PartialSums::Unused => None,
+            PartialSums::Dummy | PartialSums::Full => Some(Image3d::new(
+                &self.ctx,
+                "SVM partial sums",
+                TexelFormat::R32Float,
+                if model.partial == PartialSums::Full {
+                    dims_u32
+                } else {
+                    [1, 1, 1]
+                },
+                vk::ImageUsageFlags::STORAGE,
+            )?),
+        };
         let mut bindings = vec![
             BindingKind::SampledImage,
             BindingKind::StorageImage,
             BindingKind::UniformBuffer,
         ];
-        let mut resources = vec![
-            Descriptor::SampledImage(&volume.image),
-            Descriptor::StorageImage(&out),
-            Descriptor::UniformBuffer(&params_buffer),
-        ];
-        match &model.buffer {
-            Some((buffer, true)) => {
-                bindings.push(BindingKind::UniformBuffer);
-                resources.push(Descriptor::UniformBuffer(buffer));
-            }
-            Some((buffer, false)) => {
-                bindings.push(BindingKind::StorageBuffer);
-                resources.push(Descriptor::StorageBuffer(buffer));
-            }
-            None => {}
+        bindings.extend(model.model_binding);
+        if partial.is_some() {
+            bindings.push(BindingKind::StorageImage);
         }
         let pipeline = ComputePipeline::new_specialized(
             &self.ctx,
             model.shader.name,
             model.shader,
             &bindings,
-            model.push.len() as u32,
-            1,
+            model.passes.first().map_or(0, |p| p.push.len() as u32),
+            model.passes.len() as u32,
             spec_consts.words(),
         )?;
-        let set = pipeline.create_set(&resources)?;
-        drop(resources);
+        let mut sets = Vec::with_capacity(model.passes.len());
+        for pass in &model.passes {
+            let mut resources = vec![
+                Descriptor::SampledImage(&volume.image),
+                Descriptor::StorageImage(&out),
+                Descriptor::UniformBuffer(&params_buffer),
+            ];
+            match (&pass.buffer, model.model_binding) {
+                (Some(b), Some(BindingKind::UniformBuffer)) => {
+                    resources.push(Descriptor::UniformBuffer(b))
+                }
+                (Some(b), Some(_)) => resources.push(Descriptor::StorageBuffer(b)),
+                _ => {}
+            }
+            if let Some(image) = &partial {
+                resources.push(Descriptor::StorageImage(image));
+            }
+            sets.push(pipeline.create_set(&resources)?);
+        }
         let timestamps = match Timestamps::new(&self.ctx, "classify timestamps", 2) {
             Ok(t) => Some(t),
             Err(GpuError::TimestampsUnsupported { .. }) => None,
@@ -424,10 +452,19 @@ impl GpuClassifier {
                 t.cmd_reset(cmd);
             }
             out.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
+            if let Some(image) = &mut partial {
+                image.cmd_transition(cmd, COMPUTE_READ_WRITE);
+            }
             if let Some(t) = &timestamps {
                 t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
             }
-            pipeline.cmd_dispatch(cmd, Some(set), &model.push, groups)?;
+            for (pass, &set) in model.passes.iter().zip(&sets) {
+                pipeline.cmd_dispatch(cmd, Some(set), &pass.push, groups)?;
+                if let Some(image) = &mut partial {
+                    // The next chunk reads what this one wrote.
+                    image.cmd_transition(cmd, COMPUTE_READ_WRITE);
+                }
+            }
             if let Some(t) = &timestamps {
                 t.cmd_write(cmd, vk::PipelineStageFlags::COMPUTE_SHADER, 1);
             }
@@ -481,12 +518,12 @@ fn mlp_model(
                 w: [0.0; MLP_PUSH_WEIGHTS],
             };
             push.w[..n].copy_from_slice(theta);
-            Ok(Model {
-                shader: &shaders::CLASSIFY_MLP_PUSH,
-                path: ShaderPath::MlpPushConstants,
-                push: bytemuck::bytes_of(&push).to_vec(),
-                buffer: None,
-            })
+            Ok(Model::single(
+                &shaders::CLASSIFY_MLP_PUSH,
+                ShaderPath::MlpPushConstants,
+                bytemuck::bytes_of(&push).to_vec(),
+                None,
+            ))
         }
         WeightSource::Uniform => {
             if n > 4 * MLP_UNIFORM_VEC4S {
@@ -507,12 +544,12 @@ fn mlp_model(
                 bytemuck::cast_slice(&padded),
                 vk::BufferUsageFlags::UNIFORM_BUFFER,
             )?;
-            Ok(Model {
-                shader: &shaders::CLASSIFY_MLP_UNIFORM,
-                path: ShaderPath::MlpUniform,
-                push: Vec::new(),
-                buffer: Some((buffer, true)),
-            })
+            Ok(Model::single(
+                &shaders::CLASSIFY_MLP_UNIFORM,
+                ShaderPath::MlpUniform,
+                Vec::new(),
+                Some((buffer, BindingKind::UniformBuffer)),
+            ))
         }
         WeightSource::Storage | WeightSource::Auto => {
             let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
@@ -530,12 +567,12 @@ fn mlp_model(
                 bytemuck::cast_slice(theta),
                 vk::BufferUsageFlags::STORAGE_BUFFER,
             )?;
-            Ok(Model {
-                shader: &shaders::CLASSIFY_MLP_STORAGE,
-                path: ShaderPath::MlpStorage,
-                push: Vec::new(),
-                buffer: Some((buffer, false)),
-            })
+            Ok(Model::single(
+                &shaders::CLASSIFY_MLP_STORAGE,
+                ShaderPath::MlpStorage,
+                Vec::new(),
+                Some((buffer, BindingKind::StorageBuffer)),
+            ))
         }
     }
 }
@@ -544,40 +581,104 @@ fn svm_model(
     ctx: &Arc<GpuContext>,
     staging: &mut Staging,
     svm: &SvmModel,
+    source: WeightSource,
 ) -> Result<Model, GpuClassifyError> {
-    let data = svm_buffer_contents(svm);
-    let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
-    if data.bytes.len() > limit {
-        return Err(GpuError::LimitExceeded {
-            what: format!(
-                "{} support vectors ({} bytes)",
-                svm.n_support(),
-                data.bytes.len()
-            ),
-            detail: format!("maxStorageBufferRange = {limit}"),
-        }
-        .into());
-    }
-    let buffer = device_buffer(
-        ctx,
-        staging,
-        "SVM support vectors",
-        &data.bytes,
-        vk::BufferUsageFlags::STORAGE_BUFFER,
-    )?;
     let log2e = std::f64::consts::LOG2_E;
-    let push = SvmParams {
-        neg_gamma_log2e: (-svm.gamma() * log2e) as f32,
-        bias: svm.bias() as f32,
-        slope_log2e: (svm.platt_slope() * log2e) as f32,
-        n_records: data.n_records,
-    };
-    Ok(Model {
-        shader: &shaders::CLASSIFY_SVM,
-        path: ShaderPath::Svm,
-        push: bytemuck::bytes_of(&push).to_vec(),
-        buffer: Some((buffer, false)),
-    })
+    let neg_gamma_log2e = (-svm.gamma() * log2e) as f32;
+    let bias = svm.bias() as f32;
+    let slope_log2e = (svm.platt_slope() * log2e) as f32;
+    let prepared = svm_prepare(svm);
+    match source {
+        WeightSource::PushConstants => Err(GpuClassifyError::Unsupported(
+            "SVM support vectors cannot live in push constants; use uniform or storage".into(),
+        )),
+        WeightSource::Auto | WeightSource::Uniform => {
+            let per_chunk = SVM_UNIFORM_RECORD_VEC4S / prepared.record_floats * 4;
+            let n_sv = svm.n_support();
+            // At least one pass, even for a model without support vectors.
+            let n_chunks = n_sv.div_ceil(per_chunk).max(1);
+            let mut passes = Vec::with_capacity(n_chunks);
+            for chunk in 0..n_chunks {
+                let first = chunk * per_chunk;
+                let count = per_chunk.min(n_sv - first.min(n_sv));
+                let mut block = vec![0.0f32; 4 * SVM_UNIFORM_VEC4S];
+                block[..4 * SVM_CENTER_VEC4S].copy_from_slice(&prepared.center);
+                let records = &prepared.records
+                    [first * prepared.record_floats..(first + count) * prepared.record_floats];
+                block[4 * SVM_CENTER_VEC4S..][..records.len()].copy_from_slice(records);
+                let buffer = device_buffer(
+                    ctx,
+                    staging,
+                    &format!("SVM uniform chunk {}/{n_chunks}", chunk + 1),
+                    bytemuck::cast_slice(&block),
+                    vk::BufferUsageFlags::UNIFORM_BUFFER,
+                )?;
+                let push = SvmChunkParams {
+                    neg_gamma_log2e,
+                    bias,
+                    slope_log2e,
+                    n_records: count as u32,
+                    flags: u32::from(chunk == 0) | (u32::from(chunk + 1 == n_chunks) << 1),
+                };
+                passes.push(Pass {
+                    push: bytemuck::bytes_of(&push).to_vec(),
+                    buffer: Some(buffer),
+                });
+            }
+            Ok(Model {
+                shader: &shaders::CLASSIFY_SVM,
+                path: ShaderPath::SvmUniform,
+                passes,
+                model_binding: Some(BindingKind::UniformBuffer),
+                partial: if n_chunks > 1 {
+                    PartialSums::Full
+                } else {
+                    PartialSums::Dummy
+                },
+            })
+        }
+        WeightSource::Storage => {
+            let n_records = svm.n_support().div_ceil(SVM_TILE) * SVM_TILE;
+            let mut floats = prepared.center.clone();
+            floats.extend_from_slice(&prepared.records);
+            floats.resize(
+                4 * SVM_CENTER_VEC4S + n_records * prepared.record_floats,
+                0.0,
+            );
+            let bytes: &[u8] = bytemuck::cast_slice(&floats);
+            let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
+            if bytes.len() > limit {
+                return Err(GpuError::LimitExceeded {
+                    what: format!(
+                        "{} support vectors ({} bytes)",
+                        svm.n_support(),
+                        bytes.len()
+                    ),
+                    detail: format!("maxStorageBufferRange = {limit}"),
+                }
+                .into());
+            }
+            let buffer = device_buffer(
+                ctx,
+                staging,
+                "SVM support vectors",
+                bytes,
+                vk::BufferUsageFlags::STORAGE_BUFFER,
+            )?;
+            let push = SvmParams {
+                neg_gamma_log2e,
+                bias,
+                slope_log2e,
+                n_records: u32::try_from(n_records).unwrap_or(u32::MAX),
+            };
+            Ok(Model::single(
+                &shaders::CLASSIFY_SVM_STORAGE,
+                ShaderPath::SvmStorage,
+                bytemuck::bytes_of(&push).to_vec(),
+                Some((buffer, BindingKind::StorageBuffer)),
+            ))
+        }
+    }
 }
 
 /// A device-local buffer holding `data`, uploaded through staging.
@@ -599,14 +700,60 @@ fn device_buffer(
     Ok(buffer)
 }
 
-/// One classifier, ready for the dispatch.
+/// One classifier, ready for the dispatch(es).
 struct Model {
     shader: &'static Spirv,
     path: ShaderPath,
-    push: Vec<u8>,
-    /// The model buffer (binding 3) and whether it is a uniform buffer.
-    buffer: Option<(Buffer, bool)>,
+    /// One dispatch each, in order.
+    passes: Vec<Pass>,
+    /// What binding 3 holds (none for push-constant weights).
+    model_binding: Option<BindingKind>,
+    /// Binding 4 (SVM uniform chunks only).
+    partial: PartialSums,
 }
+
+struct Pass {
+    push: Vec<u8>,
+    buffer: Option<Buffer>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum PartialSums {
+    Unused,
+    /// A 1-voxel image: declared by the shader, never touched (one chunk).
+    Dummy,
+    Full,
+}
+
+impl Model {
+    fn single(
+        shader: &'static Spirv,
+        path: ShaderPath,
+        push: Vec<u8>,
+        buffer: Option<(Buffer, BindingKind)>,
+    ) -> Model {
+        let model_binding = buffer.as_ref().map(|(_, kind)| *kind);
+        Model {
+            shader,
+            path,
+            passes: vec![Pass {
+                push,
+                buffer: buffer.map(|(b, _)| b),
+            }],
+            model_binding,
+            partial: PartialSums::Unused,
+        }
+    }
+}
+
+/// Read and written by successive compute dispatches (GENERAL layout).
+const COMPUTE_READ_WRITE: ImageState = ImageState {
+    layout: vk::ImageLayout::GENERAL,
+    stage: vk::PipelineStageFlags::COMPUTE_SHADER,
+    access: vk::AccessFlags::from_raw(
+        vk::AccessFlags::SHADER_READ.as_raw() | vk::AccessFlags::SHADER_WRITE.as_raw(),
+    ),
+};
 
 fn feature_params(spec: &FeatureSpec, volume: &GpuVolume) -> FeatureParams {
     let consts = spec.grid_constants_for(volume.dims, volume.spacing_mm, &volume.world_from_voxel);
@@ -633,20 +780,22 @@ fn feature_params(spec: &FeatureSpec, volume: &GpuVolume) -> FeatureParams {
     }
 }
 
-/// The `SvmModel` storage buffer of classify_svm.comp.
-struct SvmBuffer {
-    bytes: Vec<u8>,
-    n_records: u32,
+/// Support vectors prepared for the shaders (see shaders/lib/svm.glsl).
+struct SvmPrepared {
+    /// `4 * SVM_CENTER_VEC4S` floats: the centroid, zero-padded.
+    center: Vec<f32>,
+    /// `n_support * record_floats`: s', ks, αᵢyᵢ, zero padding per record.
+    records: Vec<f32>,
+    record_floats: usize,
 }
 
-/// Centroid, then one record per support vector (see shaders/lib/svm.glsl),
-/// zero-padded to a multiple of [`SVM_TILE`]. Same f64 → f32 preparation as
-/// the CPU fast path (`classify::svm` fast.rs), so both see the same numbers.
-fn svm_buffer_contents(svm: &SvmModel) -> SvmBuffer {
+/// Same f64 → f32 preparation as the CPU fast path (`classify::svm`
+/// fast.rs: centroid in f64, s' = 2γ log2(e) (s − c), ks = −γ log2(e) |s − c|²),
+/// so both sides sum the same numbers.
+fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
     let nf = svm.n_features();
     let n_sv = svm.n_support();
     let rec = 4 * svm_record_vec4s(nf);
-    let n_records = n_sv.div_ceil(SVM_TILE) * SVM_TILE;
     let mut center = vec![0.0f64; nf];
     for row in svm.support_vectors().chunks_exact(nf.max(1)) {
         for (c, &v) in center.iter_mut().zip(row) {
@@ -658,18 +807,17 @@ fn svm_buffer_contents(svm: &SvmModel) -> SvmBuffer {
     }
     let gamma = svm.gamma();
     let log2e = std::f64::consts::LOG2_E;
-    let mut floats = vec![0.0f32; 4 * SVM_CENTER_VEC4S + n_records * rec];
-    for (f, &c) in center.iter().enumerate() {
-        floats[f] = c as f32;
+    let mut center_f32 = vec![0.0f32; 4 * SVM_CENTER_VEC4S];
+    for (dst, &c) in center_f32.iter_mut().zip(&center) {
+        *dst = c as f32;
     }
-    let records = &mut floats[4 * SVM_CENTER_VEC4S..];
-    for (i, (row, &coef)) in svm
+    let mut records = vec![0.0f32; n_sv * rec];
+    for ((row, &coef), r) in svm
         .support_vectors()
         .chunks_exact(nf.max(1))
         .zip(svm.dual_coef())
-        .enumerate()
+        .zip(records.chunks_exact_mut(rec))
     {
-        let r = &mut records[i * rec..(i + 1) * rec];
         let mut sq = 0.0f64;
         for (f, (&v, &c)) in row.iter().zip(&center).enumerate() {
             let d = f64::from(v) - c;
@@ -679,8 +827,9 @@ fn svm_buffer_contents(svm: &SvmModel) -> SvmBuffer {
         r[nf] = (-gamma * log2e * sq) as f32;
         r[nf + 1] = coef as f32;
     }
-    SvmBuffer {
-        bytes: bytemuck::cast_slice(&floats).to_vec(),
-        n_records: u32::try_from(n_records).unwrap_or(u32::MAX),
+    SvmPrepared {
+        center: center_f32,
+        records,
+        record_floats: rec,
     }
 }

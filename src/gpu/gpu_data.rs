@@ -112,7 +112,7 @@ const _: () = assert!(size_of::<MlpPushWeights>() == 128);
 /// so up to 4096 parameters (11-64-1 has 833, 24-20-1 has 521).
 pub const MLP_UNIFORM_VEC4S: usize = 1024;
 
-/// `layout(push_constant) uniform SvmParams` in shaders/classify_svm.comp.
+/// `layout(push_constant) uniform SvmParams` in shaders/classify_svm_storage.comp.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
 pub struct SvmParams {
@@ -133,10 +133,37 @@ const _: () = assert!(offset_of!(SvmParams, bias) == 4);
 const _: () = assert!(offset_of!(SvmParams, slope_log2e) == 8);
 const _: () = assert!(offset_of!(SvmParams, n_records) == 12);
 
+/// `layout(push_constant) uniform SvmChunkParams` in shaders/classify_svm.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
+pub struct SvmChunkParams {
+    /// `float neg_gamma_log2e`: −γ log2(e).
+    pub neg_gamma_log2e: f32,
+    /// `float bias`: b.
+    pub bias: f32,
+    /// `float slope_log2e`: Platt slope × log2(e).
+    pub slope_log2e: f32,
+    /// `uint n_records`: support vectors in this chunk.
+    pub n_records: u32,
+    /// `uint flags`: bit 0 first chunk, bit 1 last chunk.
+    pub flags: u32,
+}
+
+const _: () = assert!(size_of::<SvmChunkParams>() == 20);
+const _: () = assert!(offset_of!(SvmChunkParams, n_records) == 12);
+const _: () = assert!(offset_of!(SvmChunkParams, flags) == 16);
+
+/// vec4s in `uniform SvmChunk { vec4 center[6]; vec4 records[1018]; }`
+/// (classify_svm.comp): 16 KiB, the guaranteed maxUniformBufferRange.
+pub const SVM_UNIFORM_VEC4S: usize = 1024;
+/// vec4s of records per chunk (after the centroid).
+pub const SVM_UNIFORM_RECORD_VEC4S: usize = SVM_UNIFORM_VEC4S - SVM_CENTER_VEC4S;
+
 /// Support vectors per shared-memory tile (`SVM_TILE` in shaders/lib/svm.glsl).
 pub const SVM_TILE: usize = 128;
 /// vec4s of the centroid at the start of `buffer SvmModel`
-/// (classify_svm.comp); the records follow at byte [`SVM_RECORD_OFFSET`].
+/// (classify_svm_storage.comp; `SvmChunk` in classify_svm.comp starts the
+/// same way); the records follow at byte [`SVM_RECORD_OFFSET`].
 pub const SVM_CENTER_VEC4S: usize = 6;
 pub const SVM_RECORD_OFFSET: usize = SVM_CENTER_VEC4S * 16;
 
@@ -321,11 +348,12 @@ mod tests {
     /// Binding of `uniform FeatureParams` in every classify shader.
     const FEATURES: Block = Block::Binding(2);
 
-    const CLASSIFY_SHADERS: [&shaders::Spirv; 4] = [
+    const CLASSIFY_SHADERS: [&shaders::Spirv; 5] = [
         &shaders::CLASSIFY_MLP_PUSH,
         &shaders::CLASSIFY_MLP_UNIFORM,
         &shaders::CLASSIFY_MLP_STORAGE,
         &shaders::CLASSIFY_SVM,
+        &shaders::CLASSIFY_SVM_STORAGE,
     ];
 
     #[test]
@@ -383,8 +411,34 @@ mod tests {
     }
 
     #[test]
-    fn svm_blocks_match_spirv() {
+    fn svm_uniform_blocks_match_spirv() {
         let r = Reflection::new(shaders::CLASSIFY_SVM.words());
+        assert_eq!(
+            r.offsets(Block::Push),
+            vec![
+                offset_of!(SvmChunkParams, neg_gamma_log2e) as u32,
+                offset_of!(SvmChunkParams, bias) as u32,
+                offset_of!(SvmChunkParams, slope_log2e) as u32,
+                offset_of!(SvmChunkParams, n_records) as u32,
+                offset_of!(SvmChunkParams, flags) as u32,
+            ]
+        );
+        assert_eq!(r.size(Block::Push) as usize, size_of::<SvmChunkParams>());
+        assert_eq!(
+            r.offsets(Block::Binding(3)),
+            vec![0, SVM_RECORD_OFFSET as u32]
+        );
+        assert_eq!(r.array(Block::Binding(3), 0), (SVM_CENTER_VEC4S as u32, 16));
+        assert_eq!(
+            r.array(Block::Binding(3), 1),
+            (SVM_UNIFORM_RECORD_VEC4S as u32, 16)
+        );
+        assert_eq!(r.size(Block::Binding(3)) as usize, 16 * SVM_UNIFORM_VEC4S);
+    }
+
+    #[test]
+    fn svm_storage_blocks_match_spirv() {
+        let r = Reflection::new(shaders::CLASSIFY_SVM_STORAGE.words());
         assert_eq!(
             r.offsets(Block::Push),
             vec![

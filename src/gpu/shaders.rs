@@ -60,9 +60,17 @@ embed_spirv!(
 );
 
 embed_spirv!(
-    /// RBF-SVM preclassification (support vectors in a storage buffer).
+    /// RBF-SVM preclassification, support vectors in uniform-block chunks
+    /// ([`super::gpu_data::SvmChunkParams`]).
     CLASSIFY_SVM,
     "classify_svm.comp"
+);
+
+embed_spirv!(
+    /// RBF-SVM preclassification, support vectors in one storage buffer
+    /// staged through shared memory ([`super::gpu_data::SvmParams`]).
+    CLASSIFY_SVM_STORAGE,
+    "classify_svm_storage.comp"
 );
 
 /// Every embedded shader, for tests that check them all.
@@ -72,4 +80,5 @@ pub static ALL: &[&Spirv] = &[
     &CLASSIFY_MLP_UNIFORM,
     &CLASSIFY_MLP_STORAGE,
     &CLASSIFY_SVM,
+    &CLASSIFY_SVM_STORAGE,
 ];
