@@ -684,3 +684,85 @@ fn bench_options() -> GpuClassifyOptions {
     }
     o
 }
+
+/// `volpaint classify --device gpu` end to end on lavapipe: the same
+/// certainties as `--device cpu` (R32F: within TOL_R32F), and the device that
+/// ran is named.
+#[test]
+fn cli_classify_on_the_gpu_matches_cpu() {
+    gpu_support::init(); // pins lavapipe in this process's environment
+    let exe = env!("CARGO_BIN_EXE_volpaint");
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name);
+    let run = |args: &[&std::ffi::OsStr]| {
+        let out = std::process::Command::new(exe).args(args).output().unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(out.status.success(), "volpaint {args:?} failed:\n{text}");
+        text
+    };
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let p = |s: &str| path(s).into_os_string();
+    run(&[
+        &os("phantom"),
+        &os("--out"),
+        &p("ph"),
+        &os("--size"),
+        &os("24"),
+    ]);
+    run(&[
+        &os("train"),
+        &os("--volume"),
+        &p("ph/phantom.nii.gz"),
+        &os("--labels"),
+        &p("ph/labels.nii.gz"),
+        &os("--classifier"),
+        &os("mlp"),
+        &os("--out"),
+        &p("model.json"),
+    ]);
+    let classify = |device: &str, out: &str| {
+        run(&[
+            &os("classify"),
+            &os("--model"),
+            &p("model.json"),
+            &os("--volume"),
+            &p("ph/phantom.nii.gz"),
+            &os("--out"),
+            &p(out),
+            &os("--device"),
+            &os(device),
+            &os("--certainty-format"),
+            &os("r32f"),
+        ])
+    };
+    let gpu_text = classify("gpu", "gpu.nii");
+    assert!(gpu_text.contains("device: gpu (llvmpipe"), "{gpu_text}");
+    let cpu_text = classify("cpu", "cpu.nii");
+    assert!(cpu_text.contains("device: cpu"), "{cpu_text}");
+    let auto_text = classify("auto", "auto.nii");
+    // Only a CPU Vulkan driver here: auto keeps the faster CPU path and says why.
+    assert!(auto_text.contains("device: cpu (auto"), "{auto_text}");
+    let floats = |name: &str| -> Vec<f32> {
+        let bytes = std::fs::read(path(name)).unwrap();
+        // Single-file NIfTI-1: the float32 payload starts at vox_offset.
+        let vox_offset = f32::from_le_bytes(bytes[108..112].try_into().unwrap()) as usize;
+        bytes[vox_offset..]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect()
+    };
+    let (g, c) = (floats("gpu.nii"), floats("cpu.nii"));
+    assert_eq!(g.len(), c.len());
+    assert!(!g.is_empty());
+    let max = g
+        .iter()
+        .zip(&c)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    eprintln!("cli: max |gpu - cpu| = {max:.3e} over {} values", g.len());
+    assert!(max <= TOL_R32F, "cli gpu vs cpu: {max:e}");
+}
