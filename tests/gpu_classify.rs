@@ -260,6 +260,19 @@ fn mlp_every_weight_source_matches_cpu() {
             "11-64-1 storage",
         );
     }
+    // 5201 parameters: more than the uniform block holds, so auto picks the
+    // storage buffer (any hidden size works there).
+    let huge = mlp(11, 400, 0.5, 13);
+    let auto = options(CertaintyFormat::R32Float, WeightSource::Auto);
+    check(
+        &mut gpu,
+        &volume,
+        &huge,
+        &spec,
+        &auto,
+        ShaderPath::MlpStorage,
+        "11-400-1 auto",
+    );
     let uniform = options(CertaintyFormat::R32Float, WeightSource::Uniform);
     check(
         &mut gpu,
@@ -311,13 +324,21 @@ fn mlp_input_subsets_and_world_position() {
         };
         check(&mut gpu, &volume, &net, &spec, &r32, expected, name);
     }
-    let spec = FeatureSpec::for_volume(&volume, cases_world()).unwrap();
+    // All 11 inputs with world-millimetre position.
+    let spec =
+        FeatureSpec::for_volume(&volume, Inputs::parse("all,position-mm", 1).unwrap()).unwrap();
     assert_eq!(spec.inputs.position, Some(PositionMode::WorldMm));
+    let net = mlp(11, 8, 3.0, 29);
+    check(
+        &mut gpu,
+        &volume,
+        &net,
+        &spec,
+        &r32,
+        ShaderPath::MlpUniform,
+        "all,position-mm",
+    );
     finish(ctx, gpu);
-}
-
-fn cases_world() -> Inputs {
-    Inputs::parse("all,position-mm", 1).unwrap()
 }
 
 #[test]
@@ -365,7 +386,8 @@ fn rgb_24_features() {
             "rgb 24-20-1 storage",
         );
     }
-    let svm24 = svm(24, 300, 0.2, 31); // 3 uniform chunks of 145
+    // Uniform chunks hold 145 records of 7 vec4s: 300 SVs take 3 dispatches.
+    let svm24 = svm(24, 300, 0.2, 31);
     check(
         &mut gpu,
         &volume,
@@ -374,6 +396,15 @@ fn rgb_24_features() {
         &options(CertaintyFormat::R32Float, WeightSource::Auto),
         ShaderPath::SvmUniform,
         "rgb svm 300",
+    );
+    check(
+        &mut gpu,
+        &volume,
+        &svm24,
+        &spec,
+        &options(CertaintyFormat::R32Float, WeightSource::Storage),
+        ShaderPath::SvmStorage,
+        "rgb svm 300 storage",
     );
     let subset =
         FeatureSpec::for_volume(&volume, Inputs::parse("neighbors,position", 3).unwrap()).unwrap();

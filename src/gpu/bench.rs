@@ -26,8 +26,15 @@ pub struct BenchRow {
     pub gpu: GpuTiming,
     /// Wall time of the GPU classify call (setup + dispatch + readback).
     pub gpu_wall_s: f64,
+    /// CPU time of all this process's threads during the GPU classify call:
+    /// on a CPU driver (lavapipe) its worker threads, i.e. the work done
+    /// whatever else shares the machine.
+    pub gpu_thread_s: f64,
     /// CPU `classify_volume` wall time (all rayon threads), if measured.
     pub cpu_s: Option<f64>,
+    /// CPU time of all threads during `classify_volume` (includes rayon's
+    /// idle spinning, so an upper bound).
+    pub cpu_thread_s: Option<f64>,
     /// Largest |GPU − CPU| certainty, if the CPU ran.
     pub max_abs_diff: Option<f32>,
 }
@@ -165,21 +172,23 @@ pub fn bench_gpu(
         gpu.upload(&warm_volume)?;
         gpu.classify(&classifier, &spec, &opts)?;
         gpu.upload(&volume)?;
-        let start = Instant::now();
+        let (start, threads) = (Instant::now(), thread_time_s());
         let out = gpu.classify(&classifier, &spec, &opts)?;
         let gpu_wall_s = start.elapsed().as_secs_f64();
-        let (cpu_s, max_abs_diff) = if with_cpu {
-            let start = Instant::now();
+        let gpu_thread_s = thread_time_s() - threads;
+        let (cpu_s, cpu_thread_s, max_abs_diff) = if with_cpu {
+            let (start, threads) = (Instant::now(), thread_time_s());
             let cpu = classify_volume(classifier.as_classifier(), &spec, &volume, false)?;
             let cpu_s = start.elapsed().as_secs_f64();
+            let cpu_thread_s = thread_time_s() - threads;
             let diff = cpu
                 .iter()
                 .zip(&out.values)
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0f32, f32::max);
-            (Some(cpu_s), Some(diff))
+            (Some(cpu_s), Some(cpu_thread_s), Some(diff))
         } else {
-            (None, None)
+            (None, None, None)
         };
         rows.push(BenchRow {
             name,
@@ -187,31 +196,60 @@ pub fn bench_gpu(
             path: out.path,
             gpu: out.timing,
             gpu_wall_s,
+            gpu_thread_s,
             cpu_s,
+            cpu_thread_s,
             max_abs_diff,
         });
     }
     Ok(rows)
 }
 
-/// A plain-text table of `rows` (one line per case).
+/// CPU seconds used so far by all threads of this process (Linux
+/// schedstat; 0 elsewhere). The build machine is shared, so wall time
+/// overstates cost; this is what the work itself took.
+pub fn thread_time_s() -> f64 {
+    let read = |p: std::path::PathBuf| -> Option<u64> {
+        std::fs::read_to_string(p)
+            .ok()?
+            .split_whitespace()
+            .next()?
+            .parse()
+            .ok()
+    };
+    // Yielding makes the kernel account the running thread's time so far.
+    std::thread::yield_now();
+    let ns: u64 = std::fs::read_dir("/proc/self/task")
+        .map(|dir| {
+            dir.flatten()
+                .filter_map(|t| read(t.path().join("schedstat")))
+                .sum()
+        })
+        .unwrap_or(0);
+    ns as f64 * 1e-9
+}
+
+/// A plain-text table of `rows` (one line per case; times in seconds,
+/// "thr" = CPU time of all threads).
 pub fn format_rows(adapter: &str, rows: &[BenchRow]) -> String {
     let mut s = format!(
-        "{:<22} {:>10} {:>9} {:>9} {:>9} {:>9} {:>12} {:>9} {:>9}\n",
-        format!("GPU: {adapter}"),
+        "{adapter}\n{:<30} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "model (GPU path)",
         "voxels",
-        "upload s",
-        "setup s",
-        "disp. s",
-        "readb. s",
-        "Mvox/s disp",
+        "upload",
+        "setup",
+        "dispatch",
+        "readback",
+        "Mvox/s",
+        "GPU thr",
         "CPU s",
+        "CPU thr",
         "max diff"
     );
     for r in rows {
         let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
         s.push_str(&format!(
-            "{:<22} {:>10} {:>9.3} {:>9.3} {:>9} {:>9.3} {:>12} {:>9} {:>9}\n",
+            "{:<30} {:>9} {:>8.3} {:>8.3} {:>8} {:>8.3} {:>8} {:>8.3} {:>8} {:>8} {:>8}\n",
             format!("{} ({:?})", r.name, r.path),
             r.voxels,
             r.gpu.upload_s,
@@ -220,7 +258,9 @@ pub fn format_rows(adapter: &str, rows: &[BenchRow]) -> String {
             r.gpu.readback_s,
             r.dispatch_voxels_per_s()
                 .map_or("-".to_string(), |v| format!("{:.1}", v * 1e-6)),
+            r.gpu_thread_s,
             opt(r.cpu_s),
+            opt(r.cpu_thread_s),
             r.max_abs_diff
                 .map_or("-".to_string(), |d| format!("{d:.1e}")),
         ));

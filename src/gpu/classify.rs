@@ -16,10 +16,17 @@
 //! constants when the net has at most [`MLP_PUSH_WEIGHTS`] parameters (128
 //! bytes, the guaranteed `maxPushConstantsSize`; lavapipe offers exactly
 //! 128, so an 11-8-1 net with 105 parameters does not fit), else a uniform
-//! block (up to 4096 parameters: the fast path on lavapipe, which hoists
-//! uniform reads but not storage-buffer reads), else a storage buffer (any
-//! size). Feature layout and hidden size are specialization constants, so the
-//! driver unrolls both loops.
+//! block (up to 4096 parameters: the fast path on lavapipe, 1.6–1.8× faster
+//! than a storage buffer there), else a storage buffer (any size). Feature
+//! layout and hidden size are specialization constants, so the driver can
+//! unroll and keep the feature vector in registers.
+//!
+//! SVM support vectors: by default in 16 KiB uniform blocks
+//! of up to 252 (11 inputs) or 145 (24 inputs) records, one dispatch per
+//! block, the running decision sums in an R32F image between dispatches
+//! (4 bytes per voxel extra when there is more than one block); on lavapipe
+//! 2.6× (100 SVs, 128³) to 7.5× (5000 SVs) faster than the alternative, one storage buffer staged through
+//! workgroup shared memory in tiles of [`SVM_TILE`] (`WeightSource::Storage`).
 //!
 //! Certainty: R16_UNORM by default (quantisation error ≤ 0.5 / 65535, i.e.
 //! 7.6e-6), R32_SFLOAT on request ([`CertaintyFormat`]).
@@ -47,7 +54,8 @@ use crate::features::{FeatureError, FeatureSpec};
 use crate::volume::{Volume, VoxelData};
 
 /// Default workgroup: 256 invocations as 8×8×4. Measured on lavapipe (MLP
-/// 11-8-1, 128³, see `bench_gpu`): within noise of 256×1×1 and 8×8×8.
+/// 11-8-1, 128³, shared 2-core machine): 8×8×4 0.25 s, 64×4×1 0.26 s,
+/// 8×8×8 0.27 s, 32×8×1 0.28 s, 256×1×1 0.51 s.
 pub const DEFAULT_LOCAL_SIZE: [u32; 3] = [8, 8, 4];
 /// Longest feature vector the shaders hold (`MAX_FEATURES`): 24 for RGB.
 pub const MAX_GPU_FEATURES: usize = 24;
