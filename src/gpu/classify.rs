@@ -230,11 +230,13 @@ impl GpuClassifier {
                 ),
                 (VoxelData::I16(v), 1) => {
                     // v + 32768 in 0..=65535: exact as u16.
-                    let shifted: Vec<u16> =
-                        v.iter().map(|&x| (i32::from(x) + 32768) as u16).collect();
+                    let shifted: Vec<u8> = v
+                        .iter()
+                        .flat_map(|&x| ((i32::from(x) + 32768) as u16).to_ne_bytes())
+                        .collect();
                     (
                         TexelFormat::R16Unorm,
-                        bytemuck::cast_slice::<u16, u8>(&shifted).to_vec().into(),
+                        shifted.into(),
                         65535.0,
                         -32768.0,
                         true,
@@ -341,6 +343,21 @@ impl GpuClassifier {
         if n_features > MAX_GPU_FEATURES {
             return Err(GpuClassifyError::Unsupported(format!(
                 "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
+            )));
+        }
+        // The shaders write the certainty image without a format qualifier
+        // (one shader for R16 and R32F); GpuContext enables the feature
+        // wherever the device has it.
+        // SAFETY: plain query on the context's own physical device.
+        let features = unsafe {
+            self.ctx
+                .instance()
+                .get_physical_device_features(self.ctx.physical_device())
+        };
+        if features.shader_storage_image_write_without_format != vk::TRUE {
+            return Err(GpuClassifyError::Unsupported(format!(
+                "{} lacks shaderStorageImageWriteWithoutFormat; use --device cpu",
+                self.ctx.adapter().name
             )));
         }
         let invocations: u64 = options.local_size.iter().map(|&s| u64::from(s)).product();

@@ -6,6 +6,11 @@
 //! → [`ComputePipeline::new`] / [`ComputePipeline::create_set`] →
 //! [`GpuContext::submit_one_shot`] with [`ComputePipeline::cmd_dispatch`] →
 //! [`Staging::readback_image_3d`].
+//!
+//! Whole-volume preclassification: [`GpuClassifier::upload`] once, then
+//! [`GpuClassifier::classify`] (certainty as `Vec<f32>`) or
+//! [`GpuClassifier::classify_to_image`] (certainty image for the renderer)
+//! per model; [`bench::bench_gpu`] times it against the CPU path.
 
 pub mod bench;
 pub mod classify;
