@@ -227,6 +227,7 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
     let (baseline, lo, hi) = best_interval_dice(&values, &truth);
     println!("best single intensity interval [{lo}, {hi}]: Dice {baseline:.4}");
 
+    let mut results = Vec::new();
     for learner in [
         LearnerChoice::Mlp(MlpParams::default()),
         LearnerChoice::Svm(SvmParams::default()),
@@ -250,14 +251,13 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
             train_s,
             t.elapsed().as_secs_f64()
         );
-        assert!(
-            d >= 0.93,
-            "{}: Dice {d:.4} < 0.93",
-            trained.material.classifier.summary()
-        );
+        results.push((trained.material.classifier.summary(), d));
+    }
+    for (name, d) in results {
+        assert!(d >= 0.93, "{name}: Dice {d:.4} < 0.93");
         assert!(
             d > baseline + 0.05,
-            "learner must clearly beat the best interval ({baseline:.4})"
+            "{name} must clearly beat the best interval ({baseline:.4})"
         );
     }
 }

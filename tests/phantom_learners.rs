@@ -12,7 +12,12 @@ use volpaint::paint::PaintSession;
 use volpaint::volume::phantom::{generate, PhantomParams, Tissue};
 
 fn check(rgb: bool) {
-    let ph = generate(&PhantomParams { size: 96, rgb, ..PhantomParams::default() }).unwrap();
+    let ph = generate(&PhantomParams {
+        size: 96,
+        rgb,
+        ..PhantomParams::default()
+    })
+    .unwrap();
     let v = &ph.volume;
     let mut paint = PaintSession::for_volume(v);
     for s in &ph.strokes {
@@ -24,13 +29,19 @@ fn check(rgb: bool) {
     // The baseline sees the value (scalar) or each colour channel (RGB; the best of the three).
     let baseline = (0..v.channels())
         .map(|c| {
-            let values: Vec<f32> = (0..v.voxel_count()).map(|i| v.data().get_f32(i * v.channels() + c)).collect();
+            let values: Vec<f32> = (0..v.voxel_count())
+                .map(|i| v.data().get_f32(i * v.channels() + c))
+                .collect();
             best_interval_dice(&values, &truth).0
         })
         .fold(0.0, f64::max);
-    for learner in [LearnerChoice::Mlp(MlpParams::default()), LearnerChoice::Svm(SvmParams::default())] {
+    for learner in [
+        LearnerChoice::Mlp(MlpParams::default()),
+        LearnerChoice::Svm(SvmParams::default()),
+    ] {
         let trained = train_material(v, paint.labels(), &spec, 1, &learner, None).unwrap();
-        let certainty = classify_volume(trained.material.classifier.as_classifier(), &spec, v, false).unwrap();
+        let certainty =
+            classify_volume(trained.material.classifier.as_classifier(), &spec, v, false).unwrap();
         assert!(certainty.iter().all(|c| (0.0..=1.0).contains(c)));
         let d = dice(&certainty_to_mask(&certainty, 0.5), &truth);
         println!(
@@ -40,7 +51,10 @@ fn check(rgb: bool) {
         );
         // "A clear margin": 0.1 Dice. The baseline is ~0.71; the learners
         // reach ~0.9+ because neighbourhood and position separate brain from scalp.
-        assert!(d > baseline + 0.1, "Dice {d:.4} does not clearly beat the interval {baseline:.4}");
+        assert!(
+            d > baseline + 0.1,
+            "Dice {d:.4} does not clearly beat the interval {baseline:.4}"
+        );
     }
 }
 

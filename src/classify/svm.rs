@@ -490,10 +490,13 @@ struct TrainState {
 /// when the new set extends the old one (appended samples start at α = 0),
 /// and stops at the time budget; a later call on the same set resumes from
 /// where it stopped. Samples with non-finite features are skipped.
-#[derive(Debug, Clone)]
+/// Serialises its parameters and model; the solver state is not saved (a
+/// loaded SVM's next training starts cold).
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Svm {
     params: SvmParams,
     model: SvmModel,
+    #[serde(skip)]
     state: Option<TrainState>,
 }
 
