@@ -1,5 +1,6 @@
 //! Command-line interface (stable: scripts depend on it; see DESIGN.md).
 
+mod bench_cmd;
 mod classify_cmd;
 mod demo;
 mod info;
@@ -39,6 +40,8 @@ pub enum Command {
     Info(info::InfoArgs),
     /// Write the procedural phantom, its ground truth and its built-in strokes.
     Phantom(phantom_cmd::PhantomArgs),
+    /// Measure training and classification time and accuracy of each learner.
+    Bench(bench_cmd::BenchArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -48,6 +51,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Classify(a) => classify_cmd::run(a),
         Command::Info(a) => info::run(a),
         Command::Phantom(a) => phantom_cmd::run(a),
+        Command::Bench(a) => bench_cmd::run(a),
     }
 }
 
