@@ -48,13 +48,7 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         paint.apply(stroke)?;
     }
     let labels_path = super::out_path(&args.out, "labels.nii.gz")?;
-    nifti::write_u8_labels(
-        &labels_path,
-        v.dims(),
-        v.spacing_mm(),
-        v.world_from_voxel(),
-        paint.labels().data(),
-    )?;
+    paint.labels().save_nifti(&labels_path, v)?;
     println!("wrote {}", volume_path.display());
     println!(
         "wrote {} (truth: {})",

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 
 use super::RawArgs;
@@ -98,36 +98,7 @@ pub struct TrainArgs {
 
 /// Loads a label volume and checks it lies on `volume`'s grid.
 pub fn load_labels(path: &Path, volume: &Volume) -> Result<LabelVolume> {
-    let lv = crate::volume::nifti::read(path)
-        .with_context(|| format!("reading labels {}", path.display()))?;
-    if lv.channels() != 1 {
-        bail!("{}: a label volume has one channel", path.display());
-    }
-    if !volume.same_grid(lv.dims(), lv.world_from_voxel()) {
-        bail!(
-            "{}: label volume is on a different grid ({:?} voxels) than the data ({:?} voxels, or a different affine)",
-            path.display(),
-            lv.dims(),
-            volume.dims()
-        );
-    }
-    let data: Vec<u8> = match lv.data() {
-        crate::volume::VoxelData::U8(v) => v.clone(),
-        other => (0..other.len())
-            .map(|i| {
-                let v = other.get_f32(i);
-                if (0.0..=255.0).contains(&v) && v.fract() == 0.0 {
-                    Ok(v as u8)
-                } else {
-                    bail!(
-                        "{}: label value {v} is not an integer in 0..=255",
-                        path.display()
-                    )
-                }
-            })
-            .collect::<Result<_>>()?,
-    };
-    Ok(LabelVolume::from_data(lv.dims(), data)?)
+    Ok(LabelVolume::load_nifti(path, volume)?)
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {

@@ -1,5 +1,5 @@
 //! The label volume: one u8 per voxel on the data's grid.
-// NIfTI save/load: see volume::nifti (written with the data's affine).
+// NIfTI save/load: label_file.rs.
 
 use super::PaintError;
 use crate::volume::{checked_len, DType, Volume};

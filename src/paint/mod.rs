@@ -4,6 +4,7 @@
 
 mod brush;
 mod history;
+mod label_file;
 mod labels;
 mod samples;
 
@@ -54,6 +55,8 @@ pub enum PaintError {
     BadMaterial(u8),
     #[error(transparent)]
     Features(#[from] FeatureError),
+    #[error("{0}")]
+    File(String),
 }
 
 /// The axis a slice is normal to.
