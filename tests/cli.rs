@@ -104,6 +104,40 @@ fn phantom_train_classify_info_round_trip() {
         assert!(d > 0.8, "{kind}: Dice {d} on the small phantom");
         assert!(cert.exists());
     }
+
+    // A second material on top of the first: the base's material stays
+    // fixed, only the new one (the lesion, label 3 in the built-in strokes)
+    // trains; the certainty volume gets one channel per material.
+    let base = dir.path().join("mlp.json");
+    let both = dir.path().join("both.json");
+    let out = ok(&[
+        "train",
+        "--volume",
+        s(&volume),
+        "--labels",
+        s(&labels),
+        "--base",
+        s(&base),
+        "--out",
+        s(&both),
+    ]);
+    assert!(out.contains("kept fixed"), "{out}");
+    let info = ok(&["info", s(&both)]);
+    assert_eq!(info.matches("material   ").count(), 2, "{info}");
+    let e = fails(&[
+        "train",
+        "--volume",
+        s(&volume),
+        "--labels",
+        s(&labels),
+        "--base",
+        s(&base),
+        "--material",
+        "1",
+        "--out",
+        s(&both),
+    ]);
+    assert!(e.contains("stays fixed"), "{e}");
 }
 
 #[test]

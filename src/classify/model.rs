@@ -328,7 +328,8 @@ impl ModelFile {
             let shift = (found.p01 - trained.p01)
                 .abs()
                 .max((found.p99 - trained.p99).abs());
-            if !(shift <= 0.1 * range) {
+            // NaN shift (non-finite statistics) also warns.
+            if shift.is_nan() || shift > 0.1 * range {
                 warnings.push(ApplyWarning::IntensityShift {
                     channel: c,
                     trained: (trained.p01, trained.p99),

@@ -51,9 +51,8 @@ pub fn run(args: PhantomArgs) -> Result<()> {
     paint.labels().save_nifti(&labels_path, v)?;
     println!("wrote {}", volume_path.display());
     println!(
-        "wrote {} (truth: {})",
-        truth_path.display(),
-        "0 background, 1 brain, 2 lesion, 3 skull, 4 scalp"
+        "wrote {} (truth: 0 background, 1 brain, 2 lesion, 3 skull, 4 scalp)",
+        truth_path.display()
     );
     println!(
         "wrote {} ({} built-in strokes; 1 = out, 2 = brain, 3 = lesion)",

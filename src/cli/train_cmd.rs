@@ -92,6 +92,11 @@ pub struct TrainArgs {
     /// Model file to write (JSON).
     #[arg(long)]
     pub out: PathBuf,
+    /// Existing model to extend: its materials stay fixed (only the newest
+    /// trains, as in the paper) and its feature spec is reused; only painted
+    /// materials it does not hold yet are trained and added.
+    #[arg(long)]
+    pub base: Option<PathBuf>,
     #[command(flatten)]
     pub raw: RawArgs,
 }
@@ -104,21 +109,50 @@ pub fn load_labels(path: &Path, volume: &Volume) -> Result<LabelVolume> {
 pub fn run(args: TrainArgs) -> Result<()> {
     let volume = super::load_volume(&args.volume, &args.raw)?;
     let labels = load_labels(&args.labels, &volume)?;
-    let inputs = Inputs::parse(&args.learner.features, volume.channels())?;
-    let spec = FeatureSpec::for_volume(&volume, inputs)?;
+    let base = args.base.as_deref().map(ModelFile::load).transpose()?;
+    let spec = match &base {
+        Some(b) => {
+            for w in b.check_volume(&volume)? {
+                eprintln!("warning: {w}");
+            }
+            b.features.clone()
+        }
+        None => FeatureSpec::for_volume(
+            &volume,
+            Inputs::parse(&args.learner.features, volume.channels())?,
+        )?,
+    };
     let learner = args.learner.learner()?;
+    let fixed: Vec<u8> = base
+        .iter()
+        .flat_map(|b| b.materials.iter().map(|m| m.label - 1))
+        .collect();
     let materials: Vec<u8> = match args.material {
-        Some(m) if m >= 1 && m < 255 => vec![m],
+        Some(m) if fixed.contains(&m) => {
+            bail!("material {m} is already in the base model; it stays fixed")
+        }
+        Some(m) if (1..255).contains(&m) => vec![m],
         Some(m) => bail!("--material must be between 1 and 254, got {m}"),
-        None => labels.materials_present(),
+        None => labels
+            .materials_present()
+            .into_iter()
+            .filter(|m| !fixed.contains(m))
+            .collect(),
     };
     if materials.is_empty() {
         bail!(
-            "{}: no material paint found (labels >= 2); paint 'in' voxels first",
+            "{}: no new material paint found (labels >= 2 not in the base model); paint 'in' voxels first",
             args.labels.display()
         );
     }
-    let mut trained = Vec::new();
+    let mut trained: Vec<_> = base.map(|b| b.materials).unwrap_or_default();
+    for m in &trained {
+        println!(
+            "material {}: kept fixed from --base ({})",
+            m.label - 1,
+            m.classifier.summary()
+        );
+    }
     for &m in &materials {
         let t = train_material(
             &volume,
