@@ -20,6 +20,12 @@ pub struct BenchArgs {
     /// Labels for --volume (material 1 is trained).
     #[arg(long, requires = "volume")]
     pub labels: Option<PathBuf>,
+    /// Truth (NIfTI) for --volume: scores Dice.
+    #[arg(long, requires = "volume")]
+    pub truth: Option<PathBuf>,
+    /// Truth voxels equal to this value are the material (default: any value > 0).
+    #[arg(long)]
+    pub truth_label: Option<u8>,
     /// Phantom edge length when no --volume is given.
     #[arg(long, default_value_t = 256)]
     pub size: usize,
@@ -38,7 +44,15 @@ pub fn run(args: BenchArgs) -> Result<()> {
         (Some(v), Some(l)) => {
             let volume = super::load_volume(v, &args.raw)?;
             let labels = super::train_cmd::load_labels(l, &volume)?;
-            (volume, labels, None)
+            let truth = match &args.truth {
+                Some(t) => Some(super::classify_cmd::load_truth_mask(
+                    t,
+                    &volume,
+                    args.truth_label,
+                )?),
+                None => None,
+            };
+            (volume, labels, truth)
         }
         (Some(_), None) => anyhow::bail!("--volume needs --labels (the paint to train from)"),
         _ => {

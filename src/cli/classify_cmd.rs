@@ -1,6 +1,6 @@
 //! `volpaint classify`: apply a saved model to a whole volume.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -10,6 +10,7 @@ use super::RawArgs;
 use crate::classify::apply::classify_volume;
 use crate::classify::metrics;
 use crate::classify::model::ModelFile;
+use crate::volume::Volume;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Device {
@@ -92,27 +93,33 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
     )?;
     println!("wrote {}", args.out.display());
     if let Some(truth_path) = &args.truth {
-        let truth = crate::volume::nifti::read(truth_path)
-            .with_context(|| format!("reading truth {}", truth_path.display()))?;
-        if truth.dims() != volume.dims() {
-            bail!(
-                "{}: truth is {:?} voxels, the volume {:?}",
-                truth_path.display(),
-                truth.dims(),
-                volume.dims()
-            );
-        }
-        let truth_mask: Vec<bool> = (0..truth.voxel_count())
-            .map(|i| {
-                let v = truth.data().get_f32(i);
-                match args.truth_label {
-                    Some(l) => v == l as f32,
-                    None => v > 0.0,
-                }
-            })
-            .collect();
+        let truth_mask = load_truth_mask(truth_path, &volume, args.truth_label)?;
         let pred = metrics::certainty_to_mask(&channels[0], args.threshold);
         println!("dice vs truth: {:.4}", metrics::dice(&pred, &truth_mask));
     }
     Ok(())
+}
+
+/// A truth volume as a mask on `volume`'s grid: voxels equal to `label`, or
+/// any value > 0 when no label is given.
+pub fn load_truth_mask(path: &Path, volume: &Volume, label: Option<u8>) -> Result<Vec<bool>> {
+    let truth = crate::volume::nifti::read(path)
+        .with_context(|| format!("reading truth {}", path.display()))?;
+    if !volume.same_grid(truth.dims(), truth.world_from_voxel()) {
+        bail!(
+            "{}: truth is on a different grid ({:?} voxels) than the volume ({:?})",
+            path.display(),
+            truth.dims(),
+            volume.dims()
+        );
+    }
+    Ok((0..truth.voxel_count())
+        .map(|i| {
+            let v = truth.data().get_f32(i);
+            match label {
+                Some(l) => v == l as f32,
+                None => v > 0.0,
+            }
+        })
+        .collect())
 }

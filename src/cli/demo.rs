@@ -83,7 +83,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         ),
     ];
     let mut rows = Vec::new();
-    for (i, (name, learner)) in learners.iter().enumerate() {
+    for (file_tag, learner) in &learners {
         let trained = train_material(v, paint.labels(), &spec, 1, learner, None)?;
         let tc = Instant::now();
         let certainty =
@@ -102,7 +102,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             &[&certainty],
         )?;
         rows.push(DemoRow {
-            name: format!("{name} ({})", trained.material.classifier.summary()),
+            name: trained.material.classifier.summary(),
             samples: trained.set.len(),
             train_s: trained.material.training_seconds,
             classify_s,

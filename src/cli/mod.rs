@@ -1,11 +1,11 @@
 //! Command-line interface (stable: scripts depend on it; see DESIGN.md).
 
 mod bench_cmd;
-mod classify_cmd;
+pub(crate) mod classify_cmd;
 mod demo;
 mod info;
 mod phantom_cmd;
-mod train_cmd;
+pub(crate) mod train_cmd;
 
 use std::path::{Path, PathBuf};
 
