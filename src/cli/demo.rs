@@ -90,9 +90,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             classify_volume(trained.material.classifier.as_classifier(), &spec, v, true)?;
         let classify_s = tc.elapsed().as_secs_f64();
         let dice = metrics::dice(&metrics::certainty_to_mask(&certainty, 0.5), &truth);
-        let file = args
-            .out
-            .join(format!("certainty_{}.nii.gz", ["mlp", "svm"][i]));
+        let file = args.out.join(format!("certainty_{file_tag}.nii.gz"));
         std::fs::create_dir_all(&args.out)?;
         nifti::write_f32_channels(
             &file,
