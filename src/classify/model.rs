@@ -355,29 +355,8 @@ impl ModelFile {
     pub fn spec_with_percentile_normalisation(&self, volume: &Volume) -> FeatureSpec {
         let mut spec = self.features.clone();
         spec.norm = (0..spec.channels)
-            .map(|c| percentile_norm(volume.stats(c)))
+            .map(|c| ChannelNorm::from_stats(volume.stats(c)))
             .collect();
         spec
-    }
-}
-
-/// offset/scale mapping the 1st..99th percentile to 0..1, falling back to
-/// min..max and to scale 1 for constant data.
-pub fn percentile_norm(stats: &IntensityStats) -> ChannelNorm {
-    let (lo, hi) = if stats.p99 > stats.p01 {
-        (stats.p01, stats.p99)
-    } else if stats.max > stats.min {
-        (stats.min, stats.max)
-    } else {
-        (stats.min, stats.min + 1.0)
-    };
-    let scale = 1.0 / (hi - lo);
-    ChannelNorm {
-        offset: lo as f32,
-        scale: if scale.is_finite() && scale > 0.0 {
-            scale as f32
-        } else {
-            1.0
-        },
     }
 }
