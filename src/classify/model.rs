@@ -186,7 +186,7 @@ impl std::fmt::Display for ApplyWarning {
         match self {
             ApplyWarning::IntensityShift { channel, trained, found } => write!(
                 f,
-                "intensity statistics differ from the training volume (channel {channel}: 1st-99th percentile {:.4}..{:.4} here, {:.4}..{:.4} when trained); consider --normalise percentile",
+                "intensity statistics differ from the training volume (channel {channel}: 1st-99th percentile {:.4}..{:.4} here, {:.4}..{:.4} when trained); percentile normalisation (classify --normalise percentile) maps this volume's range onto the trained one",
                 found.0, found.1, trained.0, trained.1
             ),
             ApplyWarning::PositionOnOtherGrid { trained, found } => write!(
@@ -243,10 +243,25 @@ impl ModelFile {
                 )));
             }
         }
-        if self.features.norm.len() != self.features.channels {
+        if self.materials.windows(2).any(|w| w[0].label >= w[1].label) {
             return Err(ModelError::Inconsistent(
-                "normalisation does not match the channel count".into(),
+                "material labels must be distinct and in increasing order".into(),
             ));
+        }
+        for m in &self.materials {
+            if let AnyClassifier::Svm(s) = &m.classifier {
+                s.params()
+                    .validate()
+                    .map_err(|e| ModelError::Inconsistent(format!("material '{}': {e}", m.name)))?;
+            }
+        }
+        self.features.validate()?;
+        if self.provenance.source.stats.len() != self.features.channels {
+            return Err(ModelError::Inconsistent(format!(
+                "the training-volume record has statistics for {} channel(s), the features use {}",
+                self.provenance.source.stats.len(),
+                self.features.channels
+            )));
         }
         Ok(())
     }

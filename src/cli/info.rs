@@ -26,7 +26,16 @@ pub fn run(args: InfoArgs) -> Result<()> {
         print_model(&model, std::fs::metadata(&args.path)?.len());
         return Ok(());
     }
-    let v = super::load_volume(&args.path, &args.raw)?;
+    let v = match super::load_volume(&args.path, &args.raw) {
+        Ok(v) => v,
+        // volpaint's own certainty output is 4-D (one channel per material).
+        Err(e) => match crate::volume::nifti::read_f32_channels(&args.path) {
+            Ok((geometry, channels)) if channels.len() > 1 => {
+                return print_channels(&args.path, &geometry, &channels)
+            }
+            _ => return Err(e),
+        },
+    };
     let [nx, ny, nz] = v.dims();
     let s = v.spacing_mm();
     println!("volume     {}", args.path.display());
@@ -92,4 +101,32 @@ fn print_model(model: &ModelFile, bytes: u64) {
             m.training_seconds
         );
     }
+}
+
+fn print_channels(
+    path: &std::path::Path,
+    g: &crate::volume::nifti::NiftiGeometry,
+    channels: &[Vec<f32>],
+) -> Result<()> {
+    let [nx, ny, nz] = g.dims;
+    println!(
+        "volume     {} (4-D, {} channels)",
+        path.display(),
+        channels.len()
+    );
+    println!("dims       {nx} x {ny} x {nz}");
+    let s = g.spacing_mm;
+    println!("spacing    {} x {} x {} mm", s[0], s[1], s[2]);
+    for (c, data) in channels.iter().enumerate() {
+        let st = crate::volume::IntensityStats::compute(
+            &crate::volume::VoxelData::F32(data.clone()),
+            1,
+            0,
+        );
+        println!(
+            "channel {c}  min {:.6} max {:.6} p01 {:.6} p99 {:.6} mean {:.6}",
+            st.min, st.max, st.p01, st.p99, st.mean
+        );
+    }
+    Ok(())
 }

@@ -173,3 +173,20 @@ pub fn out_path(dir: &Path, name: &str) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     Ok(dir.join(name))
 }
+
+/// Refuses an output path that is one of the inputs (a typo must not
+/// overwrite the scan or the paint).
+pub fn check_output_not_input(out: &Path, inputs: &[&Path]) -> Result<()> {
+    let canon = |p: &Path| std::fs::canonicalize(p).ok();
+    if let Some(o) = canon(out) {
+        for i in inputs {
+            if canon(i).as_deref() == Some(o.as_path()) {
+                anyhow::bail!(
+                    "refusing to overwrite the input {} with the output",
+                    i.display()
+                );
+            }
+        }
+    }
+    Ok(())
+}

@@ -22,6 +22,9 @@ pub struct PhantomArgs {
     pub rgb: bool,
     #[arg(long, default_value_t = PhantomParams::default().seed)]
     pub seed: u64,
+    /// Overwrite existing files (labels.nii.gz may hold a user's paint).
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run(args: PhantomArgs) -> Result<()> {
@@ -31,6 +34,14 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         rgb: args.rgb,
         ..PhantomParams::default()
     };
+    if !args.force {
+        for name in ["phantom.nii.gz", "truth.nii.gz", "labels.nii.gz"] {
+            let p = args.out.join(name);
+            if p.exists() {
+                anyhow::bail!("{} exists; pass --force to overwrite it", p.display());
+            }
+        }
+    }
     let ph = phantom::generate(&params)?;
     let v = &ph.volume;
     let volume_path = super::out_path(&args.out, "phantom.nii.gz")?;

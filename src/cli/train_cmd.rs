@@ -37,11 +37,12 @@ pub struct LearnerArgs {
     /// SVM RBF gamma (default: 'scale' = 1 / (n_features * variance)).
     #[arg(long)]
     pub gamma: Option<f64>,
-    /// Cap on training samples (balanced subsample); default depends on the learner.
-    #[arg(long)]
-    pub max_samples: Option<usize>,
-    /// Seed for weight initialisation and sampling.
-    #[arg(long, default_value_t = 1)]
+    /// Cap on training samples (balanced subsample, at least 2); default depends on the learner.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(2..))]
+    pub max_samples: Option<u64>,
+    /// Seed for the MLP's weight initialisation and mini-batch order (the
+    /// default is the one the demo, bench and tests use).
+    #[arg(long, default_value_t = MlpParams::default().seed)]
     pub seed: u64,
 }
 
@@ -107,6 +108,7 @@ pub fn load_labels(path: &Path, volume: &Volume) -> Result<LabelVolume> {
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
+    super::check_output_not_input(&args.out, &[&args.volume, &args.labels])?;
     let volume = super::load_volume(&args.volume, &args.raw)?;
     let labels = load_labels(&args.labels, &volume)?;
     let base = args.base.as_deref().map(ModelFile::load).transpose()?;
@@ -145,6 +147,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.labels.display()
         );
     }
+    let base_source = base.as_ref().map(|b| b.provenance.source.clone());
     let mut trained: Vec<_> = base.map(|b| b.materials).unwrap_or_default();
     for m in &trained {
         println!(
@@ -160,7 +163,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             &spec,
             m,
             &learner,
-            args.learner.max_samples,
+            args.learner.max_samples.map(|m| m as usize),
         )?;
         println!(
             "material {m}: {} — {} in / {} out samples, {} iterations, training error {:.4}, {:.2} s",
@@ -173,7 +176,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
         trained.push(t.material);
     }
-    let model = ModelFile::new(spec, trained, SourceInfo::of(&volume, Some(&args.volume)));
+    // Channels of the certainty output follow label order.
+    trained.sort_by_key(|m| m.label);
+    let source = match &base_source {
+        // The spec (normalisation, position frame) is the base's: keep the
+        // record of the volume it was derived from, so later domain-shift
+        // and grid checks compare against the right statistics.
+        Some(src) => src.clone(),
+        None => SourceInfo::of(&volume, Some(&args.volume)),
+    };
+    let model = ModelFile::new(spec, trained, source);
     model.save(&args.out)?;
     println!(
         "wrote {} ({} bytes)",
