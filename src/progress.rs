@@ -19,3 +19,18 @@ pub fn bar(len: u64, message: &str, show: bool) -> ProgressBar {
     pb.set_message(message.to_string());
     pb
 }
+
+/// A spinner for work of unknown length (training, generating), hidden when
+/// `show` is false. Ticks on its own thread until finished.
+pub fn spinner(message: &str, show: bool) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new_spinner();
+    pb.set_style(
+        ProgressStyle::with_template("{spinner} {msg} ({elapsed})").expect("static template"),
+    );
+    pb.set_message(message.to_string());
+    pb.enable_steady_tick(std::time::Duration::from_millis(120));
+    pb
+}

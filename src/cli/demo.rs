@@ -84,7 +84,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
     ];
     let mut rows = Vec::new();
     for (file_tag, learner) in &learners {
+        let spin = crate::progress::spinner("training", true);
         let trained = train_material(v, paint.labels(), &spec, 1, learner, None)?;
+        spin.finish_and_clear();
         let tc = Instant::now();
         let certainty =
             classify_volume(trained.material.classifier.as_classifier(), &spec, v, true)?;

@@ -157,6 +157,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
     }
     for &m in &materials {
+        let spin = crate::progress::spinner(&format!("training material {m}"), true);
         let t = train_material(
             &volume,
             &labels,
@@ -165,6 +166,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             &learner,
             args.learner.max_samples.map(|m| m as usize),
         )?;
+        spin.finish_and_clear();
         println!(
             "material {m}: {} — {} in / {} out samples, {} iterations, training error {:.4}, {:.2} s",
             t.material.classifier.summary(),
