@@ -23,6 +23,8 @@ pub fn classify_volume(
             spec.len()
         )));
     }
+    crate::volume::check_allocation(volume.voxel_count() as u64 * 4, "the certainty volume")
+        .map_err(|e| FeatureError::InvalidSpec(e.to_string()))?;
     let bar = crate::progress::bar(volume.voxel_count() as u64, "classify", show_progress);
     let mut out = vec![0.0f32; volume.voxel_count()];
     spec.par_apply(volume, DEFAULT_CHUNK_ROWS, &mut out, |x, n, o| {

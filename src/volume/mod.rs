@@ -22,12 +22,37 @@ pub use stats::IntensityStats;
 /// header cannot abort the process. Overridable with `VOLPAINT_MAX_BYTES`.
 pub const DEFAULT_MAX_BYTES: u64 = 16 << 30;
 
-/// The payload limit in force (env `VOLPAINT_MAX_BYTES` or [`DEFAULT_MAX_BYTES`]).
+/// The payload limit in force: env `VOLPAINT_MAX_BYTES` when set, otherwise
+/// the smaller of [`DEFAULT_MAX_BYTES`] and the memory available now (a
+/// volume that cannot fit is refused with a clear error instead of being
+/// killed by the kernel half-way through decompression).
 pub fn max_bytes() -> u64 {
-    std::env::var("VOLPAINT_MAX_BYTES")
+    if let Some(limit) = std::env::var("VOLPAINT_MAX_BYTES")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(DEFAULT_MAX_BYTES)
+    {
+        return limit;
+    }
+    available_memory_bytes().map_or(DEFAULT_MAX_BYTES, |a| a.min(DEFAULT_MAX_BYTES))
+}
+
+/// Memory the system can give us now (Linux `MemAvailable`), if known.
+pub fn available_memory_bytes() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib.saturating_mul(1024))
+}
+
+/// Refuses an allocation of `bytes` for `what` that exceeds the memory
+/// available now, with a message naming both numbers.
+pub fn check_allocation(bytes: u64, what: &str) -> Result<()> {
+    match available_memory_bytes() {
+        Some(avail) if bytes > avail => Err(VolumeError::Invalid(format!(
+            "{what} needs {bytes} bytes of memory, only {avail} are available"
+        ))),
+        _ => Ok(()),
+    }
 }
 
 #[derive(Debug, Error)]
