@@ -1,10 +1,11 @@
 //! Command-line interface (stable: scripts depend on it; see DESIGN.md).
 
-mod classify_cmd;
+mod bench_cmd;
+pub(crate) mod classify_cmd;
 mod demo;
 mod info;
 mod phantom_cmd;
-mod train_cmd;
+pub(crate) mod train_cmd;
 
 use std::path::{Path, PathBuf};
 
@@ -39,6 +40,8 @@ pub enum Command {
     Info(info::InfoArgs),
     /// Write the procedural phantom, its ground truth and its built-in strokes.
     Phantom(phantom_cmd::PhantomArgs),
+    /// Measure training and classification time and accuracy of each learner.
+    Bench(bench_cmd::BenchArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -48,6 +51,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Classify(a) => classify_cmd::run(a),
         Command::Info(a) => info::run(a),
         Command::Phantom(a) => phantom_cmd::run(a),
+        Command::Bench(a) => bench_cmd::run(a),
     }
 }
 
@@ -168,4 +172,21 @@ pub fn load_volume(path: &Path, raw: &RawArgs) -> Result<Volume> {
 pub fn out_path(dir: &Path, name: &str) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     Ok(dir.join(name))
+}
+
+/// Refuses an output path that is one of the inputs (a typo must not
+/// overwrite the scan or the paint).
+pub fn check_output_not_input(out: &Path, inputs: &[&Path]) -> Result<()> {
+    let canon = |p: &Path| std::fs::canonicalize(p).ok();
+    if let Some(o) = canon(out) {
+        for i in inputs {
+            if canon(i).as_deref() == Some(o.as_path()) {
+                anyhow::bail!(
+                    "refusing to overwrite the input {} with the output",
+                    i.display()
+                );
+            }
+        }
+    }
+    Ok(())
 }

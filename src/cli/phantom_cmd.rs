@@ -22,6 +22,9 @@ pub struct PhantomArgs {
     pub rgb: bool,
     #[arg(long, default_value_t = PhantomParams::default().seed)]
     pub seed: u64,
+    /// Overwrite existing files (labels.nii.gz may hold a user's paint).
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run(args: PhantomArgs) -> Result<()> {
@@ -31,6 +34,14 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         rgb: args.rgb,
         ..PhantomParams::default()
     };
+    if !args.force {
+        for name in ["phantom.nii.gz", "truth.nii.gz", "labels.nii.gz"] {
+            let p = args.out.join(name);
+            if p.exists() {
+                anyhow::bail!("{} exists; pass --force to overwrite it", p.display());
+            }
+        }
+    }
     let ph = phantom::generate(&params)?;
     let v = &ph.volume;
     let volume_path = super::out_path(&args.out, "phantom.nii.gz")?;
@@ -48,18 +59,11 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         paint.apply(stroke)?;
     }
     let labels_path = super::out_path(&args.out, "labels.nii.gz")?;
-    nifti::write_u8_labels(
-        &labels_path,
-        v.dims(),
-        v.spacing_mm(),
-        v.world_from_voxel(),
-        paint.labels().data(),
-    )?;
+    paint.labels().save_nifti(&labels_path, v)?;
     println!("wrote {}", volume_path.display());
     println!(
-        "wrote {} (truth: {})",
-        truth_path.display(),
-        "0 background, 1 brain, 2 lesion, 3 skull, 4 scalp"
+        "wrote {} (truth: 0 background, 1 brain, 2 lesion, 3 skull, 4 scalp)",
+        truth_path.display()
     );
     println!(
         "wrote {} ({} built-in strokes; 1 = out, 2 = brain, 3 = lesion)",

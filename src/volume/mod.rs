@@ -22,12 +22,37 @@ pub use stats::IntensityStats;
 /// header cannot abort the process. Overridable with `VOLPAINT_MAX_BYTES`.
 pub const DEFAULT_MAX_BYTES: u64 = 16 << 30;
 
-/// The payload limit in force (env `VOLPAINT_MAX_BYTES` or [`DEFAULT_MAX_BYTES`]).
+/// The payload limit in force: env `VOLPAINT_MAX_BYTES` when set, otherwise
+/// the smaller of [`DEFAULT_MAX_BYTES`] and the memory available now (a
+/// volume that cannot fit is refused with a clear error instead of being
+/// killed by the kernel half-way through decompression).
 pub fn max_bytes() -> u64 {
-    std::env::var("VOLPAINT_MAX_BYTES")
+    if let Some(limit) = std::env::var("VOLPAINT_MAX_BYTES")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(DEFAULT_MAX_BYTES)
+    {
+        return limit;
+    }
+    available_memory_bytes().map_or(DEFAULT_MAX_BYTES, |a| a.min(DEFAULT_MAX_BYTES))
+}
+
+/// Memory the system can give us now (Linux `MemAvailable`), if known.
+pub fn available_memory_bytes() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib.saturating_mul(1024))
+}
+
+/// Refuses an allocation of `bytes` for `what` that exceeds the memory
+/// available now, with a message naming both numbers.
+pub fn check_allocation(bytes: u64, what: &str) -> Result<()> {
+    match available_memory_bytes() {
+        Some(avail) if bytes > avail => Err(VolumeError::Invalid(format!(
+            "{what} needs {bytes} bytes of memory, only {avail} are available"
+        ))),
+        _ => Ok(()),
+    }
 }
 
 #[derive(Debug, Error)]
@@ -395,31 +420,27 @@ pub fn load(path: &Path) -> Result<Volume> {
     }
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder,
-/// flushed and then renamed over the target, so a crash never leaves a
-/// half-written file where a good one was.
+/// Writes `bytes` to `path` atomically: a uniquely named temporary file in
+/// the same folder, flushed to disk and then renamed over the target (and the
+/// folder synced), so a crash never leaves a half-written file where a good
+/// one was, and concurrent saves never share a temporary file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     use std::io::Write;
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| std::io::Error::other("path has no file name"))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        file_name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    let mut tmp = tempfile::Builder::new()
+        .prefix(".volpaint-")
+        .suffix(".tmp")
+        .tempfile_in(dir)?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    // Make the rename itself durable (best effort: not every platform can
+    // open a directory).
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
     }
-    result
+    Ok(())
 }
