@@ -5,7 +5,7 @@
 // the driver may not fuse it into FMAs.
 //
 // The feature layout is fixed per pipeline by specialization constants 0-5
-// (mirrored by gpu::gpu_data::FeatureSpecialization), so loops unroll and the
+// (mirrored by gpu::gpu_data::ClassifySpecialization), so loops unroll and the
 // feature array lives in registers. Bindings used: 0 (volume) and 2
 // (FeatureParams).
 #ifndef VOLPAINT_FEATURES_GLSL
