@@ -129,8 +129,11 @@ fn model(spec: &FeatureSpec, which: BenchModel, seed: u64) -> (String, AnyClassi
             let sv: Vec<f32> = (0..support_vectors * n)
                 .map(|_| rng.random_range(-0.2f32..1.2))
                 .collect();
+            // Coefficients ~1/√N keep the decision O(1), so certainties vary
+            // instead of saturating at 0 or 1.
+            let scale = 3.0 / (support_vectors.max(1) as f64).sqrt();
             let coef: Vec<f64> = (0..support_vectors)
-                .map(|_| rng.random_range(-1.0..1.0))
+                .map(|_| rng.random_range(-scale..scale))
                 .collect();
             let json = serde_json::json!({
                 "n_features": n, "gamma": 1.0 / n as f64, "support_vectors": sv,
