@@ -32,6 +32,17 @@ pub struct BenchArgs {
     /// Runs per timing (the best is reported).
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
+    /// Also time the GPU compute path (Vulkan; lavapipe on machines without
+    /// a GPU) on a synthetic volume of --gpu-size³ for MLP 11-8-1 (uniform
+    /// and storage weights), 11-32-1, SVM with 100 and 800 SVs, side by side
+    /// with the CPU path on the same volume.
+    #[arg(long)]
+    pub gpu: bool,
+    #[arg(long, default_value_t = 128)]
+    pub gpu_size: usize,
+    /// Vulkan adapter (substring of its name) for --gpu.
+    #[arg(long)]
+    pub adapter: Option<String>,
     /// Write the rows as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -83,6 +94,26 @@ pub fn run(args: BenchArgs) -> Result<()> {
     );
     let rows = cpu_rows(&volume, &labels, &spec, truth.as_deref(), args.repeats)?;
     print_table(&rows);
+    if args.gpu {
+        let ctx = crate::gpu::GpuContext::new(&crate::gpu::GpuOptions {
+            validation: false,
+            adapter: args.adapter.clone(),
+        })?;
+        let n = args.gpu_size;
+        let gpu_rows = crate::gpu::bench::bench_gpu(
+            &ctx,
+            [n, n, n],
+            Inputs::all(1),
+            &crate::gpu::bench::STANDARD_MODELS,
+            &crate::gpu::GpuClassifyOptions::default(),
+            true,
+        )?;
+        println!("\nGPU compute path, synthetic {n}^3 u16 volume:");
+        print!(
+            "{}",
+            crate::gpu::bench::format_rows(&ctx.adapter().name, &gpu_rows)
+        );
+    }
     if let Some(path) = &args.json {
         crate::volume::write_atomic(path, serde_json::to_string_pretty(&rows)?.as_bytes())?;
         println!("wrote {}", path.display());
