@@ -127,7 +127,11 @@ pub struct MlpParams {
     /// L2 penalty on the weights (not biases); keeps weights bounded when the
     /// paint is separable and cross-entropy would grow them forever.
     pub weight_decay: f32,
-    /// Seeds the initial weights and every epoch's shuffle.
+    /// Training-input jitter: each mini-batch sees every feature plus
+    /// Gaussian noise of this many standard deviations of that feature over
+    /// the training set (0 = off). See the module doc.
+    pub input_noise: f32,
+    /// Seeds the initial weights, every epoch's shuffle and the jitter.
     pub seed: u64,
     /// [`Mlp::train`] limits and plateau rule (see the module doc).
     pub max_epochs: usize,
@@ -146,6 +150,7 @@ impl Default for MlpParams {
             epsilon: 1e-8,
             batch_size: 32,
             weight_decay: 1e-5,
+            input_noise: 0.0,
             seed: 0x5EED_2005,
             max_epochs: 2000,
             max_train_seconds: 2.0,
@@ -189,6 +194,10 @@ impl MlpParams {
         let wd = f64::from(self.weight_decay);
         if !(wd.is_finite() && wd >= 0.0) {
             return bad("weight_decay", wd, "must be finite and non-negative");
+        }
+        let noise = f64::from(self.input_noise);
+        if !(noise.is_finite() && (0.0..=10.0).contains(&noise)) {
+            return bad("input_noise", noise, "must be in [0, 10]");
         }
         if !(self.max_train_seconds.is_finite() && self.max_train_seconds >= 0.0) {
             return bad(
@@ -255,6 +264,8 @@ struct Prepared {
     x: Vec<f32>,
     target: Vec<f32>,
     weight: Vec<f32>,
+    /// Jitter standard deviation per feature (`input_noise` · its spread).
+    noise_sd: Vec<f32>,
 }
 
 impl Mlp {
@@ -535,6 +546,19 @@ impl Mlp {
                 n as f32 / (2.0 * n_out as f32),
             )
         };
+        let k = f64::from(self.params.input_noise);
+        d.noise_sd = (0..f_n)
+            .map(|f| {
+                let col = &d.x[f * n..(f + 1) * n];
+                let mean = col.iter().map(|&v| f64::from(v)).sum::<f64>() / n.max(1) as f64;
+                let var = col
+                    .iter()
+                    .map(|&v| (f64::from(v) - mean).powi(2))
+                    .sum::<f64>()
+                    / n.max(1) as f64;
+                (k * var.sqrt()) as f32
+            })
+            .collect();
         d.target = set.y.iter().map(|&y| f32::from(y != 0)).collect();
         d.weight = set
             .y
@@ -582,6 +606,23 @@ impl Mlp {
             let src = &data.x[f * data.n..(f + 1) * data.n];
             for (dst, &i) in xb[f * b..(f + 1) * b].iter_mut().zip(idx) {
                 *dst = src[i as usize];
+            }
+        }
+        if self.params.input_noise > 0.0 {
+            // One stream per (epoch, batch position): reproducible, and a
+            // sample sees new noise every epoch.
+            let mut rng = Pcg64::seed_from_u64(
+                self.params.seed
+                    ^ t.epoch.wrapping_mul(0xD1B5_4A32_D192_ED03)
+                    ^ (end as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
+            for f in 0..f_n {
+                let sd = data.noise_sd[f];
+                if sd > 0.0 {
+                    for v in &mut xb[f * b..(f + 1) * b] {
+                        *v += sd * standard_normal(&mut rng);
+                    }
+                }
             }
         }
         let tb: Vec<f32> = idx.iter().map(|&i| data.target[i as usize]).collect();
@@ -890,6 +931,14 @@ fn fingerprint(set: &TrainingSet) -> u64 {
     mix(2, set.len() as u64);
     h.iter()
         .fold(0, |acc, &v| (acc ^ v).wrapping_mul(K).rotate_left(31))
+}
+
+/// One N(0, 1) draw (Box–Muller; the second value is discarded for
+/// simplicity, the cost is negligible next to the forward pass).
+fn standard_normal(rng: &mut Pcg64) -> f32 {
+    let u1: f32 = 1.0 - rng.random::<f32>(); // (0, 1]: ln is finite
+    let u2: f32 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// Sum with 8 independent partial sums: vectorises, where a sequential f32

@@ -72,12 +72,43 @@ pub enum Gamma {
     Value(f64),
 }
 
+/// Per-class scaling of the box constraint C.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ClassWeight {
+    /// Every sample's α ≤ C (libsvm without `-w`, scikit-learn's
+    /// `class_weight=None`).
+    Unweighted,
+    /// α ≤ C·n / (2·n_class) for a sample of that class (scikit-learn's
+    /// `class_weight='balanced'`, libsvm's `-w1 … -w-1 …`): each class's
+    /// samples can pull on the decision with the same total weight whatever
+    /// the paint ratio.
+    #[default]
+    Balanced,
+}
+
+impl ClassWeight {
+    /// (C for "in", C for "out") given `n_in` of `n` samples "in".
+    pub fn bounds(self, c: f64, n_in: usize, n: usize) -> (f64, f64) {
+        let n_out = n.saturating_sub(n_in);
+        match self {
+            ClassWeight::Balanced if n_in > 0 && n_out > 0 => (
+                c * n as f64 / (2.0 * n_in as f64),
+                c * n as f64 / (2.0 * n_out as f64),
+            ),
+            _ => (c, c),
+        }
+    }
+}
+
 /// Training parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct SvmParams {
-    /// Box constraint C (penalty on margin violations).
+    /// Box constraint C (penalty on margin violations), scaled per class by
+    /// `class_weight`.
     pub c: f64,
+    pub class_weight: ClassWeight,
     pub gamma: Gamma,
     /// SMO stopping tolerance on the maximal violating pair (libsvm's `-e`).
     pub eps: f64,
@@ -94,6 +125,7 @@ impl Default for SvmParams {
     fn default() -> SvmParams {
         SvmParams {
             c: 1.0,
+            class_weight: ClassWeight::Balanced,
             gamma: Gamma::Scale,
             eps: 1e-3,
             cache_bytes: 256 << 20,
@@ -156,7 +188,7 @@ pub struct FitInfo {
     pub converged: bool,
     /// Fraction of training samples on the wrong side of the decision.
     pub train_error: f64,
-    /// α for every training sample (0 ≤ α ≤ C), for warm starts.
+    /// α for every training sample (0 ≤ α ≤ its class's C), for warm starts.
     pub alpha: Vec<f64>,
     pub cache_hits: u64,
     pub cache_misses: u64,
@@ -267,7 +299,8 @@ impl SvmModel {
     }
 
     /// Trains on `set`, starting from `init_alpha` (one α per sample, feasible:
-    /// 0 ≤ α ≤ C and Σ αᵢyᵢ = 0, e.g. a previous solution padded with zeros;
+    /// 0 ≤ αᵢ ≤ Cᵢ (the class's bound, see [`ClassWeight`]) and Σ αᵢyᵢ = 0,
+    /// e.g. a previous solution padded with zeros;
     /// an infeasible or mis-sized one is ignored) and stopping early at `deadline` (the model is then built from the
     /// current, feasible but unconverged α).
     pub fn fit_warm(
@@ -314,24 +347,42 @@ impl SvmModel {
             .iter()
             .map(|&v| if v == 1 { 1.0 } else { -1.0 })
             .collect();
+        let (c_pos, c_neg) = params.class_weight.bounds(params.c, n_in, n);
+        let bound = |yi: f64| if yi > 0.0 { c_pos } else { c_neg };
         // A warm start must be feasible (the pairwise SMO updates keep it so);
-        // anything else starts cold.
-        let init_alpha = init_alpha.filter(|a| {
-            a.len() == n
-                && a.iter().all(|&v| (0.0..=params.c).contains(&v))
-                && a.iter().zip(&y).map(|(a, y)| a * y).sum::<f64>().abs()
-                    <= 1e-9 * params.c * n as f64
-        });
+        // anything else starts cold. With balanced weights added samples
+        // change the bounds, so a previous solution is scaled down by one
+        // common factor until it fits (that keeps Σ αᵢyᵢ = 0).
+        let init_alpha: Option<Vec<f64>> = init_alpha
+            .filter(|a| {
+                a.len() == n
+                    && a.iter().all(|&v| v.is_finite() && v >= 0.0)
+                    && a.iter().zip(&y).map(|(a, y)| a * y).sum::<f64>().abs()
+                        <= 1e-9 * c_pos.max(c_neg) * n as f64
+            })
+            .map(|a| {
+                let s = a
+                    .iter()
+                    .zip(&y)
+                    .filter(|&(&v, _)| v > 0.0)
+                    .map(|(&v, &yi)| bound(yi) / v)
+                    .fold(1.0f64, f64::min);
+                a.iter()
+                    .zip(&y)
+                    .map(|(&v, &yi)| (v * s).min(bound(yi)))
+                    .collect()
+            });
         let kernel = smo::RbfKernel::new(&set.x, nf, gamma);
         let cfg = smo::SmoConfig {
-            c: params.c,
+            c_pos,
+            c_neg,
             eps: params.eps,
             max_iter: params.max_iter_for(n),
             cache_bytes: params.cache_bytes,
             deadline,
             shrinking: params.shrinking,
         };
-        let sol = smo::solve(&kernel, &y, init_alpha, &cfg);
+        let sol = smo::solve(&kernel, &y, init_alpha.as_deref(), &cfg);
 
         let mut support_vectors = Vec::new();
         let mut dual_coef = Vec::new();

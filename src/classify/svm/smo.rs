@@ -222,7 +222,10 @@ impl ColumnCache {
 }
 
 pub(crate) struct SmoConfig {
-    pub c: f64,
+    /// Upper bounds of α for "in" (y = +1) and "out" (y = −1) samples
+    /// (libsvm's `C·w₊` and `C·w₋`; equal without class weights).
+    pub c_pos: f64,
+    pub c_neg: f64,
     pub eps: f64,
     pub max_iter: usize,
     pub cache_bytes: usize,
@@ -257,12 +260,13 @@ pub(crate) struct SmoSolution {
 struct Solver<'a> {
     kernel: &'a RbfKernel,
     y: &'a [f64],
-    c: f64,
+    c_pos: f64,
+    c_neg: f64,
     eps: f64,
     alpha: Vec<f64>,
     /// G = Qα − e, exact on the active set (all of it without shrinking).
     grad: Vec<f64>,
-    /// Ḡ_i = C Σ_{α_j = C} Q_ij (maintained only when shrinking), so that
+    /// Ḡ_i = Σ_{α_j = C_j} C_j Q_ij (maintained only when shrinking), so that
     /// inactive gradients can be rebuilt from the free α alone.
     g_bar: Vec<f64>,
     /// Indices taking part in selection and updates.
@@ -273,8 +277,16 @@ struct Solver<'a> {
 }
 
 impl Solver<'_> {
+    /// Upper bound of α_t (its class's C).
+    fn c_of(&self, t: usize) -> f64 {
+        if self.y[t] > 0.0 {
+            self.c_pos
+        } else {
+            self.c_neg
+        }
+    }
     fn is_upper(&self, t: usize) -> bool {
-        self.alpha[t] >= self.c
+        self.alpha[t] >= self.c_of(t)
     }
     fn is_lower(&self, t: usize) -> bool {
         self.alpha[t] <= 0.0
@@ -324,7 +336,7 @@ impl Solver<'_> {
                 gmax2 = gmax2.max(g);
                 (gmax + g, 2.0 - 2.0 * yi * f64::from(q_i[t]))
             } else {
-                if self.alpha[t] >= self.c {
+                if self.alpha[t] >= self.c_neg {
                     continue;
                 }
                 gmax2 = gmax2.max(-g);
@@ -344,10 +356,11 @@ impl Solver<'_> {
         Some((i, j_sel))
     }
 
-    /// Analytic two-variable update with clipping to the box (libsvm).
+    /// Analytic two-variable update with clipping to the box (libsvm's,
+    /// with per-variable bounds C_i and C_j).
     fn update(&mut self, i: usize, j: usize) {
         self.column(j, i);
-        let c = self.c;
+        let (c_i, c_j) = (self.c_of(i), self.c_of(j));
         let q_ij = f64::from(self.cache.get(i)[j]);
         let (old_ai, old_aj) = (self.alpha[i], self.alpha[j]);
         let (mut ai, mut aj) = (old_ai, old_aj);
@@ -367,14 +380,14 @@ impl Solver<'_> {
                 ai = 0.0;
                 aj = -diff;
             }
-            if diff > 0.0 {
-                if ai > c {
-                    ai = c;
-                    aj = c - diff;
+            if diff > c_i - c_j {
+                if ai > c_i {
+                    ai = c_i;
+                    aj = c_i - diff;
                 }
-            } else if aj > c {
-                aj = c;
-                ai = c + diff;
+            } else if aj > c_j {
+                aj = c_j;
+                ai = c_j + diff;
             }
         } else {
             let quad = (2.0 - 2.0 * q_ij).max(TAU);
@@ -382,19 +395,19 @@ impl Solver<'_> {
             let sum = ai + aj;
             ai -= delta;
             aj += delta;
-            if sum > c {
-                if ai > c {
-                    ai = c;
-                    aj = sum - c;
+            if sum > c_i {
+                if ai > c_i {
+                    ai = c_i;
+                    aj = sum - c_i;
                 }
             } else if aj < 0.0 {
                 aj = 0.0;
                 ai = sum;
             }
-            if sum > c {
-                if aj > c {
-                    aj = c;
-                    ai = sum - c;
+            if sum > c_j {
+                if aj > c_j {
+                    aj = c_j;
+                    ai = sum - c_j;
                 }
             } else if ai < 0.0 {
                 ai = 0.0;
@@ -415,7 +428,7 @@ impl Solver<'_> {
             }
         }
         if self.shrinking {
-            for (t, old) in [(i, old_ai), (j, old_aj)] {
+            for (t, old, c) in [(i, old_ai, c_i), (j, old_aj, c_j)] {
                 let (was, is) = (old >= c, self.alpha[t] >= c);
                 if was != is {
                     let sign = if is { c } else { -c };
@@ -444,7 +457,7 @@ impl Solver<'_> {
         }
         for j in 0..l {
             let aj = self.alpha[j];
-            if aj > 0.0 && aj < self.c {
+            if aj > 0.0 && aj < self.c_of(j) {
                 self.column(j, NIL);
                 let q_j = self.cache.get(j);
                 for &t in &inactive {
@@ -498,7 +511,7 @@ impl Solver<'_> {
 }
 
 /// Solves the C-SVC dual. `y` holds ±1; `init_alpha`, when given, must be
-/// feasible (0 ≤ α ≤ C, yᵀα = 0) and warm-starts the solver.
+/// feasible (0 ≤ α_t ≤ C_t, yᵀα = 0) and warm-starts the solver.
 pub(crate) fn solve(
     kernel: &RbfKernel,
     y: &[f64],
@@ -506,15 +519,20 @@ pub(crate) fn solve(
     cfg: &SmoConfig,
 ) -> SmoSolution {
     let l = y.len();
-    let c = cfg.c;
+    let c_of = |t: usize| if y[t] > 0.0 { cfg.c_pos } else { cfg.c_neg };
     let alpha: Vec<f64> = match init_alpha {
-        Some(a) if a.len() == l => a.iter().map(|&v| v.clamp(0.0, c)).collect(),
+        Some(a) if a.len() == l => a
+            .iter()
+            .enumerate()
+            .map(|(t, &v)| v.clamp(0.0, c_of(t)))
+            .collect(),
         _ => vec![0.0; l],
     };
     let mut s = Solver {
         kernel,
         y,
-        c,
+        c_pos: cfg.c_pos,
+        c_neg: cfg.c_neg,
         eps: cfg.eps,
         alpha,
         grad: vec![-1.0; l],
@@ -532,6 +550,7 @@ pub(crate) fn solve(
             for (g, &q) in s.grad.iter_mut().zip(q_j) {
                 *g += aj * f64::from(q);
             }
+            let c = c_of(j);
             if aj >= c {
                 for (gb, &q) in s.g_bar.iter_mut().zip(q_j) {
                     *gb += c * f64::from(q);
@@ -579,7 +598,7 @@ pub(crate) fn solve(
     };
     s.unshrink_all();
 
-    let rho = compute_rho(&s.alpha, &s.grad, y, c);
+    let rho = compute_rho(&s.alpha, &s.grad, y, cfg.c_pos, cfg.c_neg);
     let train_decision = (0..l).map(|t| y[t] * (s.grad[t] + 1.0) - rho).collect();
     SmoSolution {
         alpha: s.alpha,
@@ -594,11 +613,12 @@ pub(crate) fn solve(
 
 /// libsvm's ρ: the mean of y_i G_i over free α, else the midpoint of the
 /// feasible interval given by the bounded ones.
-fn compute_rho(alpha: &[f64], grad: &[f64], y: &[f64], c: f64) -> f64 {
+fn compute_rho(alpha: &[f64], grad: &[f64], y: &[f64], c_pos: f64, c_neg: f64) -> f64 {
     let (mut ub, mut lb) = (f64::INFINITY, f64::NEG_INFINITY);
     let (mut n_free, mut sum_free) = (0usize, 0.0f64);
     for t in 0..alpha.len() {
         let yg = y[t] * grad[t];
+        let c = if y[t] > 0.0 { c_pos } else { c_neg };
         if alpha[t] >= c {
             if y[t] < 0.0 {
                 ub = ub.min(yg);
@@ -652,11 +672,13 @@ mod tests {
 
     #[test]
     fn kkt_conditions_hold_at_convergence() {
-        kkt_check(false);
-        kkt_check(true);
+        for (c_pos, c_neg) in [(1.0, 1.0), (0.4, 2.5), (3.0, 0.2)] {
+            kkt_check(false, c_pos, c_neg);
+            kkt_check(true, c_pos, c_neg);
+        }
     }
 
-    fn kkt_check(shrinking: bool) {
+    fn kkt_check(shrinking: bool, c_pos: f64, c_neg: f64) {
         // Two overlapping 1-D classes: some α at C, some free.
         let x: Vec<f32> = (0..30).map(|i| (i as f32) * 0.1).collect();
         let y: Vec<f64> = (0..30)
@@ -670,7 +692,8 @@ mod tests {
             .collect();
         let kernel = RbfKernel::new(&x, 1, 2.0);
         let cfg = SmoConfig {
-            c: 1.0,
+            c_pos,
+            c_neg,
             eps: 1e-3,
             max_iter: 100_000,
             cache_bytes: 1 << 20,
@@ -683,7 +706,7 @@ mod tests {
         // yᵀα = 0 is kept exactly by the pairwise updates, up to rounding.
         assert!(sum.abs() < 1e-9, "yᵀα = {sum}");
         // KKT with the libsvm tolerance: y f ≥ 1 − eps at α = 0,
-        // y f ≤ 1 + eps at α = C, |y f − 1| ≤ eps when free.
+        // y f ≤ 1 + eps at α = C_t, |y f − 1| ≤ eps when free; and the box.
         for (t, ((&yt, &ft), &a)) in y
             .iter()
             .zip(&sol.train_decision)
@@ -691,9 +714,11 @@ mod tests {
             .enumerate()
         {
             let m = yt * ft;
+            let c_t = if yt > 0.0 { cfg.c_pos } else { cfg.c_neg };
+            assert!((0.0..=c_t).contains(&a), "t={t} α={a} outside [0, {c_t}]");
             if a <= 0.0 {
                 assert!(m >= 1.0 - 1e-3, "t={t} α=0 margin {m}");
-            } else if a >= cfg.c {
+            } else if a >= c_t {
                 assert!(m <= 1.0 + 1e-3, "t={t} α=C margin {m}");
             } else {
                 assert!((m - 1.0).abs() <= 1e-3, "t={t} free margin {m}");
