@@ -96,14 +96,33 @@ fn strokes_in(
                 .max_by(|a, b| near_sq(a, &placed).total_cmp(&near_sq(b, &placed)))
                 .unwrap();
             let mut pts = vec![p];
-            let (dx, dy) = (rng.random_range(-3..=3), rng.random_range(-3..=3));
-            for _ in 0..6 {
-                let q = [p[0] + dx as f32, p[1] + dy as f32];
-                if !set.contains(&(q[0] as i32, q[1] as i32)) {
-                    break;
+            let walk = std::env::var("WALK").is_ok();
+            if walk {
+                let ok = |q: [f32; 2]| set.contains(&(q[0].round() as i32, q[1].round() as i32));
+                let mut heading: f32 = rng.random_range(0.0..std::f32::consts::TAU);
+                let step = 2.0f32;
+                for _ in 0..env("STEPS", 6) {
+                    let next = (0..12).find_map(|_| {
+                        let h = heading + rng.random_range(-0.6f32..0.6);
+                        let q = [p[0] + step * h.cos(), p[1] + step * h.sin()];
+                        let mid = [(p[0] + q[0]) / 2.0, (p[1] + q[1]) / 2.0];
+                        (ok(q) && ok(mid)).then_some((q, h))
+                    });
+                    let Some((q, h)) = next else { break };
+                    pts.push(q);
+                    p = q;
+                    heading = h;
                 }
-                pts.push(q);
-                p = q;
+            } else {
+                let (dx, dy) = (rng.random_range(-3..=3), rng.random_range(-3..=3));
+                for _ in 0..6 {
+                    let q = [p[0] + dx as f32, p[1] + dy as f32];
+                    if !set.contains(&(q[0] as i32, q[1] as i32)) {
+                        break;
+                    }
+                    pts.push(q);
+                    p = q;
+                }
             }
             placed.extend_from_slice(&pts);
             Stroke {
@@ -151,7 +170,7 @@ fn near_mask(truth: &[bool], dims: [usize; 3], r: i64) -> Vec<bool> {
     near
 }
 
-fn colin() -> (Volume, Vec<bool>, Vec<Stroke>) {
+fn colin() -> (Volume, Vec<bool>, Vec<Stroke>, Vec<bool>) {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data/colin27");
     let volume = nifti::read(&dir.join("ch2.nii.gz")).unwrap();
     let bet = nifti::read(&dir.join("ch2bet.nii.gz")).unwrap();
@@ -179,6 +198,23 @@ fn colin() -> (Volume, Vec<bool>, Vec<Stroke>) {
             env("COLIN_IN", 10),
             &mut rng,
         ));
+        let deep: std::collections::HashSet<(i32, i32)> =
+            eroded_points(&truth, dims, axis, slice, env("EDGE_DEPTH", 5) as i64)
+                .iter()
+                .map(|p| (p[0] as i32, p[1] as i32))
+                .collect();
+        let edge: Vec<[f32; 2]> = eroded_points(&truth, dims, axis, slice, 2)
+            .into_iter()
+            .filter(|p| !deep.contains(&(p[0] as i32, p[1] as i32)))
+            .collect();
+        strokes.extend(strokes_in(
+            &edge,
+            axis,
+            slice,
+            2,
+            env("COLIN_EDGE", 0),
+            &mut rng,
+        ));
         strokes.extend(strokes_in(
             &outside_near,
             axis,
@@ -196,13 +232,17 @@ fn colin() -> (Volume, Vec<bool>, Vec<Stroke>) {
             &mut rng,
         ));
     }
-    (volume, truth, strokes)
+    (volume, truth, strokes, near)
+}
+
+thread_local! {
+    static TISSUE: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let data = &args[0];
-    let (volume, truth, strokes) = if data == "colin27" {
+    let (volume, truth, strokes, near) = if data == "colin27" {
         colin()
     } else {
         let rgb = data.ends_with("rgb");
@@ -218,13 +258,19 @@ fn main() {
         })
         .unwrap();
         let truth = ph.truth_mask(Tissue::Brain);
-        (ph.volume, truth, ph.strokes)
+        let n = truth.len();
+        TISSUE.with(|t| *t.borrow_mut() = ph.truth.clone());
+        (ph.volume, truth, ph.strokes, vec![false; n])
     };
     let mut paint = PaintSession::for_volume(&volume);
     for s in &strokes {
         paint.apply(s).unwrap();
     }
-    let spec = FeatureSpec::for_volume(&volume, Inputs::all(volume.channels())).unwrap();
+    let mut inputs = Inputs::all(volume.channels());
+    if std::env::var("NOPOS").is_ok() {
+        inputs.position = None;
+    }
+    let spec = FeatureSpec::for_volume(&volume, inputs).unwrap();
     println!(
         "{data}: {} strokes, {} painted voxels",
         strokes.len(),
@@ -256,8 +302,83 @@ fn main() {
         .unwrap();
         let classify_s = t.elapsed().as_secs_f64();
         let mask = certainty_to_mask(&c, 0.5);
+        TISSUE.with(|t| {
+            let t = t.borrow();
+            if !t.is_empty() {
+                let mut fp = [0usize; 5];
+                for i in 0..mask.len() {
+                    if mask[i] && !truth[i] {
+                        fp[t[i] as usize] += 1;
+                    }
+                }
+                println!("  FP by tissue (bg, brain, lesion, skull, scalp): {fp:?}");
+                let dims = volume.dims();
+                let mut on = 0usize;
+                for z in 0..dims[2] {
+                    for y in 0..dims[1] {
+                        for x in 0..dims[0] {
+                            let i = (z * dims[1] + y) * dims[0] + x;
+                            if mask[i]
+                                && !truth[i]
+                                && (x == dims[0] / 2 || y == dims[1] / 2 || z == dims[2] / 2)
+                            {
+                                on += 1;
+                            }
+                        }
+                    }
+                }
+                let scalp_total = t.iter().filter(|&&v| v == 4).count();
+                println!("  FP on the mid planes: {on}; scalp voxels {scalp_total}");
+            }
+        });
         let conf = Confusion::from_masks(&mask, &truth);
         if std::env::var("BREAKDOWN").is_ok() {
+            let fp_near = (0..mask.len())
+                .filter(|&i| mask[i] && !truth[i] && near[i])
+                .count();
+            let fp_all = (0..mask.len()).filter(|&i| mask[i] && !truth[i]).count();
+            let fn_all = (0..mask.len()).filter(|&i| !mask[i] && truth[i]).count();
+            println!("  FP {fp_all} (near {fp_near}), FN {fn_all}");
+            let dims = volume.dims();
+            let idx = |x: usize, y: usize, z: usize| (z * dims[1] + y) * dims[0] + x;
+            let mut fn_shell = [0usize; 4];
+            for z in 0..dims[2] {
+                for y in 0..dims[1] {
+                    for x in 0..dims[0] {
+                        let i = idx(x, y, z);
+                        if !(truth[i] && !mask[i]) {
+                            continue;
+                        }
+                        // Chebyshev distance to the nearest non-brain voxel, capped at 4.
+                        let mut d = 4;
+                        'r: for r in 1..4usize {
+                            for dz in -(r as i64)..=r as i64 {
+                                for dy in -(r as i64)..=r as i64 {
+                                    for dx in -(r as i64)..=r as i64 {
+                                        let (xx, yy, zz) =
+                                            (x as i64 + dx, y as i64 + dy, z as i64 + dz);
+                                        if xx < 0
+                                            || yy < 0
+                                            || zz < 0
+                                            || xx >= dims[0] as i64
+                                            || yy >= dims[1] as i64
+                                            || zz >= dims[2] as i64
+                                        {
+                                            continue;
+                                        }
+                                        if !truth[idx(xx as usize, yy as usize, zz as usize)] {
+                                            d = r;
+                                            break 'r;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                        fn_shell[d - 1] += 1;
+                    }
+                }
+            }
+            println!("  FN by distance to non-brain 1,2,3,>=4: {fn_shell:?}");
             let dims = volume.dims();
             let mut fn_z = [0usize; 6];
             let mut fp_z = [0usize; 6];

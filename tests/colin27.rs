@@ -5,6 +5,16 @@
 //! SVC with the same features and strokes reaches about 0.93; the best single
 //! intensity interval about 0.78 — asserted to stay below both).
 //!
+//! The simulated user: per mid slice 10 "in" strokes inside the brain, 10
+//! "out" strokes on the ring within 12 voxels outside it (skull, scalp, CSF:
+//! where the decisions are hard) and 6 anywhere else outside, 78 in all.
+//! Truth is used only to keep each stroke on its side of the boundary; the
+//! strokes are spread over the tissue and about 12 voxels long (see
+//! `strokes_in`). Over stroke seeds 1, 2, 3, 27 (and MLP seeds 1, 2) the MLP
+//! reached Dice 0.925–0.941 (mean 0.931) and the SVM 0.932–0.945; with the
+//! previous dot-like, unspread strokes both learners varied by ±0.05 with
+//! the seed, which measured the stroke placement more than the learners.
+//!
 //! Skipped with a loud message only when the Debian package cannot be had.
 
 use std::path::PathBuf;
@@ -84,8 +94,12 @@ fn eroded_points(
     pts
 }
 
-/// Short strokes: a random start in `points`, a few steps of a random walk
-/// that stays on `points` (so strokes never cross the boundary).
+/// Short strokes as a careful user draws them: each starts at the best of
+/// four random points of `points`, the one farthest from the strokes already
+/// drawn there (a user spreads strokes over the tissue rather than piling
+/// them up), and walks up to six 2-voxel steps with a gently turning heading
+/// (about 12 voxels, a short drag), staying on `points` so that the brush
+/// never crosses the boundary.
 fn strokes_in(
     points: &[[f32; 2]],
     axis: Axis,
@@ -96,19 +110,37 @@ fn strokes_in(
 ) -> Vec<Stroke> {
     let set: std::collections::HashSet<(i32, i32)> =
         points.iter().map(|p| (p[0] as i32, p[1] as i32)).collect();
+    // Both the vertex and the segment midpoint must be paintable: vertices
+    // are 2 voxels apart, so the brush disk between them stays on `points`.
+    let on = |q: [f32; 2]| set.contains(&(q[0].round() as i32, q[1].round() as i32));
+    let mut drawn: Vec<[f32; 2]> = Vec::new();
     (0..count)
         .map(|_| {
-            let mut p = points[rng.random_range(0..points.len())];
+            let gap = |p: &[f32; 2]| {
+                drawn
+                    .iter()
+                    .map(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2))
+                    .fold(f32::INFINITY, f32::min)
+            };
+            let mut p = (0..4)
+                .map(|_| points[rng.random_range(0..points.len())])
+                .max_by(|a, b| gap(a).total_cmp(&gap(b)))
+                .expect("four candidates");
             let mut pts = vec![p];
-            let (dx, dy) = (rng.random_range(-3..=3), rng.random_range(-3..=3));
+            let mut heading: f32 = rng.random_range(0.0..std::f32::consts::TAU);
             for _ in 0..6 {
-                let q = [p[0] + dx as f32, p[1] + dy as f32];
-                if !set.contains(&(q[0] as i32, q[1] as i32)) {
-                    break;
-                }
+                let next = (0..12).find_map(|_| {
+                    let h = heading + rng.random_range(-0.6f32..0.6);
+                    let q = [p[0] + 2.0 * h.cos(), p[1] + 2.0 * h.sin()];
+                    let mid = [(p[0] + q[0]) / 2.0, (p[1] + q[1]) / 2.0];
+                    (on(q) && on(mid)).then_some((q, h))
+                });
+                let Some((q, h)) = next else { break };
                 pts.push(q);
                 p = q;
+                heading = h;
             }
+            drawn.extend_from_slice(&pts);
             Stroke {
                 axis,
                 slice,
@@ -188,7 +220,7 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
             axis,
             slice,
             LABEL_OUT,
-            8,
+            10,
             &mut rng,
         ));
         strokes.extend(strokes_in(
@@ -196,7 +228,7 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
             axis,
             slice,
             LABEL_OUT,
-            4,
+            6,
             &mut rng,
         ));
     }

@@ -124,8 +124,10 @@ pub struct MlpParams {
     pub beta2: f32,
     pub epsilon: f32,
     pub batch_size: usize,
-    /// L2 penalty on the weights (not biases); keeps weights bounded when the
-    /// paint is separable and cross-entropy would grow them forever.
+    /// Decoupled weight decay (AdamW) on the weights, not the biases: each
+    /// step multiplies them by `1 − step size · weight_decay`. Keeps weights
+    /// bounded when the paint is separable (cross-entropy would grow them
+    /// forever) and the decision function smooth. See the module doc.
     pub weight_decay: f32,
     /// Training-input jitter: each mini-batch sees every feature plus
     /// Gaussian noise of this many standard deviations of that feature over
@@ -149,8 +151,8 @@ impl Default for MlpParams {
             beta2: 0.999,
             epsilon: 1e-8,
             batch_size: 32,
-            weight_decay: 1e-5,
-            input_noise: 0.0,
+            weight_decay: 1e-2,
+            input_noise: 0.2,
             seed: 0x5EED_2005,
             max_epochs: 2000,
             max_train_seconds: 2.0,
@@ -682,12 +684,6 @@ impl Mlp {
     fn apply_gradient(&mut self, grad: &mut [f32]) -> bool {
         let (f_n, h_n) = (self.n_inputs, self.hidden);
         let wd = self.params.weight_decay;
-        if wd > 0.0 {
-            let w2_start = h_n * f_n + h_n;
-            for i in (0..h_n * f_n).chain(w2_start..w2_start + h_n) {
-                grad[i] += wd * self.theta[i];
-            }
-        }
         let norm = grad
             .iter()
             .map(|&g| f64::from(g) * f64::from(g))
@@ -721,6 +717,16 @@ impl Mlp {
             *v = b2 * *v + (1.0 - b2) * g * g;
             *w -= step * *m / (v.sqrt() + eps);
             blown |= w.is_nan() || w.abs() >= TRAIN_WEIGHT_LIMIT;
+        }
+        if wd > 0.0 {
+            // Decoupled from the gradient (AdamW): Adam's per-parameter
+            // normalisation would otherwise turn an L2 gradient term into a
+            // decay whose strength depends on each weight's data gradient.
+            let keep = 1.0 - p.learning_rate * t.lr_scale * wd;
+            let w2_start = h_n * f_n + h_n;
+            for i in (0..h_n * f_n).chain(w2_start..w2_start + h_n) {
+                self.theta[i] *= keep;
+            }
         }
         t.current_error = None;
         if blown {
