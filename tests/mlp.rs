@@ -239,8 +239,13 @@ fn train_step_lowers_the_error_and_new_samples_refine() {
     // XOR needs hundreds of epochs; with a small step (0.002) even a fast,
     // idle machine has not converged after the first 20 ms calls.
     let set = xor_set(4000, 6);
+    // No input jitter or decoupled decay: they put a floor under the training
+    // error on purpose (about 7e-3 and 1e-3 on this set), and this test
+    // measures the optimiser's descent down to the ~3e-4 plateau.
     let slow = MlpParams {
         learning_rate: 0.002,
+        input_noise: 0.0,
+        decoupled_weight_decay: 0.0,
         ..params(8)
     };
     let mut m = Mlp::new(2, slow).unwrap();
@@ -506,8 +511,10 @@ fn non_finite_weights_are_rejected() {
 #[test]
 fn a_diverging_learning_rate_is_damped() {
     let set = gaussian_set(100, 3, 19);
+    // No input jitter: the noisy error would mask the recovery being checked.
     let p = MlpParams {
         learning_rate: 1e4,
+        input_noise: 0.0,
         ..MlpParams::default()
     };
     let mut m = Mlp::new(11, p).unwrap();

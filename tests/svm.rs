@@ -11,7 +11,9 @@ use std::time::{Duration, Instant};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use serde::Deserialize;
-use volpaint::classify::svm::{gamma_scale, Gamma, Svm, SvmError, SvmModel, SvmParams};
+use volpaint::classify::svm::{
+    gamma_scale, ClassWeight, Gamma, Svm, SvmError, SvmModel, SvmParams,
+};
 use volpaint::classify::{Classifier, TrainingSet};
 
 #[derive(Deserialize)]
@@ -53,8 +55,10 @@ fn fit_fixture(fx: &Fixture) -> (SvmModel, volpaint::classify::svm::FitInfo) {
 }
 
 fn fit_fixture_with(fx: &Fixture, shrinking: bool) -> (SvmModel, volpaint::classify::svm::FitInfo) {
+    // The fixtures come from scikit-learn's SVC with class_weight=None.
     let params = SvmParams {
         c: fx.c,
+        class_weight: ClassWeight::Unweighted,
         gamma: Gamma::Value(fx.gamma),
         shrinking,
         ..SvmParams::default()

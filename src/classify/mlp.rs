@@ -77,6 +77,10 @@ pub const MAX_HIDDEN: usize = 4096;
 /// Voxels per block in the batched kernel: 64 f32 = four AVX-512 or eight AVX2
 /// registers per accumulator row, and 11 inputs × 64 × 4 B fit in L1.
 const LANES: usize = 64;
+/// Cap on the fraction of each weight that decoupled weight decay removes in
+/// one step (10× the default's 1e-4): decay regularises, it must never
+/// dominate the data term.
+const MAX_DECAY_PER_STEP: f32 = 1.0e-3;
 /// Floor of the divergence-recovery step scale (keeps the step positive).
 const MIN_LR_SCALE: f32 = 1.0e-9;
 
@@ -124,11 +128,15 @@ pub struct MlpParams {
     pub beta2: f32,
     pub epsilon: f32,
     pub batch_size: usize,
-    /// Decoupled weight decay (AdamW) on the weights, not the biases: each
-    /// step multiplies them by `1 − step size · weight_decay`. Keeps weights
-    /// bounded when the paint is separable (cross-entropy would grow them
-    /// forever) and the decision function smooth. See the module doc.
+    /// L2 penalty on the weights (not biases), added to the gradient; keeps
+    /// weights bounded when the paint is separable and cross-entropy would
+    /// grow them forever.
     pub weight_decay: f32,
+    /// Decoupled weight decay (AdamW) on the weights, not the biases: each
+    /// step multiplies them by `1 − step size · decoupled_weight_decay` (at
+    /// most a 1e-3 shrink per step). The main regulariser of the decision
+    /// function's smoothness; see the module doc.
+    pub decoupled_weight_decay: f32,
     /// Training-input jitter: each mini-batch sees every feature plus
     /// Gaussian noise of this many standard deviations of that feature over
     /// the training set (0 = off). See the module doc.
@@ -151,7 +159,8 @@ impl Default for MlpParams {
             beta2: 0.999,
             epsilon: 1e-8,
             batch_size: 32,
-            weight_decay: 1e-2,
+            weight_decay: 1e-5,
+            decoupled_weight_decay: 1e-2,
             input_noise: 0.2,
             seed: 0x5EED_2005,
             max_epochs: 2000,
@@ -193,10 +202,16 @@ impl MlpParams {
         if self.batch_size == 0 {
             return bad("batch_size", 0.0, "must be at least 1");
         }
-        let wd = f64::from(self.weight_decay);
-        if !(wd.is_finite() && wd >= 0.0) {
-            return bad("weight_decay", wd, "must be finite and non-negative");
+        for (name, wd) in [
+            ("weight_decay", self.weight_decay),
+            ("decoupled_weight_decay", self.decoupled_weight_decay),
+        ] {
+            let wd = f64::from(wd);
+            if !(wd.is_finite() && wd >= 0.0) {
+                return bad(name, wd, "must be finite and non-negative");
+            }
         }
+
         let noise = f64::from(self.input_noise);
         if !(noise.is_finite() && (0.0..=10.0).contains(&noise)) {
             return bad("input_noise", noise, "must be in [0, 10]");
@@ -684,6 +699,13 @@ impl Mlp {
     fn apply_gradient(&mut self, grad: &mut [f32]) -> bool {
         let (f_n, h_n) = (self.n_inputs, self.hidden);
         let wd = self.params.weight_decay;
+        if wd > 0.0 {
+            let w2_start = h_n * f_n + h_n;
+            for i in (0..h_n * f_n).chain(w2_start..w2_start + h_n) {
+                grad[i] += wd * self.theta[i];
+            }
+        }
+        let dwd = self.params.decoupled_weight_decay;
         let norm = grad
             .iter()
             .map(|&g| f64::from(g) * f64::from(g))
@@ -718,11 +740,17 @@ impl Mlp {
             *w -= step * *m / (v.sqrt() + eps);
             blown |= w.is_nan() || w.abs() >= TRAIN_WEIGHT_LIMIT;
         }
-        if wd > 0.0 {
+        // Suspended once a divergence has damped the step size: the
+        // configured step was too large for this set, so a decay tied to it
+        // means nothing, and it would keep a saturated net from diverging
+        // visibly (and so from being damped further).
+        if dwd > 0.0 && t.lr_scale >= 1.0 {
             // Decoupled from the gradient (AdamW): Adam's per-parameter
             // normalisation would otherwise turn an L2 gradient term into a
             // decay whose strength depends on each weight's data gradient.
-            let keep = 1.0 - p.learning_rate * t.lr_scale * wd;
+            // Proportional to the step size (PyTorch's AdamW), at most
+            // MAX_DECAY_PER_STEP.
+            let keep = 1.0 - (p.learning_rate * dwd).min(MAX_DECAY_PER_STEP);
             let w2_start = h_n * f_n + h_n;
             for i in (0..h_n * f_n).chain(w2_start..w2_start + h_n) {
                 self.theta[i] *= keep;

@@ -583,7 +583,13 @@ fn place_strokes(
                         da.total_cmp(&db).then(b.cmp(&a))
                     })
                     .unwrap_or(candidates[0]);
-                let points = walk(&slice, &safe, start, step_vox, &mut rng);
+                // Thin shells get longer strokes along them, as a user traces
+                // the scalp or skull; compact tissues get short dabs.
+                let segments = match tissue {
+                    Tissue::Scalp | Tissue::Skull => (4, 10),
+                    _ => (2, 5),
+                };
+                let points = walk(&slice, &safe, start, step_vox, segments, &mut rng);
                 placed.extend_from_slice(&points);
                 strokes.push(Stroke {
                     axis,
@@ -606,12 +612,14 @@ fn nearest_sq(points: &[[f32; 2]], p: [f32; 2]) -> f32 {
         .fold(f32::INFINITY, f32::min)
 }
 
-/// A random polyline of up to 5 segments from `start` that stays on `safe`.
+/// A random polyline of `segments.0..=segments.1` segments (fewer where the
+/// tissue ends) from `start` that stays on `safe`.
 fn walk(
     slice: &TruthSlice,
     safe: &[bool],
     start: usize,
     step_vox: f32,
+    segments: (usize, usize),
     rng: &mut Pcg64,
 ) -> Vec<[f32; 2]> {
     let is_safe = |p: [f32; 2]| {
@@ -632,11 +640,14 @@ fn walk(
     };
     let mut points = vec![slice.uv(start)];
     let mut heading = rng.random_range(0.0..std::f32::consts::TAU);
-    let segments = rng.random_range(2..=5);
-    for _ in 0..segments {
+    let segments = rng.random_range(segments.0..=segments.1);
+    for s in 0..segments {
         let last = points[points.len() - 1];
-        let next = (0..12).find_map(|_| {
-            let h = heading + rng.random_range(-1.0f32..1.0);
+        // The first segment may go any way (on a thin tissue only the two
+        // directions along it fit); later ones turn gently.
+        let turn = if s == 0 { std::f32::consts::PI } else { 1.0 };
+        let next = (0..24).find_map(|_| {
+            let h = heading + rng.random_range(-turn..turn);
             let len = step_vox * rng.random_range(0.6f32..1.2);
             let p = [
                 (last[0] + len * h.cos()).round(),
