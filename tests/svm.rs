@@ -669,3 +669,49 @@ fn timing_predict_soa_256_cubed() {
         );
     }
 }
+
+#[test]
+fn balanced_class_weights_protect_the_minority_class() {
+    // 1-D overlapping classes (means 0.3 and 0.7, σ 0.2) at 10:1, as in the
+    // MLP's test. Balanced bounds (C·n/(2·n_class)) put the threshold near
+    // 0.5, recall Φ(1) ≈ 0.84 for both classes; with one C for all the
+    // majority's many margin violations dominate and the minority recall
+    // falls to about half. 0.75 separates the two behaviours.
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let mut uniform = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    };
+    let mut set = TrainingSet::new(1);
+    for i in 0..1100 {
+        let label_in = i % 11 == 0;
+        let mean = if label_in { 0.7 } else { 0.3 };
+        let (u1, u2) = (uniform(), uniform());
+        let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        set.push(&[(mean + 0.2 * z) as f32], label_in);
+    }
+    let recall = |class_weight| {
+        let p = SvmParams {
+            class_weight,
+            ..SvmParams::default()
+        };
+        let (model, info) = SvmModel::fit(&set, &p).expect("fit");
+        assert!(info.converged);
+        let (mut hit, mut n) = ([0usize; 2], [0usize; 2]);
+        for i in 0..set.len() {
+            let c = usize::from(set.y[i] == 1);
+            n[c] += 1;
+            hit[c] += usize::from((model.decision_one(set.row(i)) > 0.0) == (c == 1));
+        }
+        (hit[1] as f64 / n[1] as f64, hit[0] as f64 / n[0] as f64)
+    };
+    let (bal_in, bal_out) = recall(ClassWeight::Balanced);
+    let (unw_in, unw_out) = recall(ClassWeight::Unweighted);
+    println!(
+        "balanced: in {bal_in:.3} out {bal_out:.3}; unweighted: in {unw_in:.3} out {unw_out:.3}"
+    );
+    assert!(bal_in > 0.75 && bal_out > 0.75, "{bal_in} {bal_out}");
+    assert!(unw_in < bal_in, "{unw_in} vs {bal_in}");
+}
