@@ -37,6 +37,34 @@
 //!   and the mini-batch cursor persist between [`Mlp::train_step`] calls; a
 //!   changed training set (detected by a content fingerprint) starts a new
 //!   epoch from the current weights, it never re-initialises them.
+//! * Regularisation, for generalising from sparse paint: a few dozen strokes
+//!   on three slices give a few thousand strongly correlated samples that an
+//!   11-8-1 net fits to ~0 error in many ways, most of which extrapolate
+//!   badly off the painted slices (on Colin27 brain vs rest the Dice varied
+//!   0.80–0.90 with the initial weights alone). Two defaults address it:
+//!   - Input jitter (`input_noise` = 0.2): every mini-batch sees each
+//!     feature plus N(0, (0.2·σ_f)²) noise, σ_f the feature's standard
+//!     deviation over the training set, fresh each epoch (Bishop 1995:
+//!     training with noise ≈ Tikhonov regularisation of the input
+//!     derivatives). It keeps the decision surface away from the painted
+//!     samples and smooth, the margin an SVM gets by construction.
+//!   - Decoupled weight decay (`decoupled_weight_decay` = 1e-2, AdamW,
+//!     Loshchilov & Hutter 2019): after each step the weights (not biases)
+//!     shrink by `step size · 1e-2` (1e-4 at the default step; at most 1e-3
+//!     per step). L2 added to the gradient (`weight_decay`, kept at 1e-5) is
+//!     not the same under Adam: the per-parameter normalisation makes its
+//!     effect depend on each weight's data gradient, and 1e-4…1e-2 of it did
+//!     not help. The decoupled decay is suspended once a divergence has
+//!     damped the step size (the configured step was wrong for this set).
+//!   Measured on Colin27 (78 strokes, stroke seeds 1, 2, 3, 27, net seeds
+//!   1, 2): Dice 0.842 mean without either, 0.905 with jitter alone, 0.931
+//!   with both (min 0.925). Not adopted, as they did not help there: a
+//!   held-out split for early stopping (samples of one stroke are near
+//!   duplicates, so a random split measures nothing off the slices), step
+//!   size 0.003 or batches of 128–256, step-size drops at plateaus, and more
+//!   hidden units (16 or 32: within ±0.01 on average, so the paper's 8 stay).
+//!   Jitter puts a floor under the training error (the plateau rule below
+//!   still applies; the reported error is on the clean samples).
 //! * Safety: gradients with a non-finite norm are dropped and norms above
 //!   [`GRAD_NORM_LIMIT`] are scaled down. Divergence is detected when a weight
 //!   is non-finite or reaches ±[`TRAIN_WEIGHT_LIMIT`], or when the epoch's

@@ -32,7 +32,11 @@
 //! brain, "out" strokes (label 1) on scalp, skull and background, and, on the
 //! axial slice through the lesion centre (which is the mid Z slice), strokes
 //! of material 2 (label 3) on the lesion when the lesion is big enough at this
-//! size. Every stroke is kept away from tissue boundaries by its brush radius
+//! size. Strokes on the thin shells (scalp, skull) are longer (4–10 segments
+//! instead of 2–5) and may start in any direction, so they trace the shell as
+//! a user would instead of ending at its edge after one step; the shells
+//! otherwise get too few samples for position to tell scalp from brain.
+//! Every stroke is kept away from tissue boundaries by its brush radius
 //! plus a rasterisation margin, so whatever the brush's exact disk convention
 //! it only paints voxels of its own tissue.
 //!
