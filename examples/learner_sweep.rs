@@ -346,7 +346,7 @@ fn main() {
                 for y in 0..dims[1] {
                     for x in 0..dims[0] {
                         let i = idx(x, y, z);
-                        if !(truth[i] && !mask[i]) {
+                        if !truth[i] || mask[i] {
                             continue;
                         }
                         // Chebyshev distance to the nearest non-brain voxel, capped at 4.

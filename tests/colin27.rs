@@ -186,13 +186,11 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
                                     && (xx as usize) < dims[0]
                                     && (yy as usize) < dims[1]
                                     && (zz as usize) < dims[2]
-                                {
-                                    if truth[(zz as usize * dims[1] + yy as usize) * dims[0]
+                                    && truth[(zz as usize * dims[1] + yy as usize) * dims[0]
                                         + xx as usize]
-                                    {
-                                        near[i] = true;
-                                        break 'search;
-                                    }
+                                {
+                                    near[i] = true;
+                                    break 'search;
                                 }
                             }
                         }

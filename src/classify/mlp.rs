@@ -56,15 +56,22 @@
 //!     effect depend on each weight's data gradient, and 1e-4…1e-2 of it did
 //!     not help. The decoupled decay is suspended once a divergence has
 //!     damped the step size (the configured step was wrong for this set).
-//!   Measured on Colin27 (78 strokes, stroke seeds 1, 2, 3, 27, net seeds
-//!   1, 2): Dice 0.842 mean without either, 0.905 with jitter alone, 0.931
-//!   with both (min 0.925). Not adopted, as they did not help there: a
-//!   held-out split for early stopping (samples of one stroke are near
+//!
+//!   Measured Dice on Colin27 brain vs rest (the acceptance test's 78
+//!   strokes, stroke seeds 1, 2, 3, 27 × net seeds 1, 2): 0.873 (min 0.843)
+//!   with neither, 0.910 with jitter only, 0.925 with decay only, 0.925 (min
+//!   0.897) with both; with both and the default net seed over stroke seeds
+//!   1, 2, 3, 5, 6, 27: 0.936 (min 0.924). With sparser dot-like strokes the
+//!   jitter mattered more (+0.02 to +0.07), and it keeps RGB phantoms ahead
+//!   (64³: 0.893 vs 0.849 with neither). Not adopted, as they did not help:
+//!   a held-out split for early stopping (samples of one stroke are near
 //!   duplicates, so a random split measures nothing off the slices), step
-//!   size 0.003 or batches of 128–256, step-size drops at plateaus, and more
-//!   hidden units (16 or 32: within ±0.01 on average, so the paper's 8 stay).
-//!   Jitter puts a floor under the training error (the plateau rule below
-//!   still applies; the reported error is on the clean samples).
+//!   size 0.003 or batches of 128–256, step-size drops at plateaus, hidden
+//!   biases centred on the data mean, and more hidden units (16 or 32:
+//!   within ±0.01 on average, so the paper's 8 stay). Jitter puts a floor
+//!   under the training error (the plateau rule below still applies; the
+//!   reported error is on the clean samples) and costs about 2× training
+//!   time (Box–Muller per value; 0.4 s for Colin27's 4280 samples).
 //! * Safety: gradients with a non-finite norm are dropped and norms above
 //!   [`GRAD_NORM_LIMIT`] are scaled down. Divergence is detected when a weight
 //!   is non-finite or reaches ±[`TRAIN_WEIGHT_LIMIT`], or when the epoch's
