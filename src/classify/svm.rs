@@ -16,9 +16,11 @@
 //!   all, what the scikit-learn fixtures use) remains available. Paint is
 //!   rarely balanced (thin tissues get few voxels). The solver is libsvm's
 //!   with per-variable bounds C_i (clipping, shrinking and ρ use each
-//!   sample's own bound). Measured (Dice, default C = 1): Colin27 78 strokes
-//!   0.9405 vs 0.9368 unweighted (mean of 4 stroke seeds), phantom 64³
-//!   0.809 vs 0.787; support vectors 5–10 % more.
+//!   sample's own bound). Measured (Dice, default C = 1, balanced vs
+//!   unweighted): Colin27 with the acceptance test's 78 strokes 0.9405 vs
+//!   0.9368 (mean of 4 stroke seeds); scalar phantom 64³ 0.815 vs 0.793,
+//!   96³ 0.854 vs 0.844, 128³ 0.951 vs 0.949; support vectors 0–10 % more
+//!   (e.g. 233 vs 220 at 96³), so classification cost barely changes.
 //! * Labels: `y = 1` ("in") is the positive class; the decision is
 //!   f(x) = Σ αᵢyᵢ K(sᵢ, x) + b, positive for "in".
 //! * Certainty: P(in | f) = 1 / (1 + exp(−s·f)), Platt scaling with the offset
