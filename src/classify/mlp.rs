@@ -37,6 +37,41 @@
 //!   and the mini-batch cursor persist between [`Mlp::train_step`] calls; a
 //!   changed training set (detected by a content fingerprint) starts a new
 //!   epoch from the current weights, it never re-initialises them.
+//! * Regularisation, for generalising from sparse paint: a few dozen strokes
+//!   on three slices give a few thousand strongly correlated samples that an
+//!   11-8-1 net fits to ~0 error in many ways, most of which extrapolate
+//!   badly off the painted slices (on Colin27 brain vs rest the Dice varied
+//!   0.80–0.90 with the initial weights alone). Two defaults address it:
+//!   - Input jitter (`input_noise` = 0.2): every mini-batch sees each
+//!     feature plus N(0, (0.2·σ_f)²) noise, σ_f the feature's standard
+//!     deviation over the training set, fresh each epoch (Bishop 1995:
+//!     training with noise ≈ Tikhonov regularisation of the input
+//!     derivatives). It keeps the decision surface away from the painted
+//!     samples and smooth, the margin an SVM gets by construction.
+//!   - Decoupled weight decay (`decoupled_weight_decay` = 1e-2, AdamW,
+//!     Loshchilov & Hutter 2019): after each step the weights (not biases)
+//!     shrink by `step size · 1e-2` (1e-4 at the default step; at most 1e-3
+//!     per step). L2 added to the gradient (`weight_decay`, kept at 1e-5) is
+//!     not the same under Adam: the per-parameter normalisation makes its
+//!     effect depend on each weight's data gradient, and 1e-4…1e-2 of it did
+//!     not help. The decoupled decay is suspended once a divergence has
+//!     damped the step size (the configured step was wrong for this set).
+//!
+//!   Measured Dice on Colin27 brain vs rest (the acceptance test's 78
+//!   strokes, stroke seeds 1, 2, 3, 27 × net seeds 1, 2): 0.873 (min 0.843)
+//!   with neither, 0.910 with jitter only, 0.925 with decay only, 0.925 (min
+//!   0.897) with both; with both and the default net seed over stroke seeds
+//!   1, 2, 3, 5, 6, 27: 0.936 (min 0.924). With sparser dot-like strokes the
+//!   jitter mattered more (+0.02 to +0.07), and it keeps RGB phantoms ahead
+//!   (64³: 0.893 vs 0.849 with neither). Not adopted, as they did not help:
+//!   a held-out split for early stopping (samples of one stroke are near
+//!   duplicates, so a random split measures nothing off the slices), step
+//!   size 0.003 or batches of 128–256, step-size drops at plateaus, hidden
+//!   biases centred on the data mean, and more hidden units (16 or 32:
+//!   within ±0.01 on average, so the paper's 8 stay). Jitter puts a floor
+//!   under the training error (the plateau rule below still applies; the
+//!   reported error is on the clean samples) and costs about 2× training
+//!   time (Box–Muller per value; 0.4 s for Colin27's 4280 samples).
 //! * Safety: gradients with a non-finite norm are dropped and norms above
 //!   [`GRAD_NORM_LIMIT`] are scaled down. Divergence is detected when a weight
 //!   is non-finite or reaches ±[`TRAIN_WEIGHT_LIMIT`], or when the epoch's
@@ -77,6 +112,10 @@ pub const MAX_HIDDEN: usize = 4096;
 /// Voxels per block in the batched kernel: 64 f32 = four AVX-512 or eight AVX2
 /// registers per accumulator row, and 11 inputs × 64 × 4 B fit in L1.
 const LANES: usize = 64;
+/// Cap on the fraction of each weight that decoupled weight decay removes in
+/// one step (10× the default's 1e-4): decay regularises, it must never
+/// dominate the data term.
+const MAX_DECAY_PER_STEP: f32 = 1.0e-3;
 /// Floor of the divergence-recovery step scale (keeps the step positive).
 const MIN_LR_SCALE: f32 = 1.0e-9;
 
@@ -124,10 +163,20 @@ pub struct MlpParams {
     pub beta2: f32,
     pub epsilon: f32,
     pub batch_size: usize,
-    /// L2 penalty on the weights (not biases); keeps weights bounded when the
-    /// paint is separable and cross-entropy would grow them forever.
+    /// L2 penalty on the weights (not biases), added to the gradient; keeps
+    /// weights bounded when the paint is separable and cross-entropy would
+    /// grow them forever.
     pub weight_decay: f32,
-    /// Seeds the initial weights and every epoch's shuffle.
+    /// Decoupled weight decay (AdamW) on the weights, not the biases: each
+    /// step multiplies them by `1 − step size · decoupled_weight_decay` (at
+    /// most a 1e-3 shrink per step). The main regulariser of the decision
+    /// function's smoothness; see the module doc.
+    pub decoupled_weight_decay: f32,
+    /// Training-input jitter: each mini-batch sees every feature plus
+    /// Gaussian noise of this many standard deviations of that feature over
+    /// the training set (0 = off). See the module doc.
+    pub input_noise: f32,
+    /// Seeds the initial weights, every epoch's shuffle and the jitter.
     pub seed: u64,
     /// [`Mlp::train`] limits and plateau rule (see the module doc).
     pub max_epochs: usize,
@@ -146,6 +195,8 @@ impl Default for MlpParams {
             epsilon: 1e-8,
             batch_size: 32,
             weight_decay: 1e-5,
+            decoupled_weight_decay: 1e-2,
+            input_noise: 0.2,
             seed: 0x5EED_2005,
             max_epochs: 2000,
             max_train_seconds: 2.0,
@@ -186,9 +237,19 @@ impl MlpParams {
         if self.batch_size == 0 {
             return bad("batch_size", 0.0, "must be at least 1");
         }
-        let wd = f64::from(self.weight_decay);
-        if !(wd.is_finite() && wd >= 0.0) {
-            return bad("weight_decay", wd, "must be finite and non-negative");
+        for (name, wd) in [
+            ("weight_decay", self.weight_decay),
+            ("decoupled_weight_decay", self.decoupled_weight_decay),
+        ] {
+            let wd = f64::from(wd);
+            if !(wd.is_finite() && wd >= 0.0) {
+                return bad(name, wd, "must be finite and non-negative");
+            }
+        }
+
+        let noise = f64::from(self.input_noise);
+        if !(noise.is_finite() && (0.0..=10.0).contains(&noise)) {
+            return bad("input_noise", noise, "must be in [0, 10]");
         }
         if !(self.max_train_seconds.is_finite() && self.max_train_seconds >= 0.0) {
             return bad(
@@ -255,6 +316,8 @@ struct Prepared {
     x: Vec<f32>,
     target: Vec<f32>,
     weight: Vec<f32>,
+    /// Jitter standard deviation per feature (`input_noise` · its spread).
+    noise_sd: Vec<f32>,
 }
 
 impl Mlp {
@@ -535,6 +598,19 @@ impl Mlp {
                 n as f32 / (2.0 * n_out as f32),
             )
         };
+        let k = f64::from(self.params.input_noise);
+        d.noise_sd = (0..f_n)
+            .map(|f| {
+                let col = &d.x[f * n..(f + 1) * n];
+                let mean = col.iter().map(|&v| f64::from(v)).sum::<f64>() / n.max(1) as f64;
+                let var = col
+                    .iter()
+                    .map(|&v| (f64::from(v) - mean).powi(2))
+                    .sum::<f64>()
+                    / n.max(1) as f64;
+                (k * var.sqrt()) as f32
+            })
+            .collect();
         d.target = set.y.iter().map(|&y| f32::from(y != 0)).collect();
         d.weight = set
             .y
@@ -582,6 +658,23 @@ impl Mlp {
             let src = &data.x[f * data.n..(f + 1) * data.n];
             for (dst, &i) in xb[f * b..(f + 1) * b].iter_mut().zip(idx) {
                 *dst = src[i as usize];
+            }
+        }
+        if self.params.input_noise > 0.0 {
+            // One stream per (epoch, batch position): reproducible, and a
+            // sample sees new noise every epoch.
+            let mut rng = Pcg64::seed_from_u64(
+                self.params.seed
+                    ^ t.epoch.wrapping_mul(0xD1B5_4A32_D192_ED03)
+                    ^ (end as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
+            for f in 0..f_n {
+                let sd = data.noise_sd[f];
+                if sd > 0.0 {
+                    for v in &mut xb[f * b..(f + 1) * b] {
+                        *v += sd * standard_normal(&mut rng);
+                    }
+                }
             }
         }
         let tb: Vec<f32> = idx.iter().map(|&i| data.target[i as usize]).collect();
@@ -647,6 +740,7 @@ impl Mlp {
                 grad[i] += wd * self.theta[i];
             }
         }
+        let dwd = self.params.decoupled_weight_decay;
         let norm = grad
             .iter()
             .map(|&g| f64::from(g) * f64::from(g))
@@ -680,6 +774,22 @@ impl Mlp {
             *v = b2 * *v + (1.0 - b2) * g * g;
             *w -= step * *m / (v.sqrt() + eps);
             blown |= w.is_nan() || w.abs() >= TRAIN_WEIGHT_LIMIT;
+        }
+        // Suspended once a divergence has damped the step size: the
+        // configured step was too large for this set, so a decay tied to it
+        // means nothing, and it would keep a saturated net from diverging
+        // visibly (and so from being damped further).
+        if dwd > 0.0 && t.lr_scale >= 1.0 {
+            // Decoupled from the gradient (AdamW): Adam's per-parameter
+            // normalisation would otherwise turn an L2 gradient term into a
+            // decay whose strength depends on each weight's data gradient.
+            // Proportional to the step size (PyTorch's AdamW), at most
+            // MAX_DECAY_PER_STEP.
+            let keep = 1.0 - (p.learning_rate * dwd).min(MAX_DECAY_PER_STEP);
+            let w2_start = h_n * f_n + h_n;
+            for i in (0..h_n * f_n).chain(w2_start..w2_start + h_n) {
+                self.theta[i] *= keep;
+            }
         }
         t.current_error = None;
         if blown {
@@ -890,6 +1000,14 @@ fn fingerprint(set: &TrainingSet) -> u64 {
     mix(2, set.len() as u64);
     h.iter()
         .fold(0, |acc, &v| (acc ^ v).wrapping_mul(K).rotate_left(31))
+}
+
+/// One N(0, 1) draw (Box–Muller; the second value is discarded for
+/// simplicity, the cost is negligible next to the forward pass).
+fn standard_normal(rng: &mut Pcg64) -> f32 {
+    let u1: f32 = 1.0 - rng.random::<f32>(); // (0, 1]: ln is finite
+    let u2: f32 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// Sum with 8 independent partial sums: vectorises, where a sequential f32
