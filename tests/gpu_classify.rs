@@ -171,7 +171,7 @@ fn check(
         "{label}: {:?} {:?}, max |gpu - cpu| = {max:.3e} (voxel {at}), dispatch {:.2} ms",
         out.path,
         options.format,
-        out.timing.dispatch_s.unwrap_or(f64::NAN) * 1e3
+        out.timing.dispatch_gpu_s.unwrap_or(f64::NAN) * 1e3
     );
     assert!(
         max <= tol,
@@ -796,4 +796,61 @@ fn cli_classify_on_the_gpu_matches_cpu() {
         .fold(0.0f32, f32::max);
     eprintln!("cli: max |gpu - cpu| = {max:.3e} over {} values", g.len());
     assert!(max <= TOL_R32F, "cli gpu vs cpu: {max:e}");
+}
+
+/// GPU time may exceed the wall time it lies within only through the two
+/// clocks disagreeing: timestampPeriod is nominal (1% covers any real
+/// oscillator's drift many times over) and each timestamp is quantised to one
+/// tick (a few per step; 0.1 ms covers it).
+const GPU_WITHIN_WALL_REL: f64 = 0.01;
+const GPU_WITHIN_WALL_ABS_S: f64 = 1e-4;
+
+/// Upload, dispatch and readback each report GPU timestamp seconds
+/// (lavapipe has timestamps) that are positive and within the wall time.
+#[test]
+fn timing_reports_gpu_timestamps_within_wall_time() {
+    let ctx = context();
+    let has_timestamps = ctx.adapter().timestamp_valid_bits > 0;
+    if std::env::var_os("VOLPAINT_REAL_GPU").is_none() {
+        assert!(has_timestamps, "lavapipe reports timestamps");
+    }
+    let mut gpu = GpuClassifier::new(&ctx);
+    let volume = volume_u16([37, 23, 11], [1.0, 1.0, 1.0], 40);
+    let wall_upload_s = {
+        let start = std::time::Instant::now();
+        let reported = gpu.upload(&volume).unwrap();
+        let outer = start.elapsed().as_secs_f64();
+        assert!(reported > 0.0 && reported <= outer, "{reported} vs {outer}");
+        reported
+    };
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
+    let net = mlp(11, 8, 2.0, 41);
+    let out = gpu
+        .classify(
+            &net,
+            &spec,
+            &options(CertaintyFormat::R32Float, WeightSource::Auto),
+        )
+        .unwrap();
+    let t = out.timing;
+    eprintln!("{t:?}");
+    assert_eq!(t.upload_wall_s, wall_upload_s);
+    for (what, gpu_s, wall_s) in [
+        ("upload", t.upload_gpu_s, t.upload_wall_s),
+        ("dispatch", t.dispatch_gpu_s, t.dispatch_wall_s),
+        ("readback", t.readback_gpu_s, t.readback_wall_s),
+    ] {
+        assert!(wall_s > 0.0, "{what}: {t:?}");
+        match gpu_s {
+            None => assert!(!has_timestamps, "{what}: no GPU time: {t:?}"),
+            Some(gpu_s) => {
+                assert!(gpu_s > 0.0, "{what}: {t:?}");
+                assert!(
+                    gpu_s <= wall_s * (1.0 + GPU_WITHIN_WALL_REL) + GPU_WITHIN_WALL_ABS_S,
+                    "{what}: GPU time above wall time: {t:?}"
+                );
+            }
+        }
+    }
+    finish(ctx, gpu);
 }

@@ -426,6 +426,64 @@ fn synchronization_validation_reports_a_missing_barrier() {
     );
 }
 
+/// GPU time may exceed the wall time it lies within only through the two
+/// clocks disagreeing: timestampPeriod is nominal (1% covers any real
+/// oscillator's drift many times over) and each timestamp is quantised to one
+/// tick (≤ 2 ticks per slab, a few µs here at most; 0.1 ms covers it).
+const GPU_WITHIN_WALL_REL: f64 = 0.01;
+const GPU_WITHIN_WALL_ABS_S: f64 = 1e-4;
+
+/// Staged image transfers report GPU timestamp seconds next to their wall
+/// time: present wherever the queue has timestamps (lavapipe does), positive,
+/// and not above the wall time of the call; one slab and many.
+#[test]
+fn staged_transfers_time_with_gpu_timestamps() {
+    let ctx = context();
+    let has_timestamps = ctx.adapter().timestamp_valid_bits > 0;
+    if std::env::var_os("VOLPAINT_REAL_GPU").is_none() {
+        assert!(has_timestamps, "lavapipe reports timestamps");
+    }
+    let dims = [181, 217, 3];
+    let data = random_bytes(voxel_count(dims) * 2, 77);
+    // 1000 bytes: two rows per slab, 327 slabs; the default: one slab.
+    for staging_bytes in [1000, DEFAULT_STAGING_BYTES] {
+        let mut image = Image3d::new(
+            &ctx,
+            "timed transfer",
+            TexelFormat::R16Unorm,
+            dims,
+            vk::ImageUsageFlags::SAMPLED,
+        )
+        .expect("image");
+        let mut staging = Staging::new(&ctx, staging_bytes);
+        let up = staging
+            .upload_image_3d_timed(&mut image, &data)
+            .expect("upload");
+        let (back, down) = staging
+            .readback_image_3d_timed(&mut image)
+            .expect("readback");
+        assert!(back == data, "round trip with staging {staging_bytes}");
+        for (what, t) in [("upload", up), ("readback", down)] {
+            eprintln!("{what}, staging {staging_bytes} B: {t:?}");
+            assert!(t.wall_s > 0.0, "{what}: {t:?}");
+            match t.gpu_s {
+                None => assert!(!has_timestamps, "{what}: no GPU time: {t:?}"),
+                Some(gpu_s) => {
+                    assert!(has_timestamps, "{what}: GPU time without timestamps");
+                    assert!(gpu_s > 0.0, "{what}: {t:?}");
+                    assert!(
+                        gpu_s <= t.wall_s * (1.0 + GPU_WITHIN_WALL_REL) + GPU_WITHIN_WALL_ABS_S,
+                        "{what}: GPU time above wall time: {t:?}"
+                    );
+                }
+            }
+        }
+    }
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+}
+
 /// Not a pass/fail test: prints upload, dispatch and readback times for a
 /// 256³ volume. `cargo test --test gpu_context -- --ignored --nocapture`.
 #[test]
@@ -452,9 +510,9 @@ fn timing_256_cubed() {
     )
     .expect("image");
     let mut staging = Staging::new(&ctx, DEFAULT_STAGING_BYTES);
-    let start = std::time::Instant::now();
-    staging.upload_image_3d(&mut volume, &data).expect("upload");
-    let upload_s = start.elapsed().as_secs_f64();
+    let upload = staging
+        .upload_image_3d_timed(&mut volume, &data)
+        .expect("upload");
     let start = std::time::Instant::now();
     let (out, dispatch_ns) = run_copy_test(
         &ctx,
@@ -467,10 +525,11 @@ fn timing_256_cubed() {
     let total_s = start.elapsed().as_secs_f64();
     assert_eq!(out.len(), voxel_count(dims));
     eprintln!(
-        "256³ on {}: R16 upload (32 MiB) {:.3} s; copy_test dispatch {:.3} s (GPU timestamps); \
-         upload + dispatch + R32F readback (64 MiB) {:.3} s wall",
+        "256³ on {}: R16 upload (32 MiB) {:.3} s wall, {:?} s GPU timestamps; copy_test \
+         dispatch {:.3} s (GPU timestamps); upload + dispatch + R32F readback (64 MiB) {:.3} s wall",
         ctx.adapter().name,
-        upload_s,
+        upload.wall_s,
+        upload.gpu_s,
         dispatch_ns * 1e-9,
         total_s
     );

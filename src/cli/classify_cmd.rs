@@ -187,7 +187,7 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
                 let out = classifier.classify(&m.classifier, &spec, &options)?;
                 let dispatch = out
                     .timing
-                    .dispatch_s
+                    .dispatch_gpu_s
                     .map_or("n/a".to_string(), |s| format!("{s:.3} s"));
                 println!(
                     "material '{}' ({}): classified {} voxels in {:.3} s on the GPU ({:?}; dispatch {dispatch}, readback {:.3} s)",
@@ -196,7 +196,7 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
                     volume.voxel_count(),
                     t.elapsed().as_secs_f64(),
                     out.path,
-                    out.timing.readback_s
+                    out.timing.readback_wall_s
                 );
                 channels.push(out.values);
             }

@@ -40,9 +40,9 @@ pub struct BenchRow {
 }
 
 impl BenchRow {
-    /// Voxels per second of the GPU dispatch alone.
+    /// Voxels per second of the GPU dispatch alone (GPU timestamps).
     pub fn dispatch_voxels_per_s(&self) -> Option<f64> {
-        self.gpu.dispatch_s.map(|s| self.voxels as f64 / s)
+        self.gpu.dispatch_gpu_s.map(|s| self.voxels as f64 / s)
     }
 }
 
@@ -232,17 +232,24 @@ pub fn thread_time_s() -> f64 {
     ns as f64 * 1e-9
 }
 
-/// A plain-text table of `rows` (one line per case; times in seconds,
-/// "thr" = CPU time of all threads).
+/// A plain-text table of `rows` (one line per case; times in seconds).
+/// Upload, dispatch and readback appear twice: "gpu" from GPU timestamps
+/// (device time of the commands; "-" where the queue has none) and "wall"
+/// on the host clock around the whole step.
 pub fn format_rows(adapter: &str, rows: &[BenchRow]) -> String {
     let mut s = format!(
-        "{adapter}\n{:<30} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+        "{adapter}\n\
+         seconds; gpu = GPU timestamps, wall = host clock, thr = CPU time of all threads\n\
+         {:<30} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
         "model (GPU path)",
         "voxels",
-        "upload",
+        "up gpu",
+        "up wall",
         "setup",
-        "dispatch",
-        "readback",
+        "disp gpu",
+        "dispwall",
+        "rb gpu",
+        "rb wall",
         "Mvox/s",
         "GPU thr",
         "CPU s",
@@ -251,14 +258,18 @@ pub fn format_rows(adapter: &str, rows: &[BenchRow]) -> String {
     );
     for r in rows {
         let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+        let g = &r.gpu;
         s.push_str(&format!(
-            "{:<30} {:>9} {:>8.3} {:>8.3} {:>8} {:>8.3} {:>8} {:>8.3} {:>8} {:>8} {:>8}\n",
+            "{:<30} {:>9} {:>8} {:>8.3} {:>8.3} {:>8} {:>8.3} {:>8} {:>8.3} {:>8} {:>8.3} {:>8} {:>8} {:>8}\n",
             format!("{} ({:?})", r.name, r.path),
             r.voxels,
-            r.gpu.upload_s,
-            r.gpu.setup_s,
-            opt(r.gpu.dispatch_s),
-            r.gpu.readback_s,
+            opt(g.upload_gpu_s),
+            g.upload_wall_s,
+            g.setup_s,
+            opt(g.dispatch_gpu_s),
+            g.dispatch_wall_s,
+            opt(g.readback_gpu_s),
+            g.readback_wall_s,
             r.dispatch_voxels_per_s()
                 .map_or("-".to_string(), |v| format!("{:.1}", v * 1e-6)),
             r.gpu_thread_s,

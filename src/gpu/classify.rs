@@ -44,7 +44,8 @@ use super::gpu_data::{
 };
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
-    GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
+    GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, TransferTiming,
+    DEFAULT_STAGING_BYTES,
 };
 use crate::classify::mlp::Mlp;
 use crate::classify::model::AnyClassifier;
@@ -133,19 +134,28 @@ pub enum ShaderPath {
     SvmStorage,
 }
 
-/// Seconds spent per stage. `dispatch_s` comes from GPU timestamps around the
-/// dispatch; transfers are timed on the host around their (fenced)
-/// submissions, so they include the host-side copy into staging memory.
+/// Seconds spent per stage. `*_gpu_s` come from GPU timestamps (device
+/// clock, only the commands themselves) and are `None` where the queue family
+/// has no timestamps; `*_wall_s` are host wall time around the whole step,
+/// including host-side copies and conversions and waiting on fences.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct GpuTiming {
-    /// Volume upload (of the last [`GpuClassifier::upload`]).
-    pub upload_s: f64,
+    /// Volume upload (of the last [`GpuClassifier::upload`]), including
+    /// conversion to the texel format.
+    pub upload_wall_s: f64,
+    /// The upload's copy commands, summed over staging slabs.
+    pub upload_gpu_s: Option<f64>,
     /// Model buffers, descriptor set and pipeline creation (host wall time).
     pub setup_s: f64,
-    /// The classify dispatch; `None` where the queue has no timestamps.
-    pub dispatch_s: Option<f64>,
-    /// Certainty image readback and conversion to f32.
-    pub readback_s: f64,
+    /// The classify submission (barriers and dispatches), waited on.
+    pub dispatch_wall_s: f64,
+    /// The classify dispatches.
+    pub dispatch_gpu_s: Option<f64>,
+    /// Certainty image readback and conversion to f32 (0 when the
+    /// certainty stays on the GPU).
+    pub readback_wall_s: f64,
+    /// The readback's copy commands, summed over staging slabs.
+    pub readback_gpu_s: Option<f64>,
 }
 
 /// A certainty volume read back from the GPU.
@@ -183,7 +193,7 @@ pub struct GpuClassifier {
     ctx: Arc<GpuContext>,
     staging: Staging,
     volume: Option<GpuVolume>,
-    upload_s: f64,
+    upload: TransferTiming,
 }
 
 impl std::fmt::Debug for GpuClassifier {
@@ -201,7 +211,7 @@ impl GpuClassifier {
             ctx: Arc::clone(ctx),
             staging: Staging::new(ctx, DEFAULT_STAGING_BYTES),
             volume: None,
-            upload_s: 0.0,
+            upload: TransferTiming::default(),
         }
     }
 
@@ -209,7 +219,8 @@ impl GpuClassifier {
         &self.ctx
     }
 
-    /// Uploads `volume` (replacing any earlier one); returns the seconds taken.
+    /// Uploads `volume` (replacing any earlier one); returns the wall seconds
+    /// taken (GPU seconds are in each result's [`GpuTiming`]).
     pub fn upload(&mut self, volume: &Volume) -> Result<f64, GpuClassifyError> {
         let start = Instant::now();
         let dims = volume.dims();
@@ -271,7 +282,7 @@ impl GpuClassifier {
             dims_u32,
             vk::ImageUsageFlags::SAMPLED,
         )?;
-        self.staging.upload_image_3d(&mut image, &bytes)?;
+        let transfer = self.staging.upload_image_3d_timed(&mut image, &bytes)?;
         self.volume = Some(GpuVolume {
             image,
             dims,
@@ -282,8 +293,11 @@ impl GpuClassifier {
             decode_offset: offset,
             decode_round: round,
         });
-        self.upload_s = start.elapsed().as_secs_f64();
-        Ok(self.upload_s)
+        self.upload = TransferTiming {
+            wall_s: start.elapsed().as_secs_f64(),
+            gpu_s: transfer.gpu_s,
+        };
+        Ok(self.upload.wall_s)
     }
 
     /// Classifies the uploaded volume and reads the certainty back as f32.
@@ -295,7 +309,7 @@ impl GpuClassifier {
     ) -> Result<GpuCertainty, GpuClassifyError> {
         let mut out = self.classify_to_image(classifier, spec, options)?;
         let start = Instant::now();
-        let bytes = self.staging.readback_image_3d(&mut out.image)?;
+        let (bytes, transfer) = self.staging.readback_image_3d_timed(&mut out.image)?;
         let values = match options.format {
             CertaintyFormat::R16Unorm => bytes
                 .chunks_exact(2)
@@ -306,7 +320,8 @@ impl GpuClassifier {
                 .map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
                 .collect(),
         };
-        out.timing.readback_s = start.elapsed().as_secs_f64();
+        out.timing.readback_wall_s = start.elapsed().as_secs_f64();
+        out.timing.readback_gpu_s = transfer.gpu_s;
         Ok(GpuCertainty {
             values,
             path: out.path,
@@ -464,12 +479,10 @@ impl GpuClassifier {
             }
             sets.push(pipeline.create_set(&resources)?);
         }
-        let timestamps = match Timestamps::new(&self.ctx, "classify timestamps", 2) {
-            Ok(t) => Some(t),
-            Err(GpuError::TimestampsUnsupported { .. }) => None,
-            Err(e) => return Err(e.into()),
-        };
+        let timestamps = Timestamps::new_if_supported(&self.ctx, "classify timestamps", 2)?;
         let setup_s = setup_start.elapsed().as_secs_f64();
+
+        let dispatch_start = Instant::now();
 
         let groups = workgroup_count(dims_u32, options.local_size);
         self.ctx.submit_one_shot("classify dispatch", |cmd| {
@@ -495,11 +508,9 @@ impl GpuClassifier {
             }
             Ok::<_, GpuError>(())
         })??;
-        let dispatch_s = match &timestamps {
-            Some(t) => {
-                let ns = t.read_ns()?;
-                Some((ns[1] - ns[0]) * 1e-9)
-            }
+        let dispatch_wall_s = dispatch_start.elapsed().as_secs_f64();
+        let dispatch_gpu_s = match &timestamps {
+            Some(t) => Some(t.elapsed_s(0, 1)?),
             None => None,
         };
         // Buffers and pipeline are dropped here, after the fenced submission.
@@ -507,10 +518,13 @@ impl GpuClassifier {
             image: out,
             path: model.path,
             timing: GpuTiming {
-                upload_s: self.upload_s,
+                upload_wall_s: self.upload.wall_s,
+                upload_gpu_s: self.upload.gpu_s,
                 setup_s,
-                dispatch_s,
-                readback_s: 0.0,
+                dispatch_wall_s,
+                dispatch_gpu_s,
+                readback_wall_s: 0.0,
+                readback_gpu_s: None,
             },
         })
     }

@@ -7,6 +7,7 @@
 //! [`Image3d`] carries (its most recent layout, stage and access).
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use ash::vk;
 use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
@@ -553,6 +554,66 @@ impl Slab {
     }
 }
 
+/// How long one staged transfer took.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TransferTiming {
+    /// Host wall time of the whole call: staging copies, submissions and
+    /// fence waits.
+    pub wall_s: f64,
+    /// Device time of the transfer commands from GPU timestamps, summed over
+    /// the slabs (each slab's command buffer is bracketed, so the host's work
+    /// between slabs is not counted); `None` where the queue family has no
+    /// timestamps (timestampValidBits = 0) and only `wall_s` is known.
+    pub gpu_s: Option<f64>,
+}
+
+/// Brackets each slab's command buffer with two timestamps and sums the
+/// durations. Does nothing where the queue has no timestamps.
+struct SlabTimer {
+    timestamps: Option<Timestamps>,
+    gpu_s: f64,
+}
+
+impl SlabTimer {
+    fn new(ctx: &Arc<GpuContext>, name: &str) -> Result<Self, GpuError> {
+        Ok(SlabTimer {
+            timestamps: Timestamps::new_if_supported(ctx, name, 2)?,
+            gpu_s: 0.0,
+        })
+    }
+
+    /// [`GpuContext::submit_one_shot`] with `record` between a TOP_OF_PIPE
+    /// and a BOTTOM_OF_PIPE timestamp (the latter waits for all of it).
+    fn submit(
+        &mut self,
+        ctx: &GpuContext,
+        label: &str,
+        record: impl FnOnce(vk::CommandBuffer),
+    ) -> Result<(), GpuError> {
+        let Some(t) = &self.timestamps else {
+            return ctx.submit_one_shot(label, record);
+        };
+        ctx.submit_one_shot(label, |cmd| {
+            // Queries must be reset before each reuse; host reset
+            // (hostQueryReset) is not enabled, so reset in the command buffer.
+            t.cmd_reset(cmd);
+            t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
+            record(cmd);
+            t.cmd_write(cmd, vk::PipelineStageFlags::BOTTOM_OF_PIPE, 1);
+        })?;
+        // The fence has signalled, so the results are available at once.
+        self.gpu_s += t.elapsed_s(0, 1)?;
+        Ok(())
+    }
+
+    fn finish(self, start: Instant) -> TransferTiming {
+        TransferTiming {
+            wall_s: start.elapsed().as_secs_f64(),
+            gpu_s: self.timestamps.map(|_| self.gpu_s),
+        }
+    }
+}
+
 /// Host-visible buffers through which data moves to and from device-local
 /// resources, in pieces of at most `size_bytes`. Each piece is one waited-on
 /// submission, so the staging memory can be reused right away.
@@ -606,6 +667,16 @@ impl Staging {
     /// Uploads a whole image (`data` tightly packed, x fastest) and leaves it
     /// in [`ImageState::SHADER_READ`].
     pub fn upload_image_3d(&mut self, image: &mut Image3d, data: &[u8]) -> Result<(), GpuError> {
+        self.upload_image_3d_timed(image, data).map(|_| ())
+    }
+
+    /// [`Staging::upload_image_3d`], timed on the host and with GPU timestamps.
+    pub fn upload_image_3d_timed(
+        &mut self,
+        image: &mut Image3d,
+        data: &[u8],
+    ) -> Result<TransferTiming, GpuError> {
+        let start = Instant::now();
         if data.len() != image.byte_len() {
             return Err(GpuError::SizeMismatch {
                 what: format!("upload to image {:?}", image.name()),
@@ -619,13 +690,14 @@ impl Staging {
         let ctx = Arc::clone(&self.ctx);
         let slabs = plan_slabs(dims, texel, self.size_bytes);
         let count = slabs.len();
+        let mut timer = SlabTimer::new(&ctx, "upload timestamps")?;
         for (i, slab) in slabs.into_iter().enumerate() {
             let range = slab.byte_range(dims, texel);
             let staging = self.buffer(true, row_bytes)?;
             staging.write(0, &data[range])?;
             let staging_raw = staging.raw();
             let label = format!("upload {} slab {}/{}", image.name(), i + 1, count);
-            ctx.submit_one_shot(&label, |cmd| {
+            timer.submit(&ctx, &label, |cmd| {
                 // The first barrier changes the layout; later ones order the
                 // slab copies after each other (write-after-write on the image).
                 image.cmd_transition(cmd, ImageState::TRANSFER_DST);
@@ -644,13 +716,23 @@ impl Staging {
                 }
             })?;
         }
-        Ok(())
+        Ok(timer.finish(start))
     }
 
     /// Reads a whole image back (tightly packed, x fastest). Afterwards the
     /// image is back in the layout it had (so descriptors stay valid), unless
     /// it had none yet (UNDEFINED), in which case it stays a transfer source.
     pub fn readback_image_3d(&mut self, image: &mut Image3d) -> Result<Vec<u8>, GpuError> {
+        self.readback_image_3d_timed(image).map(|(bytes, _)| bytes)
+    }
+
+    /// [`Staging::readback_image_3d`], timed on the host and with GPU
+    /// timestamps.
+    pub fn readback_image_3d_timed(
+        &mut self,
+        image: &mut Image3d,
+    ) -> Result<(Vec<u8>, TransferTiming), GpuError> {
+        let start = Instant::now();
         let restore = image.state();
         let dims = image.dims();
         let texel = image.format().bytes_per_texel();
@@ -659,12 +741,13 @@ impl Staging {
         let ctx = Arc::clone(&self.ctx);
         let slabs = plan_slabs(dims, texel, self.size_bytes);
         let count = slabs.len();
+        let mut timer = SlabTimer::new(&ctx, "readback timestamps")?;
         for (i, slab) in slabs.into_iter().enumerate() {
             let range = slab.byte_range(dims, texel);
             let staging = self.buffer(false, row_bytes)?;
             let staging_raw = staging.raw();
             let label = format!("readback {} slab {}/{}", image.name(), i + 1, count);
-            ctx.submit_one_shot(&label, |cmd| {
+            timer.submit(&ctx, &label, |cmd| {
                 image.cmd_transition(cmd, ImageState::TRANSFER_SRC);
                 unsafe {
                     // SAFETY: region lies within both the image and the buffer.
@@ -687,7 +770,7 @@ impl Staging {
             })?;
             out[range.clone()].copy_from_slice(&mapped[..range.len()]);
         }
-        Ok(out)
+        Ok((out, timer.finish(start)))
     }
 
     /// Uploads `data` into `dst` at `offset_bytes` and makes it readable by
@@ -875,6 +958,20 @@ impl Timestamps {
         })
     }
 
+    /// [`Timestamps::new`], or `None` where the queue family has no
+    /// timestamps (callers then fall back to host timing).
+    pub fn new_if_supported(
+        ctx: &Arc<GpuContext>,
+        name: &str,
+        count: u32,
+    ) -> Result<Option<Self>, GpuError> {
+        match Timestamps::new(ctx, name, count) {
+            Ok(t) => Ok(Some(t)),
+            Err(GpuError::TimestampsUnsupported { .. }) => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
     /// Resets all slots; record before the first `cmd_write` in a submission.
     pub fn cmd_reset(&self, cmd: vk::CommandBuffer) {
         // SAFETY: cmd is recording; the range is the whole pool.
@@ -910,14 +1007,38 @@ impl Timestamps {
             )
         }
         .map_err(vk_err("vkGetQueryPoolResults"))?;
+        let mask = self.valid_mask();
+        let period = f64::from(self.ctx.adapter().timestamp_period_ns);
+        Ok(ticks.iter().map(|t| (t & mask) as f64 * period).collect())
+    }
+
+    /// Seconds from slot `from` to slot `to` (after the submission that
+    /// wrote both completed). Wraps modulo the valid bits, so a counter that
+    /// overflowed in between still gives the right duration.
+    pub fn elapsed_s(&self, from: u32, to: u32) -> Result<f64, GpuError> {
+        let mut ticks = vec![0u64; self.count as usize];
+        // SAFETY: the buffer matches count 64-bit results.
+        unsafe {
+            self.ctx.device().get_query_pool_results(
+                self.pool,
+                0,
+                &mut ticks,
+                vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+            )
+        }
+        .map_err(vk_err("vkGetQueryPoolResults"))?;
+        let tick = |i: u32| ticks[i.min(self.count - 1) as usize];
+        let delta = tick(to).wrapping_sub(tick(from)) & self.valid_mask();
+        Ok(delta as f64 * f64::from(self.ctx.adapter().timestamp_period_ns) * 1e-9)
+    }
+
+    fn valid_mask(&self) -> u64 {
         let bits = self.ctx.adapter().timestamp_valid_bits;
-        let mask = if bits >= 64 {
+        if bits >= 64 {
             u64::MAX
         } else {
             (1u64 << bits) - 1
-        };
-        let period = f64::from(self.ctx.adapter().timestamp_period_ns);
-        Ok(ticks.iter().map(|t| (t & mask) as f64 * period).collect())
+        }
     }
 }
 

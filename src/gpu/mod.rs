@@ -26,7 +26,8 @@ pub use classify::{
 };
 pub use context::{AdapterInfo, GpuContext, GpuError, GpuOptions, ValidationLog, ADAPTER_ENV};
 pub use memory::{
-    Buffer, Image3d, ImageState, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
+    Buffer, Image3d, ImageState, Staging, TexelFormat, Timestamps, TransferTiming,
+    DEFAULT_STAGING_BYTES,
 };
 pub use pipeline::{workgroup_count, BindingKind, ComputePipeline, Descriptor};
 pub use shaders::Spirv;
