@@ -525,11 +525,11 @@ fn timing_256_cubed() {
     let total_s = start.elapsed().as_secs_f64();
     assert_eq!(out.len(), voxel_count(dims));
     eprintln!(
-        "256³ on {}: R16 upload (32 MiB) {:.3} s wall, {:?} s GPU timestamps; copy_test \
+        "256³ on {}: R16 upload (32 MiB) {:.3} s wall, {:.3} s GPU timestamps; copy_test \
          dispatch {:.3} s (GPU timestamps); upload + dispatch + R32F readback (64 MiB) {:.3} s wall",
         ctx.adapter().name,
         upload.wall_s,
-        upload.gpu_s,
+        upload.gpu_s.unwrap_or(f64::NAN),
         dispatch_ns * 1e-9,
         total_s
     );

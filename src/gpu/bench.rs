@@ -232,49 +232,51 @@ pub fn thread_time_s() -> f64 {
     ns as f64 * 1e-9
 }
 
-/// A plain-text table of `rows` (one line per case; times in seconds).
-/// Upload, dispatch and readback appear twice: "gpu" from GPU timestamps
-/// (device time of the commands; "-" where the queue has none) and "wall"
-/// on the host clock around the whole step.
+/// A plain-text table of `rows` (one line per case). Times are in
+/// milliseconds (uploads and readbacks of a 128³ volume take well under
+/// 1 ms on a GPU). Upload, dispatch and readback appear twice: "gpu" from GPU
+/// timestamps (device time of the commands; "-" where the queue has none)
+/// and "wall" on the host clock around the whole step.
 pub fn format_rows(adapter: &str, rows: &[BenchRow]) -> String {
     let mut s = format!(
         "{adapter}\n\
-         seconds; gpu = GPU timestamps, wall = host clock, thr = CPU time of all threads\n\
-         {:<30} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}\n",
+         milliseconds; gpu = GPU timestamps, wall = host clock, thr = CPU time of all threads\n\
+         {:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>9} {:>9} {:>8}\n",
         "model (GPU path)",
         "voxels",
         "up gpu",
         "up wall",
         "setup",
         "disp gpu",
-        "dispwall",
+        "disp wall",
         "rb gpu",
         "rb wall",
         "Mvox/s",
         "GPU thr",
-        "CPU s",
+        "CPU",
         "CPU thr",
         "max diff"
     );
+    let ms = |v: f64| format!("{:.3}", v * 1e3);
+    let opt_ms = |v: Option<f64>| v.map_or("-".to_string(), ms);
     for r in rows {
-        let opt = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
         let g = &r.gpu;
         s.push_str(&format!(
-            "{:<30} {:>9} {:>8} {:>8.3} {:>8.3} {:>8} {:>8.3} {:>8} {:>8.3} {:>8} {:>8.3} {:>8} {:>8} {:>8}\n",
+            "{:<30} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>9} {:>9} {:>9} {:>8}\n",
             format!("{} ({:?})", r.name, r.path),
             r.voxels,
-            opt(g.upload_gpu_s),
-            g.upload_wall_s,
-            g.setup_s,
-            opt(g.dispatch_gpu_s),
-            g.dispatch_wall_s,
-            opt(g.readback_gpu_s),
-            g.readback_wall_s,
+            opt_ms(g.upload_gpu_s),
+            ms(g.upload_wall_s),
+            ms(g.setup_s),
+            opt_ms(g.dispatch_gpu_s),
+            ms(g.dispatch_wall_s),
+            opt_ms(g.readback_gpu_s),
+            ms(g.readback_wall_s),
             r.dispatch_voxels_per_s()
                 .map_or("-".to_string(), |v| format!("{:.1}", v * 1e-6)),
-            r.gpu_thread_s,
-            opt(r.cpu_s),
-            opt(r.cpu_thread_s),
+            ms(r.gpu_thread_s),
+            opt_ms(r.cpu_s),
+            opt_ms(r.cpu_thread_s),
             r.max_abs_diff
                 .map_or("-".to_string(), |d| format!("{d:.1e}")),
         ));
