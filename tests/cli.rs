@@ -50,12 +50,12 @@ fn dice_of(stdout: &str) -> f64 {
 fn phantom_train_classify_info_round_trip() {
     let dir = tempfile::tempdir().unwrap();
     let ph = dir.path().join("ph");
-    ok(&["phantom", "--out", s(&ph), "--size", "64"]);
+    ok(&["phantom", "--out", s(&ph), "--size", "128"]);
     let volume = ph.join("phantom.nii.gz");
     let labels = ph.join("labels.nii.gz");
     let truth = ph.join("truth.nii.gz");
     let info = ok(&["info", s(&volume)]);
-    assert!(info.contains("64 x 64 x 64"), "{info}");
+    assert!(info.contains("128 x 128 x 128"), "{info}");
 
     for kind in ["mlp", "svm"] {
         let model = dir.path().join(format!("{kind}.json"));
@@ -99,9 +99,10 @@ fn phantom_train_classify_info_round_trip() {
             "1",
         ]);
         let d = dice_of(&out);
-        // The 64³ phantom is coarse; the 128³ demo and tests/phantom_learners.rs hold the
-        // stricter bound. 0.8 is far above what a wrong pipeline (~0.3-0.6) reaches.
-        assert!(d > 0.8, "{kind}: Dice {d} on the small phantom");
+        // The default phantom: the best single intensity interval reaches
+        // ~0.76 here and the learners ~0.89 (MLP) / ~0.95 (SVM); 0.85 demands
+        // a clear win over any 1-D transfer function through the whole CLI.
+        assert!(d > 0.85, "{kind}: Dice {d} on the default phantom");
         assert!(cert.exists());
     }
 

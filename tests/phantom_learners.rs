@@ -13,7 +13,7 @@ use volpaint::volume::phantom::{generate, PhantomParams, Tissue};
 
 fn check(rgb: bool) {
     let ph = generate(&PhantomParams {
-        size: 96,
+        size: 128,
         rgb,
         ..PhantomParams::default()
     })

@@ -13,7 +13,7 @@
 //! | lesion     | 2     | 160         | (170, 110, 105) | uniform blob, overlaps brain and skull |
 //! | brain      | 1     | 105         | (200, 150, 140) | strong smooth-noise texture, inside |
 //! | skull      | 3     | 215         | (225, 215, 190) | thin bright shell of varying width  |
-//! | scalp      | 4     | 105         | (200, 165, 125) | same mean as brain, little texture  |
+//! | scalp      | 4     | 105         | (200, 165, 125) | same mean as brain, voxel speckle   |
 //! | background | 0     | 12          | (35, 50, 95)    | air (scalar) / blue gel (RGB)       |
 //!
 //! Brain and scalp have the same mean intensity (and the same red channel),
@@ -360,7 +360,12 @@ impl Anatomy {
         let f_brain = self.inside(sd_brain);
         let f_lesion = self.inside(sd_lesion).min(f_brain);
         let tex = |f: f32, t: &dyn Fn() -> f32| if f > 0.0 { t() } else { 1.0 };
-        let t_scalp = tex(f_scalp, &|| 1.0 + 0.06 * self.noise(SALT_SCALP_TEX, q, 5.0));
+        // Scalp: fat and muscle below the resolution, i.e. a speckle that is
+        // independent from voxel to voxel (σ 20 % of the mean), unlike the
+        // brain's smooth texture: same mean, different neighbourhood.
+        let t_scalp = tex(f_scalp, &|| {
+            1.0 + 0.2 * gaussian(self.seed ^ SALT_SCALP_TEX, index)
+        });
         let t_skull = tex(f_skull, &|| {
             1.0 + 0.08 * self.noise(SALT_SKULL_TEX, q, 12.0)
         });
