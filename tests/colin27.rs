@@ -34,10 +34,18 @@ use volpaint::volume::{nifti, Volume};
 
 fn fetch() -> Option<PathBuf> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let out = Command::new("bash")
+    let out = match Command::new("bash")
         .arg(root.join("tools/fetch_colin27.sh"))
         .output()
-        .ok()?;
+    {
+        Ok(out) => out,
+        Err(e) => {
+            eprintln!(
+                "\n\n**** SKIPPING Colin27 test: cannot run tools/fetch_colin27.sh: {e} ****\n\n"
+            );
+            return None;
+        }
+    };
     if !out.status.success() {
         eprintln!(
             "\n\n**** SKIPPING Colin27 test: tools/fetch_colin27.sh failed: {} ****\n\n",
