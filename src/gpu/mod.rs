@@ -25,3 +25,11 @@ pub use memory::{
 };
 pub use pipeline::{workgroup_count, BindingKind, ComputePipeline, Descriptor};
 pub use shaders::Spirv;
+
+// Ray casting (graphics pipeline, offscreen).
+pub mod camera;
+pub mod raycast;
+pub use camera::{CameraError, OrbitCamera};
+pub use raycast::{
+    CuttingPlane, Frame, FrameDiff, Material, RayCaster, RenderError, RenderSettings, Shading,
+};

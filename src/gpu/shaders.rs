@@ -73,3 +73,33 @@ pub static ALL: &[&Spirv] = &[
     &CLASSIFY_MLP_STORAGE,
     &CLASSIFY_SVM,
 ];
+
+embed_spirv!(
+    /// Ray caster: full-screen triangle (see [`super::raycast`]).
+    RAYCAST_VERT,
+    "raycast.vert"
+);
+
+embed_spirv!(
+    /// Ray caster, preclassified: samples certainty images.
+    RAYCAST_PRE,
+    "raycast_pre.frag"
+);
+
+embed_spirv!(
+    /// Ray caster, postclassified; MLP weights in push constants.
+    RAYCAST_POST_PUSH,
+    "raycast_post_push.frag"
+);
+
+embed_spirv!(
+    /// Ray caster, postclassified; MLP weights in a uniform block.
+    RAYCAST_POST_UNIFORM,
+    "raycast_post_uniform.frag"
+);
+
+embed_spirv!(
+    /// Ray caster, postclassified; MLP weights in a storage buffer.
+    RAYCAST_POST_STORAGE,
+    "raycast_post_storage.frag"
+);

@@ -1,0 +1,302 @@
+// Body of the raycast_*.frag shaders: one ray per fragment through the
+// volume's physical box [0, box_mm], front-to-back compositing with opacity
+// correction for the step length, early ray termination, up to 3 cutting
+// planes, up to 4 materials, Blinn-Phong shading with a head light.
+//
+// The includer defines MODE_PRE (certainty images from the compute pass,
+// bindings 2-5) or MODE_POST (features + MLP per sample; bindings 2 and 3,
+// plus WEIGHTS_PUSH, WEIGHTS_UNIFORM or WEIGHTS_STORAGE).
+//
+// Texture coordinates: tc = p / box_mm, so voxel i's centre sits at
+// (i + 0.5) / n, and the volume sampler is trilinear, clamp-to-edge.
+#ifndef VOLPAINT_RAYCAST_MAIN_GLSL
+#define VOLPAINT_RAYCAST_MAIN_GLSL
+
+layout(location = 0) in vec2 v_ndc;
+layout(location = 0) out vec4 o_colour; // premultiplied alpha
+
+const int MAX_MATERIALS = 4;
+const int MAX_PLANES = 3;
+
+// Mirrored by gpu::raycast::RenderParams.
+layout(std140, set = 0, binding = 1) uniform RenderParams {
+    mat4 world_from_clip;   // inverse of projection * view (Vulkan clip space, y down)
+    vec4 eye_mm;            // xyz: eye; w: step length in mm
+    vec4 box_mm;            // xyz: box size (spacing * dims); w: reference step in mm
+    vec4 texel_size;        // xyz: 1 / dims; w: early-termination opacity
+    vec4 light;             // ambient, diffuse, specular, shininess
+    vec4 luminance;         // xyz: channel weights of the shading gradient; w: 1 = shade
+    vec4 planes[MAX_PLANES];            // keep p where dot(xyz, p) + w >= 0
+    vec4 material_colour[MAX_MATERIALS]; // rgb; a: maximum opacity
+    vec4 material_ramp[MAX_MATERIALS];   // x: lo; y: 1 / (hi - lo); z: 1 = enabled
+    ivec4 counts;           // x: planes; y: materials; z: max steps; w: 1 = colour from data
+    ivec4 weight_base;      // POST: first weight of material m
+} u_render;
+
+#if defined(MODE_POST)
+
+#include "features.glsl"
+
+#if defined(WEIGHTS_PUSH)
+// Mirrored by gpu::gpu_data::MlpPushWeights (one material only).
+layout(push_constant) uniform MlpPushWeights {
+    float w[32];
+} pc;
+float raw_weight(int i) { return pc.w[i]; }
+#elif defined(WEIGHTS_UNIFORM)
+// Same block as classify_mlp_uniform.comp (gpu::gpu_data::MLP_UNIFORM_VEC4S).
+layout(std140, set = 0, binding = 3) uniform MlpUniformWeights {
+    vec4 w[1024];
+} u_weights;
+float raw_weight(int i) { return u_weights.w[i >> 2][i & 3]; }
+#elif defined(WEIGHTS_STORAGE)
+layout(std430, set = 0, binding = 3) readonly restrict buffer MlpStorageWeights {
+    float w[];
+} s_weights;
+float raw_weight(int i) { return s_weights.w[i]; }
+#else
+#error "define WEIGHTS_PUSH, WEIGHTS_UNIFORM or WEIGHTS_STORAGE"
+#endif
+
+// Materials' nets are concatenated; mlp.glsl indexes from 0.
+int g_weight_base = 0;
+float mlp_weight(int i) { return raw_weight(g_weight_base + i); }
+
+#include "mlp.glsl"
+
+// Normalised channels of an interpolated texel. No rounding: between voxel
+// centres the decoded value is not an integer.
+vec4 normalise_texel(vec4 texel) {
+    vec4 n = vec4(0.0);
+    for (int c = 0; c < CHANNELS; ++c) {
+        float raw = texel[c] * u_features.decode.x + u_features.decode.y;
+        n[c] = normalise(raw, c);
+    }
+    return n;
+}
+
+#elif defined(MODE_PRE)
+
+layout(set = 0, binding = 0) uniform sampler3D u_volume;
+// One binding per material (constant indices: no descriptor-indexing feature
+// needed). Unused slots repeat the first image.
+layout(set = 0, binding = 2) uniform sampler3D u_certainty0;
+layout(set = 0, binding = 3) uniform sampler3D u_certainty1;
+layout(set = 0, binding = 4) uniform sampler3D u_certainty2;
+layout(set = 0, binding = 5) uniform sampler3D u_certainty3;
+
+float certainty(int m, vec3 tc) {
+    if (m == 0) {
+        return texture(u_certainty0, tc).r;
+    } else if (m == 1) {
+        return texture(u_certainty1, tc).r;
+    } else if (m == 2) {
+        return texture(u_certainty2, tc).r;
+    }
+    return texture(u_certainty3, tc).r;
+}
+
+#else
+#error "define MODE_PRE or MODE_POST"
+#endif
+
+// Material m's opacity for certainty c: the linear ramp from lo to hi,
+// scaled by the maximum opacity; 0 when the material is disabled.
+float ramp_opacity(int m, float c) {
+    vec4 ramp = u_render.material_ramp[m];
+    if (ramp.z == 0.0) {
+        return 0.0;
+    }
+    return clamp((c - ramp.x) * ramp.y, 0.0, 1.0) * u_render.material_colour[m].a;
+}
+
+// Blinn-Phong with the light at the eye: L = V = -dir, so H = -dir too.
+// Two-sided (|N.V|), since the gradient points either way across a boundary.
+vec3 shade(vec3 rgb, vec3 gradient, vec3 dir) {
+    if (u_render.luminance.w == 0.0) {
+        return rgb;
+    }
+    vec4 k = u_render.light;
+    float len = length(gradient);
+    // Homogeneous region: no normal, lit as if facing the light.
+    float ndv = len > 1e-6 ? abs(dot(gradient / len, dir)) : 1.0;
+    float lit = k.x + k.y * ndv;
+    float spec = k.z * pow(ndv, k.w);
+    return min(rgb * lit + vec3(spec), vec3(1.0));
+}
+
+// Shading gradient (per mm) from the six face neighbours' texels.
+vec3 shading_gradient(vec4 nb[6]) {
+    vec3 w = u_render.luminance.xyz;
+    vec3 spacing = u_render.box_mm.xyz * u_render.texel_size.xyz;
+    return vec3(dot(nb[1].xyz - nb[0].xyz, w) / (2.0 * spacing.x),
+                dot(nb[3].xyz - nb[2].xyz, w) / (2.0 * spacing.y),
+                dot(nb[5].xyz - nb[4].xyz, w) / (2.0 * spacing.z));
+}
+
+void fetch_neighbours(vec3 tc, out vec4 nb[6]) {
+    vec3 d = u_render.texel_size.xyz;
+    nb[0] = texture(u_volume, tc - vec3(d.x, 0.0, 0.0));
+    nb[1] = texture(u_volume, tc + vec3(d.x, 0.0, 0.0));
+    nb[2] = texture(u_volume, tc - vec3(0.0, d.y, 0.0));
+    nb[3] = texture(u_volume, tc + vec3(0.0, d.y, 0.0));
+    nb[4] = texture(u_volume, tc - vec3(0.0, 0.0, d.z));
+    nb[5] = texture(u_volume, tc + vec3(0.0, 0.0, d.z));
+}
+
+// Straight (not premultiplied) colour and opacity of the sample at tc:
+// materials combine as independent layers, alpha = 1 - prod(1 - a_m), colour
+// the opacity-weighted mean of the materials' colours.
+vec4 sample_rgba(vec3 tc, vec3 dir) {
+    int n_materials = min(u_render.counts.y, MAX_MATERIALS);
+    float transmit = 1.0;
+    float alpha_sum = 0.0;
+    vec3 colour_sum = vec3(0.0);
+#if defined(MODE_POST)
+    vec4 centre = texture(u_volume, tc);
+    vec4 nb[6];
+    fetch_neighbours(tc, nb);
+    float feat[MAX_FEATURES];
+    for (int k = 0; k < MAX_FEATURES; ++k) {
+        feat[k] = 0.0;
+    }
+    vec4 nc = normalise_texel(centre);
+    if (USE_VALUE != 0) {
+        for (int c = 0; c < CHANNELS; ++c) {
+            feat[c] = nc[c];
+        }
+    }
+    if (USE_GRADIENT != 0 || USE_NEIGHBORS != 0) {
+        vec4 nn[6];
+        for (int j = 0; j < 6; ++j) {
+            nn[j] = normalise_texel(nb[j]);
+        }
+        if (USE_GRADIENT != 0) {
+            vec3 h = u_features.half_inv_spacing.xyz;
+            float gx = (nn[1].x - nn[0].x) * h.x;
+            float gy = (nn[3].x - nn[2].x) * h.y;
+            float gz = (nn[5].x - nn[4].x) * h.z;
+            feat[OFF_GRADIENT] = sqrt((gx * gx + gy * gy) + gz * gz) * u_features.half_inv_spacing.w;
+        }
+        if (USE_NEIGHBORS != 0) {
+            for (int j = 0; j < 6; ++j) {
+                for (int c = 0; c < CHANNELS; ++c) {
+                    feat[OFF_NEIGHBORS + j * CHANNELS + c] = nn[j][c];
+                }
+            }
+        }
+    }
+    if (USE_POSITION != 0) {
+        // Continuous voxel index of the sample (voxel i's centre is at
+        // tc = (i + 0.5) / n), clamped like the clamp-to-edge value fetches,
+        // then the CPU's position affine (Grid: i / (n - 1)).
+        vec3 dims = vec3(u_features.dims.xyz);
+        vec3 v = clamp(tc * dims - 0.5, vec3(0.0), dims - 1.0);
+        for (int a = 0; a < 3; ++a) {
+            vec4 m = u_features.position_from_voxel[a];
+            feat[OFF_POSITION + a] = ((m.x * v.x + m.y * v.y) + m.z * v.z) + m.w;
+        }
+    }
+    for (int m = 0; m < n_materials; ++m) {
+        if (u_render.material_ramp[m].z == 0.0) {
+            continue;
+        }
+        g_weight_base = u_render.weight_base[m];
+        float a = ramp_opacity(m, mlp_forward(feat));
+        transmit *= 1.0 - a;
+        alpha_sum += a;
+        colour_sum += a * u_render.material_colour[m].rgb;
+    }
+    if (alpha_sum <= 0.0) {
+        return vec4(0.0);
+    }
+#else
+    for (int m = 0; m < n_materials; ++m) {
+        float a = ramp_opacity(m, certainty(m, tc));
+        transmit *= 1.0 - a;
+        alpha_sum += a;
+        colour_sum += a * u_render.material_colour[m].rgb;
+    }
+    if (alpha_sum <= 0.0) {
+        return vec4(0.0);
+    }
+    // Transparent samples need no neighbours: fetched only here.
+    vec4 centre = texture(u_volume, tc);
+    vec4 nb[6];
+    if (u_render.luminance.w != 0.0) {
+        fetch_neighbours(tc, nb);
+    }
+#endif
+    vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
+    if (u_render.luminance.w != 0.0) {
+        rgb = shade(rgb, shading_gradient(nb), dir);
+    }
+    return vec4(rgb, 1.0 - transmit);
+}
+
+void main() {
+    // Vulkan clip space on both sides (y down, like framebuffer rows).
+    vec4 near_h = u_render.world_from_clip * vec4(v_ndc, 0.0, 1.0);
+    vec4 far_h = u_render.world_from_clip * vec4(v_ndc, 1.0, 1.0);
+    vec3 origin = u_render.eye_mm.xyz;
+    vec3 dir = normalize(far_h.xyz / far_h.w - near_h.xyz / near_h.w);
+
+    // Slab test against [0, box]; a zero direction component becomes a tiny
+    // one of the same sign, so no 0 * inf appears.
+    vec3 safe = mix(dir, sign(dir + 1e-30) * 1e-20, lessThan(abs(dir), vec3(1e-20)));
+    vec3 inv = 1.0 / safe;
+    vec3 ta = -origin * inv;
+    vec3 tb = (u_render.box_mm.xyz - origin) * inv;
+    vec3 tmin = min(ta, tb);
+    vec3 tmax = max(ta, tb);
+    float t0 = max(max(tmin.x, tmin.y), max(tmin.z, 0.0));
+    float t1 = min(min(tmax.x, tmax.y), tmax.z);
+
+    // Cutting planes shorten the interval exactly (no per-sample test).
+    int n_planes = min(u_render.counts.x, MAX_PLANES);
+    for (int k = 0; k < n_planes; ++k) {
+        vec4 pl = u_render.planes[k];
+        float at_origin = dot(pl.xyz, origin) + pl.w;
+        float rate = dot(pl.xyz, dir);
+        if (abs(rate) < 1e-12) {
+            if (at_origin < 0.0) {
+                t1 = t0;
+            }
+        } else {
+            float t = -at_origin / rate;
+            if (rate > 0.0) {
+                t0 = max(t0, t);
+            } else {
+                t1 = min(t1, t);
+            }
+        }
+    }
+
+    vec4 acc = vec4(0.0);
+    float len = t1 - t0;
+    if (len > 0.0) {
+        float step_mm = u_render.eye_mm.w;
+        float inv_ref = 1.0 / u_render.box_mm.w;
+        int n = min(int(ceil(len / step_mm)), u_render.counts.z);
+        for (int i = 0; i < n; ++i) {
+            // The last segment may be shorter; its sample sits at its middle.
+            float seg = min(step_mm, len - float(i) * step_mm);
+            float t = t0 + float(i) * step_mm + 0.5 * seg;
+            vec3 p = origin + dir * t;
+            vec4 s = sample_rgba(p / u_render.box_mm.xyz, dir);
+            if (s.a <= 0.0) {
+                continue;
+            }
+            // Opacities are defined per reference step; correct for seg.
+            float a = 1.0 - pow(max(1.0 - s.a, 0.0), seg * inv_ref);
+            acc.rgb += (1.0 - acc.a) * a * s.rgb;
+            acc.a += (1.0 - acc.a) * a;
+            if (acc.a > u_render.texel_size.w) {
+                break;
+            }
+        }
+    }
+    o_colour = acc;
+}
+
+#endif

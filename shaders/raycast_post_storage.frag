@@ -1,0 +1,6 @@
+#version 450
+// Postclassified ray casting (features + MLP per ray sample), weights from
+// the storage variant (see lib/raycast_main.glsl and gpu::raycast).
+#define MODE_POST
+#define WEIGHTS_STORAGE
+#include "raycast_main.glsl"

@@ -1,0 +1,1540 @@
+//! Offscreen GPU ray caster: a full-screen triangle whose fragment shader
+//! (shaders/lib/raycast_main.glsl) marches one ray per pixel through the
+//! volume's physical box, in two modes:
+//!
+//! * **PRE** ([`RayCaster::render_pre`]): samples certainty images (from
+//!   [`super::GpuClassifier::classify_to_image`] or uploaded from a CPU
+//!   `Vec<f32>` with [`RayCaster::upload_certainty`]) trilinearly;
+//! * **POST** ([`RayCaster::render_post`]): computes the feature vector at
+//!   every ray sample from the trilinearly interpolated volume (value, six
+//!   neighbours at ±1 voxel, gradient, position) and evaluates the MLP there.
+//!
+//! Both map certainty through each material's ramp (opacity =
+//! clamp((c − lo)/(hi − lo)) × max_opacity), shade with Blinn-Phong and a
+//! head light (gradient by central differences of the data, luminance for
+//! RGB), and composite front to back with opacity correction
+//! α' = 1 − (1 − α)^(Δ/Δ_ref) (Δ_ref = one voxel of the smallest spacing),
+//! stopping once α > 0.99. The frame is RGBA8 with premultiplied alpha; PNGs
+//! are written with straight alpha.
+//!
+//! Every render is one fenced submission (draw, copy to a host buffer), so
+//! pipelines, descriptor sets and parameter buffers of a frame can be freed
+//! right after it.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use ash::vk;
+use glam::Vec3;
+use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
+use gpu_allocator::MemoryLocation;
+
+use super::camera::{CameraError, OrbitCamera};
+use super::classify::{ShaderPath, WeightSource, MAX_GPU_FEATURES};
+use super::context::vk_err;
+use super::gpu_data::{
+    ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
+};
+use super::{
+    shaders, Buffer, GpuContext, GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat,
+    Timestamps, DEFAULT_STAGING_BYTES,
+};
+use crate::classify::model::AnyClassifier;
+use crate::classify::Classifier;
+use crate::features::{FeatureError, FeatureSpec, LUMINANCE};
+use crate::volume::{Volume, VoxelData};
+
+/// Materials composited in one pass (bindings / uniform slots in the shader).
+pub const MAX_MATERIALS: usize = 4;
+/// Cutting planes per render.
+pub const MAX_PLANES: usize = 3;
+/// Largest frame side accepted (far below maxFramebufferWidth on any device,
+/// and 16384² RGBA8 is already 1 GiB of readback).
+pub const MAX_FRAME_SIDE: u32 = 16384;
+const TARGET_FORMAT: vk::Format = vk::Format::R8G8B8A8_UNORM;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    #[error(transparent)]
+    Camera(#[from] CameraError),
+    #[error("no volume has been uploaded to the ray caster")]
+    NoVolume,
+    #[error("render settings: {0}")]
+    Invalid(String),
+    #[error("ray casting: {0}")]
+    Unsupported(String),
+    #[error("cannot write {path}: {source}")]
+    Image {
+        path: String,
+        source: image::ImageError,
+    },
+}
+
+/// How one material looks.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Material {
+    /// Linear RGB in [0, 1].
+    pub colour: [f32; 3],
+    /// Opacity at certainty ≥ `ramp_hi`, per reference step (one voxel).
+    pub max_opacity: f32,
+    /// Certainty where the opacity ramp starts (opacity 0 at or below).
+    pub ramp_lo: f32,
+    /// Certainty where the ramp reaches `max_opacity` (> `ramp_lo`).
+    pub ramp_hi: f32,
+    pub enabled: bool,
+}
+
+impl Material {
+    /// Ramp 0.4 → 0.8 (certainty 0.5 is the classifier's decision boundary),
+    /// opacity 0.5 per voxel.
+    pub fn new(colour: [f32; 3]) -> Material {
+        Material {
+            colour,
+            max_opacity: 0.5,
+            ramp_lo: 0.4,
+            ramp_hi: 0.8,
+            enabled: true,
+        }
+    }
+
+    fn validate(&self) -> Result<(), RenderError> {
+        let finite = self.colour.iter().all(|c| c.is_finite())
+            && self.max_opacity.is_finite()
+            && self.ramp_lo.is_finite()
+            && self.ramp_hi.is_finite();
+        if !finite || !(0.0..=1.0).contains(&self.max_opacity) || self.ramp_hi <= self.ramp_lo {
+            return Err(RenderError::Invalid(format!(
+                "material {self:?}: needs finite values, max_opacity in [0, 1] and ramp_hi > ramp_lo"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// A cutting plane in box millimetres: keeps points p with
+/// `normal · p + offset_mm ≥ 0`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CuttingPlane {
+    pub normal: Vec3,
+    pub offset_mm: f32,
+}
+
+impl CuttingPlane {
+    /// The plane through `point_mm` keeping the side `keep_towards` points to.
+    pub fn through(point_mm: Vec3, keep_towards: Vec3) -> CuttingPlane {
+        CuttingPlane {
+            normal: keep_towards,
+            offset_mm: -keep_towards.dot(point_mm),
+        }
+    }
+
+    /// The axis-aligned plane at `position_mm` along `axis` (0 = x, 1 = y,
+    /// 2 = z), keeping the side above (`keep_above`) or below it.
+    pub fn axis(axis: usize, position_mm: f32, keep_above: bool) -> CuttingPlane {
+        let mut normal = Vec3::ZERO;
+        normal[axis.min(2)] = if keep_above { 1.0 } else { -1.0 };
+        CuttingPlane {
+            normal,
+            offset_mm: -normal[axis.min(2)] * position_mm,
+        }
+    }
+}
+
+/// Blinn-Phong coefficients (head light).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Shading {
+    pub enabled: bool,
+    pub ambient: f32,
+    pub diffuse: f32,
+    pub specular: f32,
+    pub shininess: f32,
+}
+
+impl Default for Shading {
+    fn default() -> Self {
+        Shading {
+            enabled: true,
+            ambient: 0.3,
+            diffuse: 0.7,
+            specular: 0.2,
+            shininess: 32.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RenderSettings {
+    pub width: u32,
+    pub height: u32,
+    pub camera: OrbitCamera,
+    /// Ray step in voxels of the smallest spacing (0.5 = half a voxel).
+    pub step_voxels: f32,
+    /// At most [`MAX_PLANES`].
+    pub planes: Vec<CuttingPlane>,
+    pub shading: Shading,
+    /// Stop a ray once its opacity exceeds this.
+    pub early_termination_alpha: f32,
+    /// RGB volumes: colour from the data, opacity from the classifier.
+    pub colour_from_data: bool,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        RenderSettings {
+            width: 512,
+            height: 512,
+            camera: OrbitCamera::default(),
+            step_voxels: 0.5,
+            planes: Vec::new(),
+            shading: Shading::default(),
+            early_termination_alpha: 0.99,
+            colour_from_data: false,
+        }
+    }
+}
+
+impl RenderSettings {
+    fn validate(&self) -> Result<(), RenderError> {
+        self.camera.validate()?;
+        if self.width == 0
+            || self.height == 0
+            || self.width > MAX_FRAME_SIDE
+            || self.height > MAX_FRAME_SIDE
+        {
+            return Err(RenderError::Invalid(format!(
+                "frame size {}x{} (each side 1..={MAX_FRAME_SIDE})",
+                self.width, self.height
+            )));
+        }
+        // Below 1/64 voxel a 256³ ray would need > 28 000 steps.
+        if !(self.step_voxels.is_finite() && self.step_voxels >= 1.0 / 64.0) {
+            return Err(RenderError::Invalid(format!(
+                "step {} voxels (must be ≥ 1/64)",
+                self.step_voxels
+            )));
+        }
+        if self.planes.len() > MAX_PLANES {
+            return Err(RenderError::Invalid(format!(
+                "{} cutting planes (at most {MAX_PLANES})",
+                self.planes.len()
+            )));
+        }
+        for p in &self.planes {
+            if !(p.normal.is_finite() && p.offset_mm.is_finite() && p.normal.length() > 0.0) {
+                return Err(RenderError::Invalid(format!(
+                    "cutting plane {p:?}: needs a finite non-zero normal"
+                )));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.early_termination_alpha) {
+            return Err(RenderError::Invalid(format!(
+                "early termination opacity {} (must be in [0, 1])",
+                self.early_termination_alpha
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// `layout(std140) uniform RenderParams` in shaders/lib/raycast_main.glsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RenderParams {
+    /// `mat4 world_from_clip`, column-major.
+    pub world_from_clip: [[f32; 4]; 4],
+    /// `vec4 eye_mm`: xyz eye, w step in mm.
+    pub eye_mm: [f32; 4],
+    /// `vec4 box_mm`: xyz box size, w reference step in mm.
+    pub box_mm: [f32; 4],
+    /// `vec4 texel_size`: xyz 1/dims, w early-termination opacity.
+    pub texel_size: [f32; 4],
+    /// `vec4 light`: ambient, diffuse, specular, shininess.
+    pub light: [f32; 4],
+    /// `vec4 luminance`: xyz gradient channel weights, w 1 = shading on.
+    pub luminance: [f32; 4],
+    /// `vec4 planes[3]`.
+    pub planes: [[f32; 4]; MAX_PLANES],
+    /// `vec4 material_colour[4]`: rgb, a max opacity.
+    pub material_colour: [[f32; 4]; MAX_MATERIALS],
+    /// `vec4 material_ramp[4]`: lo, 1/(hi − lo), enabled, unused.
+    pub material_ramp: [[f32; 4]; MAX_MATERIALS],
+    /// `ivec4 counts`: planes, materials, max steps, colour from data.
+    pub counts: [i32; 4],
+    /// `ivec4 weight_base`: POST, first weight of each material.
+    pub weight_base: [i32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 352);
+const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
+const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
+
+/// A rendered frame: RGBA8, premultiplied alpha, rows top to bottom.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub rgba: Vec<u8>,
+    /// GPU time of the draw (timestamps), if the queue has them.
+    pub gpu_s: Option<f64>,
+    /// Host wall time of the whole render call (setup, draw, readback).
+    pub wall_s: f64,
+    /// POST: where the MLP weights came from.
+    pub weights: Option<ShaderPath>,
+}
+
+/// Per-pixel difference of two frames: the largest channel difference of a
+/// pixel, in [0, 1].
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameDiff {
+    pub mean: f64,
+    pub max: f64,
+    /// Pixels whose difference exceeds `threshold` of [`Frame::diff`].
+    pub pixels_over: usize,
+    /// Opaque RGBA visualisation: |a − b| per channel, scaled ×4.
+    pub image: Frame,
+}
+
+impl Frame {
+    /// Pixels with non-zero alpha.
+    pub fn coverage(&self) -> usize {
+        self.rgba.chunks_exact(4).filter(|p| p[3] > 0).count()
+    }
+
+    /// Straight-alpha RGBA8 (what PNG stores).
+    pub fn straight_rgba(&self) -> Vec<u8> {
+        let mut out = self.rgba.clone();
+        for p in out.chunks_exact_mut(4) {
+            let a = u32::from(p[3]);
+            for c in &mut p[..3] {
+                *c = if a == 0 {
+                    0
+                } else {
+                    ((u32::from(*c) * 255 + a / 2) / a).min(255) as u8
+                };
+            }
+        }
+        out
+    }
+
+    /// A frame from straight-alpha RGBA8 (e.g. a PNG), premultiplied.
+    pub fn from_straight_rgba(width: u32, height: u32, straight: &[u8]) -> Frame {
+        let mut rgba = straight.to_vec();
+        for p in rgba.chunks_exact_mut(4) {
+            let a = u32::from(p[3]);
+            for c in &mut p[..3] {
+                *c = ((u32::from(*c) * a + 127) / 255) as u8;
+            }
+        }
+        Frame {
+            width,
+            height,
+            rgba,
+            gpu_s: None,
+            wall_s: 0.0,
+            weights: None,
+        }
+    }
+
+    /// Writes a straight-alpha RGBA PNG.
+    pub fn save_png(&self, path: &Path) -> Result<(), RenderError> {
+        image::save_buffer_with_format(
+            path,
+            &self.straight_rgba(),
+            self.width,
+            self.height,
+            image::ExtendedColorType::Rgba8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|source| RenderError::Image {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+
+    /// Compares premultiplied pixels; `threshold` (in [0, 1]) counts pixels
+    /// that differ by more. Frames of different sizes are an error.
+    pub fn diff(&self, other: &Frame, threshold: f64) -> Result<FrameDiff, RenderError> {
+        if (self.width, self.height) != (other.width, other.height) {
+            return Err(RenderError::Invalid(format!(
+                "frames of {}x{} and {}x{} cannot be compared",
+                self.width, self.height, other.width, other.height
+            )));
+        }
+        let mut sum = 0.0;
+        let mut max = 0.0f64;
+        let mut over = 0;
+        let mut vis = Vec::with_capacity(self.rgba.len());
+        for (a, b) in self.rgba.chunks_exact(4).zip(other.rgba.chunks_exact(4)) {
+            let d = a
+                .iter()
+                .zip(b)
+                .map(|(&x, &y)| x.abs_diff(y))
+                .max()
+                .unwrap_or(0);
+            let d = f64::from(d) / 255.0;
+            sum += d;
+            max = max.max(d);
+            if d > threshold {
+                over += 1;
+            }
+            for (&x, &y) in a.iter().zip(b).take(3) {
+                vis.push(x.abs_diff(y).saturating_mul(4));
+            }
+            vis.push(255);
+        }
+        let n = (self.width as usize * self.height as usize).max(1);
+        Ok(FrameDiff {
+            mean: sum / n as f64,
+            max,
+            pixels_over: over,
+            image: Frame {
+                width: self.width,
+                height: self.height,
+                rgba: vis,
+                gpu_s: None,
+                wall_s: 0.0,
+                weights: None,
+            },
+        })
+    }
+}
+
+/// The volume as the renderer samples it.
+#[derive(Debug)]
+struct RenderVolume {
+    image: Image3d,
+    dims: [usize; 3],
+    spacing_mm: [f32; 3],
+    world_from_voxel: glam::DMat4,
+    channels: usize,
+    /// raw = texel × scale + offset.
+    decode_scale: f32,
+    decode_offset: f32,
+}
+
+impl RenderVolume {
+    fn box_mm(&self) -> Vec3 {
+        Vec3::from_array([0, 1, 2].map(|a| self.dims[a] as f32 * self.spacing_mm[a]))
+    }
+}
+
+/// The colour attachment and its readback buffer for one frame size.
+struct Target {
+    ctx: Arc<GpuContext>,
+    image: vk::Image,
+    view: vk::ImageView,
+    framebuffer: vk::Framebuffer,
+    allocation: Option<Allocation>,
+    readback: Buffer,
+    size: (u32, u32),
+}
+
+impl Target {
+    fn new(
+        ctx: &Arc<GpuContext>,
+        render_pass: vk::RenderPass,
+        width: u32,
+        height: u32,
+    ) -> Result<Target, GpuError> {
+        let device = ctx.device();
+        let readback = Buffer::new(
+            ctx,
+            "raycast readback",
+            u64::from(width) * u64::from(height) * 4,
+            vk::BufferUsageFlags::TRANSFER_DST,
+            MemoryLocation::GpuToCpu,
+        )?;
+        let info = vk::ImageCreateInfo::default()
+            .image_type(vk::ImageType::TYPE_2D)
+            .format(TARGET_FORMAT)
+            .extent(vk::Extent3D {
+                width,
+                height,
+                depth: 1,
+            })
+            .mip_levels(1)
+            .array_layers(1)
+            .samples(vk::SampleCountFlags::TYPE_1)
+            .tiling(vk::ImageTiling::OPTIMAL)
+            .usage(vk::ImageUsageFlags::COLOR_ATTACHMENT | vk::ImageUsageFlags::TRANSFER_SRC)
+            .sharing_mode(vk::SharingMode::EXCLUSIVE)
+            .initial_layout(vk::ImageLayout::UNDEFINED);
+        // SAFETY: valid create info; destroyed in Drop (also on failure below,
+        // since each handle is stored as soon as it exists).
+        let image = unsafe { device.create_image(&info, None) }.map_err(vk_err("vkCreateImage"))?;
+        let mut target = Target {
+            ctx: Arc::clone(ctx),
+            image,
+            view: vk::ImageView::null(),
+            framebuffer: vk::Framebuffer::null(),
+            allocation: None,
+            readback,
+            size: (width, height),
+        };
+        ctx.set_name(image, "raycast target");
+        let requirements = unsafe { device.get_image_memory_requirements(image) };
+        let allocation = ctx
+            .allocator()
+            .allocate(&AllocationCreateDesc {
+                name: "raycast target",
+                requirements,
+                location: MemoryLocation::GpuOnly,
+                linear: false,
+                allocation_scheme: AllocationScheme::GpuAllocatorManaged,
+            })
+            .map_err(|e| GpuError::from_allocation("raycast target", e))?;
+        // SAFETY: the memory handle is only used to bind this image to it.
+        let (memory, offset) = (unsafe { allocation.memory() }, allocation.offset());
+        target.allocation = Some(allocation);
+        unsafe { device.bind_image_memory(image, memory, offset) }
+            .map_err(vk_err("vkBindImageMemory"))?;
+        let view_info = vk::ImageViewCreateInfo::default()
+            .image(image)
+            .view_type(vk::ImageViewType::TYPE_2D)
+            .format(TARGET_FORMAT)
+            .subresource_range(colour_range());
+        target.view = unsafe { device.create_image_view(&view_info, None) }
+            .map_err(vk_err("vkCreateImageView"))?;
+        let attachments = [target.view];
+        let fb_info = vk::FramebufferCreateInfo::default()
+            .render_pass(render_pass)
+            .attachments(&attachments)
+            .width(width)
+            .height(height)
+            .layers(1);
+        target.framebuffer = unsafe { device.create_framebuffer(&fb_info, None) }
+            .map_err(vk_err("vkCreateFramebuffer"))?;
+        Ok(target)
+    }
+}
+
+impl Drop for Target {
+    fn drop(&mut self) {
+        // SAFETY: every submission using the target was waited on.
+        unsafe {
+            let device = self.ctx.device();
+            device.destroy_framebuffer(self.framebuffer, None);
+            device.destroy_image_view(self.view, None);
+            device.destroy_image(self.image, None);
+        }
+        if let Some(allocation) = self.allocation.take() {
+            if let Err(e) = self.ctx.allocator().free(allocation) {
+                tracing::warn!("freeing the raycast target: {e}");
+            }
+        }
+    }
+}
+
+fn colour_range() -> vk::ImageSubresourceRange {
+    vk::ImageSubresourceRange {
+        aspect_mask: vk::ImageAspectFlags::COLOR,
+        base_mip_level: 0,
+        level_count: 1,
+        base_array_layer: 0,
+        layer_count: 1,
+    }
+}
+
+/// One graphics pipeline with its set layout and a pool for one set.
+struct RayPipeline {
+    ctx: Arc<GpuContext>,
+    set_layout: vk::DescriptorSetLayout,
+    layout: vk::PipelineLayout,
+    pipeline: vk::Pipeline,
+    pool: vk::DescriptorPool,
+    push_constant_bytes: u32,
+}
+
+impl Drop for RayPipeline {
+    fn drop(&mut self) {
+        // SAFETY: no pending submission uses these; null handles are no-ops.
+        unsafe {
+            let device = self.ctx.device();
+            device.destroy_descriptor_pool(self.pool, None);
+            device.destroy_pipeline(self.pipeline, None);
+            device.destroy_pipeline_layout(self.layout, None);
+            device.destroy_descriptor_set_layout(self.set_layout, None);
+        }
+    }
+}
+
+impl RayPipeline {
+    fn new(
+        ctx: &Arc<GpuContext>,
+        render_pass: vk::RenderPass,
+        fragment: &Spirv,
+        bindings: &[vk::DescriptorType],
+        push_constant_bytes: u32,
+        specialization: &[u32],
+    ) -> Result<RayPipeline, GpuError> {
+        let device = ctx.device();
+        let mut p = RayPipeline {
+            ctx: Arc::clone(ctx),
+            set_layout: vk::DescriptorSetLayout::null(),
+            layout: vk::PipelineLayout::null(),
+            pipeline: vk::Pipeline::null(),
+            pool: vk::DescriptorPool::null(),
+            push_constant_bytes,
+        };
+        let layout_bindings: Vec<_> = bindings
+            .iter()
+            .enumerate()
+            .map(|(i, &ty)| {
+                vk::DescriptorSetLayoutBinding::default()
+                    .binding(i as u32)
+                    .descriptor_type(ty)
+                    .descriptor_count(1)
+                    .stage_flags(vk::ShaderStageFlags::FRAGMENT)
+            })
+            .collect();
+        let info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&layout_bindings);
+        // SAFETY (all calls below): create infos are valid and outlive the calls.
+        p.set_layout = unsafe { device.create_descriptor_set_layout(&info, None) }
+            .map_err(vk_err("vkCreateDescriptorSetLayout"))?;
+        let ranges = [vk::PushConstantRange::default()
+            .stage_flags(vk::ShaderStageFlags::FRAGMENT)
+            .offset(0)
+            .size(push_constant_bytes)];
+        let set_layouts = [p.set_layout];
+        let mut layout_info = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
+        if push_constant_bytes > 0 {
+            layout_info = layout_info.push_constant_ranges(&ranges);
+        }
+        p.layout = unsafe { device.create_pipeline_layout(&layout_info, None) }
+            .map_err(vk_err("vkCreatePipelineLayout"))?;
+
+        let make_module = |spirv: &Spirv| {
+            let info = vk::ShaderModuleCreateInfo::default().code(spirv.words());
+            unsafe { device.create_shader_module(&info, None) }
+                .map_err(vk_err("vkCreateShaderModule"))
+        };
+        let vert = make_module(&shaders::RAYCAST_VERT)?;
+        let frag = match make_module(fragment) {
+            Ok(m) => m,
+            Err(e) => {
+                unsafe { device.destroy_shader_module(vert, None) };
+                return Err(e);
+            }
+        };
+        let entries: Vec<vk::SpecializationMapEntry> = (0..specialization.len() as u32)
+            .map(|i| vk::SpecializationMapEntry {
+                constant_id: i,
+                offset: 4 * i,
+                size: 4,
+            })
+            .collect();
+        let spec_info = vk::SpecializationInfo::default()
+            .map_entries(&entries)
+            .data(bytemuck::cast_slice(specialization));
+        let mut frag_stage = vk::PipelineShaderStageCreateInfo::default()
+            .stage(vk::ShaderStageFlags::FRAGMENT)
+            .module(frag)
+            .name(c"main");
+        if !specialization.is_empty() {
+            frag_stage = frag_stage.specialization_info(&spec_info);
+        }
+        let stages = [
+            vk::PipelineShaderStageCreateInfo::default()
+                .stage(vk::ShaderStageFlags::VERTEX)
+                .module(vert)
+                .name(c"main"),
+            frag_stage,
+        ];
+        let vertex_input = vk::PipelineVertexInputStateCreateInfo::default();
+        let input_assembly = vk::PipelineInputAssemblyStateCreateInfo::default()
+            .topology(vk::PrimitiveTopology::TRIANGLE_LIST);
+        let viewport_state = vk::PipelineViewportStateCreateInfo::default()
+            .viewport_count(1)
+            .scissor_count(1);
+        let raster = vk::PipelineRasterizationStateCreateInfo::default()
+            .polygon_mode(vk::PolygonMode::FILL)
+            .cull_mode(vk::CullModeFlags::NONE)
+            .front_face(vk::FrontFace::COUNTER_CLOCKWISE)
+            .line_width(1.0);
+        let multisample = vk::PipelineMultisampleStateCreateInfo::default()
+            .rasterization_samples(vk::SampleCountFlags::TYPE_1);
+        let blend_attachments = [vk::PipelineColorBlendAttachmentState::default()
+            .blend_enable(false)
+            .color_write_mask(vk::ColorComponentFlags::RGBA)];
+        let blend = vk::PipelineColorBlendStateCreateInfo::default().attachments(&blend_attachments);
+        let dynamic_states = [vk::DynamicState::VIEWPORT, vk::DynamicState::SCISSOR];
+        let dynamic = vk::PipelineDynamicStateCreateInfo::default().dynamic_states(&dynamic_states);
+        let create = vk::GraphicsPipelineCreateInfo::default()
+            .stages(&stages)
+            .vertex_input_state(&vertex_input)
+            .input_assembly_state(&input_assembly)
+            .viewport_state(&viewport_state)
+            .rasterization_state(&raster)
+            .multisample_state(&multisample)
+            .color_blend_state(&blend)
+            .dynamic_state(&dynamic)
+            .layout(p.layout)
+            .render_pass(render_pass)
+            .subpass(0);
+        let created =
+            unsafe { device.create_graphics_pipelines(vk::PipelineCache::null(), &[create], None) };
+        unsafe {
+            device.destroy_shader_module(vert, None);
+            device.destroy_shader_module(frag, None);
+        }
+        p.pipeline =
+            created.map_err(|(_, e)| GpuError::from_vk("vkCreateGraphicsPipelines", e))?[0];
+        ctx.set_name(p.pipeline, fragment.name);
+
+        let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
+        for &ty in bindings {
+            match sizes.iter_mut().find(|s| s.ty == ty) {
+                Some(size) => size.descriptor_count += 1,
+                None => sizes.push(vk::DescriptorPoolSize {
+                    ty,
+                    descriptor_count: 1,
+                }),
+            }
+        }
+        let pool_info = vk::DescriptorPoolCreateInfo::default()
+            .max_sets(1)
+            .pool_sizes(&sizes);
+        p.pool = unsafe { device.create_descriptor_pool(&pool_info, None) }
+            .map_err(vk_err("vkCreateDescriptorPool"))?;
+        Ok(p)
+    }
+
+    /// Allocates the one set and writes `resources` (binding order).
+    fn create_set(
+        &self,
+        sampler: vk::Sampler,
+        resources: &[Binding<'_>],
+    ) -> Result<vk::DescriptorSet, GpuError> {
+        let layouts = [self.set_layout];
+        let info = vk::DescriptorSetAllocateInfo::default()
+            .descriptor_pool(self.pool)
+            .set_layouts(&layouts);
+        // SAFETY: pool and layout belong to this pipeline.
+        let set = unsafe { self.ctx.device().allocate_descriptor_sets(&info) }
+            .map_err(vk_err("vkAllocateDescriptorSets"))?[0];
+        let image_infos: Vec<_> = resources
+            .iter()
+            .map(|r| match r {
+                Binding::Sampled(view) => vk::DescriptorImageInfo {
+                    sampler,
+                    image_view: *view,
+                    image_layout: vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL,
+                },
+                _ => vk::DescriptorImageInfo::default(),
+            })
+            .collect();
+        let buffer_infos: Vec<_> = resources
+            .iter()
+            .map(|r| match r {
+                Binding::Uniform(b) | Binding::Storage(b) => vk::DescriptorBufferInfo {
+                    buffer: b.raw(),
+                    offset: 0,
+                    range: vk::WHOLE_SIZE,
+                },
+                Binding::Sampled(_) => vk::DescriptorBufferInfo::default(),
+            })
+            .collect();
+        let writes: Vec<_> = resources
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let write = vk::WriteDescriptorSet::default()
+                    .dst_set(set)
+                    .dst_binding(i as u32);
+                match r {
+                    Binding::Sampled(_) => write
+                        .descriptor_type(vk::DescriptorType::COMBINED_IMAGE_SAMPLER)
+                        .image_info(std::slice::from_ref(&image_infos[i])),
+                    Binding::Uniform(_) => write
+                        .descriptor_type(vk::DescriptorType::UNIFORM_BUFFER)
+                        .buffer_info(std::slice::from_ref(&buffer_infos[i])),
+                    Binding::Storage(_) => write
+                        .descriptor_type(vk::DescriptorType::STORAGE_BUFFER)
+                        .buffer_info(std::slice::from_ref(&buffer_infos[i])),
+                }
+            })
+            .collect();
+        // SAFETY: the infos outlive the call; resources belong to this device.
+        unsafe { self.ctx.device().update_descriptor_sets(&writes, &[]) };
+        Ok(set)
+    }
+}
+
+enum Binding<'a> {
+    Sampled(vk::ImageView),
+    Uniform(&'a Buffer),
+    Storage(&'a Buffer),
+}
+
+impl Binding<'_> {
+    fn descriptor_type(&self) -> vk::DescriptorType {
+        match self {
+            Binding::Sampled(_) => vk::DescriptorType::COMBINED_IMAGE_SAMPLER,
+            Binding::Uniform(_) => vk::DescriptorType::UNIFORM_BUFFER,
+            Binding::Storage(_) => vk::DescriptorType::STORAGE_BUFFER,
+        }
+    }
+}
+
+/// Renders an uploaded volume offscreen. Owns its copy of the volume (a
+/// trilinear, clamp-to-edge 3-D texture), a render pass and the frame target.
+pub struct RayCaster {
+    ctx: Arc<GpuContext>,
+    staging: Staging,
+    sampler: vk::Sampler,
+    render_pass: vk::RenderPass,
+    target: Option<Target>,
+    volume: Option<RenderVolume>,
+}
+
+impl std::fmt::Debug for RayCaster {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RayCaster")
+            .field("adapter", &self.ctx.adapter().name)
+            .field("volume", &self.volume.as_ref().map(|v| v.dims))
+            .finish_non_exhaustive()
+    }
+}
+
+impl Drop for RayCaster {
+    fn drop(&mut self) {
+        self.target = None;
+        // SAFETY: every submission was waited on; nothing uses these now.
+        unsafe {
+            self.ctx
+                .device()
+                .destroy_render_pass(self.render_pass, None);
+            self.ctx.device().destroy_sampler(self.sampler, None);
+        }
+    }
+}
+
+impl RayCaster {
+    pub fn new(ctx: &Arc<GpuContext>) -> Result<RayCaster, RenderError> {
+        let device = ctx.device();
+        let sampler_info = vk::SamplerCreateInfo::default()
+            .mag_filter(vk::Filter::LINEAR)
+            .min_filter(vk::Filter::LINEAR)
+            .mipmap_mode(vk::SamplerMipmapMode::NEAREST)
+            .address_mode_u(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .address_mode_v(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .address_mode_w(vk::SamplerAddressMode::CLAMP_TO_EDGE)
+            .max_lod(0.0);
+        // SAFETY: valid create info; destroyed in Drop.
+        let sampler = unsafe { device.create_sampler(&sampler_info, None) }
+            .map_err(vk_err("vkCreateSampler"))?;
+        ctx.set_name(sampler, "raycast trilinear sampler");
+        let attachments = [vk::AttachmentDescription::default()
+            .format(TARGET_FORMAT)
+            .samples(vk::SampleCountFlags::TYPE_1)
+            .load_op(vk::AttachmentLoadOp::CLEAR)
+            .store_op(vk::AttachmentStoreOp::STORE)
+            .stencil_load_op(vk::AttachmentLoadOp::DONT_CARE)
+            .stencil_store_op(vk::AttachmentStoreOp::DONT_CARE)
+            .initial_layout(vk::ImageLayout::UNDEFINED)
+            .final_layout(vk::ImageLayout::TRANSFER_SRC_OPTIMAL)];
+        let colour_refs = [vk::AttachmentReference {
+            attachment: 0,
+            layout: vk::ImageLayout::COLOR_ATTACHMENT_OPTIMAL,
+        }];
+        let subpasses = [vk::SubpassDescription::default()
+            .pipeline_bind_point(vk::PipelineBindPoint::GRAPHICS)
+            .color_attachments(&colour_refs)];
+        // In: the previous frame's copy read the image (write-after-read).
+        // Out: this frame's copy reads what the subpass wrote.
+        let dependencies = [
+            vk::SubpassDependency::default()
+                .src_subpass(vk::SUBPASS_EXTERNAL)
+                .dst_subpass(0)
+                .src_stage_mask(vk::PipelineStageFlags::TRANSFER)
+                .dst_stage_mask(vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT)
+                .src_access_mask(vk::AccessFlags::TRANSFER_READ)
+                .dst_access_mask(vk::AccessFlags::COLOR_ATTACHMENT_WRITE),
+            vk::SubpassDependency::default()
+                .src_subpass(0)
+                .dst_subpass(vk::SUBPASS_EXTERNAL)
+                .src_stage_mask(vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT)
+                .dst_stage_mask(vk::PipelineStageFlags::TRANSFER)
+                .src_access_mask(vk::AccessFlags::COLOR_ATTACHMENT_WRITE)
+                .dst_access_mask(vk::AccessFlags::TRANSFER_READ),
+        ];
+        let rp_info = vk::RenderPassCreateInfo::default()
+            .attachments(&attachments)
+            .subpasses(&subpasses)
+            .dependencies(&dependencies);
+        let render_pass = match unsafe { device.create_render_pass(&rp_info, None) } {
+            Ok(rp) => rp,
+            Err(e) => {
+                unsafe { device.destroy_sampler(sampler, None) };
+                return Err(GpuError::from_vk("vkCreateRenderPass", e).into());
+            }
+        };
+        ctx.set_name(render_pass, "raycast render pass");
+        Ok(RayCaster {
+            ctx: Arc::clone(ctx),
+            staging: Staging::new(ctx, DEFAULT_STAGING_BYTES),
+            sampler,
+            render_pass,
+            target: None,
+            volume: None,
+        })
+    }
+
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Bytes of GPU memory the uploaded volume texture takes.
+    pub fn volume_bytes(&self) -> usize {
+        self.volume.as_ref().map_or(0, |v| v.image.byte_len())
+    }
+
+    /// Uploads `volume` (replacing any earlier one); returns the seconds taken.
+    /// Texel formats as in [`super::GpuClassifier::upload`].
+    pub fn upload_volume(&mut self, volume: &Volume) -> Result<f64, RenderError> {
+        let start = Instant::now();
+        let dims = volume.dims();
+        let channels = volume.channels();
+        let (format, bytes, scale, offset): (_, std::borrow::Cow<'_, [u8]>, _, _) =
+            match (volume.data(), channels) {
+                (VoxelData::U8(v), 1) => (TexelFormat::R8Unorm, v.as_slice().into(), 255.0, 0.0),
+                (VoxelData::U16(v), 1) => (
+                    TexelFormat::R16Unorm,
+                    bytemuck::cast_slice::<u16, u8>(v).into(),
+                    65535.0,
+                    0.0,
+                ),
+                (VoxelData::I16(v), 1) => {
+                    let shifted: Vec<u16> =
+                        v.iter().map(|&x| (i32::from(x) + 32768) as u16).collect();
+                    (
+                        TexelFormat::R16Unorm,
+                        bytemuck::cast_slice::<u16, u8>(&shifted).to_vec().into(),
+                        65535.0,
+                        -32768.0,
+                    )
+                }
+                (VoxelData::F32(v), 1) => (
+                    TexelFormat::R32Float,
+                    bytemuck::cast_slice::<f32, u8>(v).into(),
+                    1.0,
+                    0.0,
+                ),
+                (VoxelData::U8(v), 3) => {
+                    let mut rgba = Vec::with_capacity(v.len() / 3 * 4);
+                    for px in v.chunks_exact(3) {
+                        rgba.extend_from_slice(&[px[0], px[1], px[2], 255]);
+                    }
+                    (TexelFormat::Rgba8Unorm, rgba.into(), 255.0, 0.0)
+                }
+                (data, c) => {
+                    return Err(RenderError::Unsupported(format!(
+                        "{c}-channel {:?} volumes (scalar u8/u16/i16/f32 and RGB u8 are supported)",
+                        data.dtype()
+                    )))
+                }
+            };
+        self.check_linear(format)?;
+        self.volume = None;
+        let mut image = Image3d::new(
+            &self.ctx,
+            "raycast volume",
+            format,
+            dims.map(|d| u32::try_from(d).unwrap_or(u32::MAX)),
+            vk::ImageUsageFlags::SAMPLED,
+        )?;
+        self.staging.upload_image_3d(&mut image, &bytes)?;
+        self.volume = Some(RenderVolume {
+            image,
+            dims,
+            spacing_mm: volume.spacing_mm(),
+            world_from_voxel: volume.world_from_voxel(),
+            channels,
+            decode_scale: scale,
+            decode_offset: offset,
+        });
+        Ok(start.elapsed().as_secs_f64())
+    }
+
+    /// Uploads a CPU certainty volume (one value per voxel of the uploaded
+    /// volume, x fastest) as an R32F image for [`RayCaster::render_pre`].
+    pub fn upload_certainty(&mut self, values: &[f32]) -> Result<Image3d, RenderError> {
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        let mut image = Image3d::new(
+            &self.ctx,
+            "uploaded certainty",
+            TexelFormat::R32Float,
+            volume.image.dims(),
+            vk::ImageUsageFlags::SAMPLED,
+        )?;
+        self.staging
+            .upload_image_3d(&mut image, bytemuck::cast_slice(values))?;
+        Ok(image)
+    }
+
+    fn check_linear(&self, format: TexelFormat) -> Result<(), GpuError> {
+        // SAFETY: plain query on this instance's physical device.
+        let props = unsafe {
+            self.ctx
+                .instance()
+                .get_physical_device_format_properties(self.ctx.physical_device(), format.vk())
+        };
+        if props
+            .optimal_tiling_features
+            .contains(vk::FormatFeatureFlags::SAMPLED_IMAGE_FILTER_LINEAR)
+        {
+            Ok(())
+        } else {
+            Err(GpuError::FormatUnsupported {
+                format: format.vk(),
+                usage: "linearly filtered sampled image".into(),
+                adapter: self.ctx.adapter().name.clone(),
+            })
+        }
+    }
+
+    /// Preclassified rendering: `certainty[m]` (one image per material, the
+    /// volume's dims) through `materials[m]`. Images are transitioned to
+    /// shader-read as needed.
+    pub fn render_pre(
+        &mut self,
+        certainty: &mut [&mut Image3d],
+        materials: &[Material],
+        settings: &RenderSettings,
+    ) -> Result<Frame, RenderError> {
+        let start = Instant::now();
+        settings.validate()?;
+        check_materials(materials)?;
+        if certainty.len() != materials.len() {
+            return Err(RenderError::Invalid(format!(
+                "{} certainty images for {} materials",
+                certainty.len(),
+                materials.len()
+            )));
+        }
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        for image in certainty.iter() {
+            if image.dims() != volume.image.dims() {
+                return Err(RenderError::Invalid(format!(
+                    "certainty image {:?} is {:?} voxels, the volume {:?}",
+                    image.name(),
+                    image.dims(),
+                    volume.image.dims()
+                )));
+            }
+            self.check_linear(image.format())?;
+        }
+        let params = render_params(volume, materials, settings, [0; 4]);
+        let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
+        let mut bindings = vec![
+            Binding::Sampled(volume.image.view()),
+            Binding::Uniform(&params_buffer),
+        ];
+        for m in 0..MAX_MATERIALS {
+            let image = certainty.get(m).unwrap_or(&certainty[0]);
+            bindings.push(Binding::Sampled(image.view()));
+        }
+        let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
+        let pipeline = RayPipeline::new(
+            &self.ctx,
+            self.render_pass,
+            &shaders::RAYCAST_PRE,
+            &types,
+            0,
+            &[],
+        )?;
+        let set = pipeline.create_set(self.sampler, &bindings)?;
+        drop(bindings);
+        let mut frame = self.draw(&pipeline, set, &[], settings, certainty)?;
+        frame.wall_s = start.elapsed().as_secs_f64();
+        Ok(frame)
+    }
+
+    /// Postclassified rendering: every ray sample computes `spec`'s features
+    /// from the interpolated volume and runs `classifiers[m]` (MLPs of one
+    /// hidden size), then `materials[m]`'s ramp. `weights` as in
+    /// classification: push constants (one material, ≤ 32 weights), uniform
+    /// block (≤ 4096 weights in all) or storage buffer.
+    pub fn render_post(
+        &mut self,
+        classifiers: &[&AnyClassifier],
+        spec: &FeatureSpec,
+        materials: &[Material],
+        settings: &RenderSettings,
+        weights: WeightSource,
+    ) -> Result<Frame, RenderError> {
+        let start = Instant::now();
+        settings.validate()?;
+        check_materials(materials)?;
+        if classifiers.len() != materials.len() {
+            return Err(RenderError::Invalid(format!(
+                "{} classifiers for {} materials",
+                classifiers.len(),
+                materials.len()
+            )));
+        }
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        spec.validate()?;
+        if spec.channels != volume.channels {
+            return Err(FeatureError::ChannelMismatch {
+                expected: spec.channels,
+                found: volume.channels,
+            }
+            .into());
+        }
+        let n_features = spec.len();
+        if n_features > MAX_GPU_FEATURES {
+            return Err(RenderError::Unsupported(format!(
+                "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
+            )));
+        }
+        // Concatenated weights; all nets share one hidden size (a
+        // specialization constant of the pipeline).
+        let mut theta: Vec<f32> = Vec::new();
+        let mut base = [0i32; 4];
+        let mut hidden = None;
+        for (m, classifier) in classifiers.iter().enumerate() {
+            let mlp = match classifier {
+                AnyClassifier::Mlp(mlp) => mlp,
+                AnyClassifier::Svm(_) => {
+                    return Err(RenderError::Unsupported(
+                        "SVMs cannot be evaluated per ray sample (every sample would loop over all support vectors); render SVM models in PRE mode".into(),
+                    ))
+                }
+            };
+            if classifier.n_inputs() != n_features {
+                return Err(FeatureError::InvalidSpec(format!(
+                    "classifier {m} takes {} inputs, the feature spec defines {n_features}",
+                    classifier.n_inputs()
+                ))
+                .into());
+            }
+            if hidden.is_some_and(|h| h != mlp.hidden()) {
+                return Err(RenderError::Unsupported(
+                    "POST mode needs every material's MLP to have the same hidden size".into(),
+                ));
+            }
+            hidden = Some(mlp.hidden());
+            base[m] = i32::try_from(theta.len()).unwrap_or(i32::MAX);
+            theta.extend_from_slice(mlp.parameters());
+        }
+        let n = theta.len();
+        let source = match weights {
+            WeightSource::Auto if n <= MLP_PUSH_WEIGHTS => WeightSource::PushConstants,
+            WeightSource::Auto if n <= 4 * MLP_UNIFORM_VEC4S => WeightSource::Uniform,
+            WeightSource::Auto => WeightSource::Storage,
+            forced => forced,
+        };
+        let mut push = Vec::new();
+        let mut weight_buffer = None;
+        let (shader, path) = match source {
+            WeightSource::PushConstants => {
+                if n > MLP_PUSH_WEIGHTS {
+                    return Err(RenderError::Unsupported(format!(
+                        "{n} MLP weights; push constants hold {MLP_PUSH_WEIGHTS}"
+                    )));
+                }
+                let mut block = MlpPushWeights {
+                    w: [0.0; MLP_PUSH_WEIGHTS],
+                };
+                block.w[..n].copy_from_slice(&theta);
+                push = bytemuck::bytes_of(&block).to_vec();
+                (&shaders::RAYCAST_POST_PUSH, ShaderPath::MlpPushConstants)
+            }
+            WeightSource::Uniform => {
+                if n > 4 * MLP_UNIFORM_VEC4S {
+                    return Err(RenderError::Unsupported(format!(
+                        "{n} MLP weights; the uniform block holds {}",
+                        4 * MLP_UNIFORM_VEC4S
+                    )));
+                }
+                // The whole declared block, so the binding covers it.
+                let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
+                padded[..n].copy_from_slice(&theta);
+                weight_buffer = Some((
+                    host_buffer(
+                        &self.ctx,
+                        "raycast MLP uniform weights",
+                        bytemuck::cast_slice(&padded),
+                        vk::BufferUsageFlags::UNIFORM_BUFFER,
+                    )?,
+                    true,
+                ));
+                (&shaders::RAYCAST_POST_UNIFORM, ShaderPath::MlpUniform)
+            }
+            WeightSource::Storage | WeightSource::Auto => {
+                let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
+                if n * 4 > limit {
+                    return Err(GpuError::LimitExceeded {
+                        what: format!("MLP weights ({} bytes)", n * 4),
+                        detail: format!("maxStorageBufferRange = {limit}"),
+                    }
+                    .into());
+                }
+                weight_buffer = Some((
+                    host_buffer(
+                        &self.ctx,
+                        "raycast MLP storage weights",
+                        bytemuck::cast_slice(&theta),
+                        vk::BufferUsageFlags::STORAGE_BUFFER,
+                    )?,
+                    false,
+                ));
+                (&shaders::RAYCAST_POST_STORAGE, ShaderPath::MlpStorage)
+            }
+        };
+
+        let params = render_params(volume, materials, settings, base);
+        let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
+        let features = feature_params(spec, volume);
+        let features_buffer = uniform_buffer(&self.ctx, "raycast feature params", &features)?;
+        let mut bindings = vec![
+            Binding::Sampled(volume.image.view()),
+            Binding::Uniform(&params_buffer),
+            Binding::Uniform(&features_buffer),
+        ];
+        match &weight_buffer {
+            Some((buffer, true)) => bindings.push(Binding::Uniform(buffer)),
+            Some((buffer, false)) => bindings.push(Binding::Storage(buffer)),
+            None => {}
+        }
+        let spec_consts = ClassifySpecialization {
+            channels: spec.channels as u32,
+            use_value: spec.inputs.value.into(),
+            use_gradient: spec.inputs.gradient.into(),
+            use_neighbors: spec.inputs.neighbors.into(),
+            use_position: spec.inputs.position.is_some().into(),
+            // Interpolated values are not integers: never round.
+            decode_round: 0,
+            local_size: [1; 3],
+            hidden: hidden.unwrap_or(1) as u32,
+        };
+        let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
+        let pipeline = RayPipeline::new(
+            &self.ctx,
+            self.render_pass,
+            shader,
+            &types,
+            push.len() as u32,
+            spec_consts.words(),
+        )?;
+        let set = pipeline.create_set(self.sampler, &bindings)?;
+        drop(bindings);
+        let mut frame = self.draw(&pipeline, set, &push, settings, &mut [])?;
+        frame.weights = Some(path);
+        frame.wall_s = start.elapsed().as_secs_f64();
+        Ok(frame)
+    }
+
+    /// Records the draw and the readback in one submission and waits.
+    fn draw(
+        &mut self,
+        pipeline: &RayPipeline,
+        set: vk::DescriptorSet,
+        push: &[u8],
+        settings: &RenderSettings,
+        sampled: &mut [&mut Image3d],
+    ) -> Result<Frame, RenderError> {
+        let (width, height) = (settings.width, settings.height);
+        if self.target.as_ref().map(|t| t.size) != Some((width, height)) {
+            self.target = None;
+            self.target = Some(Target::new(&self.ctx, self.render_pass, width, height)?);
+        }
+        let Some(target) = self.target.as_ref() else {
+            return Err(RenderError::NoVolume);
+        };
+        let timestamps = match Timestamps::new(&self.ctx, "raycast timestamps", 2) {
+            Ok(t) => Some(t),
+            Err(GpuError::TimestampsUnsupported { .. }) => None,
+            Err(e) => return Err(e.into()),
+        };
+        let ctx = Arc::clone(&self.ctx);
+        ctx.submit_one_shot("raycast", |cmd| {
+            let device = ctx.device();
+            if let Some(t) = &timestamps {
+                t.cmd_reset(cmd);
+            }
+            for image in sampled.iter_mut() {
+                if image.state() != ImageState::SHADER_READ {
+                    image.cmd_transition(cmd, ImageState::SHADER_READ);
+                }
+            }
+            if let Some(t) = &timestamps {
+                t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
+            }
+            let clear = [vk::ClearValue {
+                color: vk::ClearColorValue {
+                    float32: [0.0; 4],
+                },
+            }];
+            let area = vk::Rect2D {
+                offset: vk::Offset2D { x: 0, y: 0 },
+                extent: vk::Extent2D { width, height },
+            };
+            let begin = vk::RenderPassBeginInfo::default()
+                .render_pass(self.render_pass)
+                .framebuffer(target.framebuffer)
+                .render_area(area)
+                .clear_values(&clear);
+            let viewport = vk::Viewport {
+                x: 0.0,
+                y: 0.0,
+                width: width as f32,
+                height: height as f32,
+                min_depth: 0.0,
+                max_depth: 1.0,
+            };
+            // SAFETY: cmd is recording; every handle belongs to this device
+            // and outlives the fenced submission.
+            unsafe {
+                device.cmd_begin_render_pass(cmd, &begin, vk::SubpassContents::INLINE);
+                device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::GRAPHICS, pipeline.pipeline);
+                device.cmd_set_viewport(cmd, 0, &[viewport]);
+                device.cmd_set_scissor(cmd, 0, &[area]);
+                device.cmd_bind_descriptor_sets(
+                    cmd,
+                    vk::PipelineBindPoint::GRAPHICS,
+                    pipeline.layout,
+                    0,
+                    &[set],
+                    &[],
+                );
+                if pipeline.push_constant_bytes > 0 {
+                    device.cmd_push_constants(
+                        cmd,
+                        pipeline.layout,
+                        vk::ShaderStageFlags::FRAGMENT,
+                        0,
+                        push,
+                    );
+                }
+                device.cmd_draw(cmd, 3, 1, 0, 0);
+                device.cmd_end_render_pass(cmd);
+            }
+            if let Some(t) = &timestamps {
+                t.cmd_write(cmd, vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT, 1);
+            }
+            let region = vk::BufferImageCopy {
+                buffer_offset: 0,
+                buffer_row_length: 0,
+                buffer_image_height: 0,
+                image_subresource: vk::ImageSubresourceLayers {
+                    aspect_mask: vk::ImageAspectFlags::COLOR,
+                    mip_level: 0,
+                    base_array_layer: 0,
+                    layer_count: 1,
+                },
+                image_offset: vk::Offset3D { x: 0, y: 0, z: 0 },
+                image_extent: vk::Extent3D {
+                    width,
+                    height,
+                    depth: 1,
+                },
+            };
+            let to_host = vk::BufferMemoryBarrier::default()
+                .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
+                .dst_access_mask(vk::AccessFlags::HOST_READ)
+                .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+                .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+                .buffer(target.readback.raw())
+                .offset(0)
+                .size(vk::WHOLE_SIZE);
+            // SAFETY: the render pass left the image in TRANSFER_SRC_OPTIMAL
+            // (its final layout, ordered by the outgoing dependency).
+            unsafe {
+                device.cmd_copy_image_to_buffer(
+                    cmd,
+                    target.image,
+                    vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
+                    target.readback.raw(),
+                    &[region],
+                );
+                device.cmd_pipeline_barrier(
+                    cmd,
+                    vk::PipelineStageFlags::TRANSFER,
+                    vk::PipelineStageFlags::HOST,
+                    vk::DependencyFlags::empty(),
+                    &[],
+                    &[to_host],
+                    &[],
+                );
+            }
+        })?;
+        let gpu_s = match &timestamps {
+            Some(t) => {
+                let ns = t.read_ns()?;
+                Some((ns[1] - ns[0]) * 1e-9)
+            }
+            None => None,
+        };
+        let rgba = target
+            .readback
+            .mapped()
+            .ok_or_else(|| GpuError::OutOfMemory {
+                during: "mapping the raycast readback buffer".into(),
+            })?
+            .to_vec();
+        Ok(Frame {
+            width,
+            height,
+            rgba,
+            gpu_s,
+            wall_s: 0.0,
+            weights: None,
+        })
+    }
+}
+
+fn check_materials(materials: &[Material]) -> Result<(), RenderError> {
+    if materials.is_empty() || materials.len() > MAX_MATERIALS {
+        return Err(RenderError::Invalid(format!(
+            "{} materials (1..={MAX_MATERIALS} per render)",
+            materials.len()
+        )));
+    }
+    materials.iter().try_for_each(Material::validate)
+}
+
+fn render_params(
+    volume: &RenderVolume,
+    materials: &[Material],
+    settings: &RenderSettings,
+    weight_base: [i32; 4],
+) -> RenderParams {
+    let box_mm = volume.box_mm();
+    let aspect = settings.width as f32 / settings.height as f32;
+    let world_from_clip = settings.camera.clip_from_world(box_mm, aspect).inverse();
+    let (eye, _) = settings.camera.eye_and_target_mm(box_mm);
+    let ref_step_mm = volume.spacing_mm.iter().copied().fold(f32::INFINITY, f32::min);
+    let step_mm = settings.step_voxels * ref_step_mm;
+    // A ray crosses the box in at most its diagonal; +2 for the partial ends.
+    let max_steps = (box_mm.length() / step_mm).ceil() + 2.0;
+    let mut planes = [[0.0; 4]; MAX_PLANES];
+    for (slot, p) in planes.iter_mut().zip(&settings.planes) {
+        *slot = [p.normal.x, p.normal.y, p.normal.z, p.offset_mm];
+    }
+    let mut material_colour = [[0.0; 4]; MAX_MATERIALS];
+    let mut material_ramp = [[0.0; 4]; MAX_MATERIALS];
+    for (m, mat) in materials.iter().enumerate().take(MAX_MATERIALS) {
+        material_colour[m] = [mat.colour[0], mat.colour[1], mat.colour[2], mat.max_opacity];
+        material_ramp[m] = [
+            mat.ramp_lo,
+            1.0 / (mat.ramp_hi - mat.ramp_lo),
+            f32::from(u8::from(mat.enabled)),
+            0.0,
+        ];
+    }
+    let luminance = if volume.channels == 3 {
+        LUMINANCE
+    } else {
+        [1.0, 0.0, 0.0]
+    };
+    let s = settings.shading;
+    RenderParams {
+        world_from_clip: world_from_clip.to_cols_array_2d(),
+        eye_mm: [eye.x, eye.y, eye.z, step_mm],
+        box_mm: [box_mm.x, box_mm.y, box_mm.z, ref_step_mm],
+        texel_size: [
+            1.0 / volume.dims[0] as f32,
+            1.0 / volume.dims[1] as f32,
+            1.0 / volume.dims[2] as f32,
+            settings.early_termination_alpha,
+        ],
+        light: [s.ambient, s.diffuse, s.specular, s.shininess],
+        luminance: [
+            luminance[0],
+            luminance[1],
+            luminance[2],
+            f32::from(u8::from(s.enabled)),
+        ],
+        planes,
+        material_colour,
+        material_ramp,
+        counts: [
+            settings.planes.len().min(MAX_PLANES) as i32,
+            materials.len().min(MAX_MATERIALS) as i32,
+            max_steps.min(i32::MAX as f32) as i32,
+            i32::from(settings.colour_from_data && volume.channels == 3),
+        ],
+        weight_base,
+    }
+}
+
+/// The same numbers the classify shaders get (see `gpu::classify`).
+fn feature_params(spec: &FeatureSpec, volume: &RenderVolume) -> FeatureParams {
+    let consts = spec.grid_constants_for(volume.dims, volume.spacing_mm, &volume.world_from_voxel);
+    let mut norm_offset = [0.0; 4];
+    let mut norm_scale = [0.0; 4];
+    for (c, norm) in spec.norm.iter().enumerate().take(4) {
+        norm_offset[c] = norm.offset;
+        norm_scale[c] = norm.scale;
+    }
+    let [hx, hy, hz] = consts.half_inv_spacing;
+    FeatureParams {
+        dims: [
+            consts.dims[0] as i32,
+            consts.dims[1] as i32,
+            consts.dims[2] as i32,
+            0,
+        ],
+        half_inv_spacing: [hx, hy, hz, spec.gradient_scale],
+        position_from_voxel: consts.position_from_voxel,
+        norm_offset,
+        norm_scale,
+        decode: [volume.decode_scale, volume.decode_offset, 0.0, 0.0],
+    }
+}
+
+fn uniform_buffer<T: bytemuck::Pod>(
+    ctx: &Arc<GpuContext>,
+    name: &str,
+    value: &T,
+) -> Result<Buffer, GpuError> {
+    host_buffer(
+        ctx,
+        name,
+        bytemuck::bytes_of(value),
+        vk::BufferUsageFlags::UNIFORM_BUFFER,
+    )
+}
+
+/// A host-visible buffer holding `data` (host writes before a submission are
+/// visible to it without a barrier).
+fn host_buffer(
+    ctx: &Arc<GpuContext>,
+    name: &str,
+    data: &[u8],
+    usage: vk::BufferUsageFlags,
+) -> Result<Buffer, GpuError> {
+    let mut buffer = Buffer::new(ctx, name, data.len() as u64, usage, MemoryLocation::CpuToGpu)?;
+    buffer.write(0, data)?;
+    Ok(buffer)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn premultiply_round_trip_is_within_one_step() {
+        let frame = Frame::from_straight_rgba(2, 1, &[200, 100, 0, 128, 255, 255, 255, 0]);
+        let back = frame.straight_rgba();
+        for (a, b) in back.iter().zip([200u8, 100, 0, 128, 0, 0, 0, 0]) {
+            assert!(a.abs_diff(b) <= 1, "{back:?}");
+        }
+    }
+
+    #[test]
+    fn axis_plane_keeps_the_chosen_side() {
+        let p = CuttingPlane::axis(0, 5.0, true);
+        assert!(p.normal.dot(Vec3::new(6.0, 0.0, 0.0)) + p.offset_mm > 0.0);
+        assert!(p.normal.dot(Vec3::new(4.0, 0.0, 0.0)) + p.offset_mm < 0.0);
+        let q = CuttingPlane::through(Vec3::splat(5.0), Vec3::new(-1.0, 0.0, 0.0));
+        assert!(q.normal.dot(Vec3::new(4.0, 9.0, 9.0)) + q.offset_mm > 0.0);
+    }
+}

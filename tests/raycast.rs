@@ -1,0 +1,363 @@
+//! Ray caster on lavapipe with validation (any message fails): transparency
+//! of an empty classification, cutting planes, PRE vs POST, weight sources,
+//! reference images. `VOLPAINT_UPDATE_REFERENCE=1` rewrites the references
+//! under tests/reference/ (commit them); on a mismatch the actual frame and
+//! a diff image are written under target/tmp/raycast/.
+mod gpu_support;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use volpaint::classify::mlp::{Mlp, MlpParams};
+use volpaint::classify::model::AnyClassifier;
+use volpaint::features::{FeatureSpec, Inputs};
+use volpaint::gpu::{
+    CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
+    RayCaster, RenderSettings, WeightSource,
+};
+use volpaint::volume::phantom::{generate, PhantomParams};
+use volpaint::volume::Volume;
+
+const N_FEATURES: usize = 11; // value, gradient, 6 neighbours, 3 position
+
+/// An 11-2-1 MLP (27 weights: fits push constants). Hidden unit 0 is a
+/// logistic of `sharpness × (mean of value and neighbour mean − 0.55)`;
+/// hidden unit 1 a gentle ramp along pos-x, so position matters too.
+/// Certainty ≈ σ(6 h0 + 2 h1 − 4): high inside bright tissue.
+fn model(sharpness: f32) -> AnyClassifier {
+    let mut w1 = vec![0.0f32; 2 * N_FEATURES];
+    w1[0] = 0.5 * sharpness; // value
+    for n in 2..8 {
+        w1[n] = 0.5 * sharpness / 6.0; // the six neighbours
+    }
+    w1[N_FEATURES + 8] = 6.0; // pos-x
+    let b1 = [-0.55 * sharpness, -3.0];
+    let mlp = Mlp::from_weights(N_FEATURES, &w1, &b1, &[6.0, 2.0], -4.0, MlpParams::default())
+        .expect("valid weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+/// Certainty σ(−20) ≈ 2e-9 everywhere: below every ramp.
+fn empty_model() -> AnyClassifier {
+    let mlp = Mlp::from_weights(
+        N_FEATURES,
+        &[0.0; 2 * N_FEATURES],
+        &[0.0, 0.0],
+        &[0.0, 0.0],
+        -20.0,
+        MlpParams::default(),
+    )
+    .expect("valid weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+fn phantom(size: usize) -> (Volume, FeatureSpec) {
+    let phantom = generate(&PhantomParams {
+        size,
+        ..PhantomParams::default()
+    })
+    .expect("phantom");
+    let spec = FeatureSpec::for_volume(&phantom.volume, Inputs::all(1)).expect("spec");
+    assert_eq!(spec.len(), N_FEATURES);
+    (phantom.volume, spec)
+}
+
+fn material() -> Material {
+    Material {
+        max_opacity: 0.3,
+        ..Material::new([1.0, 0.6, 0.3])
+    }
+}
+
+fn settings(size: u32) -> RenderSettings {
+    RenderSettings {
+        width: size,
+        height: size,
+        camera: OrbitCamera::new(30.0, 20.0, 3.0),
+        ..RenderSettings::default()
+    }
+}
+
+struct Scene {
+    ctx: Arc<GpuContext>,
+    volume: Volume,
+    spec: FeatureSpec,
+    caster: RayCaster,
+    classifier: GpuClassifier,
+}
+
+impl Scene {
+    fn new(size: usize) -> Scene {
+        let ctx = gpu_support::context();
+        let (volume, spec) = phantom(size);
+        let mut caster = RayCaster::new(&ctx).expect("ray caster");
+        caster.upload_volume(&volume).expect("upload");
+        let mut classifier = GpuClassifier::new(&ctx);
+        classifier.upload(&volume).expect("upload");
+        Scene {
+            ctx,
+            volume,
+            spec,
+            caster,
+            classifier,
+        }
+    }
+
+    fn pre(&mut self, model: &AnyClassifier, settings: &RenderSettings) -> Frame {
+        let mut certainty = self
+            .classifier
+            .classify_to_image(model, &self.spec, &GpuClassifyOptions::default())
+            .expect("classify");
+        self.caster
+            .render_pre(&mut [&mut certainty.image], &[material()], settings)
+            .expect("render pre")
+    }
+
+    fn post(&mut self, model: &AnyClassifier, settings: &RenderSettings, w: WeightSource) -> Frame {
+        self.caster
+            .render_post(&[model], &self.spec, &[material()], settings, w)
+            .expect("render post")
+    }
+
+    fn finish(self) {
+        drop(self.caster);
+        drop(self.classifier);
+        gpu_support::assert_no_validation_messages(self.ctx.validation_log());
+    }
+}
+
+#[test]
+fn empty_classification_is_fully_transparent() {
+    let mut scene = Scene::new(32);
+    let s = settings(64);
+    let empty = empty_model();
+    for frame in [
+        scene.pre(&empty, &s),
+        scene.post(&empty, &s, WeightSource::Auto),
+    ] {
+        assert!(frame.rgba.iter().all(|&b| b == 0), "non-zero pixels");
+    }
+    // The same view with a real model is not empty (the test can fail).
+    assert!(scene.pre(&model(4.0), &s).coverage() > 100);
+    // A CPU certainty volume of zeros, uploaded, renders transparent too.
+    let zeros = vec![0.0f32; scene.volume.voxel_count()];
+    let mut image = scene.caster.upload_certainty(&zeros).expect("upload");
+    let frame = scene
+        .caster
+        .render_pre(&mut [&mut image], &[material()], &s)
+        .expect("render");
+    assert!(frame.rgba.iter().all(|&b| b == 0));
+    drop(image);
+    scene.finish();
+}
+
+/// Front view (azimuth 0, elevation 0): the eye lies on the plane x =
+/// centre, which projects onto the image's vertical centre line; keeping
+/// x ≥ centre must leave the right half (even width: no pixel centre on the
+/// line) bit-identical and the left half empty.
+#[test]
+fn cutting_plane_removes_exactly_its_half() {
+    let mut scene = Scene::new(32);
+    let size = 64u32;
+    let mut s = settings(size);
+    s.camera = OrbitCamera::new(0.0, 0.0, 3.0);
+    let m = model(4.0);
+    let box_x = scene.volume.dims()[0] as f32 * scene.volume.spacing_mm()[0];
+    let mut clipped_settings = s.clone();
+    clipped_settings.planes = vec![CuttingPlane::axis(0, 0.5 * box_x, true)];
+    let full_pre = scene.pre(&m, &s);
+    let clipped_pre = scene.pre(&m, &clipped_settings);
+    let full_post = scene.post(&m, &s, WeightSource::Auto);
+    let clipped_post = scene.post(&m, &clipped_settings, WeightSource::Auto);
+    for (full, clipped) in [(full_pre, clipped_pre), (full_post, clipped_post)] {
+        let mut left_full = 0;
+        for (i, (a, b)) in full
+            .rgba
+            .chunks_exact(4)
+            .zip(clipped.rgba.chunks_exact(4))
+            .enumerate()
+        {
+            let x = i as u32 % size;
+            if x < size / 2 {
+                left_full += usize::from(a[3] > 0);
+                assert_eq!(b, [0, 0, 0, 0], "pixel {i} on the removed side");
+            } else {
+                assert_eq!(a, b, "pixel {i} on the kept side changed");
+            }
+        }
+        assert!(left_full > 100, "the removed half had content");
+    }
+    scene.finish();
+}
+
+#[test]
+fn weight_sources_give_the_same_image() {
+    let mut scene = Scene::new(32);
+    let s = settings(64);
+    let m = model(4.0);
+    let push = scene.post(&m, &s, WeightSource::PushConstants);
+    let uniform = scene.post(&m, &s, WeightSource::Uniform);
+    let storage = scene.post(&m, &s, WeightSource::Storage);
+    assert!(push.coverage() > 100);
+    // Identical arithmetic, only the weight load differs: bit-identical.
+    assert_eq!(push.rgba, uniform.rgba);
+    assert_eq!(push.rgba, storage.rgba);
+    scene.finish();
+}
+
+/// PRE interpolates certainties classified at voxel centres; POST classifies
+/// interpolated features. For an MLP that is nearly linear over a voxel's
+/// feature range (sharpness 4: slope ≤ 1 per unit of normalised value) the
+/// two agree closely. For a step-like MLP (sharpness 400) PRE's certainty is
+/// a trilinear blend of 0s and 1s, so the surface sits wherever the blend
+/// crosses the ramp (a voxel-staircase, softened), while POST thresholds the
+/// interpolated value (a smooth isosurface): many edge pixels differ.
+#[test]
+fn pre_and_post_agree_when_smooth_and_differ_when_sharp() {
+    let mut scene = Scene::new(48);
+    let s = settings(96);
+    let smooth = model(4.0);
+    let sharp = model(400.0);
+    let d_smooth = scene
+        .pre(&smooth, &s)
+        .diff(&scene.post(&smooth, &s, WeightSource::Auto), 8.0 / 255.0)
+        .expect("diff");
+    let d_sharp = scene
+        .pre(&sharp, &s)
+        .diff(&scene.post(&sharp, &s, WeightSource::Auto), 8.0 / 255.0)
+        .expect("diff");
+    eprintln!(
+        "PRE vs POST: smooth mean {:.4} max {:.4} over {}; sharp mean {:.4} max {:.4} over {}",
+        d_smooth.mean,
+        d_smooth.max,
+        d_smooth.pixels_over,
+        d_sharp.mean,
+        d_sharp.max,
+        d_sharp.pixels_over
+    );
+    // Measured on lavapipe (Mesa 22.3): smooth mean 0.0023, 49 of 9216
+    // pixels over 8/255; sharp mean 0.0130, max 0.80, 1067 pixels over.
+    // Smooth: mean per-pixel difference below 1/255 and at most 1 % of the
+    // pixels more than 8/255 apart.
+    assert!(d_smooth.mean < 1.0 / 255.0, "{}", d_smooth.mean);
+    assert!(d_smooth.pixels_over * 100 <= (s.width * s.height) as usize);
+    // Sharp: at least 3× the smooth mean difference and clearly visible.
+    assert!(d_sharp.mean > 3.0 * d_smooth.mean, "{}", d_sharp.mean);
+    assert!(d_sharp.max > 32.0 / 255.0, "{}", d_sharp.max);
+    scene.finish();
+}
+
+fn reference_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference")
+}
+
+/// Compares with tests/reference/<name>.png. Tolerance: per pixel, the
+/// largest premultiplied channel difference ≤ 3/255 (PNG stores straight
+/// alpha: the round trip costs up to 1/255; the rest covers different
+/// Mesa/LLVM versions rounding trilinear weights differently) on ≥ 99.5 % of
+/// pixels, and no pixel beyond 48/255.
+fn check_reference(name: &str, frame: &Frame) {
+    let path = reference_dir().join(format!("{name}.png"));
+    if std::env::var_os("VOLPAINT_UPDATE_REFERENCE").is_some() {
+        std::fs::create_dir_all(reference_dir()).expect("mkdir");
+        frame.save_png(&path).expect("write reference");
+        eprintln!("wrote {}", path.display());
+        return;
+    }
+    let reference = image::open(&path)
+        .unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (generate with VOLPAINT_UPDATE_REFERENCE=1)",
+                path.display()
+            )
+        })
+        .to_rgba8();
+    let reference =
+        Frame::from_straight_rgba(reference.width(), reference.height(), reference.as_raw());
+    let diff = frame.diff(&reference, 3.0 / 255.0).expect("same size");
+    let n = (frame.width * frame.height) as usize;
+    let ok = diff.pixels_over * 1000 <= 5 * n && diff.max <= 48.0 / 255.0;
+    if !ok {
+        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("raycast");
+        std::fs::create_dir_all(&out).expect("mkdir");
+        frame
+            .save_png(&out.join(format!("{name}.actual.png")))
+            .expect("write");
+        diff.image
+            .save_png(&out.join(format!("{name}.diff.png")))
+            .expect("write");
+        panic!(
+            "{name}: {} of {n} pixels differ by > 3/255, max {:.4}; actual and diff in {}",
+            diff.pixels_over,
+            diff.max,
+            out.display()
+        );
+    }
+}
+
+#[test]
+fn reference_images_pre_and_post() {
+    let mut scene = Scene::new(48);
+    let s = settings(128);
+    let m = model(4.0);
+    let pre = scene.pre(&m, &s);
+    let post = scene.post(&m, &s, WeightSource::Auto);
+    assert!(pre.coverage() > 1000 && post.coverage() > 1000);
+    check_reference("phantom48_pre", &pre);
+    check_reference("phantom48_post", &post);
+    scene.finish();
+}
+
+/// Frames per second, 256³ phantom → 512², translucent (max opacity 0.05)
+/// and opaque (1.0) ramps. `cargo test --release --test raycast -- --ignored
+/// --nocapture bench_render`.
+#[test]
+#[ignore]
+fn bench_render() {
+    let size: usize = std::env::var("VOLPAINT_BENCH_SIZE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(256);
+    let mut scene = Scene::new(size);
+    let s = settings(512);
+    let m = model(4.0);
+    let mut certainty = scene
+        .classifier
+        .classify_to_image(&m, &scene.spec, &GpuClassifyOptions::default())
+        .expect("classify");
+    eprintln!(
+        "adapter {}; classify {size}³: {:?} s",
+        scene.ctx.adapter().name,
+        certainty.timing.dispatch_s
+    );
+    for max_opacity in [0.05f32, 1.0] {
+        let mat = Material {
+            max_opacity,
+            ..material()
+        };
+        for mode in ["pre", "post"] {
+            let mut best = f64::INFINITY;
+            for _ in 0..2 {
+                let frame = if mode == "pre" {
+                    scene
+                        .caster
+                        .render_pre(&mut [&mut certainty.image], &[mat], &s)
+                        .expect("render")
+                } else {
+                    scene
+                        .caster
+                        .render_post(&[&m], &scene.spec, &[mat], &s, WeightSource::Auto)
+                        .expect("render")
+                };
+                best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
+            }
+            eprintln!(
+                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps",
+                best,
+                1.0 / best
+            );
+        }
+    }
+    drop(certainty);
+    scene.finish();
+}
