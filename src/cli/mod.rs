@@ -4,6 +4,7 @@ mod classify_cmd;
 mod demo;
 mod info;
 mod phantom_cmd;
+mod render_cmd;
 mod train_cmd;
 
 use std::path::{Path, PathBuf};
@@ -39,6 +40,10 @@ pub enum Command {
     Info(info::InfoArgs),
     /// Write the procedural phantom, its ground truth and its built-in strokes.
     Phantom(phantom_cmd::PhantomArgs),
+    /// Ray-cast a classified volume offscreen (Vulkan) into a PNG.
+    Render(render_cmd::RenderArgs),
+    /// Render PRE and POST classification of one view; PNGs, difference and timings.
+    Compare(render_cmd::CompareArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -48,6 +53,8 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Classify(a) => classify_cmd::run(a),
         Command::Info(a) => info::run(a),
         Command::Phantom(a) => phantom_cmd::run(a),
+        Command::Render(a) => render_cmd::run_render(a),
+        Command::Compare(a) => render_cmd::run_compare(a),
     }
 }
 

@@ -1,0 +1,358 @@
+//! `volpaint render` (one offscreen frame to a PNG) and `volpaint compare`
+//! (the same view preclassified and postclassified, with a difference image
+//! and timings): the Vulkan ray caster in [`crate::gpu::raycast`].
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+
+use super::classify_cmd::{GpuWeightsArg, Normalise};
+use super::RawArgs;
+use crate::classify::model::{AnyClassifier, ModelFile};
+use crate::features::FeatureSpec;
+use crate::gpu::{
+    CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Material,
+    OrbitCamera, RayCaster, RenderSettings, Shading, WeightSource,
+};
+use crate::volume::Volume;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Mode {
+    /// Classify the whole volume first (compute pass), sample certainties.
+    Pre,
+    /// Evaluate the classifier at every ray sample (MLP only).
+    Post,
+}
+
+/// Options shared by `render` and `compare`.
+#[derive(Debug, Args)]
+pub struct ViewArgs {
+    #[arg(long)]
+    pub model: PathBuf,
+    #[arg(long)]
+    pub volume: PathBuf,
+    /// Frame size, e.g. 512x512.
+    #[arg(long, default_value = "512x512", value_parser = parse_size)]
+    pub size: (u32, u32),
+    /// Orbit camera: azimuth and elevation in degrees, distance in bounding
+    /// radii (half the box diagonal), e.g. 30,20,4.
+    #[arg(long, default_value = "30,20,4", allow_hyphen_values = true)]
+    pub camera: OrbitCamera,
+    /// Ray step in voxels of the smallest spacing.
+    #[arg(long, default_value_t = 0.5)]
+    pub step: f32,
+    /// Maximum opacity per voxel length of every material.
+    #[arg(long, default_value_t = 0.5)]
+    pub opacity: f32,
+    /// Certainty ramp lo,hi: opacity rises from 0 at lo to --opacity at hi.
+    #[arg(long, default_value = "0.4,0.8", value_parser = parse_ramp)]
+    pub ramp: (f32, f32),
+    /// Render only these materials (0-based indices, comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub materials: Option<Vec<usize>>,
+    /// Cutting plane nx,ny,nz,d in box millimetres (keeps n·p + d ≥ 0;
+    /// the box spans 0..dims×spacing); up to 3.
+    #[arg(long = "plane", value_parser = parse_plane, allow_hyphen_values = true)]
+    pub planes: Vec<CuttingPlane>,
+    /// No Blinn-Phong shading (flat colours).
+    #[arg(long)]
+    pub no_shading: bool,
+    /// RGB volumes: colour from the data, opacity from the classifier.
+    #[arg(long)]
+    pub colour_from_data: bool,
+    /// Where the POST shader reads the MLP weights.
+    #[arg(long, value_enum, default_value_t = GpuWeightsArg::Auto)]
+    pub gpu_weights: GpuWeightsArg,
+    #[arg(long, value_enum, default_value_t = Normalise::Trained)]
+    pub normalise: Normalise,
+    /// Vulkan adapter (substring of its name); default: the best one.
+    #[arg(long)]
+    pub adapter: Option<String>,
+    #[command(flatten)]
+    pub raw: RawArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub view: ViewArgs,
+    #[arg(long, value_enum, default_value_t = Mode::Pre)]
+    pub mode: Mode,
+    /// PNG to write (straight alpha; transparent where no material is).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    #[command(flatten)]
+    pub view: ViewArgs,
+    /// Folder for pre.png, post.png and diff.png.
+    #[arg(long, default_value = ".")]
+    pub out_dir: PathBuf,
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WxH like 512x512, got '{s}'"))?;
+    let parse = |p: &str| {
+        p.trim()
+            .parse::<u32>()
+            .ok()
+            .filter(|&v| v > 0)
+            .ok_or_else(|| format!("'{p}' is not a positive size"))
+    };
+    Ok((parse(w)?, parse(h)?))
+}
+
+fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f32; N], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != N {
+        return Err(format!("expected {what}, got '{s}'"));
+    }
+    let mut out = [0.0; N];
+    for (o, p) in out.iter_mut().zip(parts) {
+        *o = p
+            .parse::<f32>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| format!("'{p}' is not a finite number"))?;
+    }
+    Ok(out)
+}
+
+fn parse_ramp(s: &str) -> Result<(f32, f32), String> {
+    let [lo, hi] = parse_floats::<2>(s, "lo,hi like 0.4,0.8")?;
+    if hi <= lo {
+        return Err(format!("ramp hi ({hi}) must exceed lo ({lo})"));
+    }
+    Ok((lo, hi))
+}
+
+fn parse_plane(s: &str) -> Result<CuttingPlane, String> {
+    let [x, y, z, d] = parse_floats::<4>(s, "nx,ny,nz,d like 1,0,0,-64")?;
+    if x == 0.0 && y == 0.0 && z == 0.0 {
+        return Err("a cutting plane needs a non-zero normal".into());
+    }
+    Ok(CuttingPlane {
+        normal: glam::Vec3::new(x, y, z),
+        offset_mm: d,
+    })
+}
+
+/// Everything both commands load and set up.
+struct Loaded {
+    model: ModelFile,
+    volume: Volume,
+    spec: FeatureSpec,
+    /// Indices into `model.materials` that are rendered.
+    selected: Vec<usize>,
+    materials: Vec<Material>,
+    settings: RenderSettings,
+    weights: WeightSource,
+    ctx: Arc<GpuContext>,
+}
+
+fn load(view: &ViewArgs) -> Result<Loaded> {
+    let model = ModelFile::load(&view.model)?;
+    let volume = super::load_volume(&view.volume, &view.raw)?;
+    for w in model.check_volume(&volume)? {
+        eprintln!("warning: {w}");
+    }
+    let spec = match view.normalise {
+        Normalise::Trained => model.features.clone(),
+        Normalise::Percentile => model.spec_with_percentile_normalisation(&volume),
+    };
+    let selected: Vec<usize> = match &view.materials {
+        Some(list) => list.clone(),
+        None => (0..model.materials.len()).collect(),
+    };
+    if let Some(&bad) = selected.iter().find(|&&m| m >= model.materials.len()) {
+        bail!(
+            "--materials {bad}: the model has {} material(s) (0-based)",
+            model.materials.len()
+        );
+    }
+    if selected.is_empty() || selected.len() > crate::gpu::raycast::MAX_MATERIALS {
+        bail!(
+            "{} materials selected; one render shows 1 to {} (choose with --materials)",
+            selected.len(),
+            crate::gpu::raycast::MAX_MATERIALS
+        );
+    }
+    let materials = selected
+        .iter()
+        .map(|&m| Material {
+            colour: model.materials[m].colour,
+            max_opacity: view.opacity,
+            ramp_lo: view.ramp.0,
+            ramp_hi: view.ramp.1,
+            enabled: true,
+        })
+        .collect();
+    let settings = RenderSettings {
+        width: view.size.0,
+        height: view.size.1,
+        camera: view.camera,
+        step_voxels: view.step,
+        planes: view.planes.clone(),
+        shading: Shading {
+            enabled: !view.no_shading,
+            ..Shading::default()
+        },
+        colour_from_data: view.colour_from_data,
+        ..RenderSettings::default()
+    };
+    let weights = match view.gpu_weights {
+        GpuWeightsArg::Auto => WeightSource::Auto,
+        GpuWeightsArg::Push => WeightSource::PushConstants,
+        GpuWeightsArg::Uniform => WeightSource::Uniform,
+        GpuWeightsArg::Storage => WeightSource::Storage,
+    };
+    let ctx = GpuContext::new(&GpuOptions {
+        validation: false,
+        adapter: view.adapter.clone(),
+    })
+    .context("rendering needs Vulkan (run tools/setup.sh for the lavapipe CPU driver)")?;
+    eprintln!("device: {}", ctx.adapter().name);
+    Ok(Loaded {
+        model,
+        volume,
+        spec,
+        selected,
+        materials,
+        settings,
+        weights,
+        ctx,
+    })
+}
+
+/// One rendered path with what it cost.
+struct Rendered {
+    frame: Frame,
+    classify_s: f64,
+    render_s: f64,
+    gpu_bytes: usize,
+}
+
+fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
+    let start = Instant::now();
+    let mut classifier = GpuClassifier::new(&l.ctx);
+    classifier.upload(&l.volume)?;
+    let mut images = Vec::new();
+    for &m in &l.selected {
+        let out = classifier.classify_to_image(
+            &l.model.materials[m].classifier,
+            &l.spec,
+            &GpuClassifyOptions::default(),
+        )?;
+        images.push(out.image);
+    }
+    // The classifier's own copy of the volume is no longer needed.
+    drop(classifier);
+    let classify_s = start.elapsed().as_secs_f64();
+    let gpu_bytes = caster.volume_bytes() + images.iter().map(|i| i.byte_len()).sum::<usize>();
+    let mut refs: Vec<&mut crate::gpu::Image3d> = images.iter_mut().collect();
+    let frame = caster.render_pre(&mut refs, &l.materials, &l.settings)?;
+    Ok(Rendered {
+        render_s: frame.wall_s,
+        frame,
+        classify_s,
+        gpu_bytes,
+    })
+}
+
+fn render_post(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
+    let classifiers: Vec<&AnyClassifier> = l
+        .selected
+        .iter()
+        .map(|&m| &l.model.materials[m].classifier)
+        .collect();
+    if classifiers
+        .iter()
+        .any(|c| matches!(c, AnyClassifier::Svm(_)))
+    {
+        bail!("POST mode evaluates the classifier at every ray sample, which is only implemented for MLPs (an SVM would loop over all its support vectors per sample); use --mode pre for SVM models");
+    }
+    let frame = caster.render_post(&classifiers, &l.spec, &l.materials, &l.settings, l.weights)?;
+    let weight_bytes: usize = classifiers
+        .iter()
+        .map(|c| match c {
+            AnyClassifier::Mlp(m) => 4 * m.parameters().len(),
+            AnyClassifier::Svm(_) => 0,
+        })
+        .sum();
+    Ok(Rendered {
+        render_s: frame.wall_s,
+        frame,
+        classify_s: 0.0,
+        gpu_bytes: caster.volume_bytes() + weight_bytes,
+    })
+}
+
+fn describe(mode: &str, r: &Rendered) -> String {
+    let gpu = r
+        .frame
+        .gpu_s
+        .map_or("n/a".to_string(), |s| format!("{s:.3} s"));
+    format!(
+        "{mode}: classify {:.3} s + render {:.3} s (draw {gpu}) = {:.3} s; GPU memory {:.1} MiB; {} of {} pixels covered",
+        r.classify_s,
+        r.render_s,
+        r.classify_s + r.render_s,
+        r.gpu_bytes as f64 / (1u64 << 20) as f64,
+        r.frame.coverage(),
+        r.frame.width as usize * r.frame.height as usize
+    )
+}
+
+pub fn run_render(args: RenderArgs) -> Result<()> {
+    let l = load(&args.view)?;
+    let mut caster = RayCaster::new(&l.ctx)?;
+    caster.upload_volume(&l.volume)?;
+    let (name, r) = match args.mode {
+        Mode::Pre => ("pre", render_pre(&l, &mut caster)?),
+        Mode::Post => ("post", render_post(&l, &mut caster)?),
+    };
+    r.frame.save_png(&args.out)?;
+    println!("{}", describe(name, &r));
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
+pub fn run_compare(args: CompareArgs) -> Result<()> {
+    let l = load(&args.view)?;
+    let mut caster = RayCaster::new(&l.ctx)?;
+    caster.upload_volume(&l.volume)?;
+    let pre = render_pre(&l, &mut caster)?;
+    let post = render_post(&l, &mut caster)?;
+    std::fs::create_dir_all(&args.out_dir)
+        .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
+    let write = |name: &str, frame: &Frame| -> Result<PathBuf> {
+        let path = Path::new(&args.out_dir).join(name);
+        frame.save_png(&path)?;
+        Ok(path)
+    };
+    // 8/255: differences below are hard to see on a typical display.
+    let threshold = 8.0 / 255.0;
+    let diff = pre.frame.diff(&post.frame, threshold)?;
+    let paths = [
+        write("pre.png", &pre.frame)?,
+        write("post.png", &post.frame)?,
+        write("diff.png", &diff.image)?,
+    ];
+    println!("{}", describe("pre", &pre));
+    println!("{}", describe("post", &post));
+    println!(
+        "difference (largest premultiplied RGBA channel per pixel, 0..1): mean {:.4}, max {:.4}; {} pixels differ by more than 8/255",
+        diff.mean, diff.max, diff.pixels_over
+    );
+    for p in paths {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
