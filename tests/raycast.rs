@@ -109,7 +109,7 @@ impl Scene {
             .classify_to_image(model, &self.spec, &GpuClassifyOptions::default())
             .expect("classify");
         self.caster
-            .render_pre(&mut [&mut certainty.image], &[material()], settings)
+            .render_pre(&mut [&mut certainty.image], None, &[material()], settings)
             .expect("render pre")
     }
 
@@ -144,7 +144,7 @@ fn empty_classification_is_fully_transparent() {
     let mut image = scene.caster.upload_certainty(&zeros).expect("upload");
     let frame = scene
         .caster
-        .render_pre(&mut [&mut image], &[material()], &s)
+        .render_pre(&mut [&mut image], None, &[material()], &s)
         .expect("render");
     assert!(frame.rgba.iter().all(|&b| b == 0));
     drop(image);
@@ -187,6 +187,48 @@ fn cutting_plane_removes_exactly_its_half() {
         }
         assert!(left_full > 100, "the removed half had content");
     }
+    scene.finish();
+}
+
+/// Skipped bricks hold no sample with opacity > 0 (their maximum
+/// certainty, apron included, is at or below the ramp start), so empty-space
+/// skipping must not change a single pixel, with one material or two.
+#[test]
+fn empty_space_skipping_leaves_the_image_unchanged() {
+    let mut scene = Scene::new(48);
+    let mut s = settings(96);
+    s.planes = vec![CuttingPlane::axis(2, 20.0, false)];
+    let options = GpuClassifyOptions::default();
+    let mut a = scene
+        .classifier
+        .classify_to_image(&model(4.0), &scene.spec, &options)
+        .expect("classify");
+    let mut b = scene
+        .classifier
+        .classify_to_image(&model(400.0), &scene.spec, &options)
+        .expect("classify");
+    let second = Material {
+        ramp_lo: 0.6,
+        ..Material::new([0.2, 0.4, 1.0])
+    };
+    let one = [material()];
+    let two = [material(), second];
+    for materials in [&one[..], &two[..]] {
+        let mut images: Vec<&mut volpaint::gpu::Image3d> = vec![&mut a.image, &mut b.image];
+        images.truncate(materials.len());
+        let occupancy = scene.caster.build_occupancy(&mut images).expect("grid");
+        let plain = scene
+            .caster
+            .render_pre(&mut images, None, materials, &s)
+            .expect("render");
+        let skipped = scene
+            .caster
+            .render_pre(&mut images, Some(&occupancy), materials, &s)
+            .expect("render");
+        assert!(plain.coverage() > 1000);
+        assert_eq!(plain.rgba, skipped.rgba, "{} material(s)", materials.len());
+    }
+    drop((a, b));
     scene.finish();
 }
 
@@ -330,24 +372,32 @@ fn bench_render() {
         scene.ctx.adapter().name,
         certainty.timing.dispatch_s
     );
+    let occupancy = scene
+        .caster
+        .build_occupancy(&mut [&mut certainty.image])
+        .expect("occupancy");
+    eprintln!("occupancy grid build: {:?} s", occupancy.build_s);
     for max_opacity in [0.05f32, 1.0] {
         let mat = Material {
             max_opacity,
             ..material()
         };
-        for mode in ["pre", "post"] {
+        for mode in ["pre", "pre+skip", "post"] {
             let mut best = f64::INFINITY;
             for _ in 0..2 {
-                let frame = if mode == "pre" {
-                    scene
+                let frame = match mode {
+                    "pre" => scene
                         .caster
-                        .render_pre(&mut [&mut certainty.image], &[mat], &s)
-                        .expect("render")
-                } else {
-                    scene
+                        .render_pre(&mut [&mut certainty.image], None, &[mat], &s)
+                        .expect("render"),
+                    "pre+skip" => scene
+                        .caster
+                        .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
+                        .expect("render"),
+                    _ => scene
                         .caster
                         .render_post(&[&m], &scene.spec, &[mat], &s, WeightSource::Auto)
-                        .expect("render")
+                        .expect("render"),
                 };
                 best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
             }
@@ -358,6 +408,63 @@ fn bench_render() {
             );
         }
     }
+    drop(occupancy);
     drop(certainty);
     scene.finish();
+}
+
+/// `volpaint render` and `volpaint compare` end to end on a small phantom
+/// and a hand-made model file.
+#[test]
+fn cli_render_and_compare() {
+    use volpaint::classify::model::{MaterialModel, ModelFile, SourceInfo};
+    gpu_support::init();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (volume, spec) = phantom(32);
+    let volume_path = dir.path().join("phantom.nii.gz");
+    volpaint::volume::nifti::write(&volume_path, &volume).expect("write volume");
+    let material = MaterialModel {
+        name: "bright".into(),
+        label: 2,
+        colour: [1.0, 0.5, 0.2],
+        classifier: model(4.0),
+        samples_in: 0,
+        samples_out: 0,
+        training_seconds: 0.0,
+    };
+    let model_file = ModelFile::new(spec, vec![material], SourceInfo::of(&volume, None));
+    let model_path = dir.path().join("model.json");
+    model_file.save(&model_path).expect("write model");
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_volpaint"))
+            .args(args)
+            .output()
+            .expect("run volpaint");
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "volpaint {args:?} failed:\n{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        stdout
+    };
+    let v = volume_path.to_str().expect("utf-8 path");
+    let m = model_path.to_str().expect("utf-8 path");
+    let png = dir.path().join("frame.png");
+    run(&[
+        "render", "--volume", v, "--model", m, "--mode", "post", "--size", "48x32",
+        "--camera", "-30,-10,3", "--step", "0.75", "--plane", "0,0,1,-16",
+        "--out", png.to_str().expect("utf-8 path"),
+    ]);
+    let image = image::open(&png).expect("png").to_rgba8();
+    assert_eq!((image.width(), image.height()), (48, 32));
+    assert!(image.pixels().any(|p| p[3] > 0), "empty frame");
+    let stdout = run(&[
+        "compare", "--volume", v, "--model", m, "--size", "40x40", "--out-dir",
+        dir.path().to_str().expect("utf-8 path"),
+    ]);
+    assert!(stdout.contains("difference") && stdout.contains("mean"), "{stdout}");
+    for name in ["pre.png", "post.png", "diff.png"] {
+        assert!(dir.path().join(name).is_file(), "{name} missing");
+    }
 }

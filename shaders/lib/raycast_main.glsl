@@ -31,6 +31,7 @@ layout(std140, set = 0, binding = 1) uniform RenderParams {
     vec4 material_ramp[MAX_MATERIALS];   // x: lo; y: 1 / (hi - lo); z: 1 = enabled
     ivec4 counts;           // x: planes; y: materials; z: max steps; w: 1 = colour from data
     ivec4 weight_base;      // POST: first weight of material m
+    vec4 brick;             // PRE skipping: xyz brick counts; w: brick side in voxels (0 = off)
 } u_render;
 
 #if defined(MODE_POST)
@@ -84,6 +85,8 @@ layout(set = 0, binding = 2) uniform sampler3D u_certainty0;
 layout(set = 0, binding = 3) uniform sampler3D u_certainty1;
 layout(set = 0, binding = 4) uniform sampler3D u_certainty2;
 layout(set = 0, binding = 5) uniform sampler3D u_certainty3;
+// Per-brick maximum certainty of each material (gpu::raycast::Occupancy).
+layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
 
 float certainty(int m, vec3 tc) {
     if (m == 0) {
@@ -94,6 +97,20 @@ float certainty(int m, vec3 tc) {
         return texture(u_certainty2, tc).r;
     }
     return texture(u_certainty3, tc).r;
+}
+
+// Whether any enabled material can be visible in brick b: its maximum
+// certainty there (rounded up) exceeds the ramp start.
+bool brick_occupied(ivec3 b) {
+    vec4 mx = texelFetch(u_occupancy, b, 0);
+    int n_materials = min(u_render.counts.y, MAX_MATERIALS);
+    for (int m = 0; m < n_materials; ++m) {
+        vec4 ramp = u_render.material_ramp[m];
+        if (ramp.z != 0.0 && mx[m] > ramp.x) {
+            return true;
+        }
+    }
+    return false;
 }
 
 #else
@@ -278,11 +295,31 @@ void main() {
         float step_mm = u_render.eye_mm.w;
         float inv_ref = 1.0 / u_render.box_mm.w;
         int n = min(int(ceil(len / step_mm)), u_render.counts.z);
-        for (int i = 0; i < n; ++i) {
+#if defined(MODE_PRE)
+        float side = u_render.brick.w;
+        vec3 brick_mm = side * u_render.box_mm.xyz * u_render.texel_size.xyz;
+        ivec3 last_brick = ivec3(u_render.brick.xyz) - 1;
+#endif
+        int i = 0;
+        while (i < n) {
             // The last segment may be shorter; its sample sits at its middle.
             float seg = min(step_mm, len - float(i) * step_mm);
             float t = t0 + float(i) * step_mm + 0.5 * seg;
             vec3 p = origin + dir * t;
+#if defined(MODE_PRE)
+            if (side > 0.0) {
+                ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
+                if (!brick_occupied(b)) {
+                    // Jump to the sample whose segment holds the brick exit.
+                    vec3 lo = vec3(b) * brick_mm;
+                    vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
+                    float t_exit = min(min(exits.x, exits.y), exits.z);
+                    i = max(i + 1, int(min(floor((t_exit - t0) / step_mm), float(n))));
+                    continue;
+                }
+            }
+#endif
+            ++i;
             vec4 s = sample_rgba(p / u_render.box_mm.xyz, dir);
             if (s.a <= 0.0) {
                 continue;

@@ -57,6 +57,9 @@ pub struct ViewArgs {
     /// the box spans 0..dims×spacing); up to 3.
     #[arg(long = "plane", value_parser = parse_plane, allow_hyphen_values = true)]
     pub planes: Vec<CuttingPlane>,
+    /// PRE: no empty-space skipping (same image, for timing comparisons).
+    #[arg(long)]
+    pub no_skipping: bool,
     /// No Blinn-Phong shading (flat colours).
     #[arg(long)]
     pub no_shading: bool,
@@ -154,6 +157,7 @@ struct Loaded {
     materials: Vec<Material>,
     settings: RenderSettings,
     weights: WeightSource,
+    skipping: bool,
     ctx: Arc<GpuContext>,
 }
 
@@ -227,6 +231,7 @@ fn load(view: &ViewArgs) -> Result<Loaded> {
         materials,
         settings,
         weights,
+        skipping: !view.no_skipping,
         ctx,
     })
 }
@@ -254,10 +259,19 @@ fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
     }
     // The classifier's own copy of the volume is no longer needed.
     drop(classifier);
-    let classify_s = start.elapsed().as_secs_f64();
-    let gpu_bytes = caster.volume_bytes() + images.iter().map(|i| i.byte_len()).sum::<usize>();
     let mut refs: Vec<&mut crate::gpu::Image3d> = images.iter_mut().collect();
-    let frame = caster.render_pre(&mut refs, &l.materials, &l.settings)?;
+    let occupancy = if l.skipping {
+        Some(caster.build_occupancy(&mut refs)?)
+    } else {
+        None
+    };
+    let classify_s = start.elapsed().as_secs_f64();
+    let gpu_bytes = caster.volume_bytes()
+        + refs.iter().map(|i| i.byte_len()).sum::<usize>()
+        + occupancy.as_ref().map_or(0, |o| {
+            4 * o.bricks().iter().map(|&b| b as usize).product::<usize>()
+        });
+    let frame = caster.render_pre(&mut refs, occupancy.as_ref(), &l.materials, &l.settings)?;
     Ok(Rendered {
         render_s: frame.wall_s,
         frame,
@@ -300,7 +314,7 @@ fn describe(mode: &str, r: &Rendered) -> String {
         .gpu_s
         .map_or("n/a".to_string(), |s| format!("{s:.3} s"));
     format!(
-        "{mode}: classify {:.3} s + render {:.3} s (draw {gpu}) = {:.3} s; GPU memory {:.1} MiB; {} of {} pixels covered",
+        "{mode}: classify (+ skipping grid) {:.3} s + render {:.3} s (draw {gpu}) = {:.3} s; GPU memory {:.1} MiB; {} of {} pixels covered",
         r.classify_s,
         r.render_s,
         r.classify_s + r.render_s,

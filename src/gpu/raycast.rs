@@ -37,8 +37,8 @@ use super::gpu_data::{
     ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
 use super::{
-    shaders, Buffer, GpuContext, GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat,
-    Timestamps, DEFAULT_STAGING_BYTES,
+    shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
+    GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
 };
 use crate::classify::model::AnyClassifier;
 use crate::classify::Classifier;
@@ -267,9 +267,11 @@ pub struct RenderParams {
     pub counts: [i32; 4],
     /// `ivec4 weight_base`: POST, first weight of each material.
     pub weight_base: [i32; 4],
+    /// `vec4 brick`: PRE skipping, xyz brick counts, w brick side (0 = off).
+    pub brick: [f32; 4],
 }
 
-const _: () = assert!(std::mem::size_of::<RenderParams>() == 352);
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 368);
 const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
 const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
 
@@ -401,6 +403,42 @@ impl Frame {
                 weights: None,
             },
         })
+    }
+}
+
+/// Side of an empty-space-skipping brick in voxels. 8: a 256³ volume has
+/// 32³ bricks (a 128 KiB grid); each brick's apron (1 voxel) adds 27 % to
+/// the voxels the build reads.
+pub const BRICK_VOXELS: u32 = 8;
+
+/// `layout(push_constant) uniform OccupancyParams` in shaders/occupancy.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct OccupancyParams {
+    /// `ivec4 dims`: xyz volume voxels, w materials.
+    pub dims: [i32; 4],
+    /// `ivec4 bricks`: xyz brick counts, w brick side in voxels.
+    pub bricks: [i32; 4],
+}
+
+/// Coarse grid for PRE empty-space skipping: per brick of
+/// [`BRICK_VOXELS`]³ voxels, each material's largest certainty (over the
+/// brick and a one-voxel apron, rounded up to 1/255). A ray skips a brick in
+/// which no enabled material's maximum exceeds its ramp start, which leaves
+/// the image unchanged. Built by [`RayCaster::build_occupancy`] from the
+/// certainty images it is then rendered with; rebuild after reclassifying.
+#[derive(Debug)]
+pub struct Occupancy {
+    image: Image3d,
+    bricks: [u32; 3],
+    materials: usize,
+    /// GPU time of the build, if the queue has timestamps.
+    pub build_s: Option<f64>,
+}
+
+impl Occupancy {
+    pub fn bricks(&self) -> [u32; 3] {
+        self.bricks
     }
 }
 
@@ -999,11 +1037,13 @@ impl RayCaster {
     }
 
     /// Preclassified rendering: `certainty[m]` (one image per material, the
-    /// volume's dims) through `materials[m]`. Images are transitioned to
-    /// shader-read as needed.
+    /// volume's dims) through `materials[m]`, skipping empty bricks when an
+    /// `occupancy` grid built from the same images is given. Images are
+    /// transitioned to shader-read as needed.
     pub fn render_pre(
         &mut self,
         certainty: &mut [&mut Image3d],
+        occupancy: Option<&Occupancy>,
         materials: &[Material],
         settings: &RenderSettings,
     ) -> Result<Frame, RenderError> {
@@ -1029,7 +1069,20 @@ impl RayCaster {
             }
             self.check_linear(image.format())?;
         }
-        let params = render_params(volume, materials, settings, [0; 4]);
+        if let Some(occ) = occupancy {
+            if occ.materials != materials.len() {
+                return Err(RenderError::Invalid(format!(
+                    "the occupancy grid was built for {} materials, rendering {}",
+                    occ.materials,
+                    materials.len()
+                )));
+            }
+        }
+        let mut params = render_params(volume, materials, settings, [0; 4]);
+        if let Some(occ) = occupancy {
+            let [bx, by, bz] = occ.bricks.map(|b| b as f32);
+            params.brick = [bx, by, bz, BRICK_VOXELS as f32];
+        }
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let mut bindings = vec![
             Binding::Sampled(volume.image.view()),
@@ -1039,6 +1092,10 @@ impl RayCaster {
             let image = certainty.get(m).unwrap_or(&certainty[0]);
             bindings.push(Binding::Sampled(image.view()));
         }
+        // Without a grid the binding still needs a valid image (unused: brick.w = 0).
+        bindings.push(Binding::Sampled(
+            occupancy.map_or(certainty[0].view(), |o| o.image.view()),
+        ));
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
         let pipeline = RayPipeline::new(
             &self.ctx,
@@ -1053,6 +1110,116 @@ impl RayCaster {
         let mut frame = self.draw(&pipeline, set, &[], settings, certainty)?;
         frame.wall_s = start.elapsed().as_secs_f64();
         Ok(frame)
+    }
+
+    /// Builds the empty-space-skipping grid of `certainty` (one image per
+    /// material, as later passed to [`RayCaster::render_pre`]).
+    pub fn build_occupancy(
+        &mut self,
+        certainty: &mut [&mut Image3d],
+    ) -> Result<Occupancy, RenderError> {
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        if certainty.is_empty() || certainty.len() > MAX_MATERIALS {
+            return Err(RenderError::Invalid(format!(
+                "{} certainty images (1..={MAX_MATERIALS})",
+                certainty.len()
+            )));
+        }
+        let dims = volume.image.dims();
+        if let Some(image) = certainty.iter().find(|i| i.dims() != dims) {
+            return Err(RenderError::Invalid(format!(
+                "certainty image {:?} is {:?} voxels, the volume {dims:?}",
+                image.name(),
+                image.dims()
+            )));
+        }
+        let bricks = dims.map(|d| d.div_ceil(BRICK_VOXELS));
+        let mut image = Image3d::new(
+            &self.ctx,
+            "raycast occupancy",
+            TexelFormat::Rgba8Unorm,
+            bricks,
+            vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
+        )?;
+        let mut bindings = vec![BindingKind::SampledImage; MAX_MATERIALS];
+        bindings.push(BindingKind::StorageImage);
+        let pipeline = ComputePipeline::new(
+            &self.ctx,
+            "raycast occupancy",
+            &shaders::OCCUPANCY,
+            &bindings,
+            std::mem::size_of::<OccupancyParams>() as u32,
+            1,
+        )?;
+        let push = OccupancyParams {
+            // Dims fit i32: Image3d::new checked them against max3DImageDimension.
+            dims: [
+                dims[0] as i32,
+                dims[1] as i32,
+                dims[2] as i32,
+                certainty.len() as i32,
+            ],
+            bricks: [
+                bricks[0] as i32,
+                bricks[1] as i32,
+                bricks[2] as i32,
+                BRICK_VOXELS as i32,
+            ],
+        };
+        let timestamps = match Timestamps::new(&self.ctx, "occupancy timestamps", 2) {
+            Ok(t) => Some(t),
+            Err(GpuError::TimestampsUnsupported { .. }) => None,
+            Err(e) => return Err(e.into()),
+        };
+        let ctx = Arc::clone(&self.ctx);
+        ctx.submit_one_shot("raycast occupancy", |cmd| {
+            if let Some(t) = &timestamps {
+                t.cmd_reset(cmd);
+            }
+            for c in certainty.iter_mut() {
+                if c.state() != ImageState::SHADER_READ {
+                    c.cmd_transition(cmd, ImageState::SHADER_READ);
+                }
+            }
+            image.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
+            let mut resources: Vec<Descriptor<'_>> = (0..MAX_MATERIALS)
+                .map(|m| {
+                    // Unused slots repeat the first image (never read).
+                    let i = if m < certainty.len() { m } else { 0 };
+                    Descriptor::SampledImage(&*certainty[i])
+                })
+                .collect();
+            resources.push(Descriptor::StorageImage(&image));
+            let set = pipeline.create_set(&resources)?;
+            drop(resources);
+            if let Some(t) = &timestamps {
+                t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
+            }
+            pipeline.cmd_dispatch(
+                cmd,
+                Some(set),
+                bytemuck::bytes_of(&push),
+                workgroup_count(bricks, [4, 4, 4]),
+            )?;
+            if let Some(t) = &timestamps {
+                t.cmd_write(cmd, vk::PipelineStageFlags::COMPUTE_SHADER, 1);
+            }
+            image.cmd_transition(cmd, ImageState::SHADER_READ);
+            Ok::<_, GpuError>(())
+        })??;
+        let build_s = match &timestamps {
+            Some(t) => {
+                let ns = t.read_ns()?;
+                Some((ns[1] - ns[0]) * 1e-9)
+            }
+            None => None,
+        };
+        Ok(Occupancy {
+            image,
+            bricks,
+            materials: certainty.len(),
+            build_s,
+        })
     }
 
     /// Postclassified rendering: every ray sample computes `spec`'s features
@@ -1462,6 +1629,7 @@ fn render_params(
             i32::from(settings.colour_from_data && volume.channels == 3),
         ],
         weight_base,
+        brick: [0.0; 4],
     }
 }
 

@@ -103,3 +103,9 @@ embed_spirv!(
     RAYCAST_POST_STORAGE,
     "raycast_post_storage.frag"
 );
+
+embed_spirv!(
+    /// Per-brick maximum certainty for the ray caster's empty-space skipping.
+    OCCUPANCY,
+    "occupancy.comp"
+);
