@@ -27,13 +27,19 @@ const N_FEATURES: usize = 11; // value, gradient, 6 neighbours, 3 position
 fn model(sharpness: f32) -> AnyClassifier {
     let mut w1 = vec![0.0f32; 2 * N_FEATURES];
     w1[0] = 0.5 * sharpness; // value
-    for n in 2..8 {
-        w1[n] = 0.5 * sharpness / 6.0; // the six neighbours
-    }
+                             // The six neighbours n-x .. n+z.
+    w1[2..8].fill(0.5 * sharpness / 6.0);
     w1[N_FEATURES + 8] = 6.0; // pos-x
     let b1 = [-0.55 * sharpness, -3.0];
-    let mlp = Mlp::from_weights(N_FEATURES, &w1, &b1, &[6.0, 2.0], -4.0, MlpParams::default())
-        .expect("valid weights");
+    let mlp = Mlp::from_weights(
+        N_FEATURES,
+        &w1,
+        &b1,
+        &[6.0, 2.0],
+        -4.0,
+        MlpParams::default(),
+    )
+    .expect("valid weights");
     AnyClassifier::Mlp(mlp)
 }
 
@@ -452,19 +458,113 @@ fn cli_render_and_compare() {
     let m = model_path.to_str().expect("utf-8 path");
     let png = dir.path().join("frame.png");
     run(&[
-        "render", "--volume", v, "--model", m, "--mode", "post", "--size", "48x32",
-        "--camera", "-30,-10,3", "--step", "0.75", "--plane", "0,0,1,-16",
-        "--out", png.to_str().expect("utf-8 path"),
+        "render",
+        "--volume",
+        v,
+        "--model",
+        m,
+        "--mode",
+        "post",
+        "--size",
+        "48x32",
+        "--camera",
+        "-30,-10,3",
+        "--step",
+        "0.75",
+        "--plane",
+        "0,0,1,-16",
+        "--out",
+        png.to_str().expect("utf-8 path"),
     ]);
     let image = image::open(&png).expect("png").to_rgba8();
     assert_eq!((image.width(), image.height()), (48, 32));
     assert!(image.pixels().any(|p| p[3] > 0), "empty frame");
     let stdout = run(&[
-        "compare", "--volume", v, "--model", m, "--size", "40x40", "--out-dir",
+        "compare",
+        "--volume",
+        v,
+        "--model",
+        m,
+        "--size",
+        "40x40",
+        "--out-dir",
         dir.path().to_str().expect("utf-8 path"),
     ]);
-    assert!(stdout.contains("difference") && stdout.contains("mean"), "{stdout}");
+    assert!(
+        stdout.contains("difference") && stdout.contains("mean"),
+        "{stdout}"
+    );
     for name in ["pre.png", "post.png", "diff.png"] {
         assert!(dir.path().join(name).is_file(), "{name} missing");
+    }
+}
+
+/// The Rust mirror `RenderParams` matches the `RenderParams` block (binding
+/// 1) of every ray-casting shader, offset by offset (read from the SPIR-V).
+#[test]
+fn render_params_match_spirv() {
+    use rspirv::dr::Operand;
+    use rspirv::spirv::{Decoration, Op};
+    use std::mem::offset_of;
+    use volpaint::gpu::raycast::RenderParams;
+    use volpaint::gpu::shaders;
+    let expected = [
+        offset_of!(RenderParams, world_from_clip),
+        offset_of!(RenderParams, eye_mm),
+        offset_of!(RenderParams, box_mm),
+        offset_of!(RenderParams, texel_size),
+        offset_of!(RenderParams, light),
+        offset_of!(RenderParams, luminance),
+        offset_of!(RenderParams, planes),
+        offset_of!(RenderParams, material_colour),
+        offset_of!(RenderParams, material_ramp),
+        offset_of!(RenderParams, counts),
+        offset_of!(RenderParams, weight_base),
+        offset_of!(RenderParams, brick),
+    ]
+    .map(|o| o as u32);
+    for shader in [
+        &shaders::RAYCAST_PRE,
+        &shaders::RAYCAST_POST_PUSH,
+        &shaders::RAYCAST_POST_UNIFORM,
+        &shaders::RAYCAST_POST_STORAGE,
+    ] {
+        let module = rspirv::dr::load_words(shader.words()).expect("valid SPIR-V");
+        let decorated = |id: u32, decoration: Decoration| {
+            module.annotations.iter().find_map(|a| {
+                (a.class.opcode == Op::Decorate
+                    && a.operands[0].unwrap_id_ref() == id
+                    && a.operands[1] == Operand::Decoration(decoration))
+                .then(|| a.operands[2].unwrap_literal_bit32())
+            })
+        };
+        let def = |id: u32| {
+            module
+                .types_global_values
+                .iter()
+                .find(|i| i.result_id == Some(id))
+                .expect("definition")
+        };
+        let var = module
+            .types_global_values
+            .iter()
+            .find(|i| {
+                i.class.opcode == Op::Variable
+                    && decorated(i.result_id.unwrap_or(0), Decoration::Binding) == Some(1)
+            })
+            .expect("binding 1");
+        let block = def(var.result_type.expect("typed")).operands[1].unwrap_id_ref();
+        let members = def(block).operands.len();
+        let mut offsets = vec![u32::MAX; members];
+        for a in &module.annotations {
+            if a.class.opcode == Op::MemberDecorate
+                && a.operands[0].unwrap_id_ref() == block
+                && a.operands[2] == Operand::Decoration(Decoration::Offset)
+            {
+                offsets[a.operands[1].unwrap_literal_bit32() as usize] =
+                    a.operands[3].unwrap_literal_bit32();
+            }
+        }
+        assert_eq!(offsets, expected, "{}", shader.name);
     }
 }

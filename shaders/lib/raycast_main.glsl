@@ -237,8 +237,8 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    // Transparent samples need no neighbours: fetched only here.
-    vec4 centre = texture(u_volume, tc);
+    // Transparent samples need no volume fetches: made only here.
+    vec4 centre = u_render.counts.w != 0 ? texture(u_volume, tc) : vec4(0.0);
     vec4 nb[6];
     if (u_render.luminance.w != 0.0) {
         fetch_neighbours(tc, nb);

@@ -171,8 +171,12 @@ impl OrbitCamera {
         // No depth buffer: near/far only bound the unprojection's precision.
         let near = 0.01 * radius;
         let far = radius * (self.distance + 2.0);
-        let projection =
-            glam::camera::rh::proj::vulkan::perspective(self.fov_y_deg.to_radians(), aspect, near, far);
+        let projection = glam::camera::rh::proj::vulkan::perspective(
+            self.fov_y_deg.to_radians(),
+            aspect,
+            near,
+            far,
+        );
         projection * view
     }
 }

@@ -31,5 +31,6 @@ pub mod camera;
 pub mod raycast;
 pub use camera::{CameraError, OrbitCamera};
 pub use raycast::{
-    CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings, Shading,
+    CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
+    Shading,
 };

@@ -313,11 +313,10 @@ impl Frame {
         for p in out.chunks_exact_mut(4) {
             let a = u32::from(p[3]);
             for c in &mut p[..3] {
-                *c = if a == 0 {
-                    0
-                } else {
-                    ((u32::from(*c) * 255 + a / 2) / a).min(255) as u8
-                };
+                // Fully transparent pixels (a = 0) have no colour.
+                *c = (u32::from(*c) * 255 + a / 2)
+                    .checked_div(a)
+                    .map_or(0, |v| v.min(255) as u8);
             }
         }
         out
@@ -699,7 +698,8 @@ impl RayPipeline {
         let blend_attachments = [vk::PipelineColorBlendAttachmentState::default()
             .blend_enable(false)
             .color_write_mask(vk::ColorComponentFlags::RGBA)];
-        let blend = vk::PipelineColorBlendStateCreateInfo::default().attachments(&blend_attachments);
+        let blend =
+            vk::PipelineColorBlendStateCreateInfo::default().attachments(&blend_attachments);
         let dynamic_states = [vk::DynamicState::VIEWPORT, vk::DynamicState::SCISSOR];
         let dynamic = vk::PipelineDynamicStateCreateInfo::default().dynamic_states(&dynamic_states);
         let create = vk::GraphicsPipelineCreateInfo::default()
@@ -1435,9 +1435,7 @@ impl RayCaster {
                 t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
             }
             let clear = [vk::ClearValue {
-                color: vk::ClearColorValue {
-                    float32: [0.0; 4],
-                },
+                color: vk::ClearColorValue { float32: [0.0; 4] },
             }];
             let area = vk::Rect2D {
                 offset: vk::Offset2D { x: 0, y: 0 },
@@ -1577,7 +1575,11 @@ fn render_params(
     let aspect = settings.width as f32 / settings.height as f32;
     let world_from_clip = settings.camera.clip_from_world(box_mm, aspect).inverse();
     let (eye, _) = settings.camera.eye_and_target_mm(box_mm);
-    let ref_step_mm = volume.spacing_mm.iter().copied().fold(f32::INFINITY, f32::min);
+    let ref_step_mm = volume
+        .spacing_mm
+        .iter()
+        .copied()
+        .fold(f32::INFINITY, f32::min);
     let step_mm = settings.step_voxels * ref_step_mm;
     // A ray crosses the box in at most its diagonal; +2 for the partial ends.
     let max_steps = (box_mm.length() / step_mm).ceil() + 2.0;
@@ -1679,7 +1681,13 @@ fn host_buffer(
     data: &[u8],
     usage: vk::BufferUsageFlags,
 ) -> Result<Buffer, GpuError> {
-    let mut buffer = Buffer::new(ctx, name, data.len() as u64, usage, MemoryLocation::CpuToGpu)?;
+    let mut buffer = Buffer::new(
+        ctx,
+        name,
+        data.len() as u64,
+        usage,
+        MemoryLocation::CpuToGpu,
+    )?;
     buffer.write(0, data)?;
     Ok(buffer)
 }
