@@ -260,6 +260,19 @@ fn mlp_every_weight_source_matches_cpu() {
             "11-64-1 storage",
         );
     }
+    // 5201 parameters: more than the uniform block holds, so auto picks the
+    // storage buffer (any hidden size works there).
+    let huge = mlp(11, 400, 0.5, 13);
+    let auto = options(CertaintyFormat::R32Float, WeightSource::Auto);
+    check(
+        &mut gpu,
+        &volume,
+        &huge,
+        &spec,
+        &auto,
+        ShaderPath::MlpStorage,
+        "11-400-1 auto",
+    );
     let uniform = options(CertaintyFormat::R32Float, WeightSource::Uniform);
     check(
         &mut gpu,
@@ -311,13 +324,21 @@ fn mlp_input_subsets_and_world_position() {
         };
         check(&mut gpu, &volume, &net, &spec, &r32, expected, name);
     }
-    let spec = FeatureSpec::for_volume(&volume, cases_world()).unwrap();
+    // All 11 inputs with world-millimetre position.
+    let spec =
+        FeatureSpec::for_volume(&volume, Inputs::parse("all,position-mm", 1).unwrap()).unwrap();
     assert_eq!(spec.inputs.position, Some(PositionMode::WorldMm));
+    let net = mlp(11, 8, 3.0, 29);
+    check(
+        &mut gpu,
+        &volume,
+        &net,
+        &spec,
+        &r32,
+        ShaderPath::MlpUniform,
+        "all,position-mm",
+    );
     finish(ctx, gpu);
-}
-
-fn cases_world() -> Inputs {
-    Inputs::parse("all,position-mm", 1).unwrap()
 }
 
 #[test]
@@ -365,15 +386,25 @@ fn rgb_24_features() {
             "rgb 24-20-1 storage",
         );
     }
-    let svm24 = svm(24, 37, 0.2, 31);
+    // Uniform chunks hold 145 records of 7 vec4s: 300 SVs take 3 dispatches.
+    let svm24 = svm(24, 300, 0.2, 31);
     check(
         &mut gpu,
         &volume,
         &svm24,
         &spec,
         &options(CertaintyFormat::R32Float, WeightSource::Auto),
-        ShaderPath::Svm,
-        "rgb svm 37",
+        ShaderPath::SvmUniform,
+        "rgb svm 300",
+    );
+    check(
+        &mut gpu,
+        &volume,
+        &svm24,
+        &spec,
+        &options(CertaintyFormat::R32Float, WeightSource::Storage),
+        ShaderPath::SvmStorage,
+        "rgb svm 300 storage",
     );
     let subset =
         FeatureSpec::for_volume(&volume, Inputs::parse("neighbors,position", 3).unwrap()).unwrap();
@@ -400,15 +431,32 @@ fn svm_from_one_to_thousands_of_support_vectors() {
     let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
     for format in FORMATS {
         let o = options(format, WeightSource::Auto);
-        for (n_sv, gamma) in [(0usize, 1.0), (1, 1.0), (10, 1.0), (129, 0.5), (5000, 1.0)] {
+        for (n_sv, gamma) in [
+            (0usize, 1.0),
+            (1, 1.0),
+            (10, 1.0),
+            (129, 0.5),
+            (255, 0.5),
+            (5000, 1.0),
+        ] {
             let model = svm(11, n_sv, gamma, 40 + n_sv as u64);
+            let storage = options(format, WeightSource::Storage);
+            check(
+                &mut gpu,
+                &volume,
+                &model,
+                &spec,
+                &storage,
+                ShaderPath::SvmStorage,
+                &format!("svm {n_sv} SVs storage"),
+            );
             check(
                 &mut gpu,
                 &volume,
                 &model,
                 &spec,
                 &o,
-                ShaderPath::Svm,
+                ShaderPath::SvmUniform,
                 &format!("svm {n_sv} SVs"),
             );
         }
@@ -422,7 +470,7 @@ fn svm_from_one_to_thousands_of_support_vectors() {
         &model,
         &subset,
         &options(CertaintyFormat::R32Float, WeightSource::Auto),
-        ShaderPath::Svm,
+        ShaderPath::SvmUniform,
         "svm value,gradient",
     );
     finish(ctx, gpu);
@@ -444,7 +492,7 @@ fn svm_extreme_gamma_stays_finite_and_matches() {
                 &model,
                 &spec,
                 &options(format, WeightSource::Auto),
-                ShaderPath::Svm,
+                ShaderPath::SvmUniform,
                 &format!("svm gamma {gamma:e}"),
             );
         }
@@ -479,7 +527,7 @@ fn odd_shapes_and_columns() {
                 &model,
                 &spec,
                 &o,
-                ShaderPath::Svm,
+                ShaderPath::SvmUniform,
                 &format!("{dims:?} svm"),
             );
         }
@@ -525,7 +573,7 @@ fn f32_nan_inf_and_i16_volumes() {
         &svm(11, 30, 1.0, 71),
         &spec,
         &o,
-        ShaderPath::Svm,
+        ShaderPath::SvmUniform,
         "f32 nan/inf svm",
     );
 
@@ -666,4 +714,86 @@ fn bench_options() -> GpuClassifyOptions {
         }
     }
     o
+}
+
+/// `volpaint classify --device gpu` end to end on lavapipe: the same
+/// certainties as `--device cpu` (R32F: within TOL_R32F), and the device that
+/// ran is named.
+#[test]
+fn cli_classify_on_the_gpu_matches_cpu() {
+    gpu_support::init(); // pins lavapipe in this process's environment
+    let exe = env!("CARGO_BIN_EXE_volpaint");
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name);
+    let run = |args: &[&std::ffi::OsStr]| {
+        let out = std::process::Command::new(exe).args(args).output().unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(out.status.success(), "volpaint {args:?} failed:\n{text}");
+        text
+    };
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let p = |s: &str| path(s).into_os_string();
+    run(&[
+        &os("phantom"),
+        &os("--out"),
+        &p("ph"),
+        &os("--size"),
+        &os("24"),
+    ]);
+    run(&[
+        &os("train"),
+        &os("--volume"),
+        &p("ph/phantom.nii.gz"),
+        &os("--labels"),
+        &p("ph/labels.nii.gz"),
+        &os("--classifier"),
+        &os("mlp"),
+        &os("--out"),
+        &p("model.json"),
+    ]);
+    let classify = |device: &str, out: &str| {
+        run(&[
+            &os("classify"),
+            &os("--model"),
+            &p("model.json"),
+            &os("--volume"),
+            &p("ph/phantom.nii.gz"),
+            &os("--out"),
+            &p(out),
+            &os("--device"),
+            &os(device),
+            &os("--certainty-format"),
+            &os("r32f"),
+        ])
+    };
+    let gpu_text = classify("gpu", "gpu.nii");
+    assert!(gpu_text.contains("device: gpu (llvmpipe"), "{gpu_text}");
+    let cpu_text = classify("cpu", "cpu.nii");
+    assert!(cpu_text.contains("device: cpu"), "{cpu_text}");
+    let auto_text = classify("auto", "auto.nii");
+    // Only a CPU Vulkan driver here: auto keeps the faster CPU path and says why.
+    assert!(auto_text.contains("device: cpu (auto"), "{auto_text}");
+    let floats = |name: &str| -> Vec<f32> {
+        let bytes = std::fs::read(path(name)).unwrap();
+        // Single-file NIfTI-1: the float32 payload starts at vox_offset.
+        let vox_offset = f32::from_le_bytes(bytes[108..112].try_into().unwrap()) as usize;
+        bytes[vox_offset..]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect()
+    };
+    let (g, c) = (floats("gpu.nii"), floats("cpu.nii"));
+    assert_eq!(g.len(), c.len());
+    assert!(!g.is_empty());
+    let max = g
+        .iter()
+        .zip(&c)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    eprintln!("cli: max |gpu - cpu| = {max:.3e} over {} values", g.len());
+    assert!(max <= TOL_R32F, "cli gpu vs cpu: {max:e}");
 }

@@ -186,7 +186,7 @@ impl std::fmt::Display for ApplyWarning {
         match self {
             ApplyWarning::IntensityShift { channel, trained, found } => write!(
                 f,
-                "intensity statistics differ from the training volume (channel {channel}: 1st-99th percentile {:.4}..{:.4} here, {:.4}..{:.4} when trained); consider --normalise percentile",
+                "intensity statistics differ from the training volume (channel {channel}: 1st-99th percentile {:.4}..{:.4} here, {:.4}..{:.4} when trained); percentile normalisation (classify --normalise percentile) maps this volume's range onto the trained one",
                 found.0, found.1, trained.0, trained.1
             ),
             ApplyWarning::PositionOnOtherGrid { trained, found } => write!(
@@ -243,10 +243,25 @@ impl ModelFile {
                 )));
             }
         }
-        if self.features.norm.len() != self.features.channels {
+        if self.materials.windows(2).any(|w| w[0].label >= w[1].label) {
             return Err(ModelError::Inconsistent(
-                "normalisation does not match the channel count".into(),
+                "material labels must be distinct and in increasing order".into(),
             ));
+        }
+        for m in &self.materials {
+            if let AnyClassifier::Svm(s) = &m.classifier {
+                s.params()
+                    .validate()
+                    .map_err(|e| ModelError::Inconsistent(format!("material '{}': {e}", m.name)))?;
+            }
+        }
+        self.features.validate()?;
+        if self.provenance.source.stats.len() != self.features.channels {
+            return Err(ModelError::Inconsistent(format!(
+                "the training-volume record has statistics for {} channel(s), the features use {}",
+                self.provenance.source.stats.len(),
+                self.features.channels
+            )));
         }
         Ok(())
     }
@@ -328,7 +343,8 @@ impl ModelFile {
             let shift = (found.p01 - trained.p01)
                 .abs()
                 .max((found.p99 - trained.p99).abs());
-            if !(shift <= 0.1 * range) {
+            // NaN shift (non-finite statistics) also warns.
+            if shift.is_nan() || shift > 0.1 * range {
                 warnings.push(ApplyWarning::IntensityShift {
                     channel: c,
                     trained: (trained.p01, trained.p99),
@@ -354,29 +370,8 @@ impl ModelFile {
     pub fn spec_with_percentile_normalisation(&self, volume: &Volume) -> FeatureSpec {
         let mut spec = self.features.clone();
         spec.norm = (0..spec.channels)
-            .map(|c| percentile_norm(volume.stats(c)))
+            .map(|c| ChannelNorm::from_stats(volume.stats(c)))
             .collect();
         spec
-    }
-}
-
-/// offset/scale mapping the 1st..99th percentile to 0..1, falling back to
-/// min..max and to scale 1 for constant data.
-pub fn percentile_norm(stats: &IntensityStats) -> ChannelNorm {
-    let (lo, hi) = if stats.p99 > stats.p01 {
-        (stats.p01, stats.p99)
-    } else if stats.max > stats.min {
-        (stats.min, stats.max)
-    } else {
-        (stats.min, stats.min + 1.0)
-    };
-    let scale = 1.0 / (hi - lo);
-    ChannelNorm {
-        offset: lo as f32,
-        scale: if scale.is_finite() && scale > 0.0 {
-            scale as f32
-        } else {
-            1.0
-        },
     }
 }

@@ -1,6 +1,6 @@
 //! `volpaint classify`: apply a saved model to a whole volume.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -13,6 +13,7 @@ use crate::classify::model::ModelFile;
 use crate::gpu::{
     CertaintyFormat, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, WeightSource,
 };
+use crate::volume::Volume;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Device {
@@ -79,7 +80,7 @@ pub struct ClassifyArgs {
     /// Truth voxels equal to this value are the material (default: any value > 0).
     #[arg(long)]
     pub truth_label: Option<u8>,
-    /// Certainty above which a voxel counts as the material for --truth scoring.
+    /// Certainty at or above which a voxel counts as the material for --truth scoring.
     #[arg(long, default_value_t = 0.5)]
     pub threshold: f32,
     #[command(flatten)]
@@ -95,8 +96,20 @@ fn open_gpu(adapter: Option<&str>) -> Result<std::sync::Arc<GpuContext>> {
 }
 
 pub fn run(args: ClassifyArgs) -> Result<()> {
+    super::check_output_not_input(&args.out, &[&args.volume, &args.model])?;
+    if !(0.0..=1.0).contains(&args.threshold) {
+        bail!(
+            "--threshold must be a certainty between 0 and 1, got {}",
+            args.threshold
+        );
+    }
     let model = ModelFile::load(&args.model)?;
     let volume = super::load_volume(&args.volume, &args.raw)?;
+    // Validate the truth before the (long) classification, not after.
+    let truth_mask = match &args.truth {
+        Some(t) => Some(load_truth_mask(t, &volume, args.truth_label)?),
+        None => None,
+    };
     for w in model.check_volume(&volume)? {
         eprintln!("warning: {w}");
     }
@@ -198,28 +211,36 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         &refs,
     )?;
     println!("wrote {}", args.out.display());
-    if let Some(truth_path) = &args.truth {
-        let truth = crate::volume::nifti::read(truth_path)
-            .with_context(|| format!("reading truth {}", truth_path.display()))?;
-        if truth.dims() != volume.dims() {
-            bail!(
-                "{}: truth is {:?} voxels, the volume {:?}",
-                truth_path.display(),
-                truth.dims(),
-                volume.dims()
-            );
-        }
-        let truth_mask: Vec<bool> = (0..truth.voxel_count())
-            .map(|i| {
-                let v = truth.data().get_f32(i);
-                match args.truth_label {
-                    Some(l) => v == l as f32,
-                    None => v > 0.0,
-                }
-            })
-            .collect();
+    if let Some(truth_mask) = &truth_mask {
         let pred = metrics::certainty_to_mask(&channels[0], args.threshold);
-        println!("dice vs truth: {:.4}", metrics::dice(&pred, &truth_mask));
+        println!("dice vs truth: {:.4}", metrics::dice(&pred, truth_mask));
     }
     Ok(())
+}
+
+/// A truth volume as a mask on `volume`'s grid: voxels equal to `label`, or
+/// any value > 0 when no label is given.
+pub fn load_truth_mask(path: &Path, volume: &Volume, label: Option<u8>) -> Result<Vec<bool>> {
+    let truth = crate::volume::nifti::read(path)
+        .with_context(|| format!("reading truth {}", path.display()))?;
+    if truth.channels() != 1 {
+        bail!("{}: a truth volume has one channel", path.display());
+    }
+    if !volume.same_grid(truth.dims(), truth.world_from_voxel()) {
+        bail!(
+            "{}: truth is on a different grid ({:?} voxels) than the volume ({:?})",
+            path.display(),
+            truth.dims(),
+            volume.dims()
+        );
+    }
+    Ok((0..truth.voxel_count())
+        .map(|i| {
+            let v = truth.data().get_f32(i);
+            match label {
+                Some(l) => v == l as f32,
+                None => v > 0.0,
+            }
+        })
+        .collect())
 }

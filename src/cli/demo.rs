@@ -83,16 +83,16 @@ pub fn run(args: DemoArgs) -> Result<()> {
         ),
     ];
     let mut rows = Vec::new();
-    for (i, (name, learner)) in learners.iter().enumerate() {
+    for (file_tag, learner) in &learners {
+        let spin = crate::progress::spinner("training", true);
         let trained = train_material(v, paint.labels(), &spec, 1, learner, None)?;
+        spin.finish_and_clear();
         let tc = Instant::now();
         let certainty =
             classify_volume(trained.material.classifier.as_classifier(), &spec, v, true)?;
         let classify_s = tc.elapsed().as_secs_f64();
         let dice = metrics::dice(&metrics::certainty_to_mask(&certainty, 0.5), &truth);
-        let file = args
-            .out
-            .join(format!("certainty_{}.nii.gz", ["mlp", "svm"][i]));
+        let file = args.out.join(format!("certainty_{file_tag}.nii.gz"));
         std::fs::create_dir_all(&args.out)?;
         nifti::write_f32_channels(
             &file,
@@ -102,7 +102,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             &[&certainty],
         )?;
         rows.push(DemoRow {
-            name: format!("{name} ({})", trained.material.classifier.summary()),
+            name: trained.material.classifier.summary(),
             samples: trained.set.len(),
             train_s: trained.material.training_seconds,
             classify_s,

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 
 use super::RawArgs;
@@ -37,11 +37,12 @@ pub struct LearnerArgs {
     /// SVM RBF gamma (default: 'scale' = 1 / (n_features * variance)).
     #[arg(long)]
     pub gamma: Option<f64>,
-    /// Cap on training samples (balanced subsample); default depends on the learner.
-    #[arg(long)]
-    pub max_samples: Option<usize>,
-    /// Seed for weight initialisation and sampling.
-    #[arg(long, default_value_t = 1)]
+    /// Cap on training samples (balanced subsample, at least 2); default depends on the learner.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(2..))]
+    pub max_samples: Option<u64>,
+    /// Seed for the MLP's weight initialisation and mini-batch order (the
+    /// default is the one the demo, bench and tests use).
+    #[arg(long, default_value_t = MlpParams::default().seed)]
     pub seed: u64,
 }
 
@@ -92,71 +93,80 @@ pub struct TrainArgs {
     /// Model file to write (JSON).
     #[arg(long)]
     pub out: PathBuf,
+    /// Existing model to extend: its materials stay fixed (only the newest
+    /// trains, as in the paper) and its feature spec is reused; only painted
+    /// materials it does not hold yet are trained and added.
+    #[arg(long)]
+    pub base: Option<PathBuf>,
     #[command(flatten)]
     pub raw: RawArgs,
 }
 
 /// Loads a label volume and checks it lies on `volume`'s grid.
 pub fn load_labels(path: &Path, volume: &Volume) -> Result<LabelVolume> {
-    let lv = crate::volume::nifti::read(path)
-        .with_context(|| format!("reading labels {}", path.display()))?;
-    if lv.channels() != 1 {
-        bail!("{}: a label volume has one channel", path.display());
-    }
-    if !volume.same_grid(lv.dims(), lv.world_from_voxel()) {
-        bail!(
-            "{}: label volume is on a different grid ({:?} voxels) than the data ({:?} voxels, or a different affine)",
-            path.display(),
-            lv.dims(),
-            volume.dims()
-        );
-    }
-    let data: Vec<u8> = match lv.data() {
-        crate::volume::VoxelData::U8(v) => v.clone(),
-        other => (0..other.len())
-            .map(|i| {
-                let v = other.get_f32(i);
-                if (0.0..=255.0).contains(&v) && v.fract() == 0.0 {
-                    Ok(v as u8)
-                } else {
-                    bail!(
-                        "{}: label value {v} is not an integer in 0..=255",
-                        path.display()
-                    )
-                }
-            })
-            .collect::<Result<_>>()?,
-    };
-    Ok(LabelVolume::from_data(lv.dims(), data)?)
+    Ok(LabelVolume::load_nifti(path, volume)?)
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
+    super::check_output_not_input(&args.out, &[&args.volume, &args.labels])?;
     let volume = super::load_volume(&args.volume, &args.raw)?;
     let labels = load_labels(&args.labels, &volume)?;
-    let inputs = Inputs::parse(&args.learner.features, volume.channels())?;
-    let spec = FeatureSpec::for_volume(&volume, inputs)?;
+    let base = args.base.as_deref().map(ModelFile::load).transpose()?;
+    let spec = match &base {
+        Some(b) => {
+            for w in b.check_volume(&volume)? {
+                eprintln!("warning: {w}");
+            }
+            b.features.clone()
+        }
+        None => FeatureSpec::for_volume(
+            &volume,
+            Inputs::parse(&args.learner.features, volume.channels())?,
+        )?,
+    };
     let learner = args.learner.learner()?;
+    let fixed: Vec<u8> = base
+        .iter()
+        .flat_map(|b| b.materials.iter().map(|m| m.label - 1))
+        .collect();
     let materials: Vec<u8> = match args.material {
-        Some(m) if m >= 1 && m < 255 => vec![m],
+        Some(m) if fixed.contains(&m) => {
+            bail!("material {m} is already in the base model; it stays fixed")
+        }
+        Some(m) if (1..255).contains(&m) => vec![m],
         Some(m) => bail!("--material must be between 1 and 254, got {m}"),
-        None => labels.materials_present(),
+        None => labels
+            .materials_present()
+            .into_iter()
+            .filter(|m| !fixed.contains(m))
+            .collect(),
     };
     if materials.is_empty() {
         bail!(
-            "{}: no material paint found (labels >= 2); paint 'in' voxels first",
+            "{}: no new material paint found (labels >= 2 not in the base model); paint 'in' voxels first",
             args.labels.display()
         );
     }
-    let mut trained = Vec::new();
+    let base_source = base.as_ref().map(|b| b.provenance.source.clone());
+    let mut trained: Vec<_> = base.map(|b| b.materials).unwrap_or_default();
+    for m in &trained {
+        println!(
+            "material {}: kept fixed from --base ({})",
+            m.label - 1,
+            m.classifier.summary()
+        );
+    }
     for &m in &materials {
+        let spin = crate::progress::spinner(&format!("training material {m}"), true);
         let t = train_material(
             &volume,
             &labels,
             &spec,
             m,
             &learner,
-            args.learner.max_samples,
+            args.learner.max_samples.map(|m| m as usize),
         )?;
+        spin.finish_and_clear();
         println!(
             "material {m}: {} — {} in / {} out samples, {} iterations, training error {:.4}, {:.2} s",
             t.material.classifier.summary(),
@@ -168,7 +178,16 @@ pub fn run(args: TrainArgs) -> Result<()> {
         );
         trained.push(t.material);
     }
-    let model = ModelFile::new(spec, trained, SourceInfo::of(&volume, Some(&args.volume)));
+    // Channels of the certainty output follow label order.
+    trained.sort_by_key(|m| m.label);
+    let source = match &base_source {
+        // The spec (normalisation, position frame) is the base's: keep the
+        // record of the volume it was derived from, so later domain-shift
+        // and grid checks compare against the right statistics.
+        Some(src) => src.clone(),
+        None => SourceInfo::of(&volume, Some(&args.volume)),
+    };
+    let model = ModelFile::new(spec, trained, source);
     model.save(&args.out)?;
     println!(
         "wrote {} ({} bytes)",
