@@ -275,13 +275,15 @@ fn pre_and_post_agree_when_smooth_and_differ_when_sharp() {
         .diff(&scene.post(&sharp, &s, WeightSource::Auto), 8.0 / 255.0)
         .expect("diff");
     eprintln!(
-        "PRE vs POST: smooth mean {:.4} max {:.4} over {}; sharp mean {:.4} max {:.4} over {}",
+        "PRE vs POST: smooth mean {:.4} max {:.4} over {} SSIM {:.4}; sharp mean {:.4} max {:.4} over {} SSIM {:.4}",
         d_smooth.mean,
         d_smooth.max,
         d_smooth.pixels_over,
+        d_smooth.ssim,
         d_sharp.mean,
         d_sharp.max,
-        d_sharp.pixels_over
+        d_sharp.pixels_over,
+        d_sharp.ssim
     );
     // Measured on lavapipe (Mesa 22.3): smooth mean 0.0023, 49 of 9216
     // pixels over 8/255; sharp mean 0.0130, max 0.80, 1067 pixels over.
@@ -292,6 +294,13 @@ fn pre_and_post_agree_when_smooth_and_differ_when_sharp() {
     // Sharp: at least 3× the smooth mean difference and clearly visible.
     assert!(d_sharp.mean > 3.0 * d_smooth.mean, "{}", d_sharp.mean);
     assert!(d_sharp.max > 32.0 / 255.0, "{}", d_sharp.max);
+    // Structure: the smooth pair is more similar than the sharp pair.
+    assert!(
+        d_smooth.ssim > d_sharp.ssim,
+        "{} {}",
+        d_smooth.ssim,
+        d_sharp.ssim
+    );
     scene.finish();
 }
 

@@ -362,8 +362,8 @@ pub fn run_compare(args: CompareArgs) -> Result<()> {
     println!("{}", describe("pre", &pre));
     println!("{}", describe("post", &post));
     println!(
-        "difference (largest premultiplied RGBA channel per pixel, 0..1): mean {:.4}, max {:.4}; {} pixels differ by more than 8/255",
-        diff.mean, diff.max, diff.pixels_over
+        "difference (largest premultiplied RGBA channel per pixel, 0..1): mean {:.4}, max {:.4}; {} pixels differ by more than 8/255; SSIM (luminance over black) {:.4}",
+        diff.mean, diff.max, diff.pixels_over, diff.ssim
     );
     for p in paths {
         println!("wrote {}", p.display());

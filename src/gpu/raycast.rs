@@ -297,8 +297,57 @@ pub struct FrameDiff {
     pub max: f64,
     /// Pixels whose difference exceeds `threshold` of [`Frame::diff`].
     pub pixels_over: usize,
+    /// Structural similarity (Wang et al. 2004) of the luminance of both
+    /// frames composited over black: 8×8 windows every 4 pixels, C1 =
+    /// (0.01)², C2 = (0.03)²; 1 = identical structure.
+    pub ssim: f64,
     /// Opaque RGBA visualisation: |a − b| per channel, scaled ×4.
     pub image: Frame,
+}
+
+/// SSIM window side and stride in pixels.
+const SSIM_WINDOW: usize = 8;
+const SSIM_STRIDE: usize = 4;
+
+/// Mean SSIM of two luminance images (values in [0, 1], row-major).
+fn ssim(a: &[f64], b: &[f64], width: usize, height: usize) -> f64 {
+    const C1: f64 = 0.01 * 0.01;
+    const C2: f64 = 0.03 * 0.03;
+    let w = SSIM_WINDOW.min(width).min(height).max(1);
+    let n = (w * w) as f64;
+    let mut total = 0.0;
+    let mut windows = 0usize;
+    let mut y = 0;
+    while y + w <= height {
+        let mut x = 0;
+        while x + w <= width {
+            let (mut sa, mut sb, mut saa, mut sbb, mut sab) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            for row in y..y + w {
+                for i in row * width + x..row * width + x + w {
+                    let (p, q) = (a[i], b[i]);
+                    sa += p;
+                    sb += q;
+                    saa += p * p;
+                    sbb += q * q;
+                    sab += p * q;
+                }
+            }
+            let (ma, mb) = (sa / n, sb / n);
+            let va = (saa / n - ma * ma).max(0.0);
+            let vb = (sbb / n - mb * mb).max(0.0);
+            let cov = sab / n - ma * mb;
+            total += ((2.0 * ma * mb + C1) * (2.0 * cov + C2))
+                / ((ma * ma + mb * mb + C1) * (va + vb + C2));
+            windows += 1;
+            x += SSIM_STRIDE;
+        }
+        y += SSIM_STRIDE;
+    }
+    if windows == 0 {
+        1.0
+    } else {
+        total / windows as f64
+    }
 }
 
 impl Frame {
@@ -389,10 +438,26 @@ impl Frame {
             vis.push(255);
         }
         let n = (self.width as usize * self.height as usize).max(1);
+        let luminance = |f: &Frame| -> Vec<f64> {
+            f.rgba
+                .chunks_exact(4)
+                .map(|p| {
+                    (0..3)
+                        .map(|c| f64::from(LUMINANCE[c]) * f64::from(p[c]) / 255.0)
+                        .sum()
+                })
+                .collect()
+        };
         Ok(FrameDiff {
             mean: sum / n as f64,
             max,
             pixels_over: over,
+            ssim: ssim(
+                &luminance(self),
+                &luminance(other),
+                self.width as usize,
+                self.height as usize,
+            ),
             image: Frame {
                 width: self.width,
                 height: self.height,
@@ -1703,6 +1768,21 @@ mod tests {
         for (a, b) in back.iter().zip([200u8, 100, 0, 128, 0, 0, 0, 0]) {
             assert!(a.abs_diff(b) <= 1, "{back:?}");
         }
+    }
+
+    #[test]
+    fn ssim_is_one_for_equal_images_and_drops_with_noise() {
+        let (w, h) = (32, 24);
+        let a: Vec<f64> = (0..w * h).map(|i| ((i % w) as f64 / w as f64)).collect();
+        assert!((ssim(&a, &a, w, h) - 1.0).abs() < 1e-12);
+        // Alternating ±0.2 destroys the local structure of a smooth ramp.
+        let b: Vec<f64> = a
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + if i % 2 == 0 { 0.2 } else { -0.2 })
+            .collect();
+        let s = ssim(&a, &b, w, h);
+        assert!(s < 0.5, "{s}");
     }
 
     #[test]
