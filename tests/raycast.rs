@@ -263,7 +263,10 @@ fn weight_sources_give_the_same_image() {
 #[test]
 fn pre_and_post_agree_when_smooth_and_differ_when_sharp() {
     let mut scene = Scene::new(48);
-    let s = settings(96);
+    let mut s = settings(96);
+    // Unshaded: PRE shades with precomputed voxel normals, POST with the
+    // gradient at the sample; only the classification order is compared.
+    s.shading.enabled = false;
     let smooth = model(4.0);
     let sharp = model(400.0);
     let d_smooth = scene
@@ -285,8 +288,8 @@ fn pre_and_post_agree_when_smooth_and_differ_when_sharp() {
         d_sharp.pixels_over,
         d_sharp.ssim
     );
-    // Measured on lavapipe (Mesa 22.3): smooth mean 0.0023, 49 of 9216
-    // pixels over 8/255; sharp mean 0.0130, max 0.80, 1067 pixels over.
+    // Measured on lavapipe (Mesa 22.3), unshaded: smooth mean 0.0021, 49 of
+    // 9216 pixels over 8/255; sharp mean 0.0112, max 0.80, 835 pixels over.
     // Smooth: mean per-pixel difference below 1/255 and at most 1 % of the
     // pixels more than 8/255 apart.
     assert!(d_smooth.mean < 1.0 / 255.0, "{}", d_smooth.mean);

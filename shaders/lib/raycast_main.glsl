@@ -87,6 +87,8 @@ layout(set = 0, binding = 4) uniform sampler3D u_certainty2;
 layout(set = 0, binding = 5) uniform sampler3D u_certainty3;
 // Per-brick maximum certainty of each material (gpu::raycast::Occupancy).
 layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
+// Per-voxel shading normals, 0.5 + 0.5 n (shaders/normals.comp).
+layout(set = 0, binding = 7) uniform sampler3D u_normals;
 
 float certainty(int m, vec3 tc) {
     if (m == 0) {
@@ -129,14 +131,15 @@ float ramp_opacity(int m, float c) {
 
 // Blinn-Phong with the light at the eye: L = V = -dir, so H = -dir too.
 // Two-sided (|N.V|), since the gradient points either way across a boundary.
-vec3 shade(vec3 rgb, vec3 gradient, vec3 dir) {
+// `min_len`: shorter gradients count as a homogeneous region (no normal,
+// lit as if facing the light).
+vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
     if (u_render.luminance.w == 0.0) {
         return rgb;
     }
     vec4 k = u_render.light;
     float len = length(gradient);
-    // Homogeneous region: no normal, lit as if facing the light.
-    float ndv = len > 1e-6 ? abs(dot(gradient / len, dir)) : 1.0;
+    float ndv = len > min_len ? abs(dot(gradient / len, dir)) : 1.0;
     float lit = k.x + k.y * ndv;
     float spec = k.z * pow(ndv, k.w);
     return min(rgb * lit + vec3(spec), vec3(1.0));
@@ -227,6 +230,10 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
+    vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
+    if (u_render.luminance.w != 0.0) {
+        rgb = shade(rgb, shading_gradient(nb), dir, 1e-6);
+    }
 #else
     for (int m = 0; m < n_materials; ++m) {
         float a = ramp_opacity(m, certainty(m, tc));
@@ -239,15 +246,14 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     }
     // Transparent samples need no volume fetches: made only here.
     vec4 centre = u_render.counts.w != 0 ? texture(u_volume, tc) : vec4(0.0);
-    vec4 nb[6];
-    if (u_render.luminance.w != 0.0) {
-        fetch_neighbours(tc, nb);
-    }
-#endif
     vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
     if (u_render.luminance.w != 0.0) {
-        rgb = shade(rgb, shading_gradient(nb), dir);
+        // Interpolated unit normals; a flat voxel stores 0 (decoded with
+        // 1/255 quantisation), so below 0.05 counts as homogeneous.
+        vec3 n = texture(u_normals, tc).xyz * 2.0 - 1.0;
+        rgb = shade(rgb, n, dir, 0.05);
     }
+#endif
     return vec4(rgb, 1.0 - transmit);
 }
 

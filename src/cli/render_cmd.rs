@@ -272,6 +272,7 @@ fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
             4 * o.bricks().iter().map(|&b| b as usize).product::<usize>()
         });
     let frame = caster.render_pre(&mut refs, occupancy.as_ref(), &l.materials, &l.settings)?;
+    let gpu_bytes = gpu_bytes + caster.normals_bytes();
     Ok(Rendered {
         render_s: frame.wall_s,
         frame,

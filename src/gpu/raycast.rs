@@ -506,10 +506,24 @@ impl Occupancy {
     }
 }
 
+/// `layout(push_constant) uniform NormalsParams` in shaders/normals.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct NormalsParams {
+    /// `ivec4 dims`: xyz volume voxels.
+    pub dims: [i32; 4],
+    /// `vec4 half_inv_spacing`: xyz 0.5 / spacing_mm.
+    pub half_inv_spacing: [f32; 4],
+    /// `vec4 luminance`: xyz channel weights.
+    pub luminance: [f32; 4],
+}
+
 /// The volume as the renderer samples it.
 #[derive(Debug)]
 struct RenderVolume {
     image: Image3d,
+    /// PRE shading normals (RGBA8, 0.5 + 0.5 n), built on first use.
+    normals: Option<Image3d>,
     dims: [usize; 3],
     spacing_mm: [f32; 3],
     world_from_voxel: glam::DMat4,
@@ -997,6 +1011,68 @@ impl RayCaster {
         self.volume.as_ref().map_or(0, |v| v.image.byte_len())
     }
 
+    /// Bytes of the PRE shading-normal texture (0 until the first PRE render).
+    pub fn normals_bytes(&self) -> usize {
+        self.volume
+            .as_ref()
+            .and_then(|v| v.normals.as_ref())
+            .map_or(0, Image3d::byte_len)
+    }
+
+    /// Builds the PRE shading normals once per uploaded volume: one
+    /// trilinear fetch per shaded sample instead of six.
+    fn ensure_normals(&mut self) -> Result<(), RenderError> {
+        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+        if volume.normals.is_some() {
+            return Ok(());
+        }
+        let dims = volume.image.dims();
+        let mut normals = Image3d::new(
+            &self.ctx,
+            "raycast normals",
+            TexelFormat::Rgba8Unorm,
+            dims,
+            vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
+        )?;
+        let pipeline = ComputePipeline::new(
+            &self.ctx,
+            "raycast normals",
+            &shaders::NORMALS,
+            &[BindingKind::SampledImage, BindingKind::StorageImage],
+            std::mem::size_of::<NormalsParams>() as u32,
+            1,
+        )?;
+        let set = pipeline.create_set(&[
+            Descriptor::SampledImage(&volume.image),
+            Descriptor::StorageImage(&normals),
+        ])?;
+        let luminance = if volume.channels == 3 {
+            LUMINANCE
+        } else {
+            [1.0, 0.0, 0.0]
+        };
+        let [sx, sy, sz] = volume.spacing_mm.map(|s| 0.5 / s);
+        let push = NormalsParams {
+            // Dims fit i32: Image3d::new checked them against max3DImageDimension.
+            dims: [dims[0] as i32, dims[1] as i32, dims[2] as i32, 0],
+            half_inv_spacing: [sx, sy, sz, 0.0],
+            luminance: [luminance[0], luminance[1], luminance[2], 0.0],
+        };
+        self.ctx.submit_one_shot("raycast normals", |cmd| {
+            normals.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
+            pipeline.cmd_dispatch(
+                cmd,
+                Some(set),
+                bytemuck::bytes_of(&push),
+                workgroup_count(dims, [8, 8, 4]),
+            )?;
+            normals.cmd_transition(cmd, ImageState::SHADER_READ);
+            Ok::<_, GpuError>(())
+        })??;
+        volume.normals = Some(normals);
+        Ok(())
+    }
+
     /// Uploads `volume` (replacing any earlier one); returns the seconds taken.
     /// Texel formats as in [`super::GpuClassifier::upload`].
     pub fn upload_volume(&mut self, volume: &Volume) -> Result<f64, RenderError> {
@@ -1054,6 +1130,7 @@ impl RayCaster {
         self.staging.upload_image_3d(&mut image, &bytes)?;
         self.volume = Some(RenderVolume {
             image,
+            normals: None,
             dims,
             spacing_mm: volume.spacing_mm(),
             world_from_voxel: volume.world_from_voxel(),
@@ -1115,6 +1192,9 @@ impl RayCaster {
         let start = Instant::now();
         settings.validate()?;
         check_materials(materials)?;
+        if settings.shading.enabled {
+            self.ensure_normals()?;
+        }
         if certainty.len() != materials.len() {
             return Err(RenderError::Invalid(format!(
                 "{} certainty images for {} materials",
@@ -1160,6 +1240,13 @@ impl RayCaster {
         // Without a grid the binding still needs a valid image (unused: brick.w = 0).
         bindings.push(Binding::Sampled(
             occupancy.map_or(certainty[0].view(), |o| o.image.view()),
+        ));
+        // Without shading the normals are not read (nor built): any image will do.
+        bindings.push(Binding::Sampled(
+            volume
+                .normals
+                .as_ref()
+                .map_or(certainty[0].view(), Image3d::view),
         ));
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
         let pipeline = RayPipeline::new(

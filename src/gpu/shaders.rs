@@ -118,3 +118,9 @@ embed_spirv!(
     OCCUPANCY,
     "occupancy.comp"
 );
+
+embed_spirv!(
+    /// Per-voxel shading normals for the PRE ray caster.
+    NORMALS,
+    "normals.comp"
+);
