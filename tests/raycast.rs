@@ -400,7 +400,12 @@ fn bench_render() {
             max_opacity,
             ..material()
         };
-        for mode in ["pre", "pre+skip", "post"] {
+        // "step1": one sample per voxel (VTK's default sample distance).
+        for mode in ["pre", "pre+skip", "pre+skip step1", "post", "post step1"] {
+            let s = RenderSettings {
+                step_voxels: if mode.ends_with("step1") { 1.0 } else { 0.5 },
+                ..s.clone()
+            };
             let mut best = f64::INFINITY;
             for _ in 0..2 {
                 let frame = match mode {
@@ -408,7 +413,7 @@ fn bench_render() {
                         .caster
                         .render_pre(&mut [&mut certainty.image], None, &[mat], &s)
                         .expect("render"),
-                    "pre+skip" => scene
+                    "pre+skip" | "pre+skip step1" => scene
                         .caster
                         .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
                         .expect("render"),
