@@ -12,10 +12,20 @@
 //! Both map certainty through each material's ramp (opacity =
 //! clamp((c − lo)/(hi − lo)) × max_opacity), shade with Blinn-Phong and a
 //! head light (gradient by central differences of the data, luminance for
-//! RGB), and composite front to back with opacity correction
+//! RGB: POST at the sample from its six neighbour fetches, PRE from a
+//! per-voxel normal texture built once per volume, one fetch instead of
+//! six), and composite front to back with opacity correction
 //! α' = 1 − (1 − α)^(Δ/Δ_ref) (Δ_ref = one voxel of the smallest spacing),
-//! stopping once α > 0.99. The frame is RGBA8 with premultiplied alpha; PNGs
-//! are written with straight alpha.
+//! stopping once α > 0.99. Cutting planes clip the ray interval exactly.
+//! PRE can skip empty bricks ([`Occupancy`]) without changing the image.
+//! The frame is RGBA8 with premultiplied alpha; PNGs are written with
+//! straight alpha.
+//!
+//! Measured on lavapipe (2 shared cores, load 2–4), 256³ phantom → 512²,
+//! step ½ voxel, `bench_render` in tests/raycast.rs: PRE with skipping
+//! 0.34–0.8 fps translucent (max opacity 0.05), 1.2–2.0 fps opaque; PRE
+//! without skipping 0.17–0.36 / 0.56–0.57 fps; POST (11-2-1 MLP per sample)
+//! 0.05–0.17 / 0.25–0.28 fps.
 //!
 //! Every render is one fenced submission (draw, copy to a host buffer), so
 //! pipelines, descriptor sets and parameter buffers of a frame can be freed
