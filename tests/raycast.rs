@@ -585,3 +585,65 @@ fn render_params_match_spirv() {
         assert_eq!(offsets, expected, "{}", shader.name);
     }
 }
+
+/// The RGB path: 24 features (r, g, b, 18 neighbour channels, 3 positions),
+/// luminance shading, colour from the data. PRE and POST must agree as
+/// closely as for scalar data with a smooth model, and taking the colour
+/// from the data must change the picture but not the coverage.
+#[test]
+fn rgb_volume_renders_in_both_modes() {
+    let ctx = gpu_support::context();
+    let phantom = generate(&PhantomParams {
+        size: 32,
+        rgb: true,
+        ..PhantomParams::default()
+    })
+    .expect("phantom");
+    let volume = phantom.volume;
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(3)).expect("spec");
+    let n = spec.len();
+    assert_eq!(n, 24);
+    // One hidden unit on the mean of the red value and red neighbours
+    // (sharpness 4, as the smooth scalar model), output σ(6 h − 3).
+    let mut w1 = vec![0.0f32; n];
+    w1[0] = 2.0;
+    for j in 0..6 {
+        w1[3 + 3 * j] = 2.0 / 6.0;
+    }
+    let mlp =
+        Mlp::from_weights(n, &w1, &[-3.2], &[6.0], -3.0, MlpParams::default()).expect("weights");
+    let model = AnyClassifier::Mlp(mlp);
+    let mut caster = RayCaster::new(&ctx).expect("caster");
+    caster.upload_volume(&volume).expect("upload");
+    let mut classifier = GpuClassifier::new(&ctx);
+    classifier.upload(&volume).expect("upload");
+    let mut s = settings(64);
+    s.shading.enabled = false;
+    let mut certainty = classifier
+        .classify_to_image(&model, &spec, &GpuClassifyOptions::default())
+        .expect("classify");
+    let pre = caster
+        .render_pre(&mut [&mut certainty.image], None, &[material()], &s)
+        .expect("pre");
+    let post = caster
+        .render_post(&[&model], &spec, &[material()], &s, WeightSource::Auto)
+        .expect("post");
+    assert!(pre.coverage() > 200, "{}", pre.coverage());
+    let d = pre.diff(&post, 8.0 / 255.0).expect("diff");
+    eprintln!(
+        "RGB PRE vs POST: mean {:.4} max {:.4} SSIM {:.4}",
+        d.mean, d.max, d.ssim
+    );
+    // As the scalar smooth case (mean < 1/255), with 2× room for the
+    // coarser 32³ grid (a voxel spans more pixels).
+    assert!(d.mean < 2.0 / 255.0, "{}", d.mean);
+    s.colour_from_data = true;
+    s.shading.enabled = true;
+    let data_colour = caster
+        .render_pre(&mut [&mut certainty.image], None, &[material()], &s)
+        .expect("pre");
+    assert_eq!(data_colour.coverage(), pre.coverage());
+    assert_ne!(data_colour.rgba, pre.rgba);
+    drop((certainty, caster, classifier));
+    gpu_support::assert_no_validation_messages(ctx.validation_log());
+}
