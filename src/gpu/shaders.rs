@@ -82,3 +82,45 @@ pub static ALL: &[&Spirv] = &[
     &CLASSIFY_SVM,
     &CLASSIFY_SVM_STORAGE,
 ];
+
+embed_spirv!(
+    /// Ray caster: full-screen triangle (see [`super::raycast`]).
+    RAYCAST_VERT,
+    "raycast.vert"
+);
+
+embed_spirv!(
+    /// Ray caster, preclassified: samples certainty images.
+    RAYCAST_PRE,
+    "raycast_pre.frag"
+);
+
+embed_spirv!(
+    /// Ray caster, postclassified; MLP weights in push constants.
+    RAYCAST_POST_PUSH,
+    "raycast_post_push.frag"
+);
+
+embed_spirv!(
+    /// Ray caster, postclassified; MLP weights in a uniform block.
+    RAYCAST_POST_UNIFORM,
+    "raycast_post_uniform.frag"
+);
+
+embed_spirv!(
+    /// Ray caster, postclassified; MLP weights in a storage buffer.
+    RAYCAST_POST_STORAGE,
+    "raycast_post_storage.frag"
+);
+
+embed_spirv!(
+    /// Per-brick maximum certainty for the ray caster's empty-space skipping.
+    OCCUPANCY,
+    "occupancy.comp"
+);
+
+embed_spirv!(
+    /// Per-voxel shading normals for the PRE ray caster.
+    NORMALS,
+    "normals.comp"
+);

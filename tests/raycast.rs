@@ -1,0 +1,649 @@
+//! Ray caster on lavapipe with validation (any message fails): transparency
+//! of an empty classification, cutting planes, PRE vs POST, weight sources,
+//! reference images. `VOLPAINT_UPDATE_REFERENCE=1` rewrites the references
+//! under tests/reference/ (commit them); on a mismatch the actual frame and
+//! a diff image are written under target/tmp/raycast/.
+mod gpu_support;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use volpaint::classify::mlp::{Mlp, MlpParams};
+use volpaint::classify::model::AnyClassifier;
+use volpaint::features::{FeatureSpec, Inputs};
+use volpaint::gpu::{
+    CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
+    RayCaster, RenderSettings, WeightSource,
+};
+use volpaint::volume::phantom::{generate, PhantomParams};
+use volpaint::volume::Volume;
+
+const N_FEATURES: usize = 11; // value, gradient, 6 neighbours, 3 position
+
+/// An 11-2-1 MLP (27 weights: fits push constants). Hidden unit 0 is a
+/// logistic of `sharpness × (mean of value and neighbour mean − 0.55)`;
+/// hidden unit 1 a gentle ramp along pos-x, so position matters too.
+/// Certainty ≈ σ(6 h0 + 2 h1 − 4): high inside bright tissue.
+fn model(sharpness: f32) -> AnyClassifier {
+    let mut w1 = vec![0.0f32; 2 * N_FEATURES];
+    w1[0] = 0.5 * sharpness; // value
+                             // The six neighbours n-x .. n+z.
+    w1[2..8].fill(0.5 * sharpness / 6.0);
+    w1[N_FEATURES + 8] = 6.0; // pos-x
+    let b1 = [-0.55 * sharpness, -3.0];
+    let mlp = Mlp::from_weights(
+        N_FEATURES,
+        &w1,
+        &b1,
+        &[6.0, 2.0],
+        -4.0,
+        MlpParams::default(),
+    )
+    .expect("valid weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+/// Certainty σ(−20) ≈ 2e-9 everywhere: below every ramp.
+fn empty_model() -> AnyClassifier {
+    let mlp = Mlp::from_weights(
+        N_FEATURES,
+        &[0.0; 2 * N_FEATURES],
+        &[0.0, 0.0],
+        &[0.0, 0.0],
+        -20.0,
+        MlpParams::default(),
+    )
+    .expect("valid weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+fn phantom(size: usize) -> (Volume, FeatureSpec) {
+    let phantom = generate(&PhantomParams {
+        size,
+        ..PhantomParams::default()
+    })
+    .expect("phantom");
+    let spec = FeatureSpec::for_volume(&phantom.volume, Inputs::all(1)).expect("spec");
+    assert_eq!(spec.len(), N_FEATURES);
+    (phantom.volume, spec)
+}
+
+fn material() -> Material {
+    Material {
+        max_opacity: 0.3,
+        ..Material::new([1.0, 0.6, 0.3])
+    }
+}
+
+fn settings(size: u32) -> RenderSettings {
+    RenderSettings {
+        width: size,
+        height: size,
+        camera: OrbitCamera::new(30.0, 20.0, 3.0),
+        ..RenderSettings::default()
+    }
+}
+
+struct Scene {
+    ctx: Arc<GpuContext>,
+    volume: Volume,
+    spec: FeatureSpec,
+    caster: RayCaster,
+    classifier: GpuClassifier,
+}
+
+impl Scene {
+    fn new(size: usize) -> Scene {
+        let ctx = gpu_support::context();
+        let (volume, spec) = phantom(size);
+        let mut caster = RayCaster::new(&ctx).expect("ray caster");
+        caster.upload_volume(&volume).expect("upload");
+        let mut classifier = GpuClassifier::new(&ctx);
+        classifier.upload(&volume).expect("upload");
+        Scene {
+            ctx,
+            volume,
+            spec,
+            caster,
+            classifier,
+        }
+    }
+
+    fn pre(&mut self, model: &AnyClassifier, settings: &RenderSettings) -> Frame {
+        let mut certainty = self
+            .classifier
+            .classify_to_image(model, &self.spec, &GpuClassifyOptions::default())
+            .expect("classify");
+        self.caster
+            .render_pre(&mut [&mut certainty.image], None, &[material()], settings)
+            .expect("render pre")
+    }
+
+    fn post(&mut self, model: &AnyClassifier, settings: &RenderSettings, w: WeightSource) -> Frame {
+        self.caster
+            .render_post(&[model], &self.spec, &[material()], settings, w)
+            .expect("render post")
+    }
+
+    fn finish(self) {
+        drop(self.caster);
+        drop(self.classifier);
+        gpu_support::assert_no_validation_messages(self.ctx.validation_log());
+    }
+}
+
+#[test]
+fn empty_classification_is_fully_transparent() {
+    let mut scene = Scene::new(32);
+    let s = settings(64);
+    let empty = empty_model();
+    for frame in [
+        scene.pre(&empty, &s),
+        scene.post(&empty, &s, WeightSource::Auto),
+    ] {
+        assert!(frame.rgba.iter().all(|&b| b == 0), "non-zero pixels");
+    }
+    // The same view with a real model is not empty (the test can fail).
+    assert!(scene.pre(&model(4.0), &s).coverage() > 100);
+    // A CPU certainty volume of zeros, uploaded, renders transparent too.
+    let zeros = vec![0.0f32; scene.volume.voxel_count()];
+    let mut image = scene.caster.upload_certainty(&zeros).expect("upload");
+    let frame = scene
+        .caster
+        .render_pre(&mut [&mut image], None, &[material()], &s)
+        .expect("render");
+    assert!(frame.rgba.iter().all(|&b| b == 0));
+    drop(image);
+    scene.finish();
+}
+
+/// Front view (azimuth 0, elevation 0): the eye lies on the plane x =
+/// centre, which projects onto the image's vertical centre line; keeping
+/// x ≥ centre must leave the right half (even width: no pixel centre on the
+/// line) bit-identical and the left half empty.
+#[test]
+fn cutting_plane_removes_exactly_its_half() {
+    let mut scene = Scene::new(32);
+    let size = 64u32;
+    let mut s = settings(size);
+    s.camera = OrbitCamera::new(0.0, 0.0, 3.0);
+    let m = model(4.0);
+    let box_x = scene.volume.dims()[0] as f32 * scene.volume.spacing_mm()[0];
+    let mut clipped_settings = s.clone();
+    clipped_settings.planes = vec![CuttingPlane::axis(0, 0.5 * box_x, true)];
+    let full_pre = scene.pre(&m, &s);
+    let clipped_pre = scene.pre(&m, &clipped_settings);
+    let full_post = scene.post(&m, &s, WeightSource::Auto);
+    let clipped_post = scene.post(&m, &clipped_settings, WeightSource::Auto);
+    for (full, clipped) in [(full_pre, clipped_pre), (full_post, clipped_post)] {
+        let mut left_full = 0;
+        for (i, (a, b)) in full
+            .rgba
+            .chunks_exact(4)
+            .zip(clipped.rgba.chunks_exact(4))
+            .enumerate()
+        {
+            let x = i as u32 % size;
+            if x < size / 2 {
+                left_full += usize::from(a[3] > 0);
+                assert_eq!(b, [0, 0, 0, 0], "pixel {i} on the removed side");
+            } else {
+                assert_eq!(a, b, "pixel {i} on the kept side changed");
+            }
+        }
+        assert!(left_full > 100, "the removed half had content");
+    }
+    scene.finish();
+}
+
+/// Skipped bricks hold no sample with opacity > 0 (their maximum
+/// certainty, apron included, is at or below the ramp start), so empty-space
+/// skipping must not change a single pixel, with one material or two.
+#[test]
+fn empty_space_skipping_leaves_the_image_unchanged() {
+    let mut scene = Scene::new(48);
+    let mut s = settings(96);
+    s.planes = vec![CuttingPlane::axis(2, 20.0, false)];
+    let options = GpuClassifyOptions::default();
+    let mut a = scene
+        .classifier
+        .classify_to_image(&model(4.0), &scene.spec, &options)
+        .expect("classify");
+    let mut b = scene
+        .classifier
+        .classify_to_image(&model(400.0), &scene.spec, &options)
+        .expect("classify");
+    let second = Material {
+        ramp_lo: 0.6,
+        ..Material::new([0.2, 0.4, 1.0])
+    };
+    let one = [material()];
+    let two = [material(), second];
+    for materials in [&one[..], &two[..]] {
+        let mut images: Vec<&mut volpaint::gpu::Image3d> = vec![&mut a.image, &mut b.image];
+        images.truncate(materials.len());
+        let occupancy = scene.caster.build_occupancy(&mut images).expect("grid");
+        let plain = scene
+            .caster
+            .render_pre(&mut images, None, materials, &s)
+            .expect("render");
+        let skipped = scene
+            .caster
+            .render_pre(&mut images, Some(&occupancy), materials, &s)
+            .expect("render");
+        assert!(plain.coverage() > 1000);
+        assert_eq!(plain.rgba, skipped.rgba, "{} material(s)", materials.len());
+    }
+    drop((a, b));
+    scene.finish();
+}
+
+#[test]
+fn weight_sources_give_the_same_image() {
+    let mut scene = Scene::new(32);
+    let s = settings(64);
+    let m = model(4.0);
+    let push = scene.post(&m, &s, WeightSource::PushConstants);
+    let uniform = scene.post(&m, &s, WeightSource::Uniform);
+    let storage = scene.post(&m, &s, WeightSource::Storage);
+    assert!(push.coverage() > 100);
+    // Identical arithmetic, only the weight load differs: bit-identical.
+    assert_eq!(push.rgba, uniform.rgba);
+    assert_eq!(push.rgba, storage.rgba);
+    scene.finish();
+}
+
+/// PRE interpolates certainties classified at voxel centres; POST classifies
+/// interpolated features. For an MLP that is nearly linear over a voxel's
+/// feature range (sharpness 4: slope ≤ 1 per unit of normalised value) the
+/// two agree closely. For a step-like MLP (sharpness 400) PRE's certainty is
+/// a trilinear blend of 0s and 1s, so the surface sits wherever the blend
+/// crosses the ramp (a voxel-staircase, softened), while POST thresholds the
+/// interpolated value (a smooth isosurface): many edge pixels differ.
+#[test]
+fn pre_and_post_agree_when_smooth_and_differ_when_sharp() {
+    let mut scene = Scene::new(48);
+    let mut s = settings(96);
+    // Unshaded: PRE shades with precomputed voxel normals, POST with the
+    // gradient at the sample; only the classification order is compared.
+    s.shading.enabled = false;
+    let smooth = model(4.0);
+    let sharp = model(400.0);
+    let d_smooth = scene
+        .pre(&smooth, &s)
+        .diff(&scene.post(&smooth, &s, WeightSource::Auto), 8.0 / 255.0)
+        .expect("diff");
+    let d_sharp = scene
+        .pre(&sharp, &s)
+        .diff(&scene.post(&sharp, &s, WeightSource::Auto), 8.0 / 255.0)
+        .expect("diff");
+    eprintln!(
+        "PRE vs POST: smooth mean {:.4} max {:.4} over {} SSIM {:.4}; sharp mean {:.4} max {:.4} over {} SSIM {:.4}",
+        d_smooth.mean,
+        d_smooth.max,
+        d_smooth.pixels_over,
+        d_smooth.ssim,
+        d_sharp.mean,
+        d_sharp.max,
+        d_sharp.pixels_over,
+        d_sharp.ssim
+    );
+    // Measured on lavapipe (Mesa 22.3), unshaded: smooth mean 0.0021, 49 of
+    // 9216 pixels over 8/255; sharp mean 0.0112, max 0.80, 835 pixels over.
+    // Smooth: mean per-pixel difference below 1/255 and at most 1 % of the
+    // pixels more than 8/255 apart.
+    assert!(d_smooth.mean < 1.0 / 255.0, "{}", d_smooth.mean);
+    assert!(d_smooth.pixels_over * 100 <= (s.width * s.height) as usize);
+    // Sharp: at least 3× the smooth mean difference and clearly visible.
+    assert!(d_sharp.mean > 3.0 * d_smooth.mean, "{}", d_sharp.mean);
+    assert!(d_sharp.max > 32.0 / 255.0, "{}", d_sharp.max);
+    // Structure: the smooth pair is more similar than the sharp pair.
+    assert!(
+        d_smooth.ssim > d_sharp.ssim,
+        "{} {}",
+        d_smooth.ssim,
+        d_sharp.ssim
+    );
+    scene.finish();
+}
+
+fn reference_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/reference")
+}
+
+/// Compares with tests/reference/<name>.png. Tolerance: per pixel, the
+/// largest premultiplied channel difference ≤ 3/255 (PNG stores straight
+/// alpha: the round trip costs up to 1/255; the rest covers different
+/// Mesa/LLVM versions rounding trilinear weights differently) on ≥ 99.5 % of
+/// pixels, and no pixel beyond 48/255.
+fn check_reference(name: &str, frame: &Frame) {
+    let path = reference_dir().join(format!("{name}.png"));
+    if std::env::var_os("VOLPAINT_UPDATE_REFERENCE").is_some() {
+        std::fs::create_dir_all(reference_dir()).expect("mkdir");
+        frame.save_png(&path).expect("write reference");
+        eprintln!("wrote {}", path.display());
+        return;
+    }
+    let reference = image::open(&path)
+        .unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (generate with VOLPAINT_UPDATE_REFERENCE=1)",
+                path.display()
+            )
+        })
+        .to_rgba8();
+    let reference =
+        Frame::from_straight_rgba(reference.width(), reference.height(), reference.as_raw());
+    let diff = frame.diff(&reference, 3.0 / 255.0).expect("same size");
+    let n = (frame.width * frame.height) as usize;
+    let ok = diff.pixels_over * 1000 <= 5 * n && diff.max <= 48.0 / 255.0;
+    if !ok {
+        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("raycast");
+        std::fs::create_dir_all(&out).expect("mkdir");
+        frame
+            .save_png(&out.join(format!("{name}.actual.png")))
+            .expect("write");
+        diff.image
+            .save_png(&out.join(format!("{name}.diff.png")))
+            .expect("write");
+        panic!(
+            "{name}: {} of {n} pixels differ by > 3/255, max {:.4}; actual and diff in {}",
+            diff.pixels_over,
+            diff.max,
+            out.display()
+        );
+    }
+}
+
+#[test]
+fn reference_images_pre_and_post() {
+    let mut scene = Scene::new(48);
+    let s = settings(128);
+    let m = model(4.0);
+    let pre = scene.pre(&m, &s);
+    let post = scene.post(&m, &s, WeightSource::Auto);
+    assert!(pre.coverage() > 1000 && post.coverage() > 1000);
+    check_reference("phantom48_pre", &pre);
+    check_reference("phantom48_post", &post);
+    scene.finish();
+}
+
+/// Frames per second, 256³ phantom → 512², translucent (max opacity 0.05)
+/// and opaque (1.0) ramps. `cargo test --release --test raycast -- --ignored
+/// --nocapture bench_render`.
+#[test]
+#[ignore]
+fn bench_render() {
+    let size: usize = std::env::var("VOLPAINT_BENCH_SIZE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(256);
+    let mut scene = Scene::new(size);
+    let s = settings(512);
+    let m = model(4.0);
+    let mut certainty = scene
+        .classifier
+        .classify_to_image(&m, &scene.spec, &GpuClassifyOptions::default())
+        .expect("classify");
+    eprintln!(
+        "adapter {}; classify {size}³: {:?} s",
+        scene.ctx.adapter().name,
+        certainty.timing.dispatch_s
+    );
+    let occupancy = scene
+        .caster
+        .build_occupancy(&mut [&mut certainty.image])
+        .expect("occupancy");
+    eprintln!("occupancy grid build: {:?} s", occupancy.build_s);
+    for max_opacity in [0.05f32, 1.0] {
+        let mat = Material {
+            max_opacity,
+            ..material()
+        };
+        // "step1": one sample per voxel (VTK's default sample distance).
+        for mode in ["pre", "pre+skip", "pre+skip step1", "post", "post step1"] {
+            let s = RenderSettings {
+                step_voxels: if mode.ends_with("step1") { 1.0 } else { 0.5 },
+                ..s.clone()
+            };
+            let mut best = f64::INFINITY;
+            for _ in 0..2 {
+                let frame = match mode {
+                    "pre" => scene
+                        .caster
+                        .render_pre(&mut [&mut certainty.image], None, &[mat], &s)
+                        .expect("render"),
+                    "pre+skip" | "pre+skip step1" => scene
+                        .caster
+                        .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
+                        .expect("render"),
+                    _ => scene
+                        .caster
+                        .render_post(&[&m], &scene.spec, &[mat], &s, WeightSource::Auto)
+                        .expect("render"),
+                };
+                best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
+            }
+            eprintln!(
+                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps",
+                best,
+                1.0 / best
+            );
+        }
+    }
+    drop(occupancy);
+    drop(certainty);
+    scene.finish();
+}
+
+/// `volpaint render` and `volpaint compare` end to end on a small phantom
+/// and a hand-made model file.
+#[test]
+fn cli_render_and_compare() {
+    use volpaint::classify::model::{MaterialModel, ModelFile, SourceInfo};
+    gpu_support::init();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (volume, spec) = phantom(32);
+    let volume_path = dir.path().join("phantom.nii.gz");
+    volpaint::volume::nifti::write(&volume_path, &volume).expect("write volume");
+    let material = MaterialModel {
+        name: "bright".into(),
+        label: 2,
+        colour: [1.0, 0.5, 0.2],
+        classifier: model(4.0),
+        samples_in: 0,
+        samples_out: 0,
+        training_seconds: 0.0,
+    };
+    let model_file = ModelFile::new(spec, vec![material], SourceInfo::of(&volume, None));
+    let model_path = dir.path().join("model.json");
+    model_file.save(&model_path).expect("write model");
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_volpaint"))
+            .args(args)
+            .output()
+            .expect("run volpaint");
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "volpaint {args:?} failed:\n{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        stdout
+    };
+    let v = volume_path.to_str().expect("utf-8 path");
+    let m = model_path.to_str().expect("utf-8 path");
+    let png = dir.path().join("frame.png");
+    run(&[
+        "render",
+        "--volume",
+        v,
+        "--model",
+        m,
+        "--mode",
+        "post",
+        "--size",
+        "48x32",
+        "--camera",
+        "-30,-10,3",
+        "--step",
+        "0.75",
+        "--plane",
+        "0,0,1,-16",
+        "--out",
+        png.to_str().expect("utf-8 path"),
+    ]);
+    let image = image::open(&png).expect("png").to_rgba8();
+    assert_eq!((image.width(), image.height()), (48, 32));
+    assert!(image.pixels().any(|p| p[3] > 0), "empty frame");
+    let stdout = run(&[
+        "compare",
+        "--volume",
+        v,
+        "--model",
+        m,
+        "--size",
+        "40x40",
+        "--out-dir",
+        dir.path().to_str().expect("utf-8 path"),
+    ]);
+    assert!(
+        stdout.contains("difference") && stdout.contains("mean"),
+        "{stdout}"
+    );
+    for name in ["pre.png", "post.png", "diff.png"] {
+        assert!(dir.path().join(name).is_file(), "{name} missing");
+    }
+}
+
+/// The Rust mirror `RenderParams` matches the `RenderParams` block (binding
+/// 1) of every ray-casting shader, offset by offset (read from the SPIR-V).
+#[test]
+fn render_params_match_spirv() {
+    use rspirv::dr::Operand;
+    use rspirv::spirv::{Decoration, Op};
+    use std::mem::offset_of;
+    use volpaint::gpu::raycast::RenderParams;
+    use volpaint::gpu::shaders;
+    let expected = [
+        offset_of!(RenderParams, world_from_clip),
+        offset_of!(RenderParams, eye_mm),
+        offset_of!(RenderParams, box_mm),
+        offset_of!(RenderParams, texel_size),
+        offset_of!(RenderParams, light),
+        offset_of!(RenderParams, luminance),
+        offset_of!(RenderParams, planes),
+        offset_of!(RenderParams, material_colour),
+        offset_of!(RenderParams, material_ramp),
+        offset_of!(RenderParams, counts),
+        offset_of!(RenderParams, weight_base),
+        offset_of!(RenderParams, brick),
+    ]
+    .map(|o| o as u32);
+    for shader in [
+        &shaders::RAYCAST_PRE,
+        &shaders::RAYCAST_POST_PUSH,
+        &shaders::RAYCAST_POST_UNIFORM,
+        &shaders::RAYCAST_POST_STORAGE,
+    ] {
+        let module = rspirv::dr::load_words(shader.words()).expect("valid SPIR-V");
+        let decorated = |id: u32, decoration: Decoration| {
+            module.annotations.iter().find_map(|a| {
+                (a.class.opcode == Op::Decorate
+                    && a.operands[0].unwrap_id_ref() == id
+                    && a.operands[1] == Operand::Decoration(decoration))
+                .then(|| a.operands[2].unwrap_literal_bit32())
+            })
+        };
+        let def = |id: u32| {
+            module
+                .types_global_values
+                .iter()
+                .find(|i| i.result_id == Some(id))
+                .expect("definition")
+        };
+        let var = module
+            .types_global_values
+            .iter()
+            .find(|i| {
+                i.class.opcode == Op::Variable
+                    && decorated(i.result_id.unwrap_or(0), Decoration::Binding) == Some(1)
+            })
+            .expect("binding 1");
+        let block = def(var.result_type.expect("typed")).operands[1].unwrap_id_ref();
+        let members = def(block).operands.len();
+        let mut offsets = vec![u32::MAX; members];
+        for a in &module.annotations {
+            if a.class.opcode == Op::MemberDecorate
+                && a.operands[0].unwrap_id_ref() == block
+                && a.operands[2] == Operand::Decoration(Decoration::Offset)
+            {
+                offsets[a.operands[1].unwrap_literal_bit32() as usize] =
+                    a.operands[3].unwrap_literal_bit32();
+            }
+        }
+        assert_eq!(offsets, expected, "{}", shader.name);
+    }
+}
+
+/// The RGB path: 24 features (r, g, b, 18 neighbour channels, 3 positions),
+/// luminance shading, colour from the data. PRE and POST must agree as
+/// closely as for scalar data with a smooth model, and taking the colour
+/// from the data must change the picture but not the coverage.
+#[test]
+fn rgb_volume_renders_in_both_modes() {
+    let ctx = gpu_support::context();
+    let phantom = generate(&PhantomParams {
+        size: 32,
+        rgb: true,
+        ..PhantomParams::default()
+    })
+    .expect("phantom");
+    let volume = phantom.volume;
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(3)).expect("spec");
+    let n = spec.len();
+    assert_eq!(n, 24);
+    // One hidden unit on the mean of the red value and red neighbours
+    // (sharpness 4, as the smooth scalar model), output σ(6 h − 3).
+    let mut w1 = vec![0.0f32; n];
+    w1[0] = 2.0;
+    for j in 0..6 {
+        w1[3 + 3 * j] = 2.0 / 6.0;
+    }
+    let mlp =
+        Mlp::from_weights(n, &w1, &[-3.2], &[6.0], -3.0, MlpParams::default()).expect("weights");
+    let model = AnyClassifier::Mlp(mlp);
+    let mut caster = RayCaster::new(&ctx).expect("caster");
+    caster.upload_volume(&volume).expect("upload");
+    let mut classifier = GpuClassifier::new(&ctx);
+    classifier.upload(&volume).expect("upload");
+    let mut s = settings(64);
+    s.shading.enabled = false;
+    let mut certainty = classifier
+        .classify_to_image(&model, &spec, &GpuClassifyOptions::default())
+        .expect("classify");
+    let pre = caster
+        .render_pre(&mut [&mut certainty.image], None, &[material()], &s)
+        .expect("pre");
+    let post = caster
+        .render_post(&[&model], &spec, &[material()], &s, WeightSource::Auto)
+        .expect("post");
+    assert!(pre.coverage() > 200, "{}", pre.coverage());
+    let d = pre.diff(&post, 8.0 / 255.0).expect("diff");
+    eprintln!(
+        "RGB PRE vs POST: mean {:.4} max {:.4} SSIM {:.4}",
+        d.mean, d.max, d.ssim
+    );
+    // As the scalar smooth case (mean < 1/255), with 2× room for the
+    // coarser 32³ grid (a voxel spans more pixels).
+    assert!(d.mean < 2.0 / 255.0, "{}", d.mean);
+    s.colour_from_data = true;
+    s.shading.enabled = true;
+    let data_colour = caster
+        .render_pre(&mut [&mut certainty.image], None, &[material()], &s)
+        .expect("pre");
+    assert_eq!(data_colour.coverage(), pre.coverage());
+    assert_ne!(data_colour.rgba, pre.rgba);
+    drop((certainty, caster, classifier));
+    gpu_support::assert_no_validation_messages(ctx.validation_log());
+}
