@@ -388,7 +388,7 @@ fn bench_render() {
     eprintln!(
         "adapter {}; classify {size}³: {:?} s",
         scene.ctx.adapter().name,
-        certainty.timing.dispatch_s
+        certainty.timing.dispatch_gpu_s
     );
     let occupancy = scene
         .caster

@@ -73,16 +73,11 @@ pub fn run(args: DemoArgs) -> Result<()> {
     );
 
     let learners = [
-        (
-            format!("MLP {}-8-1", spec.len()),
-            LearnerChoice::Mlp(MlpParams::default()),
-        ),
-        (
-            "RBF-SVM".to_string(),
-            LearnerChoice::Svm(SvmParams::default()),
-        ),
+        ("mlp", LearnerChoice::Mlp(MlpParams::default())),
+        ("svm", LearnerChoice::Svm(SvmParams::default())),
     ];
     let mut rows = Vec::new();
+    let mut mlp_result = None;
     for (file_tag, learner) in &learners {
         let spin = crate::progress::spinner("training", true);
         let trained = train_material(v, paint.labels(), &spec, 1, learner, None)?;
@@ -101,6 +96,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
             v.world_from_voxel(),
             &[&certainty],
         )?;
+        if *file_tag == "mlp" {
+            mlp_result = Some((trained.material.clone(), certainty.clone()));
+        }
         rows.push(DemoRow {
             name: trained.material.classifier.summary(),
             samples: trained.set.len(),
@@ -148,6 +146,54 @@ pub fn run(args: DemoArgs) -> Result<()> {
         "\nwrote certainty volumes and phantom.nii.gz to {}",
         args.out.display()
     );
+    if let Some((material, certainty)) = mlp_result {
+        match render_pngs(v, &spec, &material, &certainty, &args.out) {
+            Ok(lines) => lines.iter().for_each(|l| println!("{l}")),
+            Err(e) => println!("renderings skipped (needs Vulkan; run tools/setup.sh): {e:#}"),
+        }
+    }
     println!("(the interactive viewer is not part of this build yet; this is the headless demo)");
     Ok(())
+}
+
+/// PRE (the CPU certainty, ray cast) and POST (the MLP per ray sample)
+/// renderings of the MLP's brain, 512², written as PNG.
+fn render_pngs(
+    v: &crate::volume::Volume,
+    spec: &FeatureSpec,
+    material: &crate::classify::model::MaterialModel,
+    certainty: &[f32],
+    out: &std::path::Path,
+) -> Result<Vec<String>> {
+    use crate::gpu::raycast::{Material, RayCaster, RenderSettings};
+    let ctx = crate::gpu::GpuContext::new(&crate::gpu::GpuOptions {
+        validation: false,
+        adapter: None,
+    })?;
+    let mut caster = RayCaster::new(&ctx)?;
+    caster.upload_volume(v)?;
+    let materials = [Material {
+        colour: material.colour,
+        max_opacity: 0.5,
+        ramp_lo: 0.4,
+        ramp_hi: 0.8,
+        enabled: true,
+    }];
+    let settings = RenderSettings::default();
+    let mut image = caster.upload_certainty(certainty)?;
+    let pre = caster.render_pre(&mut [&mut image], None, &materials, &settings)?;
+    let post = caster.render_post(
+        &[&material.classifier],
+        spec,
+        &materials,
+        &settings,
+        crate::gpu::WeightSource::Auto,
+    )?;
+    let mut lines = vec![format!("rendered on {}:", ctx.adapter().name)];
+    for (name, frame) in [("pre", &pre), ("post", &post)] {
+        let path = out.join(format!("render_{name}.png"));
+        frame.save_png(&path)?;
+        lines.push(format!("  {} ({:.2} s)", path.display(), frame.wall_s));
+    }
+    Ok(lines)
 }

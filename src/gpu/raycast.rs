@@ -1870,7 +1870,7 @@ mod tests {
     #[test]
     fn ssim_is_one_for_equal_images_and_drops_with_noise() {
         let (w, h) = (32, 24);
-        let a: Vec<f64> = (0..w * h).map(|i| ((i % w) as f64 / w as f64)).collect();
+        let a: Vec<f64> = (0..w * h).map(|i| (i % w) as f64 / w as f64).collect();
         assert!((ssim(&a, &a, w, h) - 1.0).abs() < 1e-12);
         // Alternating ±0.2 destroys the local structure of a smooth ramp.
         let b: Vec<f64> = a
