@@ -795,7 +795,27 @@ const COMPUTE_READ_WRITE: ImageState = ImageState {
 };
 
 fn feature_params(spec: &FeatureSpec, volume: &GpuVolume) -> FeatureParams {
-    let consts = spec.grid_constants_for(volume.dims, volume.spacing_mm, &volume.world_from_voxel);
+    feature_params_for(
+        spec,
+        volume.dims,
+        volume.spacing_mm,
+        &volume.world_from_voxel,
+        [volume.decode_scale, volume.decode_offset],
+    )
+}
+
+/// The `FeatureParams` block (shaders/lib/features.glsl) for a volume on the
+/// GPU: shared by the classify and the ray-cast shaders, so PRE and POST see
+/// the same features. `decode` = [scale, offset] turning the texel back into
+/// the stored value.
+pub(crate) fn feature_params_for(
+    spec: &FeatureSpec,
+    dims: [usize; 3],
+    spacing_mm: [f32; 3],
+    world_from_voxel: &glam::DMat4,
+    decode: [f32; 2],
+) -> FeatureParams {
+    let consts = spec.grid_constants_for(dims, spacing_mm, world_from_voxel);
     let mut norm_offset = [0.0; 4];
     let mut norm_scale = [0.0; 4];
     for (c, norm) in spec.norm.iter().enumerate().take(4) {
@@ -815,7 +835,7 @@ fn feature_params(spec: &FeatureSpec, volume: &GpuVolume) -> FeatureParams {
         position_from_voxel: consts.position_from_voxel,
         norm_offset,
         norm_scale,
-        decode: [volume.decode_scale, volume.decode_offset, 0.0, 0.0],
+        decode: [decode[0], decode[1], 0.0, 0.0],
     }
 }
 

@@ -163,13 +163,7 @@ impl ComputePipeline {
         let module = unsafe { device.create_shader_module(&module_info, None) }
             .map_err(vk_err("vkCreateShaderModule"))?;
         ctx.set_name(module, shader.name);
-        let entries: Vec<vk::SpecializationMapEntry> = (0..specialization.len() as u32)
-            .map(|i| vk::SpecializationMapEntry {
-                constant_id: i,
-                offset: 4 * i,
-                size: 4,
-            })
-            .collect();
+        let entries = specialization_entries(specialization.len());
         let spec_info = vk::SpecializationInfo::default()
             .map_entries(&entries)
             .data(bytemuck::cast_slice(specialization));
@@ -374,4 +368,16 @@ impl Drop for ComputePipeline {
             device.destroy_descriptor_set_layout(self.set_layout, None);
         }
     }
+}
+
+/// Map entries for `count` consecutive 32-bit specialization constants with
+/// ids 0..count (the layout every volpaint shader uses).
+pub(crate) fn specialization_entries(count: usize) -> Vec<vk::SpecializationMapEntry> {
+    (0..count as u32)
+        .map(|i| vk::SpecializationMapEntry {
+            constant_id: i,
+            offset: 4 * i,
+            size: 4,
+        })
+        .collect()
 }

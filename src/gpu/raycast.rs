@@ -747,13 +747,7 @@ impl RayPipeline {
                 return Err(e);
             }
         };
-        let entries: Vec<vk::SpecializationMapEntry> = (0..specialization.len() as u32)
-            .map(|i| vk::SpecializationMapEntry {
-                constant_id: i,
-                offset: 4 * i,
-                size: 4,
-            })
-            .collect();
+        let entries = super::pipeline::specialization_entries(specialization.len());
         let spec_info = vk::SpecializationInfo::default()
             .map_entries(&entries)
             .data(bytemuck::cast_slice(specialization));
@@ -1797,29 +1791,15 @@ fn render_params(
     }
 }
 
-/// The same numbers the classify shaders get (see `gpu::classify`).
+/// The same numbers the classify shaders get (one definition, in `gpu::classify`).
 fn feature_params(spec: &FeatureSpec, volume: &RenderVolume) -> FeatureParams {
-    let consts = spec.grid_constants_for(volume.dims, volume.spacing_mm, &volume.world_from_voxel);
-    let mut norm_offset = [0.0; 4];
-    let mut norm_scale = [0.0; 4];
-    for (c, norm) in spec.norm.iter().enumerate().take(4) {
-        norm_offset[c] = norm.offset;
-        norm_scale[c] = norm.scale;
-    }
-    let [hx, hy, hz] = consts.half_inv_spacing;
-    FeatureParams {
-        dims: [
-            consts.dims[0] as i32,
-            consts.dims[1] as i32,
-            consts.dims[2] as i32,
-            0,
-        ],
-        half_inv_spacing: [hx, hy, hz, spec.gradient_scale],
-        position_from_voxel: consts.position_from_voxel,
-        norm_offset,
-        norm_scale,
-        decode: [volume.decode_scale, volume.decode_offset, 0.0, 0.0],
-    }
+    super::classify::feature_params_for(
+        spec,
+        volume.dims,
+        volume.spacing_mm,
+        &volume.world_from_voxel,
+        [volume.decode_scale, volume.decode_offset],
+    )
 }
 
 fn uniform_buffer<T: bytemuck::Pod>(
