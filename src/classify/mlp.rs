@@ -573,7 +573,7 @@ impl Mlp {
         if u32::try_from(n).is_err() {
             return Err(MlpError::BadSet(format!("{n} samples exceed 2^32")));
         }
-        let fp = fingerprint(set);
+        let fp = set.fingerprint(set.len());
         if self.train.data.fingerprint == Some(fp) {
             return Ok(());
         }
@@ -978,30 +978,6 @@ fn sanitize(v: f32) -> f32 {
     }
 }
 
-/// Content hash of a training set (4 independent lanes so it runs near
-/// memory speed); only used to notice that the set changed.
-fn fingerprint(set: &TrainingSet) -> u64 {
-    const K: u64 = 0x9E37_79B9_7F4A_7C15;
-    let mut h = [K, K ^ 1, K ^ 2, K ^ 3];
-    let mut mix = |lane: usize, v: u64| h[lane] = (h[lane].rotate_left(23) ^ v).wrapping_mul(K);
-    let mut chunks = set.x.chunks_exact(4);
-    for c in &mut chunks {
-        for (lane, v) in c.iter().enumerate() {
-            mix(lane, u64::from(v.to_bits()));
-        }
-    }
-    for v in chunks.remainder() {
-        mix(0, u64::from(v.to_bits()));
-    }
-    for (i, &y) in set.y.iter().enumerate() {
-        mix(i & 3, u64::from(y) | 0x100);
-    }
-    mix(1, set.n_features as u64);
-    mix(2, set.len() as u64);
-    h.iter()
-        .fold(0, |acc, &v| (acc ^ v).wrapping_mul(K).rotate_left(31))
-}
-
 /// One N(0, 1) draw (Box–Muller; the second value is discarded for
 /// simplicity, the cost is negligible next to the forward pass).
 fn standard_normal(rng: &mut Pcg64) -> f32 {
@@ -1248,8 +1224,8 @@ mod tests {
         let mut s = TrainingSet::new(2);
         s.push(&[0.1, 0.2], true);
         s.push(&[0.3, 0.4], false);
-        let a = fingerprint(&s);
+        let a = s.fingerprint(s.len());
         s.y[0] = 0;
-        assert_ne!(a, fingerprint(&s));
+        assert_ne!(a, s.fingerprint(s.len()));
     }
 }

@@ -43,6 +43,33 @@ impl TrainingSet {
     pub fn row(&self, i: usize) -> &[f32] {
         &self.x[i * self.n_features..(i + 1) * self.n_features]
     }
+    /// Content hash of the first `n` samples (features, labels, width), so
+    /// a learner can tell a changed set from an extended one without keeping
+    /// a copy. Four independent lanes keep it near memory speed.
+    pub fn fingerprint(&self, n: usize) -> u64 {
+        const K: u64 = 0x9E37_79B9_7F4A_7C15;
+        let mut h = [K, K ^ 1, K ^ 2, K ^ 3];
+        let mut mix = |lane: usize, v: u64| h[lane] = (h[lane].rotate_left(23) ^ v).wrapping_mul(K);
+        let n = n.min(self.len());
+        let x = &self.x[..(n * self.n_features).min(self.x.len())];
+        let mut chunks = x.chunks_exact(4);
+        for c in &mut chunks {
+            for (lane, v) in c.iter().enumerate() {
+                mix(lane, u64::from(v.to_bits()));
+            }
+        }
+        for v in chunks.remainder() {
+            mix(0, u64::from(v.to_bits()));
+        }
+        for (i, &y) in self.y[..n].iter().enumerate() {
+            mix(i & 3, u64::from(y) | 0x100);
+        }
+        mix(1, self.n_features as u64);
+        mix(2, n as u64);
+        h.iter()
+            .fold(0, |acc, &v| (acc ^ v).wrapping_mul(K).rotate_left(31))
+    }
+
     pub fn count_in(&self) -> usize {
         self.y.iter().filter(|&&y| y == 1).count()
     }

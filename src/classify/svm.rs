@@ -39,8 +39,6 @@ mod fast;
 mod platt;
 mod smo;
 
-use std::collections::hash_map::DefaultHasher;
-use std::hash::{Hash, Hasher};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -527,17 +525,6 @@ impl SvmModel {
     }
 }
 
-/// Cheap identity of a training set (SipHash of its first `n` samples).
-fn fingerprint(set: &TrainingSet, n: usize) -> u64 {
-    let mut h = DefaultHasher::new();
-    set.n_features.hash(&mut h);
-    for v in &set.x[..n * set.n_features] {
-        v.to_bits().hash(&mut h);
-    }
-    set.y[..n].hash(&mut h);
-    h.finish()
-}
-
 /// Where the last training left off, for resuming and warm starts.
 #[derive(Debug, Clone)]
 struct TrainState {
@@ -623,7 +610,7 @@ impl Svm {
             }
         }
         let n = clean.len();
-        let fp = fingerprint(&clean, n);
+        let fp = clean.fingerprint(n);
         let init: Option<Vec<f64>> = match &self.state {
             Some(s) if s.len == n && s.fingerprint == fp && s.converged => {
                 return TrainReport {
@@ -634,7 +621,7 @@ impl Svm {
                     samples: n,
                 };
             }
-            Some(s) if s.len <= n && fingerprint(&clean, s.len) == s.fingerprint => {
+            Some(s) if s.len <= n && clean.fingerprint(s.len) == s.fingerprint => {
                 let mut a = s.alpha.clone();
                 a.resize(n, 0.0);
                 Some(a)
