@@ -291,6 +291,65 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
         );
         results.push((trained.material.classifier.summary(), d));
     }
+
+    // The same paint through the command line, as a user would run it:
+    // labels saved as NIfTI on the scan's grid, `train`, then `classify
+    // --truth` (ch2bet > 0). Same defaults, so the same Dice as above.
+    let work = tempfile::tempdir().unwrap();
+    let labels_path = work.path().join("labels.nii.gz");
+    paint.labels().save_nifti(&labels_path, &volume).unwrap();
+    let vp = |args: &[&str]| -> String {
+        let out = Command::new(env!("CARGO_BIN_EXE_volpaint"))
+            .args(args)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(
+            out.status.success(),
+            "volpaint {args:?}: {text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        text
+    };
+    let ch2 = dir.join("ch2.nii.gz");
+    let bet = dir.join("ch2bet.nii.gz");
+    for kind in ["mlp", "svm"] {
+        let model = work.path().join(format!("{kind}.json"));
+        let cert = work.path().join(format!("{kind}.nii.gz"));
+        let p = |p: &std::path::Path| p.to_str().unwrap().to_string();
+        vp(&[
+            "train",
+            "--volume",
+            &p(&ch2),
+            "--labels",
+            &p(&labels_path),
+            "--classifier",
+            kind,
+            "--out",
+            &p(&model),
+        ]);
+        let out = vp(&[
+            "classify",
+            "--model",
+            &p(&model),
+            "--volume",
+            &p(&ch2),
+            "--out",
+            &p(&cert),
+            "--device",
+            "cpu",
+            "--truth",
+            &p(&bet),
+        ]);
+        let d: f64 = out
+            .lines()
+            .find_map(|l| l.strip_prefix("dice vs truth: "))
+            .and_then(|d| d.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no Dice line in:\n{out}"));
+        println!("CLI {kind}: Dice {d:.4}");
+        results.push((format!("CLI {kind}"), d));
+    }
+
     for (name, d) in results {
         assert!(d >= 0.93, "{name}: Dice {d:.4} < 0.93");
         assert!(
