@@ -3,14 +3,10 @@
 //! in the shader, see shaders/lib/features.glsl) into a certainty image, which
 //! is read back or handed to the renderer.
 //!
-//! Volume texel formats, chosen so the shader reconstructs the stored value
-//! exactly (`raw = round(texel × scale) + offset` for UNORM, then the same
-//! f32 normalisation as the CPU):
-//! * U8 → R8_UNORM (scale 255), U16 → R16_UNORM (scale 65535);
-//! * I16 → R16_UNORM of `v + 32768` (scale 65535, offset −32768): half the
-//!   memory of R32F and still exact;
-//! * F32 → R32_SFLOAT (bits as stored, NaN/Inf included);
-//! * RGB u8 → R8G8B8A8_UNORM (alpha 255, unused).
+//! Volume texel formats (shared with the ray caster, src/gpu/volume_texture.rs)
+//! let the shader reconstruct the stored value exactly
+//! (`raw = round(texel × scale) + offset` for UNORM), then apply the same f32
+//! normalisation as the CPU.
 //!
 //! MLP weights come from one of three places ([`WeightSource`]): push
 //! constants when the net has at most [`MLP_PUSH_WEIGHTS`] parameters (128
@@ -42,6 +38,7 @@ use super::gpu_data::{
     SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_CENTER_VEC4S, SVM_TILE,
     SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
 };
+use super::volume_texture::{GpuVolumeImage, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, TransferTiming,
@@ -52,7 +49,7 @@ use crate::classify::model::AnyClassifier;
 use crate::classify::svm::SvmModel;
 use crate::classify::Classifier;
 use crate::features::{FeatureError, FeatureSpec};
-use crate::volume::{Volume, VoxelData};
+use crate::volume::Volume;
 
 /// Default workgroup: 256 invocations as 8×8×4. Measured on lavapipe (MLP
 /// 11-8-1, 128³, shared 2-core machine): 8×8×4 0.25 s, 64×4×1 0.26 s,
@@ -175,24 +172,11 @@ pub struct GpuCertaintyImage {
     pub timing: GpuTiming,
 }
 
-/// The uploaded volume and what the shader needs to decode its texels.
-#[derive(Debug)]
-struct GpuVolume {
-    image: Image3d,
-    dims: [usize; 3],
-    spacing_mm: [f32; 3],
-    world_from_voxel: glam::DMat4,
-    channels: usize,
-    decode_scale: f32,
-    decode_offset: f32,
-    decode_round: bool,
-}
-
 /// Uploads a volume once and classifies it with any number of models.
 pub struct GpuClassifier {
     ctx: Arc<GpuContext>,
     staging: Staging,
-    volume: Option<GpuVolume>,
+    volume: Option<GpuVolumeImage>,
     upload: TransferTiming,
 }
 
@@ -223,76 +207,10 @@ impl GpuClassifier {
     /// taken (GPU seconds are in each result's [`GpuTiming`]).
     pub fn upload(&mut self, volume: &Volume) -> Result<f64, GpuClassifyError> {
         let start = Instant::now();
-        let dims = volume.dims();
-        let dims_u32 = dims.map(|d| u32::try_from(d).unwrap_or(u32::MAX));
-        let channels = volume.channels();
-        // The bytes in the texel format; borrowed where the layout already is.
-        let (format, bytes, scale, offset, round): (_, std::borrow::Cow<'_, [u8]>, _, _, _) =
-            match (volume.data(), channels) {
-                (VoxelData::U8(v), 1) => {
-                    (TexelFormat::R8Unorm, v.as_slice().into(), 255.0, 0.0, true)
-                }
-                (VoxelData::U16(v), 1) => (
-                    TexelFormat::R16Unorm,
-                    bytemuck::cast_slice::<u16, u8>(v).into(),
-                    65535.0,
-                    0.0,
-                    true,
-                ),
-                (VoxelData::I16(v), 1) => {
-                    // v + 32768 in 0..=65535: exact as u16.
-                    let shifted: Vec<u8> = v
-                        .iter()
-                        .flat_map(|&x| ((i32::from(x) + 32768) as u16).to_ne_bytes())
-                        .collect();
-                    (
-                        TexelFormat::R16Unorm,
-                        shifted.into(),
-                        65535.0,
-                        -32768.0,
-                        true,
-                    )
-                }
-                (VoxelData::F32(v), 1) => (
-                    TexelFormat::R32Float,
-                    bytemuck::cast_slice::<f32, u8>(v).into(),
-                    1.0,
-                    0.0,
-                    false,
-                ),
-                (VoxelData::U8(v), 3) => {
-                    let mut rgba = Vec::with_capacity(v.len() / 3 * 4);
-                    for px in v.chunks_exact(3) {
-                        rgba.extend_from_slice(&[px[0], px[1], px[2], 255]);
-                    }
-                    (TexelFormat::Rgba8Unorm, rgba.into(), 255.0, 0.0, true)
-                }
-                (data, c) => {
-                    return Err(GpuClassifyError::Unsupported(format!(
-                        "{c}-channel {:?} volumes (scalar u8/u16/i16/f32 and RGB u8 are supported)",
-                        data.dtype()
-                    )))
-                }
-            };
+        let texels = VolumeTexels::new(volume).map_err(|e| GpuClassifyError::Unsupported(e.0))?;
         self.volume = None; // free the old image first
-        let mut image = Image3d::new(
-            &self.ctx,
-            "classify volume",
-            format,
-            dims_u32,
-            vk::ImageUsageFlags::SAMPLED,
-        )?;
-        let transfer = self.staging.upload_image_3d_timed(&mut image, &bytes)?;
-        self.volume = Some(GpuVolume {
-            image,
-            dims,
-            spacing_mm: volume.spacing_mm(),
-            world_from_voxel: volume.world_from_voxel(),
-            channels,
-            decode_scale: scale,
-            decode_offset: offset,
-            decode_round: round,
-        });
+        let (image, transfer) = texels.upload(&self.ctx, &mut self.staging, "classify volume")?;
+        self.volume = Some(image);
         self.upload = TransferTiming {
             wall_s: start.elapsed().as_secs_f64(),
             gpu_s: transfer.gpu_s,
@@ -794,7 +712,7 @@ const COMPUTE_READ_WRITE: ImageState = ImageState {
     ),
 };
 
-fn feature_params(spec: &FeatureSpec, volume: &GpuVolume) -> FeatureParams {
+fn feature_params(spec: &FeatureSpec, volume: &GpuVolumeImage) -> FeatureParams {
     feature_params_for(
         spec,
         volume.dims,

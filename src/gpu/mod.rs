@@ -19,6 +19,7 @@ pub mod gpu_data;
 pub mod memory;
 pub mod pipeline;
 pub mod shaders;
+mod volume_texture;
 
 pub use classify::{
     CertaintyFormat, GpuCertainty, GpuCertaintyImage, GpuClassifier, GpuClassifyError,

@@ -46,6 +46,7 @@ use super::context::vk_err;
 use super::gpu_data::{
     ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
+use super::volume_texture::{GpuVolumeImage, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
@@ -53,7 +54,7 @@ use super::{
 use crate::classify::model::AnyClassifier;
 use crate::classify::Classifier;
 use crate::features::{FeatureError, FeatureSpec, LUMINANCE};
-use crate::volume::{Volume, VoxelData};
+use crate::volume::Volume;
 
 /// Materials composited in one pass (bindings / uniform slots in the shader).
 pub const MAX_MATERIALS: usize = 4;
@@ -531,21 +532,16 @@ pub struct NormalsParams {
 /// The volume as the renderer samples it.
 #[derive(Debug)]
 struct RenderVolume {
-    image: Image3d,
+    texture: GpuVolumeImage,
     /// PRE shading normals (RGBA8, 0.5 + 0.5 n), built on first use.
     normals: Option<Image3d>,
-    dims: [usize; 3],
-    spacing_mm: [f32; 3],
-    world_from_voxel: glam::DMat4,
-    channels: usize,
-    /// raw = texel × scale + offset.
-    decode_scale: f32,
-    decode_offset: f32,
 }
 
 impl RenderVolume {
     fn box_mm(&self) -> Vec3 {
-        Vec3::from_array([0, 1, 2].map(|a| self.dims[a] as f32 * self.spacing_mm[a]))
+        Vec3::from_array(
+            [0, 1, 2].map(|a| self.texture.dims[a] as f32 * self.texture.spacing_mm[a]),
+        )
     }
 }
 
@@ -917,7 +913,7 @@ impl std::fmt::Debug for RayCaster {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("RayCaster")
             .field("adapter", &self.ctx.adapter().name)
-            .field("volume", &self.volume.as_ref().map(|v| v.dims))
+            .field("volume", &self.volume.as_ref().map(|v| v.texture.dims))
             .finish_non_exhaustive()
     }
 }
@@ -1012,7 +1008,9 @@ impl RayCaster {
 
     /// Bytes of GPU memory the uploaded volume texture takes.
     pub fn volume_bytes(&self) -> usize {
-        self.volume.as_ref().map_or(0, |v| v.image.byte_len())
+        self.volume
+            .as_ref()
+            .map_or(0, |v| v.texture.image.byte_len())
     }
 
     /// Bytes of the PRE shading-normal texture (0 until the first PRE render).
@@ -1030,7 +1028,7 @@ impl RayCaster {
         if volume.normals.is_some() {
             return Ok(());
         }
-        let dims = volume.image.dims();
+        let dims = volume.texture.image.dims();
         let mut normals = Image3d::new(
             &self.ctx,
             "raycast normals",
@@ -1047,15 +1045,15 @@ impl RayCaster {
             1,
         )?;
         let set = pipeline.create_set(&[
-            Descriptor::SampledImage(&volume.image),
+            Descriptor::SampledImage(&volume.texture.image),
             Descriptor::StorageImage(&normals),
         ])?;
-        let luminance = if volume.channels == 3 {
+        let luminance = if volume.texture.channels == 3 {
             LUMINANCE
         } else {
             [1.0, 0.0, 0.0]
         };
-        let [sx, sy, sz] = volume.spacing_mm.map(|s| 0.5 / s);
+        let [sx, sy, sz] = volume.texture.spacing_mm.map(|s| 0.5 / s);
         let push = NormalsParams {
             // Dims fit i32: Image3d::new checked them against max3DImageDimension.
             dims: [dims[0] as i32, dims[1] as i32, dims[2] as i32, 0],
@@ -1081,66 +1079,13 @@ impl RayCaster {
     /// Texel formats as in [`super::GpuClassifier::upload`].
     pub fn upload_volume(&mut self, volume: &Volume) -> Result<f64, RenderError> {
         let start = Instant::now();
-        let dims = volume.dims();
-        let channels = volume.channels();
-        let (format, bytes, scale, offset): (_, std::borrow::Cow<'_, [u8]>, _, _) =
-            match (volume.data(), channels) {
-                (VoxelData::U8(v), 1) => (TexelFormat::R8Unorm, v.as_slice().into(), 255.0, 0.0),
-                (VoxelData::U16(v), 1) => (
-                    TexelFormat::R16Unorm,
-                    bytemuck::cast_slice::<u16, u8>(v).into(),
-                    65535.0,
-                    0.0,
-                ),
-                (VoxelData::I16(v), 1) => {
-                    let shifted: Vec<u16> =
-                        v.iter().map(|&x| (i32::from(x) + 32768) as u16).collect();
-                    (
-                        TexelFormat::R16Unorm,
-                        bytemuck::cast_slice::<u16, u8>(&shifted).to_vec().into(),
-                        65535.0,
-                        -32768.0,
-                    )
-                }
-                (VoxelData::F32(v), 1) => (
-                    TexelFormat::R32Float,
-                    bytemuck::cast_slice::<f32, u8>(v).into(),
-                    1.0,
-                    0.0,
-                ),
-                (VoxelData::U8(v), 3) => {
-                    let mut rgba = Vec::with_capacity(v.len() / 3 * 4);
-                    for px in v.chunks_exact(3) {
-                        rgba.extend_from_slice(&[px[0], px[1], px[2], 255]);
-                    }
-                    (TexelFormat::Rgba8Unorm, rgba.into(), 255.0, 0.0)
-                }
-                (data, c) => {
-                    return Err(RenderError::Unsupported(format!(
-                        "{c}-channel {:?} volumes (scalar u8/u16/i16/f32 and RGB u8 are supported)",
-                        data.dtype()
-                    )))
-                }
-            };
-        self.check_linear(format)?;
+        let texels = VolumeTexels::new(volume).map_err(|e| RenderError::Unsupported(e.0))?;
+        self.check_linear(texels.format)?;
         self.volume = None;
-        let mut image = Image3d::new(
-            &self.ctx,
-            "raycast volume",
-            format,
-            dims.map(|d| u32::try_from(d).unwrap_or(u32::MAX)),
-            vk::ImageUsageFlags::SAMPLED,
-        )?;
-        self.staging.upload_image_3d(&mut image, &bytes)?;
+        let (texture, _) = texels.upload(&self.ctx, &mut self.staging, "raycast volume")?;
         self.volume = Some(RenderVolume {
-            image,
+            texture,
             normals: None,
-            dims,
-            spacing_mm: volume.spacing_mm(),
-            world_from_voxel: volume.world_from_voxel(),
-            channels,
-            decode_scale: scale,
-            decode_offset: offset,
         });
         Ok(start.elapsed().as_secs_f64())
     }
@@ -1153,7 +1098,7 @@ impl RayCaster {
             &self.ctx,
             "uploaded certainty",
             TexelFormat::R32Float,
-            volume.image.dims(),
+            volume.texture.image.dims(),
             vk::ImageUsageFlags::SAMPLED,
         )?;
         self.staging
@@ -1208,12 +1153,12 @@ impl RayCaster {
         }
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         for image in certainty.iter() {
-            if image.dims() != volume.image.dims() {
+            if image.dims() != volume.texture.image.dims() {
                 return Err(RenderError::Invalid(format!(
                     "certainty image {:?} is {:?} voxels, the volume {:?}",
                     image.name(),
                     image.dims(),
-                    volume.image.dims()
+                    volume.texture.image.dims()
                 )));
             }
             self.check_linear(image.format())?;
@@ -1234,7 +1179,7 @@ impl RayCaster {
         }
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let mut bindings = vec![
-            Binding::Sampled(volume.image.view()),
+            Binding::Sampled(volume.texture.image.view()),
             Binding::Uniform(&params_buffer),
         ];
         for m in 0..MAX_MATERIALS {
@@ -1281,7 +1226,7 @@ impl RayCaster {
                 certainty.len()
             )));
         }
-        let dims = volume.image.dims();
+        let dims = volume.texture.image.dims();
         if let Some(image) = certainty.iter().find(|i| i.dims() != dims) {
             return Err(RenderError::Invalid(format!(
                 "certainty image {:?} is {:?} voxels, the volume {dims:?}",
@@ -1403,10 +1348,10 @@ impl RayCaster {
         }
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         spec.validate()?;
-        if spec.channels != volume.channels {
+        if spec.channels != volume.texture.channels {
             return Err(FeatureError::ChannelMismatch {
                 expected: spec.channels,
-                found: volume.channels,
+                found: volume.texture.channels,
             }
             .into());
         }
@@ -1517,7 +1462,7 @@ impl RayCaster {
         let features = feature_params(spec, volume);
         let features_buffer = uniform_buffer(&self.ctx, "raycast feature params", &features)?;
         let mut bindings = vec![
-            Binding::Sampled(volume.image.view()),
+            Binding::Sampled(volume.texture.image.view()),
             Binding::Uniform(&params_buffer),
             Binding::Uniform(&features_buffer),
         ];
@@ -1732,6 +1677,7 @@ fn render_params(
     let world_from_clip = settings.camera.clip_from_world(box_mm, aspect).inverse();
     let (eye, _) = settings.camera.eye_and_target_mm(box_mm);
     let ref_step_mm = volume
+        .texture
         .spacing_mm
         .iter()
         .copied()
@@ -1754,7 +1700,7 @@ fn render_params(
             0.0,
         ];
     }
-    let luminance = if volume.channels == 3 {
+    let luminance = if volume.texture.channels == 3 {
         LUMINANCE
     } else {
         [1.0, 0.0, 0.0]
@@ -1765,9 +1711,9 @@ fn render_params(
         eye_mm: [eye.x, eye.y, eye.z, step_mm],
         box_mm: [box_mm.x, box_mm.y, box_mm.z, ref_step_mm],
         texel_size: [
-            1.0 / volume.dims[0] as f32,
-            1.0 / volume.dims[1] as f32,
-            1.0 / volume.dims[2] as f32,
+            1.0 / volume.texture.dims[0] as f32,
+            1.0 / volume.texture.dims[1] as f32,
+            1.0 / volume.texture.dims[2] as f32,
             settings.early_termination_alpha,
         ],
         light: [s.ambient, s.diffuse, s.specular, s.shininess],
@@ -1784,7 +1730,7 @@ fn render_params(
             settings.planes.len().min(MAX_PLANES) as i32,
             materials.len().min(MAX_MATERIALS) as i32,
             max_steps.min(i32::MAX as f32) as i32,
-            i32::from(settings.colour_from_data && volume.channels == 3),
+            i32::from(settings.colour_from_data && volume.texture.channels == 3),
         ],
         weight_base,
         brick: [0.0; 4],
@@ -1795,10 +1741,10 @@ fn render_params(
 fn feature_params(spec: &FeatureSpec, volume: &RenderVolume) -> FeatureParams {
     super::classify::feature_params_for(
         spec,
-        volume.dims,
-        volume.spacing_mm,
-        &volume.world_from_voxel,
-        [volume.decode_scale, volume.decode_offset],
+        volume.texture.dims,
+        volume.texture.spacing_mm,
+        &volume.texture.world_from_voxel,
+        [volume.texture.decode_scale, volume.texture.decode_offset],
     )
 }
 
