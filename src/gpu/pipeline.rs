@@ -129,36 +129,16 @@ impl ComputePipeline {
         };
         // Objects are stored as they are made so Drop cleans up on failure.
         let device = ctx.device();
-        let layout_bindings: Vec<_> = bindings
-            .iter()
-            .enumerate()
-            .map(|(i, kind)| {
-                vk::DescriptorSetLayoutBinding::default()
-                    .binding(i as u32)
-                    .descriptor_type(kind.descriptor_type())
-                    .descriptor_count(1)
-                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
-            })
-            .collect();
-        let info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&layout_bindings);
-        // SAFETY (all calls below): create infos are valid and outlive the calls.
-        pipeline.set_layout = unsafe { device.create_descriptor_set_layout(&info, None) }
-            .map_err(vk_err("vkCreateDescriptorSetLayout"))?;
+        let types: Vec<_> = bindings.iter().map(|k| k.descriptor_type()).collect();
+        let stage = vk::ShaderStageFlags::COMPUTE;
+        pipeline.set_layout = create_set_layout(ctx, &types, stage)?;
         ctx.set_name(pipeline.set_layout, &format!("{name} set layout"));
 
-        let ranges = [vk::PushConstantRange::default()
-            .stage_flags(vk::ShaderStageFlags::COMPUTE)
-            .offset(0)
-            .size(push_constant_bytes)];
-        let set_layouts = [pipeline.set_layout];
-        let mut layout_info = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
-        if push_constant_bytes > 0 {
-            layout_info = layout_info.push_constant_ranges(&ranges);
-        }
-        pipeline.layout = unsafe { device.create_pipeline_layout(&layout_info, None) }
-            .map_err(vk_err("vkCreatePipelineLayout"))?;
+        pipeline.layout =
+            create_pipeline_layout(ctx, pipeline.set_layout, stage, push_constant_bytes)?;
         ctx.set_name(pipeline.layout, &format!("{name} layout"));
 
+        // SAFETY (all calls below): create infos are valid and outlive the calls.
         let module_info = vk::ShaderModuleCreateInfo::default().code(shader.words());
         let module = unsafe { device.create_shader_module(&module_info, None) }
             .map_err(vk_err("vkCreateShaderModule"))?;
@@ -185,17 +165,7 @@ impl ComputePipeline {
             created.map_err(|(_, e)| GpuError::from_vk("vkCreateComputePipelines", e))?[0];
         ctx.set_name(pipeline.pipeline, name);
 
-        let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
-        for kind in bindings {
-            let ty = kind.descriptor_type();
-            match sizes.iter_mut().find(|s| s.ty == ty) {
-                Some(size) => size.descriptor_count += max_sets,
-                None => sizes.push(vk::DescriptorPoolSize {
-                    ty,
-                    descriptor_count: max_sets,
-                }),
-            }
-        }
+        let sizes = descriptor_pool_sizes(&types, max_sets);
         if !sizes.is_empty() {
             let pool_info = vk::DescriptorPoolCreateInfo::default()
                 .max_sets(max_sets.max(1))
@@ -368,6 +338,71 @@ impl Drop for ComputePipeline {
             device.destroy_descriptor_set_layout(self.set_layout, None);
         }
     }
+}
+
+/// A descriptor set layout with binding `i` of type `types[i]` (one
+/// descriptor each), visible to `stage`.
+pub(crate) fn create_set_layout(
+    ctx: &GpuContext,
+    types: &[vk::DescriptorType],
+    stage: vk::ShaderStageFlags,
+) -> Result<vk::DescriptorSetLayout, GpuError> {
+    let layout_bindings: Vec<_> = types
+        .iter()
+        .enumerate()
+        .map(|(i, &ty)| {
+            vk::DescriptorSetLayoutBinding::default()
+                .binding(i as u32)
+                .descriptor_type(ty)
+                .descriptor_count(1)
+                .stage_flags(stage)
+        })
+        .collect();
+    let info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&layout_bindings);
+    // SAFETY: the create info is valid and outlives the call.
+    unsafe { ctx.device().create_descriptor_set_layout(&info, None) }
+        .map_err(vk_err("vkCreateDescriptorSetLayout"))
+}
+
+/// A pipeline layout with one set and, when `push_constant_bytes > 0`, one
+/// push-constant range at offset 0, visible to `stage`.
+pub(crate) fn create_pipeline_layout(
+    ctx: &GpuContext,
+    set_layout: vk::DescriptorSetLayout,
+    stage: vk::ShaderStageFlags,
+    push_constant_bytes: u32,
+) -> Result<vk::PipelineLayout, GpuError> {
+    let ranges = [vk::PushConstantRange::default()
+        .stage_flags(stage)
+        .offset(0)
+        .size(push_constant_bytes)];
+    let set_layouts = [set_layout];
+    let mut layout_info = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
+    if push_constant_bytes > 0 {
+        layout_info = layout_info.push_constant_ranges(&ranges);
+    }
+    // SAFETY: the create info is valid and outlives the call.
+    unsafe { ctx.device().create_pipeline_layout(&layout_info, None) }
+        .map_err(vk_err("vkCreatePipelineLayout"))
+}
+
+/// Pool sizes for `sets_per_type` sets of a layout with bindings `types`
+/// (one entry per distinct type).
+pub(crate) fn descriptor_pool_sizes(
+    types: &[vk::DescriptorType],
+    sets_per_type: u32,
+) -> Vec<vk::DescriptorPoolSize> {
+    let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
+    for &ty in types {
+        match sizes.iter_mut().find(|s| s.ty == ty) {
+            Some(size) => size.descriptor_count += sets_per_type,
+            None => sizes.push(vk::DescriptorPoolSize {
+                ty,
+                descriptor_count: sets_per_type,
+            }),
+        }
+    }
+    sizes
 }
 
 /// Map entries for `count` consecutive 32-bit specialization constants with

@@ -703,33 +703,12 @@ impl RayPipeline {
             pool: vk::DescriptorPool::null(),
             push_constant_bytes,
         };
-        let layout_bindings: Vec<_> = bindings
-            .iter()
-            .enumerate()
-            .map(|(i, &ty)| {
-                vk::DescriptorSetLayoutBinding::default()
-                    .binding(i as u32)
-                    .descriptor_type(ty)
-                    .descriptor_count(1)
-                    .stage_flags(vk::ShaderStageFlags::FRAGMENT)
-            })
-            .collect();
-        let info = vk::DescriptorSetLayoutCreateInfo::default().bindings(&layout_bindings);
-        // SAFETY (all calls below): create infos are valid and outlive the calls.
-        p.set_layout = unsafe { device.create_descriptor_set_layout(&info, None) }
-            .map_err(vk_err("vkCreateDescriptorSetLayout"))?;
-        let ranges = [vk::PushConstantRange::default()
-            .stage_flags(vk::ShaderStageFlags::FRAGMENT)
-            .offset(0)
-            .size(push_constant_bytes)];
-        let set_layouts = [p.set_layout];
-        let mut layout_info = vk::PipelineLayoutCreateInfo::default().set_layouts(&set_layouts);
-        if push_constant_bytes > 0 {
-            layout_info = layout_info.push_constant_ranges(&ranges);
-        }
-        p.layout = unsafe { device.create_pipeline_layout(&layout_info, None) }
-            .map_err(vk_err("vkCreatePipelineLayout"))?;
+        let stage = vk::ShaderStageFlags::FRAGMENT;
+        p.set_layout = super::pipeline::create_set_layout(ctx, bindings, stage)?;
+        p.layout =
+            super::pipeline::create_pipeline_layout(ctx, p.set_layout, stage, push_constant_bytes)?;
 
+        // SAFETY (all calls below): create infos are valid and outlive the calls.
         let make_module = |spirv: &Spirv| {
             let info = vk::ShaderModuleCreateInfo::default().code(spirv.words());
             unsafe { device.create_shader_module(&info, None) }
@@ -803,16 +782,7 @@ impl RayPipeline {
             created.map_err(|(_, e)| GpuError::from_vk("vkCreateGraphicsPipelines", e))?[0];
         ctx.set_name(p.pipeline, fragment.name);
 
-        let mut sizes: Vec<vk::DescriptorPoolSize> = Vec::new();
-        for &ty in bindings {
-            match sizes.iter_mut().find(|s| s.ty == ty) {
-                Some(size) => size.descriptor_count += 1,
-                None => sizes.push(vk::DescriptorPoolSize {
-                    ty,
-                    descriptor_count: 1,
-                }),
-            }
-        }
+        let sizes = super::pipeline::descriptor_pool_sizes(bindings, 1);
         let pool_info = vk::DescriptorPoolCreateInfo::default()
             .max_sets(1)
             .pool_sizes(&sizes);
