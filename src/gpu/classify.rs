@@ -100,6 +100,20 @@ pub enum WeightSource {
     Storage,
 }
 
+impl WeightSource {
+    /// Resolves [`WeightSource::Auto`] for an MLP of `n_weights` parameters
+    /// (push constants, else uniform block, else storage buffer); a forced
+    /// source is returned as is.
+    pub(crate) fn for_mlp(self, n_weights: usize) -> WeightSource {
+        match self {
+            WeightSource::Auto if n_weights <= MLP_PUSH_WEIGHTS => WeightSource::PushConstants,
+            WeightSource::Auto if n_weights <= 4 * MLP_UNIFORM_VEC4S => WeightSource::Uniform,
+            WeightSource::Auto => WeightSource::Storage,
+            forced => forced,
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct GpuClassifyOptions {
     pub format: CertaintyFormat,
@@ -257,14 +271,7 @@ impl GpuClassifier {
     ) -> Result<GpuCertaintyImage, GpuClassifyError> {
         let setup_start = Instant::now();
         let volume = self.volume.as_ref().ok_or(GpuClassifyError::NoVolume)?;
-        spec.validate()?;
-        if spec.channels != volume.channels {
-            return Err(FeatureError::ChannelMismatch {
-                expected: spec.channels,
-                found: volume.channels,
-            }
-            .into());
-        }
+        volume.check_spec(spec)?;
         let n_features = spec.len();
         if classifier.n_inputs() != n_features {
             return Err(FeatureError::InvalidSpec(format!(
@@ -456,13 +463,7 @@ fn mlp_model(
 ) -> Result<Model, GpuClassifyError> {
     let theta = mlp.parameters();
     let n = theta.len();
-    let source = match source {
-        WeightSource::Auto if n <= MLP_PUSH_WEIGHTS => WeightSource::PushConstants,
-        WeightSource::Auto if n <= 4 * MLP_UNIFORM_VEC4S => WeightSource::Uniform,
-        WeightSource::Auto => WeightSource::Storage,
-        forced => forced,
-    };
-    match source {
+    match source.for_mlp(n) {
         WeightSource::PushConstants => {
             if n > MLP_PUSH_WEIGHTS {
                 return Err(GpuClassifyError::Unsupported(format!(

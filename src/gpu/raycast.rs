@@ -1317,14 +1317,7 @@ impl RayCaster {
             )));
         }
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
-        spec.validate()?;
-        if spec.channels != volume.texture.channels {
-            return Err(FeatureError::ChannelMismatch {
-                expected: spec.channels,
-                found: volume.texture.channels,
-            }
-            .into());
-        }
+        volume.texture.check_spec(spec)?;
         let n_features = spec.len();
         if n_features > MAX_GPU_FEATURES {
             return Err(RenderError::Unsupported(format!(
@@ -1362,15 +1355,9 @@ impl RayCaster {
             theta.extend_from_slice(mlp.parameters());
         }
         let n = theta.len();
-        let source = match weights {
-            WeightSource::Auto if n <= MLP_PUSH_WEIGHTS => WeightSource::PushConstants,
-            WeightSource::Auto if n <= 4 * MLP_UNIFORM_VEC4S => WeightSource::Uniform,
-            WeightSource::Auto => WeightSource::Storage,
-            forced => forced,
-        };
         let mut push = Vec::new();
         let mut weight_buffer = None;
-        let (shader, path) = match source {
+        let (shader, path) = match weights.for_mlp(n) {
             WeightSource::PushConstants => {
                 if n > MLP_PUSH_WEIGHTS {
                     return Err(RenderError::Unsupported(format!(

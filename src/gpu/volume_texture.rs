@@ -13,6 +13,7 @@ use std::borrow::Cow;
 use ash::vk;
 
 use super::{GpuContext, GpuError, Image3d, Staging, TexelFormat, TransferTiming};
+use crate::features::{FeatureError, FeatureSpec};
 use crate::volume::{Volume, VoxelData};
 
 /// A volume's dtype/channel combination has no texel format; the text names it.
@@ -47,6 +48,20 @@ pub(crate) struct GpuVolumeImage {
     pub decode_offset: f32,
     /// Whether `texel × scale` is rounded first (UNORM formats).
     pub decode_round: bool,
+}
+
+impl GpuVolumeImage {
+    /// Checks that `spec` is valid and matches this volume's channel count.
+    pub fn check_spec(&self, spec: &FeatureSpec) -> Result<(), FeatureError> {
+        spec.validate()?;
+        if spec.channels != self.channels {
+            return Err(FeatureError::ChannelMismatch {
+                expected: spec.channels,
+                found: self.channels,
+            });
+        }
+        Ok(())
+    }
 }
 
 impl<'a> VolumeTexels<'a> {
