@@ -38,30 +38,12 @@ layout(std140, set = 0, binding = 1) uniform RenderParams {
 
 #include "features.glsl"
 
-#if defined(WEIGHTS_PUSH)
-// Mirrored by gpu::gpu_data::MlpPushWeights (one material only).
-layout(push_constant) uniform MlpPushWeights {
-    float w[32];
-} pc;
-float raw_weight(int i) { return pc.w[i]; }
-#elif defined(WEIGHTS_UNIFORM)
-// Same block as classify_mlp_uniform.comp (gpu::gpu_data::MLP_UNIFORM_VEC4S).
-layout(std140, set = 0, binding = 3) uniform MlpUniformWeights {
-    vec4 w[1024];
-} u_weights;
-float raw_weight(int i) { return u_weights.w[i >> 2][i & 3]; }
-#elif defined(WEIGHTS_STORAGE)
-layout(std430, set = 0, binding = 3) readonly restrict buffer MlpStorageWeights {
-    float w[];
-} s_weights;
-float raw_weight(int i) { return s_weights.w[i]; }
-#else
-#error "define WEIGHTS_PUSH, WEIGHTS_UNIFORM or WEIGHTS_STORAGE"
-#endif
+// One material only with WEIGHTS_PUSH (32 floats).
+#include "mlp_weights.glsl"
 
 // Materials' nets are concatenated; mlp.glsl indexes from 0.
 int g_weight_base = 0;
-float mlp_weight(int i) { return raw_weight(g_weight_base + i); }
+float mlp_weight(int i) { return mlp_raw_weight(g_weight_base + i); }
 
 #include "mlp.glsl"
 
