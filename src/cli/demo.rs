@@ -48,7 +48,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
         rgb: args.rgb,
         ..PhantomParams::default()
     };
+    let spin = crate::progress::spinner("generating the phantom", true);
     let ph = phantom::generate(&params)?;
+    spin.finish_and_clear();
     let v = &ph.volume;
     println!(
         "phantom {}x{}x{} ({}) generated in {:.2} s",

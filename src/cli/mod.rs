@@ -143,27 +143,33 @@ pub fn load_volume(path: &Path, raw: &RawArgs) -> Result<Volume> {
         || path
             .extension()
             .is_some_and(|e| e.eq_ignore_ascii_case("raw") || e.eq_ignore_ascii_case("bin"));
-    let volume = if is_raw {
-        let dims = raw
-            .raw_dims
-            .context("a raw volume needs --raw-dims (e.g. 256x256x128) and --raw-dtype")?;
-        let dtype = raw
-            .raw_dtype
-            .as_deref()
-            .context("a raw volume needs --raw-dtype (u8, i16, u16, i32, f32, f64)")?
-            .parse()?;
-        let params = RawParams {
-            dims,
-            dtype,
-            spacing_mm: raw.raw_spacing.unwrap_or([1.0; 3]),
-            channels: if raw.raw_rgb { 3 } else { 1 },
-            big_endian: raw.raw_big_endian,
-            header_bytes: raw.raw_header_bytes,
-        };
-        crate::volume::raw::read(path, &params)?
-    } else {
-        crate::volume::load(path)?
-    };
+    let spin = crate::progress::spinner(&format!("loading {}", path.display()), true);
+    // The spinner must stop on every path, errors included.
+    let loaded = (|| -> Result<Volume> {
+        Ok(if is_raw {
+            let dims = raw
+                .raw_dims
+                .context("a raw volume needs --raw-dims (e.g. 256x256x128) and --raw-dtype")?;
+            let dtype = raw
+                .raw_dtype
+                .as_deref()
+                .context("a raw volume needs --raw-dtype (u8, i16, u16, i32, f32, f64)")?
+                .parse()?;
+            let params = RawParams {
+                dims,
+                dtype,
+                spacing_mm: raw.raw_spacing.unwrap_or([1.0; 3]),
+                channels: if raw.raw_rgb { 3 } else { 1 },
+                big_endian: raw.raw_big_endian,
+                header_bytes: raw.raw_header_bytes,
+            };
+            crate::volume::raw::read(path, &params)?
+        } else {
+            crate::volume::load(path)?
+        })
+    })();
+    spin.finish_and_clear();
+    let volume = loaded?;
     tracing::info!(
         "loaded {}: {:?} voxels, spacing {:?} mm, {:?}, {} channel(s)",
         path.display(),

@@ -42,7 +42,9 @@ pub fn run(args: PhantomArgs) -> Result<()> {
             }
         }
     }
+    let spin = crate::progress::spinner("generating the phantom", true);
     let ph = phantom::generate(&params)?;
+    spin.finish_and_clear();
     let v = &ph.volume;
     let volume_path = super::out_path(&args.out, "phantom.nii.gz")?;
     nifti::write(&volume_path, v)?;
