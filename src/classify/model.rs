@@ -198,6 +198,50 @@ impl std::fmt::Display for ApplyWarning {
     }
 }
 
+/// The checks every set of materials must pass, wherever it came from (a
+/// model file, or weights received over the network): at least one material,
+/// every classifier takes the spec's inputs, labels >= 2 and strictly
+/// increasing, valid SVM parameters, and a valid spec.
+pub fn validate_materials(
+    features: &FeatureSpec,
+    materials: &[MaterialModel],
+) -> Result<(), ModelError> {
+    if materials.is_empty() {
+        return Err(ModelError::Inconsistent("no materials".into()));
+    }
+    let n = features.len();
+    for m in materials {
+        if m.classifier.n_inputs() != n {
+            return Err(ModelError::Inconsistent(format!(
+                "material '{}' has a classifier with {} inputs, the feature spec defines {}",
+                m.name,
+                m.classifier.n_inputs(),
+                n
+            )));
+        }
+        if m.label < 2 {
+            return Err(ModelError::Inconsistent(format!(
+                "material '{}' has paint label {}, materials use labels >= 2",
+                m.name, m.label
+            )));
+        }
+    }
+    if materials.windows(2).any(|w| w[0].label >= w[1].label) {
+        return Err(ModelError::Inconsistent(
+            "material labels must be distinct and in increasing order".into(),
+        ));
+    }
+    for m in materials {
+        if let AnyClassifier::Svm(s) = &m.classifier {
+            s.params()
+                .validate()
+                .map_err(|e| ModelError::Inconsistent(format!("material '{}': {e}", m.name)))?;
+        }
+    }
+    features.validate()?;
+    Ok(())
+}
+
 impl ModelFile {
     pub fn new(
         features: FeatureSpec,
@@ -223,39 +267,7 @@ impl ModelFile {
 
     /// Checks internal consistency (every classifier takes the spec's inputs).
     pub fn validate(&self) -> Result<(), ModelError> {
-        if self.materials.is_empty() {
-            return Err(ModelError::Inconsistent("no materials".into()));
-        }
-        let n = self.features.len();
-        for m in &self.materials {
-            if m.classifier.n_inputs() != n {
-                return Err(ModelError::Inconsistent(format!(
-                    "material '{}' has a classifier with {} inputs, the feature spec defines {}",
-                    m.name,
-                    m.classifier.n_inputs(),
-                    n
-                )));
-            }
-            if m.label < 2 {
-                return Err(ModelError::Inconsistent(format!(
-                    "material '{}' has paint label {}, materials use labels >= 2",
-                    m.name, m.label
-                )));
-            }
-        }
-        if self.materials.windows(2).any(|w| w[0].label >= w[1].label) {
-            return Err(ModelError::Inconsistent(
-                "material labels must be distinct and in increasing order".into(),
-            ));
-        }
-        for m in &self.materials {
-            if let AnyClassifier::Svm(s) = &m.classifier {
-                s.params()
-                    .validate()
-                    .map_err(|e| ModelError::Inconsistent(format!("material '{}': {e}", m.name)))?;
-            }
-        }
-        self.features.validate()?;
+        validate_materials(&self.features, &self.materials)?;
         if self.provenance.source.stats.len() != self.features.channels {
             return Err(ModelError::Inconsistent(format!(
                 "the training-volume record has statistics for {} channel(s), the features use {}",
@@ -368,10 +380,16 @@ impl ModelFile {
     /// scaled differently from the training scan). Gradient and position
     /// scaling stay as trained.
     pub fn spec_with_percentile_normalisation(&self, volume: &Volume) -> FeatureSpec {
-        let mut spec = self.features.clone();
-        spec.norm = (0..spec.channels)
-            .map(|c| ChannelNorm::from_stats(volume.stats(c)))
-            .collect();
-        spec
+        percentile_normalised(&self.features, volume)
     }
+}
+
+/// `spec` with its intensity normalisation re-derived from `volume`'s own
+/// 1st/99th percentiles (see [`ModelFile::spec_with_percentile_normalisation`]).
+pub fn percentile_normalised(spec: &FeatureSpec, volume: &Volume) -> FeatureSpec {
+    let mut spec = spec.clone();
+    spec.norm = (0..spec.channels)
+        .map(|c| ChannelNorm::from_stats(volume.stats(c)))
+        .collect();
+    spec
 }

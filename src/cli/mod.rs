@@ -6,6 +6,7 @@ mod demo;
 mod info;
 mod phantom_cmd;
 mod render_cmd;
+mod serve_cmd;
 pub(crate) mod train_cmd;
 
 use std::path::{Path, PathBuf};
@@ -47,6 +48,8 @@ pub enum Command {
     Compare(render_cmd::CompareArgs),
     /// Measure training and classification time and accuracy of each learner.
     Bench(bench_cmd::BenchArgs),
+    /// Publish the newest model over HTTP for renderers started with --follow URL.
+    ServeModel(serve_cmd::ServeArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -59,6 +62,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render_cmd::run_render(a),
         Command::Compare(a) => render_cmd::run_compare(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::ServeModel(a) => serve_cmd::run(a),
     }
 }
 

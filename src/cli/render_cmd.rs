@@ -4,19 +4,20 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 
 use super::classify_cmd::{GpuWeightsArg, Normalise};
 use super::RawArgs;
-use crate::classify::model::{AnyClassifier, ModelFile};
+use crate::classify::model::{percentile_normalised, AnyClassifier, MaterialModel, ModelFile};
 use crate::features::FeatureSpec;
 use crate::gpu::{
     CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Material,
     OrbitCamera, RayCaster, RenderSettings, Shading, WeightSource,
 };
+use crate::remote::{FollowOptions, ModelFollower};
 use crate::volume::Volume;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -30,8 +31,9 @@ pub enum Mode {
 /// Options shared by `render` and `compare`.
 #[derive(Debug, Args)]
 pub struct ViewArgs {
+    /// Model file (render: or --follow URL).
     #[arg(long)]
-    pub model: PathBuf,
+    pub model: Option<PathBuf>,
     #[arg(long)]
     pub volume: PathBuf,
     /// Frame size, e.g. 512x512.
@@ -85,8 +87,27 @@ pub struct RenderArgs {
     #[arg(long, value_enum, default_value_t = Mode::Pre)]
     pub mode: Mode,
     /// PNG to write (straight alpha; transparent where no material is).
-    #[arg(long)]
-    pub out: PathBuf,
+    #[arg(long, required_unless_present = "follow")]
+    pub out: Option<PathBuf>,
+    /// Follow a `volpaint serve-model` URL instead of --model: poll it every
+    /// frame and write one PNG per new model into --out-dir.
+    #[arg(long, conflicts_with_all = ["model", "out"], requires = "out_dir")]
+    pub follow: Option<String>,
+    /// --follow: folder for frame-NNNNN.png (N = model generation).
+    #[arg(long, requires = "follow")]
+    pub out_dir: Option<PathBuf>,
+    /// --follow: stop after this many frames (polls).
+    #[arg(long, requires = "follow")]
+    pub frames: Option<u64>,
+    /// --follow: stop when no new model arrived for this many seconds.
+    #[arg(long, requires = "follow", value_parser = parse_seconds)]
+    pub until_idle: Option<f64>,
+    /// --follow: time between the starts of two polls, in milliseconds.
+    #[arg(long, default_value_t = 100)]
+    pub poll_ms: u64,
+    /// --follow: limit on one poll (connect, headers and body), in milliseconds.
+    #[arg(long, default_value_t = 2000)]
+    pub poll_timeout_ms: u64,
 }
 
 #[derive(Debug, Args)]
@@ -110,6 +131,14 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
             .ok_or_else(|| format!("'{p}' is not a positive size"))
     };
     Ok((parse(w)?, parse(h)?))
+}
+
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    s.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite() && *v >= 0.0)
+        .ok_or_else(|| format!("'{s}' is not a number of seconds >= 0"))
 }
 
 fn parse_floats<const N: usize>(s: &str, what: &str) -> Result<[f32; N], String> {
@@ -147,38 +176,56 @@ fn parse_plane(s: &str) -> Result<CuttingPlane, String> {
     })
 }
 
-/// Everything both commands load and set up.
+/// What a render needs besides the model: the volume, the view and the device.
 struct Loaded {
-    model: ModelFile,
     volume: Volume,
-    spec: FeatureSpec,
-    /// Indices into `model.materials` that are rendered.
-    selected: Vec<usize>,
-    materials: Vec<Material>,
     settings: RenderSettings,
     weights: WeightSource,
     skipping: bool,
     ctx: Arc<GpuContext>,
 }
 
-fn load(view: &ViewArgs) -> Result<Loaded> {
-    let model = ModelFile::load(&view.model)?;
-    let volume = super::load_volume(&view.volume, &view.raw)?;
-    for w in model.check_volume(&volume)? {
+/// What one model contributes: the selected materials' classifiers and
+/// their display parameters, and the spec to compute their inputs.
+struct Scene {
+    spec: FeatureSpec,
+    classifiers: Vec<AnyClassifier>,
+    materials: Vec<Material>,
+}
+
+/// The model file of `render`/`compare` (a followed model comes from the
+/// network instead).
+fn load_model(view: &ViewArgs, volume: &Volume) -> Result<ModelFile> {
+    let path = view
+        .model
+        .as_ref()
+        .context("--model is required (render also takes --follow URL instead)")?;
+    let model = ModelFile::load(path)?;
+    for w in model.check_volume(volume)? {
         eprintln!("warning: {w}");
     }
+    Ok(model)
+}
+
+/// The materials `view` selects from `models`, with the spec they need.
+fn scene(
+    view: &ViewArgs,
+    features: &FeatureSpec,
+    models: &[MaterialModel],
+    volume: &Volume,
+) -> Result<Scene> {
     let spec = match view.normalise {
-        Normalise::Trained => model.features.clone(),
-        Normalise::Percentile => model.spec_with_percentile_normalisation(&volume),
+        Normalise::Trained => features.clone(),
+        Normalise::Percentile => percentile_normalised(features, volume),
     };
     let selected: Vec<usize> = match &view.materials {
         Some(list) => list.clone(),
-        None => (0..model.materials.len()).collect(),
+        None => (0..models.len()).collect(),
     };
-    if let Some(&bad) = selected.iter().find(|&&m| m >= model.materials.len()) {
+    if let Some(&bad) = selected.iter().find(|&&m| m >= models.len()) {
         bail!(
             "--materials {bad}: the model has {} material(s) (0-based)",
-            model.materials.len()
+            models.len()
         );
     }
     if selected.is_empty() || selected.len() > crate::gpu::raycast::MAX_MATERIALS {
@@ -191,13 +238,25 @@ fn load(view: &ViewArgs) -> Result<Loaded> {
     let materials = selected
         .iter()
         .map(|&m| Material {
-            colour: model.materials[m].colour,
+            colour: models[m].colour,
             max_opacity: view.opacity,
             ramp_lo: view.ramp.0,
             ramp_hi: view.ramp.1,
             enabled: true,
         })
         .collect();
+    let classifiers = selected
+        .iter()
+        .map(|&m| models[m].classifier.clone())
+        .collect();
+    Ok(Scene {
+        spec,
+        classifiers,
+        materials,
+    })
+}
+
+fn load(view: &ViewArgs, volume: Volume) -> Result<Loaded> {
     let settings = RenderSettings {
         width: view.size.0,
         height: view.size.1,
@@ -224,16 +283,18 @@ fn load(view: &ViewArgs) -> Result<Loaded> {
     .context("rendering needs Vulkan (run tools/setup.sh for the lavapipe CPU driver)")?;
     eprintln!("device: {}", ctx.adapter().name);
     Ok(Loaded {
-        model,
         volume,
-        spec,
-        selected,
-        materials,
         settings,
         weights,
         skipping: !view.no_skipping,
         ctx,
     })
+}
+
+fn upload_classifier(l: &Loaded) -> Result<GpuClassifier> {
+    let mut classifier = GpuClassifier::new(&l.ctx);
+    classifier.upload(&l.volume)?;
+    Ok(classifier)
 }
 
 /// One rendered path with what it cost.
@@ -244,21 +305,27 @@ struct Rendered {
     gpu_bytes: usize,
 }
 
-fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
+/// PRE: classify with `cached` (a classifier holding the volume, kept by a
+/// follower across models) or a temporary one freed before ray casting.
+fn render_pre(
+    l: &Loaded,
+    scene: &Scene,
+    caster: &mut RayCaster,
+    cached: Option<&mut GpuClassifier>,
+) -> Result<Rendered> {
     let start = Instant::now();
-    let mut classifier = GpuClassifier::new(&l.ctx);
-    classifier.upload(&l.volume)?;
+    let mut temporary = None;
+    let classifier = match cached {
+        Some(c) => c,
+        None => temporary.insert(upload_classifier(l)?),
+    };
     let mut images = Vec::new();
-    for &m in &l.selected {
-        let out = classifier.classify_to_image(
-            &l.model.materials[m].classifier,
-            &l.spec,
-            &GpuClassifyOptions::default(),
-        )?;
+    for c in &scene.classifiers {
+        let out = classifier.classify_to_image(c, &scene.spec, &GpuClassifyOptions::default())?;
         images.push(out.image);
     }
-    // The classifier's own copy of the volume is no longer needed.
-    drop(classifier);
+    // The temporary classifier's copy of the volume is no longer needed.
+    drop(temporary);
     let mut refs: Vec<&mut crate::gpu::Image3d> = images.iter_mut().collect();
     let occupancy = if l.skipping {
         Some(caster.build_occupancy(&mut refs)?)
@@ -271,7 +338,7 @@ fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
         + occupancy.as_ref().map_or(0, |o| {
             4 * o.bricks().iter().map(|&b| b as usize).product::<usize>()
         });
-    let frame = caster.render_pre(&mut refs, occupancy.as_ref(), &l.materials, &l.settings)?;
+    let frame = caster.render_pre(&mut refs, occupancy.as_ref(), &scene.materials, &l.settings)?;
     let gpu_bytes = gpu_bytes + caster.normals_bytes();
     Ok(Rendered {
         render_s: frame.wall_s,
@@ -281,19 +348,21 @@ fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
     })
 }
 
-fn render_post(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
-    let classifiers: Vec<&AnyClassifier> = l
-        .selected
-        .iter()
-        .map(|&m| &l.model.materials[m].classifier)
-        .collect();
+fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rendered> {
+    let classifiers: Vec<&AnyClassifier> = scene.classifiers.iter().collect();
     if classifiers
         .iter()
         .any(|c| matches!(c, AnyClassifier::Svm(_)))
     {
         bail!("POST mode evaluates the classifier at every ray sample, which is only implemented for MLPs (an SVM would loop over all its support vectors per sample); use --mode pre for SVM models");
     }
-    let frame = caster.render_post(&classifiers, &l.spec, &l.materials, &l.settings, l.weights)?;
+    let frame = caster.render_post(
+        &classifiers,
+        &scene.spec,
+        &scene.materials,
+        &l.settings,
+        l.weights,
+    )?;
     let weight_bytes: usize = classifiers
         .iter()
         .map(|c| match c {
@@ -325,26 +394,49 @@ fn describe(mode: &str, r: &Rendered) -> String {
     )
 }
 
+fn render_mode(
+    mode: Mode,
+    l: &Loaded,
+    scene: &Scene,
+    caster: &mut RayCaster,
+    cached: Option<&mut GpuClassifier>,
+) -> Result<(&'static str, Rendered)> {
+    Ok(match mode {
+        Mode::Pre => ("pre", render_pre(l, scene, caster, cached)?),
+        Mode::Post => ("post", render_post(l, scene, caster)?),
+    })
+}
+
 pub fn run_render(args: RenderArgs) -> Result<()> {
-    let l = load(&args.view)?;
+    if let Some(url) = &args.follow {
+        return run_follow(&args, url);
+    }
+    let out = args
+        .out
+        .as_ref()
+        .context("render needs --out (or --follow URL with --out-dir)")?;
+    let volume = super::load_volume(&args.view.volume, &args.view.raw)?;
+    let model = load_model(&args.view, &volume)?;
+    let scene = scene(&args.view, &model.features, &model.materials, &volume)?;
+    let l = load(&args.view, volume)?;
     let mut caster = RayCaster::new(&l.ctx)?;
     caster.upload_volume(&l.volume)?;
-    let (name, r) = match args.mode {
-        Mode::Pre => ("pre", render_pre(&l, &mut caster)?),
-        Mode::Post => ("post", render_post(&l, &mut caster)?),
-    };
-    r.frame.save_png(&args.out)?;
+    let (name, r) = render_mode(args.mode, &l, &scene, &mut caster, None)?;
+    r.frame.save_png(out)?;
     println!("{}", describe(name, &r));
-    println!("wrote {}", args.out.display());
+    println!("wrote {}", out.display());
     Ok(())
 }
 
 pub fn run_compare(args: CompareArgs) -> Result<()> {
-    let l = load(&args.view)?;
+    let volume = super::load_volume(&args.view.volume, &args.view.raw)?;
+    let model = load_model(&args.view, &volume)?;
+    let scene = scene(&args.view, &model.features, &model.materials, &volume)?;
+    let l = load(&args.view, volume)?;
     let mut caster = RayCaster::new(&l.ctx)?;
     caster.upload_volume(&l.volume)?;
-    let pre = render_pre(&l, &mut caster)?;
-    let post = render_post(&l, &mut caster)?;
+    let pre = render_pre(&l, &scene, &mut caster, None)?;
+    let post = render_post(&l, &scene, &mut caster)?;
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
     let write = |name: &str, frame: &Frame| -> Result<PathBuf> {
@@ -368,6 +460,95 @@ pub fn run_compare(args: CompareArgs) -> Result<()> {
     );
     for p in paths {
         println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// `render --follow URL`: poll the server every `--poll-ms`, and render and
+/// write a frame whenever a new model was accepted. Models the follower
+/// refuses (malformed, oversized, slow, another feature spec) and models
+/// this view cannot show are reported once and skipped; the last frame
+/// stays the last good model's.
+fn run_follow(args: &RenderArgs, url: &str) -> Result<()> {
+    let view = &args.view;
+    let out_dir = args
+        .out_dir
+        .as_ref()
+        .context("--follow needs --out-dir for its frames")?;
+    std::fs::create_dir_all(out_dir)
+        .with_context(|| format!("cannot create {}", out_dir.display()))?;
+    let volume = super::load_volume(&view.volume, &view.raw)?;
+    let options = FollowOptions {
+        timeout: Duration::from_millis(args.poll_timeout_ms.max(1)),
+        ..FollowOptions::for_volume(&volume)
+    };
+    let mut follower = ModelFollower::new(url, options)?;
+    let l = load(view, volume)?;
+    let mut caster = RayCaster::new(&l.ctx)?;
+    caster.upload_volume(&l.volume)?;
+    // PRE re-classifies the whole volume per model: keep its copy resident.
+    let mut classifier = match args.mode {
+        Mode::Pre => Some(upload_classifier(&l)?),
+        Mode::Post => None,
+    };
+    let interval = Duration::from_millis(args.poll_ms);
+    let mut last_new = Instant::now();
+    let mut last_error = String::new();
+    let (mut polls, mut written) = (0u64, 0u64);
+    println!("following {}", follower.url());
+    loop {
+        let started = Instant::now();
+        polls += 1;
+        let mut report = |message: String| {
+            if message != last_error {
+                eprintln!("warning: {message}");
+                last_error = message;
+            }
+        };
+        match follower.poll() {
+            Ok(Some(model)) => {
+                last_new = Instant::now();
+                let rendered =
+                    scene(view, &model.features, &model.materials, &l.volume).and_then(|scene| {
+                        render_mode(args.mode, &l, &scene, &mut caster, classifier.as_mut())
+                    });
+                match rendered {
+                    Ok((name, r)) => {
+                        let path = out_dir.join(format!("frame-{:05}.png", model.generation));
+                        r.frame.save_png(&path)?;
+                        written += 1;
+                        println!(
+                            "generation {} ({} bytes): {}; wrote {}",
+                            model.generation,
+                            model.body_bytes,
+                            describe(name, &r),
+                            path.display()
+                        );
+                    }
+                    Err(e) => report(format!(
+                        "cannot render model generation {}: {e:#}",
+                        model.generation
+                    )),
+                }
+            }
+            Ok(None) => {}
+            Err(e) => report(format!(
+                "{e} (keeping generation {})",
+                follower.generation()
+            )),
+        }
+        if args.frames.is_some_and(|n| polls >= n)
+            || args
+                .until_idle
+                .is_some_and(|s| last_new.elapsed().as_secs_f64() >= s)
+        {
+            break;
+        }
+        std::thread::sleep(interval.saturating_sub(started.elapsed()));
+    }
+    println!("{polls} polls, {written} frame(s) written");
+    if written == 0 {
+        bail!("no model could be rendered from {}", follower.url());
     }
     Ok(())
 }
