@@ -262,8 +262,8 @@ impl ModelFollower {
         match &self.pinned {
             Some(pinned) if *pinned != decoded.features => {
                 return Err(incompatible(format!(
-                    "its feature spec differs from the one this follower uses (inputs {:?} vs {:?}, normalisation {:?} vs {:?}): trained on other data or with other inputs",
-                    decoded.features.inputs, pinned.inputs, decoded.features.norm, pinned.norm
+                    "its feature spec differs from the one in use ({}): trained on other data or with other inputs",
+                    spec_difference(&decoded.features, pinned)
                 )));
             }
             None if self.options.spec == SpecPolicy::PinFirst => {
@@ -314,6 +314,26 @@ impl ModelFollower {
             },
         }
     }
+}
+
+/// Which parts of two specs differ, for the user: "inputs, normalisation".
+fn spec_difference(found: &FeatureSpec, expected: &FeatureSpec) -> String {
+    let parts = [
+        ("inputs", found.inputs != expected.inputs),
+        ("channels", found.channels != expected.channels),
+        ("intensity normalisation", found.norm != expected.norm),
+        (
+            "gradient scale",
+            found.gradient_scale != expected.gradient_scale,
+        ),
+        (
+            "world frame",
+            found.world_offset_mm != expected.world_offset_mm
+                || found.world_scale_per_mm != expected.world_scale_per_mm,
+        ),
+    ];
+    let differ: Vec<&str> = parts.iter().filter(|p| p.1).map(|p| p.0).collect();
+    format!("{} differ", differ.join(", "))
 }
 
 /// A [`ModelFollower`] polling on its own thread, for a UI loop that must
