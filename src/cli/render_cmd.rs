@@ -195,11 +195,13 @@ struct Scene {
 
 /// The model file of `render`/`compare` (a followed model comes from the
 /// network instead).
-fn load_model(view: &ViewArgs, volume: &Volume) -> Result<ModelFile> {
-    let path = view
-        .model
-        .as_ref()
-        .context("--model is required (render also takes --follow URL instead)")?;
+fn model_path(view: &ViewArgs) -> Result<&Path> {
+    view.model
+        .as_deref()
+        .context("--model is required (render also takes --follow URL instead)")
+}
+
+fn load_model(path: &Path, volume: &Volume) -> Result<ModelFile> {
     let model = ModelFile::load(path)?;
     for w in model.check_volume(volume)? {
         eprintln!("warning: {w}");
@@ -415,8 +417,9 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
         .out
         .as_ref()
         .context("render needs --out (or --follow URL with --out-dir)")?;
+    let model_path = model_path(&args.view)?;
     let volume = super::load_volume(&args.view.volume, &args.view.raw)?;
-    let model = load_model(&args.view, &volume)?;
+    let model = load_model(model_path, &volume)?;
     let scene = scene(&args.view, &model.features, &model.materials, &volume)?;
     let l = load(&args.view, volume)?;
     let mut caster = RayCaster::new(&l.ctx)?;
@@ -429,8 +432,9 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
 }
 
 pub fn run_compare(args: CompareArgs) -> Result<()> {
+    let model_path = model_path(&args.view)?;
     let volume = super::load_volume(&args.view.volume, &args.view.raw)?;
-    let model = load_model(&args.view, &volume)?;
+    let model = load_model(model_path, &volume)?;
     let scene = scene(&args.view, &model.features, &model.materials, &volume)?;
     let l = load(&args.view, volume)?;
     let mut caster = RayCaster::new(&l.ctx)?;
@@ -532,10 +536,10 @@ fn run_follow(args: &RenderArgs, url: &str) -> Result<()> {
                 }
             }
             Ok(None) => {}
-            Err(e) => report(format!(
-                "{e} (keeping generation {})",
-                follower.generation()
-            )),
+            Err(e) => report(match follower.generation() {
+                0 => format!("{e} (no model yet)"),
+                g => format!("{e} (keeping generation {g})"),
+            }),
         }
         if args.frames.is_some_and(|n| polls >= n)
             || args

@@ -29,7 +29,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     // ModelServer::bind warns (tracing) when `addr` is not loopback.
     let mut server = ModelServer::bind(&args.model, addr)?;
     println!(
-        "serving {} at {} ({} bytes per changed poll, generation {}); Ctrl-C stops",
+        "serving {} at {} ({}-byte weights body, generation {}); Ctrl-C stops",
         args.model.display(),
         server.url(),
         server.body_len(),

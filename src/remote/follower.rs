@@ -1,7 +1,7 @@
 //! `ModelFollower`: polls a `serve-model` URL and keeps the last good model.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, Receiver, TryRecvError};
+use std::sync::mpsc::{self, Receiver};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -397,10 +397,8 @@ impl BackgroundFollower {
 
     /// The next event without waiting: a new model, an error, or `None`.
     pub fn try_next(&self) -> Option<Result<Arc<RemoteModel>, RemoteError>> {
-        match self.events.try_recv() {
-            Ok(event) => Some(event),
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => None,
-        }
+        // Empty, or disconnected (the thread only ends when dropped).
+        self.events.try_recv().ok()
     }
 
     /// The newest model among all pending events (older ones skipped), and

@@ -87,11 +87,6 @@ impl ModelServer {
             body,
             generation: 1,
         };
-        if !addr.ip().is_loopback() {
-            tracing::warn!(
-                "serving the model on {addr}, reachable from other machines: plain HTTP, no authentication (the server accepts no writes)"
-            );
-        }
         let http = tiny_http::Server::http(addr).map_err(|e| RemoteError::Bind {
             addr,
             reason: e.to_string(),
@@ -103,8 +98,13 @@ impl ModelServer {
                 addr,
                 reason: "not an IP listener".into(),
             })?;
+        if !addr.ip().is_loopback() {
+            tracing::warn!(
+                "serving the model on {addr}, reachable from other machines: plain HTTP, no authentication (the server accepts no writes)"
+            );
+        }
         tracing::info!(
-            "serving {} ({} bytes per changed poll) at http://{addr}{MODEL_PATH}",
+            "serving {} ({}-byte body) at http://{addr}{MODEL_PATH}",
             model.display(),
             published.body.len()
         );
