@@ -177,9 +177,11 @@ fn follower_sees_each_new_model_and_every_poll_stays_under_1_kb() {
     // Unchanged: conditional request, 304, no body.
     let before = proxy.total();
     const N: u64 = 20;
+    let started = Instant::now();
     for _ in 0..N {
         assert!(follower.poll().expect("poll").is_none());
     }
+    let poll_ms = started.elapsed().as_secs_f64() * 1e3 / N as f64;
     let unchanged = (proxy.total() - before) as f64 / N as f64;
 
     // The same content saved again keeps its ETag: still 304.
@@ -204,7 +206,7 @@ fn follower_sees_each_new_model_and_every_poll_stays_under_1_kb() {
     assert_eq!(follower.generation(), 2);
 
     eprintln!(
-        "bytes per poll (HTTP request + response, 11-8-1 MLP, body {} bytes): first {first_poll}, unchanged (304) {unchanged:.0}, changed {changed}; model file {} bytes",
+        "bytes per poll (HTTP request + response, 11-8-1 MLP, body {} bytes): first {first_poll}, unchanged (304) {unchanged:.0}, changed {changed}; model file {} bytes; {poll_ms:.2} ms per 304 poll through the proxy",
         m2.body_bytes,
         std::fs::metadata(&path).expect("stat").len()
     );
@@ -267,6 +269,8 @@ fn an_invalid_or_missing_file_never_replaces_the_last_good_model() {
 enum Answer {
     /// Status, content type, body; `Connection: close` after it.
     Full(u16, &'static str, Vec<u8>),
+    /// A good answer without an ETag.
+    Untagged(Vec<u8>),
     /// A Content-Length far over the follower's cap, no body sent.
     Announces(u64),
     /// Chunked without a length, more bytes than the cap.
@@ -331,6 +335,16 @@ fn answer_one(mut stream: TcpStream, i: usize, answer: Answer, log: &Mutex<Vec<S
                     status,
                     ct,
                     &format!("Content-Length: {}\r\nETag: \"fake{i}\"\r\n", body.len()),
+                )
+                .as_bytes(),
+            )
+            .and_then(|_| stream.write_all(&body)),
+        Answer::Untagged(body) => stream
+            .write_all(
+                headers(
+                    200,
+                    CONTENT_TYPE,
+                    &format!("Content-Length: {}\r\n", body.len()),
                 )
                 .as_bytes(),
             )
@@ -404,6 +418,8 @@ fn hostile_answers_are_rejected_and_the_last_good_model_kept() {
         Answer::Full(200, CONTENT_TYPE, wire::encode(0, &rgb_spec, &[rgb])),
         Answer::Full(500, "text/plain", b"oops".to_vec()),
         Answer::Full(200, CONTENT_TYPE, encode(&model_file(&vol, mlp(5)))),
+        Answer::Untagged(encode(&model_file(&vol, mlp(6)))),
+        Answer::Untagged(encode(&model_file(&vol, mlp(6)))),
     ];
     let fake = FakeServer::start(script);
     let mut follower = ModelFollower::new(
@@ -457,6 +473,13 @@ fn hostile_answers_are_rejected_and_the_last_good_model_kept() {
     });
     let m2 = follower.poll().expect("poll").expect("a good model again");
     assert_eq!(m2.generation, 2);
+    // Without ETags the content identifies the version: the same body
+    // twice is one generation.
+    assert_eq!(
+        follower.poll().expect("poll").expect("untagged").generation,
+        3
+    );
+    assert!(follower.poll().expect("poll").is_none());
 
     let requests: Vec<String> = fake
         .requests

@@ -72,8 +72,9 @@ impl FollowOptions {
 pub struct RemoteModel {
     /// Counts accepted models of this follower: 1, 2, ...
     pub generation: u64,
-    /// The server's entity tag (a hash of the body).
-    pub etag: Option<String>,
+    /// The server's entity tag, or (when it sent none) the hash of the body
+    /// computed as `serve-model` does: identifies this version.
+    pub etag: String,
     /// Size of the body it came in.
     pub body_bytes: usize,
     /// When the model file was written (its provenance), Unix seconds.
@@ -178,7 +179,7 @@ impl ModelFollower {
         let known = self
             .rejected_etag
             .as_ref()
-            .or(self.current.as_ref().and_then(|m| m.etag.as_ref()));
+            .or(self.current.as_ref().map(|m| &m.etag));
         if let Some(tag) = known {
             request = request.header("If-None-Match", tag);
         }
@@ -213,7 +214,7 @@ impl ModelFollower {
         if declared.is_some_and(|n| n > self.options.max_body_bytes) {
             return Err(self.too_large());
         }
-        let etag = headers
+        let server_etag = headers
             .get("etag")
             .and_then(|v| v.to_str().ok())
             .map(str::to_string);
@@ -223,7 +224,10 @@ impl ModelFollower {
             .limit(self.options.max_body_bytes)
             .read_to_vec()
             .map_err(|e| self.transport(e))?;
-        if etag.is_some() && etag == self.current.as_ref().and_then(|m| m.etag.clone()) {
+        // Without a tag from the server, the content identifies the version
+        // (so a server without ETags does not make every poll a new model).
+        let etag = server_etag.unwrap_or_else(|| wire::etag(&body));
+        if self.current.as_ref().is_some_and(|m| m.etag == etag) {
             // The server went back to the model we already have.
             self.rejected_etag = None;
             return Ok(None);
@@ -236,13 +240,13 @@ impl ModelFollower {
                 Ok(Some(model))
             }
             Err(e) => {
-                self.rejected_etag = etag;
+                self.rejected_etag = Some(etag);
                 Err(e)
             }
         }
     }
 
-    fn accept(&mut self, body: &[u8], etag: Option<String>) -> Result<RemoteModel, RemoteError> {
+    fn accept(&mut self, body: &[u8], etag: String) -> Result<RemoteModel, RemoteError> {
         let decoded = wire::decode(body).map_err(|source| RemoteError::Malformed {
             url: self.url.clone(),
             source,

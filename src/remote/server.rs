@@ -1,7 +1,8 @@
 //! `ModelServer`: publishes the newest valid version of a model file.
 //!
-//! One thread answers requests (bodies are under a few KB for MLPs, so a
-//! response never waits on a slow reader for long) and, between requests
+//! One thread answers requests (MLP bodies are under a few KB and fit the
+//! socket's buffer; larger bodies are written from a thread of their own,
+//! so a slow reader stalls nobody else) and, between requests
 //! and at least every [`WATCH_INTERVAL`], checks the file's length,
 //! modification time and inode. A changed file is loaded and validated
 //! like any model file; if that fails (a half-written file from a
@@ -22,6 +23,8 @@ use crate::classify::model::ModelFile;
 
 /// How often an idle server re-checks the model file.
 pub const WATCH_INTERVAL: Duration = Duration::from_millis(200);
+/// Bodies up to this size are written from the serving thread.
+const INLINE_BODY_BYTES: usize = 64 << 10;
 /// How long a file that failed to load waits before it is tried again
 /// unchanged (a writer may still be finishing it).
 const RETRY_FAILED: Duration = Duration::from_secs(1);
@@ -252,8 +255,21 @@ impl ModelServer {
 
     fn respond(&self, request: Request) {
         let response = self.answer(&request);
-        if let Err(e) = request.respond(response) {
-            tracing::debug!("model server: client went away: {e}");
+        let send = move || {
+            if let Err(e) = request.respond(response) {
+                tracing::debug!("model server: client went away: {e}");
+            }
+        };
+        // Small answers fit the socket's send buffer and go out at once; a
+        // large (SVM) body goes out on its own thread so that a slow reader
+        // cannot stall the other followers.
+        if self.published.body.len() <= INLINE_BODY_BYTES {
+            send();
+        } else if let Err(e) = std::thread::Builder::new()
+            .name("volpaint-serve-body".into())
+            .spawn(send)
+        {
+            tracing::warn!("model server: cannot start a response thread: {e}");
         }
     }
 
