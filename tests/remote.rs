@@ -420,6 +420,8 @@ fn hostile_answers_are_rejected_and_the_last_good_model_kept() {
         Answer::Full(200, CONTENT_TYPE, encode(&model_file(&vol, mlp(5)))),
         Answer::Untagged(encode(&model_file(&vol, mlp(6)))),
         Answer::Untagged(encode(&model_file(&vol, mlp(6)))),
+        Answer::Untagged(b"VPWT junk".to_vec()),
+        Answer::Untagged(b"VPWT junk".to_vec()),
     ];
     let fake = FakeServer::start(script);
     let mut follower = ModelFollower::new(
@@ -480,6 +482,13 @@ fn hostile_answers_are_rejected_and_the_last_good_model_kept() {
         3
     );
     assert!(follower.poll().expect("poll").is_none());
+    // A refused untagged body is refused once, then is "nothing new".
+    assert!(matches!(
+        follower.poll(),
+        Err(RemoteError::Malformed { .. })
+    ));
+    assert!(follower.poll().expect("poll").is_none());
+    assert_eq!(follower.generation(), 3);
 
     let requests: Vec<String> = fake
         .requests
@@ -696,8 +705,13 @@ fn render_follow_writes_a_frame_per_model_generation() {
         }
     };
     wait_for("frame-00001.png");
+    let saved = Instant::now();
     model_file(&vol, mlp(2)).save(&path).expect("save");
     wait_for("frame-00002.png");
+    eprintln!(
+        "render --follow (PRE, 16³ → 24², lavapipe, --poll-ms 30): model saved → new frame on disk in {:.0} ms",
+        saved.elapsed().as_secs_f64() * 1e3
+    );
     // A broken file in between is not a generation.
     std::fs::write(&path, b"{ not a model").expect("write");
     std::thread::sleep(Duration::from_millis(200));

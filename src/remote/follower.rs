@@ -171,8 +171,9 @@ impl ModelFollower {
 
     /// One conditional request. `Ok(Some(model))`: a new model was accepted
     /// and is now [`current`](ModelFollower::current); `Ok(None)`: nothing
-    /// new; `Err`: the server could not be reached in time or its answer was
-    /// refused. The last good model stays in every case but the first.
+    /// new (also when the server still offers a version refused before);
+    /// `Err`: the server could not be reached in time or its answer was
+    /// refused. On every error the last good model stays current.
     pub fn poll(&mut self) -> Result<Option<Arc<RemoteModel>>, RemoteError> {
         self.polls += 1;
         let mut request = self.agent.get(&self.url);
@@ -230,6 +231,10 @@ impl ModelFollower {
         if self.current.as_ref().is_some_and(|m| m.etag == etag) {
             // The server went back to the model we already have.
             self.rejected_etag = None;
+            return Ok(None);
+        }
+        if self.rejected_etag.as_ref() == Some(&etag) {
+            // Refused before (a server that ignores If-None-Match).
             return Ok(None);
         }
         match self.accept(&body, etag.clone()) {
