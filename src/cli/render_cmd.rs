@@ -90,7 +90,8 @@ pub struct RenderArgs {
     #[arg(long, required_unless_present = "follow")]
     pub out: Option<PathBuf>,
     /// Follow a `volpaint serve-model` URL instead of --model: poll it every
-    /// frame and write one PNG per new model into --out-dir.
+    /// frame and write one PNG per new model into --out-dir (until
+    /// --frames/--until-idle, or until interrupted).
     #[arg(long, conflicts_with_all = ["model", "out"], requires = "out_dir")]
     pub follow: Option<String>,
     /// --follow: folder for frame-NNNNN.png (N = model generation).

@@ -12,6 +12,20 @@
 //!   and a hard cap on the body, and keeps the last good model whatever the
 //!   server answers; [`BackgroundFollower`] runs it on a thread for a UI.
 //!
+//! A viewer that wants the newest weights without ever waiting on the
+//! network (names as exported here):
+//!
+//! ```text
+//! let follower = ModelFollower::new(url, FollowOptions::for_volume(&volume))?;
+//! let background = BackgroundFollower::spawn(follower, Duration::from_millis(100));
+//! // each frame:
+//! let (newest, errors) = background.latest();   // never blocks
+//! for e in errors { status_line(e.to_string()) } // the last good model stays
+//! if let Some(model) = newest { rebuild(&model.features, &model.materials) }
+//! ```
+//! A render loop that polls in line calls [`ModelFollower::poll`] once per
+//! frame instead (bounded by [`FollowOptions::timeout`]).
+//!
 //! Plain HTTP without TLS or authentication: meant for loopback, an SSH
 //! tunnel, or a trusted lab network (the weights are not secret, and a
 //! follower validates everything it receives).
@@ -24,8 +38,11 @@ mod follower;
 mod server;
 pub mod wire;
 
-pub use follower::{BackgroundFollower, FollowOptions, ModelFollower, RemoteModel, SpecPolicy};
-pub use server::{ModelServer, ServerHandle};
+pub use follower::{
+    BackgroundFollower, FollowOptions, ModelFollower, RemoteModel, SpecPolicy,
+    DEFAULT_MAX_BODY_BYTES, DEFAULT_TIMEOUT,
+};
+pub use server::{ModelServer, ServerHandle, WATCH_INTERVAL};
 
 /// Media type of a weights body.
 pub const CONTENT_TYPE: &str = "application/vnd.volpaint.weights";
