@@ -743,3 +743,50 @@ fn render_follow_writes_a_frame_per_model_generation() {
     assert_ne!(png("frame-00001.png"), png("frame-00002.png"));
     server.stop();
 }
+
+/// `volpaint serve-model`: loopback by default, prints its URL (port 0 picks
+/// one), serves what a follower accepts; `--bind` elsewhere warns.
+#[test]
+fn serve_model_cli_publishes_on_loopback_and_warns_elsewhere() {
+    use std::process::{Command, Stdio};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("model.json");
+    model_file(&volume(8), mlp(1)).save(&path).expect("save");
+    let start = |bind: Option<&str>| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_volpaint"));
+        cmd.args(["serve-model", "--port", "0", "--model"])
+            .arg(&path);
+        if let Some(b) = bind {
+            cmd.args(["--bind", b]);
+        }
+        let mut child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("run volpaint");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("stdout"))
+            .read_line(&mut line)
+            .expect("first line");
+        let url = line
+            .split_whitespace()
+            .find(|w| w.starts_with("http://"))
+            .unwrap_or_else(|| panic!("no URL in {line:?}"))
+            .to_string();
+        (child, url)
+    };
+    let (mut child, url) = start(None);
+    assert!(url.starts_with("http://127.0.0.1:"), "{url}");
+    let mut follower = ModelFollower::new(&url, options()).expect("follower");
+    let m = follower.poll().expect("poll").expect("model");
+    assert_eq!(m.materials[0].name, "brain");
+    child.kill().expect("kill");
+    let _ = child.wait();
+
+    let (mut child, url) = start(Some("0.0.0.0"));
+    assert!(url.starts_with("http://0.0.0.0:"), "{url}");
+    child.kill().expect("kill");
+    let out = child.wait_with_output().expect("wait");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("reachable from other machines"), "{stderr}");
+}

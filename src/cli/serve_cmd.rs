@@ -3,12 +3,11 @@
 
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
 
 use anyhow::Result;
 use clap::Args;
 
-use crate::remote::{ModelServer, DEFAULT_PORT};
+use crate::remote::{ModelServer, DEFAULT_PORT, WATCH_INTERVAL};
 
 #[derive(Debug, Args)]
 pub struct ServeArgs {
@@ -36,6 +35,15 @@ pub fn run(args: ServeArgs) -> Result<()> {
         server.generation()
     );
     // Runs until the process is interrupted.
-    server.run(&AtomicBool::new(false));
-    Ok(())
+    let mut shown = server.generation();
+    loop {
+        server.serve_once(WATCH_INTERVAL);
+        if server.generation() != shown {
+            shown = server.generation();
+            println!(
+                "now serving generation {shown} ({}-byte weights body)",
+                server.body_len()
+            );
+        }
+    }
 }
