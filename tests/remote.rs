@@ -404,7 +404,9 @@ fn hostile_answers_are_rejected_and_the_last_good_model_kept() {
     let mut nan = good_body.clone();
     let at = nan.len() - 4;
     nan[at..].copy_from_slice(&f32::NAN.to_le_bytes());
-    let slow = Duration::from_millis(1500);
+    // Far beyond the follower's 400 ms timeout, and beyond the 2 s bound
+    // below, so a poll that waited for it would fail both checks.
+    let slow = Duration::from_secs(3);
     let script = vec![
         Answer::Full(200, CONTENT_TYPE, good_body.clone()),
         Answer::Full(200, CONTENT_TYPE, b"<html>not weights</html>".to_vec()),
@@ -443,7 +445,8 @@ fn hostile_answers_are_rejected_and_the_last_good_model_kept() {
         eprintln!("{what}: {e}");
         assert!(check(&e), "{what}: unexpected error {e:?}");
         assert!(
-            started.elapsed() < Duration::from_secs(1),
+            // Generous for a loaded CI machine; the timeout itself is 400 ms.
+            started.elapsed() < Duration::from_secs(2),
             "{what} took {:?}",
             started.elapsed()
         );
@@ -591,7 +594,8 @@ fn a_background_follower_never_blocks_and_delivers_new_models() {
         loop {
             let t = Instant::now();
             let (newest, errors) = background.latest();
-            assert!(t.elapsed() < Duration::from_millis(50), "latest() blocked");
+            // A poll takes up to the 500 ms timeout; latest() must not wait for it.
+            assert!(t.elapsed() < Duration::from_millis(200), "latest() blocked");
             assert!(errors.is_empty(), "{errors:?}");
             if let Some(m) = newest {
                 return m;
