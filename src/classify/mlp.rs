@@ -77,7 +77,9 @@
 //!   is non-finite or reaches ±[`TRAIN_WEIGHT_LIMIT`], or when the epoch's
 //!   error exceeds `1.5·e_ref + 0.05` (e_ref: the error of the last good
 //!   epoch). Then the weights roll back to the last good epoch, the Adam
-//!   moments reset and the step size halves (it stays halved).
+//!   moments reset and the step size halves (it stays halved), and is
+//!   capped at the default step 0.01: from an absurd configured step (1e30)
+//!   halving alone would take ~100 divergences to reach a workable size.
 //! * Stopping ([`Mlp::train`]): after each epoch the error is evaluated on the
 //!   whole set; an epoch "improves" when it lowers the best error by more than
 //!   `max(min_rel_improvement · best, 1e-7)`. Training stops (converged) after
@@ -116,8 +118,13 @@ const LANES: usize = 64;
 /// one step (10× the default's 1e-4): decay regularises, it must never
 /// dominate the data term.
 const MAX_DECAY_PER_STEP: f32 = 1.0e-3;
-/// Floor of the divergence-recovery step scale (keeps the step positive).
-const MIN_LR_SCALE: f32 = 1.0e-9;
+/// After a divergence the step size is at most this (the default step):
+/// halving alone from an absurd configured step (1e30) would need ~100
+/// divergences, and a floor on the halving made it stop short, so training
+/// rolled back for ever and kept the initial weights.
+const MAX_RECOVERY_STEP: f64 = 0.01;
+/// Floor of the damped step size (keeps it positive).
+const MIN_RECOVERY_STEP: f64 = 1.0e-11;
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum MlpError {
@@ -290,7 +297,9 @@ struct TrainState {
     /// β1^t and β2^t for Adam's bias correction.
     beta1_pow: f64,
     beta2_pow: f64,
-    lr_scale: f32,
+    /// Multiplier of the configured step size (f64: for a configured step
+    /// near f32::MAX the damped scale is below f32's normal range).
+    lr_scale: f64,
     divergence_resets: u64,
     /// Epochs started since creation: seeds the shuffle of the next epoch.
     epoch: u64,
@@ -424,9 +433,10 @@ impl Mlp {
     pub fn divergence_resets(&self) -> u64 {
         self.train.divergence_resets
     }
-    /// Current multiplier of the learning rate (halved at each divergence).
+    /// Current multiplier of the learning rate (halved at each divergence,
+    /// and capped so the damped step is at most 0.01).
     pub fn learning_rate_scale(&self) -> f32 {
-        self.train.lr_scale
+        self.train.lr_scale as f32
     }
 
     fn net(&self) -> Net<'_> {
@@ -758,7 +768,7 @@ impl Mlp {
         let t = &mut self.train;
         t.beta1_pow *= f64::from(p.beta1);
         t.beta2_pow *= f64::from(p.beta2);
-        let step = f64::from(p.learning_rate * t.lr_scale) * (1.0 - t.beta2_pow).sqrt()
+        let step = f64::from(p.learning_rate) * t.lr_scale * (1.0 - t.beta2_pow).sqrt()
             / (1.0 - t.beta1_pow);
         let step = step as f32;
         let (b1, b2, eps) = (p.beta1, p.beta2, p.epsilon);
@@ -817,10 +827,15 @@ impl Mlp {
         }
     }
 
-    /// Restores the last good weights, resets Adam and halves the step size.
+    /// Restores the last good weights, resets Adam and halves the step size
+    /// (at most [`MAX_RECOVERY_STEP`]).
     fn roll_back(&mut self, why: &str) {
         let t = &mut self.train;
-        t.lr_scale = (t.lr_scale * 0.5).max(MIN_LR_SCALE);
+        let lr = f64::from(self.params.learning_rate);
+        let step = (lr * t.lr_scale * 0.5)
+            .min(MAX_RECOVERY_STEP)
+            .max(MIN_RECOVERY_STEP.min(lr));
+        t.lr_scale = step / lr;
         t.divergence_resets += 1;
         tracing::warn!(
             why,

@@ -50,10 +50,25 @@ use fast::{FastDecision, HALF_DOWN, HALF_UP};
 /// Platt slope of constant models: certainty saturates to exactly 0 or 1.
 const CONSTANT_SLOPE: f64 = 1e3;
 
+/// Largest magnitude accepted for γ, C, the bias, the coefficients and the
+/// Platt slope (parameters and model files). The fast paths hold them in f32
+/// (max 3.4e38) and multiply them by O(1…100) factors (−γ log2 e ‖x − s‖²,
+/// s·f·log2 e, Σ αᵢyᵢ over thousands of vectors); 1e30 leaves eight orders
+/// of magnitude of headroom, so no product overflows to ±Inf and
+/// 0 · Inf = NaN cannot arise. Anything larger is a corrupt file or a typo.
+pub const MAX_MAGNITUDE: f64 = 1e30;
+/// Largest C and γ accepted as training parameters: trained coefficients
+/// reach C·n/2 and the bias about C·n, so 1e20 keeps models of up to 1e9
+/// samples within [`MAX_MAGNITUDE`] (and so loadable). `Gamma::Scale` is
+/// capped at the same value.
+pub const MAX_PARAM: f64 = 1e20;
+
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum SvmError {
     #[error("SVM parameter {name} must be finite and > 0, got {value}")]
     InvalidParam { name: &'static str, value: f64 },
+    #[error("SVM parameter {name} = {value:e} exceeds the limit {MAX_PARAM:e}")]
+    TooLarge { name: &'static str, value: f64 },
     #[error("training set has {got} features per sample, the classifier expects {expected}")]
     FeatureMismatch { expected: usize, got: usize },
     #[error(
@@ -154,10 +169,18 @@ impl SvmParams {
                 Err(SvmError::InvalidParam { name, value })
             }
         };
-        check("C", self.c)?;
+        let bounded = |name, value: f64| {
+            check(name, value)?;
+            if value <= MAX_PARAM {
+                Ok(())
+            } else {
+                Err(SvmError::TooLarge { name, value })
+            }
+        };
+        bounded("C", self.c)?;
         check("eps", self.eps)?;
         if let Gamma::Value(g) = self.gamma {
-            check("gamma", g)?;
+            bounded("gamma", g)?;
         }
         check("cache_bytes", self.cache_bytes as f64)?;
         Ok(())
@@ -170,7 +193,7 @@ impl SvmParams {
 }
 
 /// γ = 1 / (n_features · var(X)) over all values (two-pass, f64), or
-/// 1 / n_features when the variance is 0.
+/// 1 / n_features when the variance is 0; at most [`MAX_PARAM`].
 pub fn gamma_scale(x: &[f32], n_features: usize) -> f64 {
     let nf = n_features.max(1) as f64;
     if x.is_empty() {
@@ -184,7 +207,7 @@ pub fn gamma_scale(x: &[f32], n_features: usize) -> f64 {
         / x.len() as f64;
     let g = 1.0 / (nf * var);
     if var > 0.0 && g.is_finite() {
-        g
+        g.min(MAX_PARAM)
     } else {
         1.0 / nf
     }
@@ -269,6 +292,16 @@ impl TryFrom<SvmModelData> for SvmModel {
             || d.support_vectors.iter().any(|v| !v.is_finite())
         {
             return bad("non-finite bias, coefficient or support vector".into());
+        }
+        let too_large = |v: f64| v.abs() > MAX_MAGNITUDE;
+        if too_large(d.gamma)
+            || too_large(d.platt_slope)
+            || too_large(d.bias)
+            || d.dual_coef.iter().any(|&c| too_large(c))
+        {
+            return bad(format!(
+                "gamma, Platt slope, bias or a coefficient exceeds {MAX_MAGNITUDE:e} in magnitude"
+            ));
         }
         Ok(SvmModel::from_data(d))
     }
@@ -478,6 +511,12 @@ impl SvmModel {
             f += c * (-g * d2).exp();
         }
         f
+    }
+
+    /// Whether the fast paths (CPU batch and GPU) use the direct distance
+    /// form because γ is too large for the expanded one (see `fast.rs`).
+    pub fn direct_distance(&self) -> bool {
+        self.fast.direct()
     }
 
     /// Certainty for a decision value: 1/(1 + exp(−s·f)) with

@@ -12,9 +12,16 @@
 //! rounding-negative distance can never give K > 1.
 //!
 //! Accuracy: f32 throughout; the exponent carries an absolute rounding error of
-//! about 4 ε_f32 · γ · (‖x'‖² + ‖s'‖²), so for normalised features and
+//! about 4 ε_f32 · γ · log2(e) · (‖x'‖² + ‖s'‖²), so for normalised features and
 //! moderate γ the decision agrees with the f64 reference to ~1e-5 relative.
-//! For extreme γ (≫ 1/‖x'‖²) only finiteness is guaranteed; the f64
+//! Where that bound exceeds [`MAX_EXPANDED_EXPONENT_ERROR`] near a support
+//! vector (x' ≈ s', i.e. 8 ε γ log2(e) max‖s'‖², so γ ≳ 3e3 for 11 normalised
+//! features) the expanded form is useless — at γ = 1e9 K(s, s) came out
+//! anywhere in [0, 1] instead of 1 — and the direct form
+//! log2 K = −γ log2(e) ‖x' − s'‖² is used instead ([`FastDecision::direct`]):
+//! one subtraction more per feature, a relative error of a few ε in the
+//! exponent, and exactly K = 1 where x equals a support vector (x' and s'
+//! are then rounded identically). The f64
 //! [`super::SvmModel::decision_one`] is the reference.
 
 use multiversion::multiversion;
@@ -77,6 +84,19 @@ pub(crate) fn exp2_nonpos_impl<const FMA: bool>(x: f32) -> f32 {
 pub(crate) const HALF_UP: f32 = 0.5 + f32::EPSILON / 2.0;
 pub(crate) const HALF_DOWN: f32 = 0.5 - f32::EPSILON / 4.0;
 
+/// Largest absolute error of the log2 K exponent that the expanded form may
+/// have near a support vector before the direct form takes over: 1e-2
+/// (K off by at most 0.7 %).
+pub(crate) const MAX_EXPANDED_EXPONENT_ERROR: f64 = 1e-2;
+
+/// Whether the direct distance form is needed for kernel width `gamma` and
+/// support vectors whose largest squared distance from their centroid is
+/// `max_sq_norm` (see the module doc). Shared with the GPU preparation.
+pub(crate) fn use_direct_distance(gamma: f64, max_sq_norm: f64) -> bool {
+    let eps = f64::from(f32::EPSILON);
+    8.0 * eps * gamma * std::f64::consts::LOG2_E * max_sq_norm > MAX_EXPANDED_EXPONENT_ERROR
+}
+
 /// Logistic certainty 1/(1 + exp(−slope·f)) in f32 with the sign guarantee
 /// (certainty > 0.5 ⇔ f > 0, = 0.5 ⇔ f = 0) and NaN mapped to 0.
 #[cfg(test)]
@@ -122,14 +142,18 @@ pub(crate) struct FastDecision {
     /// Support-vector centroid, `n_features`.
     center: Vec<f32>,
     /// Block-major: block b, feature f, lane k at `(b·nf + f)·SB + k`; holds
-    /// 2γ log2(e) (s − c), zero for padding.
+    /// 2γ log2(e) (s − c), zero for padding; in the direct form s − c itself
+    /// (computed in f32 from the f32 centroid, exactly as for the voxels).
     sv: Vec<f32>,
-    /// −γ log2(e) ‖s − c‖² per (padded) support vector.
+    /// −γ log2(e) ‖s − c‖² per (padded) support vector (unused by the
+    /// direct form).
     sv_const: Vec<f32>,
     /// α_i y_i per (padded) support vector; 0 for padding.
     coef: Vec<f32>,
     neg_gamma_log2e: f32,
     bias: f32,
+    /// Direct distances ‖x' − s'‖² instead of the expanded form (extreme γ).
+    direct: bool,
 }
 
 impl FastDecision {
@@ -153,6 +177,8 @@ impl FastDecision {
             *c /= n_sv.max(1) as f64;
         }
         let log2e = std::f64::consts::LOG2_E;
+        let center_f32: Vec<f32> = center.iter().map(|&c| c as f32).collect();
+        let direct = use_direct_distance(gamma, max_sq_norm(support_vectors, nf, &center));
         let mut sv = vec![0.0f32; n_blocks * nf * SB];
         let mut sv_const = vec![0.0f32; n_blocks * SB];
         let mut coef = vec![0.0f32; n_blocks * SB];
@@ -162,7 +188,11 @@ impl FastDecision {
             for (f, (&v, &c)) in row.iter().zip(&center).enumerate() {
                 let d = f64::from(v) - c;
                 sq += d * d;
-                sv[(b * nf + f) * SB + k] = (2.0 * gamma * log2e * d) as f32;
+                sv[(b * nf + f) * SB + k] = if direct {
+                    v - center_f32[f]
+                } else {
+                    (2.0 * gamma * log2e * d) as f32
+                };
             }
             sv_const[i] = (-gamma * log2e * sq) as f32;
             coef[i] = dual_coef[i] as f32;
@@ -170,13 +200,19 @@ impl FastDecision {
         FastDecision {
             n_features: nf,
             n_blocks,
-            center: center.iter().map(|&c| c as f32).collect(),
+            center: center_f32,
             sv,
             sv_const,
             coef,
             neg_gamma_log2e: (-gamma * log2e) as f32,
             bias: bias as f32,
+            direct,
         }
+    }
+
+    /// Whether the direct distance form is in use (see the module doc).
+    pub(crate) fn direct(&self) -> bool {
+        self.direct
     }
 
     /// Decision values (`slope = None`) or certainties for `n` SoA voxels.
@@ -206,17 +242,32 @@ fn block_sum(fd: &FastDecision, xb: &[[f32; W]], kx: &[f32; W]) -> [f32; W] {
     // 8 SVs × 16 lanes = 8 accumulators on AVX-512 (32 registers); with 16
     // registers (AVX2, NEON's 128-bit lanes) 8 would spill, so use halves.
     const WIDE: bool = target_cfg_f!(target_feature = "avx512f");
-    if WIDE {
-        block_sum_impl::<FMA, SB>(fd, xb, kx)
-    } else {
-        block_sum_impl::<FMA, { SB / 2 }>(fd, xb, kx)
+    match (WIDE, fd.direct) {
+        (true, false) => block_sum_impl::<FMA, SB, false>(fd, xb, kx),
+        (false, false) => block_sum_impl::<FMA, { SB / 2 }, false>(fd, xb, kx),
+        (true, true) => block_sum_impl::<FMA, SB, true>(fd, xb, kx),
+        (false, true) => block_sum_impl::<FMA, { SB / 2 }, true>(fd, xb, kx),
     }
 }
 
+/// Largest ‖s − c‖² over the support vectors (rows of `nf` features).
+fn max_sq_norm(support_vectors: &[f32], nf: usize, center: &[f64]) -> f64 {
+    support_vectors
+        .chunks_exact(nf.max(1))
+        .map(|row| {
+            row.iter()
+                .zip(center)
+                .map(|(&v, &c)| (f64::from(v) - c).powi(2))
+                .sum::<f64>()
+        })
+        .fold(0.0, f64::max)
+}
+
 /// [`block_sum`] processing `SUB` (dividing `SB`) support vectors per pass
-/// over the features.
+/// over the features; `DIRECT`: ‖x' − s'‖² scaled by −γ log2(e) instead of
+/// the expanded form.
 #[inline(always)]
-fn block_sum_impl<const FMA: bool, const SUB: usize>(
+fn block_sum_impl<const FMA: bool, const SUB: usize, const DIRECT: bool>(
     fd: &FastDecision,
     xb: &[[f32; W]],
     kx: &[f32; W],
@@ -232,24 +283,38 @@ fn block_sum_impl<const FMA: bool, const SUB: usize>(
         for h in (0..SB).step_by(SUB) {
             let ks = &ks_blocks[b][h..h + SUB];
             let mut acc = [[0.0f32; W]; SUB];
-            for k in 0..SUB {
-                for l in 0..W {
-                    acc[k][l] = kx[l] + ks[k];
+            if !DIRECT {
+                for k in 0..SUB {
+                    for l in 0..W {
+                        acc[k][l] = kx[l] + ks[k];
+                    }
                 }
             }
             for (xf, s) in xb.iter().zip(svb) {
                 let s = &s[h..h + SUB];
                 for k in 0..SUB {
                     for l in 0..W {
-                        acc[k][l] = madd::<FMA>(xf[l], s[k], acc[k][l]);
+                        acc[k][l] = if DIRECT {
+                            let d = xf[l] - s[k];
+                            madd::<FMA>(d, d, acc[k][l])
+                        } else {
+                            madd::<FMA>(xf[l], s[k], acc[k][l])
+                        };
                     }
                 }
             }
             let cf = &cf_blocks[b][h..h + SUB];
             for k in 0..SUB {
                 for l in 0..W {
-                    // Guard: a distance that rounds negative must not give K > 1.
-                    let a = if acc[k][l] > 0.0 { 0.0 } else { acc[k][l] };
+                    // Guard: a distance that rounds negative must not give K
+                    // > 1 (the direct form's exponent is never positive).
+                    let a = if DIRECT {
+                        acc[k][l] * fd.neg_gamma_log2e
+                    } else if acc[k][l] > 0.0 {
+                        0.0
+                    } else {
+                        acc[k][l]
+                    };
                     sums[k][l] = madd::<FMA>(cf[k], exp2_nonpos_impl::<FMA>(a), sums[k][l]);
                 }
             }

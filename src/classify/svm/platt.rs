@@ -82,14 +82,16 @@ pub(crate) fn fit_slope(dec: &[f64], positive: &[bool]) -> f64 {
             break;
         }
     }
-    let slope = -a;
+    // At most MAX_MAGNITUDE (decisions ~1e-35 would fit ~1e35, which the
+    // f32 paths cannot hold and a model file may not contain).
+    let slope = (-a).min(super::MAX_MAGNITUDE);
     if slope.is_finite() && slope > 0.0 {
         return slope;
     }
     let mean_abs = dec.iter().map(|f| f.abs()).sum::<f64>() / dec.len().max(1) as f64;
     let fallback = 1.0 / mean_abs;
     if fallback.is_finite() && fallback > 0.0 {
-        fallback
+        fallback.min(super::MAX_MAGNITUDE)
     } else {
         1.0
     }

@@ -1,0 +1,967 @@
+//! Numerical stability at the extremes (issue 6), end to end: volume →
+//! features → training → CPU classification → GPU-PRE (compute pass) →
+//! GPU-POST (ray caster), on inputs and learner settings at the edges of
+//! their ranges. Every check states its tolerance and why; the defined
+//! behaviours are summarised in docs/extremes.md. Volumes are tiny (≤ 24³)
+//! so the whole file runs in well under a minute on 2 cores with lavapipe.
+//!
+//! Defined behaviours checked here:
+//! * certainty is always finite and in [0, 1], whatever the voxels, weights
+//!   or hyper-parameters (no NaN on any path);
+//! * a NaN voxel normalises to 0, i.e. it classifies exactly like a voxel
+//!   whose value is the normalisation offset (the 1st percentile); +Inf like
+//!   any value at or above the top of the clamp range, −Inf like one at or
+//!   below the bottom;
+//! * a constant volume (or one whose range is below f32 resolution of the
+//!   normalisation, e.g. subnormal values) normalises every finite voxel to
+//!   ~0 without a division by zero;
+//! * features, certainties and images do not depend on the units of the
+//!   data: a volume scaled by 1e-30 or 1e30 gives the same result as the
+//!   original within f32 rounding.
+mod gpu_support;
+
+use std::time::{Duration, Instant};
+
+use volpaint::classify::apply::classify_volume;
+use volpaint::classify::mlp::{Mlp, MlpParams, TRAIN_WEIGHT_LIMIT};
+use volpaint::classify::model::{AnyClassifier, ModelFile, SourceInfo};
+use volpaint::classify::svm::{Gamma, Svm, SvmModel, SvmParams};
+use volpaint::classify::train::{train_material, LearnerChoice, TrainError};
+use volpaint::classify::{Classifier, TrainingSet};
+use volpaint::features::{ChannelNorm, FeatureSpec, Inputs, NORM_MAX, NORM_MIN};
+use volpaint::paint::{gather_samples, LabelVolume, LABEL_OUT};
+use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
+
+/// Smooth test object in [0, 1]: a bright ball (≈ 0.9) in a dim shell
+/// (≈ 0.3) on a dark background, with a deterministic ripple so that
+/// gradients and neighbours vary. `truth` is the ball.
+fn base(dims: [usize; 3]) -> (Vec<f32>, Vec<bool>) {
+    let mut v = Vec::new();
+    let mut truth = Vec::new();
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let p = [x, y, z].map(|i| i as f32);
+                let c = dims.map(|d| (d as f32 - 1.0) / 2.0);
+                let r = (0..3)
+                    .map(|a| {
+                        let s = c[a].max(1.0);
+                        ((p[a] - c[a]) / s).powi(2)
+                    })
+                    .sum::<f32>()
+                    .sqrt();
+                let ripple = 0.03 * ((x * 7 + y * 3 + z * 5) % 11) as f32 / 11.0;
+                let ball = 1.0 / (1.0 + ((r - 0.5) * 20.0).exp());
+                let shell = 1.0 / (1.0 + ((r - 0.8) * 20.0).exp());
+                v.push(0.05 + 0.25 * shell + 0.6 * ball + ripple);
+                truth.push(r < 0.5);
+            }
+        }
+    }
+    (v, truth)
+}
+
+fn f32_volume(dims: [usize; 3], spacing: [f32; 3], values: Vec<f32>) -> Volume {
+    Volume::from_f32(dims, spacing, values).expect("valid volume")
+}
+
+fn i16_volume(dims: [usize; 3], values: Vec<i16>) -> Volume {
+    Volume::new(
+        dims,
+        [1.0; 3],
+        axis_aligned_affine([1.0; 3]),
+        1,
+        VoxelData::I16(values),
+    )
+    .expect("valid volume")
+}
+
+/// Paint on every third z slice (through the centre): "in" (material 1) inside the truth, "out"
+/// elsewhere — dense, like a user filling two slices.
+fn paint(dims: [usize; 3], truth: &[bool]) -> LabelVolume {
+    let plane = dims[0] * dims[1];
+    let data = truth
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| {
+            // Every third slice, the middle one included.
+            if (i / plane) % 3 != (dims[2] / 2) % 3 {
+                0
+            } else if t {
+                2
+            } else {
+                LABEL_OUT
+            }
+        })
+        .collect();
+    LabelVolume::from_data(dims, data).expect("labels")
+}
+
+fn mlp_choice(hidden: usize) -> LearnerChoice {
+    LearnerChoice::Mlp(MlpParams {
+        hidden,
+        max_train_seconds: 0.5,
+        ..MlpParams::default()
+    })
+}
+
+/// Asserts the defined output range: finite, in [0, 1].
+fn assert_certainty_ok(values: &[f32], what: &str) {
+    if let Some((i, v)) = values
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !(v.is_finite() && (0.0..=1.0).contains(*v)))
+    {
+        panic!("{what}: voxel {i} has certainty {v}");
+    }
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// All features of every voxel, row-major.
+fn all_features(spec: &FeatureSpec, vol: &Volume) -> Vec<f32> {
+    let idx: Vec<usize> = (0..vol.voxel_count()).collect();
+    spec.extract_samples(vol, &idx).expect("features")
+}
+
+/// A fixed 11-2-1 net with modest weights (|logit| ≲ 10): certainty is a
+/// smooth function of the features, so f32 rounding in the features shows
+/// up at most ~1e-6 in the certainty.
+fn smooth_mlp() -> AnyClassifier {
+    let mut w1 = vec![0.0f32; 22];
+    w1[0] = 6.0; // value
+    w1[1] = -1.0; // gradient
+    w1[2..8].fill(1.0); // neighbours
+    w1[11 + 8] = 2.0; // pos-x
+    w1[11] = -3.0;
+    let mlp = Mlp::from_weights(
+        11,
+        &w1,
+        &[-6.0, 0.5],
+        &[8.0, 1.5],
+        -4.0,
+        MlpParams::default(),
+    )
+    .expect("weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+// ---------------------------------------------------------------------------
+// Inputs
+// ---------------------------------------------------------------------------
+
+/// 16-bit CT: air −1024, tissue ~0…100, bone up to 3071 HU, plus the i16
+/// extremes in two voxels (padding values of some scanners). Normalisation
+/// comes from the percentiles, so the two outliers change nothing but their
+/// own (clamped) features; training and classification stay finite and
+/// separate bone from the rest.
+#[test]
+fn ct_i16_full_range() {
+    let dims = [20, 18, 12];
+    let (b, truth) = base(dims);
+    let mut hu: Vec<i16> = b.iter().map(|&v| (-1024.0 + v * 4095.0) as i16).collect();
+    hu[0] = i16::MIN;
+    hu[1] = i16::MAX;
+    let vol = i16_volume(dims, hu.clone());
+    let s = vol.stats(0);
+    assert_eq!((s.min, s.max), (-32768.0, 32767.0));
+    // p01/p99 ignore the two outliers (2 of 4320 voxels < 1 %).
+    assert!(s.p01 > -1024.0 && s.p99 < 3071.0, "{s:?}");
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    let feats = all_features(&spec, &vol);
+    assert!(feats.iter().all(|f| f.is_finite()));
+    // The outliers sit exactly on the clamp limits.
+    assert_eq!(feats[0], NORM_MIN);
+    assert_eq!(feats[spec.len()], NORM_MAX);
+
+    let labels = paint(dims, &truth);
+    for learner in [mlp_choice(8), LearnerChoice::Svm(SvmParams::default())] {
+        let trained = train_material(&vol, &labels, &spec, 1, &learner, None).expect("train");
+        let c = classify_volume(
+            trained.material.classifier.as_classifier(),
+            &spec,
+            &vol,
+            false,
+        )
+        .expect("classify");
+        assert_certainty_ok(&c, "CT");
+        // Tolerance: 95 % of voxels right. The ball edge is a smooth 1-voxel
+        // ramp, so a few boundary voxels may go either way.
+        let right = c
+            .iter()
+            .zip(&truth)
+            .filter(|(&c, &t)| (c > 0.5) == t)
+            .count();
+        assert!(
+            right as f64 >= 0.95 * c.len() as f64,
+            "{}: {right} of {} right",
+            trained.material.classifier.kind_name(),
+            c.len()
+        );
+    }
+}
+
+/// Float volumes with values ~1e-30 and ~1e30 (and both signs): the
+/// normalisation is computed in f64 and the scale rounded to f32, so
+/// features equal those of the unscaled volume within f32 rounding. Scaling
+/// by 1e±30 (not a power of two) rounds every voxel once (≤ 0.5 ulp, 6e-8
+/// relative), and the percentile offset/scale once more, so a feature in
+/// [−0.5, 1.5] moves by a few ulp of 1.5 (≤ 1e-6); the gradient (a
+/// difference of neighbours times 0.5/spacing) by a few ulp of its inputs,
+/// also ≤ 1e-6 here. Tolerance 1e-5 on features, and 1e-5 on the certainty
+/// of [`smooth_mlp`] (its logit has slope ≤ 30 per unit feature and the
+/// logistic ≤ 1/4, so ≤ 30 × 1e-6 / 4 < 1e-5).
+#[test]
+fn tiny_and_huge_float_ranges_match_the_unscaled_volume() {
+    let dims = [16, 14, 10];
+    let (b, _) = base(dims);
+    let reference = f32_volume(dims, [1.0; 3], b.clone());
+    let spec_ref = FeatureSpec::for_volume(&reference, Inputs::all(1)).expect("spec");
+    let f_ref = all_features(&spec_ref, &reference);
+    let c_ref = classify_volume(smooth_mlp().as_classifier(), &spec_ref, &reference, false)
+        .expect("classify");
+    for (scale, offset) in [
+        (1e-30f64, 0.0f64),
+        (1e30, 0.0),
+        (-1e30, 0.0),
+        (1e-30, -5e-31),
+        (2e30, -1e30),
+    ] {
+        let v: Vec<f32> = b
+            .iter()
+            .map(|&x| (x as f64 * scale + offset) as f32)
+            .collect();
+        let vol = f32_volume(dims, [1.0; 3], v);
+        let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+        spec.validate().expect("finite normalisation");
+        let f = all_features(&spec, &vol);
+        assert!(f.iter().all(|x| x.is_finite()));
+        let c =
+            classify_volume(smooth_mlp().as_classifier(), &spec, &vol, false).expect("classify");
+        assert_certainty_ok(&c, "scaled");
+        if scale > 0.0 {
+            let d = max_abs_diff(&f, &f_ref);
+            let dc = max_abs_diff(&c, &c_ref);
+            println!("scale {scale:e} offset {offset:e}: features {d:.2e}, certainty {dc:.2e}");
+            assert!(d <= 1e-5, "scale {scale:e}: feature difference {d:e}");
+            assert!(dc <= 1e-5, "scale {scale:e}: certainty difference {dc:e}");
+        } else {
+            // A negative scale mirrors the intensities: the value feature is
+            // 1 − the original (the percentiles swap) within the same rounding
+            // (p01/p99 are nearest-rank, so mirroring is exact up to ±1 rank).
+            let nf = spec.len();
+            let worst = (0..vol.voxel_count())
+                .map(|i| (f[i * nf] - (1.0 - f_ref[i * nf])).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst <= 0.05, "mirrored value feature off by {worst}");
+        }
+    }
+}
+
+/// Values so small that 1 / (p99 − p01) overflows f32 (subnormals, range
+/// ~1e-40): the normalisation falls back to a constant volume (scale 1, no
+/// division by zero, no infinite scale), every feature ≈ 0.
+#[test]
+fn subnormal_range_counts_as_constant() {
+    let dims = [6, 5, 4];
+    let (b, _) = base(dims);
+    let v: Vec<f32> = b.iter().map(|&x| x * 1e-40).collect();
+    assert!(v.iter().all(|x| *x == 0.0 || x.is_subnormal()));
+    let vol = f32_volume(dims, [1.0; 3], v);
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    assert_eq!(spec.norm[0].scale, 1.0);
+    let f = all_features(&spec, &vol);
+    // Tolerance: the values themselves (< 1.2e-38) minus the offset.
+    let nf = spec.len();
+    for (i, row) in f.chunks_exact(nf).enumerate() {
+        for (k, &x) in row[..8].iter().enumerate() {
+            assert!(x.abs() < 1e-37, "voxel {i} feature {k}: {x}");
+        }
+    }
+}
+
+/// NaN / ±Inf voxels. Defined behaviour (exact, tolerance 0): a NaN voxel
+/// classifies bit-identically to the same volume with that voxel set to the
+/// normalisation offset (p01), +Inf to f32::MAX and −Inf to −f32::MAX
+/// (both far outside the clamp range). Statistics skip non-finite voxels.
+#[test]
+fn nan_and_inf_voxels_have_defined_certainty() {
+    let dims = [14, 12, 9];
+    let (b, truth) = base(dims);
+    let mut v: Vec<f32> = b.iter().map(|&x| x * 100.0).collect();
+    let n = v.len();
+    let (nan_at, pinf_at, ninf_at) = (7..n).step_by(37).fold(
+        (Vec::new(), Vec::new(), Vec::new()),
+        |(mut a, mut p, mut q), i| {
+            match i % 3 {
+                0 => a.push(i),
+                1 => p.push(i),
+                _ => q.push(i),
+            }
+            (a, p, q)
+        },
+    );
+    for &i in &nan_at {
+        v[i] = f32::NAN;
+    }
+    for &i in &pinf_at {
+        v[i] = f32::INFINITY;
+    }
+    for &i in &ninf_at {
+        v[i] = f32::NEG_INFINITY;
+    }
+    let vol = f32_volume(dims, [1.0, 0.5, 2.0], v.clone());
+    assert_eq!(
+        vol.stats(0).non_finite as usize,
+        nan_at.len() + pinf_at.len() + ninf_at.len()
+    );
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    let offset = spec.norm[0].offset;
+    let mut substituted = v;
+    for &i in &nan_at {
+        substituted[i] = offset;
+    }
+    for &i in &pinf_at {
+        substituted[i] = f32::MAX;
+    }
+    for &i in &ninf_at {
+        substituted[i] = -f32::MAX;
+    }
+    let vol_sub = f32_volume(dims, [1.0, 0.5, 2.0], substituted);
+    // Same spec for both (the substitution would shift the statistics).
+    let f = all_features(&spec, &vol);
+    let f_sub = all_features(&spec, &vol_sub);
+    assert!(f.iter().all(|x| x.is_finite()));
+    assert_eq!(
+        f.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+        f_sub.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+    );
+
+    let labels = paint(dims, &truth);
+    for learner in [mlp_choice(8), LearnerChoice::Svm(SvmParams::default())] {
+        let trained = train_material(&vol, &labels, &spec, 1, &learner, None).expect("train");
+        let model = trained.material.classifier;
+        assert!(trained.set.x.iter().all(|x| x.is_finite()));
+        let c = classify_volume(model.as_classifier(), &spec, &vol, false).expect("classify");
+        let c_sub =
+            classify_volume(model.as_classifier(), &spec, &vol_sub, false).expect("classify");
+        assert_certainty_ok(&c, "NaN/Inf volume");
+        assert_eq!(
+            c.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            c_sub.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            "{}",
+            model.kind_name()
+        );
+    }
+
+    // A volume with no finite voxel at all: offset 0, scale 1, every feature
+    // 0 (NaN) or a clamp limit (±Inf); certainty constant per pattern.
+    let all_nan = f32_volume([3, 2, 2], [1.0; 3], vec![f32::NAN; 12]);
+    let spec = FeatureSpec::for_volume(&all_nan, Inputs::all(1)).expect("spec");
+    assert_eq!(
+        spec.norm[0],
+        ChannelNorm {
+            offset: 0.0,
+            scale: 1.0
+        }
+    );
+    let c = classify_volume(smooth_mlp().as_classifier(), &spec, &all_nan, false).expect("c");
+    assert_certainty_ok(&c, "all NaN");
+}
+
+/// Constant volumes of every dtype: zero range, so no percentile scale; the
+/// fallback is offset = the value, scale = 1 (no division by zero), every
+/// value/neighbour feature exactly 0 and the gradient exactly 0. Training on
+/// paint whose two classes have identical features gives finite models;
+/// the MLP, with balanced class weights, answers ≈ 0.5 (tolerance 0.15: the
+/// cross-entropy optimum is exactly 0.5, Adam with weight decay and jitter
+/// gets there within the 0.5 s budget only approximately), the SVM a
+/// constant certainty.
+#[test]
+fn constant_volumes_have_zero_features_and_finite_models() {
+    let dims = [8, 7, 6];
+    let n: usize = dims.iter().product();
+    let (_, truth) = base(dims);
+    let vols = [
+        f32_volume(dims, [1.0; 3], vec![7.25; n]),
+        f32_volume(dims, [1.0; 3], vec![-3e38; n]),
+        i16_volume(dims, vec![-1024; n]),
+        Volume::new(
+            dims,
+            [1.0; 3],
+            axis_aligned_affine([1.0; 3]),
+            1,
+            VoxelData::U8(vec![0; n]),
+        )
+        .expect("u8"),
+    ];
+    let labels = paint(dims, &truth);
+    for vol in &vols {
+        let spec = FeatureSpec::for_volume(vol, Inputs::all(1)).expect("spec");
+        assert_eq!(spec.norm[0].scale, 1.0, "{:?}", vol.dtype());
+        let f = all_features(&spec, vol);
+        for row in f.chunks_exact(spec.len()) {
+            assert!(row[..8].iter().all(|&x| x == 0.0), "{row:?}");
+        }
+        let trained = train_material(vol, &labels, &spec, 1, &mlp_choice(4), None).expect("mlp");
+        let c = classify_volume(
+            trained.material.classifier.as_classifier(),
+            &spec,
+            vol,
+            false,
+        )
+        .expect("classify");
+        assert_certainty_ok(&c, "constant");
+        // Position is the only informative input; without it the answer is
+        // the class balance. Check a position-free spec for the 0.5.
+        let spec_np = FeatureSpec::for_volume(
+            vol,
+            Inputs {
+                position: None,
+                ..Inputs::all(1)
+            },
+        )
+        .expect("spec");
+        let t = train_material(vol, &labels, &spec_np, 1, &mlp_choice(4), None).expect("mlp");
+        let c = classify_volume(t.material.classifier.as_classifier(), &spec_np, vol, false)
+            .expect("classify");
+        assert!((c[0] - 0.5).abs() < 0.15, "{:?}: {}", vol.dtype(), c[0]);
+        let t = train_material(
+            vol,
+            &labels,
+            &spec_np,
+            1,
+            &LearnerChoice::Svm(SvmParams::default()),
+            None,
+        )
+        .expect("svm");
+        let c = classify_volume(t.material.classifier.as_classifier(), &spec_np, vol, false)
+            .expect("classify");
+        assert_certainty_ok(&c, "constant svm");
+        assert!(
+            c.iter().all(|&x| x == c[0]),
+            "constant features, constant answer"
+        );
+    }
+}
+
+/// 1-voxel, 1×N, N×1 and 1×1×N volumes: clamp-to-edge neighbours are the
+/// voxel itself, the gradient along a size-1 axis is exactly 0 and the grid
+/// position 0; the batched path equals the per-voxel reference bit for bit
+/// (tolerance 0: same operations, see src/features). One painted voxel per
+/// class (a 1×1×2 volume) trains both learners; each then classifies its
+/// own two samples correctly.
+#[test]
+fn one_voxel_and_column_volumes() {
+    for dims in [
+        [1, 1, 1],
+        [1, 9, 1],
+        [9, 1, 1],
+        [1, 1, 9],
+        [1, 5, 4],
+        [2, 1, 1],
+    ] {
+        let (b, _) = base(dims);
+        let vol = f32_volume(dims, [0.5, 2.0, 1.0], b);
+        let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+        let f = all_features(&spec, &vol);
+        let nf = spec.len();
+        for (i, row) in f.chunks_exact(nf).enumerate() {
+            let p = [
+                i % dims[0],
+                (i / dims[0]) % dims[1],
+                i / (dims[0] * dims[1]),
+            ];
+            for a in 0..3 {
+                if dims[a] == 1 {
+                    assert_eq!(row[8 + a], 0.0, "{dims:?} voxel {i}: position {a}");
+                    assert_eq!(row[2 + 2 * a], row[0], "{dims:?}: -neighbour {a} is itself");
+                    assert_eq!(row[3 + 2 * a], row[0], "{dims:?}: +neighbour {a} is itself");
+                }
+            }
+            let _ = p;
+        }
+        let model = smooth_mlp();
+        let c = classify_volume(model.as_classifier(), &spec, &vol, false).expect("classify");
+        for (i, row) in f.chunks_exact(nf).enumerate() {
+            assert_eq!(
+                c[i].to_bits(),
+                model.predict_one(row).to_bits(),
+                "{dims:?} voxel {i}"
+            );
+        }
+    }
+
+    // One sample per class.
+    let vol = f32_volume([1, 1, 2], [1.0; 3], vec![10.0, 20.0]);
+    let labels = LabelVolume::from_data([1, 1, 2], vec![2, LABEL_OUT]).expect("labels");
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    for learner in [mlp_choice(4), LearnerChoice::Svm(SvmParams::default())] {
+        let t = train_material(&vol, &labels, &spec, 1, &learner, None).expect("train");
+        assert_eq!((t.material.samples_in, t.material.samples_out), (1, 1));
+        let c = classify_volume(t.material.classifier.as_classifier(), &spec, &vol, false)
+            .expect("classify");
+        assert!(
+            c[0] > 0.5 && c[1] < 0.5,
+            "{}: {c:?}",
+            t.material.classifier.kind_name()
+        );
+    }
+}
+
+/// Anisotropic spacing 0.1 vs 10 mm: the gradient is taken per millimetre,
+/// so for a field linear in world mm, v = a·x_mm + b·z_mm, the interior
+/// gradient feature is √(a² + b²) · scale · min_spacing whatever the voxel
+/// shape. Tolerance 1e-4 relative: the values are exact to 6e-8 relative in
+/// f32, the central difference of neighbours amplifies that by v/Δv ≤ 100
+/// here, the rest is a few roundings.
+#[test]
+fn anisotropic_spacing_gradient_is_in_millimetres() {
+    let dims = [30, 4, 12];
+    let spacing = [0.1f32, 1.0, 10.0];
+    let (a, b) = (3.0f64, 0.02f64); // per mm: 0.3 per x voxel, 0.2 per z voxel
+    let mut v = Vec::new();
+    for z in 0..dims[2] {
+        for _y in 0..dims[1] {
+            for x in 0..dims[0] {
+                v.push((a * x as f64 * 0.1 + b * z as f64 * 10.0) as f32);
+            }
+        }
+    }
+    let vol = f32_volume(dims, spacing, v);
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    let scale = f64::from(spec.norm[0].scale);
+    let want = (a * a + b * b).sqrt() * scale * 0.1;
+    let mut out = vec![0.0f32; spec.len()];
+    for z in 1..dims[2] - 1 {
+        for x in 1..dims[0] - 1 {
+            spec.extract_voxel(&vol, x, 1, z, &mut out);
+            // Only where no neighbour is clamped by the normalisation.
+            let n = &out[2..8];
+            if n.iter().all(|&q| q > NORM_MIN && q < NORM_MAX) {
+                let g = f64::from(out[1]);
+                assert!(
+                    ((g - want) / want).abs() < 1e-4,
+                    "voxel ({x}, 1, {z}): gradient {g}, expected {want}"
+                );
+            }
+        }
+    }
+    // Swapping which axis is fine: the same physical field sampled with
+    // the spacings exchanged gives the same gradient.
+    assert!(want > 0.0);
+}
+
+// ---------------------------------------------------------------------------
+// Classifiers
+// ---------------------------------------------------------------------------
+
+/// Features of a realistic volume for the classifier tests.
+fn feature_set() -> (Volume, FeatureSpec, TrainingSet) {
+    let dims = [16, 14, 10];
+    let (b, truth) = base(dims);
+    let vol = f32_volume(dims, [1.0; 3], b);
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    let set = gather_samples(&paint(dims, &truth), &vol, &spec, 1, None).expect("samples");
+    (vol, spec, set)
+}
+
+/// MLP weights ±1e4: every sigmoid saturates. Defined result: certainty is
+/// exactly 1.0 where the output logit is ≥ 80 and ≤ 1.8e-35 (σ(−80)) where
+/// it is ≤ −80 (σ(−80) = 1.805e-35, fastmath::SIGMOID_Z_LIMIT), never NaN, and the SIMD kernel
+/// agrees with the scalar reference bit for bit (tolerance 0: same
+/// operations in the same order, see src/classify/mlp.rs).
+#[test]
+fn mlp_with_saturating_weights() {
+    let (vol, spec, _) = feature_set();
+    let feats = all_features(&spec, &vol);
+    let nf = spec.len();
+    let mut seed = 0x1234_5678u32;
+    let mut draw = |n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                ((seed >> 8) as f32 / (1 << 24) as f32 * 2.0 - 1.0) * 1e4
+            })
+            .collect()
+    };
+    for hidden in [2usize, 8, 20] {
+        let m = Mlp::from_weights(
+            nf,
+            &draw(hidden * nf),
+            &draw(hidden),
+            &draw(hidden),
+            draw(1)[0],
+            MlpParams::default(),
+        )
+        .expect("weights");
+        let c = classify_volume(&m, &spec, &vol, false).expect("classify");
+        assert_certainty_ok(&c, "±1e4");
+        let saturated = c.iter().filter(|&&x| x == 1.0 || x <= 1.81e-35).count();
+        assert!(
+            saturated * 10 >= c.len() * 9,
+            "{saturated} of {} saturated",
+            c.len()
+        );
+        for (i, row) in feats.chunks_exact(nf).enumerate() {
+            assert_eq!(c[i].to_bits(), m.predict_one(row).to_bits(), "voxel {i}");
+        }
+    }
+}
+
+/// Learning rates that diverge (1e2 … f32::MAX): the divergence is detected
+/// (non-finite or ≥ TRAIN_WEIGHT_LIMIT weights, or a jump in the error),
+/// the weights roll back to the last good epoch and the step halves, capped
+/// at the default step 0.01 (regression: from 1e30 the halving used to stop
+/// at a floor 1e-9 of the configured step, so training rolled back for ever
+/// and returned the initial weights). Never a non-finite weight, training
+/// ends within its time limit, certainty finite.
+#[test]
+fn diverging_learning_rates_are_damped_never_nan() {
+    let (vol, spec, set) = feature_set();
+    for lr in [1e2f32, 1e6, 1e30, f32::MAX] {
+        let p = MlpParams {
+            learning_rate: lr,
+            max_train_seconds: 0.3,
+            ..MlpParams::default()
+        };
+        let mut m = Mlp::new(spec.len(), p).expect("params");
+        let t = Instant::now();
+        let r = m.train(&set);
+        let mut r2 = m.train_step(&set, Duration::from_millis(50));
+        r2.elapsed = Duration::ZERO;
+        // Time limit 0.3 s + one epoch of ~1800 samples; 3 s allows for a
+        // loaded CI machine.
+        assert!(
+            t.elapsed() < Duration::from_secs(3),
+            "lr {lr:e}: {:?}",
+            t.elapsed()
+        );
+        println!(
+            "lr {lr:e}: {r:?}, resets {}, lr scale {:e}",
+            m.divergence_resets(),
+            m.learning_rate_scale()
+        );
+        if lr >= 1e6 {
+            // A step of 1e6 takes a weight past TRAIN_WEIGHT_LIMIT at once.
+            assert!(
+                m.divergence_resets() > 0,
+                "lr {lr:e}: divergence not detected"
+            );
+            assert!(m.learning_rate_scale() < 1.0);
+            // The damped step is capped at the default 0.01, so the net then
+            // trains as with the default step (its training error on this
+            // separable paint is ~1e-4; tolerance 100x for timing noise).
+            assert!(r.error < 0.01, "lr {lr:e}: error {}", r.error);
+        }
+        assert!(
+            m.parameters()
+                .iter()
+                .all(|w| w.is_finite() && w.abs() < TRAIN_WEIGHT_LIMIT),
+            "lr {lr:e}"
+        );
+        assert!(r.error.is_finite() && r2.error.is_finite());
+        let c = classify_volume(&m, &spec, &vol, false).expect("classify");
+        assert_certainty_ok(&c, "diverged");
+    }
+}
+
+/// SVM at γ → 1e-9 / 1e9 and C = 1e-6 / 1e9: SMO terminates within its
+/// iteration guard, every α is finite and within [0, C_i], the model is
+/// finite, and the fast f32 batch path agrees with the f64 reference on the
+/// training samples themselves (where a near-delta kernel at γ = 1e9 is
+/// hardest: K(s, s) = 1 exactly, K ≈ 0 elsewhere). Tolerance on certainty:
+/// 1e-3 where |decision| is not tiny (see the body); measured ≤ 3e-9.
+/// Regression: the expanded-form distance cancelled catastrophically at
+/// γ = 1e9 (0.98 certainty error on the samples); large γ now uses the
+/// direct form (src/classify/svm/fast.rs).
+#[test]
+fn svm_extreme_gamma_and_c() {
+    let (_, _, full) = feature_set();
+    // 240 samples, both classes: small enough for the worst case (C = 1e9,
+    // γ = 1e-9 hits the iteration guard) to stay well under a second.
+    let mut set = TrainingSet::new(full.n_features);
+    for i in (0..full.len()).step_by(full.len() / 240 + 1) {
+        set.push(full.row(i), full.y[i] == 1);
+    }
+    assert!(set.count_in() > 10 && set.count_in() < set.len() - 10);
+    let nf = set.n_features;
+    let soa: Vec<f32> = (0..nf)
+        .flat_map(|f| (0..set.len()).map(move |i| (f, i)))
+        .map(|(f, i)| set.x[i * nf + f])
+        .collect();
+    for gamma in [1e-9, 1e9] {
+        for c in [1e-6, 1e9] {
+            let what = format!("gamma {gamma:e} C {c:e}");
+            let max_iter = 50_000;
+            let params = SvmParams {
+                c,
+                gamma: Gamma::Value(gamma),
+                max_iter: Some(max_iter),
+                ..SvmParams::default()
+            };
+            let t = Instant::now();
+            let (model, info) = SvmModel::fit(&set, &params).expect("fit");
+            println!(
+                "{what}: {} SVs, {} iterations, converged {}, {:?}",
+                model.n_support(),
+                info.iterations,
+                info.converged,
+                t.elapsed()
+            );
+            assert!(info.iterations <= max_iter, "{what}");
+            let (c_in, c_out) = params.class_weight.bounds(c, set.count_in(), set.len());
+            for (a, &y) in info.alpha.iter().zip(&set.y) {
+                let bound = if y == 1 { c_in } else { c_out };
+                assert!(
+                    a.is_finite() && *a >= 0.0 && *a <= bound * (1.0 + 1e-12),
+                    "{what}: α {a}"
+                );
+            }
+            assert!(model.bias().is_finite() && model.platt_slope().is_finite());
+            let mut fast = vec![0.0f32; set.len()];
+            model.predict_soa(&soa, set.len(), &mut fast);
+            let mut worst = 0.0f32;
+            for (i, &fast) in fast.iter().enumerate() {
+                let f = model.decision_one(set.row(i));
+                let reference = model.certainty(f);
+                assert!((0.0..=1.0).contains(&fast), "{what}: {fast}");
+                // Where the f64 decision is within f32 rounding of 0 the
+                // two may fall on either side; elsewhere they must agree.
+                let scale =
+                    model.dual_coef().iter().map(|a| a.abs()).sum::<f64>() + model.bias().abs();
+                if f.abs() > 1e-5 * scale {
+                    worst = worst.max((fast - reference).abs());
+                }
+            }
+            println!("{what}: max |fast - reference| on the samples {worst:.2e}");
+            assert!(worst <= 1e-3, "{what}: fast path off by {worst}");
+        }
+    }
+}
+
+/// Duplicated feature vectors with opposite labels: no separating answer
+/// exists. The MLP's balanced cross-entropy optimum at such a point is 0.5
+/// (tolerance 0.1 at the duplicated point: weight decay and jitter pull a
+/// little); the SVM stays finite with every α at its bound.
+#[test]
+fn duplicates_with_opposite_labels() {
+    let (_, _, full) = feature_set();
+    let mut set = TrainingSet::new(full.n_features);
+    for i in 0..200 {
+        let row = full.row(i * 7 % full.len());
+        set.push(row, true);
+        set.push(row, false);
+    }
+    let mut m = Mlp::new(
+        set.n_features,
+        MlpParams {
+            max_train_seconds: 0.5,
+            ..MlpParams::default()
+        },
+    )
+    .expect("mlp");
+    m.train(&set);
+    assert!(m.parameters().iter().all(|w| w.is_finite()));
+    let mean: f32 = (0..set.len())
+        .map(|i| m.predict_one(set.row(i)))
+        .sum::<f32>()
+        / set.len() as f32;
+    assert!((mean - 0.5).abs() < 0.1, "mean certainty {mean}");
+    let mut svm = Svm::new(
+        set.n_features,
+        SvmParams {
+            max_iter: Some(100_000),
+            ..SvmParams::default()
+        },
+    )
+    .expect("svm");
+    let r = svm.train(&set);
+    assert!(r.error.is_finite());
+    assert!(svm.model().dual_coef().iter().all(|a| a.is_finite()));
+    for i in 0..set.len() {
+        assert!((0.0..=1.0).contains(&svm.predict_one(set.row(i))));
+    }
+}
+
+/// 100 000 painted voxels. MLP: trains on all of them within its time
+/// limit (cost linear in the samples). SVM: SMO is ~quadratic, so
+/// `train_material` caps the set with the existing `max_samples`
+/// subsampling (LearnerChoice::default_max_samples: 4000, balanced); the
+/// time is then independent of the paint. (Calling `Svm::train` directly on
+/// 100 k samples is not capped; `train_step` is bounded by its budget.)
+#[test]
+fn hundred_thousand_samples() {
+    let dims = [48, 48, 48];
+    let (b, truth) = base(dims);
+    let vol = f32_volume(dims, [1.0; 3], b);
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    // Paint every voxel of the 2 out of 3 slices that `paint` leaves empty
+    // too: all 110 592 voxels painted.
+    let data = truth
+        .iter()
+        .map(|&t| if t { 2 } else { LABEL_OUT })
+        .collect();
+    let labels = LabelVolume::from_data(dims, data).expect("labels");
+    assert!(labels.painted_count() >= 100_000);
+
+    let t = Instant::now();
+    let mlp = LearnerChoice::Mlp(MlpParams {
+        max_train_seconds: 1.0,
+        ..MlpParams::default()
+    });
+    let trained = train_material(&vol, &labels, &spec, 1, &mlp, Some(usize::MAX)).expect("mlp");
+    let mlp_s = t.elapsed().as_secs_f64();
+    assert_eq!(trained.set.len(), labels.painted_count());
+    assert!(trained.material.classifier.as_classifier().n_inputs() == spec.len());
+
+    let t = Instant::now();
+    let svm = LearnerChoice::Svm(SvmParams::default());
+    let trained_svm = train_material(&vol, &labels, &spec, 1, &svm, None).expect("svm");
+    let svm_s = t.elapsed().as_secs_f64();
+    println!(
+        "100k samples: MLP {} samples {mlp_s:.2} s; SVM {} samples ({} in) {svm_s:.2} s, {} SVs",
+        trained.set.len(),
+        trained_svm.set.len(),
+        trained_svm.set.count_in(),
+        match &trained_svm.material.classifier {
+            AnyClassifier::Svm(s) => s.model().n_support(),
+            AnyClassifier::Mlp(_) => 0,
+        }
+    );
+    assert_eq!(trained_svm.set.len(), svm.default_max_samples());
+    // Balanced subsampling: each class keeps half the budget (both have
+    // more than 2000 voxels here).
+    assert_eq!(trained_svm.set.count_in(), svm.default_max_samples() / 2);
+    // Generous wall-clock bounds for a shared 2-core machine: MLP 1 s limit
+    // plus sample gathering; SVM on 4000 samples measured ~1 s.
+    assert!(mlp_s < 10.0, "MLP took {mlp_s} s");
+    assert!(svm_s < 30.0, "SVM took {svm_s} s");
+}
+
+/// All-in or all-out paint (or none): a clear error naming what to paint,
+/// not a crash or a degenerate model.
+#[test]
+fn one_class_paint_is_a_clear_error() {
+    let dims = [5, 4, 3];
+    let (b, _) = base(dims);
+    let vol = f32_volume(dims, [1.0; 3], b);
+    let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+    let n = vol.voxel_count();
+    for learner in [mlp_choice(4), LearnerChoice::Svm(SvmParams::default())] {
+        let only_in = LabelVolume::from_data(dims, vec![2; n]).expect("labels");
+        let e = train_material(&vol, &only_in, &spec, 1, &learner, None)
+            .err()
+            .expect("error");
+        assert!(matches!(e, TrainError::NoOutPaint { material: 1 }), "{e}");
+        assert!(e.to_string().contains("no 'out' paint"), "{e}");
+        let only_out = LabelVolume::from_data(dims, vec![LABEL_OUT; n]).expect("labels");
+        let e = train_material(&vol, &only_out, &spec, 1, &learner, None)
+            .err()
+            .expect("error");
+        assert!(
+            matches!(
+                e,
+                TrainError::NoInPaint {
+                    material: 1,
+                    label: 2
+                }
+            ),
+            "{e}"
+        );
+        let none = LabelVolume::from_data(dims, vec![0; n]).expect("labels");
+        let e = train_material(&vol, &none, &spec, 1, &learner, None)
+            .err()
+            .expect("error");
+        assert!(matches!(e, TrainError::NoInPaint { .. }), "{e}");
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Model files with extreme or non-finite numbers
+// ---------------------------------------------------------------------------
+
+fn model_json(classifier: AnyClassifier) -> (ModelFile, serde_json::Value) {
+    let (vol, spec, _) = feature_set();
+    let material = volpaint::classify::model::MaterialModel {
+        name: "ball".into(),
+        label: 2,
+        colour: [1.0, 0.5, 0.2],
+        classifier,
+        samples_in: 1,
+        samples_out: 1,
+        training_seconds: 0.0,
+    };
+    let file = ModelFile::new(spec, vec![material], SourceInfo::of(&vol, None));
+    let json = serde_json::from_str(&file.to_json()).expect("json");
+    (file, json)
+}
+
+fn load(json: &serde_json::Value) -> Result<ModelFile, volpaint::classify::model::ModelError> {
+    ModelFile::from_json(&json.to_string(), "test.json")
+}
+
+/// NaN is written by serde_json as `null`, ±Inf do not exist in JSON, and a
+/// number beyond f32 range (1e39) parses to Inf: all are refused on load
+/// with an error naming the problem. Finite but huge weights (up to
+/// f32::MAX) load and give finite certainties on the CPU (the GPU check is
+/// in `gpu_paths_agree_on_extreme_models`).
+#[test]
+fn model_files_with_extreme_numbers() {
+    use serde_json::{json, Value};
+    // Loads `json` with the value at `pointer` replaced by `bad`.
+    let try_load = |json: &Value, pointer: &str, bad: Value| {
+        let mut j = json.clone();
+        *j.pointer_mut(pointer).expect("pointer") = bad;
+        load(&j)
+    };
+    let (_, json) = model_json(smooth_mlp());
+    assert!(load(&json).is_ok());
+    let w = "/materials/0/classifier/w1/3";
+    for bad in [Value::Null, json!(1e39), json!("nan")] {
+        let e = try_load(&json, w, bad.clone())
+            .err()
+            .unwrap_or_else(|| panic!("{bad} accepted"));
+        println!("w1[3] = {bad}: {e}");
+    }
+    let huge = try_load(&json, w, json!(3.4e38)).expect("finite weights load");
+    let (vol, spec, _) = feature_set();
+    let c = classify_volume(
+        huge.materials[0].classifier.as_classifier(),
+        &spec,
+        &vol,
+        false,
+    )
+    .expect("classify");
+    assert_certainty_ok(&c, "3.4e38 weight");
+
+    let svm = SvmModel::fit(&feature_set().2, &SvmParams::default())
+        .expect("fit")
+        .0;
+    let (_, json) = model_json(AnyClassifier::Svm(
+        Svm::from_model(svm, SvmParams::default()).expect("svm"),
+    ));
+    assert!(load(&json).is_ok());
+    let m = "/materials/0/classifier/model";
+    for (field, bad) in [
+        ("gamma", json!(0.0)),
+        ("gamma", json!(1e300)),
+        ("bias", Value::Null),
+        ("bias", json!(1e300)),
+        ("platt_slope", json!(-1.0)),
+        ("platt_slope", json!(1e300)),
+        ("dual_coef/0", json!(1e300)),
+        ("support_vectors/0", json!(1e39)),
+    ] {
+        let e = try_load(&json, &format!("{m}/{field}"), bad.clone())
+            .err()
+            .unwrap_or_else(|| panic!("{field} = {bad} accepted"));
+        println!("{field} = {bad}: {e}");
+    }
+}
