@@ -56,15 +56,29 @@ void main() {
     float sum = (pc.flags & 1u) != 0u ? 0.0 : imageLoad(u_partial, voxel).x;
     for (uint k = 0u; k < pc.n_records; ++k) {
         uint r = k * uint(SV_VEC4);
-        float a = kx + dot(x[0], u_chunk.records[r]);
-        if (SV_VEC4 > 1) { a += dot(x[1], u_chunk.records[r + 1u]); }
-        if (SV_VEC4 > 2) { a += dot(x[2], u_chunk.records[r + 2u]); }
-        if (SV_VEC4 > 3) { a += dot(x[3], u_chunk.records[r + 3u]); }
-        if (SV_VEC4 > 4) { a += dot(x[4], u_chunk.records[r + 4u]); }
-        if (SV_VEC4 > 5) { a += dot(x[5], u_chunk.records[r + 5u]); }
-        if (SV_VEC4 > 6) { a += dot(x[6], u_chunk.records[r + 6u]); }
+        float a;
+        if (SVM_DIRECT != 0) {
+            float d2 = 0.0;
+            SVM_DIRECT_TERM(0, u_chunk.records, r)
+            SVM_DIRECT_TERM(1, u_chunk.records, r)
+            SVM_DIRECT_TERM(2, u_chunk.records, r)
+            SVM_DIRECT_TERM(3, u_chunk.records, r)
+            SVM_DIRECT_TERM(4, u_chunk.records, r)
+            SVM_DIRECT_TERM(5, u_chunk.records, r)
+            SVM_DIRECT_TERM(6, u_chunk.records, r)
+            a = u_chunk.records[r + uint(KS_LANE >> 2)][KS_LANE & 3] * d2;
+        } else {
+            a = kx + dot(x[0], u_chunk.records[r]);
+            if (SV_VEC4 > 1) { a += dot(x[1], u_chunk.records[r + 1u]); }
+            if (SV_VEC4 > 2) { a += dot(x[2], u_chunk.records[r + 2u]); }
+            if (SV_VEC4 > 3) { a += dot(x[3], u_chunk.records[r + 3u]); }
+            if (SV_VEC4 > 4) { a += dot(x[4], u_chunk.records[r + 4u]); }
+            if (SV_VEC4 > 5) { a += dot(x[5], u_chunk.records[r + 5u]); }
+            if (SV_VEC4 > 6) { a += dot(x[6], u_chunk.records[r + 6u]); }
+            a = min(a, 0.0);
+        }
         float coef = u_chunk.records[r + uint(COEF_LANE >> 2)][COEF_LANE & 3];
-        sum = fma(coef, exp2(min(a, 0.0)), sum);
+        sum = fma(coef, exp2(a), sum);
     }
     if ((pc.flags & 2u) != 0u) {
         imageStore(u_certainty, voxel, vec4(svm_certainty(sum + pc.bias, pc.slope_log2e)));

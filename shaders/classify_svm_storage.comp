@@ -60,15 +60,29 @@ void main() {
         barrier(); // the tile is complete
         for (int k = 0; k < SVM_TILE; ++k) {
             int r = k * SV_VEC4;
-            float a = kx + dot(x[0], tile[r]);
-            if (SV_VEC4 > 1) { a += dot(x[1], tile[r + 1]); }
-            if (SV_VEC4 > 2) { a += dot(x[2], tile[r + 2]); }
-            if (SV_VEC4 > 3) { a += dot(x[3], tile[r + 3]); }
-            if (SV_VEC4 > 4) { a += dot(x[4], tile[r + 4]); }
-            if (SV_VEC4 > 5) { a += dot(x[5], tile[r + 5]); }
-            if (SV_VEC4 > 6) { a += dot(x[6], tile[r + 6]); }
+            float a;
+            if (SVM_DIRECT != 0) {
+                float d2 = 0.0;
+                SVM_DIRECT_TERM(0, tile, r)
+                SVM_DIRECT_TERM(1, tile, r)
+                SVM_DIRECT_TERM(2, tile, r)
+                SVM_DIRECT_TERM(3, tile, r)
+                SVM_DIRECT_TERM(4, tile, r)
+                SVM_DIRECT_TERM(5, tile, r)
+                SVM_DIRECT_TERM(6, tile, r)
+                a = tile[r + (KS_LANE >> 2)][KS_LANE & 3] * d2;
+            } else {
+                a = kx + dot(x[0], tile[r]);
+                if (SV_VEC4 > 1) { a += dot(x[1], tile[r + 1]); }
+                if (SV_VEC4 > 2) { a += dot(x[2], tile[r + 2]); }
+                if (SV_VEC4 > 3) { a += dot(x[3], tile[r + 3]); }
+                if (SV_VEC4 > 4) { a += dot(x[4], tile[r + 4]); }
+                if (SV_VEC4 > 5) { a += dot(x[5], tile[r + 5]); }
+                if (SV_VEC4 > 6) { a += dot(x[6], tile[r + 6]); }
+                a = min(a, 0.0);
+            }
             float coef = tile[k * SV_VEC4 + (COEF_LANE >> 2)][COEF_LANE & 3];
-            sum = fma(coef, exp2(min(a, 0.0)), sum);
+            sum = fma(coef, exp2(a), sum);
         }
     }
     if (inside) {

@@ -909,9 +909,13 @@ fn load(json: &serde_json::Value) -> Result<ModelFile, volpaint::classify::model
 
 /// NaN is written by serde_json as `null`, ±Inf do not exist in JSON, and a
 /// number beyond f32 range (1e39) parses to Inf: all are refused on load
-/// with an error naming the problem. Finite but huge weights (up to
-/// f32::MAX) load and give finite certainties on the CPU (the GPU check is
-/// in `gpu_paths_agree_on_extreme_models`).
+/// with an error naming the problem. So are finite MLP weights beyond
+/// MAX_ABS_WEIGHT = 1e20 (regression: a weight of 3.4e38 loaded, single
+/// products overflowed and CPU and GPU disagreed by 0.96 in certainty);
+/// weights up to the limit load and give finite certainties (the GPU check
+/// is in `gpu_paths_agree_on_extreme_models`). SVM models: γ, bias, Platt
+/// slope and coefficients must be finite and at most 1e30 in magnitude
+/// (svm::MAX_MAGNITUDE: the f32 paths multiply them by O(100) factors).
 #[test]
 fn model_files_with_extreme_numbers() {
     use serde_json::{json, Value};
@@ -924,13 +928,19 @@ fn model_files_with_extreme_numbers() {
     let (_, json) = model_json(smooth_mlp());
     assert!(load(&json).is_ok());
     let w = "/materials/0/classifier/w1/3";
-    for bad in [Value::Null, json!(1e39), json!("nan")] {
+    for bad in [
+        Value::Null,
+        json!(1e39),
+        json!("nan"),
+        json!(3.4e38),
+        json!(-1.1e20),
+    ] {
         let e = try_load(&json, w, bad.clone())
             .err()
             .unwrap_or_else(|| panic!("{bad} accepted"));
         println!("w1[3] = {bad}: {e}");
     }
-    let huge = try_load(&json, w, json!(3.4e38)).expect("finite weights load");
+    let huge = try_load(&json, w, json!(-1e20)).expect("weights at the limit load");
     let (vol, spec, _) = feature_set();
     let c = classify_volume(
         huge.materials[0].classifier.as_classifier(),
@@ -939,7 +949,7 @@ fn model_files_with_extreme_numbers() {
         false,
     )
     .expect("classify");
-    assert_certainty_ok(&c, "3.4e38 weight");
+    assert_certainty_ok(&c, "1e20 weight");
 
     let svm = SvmModel::fit(&feature_set().2, &SvmParams::default())
         .expect("fit")
@@ -964,4 +974,436 @@ fn model_files_with_extreme_numbers() {
             .unwrap_or_else(|| panic!("{field} = {bad} accepted"));
         println!("{field} = {bad}: {e}");
     }
+}
+
+// ---------------------------------------------------------------------------
+// Paths agree: CPU vs GPU-PRE (compute pass) vs GPU-POST (ray caster), on
+// lavapipe with validation on (any message fails the test).
+// ---------------------------------------------------------------------------
+
+use std::sync::Arc;
+
+use volpaint::gpu::{
+    CertaintyFormat, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
+    RayCaster, RenderSettings, WeightSource,
+};
+
+/// GPU vs CPU certainty, R32F: 1e-4 (as tests/gpu_classify.rs: same f32
+/// features on both sides, the shader's exp/exp2 allow ~3 ulp against the
+/// CPU's ≤ 1 ulp polynomials, FMA contraction in the sums; with logits of
+/// O(1…100) and a logistic slope ≤ 1/4 that stays far below 1e-4).
+const TOL_R32F: f32 = 1e-4;
+/// R16_UNORM: the above plus the quantisation (≤ 0.5/65535 round to
+/// nearest; one full step allowed for a driver that truncates).
+const TOL_R16: f32 = 1e-4 + 1.0 / 65535.0;
+
+struct Gpu {
+    ctx: Arc<GpuContext>,
+    classifier: GpuClassifier,
+    caster: RayCaster,
+}
+
+impl Gpu {
+    fn new() -> Gpu {
+        let ctx = gpu_support::context();
+        let caster = RayCaster::new(&ctx).expect("ray caster");
+        let classifier = GpuClassifier::new(&ctx);
+        Gpu {
+            ctx,
+            classifier,
+            caster,
+        }
+    }
+
+    fn upload(&mut self, vol: &Volume) {
+        self.classifier.upload(vol).expect("upload classify");
+        self.caster.upload_volume(vol).expect("upload render");
+    }
+
+    fn classify(
+        &mut self,
+        model: &AnyClassifier,
+        spec: &FeatureSpec,
+        f: CertaintyFormat,
+    ) -> Vec<f32> {
+        let options = GpuClassifyOptions {
+            format: f,
+            ..GpuClassifyOptions::default()
+        };
+        self.classifier
+            .classify(model, spec, &options)
+            .expect("gpu classify")
+            .values
+    }
+
+    /// PRE render of a CPU certainty volume.
+    fn pre_of(&mut self, certainty: &[f32], s: &RenderSettings) -> Frame {
+        let mut image = self
+            .caster
+            .upload_certainty(certainty)
+            .expect("upload certainty");
+        self.caster
+            .render_pre(&mut [&mut image], None, &[material()], s)
+            .expect("render pre")
+    }
+
+    /// PRE render of the GPU compute pass's certainty image.
+    fn pre_gpu(&mut self, model: &AnyClassifier, spec: &FeatureSpec, s: &RenderSettings) -> Frame {
+        let mut c = self
+            .classifier
+            .classify_to_image(model, spec, &GpuClassifyOptions::default())
+            .expect("classify to image");
+        self.caster
+            .render_pre(&mut [&mut c.image], None, &[material()], s)
+            .expect("render pre")
+    }
+
+    fn post(&mut self, model: &AnyClassifier, spec: &FeatureSpec, s: &RenderSettings) -> Frame {
+        self.caster
+            .render_post(&[model], spec, &[material()], s, WeightSource::Auto)
+            .expect("render post")
+    }
+
+    fn finish(self) {
+        let log = Arc::clone(self.ctx.validation_log());
+        drop((self.caster, self.classifier, self.ctx));
+        gpu_support::assert_no_validation_messages(&log);
+    }
+}
+
+/// A wide ramp (certainty 0.02 → 0.9), so that the dim shell and the
+/// constant and 1-voxel volumes are visible too.
+fn material() -> Material {
+    Material {
+        max_opacity: 0.3,
+        ramp_lo: 0.02,
+        ramp_hi: 0.9,
+        ..Material::new([1.0, 0.6, 0.3])
+    }
+}
+
+/// An 11-2-1 net gentler than [`smooth_mlp`] (logit slope ≤ 4 per unit of
+/// normalised value, like tests/raycast.rs's `model(4.0)`), for comparing
+/// PRE and POST: the less the net bends over one voxel, the less the two
+/// interpolation orders differ.
+fn gentle_mlp() -> AnyClassifier {
+    let mut w1 = vec![0.0f32; 22];
+    w1[0] = 2.0; // value
+    w1[2..8].fill(2.0 / 6.0); // neighbours
+    w1[11 + 8] = 3.0; // pos-x
+    let mlp = Mlp::from_weights(
+        11,
+        &w1,
+        &[-2.0, -1.5],
+        &[4.0, 1.0],
+        -3.0,
+        MlpParams::default(),
+    )
+    .expect("weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+fn settings(shaded: bool) -> RenderSettings {
+    let mut s = RenderSettings {
+        width: 48,
+        height: 48,
+        camera: OrbitCamera::new(30.0, 20.0, 3.0),
+        ..RenderSettings::default()
+    };
+    s.shading.enabled = shaded;
+    s
+}
+
+/// The volumes the GPU checks run on (name, volume); small, so lavapipe
+/// classifies and renders each in milliseconds.
+fn extreme_volumes() -> Vec<(&'static str, Volume)> {
+    let dims = [14, 12, 10];
+    let (b, _) = base(dims);
+    let scaled = |k: f64| {
+        f32_volume(
+            dims,
+            [1.0; 3],
+            b.iter().map(|&x| (f64::from(x) * k) as f32).collect(),
+        )
+    };
+    let mut hu: Vec<i16> = b.iter().map(|&v| (-1024.0 + v * 4095.0) as i16).collect();
+    hu[0] = i16::MIN;
+    hu[1] = i16::MAX;
+    let mut nan = b.clone();
+    for (i, v) in nan.iter_mut().enumerate() {
+        match i % 97 {
+            13 => *v = f32::NAN,
+            51 => *v = f32::INFINITY,
+            77 => *v = f32::NEG_INFINITY,
+            _ => {}
+        }
+    }
+    let (col, _) = base([1, 1, 9]);
+    let (row, _) = base([1, 9, 1]);
+    let aniso_dims = [40, 4, 12];
+    let (aniso, _) = base(aniso_dims);
+    vec![
+        ("f32 unit", scaled(1.0)),
+        ("f32 x1e-30", scaled(1e-30)),
+        ("f32 x1e30", scaled(1e30)),
+        ("CT i16", i16_volume(dims, hu)),
+        ("NaN/Inf", f32_volume(dims, [1.0; 3], nan)),
+        ("constant", f32_volume(dims, [1.0; 3], vec![3.5; b.len()])),
+        ("1x1x9", f32_volume([1, 1, 9], [1.0; 3], col)),
+        ("1x9x1", f32_volume([1, 9, 1], [1.0; 3], row)),
+        ("1 voxel", f32_volume([1, 1, 1], [1.0; 3], vec![0.7])),
+        (
+            "0.1 vs 10 mm",
+            f32_volume(aniso_dims, [0.1, 1.0, 10.0], aniso),
+        ),
+    ]
+}
+
+/// Rounds to the nearest f16 (11 significant bits; subnormal below 2^-14),
+/// to measure what an f16 certainty store would cost. Certainties are in
+/// [0, 1], so no overflow case is needed.
+fn round_to_f16(x: f32) -> f32 {
+    if x == 0.0 {
+        return 0.0;
+    }
+    let e = x.abs().log2().floor().max(-14.0);
+    let q = (e - 10.0).exp2();
+    (x / q).round() * q
+}
+
+/// CPU vs GPU-PRE (R32F and R16) on every extreme volume, for a smooth
+/// fixed net, a trained net and a trained SVM; plus the measured storage
+/// differences: R16 vs R32F (read back) and f16 (emulated) vs f32.
+#[test]
+fn gpu_pre_matches_cpu_on_extreme_volumes() {
+    let mut gpu = Gpu::new();
+    let (mut worst_r16_vs_r32, mut worst_f16) = (0.0f32, 0.0f32);
+    for (name, vol) in extreme_volumes() {
+        gpu.upload(&vol);
+        let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+        let dims = vol.dims();
+        let truth: Vec<bool> = base(dims).1;
+        let labels = paint(dims, &truth);
+        let mut models = vec![("smooth mlp", smooth_mlp())];
+        let painted_in = labels.count(2) > 0 && labels.count(LABEL_OUT) > 0;
+        if painted_in {
+            for (what, learner) in [
+                ("trained mlp", mlp_choice(4)),
+                ("trained svm", LearnerChoice::Svm(SvmParams::default())),
+            ] {
+                let t = train_material(&vol, &labels, &spec, 1, &learner, None).expect("train");
+                models.push((what, t.material.classifier));
+            }
+        }
+        for (what, model) in &models {
+            let cpu = classify_volume(model.as_classifier(), &spec, &vol, false).expect("cpu");
+            let r32 = gpu.classify(model, &spec, CertaintyFormat::R32Float);
+            let r16 = gpu.classify(model, &spec, CertaintyFormat::R16Unorm);
+            assert_certainty_ok(&r32, name);
+            assert_certainty_ok(&r16, name);
+            let (d32, d16, d16_32) = (
+                max_abs_diff(&r32, &cpu),
+                max_abs_diff(&r16, &cpu),
+                max_abs_diff(&r16, &r32),
+            );
+            let f16: Vec<f32> = cpu.iter().map(|&c| round_to_f16(c)).collect();
+            let df16 = max_abs_diff(&f16, &cpu);
+            println!("{name} / {what}: R32F {d32:.2e}, R16 {d16:.2e}, R16 vs R32F {d16_32:.2e}, f16 vs f32 {df16:.2e}");
+            assert!(d32 <= TOL_R32F, "{name} / {what}: R32F off by {d32:e}");
+            assert!(d16 <= TOL_R16, "{name} / {what}: R16 off by {d16:e}");
+            worst_r16_vs_r32 = worst_r16_vs_r32.max(d16_32);
+            worst_f16 = worst_f16.max(df16);
+        }
+    }
+    println!("storage: R16 vs R32F max {worst_r16_vs_r32:.3e}; f16 vs f32 max {worst_f16:.3e}");
+    // Round to nearest: half a UNORM16 step (7.6e-6) plus the R32F path's
+    // own differences; f16: half an ulp of values in [0.5, 1) = 2^-12.
+    assert!(worst_r16_vs_r32 <= 1.0 / 65535.0, "{worst_r16_vs_r32}");
+    assert!(worst_f16 <= 2f32.powi(-12) * 1.0001, "{worst_f16}");
+    gpu.finish();
+}
+
+/// Frames: PRE of the CPU certainty (reference) vs PRE of the GPU compute
+/// certainty vs POST, for [`gentle_mlp`] on every extreme volume.
+/// * PRE-GPU vs PRE-CPU, shaded: the certainties differ by ≤ TOL_R16, the
+///   ramp (width 0.88) turns that into ≤ 4e-5 opacity: max 2/255 per pixel
+///   (RGBA8 rounding of both frames; measured ≤ 1/255).
+/// * POST vs PRE, unshaded (shading differs by construction: PRE's
+///   per-voxel normal texture vs POST's gradient at the sample): POST
+///   classifies interpolated features, PRE interpolates certainties; for a
+///   net this gentle the two agree to a mean below 2/255 with at most 3 %
+///   of the pixels more than 8/255 apart (tests/raycast.rs states 1/255 and
+///   1 % on the phantom; these tiny volumes are mostly border, where the two
+///   interpolations differ most; measured ≤ 0.5/255 mean and ≤ 0.4 % over).
+/// * Defined exception, NaN/Inf voxels (3 % of the voxels here): POST
+///   interpolates raw texels, so a non-finite voxel turns every sample
+///   within one voxel of it (and, through the neighbour fetches at ±1
+///   voxel, within two) into NaN (→ feature 0) or ±Inf (→ the clamp
+///   limits), where PRE blends the defined per-voxel certainties. No NaN
+///   reaches the frame; the images differ more: mean ≤ 8/255, ≤ 25 % of the
+///   pixels over 8/255 (measured 4.5/255 and 18 %).
+#[test]
+fn pre_and_post_renders_agree_on_extreme_volumes() {
+    let mut gpu = Gpu::new();
+    let model = gentle_mlp();
+    let mut failures = Vec::new();
+    for (name, vol) in extreme_volumes() {
+        gpu.upload(&vol);
+        let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).expect("spec");
+        let cpu = classify_volume(model.as_classifier(), &spec, &vol, false).expect("cpu");
+        let shaded = settings(true);
+        let reference = gpu.pre_of(&cpu, &shaded);
+        let pre = gpu.pre_gpu(&model, &spec, &shaded);
+        let d = pre.diff(&reference, 2.0 / 255.0).expect("diff");
+        let unshaded = settings(false);
+        let post = gpu.post(&model, &spec, &unshaded);
+        let reference_u = gpu.pre_of(&cpu, &unshaded);
+        let dp = post.diff(&reference_u, 8.0 / 255.0).expect("diff");
+        println!(
+            "{name}: coverage {}, PRE-GPU vs PRE-CPU max {:.4}; POST vs PRE mean {:.4} max {:.4} over {} of {}",
+            reference.coverage(),
+            d.max,
+            dp.mean,
+            dp.max,
+            dp.pixels_over,
+            post.width * post.height
+        );
+        if d.max > 2.0 / 255.0 {
+            failures.push(format!("{name}: PRE GPU vs CPU max {}", d.max));
+        }
+        let (mean_tol, over_pct) = if name == "NaN/Inf" {
+            (8.0, 25)
+        } else {
+            (2.0, 3)
+        };
+        if dp.mean > mean_tol / 255.0
+            || dp.pixels_over * 100 > over_pct * (post.width * post.height) as usize
+        {
+            failures.push(format!(
+                "{name}: POST vs PRE mean {:.4}, {} pixels over 8/255",
+                dp.mean, dp.pixels_over
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+    gpu.finish();
+}
+
+/// Units do not matter: the same object stored as v, v·1e-30 and v·1e30
+/// renders the same, shaded, in PRE (GPU certainty, per-voxel normals) and
+/// POST. Tolerance 2/255 per pixel: the certainties agree to 1e-5 (see
+/// `tiny_and_huge_float_ranges_match_the_unscaled_volume`), the normals to
+/// f32 rounding, plus RGBA8 rounding of both frames.
+#[test]
+fn renders_do_not_depend_on_data_units() {
+    let mut gpu = Gpu::new();
+    let model = smooth_mlp();
+    let vols = extreme_volumes();
+    let mut frames: Vec<(&str, Frame, Frame)> = Vec::new();
+    for (name, vol) in vols.iter().take(3) {
+        gpu.upload(vol);
+        let spec = FeatureSpec::for_volume(vol, Inputs::all(1)).expect("spec");
+        let s = settings(true);
+        frames.push((
+            name,
+            gpu.pre_gpu(&model, &spec, &s),
+            gpu.post(&model, &spec, &s),
+        ));
+    }
+    let (_, pre_ref, post_ref) = &frames[0];
+    assert!(pre_ref.coverage() > 100 && post_ref.coverage() > 100);
+    for (name, pre, post) in &frames[1..] {
+        let dp = pre.diff(pre_ref, 2.0 / 255.0).expect("diff");
+        let dq = post.diff(post_ref, 2.0 / 255.0).expect("diff");
+        println!(
+            "{name}: PRE max {:.4} mean {:.5}; POST max {:.4} mean {:.5}",
+            dp.max, dp.mean, dq.max, dq.mean
+        );
+        assert!(
+            dp.max <= 2.0 / 255.0,
+            "{name}: PRE differs by {} ({} pixels)",
+            dp.max,
+            dp.pixels_over
+        );
+        assert!(
+            dq.max <= 2.0 / 255.0,
+            "{name}: POST differs by {} ({} pixels)",
+            dq.max,
+            dq.pixels_over
+        );
+    }
+    gpu.finish();
+}
+
+/// Extreme models on the GPU: MLPs with random weights up to ±1e4 and up
+/// to ±1e20 (MAX_ABS_WEIGHT, loaded from a model file), every unit
+/// saturated: compute pass vs CPU within TOL_R32F (saturation gives exactly
+/// the same 0/1 values on both sides), and POST, whose coverage must match
+/// the PRE render of the CPU certainty within 10 % (POST samples between
+/// voxels, where a saturated net flips anywhere; no NaN reaches the frame:
+/// a NaN sample would drop out of the coverage). An SVM with γ = 1e9
+/// trained on the paint, whose support vectors are voxels of the volume
+/// (K = 1 exactly there): compute pass vs CPU within TOL_R32F.
+#[test]
+fn gpu_paths_agree_on_extreme_models() {
+    let mut gpu = Gpu::new();
+    let (vol, spec, set) = feature_set();
+    gpu.upload(&vol);
+
+    let nf = spec.len();
+    let mut seed = 0x9e37_79b9u32;
+    let mut random_net = |scale: f32| {
+        let mut draw = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    ((seed >> 8) as f32 / (1 << 24) as f32 * 2.0 - 1.0) * scale
+                })
+                .collect()
+        };
+        let (w1, b1, w2, b2) = (draw(2 * nf), draw(2), draw(2), draw(1)[0]);
+        AnyClassifier::Mlp(
+            Mlp::from_weights(nf, &w1, &b1, &w2, b2, MlpParams::default()).expect("weights"),
+        )
+    };
+    let saturated = random_net(1e4);
+    let (_, json) = model_json(random_net(1e20));
+    let huge = load(&json).expect("load").materials.remove(0).classifier;
+    for (what, model) in [("±1e4", &saturated), ("±1e20", &huge)] {
+        let cpu = classify_volume(model.as_classifier(), &spec, &vol, false).expect("cpu");
+        let r32 = gpu.classify(model, &spec, CertaintyFormat::R32Float);
+        assert_certainty_ok(&r32, what);
+        let d = max_abs_diff(&r32, &cpu);
+        println!("{what}: GPU vs CPU {d:.2e}");
+        assert!(d <= TOL_R32F, "{what}: GPU off by {d}");
+        let s = settings(true);
+        let post = gpu.post(model, &spec, &s);
+        let reference = gpu.pre_of(&cpu, &s);
+        let (a, b) = (post.coverage() as f64, reference.coverage() as f64);
+        println!("{what}: POST coverage {a}, PRE(CPU) coverage {b}");
+        assert!(
+            (a - b).abs() <= 0.1 * b.max(10.0),
+            "{what}: coverage {a} vs {b}"
+        );
+    }
+
+    let params = SvmParams {
+        gamma: Gamma::Value(1e9),
+        c: 10.0,
+        ..SvmParams::default()
+    };
+    let (svm, _) = SvmModel::fit(&set, &params).expect("fit");
+    assert!(svm.direct_distance());
+    let model = AnyClassifier::Svm(Svm::from_model(svm, params).expect("svm"));
+    let cpu = classify_volume(model.as_classifier(), &spec, &vol, false).expect("cpu");
+    let r32 = gpu.classify(&model, &spec, CertaintyFormat::R32Float);
+    let d = max_abs_diff(&r32, &cpu);
+    let at_sv = cpu.iter().filter(|&&c| c > 0.5).count();
+    println!("svm γ 1e9: GPU vs CPU {d:.2e}, {at_sv} voxels classified in");
+    assert!(
+        at_sv > 0,
+        "the support vectors themselves must classify as paint"
+    );
+    assert!(d <= TOL_R32F, "svm γ 1e9: GPU off by {d}");
+    gpu.finish();
 }

@@ -480,7 +480,8 @@ fn non_finite_inputs_give_finite_outputs_and_nan_counts_as_zero() {
 
 #[test]
 fn huge_weights_saturate_without_nan() {
-    for scale in [1e4f32, 1e20, f32::MAX] {
+    // 1e20 is MAX_ABS_WEIGHT (random_range(-1..1) stays below it).
+    for scale in [1e4f32, 1e20] {
         let m = random_net(11, 8, scale, 17);
         let n = 1000;
         let x = soa_inputs(11, n, 18);
@@ -495,6 +496,12 @@ fn huge_weights_saturate_without_nan() {
     assert_eq!(pos.predict_one(&[1.0]), 1.0);
     let neg = Mlp::from_weights(1, &[1e4], &[0.0], &[-1e4], 0.0, MlpParams::default()).unwrap();
     assert!(neg.predict_one(&[1.0]) < 1e-30);
+    // Beyond MAX_ABS_WEIGHT single products can overflow: refused.
+    let e = Mlp::from_weights(1, &[f32::MAX], &[0.0], &[1.0], 0.0, MlpParams::default());
+    assert!(
+        matches!(e, Err(MlpError::WeightTooLarge { index: 0, .. })),
+        "{e:?}"
+    );
 }
 
 #[test]

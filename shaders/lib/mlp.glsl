@@ -15,8 +15,13 @@ const int MLP_B2 = MLP_W2 + N_HIDDEN;
 // f32, so the logistic never sees Inf and never returns NaN.
 const float SIGMOID_Z_LIMIT = 80.0;
 
+// NaN (Inf - Inf in the sums of a net with weights near f32::MAX) maps to
+// -SIGMOID_Z_LIMIT, as fastmath::sigmoid does; GLSL's clamp is undefined for
+// NaN (lavapipe returned the upper bound). Tested on the bits, immune to
+// fast-math folding of isnan.
 float sigmoid_safe(float z) {
-    float zc = clamp(z, -SIGMOID_Z_LIMIT, SIGMOID_Z_LIMIT);
+    bool nan = (floatBitsToUint(z) & 0x7fffffffu) > 0x7f800000u;
+    float zc = nan ? -SIGMOID_Z_LIMIT : clamp(z, -SIGMOID_Z_LIMIT, SIGMOID_Z_LIMIT);
     return 1.0 / (1.0 + exp(-zc));
 }
 

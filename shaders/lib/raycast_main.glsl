@@ -127,7 +127,8 @@ vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
     return min(rgb * lit + vec3(spec), vec3(1.0));
 }
 
-// Shading gradient (per mm) from the six face neighbours' texels.
+// Shading gradient (per mm) from the six face neighbours, normalised
+// (features::ChannelNorm), so shading does not depend on the data's units.
 vec3 shading_gradient(vec4 nb[6]) {
     vec3 w = u_render.luminance.xyz;
     vec3 spacing = u_render.box_mm.xyz * u_render.texel_size.xyz;
@@ -214,7 +215,14 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     }
     vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
     if (u_render.luminance.w != 0.0) {
-        rgb = shade(rgb, shading_gradient(nb), dir, 1e-6);
+        // Normalised values (the CPU's FeatureSpec::shading_gradient): raw
+        // texels made the shading depend on the units (no shading for data
+        // ~1e-30, |g|² overflowing for data ~1e30) and NaN voxels poison it.
+        vec4 nn[6];
+        for (int j = 0; j < 6; ++j) {
+            nn[j] = normalise_texel(nb[j]);
+        }
+        rgb = shade(rgb, shading_gradient(nn), dir, 1e-6);
     }
 #else
     for (int m = 0; m < n_materials; ++m) {

@@ -107,6 +107,15 @@ pub const TRAIN_WEIGHT_LIMIT: f32 = 1.0e3;
 /// Mini-batch gradients are rescaled to at most this Euclidean norm, keeping
 /// Adam's squared-gradient average far from f32 overflow.
 pub const GRAD_NORM_LIMIT: f32 = 1.0e3;
+/// Largest weight magnitude a net may have (model files are refused beyond
+/// it). With inputs clamped to ±[`INPUT_LIMIT`] and at most [`MAX_INPUTS`] + 1
+/// terms per sum, no product or sum can then overflow (4097 · 1e6 · 1e20 ≈
+/// 4e29 < f32::MAX ≈ 3.4e38), so no Inf − Inf = NaN arises on any path; with
+/// weights near f32::MAX single products overflowed and the CPU (fused
+/// multiply-add) and the GPU (separate roundings allowed) saturated
+/// different hidden units, disagreeing by up to 0.96 in certainty. Trained
+/// nets stay below [`TRAIN_WEIGHT_LIMIT`] = 1e3.
+pub const MAX_ABS_WEIGHT: f32 = 1.0e20;
 /// Limits that keep allocation sizes sane for any (possibly hostile) model file.
 pub const MAX_INPUTS: usize = 4096;
 pub const MAX_HIDDEN: usize = 4096;
@@ -152,6 +161,8 @@ pub enum MlpError {
     },
     #[error("weight {index} is not finite")]
     NonFiniteWeight { index: usize },
+    #[error("weight {index} = {value:e} exceeds the limit ±{MAX_ABS_WEIGHT:e}")]
+    WeightTooLarge { index: usize, value: f32 },
     #[error("the training set has {found} features, the network {expected} inputs")]
     FeatureMismatch { expected: usize, found: usize },
     #[error("the training set is inconsistent: {0}")]
@@ -384,6 +395,12 @@ impl Mlp {
         theta.push(b2);
         if let Some(index) = theta.iter().position(|w| !w.is_finite()) {
             return Err(MlpError::NonFiniteWeight { index });
+        }
+        if let Some(index) = theta.iter().position(|w| w.abs() > MAX_ABS_WEIGHT) {
+            return Err(MlpError::WeightTooLarge {
+                index,
+                value: theta[index],
+            });
         }
         Ok(Mlp::assemble(n_inputs, hidden, params, theta))
     }

@@ -331,6 +331,7 @@ impl GpuClassifier {
             decode_round: volume.decode_round.into(),
             local_size: options.local_size,
             hidden: 0,
+            svm_direct: 0,
         };
 
         let model = match classifier {
@@ -339,6 +340,7 @@ impl GpuClassifier {
                 mlp_model(&self.ctx, &mut self.staging, mlp, options.weights)?
             }
             AnyClassifier::Svm(svm) => {
+                spec_consts.svm_direct = svm.model().direct_distance().into();
                 svm_model(&self.ctx, &mut self.staging, svm.model(), options.weights)?
             }
         };
@@ -768,8 +770,9 @@ struct SvmPrepared {
 }
 
 /// Same f64 → f32 preparation as the CPU fast path (`classify::svm`
-/// fast.rs: centroid in f64, s' = 2γ log2(e) (s − c), ks = −γ log2(e) |s − c|²),
-/// so both sides sum the same numbers.
+/// fast.rs: centroid in f64, s' = 2γ log2(e) (s − c), ks = −γ log2(e) |s − c|²;
+/// direct form for extreme γ: s' = s − c in f32 from the f32 centroid,
+/// ks = −γ log2(e)), so both sides sum the same numbers.
 fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
     let nf = svm.n_features();
     let n_sv = svm.n_support();
@@ -789,6 +792,7 @@ fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
     for (dst, &c) in center_f32.iter_mut().zip(&center) {
         *dst = c as f32;
     }
+    let direct = svm.direct_distance();
     let mut records = vec![0.0f32; n_sv * rec];
     for ((row, &coef), r) in svm
         .support_vectors()
@@ -800,9 +804,17 @@ fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
         for (f, (&v, &c)) in row.iter().zip(&center).enumerate() {
             let d = f64::from(v) - c;
             sq += d * d;
-            r[f] = (2.0 * gamma * log2e * d) as f32;
+            r[f] = if direct {
+                v - center_f32[f]
+            } else {
+                (2.0 * gamma * log2e * d) as f32
+            };
         }
-        r[nf] = (-gamma * log2e * sq) as f32;
+        r[nf] = if direct {
+            (-gamma * log2e) as f32
+        } else {
+            (-gamma * log2e * sq) as f32
+        };
         r[nf + 1] = coef as f32;
     }
     SvmPrepared {

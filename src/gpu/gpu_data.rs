@@ -63,7 +63,7 @@ const _: () = assert!(offset_of!(FeatureParams, norm_scale) == 96);
 const _: () = assert!(offset_of!(FeatureParams, decode) == 112);
 
 /// Specialization constants of shaders/lib/features.glsl, classify_mlp_*.comp
-/// and classify_svm.comp, in `constant_id` order (0..=9).
+/// and classify_svm*.comp, in `constant_id` order (0..=10).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
 pub struct ClassifySpecialization {
@@ -80,14 +80,17 @@ pub struct ClassifySpecialization {
     pub local_size: [u32; 3],
     /// 9 `N_HIDDEN` (MLP shaders; ignored by the SVM shader).
     pub hidden: u32,
+    /// 10 `SVM_DIRECT` (SVM shaders, shaders/lib/svm.glsl): 1 = direct
+    /// distances ‖x' − s'‖² for extreme γ (`SvmModel::direct_distance`).
+    pub svm_direct: u32,
 }
 
-const _: () = assert!(size_of::<ClassifySpecialization>() == 40);
+const _: () = assert!(size_of::<ClassifySpecialization>() == 44);
 
 impl ClassifySpecialization {
     /// The words in `constant_id` order, for
     /// [`crate::gpu::ComputePipeline::new_specialized`].
-    pub fn words(&self) -> &[u32; 10] {
+    pub fn words(&self) -> &[u32; 11] {
         bytemuck::cast_ref(self)
     }
 }
@@ -382,18 +385,22 @@ mod tests {
             );
             // ClassifySpecialization's field order is the constant_id order:
             // ids 0..=8 everywhere (5 = DECODE_ROUND defaults to 0, the others
-            // of 0..=4 to 1), 9 = N_HIDDEN (default 8) in the MLP shaders.
+            // of 0..=4 to 1), 9 = N_HIDDEN (default 8) in the MLP shaders,
+            // 10 = SVM_DIRECT (default 0) in the SVM shaders.
             let spec = r.spec_constants();
             let mut expected = vec![(0, 1), (1, 1), (2, 1), (3, 1), (4, 1), (5, 0)];
             expected.extend([(6, 1), (7, 1), (8, 1)]);
             if shader.name.contains("mlp") {
                 expected.push((9, 8));
+            } else {
+                expected.push((10, 0));
             }
             assert_eq!(spec, expected, "{}", shader.name);
         }
         assert_eq!(offset_of!(ClassifySpecialization, decode_round), 5 * 4);
         assert_eq!(offset_of!(ClassifySpecialization, local_size), 6 * 4);
         assert_eq!(offset_of!(ClassifySpecialization, hidden), 9 * 4);
+        assert_eq!(offset_of!(ClassifySpecialization, svm_direct), 10 * 4);
     }
 
     #[test]

@@ -53,7 +53,7 @@ use super::{
 };
 use crate::classify::model::AnyClassifier;
 use crate::classify::Classifier;
-use crate::features::{FeatureError, FeatureSpec, LUMINANCE};
+use crate::features::{ChannelNorm, FeatureError, FeatureSpec, LUMINANCE};
 use crate::volume::Volume;
 
 /// Materials composited in one pass (bindings / uniform slots in the shader).
@@ -527,7 +527,18 @@ pub struct NormalsParams {
     pub half_inv_spacing: [f32; 4],
     /// `vec4 luminance`: xyz channel weights.
     pub luminance: [f32; 4],
+    /// `vec4 norm_offset`: per channel, [`ChannelNorm`] of the volume's own
+    /// statistics (the gradient is taken of normalised values).
+    pub norm_offset: [f32; 4],
+    /// `vec4 norm_scale`: per channel (1 for unused channels).
+    pub norm_scale: [f32; 4],
+    /// `vec4 decode`: x raw scale, y raw offset, z 1 = round(texel × scale).
+    pub decode: [f32; 4],
 }
+
+const _: () = assert!(std::mem::size_of::<NormalsParams>() == 96);
+const _: () = assert!(std::mem::offset_of!(NormalsParams, norm_offset) == 48);
+const _: () = assert!(std::mem::offset_of!(NormalsParams, decode) == 80);
 
 /// The volume as the renderer samples it.
 #[derive(Debug)]
@@ -535,6 +546,10 @@ struct RenderVolume {
     texture: GpuVolumeImage,
     /// PRE shading normals (RGBA8, 0.5 + 0.5 n), built on first use.
     normals: Option<Image3d>,
+    /// Per-channel normalisation of the volume's own statistics, for the
+    /// normals (offset, scale; unused channels 0, 1).
+    norm_offset: [f32; 4],
+    norm_scale: [f32; 4],
 }
 
 impl RenderVolume {
@@ -1029,6 +1044,14 @@ impl RayCaster {
             dims: [dims[0] as i32, dims[1] as i32, dims[2] as i32, 0],
             half_inv_spacing: [sx, sy, sz, 0.0],
             luminance: [luminance[0], luminance[1], luminance[2], 0.0],
+            norm_offset: volume.norm_offset,
+            norm_scale: volume.norm_scale,
+            decode: [
+                volume.texture.decode_scale,
+                volume.texture.decode_offset,
+                f32::from(u8::from(volume.texture.decode_round)),
+                0.0,
+            ],
         };
         self.ctx.submit_one_shot("raycast normals", |cmd| {
             normals.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
@@ -1053,9 +1076,17 @@ impl RayCaster {
         self.check_linear(texels.format)?;
         self.volume = None;
         let (texture, _) = texels.upload(&self.ctx, &mut self.staging, "raycast volume")?;
+        let (mut norm_offset, mut norm_scale) = ([0.0f32; 4], [1.0f32; 4]);
+        for (c, stats) in volume.all_stats().iter().enumerate().take(4) {
+            let n = ChannelNorm::from_stats(stats);
+            norm_offset[c] = n.offset;
+            norm_scale[c] = n.scale;
+        }
         self.volume = Some(RenderVolume {
             texture,
             normals: None,
+            norm_offset,
+            norm_scale,
         });
         Ok(start.elapsed().as_secs_f64())
     }
@@ -1438,6 +1469,7 @@ impl RayCaster {
             decode_round: 0,
             local_size: [1; 3],
             hidden: hidden.unwrap_or(1) as u32,
+            svm_direct: 0,
         };
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
         let pipeline = RayPipeline::new(
