@@ -1227,7 +1227,8 @@ fn gpu_pre_matches_cpu_on_extreme_volumes() {
 /// certainty vs POST, for [`gentle_mlp`] on every extreme volume.
 /// * PRE-GPU vs PRE-CPU, shaded: the certainties differ by ≤ TOL_R16, the
 ///   ramp (width 0.88) turns that into ≤ 4e-5 opacity: max 2/255 per pixel
-///   (RGBA8 rounding of both frames; measured ≤ 1/255).
+///   (RGBA8 rounding of both frames; measured ≤ 1/255). The same bound for
+///   the CPU certainty rounded to f16 (≤ 2.4e-4, so ≤ 1e-4 opacity).
 /// * POST vs PRE, unshaded (shading differs by construction: PRE's
 ///   per-voxel normal texture vs POST's gradient at the sample): POST
 ///   classifies interpolated features, PRE interpolates certainties; for a
@@ -1255,21 +1256,31 @@ fn pre_and_post_renders_agree_on_extreme_volumes() {
         let reference = gpu.pre_of(&cpu, &shaded);
         let pre = gpu.pre_gpu(&model, &spec, &shaded);
         let d = pre.diff(&reference, 2.0 / 255.0).expect("diff");
+        // What an f16 certainty store would change in the image.
+        let f16: Vec<f32> = cpu.iter().map(|&c| round_to_f16(c)).collect();
+        let d16 = gpu
+            .pre_of(&f16, &shaded)
+            .diff(&reference, 2.0 / 255.0)
+            .expect("diff");
         let unshaded = settings(false);
         let post = gpu.post(&model, &spec, &unshaded);
         let reference_u = gpu.pre_of(&cpu, &unshaded);
         let dp = post.diff(&reference_u, 8.0 / 255.0).expect("diff");
         println!(
-            "{name}: coverage {}, PRE-GPU vs PRE-CPU max {:.4}; POST vs PRE mean {:.4} max {:.4} over {} of {}",
+            "{name}: coverage {}, PRE-GPU vs PRE-CPU max {:.4}, PRE f16 vs f32 max {:.4}; POST vs PRE mean {:.4} max {:.4} over {} of {}",
             reference.coverage(),
             d.max,
+            d16.max,
             dp.mean,
             dp.max,
             dp.pixels_over,
             post.width * post.height
         );
-        if d.max > 2.0 / 255.0 {
-            failures.push(format!("{name}: PRE GPU vs CPU max {}", d.max));
+        if d.max > 2.0 / 255.0 || d16.max > 2.0 / 255.0 {
+            failures.push(format!(
+                "{name}: PRE GPU vs CPU max {}, f16 {}",
+                d.max, d16.max
+            ));
         }
         let (mean_tol, over_pct) = if name == "NaN/Inf" {
             (8.0, 25)

@@ -449,6 +449,26 @@ mod tests {
         assert!(exp2_nonpos(f32::NAN).is_nan());
     }
 
+    /// The direct form is for extreme γ only: the default γ (`scale`, ~1 for
+    /// normalised features) keeps the faster expanded form.
+    #[test]
+    fn direct_distance_only_for_extreme_gamma() {
+        // 11 normalised features, support vectors up to ‖s − c‖² ≈ 3.
+        assert!(!use_direct_distance(1.0, 3.0));
+        assert!(!use_direct_distance(1e3, 3.0));
+        assert!(use_direct_distance(1e4, 3.0));
+        assert!(use_direct_distance(1e9, 3.0));
+        // Exactly K = 1 at a support vector in the direct form (and 0 at
+        // the other one, 1.7 apart), so the decision is exactly its αy.
+        let sv = [0.3f32, -0.2, 1.1, -0.4, 0.9, 0.0];
+        let fd = FastDecision::new(3, &sv, &[1.0, -1.0], 1e9, 0.0);
+        assert!(fd.direct());
+        let mut out = [0.0f32; 2];
+        // Feature-major: x = (0.3, -0.2, 1.1) and (-0.4, 0.9, 0.0).
+        fd.run(&[0.3, -0.4, -0.2, 0.9, 1.1, 0.0], 2, &mut out, None);
+        assert_eq!(out, [1.0, -1.0]);
+    }
+
     #[test]
     fn certainty_sign_and_saturation() {
         for &f in &[1e-30f32, 1e-8, 0.3, 50.0, 1e30, f32::INFINITY] {
