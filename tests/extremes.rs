@@ -915,7 +915,8 @@ fn load(json: &serde_json::Value) -> Result<ModelFile, volpaint::classify::model
 /// weights up to the limit load and give finite certainties (the GPU check
 /// is in `gpu_paths_agree_on_extreme_models`). SVM models: γ, bias, Platt
 /// slope and coefficients must be finite and at most 1e30 in magnitude
-/// (svm::MAX_MAGNITUDE: the f32 paths multiply them by O(100) factors).
+/// (svm::MAX_MAGNITUDE: the f32 paths multiply them by O(100) factors),
+/// support-vector components at most 1e6 (svm::MAX_SUPPORT_VALUE).
 #[test]
 fn model_files_with_extreme_numbers() {
     use serde_json::{json, Value};
@@ -968,6 +969,7 @@ fn model_files_with_extreme_numbers() {
         ("platt_slope", json!(1e300)),
         ("dual_coef/0", json!(1e300)),
         ("support_vectors/0", json!(1e39)),
+        ("support_vectors/0", json!(-2e6)),
     ] {
         let e = try_load(&json, &format!("{m}/{field}"), bad.clone())
             .err()

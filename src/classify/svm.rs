@@ -50,8 +50,8 @@ use fast::{FastDecision, HALF_DOWN, HALF_UP};
 /// Platt slope of constant models: certainty saturates to exactly 0 or 1.
 const CONSTANT_SLOPE: f64 = 1e3;
 
-/// Largest magnitude accepted for γ, C, the bias, the coefficients and the
-/// Platt slope (parameters and model files). The fast paths hold them in f32
+/// Largest magnitude a model (trained or loaded) may have for γ, the bias,
+/// the coefficients and the Platt slope. The fast paths hold them in f32
 /// (max 3.4e38) and multiply them by O(1…100) factors (−γ log2 e ‖x − s‖²,
 /// s·f·log2 e, Σ αᵢyᵢ over thousands of vectors); 1e30 leaves eight orders
 /// of magnitude of headroom, so no product overflows to ±Inf and
@@ -62,6 +62,11 @@ pub const MAX_MAGNITUDE: f64 = 1e30;
 /// samples within [`MAX_MAGNITUDE`] (and so loadable). `Gamma::Scale` is
 /// capped at the same value.
 pub const MAX_PARAM: f64 = 1e20;
+/// Largest support-vector component accepted in a model file. Support
+/// vectors are training features (normalised to [−0.5, 1.5], positions
+/// O(1)); beyond 1e6 (the MLP's input clamp) ‖x − c‖² in the expanded form
+/// could overflow f32 and give −Inf + Inf = NaN in the exponent.
+pub const MAX_SUPPORT_VALUE: f32 = 1e6;
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum SvmError {
@@ -292,6 +297,14 @@ impl TryFrom<SvmModelData> for SvmModel {
             || d.support_vectors.iter().any(|v| !v.is_finite())
         {
             return bad("non-finite bias, coefficient or support vector".into());
+        }
+        if d.support_vectors
+            .iter()
+            .any(|v| v.abs() > MAX_SUPPORT_VALUE)
+        {
+            return bad(format!(
+                "a support-vector component exceeds {MAX_SUPPORT_VALUE:e} in magnitude"
+            ));
         }
         let too_large = |v: f64| v.abs() > MAX_MAGNITUDE;
         if too_large(d.gamma)
