@@ -11,10 +11,11 @@
 //!
 //! Both map certainty through each material's ramp (opacity =
 //! clamp((c − lo)/(hi − lo)) × max_opacity), shade with Blinn-Phong and a
-//! head light (gradient by central differences of the data, luminance for
-//! RGB: POST at the sample from its six neighbour fetches, PRE from a
-//! per-voxel normal texture built once per volume, one fetch instead of
-//! six), and composite front to back with opacity correction
+//! head light (gradient by central differences of the normalised data —
+//! `ChannelNorm`, as the CPU's `FeatureSpec::shading_gradient`, so shading
+//! does not depend on the data's units — luminance for RGB: POST at the
+//! sample from its six neighbour fetches, PRE from a per-voxel normal
+//! texture built once per volume, one fetch instead of six), and composite front to back with opacity correction
 //! α' = 1 − (1 − α)^(Δ/Δ_ref) (Δ_ref = one voxel of the smallest spacing),
 //! stopping once α > 0.99. Cutting planes clip the ray interval exactly.
 //! PRE can skip empty bricks ([`Occupancy`]) without changing the image.
