@@ -1418,5 +1418,19 @@ fn gpu_paths_agree_on_extreme_models() {
         "the support vectors themselves must classify as paint"
     );
     assert!(d <= TOL_R32F, "svm γ 1e9: GPU off by {d}");
+    // The single-dispatch storage-buffer variant has its own loop.
+    let options = GpuClassifyOptions {
+        format: CertaintyFormat::R32Float,
+        weights: WeightSource::Storage,
+        ..GpuClassifyOptions::default()
+    };
+    let out = gpu
+        .classifier
+        .classify(&model, &spec, &options)
+        .expect("storage");
+    assert_eq!(out.path, volpaint::gpu::ShaderPath::SvmStorage);
+    let d = max_abs_diff(&out.values, &cpu);
+    println!("svm γ 1e9 (storage): GPU vs CPU {d:.2e}");
+    assert!(d <= TOL_R32F, "svm γ 1e9 storage: GPU off by {d}");
     gpu.finish();
 }
