@@ -2,8 +2,9 @@
 //! features → training → CPU classification → GPU-PRE (compute pass) →
 //! GPU-POST (ray caster), on inputs and learner settings at the edges of
 //! their ranges. Every check states its tolerance and why; the defined
-//! behaviours are summarised in docs/extremes.md. Volumes are tiny (≤ 24³)
-//! so the whole file runs in well under a minute on 2 cores with lavapipe.
+//! behaviours are summarised in docs/extremes.md. Volumes are tiny (≤ 40×4×12
+//! or 20×18×12; 48³ only for the 100 k-sample test), so the whole file runs
+//! in ~6–12 s on 2 shared cores with lavapipe.
 //!
 //! Defined behaviours checked here:
 //! * certainty is always finite and in [0, 1], whatever the voxels, weights
