@@ -21,6 +21,7 @@
 //!   original within f32 rounding.
 mod gpu_support;
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use volpaint::classify::apply::classify_volume;
@@ -30,6 +31,10 @@ use volpaint::classify::svm::{Gamma, Svm, SvmModel, SvmParams};
 use volpaint::classify::train::{train_material, LearnerChoice, TrainError};
 use volpaint::classify::{Classifier, TrainingSet};
 use volpaint::features::{ChannelNorm, FeatureSpec, Inputs, NORM_MAX, NORM_MIN};
+use volpaint::gpu::{
+    CertaintyFormat, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
+    RayCaster, RenderSettings, WeightSource,
+};
 use volpaint::paint::{gather_samples, LabelVolume, LABEL_OUT};
 use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
 
@@ -484,9 +489,15 @@ fn one_voxel_and_column_volumes() {
                     assert_eq!(row[8 + a], 0.0, "{dims:?} voxel {i}: position {a}");
                     assert_eq!(row[2 + 2 * a], row[0], "{dims:?}: -neighbour {a} is itself");
                     assert_eq!(row[3 + 2 * a], row[0], "{dims:?}: +neighbour {a} is itself");
+                } else {
+                    // index · (1 / (n − 1)) in f32 vs the exact ratio: 1 ulp.
+                    let want = p[a] as f32 / (dims[a] - 1) as f32;
+                    assert!((row[8 + a] - want).abs() <= 1e-6, "{dims:?} voxel {i}");
                 }
             }
-            let _ = p;
+            if dims == [1, 1, 1] {
+                assert_eq!(row[1], 0.0, "gradient of a single voxel");
+            }
         }
         let model = smooth_mlp();
         let c = classify_volume(model.as_classifier(), &spec, &vol, false).expect("classify");
@@ -983,13 +994,6 @@ fn model_files_with_extreme_numbers() {
 // Paths agree: CPU vs GPU-PRE (compute pass) vs GPU-POST (ray caster), on
 // lavapipe with validation on (any message fails the test).
 // ---------------------------------------------------------------------------
-
-use std::sync::Arc;
-
-use volpaint::gpu::{
-    CertaintyFormat, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
-    RayCaster, RenderSettings, WeightSource,
-};
 
 /// GPU vs CPU certainty, R32F: 1e-4 (as tests/gpu_classify.rs: same f32
 /// features on both sides, the shader's exp/exp2 allow ~3 ulp against the
