@@ -4,6 +4,9 @@
 
 use std::time::Instant;
 
+pub mod plot;
+pub mod sweep;
+
 use serde::Serialize;
 
 use crate::classify::apply::classify_volume;
@@ -38,6 +41,8 @@ pub enum BenchError {
     Train(#[from] TrainError),
     #[error(transparent)]
     Features(#[from] FeatureError),
+    #[error(transparent)]
+    Prune(#[from] crate::classify::prune::PruneError),
     #[error("bench: {0}")]
     Other(String),
 }

@@ -10,6 +10,8 @@ pub mod fastmath;
 pub mod metrics;
 pub mod mlp;
 pub mod model;
+pub mod prune;
+pub mod region;
 pub mod svm;
 pub mod train;
 

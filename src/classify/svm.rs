@@ -303,6 +303,26 @@ impl SvmModel {
         })
     }
 
+    /// A model from its parts (αᵢyᵢ per row-major support vector), validated
+    /// like a loaded model file: for reduced models built outside SMO.
+    pub fn from_parts(
+        n_features: usize,
+        gamma: f64,
+        support_vectors: Vec<f32>,
+        dual_coef: Vec<f64>,
+        bias: f64,
+        platt_slope: f64,
+    ) -> Result<SvmModel, SvmError> {
+        SvmModel::try_from(SvmModelData {
+            n_features,
+            gamma,
+            support_vectors,
+            dual_coef,
+            bias,
+            platt_slope,
+        })
+    }
+
     /// Trains on `set` until SMO's stopping rule.
     pub fn fit(set: &TrainingSet, params: &SvmParams) -> Result<(SvmModel, FitInfo), SvmError> {
         SvmModel::fit_warm(set, params, None, None)

@@ -5,6 +5,7 @@ pub(crate) mod classify_cmd;
 mod demo;
 mod info;
 mod phantom_cmd;
+mod prune_cmd;
 mod render_cmd;
 pub(crate) mod train_cmd;
 
@@ -47,6 +48,8 @@ pub enum Command {
     Compare(render_cmd::CompareArgs),
     /// Measure training and classification time and accuracy of each learner.
     Bench(bench_cmd::BenchArgs),
+    /// Suggest the smallest input set / network / SV count within an accuracy tolerance.
+    Prune(prune_cmd::PruneArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -59,6 +62,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render_cmd::run_render(a),
         Command::Compare(a) => render_cmd::run_compare(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::Prune(a) => prune_cmd::run(a),
     }
 }
 

@@ -17,6 +17,7 @@ pub mod classify;
 pub mod context;
 pub mod gpu_data;
 pub mod memory;
+pub mod path_choice;
 pub mod pipeline;
 pub mod shaders;
 mod volume_texture;
