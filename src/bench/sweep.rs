@@ -87,7 +87,7 @@ impl SweepGrid {
             svm: vec![(0.1, 1.0), (1.0, 0.3), (1.0, 1.0), (1.0, 3.0), (10.0, 1.0)],
             sv_fractions: vec![0.5, 0.25, 0.1],
             curve_samples: vec![16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192],
-            gpu_hidden: vec![2, 8, 32],
+            gpu_hidden: vec![2, 8],
             steps_voxels: vec![0.5, 1.0],
             frame_px: 256,
         }
@@ -185,6 +185,14 @@ pub struct RegionGain {
     pub max_abs_diff: f32,
 }
 
+/// Dice vs truth before and after a pruning suggestion.
+#[derive(Debug, Clone, Serialize)]
+pub struct TruthCheck {
+    pub what: String,
+    pub dice_before: f64,
+    pub dice_after: f64,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct SweepReport {
     pub machine: String,
@@ -201,6 +209,8 @@ pub struct SweepReport {
     pub smallest_hidden: Option<prune::SizeSuggestion>,
     pub sv_prune: Option<prune::SvPruneResult>,
     pub region: Option<RegionGain>,
+    /// With truth: Dice before and after each suggestion.
+    pub truth_check: Vec<TruthCheck>,
     /// (scene, choice) for a still view and for training in progress.
     pub auto_path: Vec<(String, PathChoice)>,
     pub total_s: f64,
@@ -446,14 +456,14 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
         let n = svm.model().n_support();
         for &f in &grid.sv_fractions {
             let keep = ((n as f64 * f).round() as usize).max(1);
-            let reduced = prune::keep_largest_alphas(svm.model(), keep, &svm_set)
+            let reduced = prune::reduced_svm(svm.model(), keep, &svm_set)
                 .map_err(crate::classify::prune::PruneError::from)?;
             let classifier = AnyClassifier::Svm(
                 Svm::from_model(reduced, svm.params().clone())
                     .map_err(crate::classify::prune::PruneError::from)?,
             );
             let mut row = ctx.measure(&classifier, &full_spec, svm_set.len(), None)?;
-            row.name = format!("SVM {keep} of {n} SVs (largest |α|)");
+            row.name = format!("SVM {keep} of {n} SVs (reduced set)");
             rows.push(row);
         }
     }
@@ -503,19 +513,52 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
         &grid.hidden,
         &prune_opts,
     )?);
-    let sv_prune = match &default_svm {
-        Some(svm) => {
-            // Held-out paint: the SVM was trained on `svm_items`.
-            let held: Vec<(usize, bool)> = ctx.split.held_out.clone();
-            let eval = training_set(&full_spec, volume, &held)?;
-            Some(prune::prune_support_vectors(
-                svm.model(),
-                &eval,
-                options.tolerance,
-            )?)
-        }
-        None => None,
+    // SV pruning: the default SVM, reduced while its classification of the
+    // whole scene (a voxel sample) stays within the tolerance of its own.
+    let sv_train = training_set(
+        &full_spec,
+        volume,
+        &balanced_subsample(&ctx.split.train, svm_cap),
+    )?;
+    let (svm, _) = fit(&LearnerChoice::Svm(SvmParams::default()), &sv_train)?;
+    let sv_prune = match &svm {
+        AnyClassifier::Svm(svm) => Some(prune::prune_support_vectors(
+            svm.model(),
+            &prune::voxel_sample(&full_spec, volume, 4000, 1)?,
+            &prune::voxel_sample(&full_spec, volume, 20_000, 2)?,
+            options.tolerance,
+        )?),
+        AnyClassifier::Mlp(_) => None,
     };
+    // With truth: what the suggestions do to Dice (trained on all paint).
+    let mut truth_check = Vec::new();
+    if let Scorer::Truth(_) = ctx.scorer {
+        let mlp = LearnerChoice::Mlp(mlp_default.clone());
+        let svm_l = LearnerChoice::Svm(SvmParams::default());
+        for (name, learner, s, items) in [
+            ("MLP inputs", &mlp, &prune_mlp, &all_items),
+            ("SVM inputs", &svm_l, &prune_svm, &svm_items),
+        ] {
+            if let Some(s) = s {
+                let (full, ..) = ctx.cpu_row(learner, s.baseline_inputs, items)?;
+                let (sugg, ..) = ctx.cpu_row(learner, s.inputs, items)?;
+                truth_check.push(TruthCheck {
+                    what: format!("{name}: {} -> {}", full.inputs, sugg.inputs),
+                    dice_before: full.accuracy,
+                    dice_after: sugg.accuracy,
+                });
+            }
+        }
+        if let (Some(p), AnyClassifier::Svm(full)) = (&sv_prune, &svm) {
+            let reduced = Svm::from_model(p.model.clone(), SvmParams::default())
+                .map_err(crate::classify::prune::PruneError::from)?;
+            truth_check.push(TruthCheck {
+                what: format!("SVM support vectors: {} -> {}", p.original, p.kept),
+                dice_before: ctx.score(full, &full_spec, None)?,
+                dice_after: ctx.score(&reduced, &full_spec, None)?,
+            });
+        }
+    }
 
     ctx.log("brick-restricted classification");
     let region = mlps
@@ -544,6 +587,7 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
         smallest_hidden,
         sv_prune,
         region,
+        truth_check,
         auto_path,
         total_s: start.elapsed().as_secs_f64(),
     })
@@ -645,13 +689,13 @@ fn region_gain(
     let volume = ctx.input.volume;
     let dims = volume.dims();
     let grid = BrickGrid::new(dims, 16);
-    let (whole_volume_s, reference) = best_of(ctx.repeats, || {
-        classify_volume(classifier, spec, volume, false)
-    });
+    let repeats = ctx.repeats.max(5);
+    let (whole_volume_s, reference) =
+        best_of(repeats, || classify_volume(classifier, spec, volume, false));
     let reference = reference?;
     let mut out = vec![0.0f32; volume.voxel_count()];
     let all = vec![true; grid.len()];
-    let (all_bricks_s, r) = best_of(ctx.repeats, || {
+    let (all_bricks_s, r) = best_of(repeats, || {
         classify_bricks(classifier, spec, volume, &grid, &all, &mut out)
     });
     r?;
@@ -664,7 +708,7 @@ fn region_gain(
     let centre_mm = 0.5 * dims[0] as f32 * spacing[0];
     let plane = CuttingPlane::axis(0, centre_mm, true);
     let kept = grid.kept_by_planes(spacing, &[plane]);
-    let (plane_s, r) = best_of(ctx.repeats, || {
+    let (plane_s, r) = best_of(repeats, || {
         classify_bricks(classifier, spec, volume, &grid, &kept, &mut out)
     });
     r?;
@@ -679,7 +723,7 @@ fn region_gain(
         }
     }
     let touched = grid.touched_by(&changed);
-    let (edit_s, r) = best_of(ctx.repeats, || {
+    let (edit_s, r) = best_of(repeats, || {
         classify_bricks(classifier, spec, volume, &grid, &touched, &mut out)
     });
     r?;
@@ -771,43 +815,56 @@ fn gpu_rows(
             .classify(c, s, &GpuClassifyOptions::default())
             .map_err(gpu_err)?;
     }
+    // lavapipe frames and dispatches are slow: at most two repeats on the GPU.
+    let repeats = ctx.repeats.clamp(1, 2);
     for (classifier, spec) in models {
         let base = ctx.measure(classifier, spec, 0, None)?;
         let is_mlp = matches!(classifier, AnyClassifier::Mlp(_));
-        for &step in &grid.steps_voxels {
-            let settings = RenderSettings {
-                width: grid.frame_px,
-                height: grid.frame_px,
-                step_voxels: step,
-                ..RenderSettings::default()
+        let settings_at = |step: f32| RenderSettings {
+            width: grid.frame_px,
+            height: grid.frame_px,
+            step_voxels: step,
+            ..RenderSettings::default()
+        };
+        // The R16 PRE frame per step, for the R32F and POST differences.
+        let mut pre_r16: Vec<Option<Frame>> = vec![None; grid.steps_voxels.len()];
+        let mut pre_pass_r16_s = 0.0;
+        let mut pre_frame_first_step_s = 0.0;
+        // Certainty storage changes the classification pass, not the rays:
+        // classify once per format, render at every step.
+        // The SVM's GPU pass is the slow one on lavapipe: R16 only.
+        let formats: &[CertaintyFormat] = if is_mlp {
+            &[CertaintyFormat::R16Unorm, CertaintyFormat::R32Float]
+        } else {
+            &[CertaintyFormat::R16Unorm]
+        };
+        for &format in formats {
+            let opts = GpuClassifyOptions {
+                format,
+                ..GpuClassifyOptions::default()
             };
-            let mut pre_r16: Option<Frame> = None;
-            let mut pre_r16_cost = (0.0, 0.0);
-            for format in [CertaintyFormat::R16Unorm, CertaintyFormat::R32Float] {
-                // R32F only at the first step: it changes storage, not rays.
-                if format == CertaintyFormat::R32Float && step != grid.steps_voxels[0] {
+            let (classify_s, out) =
+                best_of(repeats, || classifier_gpu.classify(classifier, spec, &opts));
+            let out = out.map_err(gpu_err)?;
+            let accuracy = ctx.score(classifier.as_classifier(), spec, Some(&out.values))?;
+            let start = Instant::now();
+            let mut image = classifier_gpu
+                .classify_to_image(classifier, spec, &opts)
+                .map_err(gpu_err)?
+                .image;
+            let mut images = [&mut image];
+            let occupancy = caster.build_occupancy(&mut images).map_err(gpu_err)?;
+            let pre_pass_s = start.elapsed().as_secs_f64();
+            let bricks: usize = occupancy.bricks().iter().map(|&b| b as usize).product();
+            for (k, &step) in grid.steps_voxels.iter().enumerate() {
+                // R32F at the first step only: storage, not step, is its point.
+                if format == CertaintyFormat::R32Float && k > 0 {
                     continue;
                 }
-                let opts = GpuClassifyOptions {
-                    format,
-                    ..GpuClassifyOptions::default()
-                };
-                let (classify_s, out) = best_of(ctx.repeats, || {
-                    classifier_gpu.classify(classifier, spec, &opts)
-                });
-                let out = out.map_err(gpu_err)?;
-                let accuracy = ctx.score(classifier.as_classifier(), spec, Some(&out.values))?;
-                let start = Instant::now();
-                let mut image = classifier_gpu
-                    .classify_to_image(classifier, spec, &opts)
-                    .map_err(gpu_err)?
-                    .image;
-                let mut images = [&mut image];
-                let occupancy = caster.build_occupancy(&mut images).map_err(gpu_err)?;
-                let pre_pass_s = start.elapsed().as_secs_f64();
+                let settings = settings_at(step);
                 let mut frame_s = f64::INFINITY;
                 let mut frame = None;
-                for _ in 0..ctx.repeats.max(1) {
+                for _ in 0..repeats {
                     let f = caster
                         .render_pre(&mut images, Some(&occupancy), &[material], &settings)
                         .map_err(gpu_err)?;
@@ -815,12 +872,11 @@ fn gpu_rows(
                     frame = Some(f);
                 }
                 let frame = frame.ok_or_else(|| BenchError::Other("no frame".into()))?;
-                let bricks: usize = occupancy.bricks().iter().map(|&b| b as usize).product();
                 let gpu_bytes = caster.volume_bytes()
                     + caster.normals_bytes()
                     + images[0].byte_len()
                     + 4 * bricks;
-                let diff = match &pre_r16 {
+                let diff = match &pre_r16[k] {
                     Some(r16) => Some(frame.diff(r16, 8.0 / 255.0).map_err(gpu_err)?),
                     None => None,
                 };
@@ -840,16 +896,22 @@ fn gpu_rows(
                     ..base.clone()
                 });
                 if format == CertaintyFormat::R16Unorm {
-                    pre_r16 = Some(frame);
-                    pre_r16_cost = (pre_pass_s, frame_s);
+                    if k == 0 {
+                        pre_pass_r16_s = pre_pass_s;
+                        pre_frame_first_step_s = frame_s;
+                    }
+                    pre_r16[k] = Some(frame);
                 }
             }
-            if !is_mlp {
-                continue;
-            }
+        }
+        if !is_mlp {
+            continue;
+        }
+        for (k, &step) in grid.steps_voxels.iter().enumerate() {
+            let settings = settings_at(step);
             let mut frame_s = f64::INFINITY;
             let mut frame = None;
-            for _ in 0..ctx.repeats.max(1) {
+            for _ in 0..repeats {
                 let f = caster
                     .render_post(
                         &[classifier],
@@ -863,7 +925,7 @@ fn gpu_rows(
                 frame = Some(f);
             }
             let frame = frame.ok_or_else(|| BenchError::Other("no frame".into()))?;
-            let diff = match &pre_r16 {
+            let diff = match &pre_r16[k] {
                 Some(pre) => Some(frame.diff(pre, 8.0 / 255.0).map_err(gpu_err)?),
                 None => None,
             };
@@ -887,14 +949,14 @@ fn gpu_rows(
                 pre_post_diff_max: diff.as_ref().map(|d| d.max),
                 ..base.clone()
             });
-            // Auto PRE/POST costs from the paper's net (hidden 8) at the first step.
-            if step == grid.steps_voxels[0]
+            // Auto PRE/POST costs from the paper's net (hidden 8), first step.
+            if k == 0
                 && (costs.is_none()
                     || matches!(classifier, AnyClassifier::Mlp(m) if m.hidden() == 8))
             {
                 costs = Some(PathCosts {
-                    pre_classify_s: pre_r16_cost.0,
-                    pre_frame_s: pre_r16_cost.1,
+                    pre_classify_s: pre_pass_r16_s,
+                    pre_frame_s: pre_frame_first_step_s,
                     post_frame_s: Some(frame_s),
                     weights_change_every_s: None,
                     frame_every_s: None,
@@ -1121,8 +1183,16 @@ pub fn format_report(r: &SweepReport) -> String {
     }
     if let Some(p) = &r.sv_prune {
         s.push_str(&format!(
-            "fewest SVs within {:.4} on held-out paint: {} of {} ({:.4} vs {:.4})\n",
-            p.tolerance, p.kept, p.original, p.accuracy, p.baseline_accuracy
+            "fewest SVs (reduced set) agreeing with the full SVM to Dice ≥ {:.4} on 20 000 random voxels: {} of {} ({:.4}); tried {}\n",
+            1.0 - p.tolerance,
+            p.kept,
+            p.original,
+            p.agreement,
+            p.candidates
+                .iter()
+                .map(|c| format!("{}: {:.4}", c.kept, c.agreement))
+                .collect::<Vec<_>>()
+                .join(", ")
         ));
     }
     if let Some(g) = &r.region {
@@ -1138,6 +1208,12 @@ pub fn format_report(r: &SweepReport) -> String {
             g.edit_s,
             g.whole_volume_s / g.edit_s,
             g.max_abs_diff
+        ));
+    }
+    for t in &r.truth_check {
+        s.push_str(&format!(
+            "Dice vs truth, {}: {:.4} -> {:.4}\n",
+            t.what, t.dice_before, t.dice_after
         ));
     }
     for (scene, c) in &r.auto_path {

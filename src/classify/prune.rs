@@ -136,8 +136,12 @@ pub fn describe_inputs(inputs: &Inputs) -> String {
     }
 }
 
+/// Edge in voxels of the blocks [`PaintSplit`] assigns to one side.
+pub const SPLIT_BLOCK: usize = 8;
+
 /// Painted voxels (index, is "in") split into a training and a held-out
-/// part, stratified per class and seeded.
+/// part by seeded 8³-voxel blocks (per voxel when the paint covers too few
+/// blocks to give both classes on both sides).
 #[derive(Debug, Clone, Default)]
 pub struct PaintSplit {
     pub train: Vec<(usize, bool)>,
@@ -146,7 +150,7 @@ pub struct PaintSplit {
 
 impl PaintSplit {
     /// At most `max_samples` of `material`'s paint (balanced subsample as in
-    /// training), `held_out_fraction` of each class held out.
+    /// training), about `held_out_fraction` of the painted blocks held out.
     pub fn new(
         labels: &LabelVolume,
         material: u8,
@@ -169,17 +173,47 @@ impl PaintSplit {
                 n_out: idx.outside.len(),
             });
         }
-        let mut rng = Pcg64Mcg::seed_from_u64(seed);
+        // Whole 8³-voxel blocks go to one side: neighbouring voxels of one
+        // stroke are nearly identical, and splitting them voxel by voxel
+        // would score interpolation along the strokes, not generalisation.
+        let [nx, ny, _] = labels.dims();
+        let block_of = |i: usize| {
+            let (x, y, z) = (i % nx, (i / nx) % ny, i / (nx * ny));
+            let key = ((z / SPLIT_BLOCK) as u64) << 42
+                ^ ((y / SPLIT_BLOCK) as u64) << 21
+                ^ (x / SPLIT_BLOCK) as u64;
+            // SplitMix64 of the block key: uniform in [0, 1).
+            let mut h = key ^ seed;
+            h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            h ^= h >> 31;
+            (h >> 11) as f64 / (1u64 << 53) as f64
+        };
         let mut split = PaintSplit::default();
-        for (class, mut items) in [(true, idx.inside), (false, idx.outside)] {
-            items.shuffle(&mut rng);
-            // At least one voxel of each class on each side.
-            let k = ((items.len() as f64 * held_out_fraction).round() as usize)
-                .clamp(1, items.len() - 1);
-            split
-                .held_out
-                .extend(items[..k].iter().map(|&i| (i, class)));
-            split.train.extend(items[k..].iter().map(|&i| (i, class)));
+        for (class, items) in [(true, &idx.inside), (false, &idx.outside)] {
+            for &i in items {
+                if block_of(i) < held_out_fraction {
+                    split.held_out.push((i, class));
+                } else {
+                    split.train.push((i, class));
+                }
+            }
+        }
+        let both = |v: &[(usize, bool)]| v.iter().any(|p| p.1) && v.iter().any(|p| !p.1);
+        if !(both(&split.train) && both(&split.held_out)) {
+            // Paint in too few blocks: fall back to a per-voxel split.
+            split = PaintSplit::default();
+            let mut rng = Pcg64Mcg::seed_from_u64(seed);
+            for (class, mut items) in [(true, idx.inside), (false, idx.outside)] {
+                items.shuffle(&mut rng);
+                // At least one voxel of each class on each side.
+                let k = ((items.len() as f64 * held_out_fraction).round() as usize)
+                    .clamp(1, items.len() - 1);
+                split
+                    .held_out
+                    .extend(items[..k].iter().map(|&i| (i, class)));
+                split.train.extend(items[k..].iter().map(|&i| (i, class)));
+            }
         }
         split.train.sort_unstable();
         split.held_out.sort_unstable();
@@ -654,15 +688,20 @@ pub fn smallest_hidden(
     })
 }
 
-/// `model` keeping only the `keep` support vectors with the largest |αᵢyᵢ|
-/// (a discarded SV with small α moves the decision by at most |α|), with the
-/// bias re-centred so that the mean decision over `centre_on` rows is
-/// unchanged (the dropped terms' average contribution; pass an empty set
-/// to keep the bias).
-pub fn keep_largest_alphas(
+/// A reduced-set SVM: the `keep` support vectors of `model` with the
+/// largest |αᵢyᵢ|, with coefficients and bias refitted by least squares so
+/// that its decision matches the full model's on the rows of `fit_on`
+/// (Schölkopf's reduced-set method with the expansion vectors fixed to a
+/// subset of the SVs). Simply dropping SVs moves the decision by the dropped
+/// terms, which is large when many αᵢ sit at the bound C; the refit puts
+/// their weight on the kept ones. Targets are clipped to ±2 (well past
+/// certainty 0.5 for the Platt slopes SMO gives), so rows far from the
+/// boundary do not dominate the fit. With an empty `fit_on` the kept
+/// coefficients and bias are used unchanged.
+pub fn reduced_svm(
     model: &SvmModel,
     keep: usize,
-    centre_on: &TrainingSet,
+    fit_on: &TrainingSet,
 ) -> Result<SvmModel, SvmError> {
     let nf = model.n_features();
     let coef = model.dual_coef();
@@ -675,103 +714,217 @@ pub fn keep_largest_alphas(
         .iter()
         .flat_map(|&i| sv[i * nf..(i + 1) * nf].iter().copied())
         .collect();
-    let dual_coef: Vec<f64> = order.iter().map(|&i| coef[i]).collect();
-    let reduced = SvmModel::from_parts(
+    let mut dual_coef: Vec<f64> = order.iter().map(|&i| coef[i]).collect();
+    let mut bias = model.bias();
+    if !fit_on.is_empty() && fit_on.n_features == nf && !order.is_empty() {
+        if let Some((c, b)) = refit(model, &support_vectors, fit_on) {
+            dual_coef = c;
+            bias = b;
+        }
+    }
+    SvmModel::from_parts(
         nf,
         model.gamma(),
         support_vectors,
         dual_coef,
-        model.bias(),
+        bias,
         model.platt_slope(),
-    )?;
-    if centre_on.is_empty() || centre_on.n_features != nf {
-        return Ok(reduced);
-    }
-    let shift = (0..centre_on.len())
-        .map(|i| model.decision_one(centre_on.row(i)) - reduced.decision_one(centre_on.row(i)))
-        .sum::<f64>()
-        / centre_on.len() as f64;
-    SvmModel::from_parts(
-        nf,
-        reduced.gamma(),
-        reduced.support_vectors().to_vec(),
-        reduced.dual_coef().to_vec(),
-        reduced.bias() + shift,
-        reduced.platt_slope(),
     )
+}
+
+/// Least-squares coefficients (and bias, the last unknown) of the kernel
+/// expansion on `sv` matching `model`'s clipped decision on `rows`, with a
+/// small ridge for conditioning; None if the normal equations are singular.
+fn refit(model: &SvmModel, sv: &[f32], rows: &TrainingSet) -> Option<(Vec<f64>, f64)> {
+    let nf = model.n_features();
+    let k = sv.len() / nf;
+    let m = k + 1;
+    let g = model.gamma();
+    // Normal equations AᵀA x = Aᵀt, A = [K | 1].
+    let mut ata = vec![0.0f64; m * m];
+    let mut atb = vec![0.0f64; m];
+    let mut a = vec![0.0f64; m];
+    for i in 0..rows.len() {
+        let x = rows.row(i);
+        for (j, s) in sv.chunks_exact(nf).enumerate() {
+            let d2: f64 = x
+                .iter()
+                .zip(s)
+                .map(|(&p, &q)| (f64::from(p) - f64::from(q)).powi(2))
+                .sum();
+            a[j] = (-g * d2).exp();
+        }
+        a[k] = 1.0;
+        let t = model.decision_one(x).clamp(-2.0, 2.0);
+        for r in 0..m {
+            atb[r] += a[r] * t;
+            let ar = a[r];
+            for (c, v) in ata[r * m..(r + 1) * m].iter_mut().enumerate() {
+                *v += ar * a[c];
+            }
+        }
+    }
+    let trace: f64 = (0..m).map(|i| ata[i * m + i]).sum();
+    let ridge = 1e-6 * trace / m as f64;
+    for i in 0..k {
+        ata[i * m + i] += ridge;
+    }
+    let x = cholesky_solve(&mut ata, &atb, m)?;
+    x.iter()
+        .all(|v| v.is_finite())
+        .then(|| (x[..k].to_vec(), x[k]))
+}
+
+/// Solves `a x = b` for a symmetric positive definite `n`×`n` `a`
+/// (overwritten by its Cholesky factor); None if it is not positive definite.
+fn cholesky_solve(a: &mut [f64], b: &[f64], n: usize) -> Option<Vec<f64>> {
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for p in 0..j {
+            d -= a[j * n + p] * a[j * n + p];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return None;
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut v = a[i * n + j];
+            for p in 0..j {
+                v -= a[i * n + p] * a[j * n + p];
+            }
+            a[i * n + j] = v / d;
+        }
+    }
+    let mut y = b.to_vec();
+    for i in 0..n {
+        for p in 0..i {
+            y[i] -= a[i * n + p] * y[p];
+        }
+        y[i] /= a[i * n + i];
+    }
+    for i in (0..n).rev() {
+        for p in i + 1..n {
+            y[i] -= a[p * n + i] * y[p];
+        }
+        y[i] /= a[i * n + i];
+    }
+    Some(y)
+}
+
+/// Features of `n` voxels of `volume` drawn uniformly (seeded, with
+/// replacement; labels all 0): an unlabelled sample of the whole scene.
+pub fn voxel_sample(
+    spec: &FeatureSpec,
+    volume: &Volume,
+    n: usize,
+    seed: u64,
+) -> Result<TrainingSet, FeatureError> {
+    use rand::Rng;
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let count = volume.voxel_count().max(1);
+    let mut indices: Vec<usize> = (0..n).map(|_| rng.random_range(0..count)).collect();
+    indices.sort_unstable();
+    Ok(TrainingSet {
+        n_features: spec.len(),
+        x: spec.extract_samples(volume, &indices)?,
+        y: vec![0; indices.len()],
+    })
+}
+
+/// Dice between the "in" decisions (certainty ≥ 0.5) of two models on the
+/// rows of `set` (1 when neither says "in" anywhere).
+pub fn agreement_dice(a: &dyn Classifier, b: &dyn Classifier, set: &TrainingSet) -> f64 {
+    let (mut both, mut na, mut nb) = (0usize, 0usize, 0usize);
+    for i in 0..set.len() {
+        let (pa, pb) = (
+            a.predict_one(set.row(i)) >= 0.5,
+            b.predict_one(set.row(i)) >= 0.5,
+        );
+        both += usize::from(pa && pb);
+        na += usize::from(pa);
+        nb += usize::from(pb);
+    }
+    if na + nb == 0 {
+        1.0
+    } else {
+        2.0 * both as f64 / (na + nb) as f64
+    }
 }
 
 /// One support-vector count tried by [`prune_support_vectors`].
 #[derive(Debug, Clone, Serialize)]
 pub struct SvCandidate {
     pub kept: usize,
-    pub accuracy: f64,
+    /// Dice between the reduced and the full model's "in" voxels.
+    pub agreement: f64,
 }
 
-/// The fewest support vectors within the tolerance.
+/// The fewest support vectors whose classification stays within the
+/// tolerance of the full model's.
 #[derive(Debug, Clone, Serialize)]
 pub struct SvPruneResult {
     #[serde(skip)]
     pub model: SvmModel,
     pub original: usize,
     pub kept: usize,
-    pub baseline_accuracy: f64,
-    pub accuracy: f64,
+    pub agreement: f64,
     pub tolerance: f64,
     pub candidates: Vec<SvCandidate>,
 }
 
-/// Discards the support vectors with the smallest |αᵢ| while the balanced
-/// accuracy on `eval` (held-out paint) stays within `tolerance` of the full
-/// model's: tries keeping 100 %, then ×0.8 per step down to one SV, and
-/// keeps the smallest count that passes (the bias is re-centred on `eval`,
-/// see [`keep_largest_alphas`]).
+/// The fewest support vectors (a [`reduced_svm`] refitted on `fit_on`)
+/// whose "in" voxels agree with the full model's on `reference` to a Dice of
+/// at least 1 − `tolerance`: tries ×0.7 per step from all SVs down to one and
+/// keeps the smallest count that passes. The full model is the reference,
+/// not paint: held-out paint lies on the strokes and saturates (a handful
+/// of SVs classify it perfectly while the rest of the volume changes), so
+/// both sets should be voxel samples of the whole scene ([`voxel_sample`]).
 pub fn prune_support_vectors(
     model: &SvmModel,
-    eval: &TrainingSet,
+    fit_on: &TrainingSet,
+    reference: &TrainingSet,
     tolerance: f64,
 ) -> Result<SvPruneResult, PruneError> {
-    if !(tolerance.is_finite() && tolerance >= 0.0) {
-        return Err(PruneError::Options(format!("tolerance {tolerance}")));
-    }
-    if eval.n_features != model.n_features() || eval.is_empty() {
+    if !(tolerance.is_finite() && (0.0..1.0).contains(&tolerance)) {
         return Err(PruneError::Options(format!(
-            "evaluation set of {} samples × {} features for a {}-feature SVM",
-            eval.len(),
-            eval.n_features,
+            "tolerance {tolerance} (must be in [0, 1))"
+        )));
+    }
+    if reference.n_features != model.n_features() || reference.is_empty() {
+        return Err(PruneError::Options(format!(
+            "reference set of {} samples × {} features for a {}-feature SVM",
+            reference.len(),
+            reference.n_features,
             model.n_features()
         )));
     }
     let n = model.n_support();
-    let accuracy = |m: &SvmModel| -> Result<f64, PruneError> {
-        let svm = Svm::from_model(m.clone(), Default::default())?;
-        Ok(balanced_accuracy(&svm, eval))
-    };
-    let baseline = accuracy(model)?;
-    let mut best = (model.clone(), n, baseline);
+    let full = Svm::from_model(model.clone(), Default::default())?;
+    let mut best = (model.clone(), n, 1.0);
     let mut candidates = vec![SvCandidate {
         kept: n,
-        accuracy: baseline,
+        agreement: 1.0,
     }];
     let mut keep = n;
     while keep > 1 {
-        keep = ((keep as f64 * 0.8) as usize).min(keep - 1).max(1);
-        let reduced = keep_largest_alphas(model, keep, eval)?;
-        let acc = accuracy(&reduced)?;
+        keep = ((keep as f64 * 0.7) as usize).min(keep - 1).max(1);
+        let reduced = reduced_svm(model, keep, fit_on)?;
+        let svm = Svm::from_model(reduced.clone(), Default::default())?;
+        let agreement = agreement_dice(&full, &svm, reference);
         candidates.push(SvCandidate {
             kept: keep,
-            accuracy: acc,
+            agreement,
         });
-        if acc >= baseline - tolerance {
-            best = (reduced, keep, acc);
+        if agreement >= 1.0 - tolerance {
+            best = (reduced, keep, agreement);
         }
     }
     Ok(SvPruneResult {
         model: best.0,
         original: n,
         kept: best.1,
-        baseline_accuracy: baseline,
-        accuracy: best.2,
+        agreement: best.2,
         tolerance,
         candidates,
     })

@@ -132,10 +132,19 @@ pub fn run(args: PruneArgs) -> Result<()> {
             let held = prune::training_set(&spec, &volume, &split.held_out)?;
             let (svm, _) = prune::fit(&LearnerChoice::Svm(p.clone()), &train)?;
             if let crate::classify::model::AnyClassifier::Svm(svm) = svm {
-                let r = prune::prune_support_vectors(svm.model(), &held, args.tolerance)?;
+                let _ = held;
+                let r = prune::prune_support_vectors(
+                    svm.model(),
+                    &prune::voxel_sample(&spec, &volume, 4000, 1)?,
+                    &prune::voxel_sample(&spec, &volume, 20_000, 2)?,
+                    args.tolerance,
+                )?;
                 println!(
-                    "fewest support vectors within the tolerance: {} of {} (held-out {:.4} vs {:.4})",
-                    r.kept, r.original, r.accuracy, r.baseline_accuracy
+                    "fewest support vectors (reduced set) agreeing with the full SVM to Dice >= {:.4}: {} of {} ({:.4})",
+                    1.0 - r.tolerance,
+                    r.kept,
+                    r.original,
+                    r.agreement
                 );
                 extra.insert("support_vectors".into(), serde_json::to_value(&r)?);
             }

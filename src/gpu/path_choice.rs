@@ -150,3 +150,99 @@ pub fn choose_path(costs: &PathCosts) -> PathChoice {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn costs() -> PathCosts {
+        PathCosts {
+            pre_classify_s: 0.5,
+            pre_frame_s: 0.05,
+            post_frame_s: Some(0.2),
+            weights_change_every_s: None,
+            frame_every_s: None,
+        }
+    }
+
+    #[test]
+    fn still_view_prefers_pre_when_its_frames_are_cheaper() {
+        let c = choose_path(&costs());
+        assert_eq!(c.path, RenderPath::Pre);
+        assert!(c.reason.contains("still view"), "{}", c.reason);
+        // POST frames cheaper than PRE frames (e.g. a tiny volume): POST.
+        let c = choose_path(&PathCosts {
+            post_frame_s: Some(0.01),
+            ..costs()
+        });
+        assert_eq!(c.path, RenderPath::Post);
+    }
+
+    #[test]
+    fn weights_changing_faster_than_a_pre_pass_choose_post() {
+        let c = choose_path(&PathCosts {
+            weights_change_every_s: Some(0.1),
+            ..costs()
+        });
+        assert_eq!(c.path, RenderPath::Post);
+        assert!(
+            c.reason.contains("faster than a PRE classify pass"),
+            "{}",
+            c.reason
+        );
+        assert!(c.reason.contains("100 ms") && c.reason.contains("500 ms"));
+    }
+
+    #[test]
+    fn slow_training_compares_the_cost_per_update() {
+        // Update every 2 s, still camera: PRE 0.5 + 0.05 vs POST 0.2 → POST.
+        let c = choose_path(&PathCosts {
+            weights_change_every_s: Some(2.0),
+            ..costs()
+        });
+        assert_eq!(c.path, RenderPath::Post);
+        assert!((c.pre_cost_s - 0.55).abs() < 1e-12);
+        assert_eq!(c.post_cost_s, Some(0.2));
+        // Orbiting at 10 fps: 20 frames per update; PRE 0.5 + 20·0.05 = 1.5
+        // vs POST 20·0.2 = 4 → PRE.
+        let c = choose_path(&PathCosts {
+            weights_change_every_s: Some(2.0),
+            frame_every_s: Some(0.1),
+            ..costs()
+        });
+        assert_eq!(c.path, RenderPath::Pre);
+        assert!((c.pre_cost_s - 1.5).abs() < 1e-9);
+        assert!((c.post_cost_s.expect("post") - 4.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn svm_models_and_unmeasured_costs_fall_back_to_pre() {
+        let c = choose_path(&PathCosts {
+            post_frame_s: None,
+            weights_change_every_s: Some(0.01),
+            ..costs()
+        });
+        assert_eq!(c.path, RenderPath::Pre);
+        assert!(c.reason.contains("only MLPs"));
+        for bad in [f64::NAN, -1.0, f64::INFINITY] {
+            let c = choose_path(&PathCosts {
+                pre_classify_s: bad,
+                ..costs()
+            });
+            assert_eq!(c.path, RenderPath::Pre);
+            assert!(c.reason.contains("not measured"));
+        }
+        // A non-finite POST cost counts as unavailable, a zero update
+        // interval as still weights.
+        let c = choose_path(&PathCosts {
+            post_frame_s: Some(f64::NAN),
+            ..costs()
+        });
+        assert_eq!(c.path, RenderPath::Pre);
+        let c = choose_path(&PathCosts {
+            weights_change_every_s: Some(0.0),
+            ..costs()
+        });
+        assert!(c.reason.contains("still view"));
+    }
+}
