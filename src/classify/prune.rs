@@ -937,7 +937,7 @@ mod tests {
     #[test]
     fn group_columns_follow_the_layout() {
         let vol = crate::volume::phantom::generate(&crate::volume::phantom::PhantomParams {
-            size: 8,
+            size: 16,
             ..Default::default()
         })
         .expect("phantom")
