@@ -146,24 +146,31 @@ pub fn classify_bricks(
     let [nx, ny, _] = volume.dims();
     let [cx, cy, _] = grid.counts();
     let (b, nf) = (grid.brick, spec.len());
-    // Several rows per task: one row alone is too little work for rayon.
+    // Several rows per task; the active runs of all of them are packed into
+    // one feature-major batch, so the classifier sees long batches (its
+    // kernels work in blocks of 64 voxels) whatever the run lengths.
     let rows_per_task = (8192 / nx.max(1)).max(1);
     let classified = out
         .par_chunks_mut(nx * rows_per_task)
         .enumerate()
         .map_init(
-            || (proto.clone(), vec![0.0f32; nf * nx], vec![0.0f32; nf * nx]),
-            |(ex, row, part), (task, rows)| {
-                let mut done = 0;
-                for (k, dst) in rows.chunks_exact_mut(nx).enumerate() {
+            || {
+                (
+                    proto.clone(),
+                    vec![0.0f32; nf * nx],
+                    vec![0.0f32; nf * nx * rows_per_task],
+                    vec![0.0f32; nx * rows_per_task],
+                    Vec::new(),
+                )
+            },
+            |(ex, row, batch, result, runs), (task, rows)| {
+                // (row within the task, first x, end x)
+                runs.clear();
+                for k in 0..rows.len() / nx {
                     let r = task * rows_per_task + k;
                     let (y, z) = (r % ny, r / ny);
                     let first_brick = ((z / b) * cy + y / b) * cx;
                     let flags = &active[first_brick..first_brick + cx];
-                    if !flags.iter().any(|&f| f) {
-                        continue;
-                    }
-                    ex.extract_rows_soa(r, 1, row);
                     let mut bx = 0;
                     while bx < cx {
                         if !flags[bx] {
@@ -174,22 +181,35 @@ pub fn classify_bricks(
                         while bx < cx && flags[bx] {
                             bx += 1;
                         }
-                        let (x0, x1) = (start * b, (bx * b).min(nx));
-                        let n = x1 - x0;
-                        if n == nx {
-                            classifier.predict_soa(row, nx, dst);
-                        } else {
-                            // Repack the run feature-major with stride n.
-                            for f in 0..nf {
-                                part[f * n..(f + 1) * n]
-                                    .copy_from_slice(&row[f * nx + x0..f * nx + x1]);
-                            }
-                            classifier.predict_soa(&part[..nf * n], n, &mut dst[x0..x1]);
-                        }
-                        done += n;
+                        runs.push((k, start * b, (bx * b).min(nx)));
                     }
                 }
-                done
+                let total: usize = runs.iter().map(|&(_, x0, x1)| x1 - x0).sum();
+                if total == 0 {
+                    return 0;
+                }
+                let mut at = 0;
+                let mut extracted = usize::MAX;
+                for &(k, x0, x1) in runs.iter() {
+                    if extracted != k {
+                        ex.extract_rows_soa(task * rows_per_task + k, 1, row);
+                        extracted = k;
+                    }
+                    let n = x1 - x0;
+                    for f in 0..nf {
+                        batch[f * total + at..f * total + at + n]
+                            .copy_from_slice(&row[f * nx + x0..f * nx + x1]);
+                    }
+                    at += n;
+                }
+                classifier.predict_soa(&batch[..nf * total], total, &mut result[..total]);
+                let mut at = 0;
+                for &(k, x0, x1) in runs.iter() {
+                    let n = x1 - x0;
+                    rows[k * nx + x0..k * nx + x1].copy_from_slice(&result[at..at + n]);
+                    at += n;
+                }
+                total
             },
         )
         .sum();

@@ -61,8 +61,8 @@ pub struct BenchArgs {
     /// Runs per timing (the best is reported).
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
-    /// Also measure the GPU paths (GPU-PRE, GPU-POST) in the sweep and time
-    /// the GPU compute path (Vulkan; lavapipe on machines without
+    /// Also measure the GPU paths (GPU-PRE, GPU-POST) in the sweep; with
+    /// --classic, time the GPU compute path (Vulkan; lavapipe on machines without
     /// a GPU) on a synthetic volume of --gpu-size³ for MLP 11-8-1 (uniform
     /// and storage weights), 11-32-1, SVM with 100 and 800 SVs, side by side
     /// with the CPU path on the same volume.
@@ -244,23 +244,6 @@ fn run_sweep(
             );
         }
         println!("wrote {}", path.display());
-    }
-    if args.gpu {
-        let ctx = gpu_context(args)?;
-        let n = args.gpu_size;
-        let gpu_rows = crate::gpu::bench::bench_gpu(
-            &ctx,
-            [n, n, n],
-            Inputs::all(1),
-            &crate::gpu::bench::STANDARD_MODELS,
-            &crate::gpu::GpuClassifyOptions::default(),
-            true,
-        )?;
-        println!("\nGPU compute path, synthetic {n}^3 u16 volume:");
-        print!(
-            "{}",
-            crate::gpu::bench::format_rows(&ctx.adapter().name, &gpu_rows)
-        );
     }
     Ok(())
 }
