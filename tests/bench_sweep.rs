@@ -340,3 +340,34 @@ fn brick_classification_matches_the_whole_volume() {
     assert_eq!(n, expected);
     assert!(n < volume.voxel_count());
 }
+
+#[test]
+fn prune_cli_prints_a_suggestion() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let json = dir.path().join("prune.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_volpaint"))
+        .args(["prune", "--size", "32", "--classifier", "svm", "--json"])
+        .arg(&json)
+        .output()
+        .expect("run volpaint");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("RBF-SVM") && stdout.contains("support vectors"),
+        "{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&json).expect("json")).expect("valid JSON");
+    assert!(v["inputs"]["features"].as_u64().expect("features") >= 1);
+    assert!(v["support_vectors"]["kept"].as_u64().expect("kept") >= 1);
+    let bad = Command::new(env!("CARGO_BIN_EXE_volpaint"))
+        .args(["prune", "--size", "32", "--tolerance=-1"])
+        .output()
+        .expect("run volpaint");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--tolerance"));
+}

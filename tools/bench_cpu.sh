@@ -13,14 +13,14 @@ cargo build --release --quiet
 vp="$root/target/release/volpaint"
 echo "== machine: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores, $(date -u +%F)"
 echo "== volpaint, 256³ phantom"
-"$vp" bench --size 256 --json "$out/volpaint_phantom256.json"
+"$vp" bench --classic --size 256 --json "$out/volpaint_phantom256.json"
 echo "== scikit-learn / numpy, 256³ timing (synthetic features, same shapes)"
 python3 tools/bench_sklearn.py --synthetic 256 --json "$out/sklearn_synth256.json"
 colin="$(bash tools/fetch_colin27.sh)"
 python3 tools/bench_sklearn.py --make-colin27-labels "$out/colin27_labels.nii.gz" \
   --volume "$colin/ch2.nii.gz" --truth "$colin/ch2bet.nii.gz" >/dev/null
 echo "== volpaint, Colin27 (same strokes as scikit-learn below)"
-"$vp" bench --volume "$colin/ch2.nii.gz" --labels "$out/colin27_labels.nii.gz" \
+"$vp" bench --classic --volume "$colin/ch2.nii.gz" --labels "$out/colin27_labels.nii.gz" \
   --truth "$colin/ch2bet.nii.gz" --json "$out/volpaint_colin27.json"
 echo "== scikit-learn, Colin27"
 python3 tools/bench_sklearn.py --volume "$colin/ch2.nii.gz" --labels "$out/colin27_labels.nii.gz" \

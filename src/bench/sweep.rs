@@ -1149,11 +1149,12 @@ pub fn format_report(r: &SweepReport) -> String {
         }
         for st in &p.steps {
             s.push_str(&format!(
-                "  without {:<10} -> {} ({} features): {:.4}{}\n",
+                "  without {:<10} -> {} ({} features): held-out {:.4}, scene agreement {:.4}{}\n",
                 st.removed.name(),
                 st.inputs,
                 st.features,
                 st.accuracy,
+                st.agreement,
                 if st.accepted {
                     " accepted"
                 } else {

@@ -9,6 +9,12 @@
 //! rewarding "everything out". The split is stratified and seeded, so the
 //! same paint gives the same suggestion.
 //!
+//! A removal is accepted only if the scene stays as well: the pruned
+//! model's "in" voxels must agree with the full model's on a random sample
+//! of the whole volume (Dice ≥ 1 − `agreement_tolerance`). Paint alone can
+//! mislead — on strokes, position often identifies the class — while the
+//! volume between the strokes changes completely.
+//!
 //! Inputs are pruned per group (value, gradient, neighbours, position):
 //! those are what [`Inputs`] — and the shaders' specialisation constants —
 //! can switch off. Each group's contribution is measured twice: permutation
@@ -306,6 +312,16 @@ pub struct PruneOptions {
     pub repeats: usize,
     /// Shuffles averaged per group for the permutation importance.
     pub permutations: usize,
+    /// A removal must also keep the scene: the candidate's "in" voxels must
+    /// agree with the full model's to a Dice of at least 1 − this on
+    /// `scene_sample` random voxels. Held-out paint lies on the strokes and
+    /// can be classified from where it is (position alone) while the rest of
+    /// the volume changes completely; agreement with what the user sees
+    /// guards against that. Retraining with other inputs moves the boundary
+    /// a little even when nothing is lost, hence a looser bound than
+    /// `tolerance`.
+    pub agreement_tolerance: f64,
+    pub scene_sample: usize,
 }
 
 impl Default for PruneOptions {
@@ -318,6 +334,8 @@ impl Default for PruneOptions {
             time_classify: true,
             repeats: 2,
             permutations: 3,
+            agreement_tolerance: 0.05,
+            scene_sample: 20_000,
         }
     }
 }
@@ -328,6 +346,12 @@ impl PruneOptions {
             return Err(PruneError::Options(format!(
                 "tolerance {} (must be finite and ≥ 0)",
                 self.tolerance
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.agreement_tolerance) || self.scene_sample == 0 {
+            return Err(PruneError::Options(format!(
+                "agreement tolerance {} (must be in [0, 1]) / scene sample {} (must be > 0)",
+                self.agreement_tolerance, self.scene_sample
             )));
         }
         Ok(())
@@ -351,7 +375,10 @@ pub struct EliminationStep {
     pub inputs: String,
     pub features: usize,
     pub accuracy: f64,
-    /// Within the tolerance of the full model: the removal was kept.
+    /// Dice between this set's and the full set's "in" voxels on the scene
+    /// sample.
+    pub agreement: f64,
+    /// Within both tolerances of the full model: the removal was kept.
     pub accepted: bool,
 }
 
@@ -366,6 +393,9 @@ pub struct PruneSuggestion {
     pub baseline_accuracy: f64,
     pub accuracy: f64,
     pub tolerance: f64,
+    /// Scene agreement of the suggestion with the full set (1 if unchanged).
+    pub agreement: f64,
+    pub agreement_tolerance: f64,
     pub importance: Vec<GroupImportance>,
     pub steps: Vec<EliminationStep>,
     pub train_samples: usize,
@@ -417,8 +447,8 @@ impl PruneSuggestion {
             _ => String::new(),
         };
         format!(
-            "{}: {what}; held-out balanced accuracy {:.4} vs {:.4} with all (tolerance {:.4}){speed}",
-            self.learner, self.accuracy, self.baseline_accuracy, self.tolerance
+            "{}: {what}; held-out balanced accuracy {:.4} vs {:.4} with all (tolerance {:.4}), scene agreement {:.4}{speed}",
+            self.learner, self.accuracy, self.baseline_accuracy, self.tolerance, self.agreement
         )
     }
 }
@@ -525,6 +555,27 @@ pub fn suggest_inputs(
         .collect();
 
     let floor = base.accuracy - options.tolerance;
+    // The same voxels for every input set (same seed), classified by the
+    // full model once.
+    const SCENE_SEED: u64 = 0x5343_454e; // "SCEN"
+    let in_mask = |e: &Evaluated| -> Result<Vec<bool>, PruneError> {
+        let sample = voxel_sample(&e.spec, volume, options.scene_sample, SCENE_SEED)?;
+        Ok((0..sample.len())
+            .map(|i| e.classifier.as_classifier().predict_one(sample.row(i)) >= 0.5)
+            .collect())
+    };
+    let base_in = in_mask(&base)?;
+    let agreement_with_base = |e: &Evaluated| -> Result<f64, PruneError> {
+        let m = in_mask(e)?;
+        let both = m.iter().zip(&base_in).filter(|(a, b)| **a && **b).count();
+        let n = m.iter().filter(|&&a| a).count() + base_in.iter().filter(|&&b| b).count();
+        Ok(if n == 0 {
+            1.0
+        } else {
+            2.0 * both as f64 / n as f64
+        })
+    };
+    let mut current_agreement = 1.0;
     let mut current = inputs;
     let mut current_eval: Option<Evaluated> = None;
     let mut steps = Vec::new();
@@ -545,18 +596,21 @@ pub fn suggest_inputs(
             }
         }
         let Some((group, e)) = best else { break };
-        let accepted = e.accuracy >= floor;
+        let agreement = agreement_with_base(&e)?;
+        let accepted = e.accuracy >= floor && agreement >= 1.0 - options.agreement_tolerance;
         steps.push(EliminationStep {
             removed: group,
             inputs: describe_inputs(&e.spec.inputs),
             features: e.spec.len(),
             accuracy: e.accuracy,
+            agreement,
             accepted,
         });
         if !accepted {
             break;
         }
         current = e.spec.inputs;
+        current_agreement = agreement;
         current_eval = Some(e);
     }
     let chosen = current_eval.as_ref().unwrap_or(&base);
@@ -589,6 +643,8 @@ pub fn suggest_inputs(
         baseline_accuracy: base.accuracy,
         accuracy: chosen.accuracy,
         tolerance: options.tolerance,
+        agreement: current_agreement,
+        agreement_tolerance: options.agreement_tolerance,
         importance,
         steps,
         train_samples: split.train.len(),

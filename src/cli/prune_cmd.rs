@@ -33,6 +33,10 @@ pub struct PruneArgs {
     /// Largest accepted loss of held-out balanced accuracy (0.01 = 1 point).
     #[arg(long, default_value_t = 0.01)]
     pub tolerance: f64,
+    /// Smallest accepted scene agreement is 1 - this: Dice between the pruned
+    /// and the full model's "in" voxels on 20 000 random voxels.
+    #[arg(long, default_value_t = 0.05)]
+    pub agreement_tolerance: f64,
     /// Fraction of the paint held out for scoring.
     #[arg(long, default_value_t = 0.3)]
     pub held_out: f64,
@@ -78,6 +82,7 @@ pub fn run(args: PruneArgs) -> Result<()> {
         tolerance: args.tolerance,
         held_out_fraction: args.held_out,
         max_samples: args.learner.max_samples.map(|m| m as usize),
+        agreement_tolerance: args.agreement_tolerance,
         ..PruneOptions::default()
     };
     let suggestion =
@@ -93,11 +98,12 @@ pub fn run(args: PruneArgs) -> Result<()> {
     }
     for s in &suggestion.steps {
         println!(
-            "  without {:<10} -> {} ({} features): {:.4} ({})",
+            "  without {:<10} -> {} ({} features): held-out {:.4}, scene agreement {:.4} ({})",
             s.removed.name(),
             s.inputs,
             s.features,
             s.accuracy,
+            s.agreement,
             if s.accepted { "accepted" } else { "rejected" }
         );
     }
