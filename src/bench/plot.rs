@@ -41,6 +41,20 @@ fn font_available() -> bool {
     })
 }
 
+/// Three significant digits without trailing noise (0.25, 1.5, 20).
+fn seconds_label(v: f64) -> String {
+    if !(v.is_finite() && v > 0.0) {
+        return String::new();
+    }
+    let digits = (2 - v.log10().floor() as i32).max(0) as usize;
+    let s = format!("{v:.digits$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
 fn series_colour(row: &SweepRow) -> RGBColor {
     match (row.learner.as_str(), row.path.as_str()) {
         ("mlp", "cpu") => RGBColor(31, 119, 180),
@@ -113,6 +127,8 @@ pub fn pareto_png(
         if text {
             mesh.x_desc("time to a classified result, s (log)")
                 .y_desc(kind)
+                .x_labels(10)
+                .x_label_formatter(&|v| seconds_label(*v))
                 .label_style(("sans-serif", 14));
         } else {
             mesh.x_labels(0).y_labels(0);
