@@ -32,6 +32,10 @@ pub struct BenchArgs {
     /// --quick; --classic used 256).
     #[arg(long)]
     pub size: Option<usize>,
+    /// Use the RGB ("colour cryosection") phantom: the sweep's input sets
+    /// become colour; +neighbours; +position.
+    #[arg(long, conflicts_with = "volume")]
+    pub rgb: bool,
     /// Material to train and score (1-based).
     #[arg(long, default_value_t = 1)]
     pub material: u8,
@@ -118,6 +122,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         _ => {
             let ph = phantom::generate(&PhantomParams {
                 size,
+                rgb: args.rgb,
                 ..PhantomParams::default()
             })?;
             let mut paint = PaintSession::for_volume(&ph.volume);
@@ -198,7 +203,10 @@ fn run_sweep(
     let channels = volume.channels();
     let name = match &args.volume {
         Some(v) => v.display().to_string(),
-        None => format!("phantom {size}^3 (built-in strokes, truth = brain)"),
+        None => format!(
+            "{} phantom {size}^3 (built-in strokes, truth = brain)",
+            if args.rgb { "RGB" } else { "scalar" }
+        ),
     };
     let input = SweepInput {
         name,
