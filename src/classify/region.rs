@@ -188,6 +188,14 @@ pub fn classify_bricks(
                 if total == 0 {
                     return 0;
                 }
+                if total == rows.len() {
+                    // Every voxel of the task: the whole-volume path, no packing.
+                    let n_rows = rows.len() / nx;
+                    let first = task * rows_per_task;
+                    ex.extract_rows_soa(first, n_rows, &mut batch[..nf * total]);
+                    classifier.predict_soa(&batch[..nf * total], total, rows);
+                    return total;
+                }
                 let mut at = 0;
                 let mut extracted = usize::MAX;
                 for &(k, x0, x1) in runs.iter() {
