@@ -5,6 +5,7 @@ pub(crate) mod classify_cmd;
 mod demo;
 mod info;
 mod phantom_cmd;
+mod prune_cmd;
 mod render_cmd;
 mod serve_cmd;
 pub(crate) mod train_cmd;
@@ -50,6 +51,8 @@ pub enum Command {
     Bench(bench_cmd::BenchArgs),
     /// Publish the newest model over HTTP for renderers started with --follow URL.
     ServeModel(serve_cmd::ServeArgs),
+    /// Suggest the smallest input set / network / SV count within an accuracy tolerance.
+    Prune(prune_cmd::PruneArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -63,6 +66,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Compare(a) => render_cmd::run_compare(a),
         Command::Bench(a) => bench_cmd::run(a),
         Command::ServeModel(a) => serve_cmd::run(a),
+        Command::Prune(a) => prune_cmd::run(a),
     }
 }
 
