@@ -5,6 +5,7 @@
 //! Data flows one way: [`volume`] → [`features`] → ([`paint`] → samples →
 //! [`classify`] training) → classify a whole volume → certainty volume.
 
+pub mod app;
 pub mod bench;
 pub mod classify;
 pub mod cli;

@@ -51,15 +51,27 @@ pub fn gather_sample_indices(
             set.outside.push(i);
         }
     }
-    if let Some(max) = max_samples.filter(|&m| set.len() > m) {
-        let (n_in, n_out) = (set.inside.len(), set.outside.len());
+    if let Some(max) = max_samples {
+        set.balanced_subsample(max);
+    }
+    Ok(set)
+}
+
+impl SampleIndices {
+    /// Keeps at most `max` samples, deterministically and balanced: each
+    /// class keeps up to half of the budget, a class with fewer samples
+    /// leaves the rest to the other. A set within the budget is unchanged.
+    pub fn balanced_subsample(&mut self, max: usize) {
+        if self.len() <= max {
+            return;
+        }
+        let (n_in, n_out) = (self.inside.len(), self.outside.len());
         let take_in = n_in.min((max / 2).max(max.saturating_sub(n_out)));
         let take_out = n_out.min(max - take_in);
         let mut rng = Pcg64Mcg::seed_from_u64(SUBSAMPLE_SEED);
-        set.inside = subsample(&set.inside, take_in, &mut rng);
-        set.outside = subsample(&set.outside, take_out, &mut rng);
+        self.inside = subsample(&self.inside, take_in, &mut rng);
+        self.outside = subsample(&self.outside, take_out, &mut rng);
     }
-    Ok(set)
 }
 
 /// `k` of `items` chosen uniformly without replacement, in ascending order.
