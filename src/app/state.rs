@@ -531,6 +531,7 @@ impl AppState {
         };
         app.add_material(None)?;
         app.dirty = Dirty::default();
+        app.autosave_pending = false;
         Ok(app)
     }
 

@@ -1,0 +1,871 @@
+//! The viewer's application core without a window: paint, undo, materials,
+//! training (synchronous and on the worker thread), classified slices and
+//! images, sessions, autosave/recovery and scripts.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use volpaint::app::{
+    classify_slice, colour_bar, colour_map, least_certain_region, slice_voxel_index, Action,
+    AppError, AppOptions, AppState, Learner, MaterialId, Outcome, Recovery, RenderMode, Script,
+    ScriptError, Tool, ViewMode, CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB, PAINT_IN_RGB,
+};
+use volpaint::classify::mlp::{Mlp, MlpParams};
+use volpaint::classify::model::AnyClassifier;
+use volpaint::paint::{Axis, Stroke, LABEL_OUT};
+use volpaint::volume::phantom::{self, Phantom, PhantomParams, Tissue};
+use volpaint::volume::Volume;
+
+/// Small enough for a fast suite, large enough that the phantom has every
+/// tissue and its built-in strokes.
+const SIZE: usize = 48;
+
+fn options() -> AppOptions {
+    AppOptions {
+        background_training: false,
+        autosave: false,
+        ..AppOptions::default()
+    }
+}
+
+fn phantom(size: usize) -> Phantom {
+    phantom::generate(&PhantomParams {
+        size,
+        ..PhantomParams::default()
+    })
+    .expect("phantom")
+}
+
+fn app_with(ph: &Phantom, opts: AppOptions) -> AppState {
+    let source = volpaint::app::VolumeSource::Phantom {
+        size: SIZE,
+        seed: PhantomParams::default().seed,
+        rgb: false,
+    };
+    AppState::new(ph.volume.clone(), source, opts).expect("app")
+}
+
+/// The phantom's brain ("in" for material 1) and "out" strokes.
+fn paint_brain(app: &mut AppState, ph: &Phantom) -> usize {
+    ph.strokes
+        .iter()
+        .filter(|s| s.label == Tissue::Brain.paint_label() || s.label == LABEL_OUT)
+        .map(|s| app.paint_stroke(s).expect("stroke"))
+        .sum()
+}
+
+fn mlp_weights(app: &AppState, id: MaterialId) -> Vec<f32> {
+    match app.material(id).and_then(|m| m.model.as_ref()) {
+        Some(t) => match t.classifier.as_ref() {
+            AnyClassifier::Mlp(m) => m.parameters().to_vec(),
+            AnyClassifier::Svm(_) => panic!("expected an MLP"),
+        },
+        None => panic!("material {} has no model", id.0),
+    }
+}
+
+fn dist(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| f64::from(x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Mean certainty of the classified Z slice over voxels of `tissue`.
+fn mean_on(app: &AppState, ph: &Phantom, tissue: Tissue) -> f64 {
+    let c = app.classified_slice(Axis::Z).expect("classified slice");
+    let dims = ph.volume.dims();
+    let (mut sum, mut n) = (0.0, 0usize);
+    for v in 0..c.height {
+        for u in 0..c.width {
+            let i = slice_voxel_index(dims, Axis::Z, c.slice, u, v);
+            if ph.truth[i] == tissue.label() {
+                sum += f64::from(c.certainty[v * c.width + u]);
+                n += 1;
+            }
+        }
+    }
+    assert!(n > 0, "no {tissue:?} on the slice");
+    sum / n as f64
+}
+
+#[test]
+fn stroke_changes_labels_and_after_training_the_classified_slice() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    assert_eq!(app.labels().painted_count(), 0);
+    assert!(app.classified_slice(Axis::Z).is_none());
+    let painted = paint_brain(&mut app, &ph);
+    assert!(painted > 0);
+    assert_eq!(app.labels().painted_count(), painted);
+    assert!(app.has_unsaved_changes());
+
+    let stats = app.train_for(Duration::from_millis(400));
+    assert!(stats.steps_total > 0 && stats.samples > 0, "{stats:?}");
+    assert!(stats.error.is_some_and(|e| e < 0.2), "{stats:?}");
+    // The classified slice separates brain from background (mid Z slice,
+    // where the built-in strokes are).
+    let brain = mean_on(&app, &ph, Tissue::Brain);
+    let background = mean_on(&app, &ph, Tissue::Background);
+    assert!(
+        brain > 0.7 && background < 0.3,
+        "brain {brain}, background {background}"
+    );
+    let before = app.classified_slice(Axis::Z).unwrap().clone();
+
+    // An "out" stroke across the brain on this slice must change both the
+    // labels and, after training, the classified slice.
+    let z = app.view().slices[2];
+    let c = (SIZE / 2) as f32;
+    let outcome = app
+        .apply(Action::Paint {
+            axis: Axis::Z,
+            slice: Some(z),
+            points: vec![[c - 3.0, c], [c + 3.0, c]],
+            coords: Default::default(),
+            tool: Some(Tool::Out),
+            radius_mm: Some(1.5),
+        })
+        .unwrap();
+    assert!(matches!(outcome, Outcome::Painted { voxels } if voxels > 0));
+    app.train_for(Duration::from_millis(200));
+    let after = app.classified_slice(Axis::Z).unwrap();
+    assert!(after.generation > before.generation);
+    let changed = dist(&before.certainty, &after.certainty);
+    assert!(changed > 0.1, "classified slice did not change ({changed})");
+    assert!(app.status().last_classify_ms.is_some());
+}
+
+#[test]
+fn undo_redo_through_actions() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    let z = app.view().slices[2];
+    let stroke = |tool| Action::Paint {
+        axis: Axis::Z,
+        slice: Some(z),
+        points: vec![[10.0, 10.0], [20.0, 12.0]],
+        coords: Default::default(),
+        tool: Some(tool),
+        radius_mm: Some(2.0),
+    };
+    let Outcome::Painted { voxels: n1 } = app.apply(stroke(Tool::In)).unwrap() else {
+        panic!()
+    };
+    assert!(n1 > 0);
+    assert_eq!(app.labels().count(MaterialId(1).label()), n1);
+    assert_eq!(app.status().painted_in, n1);
+    // Erase half of it.
+    let erase = Action::Paint {
+        axis: Axis::Z,
+        slice: Some(z),
+        points: vec![[10.0, 10.0]],
+        coords: Default::default(),
+        tool: Some(Tool::Erase),
+        radius_mm: Some(2.0),
+    };
+    let Outcome::Painted { voxels: n2 } = app.apply(erase).unwrap() else {
+        panic!()
+    };
+    assert!(n2 > 0 && n2 < n1);
+    assert_eq!(app.labels().count(2), n1 - n2);
+    assert_eq!(
+        app.apply(Action::Undo).unwrap(),
+        Outcome::Undone { voxels: n2 }
+    );
+    assert_eq!(app.labels().count(2), n1);
+    assert_eq!(
+        app.apply(Action::Undo).unwrap(),
+        Outcome::Undone { voxels: n1 }
+    );
+    assert_eq!(app.labels().painted_count(), 0);
+    assert_eq!(app.status().painted_in, 0);
+    assert_eq!(
+        app.apply(Action::Undo).unwrap(),
+        Outcome::Undone { voxels: 0 }
+    );
+    assert_eq!(
+        app.apply(Action::Redo).unwrap(),
+        Outcome::Redone { voxels: n1 }
+    );
+    assert_eq!(app.status().painted_in, n1);
+    // A new stroke clears redo.
+    app.apply(stroke(Tool::Out)).unwrap();
+    assert_eq!(
+        app.apply(Action::Redo).unwrap(),
+        Outcome::Redone { voxels: 0 }
+    );
+    assert_eq!(app.status().redo_len, 0);
+
+    // Millimetre coordinates: the same points in mm on a 1 mm grid paint
+    // the same voxels.
+    let mut other = app_with(&ph, options());
+    other
+        .apply(Action::Paint {
+            axis: Axis::Z,
+            slice: Some(z),
+            points: vec![[10.0, 10.0], [20.0, 12.0]],
+            coords: volpaint::app::Coords::Mm,
+            tool: Some(Tool::In),
+            radius_mm: Some(2.0),
+        })
+        .unwrap();
+    assert_eq!(other.labels().count(2), n1);
+}
+
+#[test]
+fn materials_add_rename_recolour_hide_delete() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    assert_eq!(app.materials().len(), 1);
+    assert_eq!(app.view().selected, Some(MaterialId(1)));
+    let Outcome::MaterialAdded(id2) = app
+        .apply(Action::AddMaterial {
+            name: Some("lesion".into()),
+        })
+        .unwrap()
+    else {
+        panic!()
+    };
+    assert_eq!(id2, MaterialId(2));
+    assert_eq!(
+        app.view().selected,
+        Some(id2),
+        "the newest material is selected"
+    );
+    assert_eq!(app.material(id2).unwrap().name, "lesion");
+
+    app.apply(Action::RenameMaterial {
+        material: id2,
+        name: "tumour".into(),
+    })
+    .unwrap();
+    assert_eq!(app.material(id2).unwrap().name, "tumour");
+    assert!(app
+        .apply(Action::RenameMaterial {
+            material: id2,
+            name: "  ".into()
+        })
+        .is_err());
+    app.apply(Action::RecolourMaterial {
+        material: id2,
+        colour: [0.2, 0.4, 0.6],
+    })
+    .unwrap();
+    assert_eq!(app.material(id2).unwrap().colour, [0.2, 0.4, 0.6]);
+    assert!(matches!(
+        app.apply(Action::RecolourMaterial {
+            material: id2,
+            colour: [2.0, 0.0, 0.0]
+        }),
+        Err(AppError::Invalid(_))
+    ));
+    assert!(matches!(
+        app.apply(Action::SelectMaterial {
+            material: MaterialId(9)
+        }),
+        Err(AppError::NoMaterial(9))
+    ));
+
+    // Paint material 2 and material 1; hiding material 1 (not selected)
+    // removes its paint colour from the palette; the selected one's "in"
+    // paint is always shown.
+    let z = app.view().slices[2];
+    app.paint_polyline(Axis::Z, z, vec![[5.0, 5.0]], Tool::In, 1.0)
+        .unwrap();
+    app.apply(Action::SelectMaterial {
+        material: MaterialId(1),
+    })
+    .unwrap();
+    app.paint_polyline(Axis::Z, z, vec![[30.0, 30.0]], Tool::In, 1.0)
+        .unwrap();
+    let palette = app.paint_palette();
+    let [r, g, b] = PAINT_IN_RGB;
+    assert_eq!(palette.colours[2], Some([r, g, b, 170]));
+    assert!(palette.colours[3].is_some());
+    app.apply(Action::SetMaterialVisible {
+        material: id2,
+        visible: false,
+    })
+    .unwrap();
+    assert!(app.paint_palette().colours[3].is_none());
+
+    // Delete material 2: its paint goes, material 1's stays.
+    let n2 = app.labels().count(3);
+    let n1 = app.labels().count(2);
+    assert!(n1 > 0 && n2 > 0);
+    let out = app.apply(Action::DeleteMaterial { material: id2 }).unwrap();
+    assert_eq!(
+        out,
+        Outcome::MaterialDeleted {
+            material: id2,
+            paint_erased: n2
+        }
+    );
+    assert!(app.material(id2).is_none());
+    assert_eq!(app.labels().count(3), 0);
+    assert_eq!(app.labels().count(2), n1);
+    // Deleting the selected material selects the newest remaining one.
+    app.apply(Action::AddMaterial { name: None }).unwrap();
+    app.apply(Action::DeleteMaterial {
+        material: MaterialId(2),
+    })
+    .unwrap();
+    assert_eq!(app.view().selected, Some(MaterialId(1)));
+}
+
+#[test]
+fn only_the_selected_material_trains() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    // Material 1 (brain) and material 2 (lesion) with the built-in strokes.
+    app.apply(Action::AddMaterial {
+        name: Some("lesion".into()),
+    })
+    .unwrap();
+    for s in &ph.strokes {
+        app.paint_stroke(s).unwrap();
+    }
+    assert!(
+        app.labels().count(3) > 0,
+        "the phantom has lesion strokes at this size"
+    );
+    // Material 2 is selected (newest): only it trains.
+    app.apply(Action::Train { ms: 150 }).unwrap();
+    assert!(app.material(MaterialId(2)).unwrap().model.is_some());
+    assert!(app.material(MaterialId(1)).unwrap().model.is_none());
+    assert_eq!(app.status().training.material, Some(MaterialId(2)));
+    let w2 = mlp_weights(&app, MaterialId(2));
+    // Selecting material 1 trains it and leaves material 2 alone.
+    app.apply(Action::SelectMaterial {
+        material: MaterialId(1),
+    })
+    .unwrap();
+    app.apply(Action::Train { ms: 150 }).unwrap();
+    assert!(app.material(MaterialId(1)).unwrap().model.is_some());
+    assert_eq!(mlp_weights(&app, MaterialId(2)), w2);
+}
+
+#[test]
+fn new_paint_refines_the_network_instead_of_restarting() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    paint_brain(&mut app, &ph);
+    let s1 = app.train_for(Duration::from_millis(300));
+    let w1 = mlp_weights(&app, MaterialId(1));
+    let n_inputs = app
+        .material(MaterialId(1))
+        .unwrap()
+        .model
+        .as_ref()
+        .unwrap()
+        .spec
+        .len();
+    let init = Mlp::new(n_inputs, MlpParams::default()).unwrap();
+    let w0 = init.parameters().to_vec();
+    assert!(dist(&w1, &w0) > 0.1, "training moved the weights");
+
+    // More paint: an "out" stroke on the scalp side of a slice.
+    let y = app.view().slices[1];
+    app.paint_polyline(Axis::Y, y, vec![[2.0, 2.0], [6.0, 2.0]], Tool::Out, 1.0)
+        .unwrap();
+    let s2 = app.train_for(Duration::from_millis(60));
+    let w2 = mlp_weights(&app, MaterialId(1));
+    assert_ne!(w2, w1, "the new paint trained");
+    // Continued, not restarted: the iteration count keeps growing and the
+    // weights stay near the refined ones, not near a fresh initialisation.
+    assert!(
+        s2.iterations_total > s1.iterations_total,
+        "{s1:?} -> {s2:?}"
+    );
+    assert!(s2.steps_total > s1.steps_total);
+    assert!(s2.samples > s1.samples);
+    assert!(
+        dist(&w2, &w1) < dist(&w2, &w0),
+        "w2-w1 {} vs w2-w0 {}",
+        dist(&w2, &w1),
+        dist(&w2, &w0)
+    );
+
+    // Changing the learner restarts it (a network of another size).
+    app.apply(Action::SetLearner {
+        material: None,
+        learner: Learner::Mlp { hidden: 4 },
+    })
+    .unwrap();
+    assert!(app.material(MaterialId(1)).unwrap().model.is_none());
+    let s3 = app.train_for(Duration::from_millis(60));
+    assert!(s3.iterations_total < s2.iterations_total);
+    assert_eq!(
+        mlp_weights(&app, MaterialId(1)).len(),
+        n_inputs * 4 + 4 + 4 + 1
+    );
+}
+
+#[test]
+fn svm_learner_trains_and_classifies() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    app.apply(Action::SetLearner {
+        material: None,
+        learner: Learner::Svm {
+            c: 1.0,
+            gamma: None,
+        },
+    })
+    .unwrap();
+    paint_brain(&mut app, &ph);
+    let stats = app.train_for(Duration::from_millis(1500));
+    assert!(stats.converged, "{stats:?}");
+    let brain = mean_on(&app, &ph, Tissue::Brain);
+    let background = mean_on(&app, &ph, Tissue::Background);
+    assert!(
+        brain > 0.6 && background < 0.3,
+        "brain {brain}, background {background}"
+    );
+}
+
+#[test]
+fn session_save_load_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(150));
+    app.apply(Action::AddMaterial {
+        name: Some("second".into()),
+    })
+    .unwrap();
+    app.apply(Action::RecolourMaterial {
+        material: MaterialId(2),
+        colour: [0.1, 0.9, 0.3],
+    })
+    .unwrap();
+    app.apply(Action::SetSlice {
+        axis: Axis::X,
+        slice: 7,
+    })
+    .unwrap();
+    app.apply(Action::SetViewMode {
+        axis: Some(Axis::Y),
+        mode: ViewMode::Overlay,
+    })
+    .unwrap();
+    app.apply(Action::TogglePrePost).unwrap();
+    app.apply(Action::Orbit {
+        d_azimuth_deg: 15.0,
+        d_elevation_deg: -5.0,
+    })
+    .unwrap();
+    app.apply(Action::SelectMaterial {
+        material: MaterialId(1),
+    })
+    .unwrap();
+    assert!(app.has_unsaved_changes());
+    let path = dir.path().join("s.json");
+    app.apply(Action::SaveSession { path: path.clone() })
+        .unwrap();
+    assert!(!app.has_unsaved_changes());
+    assert!(dir.path().join("s.labels.nii.gz").exists());
+
+    let (back, warnings) = AppState::load_session(&path, options()).unwrap();
+    assert!(warnings.is_empty(), "{warnings:?}");
+    assert_eq!(back.labels(), app.labels());
+    assert_eq!(back.view(), app.view());
+    assert_eq!(back.view().render_mode, RenderMode::Post);
+    assert_eq!(back.materials().len(), 2);
+    for (a, b) in app.materials().iter().zip(back.materials()) {
+        assert_eq!(
+            (a.id, &a.name, a.colour, a.visible),
+            (b.id, &b.name, b.colour, b.visible)
+        );
+        assert_eq!((&a.learner, a.inputs), (&b.learner, b.inputs));
+        assert_eq!(a.model.is_some(), b.model.is_some());
+    }
+    assert_eq!(
+        mlp_weights(&back, MaterialId(1)),
+        mlp_weights(&app, MaterialId(1))
+    );
+    // The restored model gives the same classified slice.
+    let (a, b) = (
+        app.classified_slice(Axis::Z).unwrap(),
+        back.classified_slice(Axis::Z).unwrap(),
+    );
+    assert_eq!(a.certainty, b.certainty);
+    assert!(!back.has_unsaved_changes());
+
+    // A session that is not one is refused with a clear message.
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"{"format": "volpaint-model", "version": 1}"#).unwrap();
+    let err = AppState::load_session(&bad, options())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("volpaint-session"), "{err}");
+}
+
+#[test]
+fn autosave_and_recovery_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let ph = phantom(SIZE);
+    let opts = AppOptions {
+        autosave: true,
+        autosave_interval: Duration::from_secs(60),
+        recovery_dir: Some(dir.path().to_path_buf()),
+        ..options()
+    };
+    let mut app = app_with(&ph, opts.clone());
+    let t0 = Instant::now();
+    // Nothing to save yet.
+    assert_eq!(
+        app.maybe_autosave(t0 + Duration::from_secs(120)).unwrap(),
+        None
+    );
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(100));
+    // Within the interval: no write.
+    assert_eq!(app.maybe_autosave(Instant::now()).unwrap(), None);
+    let later = Instant::now() + Duration::from_secs(61);
+    let path = app
+        .maybe_autosave(later)
+        .unwrap()
+        .expect("autosave written");
+    assert!(path.starts_with(dir.path()));
+    // Nothing changed since: no second write.
+    assert_eq!(
+        app.maybe_autosave(later + Duration::from_secs(61)).unwrap(),
+        None
+    );
+    // The quit prompt still knows nothing was saved by the user.
+    assert!(app.has_unsaved_changes());
+
+    let found = Recovery::find(Some(dir.path()));
+    assert_eq!(found.len(), 1, "{found:?}");
+    let (restored, warnings) = found[0].restore(opts.clone()).unwrap();
+    assert!(warnings.is_empty(), "{warnings:?}");
+    assert_eq!(restored.labels(), app.labels());
+    assert_eq!(
+        mlp_weights(&restored, MaterialId(1)),
+        mlp_weights(&app, MaterialId(1))
+    );
+    assert!(
+        restored.has_unsaved_changes(),
+        "a restored state is not saved yet"
+    );
+    drop(restored);
+
+    // A clean quit removes the recovery files.
+    app.discard_recovery();
+    assert!(Recovery::find(Some(dir.path())).is_empty());
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+#[test]
+fn script_parse_errors_are_clear() {
+    let err = |text: &str| Script::from_json(text).expect_err("error").to_string();
+
+    let e = err(r#"[{"action": "undo"}, {"action": "paintt", "axis": "z"}]"#);
+    assert!(e.contains("step 2") && e.contains("paintt"), "{e}");
+    let e = err(r#"[{"action": "set_slice", "axis": "z"}]"#);
+    assert!(e.contains("step 1") && e.contains("slice"), "{e}");
+    let e = err(r#"[{"action": "set_slice", "axis": "z", "slice": 3, "slcie": 4}]"#);
+    assert!(e.contains("slcie"), "unknown fields are errors: {e}");
+    let e = err(r#"[{"action": "set_slice", "axis": "w", "slice": 3}]"#);
+    assert!(e.contains("step 1") && e.contains('w'), "{e}");
+    let e = err("[{\"action\": \"undo\"},\n {\"action\": ");
+    assert!(matches!(
+        Script::from_json("[1,"),
+        Err(ScriptError::Json { .. })
+    ));
+    assert!(e.contains("line 2"), "{e}");
+    assert!(matches!(Script::from_json("42"), Err(ScriptError::Shape)));
+    assert!(matches!(
+        Script::from_json(r#"{"stepz": []}"#),
+        Err(ScriptError::Shape)
+    ));
+    let e = err(r#"[{"slice": 3}]"#);
+    assert!(e.contains("action"), "{e}");
+
+    // A valid script in both shapes, round-tripping through to_json.
+    let text = r#"{"steps": [
+        {"action": "set_slice", "axis": "z", "slice": 20},
+        {"action": "paint", "axis": "z", "points": [[10, 10], [14, 12]], "tool": "in"},
+        {"action": "set_view_mode", "mode": "classification"},
+        {"action": "set_inputs", "inputs": "value,neighbors"},
+        {"action": "set_learner", "learner": {"kind": "svm", "c": 2.0}},
+        {"action": "screenshot", "path": "out.png"}
+    ]}"#;
+    let script = Script::from_json(text).unwrap();
+    assert_eq!(script.steps.len(), 6);
+    assert_eq!(Script::from_json(&script.to_json()).unwrap(), script);
+
+    // Running it: a failing step names itself.
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    let outcomes = script.run(&mut app).unwrap();
+    assert!(matches!(outcomes[1], Outcome::Painted { voxels } if voxels > 0));
+    assert!(matches!(&outcomes[5], Outcome::Screenshot { path } if path == Path::new("out.png")));
+    assert_eq!(app.view().modes, [ViewMode::Classification; 3]);
+    let bad = Script::from_json(
+        r#"[{"action": "undo"}, {"action": "set_slice", "axis": "x", "slice": 999}]"#,
+    )
+    .unwrap();
+    let e = bad.run(&mut app).err().unwrap().to_string();
+    assert!(
+        e.contains("step 2") && e.contains("set_slice") && e.contains("999"),
+        "{e}"
+    );
+}
+
+/// The worker thread trains in steps of `step_budget`; apply() must never
+/// wait for one. With 200 ms steps, an apply() that waited would take ~100
+/// ms on average; the bound is a tenth of that for the median and half a
+/// step for the worst case (slack for a loaded 2-core CI machine).
+#[test]
+fn training_thread_does_not_block_apply() {
+    let ph = phantom(SIZE);
+    let opts = AppOptions {
+        background_training: true,
+        step_budget: Duration::from_millis(200),
+        ..options()
+    };
+    let mut app = app_with(&ph, opts);
+    assert!(app.trainer().is_background());
+    paint_brain(&mut app, &ph);
+    // Wait for the first snapshot (the worker is running).
+    let start = Instant::now();
+    while !app.poll_training() {
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "no snapshot from the worker"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let z = app.view().slices[2];
+    let mut latencies = Vec::new();
+    for k in 0..40 {
+        let x = 4.0 + (k % 20) as f32;
+        let action = Action::Paint {
+            axis: Axis::Z,
+            slice: Some(z),
+            points: vec![[x, 4.0], [x, 8.0]],
+            coords: Default::default(),
+            tool: Some(if k % 2 == 0 { Tool::Out } else { Tool::Erase }),
+            radius_mm: Some(1.0),
+        };
+        let t = Instant::now();
+        app.apply(action).unwrap();
+        latencies.push(t.elapsed());
+        app.poll_training();
+        std::thread::sleep(Duration::from_millis(7));
+    }
+    latencies.sort();
+    let median = latencies[latencies.len() / 2];
+    let max = *latencies.last().unwrap();
+    eprintln!("apply() while training: median {median:?}, max {max:?}");
+    assert!(median < Duration::from_millis(10), "median {median:?}");
+    assert!(max < Duration::from_millis(100), "max {max:?}");
+    // The worker kept training meanwhile.
+    let stats = app.status().training;
+    assert!(stats.steps_total >= 2, "{stats:?}");
+    assert!(stats.iterations_per_s > 0.0, "{stats:?}");
+}
+
+#[test]
+fn slice_images_colour_bar_and_cue() {
+    assert_eq!(&colour_map(0.0)[..3], &CERTAINTY_LOW_RGB);
+    assert_eq!(&colour_map(1.0)[..3], &CERTAINTY_HIGH_RGB);
+    assert_eq!(colour_map(f32::NAN), colour_map(0.0));
+    let bar = colour_bar(101, 8, false);
+    assert_eq!((bar.image.width, bar.image.height), (101, 8));
+    assert_eq!(bar.image.pixel(0, 3), colour_map(0.0));
+    assert_eq!(bar.image.pixel(100, 3), colour_map(1.0));
+    let ticks: Vec<(f32, f32)> = bar.ticks.iter().map(|t| (t.value, t.pos_px)).collect();
+    assert_eq!(
+        ticks,
+        vec![
+            (0.0, 0.0),
+            (0.25, 25.0),
+            (0.5, 50.0),
+            (0.75, 75.0),
+            (1.0, 100.0)
+        ]
+    );
+    assert_eq!(bar.ticks[2].label, "0.50");
+    let vbar = colour_bar(101, 8, true);
+    assert_eq!(vbar.image.pixel(3, 0), colour_map(1.0));
+    assert_eq!(vbar.ticks[0].pos_px, 100.0);
+
+    // The cue finds a planted uncertain block.
+    let (w, h) = (40, 30);
+    let mut c = vec![0.02f32; w * h];
+    for v in 12..20 {
+        for u in 25..33 {
+            c[v * w + u] = 0.5;
+        }
+    }
+    let r = least_certain_region(&c, w, h, [8, 8]).unwrap();
+    assert!(
+        (23..=27).contains(&r.u0) && (10..=14).contains(&r.v0),
+        "{r:?}"
+    );
+    assert!(r.mean_uncertainty > 0.5);
+    assert!(least_certain_region(&vec![0.0; w * h], w, h, [8, 8]).is_none());
+
+    // Paint on a Z slice shows on the X and Y slicers where they cross it.
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    let z = app.view().slices[2];
+    app.paint_stroke(&Stroke {
+        axis: Axis::Z,
+        slice: z,
+        points: vec![[10.0, 14.0]],
+        radius_vox: 0.0,
+        label: MaterialId(1).label(),
+    })
+    .unwrap();
+    app.apply(Action::SetSlice {
+        axis: Axis::X,
+        slice: 10,
+    })
+    .unwrap();
+    app.apply(Action::SetSlice {
+        axis: Axis::Y,
+        slice: 14,
+    })
+    .unwrap();
+    let in_rgb = PAINT_IN_RGB;
+    let painted = |img: &volpaint::app::SliceImage, u, v| {
+        let p = img.pixel(u, v).map(i32::from);
+        // Yellow over grey: red and green well above blue.
+        p[0] > p[2] + 60 && p[1] > p[2] + 60 && in_rgb[2] == 0
+    };
+    let zi = app.slice_image(Axis::Z);
+    assert_eq!((zi.width, zi.height), (SIZE, SIZE));
+    assert!(painted(&zi, 10, 14));
+    assert!(!painted(&zi, 30, 30));
+    assert!(painted(&app.slice_image(Axis::X), 14, z)); // X slice: (y, z)
+    assert!(painted(&app.slice_image(Axis::Y), 10, z)); // Y slice: (x, z)
+    app.apply(Action::ShowPaint { show: false }).unwrap();
+    assert!(!painted(&app.slice_image(Axis::Z), 10, 14));
+
+    // Window/level: a narrow window around the background makes the brain white.
+    app.apply(Action::SetWindowLevel {
+        window: 10.0,
+        level: 12.0,
+    })
+    .unwrap();
+    let img = app.slice_image(Axis::Z);
+    let c = SIZE / 2;
+    assert_eq!(img.pixel(c, c)[..3], [255, 255, 255]);
+    assert!(app
+        .apply(Action::SetWindowLevel {
+            window: 0.0,
+            level: 1.0
+        })
+        .is_err());
+
+    // After training: classification and overlay views differ from the
+    // data view, and the classified slice matches classify_slice.
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(150));
+    let data = app.slice_image(Axis::Z);
+    for mode in [
+        ViewMode::Classification,
+        ViewMode::Overlay,
+        ViewMode::Uncertainty,
+    ] {
+        app.apply(Action::SetViewMode { axis: None, mode }).unwrap();
+        assert_ne!(app.slice_image(Axis::Z), data, "{mode:?}");
+    }
+    let m = app.material(MaterialId(1)).unwrap().model.clone().unwrap();
+    let direct = classify_slice(m.classifier.as_ref(), &m.spec, &ph.volume, Axis::X, 10).unwrap();
+    assert_eq!(
+        direct.certainty,
+        app.classified_slice(Axis::X).unwrap().certainty
+    );
+    // A slice move reclassifies that slice.
+    app.apply(Action::SetSlice {
+        axis: Axis::X,
+        slice: 20,
+    })
+    .unwrap();
+    assert_eq!(app.classified_slice(Axis::X).unwrap().slice, 20);
+    let _ = app.paint_here_next(Axis::Z);
+}
+
+#[test]
+fn model_save_load_and_apply_to_another_volume_warns() {
+    let dir = tempfile::tempdir().unwrap();
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(150));
+    let model = dir.path().join("m.json");
+    app.apply(Action::SaveModel {
+        path: model.clone(),
+        material: None,
+    })
+    .unwrap();
+    assert!(!app.dirty().models);
+
+    // The same model loaded into a fresh session on the same volume: no
+    // warnings, identical classification.
+    let mut other = app_with(&ph, options());
+    let out = other
+        .apply(Action::LoadModel {
+            path: model.clone(),
+        })
+        .unwrap();
+    assert!(
+        matches!(&out, Outcome::Loaded { warnings, .. } if warnings.is_empty()),
+        "{out:?}"
+    );
+    assert_eq!(
+        other.classified_slice(Axis::Z).unwrap().certainty,
+        app.classified_slice(Axis::Z).unwrap().certainty
+    );
+
+    // A brighter scan: the intensity-shift warning comes through.
+    let dims = ph.volume.dims();
+    let values: Vec<f32> = (0..ph.volume.voxel_count())
+        .map(|i| ph.volume.data().get_f32(i) * 1.6 + 20.0)
+        .collect();
+    let bright = Volume::from_f32(dims, ph.volume.spacing_mm(), values).unwrap();
+    let vpath = dir.path().join("bright.nii");
+    volpaint::volume::nifti::write(&vpath, &bright).unwrap();
+    let output = dir.path().join("certainty.nii.gz");
+    let out = app
+        .apply(Action::ApplyModel {
+            model: model.clone(),
+            volume: vpath.clone(),
+            output: output.clone(),
+        })
+        .unwrap();
+    let Outcome::Applied {
+        voxels, warnings, ..
+    } = out
+    else {
+        panic!("{out:?}")
+    };
+    assert_eq!(voxels, ph.volume.voxel_count());
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.contains("intensity statistics differ")),
+        "{warnings:?}"
+    );
+    let certainty = volpaint::volume::load(&output).unwrap();
+    assert_eq!(certainty.dims(), dims);
+
+    // Opening the bright volume keeps the model and reports the shift.
+    let out = app.apply(Action::OpenVolume { path: vpath }).unwrap();
+    assert!(
+        matches!(&out, Outcome::Loaded { warnings, .. } if warnings.iter().any(|w| w.contains("intensity"))),
+        "{out:?}"
+    );
+    assert_eq!(app.labels().painted_count(), 0);
+    assert!(app.material(MaterialId(1)).unwrap().model.is_some());
+    assert!(app.classified_slice(Axis::Z).is_some());
+}
