@@ -666,7 +666,25 @@ fn training_thread_does_not_block_apply() {
     eprintln!("apply() while training: median {median:?}, max {max:?}");
     assert!(median < Duration::from_millis(10), "median {median:?}");
     assert!(max < Duration::from_millis(100), "max {max:?}");
-    // The worker kept training meanwhile.
+    // The worker kept training meanwhile, and the slice thread delivers
+    // the classified slices of its newest model.
+    assert!(app.settle(Duration::from_secs(10)));
+    let g = app
+        .material(MaterialId(1))
+        .unwrap()
+        .model
+        .as_ref()
+        .unwrap()
+        .generation;
+    for axis in Axis::ALL {
+        let c = app.classified_slice(axis).expect("classified slice");
+        assert_eq!(c.slice, app.view().slices[axis.index()]);
+        assert!(
+            c.generation + 20 >= g,
+            "slices keep up: {} vs {g}",
+            c.generation
+        );
+    }
     let stats = app.status().training;
     assert!(stats.steps_total >= 2, "{stats:?}");
     assert!(stats.iterations_per_s > 0.0, "{stats:?}");
@@ -868,4 +886,102 @@ fn model_save_load_and_apply_to_another_volume_warns() {
     assert_eq!(app.labels().painted_count(), 0);
     assert!(app.material(MaterialId(1)).unwrap().model.is_some());
     assert!(app.classified_slice(Axis::Z).is_some());
+}
+
+/// Measurements for BENCHMARKS.md (not part of the default suite):
+/// `cargo test --release --test app -- --ignored --nocapture app_latency`.
+/// Stroke-to-slice: from apply(Paint) until poll_training() has a classified
+/// slice trained on that stroke's paint, with the worker thread training.
+#[test]
+#[ignore]
+fn app_latency() {
+    for size in [128usize, 256] {
+        let ph = phantom(size);
+        let opts = AppOptions {
+            background_training: true,
+            ..options()
+        };
+        let source = volpaint::app::VolumeSource::Phantom {
+            size,
+            seed: PhantomParams::default().seed,
+            rgb: false,
+        };
+        let mut app = AppState::new(ph.volume.clone(), source, opts).unwrap();
+        paint_brain(&mut app, &ph);
+        let t = Instant::now();
+        while !app.poll_training() {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        eprintln!("size {size}: first snapshot after {:?}", t.elapsed());
+        std::thread::sleep(Duration::from_millis(500));
+        app.poll_training();
+        // Slice classification alone.
+        let m = app.material(MaterialId(1)).unwrap().model.clone().unwrap();
+        for axis in Axis::ALL {
+            let t = Instant::now();
+            let n = 5;
+            for _ in 0..n {
+                classify_slice(m.classifier.as_ref(), &m.spec, &ph.volume, axis, size / 2).unwrap();
+            }
+            eprintln!(
+                "size {size}: classify_slice {axis:?} {:.2} ms",
+                t.elapsed().as_secs_f64() * 1e3 / n as f64
+            );
+        }
+        let mut s2s = Vec::new();
+        let mut apply_ms = Vec::new();
+        let mut poll_ms = Vec::new();
+        let z = app.view().slices[2];
+        for k in 0..10 {
+            let x = 10.0 + 3.0 * k as f32;
+            let t = Instant::now();
+            app.apply(Action::Paint {
+                axis: Axis::Z,
+                slice: Some(z),
+                points: vec![[x, 6.0], [x, 9.0]],
+                coords: Default::default(),
+                tool: Some(Tool::Out),
+                radius_mm: Some(1.0),
+            })
+            .unwrap();
+            apply_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            let gen = app.paint_generation();
+            // The first model trained on this paint, then its three slices.
+            let mut model_gen = None;
+            loop {
+                let tp = Instant::now();
+                if app.poll_training() {
+                    poll_ms.push(tp.elapsed().as_secs_f64() * 1e3);
+                }
+                let m = app.material(MaterialId(1)).unwrap().model.as_ref().unwrap();
+                if model_gen.is_none() && m.stats.paint_generation >= gen {
+                    model_gen = Some(m.generation);
+                }
+                if let Some(g) = model_gen {
+                    if Axis::ALL
+                        .iter()
+                        .all(|&a| app.classified_slice(a).is_some_and(|c| c.generation >= g))
+                    {
+                        break;
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            s2s.push(t.elapsed().as_secs_f64() * 1e3);
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let stats = app.status().training;
+        let med = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            (v[v.len() / 2], v[v.len() - 1])
+        };
+        eprintln!(
+            "size {size}: apply(paint) median/max {:?} ms, poll_training median/max {:?} ms, stroke-to-slice median/max {:?} ms, {:.0} epochs/s, {} samples",
+            med(&mut apply_ms),
+            med(&mut poll_ms),
+            med(&mut s2s),
+            stats.iterations_per_s,
+            stats.samples
+        );
+    }
 }

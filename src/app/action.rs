@@ -147,7 +147,8 @@ pub enum Action {
     Train {
         ms: u64,
     },
-    /// Let the background trainer run for `ms`, then pick up its result.
+    /// Let the background trainer run for `ms`, then pick up its newest
+    /// model and wait for its classified slices.
     Wait {
         ms: u64,
     },
@@ -449,7 +450,9 @@ impl AppState {
             A::Train { ms } => Outcome::Trained(self.train_for(Duration::from_millis(ms))),
             A::Wait { ms } => {
                 std::thread::sleep(Duration::from_millis(ms));
-                self.poll_training();
+                // Then the slices for what it trained (bounded: a slice of a
+                // 512² grid takes well under a second).
+                self.settle(Duration::from_secs(5));
                 Outcome::Trained(self.trainer.stats())
             }
             A::SaveLabels { path } => {

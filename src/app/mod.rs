@@ -25,8 +25,13 @@
 //! Training runs on a worker thread ([`Trainer`]): the UI thread only sends
 //! it the painted voxel indices after each edit (a short, uncontended lock)
 //! and reads its published snapshot (an `Arc` swap), so painting never waits
-//! on a training step. Scripts and tests use [`Action::Train`] (train for N
-//! ms synchronously), which gives reproducible results.
+//! on a training step. A second thread classifies the three shown slices
+//! for each new snapshot or slice move; [`AppState::poll_training`] collects
+//! them without waiting. Scripts and tests use [`AppOptions`] with
+//! `background_training: false` and [`Action::Train`] (train for N ms
+//! synchronously, slices classified in place), which is reproducible; with
+//! background training, [`Action::Wait`] / [`AppState::settle`] wait for the
+//! threads.
 //!
 //! Slice images follow [`crate::paint::Stroke`]'s in-slice coordinates: the
 //! image column is `u`, the row is `v` (the two other grid axes in increasing

@@ -1,10 +1,16 @@
 //! The classified slice: certainty of one axis slice, computed on the CPU
 //! from that slice's voxels only.
 
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
 use std::time::Instant;
 
+use super::state::MaterialId;
+use crate::classify::model::AnyClassifier;
+
 use crate::classify::Classifier;
-use crate::features::{FeatureError, FeatureSpec};
+use crate::features::{FeatureError, FeatureSpec, RowExtractor};
 use crate::paint::Axis;
 use crate::volume::Volume;
 
@@ -42,9 +48,11 @@ pub fn slice_voxel_index(dims: [usize; 3], axis: Axis, slice: usize, u: usize, v
     (p[2] * dims[1] + p[1]) * dims[0] + p[0]
 }
 
-/// Classifies one slice. Features come from [`FeatureSpec::extract_samples`]
-/// (the scalar reference path, identical to whole-volume classification),
-/// in batches transposed to the classifier's feature-major layout.
+/// Classifies one slice from that slice's voxels only. Z and Y slices
+/// are whole x-rows, so they go through [`RowExtractor`] (feature-major,
+/// vectorised normalisation); an X slice takes one voxel of every row, so its
+/// features come from [`FeatureSpec::extract_samples`] in batches (the
+/// scalar reference path; same numbers) spread over the rayon pool.
 pub fn classify_slice(
     classifier: &dyn Classifier,
     spec: &FeatureSpec,
@@ -67,26 +75,54 @@ pub fn classify_slice(
             dims[axis.index()]
         )));
     }
+    let [nx, ny, nz] = dims;
     let (width, height) = slice_dims(dims, axis);
-    let n = width * height;
     let nf = spec.len();
-    let mut certainty = vec![0.0f32; n];
-    let mut indices = Vec::with_capacity(BATCH);
-    let mut soa = vec![0.0f32; nf * BATCH];
-    for (b, out) in certainty.chunks_mut(BATCH).enumerate() {
-        indices.clear();
-        indices.extend(
-            (b * BATCH..b * BATCH + out.len())
-                .map(|p| slice_voxel_index(dims, axis, slice, p % width, p / width)),
-        );
-        let rows = spec.extract_samples(volume, &indices)?;
-        let m = out.len();
-        for (i, row) in rows.chunks_exact(nf).enumerate() {
-            for (f, &x) in row.iter().enumerate() {
-                soa[f * m + i] = x;
+    let mut certainty = vec![0.0f32; width * height];
+    match axis {
+        Axis::Z => {
+            // Rows z·ny .. z·ny + ny, in slice pixel order (v = y, u = x).
+            let mut rows = RowExtractor::new(spec, volume)?;
+            let mut soa = vec![0.0f32; nf * nx * ny];
+            rows.extract_rows_soa(slice * ny, ny, &mut soa);
+            classifier.predict_soa(&soa, nx * ny, &mut certainty);
+        }
+        Axis::Y => {
+            // One row per z: slice pixel (u = x, v = z).
+            let mut rows = RowExtractor::new(spec, volume)?;
+            let mut soa = vec![0.0f32; nf * nx];
+            for (z, out) in certainty.chunks_exact_mut(nx).enumerate().take(nz) {
+                rows.extract_rows_soa(z * ny + slice, 1, &mut soa);
+                classifier.predict_soa(&soa, nx, out);
             }
         }
-        classifier.predict_soa(&soa[..nf * m], m, out);
+        Axis::X => {
+            use rayon::prelude::*;
+            spec.check_volume(volume)?;
+            certainty
+                .par_chunks_mut(BATCH)
+                .enumerate()
+                .try_for_each_init(
+                    || (Vec::with_capacity(BATCH), vec![0.0f32; nf * BATCH]),
+                    |(indices, soa), (b, out)| {
+                        indices.clear();
+                        indices.extend(
+                            (b * BATCH..b * BATCH + out.len()).map(|p| {
+                                slice_voxel_index(dims, axis, slice, p % width, p / width)
+                            }),
+                        );
+                        let rows = spec.extract_samples(volume, indices)?;
+                        let m = out.len();
+                        for (i, row) in rows.chunks_exact(nf).enumerate() {
+                            for (f, &x) in row.iter().enumerate() {
+                                soa[f * m + i] = x;
+                            }
+                        }
+                        classifier.predict_soa(&soa[..nf * m], m, out);
+                        Ok::<(), FeatureError>(())
+                    },
+                )?;
+        }
     }
     Ok(ClassifiedSlice {
         axis,
@@ -97,4 +133,159 @@ pub fn classify_slice(
         generation: 0,
         classify_ms: start.elapsed().as_secs_f64() * 1e3,
     })
+}
+
+/// One request to the slice worker: classify these slices with this model.
+pub(crate) struct SliceRequest {
+    pub material: MaterialId,
+    pub classifier: Arc<AnyClassifier>,
+    pub spec: Arc<FeatureSpec>,
+    pub generation: u64,
+    /// Slice index per axis; None: not wanted.
+    pub want: [Option<usize>; 3],
+}
+
+/// A finished batch of slices.
+pub(crate) struct SliceResult {
+    pub material: MaterialId,
+    pub slices: Vec<ClassifiedSlice>,
+    pub wall_ms: f64,
+}
+
+struct SliceShared {
+    request: Mutex<Option<SliceRequest>>,
+    wake: Condvar,
+    done: Mutex<Vec<SliceResult>>,
+    /// Requests made / finished (for [`SliceWorker::is_idle`]).
+    requested: AtomicU64,
+    finished: AtomicU64,
+    stop: AtomicBool,
+}
+
+/// Classifies slices on its own thread, so a new snapshot or a slice move
+/// never costs the UI frame the classification time. Requests merge: a
+/// pending request takes the newest model and the union of wanted axes.
+pub(crate) struct SliceWorker {
+    shared: Arc<SliceShared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl SliceWorker {
+    pub(crate) fn new(volume: Arc<Volume>) -> Option<SliceWorker> {
+        let shared = Arc::new(SliceShared {
+            request: Mutex::new(None),
+            wake: Condvar::new(),
+            done: Mutex::new(Vec::new()),
+            requested: AtomicU64::new(0),
+            finished: AtomicU64::new(0),
+            stop: AtomicBool::new(false),
+        });
+        let s = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name("volpaint-slices".into())
+            .spawn(move || slice_loop(&s, &volume))
+            .map_err(|e| tracing::error!("cannot start the slice thread: {e}"))
+            .ok()?;
+        Some(SliceWorker {
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    pub(crate) fn request(&self, req: SliceRequest) {
+        let mut pending = lock(&self.shared.request);
+        let merged = match pending.take() {
+            Some(old) if old.material == req.material => {
+                let mut want = req.want;
+                for (w, o) in want.iter_mut().zip(old.want) {
+                    if w.is_none() {
+                        *w = o;
+                    }
+                }
+                SliceRequest { want, ..req }
+            }
+            _ => req,
+        };
+        *pending = Some(merged);
+        self.shared.requested.fetch_add(1, Ordering::SeqCst);
+        self.shared.wake.notify_all();
+    }
+
+    pub(crate) fn take_results(&self) -> Vec<SliceResult> {
+        std::mem::take(&mut *lock(&self.shared.done))
+    }
+
+    /// No request pending or in progress.
+    pub(crate) fn is_idle(&self) -> bool {
+        self.shared.finished.load(Ordering::SeqCst) >= self.shared.requested.load(Ordering::SeqCst)
+    }
+}
+
+impl Drop for SliceWorker {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+        {
+            let _pending = lock(&self.shared.request);
+            self.shared.wake.notify_all();
+        }
+        if let Some(t) = self.thread.take() {
+            if t.join().is_err() {
+                tracing::error!("the slice thread panicked");
+            }
+        }
+    }
+}
+
+fn slice_loop(shared: &SliceShared, volume: &Volume) {
+    loop {
+        let (req, count) = {
+            let mut pending = lock(&shared.request);
+            loop {
+                if shared.stop.load(Ordering::SeqCst) {
+                    return;
+                }
+                if pending.is_some() {
+                    break;
+                }
+                pending = shared
+                    .wake
+                    .wait_timeout(pending, std::time::Duration::from_millis(200))
+                    .map(|(g, _)| g)
+                    .unwrap_or_else(|e| e.into_inner().0);
+            }
+            // Every request merged into this one is answered by it.
+            (pending.take(), shared.requested.load(Ordering::SeqCst))
+        };
+        let Some(req) = req else { continue };
+        let start = Instant::now();
+        let slices = classify_wanted(&req, volume);
+        lock(&shared.done).push(SliceResult {
+            material: req.material,
+            slices,
+            wall_ms: start.elapsed().as_secs_f64() * 1e3,
+        });
+        shared.finished.fetch_max(count, Ordering::SeqCst);
+    }
+}
+
+/// The wanted slices of `req`, classified in parallel.
+pub(crate) fn classify_wanted(req: &SliceRequest, volume: &Volume) -> Vec<ClassifiedSlice> {
+    use rayon::prelude::*;
+    Axis::ALL
+        .par_iter()
+        .filter_map(|&axis| req.want[axis.index()].map(|s| (axis, s)))
+        .filter_map(|(axis, s)| {
+            classify_slice(req.classifier.as_ref(), &req.spec, volume, axis, s)
+                .map_err(|e| tracing::warn!("slice classification failed: {e}"))
+                .ok()
+                .map(|mut c| {
+                    c.generation = req.generation;
+                    c
+                })
+        })
+        .collect()
 }

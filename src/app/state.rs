@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::image::{self, PaintPalette, SliceImage, SliceRect};
-use super::slice::{classify_slice, ClassifiedSlice};
+use super::slice::{classify_wanted, ClassifiedSlice, SliceRequest, SliceResult, SliceWorker};
 use super::trainer::{TrainJob, TrainStats, Trainer, TrainerConfig};
 use super::{AppError, Result};
 use crate::classify::mlp::MlpParams;
@@ -478,6 +478,8 @@ pub struct AppState {
     /// Edits since the last autosave.
     pub(crate) autosave_pending: bool,
     pub(crate) session_path: Option<PathBuf>,
+    /// Classifies slices off the UI thread (with background training).
+    pub(crate) slice_worker: Option<SliceWorker>,
     /// When this state was created (names the recovery file).
     pub(crate) started_unix_s: u64,
     /// The recovery file this state was restored from.
@@ -505,6 +507,11 @@ impl AppState {
                 max_samples: options.max_samples,
             },
         );
+        let slice_worker = if options.background_training {
+            SliceWorker::new(Arc::clone(&volume))
+        } else {
+            None
+        };
         let mut app = AppState {
             volume,
             source,
@@ -524,6 +531,7 @@ impl AppState {
             last_autosave: Instant::now(),
             autosave_pending: false,
             session_path: None,
+            slice_worker,
             started_unix_s: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),
@@ -946,10 +954,22 @@ impl AppState {
         self.submitted = Some((id, self.paint_generation));
     }
 
-    /// Picks up the trainer's newest snapshot without blocking; on a new
-    /// one, stores it as the material's model and reclassifies the three
-    /// slices. True when something new arrived.
+    /// Never blocks. Picks up classified slices the slice thread finished,
+    /// and the trainer's newest snapshot: a new one becomes the material's
+    /// model and the three slices are reclassified (on the slice thread with
+    /// background training, so they arrive at a later poll; right here
+    /// otherwise). True when a snapshot or slices arrived.
     pub fn poll_training(&mut self) -> bool {
+        let mut fresh = false;
+        if let Some(w) = &self.slice_worker {
+            for r in w.take_results() {
+                fresh |= self.accept_slices(r);
+            }
+        }
+        fresh | self.poll_snapshot()
+    }
+
+    fn poll_snapshot(&mut self) -> bool {
         let Some(snap) = self.trainer.latest() else {
             return false;
         };
@@ -986,58 +1006,88 @@ impl AppState {
     // ---- classified slices and images -------------------------------------
 
     pub(crate) fn reclassify_all(&mut self) {
-        let start = Instant::now();
-        let Some(model) = self.selected().and_then(|m| m.model.clone()) else {
-            self.classified = [None, None, None];
-            return;
-        };
-        let vol = &self.volume;
-        let slices = self.view.slices;
-        // The three slices in parallel: each is a few thousand rows' worth.
-        let results: Vec<Option<ClassifiedSlice>> = {
-            use rayon::prelude::*;
-            Axis::ALL
-                .par_iter()
-                .map(|&axis| {
-                    classify_slice(
-                        model.classifier.as_ref(),
-                        &model.spec,
-                        vol,
-                        axis,
-                        slices[axis.index()],
-                    )
-                    .ok()
-                    .map(|mut s| {
-                        s.generation = model.generation;
-                        s
-                    })
-                })
-                .collect()
-        };
-        for (slot, r) in self.classified.iter_mut().zip(results) {
-            *slot = r;
-        }
-        self.last_classify_ms = Some(start.elapsed().as_secs_f64() * 1e3);
+        let s = self.view.slices;
+        self.request_slices([Some(s[0]), Some(s[1]), Some(s[2])]);
     }
 
     pub(crate) fn reclassify(&mut self, axis: Axis) {
-        let Some(model) = self.selected().and_then(|m| m.model.clone()) else {
-            self.classified[axis.index()] = None;
+        let mut want = [None; 3];
+        want[axis.index()] = Some(self.view.slices[axis.index()]);
+        self.request_slices(want);
+    }
+
+    /// Classifies the wanted slices with the selected material's model: on
+    /// the slice thread when training runs in the background (picked up by
+    /// [`AppState::poll_training`]), else right here.
+    fn request_slices(&mut self, want: [Option<usize>; 3]) {
+        let Some((id, model)) = self
+            .selected()
+            .and_then(|m| m.model.clone().map(|t| (m.id, t)))
+        else {
+            self.classified = [None, None, None];
             return;
         };
-        let slice = self.view.slices[axis.index()];
-        self.classified[axis.index()] = classify_slice(
-            model.classifier.as_ref(),
-            &model.spec,
-            &self.volume,
-            axis,
-            slice,
-        )
-        .ok()
-        .map(|mut s| {
-            s.generation = model.generation;
-            s
-        });
+        let req = SliceRequest {
+            material: id,
+            classifier: model.classifier,
+            spec: model.spec,
+            generation: model.generation,
+            want,
+        };
+        match &self.slice_worker {
+            Some(w) => w.request(req),
+            None => {
+                let start = Instant::now();
+                let slices = classify_wanted(&req, &self.volume);
+                self.accept_slices(SliceResult {
+                    material: id,
+                    slices,
+                    wall_ms: start.elapsed().as_secs_f64() * 1e3,
+                });
+            }
+        }
+    }
+
+    /// Keeps finished slices that still show what the slicers show.
+    fn accept_slices(&mut self, result: SliceResult) -> bool {
+        if self.view.selected != Some(result.material) {
+            return false;
+        }
+        let mut any = false;
+        for c in result.slices {
+            let a = c.axis.index();
+            let current = self.classified[a]
+                .as_ref()
+                .is_some_and(|old| old.slice == c.slice && old.generation > c.generation);
+            if c.slice == self.view.slices[a] && !current {
+                self.classified[a] = Some(c);
+                any = true;
+            }
+        }
+        if any {
+            self.last_classify_ms = Some(result.wall_ms);
+        }
+        any
+    }
+
+    /// Waits (up to `timeout`) until the slice thread has delivered the
+    /// slices for the newest model and slice positions; true when settled.
+    /// For scripts and screenshots; a UI frame never needs it.
+    pub fn settle(&mut self, timeout: Duration) -> bool {
+        let start = Instant::now();
+        loop {
+            self.poll_training();
+            let idle = self.slice_worker.as_ref().is_none_or(SliceWorker::is_idle);
+            if idle {
+                // Collect what finished between the poll and the check.
+                self.poll_training();
+                return true;
+            }
+            if start.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
     }
 
     /// The paint colours: "in" of the selected material, "out", and every
