@@ -985,3 +985,91 @@ fn app_latency() {
         );
     }
 }
+
+#[test]
+fn rgb_volume_render_model_and_input_costs() {
+    let mut app = AppState::phantom(
+        &PhantomParams {
+            size: 32,
+            rgb: true,
+            ..PhantomParams::default()
+        },
+        options(),
+    )
+    .unwrap();
+    let ph = phantom::generate(&PhantomParams {
+        size: 32,
+        rgb: true,
+        ..PhantomParams::default()
+    })
+    .unwrap();
+    // RGB: colour slices, the paper's 20 hidden units, no gradient input.
+    let m = app.selected().unwrap();
+    assert_eq!(m.learner, Learner::Mlp { hidden: 20 });
+    assert!(!m.inputs.gradient);
+    let img = app.slice_image(Axis::Z);
+    let c = 16;
+    let p = img.pixel(c, c);
+    assert!(p[0] != p[2], "colour data shows in colour: {p:?}");
+    assert!(app.render_model().is_none(), "nothing trained yet");
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(150));
+    let brain = mean_on(&app, &ph, Tissue::Brain);
+    let background = mean_on(&app, &ph, Tissue::Background);
+    assert!(
+        brain > background + 0.3,
+        "brain {brain}, background {background}"
+    );
+
+    // The 3-D view's model: visible trained materials with the same inputs.
+    let file = app.render_model().unwrap();
+    assert_eq!(file.materials.len(), 1);
+    assert_eq!(file.materials[0].label, 2);
+    app.apply(Action::SetMaterialVisible {
+        material: MaterialId(1),
+        visible: false,
+    })
+    .unwrap();
+    assert!(app.render_model().is_none());
+
+    // Input costs: one entry per subset, all inputs the most features.
+    let costs = app.measure_input_costs().unwrap().to_vec();
+    assert_eq!(
+        costs.len(),
+        4,
+        "value, +neighbours, +position, all (no gradient for RGB)"
+    );
+    assert!(costs
+        .iter()
+        .all(|c| c.classify_ms > 0.0 && c.classify_ms.is_finite()));
+    assert!(
+        costs.last().unwrap().label.contains("(24 features)"),
+        "{costs:?}"
+    );
+    assert_eq!(app.status().input_costs, costs);
+
+    // Deleting the last material stops its training; a new one can start.
+    let steps_before = app.status().training.steps_total;
+    app.apply(Action::DeleteMaterial {
+        material: MaterialId(1),
+    })
+    .unwrap();
+    assert!(app.materials().is_empty());
+    assert!(matches!(
+        app.apply(Action::Paint {
+            axis: Axis::Z,
+            slice: None,
+            points: vec![[3.0, 3.0]],
+            coords: Default::default(),
+            tool: Some(Tool::In),
+            radius_mm: None,
+        }),
+        Err(AppError::NoSelection)
+    ));
+    let t = Instant::now();
+    let stats = app.train_for(Duration::from_millis(300));
+    assert_eq!(stats.steps_total, steps_before, "nothing trains");
+    assert!(t.elapsed() < Duration::from_millis(250), "returns at once");
+    app.apply(Action::AddMaterial { name: None }).unwrap();
+    assert_eq!(app.view().selected, Some(MaterialId(1)));
+}

@@ -644,6 +644,31 @@ impl AppState {
         Ok(file)
     }
 
+    /// What the 3-D view composites: the visible trained materials whose
+    /// features match the selected material's (or, without a trained
+    /// selection, the first visible trained one's); None when nothing
+    /// visible is trained. Materials with other inputs are left out (one
+    /// model file, one feature set).
+    pub fn render_model(&self) -> Option<ModelFile> {
+        let trained = |m: &&super::Material| m.visible && m.model.is_some();
+        let anchor = self
+            .selected()
+            .filter(trained)
+            .or_else(|| self.materials.iter().find(trained))?;
+        let spec = &anchor.model.as_ref()?.spec;
+        let mut file = self.model_file(Some(anchor.id)).ok()?;
+        file.materials = self
+            .materials
+            .iter()
+            .filter(trained)
+            .filter(|m| m.model.as_ref().is_some_and(|t| *t.spec == **spec))
+            .filter_map(|m| self.model_file(Some(m.id)).ok())
+            .flat_map(|f| f.materials)
+            .collect();
+        file.validate().ok()?;
+        Some(file)
+    }
+
     /// Writes the model file atomically.
     pub fn save_model(&mut self, path: &Path, only: Option<MaterialId>) -> Result<()> {
         self.model_file(only)?.save(path)?;

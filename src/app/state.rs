@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::image::{self, PaintPalette, SliceImage, SliceRect};
-use super::slice::{classify_wanted, ClassifiedSlice, SliceRequest, SliceResult, SliceWorker};
+use super::slice::{
+    classify_slice, classify_wanted, ClassifiedSlice, SliceRequest, SliceResult, SliceWorker,
+};
 use super::trainer::{TrainJob, TrainStats, Trainer, TrainerConfig};
 use super::{AppError, Result};
 use crate::classify::mlp::MlpParams;
@@ -353,12 +355,16 @@ pub struct Dirty {
 }
 
 /// Measured classification cost of one input subset (filled in by the
-/// viewer's cost hook, or by [`AppState::measure_input_cost`]).
+/// viewer's cost hook, [`AppState::record_input_cost`], or by
+/// [`AppState::measure_input_costs`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InputCost {
     pub inputs: Inputs,
     /// Names of the features, e.g. "value", "gradient".
     pub label: String,
+    /// Milliseconds to classify: one Z slice on the CPU in
+    /// [`AppState::measure_input_costs`]; a hook may record another
+    /// measure (e.g. the GPU pass over the volume) and say so in `label`.
     pub classify_ms: f64,
     /// Render frame rate with these inputs, when the renderer measured it.
     pub render_fps: Option<f64>,
@@ -643,6 +649,76 @@ impl AppState {
     pub fn record_input_cost(&mut self, cost: InputCost) {
         self.input_costs.retain(|c| c.inputs != cost.inputs);
         self.input_costs.push(cost);
+    }
+
+    /// Measures the CPU cost of classifying the middle Z slice with each
+    /// input subset (value alone, value plus each other input, all), with a
+    /// fresh network of the selected material's size (the paper's default
+    /// for an SVM material: an SVM's cost depends on its support vectors,
+    /// not only its inputs). Best of three runs; replaces earlier entries.
+    pub fn measure_input_costs(&mut self) -> Result<&[InputCost]> {
+        let channels = self.volume.channels();
+        let hidden = match self.selected().map(|m| &m.learner) {
+            Some(Learner::Mlp { hidden }) => *hidden,
+            _ => match Learner::default_for(channels) {
+                Learner::Mlp { hidden } => hidden,
+                Learner::Svm { .. } => 8,
+            },
+        };
+        let value = Inputs {
+            value: true,
+            gradient: false,
+            neighbors: false,
+            position: None,
+        };
+        let mut subsets = vec![value];
+        if channels == 1 {
+            subsets.push(Inputs {
+                gradient: true,
+                ..value
+            });
+        }
+        subsets.push(Inputs {
+            neighbors: true,
+            ..value
+        });
+        subsets.push(Inputs {
+            position: Some(crate::features::PositionMode::Grid),
+            ..value
+        });
+        subsets.push(Inputs::all(channels));
+        let z = self.view.slices[2];
+        for inputs in subsets {
+            let spec = FeatureSpec::for_volume(&self.volume, inputs)?;
+            let mlp = crate::classify::mlp::Mlp::new(
+                spec.len(),
+                MlpParams {
+                    hidden,
+                    ..MlpParams::default()
+                },
+            )?;
+            let mut best = f64::INFINITY;
+            for _ in 0..3 {
+                let c = classify_slice(&mlp, &spec, &self.volume, Axis::Z, z)?;
+                best = best.min(c.classify_ms);
+            }
+            let names: Vec<&str> = [
+                (inputs.value, "value"),
+                (inputs.gradient, "gradient"),
+                (inputs.neighbors, "neighbours"),
+                (inputs.position.is_some(), "position"),
+            ]
+            .iter()
+            .filter_map(|&(on, n)| on.then_some(n))
+            .collect();
+            self.record_input_cost(InputCost {
+                inputs,
+                label: format!("{} ({} features)", names.join("+"), spec.len()),
+                classify_ms: best,
+                render_fps: None,
+            });
+        }
+        Ok(&self.input_costs)
     }
 
     pub(crate) fn material_mut(&mut self, id: MaterialId) -> Result<&mut Material> {

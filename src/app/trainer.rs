@@ -429,6 +429,10 @@ impl Core {
                 }
                 Command::Forget(material) => {
                     self.live.remove(&material);
+                    // A deleted material's job must not bring it back.
+                    if self.job.as_ref().is_some_and(|j| j.material == material) {
+                        self.job = None;
+                    }
                 }
             }
         }
