@@ -261,13 +261,26 @@ fn slice_loop(shared: &SliceShared, volume: &Volume) {
             (pending.take(), shared.requested.load(Ordering::SeqCst))
         };
         let Some(req) = req else { continue };
-        let start = Instant::now();
-        let slices = classify_wanted(&req, volume);
-        lock(&shared.done).push(SliceResult {
-            material: req.material,
-            slices,
-            wall_ms: start.elapsed().as_secs_f64() * 1e3,
-        });
+        // Cheapest first (Z and Y are whole rows, X one voxel per row), each
+        // delivered as soon as it is done, so two slicers update before the
+        // third.
+        for axis in [Axis::Z, Axis::Y, Axis::X] {
+            let Some(slice) = req.want[axis.index()] else {
+                continue;
+            };
+            let start = Instant::now();
+            match classify_slice(req.classifier.as_ref(), &req.spec, volume, axis, slice) {
+                Ok(mut c) => {
+                    c.generation = req.generation;
+                    lock(&shared.done).push(SliceResult {
+                        material: req.material,
+                        slices: vec![c],
+                        wall_ms: start.elapsed().as_secs_f64() * 1e3,
+                    });
+                }
+                Err(e) => tracing::warn!("slice classification failed: {e}"),
+            }
+        }
         shared.finished.fetch_max(count, Ordering::SeqCst);
     }
 }

@@ -375,7 +375,8 @@ pub struct InputCost {
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct StatusInfo {
     pub training: TrainStats,
-    /// Wall time of the last classification of the three slices.
+    /// Classification time of the three shown slices (sum of the
+    /// slices' own times; the slice thread classifies them one after another).
     pub last_classify_ms: Option<f64>,
     pub painted_in: usize,
     pub painted_out: usize,
@@ -1141,7 +1142,14 @@ impl AppState {
             }
         }
         if any {
-            self.last_classify_ms = Some(result.wall_ms);
+            // The three slicers' current slices together.
+            let total: f64 = self
+                .classified
+                .iter()
+                .flatten()
+                .map(|c| c.classify_ms)
+                .sum();
+            self.last_classify_ms = Some(total.max(result.wall_ms));
         }
         any
     }
