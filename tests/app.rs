@@ -970,6 +970,29 @@ fn app_latency() {
             s2s.push(t.elapsed().as_secs_f64() * 1e3);
             std::thread::sleep(Duration::from_millis(100));
         }
+        let dir = tempfile::tempdir().unwrap();
+        let mut saver = AppState::new(
+            ph.volume.clone(),
+            volpaint::app::VolumeSource::Phantom {
+                size,
+                seed: PhantomParams::default().seed,
+                rgb: false,
+            },
+            AppOptions {
+                recovery_dir: Some(dir.path().to_path_buf()),
+                autosave: true,
+                ..options()
+            },
+        )
+        .unwrap();
+        paint_brain(&mut saver, &ph);
+        saver.train_for(Duration::from_millis(100));
+        let t = Instant::now();
+        saver.autosave_now().unwrap();
+        eprintln!(
+            "size {size}: autosave (labels NIfTI + session JSON) {:.1} ms",
+            t.elapsed().as_secs_f64() * 1e3
+        );
         let stats = app.status().training;
         let med = |v: &mut Vec<f64>| {
             v.sort_by(f64::total_cmp);
@@ -1072,4 +1095,31 @@ fn rgb_volume_render_model_and_input_costs() {
     assert!(t.elapsed() < Duration::from_millis(250), "returns at once");
     app.apply(Action::AddMaterial { name: None }).unwrap();
     assert_eq!(app.view().selected, Some(MaterialId(1)));
+}
+
+#[test]
+fn background_autosave_writes_on_a_thread() {
+    let dir = tempfile::tempdir().unwrap();
+    let ph = phantom(SIZE);
+    let opts = AppOptions {
+        background_training: true,
+        autosave: true,
+        recovery_dir: Some(dir.path().join("nested")),
+        ..options()
+    };
+    let mut app = app_with(&ph, opts.clone());
+    paint_brain(&mut app, &ph);
+    let later = Instant::now() + Duration::from_secs(61);
+    let path = app
+        .maybe_autosave(later)
+        .unwrap()
+        .expect("autosave started");
+    assert_eq!(app.finish_autosave().unwrap(), Some(path.clone()));
+    assert!(path.exists());
+    let found = Recovery::find(Some(&dir.path().join("nested")));
+    assert_eq!(found.len(), 1);
+    let (restored, _) = found[0].restore(opts).unwrap();
+    assert_eq!(restored.labels(), app.labels());
+    app.discard_recovery();
+    assert!(Recovery::find(Some(&dir.path().join("nested"))).is_empty());
 }

@@ -33,6 +33,7 @@ use super::{AppError, Result};
 use crate::classify::model::AnyClassifier;
 use crate::features::{FeatureSpec, Inputs};
 use crate::paint::LabelVolume;
+use crate::volume::Volume;
 
 pub const SESSION_FORMAT: &str = "volpaint-session";
 pub const SESSION_VERSION: u32 = 1;
@@ -193,15 +194,8 @@ impl AppState {
     /// Writes labels, then the session document, each atomically.
     fn write_session_files(&self, path: &Path) -> Result<()> {
         let labels_path = labels_path_for(path);
-        self.labels().save_nifti(&labels_path, &self.volume)?;
-        let rel = labels_path.file_name().map(PathBuf::from);
-        let doc = self.session_file(rel);
-        let json = serde_json::to_string_pretty(&doc)
-            .map_err(|e| session_err(path, format!("cannot serialise: {e}")))?;
-        crate::volume::write_atomic(path, json.as_bytes()).map_err(|source| AppError::Io {
-            path: path.to_path_buf(),
-            source,
-        })
+        let doc = self.session_file(labels_path.file_name().map(PathBuf::from));
+        write_session(path, self.labels(), &self.volume, &doc)
     }
 
     /// Saves the session (and its labels next to it); everything counts
@@ -361,19 +355,68 @@ impl AppState {
 
     /// Writes paint, materials and models to the recovery file when
     /// something changed and the interval has passed since the last
-    /// autosave; returns the file written, if any.
+    /// autosave; returns the file, if one is written. With background
+    /// training (the viewer) the file is written on a thread from a copy of
+    /// the paint, so the frame only pays for the copy; an error of that
+    /// write is returned by the next call (which then retries).
     pub fn maybe_autosave(&mut self, now: Instant) -> Result<Option<PathBuf>> {
+        if self.autosave_job.as_ref().is_some_and(|j| j.is_finished()) {
+            self.finish_autosave()?;
+        }
         if !self.options.autosave
             || !self.autosave_pending
+            || self.autosave_job.is_some()
             || now.saturating_duration_since(self.last_autosave) < self.options.autosave_interval
         {
             return Ok(None);
         }
-        self.autosave_now().map(Some)
+        if !self.options.background_training {
+            return self.autosave_now().map(Some);
+        }
+        let path = self.recovery_path();
+        let dir = self.recovery_dir();
+        let labels = self.labels().clone();
+        let volume = Arc::clone(&self.volume);
+        let doc = self.session_file(labels_path_for(&path).file_name().map(PathBuf::from));
+        let target = path.clone();
+        let job = std::thread::Builder::new()
+            .name("volpaint-autosave".into())
+            .spawn(move || {
+                std::fs::create_dir_all(&dir).map_err(|source| AppError::Io {
+                    path: dir.clone(),
+                    source,
+                })?;
+                write_session(&target, &labels, &volume, &doc).map(|()| target)
+            })
+            .map_err(|source| AppError::Io {
+                path: path.clone(),
+                source,
+            })?;
+        self.autosave_job = Some(job);
+        self.last_autosave = now;
+        self.autosave_pending = false;
+        Ok(Some(path))
     }
 
-    /// Writes the recovery file now.
+    /// Waits for an autosave in progress; its file, or its error (the
+    /// changes then count as not autosaved, so the next call retries).
+    pub fn finish_autosave(&mut self) -> Result<Option<PathBuf>> {
+        let Some(job) = self.autosave_job.take() else {
+            return Ok(None);
+        };
+        let result = job
+            .join()
+            .unwrap_or_else(|_| Err(AppError::Invalid("the autosave thread panicked".into())));
+        if result.is_err() {
+            self.autosave_pending = true;
+        }
+        result.map(Some)
+    }
+
+    /// Writes the recovery file now, on this thread.
     pub fn autosave_now(&mut self) -> Result<PathBuf> {
+        // An older write in flight must not land after this one.
+        let _ = self.finish_autosave();
         let path = self.recovery_path();
         let dir = self.recovery_dir();
         std::fs::create_dir_all(&dir).map_err(|source| AppError::Io {
@@ -389,6 +432,10 @@ impl AppState {
     /// Deletes this process's recovery files and the one this state was
     /// restored from (call after a clean save-and-quit).
     pub fn discard_recovery(&mut self) {
+        // A write in flight would bring the file back after the removal.
+        if let Err(e) = self.finish_autosave() {
+            tracing::warn!("autosave failed: {e}");
+        }
         let mut paths = vec![self.recovery_path()];
         paths.extend(self.restored_from.take());
         for p in paths {
@@ -398,6 +445,24 @@ impl AppState {
 }
 
 const RECOVERY_SUFFIX: &str = ".autosave.json";
+
+/// Writes `labels` next to `path` (see [`labels_path_for`]), then `doc` to
+/// `path`, each atomically: a crash between the two leaves the previous
+/// session document, which names a labels file that is complete.
+fn write_session(
+    path: &Path,
+    labels: &LabelVolume,
+    volume: &Volume,
+    doc: &SessionFile,
+) -> Result<()> {
+    labels.save_nifti(&labels_path_for(path), volume)?;
+    let json = serde_json::to_string_pretty(doc)
+        .map_err(|e| session_err(path, format!("cannot serialise: {e}")))?;
+    crate::volume::write_atomic(path, json.as_bytes()).map_err(|source| AppError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
 
 fn remove_session_files(session: &Path) {
     for p in [labels_path_for(session), session.to_path_buf()] {

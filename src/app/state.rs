@@ -487,6 +487,8 @@ pub struct AppState {
     pub(crate) session_path: Option<PathBuf>,
     /// Classifies slices off the UI thread (with background training).
     pub(crate) slice_worker: Option<SliceWorker>,
+    /// An autosave being written on its own thread.
+    pub(crate) autosave_job: Option<std::thread::JoinHandle<Result<PathBuf>>>,
     /// When this state was created (names the recovery file).
     pub(crate) started_unix_s: u64,
     /// The recovery file this state was restored from.
@@ -539,6 +541,7 @@ impl AppState {
             autosave_pending: false,
             session_path: None,
             slice_worker,
+            autosave_job: None,
             started_unix_s: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),
