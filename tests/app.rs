@@ -632,6 +632,22 @@ fn training_thread_does_not_block_apply() {
     };
     let mut app = app_with(&ph, opts);
     assert!(app.trainer().is_background());
+    assert!(!app.is_busy(), "nothing to do without paint");
+    // "In" paint alone cannot train: the trainer says why and goes idle.
+    let z = app.view().slices[2];
+    app.paint_polyline(Axis::Z, z, vec![[24.0, 24.0]], Tool::In, 1.0)
+        .unwrap();
+    let start = Instant::now();
+    while app.status().training.note.is_none() {
+        assert!(start.elapsed() < Duration::from_secs(10), "no note");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let stats = app.status().training;
+    assert!(
+        stats.note.as_deref().unwrap().contains("'out'"),
+        "{stats:?}"
+    );
+    assert!(!stats.active && !app.is_busy());
     paint_brain(&mut app, &ph);
     // Wait for the first snapshot (the worker is running).
     let start = Instant::now();
@@ -642,7 +658,6 @@ fn training_thread_does_not_block_apply() {
         );
         std::thread::sleep(Duration::from_millis(5));
     }
-    let z = app.view().slices[2];
     let mut latencies = Vec::new();
     for k in 0..40 {
         let x = 4.0 + (k % 20) as f32;
@@ -687,6 +702,7 @@ fn training_thread_does_not_block_apply() {
     }
     let stats = app.status().training;
     assert!(stats.steps_total >= 2, "{stats:?}");
+    assert!(stats.active || stats.converged, "{stats:?}");
     assert!(stats.iterations_per_s > 0.0, "{stats:?}");
 }
 

@@ -623,6 +623,15 @@ impl AppState {
         self.classified[axis.index()].as_ref()
     }
 
+    /// Background work whose results the UI has yet to show: training
+    /// that has not converged, slices being classified, an autosave being
+    /// written. The viewer keeps drawing frames while true.
+    pub fn is_busy(&self) -> bool {
+        (self.trainer.is_background() && self.trainer.stats().active)
+            || self.slice_worker.as_ref().is_some_and(|w| !w.is_idle())
+            || self.autosave_job.is_some()
+    }
+
     /// Labels or models that a quit would lose (autosaves do not count).
     pub fn has_unsaved_changes(&self) -> bool {
         self.dirty.labels || self.dirty.models

@@ -94,6 +94,9 @@ pub struct TrainStats {
     pub paint_generation: u64,
     /// Why nothing trains (e.g. "paint some 'out' voxels"), if so.
     pub note: Option<String>,
+    /// The trainer has work (a job with paint that has not converged): the
+    /// UI should keep drawing frames to show its snapshots.
+    pub active: bool,
 }
 
 /// One published classifier: immutable, shared with the UI and renderer.
@@ -347,6 +350,7 @@ impl Shared {
         self.has_work.store(work, Ordering::SeqCst);
         let mut stats = lock(&self.stats);
         stats.note = core.note.clone();
+        stats.active = work;
         if let Some(job) = &core.job {
             if let Some(live) = core.live.get(&job.material) {
                 stats.material = Some(job.material);
@@ -355,6 +359,7 @@ impl Shared {
                 *stats = TrainStats {
                     material: Some(job.material),
                     note: core.note.clone(),
+                    active: work,
                     ..TrainStats::default()
                 };
             }
@@ -542,6 +547,7 @@ impl Core {
             converged: report.converged,
             paint_generation: job.paint_generation,
             note: None,
+            active: !report.converged,
         };
         Some(Snapshot {
             material: id,
