@@ -826,7 +826,23 @@ fn slice_images_colour_bar_and_cue() {
     })
     .unwrap();
     assert_eq!(app.classified_slice(Axis::X).unwrap().slice, 20);
-    let _ = app.paint_here_next(Axis::Z);
+    // The cue on a trained slice: inside the slice, over voxels the
+    // classifier is less sure of than the slice on average.
+    let cue = app
+        .paint_here_next(Axis::Z)
+        .expect("some boundary is uncertain");
+    let c = app.classified_slice(Axis::Z).unwrap();
+    assert!(cue.u0 + cue.width <= c.width && cue.v0 + cue.height <= c.height);
+    let mean_u = c
+        .certainty
+        .iter()
+        .map(|&x| 1.0 - (2.0 * x - 1.0).abs())
+        .sum::<f32>()
+        / c.certainty.len() as f32;
+    assert!(
+        cue.mean_uncertainty > mean_u,
+        "{cue:?} vs slice mean {mean_u}"
+    );
 }
 
 #[test]

@@ -617,10 +617,13 @@ impl AppState {
     pub fn session_path(&self) -> Option<&Path> {
         self.session_path.as_deref()
     }
-    /// The selected material's newest classified slice on `axis` (None until
-    /// it has a model).
+    /// The selected material's newest classified slice of the slicer's
+    /// current slice on `axis` (None until it has a model, and right after a
+    /// slice move until the slice thread delivers the new slice).
     pub fn classified_slice(&self, axis: Axis) -> Option<&ClassifiedSlice> {
-        self.classified[axis.index()].as_ref()
+        self.classified[axis.index()]
+            .as_ref()
+            .filter(|c| c.slice == self.view.slices[axis.index()])
     }
 
     /// Background work whose results the UI has yet to show: training
@@ -1208,10 +1211,7 @@ impl AppState {
     pub fn slice_image(&self, axis: Axis) -> SliceImage {
         let slice = self.view.slices[axis.index()];
         let data = image::data_image(&self.volume, axis, slice, self.view.window_level);
-        let certainty = self.classified[axis.index()]
-            .as_ref()
-            .filter(|c| c.slice == slice)
-            .map(|c| &c.certainty[..]);
+        let certainty = self.classified_slice(axis).map(|c| &c.certainty[..]);
         let mut img = match (self.view.modes[axis.index()], certainty) {
             (ViewMode::Classification, Some(c)) => {
                 image::classification_image(c, data.width, data.height)
@@ -1229,7 +1229,7 @@ impl AppState {
     /// The slice region where the selected material's classifier is least
     /// sure (a window of about 1/6 of the slice), in slice pixels.
     pub fn paint_here_next(&self, axis: Axis) -> Option<SliceRect> {
-        let c = self.classified[axis.index()].as_ref()?;
+        let c = self.classified_slice(axis)?;
         let side = (c.width.min(c.height) / 6).max(4);
         image::least_certain_region(&c.certainty, c.width, c.height, [side, side])
     }
