@@ -198,6 +198,22 @@ fn undo_redo_through_actions() {
     );
     assert_eq!(app.status().redo_len, 0);
 
+    // A stroke with the label of a material the session lacks creates it.
+    app.paint_stroke(&Stroke {
+        axis: Axis::Z,
+        slice: z,
+        points: vec![[30.0, 30.0]],
+        radius_vox: 1.0,
+        label: MaterialId(3).label(),
+    })
+    .unwrap();
+    assert!(app.material(MaterialId(3)).is_some());
+    assert_eq!(
+        app.view().selected,
+        Some(MaterialId(1)),
+        "selection unchanged"
+    );
+
     // Millimetre coordinates: the same points in mm on a 1 mm grid paint
     // the same voxels.
     let mut other = app_with(&ph, options());

@@ -763,12 +763,21 @@ impl AppState {
     /// [`crate::paint::Stroke`]) and returns the number of voxels it changed.
     /// Hands the new paint to the trainer.
     pub fn paint_stroke(&mut self, stroke: &Stroke) -> Result<usize> {
+        // A stroke may carry the label of a material this session does not
+        // have yet (e.g. the phantom's built-in strokes): it gets created,
+        // so its paint is never anonymous "out".
+        let new_material = (stroke.label >= 2)
+            .then(|| MaterialId(stroke.label - 1))
+            .filter(|id| self.material(*id).is_none());
         let changes = self.paint.apply(stroke)?;
         let n = changes.len();
         for c in changes {
             self.painted.change(c.index, c.old, c.new);
         }
         if n > 0 {
+            if let Some(id) = new_material {
+                self.insert_material(id, None);
+            }
             self.paint_changed();
         }
         Ok(n)
