@@ -432,7 +432,8 @@ fn svm_learner_trains_and_classifies() {
     })
     .unwrap();
     paint_brain(&mut app, &ph);
-    let stats = app.train_for(Duration::from_millis(1500));
+    // Returns as soon as SMO converges; the budget is slack for a loaded CI.
+    let stats = app.train_for(Duration::from_millis(5000));
     assert!(stats.converged, "{stats:?}");
     let brain = mean_on(&app, &ph, Tissue::Brain);
     let background = mean_on(&app, &ph, Tissue::Background);
