@@ -1172,3 +1172,79 @@ fn background_autosave_writes_on_a_thread() {
     app.discard_recovery();
     assert!(Recovery::find(Some(&dir.path().join("nested"))).is_empty());
 }
+
+#[test]
+fn input_suggestion_runs_off_the_ui_thread_and_applies() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    paint_brain(&mut app, &ph);
+    let id = app.selected().expect("selected").id;
+    let full = app.material(id).expect("material").inputs;
+
+    // Nothing to apply before a suggestion exists: a clear refusal.
+    assert!(matches!(
+        app.apply(Action::ApplySuggestedInputs),
+        Err(AppError::Invalid(_))
+    ));
+    // Starting is only a snapshot of the paint and a thread spawn; the
+    // search itself retrains once per candidate and takes seconds. 200 ms
+    // leaves room for a loaded CI machine.
+    let t = Instant::now();
+    app.apply(Action::SuggestInputs {
+        tolerance: Some(0.02),
+        wait: false,
+    })
+    .expect("start");
+    assert!(
+        t.elapsed() < Duration::from_millis(200),
+        "{:?}",
+        t.elapsed()
+    );
+    let s = app.input_suggestion().expect("suggestion");
+    assert!(s.is_running() || !s.describe().is_empty());
+
+    // Scripts can wait for it.
+    app.apply(Action::SuggestInputs {
+        tolerance: Some(0.02),
+        wait: true,
+    })
+    .expect("suggest");
+    let s = app.input_suggestion().expect("suggestion");
+    let ready = match s.state() {
+        volpaint::app::SuggestionState::Ready(r) => r.clone(),
+        other => panic!("expected a suggestion, got {other:?}"),
+    };
+    assert_eq!(ready.baseline_inputs, full);
+    // Backward elimination only removes groups, and keeps accuracy within
+    // the tolerance asked for (its own acceptance rule, checked here from
+    // the reported numbers).
+    assert!(ready.features <= ready.baseline_features);
+    assert!(ready.accuracy >= ready.baseline_accuracy - 0.02 - 1e-12);
+    assert!(!s.describe().is_empty());
+
+    app.apply(Action::ApplySuggestedInputs).expect("apply");
+    assert_eq!(app.material(id).expect("material").inputs, ready.inputs);
+
+    // A suggestion made for other inputs is not applied over a later change.
+    app.apply(Action::SuggestInputs {
+        tolerance: Some(0.02),
+        wait: true,
+    })
+    .expect("suggest again");
+    let value_only = volpaint::features::Inputs::parse("value", 1).expect("inputs");
+    let other = if ready.inputs == value_only {
+        "value,gradient"
+    } else {
+        "value"
+    };
+    app.apply(Action::SetInputs {
+        material: None,
+        inputs: volpaint::app::InputsArg::List(other.into()),
+    })
+    .expect("set inputs");
+    assert_ne!(app.material(id).expect("material").inputs, ready.inputs);
+    assert!(matches!(
+        app.apply(Action::ApplySuggestedInputs),
+        Err(AppError::Invalid(_))
+    ));
+}

@@ -127,6 +127,17 @@ pub enum Action {
         material: Option<MaterialId>,
         inputs: InputsArg,
     },
+    /// Find the smallest input set for the selected material within
+    /// `tolerance` (default 0.01) of its accuracy, on a background thread;
+    /// `wait` blocks until it is done (scripts).
+    SuggestInputs {
+        #[serde(default)]
+        tolerance: Option<f64>,
+        #[serde(default)]
+        wait: bool,
+    },
+    /// Switch the material to the suggested inputs.
+    ApplySuggestedInputs,
     /// `axis` None: all three slicers.
     SetViewMode {
         #[serde(default)]
@@ -417,6 +428,19 @@ impl AppState {
                     InputsArg::List(s) => Inputs::parse(&s, self.volume.channels())?,
                 };
                 self.set_inputs(id, inputs)?;
+                Outcome::Done
+            }
+            A::SuggestInputs { tolerance, wait } => {
+                self.start_input_suggestion(tolerance.unwrap_or(0.01))?;
+                if wait {
+                    if let Some(s) = self.input_suggestion.as_mut() {
+                        s.wait();
+                    }
+                }
+                Outcome::Done
+            }
+            A::ApplySuggestedInputs => {
+                self.apply_input_suggestion()?;
                 Outcome::Done
             }
             A::SetViewMode { axis, mode } => {

@@ -42,6 +42,7 @@ mod image;
 mod session;
 mod slice;
 mod state;
+mod suggest;
 mod trainer;
 
 use std::path::PathBuf;
@@ -65,6 +66,7 @@ pub use state::{
     MaterialId, RenderMode, SlicerView, StatusInfo, Tool, TrainedModel, ViewMode, ViewState,
     VolumeSource, WindowLevel,
 };
+pub use suggest::{InputSuggestion, SuggestionState};
 pub use trainer::{Snapshot, TrainJob, TrainStats, Trainer, TrainerConfig};
 
 /// Everything that can go wrong in an [`Action`] or a file operation of

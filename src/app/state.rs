@@ -493,6 +493,8 @@ pub struct AppState {
     pub(crate) started_unix_s: u64,
     /// The recovery file this state was restored from.
     pub(crate) restored_from: Option<PathBuf>,
+    /// The newest input-pruning suggestion (its own thread while running).
+    pub(crate) input_suggestion: Option<super::suggest::InputSuggestion>,
 }
 
 impl AppState {
@@ -546,6 +548,7 @@ impl AppState {
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),
             restored_from: None,
+            input_suggestion: None,
         };
         app.add_material(None)?;
         app.dirty = Dirty::default();
@@ -735,6 +738,65 @@ impl AppState {
             });
         }
         Ok(&self.input_costs)
+    }
+
+    /// Starts the input-pruning suggestion for the selected material on its
+    /// own thread (replacing any earlier one): the smallest input set whose
+    /// held-out accuracy stays within `tolerance` (absolute, e.g. 0.01) of
+    /// the material's current inputs. Poll with [`Self::poll_input_suggestion`].
+    pub fn start_input_suggestion(&mut self, tolerance: f64) -> Result<()> {
+        if !(tolerance.is_finite() && (0.0..=1.0).contains(&tolerance)) {
+            return Err(AppError::Invalid(format!(
+                "suggestion tolerance {tolerance} (must be in [0, 1])"
+            )));
+        }
+        let m = self.selected().ok_or(AppError::NoSelection)?;
+        let request = super::suggest::SuggestionRequest {
+            volume: Arc::clone(&self.volume),
+            labels: self.paint.labels().clone(),
+            material: m.id,
+            inputs: m.inputs,
+            learner: m.learner.choice()?,
+            paint_generation: self.paint_generation,
+            tolerance,
+        };
+        self.input_suggestion = Some(super::suggest::InputSuggestion::start(request));
+        Ok(())
+    }
+
+    /// Picks up a finished suggestion; never blocks. True when it changed.
+    pub fn poll_input_suggestion(&mut self) -> bool {
+        self.input_suggestion.as_mut().is_some_and(|s| s.poll())
+    }
+
+    /// The newest suggestion (running, ready or failed), if one was asked for.
+    pub fn input_suggestion(&self) -> Option<&super::suggest::InputSuggestion> {
+        self.input_suggestion.as_ref()
+    }
+
+    /// Switches the suggestion's material to the suggested inputs (this
+    /// retrains it). Refused while running, after a failure, or when the
+    /// material's inputs changed since the suggestion was made.
+    pub fn apply_input_suggestion(&mut self) -> Result<Inputs> {
+        use super::suggest::SuggestionState;
+        let s = self
+            .input_suggestion
+            .as_ref()
+            .ok_or_else(|| AppError::Invalid("no input suggestion was made yet".into()))?;
+        let SuggestionState::Ready(ready) = s.state() else {
+            return Err(AppError::Invalid(format!(
+                "the input suggestion is not ready: {}",
+                s.describe()
+            )));
+        };
+        let (id, from, inputs) = (s.material, s.from_inputs, ready.inputs);
+        if self.material(id).map(|m| m.inputs) != Some(from) {
+            return Err(AppError::Invalid(
+                "the material's inputs changed since the suggestion was made: ask again".into(),
+            ));
+        }
+        self.set_inputs(id, inputs)?;
+        Ok(inputs)
     }
 
     pub(crate) fn material_mut(&mut self, id: MaterialId) -> Result<&mut Material> {
