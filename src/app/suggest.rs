@@ -31,6 +31,9 @@ pub enum SuggestionState {
     Failed(String),
 }
 
+/// The running job: its result channel and thread.
+type Job = (Receiver<Result<PruneSuggestion, String>>, JoinHandle<()>);
+
 /// One suggestion job and its result.
 pub struct InputSuggestion {
     pub material: MaterialId,
@@ -41,7 +44,7 @@ pub struct InputSuggestion {
     pub paint_generation: u64,
     pub tolerance: f64,
     state: SuggestionState,
-    job: Option<(Receiver<Result<PruneSuggestion, String>>, JoinHandle<()>)>,
+    job: Option<Job>,
 }
 
 impl std::fmt::Debug for InputSuggestion {
