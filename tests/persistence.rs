@@ -211,3 +211,22 @@ fn label_files_round_trip_and_refuse_other_grids() {
     assert!(e.contains("different grid"), "{e}");
     assert!(labels.save_nifti(&path, &other).is_err());
 }
+
+/// Saved files get the usual permissions of a new file (0666 less the
+/// umask), not tempfile's private 0600.
+#[cfg(target_os = "linux")]
+#[test]
+fn atomic_writes_get_the_umask_permissions() {
+    use std::os::unix::fs::PermissionsExt;
+    let status = std::fs::read_to_string("/proc/self/status").expect("status");
+    let umask = status
+        .lines()
+        .find_map(|l| l.strip_prefix("Umask:"))
+        .map(|v| u32::from_str_radix(v.trim(), 8).expect("octal umask"))
+        .expect("Umask line");
+    let dir = tempfile::tempdir().expect("dir");
+    let path = dir.path().join("model.json");
+    volpaint::volume::write_atomic(&path, b"{}").expect("write");
+    let mode = std::fs::metadata(&path).expect("meta").permissions().mode() & 0o777;
+    assert_eq!(mode, 0o666 & !umask, "mode {mode:o}, umask {umask:o}");
+}
