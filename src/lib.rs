@@ -6,6 +6,7 @@
 //! [`classify`] training) → classify a whole volume → certainty volume.
 
 pub mod bench;
+pub mod bricks;
 pub mod classify;
 pub mod cli;
 pub mod features;

@@ -83,6 +83,20 @@ pub struct ClassifyArgs {
     /// Certainty at or above which a voxel counts as the material for --truth scoring.
     #[arg(long, default_value_t = 0.5)]
     pub threshold: f32,
+    /// Classify out of core within this much memory (e.g. 512M, 2G): the
+    /// volume is read, classified and written in chunk-aligned bricks with a
+    /// one-voxel halo (same result as in memory). Implied, at 1G, for Zarr
+    /// volumes and outputs.
+    #[arg(long, value_parser = super::bricked::parse_memory)]
+    pub memory_limit: Option<u64>,
+    /// Classify only part i of n (0-based, e.g. 3/8) of a Zarr volume into a
+    /// Zarr output: parts are disjoint runs of whole chunks, so n processes
+    /// (a Slurm array, GNU parallel, Dask) fill one output with no coordination.
+    #[arg(long)]
+    pub block: Option<crate::bricks::Block>,
+    /// Compression of a Zarr output: zstd[:level], gzip[:level] or none.
+    #[arg(long, default_value = "zstd")]
+    pub compression: crate::volume::zarr::Compression,
     #[command(flatten)]
     pub raw: RawArgs,
 }
@@ -103,6 +117,9 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
             args.threshold
         );
     }
+    if super::bricked::wants_bricks(&args) {
+        return super::bricked::classify(args);
+    }
     let model = ModelFile::load(&args.model)?;
     let volume = super::load_volume(&args.volume, &args.raw)?;
     // Validate the truth before the (long) classification, not after.
@@ -117,35 +134,7 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         Normalise::Trained => model.features.clone(),
         Normalise::Percentile => model.spec_with_percentile_normalisation(&volume),
     };
-    let gpu = match args.device {
-        Device::Cpu => {
-            eprintln!("device: cpu");
-            None
-        }
-        Device::Gpu => {
-            let ctx = open_gpu(args.adapter.as_deref())
-                .context("--device gpu (use --device cpu to classify without Vulkan)")?;
-            eprintln!("device: gpu ({})", ctx.adapter().name);
-            Some(ctx)
-        }
-        Device::Auto => match open_gpu(args.adapter.as_deref()) {
-            Ok(ctx) if ctx.adapter().device_type != ash::vk::PhysicalDeviceType::CPU => {
-                eprintln!("device: gpu ({}, auto)", ctx.adapter().name);
-                Some(ctx)
-            }
-            Ok(ctx) => {
-                eprintln!(
-                    "device: cpu (auto: the only Vulkan adapter, {}, is a CPU driver and slower than the CPU path; --device gpu forces it)",
-                    ctx.adapter().name
-                );
-                None
-            }
-            Err(e) => {
-                eprintln!("device: cpu (auto: no GPU: {e})");
-                None
-            }
-        },
-    };
+    let gpu = select_device(&args)?;
     let mut channels = Vec::new();
     match gpu {
         None => {
@@ -163,19 +152,7 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
             }
         }
         Some(ctx) => {
-            let options = GpuClassifyOptions {
-                format: match args.certainty_format {
-                    CertaintyFormatArg::R16 => CertaintyFormat::R16Unorm,
-                    CertaintyFormatArg::R32f => CertaintyFormat::R32Float,
-                },
-                weights: match args.gpu_weights {
-                    GpuWeightsArg::Auto => WeightSource::Auto,
-                    GpuWeightsArg::Push => WeightSource::PushConstants,
-                    GpuWeightsArg::Uniform => WeightSource::Uniform,
-                    GpuWeightsArg::Storage => WeightSource::Storage,
-                },
-                ..GpuClassifyOptions::default()
-            };
+            let options = gpu_options(&args);
             let mut classifier = GpuClassifier::new(&ctx);
             let upload_s = classifier.upload(&volume)?;
             println!(
@@ -216,6 +193,56 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         println!("dice vs truth: {:.4}", metrics::dice(&pred, truth_mask));
     }
     Ok(())
+}
+
+/// The GPU options the arguments ask for.
+pub(crate) fn gpu_options(args: &ClassifyArgs) -> GpuClassifyOptions {
+    GpuClassifyOptions {
+        format: match args.certainty_format {
+            CertaintyFormatArg::R16 => CertaintyFormat::R16Unorm,
+            CertaintyFormatArg::R32f => CertaintyFormat::R32Float,
+        },
+        weights: match args.gpu_weights {
+            GpuWeightsArg::Auto => WeightSource::Auto,
+            GpuWeightsArg::Push => WeightSource::PushConstants,
+            GpuWeightsArg::Uniform => WeightSource::Uniform,
+            GpuWeightsArg::Storage => WeightSource::Storage,
+        },
+        ..GpuClassifyOptions::default()
+    }
+}
+
+/// The Vulkan context `--device` asks for (None: the CPU), saying which.
+pub(crate) fn select_device(args: &ClassifyArgs) -> Result<Option<std::sync::Arc<GpuContext>>> {
+    Ok(match args.device {
+        Device::Cpu => {
+            eprintln!("device: cpu");
+            None
+        }
+        Device::Gpu => {
+            let ctx = open_gpu(args.adapter.as_deref())
+                .context("--device gpu (use --device cpu to classify without Vulkan)")?;
+            eprintln!("device: gpu ({})", ctx.adapter().name);
+            Some(ctx)
+        }
+        Device::Auto => match open_gpu(args.adapter.as_deref()) {
+            Ok(ctx) if ctx.adapter().device_type != ash::vk::PhysicalDeviceType::CPU => {
+                eprintln!("device: gpu ({}, auto)", ctx.adapter().name);
+                Some(ctx)
+            }
+            Ok(ctx) => {
+                eprintln!(
+                    "device: cpu (auto: the only Vulkan adapter, {}, is a CPU driver and slower than the CPU path; --device gpu forces it)",
+                    ctx.adapter().name
+                );
+                None
+            }
+            Err(e) => {
+                eprintln!("device: cpu (auto: no GPU: {e})");
+                None
+            }
+        },
+    })
 }
 
 /// A truth volume as a mask on `volume`'s grid: voxels equal to `label`, or

@@ -1,10 +1,12 @@
 //! Command-line interface (stable: scripts depend on it; see DESIGN.md).
 
 mod bench_cmd;
+mod bricked;
 pub(crate) mod classify_cmd;
 mod demo;
 mod info;
 mod phantom_cmd;
+mod pyramid_cmd;
 mod render_cmd;
 pub(crate) mod train_cmd;
 
@@ -47,6 +49,8 @@ pub enum Command {
     Compare(render_cmd::CompareArgs),
     /// Measure training and classification time and accuracy of each learner.
     Bench(bench_cmd::BenchArgs),
+    /// Write a multiscale OME-Zarr pyramid (2x levels) of a volume.
+    Pyramid(pyramid_cmd::PyramidArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -59,6 +63,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render_cmd::run_render(a),
         Command::Compare(a) => render_cmd::run_compare(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::Pyramid(a) => pyramid_cmd::run(a),
     }
 }
 

@@ -25,6 +25,13 @@ pub struct PhantomArgs {
     /// Overwrite existing files (labels.nii.gz may hold a user's paint).
     #[arg(long)]
     pub force: bool,
+    /// nifti (volume, truth, strokes) or zarr: phantom.zarr streamed chunk by
+    /// chunk (for volumes larger than memory; no truth or strokes).
+    #[arg(long, default_value = "nifti", value_parser = ["nifti", "zarr"])]
+    pub format: String,
+    /// Chunk edge of a Zarr phantom.
+    #[arg(long, default_value_t = 64)]
+    pub chunk: usize,
 }
 
 pub fn run(args: PhantomArgs) -> Result<()> {
@@ -34,6 +41,19 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         rgb: args.rgb,
         ..PhantomParams::default()
     };
+    if args.format == "zarr" {
+        if args.chunk == 0 {
+            anyhow::bail!("--chunk must be at least 1");
+        }
+        let compression = crate::volume::zarr::Compression::default();
+        return super::bricked::write_phantom_zarr(
+            &args.out,
+            &params,
+            args.chunk,
+            compression,
+            args.force,
+        );
+    }
     if !args.force {
         for name in ["phantom.nii.gz", "truth.nii.gz", "labels.nii.gz"] {
             let p = args.out.join(name);

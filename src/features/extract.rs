@@ -247,19 +247,33 @@ struct RowPlan {
     channels: usize,
     gradient_scale: f32,
     layout: Layout,
+    /// `dims` are those of the grid rows come from (clamp-to-edge applies
+    /// at its faces); `position_from_voxel` is that of the whole volume.
     consts: GridConstants,
-    /// 0.0, 1.0, ..., (nx - 1) as f32 (usize → f32 does not vectorise).
+    /// Voxel index in the whole volume of this grid's voxel (0, 0, 0): zero
+    /// for a whole volume, the brick's corner for a brick (positions are
+    /// computed from whole-volume indices, so they agree bit for bit).
+    origin: [usize; 3],
+    /// origin.x, origin.x + 1, ..., origin.x + nx - 1 as f32 (usize → f32
+    /// does not vectorise).
     x_f32: Vec<f32>,
 }
 
 impl RowPlan {
     fn new(spec: &FeatureSpec, consts: GridConstants) -> RowPlan {
+        RowPlan::with_origin(spec, consts, [0; 3])
+    }
+
+    fn with_origin(spec: &FeatureSpec, consts: GridConstants, origin: [usize; 3]) -> RowPlan {
         RowPlan {
             channels: spec.channels,
             gradient_scale: spec.gradient_scale,
             layout: spec.layout(),
-            x_f32: (0..consts.dims[0]).map(|x| x as f32).collect(),
+            x_f32: (0..consts.dims[0])
+                .map(|x| (origin[0] + x) as f32)
+                .collect(),
             consts,
+            origin,
         }
     }
 
@@ -345,7 +359,7 @@ impl RowPlan {
             }
         }
         if let Some(s) = self.layout.position {
-            let (yf, zf) = (y as f32, z as f32);
+            let (yf, zf) = ((self.origin[1] + y) as f32, (self.origin[2] + z) as f32);
             for a in 0..3 {
                 let m = &self.consts.position_from_voxel[a];
                 for (o, &xf) in dst!(s + a).iter_mut().zip(&self.x_f32) {
@@ -584,6 +598,21 @@ impl NormalisedVolume {
     }
 }
 
+/// Where a brick lies in the volume it was cut from (see
+/// [`RowExtractor::for_brick`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BrickPlacement {
+    /// Dims of the whole volume.
+    pub volume_dims: [usize; 3],
+    pub spacing_mm: [f32; 3],
+    /// The whole volume's affine.
+    pub world_from_voxel: DMat4,
+    /// Whole-volume index of the brick's voxel (0, 0, 0).
+    pub origin: [usize; 3],
+    /// Dims of the brick (halo included).
+    pub dims: [usize; 3],
+}
+
 /// Structure-of-arrays extraction straight from a [`Volume`], normalising
 /// the five source rows of each output row on the fly into a reusable
 /// scratch buffer: no copy of the volume, five times the normalisation work.
@@ -591,7 +620,7 @@ impl NormalisedVolume {
 #[derive(Debug, Clone)]
 pub struct RowExtractor<'a> {
     spec: &'a FeatureSpec,
-    vol: &'a Volume,
+    data: &'a VoxelData,
     plan: RowPlan,
     /// Channel c, source row j (centre, -y, +y, -z, +z) at (c * 5 + j) * nx.
     scratch: Vec<f32>,
@@ -605,9 +634,46 @@ impl<'a> RowExtractor<'a> {
         let scratch = vec![0.0; spec.channels * 5 * vol.dims()[0]];
         Ok(RowExtractor {
             spec,
-            vol,
+            data: vol.data(),
             plan,
             scratch,
+        })
+    }
+
+    /// An extractor for a brick of a larger volume: `data` holds the
+    /// brick's voxels (interleaved channels, x fastest) on a grid of
+    /// `brick.dims` whose voxel (0, 0, 0) is voxel `brick.origin` of the
+    /// whole volume. Neighbours and gradients clamp at the brick's faces, so
+    /// a brick must carry a one-voxel halo wherever its face is not the
+    /// volume's; rows of the brick's interior then get exactly the features
+    /// of the whole-volume path (positions from whole-volume indices).
+    pub fn for_brick(
+        spec: &'a FeatureSpec,
+        data: &'a VoxelData,
+        brick: &BrickPlacement,
+    ) -> Result<RowExtractor<'a>, FeatureError> {
+        spec.validate()?;
+        let [nx, ny, nz] = brick.dims;
+        let fits = (0..3)
+            .all(|a| brick.dims[a] >= 1 && brick.origin[a] + brick.dims[a] <= brick.volume_dims[a]);
+        if !fits || data.len() != nx * ny * nz * spec.channels {
+            return Err(FeatureError::InvalidSpec(format!(
+                "brick of {:?} voxels at {:?} with {} values does not fit a {:?} volume with {} channel(s)",
+                brick.dims,
+                brick.origin,
+                data.len(),
+                brick.volume_dims,
+                spec.channels
+            )));
+        }
+        let mut consts =
+            spec.grid_constants_for(brick.volume_dims, brick.spacing_mm, &brick.world_from_voxel);
+        consts.dims = brick.dims;
+        Ok(RowExtractor {
+            spec,
+            data,
+            plan: RowPlan::with_origin(spec, consts, brick.origin),
+            scratch: vec![0.0; spec.channels * 5 * nx],
         })
     }
 
@@ -625,7 +691,7 @@ impl<'a> RowExtractor<'a> {
             let (y, z, starts) = self.plan.row_starts(first_row + k);
             for (cj, dst) in self.scratch.chunks_exact_mut(nx).enumerate() {
                 let (c, j) = (cj / 5, cj % 5);
-                normalise_run(self.vol.data(), ch, c, starts[j], self.spec.norm[c], dst);
+                normalise_run(self.data, ch, c, starts[j], self.spec.norm[c], dst);
             }
             let mut src: [[&[f32]; 5]; 3] = [[&[]; 5]; 3];
             for (c, rows) in src.iter_mut().take(ch).enumerate() {

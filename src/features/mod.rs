@@ -57,7 +57,9 @@ use thiserror::Error;
 
 use crate::volume::{IntensityStats, Volume};
 
-pub use extract::{GridConstants, NormalisedVolume, RowExtractor, DEFAULT_CHUNK_ROWS};
+pub use extract::{
+    BrickPlacement, GridConstants, NormalisedVolume, RowExtractor, DEFAULT_CHUNK_ROWS,
+};
 
 /// Normalised values are clamped to this range (robust to outliers and to
 /// models applied to volumes with other statistics).

@@ -48,7 +48,7 @@ use crate::classify::mlp::Mlp;
 use crate::classify::model::AnyClassifier;
 use crate::classify::svm::SvmModel;
 use crate::classify::Classifier;
-use crate::features::{FeatureError, FeatureSpec};
+use crate::features::{BrickPlacement, FeatureError, FeatureSpec};
 use crate::volume::Volume;
 
 /// Default workgroup: 256 invocations as 8×8×4. Measured on lavapipe (MLP
@@ -191,6 +191,9 @@ pub struct GpuClassifier {
     ctx: Arc<GpuContext>,
     staging: Staging,
     volume: Option<GpuVolumeImage>,
+    /// Set when the uploaded volume is a brick of a larger one: positions
+    /// then come from whole-volume indices.
+    placement: Option<BrickPlacement>,
     upload: TransferTiming,
 }
 
@@ -209,8 +212,31 @@ impl GpuClassifier {
             ctx: Arc::clone(ctx),
             staging: Staging::new(ctx, DEFAULT_STAGING_BYTES),
             volume: None,
+            placement: None,
             upload: TransferTiming::default(),
         }
+    }
+
+    /// Uploads a brick of a larger volume (`brick` holds its voxels, halo
+    /// included; `placement` says where it lies). Neighbours clamp at the
+    /// brick's faces, positions follow the whole volume: the brick's interior
+    /// gets the whole-volume features (to f32 rounding of the position
+    /// offset, see [`brick_position_from_voxel`]).
+    pub fn upload_brick(
+        &mut self,
+        brick: &Volume,
+        placement: &BrickPlacement,
+    ) -> Result<f64, GpuClassifyError> {
+        if brick.dims() != placement.dims {
+            return Err(GpuClassifyError::Unsupported(format!(
+                "brick of {:?} voxels placed as {:?}",
+                brick.dims(),
+                placement.dims
+            )));
+        }
+        let wall_s = self.upload(brick)?;
+        self.placement = Some(*placement);
+        Ok(wall_s)
     }
 
     pub fn context(&self) -> &Arc<GpuContext> {
@@ -223,6 +249,7 @@ impl GpuClassifier {
         let start = Instant::now();
         let texels = VolumeTexels::new(volume).map_err(|e| GpuClassifyError::Unsupported(e.0))?;
         self.volume = None; // free the old image first
+        self.placement = None;
         let (image, transfer) = texels.upload(&self.ctx, &mut self.staging, "classify volume")?;
         self.volume = Some(image);
         self.upload = TransferTiming {
@@ -312,7 +339,10 @@ impl GpuClassifier {
             .into());
         }
 
-        let params = feature_params(spec, volume);
+        let mut params = feature_params(spec, volume);
+        if let Some(p) = &self.placement {
+            params.position_from_voxel = brick_position_from_voxel(spec, p);
+        }
         let mut params_buffer = Buffer::new(
             &self.ctx,
             "classify feature params",
@@ -712,6 +742,22 @@ const COMPUTE_READ_WRITE: ImageState = ImageState {
         vk::AccessFlags::SHADER_READ.as_raw() | vk::AccessFlags::SHADER_WRITE.as_raw(),
     ),
 };
+
+/// The position matrix for brick-local voxel indices: the whole volume's
+/// matrix with its translation column moved by the brick origin (composed in
+/// f64, rounded once to f32; the CPU path instead converts whole-volume
+/// indices, so positions may differ in the last bit).
+pub fn brick_position_from_voxel(spec: &FeatureSpec, p: &BrickPlacement) -> [[f32; 4]; 3] {
+    let whole = spec.grid_constants_for(p.volume_dims, p.spacing_mm, &p.world_from_voxel);
+    let o = p.origin.map(|v| v as f64);
+    whole.position_from_voxel.map(|row| {
+        let t = f64::from(row[3])
+            + f64::from(row[0]) * o[0]
+            + f64::from(row[1]) * o[1]
+            + f64::from(row[2]) * o[2];
+        [row[0], row[1], row[2], t as f32]
+    })
+}
 
 fn feature_params(spec: &FeatureSpec, volume: &GpuVolumeImage) -> FeatureParams {
     feature_params_for(

@@ -8,6 +8,7 @@ pub mod nrrd;
 pub mod phantom;
 pub mod raw;
 mod stats;
+pub mod zarr;
 
 use std::path::Path;
 
@@ -15,7 +16,7 @@ use glam::{DMat4, DVec3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use stats::IntensityStats;
+pub use stats::{IntensityStats, StatsAccumulator};
 
 /// Largest voxel payload we agree to allocate for one volume (bytes). Files
 /// whose header promises more are refused before any allocation, so a corrupt

@@ -195,6 +195,76 @@ pub fn generate(params: &PhantomParams) -> Result<Phantom> {
     })
 }
 
+/// The phantom evaluated box by box, for volumes too large to hold (a
+/// 1024³ phantom streamed to a chunked store): the same bytes as
+/// [`generate`] (every voxel is a pure function of its index), no strokes.
+pub struct PhantomRegions {
+    geometry: Geometry,
+    anatomy: Anatomy,
+    channels: usize,
+    spacing_mm: [f32; 3],
+}
+
+impl PhantomRegions {
+    pub fn new(params: &PhantomParams) -> Result<PhantomRegions> {
+        check_spacing(params.spacing_mm.map(|s| s as f64))?;
+        let dims = grid_dims(params)?;
+        let geometry = Geometry::new(dims, params.spacing_mm, params.size);
+        let anatomy = Anatomy::new(params.seed, &geometry);
+        Ok(PhantomRegions {
+            geometry,
+            anatomy,
+            channels: if params.rgb { 3 } else { 1 },
+            spacing_mm: params.spacing_mm,
+        })
+    }
+
+    pub fn dims(&self) -> [usize; 3] {
+        self.geometry.dims
+    }
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+    /// The affine [`generate`] gives the phantom.
+    pub fn world_from_voxel(&self) -> glam::DMat4 {
+        axis_aligned_affine(self.spacing_mm)
+    }
+    pub fn spacing_mm(&self) -> [f32; 3] {
+        self.spacing_mm
+    }
+
+    /// Voxels (channels interleaved) and truth labels of the `size` box at
+    /// `origin`, x fastest.
+    ///
+    /// # Panics
+    /// If the box is not inside the volume.
+    pub fn region(&self, origin: [usize; 3], size: [usize; 3]) -> (Vec<u8>, Vec<u8>) {
+        let dims = self.geometry.dims;
+        assert!(
+            (0..3).all(|a| origin[a] + size[a] <= dims[a]),
+            "box outside the phantom"
+        );
+        let ch = self.channels;
+        let n: usize = size.iter().product();
+        let mut data = vec![0u8; n * ch];
+        let mut truth = vec![0u8; n];
+        let mut i = 0;
+        for z in origin[2]..origin[2] + size[2] {
+            for y in origin[1]..origin[1] + size[1] {
+                for x in origin[0]..origin[0] + size[0] {
+                    let index = ((z * dims[1] + y) * dims[0] + x) as u64;
+                    let q = self.geometry.q_of([x, y, z]);
+                    truth[i] = self
+                        .anatomy
+                        .voxel(q, index, &mut data[i * ch..(i + 1) * ch]);
+                    i += 1;
+                }
+            }
+        }
+        (data, truth)
+    }
+}
+
 fn grid_dims(params: &PhantomParams) -> Result<[usize; 3]> {
     let too_small = || {
         VolumeError::Invalid(format!(

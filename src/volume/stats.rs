@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::VoxelData;
+use super::{DType, VoxelData};
 
 /// Statistics over the finite values of one channel.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -51,6 +51,12 @@ fn from_histogram(values: impl Iterator<Item = usize>, bins: usize, offset: f64)
     for b in values {
         hist[b] += 1;
     }
+    stats_of_histogram(&hist, offset)
+}
+
+/// Statistics of integer values whose histogram is `hist` (bin b holds
+/// the value b + offset).
+fn stats_of_histogram(hist: &[u64], offset: f64) -> IntensityStats {
     let n: u64 = hist.iter().sum();
     let (mut sum, mut sum2) = (0.0f64, 0.0f64);
     for (b, &count) in hist.iter().enumerate() {
@@ -137,6 +143,178 @@ fn from_floats(values: impl Iterator<Item = f32>) -> IntensityStats {
     }
 }
 
+/// Bins of the float histogram of [`StatsAccumulator`]'s second pass.
+const FLOAT_BINS: usize = 1 << 20;
+
+/// [`IntensityStats`] accumulated over pieces of a channel (chunks of a
+/// store), for volumes that do not fit in memory. Integer types: one pass,
+/// the same numbers as [`IntensityStats::compute`]. f32: two passes over the
+/// same pieces (call [`StatsAccumulator::start_second_pass`] between them):
+/// min, max and mean first, then the variance and a histogram of
+/// `FLOAT_BINS` bins over [min, max]; p01/p99 are the lower edges of their
+/// bins (within (max - min) / 2^20 of the exact nearest rank).
+#[derive(Debug, Clone)]
+pub struct StatsAccumulator {
+    dtype: DType,
+    hist: Vec<u64>,
+    // f32 only
+    second_pass: bool,
+    n: u64,
+    non_finite: u64,
+    min: f64,
+    max: f64,
+    sum: f64,
+    sum_sq_dev: f64,
+}
+
+impl StatsAccumulator {
+    pub fn new(dtype: DType) -> StatsAccumulator {
+        let bins = match dtype {
+            DType::U8 => 256,
+            DType::U16 | DType::I16 => 65536,
+            DType::F32 => 0,
+        };
+        StatsAccumulator {
+            dtype,
+            hist: vec![0; bins],
+            second_pass: false,
+            n: 0,
+            non_finite: 0,
+            min: f64::INFINITY,
+            max: f64::NEG_INFINITY,
+            sum: 0.0,
+            sum_sq_dev: 0.0,
+        }
+    }
+
+    /// True when [`StatsAccumulator::start_second_pass`] and a second pass
+    /// over the same data are needed (f32).
+    pub fn needs_second_pass(&self) -> bool {
+        self.dtype == DType::F32
+    }
+
+    pub fn start_second_pass(&mut self) {
+        if self.dtype == DType::F32 {
+            self.second_pass = true;
+            self.hist = vec![0; FLOAT_BINS];
+        }
+    }
+
+    /// Adds channel `c` of the `size` box at the start of `data` (dims
+    /// `dims`, `channels` interleaved), e.g. a chunk's part inside the volume.
+    pub fn add_box(
+        &mut self,
+        data: &VoxelData,
+        dims: [usize; 3],
+        size: [usize; 3],
+        channels: usize,
+        c: usize,
+    ) {
+        let rows =
+            (0..size[2]).flat_map(|z| (0..size[1]).map(move |y| (z * dims[1] + y) * dims[0]));
+        match data {
+            VoxelData::U8(v) => {
+                for r in rows {
+                    for x in 0..size[0] {
+                        self.hist[v[(r + x) * channels + c] as usize] += 1;
+                    }
+                }
+            }
+            VoxelData::U16(v) => {
+                for r in rows {
+                    for x in 0..size[0] {
+                        self.hist[v[(r + x) * channels + c] as usize] += 1;
+                    }
+                }
+            }
+            VoxelData::I16(v) => {
+                for r in rows {
+                    for x in 0..size[0] {
+                        self.hist[(v[(r + x) * channels + c] as i32 + 32768) as usize] += 1;
+                    }
+                }
+            }
+            VoxelData::F32(v) => {
+                for r in rows {
+                    for x in 0..size[0] {
+                        self.add_float(v[(r + x) * channels + c]);
+                    }
+                }
+            }
+        }
+    }
+
+    #[inline]
+    fn add_float(&mut self, v: f32) {
+        if !v.is_finite() {
+            if !self.second_pass {
+                self.non_finite += 1;
+            }
+            return;
+        }
+        let v = v as f64;
+        if !self.second_pass {
+            self.n += 1;
+            self.sum += v;
+            self.min = self.min.min(v);
+            self.max = self.max.max(v);
+        } else {
+            let mean = self.sum / self.n as f64;
+            self.sum_sq_dev += (v - mean) * (v - mean);
+            let width = (self.max - self.min) / FLOAT_BINS as f64;
+            let b = if width > 0.0 {
+                (((v - self.min) / width) as usize).min(FLOAT_BINS - 1)
+            } else {
+                0
+            };
+            self.hist[b] += 1;
+        }
+    }
+
+    pub fn finish(self) -> IntensityStats {
+        match self.dtype {
+            DType::U8 | DType::U16 => stats_of_histogram(&self.hist, 0.0),
+            DType::I16 => stats_of_histogram(&self.hist, -32768.0),
+            DType::F32 => {
+                if self.n == 0 {
+                    return IntensityStats {
+                        min: 0.0,
+                        max: 0.0,
+                        p01: 0.0,
+                        p99: 0.0,
+                        mean: 0.0,
+                        std: 0.0,
+                        non_finite: self.non_finite,
+                    };
+                }
+                let n = self.n;
+                let width = (self.max - self.min) / FLOAT_BINS as f64;
+                let rank = |q: f64| -> f64 {
+                    let target = ((q * n as f64).ceil() as u64).clamp(1, n);
+                    let mut acc = 0u64;
+                    for (b, &count) in self.hist.iter().enumerate() {
+                        acc += count;
+                        if acc >= target {
+                            // f32 values: the edge rounded like the data.
+                            return ((self.min + b as f64 * width) as f32) as f64;
+                        }
+                    }
+                    self.max
+                };
+                IntensityStats {
+                    min: self.min,
+                    max: self.max,
+                    p01: rank(0.01),
+                    p99: rank(0.99),
+                    mean: self.sum / n as f64,
+                    std: (self.sum_sq_dev / n as f64).sqrt(),
+                    non_finite: self.non_finite,
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -162,6 +340,31 @@ mod tests {
         assert_eq!((s.min, s.max, s.non_finite), (1.0, 3.0, 2));
         let e = IntensityStats::compute(&VoxelData::F32(vec![f32::NAN]), 1, 0);
         assert!(e.mean == 0.0 && e.non_finite == 1);
+    }
+
+    #[test]
+    fn accumulator_matches_whole_volume_statistics() {
+        let dims = [7, 5, 3];
+        let ints: Vec<i16> = (0..105).map(|i| (i * 37 % 101) as i16 - 40).collect();
+        let whole = IntensityStats::compute(&VoxelData::I16(ints.clone()), 1, 0);
+        let mut acc = StatsAccumulator::new(DType::I16);
+        acc.add_box(&VoxelData::I16(ints), dims, dims, 1, 0);
+        assert_eq!(acc.finish(), whole);
+        let floats: Vec<f32> = (0..1000).map(|i| (i as f32 * 0.37).sin() * 100.0).collect();
+        let whole = IntensityStats::compute(&VoxelData::F32(floats.clone()), 1, 0);
+        let mut acc = StatsAccumulator::new(DType::F32);
+        let data = VoxelData::F32(floats);
+        for pass in 0..2 {
+            if pass == 1 {
+                acc.start_second_pass();
+            }
+            acc.add_box(&data, [10, 10, 10], [10, 10, 10], 1, 0);
+        }
+        let s = acc.finish();
+        let tol = (whole.max - whole.min) / FLOAT_BINS as f64;
+        assert_eq!((s.min, s.max), (whole.min, whole.max));
+        assert!((s.p01 - whole.p01).abs() <= tol && (s.p99 - whole.p99).abs() <= tol);
+        assert!((s.mean - whole.mean).abs() < 1e-9 && (s.std - whole.std).abs() < 1e-9);
     }
 
     #[test]
