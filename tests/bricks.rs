@@ -303,13 +303,17 @@ fn classify_cmd(model: &Path, volume: &Path, out: &Path, extra: &[&str]) -> Comm
 }
 
 fn certainty(path: &Path) -> Vec<f32> {
-    // A 4-D [c, z, y, x] array: read it through zarrs directly.
+    certainty_as::<f32>(path)
+}
+
+/// A certainty array (4-D [c, z, y, x] for several materials) through zarrs.
+fn certainty_as<T: zarrs::array::ElementOwned>(path: &Path) -> Vec<T> {
     use zarrs::array::Array;
     use zarrs::filesystem::FilesystemStore;
     let store = std::sync::Arc::new(FilesystemStore::new(path).unwrap());
     let array = Array::open(store, "/0").unwrap();
     let all = array.subset_all();
-    array.retrieve_array_subset::<Vec<f32>>(&all).unwrap()
+    array.retrieve_array_subset::<Vec<T>>(&all).unwrap()
 }
 
 #[test]
@@ -368,6 +372,24 @@ fn three_block_processes_merge_into_the_single_process_result() {
         .flat_map(|c| classify_volume(c.as_classifier(), &spec, &vol, false).unwrap())
         .collect();
     assert!(bits(&a) == bits(&mem), "chunked != in-memory");
+
+    // Quantised output: u16 within half a step of the f32 certainty.
+    let q = d.join("q.zarr");
+    let st = classify_cmd(&model, &input, &q, &["--certainty-type", "u16"])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let q = certainty_as::<u16>(&q);
+    let worst = q
+        .iter()
+        .zip(&a)
+        .map(|(&q, &c)| (q as f32 / 65535.0 - c).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 0.5 / 65535.0 + 1e-7, "u16 error {worst}");
 
     // A part against an output created with other chunks: refused.
     let other = d.join("other.zarr");

@@ -54,7 +54,8 @@ pub mod gpu;
 
 /// Memory the budget reserves for everything that is not a brick, a result
 /// or the chunk cache (binary, thread stacks, allocator slack, the model).
-/// Measured: a classify of a 64³ store peaks at ~24 MiB RSS.
+/// Measured: a classify of a small (64³) store peaks at ~10 MiB RSS; the
+/// rest is slack for allocator fragmentation and codec scratch.
 pub const BASE_BYTES: u64 = 40 << 20;
 
 /// The chunk edge used to brick an in-memory volume (no chunk grid of its
@@ -355,8 +356,11 @@ pub struct BrickReport {
     pub window_chunks: usize,
     /// Source chunks decoded (> chunks_written when halos had to be re-read).
     pub chunks_decoded: usize,
-    /// The planned peak of this process's working set (bytes).
+    /// The planned peak of this process's working set (bytes): the fixed
+    /// allowance, the brick and its buffers, and the cache's capacity.
     pub planned_bytes: u64,
+    /// Of which the chunk cache may take (bytes).
+    pub cache_bytes: u64,
     pub elapsed_s: f64,
 }
 
@@ -428,10 +432,20 @@ fn plan(
         r += 1;
     }
     let (window_bytes, cache_min_bytes) = need(r);
+    // A chunk is used by the windows of three chunk layers; in storage order
+    // that is about three layers of chunk rows from first to last use, so a
+    // cache of that size decodes every chunk once. More buys nothing; and
+    // a quarter of the remainder stays free as allocator slack (freed
+    // chunk buffers are not always returned to the system at once).
+    let [gx, gy, _] = grid.counts.map(|c| c as u64);
+    let full_reuse = (3 * gy + 6) * (gx + 2) * chunk_bytes;
+    let cache_bytes = full_reuse
+        .min((avail - window_bytes) / 4 * 3)
+        .max(cache_min_bytes);
     Ok(Plan {
         window: r as usize,
         window_bytes,
-        cache_bytes: avail - window_bytes,
+        cache_bytes,
         cache_min_bytes,
     })
 }
@@ -561,6 +575,7 @@ pub fn classify_chunked(
     let mut report = BrickReport {
         window_chunks: plan.window,
         planned_bytes: BASE_BYTES + plan.window_bytes + plan.cache_bytes,
+        cache_bytes: plan.cache_bytes,
         ..BrickReport::default()
     };
     let mut l = part.start;

@@ -30,6 +30,7 @@ pub fn wants_bricks(args: &ClassifyArgs) -> bool {
         || args.block.is_some()
         || zarr::is_zarr_path(&args.volume)
         || zarr::is_zarr_path(&args.out)
+        || args.certainty_type != "f32"
 }
 
 enum Source {
@@ -50,6 +51,12 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
     if args.block.is_some() && !(zarr_in && zarr_out) {
         bail!(
             "--block needs a Zarr volume and a Zarr output (--volume data.zarr --out certainty.zarr): parts of a NIfTI file cannot be read or written independently"
+        );
+    }
+    if args.certainty_type != "f32" && !zarr_out {
+        bail!(
+            "--certainty-type {} applies to a Zarr output; NIfTI certainty is float32",
+            args.certainty_type
         );
     }
     if args.truth.is_some() && zarr_out {
@@ -139,6 +146,11 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
             chunked.chunk_shape(),
             &names,
             args.compression,
+            match args.certainty_type.as_str() {
+                "u16" => crate::volume::DType::U16,
+                "u8" => crate::volume::DType::U8,
+                _ => crate::volume::DType::F32,
+            },
         )?;
         &zarr_sink
     } else {
@@ -182,7 +194,7 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
             .len()
             .max(1);
     println!(
-        "part {}/{}: classified {} chunk(s) (~{} voxels, {} material(s)) in {} brick(s) of up to {} chunk(s) in {:.3} s; decoded {} source chunk(s); planned peak {} MiB of --memory-limit {} MiB",
+        "part {}/{}: classified {} chunk(s) (~{} voxels, {} material(s)) in {} brick(s) of up to {} chunk(s) in {:.3} s; decoded {} source chunk(s); planned peak {} MiB (chunk cache up to {} MiB) of --memory-limit {} MiB",
         block.index,
         block.count,
         report.chunks_written,
@@ -193,6 +205,7 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
         report.elapsed_s,
         report.chunks_decoded,
         report.planned_bytes >> 20,
+        report.cache_bytes >> 20,
         limit >> 20
     );
     if let Some(g) = &gpu_bricks {
@@ -263,6 +276,7 @@ pub fn write_phantom_zarr(
         &[zarr::LevelGeometry {
             world_from_voxel: gen.world_from_voxel(),
         }],
+        None,
         None,
     )?;
     println!(

@@ -97,6 +97,10 @@ pub struct ClassifyArgs {
     /// Compression of a Zarr output: zstd[:level], gzip[:level] or none.
     #[arg(long, default_value = "zstd")]
     pub compression: crate::volume::zarr::Compression,
+    /// Value type of a Zarr output: f32, or certainty quantised to u16
+    /// (× 65535) or u8 (× 255) for a half or a quarter of the bytes.
+    #[arg(long, default_value = "f32", value_parser = ["f32", "u16", "u8"])]
+    pub certainty_type: String,
     #[command(flatten)]
     pub raw: RawArgs,
 }

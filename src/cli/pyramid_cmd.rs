@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::Args;
 
 use super::RawArgs;
-use crate::bricks::{ChunkSource, VolumeChunks};
+use crate::bricks::VolumeChunks;
 use crate::volume::zarr::{self, Compression, PyramidOptions, ZarrVolume};
 
 #[derive(Debug, Args)]
@@ -41,10 +41,12 @@ pub fn run(args: PyramidArgs) -> Result<()> {
         max_levels: args.levels,
         show_progress: true,
     };
-    let name = args
+    let file = args
         .volume
-        .file_stem()
+        .file_name()
         .map_or("volume".into(), |s| s.to_string_lossy().into_owned());
+    // "scan.nii.gz" -> "scan"
+    let name = file.split('.').next().unwrap_or("volume").to_string();
     let levels = if zarr::is_zarr_path(&args.volume) {
         let source = ZarrVolume::open(&args.volume)?;
         zarr::write_pyramid(&source, &args.out, &name, &options)?
@@ -54,7 +56,6 @@ pub fn run(args: PyramidArgs) -> Result<()> {
             volume: &volume,
             chunk: options.chunk,
         };
-        let _ = source.info();
         zarr::write_pyramid(&source, &args.out, &name, &options)?
     };
     for k in 0..levels {

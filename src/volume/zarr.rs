@@ -614,6 +614,7 @@ pub fn write_group_metadata(
     name: &str,
     levels: &[LevelGeometry],
     channel_names: Option<&[String]>,
+    certainty_max: Option<f64>,
 ) -> Result<()> {
     let with_c = |v: [f64; 3], c: f64| -> Vec<f64> {
         let mut out = Vec::new();
@@ -651,6 +652,9 @@ pub fn write_group_metadata(
     });
     if let Some(names) = channel_names {
         volpaint["channels"] = json!(names);
+    }
+    if let Some(max) = certainty_max {
+        volpaint["certainty_max"] = json!(max);
     }
     let group = json!({
         "zarr_format": 3,
@@ -690,13 +694,17 @@ fn pad_chunk<T: Copy + Default>(src: &[T], size: [usize; 3], chunk: [usize; 3]) 
     out
 }
 
-/// A certainty output: an f32 array `[z, y, x]` (one material) or
-/// `[c, z, y, x]` (one channel per material) in an OME-Zarr group.
+/// A certainty output: an array `[z, y, x]` (one material) or
+/// `[c, z, y, x]` (one channel per material) in an OME-Zarr group; f32, or
+/// quantised to u16 / u8 (certainty × 65535 or × 255, rounded: a quarter or
+/// half of the bytes, error ≤ 0.5 / 65535 or 0.5 / 255; the group attribute
+/// `volpaint.certainty_max` holds the divisor).
 pub struct ZarrCertaintySink {
     store: PathBuf,
     array: Array<FilesystemStore>,
     grid: ChunkGrid,
     materials: usize,
+    dtype: DType,
 }
 
 impl ZarrCertaintySink {
@@ -708,12 +716,18 @@ impl ZarrCertaintySink {
         chunk: [usize; 3],
         material_names: &[String],
         compression: Compression,
+        dtype: DType,
     ) -> Result<ZarrCertaintySink> {
+        if dtype == DType::I16 {
+            return Err(VolumeError::UnsupportedDtype(
+                "certainty is stored as f32, u16 or u8".into(),
+            ));
+        }
         let materials = material_names.len();
         let spec = ArraySpec {
             dims: info.dims,
             chunk,
-            dtype: DType::F32,
+            dtype,
             channels: (materials > 1).then_some(materials),
             compression,
         };
@@ -725,6 +739,7 @@ impl ZarrCertaintySink {
                 world_from_voxel: info.world_from_voxel,
             }],
             (materials > 1).then_some(material_names),
+            certainty_max(dtype),
         )?;
         Ok(ZarrCertaintySink {
             store: store.to_path_buf(),
@@ -732,7 +747,17 @@ impl ZarrCertaintySink {
             grid: ChunkGrid::new(info.dims, chunk)
                 .map_err(|e| VolumeError::Invalid(e.to_string()))?,
             materials,
+            dtype,
         })
+    }
+}
+
+/// The stored value of certainty 1 for a quantised certainty type.
+fn certainty_max(dtype: DType) -> Option<f64> {
+    match dtype {
+        DType::U16 => Some(65535.0),
+        DType::U8 => Some(255.0),
+        DType::I16 | DType::F32 => None,
     }
 }
 
@@ -744,17 +769,34 @@ impl ChunkSink for ZarrCertaintySink {
     ) -> std::result::Result<(), BrickError> {
         let size = self.grid.bounded(c);
         for (m, values) in materials.iter().enumerate() {
-            let padded = pad_chunk(values, size, self.grid.chunk);
             let mut idx: Vec<u64> = Vec::with_capacity(4);
             if self.materials > 1 {
                 idx.push(m as u64);
             }
             idx.extend([c[2], c[1], c[0]].map(|v| v as u64));
-            self.array
-                .store_chunk(&idx, padded.as_slice())
-                .map_err(|e| {
-                    BrickError::Output(format!("{}: chunk {c:?}: {e}", self.store.display()))
-                })?;
+            let quantise = |max: f32| {
+                values
+                    .iter()
+                    .map(move |v| (v.clamp(0.0, 1.0) * max).round())
+            };
+            let stored = match self.dtype {
+                DType::U16 => {
+                    let q: Vec<u16> = quantise(65535.0).map(|v| v as u16).collect();
+                    self.array
+                        .store_chunk(&idx, pad_chunk(&q, size, self.grid.chunk).as_slice())
+                }
+                DType::U8 => {
+                    let q: Vec<u8> = quantise(255.0).map(|v| v as u8).collect();
+                    self.array
+                        .store_chunk(&idx, pad_chunk(&q, size, self.grid.chunk).as_slice())
+                }
+                DType::F32 | DType::I16 => self
+                    .array
+                    .store_chunk(&idx, pad_chunk(values, size, self.grid.chunk).as_slice()),
+            };
+            stored.map_err(|e| {
+                BrickError::Output(format!("{}: chunk {c:?}: {e}", self.store.display()))
+            })?;
         }
         Ok(())
     }
@@ -915,9 +957,9 @@ pub fn write_pyramid(
     };
     write_chunks_with(&a0, &grid0, info.dtype, &copy, options.show_progress)?;
     // Group metadata after level 0 so a reader can open level 0 early.
-    write_group_metadata(out, name, &geometry[..1], None)?;
+    write_group_metadata(out, name, &geometry[..1], None, None)?;
     for k in 1..levels.len() {
-        write_group_metadata(out, name, &geometry[..k], None)?;
+        write_group_metadata(out, name, &geometry[..k], None, None)?;
         let prev = ZarrVolume::open_level(out, k - 1)?;
         let pd = levels[k - 1];
         let ak = create_array(out, &k.to_string(), &spec(levels[k]), false)?;
@@ -931,7 +973,7 @@ pub fn write_pyramid(
         };
         write_chunks_with(&ak, &grid, info.dtype, &down, options.show_progress)?;
     }
-    write_group_metadata(out, name, &geometry, None)?;
+    write_group_metadata(out, name, &geometry, None, None)?;
     Ok(levels.len())
 }
 
