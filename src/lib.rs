@@ -7,6 +7,7 @@
 
 pub mod app;
 pub mod bench;
+pub mod bricks;
 pub mod classify;
 pub mod cli;
 pub mod features;

@@ -1,11 +1,13 @@
 //! Command-line interface (stable: scripts depend on it; see DESIGN.md).
 
 mod bench_cmd;
+mod bricked;
 pub(crate) mod classify_cmd;
 mod demo;
 mod info;
 mod phantom_cmd;
 mod prune_cmd;
+mod pyramid_cmd;
 mod render_cmd;
 mod serve_cmd;
 pub(crate) mod train_cmd;
@@ -53,6 +55,8 @@ pub enum Command {
     ServeModel(serve_cmd::ServeArgs),
     /// Suggest the smallest input set / network / SV count within an accuracy tolerance.
     Prune(prune_cmd::PruneArgs),
+    /// Write a multiscale OME-Zarr pyramid (2x levels) of a volume.
+    Pyramid(pyramid_cmd::PyramidArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -67,6 +71,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) => bench_cmd::run(a),
         Command::ServeModel(a) => serve_cmd::run(a),
         Command::Prune(a) => prune_cmd::run(a),
+        Command::Pyramid(a) => pyramid_cmd::run(a),
     }
 }
 
