@@ -368,18 +368,52 @@ fn reference_images_pre_and_post() {
     scene.finish();
 }
 
+/// CPU seconds this process has used (user + system, all threads), from
+/// /proc/self/stat; lavapipe renders on the process's own threads, so on a
+/// shared machine this measures the work of a frame where wall time also
+/// counts the other processes. 0 where /proc is absent.
+fn process_cpu_s() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are the
+    // 14th and 15th fields overall (clock ticks, 100 per second on Linux).
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|f| f.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 /// Frames per second, 256³ phantom → 512², translucent (max opacity 0.05)
 /// and opaque (1.0) ramps. `cargo test --release --test raycast -- --ignored
-/// --nocapture bench_render`.
+/// --nocapture bench_render`. Environment: `VOLPAINT_BENCH_SIZE` (volume
+/// side, 256), `VOLPAINT_BENCH_MODES` (comma-separated subset of pre,
+/// pre+skip, pre+skip step1, post, post step1), `VOLPAINT_BENCH_FRAMES`
+/// (frames per mode, best reported; 2), `VOLPAINT_BENCH_OUT` (folder: one
+/// PNG per mode and opacity, plus certainty.raw, the certainty as u16 LE
+/// x fastest, for tools/bench_vtk.py).
 #[test]
 #[ignore]
 fn bench_render() {
-    let size: usize = std::env::var("VOLPAINT_BENCH_SIZE")
-        .ok()
+    let env = |k: &str| std::env::var(k).ok();
+    let size: usize = env("VOLPAINT_BENCH_SIZE")
         .and_then(|s| s.parse().ok())
         .unwrap_or(256);
+    let frames: usize = env("VOLPAINT_BENCH_FRAMES")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let out = env("VOLPAINT_BENCH_OUT").map(PathBuf::from);
+    let all = "pre,pre+skip,pre+skip step1,post,post step1";
+    let modes_env = env("VOLPAINT_BENCH_MODES").unwrap_or_else(|| all.into());
+    let modes: Vec<&str> = modes_env.split(',').map(str::trim).collect();
     let mut scene = Scene::new(size);
-    let s = settings(512);
+    let mut s = settings(512);
+    s.shading.enabled = env("VOLPAINT_BENCH_SHADING").is_none_or(|v| v != "0");
     let m = model(4.0);
     let mut certainty = scene
         .classifier
@@ -390,6 +424,19 @@ fn bench_render() {
         scene.ctx.adapter().name,
         certainty.timing.dispatch_gpu_s
     );
+    if let Some(dir) = &out {
+        std::fs::create_dir_all(dir).expect("mkdir");
+        let values = scene
+            .classifier
+            .classify(&m, &scene.spec, &GpuClassifyOptions::default())
+            .expect("classify")
+            .values;
+        let raw: Vec<u8> = values
+            .iter()
+            .flat_map(|&c| ((c.clamp(0.0, 1.0) * 65535.0).round() as u16).to_le_bytes())
+            .collect();
+        std::fs::write(dir.join("certainty.raw"), raw).expect("write certainty");
+    }
     let occupancy = scene
         .caster
         .build_occupancy(&mut [&mut certainty.image])
@@ -401,13 +448,16 @@ fn bench_render() {
             ..material()
         };
         // "step1": one sample per voxel (VTK's default sample distance).
-        for mode in ["pre", "pre+skip", "pre+skip step1", "post", "post step1"] {
+        for &mode in &modes {
             let s = RenderSettings {
                 step_voxels: if mode.ends_with("step1") { 1.0 } else { 0.5 },
                 ..s.clone()
             };
             let mut best = f64::INFINITY;
-            for _ in 0..2 {
+            let mut best_cpu = f64::INFINITY;
+            let mut last = None;
+            for _ in 0..frames {
+                let cpu0 = process_cpu_s();
                 let frame = match mode {
                     "pre" => scene
                         .caster
@@ -417,17 +467,25 @@ fn bench_render() {
                         .caster
                         .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
                         .expect("render"),
-                    _ => scene
+                    "post" | "post step1" => scene
                         .caster
                         .render_post(&[&m], &scene.spec, &[mat], &s, WeightSource::Auto)
                         .expect("render"),
+                    other => panic!("unknown bench mode {other:?} (one of {all})"),
                 };
                 best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
+                best_cpu = best_cpu.min(process_cpu_s() - cpu0);
+                last = Some(frame);
+            }
+            if let (Some(dir), Some(frame)) = (&out, &last) {
+                let name = format!("{}_{max_opacity}.png", mode.replace([' ', '+'], "_"));
+                frame.save_png(&dir.join(name)).expect("write png");
             }
             eprintln!(
-                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps",
+                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame",
                 best,
-                1.0 / best
+                1.0 / best,
+                best_cpu
             );
         }
     }
@@ -538,6 +596,8 @@ fn render_params_match_spirv() {
         offset_of!(RenderParams, counts),
         offset_of!(RenderParams, weight_base),
         offset_of!(RenderParams, brick),
+        offset_of!(RenderParams, occupied_lo_mm),
+        offset_of!(RenderParams, occupied_hi_mm),
     ]
     .map(|o| o as u32);
     for shader in [

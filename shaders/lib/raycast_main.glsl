@@ -18,6 +18,19 @@ layout(location = 0) out vec4 o_colour; // premultiplied alpha
 const int MAX_MATERIALS = 4;
 const int MAX_PLANES = 3;
 
+// Per-pipeline constants (mirrored by gpu::raycast::RaySpecialization; ids
+// from 16 so POST can share 0-9 with the classify shaders). Lavapipe (Mesa
+// 22) runs both sides of every branch under an execution mask, so a
+// condition that is uniform for a whole frame must be folded away here, not
+// tested per sample: every texture fetch in the loop body costs, taken or not.
+layout(constant_id = 16) const int RC_MATERIALS = 1;       // 1..4
+layout(constant_id = 17) const int RC_SHADE = 1;           // 0 or 1
+layout(constant_id = 18) const int RC_COLOUR_FROM_DATA = 0; // 0 or 1 (RGB)
+layout(constant_id = 19) const int RC_SKIP = 0;            // 1: brick grid at binding 6
+// Opacity correction of a full step: 0 general pow, 1 step = reference
+// (none), 2 step = half the reference (1 - sqrt(1 - a)).
+layout(constant_id = 20) const int RC_STEP_KIND = 0;
+
 // Mirrored by gpu::raycast::RenderParams.
 layout(std140, set = 0, binding = 1) uniform RenderParams {
     mat4 world_from_clip;   // inverse of projection * view (Vulkan clip space, y down)
@@ -31,7 +44,9 @@ layout(std140, set = 0, binding = 1) uniform RenderParams {
     vec4 material_ramp[MAX_MATERIALS];   // x: lo; y: 1 / (hi - lo); z: 1 = enabled
     ivec4 counts;           // x: planes; y: materials; z: max steps; w: 1 = colour from data
     ivec4 weight_base;      // POST: first weight of material m
-    vec4 brick;             // PRE skipping: xyz brick counts; w: brick side in voxels (0 = off)
+    vec4 brick;             // skipping: xyz brick counts; w: brick side in voxels (0 = off)
+    vec4 occupied_lo_mm;    // skipping: xyz corner of the occupied bricks' bounding box
+    vec4 occupied_hi_mm;    // xyz: opposite corner (empty box: lo > hi)
 } u_render;
 
 #if defined(MODE_POST)
@@ -67,11 +82,10 @@ layout(set = 0, binding = 2) uniform sampler3D u_certainty0;
 layout(set = 0, binding = 3) uniform sampler3D u_certainty1;
 layout(set = 0, binding = 4) uniform sampler3D u_certainty2;
 layout(set = 0, binding = 5) uniform sampler3D u_certainty3;
-// Per-brick maximum certainty of each material (gpu::raycast::Occupancy).
-layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
 // Per-voxel shading normals, 0.5 + 0.5 n (shaders/normals.comp).
 layout(set = 0, binding = 7) uniform sampler3D u_normals;
 
+// m is a constant after unrolling: the other branches fold away.
 float certainty(int m, vec3 tc) {
     if (m == 0) {
         return texture(u_certainty0, tc).r;
@@ -83,12 +97,20 @@ float certainty(int m, vec3 tc) {
     return texture(u_certainty3, tc).r;
 }
 
+#else
+#error "define MODE_PRE or MODE_POST"
+#endif
+
+// Per-brick upper bound of each material's certainty (gpu::raycast::Occupancy;
+// PRE: the maximum over the brick, POST: an interval-arithmetic bound of
+// the MLP). Read only when RC_SKIP = 1.
+layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
+
 // Whether any enabled material can be visible in brick b: its maximum
 // certainty there (rounded up) exceeds the ramp start.
 bool brick_occupied(ivec3 b) {
     vec4 mx = texelFetch(u_occupancy, b, 0);
-    int n_materials = min(u_render.counts.y, MAX_MATERIALS);
-    for (int m = 0; m < n_materials; ++m) {
+    for (int m = 0; m < RC_MATERIALS; ++m) {
         vec4 ramp = u_render.material_ramp[m];
         if (ramp.z != 0.0 && mx[m] > ramp.x) {
             return true;
@@ -97,9 +119,6 @@ bool brick_occupied(ivec3 b) {
     return false;
 }
 
-#else
-#error "define MODE_PRE or MODE_POST"
-#endif
 
 // Material m's opacity for certainty c: the linear ramp from lo to hi,
 // scaled by the maximum opacity; 0 when the material is disabled.
@@ -116,9 +135,6 @@ float ramp_opacity(int m, float c) {
 // `min_len`: shorter gradients count as a homogeneous region (no normal,
 // lit as if facing the light).
 vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
-    if (u_render.luminance.w == 0.0) {
-        return rgb;
-    }
     vec4 k = u_render.light;
     float len = length(gradient);
     float ndv = len > min_len ? abs(dot(gradient / len, dir)) : 1.0;
@@ -150,7 +166,6 @@ void fetch_neighbours(vec3 tc, out vec4 nb[6]) {
 // materials combine as independent layers, alpha = 1 - prod(1 - a_m), colour
 // the opacity-weighted mean of the materials' colours.
 vec4 sample_rgba(vec3 tc, vec3 dir) {
-    int n_materials = min(u_render.counts.y, MAX_MATERIALS);
     float transmit = 1.0;
     float alpha_sum = 0.0;
     vec3 colour_sum = vec3(0.0);
@@ -199,7 +214,7 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
             feat[OFF_POSITION + a] = ((m.x * v.x + m.y * v.y) + m.z * v.z) + m.w;
         }
     }
-    for (int m = 0; m < n_materials; ++m) {
+    for (int m = 0; m < RC_MATERIALS; ++m) {
         if (u_render.material_ramp[m].z == 0.0) {
             continue;
         }
@@ -212,12 +227,12 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
-    if (u_render.luminance.w != 0.0) {
+    vec3 rgb = RC_COLOUR_FROM_DATA != 0 ? centre.rgb : colour_sum / alpha_sum;
+    if (RC_SHADE != 0) {
         rgb = shade(rgb, shading_gradient(nb), dir, 1e-6);
     }
 #else
-    for (int m = 0; m < n_materials; ++m) {
+    for (int m = 0; m < RC_MATERIALS; ++m) {
         float a = ramp_opacity(m, certainty(m, tc));
         transmit *= 1.0 - a;
         alpha_sum += a;
@@ -226,10 +241,11 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    // Transparent samples need no volume fetches: made only here.
-    vec4 centre = u_render.counts.w != 0 ? texture(u_volume, tc) : vec4(0.0);
-    vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
-    if (u_render.luminance.w != 0.0) {
+    vec3 rgb = colour_sum / alpha_sum;
+    if (RC_COLOUR_FROM_DATA != 0) {
+        rgb = texture(u_volume, tc).rgb;
+    }
+    if (RC_SHADE != 0) {
         // Interpolated unit normals; a flat voxel stores 0 (decoded with
         // 1/255 quantisation), so below 0.05 counts as homogeneous.
         vec3 n = texture(u_normals, tc).xyz * 2.0 - 1.0;
@@ -237,6 +253,29 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     }
 #endif
     return vec4(rgb, 1.0 - transmit);
+}
+
+// Composites sample i of the ray into acc; true once the ray is opaque.
+bool march_sample(int i, float t0, float len, float step_mm, vec3 origin, vec3 dir,
+                  inout vec4 acc) {
+    // The last segment may be shorter; its sample sits at its middle.
+    float seg = min(step_mm, len - float(i) * step_mm);
+    float t = t0 + float(i) * step_mm + 0.5 * seg;
+    vec4 s = sample_rgba((origin + dir * t) / u_render.box_mm.xyz, dir);
+    // Opacities are defined per reference step; correct for seg (the cheap
+    // forms hold for every full step, the last one takes pow).
+    float keep = max(1.0 - s.a, 0.0);
+    float a;
+    if (RC_STEP_KIND == 1) {
+        a = seg < step_mm ? 1.0 - pow(keep, seg / u_render.box_mm.w) : s.a;
+    } else if (RC_STEP_KIND == 2) {
+        a = seg < step_mm ? 1.0 - pow(keep, seg / u_render.box_mm.w) : 1.0 - sqrt(keep);
+    } else {
+        a = 1.0 - pow(keep, seg / u_render.box_mm.w);
+    }
+    acc.rgb += (1.0 - acc.a) * a * s.rgb;
+    acc.a += (1.0 - acc.a) * a;
+    return acc.a > u_render.texel_size.w;
 }
 
 void main() {
@@ -281,43 +320,56 @@ void main() {
     float len = t1 - t0;
     if (len > 0.0) {
         float step_mm = u_render.eye_mm.w;
-        float inv_ref = 1.0 / u_render.box_mm.w;
         int n = min(int(ceil(len / step_mm)), u_render.counts.z);
-#if defined(MODE_PRE)
-        float side = u_render.brick.w;
-        vec3 brick_mm = side * u_render.box_mm.xyz * u_render.texel_size.xyz;
-        ivec3 last_brick = ivec3(u_render.brick.xyz) - 1;
-#endif
         int i = 0;
-        while (i < n) {
-            // The last segment may be shorter; its sample sits at its middle.
-            float seg = min(step_mm, len - float(i) * step_mm);
-            float t = t0 + float(i) * step_mm + 0.5 * seg;
-            vec3 p = origin + dir * t;
-#if defined(MODE_PRE)
-            if (side > 0.0) {
+        if (RC_SKIP != 0) {
+            // Samples outside the occupied bricks' bounding box are
+            // transparent: start and end the march at its faces, on the same
+            // sample grid (t0 + (i + 1/2) step), so the image is unchanged.
+            vec3 qa = (u_render.occupied_lo_mm.xyz - origin) * inv;
+            vec3 qb = (u_render.occupied_hi_mm.xyz - origin) * inv;
+            float b0 = max(max(min(qa.x, qb.x), min(qa.y, qb.y)), min(qa.z, qb.z));
+            float b1 = min(min(max(qa.x, qb.x), max(qa.y, qb.y)), max(qa.z, qb.z));
+            if (b1 < b0 || u_render.occupied_lo_mm.x > u_render.occupied_hi_mm.x) {
+                n = 0;
+            } else {
+                i = max(int(floor((b0 - t0) / step_mm)) - 1, 0);
+                n = min(n, int(ceil((b1 - t0) / step_mm)) + 1);
+            }
+            vec3 brick_mm = u_render.brick.w * u_render.box_mm.xyz * u_render.texel_size.xyz;
+            ivec3 last_brick = ivec3(u_render.brick.xyz) - 1;
+            // One grid lookup per brick the ray crosses, then the brick's
+            // samples without tests (a loop, which lavapipe does leave
+            // early, unlike a branch).
+            while (i < n) {
+                // Sample i's own position (march_sample), so its brick is
+                // the one that holds it.
+                float seg = min(step_mm, len - float(i) * step_mm);
+                vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * seg);
                 ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
-                if (!brick_occupied(b)) {
-                    // Jump to the sample whose segment holds the brick exit.
-                    vec3 lo = vec3(b) * brick_mm;
-                    vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
-                    float t_exit = min(min(exits.x, exits.y), exits.z);
-                    i = max(i + 1, int(min(floor((t_exit - t0) / step_mm), float(n))));
-                    continue;
+                vec3 lo = vec3(b) * brick_mm;
+                vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
+                float t_exit = min(min(exits.x, exits.y), exits.z);
+                // First sample at or past the exit (at least one step on). A
+                // sample a rounding error past the exit reads only voxels of
+                // this brick's apron, so the bound still covers it.
+                int i_next = clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, n);
+                int i_stop = brick_occupied(b) ? i_next : i;
+                for (; i < i_stop; ++i) {
+                    if (march_sample(i, t0, len, step_mm, origin, dir, acc)) {
+                        break;
+                    }
                 }
+                if (acc.a > u_render.texel_size.w) {
+                    break;
+                }
+                i = i_next;
             }
-#endif
-            ++i;
-            vec4 s = sample_rgba(p / u_render.box_mm.xyz, dir);
-            if (s.a <= 0.0) {
-                continue;
-            }
-            // Opacities are defined per reference step; correct for seg.
-            float a = 1.0 - pow(max(1.0 - s.a, 0.0), seg * inv_ref);
-            acc.rgb += (1.0 - acc.a) * a * s.rgb;
-            acc.a += (1.0 - acc.a) * a;
-            if (acc.a > u_render.texel_size.w) {
-                break;
+        } else {
+            for (; i < n; ++i) {
+                if (march_sample(i, t0, len, step_mm, origin, dir, acc)) {
+                    break;
+                }
             }
         }
     }

@@ -278,13 +278,77 @@ pub struct RenderParams {
     pub counts: [i32; 4],
     /// `ivec4 weight_base`: POST, first weight of each material.
     pub weight_base: [i32; 4],
-    /// `vec4 brick`: PRE skipping, xyz brick counts, w brick side (0 = off).
+    /// `vec4 brick`: skipping, xyz brick counts, w brick side (0 = off).
     pub brick: [f32; 4],
+    /// `vec4 occupied_lo_mm`: skipping, xyz corner of the bounding box of
+    /// the occupied bricks (box mm).
+    pub occupied_lo_mm: [f32; 4],
+    /// `vec4 occupied_hi_mm`: its opposite corner; lo > hi when no brick is
+    /// occupied.
+    pub occupied_hi_mm: [f32; 4],
 }
 
-const _: () = assert!(std::mem::size_of::<RenderParams>() == 368);
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 400);
 const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
 const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
+
+/// Specialization constants 16..=20 of the ray-casting shaders
+/// (`RC_*` in shaders/lib/raycast_main.glsl): everything uniform over a
+/// frame that would otherwise be a per-sample branch.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RaySpecialization {
+    /// 16 `RC_MATERIALS`: 1..=4.
+    pub materials: u32,
+    /// 17 `RC_SHADE`: 0 or 1.
+    pub shade: u32,
+    /// 18 `RC_COLOUR_FROM_DATA`: 0 or 1.
+    pub colour_from_data: u32,
+    /// 19 `RC_SKIP`: 1 when a brick grid is bound.
+    pub skip: u32,
+    /// 20 `RC_STEP_KIND`: 0 general, 1 step = reference, 2 step = ½ reference.
+    pub step_kind: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 20);
+
+/// First `constant_id` of [`RaySpecialization`] (0..=9 are the feature and
+/// MLP constants of [`ClassifySpecialization`]).
+const RAY_SPEC_FIRST_ID: usize = 16;
+
+impl RaySpecialization {
+    fn new(
+        materials: usize,
+        settings: &RenderSettings,
+        colour_from_data: bool,
+        skip: bool,
+    ) -> Self {
+        RaySpecialization {
+            materials: materials.clamp(1, MAX_MATERIALS) as u32,
+            shade: settings.shading.enabled.into(),
+            colour_from_data: colour_from_data.into(),
+            skip: skip.into(),
+            step_kind: if settings.step_voxels == 1.0 {
+                1
+            } else if settings.step_voxels == 0.5 {
+                2
+            } else {
+                0
+            },
+        }
+    }
+
+    /// All specialization words, `constant_id` = index: `classify` (or
+    /// zeros) at 0..=9, this block from [`RAY_SPEC_FIRST_ID`].
+    fn words(&self, classify: Option<&ClassifySpecialization>) -> Vec<u32> {
+        let mut words = vec![0u32; RAY_SPEC_FIRST_ID];
+        if let Some(c) = classify {
+            words[..c.words().len()].copy_from_slice(c.words());
+        }
+        words.extend_from_slice(bytemuck::cast_slice(std::slice::from_ref(self)));
+        words
+    }
+}
 
 /// A rendered frame: RGBA8, premultiplied alpha, rows top to bottom.
 #[derive(Clone, Debug, PartialEq)]
@@ -507,6 +571,9 @@ pub struct Occupancy {
     image: Image3d,
     bricks: [u32; 3],
     materials: usize,
+    /// The grid on the host (RGBA8 per brick, x fastest), for the
+    /// occupied bounding box of each render.
+    host: Vec<[u8; 4]>,
     /// GPU time of the build, if the queue has timestamps.
     pub build_s: Option<f64>,
 }
@@ -514,6 +581,37 @@ pub struct Occupancy {
 impl Occupancy {
     pub fn bricks(&self) -> [u32; 3] {
         self.bricks
+    }
+
+    /// Bounding box in box millimetres of the bricks in which some enabled
+    /// material's bound exceeds its ramp start (a hair below, so the box is
+    /// never smaller than what the shader finds occupied); None when none is.
+    fn occupied_box_mm(&self, materials: &[Material], brick_mm: Vec3) -> Option<(Vec3, Vec3)> {
+        let [nx, ny, nz] = self.bricks.map(|b| b as usize);
+        let mut lo = [usize::MAX; 3];
+        let mut hi = [0usize; 3];
+        for z in 0..nz {
+            for y in 0..ny {
+                for x in 0..nx {
+                    let bound = self.host[(z * ny + y) * nx + x];
+                    let occupied = materials.iter().enumerate().any(|(m, mat)| {
+                        mat.enabled && f32::from(bound[m]) / 255.0 > mat.ramp_lo - 1e-6
+                    });
+                    if occupied {
+                        for (a, v) in [x, y, z].into_iter().enumerate() {
+                            lo[a] = lo[a].min(v);
+                            hi[a] = hi[a].max(v + 1);
+                        }
+                    }
+                }
+            }
+        }
+        (lo[0] != usize::MAX).then(|| {
+            (
+                Vec3::from_array(lo.map(|v| v as f32)) * brick_mm,
+                Vec3::from_array(hi.map(|v| v as f32)) * brick_mm,
+            )
+        })
     }
 }
 
@@ -801,7 +899,15 @@ impl RayPipeline {
         let info = vk::DescriptorSetAllocateInfo::default()
             .descriptor_pool(self.pool)
             .set_layouts(&layouts);
-        // SAFETY: pool and layout belong to this pipeline.
+        // SAFETY: pool and layout belong to this pipeline; the previous
+        // frame's set (freed by the reset) is no longer in use, every render
+        // waits for its submission.
+        unsafe {
+            self.ctx
+                .device()
+                .reset_descriptor_pool(self.pool, vk::DescriptorPoolResetFlags::empty())
+        }
+        .map_err(vk_err("vkResetDescriptorPool"))?;
         let set = unsafe { self.ctx.device().allocate_descriptor_sets(&info) }
             .map_err(vk_err("vkAllocateDescriptorSets"))?[0];
         let image_infos: Vec<_> = resources
@@ -877,6 +983,7 @@ pub struct RayCaster {
     render_pass: vk::RenderPass,
     target: Option<Target>,
     volume: Option<RenderVolume>,
+    pipelines: std::collections::HashMap<PipelineKey, RayPipeline>,
 }
 
 impl std::fmt::Debug for RayCaster {
@@ -891,6 +998,7 @@ impl std::fmt::Debug for RayCaster {
 impl Drop for RayCaster {
     fn drop(&mut self) {
         self.target = None;
+        self.pipelines.clear();
         // SAFETY: every submission was waited on; nothing uses these now.
         unsafe {
             self.ctx
@@ -969,6 +1077,7 @@ impl RayCaster {
             render_pass,
             target: None,
             volume: None,
+            pipelines: std::collections::HashMap::new(),
         })
     }
 
@@ -1144,9 +1253,14 @@ impl RayCaster {
         }
         let mut params = render_params(volume, materials, settings, [0; 4]);
         if let Some(occ) = occupancy {
-            let [bx, by, bz] = occ.bricks.map(|b| b as f32);
-            params.brick = [bx, by, bz, BRICK_VOXELS as f32];
+            set_occupancy_params(&mut params, occ, materials, volume);
         }
+        let spec = RaySpecialization::new(
+            materials.len(),
+            settings,
+            params.counts[3] != 0,
+            occupancy.is_some(),
+        );
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let mut bindings = vec![
             Binding::Sampled(volume.texture.image.view()),
@@ -1168,17 +1282,32 @@ impl RayCaster {
                 .map_or(certainty[0].view(), Image3d::view),
         ));
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
-        let pipeline = RayPipeline::new(
+        let key = PipelineKey {
+            shader: shaders::RAYCAST_PRE.name,
+            bindings: types,
+            push_constant_bytes: 0,
+            specialization: spec.words(None),
+        };
+        let pipeline = pipeline_for(
             &self.ctx,
             self.render_pass,
+            &mut self.pipelines,
+            key,
             &shaders::RAYCAST_PRE,
-            &types,
-            0,
-            &[],
         )?;
         let set = pipeline.create_set(self.sampler, &bindings)?;
         drop(bindings);
-        let mut frame = self.draw(&pipeline, set, &[], settings, certainty)?;
+        let pipeline = &*pipeline;
+        let mut frame = draw(
+            &self.ctx,
+            self.render_pass,
+            &mut self.target,
+            pipeline,
+            set,
+            &[],
+            settings,
+            certainty,
+        )?;
         frame.wall_s = start.elapsed().as_secs_f64();
         Ok(frame)
     }
@@ -1285,10 +1414,18 @@ impl RayCaster {
             }
             None => None,
         };
+        // 4 bytes per brick (128 KiB at 256³): the host copy gives each
+        // render its occupied bounding box without a GPU round trip.
+        let bytes = self.staging.readback_image_3d(&mut image)?;
+        let host = bytes
+            .chunks_exact(4)
+            .map(|b| [b[0], b[1], b[2], b[3]])
+            .collect();
         Ok(Occupancy {
             image,
             bricks,
             materials: certainty.len(),
+            host,
             build_s,
         })
     }
@@ -1426,8 +1563,13 @@ impl RayCaster {
         match &weight_buffer {
             Some((buffer, true)) => bindings.push(Binding::Uniform(buffer)),
             Some((buffer, false)) => bindings.push(Binding::Storage(buffer)),
-            None => {}
+            // Not declared by the push variant: any valid descriptor.
+            None => bindings.push(Binding::Sampled(volume.texture.image.view())),
         }
+        // Bindings 4 and 5 are PRE's; 6 is the brick grid (unread without one).
+        bindings.push(Binding::Sampled(volume.texture.image.view()));
+        bindings.push(Binding::Sampled(volume.texture.image.view()));
+        bindings.push(Binding::Sampled(volume.texture.image.view()));
         let spec_consts = ClassifySpecialization {
             channels: spec.channels as u32,
             use_value: spec.inputs.value.into(),
@@ -1440,45 +1582,68 @@ impl RayCaster {
             hidden: hidden.unwrap_or(1) as u32,
         };
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
-        let pipeline = RayPipeline::new(
+        let ray_spec =
+            RaySpecialization::new(materials.len(), settings, params.counts[3] != 0, false);
+        let key = PipelineKey {
+            shader: shader.name,
+            bindings: types,
+            push_constant_bytes: push.len() as u32,
+            specialization: ray_spec.words(Some(&spec_consts)),
+        };
+        let pipeline = pipeline_for(
             &self.ctx,
             self.render_pass,
+            &mut self.pipelines,
+            key,
             shader,
-            &types,
-            push.len() as u32,
-            spec_consts.words(),
         )?;
         let set = pipeline.create_set(self.sampler, &bindings)?;
         drop(bindings);
-        let mut frame = self.draw(&pipeline, set, &push, settings, &mut [])?;
+        let pipeline = &*pipeline;
+        let mut frame = draw(
+            &self.ctx,
+            self.render_pass,
+            &mut self.target,
+            pipeline,
+            set,
+            &push,
+            settings,
+            &mut [],
+        )?;
         frame.weights = Some(path);
         frame.wall_s = start.elapsed().as_secs_f64();
         Ok(frame)
     }
+}
 
-    /// Records the draw and the readback in one submission and waits.
-    fn draw(
-        &mut self,
-        pipeline: &RayPipeline,
-        set: vk::DescriptorSet,
-        push: &[u8],
-        settings: &RenderSettings,
-        sampled: &mut [&mut Image3d],
-    ) -> Result<Frame, RenderError> {
+/// Records the draw and the readback in one submission and waits
+/// (`target` is (re)made for the frame size).
+#[allow(clippy::too_many_arguments)]
+fn draw(
+    ctx: &Arc<GpuContext>,
+    render_pass: vk::RenderPass,
+    target: &mut Option<Target>,
+    pipeline: &RayPipeline,
+    set: vk::DescriptorSet,
+    push: &[u8],
+    settings: &RenderSettings,
+    sampled: &mut [&mut Image3d],
+) -> Result<Frame, RenderError> {
+    {
         let (width, height) = (settings.width, settings.height);
-        if self.target.as_ref().map(|t| t.size) != Some((width, height)) {
-            self.target = None;
-            self.target = Some(Target::new(&self.ctx, self.render_pass, width, height)?);
+        if target.as_ref().map(|t| t.size) != Some((width, height)) {
+            *target = None;
+            *target = Some(Target::new(ctx, render_pass, width, height)?);
         }
-        let Some(target) = self.target.as_ref() else {
+        let Some(target) = target.as_ref() else {
             return Err(RenderError::NoVolume);
         };
-        let timestamps = match Timestamps::new(&self.ctx, "raycast timestamps", 2) {
+        let timestamps = match Timestamps::new(ctx, "raycast timestamps", 2) {
             Ok(t) => Some(t),
             Err(GpuError::TimestampsUnsupported { .. }) => None,
             Err(e) => return Err(e.into()),
         };
-        let ctx = Arc::clone(&self.ctx);
+        let ctx = Arc::clone(ctx);
         ctx.submit_one_shot("raycast", |cmd| {
             let device = ctx.device();
             if let Some(t) = &timestamps {
@@ -1500,7 +1665,7 @@ impl RayCaster {
                 extent: vk::Extent2D { width, height },
             };
             let begin = vk::RenderPassBeginInfo::default()
-                .render_pass(self.render_pass)
+                .render_pass(render_pass)
                 .framebuffer(target.framebuffer)
                 .render_area(area)
                 .clear_values(&clear);
@@ -1613,6 +1778,69 @@ impl RayCaster {
     }
 }
 
+/// What makes two ray-casting pipelines interchangeable.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct PipelineKey {
+    shader: &'static str,
+    bindings: Vec<vk::DescriptorType>,
+    push_constant_bytes: u32,
+    specialization: Vec<u32>,
+}
+
+/// Pipelines kept per [`RayCaster`]: lavapipe JIT-compiles a pipeline's
+/// shaders on first use, far longer than a frame at small sizes, so an
+/// orbiting viewer must not rebuild them per frame.
+const MAX_CACHED_PIPELINES: usize = 16;
+
+fn pipeline_for<'a>(
+    ctx: &Arc<GpuContext>,
+    render_pass: vk::RenderPass,
+    cache: &'a mut std::collections::HashMap<PipelineKey, RayPipeline>,
+    key: PipelineKey,
+    fragment: &Spirv,
+) -> Result<&'a mut RayPipeline, GpuError> {
+    if !cache.contains_key(&key) {
+        if cache.len() >= MAX_CACHED_PIPELINES {
+            // Nothing is in flight between renders: any entry may go.
+            cache.clear();
+        }
+        let pipeline = RayPipeline::new(
+            ctx,
+            render_pass,
+            fragment,
+            &key.bindings,
+            key.push_constant_bytes,
+            &key.specialization,
+        )?;
+        cache.insert(key.clone(), pipeline);
+    }
+    cache.get_mut(&key).ok_or_else(|| GpuError::OutOfMemory {
+        during: "caching a ray-casting pipeline".into(),
+    })
+}
+
+/// Fills the skipping fields of `params` from `occ` for `materials`.
+fn set_occupancy_params(
+    params: &mut RenderParams,
+    occ: &Occupancy,
+    materials: &[Material],
+    volume: &RenderVolume,
+) {
+    let [bx, by, bz] = occ.bricks.map(|b| b as f32);
+    params.brick = [bx, by, bz, BRICK_VOXELS as f32];
+    let brick_mm = Vec3::from_array(volume.texture.spacing_mm) * BRICK_VOXELS as f32;
+    match occ.occupied_box_mm(materials, brick_mm) {
+        Some((lo, hi)) => {
+            params.occupied_lo_mm = [lo.x, lo.y, lo.z, 0.0];
+            params.occupied_hi_mm = [hi.x, hi.y, hi.z, 0.0];
+        }
+        None => {
+            params.occupied_lo_mm = [1.0, 0.0, 0.0, 0.0];
+            params.occupied_hi_mm = [0.0; 4];
+        }
+    }
+}
+
 fn check_materials(materials: &[Material]) -> Result<(), RenderError> {
     if materials.is_empty() || materials.len() > MAX_MATERIALS {
         return Err(RenderError::Invalid(format!(
@@ -1691,6 +1919,8 @@ fn render_params(
         ],
         weight_base,
         brick: [0.0; 4],
+        occupied_lo_mm: [0.0; 4],
+        occupied_hi_mm: [0.0; 4],
     }
 }
 
