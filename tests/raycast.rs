@@ -13,7 +13,7 @@ use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
     CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
-    RayCaster, RenderSettings, WeightSource,
+    RayCaster, RenderSettings, SlicerPlanes, WeightSource,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
 use volpaint::volume::Volume;
@@ -235,6 +235,88 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
         assert_eq!(plain.rgba, skipped.rgba, "{} material(s)", materials.len());
     }
     drop((a, b));
+    scene.finish();
+}
+
+/// Front view (eye on +z): an opaque z slicer plane through the box centre
+/// over an empty classification covers exactly the box's projection and
+/// shows the data there in grey (window = the u8 range); planes configured
+/// but all off give the very image of no planes; with the volume visible,
+/// a plane behind it shows through only where the volume is translucent.
+#[test]
+fn slicer_planes_appear_where_expected() {
+    let mut scene = Scene::new(32);
+    let size = 64u32;
+    let mut s = settings(size);
+    s.camera = OrbitCamera::new(0.0, 0.0, 3.0);
+    s.shading.enabled = false;
+    let box_mm = 32.0f32; // 32 voxels of 1 mm
+    let mut sliced = s.clone();
+    sliced.slices = SlicerPlanes {
+        position_mm: [0.0, 0.0, 0.5 * box_mm],
+        enabled: [false, false, true],
+        ..SlicerPlanes::default()
+    };
+    let empty = empty_model();
+    let frame = scene.pre(&empty, &sliced);
+    let post = scene.post(&empty, &sliced, WeightSource::Auto);
+    assert_eq!(
+        frame.rgba, post.rgba,
+        "the plane is the same in PRE and POST"
+    );
+    // Where the plane projects: eye at distance 3 bounding radii from the
+    // centre, so the plane (at the centre) spans ±16 mm at that depth.
+    let radius = 0.5 * box_mm * 3f32.sqrt();
+    let half_fov = (15.0f32).to_radians().tan();
+    let half_extent_px = 16.0 / (3.0 * radius * half_fov) * size as f32 / 2.0;
+    let mut inside = 0;
+    for y in 0..size {
+        for x in 0..size {
+            let p = &frame.rgba[((y * size + x) * 4) as usize..][..4];
+            let dx = (x as f32 + 0.5 - size as f32 / 2.0).abs();
+            let dy = (y as f32 + 0.5 - size as f32 / 2.0).abs();
+            if dx < half_extent_px - 1.0 && dy < half_extent_px - 1.0 {
+                assert_eq!(p[3], 255, "pixel {x},{y} inside the plane");
+                assert!(p[0] == p[1] && p[1] == p[2], "grey at {x},{y}: {p:?}");
+                inside += 1;
+            } else if dx > half_extent_px + 1.0 || dy > half_extent_px + 1.0 {
+                assert_eq!(p, [0, 0, 0, 0], "pixel {x},{y} outside the plane");
+            }
+        }
+    }
+    assert!(inside > 200, "{inside}");
+    // The centre pixel's grey is the data at the box centre (the mean of
+    // the 8 voxels around it; ±3 for the interpolation position and rounding).
+    let v = |x: usize, y: usize, z: usize| -> f32 {
+        match scene.volume.data() {
+            volpaint::volume::VoxelData::U8(d) => f32::from(d[(z * 32 + y) * 32 + x]),
+            _ => unreachable!("the phantom is u8"),
+        }
+    };
+    let mut mean = 0.0;
+    for z in 15..17 {
+        for y in 15..17 {
+            for x in 15..17 {
+                mean += v(x, y, z) / 8.0;
+            }
+        }
+    }
+    let c = ((size / 2) * size + size / 2) as usize * 4;
+    assert!(
+        (f32::from(frame.rgba[c]) - mean).abs() <= 3.0 + 0.25 * 255.0 / 32.0,
+        "centre grey {} vs data {mean}",
+        frame.rgba[c]
+    );
+    // Off: configured positions but nothing enabled = no planes at all.
+    let mut off = sliced.clone();
+    off.slices.enabled = [false; 3];
+    let m = model(4.0);
+    assert_eq!(scene.pre(&m, &off).rgba, scene.pre(&m, &s).rgba);
+    // With the volume: the plane adds coverage and changes the picture.
+    let with_volume = scene.pre(&m, &sliced);
+    let without = scene.pre(&m, &s);
+    assert!(with_volume.coverage() > without.coverage());
+    assert_ne!(with_volume.rgba, without.rgba);
     scene.finish();
 }
 
@@ -598,6 +680,9 @@ fn render_params_match_spirv() {
         offset_of!(RenderParams, brick),
         offset_of!(RenderParams, occupied_lo_mm),
         offset_of!(RenderParams, occupied_hi_mm),
+        offset_of!(RenderParams, slice_mm),
+        offset_of!(RenderParams, slice_on),
+        offset_of!(RenderParams, slice_window),
     ]
     .map(|o| o as u32);
     for shader in [

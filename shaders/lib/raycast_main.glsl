@@ -30,6 +30,8 @@ layout(constant_id = 19) const int RC_SKIP = 0;            // 1: brick grid at b
 // Opacity correction of a full step: 0 general pow, 1 step = reference
 // (none), 2 step = half the reference (1 - sqrt(1 - a)).
 layout(constant_id = 20) const int RC_STEP_KIND = 0;
+// 1: the axis-aligned slicer planes (slice_* in RenderParams) are drawn.
+layout(constant_id = 21) const int RC_SLICES = 0;
 
 // Mirrored by gpu::raycast::RenderParams.
 layout(std140, set = 0, binding = 1) uniform RenderParams {
@@ -47,6 +49,9 @@ layout(std140, set = 0, binding = 1) uniform RenderParams {
     vec4 brick;             // skipping: xyz brick counts; w: brick side in voxels (0 = off)
     vec4 occupied_lo_mm;    // skipping: xyz corner of the occupied bricks' bounding box
     vec4 occupied_hi_mm;    // xyz: opposite corner (empty box: lo > hi)
+    vec4 slice_mm;          // xyz: slicer plane positions along x, y, z; w: their opacity
+    vec4 slice_on;          // xyz: 1 = that plane is drawn
+    vec4 slice_window;      // x: texel value shown black; y: 1 / (white - black)
 } u_render;
 
 #if defined(MODE_POST)
@@ -321,55 +326,100 @@ void main() {
     if (len > 0.0) {
         float step_mm = u_render.eye_mm.w;
         int n = min(int(ceil(len / step_mm)), u_render.counts.z);
-        int i = 0;
+        // Samples [i_lo, i_hi) can be visible.
+        int i_lo = 0;
+        int i_hi = n;
         if (RC_SKIP != 0) {
             // Samples outside the occupied bricks' bounding box are
-            // transparent: start and end the march at its faces, on the same
-            // sample grid (t0 + (i + 1/2) step), so the image is unchanged.
+            // transparent: march only between its faces, on the same sample
+            // grid (t0 + (i + 1/2) step), so the image is unchanged.
             vec3 qa = (u_render.occupied_lo_mm.xyz - origin) * inv;
             vec3 qb = (u_render.occupied_hi_mm.xyz - origin) * inv;
             float b0 = max(max(min(qa.x, qb.x), min(qa.y, qb.y)), min(qa.z, qb.z));
             float b1 = min(min(max(qa.x, qb.x), max(qa.y, qb.y)), max(qa.z, qb.z));
             if (b1 < b0 || u_render.occupied_lo_mm.x > u_render.occupied_hi_mm.x) {
-                n = 0;
+                i_hi = 0;
             } else {
-                i = max(int(floor((b0 - t0) / step_mm)) - 1, 0);
-                n = min(n, int(ceil((b1 - t0) / step_mm)) + 1);
+                i_lo = max(int(floor((b0 - t0) / step_mm)) - 1, 0);
+                i_hi = min(n, int(ceil((b1 - t0) / step_mm)) + 1);
             }
-            vec3 brick_mm = u_render.brick.w * u_render.box_mm.xyz * u_render.texel_size.xyz;
-            ivec3 last_brick = ivec3(u_render.brick.xyz) - 1;
-            // One grid lookup per brick the ray crosses, then the brick's
-            // samples without tests (a loop, which lavapipe does leave
-            // early, unlike a branch).
-            while (i < n) {
-                // Sample i's own position (march_sample), so its brick is
-                // the one that holds it.
-                float seg = min(step_mm, len - float(i) * step_mm);
-                vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * seg);
-                ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
-                vec3 lo = vec3(b) * brick_mm;
-                vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
-                float t_exit = min(min(exits.x, exits.y), exits.z);
-                // First sample at or past the exit (at least one step on). A
-                // sample a rounding error past the exit reads only voxels of
-                // this brick's apron, so the bound still covers it.
-                int i_next = clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, n);
-                int i_stop = brick_occupied(b) ? i_next : i;
-                for (; i < i_stop; ++i) {
+        }
+        // Slicer planes cut the march into up to four ranges; each plane is
+        // composited where the ray crosses it, between the samples before
+        // and after (front to back, like the volume).
+        vec3 hit_t = vec3(1e30);
+        int n_hits = 0;
+        if (RC_SLICES != 0) {
+            for (int a = 0; a < 3; ++a) {
+                float ta = (u_render.slice_mm[a] - origin[a]) * inv[a];
+                if (u_render.slice_on[a] != 0.0 && ta >= t0 && ta < t1) {
+                    hit_t[n_hits] = ta;
+                    ++n_hits;
+                }
+            }
+            // Sort three values.
+            if (hit_t.y < hit_t.x) hit_t.xy = hit_t.yx;
+            if (hit_t.z < hit_t.y) hit_t.yz = hit_t.zy;
+            if (hit_t.y < hit_t.x) hit_t.xy = hit_t.yx;
+        }
+        vec3 brick_mm = u_render.brick.w * u_render.box_mm.xyz * u_render.texel_size.xyz;
+        ivec3 last_brick = ivec3(u_render.brick.xyz) - 1;
+        int i = 0;
+        for (int range = 0; range <= 3 * RC_SLICES; ++range) {
+            // Samples before the plane: those whose position t precedes it.
+            int i_end = range < n_hits
+                ? clamp(int(ceil((hit_t[range] - t0) / step_mm - 0.5)), 0, n)
+                : n;
+            i = max(i, i_lo);
+            int i_to = min(i_end, i_hi);
+            if (RC_SKIP != 0) {
+                // One grid lookup per brick the ray crosses, then the
+                // brick's samples without tests (a loop, which lavapipe
+                // leaves early, unlike a branch).
+                while (i < i_to) {
+                    // Sample i's own position (march_sample), so its brick
+                    // is the one that holds it.
+                    float seg = min(step_mm, len - float(i) * step_mm);
+                    vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * seg);
+                    ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
+                    vec3 lo = vec3(b) * brick_mm;
+                    vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
+                    float t_exit = min(min(exits.x, exits.y), exits.z);
+                    // First sample at or past the exit (at least one step on).
+                    // A sample a rounding error past the exit reads only
+                    // voxels of this brick's apron, so the bound covers it.
+                    int i_next = clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, i_to);
+                    int i_stop = brick_occupied(b) ? i_next : i;
+                    for (; i < i_stop; ++i) {
+                        if (march_sample(i, t0, len, step_mm, origin, dir, acc)) {
+                            break;
+                        }
+                    }
+                    if (acc.a > u_render.texel_size.w) {
+                        break;
+                    }
+                    i = i_next;
+                }
+            } else {
+                for (; i < i_to; ++i) {
                     if (march_sample(i, t0, len, step_mm, origin, dir, acc)) {
                         break;
                     }
                 }
-                if (acc.a > u_render.texel_size.w) {
-                    break;
-                }
-                i = i_next;
             }
-        } else {
-            for (; i < n; ++i) {
-                if (march_sample(i, t0, len, step_mm, origin, dir, acc)) {
-                    break;
-                }
+            if (acc.a > u_render.texel_size.w || range >= n_hits) {
+                break;
+            }
+            i = max(i, i_end);
+            // The plane: greyscale of the data (luminance for RGB), windowed.
+            vec3 tc = (origin + dir * hit_t[range]) / u_render.box_mm.xyz;
+            float v = dot(texture(u_volume, tc).xyz, u_render.luminance.xyz);
+            float grey = clamp((v - u_render.slice_window.x) * u_render.slice_window.y, 0.0, 1.0);
+            float a = u_render.slice_mm.w;
+            acc.rgb += (1.0 - acc.a) * a * vec3(grey);
+            acc.a += (1.0 - acc.a) * a;
+            if (acc.a > u_render.texel_size.w) {
+                break;
             }
         }
     }

@@ -39,5 +39,5 @@ pub mod raycast;
 pub use camera::{CameraError, OrbitCamera};
 pub use raycast::{
     CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
-    Shading,
+    Shading, SlicerPlanes,
 };

@@ -178,6 +178,57 @@ impl Default for Shading {
     }
 }
 
+/// The three axis-aligned slicer planes (the 2-D views' positions) drawn
+/// into the 3-D view as greyscale planes of the data, composited where each
+/// ray crosses them, in depth order with the volume's samples; clipped by the
+/// box and the cutting planes like the volume.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SlicerPlanes {
+    /// Positions along x, y and z in box millimetres (0..dims × spacing).
+    pub position_mm: [f32; 3],
+    /// Which of the three planes are drawn.
+    pub enabled: [bool; 3],
+    /// Opacity of the planes (1 = opaque: hides what lies behind).
+    pub opacity: f32,
+    /// Raw data values shown black and white (luminance for RGB); None:
+    /// the texture's full range (0..255 for u8, 0..65535 for u16, ...).
+    pub window: Option<(f32, f32)>,
+}
+
+impl Default for SlicerPlanes {
+    /// All three off.
+    fn default() -> Self {
+        SlicerPlanes {
+            position_mm: [0.0; 3],
+            enabled: [false; 3],
+            opacity: 1.0,
+            window: None,
+        }
+    }
+}
+
+impl SlicerPlanes {
+    /// Whether any plane is drawn.
+    pub fn any(&self) -> bool {
+        self.enabled.iter().any(|&e| e)
+    }
+
+    fn validate(&self) -> Result<(), RenderError> {
+        let window_ok = self
+            .window
+            .is_none_or(|(lo, hi)| lo.is_finite() && hi.is_finite() && hi > lo);
+        if !(self.position_mm.iter().all(|p| p.is_finite())
+            && (0.0..=1.0).contains(&self.opacity)
+            && window_ok)
+        {
+            return Err(RenderError::Invalid(format!(
+                "slicer planes {self:?}: need finite positions, opacity in [0, 1] and a window with white > black"
+            )));
+        }
+        Ok(())
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct RenderSettings {
     pub width: u32,
@@ -192,6 +243,8 @@ pub struct RenderSettings {
     pub early_termination_alpha: f32,
     /// RGB volumes: colour from the data, opacity from the classifier.
     pub colour_from_data: bool,
+    /// Slicer planes shown in 3-D (default: none).
+    pub slices: SlicerPlanes,
 }
 
 impl Default for RenderSettings {
@@ -205,6 +258,7 @@ impl Default for RenderSettings {
             shading: Shading::default(),
             early_termination_alpha: 0.99,
             colour_from_data: false,
+            slices: SlicerPlanes::default(),
         }
     }
 }
@@ -242,6 +296,7 @@ impl RenderSettings {
                 )));
             }
         }
+        self.slices.validate()?;
         if !(0.0..=1.0).contains(&self.early_termination_alpha) {
             return Err(RenderError::Invalid(format!(
                 "early termination opacity {} (must be in [0, 1])",
@@ -286,9 +341,15 @@ pub struct RenderParams {
     /// `vec4 occupied_hi_mm`: its opposite corner; lo > hi when no brick is
     /// occupied.
     pub occupied_hi_mm: [f32; 4],
+    /// `vec4 slice_mm`: xyz slicer plane positions, w their opacity.
+    pub slice_mm: [f32; 4],
+    /// `vec4 slice_on`: xyz 1 = drawn.
+    pub slice_on: [f32; 4],
+    /// `vec4 slice_window`: x texel value shown black, y 1 / (white − black).
+    pub slice_window: [f32; 4],
 }
 
-const _: () = assert!(std::mem::size_of::<RenderParams>() == 400);
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 448);
 const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
 const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
 
@@ -308,9 +369,11 @@ pub struct RaySpecialization {
     pub skip: u32,
     /// 20 `RC_STEP_KIND`: 0 general, 1 step = reference, 2 step = ½ reference.
     pub step_kind: u32,
+    /// 21 `RC_SLICES`: 1 when slicer planes are drawn.
+    pub slices: u32,
 }
 
-const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 20);
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 24);
 
 /// First `constant_id` of [`RaySpecialization`] (0..=9 are the feature and
 /// MLP constants of [`ClassifySpecialization`]).
@@ -335,6 +398,7 @@ impl RaySpecialization {
             } else {
                 0
             },
+            slices: settings.slices.any().into(),
         }
     }
 
@@ -1921,7 +1985,33 @@ fn render_params(
         brick: [0.0; 4],
         occupied_lo_mm: [0.0; 4],
         occupied_hi_mm: [0.0; 4],
+        slice_mm: [
+            settings.slices.position_mm[0],
+            settings.slices.position_mm[1],
+            settings.slices.position_mm[2],
+            settings.slices.opacity,
+        ],
+        slice_on: [
+            f32::from(u8::from(settings.slices.enabled[0])),
+            f32::from(u8::from(settings.slices.enabled[1])),
+            f32::from(u8::from(settings.slices.enabled[2])),
+            0.0,
+        ],
+        slice_window: slice_window(volume, &settings.slices),
     }
+}
+
+/// The slicer-plane window in texel units (raw = texel × scale + offset).
+fn slice_window(volume: &RenderVolume, slices: &SlicerPlanes) -> [f32; 4] {
+    let (black, white) = match slices.window {
+        Some((lo, hi)) => {
+            let t = |raw: f32| (raw - volume.texture.decode_offset) / volume.texture.decode_scale;
+            (t(lo), t(hi))
+        }
+        None => (0.0, 1.0),
+    };
+    let span = (white - black).abs().max(f32::MIN_POSITIVE);
+    [black, 1.0 / span, 0.0, 0.0]
 }
 
 /// The same numbers the classify shaders get (one definition, in `gpu::classify`).
