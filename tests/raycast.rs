@@ -320,6 +320,85 @@ fn slicer_planes_appear_where_expected() {
     scene.finish();
 }
 
+/// A smooth RBF-SVM (γ = 0.3 over the normalised features, Platt slope 2,
+/// 3 support vectors): bright tissue (value and neighbours 0.85) in, background
+/// (0.05) and brain-like (0.41) out.
+fn svm_model() -> AnyClassifier {
+    use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
+    let sv = |v: f32| {
+        let mut f = vec![v; N_FEATURES];
+        f[1] = 0.0; // gradient
+        f[8..].fill(0.5); // position
+        f
+    };
+    let support_vectors: Vec<f32> = [sv(0.85), sv(0.05), sv(0.41)].concat();
+    let json = serde_json::json!({
+        "n_features": N_FEATURES,
+        "gamma": 0.3,
+        "support_vectors": support_vectors,
+        "dual_coef": [2.0, -1.0, -1.0],
+        "bias": -0.1,
+        "platt_slope": 2.0,
+    });
+    let model: SvmModel = serde_json::from_value(json).expect("svm json");
+    AnyClassifier::Svm(Svm::from_model(model, SvmParams::default()).expect("svm"))
+}
+
+/// POST evaluates the SVM per ray sample (shaders/lib/raycast_main.glsl,
+/// CLASSIFIER_SVM) with the compute pass's prepared numbers; PRE classifies
+/// voxels with the compute pass and interpolates. For this smooth model the
+/// two must agree as closely as the smooth MLP does (mean < 1/255, ≤ 1 %
+/// of pixels over 8/255, unshaded; measured on lavapipe: mean 0.0025, 75 of
+/// 9216 pixels over, SSIM 0.999; with γ = 0.5 and slope 4 the model is
+/// sharper and 2 % of the pixels exceed 8/255, as for a sharp MLP).
+#[test]
+fn svm_per_sample_matches_pre() {
+    let mut scene = Scene::new(48);
+    let mut s = settings(96);
+    s.shading.enabled = false;
+    let svm = svm_model();
+    let pre = scene.pre(&svm, &s);
+    let post = scene.post(&svm, &s, WeightSource::Auto);
+    assert_eq!(
+        post.weights,
+        Some(volpaint::gpu::ShaderPath::SvmStorage),
+        "SVM path"
+    );
+    assert!(pre.coverage() > 1000, "{}", pre.coverage());
+    let d = pre.diff(&post, 8.0 / 255.0).expect("diff");
+    eprintln!(
+        "SVM PRE vs POST: mean {:.4} max {:.4} over {} SSIM {:.4}",
+        d.mean, d.max, d.pixels_over, d.ssim
+    );
+    assert!(d.mean < 1.0 / 255.0, "{}", d.mean);
+    assert!(d.pixels_over * 100 <= (s.width * s.height) as usize);
+    // The same SVM in two materials (different colours) renders too.
+    let two = scene
+        .caster
+        .render_post(
+            &[&svm, &svm],
+            &scene.spec,
+            &[material(), Material::new([0.2, 0.4, 1.0])],
+            &s,
+            WeightSource::Auto,
+        )
+        .expect("two SVM materials");
+    assert!(two.coverage() >= post.coverage());
+    // Mixed kinds are refused.
+    let mlp = model(4.0);
+    assert!(scene
+        .caster
+        .render_post(
+            &[&svm, &mlp],
+            &scene.spec,
+            &[material(), material()],
+            &s,
+            WeightSource::Auto
+        )
+        .is_err());
+    scene.finish();
+}
+
 #[test]
 fn weight_sources_give_the_same_image() {
     let mut scene = Scene::new(32);
@@ -636,6 +715,35 @@ fn cli_render_and_compare() {
     let image = image::open(&png).expect("png").to_rgba8();
     assert_eq!((image.width(), image.height()), (48, 32));
     assert!(image.pixels().any(|p| p[3] > 0), "empty frame");
+    // An SVM model in POST: warns about the cost, renders anyway.
+    let mut svm_file = ModelFile::load(&model_path).expect("reload model");
+    svm_file.materials[0].classifier = svm_model();
+    let svm_path = dir.path().join("svm.json");
+    svm_file.save(&svm_path).expect("write svm model");
+    let svm_png = dir.path().join("svm.png");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_volpaint"))
+        .args([
+            "render",
+            "--volume",
+            v,
+            "--model",
+            svm_path.to_str().expect("utf-8 path"),
+            "--mode",
+            "post",
+            "--size",
+            "32x32",
+            "--out",
+            svm_png.to_str().expect("utf-8 path"),
+        ])
+        .output()
+        .expect("run volpaint");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("warning") && stderr.contains("support vectors"),
+        "{stderr}"
+    );
+    assert!(svm_png.is_file());
     let stdout = run(&[
         "compare",
         "--volume",
@@ -690,6 +798,7 @@ fn render_params_match_spirv() {
         &shaders::RAYCAST_POST_PUSH,
         &shaders::RAYCAST_POST_UNIFORM,
         &shaders::RAYCAST_POST_STORAGE,
+        &shaders::RAYCAST_POST_SVM,
     ] {
         let module = rspirv::dr::load_words(shader.words()).expect("valid SPIR-V");
         let decorated = |id: u32, decoration: Decoration| {

@@ -58,14 +58,68 @@ layout(std140, set = 0, binding = 1) uniform RenderParams {
 
 #include "features.glsl"
 
+// First weight (MLP) or vec4 (SVM) of the material being evaluated.
+int g_weight_base = 0;
+
+#if defined(CLASSIFIER_SVM)
+#define SVM_CENTER_ARRAY svm_center
+#include "svm.glsl"
+
+// Every material's RBF-SVM, one block each from weight_base[m] (vec4s):
+// header (−γ log2 e, bias, Platt slope × log2 e, support-vector count as
+// int bits), the centroid (6 vec4), then SV_VEC4 vec4s per support vector
+// as in svm.glsl. Built by gpu::raycast::svm_blocks.
+layout(std430, set = 0, binding = 3) readonly restrict buffer SvmModels {
+    vec4 v[];
+} s_svm;
+
+// The whole support-vector loop per sample: the cost the caller is warned of.
+float classifier_forward(float feat[MAX_FEATURES]) {
+    int base = g_weight_base;
+    vec4 head = s_svm.v[base];
+    vec4 svm_center[6];
+    for (int j = 0; j < 6; ++j) {
+        svm_center[j] = s_svm.v[base + 1 + j];
+    }
+    vec4 x[SVM_MAX_VEC4];
+    for (int j = 0; j < SVM_MAX_VEC4; ++j) {
+        x[j] = vec4(0.0);
+    }
+    float kx = 0.0;
+    SVM_CENTRE(0) SVM_CENTRE(1) SVM_CENTRE(2) SVM_CENTRE(3) SVM_CENTRE(4) SVM_CENTRE(5)
+    SVM_CENTRE(6) SVM_CENTRE(7) SVM_CENTRE(8) SVM_CENTRE(9) SVM_CENTRE(10) SVM_CENTRE(11)
+    SVM_CENTRE(12) SVM_CENTRE(13) SVM_CENTRE(14) SVM_CENTRE(15) SVM_CENTRE(16) SVM_CENTRE(17)
+    SVM_CENTRE(18) SVM_CENTRE(19) SVM_CENTRE(20) SVM_CENTRE(21) SVM_CENTRE(22) SVM_CENTRE(23)
+    kx *= head.x;
+    x[KS_LANE >> 2][KS_LANE & 3] = 1.0;
+    float sum = 0.0;
+    int n_sv = floatBitsToInt(head.w);
+    int first = base + 7;
+    for (int k = 0; k < n_sv; ++k) {
+        int r = first + k * SV_VEC4;
+        float a = kx + dot(x[0], s_svm.v[r]);
+        if (SV_VEC4 > 1) { a += dot(x[1], s_svm.v[r + 1]); }
+        if (SV_VEC4 > 2) { a += dot(x[2], s_svm.v[r + 2]); }
+        if (SV_VEC4 > 3) { a += dot(x[3], s_svm.v[r + 3]); }
+        if (SV_VEC4 > 4) { a += dot(x[4], s_svm.v[r + 4]); }
+        if (SV_VEC4 > 5) { a += dot(x[5], s_svm.v[r + 5]); }
+        if (SV_VEC4 > 6) { a += dot(x[6], s_svm.v[r + 6]); }
+        float coef = s_svm.v[r + (COEF_LANE >> 2)][COEF_LANE & 3];
+        sum = fma(coef, exp2(min(a, 0.0)), sum);
+    }
+    return svm_certainty(sum + head.y, head.z);
+}
+#else
 // One material only with WEIGHTS_PUSH (32 floats).
 #include "mlp_weights.glsl"
 
 // Materials' nets are concatenated; mlp.glsl indexes from 0.
-int g_weight_base = 0;
 float mlp_weight(int i) { return mlp_raw_weight(g_weight_base + i); }
 
 #include "mlp.glsl"
+
+float classifier_forward(float feat[MAX_FEATURES]) { return mlp_forward(feat); }
+#endif
 
 // Normalised channels of an interpolated texel. No rounding: between voxel
 // centres the decoded value is not an integer.
@@ -224,7 +278,7 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
             continue;
         }
         g_weight_base = u_render.weight_base[m];
-        float a = ramp_opacity(m, mlp_forward(feat));
+        float a = ramp_opacity(m, classifier_forward(feat));
         transmit *= 1.0 - a;
         alpha_sum += a;
         colour_sum += a * u_render.material_colour[m].rgb;

@@ -23,7 +23,8 @@ use crate::volume::Volume;
 pub enum Mode {
     /// Classify the whole volume first (compute pass), sample certainties.
     Pre,
-    /// Evaluate the classifier at every ray sample (MLP only).
+    /// Evaluate the classifier at every ray sample (SVMs: with a warning, all
+    /// support vectors per sample).
     Post,
 }
 
@@ -287,18 +288,28 @@ fn render_post(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
         .iter()
         .map(|&m| &l.model.materials[m].classifier)
         .collect();
-    if classifiers
+    let n_sv: usize = classifiers
         .iter()
-        .any(|c| matches!(c, AnyClassifier::Svm(_)))
-    {
-        bail!("POST mode evaluates the classifier at every ray sample, which is only implemented for MLPs (an SVM would loop over all its support vectors per sample); use --mode pre for SVM models");
+        .map(|c| match c {
+            AnyClassifier::Svm(s) => s.model().n_support(),
+            AnyClassifier::Mlp(_) => 0,
+        })
+        .sum();
+    if n_sv > 0 {
+        eprintln!(
+            "warning: POST with SVM models evaluates all {n_sv} support vectors at every ray sample; this is far slower than --mode pre (which classifies each voxel once)"
+        );
     }
     let frame = caster.render_post(&classifiers, &l.spec, &l.materials, &l.settings, l.weights)?;
     let weight_bytes: usize = classifiers
         .iter()
         .map(|c| match c {
             AnyClassifier::Mlp(m) => 4 * m.parameters().len(),
-            AnyClassifier::Svm(_) => 0,
+            // Header, centroid and one record per support vector (vec4s).
+            AnyClassifier::Svm(s) => {
+                16 * (7 + s.model().n_support()
+                    * crate::gpu::gpu_data::svm_record_vec4s(s.model().n_features()))
+            }
         })
         .sum();
     Ok(Rendered {

@@ -759,18 +759,18 @@ pub(crate) fn feature_params_for(
 }
 
 /// Support vectors prepared for the shaders (see shaders/lib/svm.glsl).
-struct SvmPrepared {
+pub(crate) struct SvmPrepared {
     /// `4 * SVM_CENTER_VEC4S` floats: the centroid, zero-padded.
-    center: Vec<f32>,
+    pub center: Vec<f32>,
     /// `n_support * record_floats`: s', ks, αᵢyᵢ, zero padding per record.
-    records: Vec<f32>,
-    record_floats: usize,
+    pub records: Vec<f32>,
+    pub record_floats: usize,
 }
 
 /// Same f64 → f32 preparation as the CPU fast path (`classify::svm`
 /// fast.rs: centroid in f64, s' = 2γ log2(e) (s − c), ks = −γ log2(e) |s − c|²),
 /// so both sides sum the same numbers.
-fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
+pub(crate) fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
     let nf = svm.n_features();
     let n_sv = svm.n_support();
     let rec = 4 * svm_record_vec4s(nf);

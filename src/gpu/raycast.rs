@@ -52,6 +52,7 @@ use super::{
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
 };
 use crate::classify::model::AnyClassifier;
+use crate::classify::svm::SvmModel;
 use crate::classify::Classifier;
 use crate::features::{FeatureError, FeatureSpec, LUMINANCE};
 use crate::volume::Volume;
@@ -1525,20 +1526,7 @@ impl RayCaster {
                 "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
             )));
         }
-        // Concatenated weights; all nets share one hidden size (a
-        // specialization constant of the pipeline).
-        let mut theta: Vec<f32> = Vec::new();
-        let mut base = [0i32; 4];
-        let mut hidden = None;
         for (m, classifier) in classifiers.iter().enumerate() {
-            let mlp = match classifier {
-                AnyClassifier::Mlp(mlp) => mlp,
-                AnyClassifier::Svm(_) => {
-                    return Err(RenderError::Unsupported(
-                        "SVMs cannot be evaluated per ray sample (every sample would loop over all support vectors); render SVM models in PRE mode".into(),
-                    ))
-                }
-            };
             if classifier.n_inputs() != n_features {
                 return Err(FeatureError::InvalidSpec(format!(
                     "classifier {m} takes {} inputs, the feature spec defines {n_features}",
@@ -1546,75 +1534,131 @@ impl RayCaster {
                 ))
                 .into());
             }
-            if hidden.is_some_and(|h| h != mlp.hidden()) {
-                return Err(RenderError::Unsupported(
-                    "POST mode needs every material's MLP to have the same hidden size".into(),
-                ));
-            }
-            hidden = Some(mlp.hidden());
-            base[m] = i32::try_from(theta.len()).unwrap_or(i32::MAX);
-            theta.extend_from_slice(mlp.parameters());
         }
-        let n = theta.len();
+        let svms: Vec<&SvmModel> = classifiers
+            .iter()
+            .filter_map(|c| match c {
+                AnyClassifier::Svm(svm) => Some(svm.model()),
+                AnyClassifier::Mlp(_) => None,
+            })
+            .collect();
+        let mut base = [0i32; 4];
+        let mut hidden = None;
         let mut push = Vec::new();
-        let mut weight_buffer = None;
-        let (shader, path) = match weights.for_mlp(n) {
-            WeightSource::PushConstants => {
-                if n > MLP_PUSH_WEIGHTS {
-                    return Err(RenderError::Unsupported(format!(
-                        "{n} MLP weights; push constants hold {MLP_PUSH_WEIGHTS}"
-                    )));
-                }
-                let mut block = MlpPushWeights {
-                    w: [0.0; MLP_PUSH_WEIGHTS],
-                };
-                block.w[..n].copy_from_slice(&theta);
-                push = bytemuck::bytes_of(&block).to_vec();
-                (&shaders::RAYCAST_POST_PUSH, ShaderPath::MlpPushConstants)
-            }
-            WeightSource::Uniform => {
-                if n > 4 * MLP_UNIFORM_VEC4S {
-                    return Err(RenderError::Unsupported(format!(
-                        "{n} MLP weights; the uniform block holds {}",
-                        4 * MLP_UNIFORM_VEC4S
-                    )));
-                }
-                // The whole declared block, so the binding covers it.
-                let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
-                padded[..n].copy_from_slice(&theta);
-                weight_buffer = Some((
-                    host_buffer(
-                        &self.ctx,
-                        "raycast MLP uniform weights",
-                        bytemuck::cast_slice(&padded),
-                        vk::BufferUsageFlags::UNIFORM_BUFFER,
-                    )?,
-                    true,
+        let weight_buffer;
+        let (shader, path) = if !svms.is_empty() {
+            if svms.len() != classifiers.len() {
+                return Err(RenderError::Unsupported(
+                    "POST mode needs every material's classifier to be of one kind (all MLPs or all SVMs)".into(),
                 ));
-                (&shaders::RAYCAST_POST_UNIFORM, ShaderPath::MlpUniform)
             }
-            WeightSource::Storage | WeightSource::Auto => {
-                let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
-                if n * 4 > limit {
-                    return Err(GpuError::LimitExceeded {
-                        what: format!("MLP weights ({} bytes)", n * 4),
-                        detail: format!("maxStorageBufferRange = {limit}"),
+            let n_sv: usize = svms.iter().map(|m| m.n_support()).sum();
+            tracing::warn!(
+                "POST with RBF-SVMs: every ray sample loops over all {n_sv} support vectors \
+                 (roughly {n_sv}× the exp and dot-product work of an MLP hidden unit per sample); \
+                 PRE classifies each voxel once instead"
+            );
+            let (floats, bases) = svm_blocks(&svms);
+            base = bases;
+            let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
+            if floats.len() * 4 > limit {
+                return Err(GpuError::LimitExceeded {
+                    what: format!("SVM support vectors ({} bytes)", floats.len() * 4),
+                    detail: format!("maxStorageBufferRange = {limit}"),
+                }
+                .into());
+            }
+            weight_buffer = Some((
+                host_buffer(
+                    &self.ctx,
+                    "raycast SVM support vectors",
+                    bytemuck::cast_slice(&floats),
+                    vk::BufferUsageFlags::STORAGE_BUFFER,
+                )?,
+                false,
+            ));
+            (&shaders::RAYCAST_POST_SVM, ShaderPath::SvmStorage)
+        } else {
+            // Concatenated weights; all nets share one hidden size (a
+            // specialization constant of the pipeline).
+            let mut theta: Vec<f32> = Vec::new();
+            for (m, classifier) in classifiers.iter().enumerate() {
+                let mlp = match classifier {
+                    AnyClassifier::Mlp(mlp) => mlp,
+                    AnyClassifier::Svm(_) => {
+                        return Err(RenderError::Unsupported(
+                            "POST mode needs every material's classifier to be of one kind (all MLPs or all SVMs)".into(),
+                        ))
                     }
-                    .into());
+                };
+                if hidden.is_some_and(|h| h != mlp.hidden()) {
+                    return Err(RenderError::Unsupported(
+                        "POST mode needs every material's MLP to have the same hidden size".into(),
+                    ));
                 }
-                weight_buffer = Some((
-                    host_buffer(
-                        &self.ctx,
-                        "raycast MLP storage weights",
-                        bytemuck::cast_slice(&theta),
-                        vk::BufferUsageFlags::STORAGE_BUFFER,
-                    )?,
-                    false,
-                ));
-                (&shaders::RAYCAST_POST_STORAGE, ShaderPath::MlpStorage)
+                hidden = Some(mlp.hidden());
+                base[m] = i32::try_from(theta.len()).unwrap_or(i32::MAX);
+                theta.extend_from_slice(mlp.parameters());
+            }
+            let n = theta.len();
+            match weights.for_mlp(n) {
+                WeightSource::PushConstants => {
+                    if n > MLP_PUSH_WEIGHTS {
+                        return Err(RenderError::Unsupported(format!(
+                            "{n} MLP weights; push constants hold {MLP_PUSH_WEIGHTS}"
+                        )));
+                    }
+                    let mut block = MlpPushWeights {
+                        w: [0.0; MLP_PUSH_WEIGHTS],
+                    };
+                    block.w[..n].copy_from_slice(&theta);
+                    push = bytemuck::bytes_of(&block).to_vec();
+                    weight_buffer = None;
+                    (&shaders::RAYCAST_POST_PUSH, ShaderPath::MlpPushConstants)
+                }
+                WeightSource::Uniform => {
+                    if n > 4 * MLP_UNIFORM_VEC4S {
+                        return Err(RenderError::Unsupported(format!(
+                            "{n} MLP weights; the uniform block holds {}",
+                            4 * MLP_UNIFORM_VEC4S
+                        )));
+                    }
+                    // The whole declared block, so the binding covers it.
+                    let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
+                    padded[..n].copy_from_slice(&theta);
+                    weight_buffer = Some((
+                        host_buffer(
+                            &self.ctx,
+                            "raycast MLP uniform weights",
+                            bytemuck::cast_slice(&padded),
+                            vk::BufferUsageFlags::UNIFORM_BUFFER,
+                        )?,
+                        true,
+                    ));
+                    (&shaders::RAYCAST_POST_UNIFORM, ShaderPath::MlpUniform)
+                }
+                WeightSource::Storage | WeightSource::Auto => {
+                    let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
+                    if n * 4 > limit {
+                        return Err(GpuError::LimitExceeded {
+                            what: format!("MLP weights ({} bytes)", n * 4),
+                            detail: format!("maxStorageBufferRange = {limit}"),
+                        }
+                        .into());
+                    }
+                    weight_buffer = Some((
+                        host_buffer(
+                            &self.ctx,
+                            "raycast MLP storage weights",
+                            bytemuck::cast_slice(&theta),
+                            vk::BufferUsageFlags::STORAGE_BUFFER,
+                        )?,
+                        false,
+                    ));
+                    (&shaders::RAYCAST_POST_STORAGE, ShaderPath::MlpStorage)
+                }
             }
         };
-
         let params = render_params(volume, materials, settings, base);
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let features = feature_params(spec, volume);
@@ -1881,6 +1925,30 @@ fn pipeline_for<'a>(
     cache.get_mut(&key).ok_or_else(|| GpuError::OutOfMemory {
         during: "caching a ray-casting pipeline".into(),
     })
+}
+
+/// Every SVM as one block of vec4s for the POST SVM shader (layout in
+/// shaders/lib/raycast_main.glsl, CLASSIFIER_SVM): header, centroid, then
+/// the records of `classify::svm_prepare` (the compute pass's numbers).
+/// Returns the floats and each material's first vec4.
+fn svm_blocks(svms: &[&SvmModel]) -> (Vec<f32>, [i32; 4]) {
+    let log2e = std::f64::consts::LOG2_E;
+    let mut floats = Vec::new();
+    let mut bases = [0i32; 4];
+    for (m, svm) in svms.iter().enumerate().take(MAX_MATERIALS) {
+        bases[m] = i32::try_from(floats.len() / 4).unwrap_or(i32::MAX);
+        let prepared = super::classify::svm_prepare(svm);
+        let n_sv = i32::try_from(svm.n_support()).unwrap_or(i32::MAX);
+        floats.extend_from_slice(&[
+            (-svm.gamma() * log2e) as f32,
+            svm.bias() as f32,
+            (svm.platt_slope() * log2e) as f32,
+            f32::from_bits(n_sv as u32),
+        ]);
+        floats.extend_from_slice(&prepared.center);
+        floats.extend_from_slice(&prepared.records);
+    }
+    (floats, bases)
 }
 
 /// Fills the skipping fields of `params` from `occ` for `materials`.

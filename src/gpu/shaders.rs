@@ -114,6 +114,13 @@ embed_spirv!(
 );
 
 embed_spirv!(
+    /// Ray caster, postclassified with RBF-SVMs (support vectors in a
+    /// storage buffer).
+    RAYCAST_POST_SVM,
+    "raycast_post_svm.frag"
+);
+
+embed_spirv!(
     /// Per-brick maximum certainty for the ray caster's empty-space skipping.
     OCCUPANCY,
     "occupancy.comp"
