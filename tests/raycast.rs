@@ -399,6 +399,48 @@ fn svm_per_sample_matches_pre() {
     scene.finish();
 }
 
+/// One uploaded volume for classifier and ray caster: a caster rendering
+/// the classifier's image gives the very frames of one with its own upload,
+/// and the classifier can use a caster's image the same way.
+#[test]
+fn shared_volume_renders_like_an_own_upload() {
+    let mut scene = Scene::new(32);
+    let s = settings(64);
+    let m = model(4.0);
+    let shared = scene.classifier.shared_volume().expect("uploaded");
+    assert_eq!(shared.dims(), scene.volume.dims());
+    let mut caster = RayCaster::new(&scene.ctx).expect("caster");
+    caster.use_volume(&shared).expect("share");
+    assert_eq!(caster.volume_bytes(), shared.byte_len());
+    let own = scene.post(&m, &s, WeightSource::Auto);
+    let borrowed = caster
+        .render_post(&[&m], &scene.spec, &[material()], &s, WeightSource::Auto)
+        .expect("render");
+    assert!(own.coverage() > 100);
+    assert_eq!(own.rgba, borrowed.rgba);
+    // And the other way round: the classifier on the caster's image.
+    let mut classifier = GpuClassifier::new(&scene.ctx);
+    classifier
+        .use_volume(&scene.caster.shared_volume().expect("uploaded"))
+        .expect("share");
+    let options = GpuClassifyOptions::default();
+    let a = classifier
+        .classify(&m, &scene.spec, &options)
+        .expect("classify");
+    let b = scene
+        .classifier
+        .classify(&m, &scene.spec, &options)
+        .expect("classify");
+    assert_eq!(a.values, b.values);
+    // A context's image is refused by a caster of another context.
+    let other = gpu_support::context();
+    let mut foreign = RayCaster::new(&other).expect("caster");
+    assert!(foreign.use_volume(&shared).is_err());
+    drop((caster, classifier, foreign, shared));
+    gpu_support::assert_no_validation_messages(other.validation_log());
+    scene.finish();
+}
+
 #[test]
 fn weight_sources_give_the_same_image() {
     let mut scene = Scene::new(32);

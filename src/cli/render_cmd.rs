@@ -248,7 +248,13 @@ struct Rendered {
 fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
     let start = Instant::now();
     let mut classifier = GpuClassifier::new(&l.ctx);
-    classifier.upload(&l.volume)?;
+    // The ray caster's copy of the volume: no second upload.
+    match caster.shared_volume() {
+        Some(shared) => classifier.use_volume(&shared)?,
+        None => {
+            classifier.upload(&l.volume)?;
+        }
+    }
     let mut images = Vec::new();
     for &m in &l.selected {
         let out = classifier.classify_to_image(
@@ -258,7 +264,6 @@ fn render_pre(l: &Loaded, caster: &mut RayCaster) -> Result<Rendered> {
         )?;
         images.push(out.image);
     }
-    // The classifier's own copy of the volume is no longer needed.
     drop(classifier);
     let mut refs: Vec<&mut crate::gpu::Image3d> = images.iter_mut().collect();
     let occupancy = if l.skipping {

@@ -38,7 +38,7 @@ use super::gpu_data::{
     SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_CENTER_VEC4S, SVM_TILE,
     SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
 };
-use super::volume_texture::{GpuVolumeImage, VolumeTexels};
+use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, TransferTiming,
@@ -190,7 +190,8 @@ pub struct GpuCertaintyImage {
 pub struct GpuClassifier {
     ctx: Arc<GpuContext>,
     staging: Staging,
-    volume: Option<GpuVolumeImage>,
+    /// Possibly shared with a [`super::RayCaster`] ([`SharedVolume`]).
+    volume: Option<Arc<GpuVolumeImage>>,
     upload: TransferTiming,
 }
 
@@ -219,12 +220,29 @@ impl GpuClassifier {
 
     /// Uploads `volume` (replacing any earlier one); returns the wall seconds
     /// taken (GPU seconds are in each result's [`GpuTiming`]).
+    /// The uploaded volume as a handle a [`super::RayCaster`] (or another
+    /// classifier) of the same context can use without a second upload.
+    pub fn shared_volume(&self) -> Option<SharedVolume> {
+        self.volume
+            .as_ref()
+            .map(|v| SharedVolume::new(&self.ctx, v))
+    }
+
+    /// Classifies `volume` (uploaded by a ray caster or another classifier
+    /// of the same context) instead of an own copy; replaces any earlier one.
+    pub fn use_volume(&mut self, volume: &SharedVolume) -> Result<(), GpuClassifyError> {
+        volume.check_context(&self.ctx)?;
+        self.volume = Some(volume.image());
+        self.upload = TransferTiming::default();
+        Ok(())
+    }
+
     pub fn upload(&mut self, volume: &Volume) -> Result<f64, GpuClassifyError> {
         let start = Instant::now();
         let texels = VolumeTexels::new(volume).map_err(|e| GpuClassifyError::Unsupported(e.0))?;
         self.volume = None; // free the old image first
         let (image, transfer) = texels.upload(&self.ctx, &mut self.staging, "classify volume")?;
-        self.volume = Some(image);
+        self.volume = Some(Arc::new(image));
         self.upload = TransferTiming {
             wall_s: start.elapsed().as_secs_f64(),
             gpu_s: transfer.gpu_s,

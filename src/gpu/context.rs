@@ -64,6 +64,8 @@ pub enum GpuError {
     },
     #[error("the queue family does not support timestamp queries on {adapter}")]
     TimestampsUnsupported { adapter: String },
+    #[error("{what} belongs to another GpuContext (device)")]
+    WrongContext { what: String },
 }
 
 impl GpuError {

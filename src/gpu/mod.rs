@@ -41,3 +41,4 @@ pub use raycast::{
     CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
     Shading, SlicerPlanes,
 };
+pub use volume_texture::SharedVolume;

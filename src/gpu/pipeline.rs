@@ -328,15 +328,34 @@ pub fn workgroup_count(dims: [u32; 3], local_size: [u32; 3]) -> [u32; 3] {
 
 impl Drop for ComputePipeline {
     fn drop(&mut self) {
-        // SAFETY: no submission using these objects is pending; destroying
-        // null handles is a no-op.
-        unsafe {
-            let device = self.ctx.device();
-            device.destroy_descriptor_pool(self.pool, None);
-            device.destroy_pipeline(self.pipeline, None);
-            device.destroy_pipeline_layout(self.layout, None);
-            device.destroy_descriptor_set_layout(self.set_layout, None);
-        }
+        destroy_pipeline_objects(
+            &self.ctx,
+            self.pool,
+            self.pipeline,
+            self.layout,
+            self.set_layout,
+        );
+    }
+}
+
+/// Destroys what a pipeline owns, in dependency order (pool and its sets,
+/// pipeline, layout, set layout); shared by the compute and ray-casting
+/// pipelines. The caller guarantees no pending submission uses them; null
+/// handles are no-ops.
+pub(crate) fn destroy_pipeline_objects(
+    ctx: &GpuContext,
+    pool: vk::DescriptorPool,
+    pipeline: vk::Pipeline,
+    layout: vk::PipelineLayout,
+    set_layout: vk::DescriptorSetLayout,
+) {
+    // SAFETY: see above; every handle belongs to ctx's device.
+    unsafe {
+        let device = ctx.device();
+        device.destroy_descriptor_pool(pool, None);
+        device.destroy_pipeline(pipeline, None);
+        device.destroy_pipeline_layout(layout, None);
+        device.destroy_descriptor_set_layout(set_layout, None);
     }
 }
 

@@ -46,7 +46,7 @@ use super::context::vk_err;
 use super::gpu_data::{
     ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
-use super::volume_texture::{GpuVolumeImage, VolumeTexels};
+use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
@@ -695,7 +695,8 @@ pub struct NormalsParams {
 /// The volume as the renderer samples it.
 #[derive(Debug)]
 struct RenderVolume {
-    texture: GpuVolumeImage,
+    /// Possibly shared with a [`super::GpuClassifier`] ([`SharedVolume`]).
+    texture: Arc<GpuVolumeImage>,
     /// PRE shading normals (RGBA8, 0.5 + 0.5 n), built on first use.
     normals: Option<Image3d>,
 }
@@ -837,14 +838,14 @@ struct RayPipeline {
 
 impl Drop for RayPipeline {
     fn drop(&mut self) {
-        // SAFETY: no pending submission uses these; null handles are no-ops.
-        unsafe {
-            let device = self.ctx.device();
-            device.destroy_descriptor_pool(self.pool, None);
-            device.destroy_pipeline(self.pipeline, None);
-            device.destroy_pipeline_layout(self.layout, None);
-            device.destroy_descriptor_set_layout(self.set_layout, None);
-        }
+        // No pending submission uses these: every render waits for its own.
+        super::pipeline::destroy_pipeline_objects(
+            &self.ctx,
+            self.pool,
+            self.pipeline,
+            self.layout,
+            self.set_layout,
+        );
     }
 }
 
@@ -1228,10 +1229,31 @@ impl RayCaster {
         self.volume = None;
         let (texture, _) = texels.upload(&self.ctx, &mut self.staging, "raycast volume")?;
         self.volume = Some(RenderVolume {
-            texture,
+            texture: Arc::new(texture),
             normals: None,
         });
         Ok(start.elapsed().as_secs_f64())
+    }
+
+    /// The uploaded volume as a handle another [`super::GpuClassifier`] or
+    /// [`RayCaster`] of the same context can use without a second upload.
+    pub fn shared_volume(&self) -> Option<SharedVolume> {
+        self.volume
+            .as_ref()
+            .map(|v| SharedVolume::new(&self.ctx, &v.texture))
+    }
+
+    /// Renders `volume` (uploaded by a classifier or another ray caster of
+    /// the same context) instead of an own copy; replaces any earlier one.
+    /// Memory: [`RayCaster::volume_bytes`] then counts the shared image.
+    pub fn use_volume(&mut self, volume: &SharedVolume) -> Result<(), RenderError> {
+        volume.check_context(&self.ctx)?;
+        self.check_linear(volume.image().image.format())?;
+        self.volume = Some(RenderVolume {
+            texture: volume.image(),
+            normals: None,
+        });
+        Ok(())
     }
 
     /// Uploads a CPU certainty volume (one value per voxel of the uploaded

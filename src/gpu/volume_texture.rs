@@ -50,6 +50,54 @@ pub(crate) struct GpuVolumeImage {
     pub decode_round: bool,
 }
 
+/// An uploaded volume image that a [`super::GpuClassifier`] and a
+/// [`super::RayCaster`] of one context share (one upload, one copy in GPU
+/// memory): get it from either's `shared_volume`, hand it to the other's
+/// `use_volume`. The image lives until its last user lets go; every user
+/// only samples it, so no layout changes race.
+#[derive(Clone, Debug)]
+pub struct SharedVolume {
+    ctx: std::sync::Arc<GpuContext>,
+    image: std::sync::Arc<GpuVolumeImage>,
+}
+
+impl SharedVolume {
+    pub(crate) fn new(
+        ctx: &std::sync::Arc<GpuContext>,
+        image: &std::sync::Arc<GpuVolumeImage>,
+    ) -> SharedVolume {
+        SharedVolume {
+            ctx: std::sync::Arc::clone(ctx),
+            image: std::sync::Arc::clone(image),
+        }
+    }
+
+    pub(crate) fn image(&self) -> std::sync::Arc<GpuVolumeImage> {
+        std::sync::Arc::clone(&self.image)
+    }
+
+    /// Voxels along x, y, z.
+    pub fn dims(&self) -> [usize; 3] {
+        self.image.dims
+    }
+
+    /// Bytes of GPU memory the image takes (once, however many users).
+    pub fn byte_len(&self) -> usize {
+        self.image.image.byte_len()
+    }
+
+    /// Images are only valid on the device that made them.
+    pub(crate) fn check_context(&self, ctx: &std::sync::Arc<GpuContext>) -> Result<(), GpuError> {
+        if std::sync::Arc::ptr_eq(&self.ctx, ctx) {
+            Ok(())
+        } else {
+            Err(GpuError::WrongContext {
+                what: "the shared volume image".into(),
+            })
+        }
+    }
+}
+
 impl GpuVolumeImage {
     /// Checks that `spec` is valid and matches this volume's channel count.
     pub fn check_spec(&self, spec: &FeatureSpec) -> Result<(), FeatureError> {
