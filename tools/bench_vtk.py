@@ -23,8 +23,9 @@ sample distance = --step voxels (volpaint's default is 0.5, VTK's 1.0).
     python3 tools/bench_vtk.py --raw dir/certainty.raw --dims 256 256 256
 
 Prints one line per opacity setting: `vtk <mapper> max_opacity <a> step <s>:
-<sec> s/frame = <fps> fps` (the median over --frames frames after one
-warm-up frame).
+<sec> s/frame = <fps> fps ...; CPU <c> s/frame` (medians over --frames
+frames after one warm-up frame; CPU = process time of all threads, which on
+a shared machine measures the work where wall time also counts others).
 """
 
 import argparse
@@ -136,12 +137,15 @@ def main():
             renderer.ResetCameraClippingRange()
             window.Render()  # warm-up: builds the gradient/min-max tables
             times = []
+            cpu = []
             for _ in range(args.frames):
                 camera.Azimuth(360.0 / args.frames)
                 renderer.ResetCameraClippingRange()
                 start = time.perf_counter()
+                cpu0 = time.process_time()  # all threads of the process
                 window.Render()
                 times.append(time.perf_counter() - start)
+                cpu.append(time.process_time() - cpu0)
             if args.png:
                 grab = vtk.vtkWindowToImageFilter()
                 grab.SetInput(window)
@@ -152,7 +156,7 @@ def main():
                 writer.Write()
             sec = statistics.median(times)
             print(f"vtk {kind} max_opacity {max_opacity} step {args.step}: {sec:.3f} s/frame = {1.0 / sec:.2f} fps "
-                  f"(min {min(times):.3f} s, {args.frames} frames)", flush=True)
+                  f"(min {min(times):.3f} s, {args.frames} frames); CPU {statistics.median(cpu):.2f} s/frame", flush=True)
 
 
 if __name__ == "__main__":

@@ -4,8 +4,9 @@
 // planes, up to 4 materials, Blinn-Phong shading with a head light.
 //
 // The includer defines MODE_PRE (certainty images from the compute pass,
-// bindings 2-5) or MODE_POST (features + MLP per sample; bindings 2 and 3,
-// plus WEIGHTS_PUSH, WEIGHTS_UNIFORM or WEIGHTS_STORAGE).
+// bindings 2-5, normals 7) or MODE_POST (features + classifier per sample;
+// bindings 2 and 3, plus WEIGHTS_PUSH, WEIGHTS_UNIFORM or WEIGHTS_STORAGE
+// for an MLP, or CLASSIFIER_SVM). Binding 6: the brick grid (RC_SKIP).
 //
 // Texture coordinates: tc = p / box_mm, so voxel i's centre sits at
 // (i + 0.5) / n, and the volume sampler is trilinear, clamp-to-edge.

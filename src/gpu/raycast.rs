@@ -7,7 +7,9 @@
 //!   `Vec<f32>` with [`RayCaster::upload_certainty`]) trilinearly;
 //! * **POST** ([`RayCaster::render_post`]): computes the feature vector at
 //!   every ray sample from the trilinearly interpolated volume (value, six
-//!   neighbours at ±1 voxel, gradient, position) and evaluates the MLP there.
+//!   neighbours at ±1 voxel, gradient, position) and evaluates the MLP there
+//!   (or, with a logged warning about the cost, an RBF-SVM: all support
+//!   vectors per sample).
 //!
 //! Both map certainty through each material's ramp (opacity =
 //! clamp((c − lo)/(hi − lo)) × max_opacity), shade with Blinn-Phong and a
@@ -16,16 +18,23 @@
 //! per-voxel normal texture built once per volume, one fetch instead of
 //! six), and composite front to back with opacity correction
 //! α' = 1 − (1 − α)^(Δ/Δ_ref) (Δ_ref = one voxel of the smallest spacing),
-//! stopping once α > 0.99. Cutting planes clip the ray interval exactly.
-//! PRE can skip empty bricks ([`Occupancy`]) without changing the image.
-//! The frame is RGBA8 with premultiplied alpha; PNGs are written with
-//! straight alpha.
+//! stopping once α > 0.99. Cutting planes clip the ray interval exactly;
+//! the three axis-aligned slicer planes ([`SlicerPlanes`]) are composited as
+//! greyscale planes where each ray crosses them. PRE can skip empty bricks
+//! ([`Occupancy`]) without changing the image: one grid lookup per brick a
+//! ray crosses, the march clipped to the occupied bricks' bounding box.
+//! Classifier and ray caster can share one uploaded volume
+//! ([`SharedVolume`]).
 //!
-//! Measured on lavapipe (2 shared cores, load 2–4), 256³ phantom → 512²,
-//! step ½ voxel, `bench_render` in tests/raycast.rs: PRE with skipping
-//! 0.34–0.8 fps translucent (max opacity 0.05), 1.2–2.0 fps opaque; PRE
-//! without skipping 0.17–0.36 / 0.56–0.57 fps; POST (11-2-1 MLP per sample)
-//! 0.05–0.17 / 0.25–0.28 fps.
+//! Lavapipe (Mesa 22) executes both sides of every branch under a mask, so
+//! whatever is uniform over a frame (material count, shading, colour source,
+//! skipping, step kind, slicer planes) is a specialization constant
+//! ([`RaySpecialization`]) and pipelines are cached per key: before this, a
+//! one-material PRE frame paid for four certainty fetches, the normal fetch
+//! and the RGB fetch at every sample. Measured (256³ phantom → 512², step ½
+//! voxel, 2 shared cores, CPU seconds per frame, same run): PRE + skipping
+//! translucent (max opacity 0.05) 3.04 → 1.68, opaque 1.18 → 0.48; POST
+//! 12.4 → 7.9 / 7.6 → 4.8. See BENCHMARKS.md for fps and VTK side by side.
 //!
 //! Every render is one fenced submission (draw, copy to a host buffer), so
 //! pipelines, descriptor sets and parameter buffers of a frame can be freed
@@ -322,7 +331,8 @@ pub struct RenderParams {
     pub texel_size: [f32; 4],
     /// `vec4 light`: ambient, diffuse, specular, shininess.
     pub light: [f32; 4],
-    /// `vec4 luminance`: xyz gradient channel weights, w 1 = shading on.
+    /// `vec4 luminance`: xyz gradient (and slicer grey) channel weights, w 1 =
+    /// shading on (the shader reads [`RaySpecialization::shade`]).
     pub luminance: [f32; 4],
     /// `vec4 planes[3]`.
     pub planes: [[f32; 4]; MAX_PLANES],
@@ -330,7 +340,8 @@ pub struct RenderParams {
     pub material_colour: [[f32; 4]; MAX_MATERIALS],
     /// `vec4 material_ramp[4]`: lo, 1/(hi − lo), enabled, unused.
     pub material_ramp: [[f32; 4]; MAX_MATERIALS],
-    /// `ivec4 counts`: planes, materials, max steps, colour from data.
+    /// `ivec4 counts`: planes, materials, max steps, colour from data (the
+    /// shader reads materials and colour source as specialization constants).
     pub counts: [i32; 4],
     /// `ivec4 weight_base`: POST, first weight of each material.
     pub weight_base: [i32; 4],
