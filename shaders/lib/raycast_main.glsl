@@ -315,23 +315,24 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     return vec4(rgb, 1.0 - transmit);
 }
 
-// Composites sample i of the ray into acc; true once the ray is opaque.
-bool march_sample(int i, float t0, float len, float step_mm, vec3 origin, vec3 dir,
-                  inout vec4 acc) {
-    // The last segment may be shorter; its sample sits at its middle.
-    float seg = min(step_mm, len - float(i) * step_mm);
-    float t = t0 + float(i) * step_mm + 0.5 * seg;
+// Composites sample i of the ray, whose segment is seg_mm long, into acc;
+// true once the ray is opaque. Opacities are defined per reference step.
+// `full`: seg_mm is the step, where the correction has a cheap form for
+// RC_STEP_KIND 1 and 2 (no pow: llvmpipe would evaluate a pow for the one
+// short last segment at every sample, ~30 % of an opaque frame).
+bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 origin,
+                  vec3 dir, inout vec4 acc) {
+    // The sample sits at the middle of its segment.
+    float t = t0 + float(i) * step_mm + 0.5 * seg_mm;
     vec4 s = sample_rgba((origin + dir * t) / u_render.box_mm.xyz, dir);
-    // Opacities are defined per reference step; correct for seg (the cheap
-    // forms hold for every full step, the last one takes pow).
     float keep = max(1.0 - s.a, 0.0);
     float a;
-    if (RC_STEP_KIND == 1) {
-        a = seg < step_mm ? 1.0 - pow(keep, seg / u_render.box_mm.w) : s.a;
-    } else if (RC_STEP_KIND == 2) {
-        a = seg < step_mm ? 1.0 - pow(keep, seg / u_render.box_mm.w) : 1.0 - sqrt(keep);
+    if (full && RC_STEP_KIND == 1) {
+        a = s.a;
+    } else if (full && RC_STEP_KIND == 2) {
+        a = 1.0 - sqrt(keep);
     } else {
-        a = 1.0 - pow(keep, seg / u_render.box_mm.w);
+        a = 1.0 - pow(keep, seg_mm / u_render.box_mm.w);
     }
     acc.rgb += (1.0 - acc.a) * a * s.rgb;
     acc.a += (1.0 - acc.a) * a;
@@ -381,6 +382,13 @@ void main() {
     if (len > 0.0) {
         float step_mm = u_render.eye_mm.w;
         int n = min(int(ceil(len / step_mm)), u_render.counts.z);
+        // The last segment may be shorter than a step: that sample is
+        // composited on its own (march_sample's `full`), the loops take
+        // the full ones [0, n_full).
+        float seg_last = min(step_mm, len - float(n - 1) * step_mm);
+        bool partial = seg_last < step_mm;
+        int n_full = partial ? n - 1 : n;
+        bool last_done = !partial;
         // Samples [i_lo, i_hi) can be visible.
         int i_lo = 0;
         int i_hi = n;
@@ -426,7 +434,7 @@ void main() {
                 ? clamp(int(ceil((hit_t[range] - t0) / step_mm - 0.5)), 0, n)
                 : n;
             i = max(i, i_lo);
-            int i_to = min(i_end, i_hi);
+            int i_to = min(min(i_end, i_hi), n_full);
             if (RC_SKIP != 0) {
                 // One grid lookup per brick the ray crosses, then the
                 // brick's samples without tests (a loop, which lavapipe
@@ -434,8 +442,7 @@ void main() {
                 while (i < i_to) {
                     // Sample i's own position (march_sample), so its brick
                     // is the one that holds it.
-                    float seg = min(step_mm, len - float(i) * step_mm);
-                    vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * seg);
+                    vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * step_mm);
                     ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
                     vec3 lo = vec3(b) * brick_mm;
                     vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
@@ -446,7 +453,7 @@ void main() {
                     int i_next = clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, i_to);
                     int i_stop = brick_occupied(b) ? i_next : i;
                     for (; i < i_stop; ++i) {
-                        if (march_sample(i, t0, len, step_mm, origin, dir, acc)) {
+                        if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
                             break;
                         }
                     }
@@ -457,10 +464,16 @@ void main() {
                 }
             } else {
                 for (; i < i_to; ++i) {
-                    if (march_sample(i, t0, len, step_mm, origin, dir, acc)) {
+                    if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
                         break;
                     }
                 }
+            }
+            // The short last sample, in the range it belongs to (outside the
+            // occupied box or in an empty brick it is exactly transparent).
+            if (!last_done && i_end >= n && acc.a <= u_render.texel_size.w) {
+                march_sample(n - 1, seg_last, false, t0, step_mm, origin, dir, acc);
+                last_done = true;
             }
             if (acc.a > u_render.texel_size.w || range >= n_hits) {
                 break;
