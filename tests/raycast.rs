@@ -13,7 +13,7 @@ use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
     CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
-    RayCaster, RenderSettings, WeightSource,
+    RayCaster, RenderSettings, SlicerPlanes, WeightSource,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
 use volpaint::volume::Volume;
@@ -238,6 +238,209 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
     scene.finish();
 }
 
+/// Front view (eye on +z): an opaque z slicer plane through the box centre
+/// over an empty classification covers exactly the box's projection and
+/// shows the data there in grey (window = the u8 range); planes configured
+/// but all off give the very image of no planes; with the volume visible,
+/// a plane behind it shows through only where the volume is translucent.
+#[test]
+fn slicer_planes_appear_where_expected() {
+    let mut scene = Scene::new(32);
+    let size = 64u32;
+    let mut s = settings(size);
+    s.camera = OrbitCamera::new(0.0, 0.0, 3.0);
+    s.shading.enabled = false;
+    let box_mm = 32.0f32; // 32 voxels of 1 mm
+    let mut sliced = s.clone();
+    sliced.slices = SlicerPlanes {
+        position_mm: [0.0, 0.0, 0.5 * box_mm],
+        enabled: [false, false, true],
+        ..SlicerPlanes::default()
+    };
+    let empty = empty_model();
+    let frame = scene.pre(&empty, &sliced);
+    let post = scene.post(&empty, &sliced, WeightSource::Auto);
+    assert_eq!(
+        frame.rgba, post.rgba,
+        "the plane is the same in PRE and POST"
+    );
+    // Where the plane projects: eye at distance 3 bounding radii from the
+    // centre, so the plane (at the centre) spans ±16 mm at that depth.
+    let radius = 0.5 * box_mm * 3f32.sqrt();
+    let half_fov = (15.0f32).to_radians().tan();
+    let half_extent_px = 16.0 / (3.0 * radius * half_fov) * size as f32 / 2.0;
+    let mut inside = 0;
+    for y in 0..size {
+        for x in 0..size {
+            let p = &frame.rgba[((y * size + x) * 4) as usize..][..4];
+            let dx = (x as f32 + 0.5 - size as f32 / 2.0).abs();
+            let dy = (y as f32 + 0.5 - size as f32 / 2.0).abs();
+            if dx < half_extent_px - 1.0 && dy < half_extent_px - 1.0 {
+                assert_eq!(p[3], 255, "pixel {x},{y} inside the plane");
+                assert!(p[0] == p[1] && p[1] == p[2], "grey at {x},{y}: {p:?}");
+                inside += 1;
+            } else if dx > half_extent_px + 1.0 || dy > half_extent_px + 1.0 {
+                assert_eq!(p, [0, 0, 0, 0], "pixel {x},{y} outside the plane");
+            }
+        }
+    }
+    assert!(inside > 200, "{inside}");
+    // The centre pixel's grey is the data at the box centre (the mean of
+    // the 8 voxels around it; ±3 for the interpolation position and rounding).
+    let v = |x: usize, y: usize, z: usize| -> f32 {
+        match scene.volume.data() {
+            volpaint::volume::VoxelData::U8(d) => f32::from(d[(z * 32 + y) * 32 + x]),
+            _ => unreachable!("the phantom is u8"),
+        }
+    };
+    let mut mean = 0.0;
+    for z in 15..17 {
+        for y in 15..17 {
+            for x in 15..17 {
+                mean += v(x, y, z) / 8.0;
+            }
+        }
+    }
+    let c = ((size / 2) * size + size / 2) as usize * 4;
+    assert!(
+        (f32::from(frame.rgba[c]) - mean).abs() <= 3.0 + 0.25 * 255.0 / 32.0,
+        "centre grey {} vs data {mean}",
+        frame.rgba[c]
+    );
+    // Off: configured positions but nothing enabled = no planes at all.
+    let mut off = sliced.clone();
+    off.slices.enabled = [false; 3];
+    let m = model(4.0);
+    assert_eq!(scene.pre(&m, &off).rgba, scene.pre(&m, &s).rgba);
+    // With the volume: the plane adds coverage and changes the picture.
+    let with_volume = scene.pre(&m, &sliced);
+    let without = scene.pre(&m, &s);
+    assert!(with_volume.coverage() > without.coverage());
+    assert_ne!(with_volume.rgba, without.rgba);
+    scene.finish();
+}
+
+/// A smooth RBF-SVM (γ = 0.3 over the normalised features, Platt slope 2,
+/// 3 support vectors): bright tissue (value and neighbours 0.85) in, background
+/// (0.05) and brain-like (0.41) out.
+fn svm_model() -> AnyClassifier {
+    use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
+    let sv = |v: f32| {
+        let mut f = vec![v; N_FEATURES];
+        f[1] = 0.0; // gradient
+        f[8..].fill(0.5); // position
+        f
+    };
+    let support_vectors: Vec<f32> = [sv(0.85), sv(0.05), sv(0.41)].concat();
+    let json = serde_json::json!({
+        "n_features": N_FEATURES,
+        "gamma": 0.3,
+        "support_vectors": support_vectors,
+        "dual_coef": [2.0, -1.0, -1.0],
+        "bias": -0.1,
+        "platt_slope": 2.0,
+    });
+    let model: SvmModel = serde_json::from_value(json).expect("svm json");
+    AnyClassifier::Svm(Svm::from_model(model, SvmParams::default()).expect("svm"))
+}
+
+/// POST evaluates the SVM per ray sample (shaders/lib/raycast_main.glsl,
+/// CLASSIFIER_SVM) with the compute pass's prepared numbers; PRE classifies
+/// voxels with the compute pass and interpolates. For this smooth model the
+/// two must agree as closely as the smooth MLP does (mean < 1/255, ≤ 1 %
+/// of pixels over 8/255, unshaded; measured on lavapipe: mean 0.0025, 75 of
+/// 9216 pixels over, SSIM 0.999; with γ = 0.5 and slope 4 the model is
+/// sharper and 2 % of the pixels exceed 8/255, as for a sharp MLP).
+#[test]
+fn svm_per_sample_matches_pre() {
+    let mut scene = Scene::new(48);
+    let mut s = settings(96);
+    s.shading.enabled = false;
+    let svm = svm_model();
+    let pre = scene.pre(&svm, &s);
+    let post = scene.post(&svm, &s, WeightSource::Auto);
+    assert_eq!(
+        post.weights,
+        Some(volpaint::gpu::ShaderPath::SvmStorage),
+        "SVM path"
+    );
+    assert!(pre.coverage() > 1000, "{}", pre.coverage());
+    let d = pre.diff(&post, 8.0 / 255.0).expect("diff");
+    eprintln!(
+        "SVM PRE vs POST: mean {:.4} max {:.4} over {} SSIM {:.4}",
+        d.mean, d.max, d.pixels_over, d.ssim
+    );
+    assert!(d.mean < 1.0 / 255.0, "{}", d.mean);
+    assert!(d.pixels_over * 100 <= (s.width * s.height) as usize);
+    // The same SVM in two materials (different colours) renders too.
+    let two = scene
+        .caster
+        .render_post(
+            &[&svm, &svm],
+            &scene.spec,
+            &[material(), Material::new([0.2, 0.4, 1.0])],
+            &s,
+            WeightSource::Auto,
+        )
+        .expect("two SVM materials");
+    assert!(two.coverage() >= post.coverage());
+    // Mixed kinds are refused.
+    let mlp = model(4.0);
+    assert!(scene
+        .caster
+        .render_post(
+            &[&svm, &mlp],
+            &scene.spec,
+            &[material(), material()],
+            &s,
+            WeightSource::Auto
+        )
+        .is_err());
+    scene.finish();
+}
+
+/// One uploaded volume for classifier and ray caster: a caster rendering
+/// the classifier's image gives the very frames of one with its own upload,
+/// and the classifier can use a caster's image the same way.
+#[test]
+fn shared_volume_renders_like_an_own_upload() {
+    let mut scene = Scene::new(32);
+    let s = settings(64);
+    let m = model(4.0);
+    let shared = scene.classifier.shared_volume().expect("uploaded");
+    assert_eq!(shared.dims(), scene.volume.dims());
+    let mut caster = RayCaster::new(&scene.ctx).expect("caster");
+    caster.use_volume(&shared, &scene.volume).expect("share");
+    assert_eq!(caster.volume_bytes(), shared.byte_len());
+    let own = scene.post(&m, &s, WeightSource::Auto);
+    let borrowed = caster
+        .render_post(&[&m], &scene.spec, &[material()], &s, WeightSource::Auto)
+        .expect("render");
+    assert!(own.coverage() > 100);
+    assert_eq!(own.rgba, borrowed.rgba);
+    // And the other way round: the classifier on the caster's image.
+    let mut classifier = GpuClassifier::new(&scene.ctx);
+    classifier
+        .use_volume(&scene.caster.shared_volume().expect("uploaded"))
+        .expect("share");
+    let options = GpuClassifyOptions::default();
+    let a = classifier
+        .classify(&m, &scene.spec, &options)
+        .expect("classify");
+    let b = scene
+        .classifier
+        .classify(&m, &scene.spec, &options)
+        .expect("classify");
+    assert_eq!(a.values, b.values);
+    // A context's image is refused by a caster of another context.
+    let other = gpu_support::context();
+    let mut foreign = RayCaster::new(&other).expect("caster");
+    assert!(foreign.use_volume(&shared, &scene.volume).is_err());
+    drop((caster, classifier, foreign, shared));
+    gpu_support::assert_no_validation_messages(other.validation_log());
+    scene.finish();
+}
+
 #[test]
 fn weight_sources_give_the_same_image() {
     let mut scene = Scene::new(32);
@@ -368,18 +571,52 @@ fn reference_images_pre_and_post() {
     scene.finish();
 }
 
+/// CPU seconds this process has used (user + system, all threads), from
+/// /proc/self/stat; lavapipe renders on the process's own threads, so on a
+/// shared machine this measures the work of a frame where wall time also
+/// counts the other processes. 0 where /proc is absent.
+fn process_cpu_s() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the parenthesised command name; utime and stime are the
+    // 14th and 15th fields overall (clock ticks, 100 per second on Linux).
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|f| f.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 /// Frames per second, 256³ phantom → 512², translucent (max opacity 0.05)
 /// and opaque (1.0) ramps. `cargo test --release --test raycast -- --ignored
-/// --nocapture bench_render`.
+/// --nocapture bench_render`. Environment: `VOLPAINT_BENCH_SIZE` (volume
+/// side, 256), `VOLPAINT_BENCH_MODES` (comma-separated subset of pre,
+/// pre+skip, pre+skip step1, post, post step1), `VOLPAINT_BENCH_FRAMES`
+/// (frames per mode, best reported; 2), `VOLPAINT_BENCH_OUT` (folder: one
+/// PNG per mode and opacity, plus certainty.raw, the certainty as u16 LE
+/// x fastest, for tools/bench_vtk.py).
 #[test]
 #[ignore]
 fn bench_render() {
-    let size: usize = std::env::var("VOLPAINT_BENCH_SIZE")
-        .ok()
+    let env = |k: &str| std::env::var(k).ok();
+    let size: usize = env("VOLPAINT_BENCH_SIZE")
         .and_then(|s| s.parse().ok())
         .unwrap_or(256);
+    let frames: usize = env("VOLPAINT_BENCH_FRAMES")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let out = env("VOLPAINT_BENCH_OUT").map(PathBuf::from);
+    let all = "pre,pre+skip,pre+skip step1,post,post step1";
+    let modes_env = env("VOLPAINT_BENCH_MODES").unwrap_or_else(|| all.into());
+    let modes: Vec<&str> = modes_env.split(',').map(str::trim).collect();
     let mut scene = Scene::new(size);
-    let s = settings(512);
+    let mut s = settings(512);
+    s.shading.enabled = env("VOLPAINT_BENCH_SHADING").is_none_or(|v| v != "0");
     let m = model(4.0);
     let mut certainty = scene
         .classifier
@@ -390,6 +627,19 @@ fn bench_render() {
         scene.ctx.adapter().name,
         certainty.timing.dispatch_gpu_s
     );
+    if let Some(dir) = &out {
+        std::fs::create_dir_all(dir).expect("mkdir");
+        let values = scene
+            .classifier
+            .classify(&m, &scene.spec, &GpuClassifyOptions::default())
+            .expect("classify")
+            .values;
+        let raw: Vec<u8> = values
+            .iter()
+            .flat_map(|&c| ((c.clamp(0.0, 1.0) * 65535.0).round() as u16).to_le_bytes())
+            .collect();
+        std::fs::write(dir.join("certainty.raw"), raw).expect("write certainty");
+    }
     let occupancy = scene
         .caster
         .build_occupancy(&mut [&mut certainty.image])
@@ -401,13 +651,16 @@ fn bench_render() {
             ..material()
         };
         // "step1": one sample per voxel (VTK's default sample distance).
-        for mode in ["pre", "pre+skip", "pre+skip step1", "post", "post step1"] {
+        for &mode in &modes {
             let s = RenderSettings {
                 step_voxels: if mode.ends_with("step1") { 1.0 } else { 0.5 },
                 ..s.clone()
             };
             let mut best = f64::INFINITY;
-            for _ in 0..2 {
+            let mut best_cpu = f64::INFINITY;
+            let mut last = None;
+            for _ in 0..frames {
+                let cpu0 = process_cpu_s();
                 let frame = match mode {
                     "pre" => scene
                         .caster
@@ -417,17 +670,25 @@ fn bench_render() {
                         .caster
                         .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
                         .expect("render"),
-                    _ => scene
+                    "post" | "post step1" => scene
                         .caster
                         .render_post(&[&m], &scene.spec, &[mat], &s, WeightSource::Auto)
                         .expect("render"),
+                    other => panic!("unknown bench mode {other:?} (one of {all})"),
                 };
                 best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
+                best_cpu = best_cpu.min(process_cpu_s() - cpu0);
+                last = Some(frame);
+            }
+            if let (Some(dir), Some(frame)) = (&out, &last) {
+                let name = format!("{}_{max_opacity}.png", mode.replace([' ', '+'], "_"));
+                frame.save_png(&dir.join(name)).expect("write png");
             }
             eprintln!(
-                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps",
+                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame",
                 best,
-                1.0 / best
+                1.0 / best,
+                best_cpu
             );
         }
     }
@@ -496,6 +757,35 @@ fn cli_render_and_compare() {
     let image = image::open(&png).expect("png").to_rgba8();
     assert_eq!((image.width(), image.height()), (48, 32));
     assert!(image.pixels().any(|p| p[3] > 0), "empty frame");
+    // An SVM model in POST: warns about the cost, renders anyway.
+    let mut svm_file = ModelFile::load(&model_path).expect("reload model");
+    svm_file.materials[0].classifier = svm_model();
+    let svm_path = dir.path().join("svm.json");
+    svm_file.save(&svm_path).expect("write svm model");
+    let svm_png = dir.path().join("svm.png");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_volpaint"))
+        .args([
+            "render",
+            "--volume",
+            v,
+            "--model",
+            svm_path.to_str().expect("utf-8 path"),
+            "--mode",
+            "post",
+            "--size",
+            "32x32",
+            "--out",
+            svm_png.to_str().expect("utf-8 path"),
+        ])
+        .output()
+        .expect("run volpaint");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("warning") && stderr.contains("support vectors"),
+        "{stderr}"
+    );
+    assert!(svm_png.is_file());
     let stdout = run(&[
         "compare",
         "--volume",
@@ -538,6 +828,11 @@ fn render_params_match_spirv() {
         offset_of!(RenderParams, counts),
         offset_of!(RenderParams, weight_base),
         offset_of!(RenderParams, brick),
+        offset_of!(RenderParams, occupied_lo_mm),
+        offset_of!(RenderParams, occupied_hi_mm),
+        offset_of!(RenderParams, slice_mm),
+        offset_of!(RenderParams, slice_on),
+        offset_of!(RenderParams, slice_window),
     ]
     .map(|o| o as u32);
     for shader in [
@@ -545,6 +840,7 @@ fn render_params_match_spirv() {
         &shaders::RAYCAST_POST_PUSH,
         &shaders::RAYCAST_POST_UNIFORM,
         &shaders::RAYCAST_POST_STORAGE,
+        &shaders::RAYCAST_POST_SVM,
     ] {
         let module = rspirv::dr::load_words(shader.words()).expect("valid SPIR-V");
         let decorated = |id: u32, decoration: Decoration| {
@@ -646,4 +942,52 @@ fn rgb_volume_renders_in_both_modes() {
     assert_ne!(data_colour.rgba, pre.rgba);
     drop((certainty, caster, classifier));
     gpu_support::assert_no_validation_messages(ctx.validation_log());
+}
+
+/// An RBF-SVM whose γ·|s − c|² is extreme takes the direct-distance form
+/// (svm.glsl, SVM_DIRECT; `svm::fast::use_direct_distance`): the POST loop
+/// must use it exactly as the compute pass does, or it reads direct-form
+/// records as expanded ones (garbage). The smooth [`svm_model`] plus one
+/// far-away support vector (features 100, coefficient 1e-6: K = 0 at every
+/// voxel) moves the SVM into direct form without changing its decision, so
+/// PRE and POST must agree as closely as for the smooth model (mean < 1/255,
+/// ≤ 1 % of pixels over 8/255, unshaded).
+#[test]
+fn svm_in_direct_distance_form_per_sample_matches_pre() {
+    use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
+    let mut scene = Scene::new(48);
+    let mut s = settings(96);
+    s.shading.enabled = false;
+    let AnyClassifier::Svm(smooth) = svm_model() else {
+        unreachable!()
+    };
+    let mut json = serde_json::to_value(smooth.model()).expect("json");
+    let mut svs: Vec<f64> = serde_json::from_value(json["support_vectors"].clone()).expect("svs");
+    svs.extend(std::iter::repeat_n(100.0, N_FEATURES));
+    json["support_vectors"] = serde_json::json!(svs);
+    let mut coef: Vec<f64> = serde_json::from_value(json["dual_coef"].clone()).expect("coef");
+    coef.push(1e-6);
+    json["dual_coef"] = serde_json::json!(coef);
+    let model: SvmModel = serde_json::from_value(json).expect("svm json");
+    assert!(model.direct_distance(), "precondition: direct form");
+    let svm = AnyClassifier::Svm(Svm::from_model(model, SvmParams::default()).expect("svm"));
+    let pre = scene.pre(&svm, &s);
+    let post = scene.post(&svm, &s, WeightSource::Auto);
+    let reference = scene.pre(&svm_model(), &s);
+    let d = pre.diff(&post, 8.0 / 255.0).expect("diff");
+    eprintln!(
+        "direct-form SVM PRE vs POST: coverage {} / {} (smooth model {}), mean {:.4} max {:.4} over {}",
+        pre.coverage(),
+        post.coverage(),
+        reference.coverage(),
+        d.mean,
+        d.max,
+        d.pixels_over
+    );
+    assert!(pre.coverage() > 1000, "{}", pre.coverage());
+    // The far vector changes nothing: PRE equals the smooth model's PRE.
+    assert!(pre.diff(&reference, 2.0 / 255.0).expect("diff").pixels_over == 0);
+    assert!(d.mean < 1.0 / 255.0, "{}", d.mean);
+    assert!(d.pixels_over * 100 <= (s.width * s.height) as usize);
+    scene.finish();
 }

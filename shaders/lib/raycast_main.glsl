@@ -4,8 +4,9 @@
 // planes, up to 4 materials, Blinn-Phong shading with a head light.
 //
 // The includer defines MODE_PRE (certainty images from the compute pass,
-// bindings 2-5) or MODE_POST (features + MLP per sample; bindings 2 and 3,
-// plus WEIGHTS_PUSH, WEIGHTS_UNIFORM or WEIGHTS_STORAGE).
+// bindings 2-5, normals 7) or MODE_POST (features + classifier per sample;
+// bindings 2 and 3, plus WEIGHTS_PUSH, WEIGHTS_UNIFORM or WEIGHTS_STORAGE
+// for an MLP, or CLASSIFIER_SVM). Binding 6: the brick grid (RC_SKIP).
 //
 // Texture coordinates: tc = p / box_mm, so voxel i's centre sits at
 // (i + 0.5) / n, and the volume sampler is trilinear, clamp-to-edge.
@@ -17,6 +18,21 @@ layout(location = 0) out vec4 o_colour; // premultiplied alpha
 
 const int MAX_MATERIALS = 4;
 const int MAX_PLANES = 3;
+
+// Per-pipeline constants (mirrored by gpu::raycast::RaySpecialization; ids
+// from 16 so POST can share 0-9 with the classify shaders). Lavapipe (Mesa
+// 22) runs both sides of every branch under an execution mask, so a
+// condition that is uniform for a whole frame must be folded away here, not
+// tested per sample: every texture fetch in the loop body costs, taken or not.
+layout(constant_id = 16) const int RC_MATERIALS = 1;       // 1..4
+layout(constant_id = 17) const int RC_SHADE = 1;           // 0 or 1
+layout(constant_id = 18) const int RC_COLOUR_FROM_DATA = 0; // 0 or 1 (RGB)
+layout(constant_id = 19) const int RC_SKIP = 0;            // 1: brick grid at binding 6
+// Opacity correction of a full step: 0 general pow, 1 step = reference
+// (none), 2 step = half the reference (1 - sqrt(1 - a)).
+layout(constant_id = 20) const int RC_STEP_KIND = 0;
+// 1: the axis-aligned slicer planes (slice_* in RenderParams) are drawn.
+layout(constant_id = 21) const int RC_SLICES = 0;
 
 // Mirrored by gpu::raycast::RenderParams.
 layout(std140, set = 0, binding = 1) uniform RenderParams {
@@ -31,21 +47,94 @@ layout(std140, set = 0, binding = 1) uniform RenderParams {
     vec4 material_ramp[MAX_MATERIALS];   // x: lo; y: 1 / (hi - lo); z: 1 = enabled
     ivec4 counts;           // x: planes; y: materials; z: max steps; w: 1 = colour from data
     ivec4 weight_base;      // POST: first weight of material m
-    vec4 brick;             // PRE skipping: xyz brick counts; w: brick side in voxels (0 = off)
+    vec4 brick;             // skipping: xyz brick counts; w: brick side in voxels (0 = off)
+    vec4 occupied_lo_mm;    // skipping: xyz corner of the occupied bricks' bounding box
+    vec4 occupied_hi_mm;    // xyz: opposite corner (empty box: lo > hi)
+    vec4 slice_mm;          // xyz: slicer plane positions along x, y, z; w: their opacity
+    vec4 slice_on;          // xyz: 1 = that plane is drawn
+    vec4 slice_window;      // x: texel value shown black; y: 1 / (white - black)
 } u_render;
 
 #if defined(MODE_POST)
 
 #include "features.glsl"
 
+// First weight (MLP) or vec4 (SVM) of the material being evaluated.
+int g_weight_base = 0;
+
+#if defined(CLASSIFIER_SVM)
+#define SVM_CENTER_ARRAY svm_center
+#include "svm.glsl"
+
+// Every material's RBF-SVM, one block each from weight_base[m] (vec4s):
+// header (−γ log2 e, bias, Platt slope × log2 e, support-vector count as
+// int bits), the centroid (6 vec4), then SV_VEC4 vec4s per support vector
+// as in svm.glsl. Built by gpu::raycast::svm_blocks.
+layout(std430, set = 0, binding = 3) readonly restrict buffer SvmModels {
+    vec4 v[];
+} s_svm;
+
+// The whole support-vector loop per sample: the cost the caller is warned of.
+float classifier_forward(float feat[MAX_FEATURES]) {
+    int base = g_weight_base;
+    vec4 head = s_svm.v[base];
+    vec4 svm_center[6];
+    for (int j = 0; j < 6; ++j) {
+        svm_center[j] = s_svm.v[base + 1 + j];
+    }
+    vec4 x[SVM_MAX_VEC4];
+    for (int j = 0; j < SVM_MAX_VEC4; ++j) {
+        x[j] = vec4(0.0);
+    }
+    float kx = 0.0;
+    SVM_CENTRE(0) SVM_CENTRE(1) SVM_CENTRE(2) SVM_CENTRE(3) SVM_CENTRE(4) SVM_CENTRE(5)
+    SVM_CENTRE(6) SVM_CENTRE(7) SVM_CENTRE(8) SVM_CENTRE(9) SVM_CENTRE(10) SVM_CENTRE(11)
+    SVM_CENTRE(12) SVM_CENTRE(13) SVM_CENTRE(14) SVM_CENTRE(15) SVM_CENTRE(16) SVM_CENTRE(17)
+    SVM_CENTRE(18) SVM_CENTRE(19) SVM_CENTRE(20) SVM_CENTRE(21) SVM_CENTRE(22) SVM_CENTRE(23)
+    kx *= head.x;
+    x[KS_LANE >> 2][KS_LANE & 3] = 1.0;
+    float sum = 0.0;
+    int n_sv = floatBitsToInt(head.w);
+    int first = base + 7;
+    for (int k = 0; k < n_sv; ++k) {
+        int r = first + k * SV_VEC4;
+        float a;
+        if (SVM_DIRECT != 0) {
+            // Extreme γ: the distance itself (as classify_svm.comp).
+            float d2 = 0.0;
+            SVM_DIRECT_TERM(0, s_svm.v, r)
+            SVM_DIRECT_TERM(1, s_svm.v, r)
+            SVM_DIRECT_TERM(2, s_svm.v, r)
+            SVM_DIRECT_TERM(3, s_svm.v, r)
+            SVM_DIRECT_TERM(4, s_svm.v, r)
+            SVM_DIRECT_TERM(5, s_svm.v, r)
+            SVM_DIRECT_TERM(6, s_svm.v, r)
+            a = s_svm.v[r + (KS_LANE >> 2)][KS_LANE & 3] * d2;
+        } else {
+            a = kx + dot(x[0], s_svm.v[r]);
+            if (SV_VEC4 > 1) { a += dot(x[1], s_svm.v[r + 1]); }
+            if (SV_VEC4 > 2) { a += dot(x[2], s_svm.v[r + 2]); }
+            if (SV_VEC4 > 3) { a += dot(x[3], s_svm.v[r + 3]); }
+            if (SV_VEC4 > 4) { a += dot(x[4], s_svm.v[r + 4]); }
+            if (SV_VEC4 > 5) { a += dot(x[5], s_svm.v[r + 5]); }
+            if (SV_VEC4 > 6) { a += dot(x[6], s_svm.v[r + 6]); }
+        }
+        float coef = s_svm.v[r + (COEF_LANE >> 2)][COEF_LANE & 3];
+        sum = fma(coef, exp2(min(a, 0.0)), sum);
+    }
+    return svm_certainty(sum + head.y, head.z);
+}
+#else
 // One material only with WEIGHTS_PUSH (32 floats).
 #include "mlp_weights.glsl"
 
 // Materials' nets are concatenated; mlp.glsl indexes from 0.
-int g_weight_base = 0;
 float mlp_weight(int i) { return mlp_raw_weight(g_weight_base + i); }
 
 #include "mlp.glsl"
+
+float classifier_forward(float feat[MAX_FEATURES]) { return mlp_forward(feat); }
+#endif
 
 // Normalised channels of an interpolated texel. No rounding: between voxel
 // centres the decoded value is not an integer.
@@ -67,11 +156,10 @@ layout(set = 0, binding = 2) uniform sampler3D u_certainty0;
 layout(set = 0, binding = 3) uniform sampler3D u_certainty1;
 layout(set = 0, binding = 4) uniform sampler3D u_certainty2;
 layout(set = 0, binding = 5) uniform sampler3D u_certainty3;
-// Per-brick maximum certainty of each material (gpu::raycast::Occupancy).
-layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
 // Per-voxel shading normals, 0.5 + 0.5 n (shaders/normals.comp).
 layout(set = 0, binding = 7) uniform sampler3D u_normals;
 
+// m is a constant after unrolling: the other branches fold away.
 float certainty(int m, vec3 tc) {
     if (m == 0) {
         return texture(u_certainty0, tc).r;
@@ -83,12 +171,20 @@ float certainty(int m, vec3 tc) {
     return texture(u_certainty3, tc).r;
 }
 
+#else
+#error "define MODE_PRE or MODE_POST"
+#endif
+
+// Per-brick upper bound of each material's certainty (gpu::raycast::Occupancy;
+// PRE: the maximum over the brick, POST: an interval-arithmetic bound of
+// the MLP). Read only when RC_SKIP = 1.
+layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
+
 // Whether any enabled material can be visible in brick b: its maximum
 // certainty there (rounded up) exceeds the ramp start.
 bool brick_occupied(ivec3 b) {
     vec4 mx = texelFetch(u_occupancy, b, 0);
-    int n_materials = min(u_render.counts.y, MAX_MATERIALS);
-    for (int m = 0; m < n_materials; ++m) {
+    for (int m = 0; m < RC_MATERIALS; ++m) {
         vec4 ramp = u_render.material_ramp[m];
         if (ramp.z != 0.0 && mx[m] > ramp.x) {
             return true;
@@ -97,9 +193,6 @@ bool brick_occupied(ivec3 b) {
     return false;
 }
 
-#else
-#error "define MODE_PRE or MODE_POST"
-#endif
 
 // Material m's opacity for certainty c: the linear ramp from lo to hi,
 // scaled by the maximum opacity; 0 when the material is disabled.
@@ -116,9 +209,6 @@ float ramp_opacity(int m, float c) {
 // `min_len`: shorter gradients count as a homogeneous region (no normal,
 // lit as if facing the light).
 vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
-    if (u_render.luminance.w == 0.0) {
-        return rgb;
-    }
     vec4 k = u_render.light;
     float len = length(gradient);
     float ndv = len > min_len ? abs(dot(gradient / len, dir)) : 1.0;
@@ -151,7 +241,6 @@ void fetch_neighbours(vec3 tc, out vec4 nb[6]) {
 // materials combine as independent layers, alpha = 1 - prod(1 - a_m), colour
 // the opacity-weighted mean of the materials' colours.
 vec4 sample_rgba(vec3 tc, vec3 dir) {
-    int n_materials = min(u_render.counts.y, MAX_MATERIALS);
     float transmit = 1.0;
     float alpha_sum = 0.0;
     vec3 colour_sum = vec3(0.0);
@@ -200,12 +289,12 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
             feat[OFF_POSITION + a] = ((m.x * v.x + m.y * v.y) + m.z * v.z) + m.w;
         }
     }
-    for (int m = 0; m < n_materials; ++m) {
+    for (int m = 0; m < RC_MATERIALS; ++m) {
         if (u_render.material_ramp[m].z == 0.0) {
             continue;
         }
         g_weight_base = u_render.weight_base[m];
-        float a = ramp_opacity(m, mlp_forward(feat));
+        float a = ramp_opacity(m, classifier_forward(feat));
         transmit *= 1.0 - a;
         alpha_sum += a;
         colour_sum += a * u_render.material_colour[m].rgb;
@@ -213,8 +302,8 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
-    if (u_render.luminance.w != 0.0) {
+    vec3 rgb = RC_COLOUR_FROM_DATA != 0 ? centre.rgb : colour_sum / alpha_sum;
+    if (RC_SHADE != 0) {
         // Normalised values (the CPU's FeatureSpec::shading_gradient): raw
         // texels made the shading depend on the units (no shading for data
         // ~1e-30, |g|² overflowing for data ~1e30) and NaN voxels poison it.
@@ -225,7 +314,7 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
         rgb = shade(rgb, shading_gradient(nn), dir, 1e-6);
     }
 #else
-    for (int m = 0; m < n_materials; ++m) {
+    for (int m = 0; m < RC_MATERIALS; ++m) {
         float a = ramp_opacity(m, certainty(m, tc));
         transmit *= 1.0 - a;
         alpha_sum += a;
@@ -234,10 +323,11 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    // Transparent samples need no volume fetches: made only here.
-    vec4 centre = u_render.counts.w != 0 ? texture(u_volume, tc) : vec4(0.0);
-    vec3 rgb = u_render.counts.w != 0 ? centre.rgb : colour_sum / alpha_sum;
-    if (u_render.luminance.w != 0.0) {
+    vec3 rgb = colour_sum / alpha_sum;
+    if (RC_COLOUR_FROM_DATA != 0) {
+        rgb = texture(u_volume, tc).rgb;
+    }
+    if (RC_SHADE != 0) {
         // Interpolated unit normals; a flat voxel stores 0 (decoded with
         // 1/255 quantisation), so below 0.05 counts as homogeneous.
         vec3 n = texture(u_normals, tc).xyz * 2.0 - 1.0;
@@ -245,6 +335,30 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     }
 #endif
     return vec4(rgb, 1.0 - transmit);
+}
+
+// Composites sample i of the ray, whose segment is seg_mm long, into acc;
+// true once the ray is opaque. Opacities are defined per reference step.
+// `full`: seg_mm is the step, where the correction has a cheap form for
+// RC_STEP_KIND 1 and 2 (no pow: llvmpipe would evaluate a pow for the one
+// short last segment at every sample, ~30 % of an opaque frame).
+bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 origin,
+                  vec3 dir, inout vec4 acc) {
+    // The sample sits at the middle of its segment.
+    float t = t0 + float(i) * step_mm + 0.5 * seg_mm;
+    vec4 s = sample_rgba((origin + dir * t) / u_render.box_mm.xyz, dir);
+    float keep = max(1.0 - s.a, 0.0);
+    float a;
+    if (full && RC_STEP_KIND == 1) {
+        a = s.a;
+    } else if (full && RC_STEP_KIND == 2) {
+        a = 1.0 - sqrt(keep);
+    } else {
+        a = 1.0 - pow(keep, seg_mm / u_render.box_mm.w);
+    }
+    acc.rgb += (1.0 - acc.a) * a * s.rgb;
+    acc.a += (1.0 - acc.a) * a;
+    return acc.a > u_render.texel_size.w;
 }
 
 void main() {
@@ -289,40 +403,110 @@ void main() {
     float len = t1 - t0;
     if (len > 0.0) {
         float step_mm = u_render.eye_mm.w;
-        float inv_ref = 1.0 / u_render.box_mm.w;
         int n = min(int(ceil(len / step_mm)), u_render.counts.z);
-#if defined(MODE_PRE)
-        float side = u_render.brick.w;
-        vec3 brick_mm = side * u_render.box_mm.xyz * u_render.texel_size.xyz;
+        // The last segment may be shorter than a step: that sample is
+        // composited on its own (march_sample's `full`), the loops take
+        // the full ones [0, n_full).
+        float seg_last = min(step_mm, len - float(n - 1) * step_mm);
+        bool partial = seg_last < step_mm;
+        int n_full = partial ? n - 1 : n;
+        bool last_done = !partial;
+        // Samples [i_lo, i_hi) can be visible.
+        int i_lo = 0;
+        int i_hi = n;
+        if (RC_SKIP != 0) {
+            // Samples outside the occupied bricks' bounding box are
+            // transparent: march only between its faces, on the same sample
+            // grid (t0 + (i + 1/2) step), so the image is unchanged.
+            vec3 qa = (u_render.occupied_lo_mm.xyz - origin) * inv;
+            vec3 qb = (u_render.occupied_hi_mm.xyz - origin) * inv;
+            float b0 = max(max(min(qa.x, qb.x), min(qa.y, qb.y)), min(qa.z, qb.z));
+            float b1 = min(min(max(qa.x, qb.x), max(qa.y, qb.y)), max(qa.z, qb.z));
+            if (b1 < b0 || u_render.occupied_lo_mm.x > u_render.occupied_hi_mm.x) {
+                i_hi = 0;
+            } else {
+                i_lo = max(int(floor((b0 - t0) / step_mm)) - 1, 0);
+                i_hi = min(n, int(ceil((b1 - t0) / step_mm)) + 1);
+            }
+        }
+        // Slicer planes cut the march into up to four ranges; each plane is
+        // composited where the ray crosses it, between the samples before
+        // and after (front to back, like the volume).
+        vec3 hit_t = vec3(1e30);
+        int n_hits = 0;
+        if (RC_SLICES != 0) {
+            for (int a = 0; a < 3; ++a) {
+                float ta = (u_render.slice_mm[a] - origin[a]) * inv[a];
+                if (u_render.slice_on[a] != 0.0 && ta >= t0 && ta < t1) {
+                    hit_t[n_hits] = ta;
+                    ++n_hits;
+                }
+            }
+            // Sort three values.
+            if (hit_t.y < hit_t.x) hit_t.xy = hit_t.yx;
+            if (hit_t.z < hit_t.y) hit_t.yz = hit_t.zy;
+            if (hit_t.y < hit_t.x) hit_t.xy = hit_t.yx;
+        }
+        vec3 brick_mm = u_render.brick.w * u_render.box_mm.xyz * u_render.texel_size.xyz;
         ivec3 last_brick = ivec3(u_render.brick.xyz) - 1;
-#endif
         int i = 0;
-        while (i < n) {
-            // The last segment may be shorter; its sample sits at its middle.
-            float seg = min(step_mm, len - float(i) * step_mm);
-            float t = t0 + float(i) * step_mm + 0.5 * seg;
-            vec3 p = origin + dir * t;
-#if defined(MODE_PRE)
-            if (side > 0.0) {
-                ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
-                if (!brick_occupied(b)) {
-                    // Jump to the sample whose segment holds the brick exit.
+        for (int range = 0; range <= 3 * RC_SLICES; ++range) {
+            // Samples before the plane: those whose position t precedes it.
+            int i_end = range < n_hits
+                ? clamp(int(ceil((hit_t[range] - t0) / step_mm - 0.5)), 0, n)
+                : n;
+            i = max(i, i_lo);
+            int i_to = min(min(i_end, i_hi), n_full);
+            if (RC_SKIP != 0) {
+                // One grid lookup per brick the ray crosses, then the
+                // brick's samples without tests (a loop, which lavapipe
+                // leaves early, unlike a branch).
+                while (i < i_to) {
+                    // Sample i's own position (march_sample), so its brick
+                    // is the one that holds it.
+                    vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * step_mm);
+                    ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
                     vec3 lo = vec3(b) * brick_mm;
                     vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
                     float t_exit = min(min(exits.x, exits.y), exits.z);
-                    i = max(i + 1, int(min(floor((t_exit - t0) / step_mm), float(n))));
-                    continue;
+                    // First sample at or past the exit (at least one step on).
+                    // A sample a rounding error past the exit reads only
+                    // voxels of this brick's apron, so the bound covers it.
+                    int i_next = clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, i_to);
+                    int i_stop = brick_occupied(b) ? i_next : i;
+                    for (; i < i_stop; ++i) {
+                        if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
+                            break;
+                        }
+                    }
+                    if (acc.a > u_render.texel_size.w) {
+                        break;
+                    }
+                    i = i_next;
+                }
+            } else {
+                for (; i < i_to; ++i) {
+                    if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
+                        break;
+                    }
                 }
             }
-#endif
-            ++i;
-            vec4 s = sample_rgba(p / u_render.box_mm.xyz, dir);
-            if (s.a <= 0.0) {
-                continue;
+            // The short last sample, in the range it belongs to (outside the
+            // occupied box or in an empty brick it is exactly transparent).
+            if (!last_done && i_end >= n && acc.a <= u_render.texel_size.w) {
+                march_sample(n - 1, seg_last, false, t0, step_mm, origin, dir, acc);
+                last_done = true;
             }
-            // Opacities are defined per reference step; correct for seg.
-            float a = 1.0 - pow(max(1.0 - s.a, 0.0), seg * inv_ref);
-            acc.rgb += (1.0 - acc.a) * a * s.rgb;
+            if (acc.a > u_render.texel_size.w || range >= n_hits) {
+                break;
+            }
+            i = max(i, i_end);
+            // The plane: greyscale of the data (luminance for RGB), windowed.
+            vec3 tc = (origin + dir * hit_t[range]) / u_render.box_mm.xyz;
+            float v = dot(texture(u_volume, tc).xyz, u_render.luminance.xyz);
+            float grey = clamp((v - u_render.slice_window.x) * u_render.slice_window.y, 0.0, 1.0);
+            float a = u_render.slice_mm.w;
+            acc.rgb += (1.0 - acc.a) * a * vec3(grey);
             acc.a += (1.0 - acc.a) * a;
             if (acc.a > u_render.texel_size.w) {
                 break;

@@ -90,15 +90,9 @@ impl InputSuggestion {
         let handle = std::thread::Builder::new()
             .name("volpaint-suggest".into())
             .spawn(move || {
-                let result = suggest_inputs(
-                    &volume,
-                    &labels,
-                    material.0,
-                    inputs,
-                    &learner,
-                    &options,
-                )
-                .map_err(|e| e.to_string());
+                let result =
+                    suggest_inputs(&volume, &labels, material.0, inputs, &learner, &options)
+                        .map_err(|e| e.to_string());
                 // The receiver is gone when the UI dropped the job; nothing to do.
                 let _ = tx.send(result);
             });

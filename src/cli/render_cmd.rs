@@ -24,7 +24,8 @@ use crate::volume::Volume;
 pub enum Mode {
     /// Classify the whole volume first (compute pass), sample certainties.
     Pre,
-    /// Evaluate the classifier at every ray sample (MLP only).
+    /// Evaluate the classifier at every ray sample (SVMs: with a warning, all
+    /// support vectors per sample).
     Post,
 }
 
@@ -294,9 +295,16 @@ fn load(view: &ViewArgs, volume: Volume) -> Result<Loaded> {
     })
 }
 
-fn upload_classifier(l: &Loaded) -> Result<GpuClassifier> {
+/// A GPU classifier on the ray caster's copy of the volume when it has one
+/// (no second upload), else on its own upload.
+fn upload_classifier(l: &Loaded, caster: &RayCaster) -> Result<GpuClassifier> {
     let mut classifier = GpuClassifier::new(&l.ctx);
-    classifier.upload(&l.volume)?;
+    match caster.shared_volume() {
+        Some(shared) => classifier.use_volume(&shared)?,
+        None => {
+            classifier.upload(&l.volume)?;
+        }
+    }
     Ok(classifier)
 }
 
@@ -320,7 +328,7 @@ fn render_pre(
     let mut temporary = None;
     let classifier = match cached {
         Some(c) => c,
-        None => temporary.insert(upload_classifier(l)?),
+        None => temporary.insert(upload_classifier(l, caster)?),
     };
     let mut images = Vec::new();
     for c in &scene.classifiers {
@@ -353,11 +361,17 @@ fn render_pre(
 
 fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rendered> {
     let classifiers: Vec<&AnyClassifier> = scene.classifiers.iter().collect();
-    if classifiers
+    let n_sv: usize = classifiers
         .iter()
-        .any(|c| matches!(c, AnyClassifier::Svm(_)))
-    {
-        bail!("POST mode evaluates the classifier at every ray sample, which is only implemented for MLPs (an SVM would loop over all its support vectors per sample); use --mode pre for SVM models");
+        .map(|c| match c {
+            AnyClassifier::Svm(s) => s.model().n_support(),
+            AnyClassifier::Mlp(_) => 0,
+        })
+        .sum();
+    if n_sv > 0 {
+        eprintln!(
+            "warning: POST with SVM models evaluates all {n_sv} support vectors at every ray sample; this is far slower than --mode pre (which classifies each voxel once)"
+        );
     }
     let frame = caster.render_post(
         &classifiers,
@@ -370,7 +384,11 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
         .iter()
         .map(|c| match c {
             AnyClassifier::Mlp(m) => 4 * m.parameters().len(),
-            AnyClassifier::Svm(_) => 0,
+            // Header, centroid and one record per support vector (vec4s).
+            AnyClassifier::Svm(s) => {
+                16 * (7 + s.model().n_support()
+                    * crate::gpu::gpu_data::svm_record_vec4s(s.model().n_features()))
+            }
         })
         .sum();
     Ok(Rendered {
@@ -493,7 +511,7 @@ fn run_follow(args: &RenderArgs, url: &str) -> Result<()> {
     caster.upload_volume(&l.volume)?;
     // PRE re-classifies the whole volume per model: keep its copy resident.
     let mut classifier = match args.mode {
-        Mode::Pre => Some(upload_classifier(&l)?),
+        Mode::Pre => Some(upload_classifier(&l, &caster)?),
         Mode::Post => None,
     };
     let interval = Duration::from_millis(args.poll_ms);

@@ -38,7 +38,7 @@ use super::gpu_data::{
     SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_CENTER_VEC4S, SVM_TILE,
     SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
 };
-use super::volume_texture::{GpuVolumeImage, VolumeTexels};
+use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, TransferTiming,
@@ -190,7 +190,8 @@ pub struct GpuCertaintyImage {
 pub struct GpuClassifier {
     ctx: Arc<GpuContext>,
     staging: Staging,
-    volume: Option<GpuVolumeImage>,
+    /// Possibly shared with a [`super::RayCaster`] ([`SharedVolume`]).
+    volume: Option<Arc<GpuVolumeImage>>,
     /// Set when the uploaded volume is a brick of a larger one: positions
     /// then come from whole-volume indices.
     placement: Option<BrickPlacement>,
@@ -245,13 +246,30 @@ impl GpuClassifier {
 
     /// Uploads `volume` (replacing any earlier one); returns the wall seconds
     /// taken (GPU seconds are in each result's [`GpuTiming`]).
+    /// The uploaded volume as a handle a [`super::RayCaster`] (or another
+    /// classifier) of the same context can use without a second upload.
+    pub fn shared_volume(&self) -> Option<SharedVolume> {
+        self.volume
+            .as_ref()
+            .map(|v| SharedVolume::new(&self.ctx, v))
+    }
+
+    /// Classifies `volume` (uploaded by a ray caster or another classifier
+    /// of the same context) instead of an own copy; replaces any earlier one.
+    pub fn use_volume(&mut self, volume: &SharedVolume) -> Result<(), GpuClassifyError> {
+        volume.check_context(&self.ctx)?;
+        self.volume = Some(volume.image());
+        self.upload = TransferTiming::default();
+        Ok(())
+    }
+
     pub fn upload(&mut self, volume: &Volume) -> Result<f64, GpuClassifyError> {
         let start = Instant::now();
         let texels = VolumeTexels::new(volume).map_err(|e| GpuClassifyError::Unsupported(e.0))?;
         self.volume = None; // free the old image first
         self.placement = None;
         let (image, transfer) = texels.upload(&self.ctx, &mut self.staging, "classify volume")?;
-        self.volume = Some(image);
+        self.volume = Some(Arc::new(image));
         self.upload = TransferTiming {
             wall_s: start.elapsed().as_secs_f64(),
             gpu_s: transfer.gpu_s,
@@ -807,19 +825,19 @@ pub(crate) fn feature_params_for(
 }
 
 /// Support vectors prepared for the shaders (see shaders/lib/svm.glsl).
-struct SvmPrepared {
+pub(crate) struct SvmPrepared {
     /// `4 * SVM_CENTER_VEC4S` floats: the centroid, zero-padded.
-    center: Vec<f32>,
+    pub center: Vec<f32>,
     /// `n_support * record_floats`: s', ks, αᵢyᵢ, zero padding per record.
-    records: Vec<f32>,
-    record_floats: usize,
+    pub records: Vec<f32>,
+    pub record_floats: usize,
 }
 
 /// Same f64 → f32 preparation as the CPU fast path (`classify::svm`
 /// fast.rs: centroid in f64, s' = 2γ log2(e) (s − c), ks = −γ log2(e) |s − c|²;
 /// direct form for extreme γ: s' = s − c in f32 from the f32 centroid,
 /// ks = −γ log2(e)), so both sides sum the same numbers.
-fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
+pub(crate) fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
     let nf = svm.n_features();
     let n_sv = svm.n_support();
     let rec = 4 * svm_record_vec4s(nf);

@@ -40,5 +40,6 @@ pub mod raycast;
 pub use camera::{CameraError, OrbitCamera};
 pub use raycast::{
     CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
-    Shading,
+    Shading, SlicerPlanes,
 };
+pub use volume_texture::SharedVolume;

@@ -7,7 +7,9 @@
 //!   `Vec<f32>` with [`RayCaster::upload_certainty`]) trilinearly;
 //! * **POST** ([`RayCaster::render_post`]): computes the feature vector at
 //!   every ray sample from the trilinearly interpolated volume (value, six
-//!   neighbours at ±1 voxel, gradient, position) and evaluates the MLP there.
+//!   neighbours at ±1 voxel, gradient, position) and evaluates the MLP there
+//!   (or, with a logged warning about the cost, an RBF-SVM: all support
+//!   vectors per sample).
 //!
 //! Both map certainty through each material's ramp (opacity =
 //! clamp((c − lo)/(hi − lo)) × max_opacity), shade with Blinn-Phong and a
@@ -17,16 +19,23 @@
 //! sample from its six neighbour fetches, PRE from a per-voxel normal
 //! texture built once per volume, one fetch instead of six), and composite front to back with opacity correction
 //! α' = 1 − (1 − α)^(Δ/Δ_ref) (Δ_ref = one voxel of the smallest spacing),
-//! stopping once α > 0.99. Cutting planes clip the ray interval exactly.
-//! PRE can skip empty bricks ([`Occupancy`]) without changing the image.
-//! The frame is RGBA8 with premultiplied alpha; PNGs are written with
-//! straight alpha.
+//! stopping once α > 0.99. Cutting planes clip the ray interval exactly;
+//! the three axis-aligned slicer planes ([`SlicerPlanes`]) are composited as
+//! greyscale planes where each ray crosses them. PRE can skip empty bricks
+//! ([`Occupancy`]) without changing the image: one grid lookup per brick a
+//! ray crosses, the march clipped to the occupied bricks' bounding box.
+//! Classifier and ray caster can share one uploaded volume
+//! ([`SharedVolume`]).
 //!
-//! Measured on lavapipe (2 shared cores, load 2–4), 256³ phantom → 512²,
-//! step ½ voxel, `bench_render` in tests/raycast.rs: PRE with skipping
-//! 0.34–0.8 fps translucent (max opacity 0.05), 1.2–2.0 fps opaque; PRE
-//! without skipping 0.17–0.36 / 0.56–0.57 fps; POST (11-2-1 MLP per sample)
-//! 0.05–0.17 / 0.25–0.28 fps.
+//! Lavapipe (Mesa 22) executes both sides of every branch under a mask, so
+//! whatever is uniform over a frame (material count, shading, colour source,
+//! skipping, step kind, slicer planes) is a specialization constant
+//! ([`RaySpecialization`]) and pipelines are cached per key: before this, a
+//! one-material PRE frame paid for four certainty fetches, the normal fetch
+//! and the RGB fetch at every sample. Measured (256³ phantom → 512², step ½
+//! voxel, 2 shared cores, CPU seconds per frame, same run): PRE + skipping
+//! translucent (max opacity 0.05) 3.04 → 1.68, opaque 1.18 → 0.48; POST
+//! 12.4 → 7.9 / 7.6 → 4.8. See BENCHMARKS.md for fps and VTK side by side.
 //!
 //! Every render is one fenced submission (draw, copy to a host buffer), so
 //! pipelines, descriptor sets and parameter buffers of a frame can be freed
@@ -47,12 +56,13 @@ use super::context::vk_err;
 use super::gpu_data::{
     ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
-use super::volume_texture::{GpuVolumeImage, VolumeTexels};
+use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
 };
 use crate::classify::model::AnyClassifier;
+use crate::classify::svm::SvmModel;
 use crate::classify::Classifier;
 use crate::features::{ChannelNorm, FeatureError, FeatureSpec, LUMINANCE};
 use crate::volume::Volume;
@@ -179,6 +189,57 @@ impl Default for Shading {
     }
 }
 
+/// The three axis-aligned slicer planes (the 2-D views' positions) drawn
+/// into the 3-D view as greyscale planes of the data, composited where each
+/// ray crosses them, in depth order with the volume's samples; clipped by the
+/// box and the cutting planes like the volume.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SlicerPlanes {
+    /// Positions along x, y and z in box millimetres (0..dims × spacing).
+    pub position_mm: [f32; 3],
+    /// Which of the three planes are drawn.
+    pub enabled: [bool; 3],
+    /// Opacity of the planes (1 = opaque: hides what lies behind).
+    pub opacity: f32,
+    /// Raw data values shown black and white (luminance for RGB); None:
+    /// the texture's full range (0..255 for u8, 0..65535 for u16, ...).
+    pub window: Option<(f32, f32)>,
+}
+
+impl Default for SlicerPlanes {
+    /// All three off.
+    fn default() -> Self {
+        SlicerPlanes {
+            position_mm: [0.0; 3],
+            enabled: [false; 3],
+            opacity: 1.0,
+            window: None,
+        }
+    }
+}
+
+impl SlicerPlanes {
+    /// Whether any plane is drawn.
+    pub fn any(&self) -> bool {
+        self.enabled.iter().any(|&e| e)
+    }
+
+    fn validate(&self) -> Result<(), RenderError> {
+        let window_ok = self
+            .window
+            .is_none_or(|(lo, hi)| lo.is_finite() && hi.is_finite() && hi > lo);
+        if !(self.position_mm.iter().all(|p| p.is_finite())
+            && (0.0..=1.0).contains(&self.opacity)
+            && window_ok)
+        {
+            return Err(RenderError::Invalid(format!(
+                "slicer planes {self:?}: need finite positions, opacity in [0, 1] and a window with white > black"
+            )));
+        }
+        Ok(())
+    }
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct RenderSettings {
     pub width: u32,
@@ -193,6 +254,8 @@ pub struct RenderSettings {
     pub early_termination_alpha: f32,
     /// RGB volumes: colour from the data, opacity from the classifier.
     pub colour_from_data: bool,
+    /// Slicer planes shown in 3-D (default: none).
+    pub slices: SlicerPlanes,
 }
 
 impl Default for RenderSettings {
@@ -206,6 +269,7 @@ impl Default for RenderSettings {
             shading: Shading::default(),
             early_termination_alpha: 0.99,
             colour_from_data: false,
+            slices: SlicerPlanes::default(),
         }
     }
 }
@@ -243,6 +307,7 @@ impl RenderSettings {
                 )));
             }
         }
+        self.slices.validate()?;
         if !(0.0..=1.0).contains(&self.early_termination_alpha) {
             return Err(RenderError::Invalid(format!(
                 "early termination opacity {} (must be in [0, 1])",
@@ -267,7 +332,8 @@ pub struct RenderParams {
     pub texel_size: [f32; 4],
     /// `vec4 light`: ambient, diffuse, specular, shininess.
     pub light: [f32; 4],
-    /// `vec4 luminance`: xyz gradient channel weights, w 1 = shading on.
+    /// `vec4 luminance`: xyz gradient (and slicer grey) channel weights, w 1 =
+    /// shading on (the shader reads [`RaySpecialization::shade`]).
     pub luminance: [f32; 4],
     /// `vec4 planes[3]`.
     pub planes: [[f32; 4]; MAX_PLANES],
@@ -275,17 +341,91 @@ pub struct RenderParams {
     pub material_colour: [[f32; 4]; MAX_MATERIALS],
     /// `vec4 material_ramp[4]`: lo, 1/(hi − lo), enabled, unused.
     pub material_ramp: [[f32; 4]; MAX_MATERIALS],
-    /// `ivec4 counts`: planes, materials, max steps, colour from data.
+    /// `ivec4 counts`: planes, materials, max steps, colour from data (the
+    /// shader reads materials and colour source as specialization constants).
     pub counts: [i32; 4],
     /// `ivec4 weight_base`: POST, first weight of each material.
     pub weight_base: [i32; 4],
-    /// `vec4 brick`: PRE skipping, xyz brick counts, w brick side (0 = off).
+    /// `vec4 brick`: skipping, xyz brick counts, w brick side (0 = off).
     pub brick: [f32; 4],
+    /// `vec4 occupied_lo_mm`: skipping, xyz corner of the bounding box of
+    /// the occupied bricks (box mm).
+    pub occupied_lo_mm: [f32; 4],
+    /// `vec4 occupied_hi_mm`: its opposite corner; lo > hi when no brick is
+    /// occupied.
+    pub occupied_hi_mm: [f32; 4],
+    /// `vec4 slice_mm`: xyz slicer plane positions, w their opacity.
+    pub slice_mm: [f32; 4],
+    /// `vec4 slice_on`: xyz 1 = drawn.
+    pub slice_on: [f32; 4],
+    /// `vec4 slice_window`: x texel value shown black, y 1 / (white − black).
+    pub slice_window: [f32; 4],
 }
 
-const _: () = assert!(std::mem::size_of::<RenderParams>() == 368);
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 448);
 const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
 const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
+
+/// Specialization constants 16..=20 of the ray-casting shaders
+/// (`RC_*` in shaders/lib/raycast_main.glsl): everything uniform over a
+/// frame that would otherwise be a per-sample branch.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RaySpecialization {
+    /// 16 `RC_MATERIALS`: 1..=4.
+    pub materials: u32,
+    /// 17 `RC_SHADE`: 0 or 1.
+    pub shade: u32,
+    /// 18 `RC_COLOUR_FROM_DATA`: 0 or 1.
+    pub colour_from_data: u32,
+    /// 19 `RC_SKIP`: 1 when a brick grid is bound.
+    pub skip: u32,
+    /// 20 `RC_STEP_KIND`: 0 general, 1 step = reference, 2 step = ½ reference.
+    pub step_kind: u32,
+    /// 21 `RC_SLICES`: 1 when slicer planes are drawn.
+    pub slices: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 24);
+
+/// First `constant_id` of [`RaySpecialization`] (0..=9 are the feature and
+/// MLP constants of [`ClassifySpecialization`]).
+const RAY_SPEC_FIRST_ID: usize = 16;
+
+impl RaySpecialization {
+    fn new(
+        materials: usize,
+        settings: &RenderSettings,
+        colour_from_data: bool,
+        skip: bool,
+    ) -> Self {
+        RaySpecialization {
+            materials: materials.clamp(1, MAX_MATERIALS) as u32,
+            shade: settings.shading.enabled.into(),
+            colour_from_data: colour_from_data.into(),
+            skip: skip.into(),
+            step_kind: if settings.step_voxels == 1.0 {
+                1
+            } else if settings.step_voxels == 0.5 {
+                2
+            } else {
+                0
+            },
+            slices: settings.slices.any().into(),
+        }
+    }
+
+    /// All specialization words, `constant_id` = index: `classify` (or
+    /// zeros) at 0..=9, this block from [`RAY_SPEC_FIRST_ID`].
+    fn words(&self, classify: Option<&ClassifySpecialization>) -> Vec<u32> {
+        let mut words = vec![0u32; RAY_SPEC_FIRST_ID];
+        if let Some(c) = classify {
+            words[..c.words().len()].copy_from_slice(c.words());
+        }
+        words.extend_from_slice(bytemuck::cast_slice(std::slice::from_ref(self)));
+        words
+    }
+}
 
 /// A rendered frame: RGBA8, premultiplied alpha, rows top to bottom.
 #[derive(Clone, Debug, PartialEq)]
@@ -508,6 +648,9 @@ pub struct Occupancy {
     image: Image3d,
     bricks: [u32; 3],
     materials: usize,
+    /// The grid on the host (RGBA8 per brick, x fastest), for the
+    /// occupied bounding box of each render.
+    host: Vec<[u8; 4]>,
     /// GPU time of the build, if the queue has timestamps.
     pub build_s: Option<f64>,
 }
@@ -515,6 +658,37 @@ pub struct Occupancy {
 impl Occupancy {
     pub fn bricks(&self) -> [u32; 3] {
         self.bricks
+    }
+
+    /// Bounding box in box millimetres of the bricks in which some enabled
+    /// material's bound exceeds its ramp start (a hair below, so the box is
+    /// never smaller than what the shader finds occupied); None when none is.
+    fn occupied_box_mm(&self, materials: &[Material], brick_mm: Vec3) -> Option<(Vec3, Vec3)> {
+        let [nx, ny, nz] = self.bricks.map(|b| b as usize);
+        let mut lo = [usize::MAX; 3];
+        let mut hi = [0usize; 3];
+        for z in 0..nz {
+            for y in 0..ny {
+                for x in 0..nx {
+                    let bound = self.host[(z * ny + y) * nx + x];
+                    let occupied = materials.iter().enumerate().any(|(m, mat)| {
+                        mat.enabled && f32::from(bound[m]) / 255.0 > mat.ramp_lo - 1e-6
+                    });
+                    if occupied {
+                        for (a, v) in [x, y, z].into_iter().enumerate() {
+                            lo[a] = lo[a].min(v);
+                            hi[a] = hi[a].max(v + 1);
+                        }
+                    }
+                }
+            }
+        }
+        (lo[0] != usize::MAX).then(|| {
+            (
+                Vec3::from_array(lo.map(|v| v as f32)) * brick_mm,
+                Vec3::from_array(hi.map(|v| v as f32)) * brick_mm,
+            )
+        })
     }
 }
 
@@ -544,13 +718,26 @@ const _: () = assert!(std::mem::offset_of!(NormalsParams, decode) == 80);
 /// The volume as the renderer samples it.
 #[derive(Debug)]
 struct RenderVolume {
-    texture: GpuVolumeImage,
+    /// Possibly shared with a [`super::GpuClassifier`] ([`SharedVolume`]).
+    texture: Arc<GpuVolumeImage>,
     /// PRE shading normals (RGBA8, 0.5 + 0.5 n), built on first use.
     normals: Option<Image3d>,
     /// Per-channel normalisation of the volume's own statistics, for the
     /// normals (offset, scale; unused channels 0, 1).
     norm_offset: [f32; 4],
     norm_scale: [f32; 4],
+}
+
+/// Per-channel normalisation (offset, scale) of `volume`'s own statistics,
+/// for the shading normals; unused channels 0, 1.
+fn own_normalisation(volume: &Volume) -> ([f32; 4], [f32; 4]) {
+    let (mut offset, mut scale) = ([0.0f32; 4], [1.0f32; 4]);
+    for (c, stats) in volume.all_stats().iter().enumerate().take(4) {
+        let n = ChannelNorm::from_stats(stats);
+        offset[c] = n.offset;
+        scale[c] = n.scale;
+    }
+    (offset, scale)
 }
 
 impl RenderVolume {
@@ -690,14 +877,14 @@ struct RayPipeline {
 
 impl Drop for RayPipeline {
     fn drop(&mut self) {
-        // SAFETY: no pending submission uses these; null handles are no-ops.
-        unsafe {
-            let device = self.ctx.device();
-            device.destroy_descriptor_pool(self.pool, None);
-            device.destroy_pipeline(self.pipeline, None);
-            device.destroy_pipeline_layout(self.layout, None);
-            device.destroy_descriptor_set_layout(self.set_layout, None);
-        }
+        // No pending submission uses these: every render waits for its own.
+        super::pipeline::destroy_pipeline_objects(
+            &self.ctx,
+            self.pool,
+            self.pipeline,
+            self.layout,
+            self.set_layout,
+        );
     }
 }
 
@@ -817,7 +1004,15 @@ impl RayPipeline {
         let info = vk::DescriptorSetAllocateInfo::default()
             .descriptor_pool(self.pool)
             .set_layouts(&layouts);
-        // SAFETY: pool and layout belong to this pipeline.
+        // SAFETY: pool and layout belong to this pipeline; the previous
+        // frame's set (freed by the reset) is no longer in use, every render
+        // waits for its submission.
+        unsafe {
+            self.ctx
+                .device()
+                .reset_descriptor_pool(self.pool, vk::DescriptorPoolResetFlags::empty())
+        }
+        .map_err(vk_err("vkResetDescriptorPool"))?;
         let set = unsafe { self.ctx.device().allocate_descriptor_sets(&info) }
             .map_err(vk_err("vkAllocateDescriptorSets"))?[0];
         let image_infos: Vec<_> = resources
@@ -893,6 +1088,7 @@ pub struct RayCaster {
     render_pass: vk::RenderPass,
     target: Option<Target>,
     volume: Option<RenderVolume>,
+    pipelines: std::collections::HashMap<PipelineKey, RayPipeline>,
 }
 
 impl std::fmt::Debug for RayCaster {
@@ -907,6 +1103,7 @@ impl std::fmt::Debug for RayCaster {
 impl Drop for RayCaster {
     fn drop(&mut self) {
         self.target = None;
+        self.pipelines.clear();
         // SAFETY: every submission was waited on; nothing uses these now.
         unsafe {
             self.ctx
@@ -985,6 +1182,7 @@ impl RayCaster {
             render_pass,
             target: None,
             volume: None,
+            pipelines: std::collections::HashMap::new(),
         })
     }
 
@@ -1077,19 +1275,51 @@ impl RayCaster {
         self.check_linear(texels.format)?;
         self.volume = None;
         let (texture, _) = texels.upload(&self.ctx, &mut self.staging, "raycast volume")?;
-        let (mut norm_offset, mut norm_scale) = ([0.0f32; 4], [1.0f32; 4]);
-        for (c, stats) in volume.all_stats().iter().enumerate().take(4) {
-            let n = ChannelNorm::from_stats(stats);
-            norm_offset[c] = n.offset;
-            norm_scale[c] = n.scale;
-        }
+        let (norm_offset, norm_scale) = own_normalisation(volume);
         self.volume = Some(RenderVolume {
-            texture,
+            texture: Arc::new(texture),
             normals: None,
             norm_offset,
             norm_scale,
         });
         Ok(start.elapsed().as_secs_f64())
+    }
+
+    /// The uploaded volume as a handle another [`super::GpuClassifier`] or
+    /// [`RayCaster`] of the same context can use without a second upload.
+    pub fn shared_volume(&self) -> Option<SharedVolume> {
+        self.volume
+            .as_ref()
+            .map(|v| SharedVolume::new(&self.ctx, &v.texture))
+    }
+
+    /// Renders `volume` (uploaded by a classifier or another ray caster of
+    /// the same context) instead of an own copy; replaces any earlier one.
+    /// Memory: [`RayCaster::volume_bytes`] then counts the shared image.
+    /// `source` is the CPU volume it was uploaded from: the shading normals
+    /// need its own normalisation statistics (dims must match).
+    pub fn use_volume(
+        &mut self,
+        volume: &SharedVolume,
+        source: &Volume,
+    ) -> Result<(), RenderError> {
+        volume.check_context(&self.ctx)?;
+        self.check_linear(volume.image().image.format())?;
+        if volume.dims() != source.dims() {
+            return Err(RenderError::Unsupported(format!(
+                "shared volume of {:?} voxels with statistics of a {:?} volume",
+                volume.dims(),
+                source.dims()
+            )));
+        }
+        let (norm_offset, norm_scale) = own_normalisation(source);
+        self.volume = Some(RenderVolume {
+            texture: volume.image(),
+            normals: None,
+            norm_offset,
+            norm_scale,
+        });
+        Ok(())
     }
 
     /// Uploads a CPU certainty volume (one value per voxel of the uploaded
@@ -1176,9 +1406,14 @@ impl RayCaster {
         }
         let mut params = render_params(volume, materials, settings, [0; 4]);
         if let Some(occ) = occupancy {
-            let [bx, by, bz] = occ.bricks.map(|b| b as f32);
-            params.brick = [bx, by, bz, BRICK_VOXELS as f32];
+            set_occupancy_params(&mut params, occ, materials, volume);
         }
+        let spec = RaySpecialization::new(
+            materials.len(),
+            settings,
+            params.counts[3] != 0,
+            occupancy.is_some(),
+        );
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let mut bindings = vec![
             Binding::Sampled(volume.texture.image.view()),
@@ -1200,17 +1435,32 @@ impl RayCaster {
                 .map_or(certainty[0].view(), Image3d::view),
         ));
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
-        let pipeline = RayPipeline::new(
+        let key = PipelineKey {
+            shader: shaders::RAYCAST_PRE.name,
+            bindings: types,
+            push_constant_bytes: 0,
+            specialization: spec.words(None),
+        };
+        let pipeline = pipeline_for(
             &self.ctx,
             self.render_pass,
+            &mut self.pipelines,
+            key,
             &shaders::RAYCAST_PRE,
-            &types,
-            0,
-            &[],
         )?;
         let set = pipeline.create_set(self.sampler, &bindings)?;
         drop(bindings);
-        let mut frame = self.draw(&pipeline, set, &[], settings, certainty)?;
+        let pipeline = &*pipeline;
+        let mut frame = draw(
+            &self.ctx,
+            self.render_pass,
+            &mut self.target,
+            pipeline,
+            set,
+            &[],
+            settings,
+            certainty,
+        )?;
         frame.wall_s = start.elapsed().as_secs_f64();
         Ok(frame)
     }
@@ -1317,10 +1567,18 @@ impl RayCaster {
             }
             None => None,
         };
+        // 4 bytes per brick (128 KiB at 256³): the host copy gives each
+        // render its occupied bounding box without a GPU round trip.
+        let bytes = self.staging.readback_image_3d(&mut image)?;
+        let host = bytes
+            .chunks_exact(4)
+            .map(|b| [b[0], b[1], b[2], b[3]])
+            .collect();
         Ok(Occupancy {
             image,
             bricks,
             materials: certainty.len(),
+            host,
             build_s,
         })
     }
@@ -1356,20 +1614,7 @@ impl RayCaster {
                 "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
             )));
         }
-        // Concatenated weights; all nets share one hidden size (a
-        // specialization constant of the pipeline).
-        let mut theta: Vec<f32> = Vec::new();
-        let mut base = [0i32; 4];
-        let mut hidden = None;
         for (m, classifier) in classifiers.iter().enumerate() {
-            let mlp = match classifier {
-                AnyClassifier::Mlp(mlp) => mlp,
-                AnyClassifier::Svm(_) => {
-                    return Err(RenderError::Unsupported(
-                        "SVMs cannot be evaluated per ray sample (every sample would loop over all support vectors); render SVM models in PRE mode".into(),
-                    ))
-                }
-            };
             if classifier.n_inputs() != n_features {
                 return Err(FeatureError::InvalidSpec(format!(
                     "classifier {m} takes {} inputs, the feature spec defines {n_features}",
@@ -1377,75 +1622,139 @@ impl RayCaster {
                 ))
                 .into());
             }
-            if hidden.is_some_and(|h| h != mlp.hidden()) {
-                return Err(RenderError::Unsupported(
-                    "POST mode needs every material's MLP to have the same hidden size".into(),
-                ));
-            }
-            hidden = Some(mlp.hidden());
-            base[m] = i32::try_from(theta.len()).unwrap_or(i32::MAX);
-            theta.extend_from_slice(mlp.parameters());
         }
-        let n = theta.len();
+        let svms: Vec<&SvmModel> = classifiers
+            .iter()
+            .filter_map(|c| match c {
+                AnyClassifier::Svm(svm) => Some(svm.model()),
+                AnyClassifier::Mlp(_) => None,
+            })
+            .collect();
+        // One specialization for all materials: extreme-γ SVMs (direct
+        // distances, see svm.glsl) cannot share a pass with ordinary ones.
+        let svm_direct = svms.iter().any(|m| m.direct_distance());
+        if svm_direct && svms.iter().any(|m| !m.direct_distance()) {
+            return Err(RenderError::Unsupported(
+                "POST cannot mix SVMs of extreme γ (direct distances) with ordinary ones in one pass; use --mode pre".into(),
+            ));
+        }
+        let mut base = [0i32; 4];
+        let mut hidden = None;
         let mut push = Vec::new();
-        let mut weight_buffer = None;
-        let (shader, path) = match weights.for_mlp(n) {
-            WeightSource::PushConstants => {
-                if n > MLP_PUSH_WEIGHTS {
-                    return Err(RenderError::Unsupported(format!(
-                        "{n} MLP weights; push constants hold {MLP_PUSH_WEIGHTS}"
-                    )));
-                }
-                let mut block = MlpPushWeights {
-                    w: [0.0; MLP_PUSH_WEIGHTS],
-                };
-                block.w[..n].copy_from_slice(&theta);
-                push = bytemuck::bytes_of(&block).to_vec();
-                (&shaders::RAYCAST_POST_PUSH, ShaderPath::MlpPushConstants)
-            }
-            WeightSource::Uniform => {
-                if n > 4 * MLP_UNIFORM_VEC4S {
-                    return Err(RenderError::Unsupported(format!(
-                        "{n} MLP weights; the uniform block holds {}",
-                        4 * MLP_UNIFORM_VEC4S
-                    )));
-                }
-                // The whole declared block, so the binding covers it.
-                let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
-                padded[..n].copy_from_slice(&theta);
-                weight_buffer = Some((
-                    host_buffer(
-                        &self.ctx,
-                        "raycast MLP uniform weights",
-                        bytemuck::cast_slice(&padded),
-                        vk::BufferUsageFlags::UNIFORM_BUFFER,
-                    )?,
-                    true,
+        let weight_buffer;
+        let (shader, path) = if !svms.is_empty() {
+            if svms.len() != classifiers.len() {
+                return Err(RenderError::Unsupported(
+                    "POST mode needs every material's classifier to be of one kind (all MLPs or all SVMs)".into(),
                 ));
-                (&shaders::RAYCAST_POST_UNIFORM, ShaderPath::MlpUniform)
             }
-            WeightSource::Storage | WeightSource::Auto => {
-                let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
-                if n * 4 > limit {
-                    return Err(GpuError::LimitExceeded {
-                        what: format!("MLP weights ({} bytes)", n * 4),
-                        detail: format!("maxStorageBufferRange = {limit}"),
+            let n_sv: usize = svms.iter().map(|m| m.n_support()).sum();
+            tracing::warn!(
+                "POST with RBF-SVMs: every ray sample loops over all {n_sv} support vectors \
+                 (roughly {n_sv}× the exp and dot-product work of an MLP hidden unit per sample); \
+                 PRE classifies each voxel once instead"
+            );
+            let (floats, bases) = svm_blocks(&svms);
+            base = bases;
+            let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
+            if floats.len() * 4 > limit {
+                return Err(GpuError::LimitExceeded {
+                    what: format!("SVM support vectors ({} bytes)", floats.len() * 4),
+                    detail: format!("maxStorageBufferRange = {limit}"),
+                }
+                .into());
+            }
+            weight_buffer = Some((
+                host_buffer(
+                    &self.ctx,
+                    "raycast SVM support vectors",
+                    bytemuck::cast_slice(&floats),
+                    vk::BufferUsageFlags::STORAGE_BUFFER,
+                )?,
+                false,
+            ));
+            (&shaders::RAYCAST_POST_SVM, ShaderPath::SvmStorage)
+        } else {
+            // Concatenated weights; all nets share one hidden size (a
+            // specialization constant of the pipeline).
+            let mut theta: Vec<f32> = Vec::new();
+            for (m, classifier) in classifiers.iter().enumerate() {
+                let mlp = match classifier {
+                    AnyClassifier::Mlp(mlp) => mlp,
+                    AnyClassifier::Svm(_) => {
+                        return Err(RenderError::Unsupported(
+                            "POST mode needs every material's classifier to be of one kind (all MLPs or all SVMs)".into(),
+                        ))
                     }
-                    .into());
+                };
+                if hidden.is_some_and(|h| h != mlp.hidden()) {
+                    return Err(RenderError::Unsupported(
+                        "POST mode needs every material's MLP to have the same hidden size".into(),
+                    ));
                 }
-                weight_buffer = Some((
-                    host_buffer(
-                        &self.ctx,
-                        "raycast MLP storage weights",
-                        bytemuck::cast_slice(&theta),
-                        vk::BufferUsageFlags::STORAGE_BUFFER,
-                    )?,
-                    false,
-                ));
-                (&shaders::RAYCAST_POST_STORAGE, ShaderPath::MlpStorage)
+                hidden = Some(mlp.hidden());
+                base[m] = i32::try_from(theta.len()).unwrap_or(i32::MAX);
+                theta.extend_from_slice(mlp.parameters());
+            }
+            let n = theta.len();
+            match weights.for_mlp(n) {
+                WeightSource::PushConstants => {
+                    if n > MLP_PUSH_WEIGHTS {
+                        return Err(RenderError::Unsupported(format!(
+                            "{n} MLP weights; push constants hold {MLP_PUSH_WEIGHTS}"
+                        )));
+                    }
+                    let mut block = MlpPushWeights {
+                        w: [0.0; MLP_PUSH_WEIGHTS],
+                    };
+                    block.w[..n].copy_from_slice(&theta);
+                    push = bytemuck::bytes_of(&block).to_vec();
+                    weight_buffer = None;
+                    (&shaders::RAYCAST_POST_PUSH, ShaderPath::MlpPushConstants)
+                }
+                WeightSource::Uniform => {
+                    if n > 4 * MLP_UNIFORM_VEC4S {
+                        return Err(RenderError::Unsupported(format!(
+                            "{n} MLP weights; the uniform block holds {}",
+                            4 * MLP_UNIFORM_VEC4S
+                        )));
+                    }
+                    // The whole declared block, so the binding covers it.
+                    let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
+                    padded[..n].copy_from_slice(&theta);
+                    weight_buffer = Some((
+                        host_buffer(
+                            &self.ctx,
+                            "raycast MLP uniform weights",
+                            bytemuck::cast_slice(&padded),
+                            vk::BufferUsageFlags::UNIFORM_BUFFER,
+                        )?,
+                        true,
+                    ));
+                    (&shaders::RAYCAST_POST_UNIFORM, ShaderPath::MlpUniform)
+                }
+                WeightSource::Storage | WeightSource::Auto => {
+                    let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
+                    if n * 4 > limit {
+                        return Err(GpuError::LimitExceeded {
+                            what: format!("MLP weights ({} bytes)", n * 4),
+                            detail: format!("maxStorageBufferRange = {limit}"),
+                        }
+                        .into());
+                    }
+                    weight_buffer = Some((
+                        host_buffer(
+                            &self.ctx,
+                            "raycast MLP storage weights",
+                            bytemuck::cast_slice(&theta),
+                            vk::BufferUsageFlags::STORAGE_BUFFER,
+                        )?,
+                        false,
+                    ));
+                    (&shaders::RAYCAST_POST_STORAGE, ShaderPath::MlpStorage)
+                }
             }
         };
-
         let params = render_params(volume, materials, settings, base);
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let features = feature_params(spec, volume);
@@ -1458,8 +1767,13 @@ impl RayCaster {
         match &weight_buffer {
             Some((buffer, true)) => bindings.push(Binding::Uniform(buffer)),
             Some((buffer, false)) => bindings.push(Binding::Storage(buffer)),
-            None => {}
+            // Not declared by the push variant: any valid descriptor.
+            None => bindings.push(Binding::Sampled(volume.texture.image.view())),
         }
+        // Bindings 4 and 5 are PRE's; 6 is the brick grid (unread without one).
+        bindings.push(Binding::Sampled(volume.texture.image.view()));
+        bindings.push(Binding::Sampled(volume.texture.image.view()));
+        bindings.push(Binding::Sampled(volume.texture.image.view()));
         let spec_consts = ClassifySpecialization {
             channels: spec.channels as u32,
             use_value: spec.inputs.value.into(),
@@ -1470,48 +1784,71 @@ impl RayCaster {
             decode_round: 0,
             local_size: [1; 3],
             hidden: hidden.unwrap_or(1) as u32,
-            svm_direct: 0,
+            svm_direct: svm_direct.into(),
         };
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
-        let pipeline = RayPipeline::new(
+        let ray_spec =
+            RaySpecialization::new(materials.len(), settings, params.counts[3] != 0, false);
+        let key = PipelineKey {
+            shader: shader.name,
+            bindings: types,
+            push_constant_bytes: push.len() as u32,
+            specialization: ray_spec.words(Some(&spec_consts)),
+        };
+        let pipeline = pipeline_for(
             &self.ctx,
             self.render_pass,
+            &mut self.pipelines,
+            key,
             shader,
-            &types,
-            push.len() as u32,
-            spec_consts.words(),
         )?;
         let set = pipeline.create_set(self.sampler, &bindings)?;
         drop(bindings);
-        let mut frame = self.draw(&pipeline, set, &push, settings, &mut [])?;
+        let pipeline = &*pipeline;
+        let mut frame = draw(
+            &self.ctx,
+            self.render_pass,
+            &mut self.target,
+            pipeline,
+            set,
+            &push,
+            settings,
+            &mut [],
+        )?;
         frame.weights = Some(path);
         frame.wall_s = start.elapsed().as_secs_f64();
         Ok(frame)
     }
+}
 
-    /// Records the draw and the readback in one submission and waits.
-    fn draw(
-        &mut self,
-        pipeline: &RayPipeline,
-        set: vk::DescriptorSet,
-        push: &[u8],
-        settings: &RenderSettings,
-        sampled: &mut [&mut Image3d],
-    ) -> Result<Frame, RenderError> {
+/// Records the draw and the readback in one submission and waits
+/// (`target` is (re)made for the frame size).
+#[allow(clippy::too_many_arguments)]
+fn draw(
+    ctx: &Arc<GpuContext>,
+    render_pass: vk::RenderPass,
+    target: &mut Option<Target>,
+    pipeline: &RayPipeline,
+    set: vk::DescriptorSet,
+    push: &[u8],
+    settings: &RenderSettings,
+    sampled: &mut [&mut Image3d],
+) -> Result<Frame, RenderError> {
+    {
         let (width, height) = (settings.width, settings.height);
-        if self.target.as_ref().map(|t| t.size) != Some((width, height)) {
-            self.target = None;
-            self.target = Some(Target::new(&self.ctx, self.render_pass, width, height)?);
+        if target.as_ref().map(|t| t.size) != Some((width, height)) {
+            *target = None;
+            *target = Some(Target::new(ctx, render_pass, width, height)?);
         }
-        let Some(target) = self.target.as_ref() else {
+        let Some(target) = target.as_ref() else {
             return Err(RenderError::NoVolume);
         };
-        let timestamps = match Timestamps::new(&self.ctx, "raycast timestamps", 2) {
+        let timestamps = match Timestamps::new(ctx, "raycast timestamps", 2) {
             Ok(t) => Some(t),
             Err(GpuError::TimestampsUnsupported { .. }) => None,
             Err(e) => return Err(e.into()),
         };
-        let ctx = Arc::clone(&self.ctx);
+        let ctx = Arc::clone(ctx);
         ctx.submit_one_shot("raycast", |cmd| {
             let device = ctx.device();
             if let Some(t) = &timestamps {
@@ -1533,7 +1870,7 @@ impl RayCaster {
                 extent: vk::Extent2D { width, height },
             };
             let begin = vk::RenderPassBeginInfo::default()
-                .render_pass(self.render_pass)
+                .render_pass(render_pass)
                 .framebuffer(target.framebuffer)
                 .render_area(area)
                 .clear_values(&clear);
@@ -1646,6 +1983,93 @@ impl RayCaster {
     }
 }
 
+/// What makes two ray-casting pipelines interchangeable.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct PipelineKey {
+    shader: &'static str,
+    bindings: Vec<vk::DescriptorType>,
+    push_constant_bytes: u32,
+    specialization: Vec<u32>,
+}
+
+/// Pipelines kept per [`RayCaster`]: lavapipe JIT-compiles a pipeline's
+/// shaders on first use, far longer than a frame at small sizes, so an
+/// orbiting viewer must not rebuild them per frame.
+const MAX_CACHED_PIPELINES: usize = 16;
+
+fn pipeline_for<'a>(
+    ctx: &Arc<GpuContext>,
+    render_pass: vk::RenderPass,
+    cache: &'a mut std::collections::HashMap<PipelineKey, RayPipeline>,
+    key: PipelineKey,
+    fragment: &Spirv,
+) -> Result<&'a mut RayPipeline, GpuError> {
+    if !cache.contains_key(&key) {
+        if cache.len() >= MAX_CACHED_PIPELINES {
+            // Nothing is in flight between renders: any entry may go.
+            cache.clear();
+        }
+        let pipeline = RayPipeline::new(
+            ctx,
+            render_pass,
+            fragment,
+            &key.bindings,
+            key.push_constant_bytes,
+            &key.specialization,
+        )?;
+        cache.insert(key.clone(), pipeline);
+    }
+    cache.get_mut(&key).ok_or_else(|| GpuError::OutOfMemory {
+        during: "caching a ray-casting pipeline".into(),
+    })
+}
+
+/// Every SVM as one block of vec4s for the POST SVM shader (layout in
+/// shaders/lib/raycast_main.glsl, CLASSIFIER_SVM): header, centroid, then
+/// the records of `classify::svm_prepare` (the compute pass's numbers).
+/// Returns the floats and each material's first vec4.
+fn svm_blocks(svms: &[&SvmModel]) -> (Vec<f32>, [i32; 4]) {
+    let log2e = std::f64::consts::LOG2_E;
+    let mut floats = Vec::new();
+    let mut bases = [0i32; 4];
+    for (m, svm) in svms.iter().enumerate().take(MAX_MATERIALS) {
+        bases[m] = i32::try_from(floats.len() / 4).unwrap_or(i32::MAX);
+        let prepared = super::classify::svm_prepare(svm);
+        let n_sv = i32::try_from(svm.n_support()).unwrap_or(i32::MAX);
+        floats.extend_from_slice(&[
+            (-svm.gamma() * log2e) as f32,
+            svm.bias() as f32,
+            (svm.platt_slope() * log2e) as f32,
+            f32::from_bits(n_sv as u32),
+        ]);
+        floats.extend_from_slice(&prepared.center);
+        floats.extend_from_slice(&prepared.records);
+    }
+    (floats, bases)
+}
+
+/// Fills the skipping fields of `params` from `occ` for `materials`.
+fn set_occupancy_params(
+    params: &mut RenderParams,
+    occ: &Occupancy,
+    materials: &[Material],
+    volume: &RenderVolume,
+) {
+    let [bx, by, bz] = occ.bricks.map(|b| b as f32);
+    params.brick = [bx, by, bz, BRICK_VOXELS as f32];
+    let brick_mm = Vec3::from_array(volume.texture.spacing_mm) * BRICK_VOXELS as f32;
+    match occ.occupied_box_mm(materials, brick_mm) {
+        Some((lo, hi)) => {
+            params.occupied_lo_mm = [lo.x, lo.y, lo.z, 0.0];
+            params.occupied_hi_mm = [hi.x, hi.y, hi.z, 0.0];
+        }
+        None => {
+            params.occupied_lo_mm = [1.0, 0.0, 0.0, 0.0];
+            params.occupied_hi_mm = [0.0; 4];
+        }
+    }
+}
+
 fn check_materials(materials: &[Material]) -> Result<(), RenderError> {
     if materials.is_empty() || materials.len() > MAX_MATERIALS {
         return Err(RenderError::Invalid(format!(
@@ -1724,7 +2148,35 @@ fn render_params(
         ],
         weight_base,
         brick: [0.0; 4],
+        occupied_lo_mm: [0.0; 4],
+        occupied_hi_mm: [0.0; 4],
+        slice_mm: [
+            settings.slices.position_mm[0],
+            settings.slices.position_mm[1],
+            settings.slices.position_mm[2],
+            settings.slices.opacity,
+        ],
+        slice_on: [
+            f32::from(u8::from(settings.slices.enabled[0])),
+            f32::from(u8::from(settings.slices.enabled[1])),
+            f32::from(u8::from(settings.slices.enabled[2])),
+            0.0,
+        ],
+        slice_window: slice_window(volume, &settings.slices),
     }
+}
+
+/// The slicer-plane window in texel units (raw = texel × scale + offset).
+fn slice_window(volume: &RenderVolume, slices: &SlicerPlanes) -> [f32; 4] {
+    let (black, white) = match slices.window {
+        Some((lo, hi)) => {
+            let t = |raw: f32| (raw - volume.texture.decode_offset) / volume.texture.decode_scale;
+            (t(lo), t(hi))
+        }
+        None => (0.0, 1.0),
+    };
+    let span = (white - black).abs().max(f32::MIN_POSITIVE);
+    [black, 1.0 / span, 0.0, 0.0]
 }
 
 /// The same numbers the classify shaders get (one definition, in `gpu::classify`).
