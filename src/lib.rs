@@ -12,4 +12,5 @@ pub mod features;
 pub mod gpu;
 pub mod paint;
 pub mod progress;
+pub mod viewer;
 pub mod volume;

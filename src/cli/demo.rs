@@ -30,6 +30,9 @@ pub struct DemoArgs {
     /// Use the RGB ("colour cryosection") phantom.
     #[arg(long)]
     pub rgb: bool,
+    /// Run the headless demo even when a display is available.
+    #[arg(long)]
+    pub headless: bool,
 }
 
 /// One learner's result in the demo table.
@@ -42,6 +45,12 @@ pub struct DemoRow {
 }
 
 pub fn run(args: DemoArgs) -> Result<()> {
+    if !args.headless && !args.rgb {
+        if crate::viewer::display_available() {
+            return super::view_cmd::run_demo_window(args.size);
+        }
+        println!("no display (DISPLAY and WAYLAND_DISPLAY are unset): running the headless demo");
+    }
     let t = Instant::now();
     let params = PhantomParams {
         size: args.size,
@@ -154,7 +163,6 @@ pub fn run(args: DemoArgs) -> Result<()> {
             Err(e) => println!("renderings skipped (needs Vulkan; run tools/setup.sh): {e:#}"),
         }
     }
-    println!("(the interactive viewer is not part of this build yet; this is the headless demo)");
     Ok(())
 }
 

@@ -7,6 +7,7 @@ mod info;
 mod phantom_cmd;
 mod render_cmd;
 pub(crate) mod train_cmd;
+mod view_cmd;
 
 use std::path::{Path, PathBuf};
 
@@ -47,6 +48,8 @@ pub enum Command {
     Compare(render_cmd::CompareArgs),
     /// Measure training and classification time and accuracy of each learner.
     Bench(bench_cmd::BenchArgs),
+    /// Open the desktop viewer (window): paint, train live, 3-D view.
+    View(view_cmd::ViewArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -59,6 +62,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render_cmd::run_render(a),
         Command::Compare(a) => render_cmd::run_compare(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::View(a) => view_cmd::run(a),
     }
 }
 
@@ -117,6 +121,24 @@ pub fn parse_dims(s: &str) -> Result<[usize; 3], String> {
         }
     }
     Ok(dims)
+}
+
+/// `1280x800` → `[1280, 800]` (window sizes, at least 64 pixels a side).
+pub fn parse_window_size(s: &str) -> Result<[u32; 2], String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected a size like 1280x800, got '{s}'"))?;
+    let parse = |p: &str| -> Result<u32, String> {
+        let v: u32 = p
+            .trim()
+            .parse()
+            .map_err(|_| format!("'{p}' is not a size"))?;
+        if !(64..=16384).contains(&v) {
+            return Err(format!("window sides must be 64..=16384 pixels, got {v}"));
+        }
+        Ok(v)
+    };
+    Ok([parse(w)?, parse(h)?])
 }
 
 pub fn parse_spacing(s: &str) -> Result<[f32; 3], String> {

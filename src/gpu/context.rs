@@ -202,6 +202,19 @@ impl GpuContext {
     /// installed), picks an adapter and creates the device, one queue and the
     /// allocator.
     pub fn new(options: &GpuOptions) -> Result<Arc<Self>, GpuError> {
+        Self::new_with_presentation(options, &[])
+    }
+
+    /// As [`GpuContext::new`], for a context that also presents to a window:
+    /// `surface_extensions` are the instance extensions the window system
+    /// needs (`ash_window::enumerate_required_extensions`), and the device
+    /// gets `VK_KHR_swapchain`. Whether the chosen queue can present to a
+    /// given surface is checked by the caller once the surface exists
+    /// (`vkGetPhysicalDeviceSurfaceSupportKHR`), since no surface exists yet.
+    pub fn new_with_presentation(
+        options: &GpuOptions,
+        surface_extensions: &[*const std::ffi::c_char],
+    ) -> Result<Arc<Self>, GpuError> {
         // SAFETY: loading libvulkan runs its initialisers; that is the
         // documented way to use the loader and has no preconditions.
         let entry =
@@ -228,6 +241,8 @@ impl GpuContext {
         if validation_enabled && has_validation_features {
             enabled_extensions.push(ash::ext::validation_features::NAME.as_ptr());
         }
+        enabled_extensions.extend_from_slice(surface_extensions);
+        let presenting = !surface_extensions.is_empty();
         let layers = if validation_enabled {
             vec![VALIDATION_LAYER.as_ptr()]
         } else {
@@ -320,8 +335,14 @@ impl GpuContext {
         let queue_infos = [vk::DeviceQueueCreateInfo::default()
             .queue_family_index(chosen.queue_family_index)
             .queue_priorities(&priorities)];
+        let device_extensions = if presenting {
+            vec![ash::khr::swapchain::NAME.as_ptr()]
+        } else {
+            Vec::new()
+        };
         let device_info = vk::DeviceCreateInfo::default()
             .queue_create_infos(&queue_infos)
+            .enabled_extension_names(&device_extensions)
             .enabled_features(&features);
         // SAFETY: physical_device comes from this instance; infos outlive the call.
         let device = unsafe { instance.create_device(chosen.physical_device, &device_info, None) }
@@ -404,6 +425,19 @@ impl GpuContext {
 
     pub fn device(&self) -> &ash::Device {
         &self.device
+    }
+
+    /// The loader entry points (surface creation needs them).
+    pub fn entry(&self) -> &ash::Entry {
+        &self._entry
+    }
+
+    /// Runs `f` with the queue while holding the queue lock, for callers
+    /// that submit or present themselves (the viewer's frame loop). Vulkan
+    /// requires external synchronisation of every queue operation.
+    pub fn with_queue<R>(&self, f: impl FnOnce(vk::Queue) -> R) -> R {
+        let submission = lock_ignoring_poison(&self.submission);
+        f(submission.queue)
     }
 
     pub fn instance(&self) -> &ash::Instance {

@@ -1,0 +1,84 @@
+//! `volpaint view`: the desktop viewer (src/viewer).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+use crate::viewer::{self, ViewerOptions};
+
+#[derive(Debug, Args)]
+pub struct ViewArgs {
+    /// Volume to open (NIfTI, NRRD); without it the built-in phantom opens.
+    pub volume: Option<PathBuf>,
+    /// Label volume (NIfTI) painted earlier on this volume.
+    #[arg(long)]
+    pub labels: Option<PathBuf>,
+    /// Model file to apply (its normalisation is checked against the volume).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Phantom edge length in voxels (when no volume is given).
+    #[arg(long, default_value_t = 128)]
+    pub size: usize,
+    /// JSON list of actions to replay in the window, one per frame (tests, demos).
+    #[arg(long)]
+    pub script: Option<PathBuf>,
+    /// After the script, write the window's last frame as PNG and exit.
+    #[arg(long)]
+    pub screenshot: Option<PathBuf>,
+    /// Write a JSON report (frames, frame times, validation messages) at exit.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Enable the Vulkan validation layer (messages go to the report and the log).
+    #[arg(long)]
+    pub validation: bool,
+    /// Window size in logical pixels.
+    #[arg(long, value_parser = super::parse_window_size, default_value = "1280x800")]
+    pub window: [u32; 2],
+}
+
+pub fn run(args: ViewArgs) -> Result<()> {
+    let options = ViewerOptions {
+        volume: args.volume,
+        labels: args.labels,
+        model: args.model,
+        phantom_size: args.size,
+        script: args.script,
+        screenshot: args.screenshot,
+        report: args.report.clone(),
+        validation: args.validation,
+        window_size: args.window,
+    };
+    run_options(options, args.report)
+}
+
+/// `volpaint demo` with a display: the viewer on the phantom.
+pub fn run_demo_window(size: usize) -> Result<()> {
+    run_options(
+        ViewerOptions {
+            phantom_size: size,
+            window_size: [1280, 800],
+            ..ViewerOptions::default()
+        },
+        None,
+    )
+}
+
+fn run_options(options: ViewerOptions, report: Option<PathBuf>) -> Result<()> {
+    let outcome = viewer::run(options)?;
+    if let Some(path) = report {
+        let json = serde_json::to_string_pretty(&outcome)?;
+        std::fs::write(&path, json).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if outcome.validation_count > 0 {
+        bail!(
+            "{} Vulkan validation messages (first: {})",
+            outcome.validation_count,
+            outcome
+                .validation_messages
+                .first()
+                .map_or("", String::as_str)
+        );
+    }
+    Ok(())
+}

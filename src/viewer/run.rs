@@ -1,0 +1,302 @@
+//! The event loop: window, GPU context, presenter, egui, and the frame.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use raw_window_handle::{HasDisplayHandle, HasWindowHandle};
+use winit::application::ApplicationHandler;
+use winit::dpi::LogicalSize;
+use winit::event::WindowEvent;
+use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
+use winit::window::{Window, WindowId};
+
+use super::present::{Drawn, Presenter};
+use super::ui::{FrameInfo, ViewerUi};
+use super::{display_available, ViewerError, ViewerOptions};
+use crate::gpu::{GpuContext, GpuOptions};
+
+/// What a viewer run did (for `--report` and tests).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ViewerOutcome {
+    pub adapter: String,
+    pub frames: u64,
+    pub script_steps: usize,
+    pub screenshot: Option<std::path::PathBuf>,
+    pub validation_enabled: bool,
+    pub validation_count: usize,
+    pub validation_messages: Vec<String>,
+    /// Mean and worst UI frame time over the run, in milliseconds.
+    pub frame_ms_mean: f64,
+    pub frame_ms_max: f64,
+    /// Facts the UI reports about its state at exit (see ViewerUi::report).
+    pub ui: serde_json::Value,
+}
+
+/// Frames drawn after the script ends before the screenshot, so that the
+/// last action's results (textures, layout) have settled.
+const SETTLE_FRAMES: u32 = 3;
+
+struct Gpu {
+    // Field order matters: the presenter (surface, swapchain) goes before
+    // the context it was made from.
+    presenter: Presenter,
+    ctx: Arc<GpuContext>,
+}
+
+struct App {
+    options: ViewerOptions,
+    // Drop order: ui (its GPU worker), gpu, then the window the surface
+    // belongs to.
+    ui: Option<ViewerUi>,
+    egui_state: Option<egui_winit::State>,
+    gpu: Option<Gpu>,
+    window: Option<Arc<Window>>,
+    egui_ctx: egui::Context,
+    error: Option<ViewerError>,
+    outcome: ViewerOutcome,
+    settle: u32,
+    frame_times_ms: Vec<f64>,
+    last_frame: Option<Instant>,
+}
+
+/// Opens the window and runs until it is closed, the script finished (with
+/// `--screenshot`), or an error occurs.
+pub fn run(options: ViewerOptions) -> Result<ViewerOutcome, ViewerError> {
+    if !display_available() {
+        return Err(ViewerError::NoDisplay);
+    }
+    let event_loop = EventLoop::new().map_err(|e| ViewerError::Window(e.to_string()))?;
+    let mut app = App {
+        options,
+        ui: None,
+        egui_state: None,
+        gpu: None,
+        window: None,
+        egui_ctx: egui::Context::default(),
+        error: None,
+        outcome: ViewerOutcome::default(),
+        settle: 0,
+        frame_times_ms: Vec::new(),
+        last_frame: None,
+    };
+    event_loop
+        .run_app(&mut app)
+        .map_err(|e| ViewerError::Window(e.to_string()))?;
+    app.finish()
+}
+
+impl App {
+    fn start(&mut self, event_loop: &ActiveEventLoop) -> Result<(), ViewerError> {
+        let [w, h] = self.options.window_size;
+        let attributes = Window::default_attributes()
+            .with_title("volpaint")
+            .with_inner_size(LogicalSize::new(f64::from(w), f64::from(h)));
+        let window = Arc::new(
+            event_loop
+                .create_window(attributes)
+                .map_err(|e| ViewerError::Window(e.to_string()))?,
+        );
+        let display = window
+            .display_handle()
+            .map_err(|e| ViewerError::Window(e.to_string()))?
+            .as_raw();
+        let window_handle = window
+            .window_handle()
+            .map_err(|e| ViewerError::Window(e.to_string()))?
+            .as_raw();
+        let extensions = ash_window::enumerate_required_extensions(display)
+            .map_err(|e| ViewerError::Window(format!("no Vulkan surface support: {e}")))?;
+        let ctx = GpuContext::new_with_presentation(
+            &GpuOptions {
+                validation: self.options.validation,
+                adapter: None,
+            },
+            extensions,
+        )?;
+        let size = window.inner_size();
+        let presenter = Presenter::new(&ctx, display, window_handle, [size.width, size.height])?;
+        self.outcome.adapter = ctx.adapter().name.clone();
+        self.outcome.validation_enabled = ctx.validation_enabled();
+        let egui_state = egui_winit::State::new(
+            self.egui_ctx.clone(),
+            egui::ViewportId::ROOT,
+            &window,
+            Some(window.scale_factor() as f32),
+            None,
+            None,
+        );
+        let ui = ViewerUi::new(&self.options, &ctx)?;
+        self.ui = Some(ui);
+        self.egui_state = Some(egui_state);
+        self.gpu = Some(Gpu { presenter, ctx });
+        window.request_redraw();
+        self.window = Some(window);
+        Ok(())
+    }
+
+    fn frame(&mut self, event_loop: &ActiveEventLoop) -> Result<(), ViewerError> {
+        let (Some(window), Some(state), Some(gpu), Some(ui)) = (
+            self.window.as_ref(),
+            self.egui_state.as_mut(),
+            self.gpu.as_mut(),
+            self.ui.as_mut(),
+        ) else {
+            return Ok(());
+        };
+        let now = Instant::now();
+        if let Some(last) = self.last_frame.replace(now) {
+            self.frame_times_ms
+                .push(now.duration_since(last).as_secs_f64() * 1e3);
+        }
+        let script_done = ui.step_script()?;
+        let want_screenshot =
+            script_done && self.options.screenshot.is_some() && self.settle >= SETTLE_FRAMES;
+        let raw_input = state.take_egui_input(window);
+        let info = FrameInfo {
+            adapter: &gpu.ctx.adapter().name,
+            frame_ms: self.frame_times_ms.last().copied(),
+        };
+        let output = self.egui_ctx.run_ui(raw_input, |root| ui.show(root, &info));
+        state.handle_platform_output(window, output.platform_output);
+        let primitives = self
+            .egui_ctx
+            .tessellate(output.shapes, output.pixels_per_point);
+        let size = window.inner_size();
+        let (drawn, shot) = gpu.presenter.draw(
+            [size.width, size.height],
+            &output.textures_delta,
+            &primitives,
+            output.pixels_per_point,
+            want_screenshot,
+        )?;
+        if drawn == Drawn::Presented {
+            self.outcome.frames += 1;
+        }
+        if let (Some(shot), Some(path)) = (shot, self.options.screenshot.as_ref()) {
+            shot.save_png(path).map_err(|e| ViewerError::File {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+            self.outcome.screenshot = Some(path.clone());
+            event_loop.exit();
+        } else if script_done && self.options.screenshot.is_some() {
+            // Only frames that were shown count towards settling.
+            if drawn == Drawn::Presented {
+                self.settle += 1;
+            }
+        }
+        if ui.quit_confirmed() {
+            event_loop.exit();
+        }
+        let busy = ui.busy() || !script_done;
+        let repaint = output
+            .viewport_output
+            .get(&egui::ViewportId::ROOT)
+            .map_or(Duration::ZERO, |v| v.repaint_delay);
+        if busy || repaint.is_zero() {
+            window.request_redraw();
+            event_loop.set_control_flow(ControlFlow::Poll);
+        } else {
+            // Idle: wake for egui's next animation or at 10 Hz for the
+            // trainer and the 3-D worker, whichever is sooner.
+            let wait = repaint.min(Duration::from_millis(100));
+            event_loop.set_control_flow(ControlFlow::WaitUntil(Instant::now() + wait));
+        }
+        Ok(())
+    }
+
+    fn fail(&mut self, event_loop: &ActiveEventLoop, error: ViewerError) {
+        if self.error.is_none() {
+            self.error = Some(error);
+        }
+        event_loop.exit();
+    }
+
+    fn finish(mut self) -> Result<ViewerOutcome, ViewerError> {
+        if let Some(ui) = self.ui.as_mut() {
+            self.outcome.script_steps = ui.script_steps_done();
+            self.outcome.ui = ui.report();
+        }
+        // Tear down in order: UI (and its 3-D worker), presenter, context.
+        self.ui = None;
+        self.egui_state = None;
+        let ctx = self.gpu.take().map(|gpu| {
+            let Gpu { presenter, ctx } = gpu;
+            drop(presenter);
+            ctx
+        });
+        if let Some(ctx) = &ctx {
+            let log = ctx.validation_log();
+            self.outcome.validation_count = log.count();
+            self.outcome.validation_messages = log.messages();
+        }
+        drop(ctx);
+        self.window = None;
+        if !self.frame_times_ms.is_empty() {
+            let n = self.frame_times_ms.len() as f64;
+            self.outcome.frame_ms_mean = self.frame_times_ms.iter().sum::<f64>() / n;
+            self.outcome.frame_ms_max = self.frame_times_ms.iter().copied().fold(0.0, f64::max);
+        }
+        match self.error.take() {
+            Some(e) => Err(e),
+            None => Ok(self.outcome),
+        }
+    }
+}
+
+impl ApplicationHandler for App {
+    fn resumed(&mut self, event_loop: &ActiveEventLoop) {
+        if self.window.is_some() {
+            return;
+        }
+        if let Err(e) = self.start(event_loop) {
+            self.fail(event_loop, e);
+        }
+    }
+
+    fn window_event(&mut self, event_loop: &ActiveEventLoop, _id: WindowId, event: WindowEvent) {
+        if let (Some(state), Some(window)) = (self.egui_state.as_mut(), self.window.as_ref()) {
+            let response = state.on_window_event(window, &event);
+            if response.repaint {
+                window.request_redraw();
+            }
+        }
+        match event {
+            WindowEvent::CloseRequested => {
+                let can_close = self.ui.as_mut().is_none_or(|ui| ui.request_quit());
+                if can_close {
+                    event_loop.exit();
+                } else if let Some(window) = &self.window {
+                    window.request_redraw();
+                }
+            }
+            WindowEvent::Resized(_) | WindowEvent::ScaleFactorChanged { .. } => {
+                if let Some(gpu) = self.gpu.as_mut() {
+                    gpu.presenter.request_rebuild();
+                }
+                if let Some(window) = &self.window {
+                    window.request_redraw();
+                }
+            }
+            WindowEvent::DroppedFile(path) => {
+                if let Some(ui) = self.ui.as_mut() {
+                    ui.file_dropped(path);
+                }
+            }
+            WindowEvent::RedrawRequested => {
+                if let Err(e) = self.frame(event_loop) {
+                    self.fail(event_loop, e);
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn about_to_wait(&mut self, _event_loop: &ActiveEventLoop) {
+        if let (Some(ui), Some(window)) = (self.ui.as_ref(), self.window.as_ref()) {
+            if ui.needs_redraw() {
+                window.request_redraw();
+            }
+        }
+    }
+}
