@@ -11,6 +11,7 @@
 pub mod present;
 mod run;
 mod ui;
+pub mod view3d;
 
 use std::path::PathBuf;
 

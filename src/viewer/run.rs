@@ -35,6 +35,8 @@ pub struct ViewerOutcome {
 /// Frames drawn after the script ends before the screenshot, so that the
 /// last action's results (textures, layout) have settled.
 const SETTLE_FRAMES: u32 = 3;
+/// Longest wait for the 3-D view before the screenshot is taken anyway.
+const SETTLE_TIMEOUT: Duration = Duration::from_secs(120);
 
 struct Gpu {
     // Field order matters: the presenter (surface, swapchain) goes before
@@ -55,6 +57,7 @@ struct App {
     error: Option<ViewerError>,
     outcome: ViewerOutcome,
     settle: u32,
+    script_done_at: Option<Instant>,
     frame_times_ms: Vec<f64>,
     last_frame: Option<Instant>,
 }
@@ -76,6 +79,7 @@ pub fn run(options: ViewerOptions) -> Result<ViewerOutcome, ViewerError> {
         error: None,
         outcome: ViewerOutcome::default(),
         settle: 0,
+        script_done_at: None,
         frame_times_ms: Vec::new(),
         last_frame: None,
     };
@@ -149,6 +153,17 @@ impl App {
                 .push(now.duration_since(last).as_secs_f64() * 1e3);
         }
         let script_done = ui.step_script()?;
+        // The screenshot waits for the 3-D view to catch up (bounded).
+        let settled = ui.settled()
+            || self
+                .script_done_at
+                .is_some_and(|t| t.elapsed() > SETTLE_TIMEOUT);
+        if script_done && self.script_done_at.is_none() {
+            self.script_done_at = Some(now);
+        }
+        if !settled {
+            self.settle = 0;
+        }
         let want_screenshot =
             script_done && self.options.screenshot.is_some() && self.settle >= SETTLE_FRAMES;
         let raw_input = state.take_egui_input(window);
@@ -213,9 +228,11 @@ impl App {
     }
 
     fn finish(mut self) -> Result<ViewerOutcome, ViewerError> {
+        let mut logs = Vec::new();
         if let Some(ui) = self.ui.as_mut() {
             self.outcome.script_steps = ui.script_steps_done();
             self.outcome.ui = ui.report();
+            logs.extend(ui.validation_log());
         }
         // Tear down in order: UI (and its 3-D worker), presenter, context.
         self.ui = None;
@@ -225,12 +242,13 @@ impl App {
             drop(presenter);
             ctx
         });
-        if let Some(ctx) = &ctx {
-            let log = ctx.validation_log();
-            self.outcome.validation_count = log.count();
-            self.outcome.validation_messages = log.messages();
-        }
+        logs.extend(ctx.as_ref().map(|c| Arc::clone(c.validation_log())));
         drop(ctx);
+        // Both contexts are gone now: their destruction is validated too.
+        for log in logs {
+            self.outcome.validation_count += log.count();
+            self.outcome.validation_messages.extend(log.messages());
+        }
         self.window = None;
         if !self.frame_times_ms.is_empty() {
             let n = self.frame_times_ms.len() as f64;

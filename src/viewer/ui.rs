@@ -1,12 +1,28 @@
-//! The viewer's egui layout (placeholder until the app core lands).
+//! The viewer's egui layout on top of the app core: three slicers and the
+//! 3-D view in a 2×2 grid, tool/material/classifier/view panels on the
+//! left, file row on top, status bar at the bottom. Every user operation
+//! goes through [`AppState::apply`] as an [`Action`], the same path scripts
+//! take.
 
+use std::collections::hash_map::DefaultHasher;
+use std::hash::{Hash, Hasher};
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
+use egui::{Color32, Pos2, Rect, Sense, Stroke as UiStroke, Vec2};
+
+use super::view3d::{MaterialView, Request, View3d};
 use super::{ViewerError, ViewerOptions};
-use crate::gpu::GpuContext;
-use crate::volume::phantom::{self, PhantomParams};
-use crate::volume::Volume;
+use crate::app::{
+    colour_bar, Action, AppOptions, AppState, AxisClip, InputsArg, Learner, MaterialId, Outcome,
+    Recovery, RecoveryEntry, RenderMode, Script, Tool, ViewMode, CERTAINTY_HIGH_RGB,
+    CERTAINTY_LOW_RGB,
+};
+use crate::features::PositionMode;
+use crate::gpu::{CuttingPlane, GpuContext, Material as GpuMaterial, RenderSettings};
+use crate::paint::Axis;
+use crate::volume::phantom::PhantomParams;
 
 /// Per-frame facts from the event loop that the panels show.
 pub struct FrameInfo<'a> {
@@ -14,75 +30,1526 @@ pub struct FrameInfo<'a> {
     pub frame_ms: Option<f64>,
 }
 
+/// Largest side of the 3-D render on a CPU adapter (lavapipe): ray casting
+/// costs per pixel, and the UI must stay responsive.
+const CPU_RENDER_SIDE: u32 = 320;
+const GPU_RENDER_SIDE: u32 = 1024;
+/// Colour of each axis' crosshair line and slicer title (x, y, z).
+const AXIS_COLOURS: [Color32; 3] = [
+    Color32::from_rgb(230, 80, 80),
+    Color32::from_rgb(80, 200, 90),
+    Color32::from_rgb(90, 140, 255),
+];
+const CUE_COLOUR: Color32 = Color32::from_rgb(255, 140, 0);
+
+struct SliceTexture {
+    texture: Option<egui::TextureHandle>,
+    signature: u64,
+}
+
+/// A stroke being dragged on a slicer (applied on release, so that one
+/// drag is one undo step).
+struct ActiveStroke {
+    axis: Axis,
+    slice: usize,
+    points: Vec<[f32; 2]>,
+}
+
+/// Latency of one stroke: release → slice shows it → 3-D view shows it.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct StrokeLatency {
+    pub to_slice_ms: Option<f64>,
+    pub to_trained_slice_ms: Option<f64>,
+    pub to_3d_ms: Option<f64>,
+}
+
+struct PendingLatency {
+    released: Instant,
+    paint_generation: u64,
+    latency: StrokeLatency,
+}
+
 pub struct ViewerUi {
-    volume: Volume,
-    slice: Option<egui::TextureHandle>,
-    steps: usize,
+    app: AppState,
+    script: Vec<Action>,
+    script_pos: usize,
+    /// A `train`/`wait` step of the script still running (frames keep drawing).
+    script_wait_until: Option<Instant>,
+    slices: [SliceTexture; 3],
+    bar: Option<egui::TextureHandle>,
+    view3d: View3d,
+    /// The volume the 3-D worker has; a new one (open, restore) restarts it.
+    volume3d: Arc<crate::volume::Volume>,
+    validation: bool,
+    textures3d: Vec<(RenderMode, egui::TextureHandle)>,
+    view3d_note: Option<String>,
+    render_ms: Option<f64>,
+    classify3d_ms: Option<f64>,
+    gpu_bytes: usize,
+    stroke: Option<ActiveStroke>,
+    path_field: String,
+    rename: Option<(MaterialId, String)>,
+    message: Option<(String, bool)>,
+    quit_prompt: bool,
+    quit_confirmed: bool,
+    recovery: Vec<RecoveryEntry>,
+    cpu_adapter: bool,
+    pixels_per_point: f32,
+    // Facts for the report.
+    colour_bar_px: Option<[f32; 4]>,
+    classified_hashes: Vec<u64>,
+    latencies: Vec<StrokeLatency>,
+    pending_latency: Option<PendingLatency>,
+    frames_3d: u64,
+    errors: Vec<String>,
+}
+
+fn hash_of(value: impl Hash) -> u64 {
+    let mut h = DefaultHasher::new();
+    value.hash(&mut h);
+    h.finish()
+}
+
+fn axis_name(axis: Axis) -> &'static str {
+    match axis {
+        Axis::X => "X",
+        Axis::Y => "Y",
+        Axis::Z => "Z",
+    }
+}
+
+/// Net mouse-wheel movement this frame (positive: away from the user),
+/// from the raw events so one notch is one slice whatever the smoothing.
+fn wheel_notches(input: &egui::InputState) -> f32 {
+    input
+        .events
+        .iter()
+        .map(|e| match e {
+            egui::Event::MouseWheel { delta, .. } => delta.y,
+            _ => 0.0,
+        })
+        .sum()
 }
 
 impl ViewerUi {
-    pub fn new(options: &ViewerOptions, _ctx: &Arc<GpuContext>) -> Result<ViewerUi, ViewerError> {
-        let ph = phantom::generate(&PhantomParams {
-            size: options.phantom_size.max(16),
-            ..PhantomParams::default()
-        })
+    pub fn new(options: &ViewerOptions, ctx: &Arc<GpuContext>) -> Result<ViewerUi, ViewerError> {
+        let scripted = options.script.is_some();
+        let app_options = AppOptions {
+            // Scripts train synchronously (`train` steps): reproducible.
+            background_training: !scripted,
+            autosave: !scripted,
+            ..AppOptions::default()
+        };
+        let app = match &options.volume {
+            Some(path) => AppState::open(path, app_options),
+            None => AppState::phantom(
+                &PhantomParams {
+                    size: options.phantom_size,
+                    ..PhantomParams::default()
+                },
+                app_options,
+            ),
+        }
         .map_err(|e| ViewerError::App(e.to_string()))?;
-        Ok(ViewerUi {
-            volume: ph.volume,
-            slice: None,
-            steps: 0,
-        })
+        let mut ui = ViewerUi {
+            view3d: View3d::start(Arc::clone(app.volume()), options.validation),
+            volume3d: Arc::clone(app.volume()),
+            validation: options.validation,
+            app,
+            script: Vec::new(),
+            script_pos: 0,
+            script_wait_until: None,
+            slices: std::array::from_fn(|_| SliceTexture {
+                texture: None,
+                signature: 0,
+            }),
+            bar: None,
+            textures3d: Vec::new(),
+            view3d_note: None,
+            render_ms: None,
+            classify3d_ms: None,
+            gpu_bytes: 0,
+            stroke: None,
+            path_field: String::new(),
+            rename: None,
+            message: None,
+            quit_prompt: false,
+            quit_confirmed: false,
+            recovery: Vec::new(),
+            cpu_adapter: ctx.adapter().device_type == ash::vk::PhysicalDeviceType::CPU,
+            pixels_per_point: 1.0,
+            colour_bar_px: None,
+            classified_hashes: Vec::new(),
+            latencies: Vec::new(),
+            pending_latency: None,
+            frames_3d: 0,
+            errors: Vec::new(),
+        };
+        if let Some(path) = &options.labels {
+            ui.apply_or_fail(Action::LoadLabels { path: path.clone() })?;
+        }
+        if let Some(path) = &options.model {
+            ui.apply_or_fail(Action::LoadModel { path: path.clone() })?;
+        }
+        if let Some(path) = &options.script {
+            let script = Script::load(path).map_err(|e| ViewerError::App(e.to_string()))?;
+            ui.script = script.steps;
+        } else {
+            ui.recovery = Recovery::find(ui.app.options().recovery_dir.as_deref());
+        }
+        Ok(ui)
     }
 
-    pub fn step_script(&mut self) -> Result<bool, ViewerError> {
-        Ok(true)
+    fn apply_or_fail(&mut self, action: Action) -> Result<(), ViewerError> {
+        let name = action.name();
+        match self.app.apply(action) {
+            Ok(Outcome::Loaded { warnings, .. }) if !warnings.is_empty() => {
+                self.message = Some((warnings.join("; "), false));
+                Ok(())
+            }
+            Ok(_) => Ok(()),
+            Err(e) => Err(ViewerError::App(format!("{name}: {e}"))),
+        }
     }
 
-    pub fn show(&mut self, root: &mut egui::Ui, info: &FrameInfo<'_>) {
-        let ctx = root.ctx().clone();
-        let [nx, ny, nz] = self.volume.dims();
-        let tex = self.slice.get_or_insert_with(|| {
-            let z = nz / 2;
-            let mut rgba = Vec::with_capacity(nx * ny * 4);
-            for y in 0..ny {
-                for x in 0..nx {
-                    let v = self.volume.data().get_f32(x + nx * (y + ny * z));
-                    let g = (v.clamp(0.0, 255.0)) as u8;
-                    rgba.extend_from_slice(&[g, g, g, 255]);
+    /// Applies a user action; errors go to the message line.
+    fn act(&mut self, action: Action) {
+        let name = action.name();
+        let painted = matches!(action, Action::Paint { .. });
+        match self.app.apply(action) {
+            Ok(outcome) => {
+                match &outcome {
+                    Outcome::Saved { path } => {
+                        self.message = Some((format!("saved {}", path.display()), false))
+                    }
+                    Outcome::Loaded { path, warnings } => {
+                        let mut text = format!("loaded {}", path.display());
+                        for w in warnings {
+                            text.push_str(&format!("; warning: {w}"));
+                        }
+                        self.message = Some((text, !warnings.is_empty()));
+                        self.view3d.invalidate();
+                    }
+                    Outcome::Applied {
+                        output, seconds, ..
+                    } => {
+                        self.message = Some((
+                            format!("wrote {} in {seconds:.1} s", output.display()),
+                            false,
+                        ))
+                    }
+                    _ => {}
+                }
+                if painted {
+                    self.pending_latency = Some(PendingLatency {
+                        released: Instant::now(),
+                        paint_generation: self.app.paint_generation(),
+                        latency: StrokeLatency {
+                            to_slice_ms: None,
+                            to_trained_slice_ms: None,
+                            to_3d_ms: None,
+                        },
+                    });
                 }
             }
-            let image = egui::ColorImage::from_rgba_unmultiplied([nx, ny], &rgba);
-            ctx.load_texture("slice z", image, egui::TextureOptions::NEAREST)
-        });
-        egui::Panel::bottom("status").show(root, |ui| {
-            ui.label(format!(
-                "{} | {:.1} ms",
-                info.adapter,
-                info.frame_ms.unwrap_or(0.0)
-            ));
-        });
-        egui::CentralPanel::default().show(root, |ui| {
-            ui.image((tex.id(), egui::vec2(nx as f32 * 2.0, ny as f32 * 2.0)));
-        });
+            Err(e) => {
+                let text = format!("{name}: {e}");
+                self.errors.push(text.clone());
+                self.message = Some((text, true));
+            }
+        }
+    }
+
+    /// Runs due script steps; true once the script is done (or absent).
+    pub fn step_script(&mut self) -> Result<bool, ViewerError> {
+        if let Some(until) = self.script_wait_until {
+            if Instant::now() < until {
+                return Ok(false);
+            }
+            self.script_wait_until = None;
+        }
+        if self.script_pos >= self.script.len() {
+            return Ok(true);
+        }
+        // One step per frame, so every step is drawn.
+        let action = self.script[self.script_pos].clone();
+        self.script_pos += 1;
+        let name = action.name();
+        if let Action::Screenshot { .. } = action {
+            // The viewer takes the final screenshot (--screenshot).
+            return Ok(false);
+        }
+        self.app.apply(action).map_err(|e| {
+            ViewerError::App(format!("script step {} ({name}): {e}", self.script_pos))
+        })?;
+        Ok(false)
+    }
+
+    pub fn script_steps_done(&self) -> usize {
+        self.script_pos
+    }
+
+    /// Whether frames should keep coming (training, rendering, dragging).
+    pub fn busy(&self) -> bool {
+        let training = self.app.trainer().is_background() && !self.app.status().training.converged;
+        training || self.view3d.busy() || self.stroke.is_some() || self.pending_latency.is_some()
+    }
+
+    /// Everything the last script step changed is on screen: the 3-D
+    /// worker rendered the newest view (and its frame was picked up).
+    pub fn settled(&self) -> bool {
+        self.stroke.is_none() && self.view3d.idle() && !self.view3d_has_result()
+    }
+
+    fn view3d_has_result(&self) -> bool {
+        self.view3d.has_result()
+    }
+
+    /// The 3-D worker's validation log (counted with the window's).
+    pub fn validation_log(&self) -> Option<Arc<crate::gpu::ValidationLog>> {
+        self.view3d.validation_log()
+    }
+
+    pub fn needs_redraw(&self) -> bool {
+        self.busy()
+    }
+
+    /// Close button: true to close now; false shows the unsaved-changes prompt.
+    pub fn request_quit(&mut self) -> bool {
+        if self.app.has_unsaved_changes() && !self.quit_confirmed {
+            self.quit_prompt = true;
+            false
+        } else {
+            self.app.discard_recovery();
+            true
+        }
     }
 
     pub fn quit_confirmed(&self) -> bool {
-        false
+        self.quit_confirmed
     }
-    pub fn busy(&self) -> bool {
-        false
+
+    /// A file dropped onto the window: opened by its kind.
+    pub fn file_dropped(&mut self, path: PathBuf) {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().to_lowercase())
+            .unwrap_or_default();
+        let action = if name.ends_with(".json") && name.contains("session") {
+            Action::LoadSession { path }
+        } else if name.ends_with(".json") || name.ends_with(".vpm") {
+            Action::LoadModel { path }
+        } else if name.contains("label") {
+            Action::LoadLabels { path }
+        } else {
+            Action::OpenVolume { path }
+        };
+        self.act(action);
+        self.reset_textures();
     }
-    pub fn needs_redraw(&self) -> bool {
-        false
+
+    fn reset_textures(&mut self) {
+        for s in &mut self.slices {
+            s.signature = 0;
+        }
+        self.view3d.invalidate();
     }
-    pub fn request_quit(&mut self) -> bool {
-        true
-    }
-    pub fn file_dropped(&mut self, _path: PathBuf) {}
-    pub fn script_steps_done(&self) -> usize {
-        self.steps
-    }
+
     pub fn report(&self) -> serde_json::Value {
-        serde_json::json!({})
+        let status = self.app.status();
+        serde_json::json!({
+            "painted_voxels": self.app.labels().painted_count(),
+            "painted_in": status.painted_in,
+            "painted_out": status.painted_out,
+            "trained": self.app.selected().is_some_and(|m| m.model.is_some()),
+            "training_samples": status.training.samples,
+            "training_error": status.training.error,
+            "classified_slice_hash_first": self.classified_hashes.first(),
+            "classified_slice_hash_last": self.classified_hashes.last(),
+            "colour_bar_px": self.colour_bar_px,
+            "colour_low_rgb": CERTAINTY_LOW_RGB,
+            "colour_high_rgb": CERTAINTY_HIGH_RGB,
+            "frames_3d": self.frames_3d,
+            "render_ms": self.render_ms,
+            "classify3d_ms": self.classify3d_ms,
+            "last_classify_ms": status.last_classify_ms,
+            "stroke_latencies": self.latencies,
+            "errors": self.errors,
+        })
+    }
+
+    pub fn show(&mut self, root: &mut egui::Ui, info: &FrameInfo<'_>) {
+        let ctx = &root.ctx().clone();
+        self.pixels_per_point = ctx.pixels_per_point();
+        self.app.poll_training();
+        self.record_classified_hash();
+        if let Err(e) = self.app.maybe_autosave(Instant::now()) {
+            self.message = Some((format!("autosave: {e}"), true));
+        }
+        if !Arc::ptr_eq(self.app.volume(), &self.volume3d) {
+            self.volume3d = Arc::clone(self.app.volume());
+            self.view3d = View3d::start(Arc::clone(&self.volume3d), self.validation);
+            self.textures3d.clear();
+            self.reset_textures();
+        }
+        self.keyboard(ctx);
+        self.receive_3d(ctx);
+
+        egui::Panel::top("files").show(root, |ui| self.file_row(ui));
+        egui::Panel::bottom("status").show(root, |ui| self.status_bar(ui, info));
+        egui::Panel::left("panels")
+            .resizable(true)
+            .default_size(250.0)
+            .show(root, |ui| {
+                egui::ScrollArea::vertical().show(ui, |ui| self.side_panels(ui));
+            });
+        egui::CentralPanel::default().show(root, |ui| self.central(ctx, ui));
+        self.dialogs(ctx);
+        self.track_latency();
+    }
+
+    /// Remembers each new classified Z slice (the report shows whether
+    /// scripted strokes changed it).
+    fn record_classified_hash(&mut self) {
+        if let Some(c) = self.app.classified_slice(Axis::Z) {
+            let bits: Vec<u32> = c.certainty.iter().map(|v| v.to_bits()).collect();
+            let h = hash_of((c.slice, bits));
+            if self.classified_hashes.last() != Some(&h) {
+                self.classified_hashes.push(h);
+            }
+        }
+    }
+
+    fn track_latency(&mut self) {
+        let Some(p) = self.pending_latency.as_mut() else {
+            return;
+        };
+        let elapsed = p.released.elapsed().as_secs_f64() * 1e3;
+        let trained_gen = self.app.status().training.paint_generation;
+        if p.latency.to_trained_slice_ms.is_none()
+            && trained_gen >= p.paint_generation
+            && self.app.classified_slice(Axis::Z).is_some()
+        {
+            p.latency.to_trained_slice_ms = Some(elapsed);
+        }
+        let done = p.latency.to_trained_slice_ms.is_some() && p.latency.to_3d_ms.is_some();
+        if done || elapsed > 10_000.0 {
+            self.latencies.push(p.latency);
+            self.pending_latency = None;
+        }
+    }
+
+    fn keyboard(&mut self, ctx: &egui::Context) {
+        if ctx.egui_wants_keyboard_input() {
+            return;
+        }
+        let (undo, redo, smaller, bigger) = ctx.input(|i| {
+            let cmd = i.modifiers.command;
+            (
+                cmd && !i.modifiers.shift && i.key_pressed(egui::Key::Z),
+                cmd && ((i.modifiers.shift && i.key_pressed(egui::Key::Z))
+                    || i.key_pressed(egui::Key::Y)),
+                i.key_pressed(egui::Key::OpenBracket),
+                i.key_pressed(egui::Key::CloseBracket),
+            )
+        });
+        if undo {
+            self.act(Action::Undo);
+        }
+        if redo {
+            self.act(Action::Redo);
+        }
+        if smaller {
+            self.act(Action::ScaleBrush { factor: 0.8 });
+        }
+        if bigger {
+            self.act(Action::ScaleBrush { factor: 1.25 });
+        }
+        let tool = ctx.input(|i| {
+            if i.key_pressed(egui::Key::I) {
+                Some(Tool::In)
+            } else if i.key_pressed(egui::Key::O) {
+                Some(Tool::Out)
+            } else if i.key_pressed(egui::Key::E) {
+                Some(Tool::Erase)
+            } else {
+                None
+            }
+        });
+        if let Some(tool) = tool {
+            self.act(Action::SetTool { tool });
+        }
+    }
+
+    fn file_row(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal(|ui| {
+            ui.label("File:");
+            ui.add(
+                egui::TextEdit::singleline(&mut self.path_field)
+                    .hint_text("path (or drop a file onto the window)")
+                    .desired_width(320.0),
+            );
+            let path = PathBuf::from(self.path_field.trim());
+            let has_path = !self.path_field.trim().is_empty();
+            ui.add_enabled_ui(has_path, |ui| {
+                ui.menu_button("Open", |ui| {
+                    if ui.button("volume").clicked() {
+                        self.act(Action::OpenVolume { path: path.clone() });
+                        self.reset_textures();
+                        ui.close();
+                    }
+                    if ui.button("labels").clicked() {
+                        self.act(Action::LoadLabels { path: path.clone() });
+                        ui.close();
+                    }
+                    if ui.button("model").clicked() {
+                        self.act(Action::LoadModel { path: path.clone() });
+                        ui.close();
+                    }
+                    if ui.button("session").clicked() {
+                        self.act(Action::LoadSession { path: path.clone() });
+                        self.reset_textures();
+                        ui.close();
+                    }
+                });
+                ui.menu_button("Save", |ui| {
+                    if ui.button("labels (NIfTI)").clicked() {
+                        self.act(Action::SaveLabels { path: path.clone() });
+                        ui.close();
+                    }
+                    if ui.button("model").clicked() {
+                        self.act(Action::SaveModel {
+                            path: path.clone(),
+                            material: None,
+                        });
+                        ui.close();
+                    }
+                    if ui.button("session").clicked() {
+                        self.act(Action::SaveSession { path: path.clone() });
+                        ui.close();
+                    }
+                });
+            });
+            ui.separator();
+            ui.label(self.app.source().display_name());
+            if let Some((text, is_error)) = &self.message {
+                ui.separator();
+                let colour = if *is_error {
+                    Color32::from_rgb(255, 120, 100)
+                } else {
+                    ui.visuals().text_color()
+                };
+                ui.colored_label(colour, text);
+            }
+        });
+    }
+
+    fn status_bar(&mut self, ui: &mut egui::Ui, info: &FrameInfo<'_>) {
+        let status = self.app.status();
+        let t = &status.training;
+        ui.horizontal_wrapped(|ui| {
+            ui.label(info.adapter);
+            ui.separator();
+            ui.label(format!(
+                "samples {} ({} in / {} out)",
+                t.samples, t.samples_in, t.samples_out
+            ));
+            ui.separator();
+            ui.label(match t.error {
+                Some(e) => format!("error {e:.4}"),
+                None => "error –".into(),
+            });
+            ui.separator();
+            ui.label(format!("{:.0} it/s", t.iterations_per_s));
+            if t.converged {
+                ui.label("(converged)");
+            }
+            if let Some(note) = &t.note {
+                ui.label(note);
+            }
+            ui.separator();
+            ui.label(match status.last_classify_ms {
+                Some(ms) => format!("slices {ms:.1} ms"),
+                None => "slices –".into(),
+            });
+            ui.label(match self.classify3d_ms {
+                Some(ms) => format!("volume {ms:.0} ms"),
+                None => "volume –".into(),
+            });
+            ui.separator();
+            let ui_fps = info.frame_ms.map_or(0.0, |ms| 1e3 / ms.max(1e-3));
+            ui.label(format!("UI {ui_fps:.0} fps"));
+            ui.label(match self.render_ms {
+                Some(ms) => format!("3-D {:.1} fps", 1e3 / ms.max(1e-3)),
+                None => "3-D –".into(),
+            });
+            ui.separator();
+            ui.label(format!(
+                "GPU {:.1} MiB",
+                self.gpu_bytes as f64 / (1024.0 * 1024.0)
+            ));
+            if self.view3d.busy() {
+                ui.add(egui::Spinner::new());
+            }
+            if status.unsaved {
+                ui.separator();
+                ui.label("unsaved");
+            }
+        });
+    }
+
+    fn side_panels(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Brush");
+        let brush = self.app.view().brush;
+        ui.horizontal(|ui| {
+            for (tool, label) in [
+                (Tool::In, "in (I)"),
+                (Tool::Out, "out (O)"),
+                (Tool::Erase, "erase (E)"),
+            ] {
+                if ui.selectable_label(brush.tool == tool, label).clicked() {
+                    self.act(Action::SetTool { tool });
+                }
+            }
+        });
+        let mut radius = brush.radius_mm;
+        if ui
+            .add(egui::Slider::new(&mut radius, 0.5..=30.0).text("radius mm ([ ])"))
+            .changed()
+        {
+            self.act(Action::SetBrushRadius { radius_mm: radius });
+        }
+        ui.horizontal(|ui| {
+            let s = self.app.status();
+            if ui
+                .add_enabled(s.undo_len > 0, egui::Button::new("Undo"))
+                .clicked()
+            {
+                self.act(Action::Undo);
+            }
+            if ui
+                .add_enabled(s.redo_len > 0, egui::Button::new("Redo"))
+                .clicked()
+            {
+                self.act(Action::Redo);
+            }
+        });
+        ui.separator();
+        self.materials_panel(ui);
+        ui.separator();
+        self.classifier_panel(ui);
+        ui.separator();
+        self.view_panel(ui);
+        ui.separator();
+        self.render_panel(ui);
+    }
+
+    fn materials_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Materials");
+        let selected = self.app.view().selected;
+        let materials: Vec<_> = self
+            .app
+            .materials()
+            .iter()
+            .map(|m| (m.id, m.name.clone(), m.colour, m.visible, m.model.is_some()))
+            .collect();
+        for (id, name, colour, visible, trained) in materials {
+            ui.horizontal(|ui| {
+                let mut c = colour;
+                if ui.color_edit_button_rgb(&mut c).changed() {
+                    self.act(Action::RecolourMaterial {
+                        material: id,
+                        colour: c,
+                    });
+                }
+                let mut v = visible;
+                if ui.checkbox(&mut v, "").on_hover_text("visible").changed() {
+                    self.act(Action::SetMaterialVisible {
+                        material: id,
+                        visible: v,
+                    });
+                }
+                match &mut self.rename {
+                    Some((rid, text)) if *rid == id => {
+                        let r = ui.text_edit_singleline(text);
+                        if r.lost_focus() {
+                            let name = text.clone();
+                            self.rename = None;
+                            self.act(Action::RenameMaterial { material: id, name });
+                        }
+                    }
+                    _ => {
+                        let label = if trained {
+                            format!("{name} (trained)")
+                        } else {
+                            name.clone()
+                        };
+                        let r = ui.selectable_label(selected == Some(id), label);
+                        if r.clicked() {
+                            self.act(Action::SelectMaterial { material: id });
+                        }
+                        if r.double_clicked() {
+                            self.rename = Some((id, name.clone()));
+                        }
+                    }
+                }
+                if ui.small_button("🗑").on_hover_text("delete").clicked() {
+                    self.act(Action::DeleteMaterial { material: id });
+                }
+            });
+        }
+        if ui.button("Add material").clicked() {
+            self.act(Action::AddMaterial { name: None });
+        }
+        ui.small("double-click a name to rename; only the selected material trains");
+    }
+
+    fn classifier_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Classifier");
+        let Some(m) = self.app.selected() else {
+            ui.label("no material selected");
+            return;
+        };
+        let (learner, inputs) = (m.learner.clone(), m.inputs);
+        let mut is_mlp = matches!(learner, Learner::Mlp { .. });
+        ui.horizontal(|ui| {
+            let was = is_mlp;
+            ui.radio_value(&mut is_mlp, true, "MLP");
+            ui.radio_value(&mut is_mlp, false, "SVM");
+            if was != is_mlp {
+                let l = if is_mlp {
+                    Learner::Mlp { hidden: 8 }
+                } else {
+                    Learner::Svm {
+                        c: 10.0,
+                        gamma: None,
+                    }
+                };
+                self.act(Action::SetLearner {
+                    material: None,
+                    learner: l,
+                });
+            }
+        });
+        match learner {
+            Learner::Mlp { hidden } => {
+                let mut h = hidden;
+                if ui
+                    .add(egui::Slider::new(&mut h, 1..=64).text("hidden units"))
+                    .changed()
+                {
+                    self.act(Action::SetLearner {
+                        material: None,
+                        learner: Learner::Mlp { hidden: h },
+                    });
+                }
+            }
+            Learner::Svm { c, gamma } => {
+                let mut c2 = c;
+                let mut auto = gamma.is_none();
+                let mut g = gamma.unwrap_or(0.1);
+                let mut changed = ui
+                    .add(
+                        egui::Slider::new(&mut c2, 0.01..=1000.0)
+                            .logarithmic(true)
+                            .text("C"),
+                    )
+                    .changed();
+                changed |= ui.checkbox(&mut auto, "γ = scale").changed();
+                if !auto {
+                    changed |= ui
+                        .add(
+                            egui::Slider::new(&mut g, 1e-4..=100.0)
+                                .logarithmic(true)
+                                .text("γ"),
+                        )
+                        .changed();
+                }
+                if changed {
+                    self.act(Action::SetLearner {
+                        material: None,
+                        learner: Learner::Svm {
+                            c: c2,
+                            gamma: (!auto).then_some(g),
+                        },
+                    });
+                }
+            }
+        }
+        ui.label("Inputs:");
+        let mut next = inputs;
+        let costs = self.app.status().input_costs;
+        ui.horizontal_wrapped(|ui| {
+            ui.checkbox(&mut next.value, "value");
+            ui.checkbox(&mut next.gradient, "gradient");
+            ui.checkbox(&mut next.neighbors, "neighbours");
+            let mut position = next.position.is_some();
+            if ui.checkbox(&mut position, "position").changed() {
+                next.position = position.then_some(PositionMode::Grid);
+            }
+        });
+        if next != inputs {
+            self.act(Action::SetInputs {
+                material: None,
+                inputs: InputsArg::Flags(next),
+            });
+        }
+        for c in costs.iter().rev().take(4) {
+            ui.small(format!(
+                "{}: classify {:.1} ms{}",
+                c.label,
+                c.classify_ms,
+                c.render_fps
+                    .map_or(String::new(), |f| format!(", render {f:.1} fps"))
+            ));
+        }
+    }
+
+    fn view_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Slices");
+        let view = self.app.view().clone();
+        let mode = view.modes[2];
+        ui.horizontal_wrapped(|ui| {
+            for (m, label) in [
+                (ViewMode::Data, "data"),
+                (ViewMode::Classification, "classification"),
+                (ViewMode::Overlay, "overlay"),
+                (ViewMode::Uncertainty, "uncertainty"),
+            ] {
+                if ui.selectable_label(mode == m, label).clicked() {
+                    self.act(Action::SetViewMode {
+                        axis: None,
+                        mode: m,
+                    });
+                }
+            }
+        });
+        let wl = view.window_level;
+        let (mut w, mut l) = (wl.window, wl.level);
+        let stats = self.app.volume().stats(0);
+        let (lo, hi) = (stats.min as f32, stats.max as f32);
+        let span = (hi - lo).max(f32::MIN_POSITIVE);
+        let mut changed = ui
+            .add(egui::Slider::new(&mut w, span * 0.01..=span * 2.0).text("window"))
+            .changed();
+        changed |= ui
+            .add(egui::Slider::new(&mut l, lo..=hi).text("level"))
+            .changed();
+        if changed {
+            self.act(Action::SetWindowLevel {
+                window: w,
+                level: l,
+            });
+        }
+        let mut alpha = view.overlay_alpha;
+        if ui
+            .add(egui::Slider::new(&mut alpha, 0.0..=1.0).text("overlay opacity"))
+            .changed()
+        {
+            self.act(Action::SetOverlayAlpha { alpha });
+        }
+        let mut show = view.show_paint;
+        if ui.checkbox(&mut show, "show paint").changed() {
+            self.act(Action::ShowPaint { show });
+        }
+    }
+
+    fn render_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("3-D view");
+        let view = self.app.view().clone();
+        ui.horizontal(|ui| {
+            for (m, label) in [(RenderMode::Pre, "PRE"), (RenderMode::Post, "POST")] {
+                if ui
+                    .selectable_label(view.render_mode == m, label)
+                    .on_hover_text(match m {
+                        RenderMode::Pre => {
+                            "classify the volume once (compute pass), ray cast the certainty"
+                        }
+                        RenderMode::Post => "classify at every ray sample",
+                    })
+                    .clicked()
+                {
+                    self.act(Action::SetRenderMode { mode: m });
+                }
+            }
+            let mut compare = view.compare;
+            if ui.checkbox(&mut compare, "compare").changed() {
+                self.act(Action::SetCompare { compare });
+            }
+        });
+        ui.label("Cutting planes:");
+        for axis in Axis::ALL {
+            let clip = view.clip[axis.index()];
+            let mut next = clip;
+            ui.horizontal(|ui| {
+                ui.checkbox(&mut next.enabled, axis_name(axis));
+                ui.add_enabled(
+                    next.enabled,
+                    egui::Slider::new(&mut next.position, 0.0..=1.0).show_value(false),
+                );
+                ui.add_enabled(
+                    next.enabled,
+                    egui::Checkbox::new(&mut next.keep_above, "above"),
+                );
+            });
+            if next != clip {
+                self.act(Action::SetClip { axis, clip: next });
+            }
+        }
+        if let Some(note) = &self.view3d_note {
+            ui.colored_label(Color32::from_rgb(255, 170, 90), note);
+        }
+    }
+
+    fn central(&mut self, ctx: &egui::Context, ui: &mut egui::Ui) {
+        let show_bar = self.app.view().modes.iter().any(|m| *m != ViewMode::Data);
+        let full = ui.available_rect_before_wrap();
+        let bar_h = if show_bar { 34.0 } else { 0.0 };
+        let grid = Rect::from_min_max(full.min, Pos2::new(full.max.x, full.max.y - bar_h));
+        let gap = 4.0;
+        let cw = (grid.width() - gap) / 2.0;
+        let ch = (grid.height() - gap) / 2.0;
+        let cell = |i: usize| {
+            let (cx, cy) = ((i % 2) as f32, (i / 2) as f32);
+            Rect::from_min_size(
+                Pos2::new(grid.min.x + cx * (cw + gap), grid.min.y + cy * (ch + gap)),
+                Vec2::new(cw, ch),
+            )
+        };
+        for (i, axis) in Axis::ALL.into_iter().enumerate() {
+            let rect = cell(i);
+            ui.scope_builder(egui::UiBuilder::new().max_rect(rect), |ui| {
+                self.slicer(ctx, ui, axis)
+            });
+        }
+        let rect = cell(3);
+        ui.scope_builder(egui::UiBuilder::new().max_rect(rect), |ui| {
+            self.view_3d(ctx, ui)
+        });
+        if show_bar {
+            let bar_rect = Rect::from_min_max(
+                Pos2::new(full.min.x + full.width() * 0.25, grid.max.y + 4.0),
+                Pos2::new(full.min.x + full.width() * 0.75, grid.max.y + 16.0),
+            );
+            self.colour_bar(ctx, ui, bar_rect);
+        } else {
+            self.colour_bar_px = None;
+        }
+        ui.allocate_rect(full, Sense::hover());
+    }
+
+    fn colour_bar(&mut self, ctx: &egui::Context, ui: &mut egui::Ui, rect: Rect) {
+        let bar = colour_bar(256, 1, false);
+        let tex = self.bar.get_or_insert_with(|| {
+            let img = egui::ColorImage::from_rgba_unmultiplied(
+                [bar.image.width, bar.image.height],
+                &bar.image.rgba,
+            );
+            ctx.load_texture("colour bar", img, egui::TextureOptions::LINEAR)
+        });
+        let painter = ui.painter();
+        painter.image(
+            tex.id(),
+            rect,
+            Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
+            Color32::WHITE,
+        );
+        painter.rect_stroke(
+            rect,
+            0.0,
+            UiStroke::new(1.0, Color32::GRAY),
+            egui::StrokeKind::Outside,
+        );
+        let font = egui::FontId::proportional(11.0);
+        let length = (bar.image.width - 1) as f32;
+        for tick in &bar.ticks {
+            let x = rect.min.x + tick.pos_px / length * rect.width();
+            painter.line_segment(
+                [Pos2::new(x, rect.max.y), Pos2::new(x, rect.max.y + 3.0)],
+                UiStroke::new(1.0, Color32::GRAY),
+            );
+            painter.text(
+                Pos2::new(x, rect.max.y + 3.0),
+                egui::Align2::CENTER_TOP,
+                &tick.label,
+                font.clone(),
+                ui.visuals().text_color(),
+            );
+        }
+        painter.text(
+            Pos2::new(rect.min.x - 8.0, rect.center().y),
+            egui::Align2::RIGHT_CENTER,
+            "certainty",
+            font,
+            ui.visuals().text_color(),
+        );
+        let ppp = self.pixels_per_point;
+        self.colour_bar_px = Some([
+            rect.min.x * ppp,
+            rect.min.y * ppp,
+            rect.max.x * ppp,
+            rect.max.y * ppp,
+        ]);
+    }
+
+    fn slice_signature(&self, axis: Axis) -> u64 {
+        let view = self.app.view();
+        let a = axis.index();
+        let classified = self
+            .app
+            .classified_slice(axis)
+            .map(|c| (c.generation, c.slice));
+        let materials: Vec<_> = self
+            .app
+            .materials()
+            .iter()
+            .map(|m| (m.id, m.visible, m.colour.map(f32::to_bits)))
+            .collect();
+        hash_of((
+            view.slices[a],
+            format!("{:?}", view.modes[a]),
+            view.window_level.window.to_bits(),
+            view.window_level.level.to_bits(),
+            view.overlay_alpha.to_bits(),
+            view.show_paint,
+            view.selected,
+            self.app.paint_generation(),
+            classified,
+            materials,
+        ))
+    }
+
+    fn slicer(&mut self, ctx: &egui::Context, ui: &mut egui::Ui, axis: Axis) {
+        let a = axis.index();
+        let dims = self.app.volume().dims();
+        let spacing = self.app.volume().spacing_mm();
+        let (au, av) = axis.in_plane();
+        let (w, h) = (dims[au], dims[av]);
+        // Header: name, slice slider, mode.
+        let mut slice = self.app.view().slices[a];
+        ui.horizontal(|ui| {
+            ui.colored_label(
+                AXIS_COLOURS[a],
+                egui::RichText::new(axis_name(axis)).strong(),
+            );
+            let r = ui.add(egui::Slider::new(&mut slice, 0..=dims[a] - 1).integer());
+            if r.changed() {
+                self.act(Action::SetSlice { axis, slice });
+            }
+            let mode = self.app.view().modes[a];
+            egui::ComboBox::from_id_salt(("mode", a))
+                .selected_text(format!("{mode:?}").to_lowercase())
+                .show_ui(ui, |ui| {
+                    for m in [
+                        ViewMode::Data,
+                        ViewMode::Classification,
+                        ViewMode::Overlay,
+                        ViewMode::Uncertainty,
+                    ] {
+                        if ui
+                            .selectable_label(mode == m, format!("{m:?}").to_lowercase())
+                            .clicked()
+                        {
+                            self.act(Action::SetViewMode {
+                                axis: Some(axis),
+                                mode: m,
+                            });
+                        }
+                    }
+                });
+        });
+        // Texture, re-uploaded only when what it shows changed.
+        let signature = self.slice_signature(axis);
+        if self.slices[a].signature != signature || self.slices[a].texture.is_none() {
+            let img = self.app.slice_image(axis);
+            let color =
+                egui::ColorImage::from_rgba_unmultiplied([img.width, img.height], &img.rgba);
+            match &mut self.slices[a].texture {
+                Some(t) => t.set(color, egui::TextureOptions::NEAREST),
+                None => {
+                    self.slices[a].texture = Some(ctx.load_texture(
+                        format!("slice {}", axis_name(axis)),
+                        color,
+                        egui::TextureOptions::NEAREST,
+                    ))
+                }
+            }
+            self.slices[a].signature = signature;
+            if let Some(p) = self.pending_latency.as_mut() {
+                if p.latency.to_slice_ms.is_none() {
+                    p.latency.to_slice_ms = Some(p.released.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+        }
+        let area = ui.available_rect_before_wrap();
+        let response = ui.allocate_rect(area, Sense::click_and_drag());
+        // Physical aspect: the slice's extent in mm, fitted, then zoom/pan.
+        let view = self.app.view().slicers[a];
+        let (wmm, hmm) = (w as f32 * spacing[au], h as f32 * spacing[av]);
+        let fit = (area.width() / wmm).min(area.height() / hmm);
+        let scale_mm = fit * view.zoom; // points per mm
+        let size = Vec2::new(wmm * scale_mm, hmm * scale_mm);
+        let px = Vec2::new(size.x / w as f32, size.y / h as f32); // points per slice pixel
+        let centre = area.center() + Vec2::new(view.pan[0] * px.x, view.pan[1] * px.y);
+        let image_rect = Rect::from_center_size(centre, size);
+        // X and Y slices have z as their v axis: drawn upwards (head up).
+        let flip = axis != Axis::Z;
+        let to_screen = |u: f32, v: f32| {
+            let y = (v + 0.5) * px.y;
+            Pos2::new(
+                image_rect.min.x + (u + 0.5) * px.x,
+                if flip {
+                    image_rect.max.y - y
+                } else {
+                    image_rect.min.y + y
+                },
+            )
+        };
+        let to_slice = |p: Pos2| {
+            let y = if flip {
+                image_rect.max.y - p.y
+            } else {
+                p.y - image_rect.min.y
+            };
+            [(p.x - image_rect.min.x) / px.x - 0.5, y / px.y - 0.5]
+        };
+        let uv = if flip {
+            Rect::from_min_max(Pos2::new(0.0, 1.0), Pos2::new(1.0, 0.0))
+        } else {
+            Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0))
+        };
+        let painter = ui.painter_at(area);
+        painter.rect_filled(area, 0.0, Color32::from_gray(12));
+        if let Some(t) = &self.slices[a].texture {
+            painter.image(t.id(), image_rect, uv, Color32::WHITE);
+        }
+        // Crosshair: where the other two slices cut this one.
+        let slices = self.app.view().slices;
+        let cu = to_screen(slices[au] as f32, 0.0).x;
+        let cv = to_screen(0.0, slices[av] as f32).y;
+        painter.line_segment(
+            [
+                Pos2::new(cu, image_rect.min.y),
+                Pos2::new(cu, image_rect.max.y),
+            ],
+            UiStroke::new(1.0, AXIS_COLOURS[au].gamma_multiply(0.7)),
+        );
+        painter.line_segment(
+            [
+                Pos2::new(image_rect.min.x, cv),
+                Pos2::new(image_rect.max.x, cv),
+            ],
+            UiStroke::new(1.0, AXIS_COLOURS[av].gamma_multiply(0.7)),
+        );
+        // "Paint here next": the least certain region.
+        if let Some(cue) = self.app.paint_here_next(axis) {
+            let r = Rect::from_two_pos(
+                to_screen(cue.u0 as f32 - 0.5, cue.v0 as f32 - 0.5),
+                to_screen(
+                    (cue.u0 + cue.width) as f32 - 0.5,
+                    (cue.v0 + cue.height) as f32 - 0.5,
+                ),
+            );
+            painter.rect_stroke(
+                r,
+                2.0,
+                UiStroke::new(2.0, CUE_COLOUR),
+                egui::StrokeKind::Middle,
+            );
+            painter.text(
+                r.left_top() + Vec2::new(2.0, -2.0),
+                egui::Align2::LEFT_BOTTOM,
+                "paint here next",
+                egui::FontId::proportional(11.0),
+                CUE_COLOUR,
+            );
+        }
+        // Brush outline and the stroke being dragged.
+        let brush = self.app.view().brush;
+        let radius_pts = brush.radius_mm * scale_mm;
+        let tool_colour = match brush.tool {
+            Tool::In => Color32::from_rgb(255, 220, 0),
+            Tool::Out => Color32::from_rgb(0, 210, 110),
+            Tool::Erase => Color32::WHITE,
+        };
+        if let Some(stroke) = self.stroke.as_ref().filter(|s| s.axis == axis) {
+            let pts: Vec<Pos2> = stroke
+                .points
+                .iter()
+                .map(|p| to_screen(p[0], p[1]))
+                .collect();
+            painter.add(egui::Shape::line(
+                pts.clone(),
+                UiStroke::new((2.0 * radius_pts).max(1.0), tool_colour.gamma_multiply(0.5)),
+            ));
+            if pts.len() == 1 {
+                painter.circle_filled(pts[0], radius_pts, tool_colour.gamma_multiply(0.5));
+            }
+        }
+        if let Some(pos) = response.hover_pos() {
+            painter.circle_stroke(pos, radius_pts.max(1.0), UiStroke::new(1.0, tool_colour));
+        }
+
+        // Input: left drag paints, right/middle drag pans, wheel moves the
+        // slice, Ctrl+wheel zooms; arrow keys / Page keys move the slice.
+        let slice_now = slices[a];
+        if response.drag_started_by(egui::PointerButton::Primary) {
+            if let Some(pos) = response.interact_pointer_pos() {
+                self.stroke = Some(ActiveStroke {
+                    axis,
+                    slice: slice_now,
+                    points: vec![to_slice(pos)],
+                });
+            }
+        } else if response.dragged_by(egui::PointerButton::Primary) {
+            if let (Some(pos), Some(stroke)) =
+                (response.interact_pointer_pos(), self.stroke.as_mut())
+            {
+                let p = to_slice(pos);
+                if stroke
+                    .points
+                    .last()
+                    .is_none_or(|q| (q[0] - p[0]).hypot(q[1] - p[1]) >= 0.5)
+                {
+                    stroke.points.push(p);
+                }
+            }
+        }
+        if response.drag_stopped_by(egui::PointerButton::Primary) {
+            if let Some(stroke) = self.stroke.take().filter(|s| s.axis == axis) {
+                self.act(Action::Paint {
+                    axis,
+                    slice: Some(stroke.slice),
+                    points: stroke.points,
+                    coords: Default::default(),
+                    tool: None,
+                    radius_mm: None,
+                });
+            }
+        }
+        if response.clicked() {
+            if let Some(pos) = response.interact_pointer_pos() {
+                self.act(Action::Paint {
+                    axis,
+                    slice: Some(slice_now),
+                    points: vec![to_slice(pos)],
+                    coords: Default::default(),
+                    tool: None,
+                    radius_mm: None,
+                });
+            }
+        }
+        if response.dragged_by(egui::PointerButton::Secondary)
+            || response.dragged_by(egui::PointerButton::Middle)
+        {
+            // Pan is in screen-aligned slice pixels (the display offset).
+            let d = response.drag_delta();
+            self.act(Action::PanSlicer {
+                axis,
+                dx: d.x / px.x,
+                dy: d.y / px.y,
+            });
+        }
+        if response.hovered() {
+            let (scroll, zoom_key, keys) = ui.input(|i| {
+                let up = i.key_pressed(egui::Key::ArrowUp) || i.key_pressed(egui::Key::PageUp);
+                let down =
+                    i.key_pressed(egui::Key::ArrowDown) || i.key_pressed(egui::Key::PageDown);
+                (
+                    wheel_notches(i),
+                    i.modifiers.command,
+                    i64::from(up) - i64::from(down),
+                )
+            });
+            if scroll != 0.0 {
+                if zoom_key {
+                    self.act(Action::ZoomSlicer {
+                        axis,
+                        factor: if scroll > 0.0 { 1.15 } else { 1.0 / 1.15 },
+                    });
+                } else {
+                    self.act(Action::MoveSlice {
+                        axis,
+                        delta: if scroll > 0.0 { 1 } else { -1 },
+                    });
+                }
+            }
+            if keys != 0 {
+                self.act(Action::MoveSlice { axis, delta: keys });
+            }
+            if let Some(pos) = response.hover_pos() {
+                let [u, v] = to_slice(pos);
+                let (ui_, vi) = (u.round(), v.round());
+                if ui_ >= 0.0 && vi >= 0.0 && (ui_ as usize) < w && (vi as usize) < h {
+                    let c = self
+                        .app
+                        .classified_slice(axis)
+                        .and_then(|c| c.certainty.get(vi as usize * w + ui_ as usize).copied());
+                    let text = match c {
+                        Some(c) => format!("({ui_:.0}, {vi:.0})  certainty {c:.2}"),
+                        None => format!("({ui_:.0}, {vi:.0})"),
+                    };
+                    painter.text(
+                        area.left_bottom() + Vec2::new(4.0, -4.0),
+                        egui::Align2::LEFT_BOTTOM,
+                        text,
+                        egui::FontId::monospace(11.0),
+                        Color32::LIGHT_GRAY,
+                    );
+                }
+            }
+        }
+    }
+
+    fn render_request(&self, width: u32, height: u32) -> Request {
+        let view = self.app.view();
+        let vol = self.app.volume();
+        let dims = vol.dims();
+        let spacing = vol.spacing_mm();
+        let planes = Axis::ALL
+            .into_iter()
+            .filter_map(|axis| {
+                let clip: AxisClip = view.clip[axis.index()];
+                clip.enabled.then(|| {
+                    let a = axis.index();
+                    CuttingPlane::axis(
+                        a,
+                        clip.position * dims[a] as f32 * spacing[a],
+                        clip.keep_above,
+                    )
+                })
+            })
+            .collect();
+        let materials = self
+            .app
+            .materials()
+            .iter()
+            .filter(|m| m.visible)
+            .filter_map(|m| {
+                let model = m.model.as_ref()?;
+                Some(MaterialView {
+                    key: m.id.0,
+                    material: GpuMaterial::new(m.colour),
+                    classifier: Arc::clone(&model.classifier),
+                    spec: Arc::clone(&model.spec),
+                    model_generation: model.generation,
+                })
+            })
+            .take(crate::gpu::raycast::MAX_MATERIALS)
+            .collect();
+        Request {
+            settings: RenderSettings {
+                width,
+                height,
+                camera: view.camera.into(),
+                planes,
+                ..RenderSettings::default()
+            },
+            mode: view.render_mode,
+            compare: view.compare,
+            materials,
+        }
+    }
+
+    fn receive_3d(&mut self, ctx: &egui::Context) {
+        let Some(result) = self.view3d.take_result() else {
+            return;
+        };
+        self.view3d_note = result.error.clone();
+        self.gpu_bytes = self.view3d.gpu_info().1;
+        if result.frames.is_empty() {
+            return;
+        }
+        self.render_ms = Some(result.total_ms);
+        if result.classify_ms.is_some() {
+            self.classify3d_ms = result.classify_ms;
+        }
+        self.frames_3d += 1;
+        let mut textures = Vec::new();
+        for (i, (mode, frame)) in result.frames.into_iter().enumerate() {
+            let image = egui::ColorImage::from_rgba_premultiplied(
+                [frame.width as usize, frame.height as usize],
+                &frame.rgba,
+            );
+            let tex = match self.textures3d.get_mut(i) {
+                Some((_, t)) if t.size() == [frame.width as usize, frame.height as usize] => {
+                    t.set(image, egui::TextureOptions::LINEAR);
+                    t.clone()
+                }
+                _ => ctx.load_texture(format!("3-D view {i}"), image, egui::TextureOptions::LINEAR),
+            };
+            textures.push((mode, tex));
+        }
+        self.textures3d = textures;
+        if let Some(p) = self.pending_latency.as_mut() {
+            if p.latency.to_3d_ms.is_none()
+                && p.latency.to_trained_slice_ms.is_some()
+                && result.requested_at >= p.released
+            {
+                p.latency.to_3d_ms = Some(p.released.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+
+    fn view_3d(&mut self, _ctx: &egui::Context, ui: &mut egui::Ui) {
+        let view = self.app.view().clone();
+        ui.horizontal(|ui| {
+            ui.strong("3-D");
+            ui.label(if view.compare {
+                "PRE | POST".to_string()
+            } else {
+                format!("{:?}", view.render_mode).to_uppercase()
+            });
+            ui.small("drag: orbit · right-drag: pan · wheel: zoom");
+        });
+        let area = ui.available_rect_before_wrap();
+        let response = ui.allocate_rect(area, Sense::click_and_drag());
+        let painter = ui.painter_at(area);
+        painter.rect_filled(area, 0.0, Color32::from_gray(6));
+        let panes = if view.compare { 2 } else { 1 };
+        let pane_w = area.width() / panes as f32;
+        let cap = if self.cpu_adapter {
+            CPU_RENDER_SIDE
+        } else {
+            GPU_RENDER_SIDE
+        };
+        let ppp = self.pixels_per_point;
+        let (mut w_px, mut h_px) = ((pane_w * ppp).max(8.0), (area.height() * ppp).max(8.0));
+        let shrink = (cap as f32 / w_px.max(h_px)).min(1.0);
+        w_px *= shrink;
+        h_px *= shrink;
+        let request = self.render_request(w_px as u32, h_px as u32);
+        let nothing = request.materials.is_empty();
+        self.view3d.request(request);
+        for (i, (mode, tex)) in self.textures3d.iter().enumerate().take(panes) {
+            let pane = Rect::from_min_size(
+                Pos2::new(area.min.x + i as f32 * pane_w, area.min.y),
+                Vec2::new(pane_w, area.height()),
+            );
+            let size = tex.size_vec2();
+            let s = (pane.width() / size.x).min(pane.height() / size.y);
+            let r = Rect::from_center_size(pane.center(), size * s);
+            painter.image(
+                tex.id(),
+                r,
+                Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
+                Color32::WHITE,
+            );
+            painter.text(
+                pane.left_top() + Vec2::new(4.0, 4.0),
+                egui::Align2::LEFT_TOP,
+                format!("{mode:?}").to_uppercase(),
+                egui::FontId::proportional(12.0),
+                Color32::LIGHT_GRAY,
+            );
+        }
+        if nothing {
+            painter.text(
+                area.center(),
+                egui::Align2::CENTER_CENTER,
+                "paint 'in' and 'out' to train a classifier",
+                egui::FontId::proportional(14.0),
+                Color32::GRAY,
+            );
+        }
+        if response.dragged_by(egui::PointerButton::Primary) {
+            let d = response.drag_delta();
+            self.act(Action::Orbit {
+                d_azimuth_deg: -d.x * 0.5,
+                d_elevation_deg: d.y * 0.5,
+            });
+        }
+        if response.dragged_by(egui::PointerButton::Secondary)
+            || response.dragged_by(egui::PointerButton::Middle)
+        {
+            let d = response.drag_delta();
+            self.act(Action::PanCamera {
+                dx: -d.x / area.height() * 2.0,
+                dy: d.y / area.height() * 2.0,
+            });
+        }
+        if response.hovered() {
+            let scroll = ui.input(wheel_notches);
+            if scroll != 0.0 {
+                self.act(Action::Zoom {
+                    factor: if scroll > 0.0 { 0.9 } else { 1.0 / 0.9 },
+                });
+            }
+        }
+    }
+
+    fn dialogs(&mut self, ctx: &egui::Context) {
+        if self.quit_prompt {
+            egui::Window::new("Unsaved changes")
+                .collapsible(false)
+                .resizable(false)
+                .anchor(egui::Align2::CENTER_CENTER, Vec2::ZERO)
+                .show(ctx, |ui| {
+                    let d = self.app.dirty();
+                    ui.label(format!(
+                        "Unsaved {}{}{}. Quit anyway? (An autosave stays until you quit.)",
+                        if d.labels { "paint" } else { "" },
+                        if d.labels && d.models { " and " } else { "" },
+                        if d.models { "classifiers" } else { "" },
+                    ));
+                    ui.horizontal(|ui| {
+                        if ui.button("Quit without saving").clicked() {
+                            self.app.discard_recovery();
+                            self.quit_confirmed = true;
+                        }
+                        if ui.button("Cancel").clicked() {
+                            self.quit_prompt = false;
+                        }
+                    });
+                });
+        }
+        if !self.recovery.is_empty() {
+            let mut restore = None;
+            let mut dismiss = false;
+            egui::Window::new("Recover unsaved work?")
+                .collapsible(false)
+                .anchor(egui::Align2::CENTER_CENTER, Vec2::ZERO)
+                .show(ctx, |ui| {
+                    ui.label("A previous session ended without saving:");
+                    for (i, entry) in self.recovery.iter().enumerate() {
+                        ui.horizontal(|ui| {
+                            ui.label(format!(
+                                "{} ({} material{})",
+                                entry.volume.display_name(),
+                                entry.materials.len(),
+                                if entry.materials.len() == 1 { "" } else { "s" }
+                            ));
+                            if ui.button("Restore").clicked() {
+                                restore = Some(i);
+                            }
+                        });
+                    }
+                    if ui.button("Discard").clicked() {
+                        dismiss = true;
+                    }
+                });
+            if let Some(i) = restore {
+                let entry = self.recovery.remove(i);
+                match entry.restore(self.app.options().clone()) {
+                    Ok((app, warnings)) => {
+                        self.app = app;
+                        self.reset_textures();
+                        let mut text = "restored the autosave".to_string();
+                        for w in warnings {
+                            text.push_str(&format!("; warning: {w}"));
+                        }
+                        self.message = Some((text, false));
+                    }
+                    Err(e) => self.message = Some((format!("restore failed: {e}"), true)),
+                }
+                self.recovery.clear();
+            }
+            if dismiss {
+                for entry in self.recovery.drain(..) {
+                    entry.discard();
+                }
+            }
+        }
+        let _ = Duration::ZERO;
     }
 }

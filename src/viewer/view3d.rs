@@ -1,0 +1,420 @@
+//! The 3-D view's worker thread: our [`RayCaster`] rendering offscreen.
+//!
+//! The worker owns its own headless [`GpuContext`] (a second logical device
+//! on the same adapter): ray casting a 256³ volume on lavapipe takes up to a
+//! second, and every render is one fenced submission holding that context's
+//! queue lock, so sharing the window's device would stall the frame loop.
+//! The finished [`Frame`] (RGBA8, premultiplied) goes back to the UI thread
+//! and is uploaded as an egui texture, i.e. one CPU round trip per rendered
+//! frame. Requests are "latest wins": the UI posts the view it wants every
+//! frame and the worker renders the newest one when it is free.
+//!
+//! PRE re-runs [`GpuClassifier`]'s compute pass when a material's model
+//! generation changes, at most every [`PRE_RECLASSIFY_INTERVAL`]; POST passes
+//! the newest weights to every render.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crate::app::RenderMode;
+use crate::classify::model::AnyClassifier;
+use crate::features::FeatureSpec;
+use crate::gpu::{
+    GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Image3d, Material, RayCaster,
+    RenderSettings, WeightSource,
+};
+use crate::volume::Volume;
+
+/// Shortest time between two PRE compute passes while the weights change.
+pub const PRE_RECLASSIFY_INTERVAL: Duration = Duration::from_millis(300);
+
+/// One material as the 3-D view needs it.
+#[derive(Clone)]
+pub struct MaterialView {
+    /// The app's material number (caches certainty images by it).
+    pub key: u8,
+    pub material: Material,
+    pub classifier: Arc<AnyClassifier>,
+    pub spec: Arc<FeatureSpec>,
+    pub model_generation: u64,
+}
+
+/// What the UI wants rendered.
+#[derive(Clone)]
+pub struct Request {
+    pub settings: RenderSettings,
+    pub mode: RenderMode,
+    /// Render PRE and POST side by side.
+    pub compare: bool,
+    pub materials: Vec<MaterialView>,
+}
+
+impl Request {
+    /// Cheap identity of what the request would draw (to skip re-renders).
+    fn signature(&self) -> String {
+        let mats: Vec<_> = self
+            .materials
+            .iter()
+            .map(|m| (m.key, m.model_generation, format!("{:?}", m.material)))
+            .collect();
+        format!(
+            "{:?}|{:?}|{}|{:?}",
+            self.settings, self.mode, self.compare, mats
+        )
+    }
+}
+
+/// A finished render.
+pub struct Rendered {
+    /// PRE and/or POST frames, in that order (compare mode: both).
+    pub frames: Vec<(RenderMode, crate::gpu::Frame)>,
+    /// Wall time of the whole request (classify + renders), ms.
+    pub total_ms: f64,
+    /// Wall time of the PRE compute pass when one ran, ms.
+    pub classify_ms: Option<f64>,
+    pub error: Option<String>,
+    /// When the request was posted (latency measurements).
+    pub requested_at: Instant,
+}
+
+#[derive(Default)]
+struct Shared {
+    request: Option<(Request, Instant)>,
+    result: Option<Rendered>,
+    shutdown: bool,
+    busy: bool,
+    adapter: String,
+    gpu_bytes: usize,
+    /// The worker context's validation log (tests count its messages too).
+    validation: Option<Arc<crate::gpu::ValidationLog>>,
+    /// Requests rendered so far.
+    rendered: u64,
+}
+
+pub struct View3d {
+    shared: Arc<(Mutex<Shared>, Condvar)>,
+    thread: Option<JoinHandle<()>>,
+    last_signature: String,
+}
+
+impl View3d {
+    /// Starts the worker; it creates its GPU context and uploads `volume`.
+    /// Errors (no Vulkan) come back as a [`Rendered::error`].
+    pub fn start(volume: Arc<Volume>, validation: bool) -> View3d {
+        let shared = Arc::new((Mutex::new(Shared::default()), Condvar::new()));
+        let worker_shared = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name("volpaint 3-D view".into())
+            .spawn(move || worker(worker_shared, volume, validation))
+            .ok();
+        View3d {
+            shared,
+            thread,
+            last_signature: String::new(),
+        }
+    }
+
+    /// Posts the view wanted now; ignored when identical to the last one.
+    pub fn request(&mut self, request: Request) {
+        let signature = request.signature();
+        if signature == self.last_signature {
+            return;
+        }
+        self.last_signature = signature;
+        let (lock, cv) = &*self.shared;
+        if let Ok(mut s) = lock.lock() {
+            s.request = Some((request, Instant::now()));
+            cv.notify_all();
+        }
+    }
+
+    /// Forces the next identical request to render again.
+    pub fn invalidate(&mut self) {
+        self.last_signature.clear();
+    }
+
+    /// Takes the newest finished render, if one arrived since the last call.
+    pub fn take_result(&self) -> Option<Rendered> {
+        self.shared.0.lock().ok().and_then(|mut s| s.result.take())
+    }
+
+    /// Whether a finished render waits to be taken.
+    pub fn has_result(&self) -> bool {
+        self.shared
+            .0
+            .lock()
+            .map(|s| s.result.is_some())
+            .unwrap_or(false)
+    }
+
+    /// Whether a request is pending or rendering.
+    pub fn busy(&self) -> bool {
+        self.shared
+            .0
+            .lock()
+            .map(|s| s.busy || s.request.is_some())
+            .unwrap_or(false)
+    }
+
+    /// The worker context's validation log, once it exists.
+    pub fn validation_log(&self) -> Option<Arc<crate::gpu::ValidationLog>> {
+        self.shared.0.lock().ok().and_then(|s| s.validation.clone())
+    }
+
+    /// Whether the worker has started (or failed to) and has nothing left
+    /// to do: the last request is rendered.
+    pub fn idle(&self) -> bool {
+        self.shared
+            .0
+            .lock()
+            .map(|s| {
+                !s.busy
+                    && s.request.is_none()
+                    && (s.rendered > 0 || s.result.is_some() || !s.adapter.is_empty())
+            })
+            .unwrap_or(true)
+    }
+
+    /// The worker's adapter name and GPU bytes of its volume textures.
+    pub fn gpu_info(&self) -> (String, usize) {
+        self.shared
+            .0
+            .lock()
+            .map(|s| (s.adapter.clone(), s.gpu_bytes))
+            .unwrap_or_default()
+    }
+}
+
+impl Drop for View3d {
+    fn drop(&mut self) {
+        if let Ok(mut s) = self.shared.0.lock() {
+            s.shutdown = true;
+            self.shared.1.notify_all();
+        }
+        if let Some(thread) = self.thread.take() {
+            // The worker finishes its current render (bounded) and exits;
+            // its GPU objects are destroyed on its own thread, in order.
+            let _ = thread.join();
+        }
+    }
+}
+
+struct Worker {
+    caster: RayCaster,
+    classifier: GpuClassifier,
+    /// PRE certainty image per material key, with its model generation.
+    certainty: HashMap<u8, (u64, Image3d)>,
+    last_classify: Option<Instant>,
+}
+
+fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation: bool) {
+    let (lock, cv) = &*shared;
+    let started = (|| -> Result<Worker, String> {
+        let ctx = GpuContext::new(&GpuOptions {
+            validation,
+            adapter: None,
+        })
+        .map_err(|e| e.to_string())?;
+        let mut caster = RayCaster::new(&ctx).map_err(|e| e.to_string())?;
+        caster.upload_volume(&volume).map_err(|e| e.to_string())?;
+        let mut classifier = GpuClassifier::new(&ctx);
+        classifier.upload(&volume).map_err(|e| e.to_string())?;
+        Ok(Worker {
+            caster,
+            classifier,
+            certainty: HashMap::new(),
+            last_classify: None,
+        })
+    })();
+    let mut worker = match started {
+        Ok(w) => {
+            if let Ok(mut s) = lock.lock() {
+                s.adapter = w.caster.context().adapter().name.clone();
+                s.validation = Some(Arc::clone(w.caster.context().validation_log()));
+                s.gpu_bytes = 2 * w.caster.volume_bytes();
+            }
+            w
+        }
+        Err(e) => {
+            if let Ok(mut s) = lock.lock() {
+                s.result = Some(Rendered {
+                    frames: Vec::new(),
+                    total_ms: 0.0,
+                    classify_ms: None,
+                    error: Some(format!("3-D view unavailable: {e}")),
+                    requested_at: Instant::now(),
+                });
+            }
+            return;
+        }
+    };
+    // A PRE render that used stale certainty (rate limit) is redone later.
+    let mut retry: Option<(Request, Instant)> = None;
+    loop {
+        let job = {
+            let Ok(mut s) = lock.lock() else { return };
+            loop {
+                if s.shutdown {
+                    return;
+                }
+                if let Some(job) = s.request.take() {
+                    s.busy = true;
+                    break job;
+                }
+                if let Some(r) = retry.take() {
+                    s.busy = true;
+                    break r;
+                }
+                s = match cv.wait_timeout(s, Duration::from_millis(100)) {
+                    Ok((s, _)) => s,
+                    Err(_) => return,
+                };
+            }
+        };
+        let (request, requested_at) = job;
+        let (rendered, stale) = worker.render(&request, requested_at);
+        if stale {
+            retry = Some((request, requested_at));
+        }
+        let Ok(mut s) = lock.lock() else { return };
+        s.busy = false;
+        s.rendered += 1;
+        s.gpu_bytes = 2 * worker.caster.volume_bytes()
+            + worker.caster.normals_bytes()
+            + worker
+                .certainty
+                .values()
+                .map(|(_, i)| i.byte_len())
+                .sum::<usize>();
+        s.result = Some(rendered);
+    }
+}
+
+impl Worker {
+    /// Renders `request`; the flag says PRE used a certainty image older
+    /// than its model (rate-limited) and should be redone.
+    fn render(&mut self, request: &Request, requested_at: Instant) -> (Rendered, bool) {
+        let start = Instant::now();
+        let mut frames = Vec::new();
+        let mut error = None;
+        let mut classify_ms = None;
+        let mut stale = false;
+        let modes: &[RenderMode] = if request.compare {
+            &[RenderMode::Pre, RenderMode::Post]
+        } else if request.mode == RenderMode::Pre {
+            &[RenderMode::Pre]
+        } else {
+            &[RenderMode::Post]
+        };
+        for &mode in modes {
+            let result = match mode {
+                RenderMode::Pre => self.render_pre(request, &mut classify_ms, &mut stale),
+                RenderMode::Post => self.render_post(request),
+            };
+            match result {
+                Ok(Some(frame)) => frames.push((mode, frame)),
+                Ok(None) => {}
+                Err(e) => error = Some(e),
+            }
+        }
+        (
+            Rendered {
+                frames,
+                total_ms: start.elapsed().as_secs_f64() * 1e3,
+                classify_ms,
+                error,
+                requested_at,
+            },
+            stale,
+        )
+    }
+
+    fn render_pre(
+        &mut self,
+        request: &Request,
+        classify_ms: &mut Option<f64>,
+        stale: &mut bool,
+    ) -> Result<Option<crate::gpu::Frame>, String> {
+        if request.materials.is_empty() {
+            return Ok(None);
+        }
+        self.certainty
+            .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
+        let may_classify = self
+            .last_classify
+            .is_none_or(|t| t.elapsed() >= PRE_RECLASSIFY_INTERVAL);
+        let mut ran = false;
+        for m in &request.materials {
+            let current = self
+                .certainty
+                .get(&m.key)
+                .is_some_and(|(g, _)| *g == m.model_generation);
+            let missing = !self.certainty.contains_key(&m.key);
+            if current {
+                continue;
+            }
+            if !may_classify && !missing {
+                *stale = true;
+                continue;
+            }
+            let t = Instant::now();
+            let out = self
+                .classifier
+                .classify_to_image(&m.classifier, &m.spec, &GpuClassifyOptions::default())
+                .map_err(|e| e.to_string())?;
+            *classify_ms = Some(classify_ms.unwrap_or(0.0) + t.elapsed().as_secs_f64() * 1e3);
+            self.certainty
+                .insert(m.key, (m.model_generation, out.image));
+            ran = true;
+        }
+        if ran {
+            self.last_classify = Some(Instant::now());
+        }
+        let keys: Vec<u8> = request.materials.iter().map(|m| m.key).collect();
+        let materials: Vec<Material> = request.materials.iter().map(|m| m.material).collect();
+        // Disjoint &mut borrows of the cached images, in request order.
+        let mut images: Vec<&mut Image3d> = Vec::new();
+        let mut cache: Vec<(&u8, &mut (u64, Image3d))> = self.certainty.iter_mut().collect();
+        for key in &keys {
+            let at = cache
+                .iter()
+                .position(|(k, _)| *k == key)
+                .ok_or_else(|| "internal: certainty image missing".to_string())?;
+            images.push(&mut cache.swap_remove(at).1 .1);
+        }
+        self.caster
+            .render_pre(&mut images, None, &materials, &request.settings)
+            .map(Some)
+            .map_err(|e| e.to_string())
+    }
+
+    fn render_post(&mut self, request: &Request) -> Result<Option<crate::gpu::Frame>, String> {
+        let Some(first) = request.materials.first() else {
+            return Ok(None);
+        };
+        if request
+            .materials
+            .iter()
+            .any(|m| m.spec.names() != first.spec.names())
+        {
+            return Err(
+                "POST needs every shown material to use the same inputs; use PRE".to_string(),
+            );
+        }
+        let classifiers: Vec<&AnyClassifier> =
+            request.materials.iter().map(|m| &*m.classifier).collect();
+        let materials: Vec<Material> = request.materials.iter().map(|m| m.material).collect();
+        self.caster
+            .render_post(
+                &classifiers,
+                &first.spec,
+                &materials,
+                &request.settings,
+                WeightSource::Auto,
+            )
+            .map(Some)
+            .map_err(|e| e.to_string())
+    }
+}

@@ -1,0 +1,217 @@
+//! The desktop viewer in a real window: under Xvfb (started here when
+//! DISPLAY is unset), on lavapipe, with the validation layer on; any
+//! validation message fails. Skips, loudly, only when Xvfb is not installed
+//! and no display exists.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const LAVAPIPE_ICD: &str = "/usr/share/vulkan/icd.d/lvp_icd.x86_64.json";
+
+/// An Xvfb server this test started; killed on drop.
+struct Xvfb {
+    child: Child,
+    display: String,
+}
+
+impl Drop for Xvfb {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The display to use: $DISPLAY, or a fresh Xvfb. None: neither available.
+fn display() -> Option<(String, Option<Xvfb>)> {
+    if let Ok(d) = std::env::var("DISPLAY") {
+        if !d.is_empty() {
+            return Some((d, None));
+        }
+    }
+    let xvfb = ["/usr/bin/Xvfb", "/usr/local/bin/Xvfb"]
+        .into_iter()
+        .find(|p| Path::new(p).exists())?;
+    // A display number no other server (or parallel test run) holds.
+    let base = 90 + std::process::id() % 500;
+    for n in base..base + 50 {
+        if Path::new(&format!("/tmp/.X11-unix/X{n}")).exists()
+            || Path::new(&format!("/tmp/.X{n}-lock")).exists()
+        {
+            continue;
+        }
+        let display = format!(":{n}");
+        let Ok(child) = Command::new(xvfb)
+            .args([&display, "-screen", "0", "1600x1000x24", "-nolisten", "tcp"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+        else {
+            continue;
+        };
+        let mut server = Xvfb { child, display };
+        let socket = format!("/tmp/.X11-unix/X{n}");
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(10) {
+            if Path::new(&socket).exists() {
+                return Some((server.display.clone(), Some(server)));
+            }
+            if let Ok(Some(_)) = server.child.try_wait() {
+                break; // lost a race for this number: try the next
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = server.child.kill();
+    }
+    None
+}
+
+fn volpaint() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_volpaint"));
+    if std::env::var_os("VOLPAINT_REAL_GPU").is_none() {
+        cmd.env("VK_DRIVER_FILES", LAVAPIPE_ICD);
+    }
+    // Autosaves of test runs go to a private folder, never the user's.
+    cmd.env("VOLPAINT_LOG", "warn");
+    cmd
+}
+
+fn temp_dir() -> tempfile::TempDir {
+    tempfile::tempdir().expect("temp dir")
+}
+
+#[test]
+fn view_without_display_says_so() {
+    let out = volpaint()
+        .args(["view"])
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY")
+        .output()
+        .expect("run volpaint");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("no display") && stderr.contains("DISPLAY"),
+        "unclear error: {stderr}"
+    );
+}
+
+struct Run {
+    report: serde_json::Value,
+    screenshot: image::RgbaImage,
+}
+
+fn run_script(display: &str, dir: &Path, script: &str, extra: &[&str]) -> Run {
+    let script_path = dir.join("steps.json");
+    std::fs::write(&script_path, script).expect("write script");
+    let shot = dir.join("shot.png");
+    let report = dir.join("report.json");
+    let mut cmd = volpaint();
+    cmd.env("DISPLAY", display)
+        .env_remove("WAYLAND_DISPLAY")
+        .env("XDG_RUNTIME_DIR", dir)
+        .env("HOME", dir)
+        .args(["view", "--validation", "--window", "1200x760", "--script"])
+        .arg(&script_path)
+        .arg("--screenshot")
+        .arg(&shot)
+        .arg("--report")
+        .arg(&report)
+        .args(extra);
+    let out = cmd.output().expect("run volpaint view");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let report: serde_json::Value = std::fs::read_to_string(&report)
+        .ok()
+        .and_then(|s| serde_json::from_str(&s).ok())
+        .unwrap_or_else(|| panic!("no report; exit {:?}, stderr:\n{stderr}", out.status));
+    assert!(
+        out.status.success(),
+        "viewer failed ({:?}):\n{stderr}\nreport: {report:#}",
+        out.status
+    );
+    assert_eq!(
+        report["validation_count"], 0,
+        "validation messages: {:#}",
+        report["validation_messages"]
+    );
+    assert_eq!(
+        report["validation_enabled"], true,
+        "validation layer missing"
+    );
+    let screenshot = image::open(&shot)
+        .unwrap_or_else(|e| panic!("screenshot {}: {e}", shot.display()))
+        .to_rgba8();
+    Run { report, screenshot }
+}
+
+fn colour_distance(a: &image::Rgba<u8>, b: [u8; 3]) -> u32 {
+    (0..3).map(|i| u32::from(a[i].abs_diff(b[i]))).sum()
+}
+
+#[test]
+fn scripted_stroke_paints_trains_and_shows_the_colour_bar() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    // Train on one stroke pair, then a second "in" stroke retrains: the
+    // classified slice must change between the two.
+    let script = r#"[
+        {"action": "set_slice", "axis": "z", "slice": 24},
+        {"action": "paint", "axis": "z", "points": [[20, 24], [28, 24]], "tool": "in", "radius_mm": 2.0},
+        {"action": "paint", "axis": "z", "points": [[3, 3], [10, 3]], "tool": "out", "radius_mm": 2.0},
+        {"action": "train", "ms": 300},
+        {"action": "paint", "axis": "z", "points": [[24, 16], [24, 30]], "tool": "in", "radius_mm": 2.0},
+        {"action": "train", "ms": 300},
+        {"action": "set_view_mode", "axis": "z", "mode": "classification"}
+    ]"#;
+    let run = run_script(&display, dir.path(), script, &["--size", "48"]);
+    let ui = &run.report["ui"];
+    assert!(
+        run.report["frames"].as_u64().unwrap_or(0) >= 5,
+        "{:#}",
+        run.report
+    );
+    // The stroke changed the label volume, and training changed the slice.
+    assert!(ui["painted_voxels"].as_u64().unwrap_or(0) > 0, "{ui:#}");
+    assert_ne!(
+        ui["classified_slice_hash_first"], ui["classified_slice_hash_last"],
+        "the classified slice did not change: {ui:#}"
+    );
+    assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
+
+    // Non-trivial screenshot: many distinct colours, not one flat fill.
+    let img = &run.screenshot;
+    let mut colours = std::collections::HashSet::new();
+    for p in img.pixels().step_by(7) {
+        colours.insert([p[0], p[1], p[2]]);
+    }
+    assert!(colours.len() > 50, "only {} colours: blank?", colours.len());
+    // The colour bar where the UI says it drew it: blue at the left end,
+    // pink at the right.
+    let bar = &ui["colour_bar_px"];
+    let (x0, y0, x1, y1) = (
+        bar[0].as_f64().expect("bar rect") as u32,
+        bar[1].as_f64().expect("bar rect") as u32,
+        bar[2].as_f64().expect("bar rect") as u32,
+        bar[3].as_f64().expect("bar rect") as u32,
+    );
+    assert!(
+        x1 > x0 + 20 && y1 > y0 && x1 <= img.width() && y1 <= img.height(),
+        "{bar}"
+    );
+    let y = (y0 + y1) / 2;
+    let low = img.get_pixel(x0 + 2, y);
+    let high = img.get_pixel(x1 - 3, y);
+    let low_rgb: Vec<u8> = serde_json::from_value(ui["colour_low_rgb"].clone()).expect("low");
+    let high_rgb: Vec<u8> = serde_json::from_value(ui["colour_high_rgb"].clone()).expect("high");
+    assert!(
+        colour_distance(low, [low_rgb[0], low_rgb[1], low_rgb[2]]) < 40,
+        "bar left end {low:?}, expected {low_rgb:?}"
+    );
+    assert!(
+        colour_distance(high, [high_rgb[0], high_rgb[1], high_rgb[2]]) < 40,
+        "bar right end {high:?}, expected {high_rgb:?}"
+    );
+}
