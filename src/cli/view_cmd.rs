@@ -35,6 +35,9 @@ pub struct ViewArgs {
     /// Window size in logical pixels.
     #[arg(long, value_parser = super::parse_window_size, default_value = "1280x800")]
     pub window: [u32; 2],
+    /// With --script: train in the background as interactively (benchmarks).
+    #[arg(long)]
+    pub live: bool,
 }
 
 pub fn run(args: ViewArgs) -> Result<()> {
@@ -48,6 +51,7 @@ pub fn run(args: ViewArgs) -> Result<()> {
         report: args.report.clone(),
         validation: args.validation,
         window_size: args.window,
+        live_training: args.live,
     };
     run_options(options, args.report)
 }

@@ -37,6 +37,10 @@ pub struct ViewerOptions {
     pub validation: bool,
     /// Window size in logical pixels.
     pub window_size: [u32; 2],
+    /// With a script: train on the background thread as in interactive
+    /// use (scripts' `wait` steps give it time) instead of only in `train`
+    /// steps. For benchmarks; results then depend on timing.
+    pub live_training: bool,
 }
 
 #[derive(Debug, thiserror::Error)]

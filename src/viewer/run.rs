@@ -25,8 +25,10 @@ pub struct ViewerOutcome {
     pub validation_enabled: bool,
     pub validation_count: usize,
     pub validation_messages: Vec<String>,
-    /// Mean and worst UI frame time over the run, in milliseconds.
+    /// UI frame time over the run after the first [`WARMUP_FRAMES`]
+    /// (window creation, first uploads), in milliseconds.
     pub frame_ms_mean: f64,
+    pub frame_ms_p95: f64,
     pub frame_ms_max: f64,
     /// Facts the UI reports about its state at exit (see ViewerUi::report).
     pub ui: serde_json::Value,
@@ -35,6 +37,8 @@ pub struct ViewerOutcome {
 /// Frames drawn after the script ends before the screenshot, so that the
 /// last action's results (textures, layout) have settled.
 const SETTLE_FRAMES: u32 = 3;
+/// Frames left out of the frame-time statistics.
+pub const WARMUP_FRAMES: usize = 5;
 /// Longest wait for the 3-D view before the screenshot is taken anyway.
 const SETTLE_TIMEOUT: Duration = Duration::from_secs(120);
 
@@ -250,10 +254,18 @@ impl App {
             self.outcome.validation_messages.extend(log.messages());
         }
         self.window = None;
-        if !self.frame_times_ms.is_empty() {
-            let n = self.frame_times_ms.len() as f64;
-            self.outcome.frame_ms_mean = self.frame_times_ms.iter().sum::<f64>() / n;
-            self.outcome.frame_ms_max = self.frame_times_ms.iter().copied().fold(0.0, f64::max);
+        let mut times: Vec<f64> = self
+            .frame_times_ms
+            .iter()
+            .skip(WARMUP_FRAMES)
+            .copied()
+            .collect();
+        if !times.is_empty() {
+            let n = times.len() as f64;
+            self.outcome.frame_ms_mean = times.iter().sum::<f64>() / n;
+            times.sort_by(f64::total_cmp);
+            self.outcome.frame_ms_p95 = times[((n * 0.95) as usize).min(times.len() - 1)];
+            self.outcome.frame_ms_max = times[times.len() - 1];
         }
         match self.error.take() {
             Some(e) => Err(e),

@@ -65,6 +65,8 @@ pub struct StrokeLatency {
 
 struct PendingLatency {
     released: Instant,
+    /// When the retrained slice showed (the 3-D view can follow only then).
+    trained_at: Option<Instant>,
     paint_generation: u64,
     latency: StrokeLatency,
 }
@@ -136,7 +138,7 @@ impl ViewerUi {
         let scripted = options.script.is_some();
         let app_options = AppOptions {
             // Scripts train synchronously (`train` steps): reproducible.
-            background_training: !scripted,
+            background_training: !scripted || options.live_training,
             autosave: !scripted,
             ..AppOptions::default()
         };
@@ -241,15 +243,7 @@ impl ViewerUi {
                     _ => {}
                 }
                 if painted {
-                    self.pending_latency = Some(PendingLatency {
-                        released: Instant::now(),
-                        paint_generation: self.app.paint_generation(),
-                        latency: StrokeLatency {
-                            to_slice_ms: None,
-                            to_trained_slice_ms: None,
-                            to_3d_ms: None,
-                        },
-                    });
+                    self.start_latency();
                 }
             }
             Err(e) => {
@@ -258,6 +252,25 @@ impl ViewerUi {
                 self.message = Some((text, true));
             }
         }
+    }
+
+    /// Starts timing a stroke that was just applied.
+    fn start_latency(&mut self) {
+        // A stroke before the previous one showed everywhere: keep what
+        // was measured of it.
+        if let Some(p) = self.pending_latency.take() {
+            self.latencies.push(p.latency);
+        }
+        self.pending_latency = Some(PendingLatency {
+            released: Instant::now(),
+            trained_at: None,
+            paint_generation: self.app.paint_generation(),
+            latency: StrokeLatency {
+                to_slice_ms: None,
+                to_trained_slice_ms: None,
+                to_3d_ms: None,
+            },
+        });
     }
 
     /// Runs due script steps; true once the script is done (or absent).
@@ -275,13 +288,24 @@ impl ViewerUi {
         let action = self.script[self.script_pos].clone();
         self.script_pos += 1;
         let name = action.name();
-        if let Action::Screenshot { .. } = action {
+        match action {
             // The viewer takes the final screenshot (--screenshot).
-            return Ok(false);
+            Action::Screenshot { .. } => return Ok(false),
+            // The core's `wait` sleeps; here frames keep coming meanwhile
+            // (the background trainer and the 3-D worker run on).
+            Action::Wait { ms } => {
+                self.script_wait_until = Some(Instant::now() + Duration::from_millis(ms));
+                return Ok(false);
+            }
+            _ => {}
         }
+        let painted = matches!(action, Action::Paint { .. });
         self.app.apply(action).map_err(|e| {
             ViewerError::App(format!("script step {} ({name}): {e}", self.script_pos))
         })?;
+        if painted {
+            self.start_latency();
+        }
         Ok(false)
     }
 
@@ -431,6 +455,7 @@ impl ViewerUi {
             && self.app.classified_slice(Axis::Z).is_some()
         {
             p.latency.to_trained_slice_ms = Some(elapsed);
+            p.trained_at = Some(Instant::now());
         }
         let done = p.latency.to_trained_slice_ms.is_some() && p.latency.to_3d_ms.is_some();
         if done || elapsed > 10_000.0 {
@@ -1065,6 +1090,10 @@ impl ViewerUi {
             let color =
                 egui::ColorImage::from_rgba_unmultiplied([img.width, img.height], &img.rgba);
             match &mut self.slices[a].texture {
+                // Same size: rewrite in place (no new image or descriptor).
+                Some(t) if t.size() == [img.width, img.height] => {
+                    t.set_partial([0, 0], color, egui::TextureOptions::NEAREST)
+                }
                 Some(t) => t.set(color, egui::TextureOptions::NEAREST),
                 None => {
                     self.slices[a].texture = Some(ctx.load_texture(
@@ -1373,7 +1402,7 @@ impl ViewerUi {
             );
             let tex = match self.textures3d.get_mut(i) {
                 Some((_, t)) if t.size() == [frame.width as usize, frame.height as usize] => {
-                    t.set(image, egui::TextureOptions::LINEAR);
+                    t.set_partial([0, 0], image, egui::TextureOptions::LINEAR);
                     t.clone()
                 }
                 _ => ctx.load_texture(format!("3-D view {i}"), image, egui::TextureOptions::LINEAR),
@@ -1383,8 +1412,7 @@ impl ViewerUi {
         self.textures3d = textures;
         if let Some(p) = self.pending_latency.as_mut() {
             if p.latency.to_3d_ms.is_none()
-                && p.latency.to_trained_slice_ms.is_some()
-                && result.requested_at >= p.released
+                && p.trained_at.is_some_and(|t| result.requested_at >= t)
             {
                 p.latency.to_3d_ms = Some(p.released.elapsed().as_secs_f64() * 1e3);
             }
@@ -1550,6 +1578,5 @@ impl ViewerUi {
                 }
             }
         }
-        let _ = Duration::ZERO;
     }
 }

@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# Viewer frame times and stroke latencies on the phantom, in a real window
+# (Xvfb unless DISPLAY is set), lavapipe unless VOLPAINT_REAL_GPU is set.
+# Usage: tools/bench_viewer.sh [size ...]   (default: 128 256)
+# Writes target/bench-viewer/<size>-{paint,train}.json and prints a table.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+sizes=("${@:-128 256}")
+[[ $# -eq 0 ]] && sizes=(128 256)
+bin=target/release/volpaint
+[[ -x $bin ]] || cargo build --release --bin volpaint
+out=target/bench-viewer
+mkdir -p "$out"
+if [[ -z ${VOLPAINT_REAL_GPU:-} ]]; then
+  export VK_DRIVER_FILES=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json
+fi
+xvfb_pid=
+if [[ -z ${DISPLAY:-} ]]; then
+  export DISPLAY=:$((200 + $$ % 300))
+  Xvfb "$DISPLAY" -screen 0 1600x1000x24 -nolisten tcp >/dev/null 2>&1 &
+  xvfb_pid=$!
+  trap 'kill $xvfb_pid 2>/dev/null || true' EXIT
+  sleep 1
+fi
+export VOLPAINT_RECOVERY_DIR=$out/recovery
+
+# Strokes in voxel coordinates of the Z slice through the centre, scaled to
+# the phantom size: "in" inside the brain, "out" outside the head.
+script() { # size kind
+  local s=$1 kind=$2 c=$(( $1 / 2 )) q=$(( $1 / 8 )) e=$(( $1 / 16 ))
+  local steps="{\"action\":\"set_slice\",\"axis\":\"z\",\"slice\":$c}"
+  if [[ $kind == idle ]]; then
+    # Baseline: the same window with nothing to train or render.
+    echo "[$steps,{\"action\":\"wait\",\"ms\":3000}]"
+    return
+  fi
+  steps+=",{\"action\":\"set_view_mode\",\"mode\":\"overlay\"}"
+  steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$e,$e],[$((s - e)),$e]],\"tool\":\"out\",\"radius_mm\":2}"
+  steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$((c - q)),$c],[$((c + q)),$c]],\"tool\":\"in\",\"radius_mm\":2}"
+  if [[ $kind == paint ]]; then
+    # A stroke every ~150 ms while the trainer refines the network.
+    for i in $(seq 1 12); do
+      local y=$(( c - q + (i * 2 * q) / 12 ))
+      local tool=in; (( i % 3 == 0 )) && tool=out && y=$(( s - e - i % 4 ))
+      local x0=$(( c - q )); local x1=$(( c + q ))
+      [[ $tool == out ]] && x0=$e && x1=$(( s - e ))
+      steps+=",{\"action\":\"wait\",\"ms\":150}"
+      steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$x0,$y],[$x1,$y]],\"tool\":\"$tool\",\"radius_mm\":2}"
+    done
+    steps+=",{\"action\":\"wait\",\"ms\":1000}"
+  else
+    steps+=",{\"action\":\"wait\",\"ms\":4000}"
+  fi
+  echo "[$steps]"
+}
+
+printf '%-6s %-6s %8s %8s %8s %8s %10s %12s %10s\n' size phase frames mean_ms p95_ms max_ms 3d_frames stroke_slice trained_slc
+for s in "${sizes[@]}"; do
+  for kind in idle paint train; do
+    script "$s" "$kind" > "$out/$s-$kind-steps.json"
+    "$bin" view --live --size "$s" --script "$out/$s-$kind-steps.json" \
+      --screenshot "$out/$s-$kind.png" --report "$out/$s-$kind.json" 2>/dev/null
+    jq -r --arg s "$s" --arg k "$kind" '
+      def med: if length == 0 then null else sort | .[(length / 2 | floor)] end;
+      [$s, $k, .frames, (.frame_ms_mean | floor), (.frame_ms_p95 | floor), (.frame_ms_max | floor),
+       .ui.frames_3d,
+       ([.ui.stroke_latencies[].to_slice_ms // empty] | med | if . then floor else "-" end),
+       ([.ui.stroke_latencies[].to_trained_slice_ms // empty] | med | if . then floor else "-" end)]
+      | @tsv' "$out/$s-$kind.json"
+  done
+done
