@@ -54,7 +54,7 @@ script() { # size kind
   echo "[$steps]"
 }
 
-printf '%-6s %-6s %8s %8s %8s %8s %10s %12s %10s\n' size phase frames mean_ms p95_ms max_ms 3d_frames stroke_slice trained_slc
+printf '%-6s %-6s %8s %8s %8s %8s %10s %12s %12s %10s %10s\n' size phase frames mean_ms p95_ms max_ms 3d_frames stroke_slice trained_slc stroke_3d 3d_frame_ms
 for s in "${sizes[@]}"; do
   for kind in idle paint train; do
     script "$s" "$kind" > "$out/$s-$kind-steps.json"
@@ -65,7 +65,9 @@ for s in "${sizes[@]}"; do
       [$s, $k, .frames, (.frame_ms_mean | floor), (.frame_ms_p95 | floor), (.frame_ms_max | floor),
        .ui.frames_3d,
        ([.ui.stroke_latencies[].to_slice_ms // empty] | med | if . then floor else "-" end),
-       ([.ui.stroke_latencies[].to_trained_slice_ms // empty] | med | if . then floor else "-" end)]
+       ([.ui.stroke_latencies[].to_trained_slice_ms // empty] | med | if . then floor else "-" end),
+       ([.ui.stroke_latencies[].to_3d_ms // empty] | med | if . then floor else "-" end),
+       (.ui.render_ms // "-" | if type == "number" then floor else . end)]
       | @tsv' "$out/$s-$kind.json"
   done
 done

@@ -15,7 +15,7 @@ use egui::{Color32, Pos2, Rect, Sense, Stroke as UiStroke, Vec2};
 use super::view3d::{MaterialView, Request, View3d};
 use super::{ViewerError, ViewerOptions};
 use crate::app::{
-    colour_bar, Action, AppOptions, AppState, AxisClip, InputsArg, Learner, MaterialId, Outcome,
+    colour_bar, Action, AppOptions, InputCost, AppState, AxisClip, InputsArg, Learner, MaterialId, Outcome,
     Recovery, RecoveryEntry, RenderMode, Script, Tool, ViewMode, CERTAINTY_HIGH_RGB,
     CERTAINTY_LOW_RGB,
 };
@@ -118,6 +118,24 @@ fn axis_name(axis: Axis) -> &'static str {
         Axis::Y => "Y",
         Axis::Z => "Z",
     }
+}
+
+/// "value+gradient (2 features)": the input set as the cost list names it.
+fn inputs_label(inputs: crate::features::Inputs, n_features: usize) -> String {
+    let mut parts = Vec::new();
+    if inputs.value {
+        parts.push("value");
+    }
+    if inputs.gradient {
+        parts.push("gradient");
+    }
+    if inputs.neighbors {
+        parts.push("neighbours");
+    }
+    if inputs.position.is_some() {
+        parts.push("position");
+    }
+    format!("{} ({n_features} features)", parts.join("+"))
 }
 
 /// Net mouse-wheel movement this frame (positive: away from the user),
@@ -1392,6 +1410,20 @@ impl ViewerUi {
         self.render_ms = Some(result.total_ms);
         if result.classify_ms.is_some() {
             self.classify3d_ms = result.classify_ms;
+        }
+        // The cost of the selected material's inputs, shown next to the
+        // input checkboxes: whole-volume classify ms and 3-D frame rate.
+        let render_ms = result.total_ms - result.classify_ms.unwrap_or(0.0);
+        if let (Some(classify_ms), Some(m)) = (self.classify3d_ms, self.app.selected()) {
+            if let Some(model) = &m.model {
+                let cost = InputCost {
+                    inputs: m.inputs,
+                    label: inputs_label(m.inputs, model.spec.len()),
+                    classify_ms,
+                    render_fps: (render_ms > 0.0).then(|| 1e3 / render_ms),
+                };
+                self.app.record_input_cost(cost);
+            }
         }
         self.frames_3d += 1;
         let mut textures = Vec::new();
