@@ -147,7 +147,8 @@ pub enum Action {
     Train {
         ms: u64,
     },
-    /// Let the background trainer run for `ms`, then pick up its result.
+    /// Let the background trainer run for `ms`, then pick up its newest
+    /// model and wait for its classified slices.
     Wait {
         ms: u64,
     },
@@ -449,7 +450,9 @@ impl AppState {
             A::Train { ms } => Outcome::Trained(self.train_for(Duration::from_millis(ms))),
             A::Wait { ms } => {
                 std::thread::sleep(Duration::from_millis(ms));
-                self.poll_training();
+                // Then the slices for what it trained (bounded: a slice of a
+                // 512² grid takes well under a second).
+                self.settle(Duration::from_secs(5));
                 Outcome::Trained(self.trainer.stats())
             }
             A::SaveLabels { path } => {
@@ -639,6 +642,31 @@ impl AppState {
         );
         file.validate()?;
         Ok(file)
+    }
+
+    /// What the 3-D view composites: the visible trained materials whose
+    /// features match the selected material's (or, without a trained
+    /// selection, the first visible trained one's); None when nothing
+    /// visible is trained. Materials with other inputs are left out (one
+    /// model file, one feature set).
+    pub fn render_model(&self) -> Option<ModelFile> {
+        let trained = |m: &&super::Material| m.visible && m.model.is_some();
+        let anchor = self
+            .selected()
+            .filter(trained)
+            .or_else(|| self.materials.iter().find(trained))?;
+        let spec = &anchor.model.as_ref()?.spec;
+        let mut file = self.model_file(Some(anchor.id)).ok()?;
+        file.materials = self
+            .materials
+            .iter()
+            .filter(trained)
+            .filter(|m| m.model.as_ref().is_some_and(|t| *t.spec == **spec))
+            .filter_map(|m| self.model_file(Some(m.id)).ok())
+            .flat_map(|f| f.materials)
+            .collect();
+        file.validate().ok()?;
+        Some(file)
     }
 
     /// Writes the model file atomically.

@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::image::{self, PaintPalette, SliceImage, SliceRect};
-use super::slice::{classify_slice, ClassifiedSlice};
+use super::slice::{
+    classify_slice, classify_wanted, ClassifiedSlice, SliceRequest, SliceResult, SliceWorker,
+};
 use super::trainer::{TrainJob, TrainStats, Trainer, TrainerConfig};
 use super::{AppError, Result};
 use crate::classify::mlp::MlpParams;
@@ -353,12 +355,16 @@ pub struct Dirty {
 }
 
 /// Measured classification cost of one input subset (filled in by the
-/// viewer's cost hook, or by [`AppState::measure_input_cost`]).
+/// viewer's cost hook, [`AppState::record_input_cost`], or by
+/// [`AppState::measure_input_costs`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InputCost {
     pub inputs: Inputs,
     /// Names of the features, e.g. "value", "gradient".
     pub label: String,
+    /// Milliseconds to classify: one Z slice on the CPU in
+    /// [`AppState::measure_input_costs`]; a hook may record another
+    /// measure (e.g. the GPU pass over the volume) and say so in `label`.
     pub classify_ms: f64,
     /// Render frame rate with these inputs, when the renderer measured it.
     pub render_fps: Option<f64>,
@@ -369,7 +375,8 @@ pub struct InputCost {
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct StatusInfo {
     pub training: TrainStats,
-    /// Wall time of the last classification of the three slices.
+    /// Classification time of the three shown slices (sum of the
+    /// slices' own times; the slice thread classifies them one after another).
     pub last_classify_ms: Option<f64>,
     pub painted_in: usize,
     pub painted_out: usize,
@@ -478,6 +485,10 @@ pub struct AppState {
     /// Edits since the last autosave.
     pub(crate) autosave_pending: bool,
     pub(crate) session_path: Option<PathBuf>,
+    /// Classifies slices off the UI thread (with background training).
+    pub(crate) slice_worker: Option<SliceWorker>,
+    /// An autosave being written on its own thread.
+    pub(crate) autosave_job: Option<std::thread::JoinHandle<Result<PathBuf>>>,
     /// When this state was created (names the recovery file).
     pub(crate) started_unix_s: u64,
     /// The recovery file this state was restored from.
@@ -505,6 +516,11 @@ impl AppState {
                 max_samples: options.max_samples,
             },
         );
+        let slice_worker = if options.background_training {
+            SliceWorker::new(Arc::clone(&volume))
+        } else {
+            None
+        };
         let mut app = AppState {
             volume,
             source,
@@ -524,6 +540,8 @@ impl AppState {
             last_autosave: Instant::now(),
             autosave_pending: false,
             session_path: None,
+            slice_worker,
+            autosave_job: None,
             started_unix_s: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),
@@ -531,6 +549,7 @@ impl AppState {
         };
         app.add_material(None)?;
         app.dirty = Dirty::default();
+        app.autosave_pending = false;
         Ok(app)
     }
 
@@ -604,6 +623,15 @@ impl AppState {
         self.classified[axis.index()].as_ref()
     }
 
+    /// Background work whose results the UI has yet to show: training
+    /// that has not converged, slices being classified, an autosave being
+    /// written. The viewer keeps drawing frames while true.
+    pub fn is_busy(&self) -> bool {
+        (self.trainer.is_background() && self.trainer.stats().active)
+            || self.slice_worker.as_ref().is_some_and(|w| !w.is_idle())
+            || self.autosave_job.is_some()
+    }
+
     /// Labels or models that a quit would lose (autosaves do not count).
     pub fn has_unsaved_changes(&self) -> bool {
         self.dirty.labels || self.dirty.models
@@ -634,6 +662,76 @@ impl AppState {
     pub fn record_input_cost(&mut self, cost: InputCost) {
         self.input_costs.retain(|c| c.inputs != cost.inputs);
         self.input_costs.push(cost);
+    }
+
+    /// Measures the CPU cost of classifying the middle Z slice with each
+    /// input subset (value alone, value plus each other input, all), with a
+    /// fresh network of the selected material's size (the paper's default
+    /// for an SVM material: an SVM's cost depends on its support vectors,
+    /// not only its inputs). Best of three runs; replaces earlier entries.
+    pub fn measure_input_costs(&mut self) -> Result<&[InputCost]> {
+        let channels = self.volume.channels();
+        let hidden = match self.selected().map(|m| &m.learner) {
+            Some(Learner::Mlp { hidden }) => *hidden,
+            _ => match Learner::default_for(channels) {
+                Learner::Mlp { hidden } => hidden,
+                Learner::Svm { .. } => 8,
+            },
+        };
+        let value = Inputs {
+            value: true,
+            gradient: false,
+            neighbors: false,
+            position: None,
+        };
+        let mut subsets = vec![value];
+        if channels == 1 {
+            subsets.push(Inputs {
+                gradient: true,
+                ..value
+            });
+        }
+        subsets.push(Inputs {
+            neighbors: true,
+            ..value
+        });
+        subsets.push(Inputs {
+            position: Some(crate::features::PositionMode::Grid),
+            ..value
+        });
+        subsets.push(Inputs::all(channels));
+        let z = self.view.slices[2];
+        for inputs in subsets {
+            let spec = FeatureSpec::for_volume(&self.volume, inputs)?;
+            let mlp = crate::classify::mlp::Mlp::new(
+                spec.len(),
+                MlpParams {
+                    hidden,
+                    ..MlpParams::default()
+                },
+            )?;
+            let mut best = f64::INFINITY;
+            for _ in 0..3 {
+                let c = classify_slice(&mlp, &spec, &self.volume, Axis::Z, z)?;
+                best = best.min(c.classify_ms);
+            }
+            let names: Vec<&str> = [
+                (inputs.value, "value"),
+                (inputs.gradient, "gradient"),
+                (inputs.neighbors, "neighbours"),
+                (inputs.position.is_some(), "position"),
+            ]
+            .iter()
+            .filter_map(|&(on, n)| on.then_some(n))
+            .collect();
+            self.record_input_cost(InputCost {
+                inputs,
+                label: format!("{} ({} features)", names.join("+"), spec.len()),
+                classify_ms: best,
+                render_fps: None,
+            });
+        }
+        Ok(&self.input_costs)
     }
 
     pub(crate) fn material_mut(&mut self, id: MaterialId) -> Result<&mut Material> {
@@ -945,10 +1043,22 @@ impl AppState {
         self.submitted = Some((id, self.paint_generation));
     }
 
-    /// Picks up the trainer's newest snapshot without blocking; on a new
-    /// one, stores it as the material's model and reclassifies the three
-    /// slices. True when something new arrived.
+    /// Never blocks. Picks up classified slices the slice thread finished,
+    /// and the trainer's newest snapshot: a new one becomes the material's
+    /// model and the three slices are reclassified (on the slice thread with
+    /// background training, so they arrive at a later poll; right here
+    /// otherwise). True when a snapshot or slices arrived.
     pub fn poll_training(&mut self) -> bool {
+        let mut fresh = false;
+        if let Some(w) = &self.slice_worker {
+            for r in w.take_results() {
+                fresh |= self.accept_slices(r);
+            }
+        }
+        fresh | self.poll_snapshot()
+    }
+
+    fn poll_snapshot(&mut self) -> bool {
         let Some(snap) = self.trainer.latest() else {
             return false;
         };
@@ -985,58 +1095,95 @@ impl AppState {
     // ---- classified slices and images -------------------------------------
 
     pub(crate) fn reclassify_all(&mut self) {
-        let start = Instant::now();
-        let Some(model) = self.selected().and_then(|m| m.model.clone()) else {
-            self.classified = [None, None, None];
-            return;
-        };
-        let vol = &self.volume;
-        let slices = self.view.slices;
-        // The three slices in parallel: each is a few thousand rows' worth.
-        let results: Vec<Option<ClassifiedSlice>> = {
-            use rayon::prelude::*;
-            Axis::ALL
-                .par_iter()
-                .map(|&axis| {
-                    classify_slice(
-                        model.classifier.as_ref(),
-                        &model.spec,
-                        vol,
-                        axis,
-                        slices[axis.index()],
-                    )
-                    .ok()
-                    .map(|mut s| {
-                        s.generation = model.generation;
-                        s
-                    })
-                })
-                .collect()
-        };
-        for (slot, r) in self.classified.iter_mut().zip(results) {
-            *slot = r;
-        }
-        self.last_classify_ms = Some(start.elapsed().as_secs_f64() * 1e3);
+        let s = self.view.slices;
+        self.request_slices([Some(s[0]), Some(s[1]), Some(s[2])]);
     }
 
     pub(crate) fn reclassify(&mut self, axis: Axis) {
-        let Some(model) = self.selected().and_then(|m| m.model.clone()) else {
-            self.classified[axis.index()] = None;
+        let mut want = [None; 3];
+        want[axis.index()] = Some(self.view.slices[axis.index()]);
+        self.request_slices(want);
+    }
+
+    /// Classifies the wanted slices with the selected material's model: on
+    /// the slice thread when training runs in the background (picked up by
+    /// [`AppState::poll_training`]), else right here.
+    fn request_slices(&mut self, want: [Option<usize>; 3]) {
+        let Some((id, model)) = self
+            .selected()
+            .and_then(|m| m.model.clone().map(|t| (m.id, t)))
+        else {
+            self.classified = [None, None, None];
             return;
         };
-        let slice = self.view.slices[axis.index()];
-        self.classified[axis.index()] = classify_slice(
-            model.classifier.as_ref(),
-            &model.spec,
-            &self.volume,
-            axis,
-            slice,
-        )
-        .ok()
-        .map(|mut s| {
-            s.generation = model.generation;
-            s
-        });
+        let req = SliceRequest {
+            material: id,
+            classifier: model.classifier,
+            spec: model.spec,
+            generation: model.generation,
+            want,
+        };
+        match &self.slice_worker {
+            Some(w) => w.request(req),
+            None => {
+                let start = Instant::now();
+                let slices = classify_wanted(&req, &self.volume);
+                self.accept_slices(SliceResult {
+                    material: id,
+                    slices,
+                    wall_ms: start.elapsed().as_secs_f64() * 1e3,
+                });
+            }
+        }
+    }
+
+    /// Keeps finished slices that still show what the slicers show.
+    fn accept_slices(&mut self, result: SliceResult) -> bool {
+        if self.view.selected != Some(result.material) {
+            return false;
+        }
+        let mut any = false;
+        for c in result.slices {
+            let a = c.axis.index();
+            let current = self.classified[a]
+                .as_ref()
+                .is_some_and(|old| old.slice == c.slice && old.generation > c.generation);
+            if c.slice == self.view.slices[a] && !current {
+                self.classified[a] = Some(c);
+                any = true;
+            }
+        }
+        if any {
+            // The three slicers' current slices together.
+            let total: f64 = self
+                .classified
+                .iter()
+                .flatten()
+                .map(|c| c.classify_ms)
+                .sum();
+            self.last_classify_ms = Some(total.max(result.wall_ms));
+        }
+        any
+    }
+
+    /// Waits (up to `timeout`) until the slice thread has delivered the
+    /// slices for the newest model and slice positions; true when settled.
+    /// For scripts and screenshots; a UI frame never needs it.
+    pub fn settle(&mut self, timeout: Duration) -> bool {
+        let start = Instant::now();
+        loop {
+            self.poll_training();
+            let idle = self.slice_worker.as_ref().is_none_or(SliceWorker::is_idle);
+            if idle {
+                // Collect what finished between the poll and the check.
+                self.poll_training();
+                return true;
+            }
+            if start.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
     }
 
     /// The paint colours: "in" of the selected material, "out", and every
