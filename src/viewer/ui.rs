@@ -15,8 +15,8 @@ use egui::{Color32, Pos2, Rect, Sense, Stroke as UiStroke, Vec2};
 use super::view3d::{MaterialView, Request, View3d};
 use super::{ViewerError, ViewerOptions};
 use crate::app::{
-    colour_bar, Action, AppOptions, InputCost, AppState, AxisClip, InputsArg, Learner, MaterialId, Outcome,
-    Recovery, RecoveryEntry, RenderMode, Script, Tool, ViewMode, CERTAINTY_HIGH_RGB,
+    colour_bar, Action, AppOptions, AppState, AxisClip, InputCost, InputsArg, Learner, MaterialId,
+    Outcome, Recovery, RecoveryEntry, RenderMode, Script, Tool, ViewMode, CERTAINTY_HIGH_RGB,
     CERTAINTY_LOW_RGB,
 };
 use crate::features::PositionMode;
@@ -333,13 +333,16 @@ impl ViewerUi {
 
     /// Whether frames should keep coming (training, rendering, dragging).
     pub fn busy(&self) -> bool {
-        let training = self.app.trainer().is_background() && !self.app.status().training.converged;
-        training || self.view3d.busy() || self.stroke.is_some() || self.pending_latency.is_some()
+        self.app.is_busy()
+            || self.view3d.busy()
+            || self.stroke.is_some()
+            || self.pending_latency.is_some()
     }
 
     /// Everything the last script step changed is on screen: the 3-D
     /// worker rendered the newest view (and its frame was picked up).
     pub fn settled(&self) -> bool {
+        // Background training (--live) may never settle: not waited for.
         self.stroke.is_none() && self.view3d.idle() && !self.view3d_has_result()
     }
 
