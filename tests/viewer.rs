@@ -96,6 +96,27 @@ fn view_without_display_says_so() {
     );
 }
 
+#[test]
+fn demo_without_display_runs_headless() {
+    let dir = temp_dir();
+    let out = volpaint()
+        .args(["demo", "--size", "24", "--out"])
+        .arg(dir.path())
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY")
+        .output()
+        .expect("run volpaint demo");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("no display"), "{stdout}");
+    assert!(stdout.contains("Dice"), "{stdout}");
+    assert!(dir.path().join("certainty_mlp.nii.gz").exists());
+}
+
 struct Run {
     report: serde_json::Value,
     screenshot: image::RgbaImage,

@@ -49,7 +49,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         if crate::viewer::display_available() {
             return super::view_cmd::run_demo_window(args.size);
         }
-        println!("no display (DISPLAY and WAYLAND_DISPLAY are unset): running the headless demo");
+        println!("no display (DISPLAY is unset): running the headless demo");
     }
     let t = Instant::now();
     let params = PhantomParams {

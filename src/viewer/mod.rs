@@ -45,7 +45,7 @@ pub struct ViewerOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ViewerError {
-    #[error("no display: neither DISPLAY nor WAYLAND_DISPLAY is set. `volpaint view` needs a desktop session (or Xvfb: `Xvfb :99 & DISPLAY=:99 volpaint view ...`); `volpaint demo` runs headless without one")]
+    #[error("no display: DISPLAY is not set (this build opens X11 windows; on Wayland that needs XWayland). `volpaint view` needs a desktop session (or Xvfb: `Xvfb :99 & DISPLAY=:99 volpaint view ...`); `volpaint demo` runs headless without one")]
     NoDisplay,
     #[error("could not open a window: {0}")]
     Window(String),
@@ -59,9 +59,9 @@ pub enum ViewerError {
     App(String),
 }
 
-/// Whether a window system is reachable (X11 or Wayland display named).
+/// Whether a window can be opened: this build talks X11 only (Wayland
+/// desktops run it through XWayland, which sets DISPLAY), so a session with
+/// only WAYLAND_DISPLAY counts as no display and `demo` runs headless.
 pub fn display_available() -> bool {
-    ["DISPLAY", "WAYLAND_DISPLAY"]
-        .iter()
-        .any(|name| std::env::var_os(name).is_some_and(|v| !v.is_empty()))
+    std::env::var_os("DISPLAY").is_some_and(|v| !v.is_empty())
 }

@@ -365,6 +365,10 @@ impl ViewerUi {
             self.quit_prompt = true;
             false
         } else {
+            // An autosave still being written would recreate the file.
+            if let Err(e) = self.app.finish_autosave() {
+                tracing::warn!("autosave at quit: {e}");
+            }
             self.app.discard_recovery();
             true
         }
@@ -1557,6 +1561,9 @@ impl ViewerUi {
                     ));
                     ui.horizontal(|ui| {
                         if ui.button("Quit without saving").clicked() {
+                            if let Err(e) = self.app.finish_autosave() {
+                                tracing::warn!("autosave at quit: {e}");
+                            }
                             self.app.discard_recovery();
                             self.quit_confirmed = true;
                         }

@@ -105,10 +105,24 @@ impl View3d {
     pub fn start(volume: Arc<Volume>, validation: bool) -> View3d {
         let shared = Arc::new((Mutex::new(Shared::default()), Condvar::new()));
         let worker_shared = Arc::clone(&shared);
-        let thread = std::thread::Builder::new()
+        let thread = match std::thread::Builder::new()
             .name("volpaint 3-D view".into())
             .spawn(move || worker(worker_shared, volume, validation))
-            .ok();
+        {
+            Ok(thread) => Some(thread),
+            Err(e) => {
+                if let Ok(mut s) = shared.0.lock() {
+                    s.result = Some(Rendered {
+                        frames: Vec::new(),
+                        total_ms: 0.0,
+                        classify_ms: None,
+                        error: Some(format!("3-D view unavailable: no worker thread ({e})")),
+                        requested_at: Instant::now(),
+                    });
+                }
+                None
+            }
+        };
         View3d {
             shared,
             thread,
