@@ -196,12 +196,6 @@ impl Presenter {
         self.rebuild = true;
     }
 
-    /// Registers a user texture (a descriptor set compatible with the
-    /// renderer's layout) — see egui_ash_renderer::Renderer::add_user_texture.
-    pub fn renderer_mut(&mut self) -> Option<&mut Renderer<DefaultAllocator>> {
-        self.renderer.as_mut()
-    }
-
     fn choose_format(&self) -> Result<vk::SurfaceFormatKHR, PresentError> {
         let formats = unsafe {
             self.surface_fn

@@ -212,7 +212,12 @@ impl App {
             .viewport_output
             .get(&egui::ViewportId::ROOT)
             .map_or(Duration::ZERO, |v| v.repaint_delay);
-        if busy || repaint.is_zero() {
+        if drawn == Drawn::Skipped && size.width.min(size.height) == 0 {
+            // Minimised: nothing to show; poll the workers at 10 Hz only.
+            event_loop.set_control_flow(ControlFlow::WaitUntil(
+                Instant::now() + Duration::from_millis(100),
+            ));
+        } else if busy || repaint.is_zero() {
             window.request_redraw();
             event_loop.set_control_flow(ControlFlow::Poll);
         } else {
@@ -324,7 +329,9 @@ impl ApplicationHandler for App {
 
     fn about_to_wait(&mut self, _event_loop: &ActiveEventLoop) {
         if let (Some(ui), Some(window)) = (self.ui.as_ref(), self.window.as_ref()) {
-            if ui.needs_redraw() {
+            let size = window.inner_size();
+            // Minimised windows are redrawn on the 10 Hz timer only.
+            if ui.needs_redraw() && size.width.min(size.height) > 0 {
                 window.request_redraw();
             }
         }
