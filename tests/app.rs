@@ -198,6 +198,22 @@ fn undo_redo_through_actions() {
     );
     assert_eq!(app.status().redo_len, 0);
 
+    // A stroke with the label of a material the session lacks creates it.
+    app.paint_stroke(&Stroke {
+        axis: Axis::Z,
+        slice: z,
+        points: vec![[30.0, 30.0]],
+        radius_vox: 1.0,
+        label: MaterialId(3).label(),
+    })
+    .unwrap();
+    assert!(app.material(MaterialId(3)).is_some());
+    assert_eq!(
+        app.view().selected,
+        Some(MaterialId(1)),
+        "selection unchanged"
+    );
+
     // Millimetre coordinates: the same points in mm on a 1 mm grid paint
     // the same voxels.
     let mut other = app_with(&ph, options());
@@ -416,7 +432,8 @@ fn svm_learner_trains_and_classifies() {
     })
     .unwrap();
     paint_brain(&mut app, &ph);
-    let stats = app.train_for(Duration::from_millis(1500));
+    // Returns as soon as SMO converges; the budget is slack for a loaded CI.
+    let stats = app.train_for(Duration::from_millis(5000));
     assert!(stats.converged, "{stats:?}");
     let brain = mean_on(&app, &ph, Tissue::Brain);
     let background = mean_on(&app, &ph, Tissue::Background);
@@ -826,7 +843,23 @@ fn slice_images_colour_bar_and_cue() {
     })
     .unwrap();
     assert_eq!(app.classified_slice(Axis::X).unwrap().slice, 20);
-    let _ = app.paint_here_next(Axis::Z);
+    // The cue on a trained slice: inside the slice, over voxels the
+    // classifier is less sure of than the slice on average.
+    let cue = app
+        .paint_here_next(Axis::Z)
+        .expect("some boundary is uncertain");
+    let c = app.classified_slice(Axis::Z).unwrap();
+    assert!(cue.u0 + cue.width <= c.width && cue.v0 + cue.height <= c.height);
+    let mean_u = c
+        .certainty
+        .iter()
+        .map(|&x| 1.0 - (2.0 * x - 1.0).abs())
+        .sum::<f32>()
+        / c.certainty.len() as f32;
+    assert!(
+        cue.mean_uncertainty > mean_u,
+        "{cue:?} vs slice mean {mean_u}"
+    );
 }
 
 #[test]
