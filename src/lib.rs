@@ -15,4 +15,5 @@ pub mod gpu;
 pub mod paint;
 pub mod progress;
 pub mod remote;
+pub mod viewer;
 pub mod volume;
