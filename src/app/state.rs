@@ -636,6 +636,10 @@ impl AppState {
         (self.trainer.is_background() && self.trainer.stats().active)
             || self.slice_worker.as_ref().is_some_and(|w| !w.is_idle())
             || self.autosave_job.is_some()
+            || self
+                .input_suggestion
+                .as_ref()
+                .is_some_and(|s| s.is_running())
     }
 
     /// Labels or models that a quit would lose (autosaves do not count).

@@ -853,6 +853,34 @@ impl ViewerUi {
                     .map_or(String::new(), |f| format!(", render {f:.1} fps"))
             ));
         }
+        // Model only what the scene requires: the smallest input set within
+        // one accuracy point, found off the UI thread (classify::prune).
+        self.app.poll_input_suggestion();
+        let (running, ready) = match self.app.input_suggestion() {
+            Some(s) => (
+                s.is_running(),
+                matches!(s.state(), crate::app::SuggestionState::Ready(_)),
+            ),
+            None => (false, false),
+        };
+        ui.horizontal_wrapped(|ui| {
+            if ui
+                .add_enabled(!running, egui::Button::new("Suggest inputs"))
+                .on_hover_text("smallest input set within 1 point of held-out accuracy")
+                .clicked()
+            {
+                self.act(Action::SuggestInputs {
+                    tolerance: Some(0.01),
+                    wait: false,
+                });
+            }
+            if ready && ui.button("Use suggestion").clicked() {
+                self.act(Action::ApplySuggestedInputs);
+            }
+        });
+        if let Some(s) = self.app.input_suggestion() {
+            ui.small(s.describe());
+        }
     }
 
     fn view_panel(&mut self, ui: &mut egui::Ui) {
