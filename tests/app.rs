@@ -1248,3 +1248,54 @@ fn input_suggestion_runs_off_the_ui_thread_and_applies() {
         Err(AppError::Invalid(_))
     ));
 }
+
+/// A multiscale Zarr store opens at the finest level within the viewer's
+/// voxel budget (paint there; apply at full resolution through the bricked
+/// path), and a session reopens the same level.
+#[test]
+fn zarr_pyramid_opens_at_a_viewing_level_and_sessions_keep_it() {
+    use volpaint::bricks::VolumeChunks;
+    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
+    let ph = phantom(SIZE);
+    let dir = tempfile::tempdir().expect("dir");
+    let store = dir.path().join("ph.zarr");
+    let levels = zarr::write_pyramid(
+        &VolumeChunks {
+            volume: &ph.volume,
+            chunk: [16, 16, 16],
+        },
+        &store,
+        "phantom",
+        &PyramidOptions {
+            chunk: [16, 16, 16],
+            compression: Compression::default(),
+            max_levels: 3,
+            show_progress: false,
+        },
+    )
+    .expect("pyramid");
+    assert_eq!(levels, 3);
+    // 48³ = 110 592 voxels: level 0 fits the default budget, level 1 (24³)
+    // is the finest under 20 000.
+    assert_eq!(
+        zarr::viewing_level(&store, zarr::VIEW_MAX_VOXELS).expect("level"),
+        0
+    );
+    assert_eq!(zarr::viewing_level(&store, 20_000).expect("level"), 1);
+    assert_eq!(zarr::viewing_level(&store, 1).expect("level"), 2);
+
+    let app = AppState::open(&store, options()).expect("open store");
+    assert_eq!(app.volume().dims(), [SIZE; 3]);
+    // A session on level 1 reopens level 1 (the source records it).
+    let source = volpaint::app::VolumeSource::Zarr {
+        path: store.clone(),
+        level: 1,
+    };
+    let mut app = AppState::new(source.load().expect("level 1"), source, options()).expect("app");
+    assert_eq!(app.volume().dims(), [SIZE / 2; 3]);
+    let session = dir.path().join("s.volpaint.json");
+    app.save_session(&session).expect("save session");
+    let (back, _) = AppState::load_session(&session, options()).expect("load session");
+    assert_eq!(back.volume().dims(), [SIZE / 2; 3]);
+    assert!(back.source().display_name().contains("level 1"));
+}

@@ -22,8 +22,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::state::{
-    absolute, AppState, AxisClip, CameraState, Learner, MaterialId, RenderMode, TrainedModel,
-    ViewMode,
+    AppState, AxisClip, CameraState, Learner, MaterialId, RenderMode, TrainedModel, ViewMode,
 };
 use super::trainer::{weights_only, TrainStats};
 use super::{AppError, Result, Tool};
@@ -656,7 +655,9 @@ impl AppState {
             })
             .collect();
         let path = match &self.source {
-            super::VolumeSource::File { path } => Some(path.as_path()),
+            super::VolumeSource::File { path } | super::VolumeSource::Zarr { path, .. } => {
+                Some(path.as_path())
+            }
             super::VolumeSource::Phantom { .. } => None,
         };
         let file = ModelFile::new(
@@ -761,9 +762,7 @@ impl AppState {
     /// Switches to another volume: the paint starts empty, materials and
     /// their models stay (with domain-shift warnings per model).
     pub fn open_volume(&mut self, path: &Path) -> Result<Vec<String>> {
-        let source = super::VolumeSource::File {
-            path: absolute(path),
-        };
+        let source = super::VolumeSource::for_path(path)?;
         let volume = source.load()?;
         let mut warnings = Vec::new();
         let mut next = AppState::new(volume, source, self.options.clone())?;

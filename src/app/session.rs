@@ -217,6 +217,10 @@ impl AppState {
             VolumeSource::File { path: p } if p.is_relative() => VolumeSource::File {
                 path: path.parent().unwrap_or(Path::new(".")).join(p),
             },
+            VolumeSource::Zarr { path: p, level } if p.is_relative() => VolumeSource::Zarr {
+                path: path.parent().unwrap_or(Path::new(".")).join(p),
+                level: *level,
+            },
             other => other.clone(),
         };
         let volume = source.load()?;

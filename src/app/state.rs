@@ -305,6 +305,12 @@ pub enum VolumeSource {
     File {
         path: PathBuf,
     },
+    /// One level of a (multiscale OME-)Zarr store: large volumes are painted
+    /// on a downsampled level (see [`AppState::open`]).
+    Zarr {
+        path: PathBuf,
+        level: usize,
+    },
     /// The procedural phantom (regenerated bit-identically from these).
     Phantom {
         size: usize,
@@ -314,10 +320,38 @@ pub enum VolumeSource {
 }
 
 impl VolumeSource {
+    /// The source for a file the user opened: a Zarr store at the finest
+    /// pyramid level of at most [`crate::volume::zarr::VIEW_MAX_VOXELS`]
+    /// voxels (paint there, apply the model at full resolution with
+    /// `volpaint classify --memory-limit`), any other file as it is.
+    pub fn for_path(path: &Path) -> Result<VolumeSource> {
+        Ok(if crate::volume::zarr::is_zarr_path(path) {
+            let level =
+                crate::volume::zarr::viewing_level(path, crate::volume::zarr::VIEW_MAX_VOXELS)?;
+            if level > 0 {
+                tracing::info!(
+                    "{}: painting on pyramid level {level}; apply the model at full resolution with `volpaint classify --memory-limit`",
+                    path.display()
+                );
+            }
+            VolumeSource::Zarr {
+                path: absolute(path),
+                level,
+            }
+        } else {
+            VolumeSource::File {
+                path: absolute(path),
+            }
+        })
+    }
+
     /// Loads or generates the volume.
     pub fn load(&self) -> Result<Volume> {
         match self {
             VolumeSource::File { path } => Ok(crate::volume::load(path)?),
+            VolumeSource::Zarr { path, level } => {
+                Ok(crate::volume::zarr::open_level(path, *level)?)
+            }
             VolumeSource::Phantom { size, seed, rgb } => {
                 Ok(crate::volume::phantom::generate(&PhantomParams {
                     size: *size,
@@ -336,6 +370,17 @@ impl VolumeSource {
                 || path.display().to_string(),
                 |n| n.to_string_lossy().into(),
             ),
+            VolumeSource::Zarr { path, level } => {
+                let name = path.file_name().map_or_else(
+                    || path.display().to_string(),
+                    |n| n.to_string_lossy().into(),
+                );
+                if *level == 0 {
+                    name
+                } else {
+                    format!("{name} (level {level})")
+                }
+            }
             VolumeSource::Phantom { size, rgb, .. } => {
                 format!("phantom-{size}{}", if *rgb { "-rgb" } else { "" })
             }
@@ -557,10 +602,10 @@ impl AppState {
     }
 
     /// Opens a volume file (NIfTI, NRRD, raw with a sidecar).
+    /// A Zarr store opens at the finest pyramid level of at most
+    /// [`crate::volume::zarr::VIEW_MAX_VOXELS`] voxels.
     pub fn open(path: &Path, options: AppOptions) -> Result<AppState> {
-        let source = VolumeSource::File {
-            path: absolute(path),
-        };
+        let source = VolumeSource::for_path(path)?;
         let volume = source.load()?;
         AppState::new(volume, source, options)
     }

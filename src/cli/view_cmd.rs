@@ -9,7 +9,7 @@ use crate::viewer::{self, ViewerOptions};
 
 #[derive(Debug, Args)]
 pub struct ViewArgs {
-    /// Volume to open (NIfTI, NRRD); without it the built-in phantom opens.
+    /// Volume to open (NIfTI, NRRD, Zarr: a pyramid opens at its finest level of at most 256³ voxels); without it the built-in phantom opens.
     pub volume: Option<PathBuf>,
     /// Label volume (NIfTI) painted earlier on this volume.
     #[arg(long)]

@@ -414,6 +414,10 @@ pub fn load(path: &Path) -> Result<Volume> {
         nifti::read(path)
     } else if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
         nrrd::read(path)
+    } else if zarr::is_zarr_path(path) {
+        // Full resolution, in memory (within the payload limit); larger
+        // stores go through `classify --memory-limit` (bricks).
+        zarr::open_level(path, 0)
     } else {
         Err(VolumeError::UnknownFormat {
             path: path.display().to_string(),

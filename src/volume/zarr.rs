@@ -490,6 +490,25 @@ pub fn open_level(path: &Path, level: usize) -> Result<Volume> {
     ZarrVolume::open_level(path, level)?.load()
 }
 
+/// Voxels the viewer holds in memory at most when it picks a pyramid level
+/// by itself (256³: slicing, live training and the 3-D view stay interactive).
+pub const VIEW_MAX_VOXELS: usize = 256 * 256 * 256;
+
+/// The finest level of the store at `path` with at most `max_voxels`
+/// voxels (the coarsest one when none is that small): where the viewer
+/// paints on a large volume; the trained model is then applied at full
+/// resolution through the bricked path (`volpaint classify --memory-limit`).
+pub fn viewing_level(path: &Path, max_voxels: usize) -> Result<usize> {
+    let levels = ZarrVolume::level_count(path)?;
+    for level in 0..levels {
+        let dims = ZarrVolume::open_level(path, level)?.dims();
+        if dims.iter().product::<usize>() <= max_voxels {
+            return Ok(level);
+        }
+    }
+    Ok(levels.saturating_sub(1))
+}
+
 /// Description of one array to create.
 #[derive(Debug, Clone)]
 pub struct ArraySpec {
