@@ -1656,20 +1656,12 @@ impl RayCaster {
             );
             let (floats, bases) = svm_blocks(&svms);
             base = bases;
-            let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
-            if floats.len() * 4 > limit {
-                return Err(GpuError::LimitExceeded {
-                    what: format!("SVM support vectors ({} bytes)", floats.len() * 4),
-                    detail: format!("maxStorageBufferRange = {limit}"),
-                }
-                .into());
-            }
             weight_buffer = Some((
-                host_buffer(
+                storage_buffer(
                     &self.ctx,
                     "raycast SVM support vectors",
-                    bytemuck::cast_slice(&floats),
-                    vk::BufferUsageFlags::STORAGE_BUFFER,
+                    "SVM support vectors",
+                    &floats,
                 )?,
                 false,
             ));
@@ -1734,20 +1726,12 @@ impl RayCaster {
                     (&shaders::RAYCAST_POST_UNIFORM, ShaderPath::MlpUniform)
                 }
                 WeightSource::Storage | WeightSource::Auto => {
-                    let limit = self.ctx.adapter().max_storage_buffer_range_bytes as usize;
-                    if n * 4 > limit {
-                        return Err(GpuError::LimitExceeded {
-                            what: format!("MLP weights ({} bytes)", n * 4),
-                            detail: format!("maxStorageBufferRange = {limit}"),
-                        }
-                        .into());
-                    }
                     weight_buffer = Some((
-                        host_buffer(
+                        storage_buffer(
                             &self.ctx,
                             "raycast MLP storage weights",
-                            bytemuck::cast_slice(&theta),
-                            vk::BufferUsageFlags::STORAGE_BUFFER,
+                            "MLP weights",
+                            &theta,
                         )?,
                         false,
                     ));
@@ -2205,6 +2189,30 @@ fn uniform_buffer<T: bytemuck::Pod>(
 
 /// A host-visible buffer holding `data` (host writes before a submission are
 /// visible to it without a barrier).
+/// A host-visible storage buffer holding `floats`, refused with a clear
+/// error beyond the adapter's maxStorageBufferRange (`what` names it).
+fn storage_buffer(
+    ctx: &Arc<GpuContext>,
+    name: &str,
+    what: &str,
+    floats: &[f32],
+) -> Result<Buffer, GpuError> {
+    let bytes = std::mem::size_of_val(floats);
+    let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
+    if bytes > limit {
+        return Err(GpuError::LimitExceeded {
+            what: format!("{what} ({bytes} bytes)"),
+            detail: format!("maxStorageBufferRange = {limit}"),
+        });
+    }
+    host_buffer(
+        ctx,
+        name,
+        bytemuck::cast_slice(floats),
+        vk::BufferUsageFlags::STORAGE_BUFFER,
+    )
+}
+
 fn host_buffer(
     ctx: &Arc<GpuContext>,
     name: &str,
