@@ -87,6 +87,12 @@ pub struct ViewerUi {
     view3d_note: Option<String>,
     render_ms: Option<f64>,
     classify3d_ms: Option<f64>,
+    /// Newest 3-D frame seconds per path [PRE, POST] (the auto choice).
+    frame3d_s: [Option<f64>; 2],
+    /// (generation, when seen) of the selected material's newest model, and
+    /// the smoothed seconds between new models while training.
+    model_seen: Option<(u64, Instant)>,
+    model_every_s: Option<f64>,
     gpu_bytes: usize,
     stroke: Option<ActiveStroke>,
     path_field: String,
@@ -188,6 +194,9 @@ impl ViewerUi {
             view3d_note: None,
             render_ms: None,
             classify3d_ms: None,
+            frame3d_s: [None, None],
+            model_seen: None,
+            model_every_s: None,
             gpu_bytes: 0,
             stroke: None,
             path_field: String::new(),
@@ -932,6 +941,53 @@ impl ViewerUi {
         }
     }
 
+    /// PRE or POST from the measured costs (gpu::path_choice), with the
+    /// reason, and a button to switch when the view uses the other one.
+    fn auto_path_hint(&mut self, ui: &mut egui::Ui) {
+        use crate::gpu::path_choice::{choose_path, PathCosts, RenderPath};
+        let generation = self
+            .app
+            .selected()
+            .and_then(|m| m.model.as_ref())
+            .map(|t| t.generation);
+        if let Some(g) = generation {
+            let now = Instant::now();
+            match self.model_seen {
+                Some((seen, at)) if seen != g => {
+                    let dt = now.duration_since(at).as_secs_f64();
+                    // Smoothed: single intervals jitter with the frame loop.
+                    self.model_every_s =
+                        Some(self.model_every_s.map_or(dt, |e| 0.7 * e + 0.3 * dt));
+                    self.model_seen = Some((g, now));
+                }
+                None => self.model_seen = Some((g, now)),
+                _ => {}
+            }
+        }
+        let training = self.app.status().training.active;
+        let (Some(classify_ms), Some(pre_frame_s)) = (self.classify3d_ms, self.frame3d_s[0]) else {
+            ui.small("auto PRE/POST: measuring (a PRE frame is needed first)");
+            return;
+        };
+        let choice = choose_path(&PathCosts {
+            pre_classify_s: classify_ms / 1e3,
+            pre_frame_s,
+            post_frame_s: self.frame3d_s[1],
+            weights_change_every_s: if training { self.model_every_s } else { None },
+            frame_every_s: None,
+        });
+        let mode = match choice.path {
+            RenderPath::Pre => RenderMode::Pre,
+            RenderPath::Post => RenderMode::Post,
+        };
+        ui.horizontal_wrapped(|ui| {
+            ui.small(format!("auto: {mode:?} — {}", choice.reason));
+            if self.app.view().render_mode != mode && ui.small_button("use").clicked() {
+                self.act(Action::SetRenderMode { mode });
+            }
+        });
+    }
+
     fn render_panel(&mut self, ui: &mut egui::Ui) {
         ui.heading("3-D view");
         let view = self.app.view().clone();
@@ -955,6 +1011,7 @@ impl ViewerUi {
                 self.act(Action::SetCompare { compare });
             }
         });
+        self.auto_path_hint(ui);
         ui.label("Cutting planes:");
         for axis in Axis::ALL {
             let clip = view.clip[axis.index()];
@@ -1462,6 +1519,9 @@ impl ViewerUi {
         }
         self.frames_3d += 1;
         let mut textures = Vec::new();
+        for (mode, frame) in &result.frames {
+            self.frame3d_s[usize::from(*mode == RenderMode::Post)] = Some(frame.wall_s);
+        }
         for (i, (mode, frame)) in result.frames.into_iter().enumerate() {
             let image = egui::ColorImage::from_rgba_premultiplied(
                 [frame.width as usize, frame.height as usize],
