@@ -138,6 +138,24 @@ struct Live {
     converged: bool,
 }
 
+impl Live {
+    /// A classifier about to train: no samples gathered, no totals yet.
+    fn new(classifier: AnyClassifier, learner_key: Learner, spec: FeatureSpec) -> Live {
+        Live {
+            classifier,
+            learner_key,
+            spec,
+            set: TrainingSet::default(),
+            samples_in: 0,
+            set_generation: None,
+            iterations_total: 0,
+            steps_total: 0,
+            train_seconds: 0.0,
+            converged: false,
+        }
+    }
+}
+
 /// Iterations per second over windows of at least [`RATE_WINDOW_S`] of
 /// training time (a single step is too short to be meaningful).
 const RATE_WINDOW_S: f64 = 0.25;
@@ -416,21 +434,8 @@ impl Core {
                     spec,
                     learner_key,
                 } => {
-                    self.live.insert(
-                        material,
-                        Live {
-                            classifier: *classifier,
-                            learner_key,
-                            spec,
-                            set: TrainingSet::default(),
-                            samples_in: 0,
-                            set_generation: None,
-                            iterations_total: 0,
-                            steps_total: 0,
-                            train_seconds: 0.0,
-                            converged: false,
-                        },
-                    );
+                    self.live
+                        .insert(material, Live::new(*classifier, learner_key, spec));
                 }
                 Command::Forget(material) => {
                     self.live.remove(&material);
@@ -485,18 +490,7 @@ impl Core {
             };
             self.live.insert(
                 id,
-                Live {
-                    classifier,
-                    learner_key: job.learner_key.clone(),
-                    spec: job.spec.clone(),
-                    set: TrainingSet::default(),
-                    samples_in: 0,
-                    set_generation: None,
-                    iterations_total: 0,
-                    steps_total: 0,
-                    train_seconds: 0.0,
-                    converged: false,
-                },
+                Live::new(classifier, job.learner_key.clone(), job.spec.clone()),
             );
         }
         let max = self
