@@ -518,6 +518,33 @@ fn plan_slabs(dims: [u32; 3], bytes_per_texel: usize, staging_bytes: u64) -> Vec
     slabs
 }
 
+/// A buffer ⇄ colour-image copy of `extent` texels at `offset`, mip 0,
+/// layer 0, with tightly packed rows and slices in the buffer (offset 0).
+pub(crate) fn tight_copy_region(offset: [i32; 3], extent: [u32; 3]) -> vk::BufferImageCopy {
+    vk::BufferImageCopy {
+        buffer_offset: 0,
+        // 0 = tightly packed rows and slices.
+        buffer_row_length: 0,
+        buffer_image_height: 0,
+        image_subresource: vk::ImageSubresourceLayers {
+            aspect_mask: vk::ImageAspectFlags::COLOR,
+            mip_level: 0,
+            base_array_layer: 0,
+            layer_count: 1,
+        },
+        image_offset: vk::Offset3D {
+            x: offset[0],
+            y: offset[1],
+            z: offset[2],
+        },
+        image_extent: vk::Extent3D {
+            width: extent[0],
+            height: extent[1],
+            depth: extent[2],
+        },
+    }
+}
+
 impl Slab {
     fn byte_range(&self, dims: [u32; 3], bytes_per_texel: usize) -> std::ops::Range<usize> {
         let row = dims[0] as usize * bytes_per_texel;
@@ -528,29 +555,11 @@ impl Slab {
     }
 
     fn copy_region(&self, dims: [u32; 3]) -> vk::BufferImageCopy {
-        vk::BufferImageCopy {
-            buffer_offset: 0,
-            // 0 = tightly packed rows and slices.
-            buffer_row_length: 0,
-            buffer_image_height: 0,
-            image_subresource: vk::ImageSubresourceLayers {
-                aspect_mask: vk::ImageAspectFlags::COLOR,
-                mip_level: 0,
-                base_array_layer: 0,
-                layer_count: 1,
-            },
-            image_offset: vk::Offset3D {
-                x: 0,
-                // Bounded by dims, which are ≤ max3DImageDimension (< 2³¹).
-                y: self.y as i32,
-                z: self.z as i32,
-            },
-            image_extent: vk::Extent3D {
-                width: dims[0],
-                height: self.rows,
-                depth: self.slices,
-            },
-        }
+        // Bounded by dims, which are ≤ max3DImageDimension (< 2³¹).
+        tight_copy_region(
+            [0, self.y as i32, self.z as i32],
+            [dims[0], self.rows, self.slices],
+        )
     }
 }
 
