@@ -757,6 +757,58 @@ fn cli_render_and_compare() {
     let image = image::open(&png).expect("png").to_rgba8();
     assert_eq!((image.width(), image.height()), (48, 32));
     assert!(image.pixels().any(|p| p[3] > 0), "empty frame");
+    // The slicer planes drawn in 3-D: opaque greyscale planes through the
+    // middle (x) and near the front (z) replace part of the frame, and an
+    // index outside the grid is refused with a clear message.
+    let sliced_png = dir.path().join("sliced.png");
+    let common = [
+        "render",
+        "--volume",
+        v,
+        "--model",
+        m,
+        "--size",
+        "48x32",
+        "--camera",
+        "-30,-10,3",
+    ];
+    run(&[
+        &common[..],
+        &[
+            "--slices",
+            "16,-,4",
+            "--out",
+            sliced_png.to_str().expect("utf-8 path"),
+        ],
+    ]
+    .concat());
+    let plain_png = dir.path().join("plain.png");
+    run(&[
+        &common[..],
+        &["--out", plain_png.to_str().expect("utf-8 path")],
+    ]
+    .concat());
+    let sliced = image::open(&sliced_png).expect("png").to_rgba8();
+    let plain = image::open(&plain_png).expect("png").to_rgba8();
+    let grey_opaque = |p: &image::Rgba<u8>| p[3] == 255 && p[0] == p[1] && p[1] == p[2];
+    let changed = sliced
+        .pixels()
+        .zip(plain.pixels())
+        .filter(|(s, p)| s != p && grey_opaque(s))
+        .count();
+    assert!(
+        changed > 48 * 32 / 10,
+        "the slicer planes changed only {changed} pixels to opaque grey"
+    );
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_volpaint"))
+        .args([&common[..], &["--slices", "16,32,4", "--out", "x.png"]].concat())
+        .output()
+        .expect("run volpaint");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("outside the volume"),
+        "{stderr}"
+    );
     // An SVM model in POST: warns about the cost, renders anyway.
     let mut svm_file = ModelFile::load(&model_path).expect("reload model");
     svm_file.materials[0].classifier = svm_model();

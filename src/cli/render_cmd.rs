@@ -15,7 +15,7 @@ use crate::classify::model::{percentile_normalised, AnyClassifier, MaterialModel
 use crate::features::FeatureSpec;
 use crate::gpu::{
     CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Material,
-    OrbitCamera, RayCaster, RenderSettings, Shading, WeightSource,
+    OrbitCamera, RayCaster, RenderSettings, Shading, SlicerPlanes, WeightSource,
 };
 use crate::remote::{FollowOptions, ModelFollower};
 use crate::volume::Volume;
@@ -60,6 +60,13 @@ pub struct ViewArgs {
     /// the box spans 0..dims×spacing); up to 3.
     #[arg(long = "plane", value_parser = parse_plane, allow_hyphen_values = true)]
     pub planes: Vec<CuttingPlane>,
+    /// Draw the slicer planes into the 3-D view: voxel indices along x, y
+    /// and z, `-` for a plane not drawn (e.g. 64,-,40).
+    #[arg(long, value_parser = parse_slices, allow_hyphen_values = true)]
+    pub slices: Option<[Option<usize>; 3]>,
+    /// Opacity of the slicer planes (1 hides what lies behind them).
+    #[arg(long, default_value_t = 1.0, requires = "slices")]
+    pub slice_opacity: f32,
     /// PRE: no empty-space skipping (same image, for timing comparisons).
     #[arg(long)]
     pub no_skipping: bool,
@@ -178,6 +185,56 @@ fn parse_plane(s: &str) -> Result<CuttingPlane, String> {
     })
 }
 
+fn parse_slices(s: &str) -> Result<[Option<usize>; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [x, y, z] = parts[..] else {
+        return Err(format!(
+            "expected three voxel indices x,y,z (or - for none), got '{s}'"
+        ));
+    };
+    let parse = |p: &str| -> Result<Option<usize>, String> {
+        if p == "-" {
+            return Ok(None);
+        }
+        p.parse::<usize>()
+            .map(Some)
+            .map_err(|_| format!("'{p}' is not a voxel index or -"))
+    };
+    Ok([parse(x)?, parse(y)?, parse(z)?])
+}
+
+/// The slicer planes of `--slices`, checked against the volume's grid;
+/// planes sit at voxel centres ((i + ½) × spacing, as the slicers show them).
+fn slicer_planes(
+    slices: [Option<usize>; 3],
+    opacity: f32,
+    volume: &Volume,
+) -> Result<SlicerPlanes> {
+    let dims = volume.dims();
+    let spacing_mm = volume.spacing_mm();
+    let mut planes = SlicerPlanes {
+        opacity,
+        ..SlicerPlanes::default()
+    };
+    for axis in 0..3 {
+        if let Some(i) = slices[axis] {
+            if i >= dims[axis] {
+                bail!(
+                    "--slices: index {i} along {} is outside the volume (0..{})",
+                    ["x", "y", "z"][axis],
+                    dims[axis]
+                );
+            }
+            planes.enabled[axis] = true;
+            planes.position_mm[axis] = (i as f32 + 0.5) * spacing_mm[axis];
+        }
+    }
+    if !(0.0..=1.0).contains(&opacity) {
+        bail!("--slice-opacity {opacity}: must lie in [0, 1]");
+    }
+    Ok(planes)
+}
+
 /// What a render needs besides the model: the volume, the view and the device.
 struct Loaded {
     volume: Volume,
@@ -272,6 +329,10 @@ fn load(view: &ViewArgs, volume: Volume) -> Result<Loaded> {
             ..Shading::default()
         },
         colour_from_data: view.colour_from_data,
+        slices: match view.slices {
+            Some(slices) => slicer_planes(slices, view.slice_opacity, &volume)?,
+            None => SlicerPlanes::default(),
+        },
         ..RenderSettings::default()
     };
     let weights = match view.gpu_weights {

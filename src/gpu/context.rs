@@ -117,6 +117,25 @@ pub struct GpuOptions {
     pub adapter: Option<String>,
 }
 
+/// Environment variable: `1` turns validation on for every context of the
+/// process, whatever [`GpuOptions::validation`] says, and makes the CLI fail
+/// when any message was reported (tests set it for the commands they spawn).
+pub const VALIDATION_ENV: &str = "VOLPAINT_VALIDATION";
+
+/// Messages reported to any context of this process so far.
+static PROCESS_MESSAGES: AtomicUsize = AtomicUsize::new(0);
+
+/// Whether [`VALIDATION_ENV`] asks for validation everywhere.
+pub fn validation_forced() -> bool {
+    std::env::var_os(VALIDATION_ENV).is_some_and(|v| v == "1")
+}
+
+/// Validation (and other debug-messenger) messages of all contexts of this
+/// process, including ones already destroyed.
+pub fn process_validation_messages() -> usize {
+    PROCESS_MESSAGES.load(Ordering::SeqCst)
+}
+
 /// Warnings and errors reported by the debug messenger (validation layer,
 /// loader, driver). Tests assert the count is zero.
 #[derive(Debug, Default)]
@@ -138,6 +157,7 @@ impl ValidationLog {
 
     fn record(&self, message: String) {
         self.count.fetch_add(1, Ordering::SeqCst);
+        PROCESS_MESSAGES.fetch_add(1, Ordering::SeqCst);
         let mut messages = lock_ignoring_poison(&self.messages);
         if messages.len() < MAX_STORED_MESSAGES {
             messages.push(message);
@@ -227,8 +247,9 @@ impl GpuContext {
             .map_err(vk_err("vkEnumerateInstanceLayerProperties"))?
             .iter()
             .any(|layer| layer.layer_name_as_c_str() == Ok(VALIDATION_LAYER));
-        let validation_enabled = options.validation && layer_available;
-        if options.validation && !layer_available {
+        let wanted = options.validation || validation_forced();
+        let validation_enabled = wanted && layer_available;
+        if wanted && !layer_available {
             tracing::warn!("validation requested but VK_LAYER_KHRONOS_validation is not installed (tools/setup.sh installs vulkan-validationlayers)");
         }
 
@@ -313,6 +334,7 @@ impl GpuContext {
             api = ?adapter.api_version,
             driver = %adapter.driver_name,
             driver_info = %adapter.driver_info,
+            validation = validation_enabled,
             "Vulkan adapter selected"
         );
         tracing::info!(

@@ -28,6 +28,8 @@ pub fn init() {
             // (every GPU test goes through this Once first).
             std::env::set_var("VK_DRIVER_FILES", LAVAPIPE_ICD);
         }
+        // Commands the tests spawn validate too, and fail on any message.
+        std::env::set_var(volpaint::gpu::context::VALIDATION_ENV, "1");
         let buffer = LOGS
             .get_or_init(|| Arc::new(Mutex::new(Vec::new())))
             .clone();
