@@ -13,7 +13,7 @@ use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
     CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
-    RayCaster, RenderSettings, SlicerPlanes, WeightSource,
+    RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource, DEFAULT_STAGING_BYTES,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
 use volpaint::volume::Volume;
@@ -154,6 +154,50 @@ fn empty_classification_is_fully_transparent() {
         .expect("render");
     assert!(frame.rgba.iter().all(|&b| b == 0));
     drop(image);
+    scene.finish();
+}
+
+/// Shaded PRE reads material 0's certainty from the shading texture's
+/// alpha (packed once per certainty contents): rewriting the same image,
+/// or rendering another one, must show the new values, not stale ones.
+#[test]
+fn pre_shading_texture_follows_the_certainty() {
+    let mut scene = Scene::new(32);
+    let s = settings(64);
+    assert!(s.shading.enabled);
+    let options = GpuClassifyOptions::default();
+    let mut a = scene
+        .classifier
+        .classify_to_image(&model(4.0), &scene.spec, &options)
+        .expect("classify");
+    let first = scene
+        .caster
+        .render_pre(&mut [&mut a.image], None, &[material()], &s)
+        .expect("render");
+    assert!(first.coverage() > 100);
+    // The same image overwritten with zeros (R16: 2 bytes per voxel).
+    let version = a.image.contents_version();
+    let zeros = vec![0u8; a.image.byte_len()];
+    Staging::new(&scene.ctx, DEFAULT_STAGING_BYTES)
+        .upload_image_3d(&mut a.image, &zeros)
+        .expect("upload zeros");
+    assert_ne!(a.image.contents_version(), version);
+    let cleared = scene
+        .caster
+        .render_pre(&mut [&mut a.image], None, &[material()], &s)
+        .expect("render");
+    assert!(cleared.rgba.iter().all(|&b| b == 0), "stale certainty");
+    // Another image with the first values: the first frame again.
+    let mut b = scene
+        .classifier
+        .classify_to_image(&model(4.0), &scene.spec, &options)
+        .expect("classify");
+    let again = scene
+        .caster
+        .render_pre(&mut [&mut b.image], None, &[material()], &s)
+        .expect("render");
+    assert_eq!(again.rgba, first.rgba);
+    drop((a, b));
     scene.finish();
 }
 
@@ -657,7 +701,7 @@ fn bench_render() {
                 ..s.clone()
             };
             let mut best = f64::INFINITY;
-            let mut best_cpu = f64::INFINITY;
+            let mut cpu = Vec::with_capacity(frames);
             let mut last = None;
             for _ in 0..frames {
                 let cpu0 = process_cpu_s();
@@ -677,18 +721,20 @@ fn bench_render() {
                     other => panic!("unknown bench mode {other:?} (one of {all})"),
                 };
                 best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
-                best_cpu = best_cpu.min(process_cpu_s() - cpu0);
+                cpu.push(process_cpu_s() - cpu0);
                 last = Some(frame);
             }
             if let (Some(dir), Some(frame)) = (&out, &last) {
                 let name = format!("{}_{max_opacity}.png", mode.replace([' ', '+'], "_"));
                 frame.save_png(&dir.join(name)).expect("write png");
             }
+            cpu.sort_by(f64::total_cmp);
             eprintln!(
-                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame",
+                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame (median {:.2})",
                 best,
                 1.0 / best,
-                best_cpu
+                cpu.first().copied().unwrap_or(f64::NAN),
+                cpu.get(cpu.len() / 2).copied().unwrap_or(f64::NAN)
             );
         }
     }

@@ -33,6 +33,8 @@ layout(constant_id = 19) const int RC_SKIP = 0;            // 1: brick grid at b
 layout(constant_id = 20) const int RC_STEP_KIND = 0;
 // 1: the axis-aligned slicer planes (slice_* in RenderParams) are drawn.
 layout(constant_id = 21) const int RC_SLICES = 0;
+// k >= 1: the shininess is 2^k, raised by k squarings (no exp2/log2); 0: pow.
+layout(constant_id = 22) const int RC_SPECULAR_SQUARINGS = 0;
 
 // Mirrored by gpu::raycast::RenderParams.
 layout(std140, set = 0, binding = 1) uniform RenderParams {
@@ -156,7 +158,8 @@ layout(set = 0, binding = 2) uniform sampler3D u_certainty0;
 layout(set = 0, binding = 3) uniform sampler3D u_certainty1;
 layout(set = 0, binding = 4) uniform sampler3D u_certainty2;
 layout(set = 0, binding = 5) uniform sampler3D u_certainty3;
-// Per-voxel shading normals, 0.5 + 0.5 n (shaders/normals.comp).
+// Shading texture: rgb the per-voxel normal, 0.5 + 0.5 n (shaders/normals.comp),
+// a material 0's certainty (shaders/pack_certainty.comp). Bound when RC_SHADE = 1.
 layout(set = 0, binding = 7) uniform sampler3D u_normals;
 
 // m is a constant after unrolling: the other branches fold away.
@@ -213,7 +216,11 @@ vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
     float len = length(gradient);
     float ndv = len > min_len ? abs(dot(gradient / len, dir)) : 1.0;
     float lit = k.x + k.y * ndv;
-    float spec = k.z * pow(ndv, k.w);
+    float power = ndv;
+    for (int j = 0; j < RC_SPECULAR_SQUARINGS; ++j) {
+        power *= power;
+    }
+    float spec = k.z * (RC_SPECULAR_SQUARINGS > 0 ? power : pow(ndv, k.w));
     return min(rgb * lit + vec3(spec), vec3(1.0));
 }
 
@@ -314,8 +321,12 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
         rgb = shade(rgb, shading_gradient(nn), dir, 1e-6);
     }
 #else
+    // Shaded: one fetch gives the normal and material 0's certainty (RGBA8,
+    // 1/255 steps); unshaded, material 0 samples its own certainty image.
+    vec4 shading = RC_SHADE != 0 ? texture(u_normals, tc) : vec4(0.0);
     for (int m = 0; m < RC_MATERIALS; ++m) {
-        float a = ramp_opacity(m, certainty(m, tc));
+        float c = RC_SHADE != 0 && m == 0 ? shading.a : certainty(m, tc);
+        float a = ramp_opacity(m, c);
         transmit *= 1.0 - a;
         alpha_sum += a;
         colour_sum += a * u_render.material_colour[m].rgb;
@@ -323,14 +334,15 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    vec3 rgb = colour_sum / alpha_sum;
+    // One material: its colour (the weighted mean without the division).
+    vec3 rgb = RC_MATERIALS == 1 ? u_render.material_colour[0].rgb : colour_sum / alpha_sum;
     if (RC_COLOUR_FROM_DATA != 0) {
         rgb = texture(u_volume, tc).rgb;
     }
     if (RC_SHADE != 0) {
         // Interpolated unit normals; a flat voxel stores 0 (decoded with
         // 1/255 quantisation), so below 0.05 counts as homogeneous.
-        vec3 n = texture(u_normals, tc).xyz * 2.0 - 1.0;
+        vec3 n = shading.xyz * 2.0 - 1.0;
         rgb = shade(rgb, n, dir, 0.05);
     }
 #endif

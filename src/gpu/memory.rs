@@ -237,6 +237,15 @@ pub struct Image3d {
     dims: [u32; 3],
     state: ImageState,
     name: String,
+    /// Identifies the current contents (see [`Image3d::contents_version`]).
+    version: u64,
+}
+
+/// Source of [`Image3d::contents_version`]s: unique across all images.
+static NEXT_CONTENTS_VERSION: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+
+fn next_contents_version() -> u64 {
+    NEXT_CONTENTS_VERSION.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 impl std::fmt::Debug for Image3d {
@@ -330,6 +339,7 @@ impl Image3d {
             dims,
             state: ImageState::UNDEFINED,
             name: name.to_owned(),
+            version: next_contents_version(),
         })
     }
 
@@ -356,6 +366,26 @@ impl Image3d {
 
     pub fn state(&self) -> ImageState {
         self.state
+    }
+
+    /// A number that changes whenever the image may have been written and
+    /// is never shared by two images, so a cache derived from the contents
+    /// (the ray caster's packed shading texture) can tell when to rebuild.
+    /// Every write needs a transition (or [`Image3d::set_state`]) into a
+    /// state with write access, which takes `&mut self`; each one bumps it.
+    pub fn contents_version(&self) -> u64 {
+        self.version
+    }
+
+    fn note_state(&mut self, state: ImageState) {
+        let writes = vk::AccessFlags::SHADER_WRITE
+            | vk::AccessFlags::TRANSFER_WRITE
+            | vk::AccessFlags::MEMORY_WRITE
+            | vk::AccessFlags::COLOR_ATTACHMENT_WRITE;
+        if state.access.intersects(writes) {
+            self.version = next_contents_version();
+        }
+        self.state = state;
     }
 
     /// Tightly packed size of the whole image in bytes (x fastest, then y, z).
@@ -388,13 +418,13 @@ impl Image3d {
                 &[barrier],
             )
         };
-        self.state = to;
+        self.note_state(to);
     }
 
     /// Declares that recorded commands left the image in `state` without a
     /// barrier of ours (e.g. a dispatch that wrote it as a storage image).
     pub fn set_state(&mut self, state: ImageState) {
-        self.state = state;
+        self.note_state(state);
     }
 }
 

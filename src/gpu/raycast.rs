@@ -366,7 +366,7 @@ const _: () = assert!(std::mem::size_of::<RenderParams>() == 448);
 const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
 const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
 
-/// Specialization constants 16..=20 of the ray-casting shaders
+/// Specialization constants 16..=22 of the ray-casting shaders
 /// (`RC_*` in shaders/lib/raycast_main.glsl): everything uniform over a
 /// frame that would otherwise be a per-sample branch.
 #[repr(C)]
@@ -384,9 +384,21 @@ pub struct RaySpecialization {
     pub step_kind: u32,
     /// 21 `RC_SLICES`: 1 when slicer planes are drawn.
     pub slices: u32,
+    /// 22 `RC_SPECULAR_SQUARINGS`: k ≥ 1 when the shininess is 2^k
+    /// (the power by k squarings), 0 for a general `pow`.
+    pub specular_squarings: u32,
 }
 
-const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 24);
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 28);
+
+/// The k ≤ 8 with `shininess` = 2^k exactly, if any: the specular power by
+/// k squarings instead of `pow`, which lavapipe evaluates as exp2(y log2 x)
+/// (≈ 10 % of a shaded PRE frame at the default 32).
+fn specular_squarings(shininess: f32) -> u32 {
+    (1..=8u32)
+        .find(|&k| shininess == (1u32 << k) as f32)
+        .unwrap_or(0)
+}
 
 /// First `constant_id` of [`RaySpecialization`] (0..=9 are the feature and
 /// MLP constants of [`ClassifySpecialization`]).
@@ -412,6 +424,7 @@ impl RaySpecialization {
                 0
             },
             slices: settings.slices.any().into(),
+            specular_squarings: specular_squarings(settings.shading.shininess),
         }
     }
 
@@ -715,13 +728,38 @@ const _: () = assert!(std::mem::size_of::<NormalsParams>() == 96);
 const _: () = assert!(std::mem::offset_of!(NormalsParams, norm_offset) == 48);
 const _: () = assert!(std::mem::offset_of!(NormalsParams, decode) == 80);
 
+/// `layout(push_constant) uniform PackParams` in shaders/pack_certainty.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct PackParams {
+    /// `ivec4 dims`: xyz volume voxels.
+    pub dims: [i32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<PackParams>() == 16);
+
+/// The PRE shading texture read and written in place by
+/// shaders/pack_certainty.comp (imageLoad + imageStore of the same texel).
+const COMPUTE_READ_WRITE: ImageState = ImageState {
+    layout: vk::ImageLayout::GENERAL,
+    stage: vk::PipelineStageFlags::COMPUTE_SHADER,
+    access: vk::AccessFlags::from_raw(
+        vk::AccessFlags::SHADER_READ.as_raw() | vk::AccessFlags::SHADER_WRITE.as_raw(),
+    ),
+};
+
 /// The volume as the renderer samples it.
 #[derive(Debug)]
 struct RenderVolume {
     /// Possibly shared with a [`super::GpuClassifier`] ([`SharedVolume`]).
     texture: Arc<GpuVolumeImage>,
-    /// PRE shading normals (RGBA8, 0.5 + 0.5 n), built on first use.
+    /// PRE shading texture, built on first use: rgb the normal (RGBA8,
+    /// 0.5 + 0.5 n), alpha material 0's certainty
+    /// ([`RayCaster::ensure_packed`]), so a shaded sample fetches once.
     normals: Option<Image3d>,
+    /// [`Image3d::contents_version`] of the certainty image whose values
+    /// are in `normals`' alpha (None: not packed yet).
+    packed_certainty: Option<u64>,
     /// Per-channel normalisation of the volume's own statistics, for the
     /// normals (offset, scale; unused channels 0, 1).
     norm_offset: [f32; 4],
@@ -1264,6 +1302,55 @@ impl RayCaster {
             Ok::<_, GpuError>(())
         })??;
         volume.normals = Some(normals);
+        volume.packed_certainty = None;
+        Ok(())
+    }
+
+    /// Puts `certainty`'s values into the alpha of the shading texture
+    /// (built by [`RayCaster::ensure_normals`]) unless they are there
+    /// already: once per classification, not per frame. RGBA8 rounds them
+    /// to 1/255 (error ≤ 0.002; ≤ 0.5 % of the maximum opacity for a ramp
+    /// 0.4 wide), where the R16 certainty image keeps 1/65535.
+    fn ensure_packed(&mut self, certainty: &mut Image3d) -> Result<(), RenderError> {
+        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+        let version = certainty.contents_version();
+        if volume.packed_certainty == Some(version) {
+            return Ok(());
+        }
+        let normals = volume.normals.as_mut().ok_or(RenderError::NoVolume)?;
+        let dims = normals.dims();
+        let pipeline = ComputePipeline::new(
+            &self.ctx,
+            "raycast pack certainty",
+            &shaders::PACK_CERTAINTY,
+            &[BindingKind::SampledImage, BindingKind::StorageImage],
+            std::mem::size_of::<PackParams>() as u32,
+            1,
+        )?;
+        let push = PackParams {
+            // Dims fit i32: Image3d::new checked them against max3DImageDimension.
+            dims: [dims[0] as i32, dims[1] as i32, dims[2] as i32, 0],
+        };
+        self.ctx.submit_one_shot("raycast pack certainty", |cmd| {
+            if certainty.state() != ImageState::SHADER_READ {
+                certainty.cmd_transition(cmd, ImageState::SHADER_READ);
+            }
+            normals.cmd_transition(cmd, COMPUTE_READ_WRITE);
+            let set = pipeline.create_set(&[
+                Descriptor::SampledImage(&*certainty),
+                Descriptor::StorageImage(&*normals),
+            ])?;
+            pipeline.cmd_dispatch(
+                cmd,
+                Some(set),
+                bytemuck::bytes_of(&push),
+                workgroup_count(dims, [8, 8, 4]),
+            )?;
+            normals.cmd_transition(cmd, ImageState::SHADER_READ);
+            Ok::<_, GpuError>(())
+        })??;
+        // Read after the transitions: the certainty's own only read it.
+        volume.packed_certainty = Some(certainty.contents_version());
         Ok(())
     }
 
@@ -1279,6 +1366,7 @@ impl RayCaster {
         self.volume = Some(RenderVolume {
             texture: Arc::new(texture),
             normals: None,
+            packed_certainty: None,
             norm_offset,
             norm_scale,
         });
@@ -1316,6 +1404,7 @@ impl RayCaster {
         self.volume = Some(RenderVolume {
             texture: volume.image(),
             normals: None,
+            packed_certainty: None,
             norm_offset,
             norm_scale,
         });
@@ -1373,9 +1462,6 @@ impl RayCaster {
         let start = Instant::now();
         settings.validate()?;
         check_materials(materials)?;
-        if settings.shading.enabled {
-            self.ensure_normals()?;
-        }
         if certainty.len() != materials.len() {
             return Err(RenderError::Invalid(format!(
                 "{} certainty images for {} materials",
@@ -1395,6 +1481,13 @@ impl RayCaster {
             }
             self.check_linear(image.format())?;
         }
+        if settings.shading.enabled {
+            self.ensure_normals()?;
+            if let Some(first) = certainty.first_mut() {
+                self.ensure_packed(first)?;
+            }
+        }
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         if let Some(occ) = occupancy {
             if occ.materials != materials.len() {
                 return Err(RenderError::Invalid(format!(
@@ -2217,6 +2310,16 @@ fn host_buffer(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn specular_squarings_only_for_exact_powers_of_two() {
+        assert_eq!(specular_squarings(32.0), 5);
+        assert_eq!(specular_squarings(2.0), 1);
+        assert_eq!(specular_squarings(256.0), 8);
+        for other in [0.0, 1.0, 3.0, 31.9, 48.0, 512.0, f32::NAN, f32::INFINITY] {
+            assert_eq!(specular_squarings(other), 0, "{other}");
+        }
+    }
 
     #[test]
     fn premultiply_round_trip_is_within_one_step() {

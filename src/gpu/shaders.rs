@@ -131,3 +131,9 @@ embed_spirv!(
     NORMALS,
     "normals.comp"
 );
+
+embed_spirv!(
+    /// Material 0's certainty into the alpha of the PRE shading texture.
+    PACK_CERTAINTY,
+    "pack_certainty.comp"
+);
