@@ -17,7 +17,9 @@
 //! `ChannelNorm`, as the CPU's `FeatureSpec::shading_gradient`, so shading
 //! does not depend on the data's units — luminance for RGB: POST at the
 //! sample from its six neighbour fetches, PRE from a per-voxel normal
-//! texture built once per volume, one fetch instead of six), and composite front to back with opacity correction
+//! texture built once per volume, one fetch instead of six, whose alpha
+//! carries material 0's certainty, packed once per classification, so a
+//! shaded one-material sample fetches once), and composite front to back with opacity correction
 //! α' = 1 − (1 − α)^(Δ/Δ_ref) (Δ_ref = one voxel of the smallest spacing),
 //! stopping once α > 0.99. Cutting planes clip the ray interval exactly;
 //! the three axis-aligned slicer planes ([`SlicerPlanes`]) are composited as
