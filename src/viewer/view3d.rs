@@ -22,8 +22,8 @@ use crate::app::RenderMode;
 use crate::classify::model::AnyClassifier;
 use crate::features::FeatureSpec;
 use crate::gpu::{
-    GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Image3d, Material, RayCaster,
-    RenderSettings, WeightSource,
+    GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Image3d, Material, Occupancy,
+    RayCaster, RenderSettings, WeightSource,
 };
 use crate::volume::Volume;
 
@@ -221,6 +221,13 @@ struct Worker {
     /// PRE certainty image per material key, with its model generation.
     certainty: HashMap<u8, (u64, Image3d)>,
     last_classify: Option<Instant>,
+    /// PRE empty-space skipping: the brick grid and the contents versions
+    /// of the certainty images it was built from, in request order.
+    occupancy: Option<(Vec<u64>, Occupancy)>,
+    /// The images the previous PRE frame showed: the grid is built when the
+    /// same images are shown twice (a still or orbiting view), not for the
+    /// first frame after each retraining, whose grid might never be reused.
+    last_pre: Vec<u64>,
 }
 
 fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation: bool) {
@@ -239,6 +246,8 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             caster,
             classifier,
             certainty: HashMap::new(),
+            occupancy: None,
+            last_pre: Vec::new(),
             last_classify: None,
         })
     })();
@@ -398,8 +407,21 @@ impl Worker {
                 .ok_or_else(|| "internal: certainty image missing".to_string())?;
             images.push(&mut cache.swap_remove(at).1 .1);
         }
+        let shown: Vec<u64> = images.iter().map(|i| i.contents_version()).collect();
+        if self.occupancy.as_ref().is_some_and(|(of, _)| *of != shown) {
+            self.occupancy = None;
+        }
+        if self.occupancy.is_none() && shown == self.last_pre {
+            let grid = self
+                .caster
+                .build_occupancy(&mut images)
+                .map_err(|e| e.to_string())?;
+            self.occupancy = Some((shown.clone(), grid));
+        }
+        self.last_pre = shown;
+        let occupancy = self.occupancy.as_ref().map(|(_, grid)| grid);
         self.caster
-            .render_pre(&mut images, None, &materials, &request.settings)
+            .render_pre(&mut images, occupancy, &materials, &request.settings)
             .map(Some)
             .map_err(|e| e.to_string())
     }
