@@ -25,12 +25,18 @@ const N_FEATURES: usize = 11; // value, gradient, 6 neighbours, 3 position
 /// hidden unit 1 a gentle ramp along pos-x, so position matters too.
 /// Certainty ≈ σ(6 h0 + 2 h1 − 4): high inside bright tissue.
 fn model(sharpness: f32) -> AnyClassifier {
+    model_at(sharpness, 0.55)
+}
+
+/// [`model`] with hidden unit 0's threshold at `threshold` (normalised
+/// value; 0.15 takes in all tissue but the background).
+fn model_at(sharpness: f32, threshold: f32) -> AnyClassifier {
     let mut w1 = vec![0.0f32; 2 * N_FEATURES];
     w1[0] = 0.5 * sharpness; // value
                              // The six neighbours n-x .. n+z.
     w1[2..8].fill(0.5 * sharpness / 6.0);
     w1[N_FEATURES + 8] = 6.0; // pos-x
-    let b1 = [-0.55 * sharpness, -3.0];
+    let b1 = [-threshold * sharpness, -3.0];
     let mlp = Mlp::from_weights(
         N_FEATURES,
         &w1,
@@ -235,6 +241,77 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
         assert_eq!(plain.rgba, skipped.rgba, "{} material(s)", materials.len());
     }
     drop((a, b));
+    scene.finish();
+}
+
+/// POST skipping with certified per-brick MLP bounds: skipped bricks are
+/// exactly transparent and full bricks exactly saturated (their lower bound
+/// is at or past the ramp end, so the MLP path would clamp to the same
+/// opacity), so the image must equal POST without skipping. Both shaders
+/// compute colour and shading from the same source, but they are compiled
+/// separately, so one 8-bit step is allowed (it has not been needed).
+#[test]
+fn post_skipping_leaves_the_image_unchanged() {
+    let mut scene = Scene::new(48);
+    let ranges = volpaint::gpu::BrickRanges::new(&scene.volume, volpaint::gpu::raycast::BRICK_VOXELS)
+        .expect("brick ranges");
+    let mut s = settings(96);
+    s.planes = vec![CuttingPlane::axis(2, 20.0, false)];
+    let (soft, sharp) = (model(4.0), model_at(40.0, 0.15));
+    let second = Material {
+        ramp_lo: 0.6,
+        ..Material::new([0.2, 0.4, 1.0])
+    };
+    let opaque = Material {
+        max_opacity: 1.0,
+        ..material()
+    };
+    // The soft model's certainty sits inside its ramp throughout the head,
+    // so with it no brick is full (every enabled material must be decided).
+    let cases: [(&[&AnyClassifier], Vec<Material>, bool); 3] = [
+        (&[&sharp], vec![material()], true),
+        (&[&sharp], vec![opaque], true),
+        (&[&sharp, &soft], vec![material(), second], false),
+    ];
+    for (classifiers, materials, expect_full) in &cases {
+        let plain = scene
+            .caster
+            .render_post(classifiers, &scene.spec, materials, &s, WeightSource::Auto)
+            .expect("render");
+        assert!(plain.coverage() > 1000);
+        for full_bricks in [false, true] {
+            let occ = scene
+                .caster
+                .build_post_occupancy(&ranges, classifiers, &scene.spec, full_bricks)
+                .expect("bounds");
+            let counts = occ.brick_counts(materials);
+            assert!(counts.empty > 0, "{counts:?}");
+            assert_eq!(counts.full > 0, full_bricks && *expect_full, "{counts:?}");
+            let skipped = scene
+                .caster
+                .render_post_with(
+                    classifiers,
+                    &scene.spec,
+                    materials,
+                    &s,
+                    WeightSource::Auto,
+                    Some(&occ),
+                )
+                .expect("render");
+            let worst = plain
+                .rgba
+                .iter()
+                .zip(&skipped.rgba)
+                .map(|(a, b)| a.abs_diff(*b))
+                .max();
+            let differing = plain.rgba.iter().zip(&skipped.rgba).filter(|(a, b)| a != b).count();
+            assert!(
+                worst <= Some(1),
+                "{} material(s), full bricks {full_bricks}: {differing} channels differ, by up to {worst:?}",
+                materials.len()
+            );
+        }
+    }
     scene.finish();
 }
 

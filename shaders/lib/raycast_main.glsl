@@ -136,6 +136,10 @@ float mlp_weight(int i) { return mlp_raw_weight(g_weight_base + i); }
 float classifier_forward(float feat[MAX_FEATURES]) { return mlp_forward(feat); }
 #endif
 
+// POST skipping: per-brick certified lower bound of each material's MLP
+// certainty (gpu::raycast::PostOccupancy; the upper bound is binding 6).
+layout(set = 0, binding = 4) uniform sampler3D u_occupancy_lo;
+
 // Normalised channels of an interpolated texel. No rounding: between voxel
 // centres the decoded value is not an integer.
 vec4 normalise_texel(vec4 texel) {
@@ -193,6 +197,31 @@ bool brick_occupied(ivec3 b) {
     return false;
 }
 
+#if defined(MODE_POST)
+// What the certified bounds say of brick b: 0 no enabled material can be
+// visible (skip), 1 "full": every enabled material is either invisible or
+// saturated (its lower bound at or past the ramp end, so ramp_opacity would
+// return exactly its maximum opacity), `alpha` then holds each material's
+// opacity; 2 mixed (the MLP runs).
+int post_brick_kind(ivec3 b, out vec4 alpha) {
+    vec4 hi = texelFetch(u_occupancy, b, 0);
+    vec4 lo = texelFetch(u_occupancy_lo, b, 0);
+    bool visible = false;
+    bool decided = true;
+    alpha = vec4(0.0);
+    for (int m = 0; m < RC_MATERIALS; ++m) {
+        vec4 ramp = u_render.material_ramp[m];
+        if (ramp.z != 0.0 && hi[m] > ramp.x) {
+            visible = true;
+            // The same expression as ramp_opacity: past 1 it clamps to 1.
+            bool saturated = (lo[m] - ramp.x) * ramp.y >= 1.0;
+            decided = decided && saturated;
+            alpha[m] = u_render.material_colour[m].a;
+        }
+    }
+    return visible ? (decided ? 1 : 2) : 0;
+}
+#endif
 
 // Material m's opacity for certainty c: the linear ramp from lo to hi,
 // scaled by the maximum opacity; 0 when the material is disabled.
@@ -337,16 +366,42 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     return vec4(rgb, 1.0 - transmit);
 }
 
-// Composites sample i of the ray, whose segment is seg_mm long, into acc;
-// true once the ray is opaque. Opacities are defined per reference step.
-// `full`: seg_mm is the step, where the correction has a cheap form for
-// RC_STEP_KIND 1 and 2 (no pow: llvmpipe would evaluate a pow for the one
-// short last segment at every sample, ~30 % of an opaque frame).
-bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 origin,
-                  vec3 dir, inout vec4 acc) {
-    // The sample sits at the middle of its segment.
-    float t = t0 + float(i) * step_mm + 0.5 * seg_mm;
-    vec4 s = sample_rgba((origin + dir * t) / u_render.box_mm.xyz, dir);
+#if defined(MODE_POST)
+// sample_rgba in a full brick: material opacities `alpha` known (no
+// features, no MLP); colour and shading as there, from the same fetches.
+vec4 sample_rgba_known(vec3 tc, vec3 dir, vec4 alpha) {
+    float transmit = 1.0;
+    float alpha_sum = 0.0;
+    vec3 colour_sum = vec3(0.0);
+    for (int m = 0; m < RC_MATERIALS; ++m) {
+        float a = alpha[m];
+        transmit *= 1.0 - a;
+        alpha_sum += a;
+        colour_sum += a * u_render.material_colour[m].rgb;
+    }
+    if (alpha_sum <= 0.0) {
+        return vec4(0.0);
+    }
+    vec3 rgb = colour_sum / alpha_sum;
+    if (RC_COLOUR_FROM_DATA != 0) {
+        rgb = texture(u_volume, tc).rgb;
+    }
+    if (RC_SHADE != 0) {
+        vec4 nb[6];
+        fetch_neighbours(tc, nb);
+        vec4 nn[6];
+        for (int j = 0; j < 6; ++j) {
+            nn[j] = normalise_texel(nb[j]);
+        }
+        rgb = shade(rgb, shading_gradient(nn), dir, 1e-6);
+    }
+    return vec4(rgb, 1.0 - transmit);
+}
+#endif
+
+// Composites the straight colour s of a segment seg_mm long into acc (see
+// march_sample); true once the ray is opaque.
+bool composite(vec4 s, float seg_mm, bool full, inout vec4 acc) {
     float keep = max(1.0 - s.a, 0.0);
     float a;
     if (full && RC_STEP_KIND == 1) {
@@ -360,6 +415,29 @@ bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 
     acc.a += (1.0 - acc.a) * a;
     return acc.a > u_render.texel_size.w;
 }
+
+// Composites sample i of the ray, whose segment is seg_mm long, into acc;
+// true once the ray is opaque. Opacities are defined per reference step.
+// `full`: seg_mm is the step, where the correction has a cheap form for
+// RC_STEP_KIND 1 and 2 (no pow: llvmpipe would evaluate a pow for the one
+// short last segment at every sample, ~30 % of an opaque frame).
+bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 origin,
+                  vec3 dir, inout vec4 acc) {
+    // The sample sits at the middle of its segment.
+    float t = t0 + float(i) * step_mm + 0.5 * seg_mm;
+    vec4 s = sample_rgba((origin + dir * t) / u_render.box_mm.xyz, dir);
+    return composite(s, seg_mm, full, acc);
+}
+
+#if defined(MODE_POST)
+// march_sample in a full brick (opacities `alpha`, no MLP).
+bool march_sample_known(int i, float t0, float step_mm, vec3 origin, vec3 dir, vec4 alpha,
+                        inout vec4 acc) {
+    float t = t0 + float(i) * step_mm + 0.5 * step_mm;
+    vec4 s = sample_rgba_known((origin + dir * t) / u_render.box_mm.xyz, dir, alpha);
+    return composite(s, step_mm, true, acc);
+}
+#endif
 
 void main() {
     // Vulkan clip space on both sides (y down, like framebuffer rows).
@@ -473,12 +551,32 @@ void main() {
                     // A sample a rounding error past the exit reads only
                     // voxels of this brick's apron, so the bound covers it.
                     int i_next = clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, i_to);
+#if defined(MODE_POST)
+                    // Two loops, at most one of which runs: mixed bricks
+                    // with the MLP, full ones without (llvmpipe skips a
+                    // loop all lanes leave, never one side of a branch).
+                    vec4 alpha;
+                    int kind = post_brick_kind(b, alpha);
+                    int i_mixed = kind == 2 ? i_next : i;
+                    int i_full = kind == 1 ? i_next : i;
+                    for (; i < i_mixed; ++i) {
+                        if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
+                            break;
+                        }
+                    }
+                    for (; i < i_full; ++i) {
+                        if (march_sample_known(i, t0, step_mm, origin, dir, alpha, acc)) {
+                            break;
+                        }
+                    }
+#else
                     int i_stop = brick_occupied(b) ? i_next : i;
                     for (; i < i_stop; ++i) {
                         if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
                             break;
                         }
                     }
+#endif
                     if (acc.a > u_render.texel_size.w) {
                         break;
                     }

@@ -13,7 +13,9 @@ use super::classify_cmd::{GpuWeightsArg, Normalise};
 use super::RawArgs;
 use crate::classify::model::{percentile_normalised, AnyClassifier, MaterialModel, ModelFile};
 use crate::features::FeatureSpec;
+use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
+    BrickRanges,
     CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Material,
     OrbitCamera, RayCaster, RenderSettings, Shading, WeightSource,
 };
@@ -60,7 +62,8 @@ pub struct ViewArgs {
     /// the box spans 0..dims×spacing); up to 3.
     #[arg(long = "plane", value_parser = parse_plane, allow_hyphen_values = true)]
     pub planes: Vec<CuttingPlane>,
-    /// PRE: no empty-space skipping (same image, for timing comparisons).
+    /// No empty-space skipping (same image, for timing comparisons): PRE's
+    /// brick grid, POST's certified per-brick MLP bounds (MLPs only).
     #[arg(long)]
     pub no_skipping: bool,
     /// No Blinn-Phong shading (flat colours).
@@ -184,6 +187,9 @@ struct Loaded {
     settings: RenderSettings,
     weights: WeightSource,
     skipping: bool,
+    /// POST skipping's per-brick data ranges, built on first use (per
+    /// volume; a followed model only changes the bounds).
+    post_ranges: std::cell::OnceCell<BrickRanges>,
     ctx: Arc<GpuContext>,
 }
 
@@ -291,6 +297,7 @@ fn load(view: &ViewArgs, volume: Volume) -> Result<Loaded> {
         settings,
         weights,
         skipping: !view.no_skipping,
+        post_ranges: std::cell::OnceCell::new(),
         ctx,
     })
 }
@@ -373,12 +380,25 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
             "warning: POST with SVM models evaluates all {n_sv} support vectors at every ray sample; this is far slower than --mode pre (which classifies each voxel once)"
         );
     }
-    let frame = caster.render_post(
+    // Certified brick bounds need MLPs; SVM models render without skipping.
+    let start = Instant::now();
+    let occupancy = if l.skipping && n_sv == 0 {
+        if l.post_ranges.get().is_none() {
+            let _ = l.post_ranges.set(BrickRanges::new(&l.volume, BRICK_VOXELS)?);
+        }
+        let ranges = l.post_ranges.get().context("POST brick ranges")?;
+        Some(caster.build_post_occupancy(ranges, &classifiers, &scene.spec, true)?)
+    } else {
+        None
+    };
+    let classify_s = start.elapsed().as_secs_f64();
+    let frame = caster.render_post_with(
         &classifiers,
         &scene.spec,
         &scene.materials,
         &l.settings,
         l.weights,
+        occupancy.as_ref(),
     )?;
     let weight_bytes: usize = classifiers
         .iter()
@@ -394,8 +414,10 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
     Ok(Rendered {
         render_s: frame.wall_s,
         frame,
-        classify_s: 0.0,
-        gpu_bytes: caster.volume_bytes() + weight_bytes,
+        classify_s,
+        gpu_bytes: caster.volume_bytes()
+            + weight_bytes
+            + occupancy.as_ref().map_or(0, |o| o.byte_len()),
     })
 }
 

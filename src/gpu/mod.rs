@@ -36,10 +36,13 @@ pub use shaders::Spirv;
 
 // Ray casting (graphics pipeline, offscreen).
 pub mod camera;
+pub mod post_bounds;
 pub mod raycast;
 pub use camera::{CameraError, OrbitCamera};
 pub use raycast::{
     CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
     Shading, SlicerPlanes,
 };
+pub use post_bounds::BrickRanges;
+pub use raycast::PostOccupancy;
 pub use volume_texture::SharedVolume;

@@ -57,6 +57,7 @@ use super::gpu_data::{
     ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
+use super::post_bounds::BrickRanges;
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
@@ -690,6 +691,76 @@ impl Occupancy {
             )
         })
     }
+}
+
+/// POST empty-space skipping and full bricks: per brick of
+/// [`BRICK_VOXELS`]³ voxels, certified bounds `[lo, hi]` of each material's
+/// MLP certainty at any ray sample in it ([`super::post_bounds`]). Bricks
+/// whose `hi` is at most an enabled material's ramp start are skipped (as
+/// PRE's empty bricks); bricks where every enabled material is either
+/// skipped or saturated (`lo` at or past its ramp end) are "full": their
+/// samples take the known opacities without running the MLP. Built by
+/// [`RayCaster::build_post_occupancy`] per weight update; rendered with
+/// [`RayCaster::render_post_with`].
+#[derive(Debug)]
+pub struct PostOccupancy {
+    /// Upper bounds rounded up to 1/255 (binding 6, and the occupied box).
+    upper: Occupancy,
+    /// Lower bounds rounded down to 1/255 (binding 4); all 0 when full
+    /// bricks are off.
+    lower: Image3d,
+    /// The lower bounds on the host (RGBA8 per brick, x fastest).
+    lower_host: Vec<[u8; 4]>,
+    /// Host time of the interval pass and both uploads.
+    pub build_s: f64,
+}
+
+impl PostOccupancy {
+    pub fn bricks(&self) -> [u32; 3] {
+        self.upper.bricks
+    }
+
+    /// GPU bytes of both grids.
+    pub fn byte_len(&self) -> usize {
+        self.upper.image.byte_len() + self.lower.byte_len()
+    }
+
+    /// Bricks (of all) that `materials` skip, treat as full and must
+    /// evaluate, with the rules of the shader (`post_brick_kind`).
+    pub fn brick_counts(&self, materials: &[Material]) -> PostBrickCounts {
+        let mut counts = PostBrickCounts::default();
+        for (hi, lo) in self.upper.host.iter().zip(&self.lower_host) {
+            let mut visible = false;
+            let mut decided = true;
+            for (m, mat) in materials.iter().enumerate().take(MAX_MATERIALS) {
+                if !mat.enabled {
+                    continue;
+                }
+                let (h, l) = (f32::from(hi[m]) / 255.0, f32::from(lo[m]) / 255.0);
+                if h > mat.ramp_lo {
+                    visible = true;
+                    decided &= (l - mat.ramp_lo) * (1.0 / (mat.ramp_hi - mat.ramp_lo)) >= 1.0;
+                }
+            }
+            match (visible, decided) {
+                (false, _) => counts.empty += 1,
+                (true, true) => counts.full += 1,
+                (true, false) => counts.mixed += 1,
+            }
+        }
+        counts
+    }
+}
+
+/// How the bricks of a [`PostOccupancy`] fall for some materials.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PostBrickCounts {
+    /// No enabled material can be visible: skipped.
+    pub empty: usize,
+    /// Every visible material saturates: no MLP.
+    pub full: usize,
+    /// The MLP runs at every sample.
+    pub mixed: usize,
 }
 
 /// `layout(push_constant) uniform NormalsParams` in shaders/normals.comp.
@@ -1583,11 +1654,89 @@ impl RayCaster {
         })
     }
 
-    /// Postclassified rendering: every ray sample computes `spec`'s features
-    /// from the interpolated volume and runs `classifiers[m]` (MLPs of one
-    /// hidden size), then `materials[m]`'s ramp. `weights` as in
-    /// classification: push constants (one material, ≤ 32 weights), uniform
-    /// block (≤ 4096 weights in all) or storage buffer.
+    /// Certified per-brick certainty bounds of `classifiers` (MLPs only) for
+    /// POST skipping, from `ranges` of the uploaded volume (built once per
+    /// volume with [`BrickRanges::new`] and [`BRICK_VOXELS`]). `full_bricks`
+    /// off stores no lower bounds (every visible brick runs the MLP; for
+    /// measuring the two gains apart). Cheap: bricks × MLP size on the CPU,
+    /// so rebuild after every weight update.
+    pub fn build_post_occupancy(
+        &mut self,
+        ranges: &BrickRanges,
+        classifiers: &[&AnyClassifier],
+        spec: &FeatureSpec,
+        full_bricks: bool,
+    ) -> Result<PostOccupancy, RenderError> {
+        let start = Instant::now();
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        if classifiers.is_empty() || classifiers.len() > MAX_MATERIALS {
+            return Err(RenderError::Invalid(format!(
+                "{} classifiers (1..={MAX_MATERIALS})",
+                classifiers.len()
+            )));
+        }
+        if ranges.dims() != volume.texture.dims || ranges.brick_side() != BRICK_VOXELS as usize {
+            return Err(RenderError::Invalid(format!(
+                "brick ranges of {:?} voxels in bricks of {}, the volume has {:?} voxels and the grid bricks of {BRICK_VOXELS}",
+                ranges.dims(),
+                ranges.brick_side(),
+                volume.texture.dims
+            )));
+        }
+        let params = feature_params(spec, volume);
+        let bricks = ranges.bricks();
+        let n_bricks = bricks.iter().product::<usize>();
+        let mut upper = vec![[0u8; 4]; n_bricks];
+        let mut lower = vec![[0u8; 4]; n_bricks];
+        for (m, classifier) in classifiers.iter().enumerate() {
+            let AnyClassifier::Mlp(mlp) = classifier else {
+                return Err(RenderError::Unsupported(
+                    "POST skipping needs MLPs (an RBF-SVM has no per-brick certainty bound here); render without skipping".into(),
+                ));
+            };
+            let bounds = super::post_bounds::mlp_certainty_bounds(ranges, spec, &params, mlp)
+                .map_err(|e| RenderError::Invalid(e.to_string()))?;
+            for ((hi, lo), [b_lo, b_hi]) in upper.iter_mut().zip(&mut lower).zip(bounds) {
+                // Outward to the 1/255 grid (the bounds already carry margins).
+                hi[m] = (f64::from(b_hi) * 255.0).ceil().clamp(0.0, 255.0) as u8;
+                if full_bricks {
+                    lo[m] = (f64::from(b_lo) * 255.0).floor().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        // Bricks fit u32: the volume's dims do.
+        let grid_dims = bricks.map(|b| b as u32);
+        let mut images = Vec::with_capacity(2);
+        for (name, host) in [("raycast POST upper bounds", &upper), ("raycast POST lower bounds", &lower)] {
+            let mut image = Image3d::new(
+                &self.ctx,
+                name,
+                TexelFormat::Rgba8Unorm,
+                grid_dims,
+                vk::ImageUsageFlags::SAMPLED,
+            )?;
+            self.staging
+                .upload_image_3d(&mut image, bytemuck::cast_slice(host.as_slice()))?;
+            images.push(image);
+        }
+        let (Some(lower_image), Some(upper_image)) = (images.pop(), images.pop()) else {
+            return Err(RenderError::NoVolume);
+        };
+        Ok(PostOccupancy {
+            upper: Occupancy {
+                image: upper_image,
+                bricks: grid_dims,
+                materials: classifiers.len(),
+                host: upper,
+                build_s: None,
+            },
+            lower: lower_image,
+            lower_host: lower,
+            build_s: start.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// [`RayCaster::render_post_with`] without skipping.
     pub fn render_post(
         &mut self,
         classifiers: &[&AnyClassifier],
@@ -1595,6 +1744,26 @@ impl RayCaster {
         materials: &[Material],
         settings: &RenderSettings,
         weights: WeightSource,
+    ) -> Result<Frame, RenderError> {
+        self.render_post_with(classifiers, spec, materials, settings, weights, None)
+    }
+
+    /// Postclassified rendering: every ray sample computes `spec`'s features
+    /// from the interpolated volume and runs `classifiers[m]` (MLPs of one
+    /// hidden size), then `materials[m]`'s ramp. `weights` as in
+    /// classification: push constants (one material, ≤ 32 weights), uniform
+    /// block (≤ 4096 weights in all) or storage buffer. With `occupancy`
+    /// (built for these classifiers and this spec) empty bricks are skipped
+    /// and full bricks composited without the MLP: the same image up to
+    /// float rounding.
+    pub fn render_post_with(
+        &mut self,
+        classifiers: &[&AnyClassifier],
+        spec: &FeatureSpec,
+        materials: &[Material],
+        settings: &RenderSettings,
+        weights: WeightSource,
+        occupancy: Option<&PostOccupancy>,
     ) -> Result<Frame, RenderError> {
         let start = Instant::now();
         settings.validate()?;
@@ -1739,7 +1908,19 @@ impl RayCaster {
                 }
             }
         };
-        let params = render_params(volume, materials, settings, base);
+        if let Some(occ) = occupancy {
+            if occ.upper.materials != materials.len() {
+                return Err(RenderError::Invalid(format!(
+                    "the POST brick bounds were built for {} materials, rendering {}",
+                    occ.upper.materials,
+                    materials.len()
+                )));
+            }
+        }
+        let mut params = render_params(volume, materials, settings, base);
+        if let Some(occ) = occupancy {
+            set_occupancy_params(&mut params, &occ.upper, materials, volume);
+        }
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let features = feature_params(spec, volume);
         let features_buffer = uniform_buffer(&self.ctx, "raycast feature params", &features)?;
@@ -1754,10 +1935,15 @@ impl RayCaster {
             // Not declared by the push variant: any valid descriptor.
             None => bindings.push(Binding::Sampled(volume.texture.image.view())),
         }
-        // Bindings 4 and 5 are PRE's; 6 is the brick grid (unread without one).
+        // Binding 4: the lower bounds, 6: the upper bounds (both unread
+        // without skipping); 5 is PRE's.
+        let (lower, upper) = occupancy.map_or(
+            (volume.texture.image.view(), volume.texture.image.view()),
+            |o| (o.lower.view(), o.upper.image.view()),
+        );
+        bindings.push(Binding::Sampled(lower));
         bindings.push(Binding::Sampled(volume.texture.image.view()));
-        bindings.push(Binding::Sampled(volume.texture.image.view()));
-        bindings.push(Binding::Sampled(volume.texture.image.view()));
+        bindings.push(Binding::Sampled(upper));
         let spec_consts = ClassifySpecialization {
             channels: spec.channels as u32,
             use_value: spec.inputs.value.into(),
@@ -1772,7 +1958,7 @@ impl RayCaster {
         };
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
         let ray_spec =
-            RaySpecialization::new(materials.len(), settings, params.counts[3] != 0, false);
+            RaySpecialization::new(materials.len(), settings, params.counts[3] != 0, occupancy.is_some());
         let key = PipelineKey {
             shader: shader.name,
             bindings: types,
