@@ -669,11 +669,41 @@ fn process_cpu_s() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-/// Frames per second, 256³ phantom → 512², translucent (max opacity 0.05)
-/// and opaque (1.0) ramps. `cargo test --release --test raycast -- --ignored
+/// An 11-8-1 "brain" net (the paper's network size) for the POST benchmark,
+/// shaped like a trained classifier: saturated inside the tissue it selects,
+/// near 0 in the background. Hidden units: tissue vs background and bright
+/// skull (value + neighbour mean), gradient, and position ramps; every
+/// input has a non-zero weight, so the per-sample cost is the general one.
+fn model_11_8_1() -> AnyClassifier {
+    let n = N_FEATURES;
+    let mut w1 = vec![0.0f32; 8 * n];
+    let mut b1 = [0.0f32; 8];
+    let mut intensity = |h: usize, sharpness: f32, threshold: f32| {
+        w1[h * n] = 0.5 * sharpness;
+        w1[h * n + 2..h * n + 8].fill(0.5 * sharpness / 6.0);
+        b1[h] = -threshold * sharpness;
+    };
+    intensity(0, 60.0, 0.23); // tissue
+    intensity(1, 20.0, 0.85); // skull
+    intensity(7, 2.0, 0.5);
+    w1[4 * n + 1] = 4.0; // gradient
+    b1[4] = -2.0;
+    for (h, axis, sign) in [(2, 8, 1.0f32), (3, 9, -1.0), (5, 10, 1.0), (6, 10, -1.0)] {
+        w1[h * n + axis] = 6.0 * sign;
+        b1[h] = -3.0 * sign;
+    }
+    let w2 = [8.0, -6.0, 1.0, 0.5, -2.0, 0.5, 0.5, 0.5];
+    let mlp = Mlp::from_weights(n, &w1, &b1, &w2, -4.0, MlpParams::default()).expect("weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+/// Frame rates at 256³ → 512² on lavapipe: `cargo test --release --test raycast -- --ignored
 /// --nocapture bench_render`. Environment: `VOLPAINT_BENCH_SIZE` (volume
 /// side, 256), `VOLPAINT_BENCH_MODES` (comma-separated subset of pre,
-/// pre+skip, pre+skip step1, post, post step1), `VOLPAINT_BENCH_FRAMES`
+/// pre+skip, pre+skip step1, post, post step1, post+empty, post+skip,
+/// post+skip step1: "+empty" skips empty bricks only, "+skip" also
+/// composites full bricks without the MLP), `VOLPAINT_BENCH_NETS` (POST
+/// networks: 11-2-1 (the PRE model), 11-8-1; both), `VOLPAINT_BENCH_FRAMES`
 /// (frames per mode, best reported; 2), `VOLPAINT_BENCH_OUT` (folder: one
 /// PNG per mode and opacity, plus certainty.raw, the certainty as u16 LE
 /// x fastest, for tools/bench_vtk.py).
@@ -688,9 +718,10 @@ fn bench_render() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
     let out = env("VOLPAINT_BENCH_OUT").map(PathBuf::from);
-    let all = "pre,pre+skip,pre+skip step1,post,post step1";
+    let all = "pre,pre+skip,pre+skip step1,post,post step1,post+empty,post+skip,post+skip step1";
     let modes_env = env("VOLPAINT_BENCH_MODES").unwrap_or_else(|| all.into());
     let modes: Vec<&str> = modes_env.split(',').map(str::trim).collect();
+    let nets_env = env("VOLPAINT_BENCH_NETS").unwrap_or_else(|| "11-2-1,11-8-1".into());
     let mut scene = Scene::new(size);
     let mut s = settings(512);
     s.shading.enabled = env("VOLPAINT_BENCH_SHADING").is_none_or(|v| v != "0");
@@ -722,6 +753,43 @@ fn bench_render() {
         .build_occupancy(&mut [&mut certainty.image])
         .expect("occupancy");
     eprintln!("occupancy grid build: {:?} s", occupancy.build_s);
+    let cpu0 = process_cpu_s();
+    let ranges =
+        volpaint::gpu::BrickRanges::new(&scene.volume, volpaint::gpu::raycast::BRICK_VOXELS)
+            .expect("brick ranges");
+    eprintln!(
+        "POST brick ranges (once per volume): CPU {:.2} s",
+        process_cpu_s() - cpu0
+    );
+    let nets: Vec<(&str, AnyClassifier)> = nets_env
+        .split(',')
+        .map(str::trim)
+        .map(|name| match name {
+            "11-2-1" => (name, model(4.0)),
+            "11-8-1" => (name, model_11_8_1()),
+            other => panic!("unknown bench net {other:?} (11-2-1 or 11-8-1)"),
+        })
+        .collect();
+    let post_bounds: Vec<_> = nets
+        .iter()
+        .map(|(name, net)| {
+            let cpu0 = process_cpu_s();
+            let full = scene
+                .caster
+                .build_post_occupancy(&ranges, &[net], &scene.spec, true)
+                .expect("bounds");
+            let cpu = process_cpu_s() - cpu0;
+            let empty_only = scene
+                .caster
+                .build_post_occupancy(&ranges, &[net], &scene.spec, false)
+                .expect("bounds");
+            eprintln!(
+                "POST bounds MLP {name} (per weight update): CPU {cpu:.3} s; bricks {:?}",
+                full.brick_counts(&[material()])
+            );
+            (full, empty_only)
+        })
+        .collect();
     for max_opacity in [0.05f32, 1.0] {
         let mat = Material {
             max_opacity,
@@ -733,42 +801,68 @@ fn bench_render() {
                 step_voxels: if mode.ends_with("step1") { 1.0 } else { 0.5 },
                 ..s.clone()
             };
-            let mut best = f64::INFINITY;
-            let mut best_cpu = f64::INFINITY;
-            let mut last = None;
-            for _ in 0..frames {
-                let cpu0 = process_cpu_s();
-                let frame = match mode {
-                    "pre" => scene
-                        .caster
-                        .render_pre(&mut [&mut certainty.image], None, &[mat], &s)
-                        .expect("render"),
-                    "pre+skip" | "pre+skip step1" => scene
-                        .caster
-                        .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
-                        .expect("render"),
-                    "post" | "post step1" => scene
-                        .caster
-                        .render_post(&[&m], &scene.spec, &[mat], &s, WeightSource::Auto)
-                        .expect("render"),
-                    other => panic!("unknown bench mode {other:?} (one of {all})"),
+            let post = mode.starts_with("post");
+            for (k, (net_name, net)) in nets.iter().enumerate() {
+                if !post && k > 0 {
+                    break;
+                }
+                let mut best = f64::INFINITY;
+                let mut best_cpu = f64::INFINITY;
+                let mut last = None;
+                for _ in 0..frames {
+                    let cpu0 = process_cpu_s();
+                    let frame = match mode {
+                        "pre" => scene
+                            .caster
+                            .render_pre(&mut [&mut certainty.image], None, &[mat], &s)
+                            .expect("render"),
+                        "pre+skip" | "pre+skip step1" => scene
+                            .caster
+                            .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
+                            .expect("render"),
+                        "post" | "post step1" | "post+empty" | "post+skip" | "post+skip step1" => {
+                            let occ = match mode {
+                                "post+empty" => Some(&post_bounds[k].1),
+                                "post+skip" | "post+skip step1" => Some(&post_bounds[k].0),
+                                _ => None,
+                            };
+                            scene
+                                .caster
+                                .render_post_with(
+                                    &[net],
+                                    &scene.spec,
+                                    &[mat],
+                                    &s,
+                                    WeightSource::Auto,
+                                    occ,
+                                )
+                                .expect("render")
+                        }
+                        other => panic!("unknown bench mode {other:?} (one of {all})"),
+                    };
+                    best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
+                    best_cpu = best_cpu.min(process_cpu_s() - cpu0);
+                    last = Some(frame);
+                }
+                let label = if post {
+                    format!("{mode} MLP {net_name}")
+                } else {
+                    mode.to_string()
                 };
-                best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
-                best_cpu = best_cpu.min(process_cpu_s() - cpu0);
-                last = Some(frame);
+                if let (Some(dir), Some(frame)) = (&out, &last) {
+                    let name = format!("{}_{max_opacity}.png", label.replace([' ', '+'], "_"));
+                    frame.save_png(&dir.join(name)).expect("write png");
+                }
+                eprintln!(
+                    "bench_render {size}³ → 512² {label} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame",
+                    best,
+                    1.0 / best,
+                    best_cpu
+                );
             }
-            if let (Some(dir), Some(frame)) = (&out, &last) {
-                let name = format!("{}_{max_opacity}.png", mode.replace([' ', '+'], "_"));
-                frame.save_png(&dir.join(name)).expect("write png");
-            }
-            eprintln!(
-                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame",
-                best,
-                1.0 / best,
-                best_cpu
-            );
         }
     }
+    drop(post_bounds);
     drop(occupancy);
     drop(certainty);
     scene.finish();

@@ -45,8 +45,14 @@ for (mode, step) in [("pre+skip", 0.5), ("pre+skip step1", 1.0)]:
         a, b = ours.get((mode, op)), vtk.get((step, op))
         if a and b:
             print(f"step {step} max_opacity {op}: volpaint {a:.2f} fps, VTK {b:.2f} fps, ratio {a / b:.2f}")
-for mode in ("post", "post step1"):
-    a = ours.get((mode, 0.05))
-    if a:
-        print(f"POST ({mode}) translucent: {a:.2f} fps (goal >= 2)")
+cpu = {}
+for m in re.finditer(rf"bench_render {size}³ → 512² (post.*?) max_opacity ([\d.]+): .*CPU ([\d.]+) s/frame", log):
+    cpu[(m.group(1), float(m.group(2)))] = float(m.group(3))
+print("== POST with certified brick bounds vs without (CPU s/frame; fps goal >= 2 translucent)")
+for net in ("11-2-1", "11-8-1"):
+    for plain, skip in [("post", "post+skip"), ("post step1", "post+skip step1")]:
+        for op in (0.05, 1.0):
+            a, b = cpu.get((f"{plain} MLP {net}", op)), cpu.get((f"{skip} MLP {net}", op))
+            if a and b:
+                print(f"MLP {net} {plain} max_opacity {op}: {a:.2f} -> {b:.2f} CPU s/frame ({a / b:.1f}x)")
 EOF
