@@ -12,8 +12,8 @@ use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
-    CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
-    RayCaster, RenderSettings, SlicerPlanes, WeightSource,
+    CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, Material,
+    OrbitCamera, RayCaster, RenderSettings, SlicerPlanes, WeightSource,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
 use volpaint::volume::Volume;
@@ -253,8 +253,9 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
 #[test]
 fn post_skipping_leaves_the_image_unchanged() {
     let mut scene = Scene::new(48);
-    let ranges = volpaint::gpu::BrickRanges::new(&scene.volume, volpaint::gpu::raycast::BRICK_VOXELS)
-        .expect("brick ranges");
+    let ranges =
+        volpaint::gpu::BrickRanges::new(&scene.volume, volpaint::gpu::raycast::BRICK_VOXELS)
+            .expect("brick ranges");
     let mut s = settings(96);
     s.planes = vec![CuttingPlane::axis(2, 20.0, false)];
     let (soft, sharp) = (model(4.0), model_at(40.0, 0.15));
@@ -279,10 +280,11 @@ fn post_skipping_leaves_the_image_unchanged() {
             .render_post(classifiers, &scene.spec, materials, &s, WeightSource::Auto)
             .expect("render");
         assert!(plain.coverage() > 1000);
-        for full_bricks in [false, true] {
+        for full in [FullBricks::Off, FullBricks::NeighbourShading] {
+            let full_bricks = full != FullBricks::Off;
             let occ = scene
                 .caster
-                .build_post_occupancy(&ranges, classifiers, &scene.spec, full_bricks)
+                .build_post_occupancy(&ranges, classifiers, &scene.spec, full)
                 .expect("bounds");
             let counts = occ.brick_counts(materials);
             assert!(counts.empty > 0, "{counts:?}");
@@ -304,7 +306,12 @@ fn post_skipping_leaves_the_image_unchanged() {
                 .zip(&skipped.rgba)
                 .map(|(a, b)| a.abs_diff(*b))
                 .max();
-            let differing = plain.rgba.iter().zip(&skipped.rgba).filter(|(a, b)| a != b).count();
+            let differing = plain
+                .rgba
+                .iter()
+                .zip(&skipped.rgba)
+                .filter(|(a, b)| a != b)
+                .count();
             assert!(
                 worst <= Some(1),
                 "{} material(s), full bricks {full_bricks}: {differing} channels differ, by up to {worst:?}",
@@ -312,6 +319,42 @@ fn post_skipping_leaves_the_image_unchanged() {
             );
         }
     }
+    // Full bricks shaded from the per-voxel normals texture: only the
+    // shading of full-brick samples changes (8-bit normals, interpolated,
+    // vs the gradient at the sample), so the images stay close. Measured
+    // here: see the assertion message; the bounds leave a margin.
+    let (classifiers, materials, _) = &cases[0];
+    let plain = scene
+        .caster
+        .render_post(classifiers, &scene.spec, materials, &s, WeightSource::Auto)
+        .expect("render");
+    let occ = scene
+        .caster
+        .build_post_occupancy(&ranges, classifiers, &scene.spec, FullBricks::NormalShading)
+        .expect("bounds");
+    let normals = scene
+        .caster
+        .render_post_with(
+            classifiers,
+            &scene.spec,
+            materials,
+            &s,
+            WeightSource::Auto,
+            Some(&occ),
+        )
+        .expect("render");
+    let d = plain.diff(&normals, 8.0 / 255.0).expect("diff");
+    assert!(
+        d.mean < 0.01 && d.ssim > 0.97 && d.mean > 0.0,
+        "normal shading in full bricks: mean {:.4}, max {:.3}, SSIM {:.4}",
+        d.mean,
+        d.max,
+        d.ssim
+    );
+    eprintln!(
+        "normal shading in full bricks: mean {:.4}, max {:.3}, SSIM {:.4}",
+        d.mean, d.max, d.ssim
+    );
     scene.finish();
 }
 
@@ -701,8 +744,9 @@ fn model_11_8_1() -> AnyClassifier {
 /// --nocapture bench_render`. Environment: `VOLPAINT_BENCH_SIZE` (volume
 /// side, 256), `VOLPAINT_BENCH_MODES` (comma-separated subset of pre,
 /// pre+skip, pre+skip step1, post, post step1, post+empty, post+skip,
-/// post+skip step1: "+empty" skips empty bricks only, "+skip" also
-/// composites full bricks without the MLP), `VOLPAINT_BENCH_NETS` (POST
+/// post+skip step1, post+normals, post+normals step1: "+empty" skips empty
+/// bricks only, "+skip" also composites full bricks without the MLP,
+/// "+normals" shades those from the normals texture), `VOLPAINT_BENCH_NETS` (POST
 /// networks: 11-2-1 (the PRE model), 11-8-1; both), `VOLPAINT_BENCH_FRAMES`
 /// (frames per mode, best reported; 2), `VOLPAINT_BENCH_OUT` (folder: one
 /// PNG per mode and opacity, plus certainty.raw, the certainty as u16 LE
@@ -718,7 +762,7 @@ fn bench_render() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
     let out = env("VOLPAINT_BENCH_OUT").map(PathBuf::from);
-    let all = "pre,pre+skip,pre+skip step1,post,post step1,post+empty,post+skip,post+skip step1";
+    let all = "pre,pre+skip,pre+skip step1,post,post step1,post+empty,post+skip,post+skip step1,post+normals,post+normals step1";
     let modes_env = env("VOLPAINT_BENCH_MODES").unwrap_or_else(|| all.into());
     let modes: Vec<&str> = modes_env.split(',').map(str::trim).collect();
     let nets_env = env("VOLPAINT_BENCH_NETS").unwrap_or_else(|| "11-2-1,11-8-1".into());
@@ -776,18 +820,22 @@ fn bench_render() {
             let cpu0 = process_cpu_s();
             let full = scene
                 .caster
-                .build_post_occupancy(&ranges, &[net], &scene.spec, true)
+                .build_post_occupancy(&ranges, &[net], &scene.spec, FullBricks::NeighbourShading)
                 .expect("bounds");
             let cpu = process_cpu_s() - cpu0;
             let empty_only = scene
                 .caster
-                .build_post_occupancy(&ranges, &[net], &scene.spec, false)
+                .build_post_occupancy(&ranges, &[net], &scene.spec, FullBricks::Off)
                 .expect("bounds");
             eprintln!(
                 "POST bounds MLP {name} (per weight update): CPU {cpu:.3} s; bricks {:?}",
                 full.brick_counts(&[material()])
             );
-            (full, empty_only)
+            let normals = scene
+                .caster
+                .build_post_occupancy(&ranges, &[net], &scene.spec, FullBricks::NormalShading)
+                .expect("bounds");
+            (full, empty_only, normals)
         })
         .collect();
     for max_opacity in [0.05f32, 1.0] {
@@ -820,10 +868,12 @@ fn bench_render() {
                             .caster
                             .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
                             .expect("render"),
-                        "post" | "post step1" | "post+empty" | "post+skip" | "post+skip step1" => {
+                        "post" | "post step1" | "post+empty" | "post+skip" | "post+skip step1"
+                        | "post+normals" | "post+normals step1" => {
                             let occ = match mode {
                                 "post+empty" => Some(&post_bounds[k].1),
                                 "post+skip" | "post+skip step1" => Some(&post_bounds[k].0),
+                                "post+normals" | "post+normals step1" => Some(&post_bounds[k].2),
                                 _ => None,
                             };
                             scene

@@ -33,6 +33,8 @@ layout(constant_id = 19) const int RC_SKIP = 0;            // 1: brick grid at b
 layout(constant_id = 20) const int RC_STEP_KIND = 0;
 // 1: the axis-aligned slicer planes (slice_* in RenderParams) are drawn.
 layout(constant_id = 21) const int RC_SLICES = 0;
+// POST: 1 = full bricks shade from the normals texture (binding 5).
+layout(constant_id = 22) const int RC_FULL_NORMALS = 0;
 
 // Mirrored by gpu::raycast::RenderParams.
 layout(std140, set = 0, binding = 1) uniform RenderParams {
@@ -139,6 +141,8 @@ float classifier_forward(float feat[MAX_FEATURES]) { return mlp_forward(feat); }
 // POST skipping: per-brick certified lower bound of each material's MLP
 // certainty (gpu::raycast::PostOccupancy; the upper bound is binding 6).
 layout(set = 0, binding = 4) uniform sampler3D u_occupancy_lo;
+// Per-voxel shading normals as PRE's (read only with RC_FULL_NORMALS).
+layout(set = 0, binding = 5) uniform sampler3D u_normals;
 
 // Normalised channels of an interpolated texel. No rounding: between voxel
 // centres the decoded value is not an integer.
@@ -386,7 +390,11 @@ vec4 sample_rgba_known(vec3 tc, vec3 dir, vec4 alpha) {
     if (RC_COLOUR_FROM_DATA != 0) {
         rgb = texture(u_volume, tc).rgb;
     }
-    if (RC_SHADE != 0) {
+    if (RC_SHADE != 0 && RC_FULL_NORMALS != 0) {
+        // As PRE: interpolated unit normals, below 0.05 homogeneous.
+        vec3 n = texture(u_normals, tc).xyz * 2.0 - 1.0;
+        rgb = shade(rgb, n, dir, 0.05);
+    } else if (RC_SHADE != 0) {
         vec4 nb[6];
         fetch_neighbours(tc, nb);
         vec4 nn[6];

@@ -15,9 +15,8 @@ use crate::classify::model::{percentile_normalised, AnyClassifier, MaterialModel
 use crate::features::FeatureSpec;
 use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
-    BrickRanges,
-    CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Material,
-    OrbitCamera, RayCaster, RenderSettings, Shading, WeightSource,
+    BrickRanges, CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext,
+    GpuOptions, Material, OrbitCamera, RayCaster, RenderSettings, Shading, WeightSource,
 };
 use crate::remote::{FollowOptions, ModelFollower};
 use crate::volume::Volume;
@@ -384,10 +383,17 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
     let start = Instant::now();
     let occupancy = if l.skipping && n_sv == 0 {
         if l.post_ranges.get().is_none() {
-            let _ = l.post_ranges.set(BrickRanges::new(&l.volume, BRICK_VOXELS)?);
+            let _ = l
+                .post_ranges
+                .set(BrickRanges::new(&l.volume, BRICK_VOXELS)?);
         }
         let ranges = l.post_ranges.get().context("POST brick ranges")?;
-        Some(caster.build_post_occupancy(ranges, &classifiers, &scene.spec, true)?)
+        Some(caster.build_post_occupancy(
+            ranges,
+            &classifiers,
+            &scene.spec,
+            FullBricks::NeighbourShading,
+        )?)
     } else {
         None
     };

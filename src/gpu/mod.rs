@@ -39,10 +39,10 @@ pub mod camera;
 pub mod post_bounds;
 pub mod raycast;
 pub use camera::{CameraError, OrbitCamera};
+pub use post_bounds::BrickRanges;
 pub use raycast::{
     CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
     Shading, SlicerPlanes,
 };
-pub use post_bounds::BrickRanges;
-pub use raycast::PostOccupancy;
+pub use raycast::{FullBricks, PostBrickCounts, PostOccupancy};
 pub use volume_texture::SharedVolume;

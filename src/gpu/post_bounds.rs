@@ -381,8 +381,7 @@ fn feature_intervals(
         let mut sq = 0.0;
         for a in 0..3 {
             let by_range = nb0.hi - nb0.lo;
-            let by_diff = scale
-                * (f64::from(r.diff[b][a]) + GRADIENT_WEIGHT_MISMATCH * raw_range)
+            let by_diff = scale * (f64::from(r.diff[b][a]) + GRADIENT_WEIGHT_MISMATCH * raw_range)
                 + 2.0 * NORM_MARGIN;
             let d = if bad || !by_diff.is_finite() {
                 by_range
@@ -513,7 +512,12 @@ mod tests {
 
     /// features.glsl / raycast_main.glsl (MODE_POST) at continuous voxel
     /// coordinate `v` (voxel i's centre at i), on the CPU in f32.
-    fn shader_features(volume: &Volume, spec: &FeatureSpec, p: &FeatureParams, v: [f32; 3]) -> Vec<f32> {
+    fn shader_features(
+        volume: &Volume,
+        spec: &FeatureSpec,
+        p: &FeatureParams,
+        v: [f32; 3],
+    ) -> Vec<f32> {
         let dims = volume.dims();
         let sample = |q: [f32; 3]| {
             // Clamp-to-edge trilinear: coordinates clamp to [0, n − 1].
@@ -577,8 +581,15 @@ mod tests {
         w1[n + 8] = 2.0; // pos-x
         w1[2 * n + 10] = -2.0; // pos-z
         w1[2 * n] = 1.5;
-        Mlp::from_weights(n, &w1, &[-3.0, -1.0, 0.5], &[9.0, 1.5, -1.0], -4.5, MlpParams::default())
-            .expect("weights")
+        Mlp::from_weights(
+            n,
+            &w1,
+            &[-3.0, -1.0, 0.5],
+            &[9.0, 1.5, -1.0],
+            -4.5,
+            MlpParams::default(),
+        )
+        .expect("weights")
     }
 
     #[test]
@@ -606,7 +617,9 @@ mod tests {
         // A fixed LCG: reproducible without a dependency.
         let mut state = 0x2545_f491_4f6c_dd1du64;
         let mut uniform = || {
-            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1);
             (state >> 40) as f32 / (1u64 << 24) as f32
         };
         let mut worst = 0.0f32;
@@ -630,8 +643,16 @@ mod tests {
         let full = bounds.iter().filter(|b| b[0] >= 0.8).count();
         eprintln!("{empty} empty, {full} full of {}", bounds.len());
 
-        assert!(empty * 4 >= bounds.len(), "{empty} of {} bricks below 0.4", bounds.len());
-        assert!(full * 20 >= bounds.len(), "{full} of {} bricks above 0.8", bounds.len());
+        assert!(
+            empty * 4 >= bounds.len(),
+            "{empty} of {} bricks below 0.4",
+            bounds.len()
+        );
+        assert!(
+            full * 20 >= bounds.len(),
+            "{full} of {} bricks above 0.8",
+            bounds.len()
+        );
         assert!(worst > 0.0);
     }
 

@@ -24,6 +24,11 @@
 //! greyscale planes where each ray crosses them. PRE can skip empty bricks
 //! ([`Occupancy`]) without changing the image: one grid lookup per brick a
 //! ray crosses, the march clipped to the occupied bricks' bounding box.
+//! POST can too ([`PostOccupancy`]): certified per-brick bounds of each
+//! MLP's certainty (interval arithmetic over the brick's feature ranges,
+//! [`super::post_bounds`]) skip bricks no sample of which can be visible
+//! and composite "full" bricks (every material saturated) without the MLP;
+//! the image is unchanged.
 //! Classifier and ray caster can share one uploaded volume
 //! ([`SharedVolume`]).
 //!
@@ -56,8 +61,8 @@ use super::context::vk_err;
 use super::gpu_data::{
     ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
-use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::post_bounds::BrickRanges;
+use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, DEFAULT_STAGING_BYTES,
@@ -385,9 +390,12 @@ pub struct RaySpecialization {
     pub step_kind: u32,
     /// 21 `RC_SLICES`: 1 when slicer planes are drawn.
     pub slices: u32,
+    /// 22 `RC_FULL_NORMALS`: POST full bricks shade from the per-volume
+    /// normals texture ([`FullBricks::NormalShading`]).
+    pub full_normals: u32,
 }
 
-const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 24);
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 28);
 
 /// First `constant_id` of [`RaySpecialization`] (0..=9 are the feature and
 /// MLP constants of [`ClassifySpecialization`]).
@@ -413,6 +421,7 @@ impl RaySpecialization {
                 0
             },
             slices: settings.slices.any().into(),
+            full_normals: 0,
         }
     }
 
@@ -693,6 +702,21 @@ impl Occupancy {
     }
 }
 
+/// What POST does in bricks where every enabled material is certainly
+/// invisible or saturated ([`PostOccupancy`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FullBricks {
+    /// No lower bounds: such bricks run the MLP like any other.
+    Off,
+    /// Known opacities, no MLP; shading from the six neighbour fetches at
+    /// the sample (the image is unchanged).
+    NeighbourShading,
+    /// Known opacities, no MLP; shading from PRE's per-voxel normals
+    /// texture (one fetch instead of six; RGBA8 normals interpolated, so
+    /// the shading differs slightly, see BENCHMARKS.md).
+    NormalShading,
+}
+
 /// POST empty-space skipping and full bricks: per brick of
 /// [`BRICK_VOXELS`]³ voxels, certified bounds `[lo, hi]` of each material's
 /// MLP certainty at any ray sample in it ([`super::post_bounds`]). Bricks
@@ -711,6 +735,7 @@ pub struct PostOccupancy {
     lower: Image3d,
     /// The lower bounds on the host (RGBA8 per brick, x fastest).
     lower_host: Vec<[u8; 4]>,
+    full: FullBricks,
     /// Host time of the interval pass and both uploads.
     pub build_s: f64,
 }
@@ -1656,17 +1681,18 @@ impl RayCaster {
 
     /// Certified per-brick certainty bounds of `classifiers` (MLPs only) for
     /// POST skipping, from `ranges` of the uploaded volume (built once per
-    /// volume with [`BrickRanges::new`] and [`BRICK_VOXELS`]). `full_bricks`
-    /// off stores no lower bounds (every visible brick runs the MLP; for
-    /// measuring the two gains apart). Cheap: bricks × MLP size on the CPU,
-    /// so rebuild after every weight update.
+    /// volume with [`BrickRanges::new`] and [`BRICK_VOXELS`]). `full` says
+    /// what bricks with every material decided do ([`FullBricks::Off`]
+    /// stores no lower bounds: for measuring the gains apart). Cheap:
+    /// bricks × MLP size on the CPU, so rebuild after every weight update.
     pub fn build_post_occupancy(
         &mut self,
         ranges: &BrickRanges,
         classifiers: &[&AnyClassifier],
         spec: &FeatureSpec,
-        full_bricks: bool,
+        full: FullBricks,
     ) -> Result<PostOccupancy, RenderError> {
+        let full_bricks = full != FullBricks::Off;
         let start = Instant::now();
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         if classifiers.is_empty() || classifiers.len() > MAX_MATERIALS {
@@ -1706,8 +1732,7 @@ impl RayCaster {
         }
         // Bricks fit u32: the volume's dims do.
         let grid_dims = bricks.map(|b| b as u32);
-        let mut images = Vec::with_capacity(2);
-        for (name, host) in [("raycast POST upper bounds", &upper), ("raycast POST lower bounds", &lower)] {
+        let mut upload = |name: &str, host: &[[u8; 4]]| -> Result<Image3d, RenderError> {
             let mut image = Image3d::new(
                 &self.ctx,
                 name,
@@ -1716,12 +1741,11 @@ impl RayCaster {
                 vk::ImageUsageFlags::SAMPLED,
             )?;
             self.staging
-                .upload_image_3d(&mut image, bytemuck::cast_slice(host.as_slice()))?;
-            images.push(image);
-        }
-        let (Some(lower_image), Some(upper_image)) = (images.pop(), images.pop()) else {
-            return Err(RenderError::NoVolume);
+                .upload_image_3d(&mut image, bytemuck::cast_slice(host))?;
+            Ok(image)
         };
+        let upper_image = upload("raycast POST upper bounds", &upper)?;
+        let lower_image = upload("raycast POST lower bounds", &lower)?;
         Ok(PostOccupancy {
             upper: Occupancy {
                 image: upper_image,
@@ -1732,6 +1756,7 @@ impl RayCaster {
             },
             lower: lower_image,
             lower_host: lower,
+            full,
             build_s: start.elapsed().as_secs_f64(),
         })
     }
@@ -1768,6 +1793,11 @@ impl RayCaster {
         let start = Instant::now();
         settings.validate()?;
         check_materials(materials)?;
+        let full_normals = settings.shading.enabled
+            && occupancy.is_some_and(|o| o.full == FullBricks::NormalShading);
+        if full_normals {
+            self.ensure_normals()?;
+        }
         if classifiers.len() != materials.len() {
             return Err(RenderError::Invalid(format!(
                 "{} classifiers for {} materials",
@@ -1936,13 +1966,18 @@ impl RayCaster {
             None => bindings.push(Binding::Sampled(volume.texture.image.view())),
         }
         // Binding 4: the lower bounds, 6: the upper bounds (both unread
-        // without skipping); 5 is PRE's.
+        // without skipping); 5: the normals (read only with full_normals).
         let (lower, upper) = occupancy.map_or(
             (volume.texture.image.view(), volume.texture.image.view()),
             |o| (o.lower.view(), o.upper.image.view()),
         );
+        let normals = volume
+            .normals
+            .as_ref()
+            .filter(|_| full_normals)
+            .map_or(volume.texture.image.view(), Image3d::view);
         bindings.push(Binding::Sampled(lower));
-        bindings.push(Binding::Sampled(volume.texture.image.view()));
+        bindings.push(Binding::Sampled(normals));
         bindings.push(Binding::Sampled(upper));
         let spec_consts = ClassifySpecialization {
             channels: spec.channels as u32,
@@ -1957,8 +1992,15 @@ impl RayCaster {
             svm_direct: svm_direct.into(),
         };
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
-        let ray_spec =
-            RaySpecialization::new(materials.len(), settings, params.counts[3] != 0, occupancy.is_some());
+        let ray_spec = RaySpecialization {
+            full_normals: full_normals.into(),
+            ..RaySpecialization::new(
+                materials.len(),
+                settings,
+                params.counts[3] != 0,
+                occupancy.is_some(),
+            )
+        };
         let key = PipelineKey {
             shader: shader.name,
             bindings: types,
