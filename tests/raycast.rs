@@ -319,6 +319,42 @@ fn post_skipping_leaves_the_image_unchanged() {
             );
         }
     }
+    // A finer POST grid (4³ bricks) follows the same rules.
+    let fine = volpaint::gpu::BrickRanges::new(&scene.volume, 4).expect("brick ranges");
+    let (classifiers, materials, _) = &cases[0];
+    let plain = scene
+        .caster
+        .render_post(classifiers, &scene.spec, materials, &s, WeightSource::Auto)
+        .expect("render");
+    let occ = scene
+        .caster
+        .build_post_occupancy(
+            &fine,
+            classifiers,
+            &scene.spec,
+            FullBricks::NeighbourShading,
+        )
+        .expect("bounds");
+    assert_eq!(occ.bricks(), [12; 3]);
+    let skipped = scene
+        .caster
+        .render_post_with(
+            classifiers,
+            &scene.spec,
+            materials,
+            &s,
+            WeightSource::Auto,
+            Some(&occ),
+        )
+        .expect("render");
+    assert!(
+        plain
+            .rgba
+            .iter()
+            .zip(&skipped.rgba)
+            .all(|(a, b)| a.abs_diff(*b) <= 1),
+        "4³ bricks change the image"
+    );
     // Full bricks shaded from the per-voxel normals texture: only the
     // shading of full-brick samples changes (8-bit normals, interpolated,
     // vs the gradient at the sample), so the images stay close. Measured
@@ -798,11 +834,13 @@ fn bench_render() {
         .expect("occupancy");
     eprintln!("occupancy grid build: {:?} s", occupancy.build_s);
     let cpu0 = process_cpu_s();
-    let ranges =
-        volpaint::gpu::BrickRanges::new(&scene.volume, volpaint::gpu::raycast::BRICK_VOXELS)
-            .expect("brick ranges");
+    // POST bricks: VOLPAINT_BENCH_POST_BRICK voxels a side (8, as PRE).
+    let post_brick = env("VOLPAINT_BENCH_POST_BRICK")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(volpaint::gpu::raycast::BRICK_VOXELS);
+    let ranges = volpaint::gpu::BrickRanges::new(&scene.volume, post_brick).expect("brick ranges");
     eprintln!(
-        "POST brick ranges (once per volume): CPU {:.2} s",
+        "POST brick ranges ({post_brick}³ bricks, once per volume): CPU {:.2} s",
         process_cpu_s() - cpu0
     );
     let nets: Vec<(&str, AnyClassifier)> = nets_env

@@ -657,6 +657,9 @@ pub struct OccupancyParams {
 pub struct Occupancy {
     image: Image3d,
     bricks: [u32; 3],
+    /// Brick side in voxels ([`BRICK_VOXELS`] for PRE; POST's bounds may
+    /// use another).
+    side: u32,
     materials: usize,
     /// The grid on the host (RGBA8 per brick, x fastest), for the
     /// occupied bounding box of each render.
@@ -1673,6 +1676,7 @@ impl RayCaster {
         Ok(Occupancy {
             image,
             bricks,
+            side: BRICK_VOXELS,
             materials: certainty.len(),
             host,
             build_s,
@@ -1681,7 +1685,7 @@ impl RayCaster {
 
     /// Certified per-brick certainty bounds of `classifiers` (MLPs only) for
     /// POST skipping, from `ranges` of the uploaded volume (built once per
-    /// volume with [`BrickRanges::new`] and [`BRICK_VOXELS`]). `full` says
+    /// volume with [`BrickRanges::new`]; its brick side is the grid's). `full` says
     /// what bricks with every material decided do ([`FullBricks::Off`]
     /// stores no lower bounds: for measuring the gains apart). Cheap:
     /// bricks × MLP size on the CPU, so rebuild after every weight update.
@@ -1701,11 +1705,10 @@ impl RayCaster {
                 classifiers.len()
             )));
         }
-        if ranges.dims() != volume.texture.dims || ranges.brick_side() != BRICK_VOXELS as usize {
+        if ranges.dims() != volume.texture.dims {
             return Err(RenderError::Invalid(format!(
-                "brick ranges of {:?} voxels in bricks of {}, the volume has {:?} voxels and the grid bricks of {BRICK_VOXELS}",
+                "brick ranges of {:?} voxels, the volume has {:?}",
                 ranges.dims(),
-                ranges.brick_side(),
                 volume.texture.dims
             )));
         }
@@ -1750,6 +1753,8 @@ impl RayCaster {
             upper: Occupancy {
                 image: upper_image,
                 bricks: grid_dims,
+                // BrickRanges::new checked 1..=64.
+                side: ranges.brick_side() as u32,
                 materials: classifiers.len(),
                 host: upper,
                 build_s: None,
@@ -2252,8 +2257,8 @@ fn set_occupancy_params(
     volume: &RenderVolume,
 ) {
     let [bx, by, bz] = occ.bricks.map(|b| b as f32);
-    params.brick = [bx, by, bz, BRICK_VOXELS as f32];
-    let brick_mm = Vec3::from_array(volume.texture.spacing_mm) * BRICK_VOXELS as f32;
+    params.brick = [bx, by, bz, occ.side as f32];
+    let brick_mm = Vec3::from_array(volume.texture.spacing_mm) * occ.side as f32;
     match occ.occupied_box_mm(materials, brick_mm) {
         Some((lo, hi)) => {
             params.occupied_lo_mm = [lo.x, lo.y, lo.z, 0.0];
