@@ -12,8 +12,9 @@ use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
-    CuttingPlane, Frame, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
-    RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource, DEFAULT_STAGING_BYTES,
+    CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, Material,
+    OrbitCamera, RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource,
+    DEFAULT_STAGING_BYTES,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
 use volpaint::volume::Volume;
@@ -25,12 +26,18 @@ const N_FEATURES: usize = 11; // value, gradient, 6 neighbours, 3 position
 /// hidden unit 1 a gentle ramp along pos-x, so position matters too.
 /// Certainty ≈ σ(6 h0 + 2 h1 − 4): high inside bright tissue.
 fn model(sharpness: f32) -> AnyClassifier {
+    model_at(sharpness, 0.55)
+}
+
+/// [`model`] with hidden unit 0's threshold at `threshold` (normalised
+/// value; 0.15 takes in all tissue but the background).
+fn model_at(sharpness: f32, threshold: f32) -> AnyClassifier {
     let mut w1 = vec![0.0f32; 2 * N_FEATURES];
     w1[0] = 0.5 * sharpness; // value
                              // The six neighbours n-x .. n+z.
     w1[2..8].fill(0.5 * sharpness / 6.0);
     w1[N_FEATURES + 8] = 6.0; // pos-x
-    let b1 = [-0.55 * sharpness, -3.0];
+    let b1 = [-threshold * sharpness, -3.0];
     let mlp = Mlp::from_weights(
         N_FEATURES,
         &w1,
@@ -279,6 +286,156 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
         assert_eq!(plain.rgba, skipped.rgba, "{} material(s)", materials.len());
     }
     drop((a, b));
+    scene.finish();
+}
+
+/// POST skipping with certified per-brick MLP bounds: skipped bricks are
+/// exactly transparent and full bricks exactly saturated (their lower bound
+/// is at or past the ramp end, so the MLP path would clamp to the same
+/// opacity), so the image must equal POST without skipping. Both shaders
+/// compute colour and shading from the same source, but they are compiled
+/// separately, so one 8-bit step is allowed (it has not been needed).
+#[test]
+fn post_skipping_leaves_the_image_unchanged() {
+    let mut scene = Scene::new(48);
+    let ranges =
+        volpaint::gpu::BrickRanges::new(&scene.volume, volpaint::gpu::raycast::BRICK_VOXELS)
+            .expect("brick ranges");
+    let mut s = settings(96);
+    s.planes = vec![CuttingPlane::axis(2, 20.0, false)];
+    let (soft, sharp) = (model(4.0), model_at(40.0, 0.15));
+    let second = Material {
+        ramp_lo: 0.6,
+        ..Material::new([0.2, 0.4, 1.0])
+    };
+    let opaque = Material {
+        max_opacity: 1.0,
+        ..material()
+    };
+    // The soft model's certainty sits inside its ramp throughout the head,
+    // so with it no brick is full (every enabled material must be decided).
+    let cases: [(&[&AnyClassifier], Vec<Material>, bool); 3] = [
+        (&[&sharp], vec![material()], true),
+        (&[&sharp], vec![opaque], true),
+        (&[&sharp, &soft], vec![material(), second], false),
+    ];
+    for (classifiers, materials, expect_full) in &cases {
+        let plain = scene
+            .caster
+            .render_post(classifiers, &scene.spec, materials, &s, WeightSource::Auto)
+            .expect("render");
+        assert!(plain.coverage() > 1000);
+        for full in [FullBricks::Off, FullBricks::NeighbourShading] {
+            let full_bricks = full != FullBricks::Off;
+            let occ = scene
+                .caster
+                .build_post_occupancy(&ranges, classifiers, &scene.spec, full)
+                .expect("bounds");
+            let counts = occ.brick_counts(materials);
+            assert!(counts.empty > 0, "{counts:?}");
+            assert_eq!(counts.full > 0, full_bricks && *expect_full, "{counts:?}");
+            let skipped = scene
+                .caster
+                .render_post_with(
+                    classifiers,
+                    &scene.spec,
+                    materials,
+                    &s,
+                    WeightSource::Auto,
+                    Some(&occ),
+                )
+                .expect("render");
+            let worst = plain
+                .rgba
+                .iter()
+                .zip(&skipped.rgba)
+                .map(|(a, b)| a.abs_diff(*b))
+                .max();
+            let differing = plain
+                .rgba
+                .iter()
+                .zip(&skipped.rgba)
+                .filter(|(a, b)| a != b)
+                .count();
+            assert!(
+                worst <= Some(1),
+                "{} material(s), full bricks {full_bricks}: {differing} channels differ, by up to {worst:?}",
+                materials.len()
+            );
+        }
+    }
+    // A finer POST grid (4³ bricks) follows the same rules.
+    let fine = volpaint::gpu::BrickRanges::new(&scene.volume, 4).expect("brick ranges");
+    let (classifiers, materials, _) = &cases[0];
+    let plain = scene
+        .caster
+        .render_post(classifiers, &scene.spec, materials, &s, WeightSource::Auto)
+        .expect("render");
+    let occ = scene
+        .caster
+        .build_post_occupancy(
+            &fine,
+            classifiers,
+            &scene.spec,
+            FullBricks::NeighbourShading,
+        )
+        .expect("bounds");
+    assert_eq!(occ.bricks(), [12; 3]);
+    let skipped = scene
+        .caster
+        .render_post_with(
+            classifiers,
+            &scene.spec,
+            materials,
+            &s,
+            WeightSource::Auto,
+            Some(&occ),
+        )
+        .expect("render");
+    assert!(
+        plain
+            .rgba
+            .iter()
+            .zip(&skipped.rgba)
+            .all(|(a, b)| a.abs_diff(*b) <= 1),
+        "4³ bricks change the image"
+    );
+    // Full bricks shaded from the per-voxel normals texture: only the
+    // shading of full-brick samples changes (8-bit normals, interpolated,
+    // vs the gradient at the sample), so the images stay close. Measured
+    // here: see the assertion message; the bounds leave a margin.
+    let (classifiers, materials, _) = &cases[0];
+    let plain = scene
+        .caster
+        .render_post(classifiers, &scene.spec, materials, &s, WeightSource::Auto)
+        .expect("render");
+    let occ = scene
+        .caster
+        .build_post_occupancy(&ranges, classifiers, &scene.spec, FullBricks::NormalShading)
+        .expect("bounds");
+    let normals = scene
+        .caster
+        .render_post_with(
+            classifiers,
+            &scene.spec,
+            materials,
+            &s,
+            WeightSource::Auto,
+            Some(&occ),
+        )
+        .expect("render");
+    let d = plain.diff(&normals, 8.0 / 255.0).expect("diff");
+    assert!(
+        d.mean < 0.01 && d.ssim > 0.97 && d.mean > 0.0,
+        "normal shading in full bricks: mean {:.4}, max {:.3}, SSIM {:.4}",
+        d.mean,
+        d.max,
+        d.ssim
+    );
+    eprintln!(
+        "normal shading in full bricks: mean {:.4}, max {:.3}, SSIM {:.4}",
+        d.mean, d.max, d.ssim
+    );
     scene.finish();
 }
 
@@ -636,11 +793,42 @@ fn process_cpu_s() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-/// Frames per second, 256³ phantom → 512², translucent (max opacity 0.05)
-/// and opaque (1.0) ramps. `cargo test --release --test raycast -- --ignored
+/// An 11-8-1 "brain" net (the paper's network size) for the POST benchmark,
+/// shaped like a trained classifier: saturated inside the tissue it selects,
+/// near 0 in the background. Hidden units: tissue vs background and bright
+/// skull (value + neighbour mean), gradient, and position ramps; every
+/// input has a non-zero weight, so the per-sample cost is the general one.
+fn model_11_8_1() -> AnyClassifier {
+    let n = N_FEATURES;
+    let mut w1 = vec![0.0f32; 8 * n];
+    let mut b1 = [0.0f32; 8];
+    let mut intensity = |h: usize, sharpness: f32, threshold: f32| {
+        w1[h * n] = 0.5 * sharpness;
+        w1[h * n + 2..h * n + 8].fill(0.5 * sharpness / 6.0);
+        b1[h] = -threshold * sharpness;
+    };
+    intensity(0, 60.0, 0.23); // tissue
+    intensity(1, 20.0, 0.85); // skull
+    intensity(7, 2.0, 0.5);
+    w1[4 * n + 1] = 4.0; // gradient
+    b1[4] = -2.0;
+    for (h, axis, sign) in [(2, 8, 1.0f32), (3, 9, -1.0), (5, 10, 1.0), (6, 10, -1.0)] {
+        w1[h * n + axis] = 6.0 * sign;
+        b1[h] = -3.0 * sign;
+    }
+    let w2 = [8.0, -6.0, 1.0, 0.5, -2.0, 0.5, 0.5, 0.5];
+    let mlp = Mlp::from_weights(n, &w1, &b1, &w2, -4.0, MlpParams::default()).expect("weights");
+    AnyClassifier::Mlp(mlp)
+}
+
+/// Frame rates at 256³ → 512² on lavapipe: `cargo test --release --test raycast -- --ignored
 /// --nocapture bench_render`. Environment: `VOLPAINT_BENCH_SIZE` (volume
 /// side, 256), `VOLPAINT_BENCH_MODES` (comma-separated subset of pre,
-/// pre+skip, pre+skip step1, post, post step1), `VOLPAINT_BENCH_FRAMES`
+/// pre+skip, pre+skip step1, post, post step1, post+empty, post+skip,
+/// post+skip step1, post+normals, post+normals step1: "+empty" skips empty
+/// bricks only, "+skip" also composites full bricks without the MLP,
+/// "+normals" shades those from the normals texture), `VOLPAINT_BENCH_NETS` (POST
+/// networks: 11-2-1 (the PRE model), 11-8-1; both), `VOLPAINT_BENCH_FRAMES`
 /// (frames per mode, best reported; 2), `VOLPAINT_BENCH_OUT` (folder: one
 /// PNG per mode and opacity, plus certainty.raw, the certainty as u16 LE
 /// x fastest, for tools/bench_vtk.py).
@@ -655,9 +843,10 @@ fn bench_render() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
     let out = env("VOLPAINT_BENCH_OUT").map(PathBuf::from);
-    let all = "pre,pre+skip,pre+skip step1,post,post step1";
+    let all = "pre,pre+skip,pre+skip step1,post,post step1,post+empty,post+skip,post+skip step1,post+normals,post+normals step1";
     let modes_env = env("VOLPAINT_BENCH_MODES").unwrap_or_else(|| all.into());
     let modes: Vec<&str> = modes_env.split(',').map(str::trim).collect();
+    let nets_env = env("VOLPAINT_BENCH_NETS").unwrap_or_else(|| "11-2-1,11-8-1".into());
     let mut scene = Scene::new(size);
     let mut s = settings(512);
     s.shading.enabled = env("VOLPAINT_BENCH_SHADING").is_none_or(|v| v != "0");
@@ -689,6 +878,49 @@ fn bench_render() {
         .build_occupancy(&mut [&mut certainty.image])
         .expect("occupancy");
     eprintln!("occupancy grid build: {:?} s", occupancy.build_s);
+    let cpu0 = process_cpu_s();
+    // POST bricks: VOLPAINT_BENCH_POST_BRICK voxels a side (8, as PRE).
+    let post_brick = env("VOLPAINT_BENCH_POST_BRICK")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(volpaint::gpu::raycast::BRICK_VOXELS);
+    let ranges = volpaint::gpu::BrickRanges::new(&scene.volume, post_brick).expect("brick ranges");
+    eprintln!(
+        "POST brick ranges ({post_brick}³ bricks, once per volume): CPU {:.2} s",
+        process_cpu_s() - cpu0
+    );
+    let nets: Vec<(&str, AnyClassifier)> = nets_env
+        .split(',')
+        .map(str::trim)
+        .map(|name| match name {
+            "11-2-1" => (name, model(4.0)),
+            "11-8-1" => (name, model_11_8_1()),
+            other => panic!("unknown bench net {other:?} (11-2-1 or 11-8-1)"),
+        })
+        .collect();
+    let post_bounds: Vec<_> = nets
+        .iter()
+        .map(|(name, net)| {
+            let cpu0 = process_cpu_s();
+            let full = scene
+                .caster
+                .build_post_occupancy(&ranges, &[net], &scene.spec, FullBricks::NeighbourShading)
+                .expect("bounds");
+            let cpu = process_cpu_s() - cpu0;
+            let empty_only = scene
+                .caster
+                .build_post_occupancy(&ranges, &[net], &scene.spec, FullBricks::Off)
+                .expect("bounds");
+            eprintln!(
+                "POST bounds MLP {name} (per weight update): CPU {cpu:.3} s; bricks {:?}",
+                full.brick_counts(&[material()])
+            );
+            let normals = scene
+                .caster
+                .build_post_occupancy(&ranges, &[net], &scene.spec, FullBricks::NormalShading)
+                .expect("bounds");
+            (full, empty_only, normals)
+        })
+        .collect();
     for max_opacity in [0.05f32, 1.0] {
         let mat = Material {
             max_opacity,
@@ -700,44 +932,72 @@ fn bench_render() {
                 step_voxels: if mode.ends_with("step1") { 1.0 } else { 0.5 },
                 ..s.clone()
             };
-            let mut best = f64::INFINITY;
-            let mut cpu = Vec::with_capacity(frames);
-            let mut last = None;
-            for _ in 0..frames {
-                let cpu0 = process_cpu_s();
-                let frame = match mode {
-                    "pre" => scene
-                        .caster
-                        .render_pre(&mut [&mut certainty.image], None, &[mat], &s)
-                        .expect("render"),
-                    "pre+skip" | "pre+skip step1" => scene
-                        .caster
-                        .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
-                        .expect("render"),
-                    "post" | "post step1" => scene
-                        .caster
-                        .render_post(&[&m], &scene.spec, &[mat], &s, WeightSource::Auto)
-                        .expect("render"),
-                    other => panic!("unknown bench mode {other:?} (one of {all})"),
+            let post = mode.starts_with("post");
+            for (k, (net_name, net)) in nets.iter().enumerate() {
+                if !post && k > 0 {
+                    break;
+                }
+                let mut best = f64::INFINITY;
+                let mut cpu = Vec::with_capacity(frames);
+                let mut last = None;
+                for _ in 0..frames {
+                    let cpu0 = process_cpu_s();
+                    let frame = match mode {
+                        "pre" => scene
+                            .caster
+                            .render_pre(&mut [&mut certainty.image], None, &[mat], &s)
+                            .expect("render"),
+                        "pre+skip" | "pre+skip step1" => scene
+                            .caster
+                            .render_pre(&mut [&mut certainty.image], Some(&occupancy), &[mat], &s)
+                            .expect("render"),
+                        "post" | "post step1" | "post+empty" | "post+skip" | "post+skip step1"
+                        | "post+normals" | "post+normals step1" => {
+                            let occ = match mode {
+                                "post+empty" => Some(&post_bounds[k].1),
+                                "post+skip" | "post+skip step1" => Some(&post_bounds[k].0),
+                                "post+normals" | "post+normals step1" => Some(&post_bounds[k].2),
+                                _ => None,
+                            };
+                            scene
+                                .caster
+                                .render_post_with(
+                                    &[net],
+                                    &scene.spec,
+                                    &[mat],
+                                    &s,
+                                    WeightSource::Auto,
+                                    occ,
+                                )
+                                .expect("render")
+                        }
+                        other => panic!("unknown bench mode {other:?} (one of {all})"),
+                    };
+                    best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
+                    cpu.push(process_cpu_s() - cpu0);
+                    last = Some(frame);
+                }
+                let label = if post {
+                    format!("{mode} MLP {net_name}")
+                } else {
+                    mode.to_string()
                 };
-                best = best.min(frame.gpu_s.unwrap_or(frame.wall_s));
-                cpu.push(process_cpu_s() - cpu0);
-                last = Some(frame);
+                if let (Some(dir), Some(frame)) = (&out, &last) {
+                    let name = format!("{}_{max_opacity}.png", label.replace([' ', '+'], "_"));
+                    frame.save_png(&dir.join(name)).expect("write png");
+                }
+                cpu.sort_by(f64::total_cmp);
+                eprintln!(
+                    "bench_render {size}³ → 512² {label} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame (median {:.2})",
+                    best,
+                    1.0 / best,
+                    cpu.first().copied().unwrap_or(f64::NAN),
+                    cpu.get(cpu.len() / 2).copied().unwrap_or(f64::NAN)
+                );
             }
-            if let (Some(dir), Some(frame)) = (&out, &last) {
-                let name = format!("{}_{max_opacity}.png", mode.replace([' ', '+'], "_"));
-                frame.save_png(&dir.join(name)).expect("write png");
-            }
-            cpu.sort_by(f64::total_cmp);
-            eprintln!(
-                "bench_render {size}³ → 512² {mode} max_opacity {max_opacity}: {:.3} s/frame = {:.2} fps; CPU {:.2} s/frame (median {:.2})",
-                best,
-                1.0 / best,
-                cpu.first().copied().unwrap_or(f64::NAN),
-                cpu.get(cpu.len() / 2).copied().unwrap_or(f64::NAN)
-            );
         }
     }
+    drop(post_bounds);
     drop(occupancy);
     drop(certainty);
     scene.finish();

@@ -26,6 +26,11 @@
 //! greyscale planes where each ray crosses them. PRE can skip empty bricks
 //! ([`Occupancy`]) without changing the image: one grid lookup per brick a
 //! ray crosses, the march clipped to the occupied bricks' bounding box.
+//! POST can too ([`PostOccupancy`]): certified per-brick bounds of each
+//! MLP's certainty (interval arithmetic over the brick's feature ranges,
+//! [`super::post_bounds`]) skip bricks no sample of which can be visible
+//! and composite "full" bricks (every material saturated) without the MLP;
+//! the image is unchanged.
 //! Classifier and ray caster can share one uploaded volume
 //! ([`SharedVolume`]).
 //!
@@ -58,6 +63,7 @@ use super::context::vk_err;
 use super::gpu_data::{
     ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
+use super::post_bounds::BrickRanges;
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
@@ -368,7 +374,7 @@ const _: () = assert!(std::mem::size_of::<RenderParams>() == 448);
 const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
 const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
 
-/// Specialization constants 16..=22 of the ray-casting shaders
+/// Specialization constants 16..=23 of the ray-casting shaders
 /// (`RC_*` in shaders/lib/raycast_main.glsl): everything uniform over a
 /// frame that would otherwise be a per-sample branch.
 #[repr(C)]
@@ -389,9 +395,12 @@ pub struct RaySpecialization {
     /// 22 `RC_SPECULAR_SQUARINGS`: k ≥ 1 when the shininess is 2^k
     /// (the power by k squarings), 0 for a general `pow`.
     pub specular_squarings: u32,
+    /// 23 `RC_FULL_NORMALS`: POST full bricks shade from the per-volume
+    /// normals texture ([`FullBricks::NormalShading`]).
+    pub full_normals: u32,
 }
 
-const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 28);
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 32);
 
 /// The k ≤ 8 with `shininess` = 2^k exactly, if any: the specular power by
 /// k squarings instead of `pow`, which lavapipe evaluates as exp2(y log2 x)
@@ -427,6 +436,7 @@ impl RaySpecialization {
             },
             slices: settings.slices.any().into(),
             specular_squarings: specular_squarings(settings.shading.shininess),
+            full_normals: 0,
         }
     }
 
@@ -662,6 +672,9 @@ pub struct OccupancyParams {
 pub struct Occupancy {
     image: Image3d,
     bricks: [u32; 3],
+    /// Brick side in voxels ([`BRICK_VOXELS`] for PRE; POST's bounds may
+    /// use another).
+    side: u32,
     materials: usize,
     /// The grid on the host (RGBA8 per brick, x fastest), for the
     /// occupied bounding box of each render.
@@ -705,6 +718,92 @@ impl Occupancy {
             )
         })
     }
+}
+
+/// What POST does in bricks where every enabled material is certainly
+/// invisible or saturated ([`PostOccupancy`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FullBricks {
+    /// No lower bounds: such bricks run the MLP like any other.
+    Off,
+    /// Known opacities, no MLP; shading from the six neighbour fetches at
+    /// the sample (the image is unchanged).
+    NeighbourShading,
+    /// Known opacities, no MLP; shading from PRE's per-voxel normals
+    /// texture (one fetch instead of six; RGBA8 normals interpolated, so
+    /// the shading differs slightly, see BENCHMARKS.md).
+    NormalShading,
+}
+
+/// POST empty-space skipping and full bricks: per brick of
+/// [`BRICK_VOXELS`]³ voxels, certified bounds `[lo, hi]` of each material's
+/// MLP certainty at any ray sample in it ([`super::post_bounds`]). Bricks
+/// whose `hi` is at most an enabled material's ramp start are skipped (as
+/// PRE's empty bricks); bricks where every enabled material is either
+/// skipped or saturated (`lo` at or past its ramp end) are "full": their
+/// samples take the known opacities without running the MLP. Built by
+/// [`RayCaster::build_post_occupancy`] per weight update; rendered with
+/// [`RayCaster::render_post_with`].
+#[derive(Debug)]
+pub struct PostOccupancy {
+    /// Upper bounds rounded up to 1/255 (binding 6, and the occupied box).
+    upper: Occupancy,
+    /// Lower bounds rounded down to 1/255 (binding 4); all 0 when full
+    /// bricks are off.
+    lower: Image3d,
+    /// The lower bounds on the host (RGBA8 per brick, x fastest).
+    lower_host: Vec<[u8; 4]>,
+    full: FullBricks,
+    /// Host time of the interval pass and both uploads.
+    pub build_s: f64,
+}
+
+impl PostOccupancy {
+    pub fn bricks(&self) -> [u32; 3] {
+        self.upper.bricks
+    }
+
+    /// GPU bytes of both grids.
+    pub fn byte_len(&self) -> usize {
+        self.upper.image.byte_len() + self.lower.byte_len()
+    }
+
+    /// Bricks (of all) that `materials` skip, treat as full and must
+    /// evaluate, with the rules of the shader (`post_brick_kind`).
+    pub fn brick_counts(&self, materials: &[Material]) -> PostBrickCounts {
+        let mut counts = PostBrickCounts::default();
+        for (hi, lo) in self.upper.host.iter().zip(&self.lower_host) {
+            let mut visible = false;
+            let mut decided = true;
+            for (m, mat) in materials.iter().enumerate().take(MAX_MATERIALS) {
+                if !mat.enabled {
+                    continue;
+                }
+                let (h, l) = (f32::from(hi[m]) / 255.0, f32::from(lo[m]) / 255.0);
+                if h > mat.ramp_lo {
+                    visible = true;
+                    decided &= (l - mat.ramp_lo) * (1.0 / (mat.ramp_hi - mat.ramp_lo)) >= 1.0;
+                }
+            }
+            match (visible, decided) {
+                (false, _) => counts.empty += 1,
+                (true, true) => counts.full += 1,
+                (true, false) => counts.mixed += 1,
+            }
+        }
+        counts
+    }
+}
+
+/// How the bricks of a [`PostOccupancy`] fall for some materials.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PostBrickCounts {
+    /// No enabled material can be visible: skipped.
+    pub empty: usize,
+    /// Every visible material saturates: no MLP.
+    pub full: usize,
+    /// The MLP runs at every sample.
+    pub mixed: usize,
 }
 
 /// `layout(push_constant) uniform NormalsParams` in shaders/normals.comp.
@@ -1672,17 +1771,97 @@ impl RayCaster {
         Ok(Occupancy {
             image,
             bricks,
+            side: BRICK_VOXELS,
             materials: certainty.len(),
             host,
             build_s,
         })
     }
 
-    /// Postclassified rendering: every ray sample computes `spec`'s features
-    /// from the interpolated volume and runs `classifiers[m]` (MLPs of one
-    /// hidden size), then `materials[m]`'s ramp. `weights` as in
-    /// classification: push constants (one material, ≤ 32 weights), uniform
-    /// block (≤ 4096 weights in all) or storage buffer.
+    /// Certified per-brick certainty bounds of `classifiers` (MLPs only) for
+    /// POST skipping, from `ranges` of the uploaded volume (built once per
+    /// volume with [`BrickRanges::new`]; its brick side is the grid's). `full` says
+    /// what bricks with every material decided do ([`FullBricks::Off`]
+    /// stores no lower bounds: for measuring the gains apart). Cheap:
+    /// bricks × MLP size on the CPU, so rebuild after every weight update.
+    pub fn build_post_occupancy(
+        &mut self,
+        ranges: &BrickRanges,
+        classifiers: &[&AnyClassifier],
+        spec: &FeatureSpec,
+        full: FullBricks,
+    ) -> Result<PostOccupancy, RenderError> {
+        let full_bricks = full != FullBricks::Off;
+        let start = Instant::now();
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        if classifiers.is_empty() || classifiers.len() > MAX_MATERIALS {
+            return Err(RenderError::Invalid(format!(
+                "{} classifiers (1..={MAX_MATERIALS})",
+                classifiers.len()
+            )));
+        }
+        if ranges.dims() != volume.texture.dims {
+            return Err(RenderError::Invalid(format!(
+                "brick ranges of {:?} voxels, the volume has {:?}",
+                ranges.dims(),
+                volume.texture.dims
+            )));
+        }
+        let params = feature_params(spec, volume);
+        let bricks = ranges.bricks();
+        let n_bricks = bricks.iter().product::<usize>();
+        let mut upper = vec![[0u8; 4]; n_bricks];
+        let mut lower = vec![[0u8; 4]; n_bricks];
+        for (m, classifier) in classifiers.iter().enumerate() {
+            let AnyClassifier::Mlp(mlp) = classifier else {
+                return Err(RenderError::Unsupported(
+                    "POST skipping needs MLPs (an RBF-SVM has no per-brick certainty bound here); render without skipping".into(),
+                ));
+            };
+            let bounds = super::post_bounds::mlp_certainty_bounds(ranges, spec, &params, mlp)
+                .map_err(|e| RenderError::Invalid(e.to_string()))?;
+            for ((hi, lo), [b_lo, b_hi]) in upper.iter_mut().zip(&mut lower).zip(bounds) {
+                // Outward to the 1/255 grid (the bounds already carry margins).
+                hi[m] = (f64::from(b_hi) * 255.0).ceil().clamp(0.0, 255.0) as u8;
+                if full_bricks {
+                    lo[m] = (f64::from(b_lo) * 255.0).floor().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        // Bricks fit u32: the volume's dims do.
+        let grid_dims = bricks.map(|b| b as u32);
+        let mut upload = |name: &str, host: &[[u8; 4]]| -> Result<Image3d, RenderError> {
+            let mut image = Image3d::new(
+                &self.ctx,
+                name,
+                TexelFormat::Rgba8Unorm,
+                grid_dims,
+                vk::ImageUsageFlags::SAMPLED,
+            )?;
+            self.staging
+                .upload_image_3d(&mut image, bytemuck::cast_slice(host))?;
+            Ok(image)
+        };
+        let upper_image = upload("raycast POST upper bounds", &upper)?;
+        let lower_image = upload("raycast POST lower bounds", &lower)?;
+        Ok(PostOccupancy {
+            upper: Occupancy {
+                image: upper_image,
+                bricks: grid_dims,
+                // BrickRanges::new checked 1..=64.
+                side: ranges.brick_side() as u32,
+                materials: classifiers.len(),
+                host: upper,
+                build_s: None,
+            },
+            lower: lower_image,
+            lower_host: lower,
+            full,
+            build_s: start.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// [`RayCaster::render_post_with`] without skipping.
     pub fn render_post(
         &mut self,
         classifiers: &[&AnyClassifier],
@@ -1691,9 +1870,34 @@ impl RayCaster {
         settings: &RenderSettings,
         weights: WeightSource,
     ) -> Result<Frame, RenderError> {
+        self.render_post_with(classifiers, spec, materials, settings, weights, None)
+    }
+
+    /// Postclassified rendering: every ray sample computes `spec`'s features
+    /// from the interpolated volume and runs `classifiers[m]` (MLPs of one
+    /// hidden size), then `materials[m]`'s ramp. `weights` as in
+    /// classification: push constants (one material, ≤ 32 weights), uniform
+    /// block (≤ 4096 weights in all) or storage buffer. With `occupancy`
+    /// (built for these classifiers and this spec) empty bricks are skipped
+    /// and full bricks composited without the MLP: the same image up to
+    /// float rounding.
+    pub fn render_post_with(
+        &mut self,
+        classifiers: &[&AnyClassifier],
+        spec: &FeatureSpec,
+        materials: &[Material],
+        settings: &RenderSettings,
+        weights: WeightSource,
+        occupancy: Option<&PostOccupancy>,
+    ) -> Result<Frame, RenderError> {
         let start = Instant::now();
         settings.validate()?;
         check_materials(materials)?;
+        let full_normals = settings.shading.enabled
+            && occupancy.is_some_and(|o| o.full == FullBricks::NormalShading);
+        if full_normals {
+            self.ensure_normals()?;
+        }
         if classifiers.len() != materials.len() {
             return Err(RenderError::Invalid(format!(
                 "{} classifiers for {} materials",
@@ -1834,7 +2038,19 @@ impl RayCaster {
                 }
             }
         };
-        let params = render_params(volume, materials, settings, base);
+        if let Some(occ) = occupancy {
+            if occ.upper.materials != materials.len() {
+                return Err(RenderError::Invalid(format!(
+                    "the POST brick bounds were built for {} materials, rendering {}",
+                    occ.upper.materials,
+                    materials.len()
+                )));
+            }
+        }
+        let mut params = render_params(volume, materials, settings, base);
+        if let Some(occ) = occupancy {
+            set_occupancy_params(&mut params, &occ.upper, materials, volume);
+        }
         let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let features = feature_params(spec, volume);
         let features_buffer = uniform_buffer(&self.ctx, "raycast feature params", &features)?;
@@ -1849,10 +2065,20 @@ impl RayCaster {
             // Not declared by the push variant: any valid descriptor.
             None => bindings.push(Binding::Sampled(volume.texture.image.view())),
         }
-        // Bindings 4 and 5 are PRE's; 6 is the brick grid (unread without one).
-        bindings.push(Binding::Sampled(volume.texture.image.view()));
-        bindings.push(Binding::Sampled(volume.texture.image.view()));
-        bindings.push(Binding::Sampled(volume.texture.image.view()));
+        // Binding 4: the lower bounds, 6: the upper bounds (both unread
+        // without skipping); 5: the normals (read only with full_normals).
+        let (lower, upper) = occupancy.map_or(
+            (volume.texture.image.view(), volume.texture.image.view()),
+            |o| (o.lower.view(), o.upper.image.view()),
+        );
+        let normals = volume
+            .normals
+            .as_ref()
+            .filter(|_| full_normals)
+            .map_or(volume.texture.image.view(), Image3d::view);
+        bindings.push(Binding::Sampled(lower));
+        bindings.push(Binding::Sampled(normals));
+        bindings.push(Binding::Sampled(upper));
         let spec_consts = ClassifySpecialization {
             channels: spec.channels as u32,
             use_value: spec.inputs.value.into(),
@@ -1866,8 +2092,15 @@ impl RayCaster {
             svm_direct: svm_direct.into(),
         };
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
-        let ray_spec =
-            RaySpecialization::new(materials.len(), settings, params.counts[3] != 0, false);
+        let ray_spec = RaySpecialization {
+            full_normals: full_normals.into(),
+            ..RaySpecialization::new(
+                materials.len(),
+                settings,
+                params.counts[3] != 0,
+                occupancy.is_some(),
+            )
+        };
         let key = PipelineKey {
             shader: shader.name,
             bindings: types,
@@ -2119,8 +2352,8 @@ fn set_occupancy_params(
     volume: &RenderVolume,
 ) {
     let [bx, by, bz] = occ.bricks.map(|b| b as f32);
-    params.brick = [bx, by, bz, BRICK_VOXELS as f32];
-    let brick_mm = Vec3::from_array(volume.texture.spacing_mm) * BRICK_VOXELS as f32;
+    params.brick = [bx, by, bz, occ.side as f32];
+    let brick_mm = Vec3::from_array(volume.texture.spacing_mm) * occ.side as f32;
     match occ.occupied_box_mm(materials, brick_mm) {
         Some((lo, hi)) => {
             params.occupied_lo_mm = [lo.x, lo.y, lo.z, 0.0];
