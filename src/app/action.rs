@@ -26,7 +26,8 @@ use super::state::{
 };
 use super::trainer::{weights_only, TrainStats};
 use super::{AppError, Result, Tool};
-use crate::classify::apply::classify_volume;
+use super::job::{Job, JobProgress};
+use crate::classify::apply::classify_volume_observed;
 use crate::classify::model::{AnyClassifier, MaterialModel, ModelFile, SourceInfo};
 use crate::classify::svm::Gamma;
 use crate::features::Inputs;
@@ -516,7 +517,7 @@ impl AppState {
                 model,
                 volume,
                 output,
-            } => apply_model_file(&model, &volume, &output)?,
+            } => apply_model_file(&model, &volume, &output, &JobProgress::default())?,
             A::SetRenderMode { mode } => {
                 self.view.render_mode = mode;
                 self.dirty.session = true;
@@ -764,6 +765,27 @@ impl AppState {
     pub fn open_volume(&mut self, path: &Path) -> Result<Vec<String>> {
         let source = super::VolumeSource::for_path(path)?;
         let volume = source.load()?;
+        self.open_loaded_volume(source, volume)
+    }
+
+    /// Reads the volume at `path` on a worker thread with progress; hand
+    /// the result to [`AppState::open_loaded_volume`] (the viewer's open).
+    pub fn start_open_volume(path: PathBuf) -> Job<(super::VolumeSource, Volume)> {
+        let what = format!("opening {}", path.display());
+        Job::spawn(what, move |progress| {
+            progress.set_stage("looking at the file", 0);
+            let source = super::VolumeSource::for_path(&path)?;
+            let volume = source.load_with(progress)?;
+            Ok((source, volume))
+        })
+    }
+
+    /// [`AppState::open_volume`] for a volume already read.
+    pub fn open_loaded_volume(
+        &mut self,
+        source: super::VolumeSource,
+        volume: Volume,
+    ) -> Result<Vec<String>> {
         let mut warnings = Vec::new();
         let mut next = AppState::new(volume, source, self.options.clone())?;
         next.materials.clear();
@@ -821,22 +843,51 @@ fn inputs_fit(volume: &Volume, inputs: Inputs) -> bool {
     crate::features::FeatureSpec::for_volume(volume, inputs).is_ok()
 }
 
+/// Classifies `volume_path` with the model at `model_path` on a worker
+/// thread, with progress (voxels classified per material) and cancel; the
+/// outcome is [`Outcome::Applied`] with the model's domain-shift warnings.
+pub fn start_apply_model(model: PathBuf, volume: PathBuf, output: PathBuf) -> Job<Outcome> {
+    let what = format!("applying {} to {}", model.display(), volume.display());
+    Job::spawn(what, move |progress| {
+        apply_model_file(&model, &volume, &output, progress)
+    })
+}
+
 /// Classifies `volume_path` with the model at `model_path`; writes one f32
 /// certainty channel per material to `output` (NIfTI).
-fn apply_model_file(model_path: &Path, volume_path: &Path, output: &Path) -> Result<Outcome> {
+fn apply_model_file(
+    model_path: &Path,
+    volume_path: &Path,
+    output: &Path,
+    progress: &JobProgress,
+) -> Result<Outcome> {
     let start = Instant::now();
+    progress.set_stage("reading the model", 0);
     let file = ModelFile::load(model_path)?;
-    let volume = crate::volume::load(volume_path)?;
+    let volume = super::VolumeSource::File {
+        path: volume_path.to_path_buf(),
+    }
+    .load_with(progress)?;
     let warnings: Vec<String> = file
         .check_volume(&volume)?
         .iter()
         .map(ToString::to_string)
         .collect();
-    let channels: Vec<Vec<f32>> = file
-        .materials
-        .iter()
-        .map(|m| classify_volume(&m.classifier, &file.features, &volume, false))
-        .collect::<std::result::Result<_, _>>()?;
+    let n = file.materials.len();
+    let mut channels = Vec::with_capacity(n);
+    for (i, m) in file.materials.iter().enumerate() {
+        progress.set_stage(
+            format!("classifying '{}' ({} of {n})", m.name, i + 1),
+            volume.voxel_count() as u64,
+        );
+        let certainty = classify_volume_observed(&m.classifier, &file.features, &volume, &|v| {
+            progress.advance(v as u64);
+            !progress.cancelled()
+        })?;
+        progress.check()?;
+        channels.push(certainty);
+    }
+    progress.set_stage(format!("writing {}", output.display()), 0);
     let refs: Vec<&[f32]> = channels.iter().map(Vec::as_slice).collect();
     crate::volume::nifti::write_f32_channels(
         output,

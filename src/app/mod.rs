@@ -39,6 +39,7 @@
 
 mod action;
 mod image;
+mod job;
 mod session;
 mod slice;
 mod state;
@@ -49,13 +50,14 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
-pub use action::{Action, Coords, InputsArg, Outcome, Script, ScriptError};
+pub use action::{start_apply_model, Action, Coords, InputsArg, Outcome, Script, ScriptError};
 pub use image::{
     classification_image, colour_bar, colour_map, data_image, least_certain_region, overlay_image,
     paint_overlay, uncertainty_image, ColourBar, PaintPalette, SliceImage, SliceRect, Tick,
     CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB, MIN_CUE_UNCERTAINTY, PAINT_IN_RGB, PAINT_OUT_RGB,
     UNCERTAIN_RGB,
 };
+pub use job::{Job, JobProgress, ProgressSnapshot};
 pub use session::{
     default_recovery_dir, EmbeddedModel, MaterialRecord, Recovery, RecoveryEntry, SessionFile,
     SESSION_FORMAT, SESSION_VERSION,
@@ -105,6 +107,10 @@ pub enum AppError {
     MixedInputs(String),
     #[error("invalid value: {0}")]
     Invalid(String),
+    #[error("cancelled")]
+    Cancelled,
+    #[error("{0}")]
+    Job(String),
 }
 
 pub type Result<T, E = AppError> = std::result::Result<T, E>;

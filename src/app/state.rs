@@ -347,21 +347,57 @@ impl VolumeSource {
 
     /// Loads or generates the volume.
     pub fn load(&self) -> Result<Volume> {
-        match self {
-            VolumeSource::File { path } => Ok(crate::volume::load(path)?),
-            VolumeSource::Zarr { path, level } => {
-                Ok(crate::volume::zarr::open_level(path, *level)?)
+        self.load_with(&super::JobProgress::default())
+    }
+
+    /// [`VolumeSource::load`] reporting stages to `progress` (Zarr: slabs
+    /// read) and stopping with `Err(Cancelled)` when it is cancelled.
+    pub fn load_with(&self, progress: &super::JobProgress) -> Result<Volume> {
+        let name = self.display_name();
+        let zarr = match self {
+            VolumeSource::Zarr { path, level } => Some((path, *level)),
+            VolumeSource::File { path } if crate::volume::zarr::is_zarr_path(path) => {
+                Some((path, 0))
+            }
+            _ => None,
+        };
+        if let Some((path, level)) = zarr {
+            let store = crate::volume::zarr::ZarrVolume::open_level(path, level)?;
+            progress.set_stage(format!("reading {name}"), 0);
+            let volume = store.load_observed(&mut |done, total| {
+                progress.set_stage(format!("reading {name} (slab {done} of {total})"), total as u64);
+                progress.advance(done as u64);
+                !progress.cancelled()
+            })?;
+            return volume.ok_or(AppError::Cancelled);
+        }
+        progress.set_stage(
+            match self {
+                VolumeSource::File { path } => {
+                    let mib = std::fs::metadata(path).map_or(0.0, |m| m.len() as f64 / 1048576.0);
+                    format!("reading {name} ({mib:.1} MiB)")
+                }
+                _ => format!("generating {name}"),
+            },
+            0,
+        );
+        let volume = match self {
+            // (Zarr sources were read above.)
+            VolumeSource::File { path } | VolumeSource::Zarr { path, .. } => {
+                crate::volume::load(path)?
             }
             VolumeSource::Phantom { size, seed, rgb } => {
-                Ok(crate::volume::phantom::generate(&PhantomParams {
+                crate::volume::phantom::generate(&PhantomParams {
                     size: *size,
                     seed: *seed,
                     rgb: *rgb,
                     ..PhantomParams::default()
                 })?
-                .volume)
+                .volume
             }
-        }
+        };
+        progress.check()?;
+        Ok(volume)
     }
     /// A short name for titles and recovery file names.
     pub fn display_name(&self) -> String {
@@ -607,6 +643,18 @@ impl AppState {
     pub fn open(path: &Path, options: AppOptions) -> Result<AppState> {
         let source = VolumeSource::for_path(path)?;
         let volume = source.load()?;
+        AppState::new(volume, source, options)
+    }
+
+    /// [`AppState::open`] from a [`VolumeSource`], reporting to `progress`
+    /// (on a worker thread: the viewer opens its window first).
+    pub fn open_source(
+        source: VolumeSource,
+        options: AppOptions,
+        progress: &super::JobProgress,
+    ) -> Result<AppState> {
+        let volume = source.load_with(progress)?;
+        progress.set_stage("preparing the session", 0);
         AppState::new(volume, source, options)
     }
 

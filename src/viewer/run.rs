@@ -11,7 +11,7 @@ use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::window::{Window, WindowId};
 
 use super::present::{Drawn, Presenter};
-use super::ui::{FrameInfo, ViewerUi};
+use super::ui::{FrameInfo, Loading, ViewerUi};
 use super::{display_available, ViewerError, ViewerOptions};
 use crate::gpu::{GpuContext, GpuOptions};
 
@@ -54,6 +54,8 @@ struct App {
     // Drop order: ui (its GPU worker), gpu, then the window the surface
     // belongs to.
     ui: Option<ViewerUi>,
+    /// The session being read until `ui` exists.
+    loading: Option<Loading>,
     egui_state: Option<egui_winit::State>,
     gpu: Option<Gpu>,
     window: Option<Arc<Window>>,
@@ -76,6 +78,7 @@ pub fn run(options: ViewerOptions) -> Result<ViewerOutcome, ViewerError> {
     let mut app = App {
         options,
         ui: None,
+        loading: None,
         egui_state: None,
         gpu: None,
         window: None,
@@ -133,8 +136,8 @@ impl App {
             None,
             None,
         );
-        let ui = ViewerUi::new(&self.options, &ctx)?;
-        self.ui = Some(ui);
+        // The window shows the reading's progress; the UI starts after it.
+        self.loading = Some(Loading::start(&self.options));
         self.egui_state = Some(egui_state);
         self.gpu = Some(Gpu { presenter, ctx });
         window.request_redraw();
@@ -142,7 +145,61 @@ impl App {
         Ok(())
     }
 
+    /// Starts the UI once the session is read; a failed read stays on
+    /// screen (a script fails at once).
+    fn poll_loading(&mut self) -> Result<(), ViewerError> {
+        let (Some(loading), Some(gpu)) = (self.loading.as_mut(), self.gpu.as_ref()) else {
+            return Ok(());
+        };
+        match loading.poll() {
+            None => Ok(()),
+            Some(Ok((app, warnings))) => {
+                self.ui = Some(ViewerUi::new(app, warnings, &self.options, &gpu.ctx)?);
+                self.loading = None;
+                Ok(())
+            }
+            Some(Err(e)) => {
+                loading.failed(&e);
+                let error = ViewerError::App(e.to_string());
+                if self.options.script.is_some() {
+                    return Err(error);
+                }
+                // Reported when the window closes.
+                self.error.get_or_insert(error);
+                Ok(())
+            }
+        }
+    }
+
     fn frame(&mut self, event_loop: &ActiveEventLoop) -> Result<(), ViewerError> {
+        self.poll_loading()?;
+        if let (Some(loading), Some(window), Some(state), Some(gpu)) = (
+            self.loading.as_mut(),
+            self.window.as_ref(),
+            self.egui_state.as_mut(),
+            self.gpu.as_mut(),
+        ) {
+            let raw_input = state.take_egui_input(window);
+            let output = self.egui_ctx.run_ui(raw_input, |root| loading.show(root));
+            state.handle_platform_output(window, output.platform_output);
+            let primitives = self
+                .egui_ctx
+                .tessellate(output.shapes, output.pixels_per_point);
+            let size = window.inner_size();
+            gpu.presenter.draw(
+                [size.width, size.height],
+                &output.textures_delta,
+                &primitives,
+                output.pixels_per_point,
+                false,
+            )?;
+            // Progress: redraw at 20 Hz while reading; a failure waits for input.
+            let wait = if loading.is_running() { 50 } else { 500 };
+            event_loop.set_control_flow(ControlFlow::WaitUntil(
+                Instant::now() + Duration::from_millis(wait),
+            ));
+            return Ok(());
+        }
         let (Some(window), Some(state), Some(gpu), Some(ui)) = (
             self.window.as_ref(),
             self.egui_state.as_mut(),
@@ -245,6 +302,7 @@ impl App {
         }
         // Tear down in order: UI (and its 3-D worker), presenter, context.
         self.ui = None;
+        self.loading = None;
         self.egui_state = None;
         let ctx = self.gpu.take().map(|gpu| {
             let Gpu { presenter, ctx } = gpu;
@@ -328,6 +386,11 @@ impl ApplicationHandler for App {
     }
 
     fn about_to_wait(&mut self, _event_loop: &ActiveEventLoop) {
+        if let (Some(loading), Some(window)) = (self.loading.as_ref(), self.window.as_ref()) {
+            if loading.is_running() {
+                window.request_redraw();
+            }
+        }
         if let (Some(ui), Some(window)) = (self.ui.as_ref(), self.window.as_ref()) {
             let size = window.inner_size();
             // Minimised windows are redrawn on the 10 Hz timer only.

@@ -15,9 +15,9 @@ use egui::{Color32, Pos2, Rect, Sense, Stroke as UiStroke, Vec2};
 use super::view3d::{MaterialView, Request, View3d};
 use super::{ViewerError, ViewerOptions};
 use crate::app::{
-    colour_bar, Action, AppOptions, AppState, AxisClip, InputCost, InputsArg, Learner, MaterialId,
-    Outcome, Recovery, RecoveryEntry, RenderMode, Script, Tool, ViewMode, CERTAINTY_HIGH_RGB,
-    CERTAINTY_LOW_RGB,
+    colour_bar, start_apply_model, Action, AppError, AppOptions, AppState, AxisClip, InputCost,
+    InputsArg, Job, Learner, MaterialId, Outcome, ProgressSnapshot, Recovery, RecoveryEntry,
+    RenderMode, Script, Tool, ViewMode, VolumeSource, CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB,
 };
 use crate::features::PositionMode;
 use crate::gpu::{CuttingPlane, GpuContext, Material as GpuMaterial, RenderSettings};
@@ -71,8 +71,128 @@ struct PendingLatency {
     latency: StrokeLatency,
 }
 
+/// The first volume (and `--labels`, `--model`) being read on a worker
+/// thread while the window already shows its progress; the viewer proper
+/// starts when it is there.
+pub struct Loading {
+    job: Job<(AppState, Vec<String>)>,
+    error: Option<String>,
+}
+
+/// The session options of a viewer run: scripts train synchronously
+/// (`train` steps, reproducible) and write no autosaves.
+fn app_options(options: &ViewerOptions) -> AppOptions {
+    let scripted = options.script.is_some();
+    AppOptions {
+        background_training: !scripted || options.live_training,
+        autosave: !scripted,
+        ..AppOptions::default()
+    }
+}
+
+impl Loading {
+    pub fn start(options: &ViewerOptions) -> Loading {
+        let app_options = app_options(options);
+        let source = match &options.volume {
+            Some(path) => Err(path.clone()),
+            None => Ok(VolumeSource::Phantom {
+                size: options.phantom_size,
+                seed: PhantomParams::default().seed,
+                rgb: false,
+            }),
+        };
+        let (labels, model) = (options.labels.clone(), options.model.clone());
+        let what = match &source {
+            Ok(s) => format!("generating {}", s.display_name()),
+            Err(path) => format!("opening {}", path.display()),
+        };
+        let job = Job::spawn(what, move |progress| {
+            let source = match source {
+                Ok(s) => s,
+                Err(path) => VolumeSource::for_path(&path)?,
+            };
+            let mut app = AppState::open_source(source, app_options, progress)?;
+            let mut warnings = Vec::new();
+            if let Some(path) = labels {
+                progress.set_stage(format!("reading labels {}", path.display()), 0);
+                app.apply(Action::LoadLabels { path })?;
+            }
+            if let Some(path) = model {
+                progress.set_stage(format!("reading model {}", path.display()), 0);
+                warnings.extend(app.load_model(&path)?);
+            }
+            Ok((app, warnings))
+        });
+        Loading { job, error: None }
+    }
+
+    /// The session once it is read (exactly once); never blocks.
+    pub fn poll(&mut self) -> Option<Result<(AppState, Vec<String>), AppError>> {
+        if self.error.is_some() {
+            return None;
+        }
+        self.job.poll()
+    }
+
+    /// Keeps a failed load's message on screen (until the window closes).
+    pub fn failed(&mut self, error: &AppError) {
+        self.error = Some(format!("{}: {error}", self.job.what));
+    }
+
+    pub fn is_running(&self) -> bool {
+        self.error.is_none()
+    }
+
+    pub fn show(&mut self, root: &mut egui::Ui) {
+        egui::CentralPanel::default().show(root, |ui| {
+            ui.vertical_centered(|ui| {
+                ui.add_space(ui.available_height() * 0.35);
+                ui.heading("volpaint");
+                match &self.error {
+                    Some(e) => {
+                        ui.colored_label(Color32::from_rgb(255, 120, 100), e);
+                        ui.label("Close the window and try another file.");
+                    }
+                    None => {
+                        ui.set_max_width(420.0);
+                        if progress_row(ui, &self.job.what, &self.job.progress(), self.job.is_cancelled()) {
+                            self.job.cancel();
+                        }
+                    }
+                }
+            });
+        });
+    }
+}
+
+/// A job's progress: what, stage, a bar (animated when the stage has no
+/// count) and a Cancel button; true when Cancel was clicked.
+fn progress_row(ui: &mut egui::Ui, what: &str, p: &ProgressSnapshot, cancelled: bool) -> bool {
+    let mut cancel = false;
+    ui.horizontal(|ui| {
+        ui.label(what);
+        let bar = match p.fraction() {
+            Some(f) => egui::ProgressBar::new(f).show_percentage(),
+            None => egui::ProgressBar::new(0.0).animate(true),
+        };
+        ui.add(bar.desired_width(160.0).text(p.stage.clone()));
+        if cancelled {
+            ui.label("cancelling…");
+        } else {
+            cancel = ui.button("Cancel").clicked();
+        }
+    });
+    cancel
+}
+
 pub struct ViewerUi {
     app: AppState,
+    /// Another volume being read (path field, drag-and-drop).
+    opening: Option<Job<(VolumeSource, crate::volume::Volume)>>,
+    /// A saved classifier being applied to a whole volume.
+    applying: Option<Job<Outcome>>,
+    /// The apply section's fields: model, volume, output.
+    apply_paths: [String; 3],
     script: Vec<Action>,
     script_pos: usize,
     /// A `train`/`wait` step of the script still running (frames keep drawing).
@@ -158,26 +278,18 @@ fn wheel_notches(input: &egui::InputState) -> f32 {
 }
 
 impl ViewerUi {
-    pub fn new(options: &ViewerOptions, ctx: &Arc<GpuContext>) -> Result<ViewerUi, ViewerError> {
-        let scripted = options.script.is_some();
-        let app_options = AppOptions {
-            // Scripts train synchronously (`train` steps): reproducible.
-            background_training: !scripted || options.live_training,
-            autosave: !scripted,
-            ..AppOptions::default()
-        };
-        let app = match &options.volume {
-            Some(path) => AppState::open(path, app_options),
-            None => AppState::phantom(
-                &PhantomParams {
-                    size: options.phantom_size,
-                    ..PhantomParams::default()
-                },
-                app_options,
-            ),
-        }
-        .map_err(|e| ViewerError::App(e.to_string()))?;
+    /// The viewer on a session [`Loading`] read (`warnings`: about the
+    /// model it loaded).
+    pub fn new(
+        app: AppState,
+        warnings: Vec<String>,
+        options: &ViewerOptions,
+        ctx: &Arc<GpuContext>,
+    ) -> Result<ViewerUi, ViewerError> {
         let mut ui = ViewerUi {
+            opening: None,
+            applying: None,
+            apply_paths: Default::default(),
             view3d: View3d::start(Arc::clone(app.volume()), options.validation),
             volume3d: Arc::clone(app.volume()),
             validation: options.validation,
@@ -214,11 +326,8 @@ impl ViewerUi {
             frames_3d: 0,
             errors: Vec::new(),
         };
-        if let Some(path) = &options.labels {
-            ui.apply_or_fail(Action::LoadLabels { path: path.clone() })?;
-        }
-        if let Some(path) = &options.model {
-            ui.apply_or_fail(Action::LoadModel { path: path.clone() })?;
+        if !warnings.is_empty() {
+            ui.message = Some((warnings.join("; "), false));
         }
         if let Some(path) = &options.script {
             let script = Script::load(path).map_err(|e| ViewerError::App(e.to_string()))?;
@@ -227,18 +336,6 @@ impl ViewerUi {
             ui.recovery = Recovery::find(ui.app.options().recovery_dir.as_deref());
         }
         Ok(ui)
-    }
-
-    fn apply_or_fail(&mut self, action: Action) -> Result<(), ViewerError> {
-        let name = action.name();
-        match self.app.apply(action) {
-            Ok(Outcome::Loaded { warnings, .. }) if !warnings.is_empty() => {
-                self.message = Some((warnings.join("; "), false));
-                Ok(())
-            }
-            Ok(_) => Ok(()),
-            Err(e) => Err(ViewerError::App(format!("{name}: {e}"))),
-        }
     }
 
     /// Applies a user action; errors go to the message line.
@@ -343,6 +440,8 @@ impl ViewerUi {
     /// Whether frames should keep coming (training, rendering, dragging).
     pub fn busy(&self) -> bool {
         self.app.is_busy()
+            || self.opening.is_some()
+            || self.applying.is_some()
             || self.view3d.busy()
             || self.stroke.is_some()
             || self.pending_latency.is_some()
@@ -400,10 +499,87 @@ impl ViewerUi {
         } else if name.contains("label") {
             Action::LoadLabels { path }
         } else {
-            Action::OpenVolume { path }
+            self.start_open(path);
+            return;
         };
         self.act(action);
         self.reset_textures();
+    }
+
+    /// Reads another volume on a worker thread (the current one stays
+    /// usable meanwhile); [`ViewerUi::poll_jobs`] switches when it is read.
+    fn start_open(&mut self, path: PathBuf) {
+        self.opening = Some(AppState::start_open_volume(path));
+    }
+
+    /// Picks up finished background jobs (open, apply); never blocks.
+    fn poll_jobs(&mut self) {
+        if let Some(result) = self.opening.as_mut().and_then(Job::poll) {
+            let what = self.opening.take().map(|j| j.what.clone()).unwrap_or_default();
+            let opened = result.and_then(|(source, volume)| {
+                let path = match &source {
+                    VolumeSource::File { path } | VolumeSource::Zarr { path, .. } => path.clone(),
+                    VolumeSource::Phantom { .. } => PathBuf::new(),
+                };
+                let warnings = self.app.open_loaded_volume(source, volume)?;
+                Ok(Outcome::Loaded { path, warnings })
+            });
+            self.job_finished(&what, opened);
+            self.reset_textures();
+        }
+        if let Some(result) = self.applying.as_mut().and_then(Job::poll) {
+            let what = self.applying.take().map(|j| j.what.clone()).unwrap_or_default();
+            self.job_finished(&what, result);
+        }
+    }
+
+    fn job_finished(&mut self, what: &str, result: Result<Outcome, AppError>) {
+        match result {
+            Ok(Outcome::Loaded { path, warnings }) => {
+                let mut text = format!("opened {}", path.display());
+                for w in &warnings {
+                    text.push_str(&format!("; warning: {w}"));
+                }
+                self.message = Some((text, !warnings.is_empty()));
+            }
+            Ok(Outcome::Applied {
+                output,
+                seconds,
+                warnings,
+                ..
+            }) => {
+                let mut text = format!("wrote {} in {seconds:.1} s", output.display());
+                for w in &warnings {
+                    text.push_str(&format!("; warning: {w}"));
+                }
+                self.message = Some((text, !warnings.is_empty()));
+            }
+            Ok(_) => {}
+            Err(AppError::Cancelled) => self.message = Some((format!("{what}: cancelled"), false)),
+            Err(e) => {
+                let text = format!("{what}: {e}");
+                self.errors.push(text.clone());
+                self.message = Some((text, true));
+            }
+        }
+    }
+
+    /// Progress bars of the running jobs, with Cancel.
+    fn job_rows(&mut self, ui: &mut egui::Ui) {
+        for job in [self.opening.as_ref().map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 0)),
+            self.applying.as_ref().map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 1))]
+        .into_iter()
+        .flatten()
+        {
+            let (what, p, cancelled, which) = job;
+            if progress_row(ui, &what, &p, cancelled) {
+                if which == 0 {
+                    self.opening.as_ref().map(Job::cancel);
+                } else {
+                    self.applying.as_ref().map(Job::cancel);
+                }
+            }
+        }
     }
 
     fn reset_textures(&mut self) {
@@ -452,8 +628,12 @@ impl ViewerUi {
         }
         self.keyboard(ctx);
         self.receive_3d(ctx);
+        self.poll_jobs();
 
-        egui::Panel::top("files").show(root, |ui| self.file_row(ui));
+        egui::Panel::top("files").show(root, |ui| {
+            self.file_row(ui);
+            self.job_rows(ui);
+        });
         egui::Panel::bottom("status").show(root, |ui| self.status_bar(ui, info));
         egui::Panel::left("panels")
             .resizable(true)
@@ -553,8 +733,7 @@ impl ViewerUi {
             ui.add_enabled_ui(has_path, |ui| {
                 ui.menu_button("Open", |ui| {
                     if ui.button("volume").clicked() {
-                        self.act(Action::OpenVolume { path: path.clone() });
-                        self.reset_textures();
+                        self.start_open(path.clone());
                         ui.close();
                     }
                     if ui.button("labels").clicked() {
@@ -701,6 +880,27 @@ impl ViewerUi {
         self.view_panel(ui);
         ui.separator();
         self.render_panel(ui);
+        ui.separator();
+        self.apply_panel(ui);
+    }
+
+    /// Apply a saved classifier to a whole volume (another scan) and write
+    /// the certainty as NIfTI, on a worker thread with progress.
+    fn apply_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Apply a saved classifier");
+        for (field, hint) in self
+            .apply_paths
+            .iter_mut()
+            .zip(["model file", "volume", "output .nii.gz"])
+        {
+            ui.add(egui::TextEdit::singleline(field).hint_text(hint));
+        }
+        let [model, volume, output] = self.apply_paths.clone().map(|p| PathBuf::from(p.trim()));
+        let ready = self.applying.is_none() && self.apply_paths.iter().all(|p| !p.trim().is_empty());
+        if ui.add_enabled(ready, egui::Button::new("Apply")).clicked() {
+            self.applying = Some(start_apply_model(model, volume, output));
+        }
+        ui.small("the model's normalisation is checked against the volume (domain-shift warning)");
     }
 
     fn materials_panel(&mut self, ui: &mut egui::Ui) {

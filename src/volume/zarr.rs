@@ -419,9 +419,67 @@ impl ZarrVolume {
 
     /// Reads the whole level into memory.
     pub fn load(&self) -> Result<Volume> {
+        self.load_observed(&mut |_, _| true)?
+            .ok_or_else(|| VolumeError::Invalid("the read was cancelled".into()))
+    }
+
+    /// [`ZarrVolume::load`] one slab of chunk rows along z at a time,
+    /// calling `on_slab(slabs_done, slabs_total)` after each (a progress
+    /// bar); it returning false stops the read (Ok(None): cancelled).
+    pub fn load_observed(
+        &self,
+        on_slab: &mut dyn FnMut(usize, usize) -> bool,
+    ) -> Result<Option<Volume>> {
         let dims = self.info.dims;
         super::checked_len(dims, 1, self.info.dtype)?;
-        let data = self.read_region([0; 3], dims)?;
+        // Whole chunk rows per slab: each chunk is decoded once.
+        let depth = self.chunk[2].clamp(1, dims[2]);
+        let slabs = dims[2].div_ceil(depth);
+        let mut data: Option<VoxelData> = None;
+        for i in 0..slabs {
+            let z0 = i * depth;
+            let slab = self.read_region([0, 0, z0], [dims[0], dims[1], depth.min(dims[2] - z0)])?;
+            // x fastest, z slowest: z slabs are contiguous runs.
+            data = Some(match (data, slab) {
+                (None, mut s) => {
+                    // One allocation for the whole level.
+                    let total = dims.iter().product::<usize>();
+                    let more = total.saturating_sub(s.len());
+                    match &mut s {
+                        VoxelData::U8(v) => v.reserve_exact(more),
+                        VoxelData::U16(v) => v.reserve_exact(more),
+                        VoxelData::I16(v) => v.reserve_exact(more),
+                        VoxelData::F32(v) => v.reserve_exact(more),
+                    }
+                    s
+                }
+                (Some(VoxelData::U8(mut a)), VoxelData::U8(b)) => {
+                    a.extend(b);
+                    VoxelData::U8(a)
+                }
+                (Some(VoxelData::U16(mut a)), VoxelData::U16(b)) => {
+                    a.extend(b);
+                    VoxelData::U16(a)
+                }
+                (Some(VoxelData::I16(mut a)), VoxelData::I16(b)) => {
+                    a.extend(b);
+                    VoxelData::I16(a)
+                }
+                (Some(VoxelData::F32(mut a)), VoxelData::F32(b)) => {
+                    a.extend(b);
+                    VoxelData::F32(a)
+                }
+                _ => {
+                    return Err(VolumeError::Invalid(
+                        "Zarr slabs of different data types".into(),
+                    ))
+                }
+            });
+            if !on_slab(i + 1, slabs) {
+                return Ok(None);
+            }
+        }
+        let data = data.ok_or_else(|| VolumeError::Invalid("empty Zarr array".into()))?;
         Volume::new(
             dims,
             self.info.spacing_mm,
@@ -429,6 +487,7 @@ impl ZarrVolume {
             1,
             data,
         )
+        .map(Some)
     }
 
     /// The `size` box at `origin` (x, y, z), x fastest.
