@@ -236,3 +236,64 @@ fn scripted_stroke_paints_trains_and_shows_the_colour_bar() {
         "bar right end {high:?}, expected {high_rgb:?}"
     );
 }
+
+#[test]
+fn resize_rebuilds_the_swapchain_and_the_screenshot_has_the_new_size() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let script = r#"[
+        {"action": "paint", "axis": "z", "points": [[10, 12], [18, 12]], "tool": "in"},
+        {"action": "resize", "width": 900, "height": 620},
+        {"action": "set_view_mode", "mode": "overlay"}
+    ]"#;
+    let run = run_script(&display, dir.path(), script, &["--size", "32"]);
+    // Xvfb has scale factor 1: logical = physical pixels.
+    let img = &run.screenshot;
+    assert_eq!(
+        [img.width(), img.height()],
+        [900, 620],
+        "report: {:#}",
+        run.report
+    );
+    let extents = run.report["swapchain_extents"]
+        .as_array()
+        .expect("swapchain_extents");
+    assert!(
+        extents.len() >= 2 && extents[0] == serde_json::json!([1200, 760]),
+        "no swapchain rebuild: {extents:?}"
+    );
+    assert_eq!(extents.last(), Some(&serde_json::json!([900, 620])));
+    let mut colours = std::collections::HashSet::new();
+    for p in img.pixels().step_by(7) {
+        colours.insert([p[0], p[1], p[2]]);
+    }
+    assert!(colours.len() > 50, "only {} colours: blank?", colours.len());
+}
+
+#[test]
+fn a_volume_that_cannot_be_read_fails_with_its_path() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let script_path = dir.path().join("steps.json");
+    std::fs::write(&script_path, "[]").expect("write script");
+    let missing = dir.path().join("missing.nii.gz");
+    let out = volpaint()
+        .env("DISPLAY", &display)
+        .env_remove("WAYLAND_DISPLAY")
+        .env("XDG_RUNTIME_DIR", dir.path())
+        .env("HOME", dir.path())
+        .args(["view", "--validation", "--script"])
+        .arg(&script_path)
+        .arg(&missing)
+        .output()
+        .expect("run volpaint view");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("missing.nii.gz"), "{stderr}");
+}

@@ -237,6 +237,12 @@ pub enum Action {
     Screenshot {
         path: PathBuf,
     },
+    /// Resize the window to `width`×`height` logical pixels (the viewer;
+    /// the core does nothing). A script waits until the window has the size.
+    Resize {
+        width: u32,
+        height: u32,
+    },
 }
 
 impl Action {
@@ -601,6 +607,14 @@ impl AppState {
                 Outcome::Done
             }
             A::Screenshot { path } => Outcome::Screenshot { path },
+            A::Resize { width, height } => {
+                if width == 0 || height == 0 || width > 16384 || height > 16384 {
+                    return Err(AppError::Invalid(format!(
+                        "window size {width}x{height} (each side must be 1 to 16384)"
+                    )));
+                }
+                Outcome::Done
+            }
         };
         Ok(outcome)
     }

@@ -25,6 +25,9 @@ pub struct ViewerOutcome {
     pub validation_enabled: bool,
     pub validation_count: usize,
     pub validation_messages: Vec<String>,
+    /// Each swapchain extent the window presented with, in order (a
+    /// resize adds one).
+    pub swapchain_extents: Vec<[u32; 2]>,
     /// UI frame time over the run after the first [`WARMUP_FRAMES`]
     /// (window creation, first uploads), in milliseconds.
     pub frame_ms_mean: f64,
@@ -228,9 +231,14 @@ impl App {
         let want_screenshot =
             script_done && self.options.screenshot.is_some() && self.settle >= SETTLE_FRAMES;
         let raw_input = state.take_egui_input(window);
+        if let Some([w, h]) = ui.take_resize_request() {
+            let _ = window.request_inner_size(LogicalSize::new(f64::from(w), f64::from(h)));
+        }
+        let logical = window.inner_size().to_logical::<f64>(window.scale_factor());
         let info = FrameInfo {
             adapter: &gpu.ctx.adapter().name,
             frame_ms: self.frame_times_ms.last().copied(),
+            window_logical: [logical.width.round() as u32, logical.height.round() as u32],
         };
         let output = self.egui_ctx.run_ui(raw_input, |root| ui.show(root, &info));
         state.handle_platform_output(window, output.platform_output);
@@ -247,6 +255,11 @@ impl App {
         )?;
         if drawn == Drawn::Presented {
             self.outcome.frames += 1;
+            if let Some(extent) = gpu.presenter.extent() {
+                if self.outcome.swapchain_extents.last() != Some(&extent) {
+                    self.outcome.swapchain_extents.push(extent);
+                }
+            }
         }
         if let (Some(shot), Some(path)) = (shot, self.options.screenshot.as_ref()) {
             shot.save_png(path).map_err(|e| ViewerError::File {

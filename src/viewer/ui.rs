@@ -28,7 +28,12 @@ use crate::volume::phantom::PhantomParams;
 pub struct FrameInfo<'a> {
     pub adapter: &'a str,
     pub frame_ms: Option<f64>,
+    /// The window's inner size in logical pixels.
+    pub window_logical: [u32; 2],
 }
+
+/// Longest a script waits for the window to take a requested size.
+const RESIZE_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Largest side of the 3-D render on a CPU adapter (lavapipe): ray casting
 /// costs per pixel, and the UI must stay responsive.
@@ -197,6 +202,11 @@ pub struct ViewerUi {
     script_pos: usize,
     /// A `train`/`wait` step of the script still running (frames keep drawing).
     script_wait_until: Option<Instant>,
+    /// A script's `resize`: the size for the event loop to request, then
+    /// the size the script waits for (until the deadline).
+    resize_request: Option<[u32; 2]>,
+    resize_wait: Option<([u32; 2], Instant)>,
+    window_logical: [u32; 2],
     slices: [SliceTexture; 3],
     bar: Option<egui::TextureHandle>,
     view3d: View3d,
@@ -297,6 +307,9 @@ impl ViewerUi {
             script: Vec::new(),
             script_pos: 0,
             script_wait_until: None,
+            resize_request: None,
+            resize_wait: None,
+            window_logical: [0, 0],
             slices: std::array::from_fn(|_| SliceTexture {
                 texture: None,
                 signature: 0,
@@ -399,6 +412,18 @@ impl ViewerUi {
 
     /// Runs due script steps; true once the script is done (or absent).
     pub fn step_script(&mut self) -> Result<bool, ViewerError> {
+        if let Some((size, deadline)) = self.resize_wait {
+            if size != self.window_logical && Instant::now() < deadline {
+                return Ok(false);
+            }
+            if size != self.window_logical {
+                tracing::warn!(
+                    "the window did not take the size {size:?} (it is {:?})",
+                    self.window_logical
+                );
+            }
+            self.resize_wait = None;
+        }
         if let Some(until) = self.script_wait_until {
             if Instant::now() < until {
                 return Ok(false);
@@ -421,6 +446,17 @@ impl ViewerUi {
                 self.script_wait_until = Some(Instant::now() + Duration::from_millis(ms));
                 return Ok(false);
             }
+            Action::Resize { width, height } => {
+                if width == 0 || height == 0 {
+                    return Err(ViewerError::App(format!(
+                        "script step {} (resize): window size {width}x{height}",
+                        self.script_pos
+                    )));
+                }
+                self.resize_request = Some([width, height]);
+                self.resize_wait = Some(([width, height], Instant::now() + RESIZE_TIMEOUT));
+                return Ok(false);
+            }
             _ => {}
         }
         let painted = matches!(action, Action::Paint { .. });
@@ -431,6 +467,11 @@ impl ViewerUi {
             self.start_latency();
         }
         Ok(false)
+    }
+
+    /// A window size (logical pixels) a script asked for, once.
+    pub fn take_resize_request(&mut self) -> Option<[u32; 2]> {
+        self.resize_request.take()
     }
 
     pub fn script_steps_done(&self) -> usize {
@@ -615,6 +656,7 @@ impl ViewerUi {
     pub fn show(&mut self, root: &mut egui::Ui, info: &FrameInfo<'_>) {
         let ctx = &root.ctx().clone();
         self.pixels_per_point = ctx.pixels_per_point();
+        self.window_logical = info.window_logical;
         self.app.poll_training();
         self.record_classified_hash();
         if let Err(e) = self.app.maybe_autosave(Instant::now()) {
