@@ -1299,3 +1299,96 @@ fn zarr_pyramid_opens_at_a_viewing_level_and_sessions_keep_it() {
     assert_eq!(back.volume().dims(), [SIZE / 2; 3]);
     assert!(back.source().display_name().contains("level 1"));
 }
+
+/// Opening a Zarr store on a worker reports slabs read and ends with the
+/// same voxels as a direct read; applying a model as a job reports the
+/// voxels classified, keeps the domain-shift warning, and can be cancelled.
+#[test]
+fn background_open_and_apply_report_progress_and_cancel() {
+    use volpaint::app::{start_apply_model, JobProgress, VolumeSource};
+    use volpaint::bricks::VolumeChunks;
+    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
+    let ph = phantom(SIZE);
+    let dir = tempfile::tempdir().expect("dir");
+    let store = dir.path().join("ph.zarr");
+    zarr::write_pyramid(
+        &VolumeChunks {
+            volume: &ph.volume,
+            chunk: [16, 16, 8],
+        },
+        &store,
+        "phantom",
+        &PyramidOptions {
+            chunk: [16, 16, 8],
+            compression: Compression::default(),
+            max_levels: 1,
+            show_progress: false,
+        },
+    )
+    .expect("store");
+
+    // The slab count is the progress total: 48 / 8 = 6 slabs, all done.
+    let progress = JobProgress::default();
+    let source = VolumeSource::Zarr {
+        path: store.clone(),
+        level: 0,
+    };
+    let read = source.load_with(&progress).expect("read with progress");
+    let p = progress.snapshot();
+    assert_eq!((p.done, p.total), (6, 6), "{p:?}");
+    assert_eq!(p.fraction(), Some(1.0));
+    assert!(p.stage.contains("slab 6 of 6"), "{p:?}");
+    for i in (0..read.voxel_count()).step_by(97) {
+        assert_eq!(read.data().get_f32(i), ph.volume.data().get_f32(i), "voxel {i}");
+    }
+    // Cancelled before it starts: nothing is returned.
+    let cancelled = JobProgress::default();
+    cancelled.request_cancel();
+    assert!(matches!(source.load_with(&cancelled), Err(AppError::Cancelled)));
+
+    // The viewer's open: read on a worker, then switched to.
+    let mut app = app_with(&ph, options());
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(150));
+    let job = AppState::start_open_volume(store.clone());
+    let (source, volume) = job.wait().expect("open job");
+    let warnings = app.open_loaded_volume(source, volume).expect("switch");
+    assert!(warnings.is_empty(), "{warnings:?}");
+    assert!(matches!(app.source(), VolumeSource::Zarr { level: 0, .. }));
+    assert!(app.material(MaterialId(1)).unwrap().model.is_some());
+
+    // Apply as a job on a brighter scan: voxels counted, warning kept.
+    let model = dir.path().join("m.json");
+    app.save_model(&model, None).expect("save model");
+    let values: Vec<f32> = (0..ph.volume.voxel_count())
+        .map(|i| ph.volume.data().get_f32(i) * 1.6 + 20.0)
+        .collect();
+    let bright = Volume::from_f32(ph.volume.dims(), ph.volume.spacing_mm(), values).unwrap();
+    let vpath = dir.path().join("bright.nii");
+    volpaint::volume::nifti::write(&vpath, &bright).unwrap();
+    let output = dir.path().join("certainty.nii.gz");
+    let mut job = start_apply_model(model.clone(), vpath.clone(), output.clone());
+    let start = Instant::now();
+    let outcome = loop {
+        if let Some(r) = job.poll() {
+            break r.expect("apply job");
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "apply job hangs");
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    let p = job.progress();
+    assert_eq!((p.done, p.total), (0, 0), "ends in the write stage: {p:?}");
+    let Outcome::Applied { warnings, voxels, .. } = outcome else {
+        panic!("{outcome:?}")
+    };
+    assert_eq!(voxels, ph.volume.voxel_count());
+    assert!(warnings.iter().any(|w| w.contains("intensity")), "{warnings:?}");
+    assert!(output.exists());
+
+    // Cancelled at once: Err(Cancelled), no output written.
+    let output2 = dir.path().join("never.nii.gz");
+    let job = start_apply_model(model, vpath, output2.clone());
+    job.cancel();
+    assert!(matches!(job.wait(), Err(AppError::Cancelled)));
+    assert!(!output2.exists());
+}
