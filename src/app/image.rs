@@ -53,6 +53,33 @@ impl SliceImage {
     }
 }
 
+/// A linear-light component in [0, 1] as an 8-bit sRGB value (the IEC
+/// 61966-2-1 transfer curve): how a material's linear colour is shown in
+/// 8-bit UI images, the same bytes egui's colour picker shows for it.
+pub fn linear_to_srgb8(linear: f32) -> u8 {
+    let c = if linear.is_finite() {
+        linear.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let s = if c <= 0.003_130_8 {
+        12.92 * c
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    };
+    (s * 255.0).round() as u8
+}
+
+/// The inverse of [`linear_to_srgb8`]: an 8-bit sRGB value as linear light.
+pub fn srgb8_to_linear(srgb: u8) -> f32 {
+    let s = f32::from(srgb) / 255.0;
+    if s <= 0.040_45 {
+        s / 12.92
+    } else {
+        ((s + 0.055) / 1.055).powf(2.4)
+    }
+}
+
 /// Colour of `certainty` (clamped to [0, 1]; NaN shows as 0): a straight
 /// line in sRGB from blue (0) to pink (1), opaque.
 pub fn colour_map(certainty: f32) -> [u8; 4] {

@@ -52,7 +52,8 @@ use thiserror::Error;
 
 pub use action::{start_apply_model, Action, Coords, InputsArg, Outcome, Script, ScriptError};
 pub use image::{
-    classification_image, colour_bar, colour_map, data_image, least_certain_region, overlay_image,
+    classification_image, colour_bar, colour_map, data_image, least_certain_region,
+    linear_to_srgb8, overlay_image, srgb8_to_linear,
     paint_overlay, uncertainty_image, ColourBar, PaintPalette, SliceImage, SliceRect, Tick,
     CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB, MIN_CUE_UNCERTAINTY, PAINT_IN_RGB, PAINT_OUT_RGB,
     UNCERTAIN_RGB,

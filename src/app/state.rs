@@ -1365,7 +1365,8 @@ impl AppState {
             let rgb = if Some(m.id) == self.view.selected {
                 Some(image::PAINT_IN_RGB)
             } else if m.visible {
-                Some(m.colour.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))
+                // Linear colour, sRGB-encoded as the picker shows it.
+                Some(m.colour.map(image::linear_to_srgb8))
             } else {
                 None
             };

@@ -274,6 +274,17 @@ fn inputs_label(inputs: crate::features::Inputs, n_features: usize) -> String {
     format!("{} ({n_features} features)", parts.join("+"))
 }
 
+/// Whether a picker edit is a real change: egui's picker goes through HSV
+/// and back, which can move a colour by float rounding without the user
+/// changing it; one 8-bit sRGB step is the least visible change.
+fn picker_changed_colour(changed: bool, before: [f32; 3], after: [f32; 3]) -> bool {
+    changed
+        && before
+            .iter()
+            .zip(after)
+            .any(|(&b, a)| crate::app::linear_to_srgb8(b) != crate::app::linear_to_srgb8(a))
+}
+
 /// Net mouse-wheel movement this frame (positive: away from the user),
 /// from the raw events so one notch is one slice whatever the smoothing.
 fn wheel_notches(input: &egui::InputState) -> f32 {
@@ -956,8 +967,11 @@ impl ViewerUi {
             .collect();
         for (id, name, colour, visible, trained) in materials {
             ui.horizontal(|ui| {
+                // Material colours are linear; egui's `_rgb` picker takes
+                // linear RGB and shows it sRGB-encoded (as the paint overlay,
+                // app::linear_to_srgb8).
                 let mut c = colour;
-                if ui.color_edit_button_rgb(&mut c).changed() {
+                if picker_changed_colour(ui.color_edit_button_rgb(&mut c).changed(), colour, c) {
                     self.act(Action::RecolourMaterial {
                         material: id,
                         colour: c,
@@ -1950,5 +1964,36 @@ impl ViewerUi {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::app::{linear_to_srgb8, srgb8_to_linear};
+
+    /// The picker (egui `color_edit_button_rgb`, linear in and out) and the
+    /// paint overlay show a material's linear colour as the same sRGB bytes,
+    /// and every 8-bit colour the picker can produce survives the trip
+    /// linear → stored → shown unchanged.
+    #[test]
+    fn material_colour_round_trips_through_the_picker_space() {
+        for byte in 0..=255u8 {
+            let linear = srgb8_to_linear(byte);
+            assert_eq!(linear_to_srgb8(linear), byte, "sRGB {byte}");
+            let egui_linear = egui::Rgba::from_srgba_unmultiplied(byte, byte, byte, 255);
+            assert!(
+                (egui_linear.r() - linear).abs() < 1e-4,
+                "sRGB {byte}: egui {} vs {linear}",
+                egui_linear.r()
+            );
+            let shown = egui::Color32::from(egui::Rgba::from_rgb(linear, 0.0, 1.0));
+            assert_eq!(shown.r(), byte, "egui shows linear {linear} as {}", shown.r());
+        }
+        // Mid grey in linear light is sRGB 188, not 128.
+        assert_eq!(linear_to_srgb8(0.5), 188);
+        assert_eq!(linear_to_srgb8(f32::NAN), 0);
+        assert!(!super::picker_changed_colour(true, [0.5; 3], [0.500_01; 3]));
+        assert!(super::picker_changed_colour(true, [0.5; 3], [0.52, 0.5, 0.5]));
+        assert!(!super::picker_changed_colour(false, [0.5; 3], [0.9; 3]));
     }
 }
