@@ -1339,12 +1339,19 @@ fn background_open_and_apply_report_progress_and_cancel() {
     assert_eq!(p.fraction(), Some(1.0));
     assert!(p.stage.contains("slab 6 of 6"), "{p:?}");
     for i in (0..read.voxel_count()).step_by(97) {
-        assert_eq!(read.data().get_f32(i), ph.volume.data().get_f32(i), "voxel {i}");
+        assert_eq!(
+            read.data().get_f32(i),
+            ph.volume.data().get_f32(i),
+            "voxel {i}"
+        );
     }
     // Cancelled before it starts: nothing is returned.
     let cancelled = JobProgress::default();
     cancelled.request_cancel();
-    assert!(matches!(source.load_with(&cancelled), Err(AppError::Cancelled)));
+    assert!(matches!(
+        source.load_with(&cancelled),
+        Err(AppError::Cancelled)
+    ));
 
     // The viewer's open: read on a worker, then switched to.
     let mut app = app_with(&ph, options());
@@ -1378,11 +1385,17 @@ fn background_open_and_apply_report_progress_and_cancel() {
     };
     let p = job.progress();
     assert_eq!((p.done, p.total), (0, 0), "ends in the write stage: {p:?}");
-    let Outcome::Applied { warnings, voxels, .. } = outcome else {
+    let Outcome::Applied {
+        warnings, voxels, ..
+    } = outcome
+    else {
         panic!("{outcome:?}")
     };
     assert_eq!(voxels, ph.volume.voxel_count());
-    assert!(warnings.iter().any(|w| w.contains("intensity")), "{warnings:?}");
+    assert!(
+        warnings.iter().any(|w| w.contains("intensity")),
+        "{warnings:?}"
+    );
     assert!(output.exists());
 
     // Cancelled at once: Err(Cancelled), no output written.
@@ -1391,4 +1404,63 @@ fn background_open_and_apply_report_progress_and_cancel() {
     job.cancel();
     assert!(matches!(job.wait(), Err(AppError::Cancelled)));
     assert!(!output2.exists());
+}
+
+/// `view --follow`: a session shows the model `serve-model` publishes,
+/// picks up a new version when the file changes, and refuses paint.
+#[test]
+fn follow_mode_shows_the_served_model_and_its_updates() {
+    use volpaint::remote::ModelServer;
+    let dir = tempfile::tempdir().expect("dir");
+    let ph = phantom(SIZE);
+    let mut trainer_app = app_with(&ph, options());
+    paint_brain(&mut trainer_app, &ph);
+    trainer_app.train_for(Duration::from_millis(100));
+    let model = dir.path().join("served.json");
+    trainer_app.save_model(&model, None).expect("save");
+    let first = mlp_weights(&trainer_app, MaterialId(1));
+    let server = ModelServer::bind(&model, "127.0.0.1:0".parse().unwrap())
+        .expect("bind")
+        .spawn();
+
+    let mut viewer = app_with(&ph, options());
+    viewer
+        .follow(server.url(), Duration::from_millis(20))
+        .expect("follow");
+    let wait_for = |viewer: &mut AppState, n: u64| {
+        let start = Instant::now();
+        while viewer.following().unwrap().received < n {
+            viewer.poll_follow();
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "no model {n} from the server: {:?}",
+                viewer.following().unwrap().last_error
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    wait_for(&mut viewer, 1);
+    assert_eq!(mlp_weights(&viewer, MaterialId(1)), first);
+    assert!(viewer.classified_slice(Axis::Z).is_some());
+    assert!(!viewer.has_unsaved_changes());
+    let err = viewer
+        .apply(Action::Paint {
+            axis: Axis::Z,
+            slice: None,
+            points: vec![[4.0, 4.0]],
+            coords: Default::default(),
+            tool: None,
+            radius_mm: None,
+        })
+        .unwrap_err();
+    assert!(err.to_string().contains("read-only"), "{err}");
+
+    // The trainer goes on and saves again: the viewer follows.
+    trainer_app.train_for(Duration::from_millis(100));
+    let second = mlp_weights(&trainer_app, MaterialId(1));
+    assert_ne!(first, second);
+    trainer_app.save_model(&model, None).expect("save again");
+    wait_for(&mut viewer, 2);
+    assert_eq!(mlp_weights(&viewer, MaterialId(1)), second);
+    server.stop();
 }

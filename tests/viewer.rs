@@ -297,3 +297,51 @@ fn a_volume_that_cannot_be_read_fails_with_its_path() {
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("missing.nii.gz"), "{stderr}");
 }
+
+#[test]
+fn follow_shows_a_served_model() {
+    use volpaint::app::{AppOptions, AppState};
+    use volpaint::volume::phantom::PhantomParams;
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    // A model trained elsewhere on the same phantom, served over loopback.
+    let params = PhantomParams {
+        size: 32,
+        ..PhantomParams::default()
+    };
+    let ph = volpaint::volume::phantom::generate(&params).expect("phantom");
+    let options = AppOptions {
+        background_training: false,
+        autosave: false,
+        ..AppOptions::default()
+    };
+    let mut trainer = AppState::phantom(&params, options).expect("app");
+    for s in &ph.strokes {
+        trainer.paint_stroke(s).expect("stroke");
+    }
+    trainer.train_for(Duration::from_millis(100));
+    let model = dir.path().join("served.json");
+    trainer.save_model(&model, None).expect("save model");
+    let server = volpaint::remote::ModelServer::bind(&model, "127.0.0.1:0".parse().unwrap())
+        .expect("bind")
+        .spawn();
+    let script = r#"[
+        {"action": "wait", "ms": 1500},
+        {"action": "set_view_mode", "mode": "classification"}
+    ]"#;
+    let url = server.url().to_string();
+    let run = run_script(
+        &display,
+        dir.path(),
+        script,
+        &["--size", "32", "--follow", &url],
+    );
+    let ui = &run.report["ui"];
+    assert!(ui["followed_models"].as_u64().unwrap_or(0) >= 1, "{ui:#}");
+    assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
+    assert_eq!(ui["painted_voxels"], 0, "{ui:#}");
+    server.stop();
+}

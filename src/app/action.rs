@@ -21,12 +21,12 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::job::{Job, JobProgress};
 use super::state::{
     AppState, AxisClip, CameraState, Learner, MaterialId, RenderMode, TrainedModel, ViewMode,
 };
 use super::trainer::{weights_only, TrainStats};
 use super::{AppError, Result, Tool};
-use super::job::{Job, JobProgress};
 use crate::classify::apply::classify_volume_observed;
 use crate::classify::model::{AnyClassifier, MaterialModel, ModelFile, SourceInfo};
 use crate::classify::svm::Gamma;
@@ -330,6 +330,7 @@ impl AppState {
     /// Performs one user operation.
     pub fn apply(&mut self, action: Action) -> Result<Outcome> {
         use Action as A;
+        self.check_follow_allows(&action)?;
         let outcome = match action {
             A::SetSlice { axis, slice } => {
                 self.set_slice(axis, slice)?;

@@ -137,9 +137,9 @@ impl<T: Send + 'static> Job<T> {
 
     fn join(&mut self) -> Result<T> {
         match self.handle.take() {
-            Some(h) => h
-                .join()
-                .unwrap_or_else(|_| Err(AppError::Job(format!("{} failed unexpectedly", self.what)))),
+            Some(h) => h.join().unwrap_or_else(|_| {
+                Err(AppError::Job(format!("{} failed unexpectedly", self.what)))
+            }),
             None => Err(AppError::Job(format!(
                 "{}: the worker thread could not start or was already collected",
                 self.what

@@ -38,6 +38,7 @@
 //! order; Z slice → (x, y)), row 0 first. The viewer may flip for display.
 
 mod action;
+mod follow;
 mod image;
 mod job;
 mod session;
@@ -51,12 +52,12 @@ use std::path::PathBuf;
 use thiserror::Error;
 
 pub use action::{start_apply_model, Action, Coords, InputsArg, Outcome, Script, ScriptError};
+pub use follow::{Follow, FOLLOW_INTERVAL};
 pub use image::{
     classification_image, colour_bar, colour_map, data_image, least_certain_region,
-    linear_to_srgb8, overlay_image, srgb8_to_linear,
-    paint_overlay, uncertainty_image, ColourBar, PaintPalette, SliceImage, SliceRect, Tick,
-    CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB, MIN_CUE_UNCERTAINTY, PAINT_IN_RGB, PAINT_OUT_RGB,
-    UNCERTAIN_RGB,
+    linear_to_srgb8, overlay_image, paint_overlay, srgb8_to_linear, uncertainty_image, ColourBar,
+    PaintPalette, SliceImage, SliceRect, Tick, CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB,
+    MIN_CUE_UNCERTAINTY, PAINT_IN_RGB, PAINT_OUT_RGB, UNCERTAIN_RGB,
 };
 pub use job::{Job, JobProgress, ProgressSnapshot};
 pub use session::{

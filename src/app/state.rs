@@ -365,7 +365,10 @@ impl VolumeSource {
             let store = crate::volume::zarr::ZarrVolume::open_level(path, level)?;
             progress.set_stage(format!("reading {name}"), 0);
             let volume = store.load_observed(&mut |done, total| {
-                progress.set_stage(format!("reading {name} (slab {done} of {total})"), total as u64);
+                progress.set_stage(
+                    format!("reading {name} (slab {done} of {total})"),
+                    total as u64,
+                );
                 progress.advance(done as u64);
                 !progress.cancelled()
             })?;
@@ -576,6 +579,8 @@ pub struct AppState {
     pub(crate) restored_from: Option<PathBuf>,
     /// The newest input-pruning suggestion (its own thread while running).
     pub(crate) input_suggestion: Option<super::suggest::InputSuggestion>,
+    /// Follow mode: the served model shown read-only.
+    pub(crate) follow: Option<super::Follow>,
 }
 
 impl AppState {
@@ -630,6 +635,7 @@ impl AppState {
                 .map_or(0, |d| d.as_secs()),
             restored_from: None,
             input_suggestion: None,
+            follow: None,
         };
         app.add_material(None)?;
         app.dirty = Dirty::default();

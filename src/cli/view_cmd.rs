@@ -38,6 +38,9 @@ pub struct ViewArgs {
     /// With --script: train in the background as interactively (benchmarks).
     #[arg(long)]
     pub live: bool,
+    /// Show the model `volpaint serve-model` publishes at URL (e.g. http://host:7878/model), updated when it changes; read-only.
+    #[arg(long, value_name = "URL")]
+    pub follow: Option<String>,
 }
 
 pub fn run(args: ViewArgs) -> Result<()> {
@@ -52,6 +55,7 @@ pub fn run(args: ViewArgs) -> Result<()> {
         validation: args.validation,
         window_size: args.window,
         live_training: args.live,
+        follow: args.follow,
     };
     run_options(options, args.report)
 }

@@ -41,6 +41,9 @@ pub struct ViewerOptions {
     /// use (scripts' `wait` steps give it time) instead of only in `train`
     /// steps. For benchmarks; results then depend on timing.
     pub live_training: bool,
+    /// Follow the model `volpaint serve-model` publishes at this URL
+    /// (read-only: shown, updated when it changes, never trained here).
+    pub follow: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -160,7 +160,12 @@ impl Loading {
                     }
                     None => {
                         ui.set_max_width(420.0);
-                        if progress_row(ui, &self.job.what, &self.job.progress(), self.job.is_cancelled()) {
+                        if progress_row(
+                            ui,
+                            &self.job.what,
+                            &self.job.progress(),
+                            self.job.is_cancelled(),
+                        ) {
                             self.job.cancel();
                         }
                     }
@@ -352,6 +357,11 @@ impl ViewerUi {
         };
         if !warnings.is_empty() {
             ui.message = Some((warnings.join("; "), false));
+        }
+        if let Some(url) = &options.follow {
+            ui.app
+                .follow(url, crate::app::FOLLOW_INTERVAL)
+                .map_err(|e| ViewerError::App(format!("--follow: {e}")))?;
         }
         if let Some(path) = &options.script {
             let script = Script::load(path).map_err(|e| ViewerError::App(e.to_string()))?;
@@ -567,7 +577,11 @@ impl ViewerUi {
     /// Picks up finished background jobs (open, apply); never blocks.
     fn poll_jobs(&mut self) {
         if let Some(result) = self.opening.as_mut().and_then(Job::poll) {
-            let what = self.opening.take().map(|j| j.what.clone()).unwrap_or_default();
+            let what = self
+                .opening
+                .take()
+                .map(|j| j.what.clone())
+                .unwrap_or_default();
             let opened = result.and_then(|(source, volume)| {
                 let path = match &source {
                     VolumeSource::File { path } | VolumeSource::Zarr { path, .. } => path.clone(),
@@ -580,7 +594,11 @@ impl ViewerUi {
             self.reset_textures();
         }
         if let Some(result) = self.applying.as_mut().and_then(Job::poll) {
-            let what = self.applying.take().map(|j| j.what.clone()).unwrap_or_default();
+            let what = self
+                .applying
+                .take()
+                .map(|j| j.what.clone())
+                .unwrap_or_default();
             self.job_finished(&what, result);
         }
     }
@@ -618,8 +636,14 @@ impl ViewerUi {
 
     /// Progress bars of the running jobs, with Cancel.
     fn job_rows(&mut self, ui: &mut egui::Ui) {
-        for job in [self.opening.as_ref().map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 0)),
-            self.applying.as_ref().map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 1))]
+        for job in [
+            self.opening
+                .as_ref()
+                .map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 0)),
+            self.applying
+                .as_ref()
+                .map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 1)),
+        ]
         .into_iter()
         .flatten()
         {
@@ -660,6 +684,7 @@ impl ViewerUi {
             "classify3d_ms": self.classify3d_ms,
             "last_classify_ms": status.last_classify_ms,
             "stroke_latencies": self.latencies,
+            "followed_models": self.app.following().map(|f| f.received),
             "errors": self.errors,
         })
     }
@@ -682,6 +707,7 @@ impl ViewerUi {
         self.keyboard(ctx);
         self.receive_3d(ctx);
         self.poll_jobs();
+        self.app.poll_follow();
 
         egui::Panel::top("files").show(root, |ui| {
             self.file_row(ui);
@@ -886,6 +912,16 @@ impl ViewerUi {
                 ui.separator();
                 ui.label("unsaved");
             }
+            if let Some(f) = self.app.following() {
+                ui.separator();
+                ui.label(format!(
+                    "following {} ({} received, read-only)",
+                    f.url, f.received
+                ));
+                if let Some(e) = &f.last_error {
+                    ui.colored_label(Color32::from_rgb(255, 120, 100), e);
+                }
+            }
         });
     }
 
@@ -941,15 +977,16 @@ impl ViewerUi {
     /// the certainty as NIfTI, on a worker thread with progress.
     fn apply_panel(&mut self, ui: &mut egui::Ui) {
         ui.heading("Apply a saved classifier");
-        for (field, hint) in self
-            .apply_paths
-            .iter_mut()
-            .zip(["model file", "volume", "output .nii.gz"])
+        for (field, hint) in
+            self.apply_paths
+                .iter_mut()
+                .zip(["model file", "volume", "output .nii.gz"])
         {
             ui.add(egui::TextEdit::singleline(field).hint_text(hint));
         }
         let [model, volume, output] = self.apply_paths.clone().map(|p| PathBuf::from(p.trim()));
-        let ready = self.applying.is_none() && self.apply_paths.iter().all(|p| !p.trim().is_empty());
+        let ready =
+            self.applying.is_none() && self.apply_paths.iter().all(|p| !p.trim().is_empty());
         if ui.add_enabled(ready, egui::Button::new("Apply")).clicked() {
             self.applying = Some(start_apply_model(model, volume, output));
         }
@@ -1987,13 +2024,22 @@ mod tests {
                 egui_linear.r()
             );
             let shown = egui::Color32::from(egui::Rgba::from_rgb(linear, 0.0, 1.0));
-            assert_eq!(shown.r(), byte, "egui shows linear {linear} as {}", shown.r());
+            assert_eq!(
+                shown.r(),
+                byte,
+                "egui shows linear {linear} as {}",
+                shown.r()
+            );
         }
         // Mid grey in linear light is sRGB 188, not 128.
         assert_eq!(linear_to_srgb8(0.5), 188);
         assert_eq!(linear_to_srgb8(f32::NAN), 0);
         assert!(!super::picker_changed_colour(true, [0.5; 3], [0.500_01; 3]));
-        assert!(super::picker_changed_colour(true, [0.5; 3], [0.52, 0.5, 0.5]));
+        assert!(super::picker_changed_colour(
+            true,
+            [0.5; 3],
+            [0.52, 0.5, 0.5]
+        ));
         assert!(!super::picker_changed_colour(false, [0.5; 3], [0.9; 3]));
     }
 }
