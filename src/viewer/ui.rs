@@ -201,6 +201,8 @@ pub struct ViewerUi {
     opening: Option<Job<(VolumeSource, crate::volume::Volume)>>,
     /// A saved classifier being applied to a whole volume.
     applying: Option<Job<Outcome>>,
+    /// A session (or an autosave) being read: it replaces the current one.
+    replacing: Option<Job<(AppState, Vec<String>)>>,
     /// The apply section's fields: model, volume, output.
     apply_paths: [String; 3],
     script: Vec<Action>,
@@ -315,6 +317,7 @@ impl ViewerUi {
         let mut ui = ViewerUi {
             opening: None,
             applying: None,
+            replacing: None,
             apply_paths: Default::default(),
             view3d: View3d::start(Arc::clone(app.volume()), options.validation),
             volume3d: Arc::clone(app.volume()),
@@ -504,6 +507,7 @@ impl ViewerUi {
         self.app.is_busy()
             || self.opening.is_some()
             || self.applying.is_some()
+            || self.replacing.is_some()
             || self.view3d.busy()
             || self.stroke.is_some()
             || self.pending_latency.is_some()
@@ -555,7 +559,8 @@ impl ViewerUi {
             .map(|n| n.to_string_lossy().to_lowercase())
             .unwrap_or_default();
         let action = if name.ends_with(".json") && name.contains("session") {
-            Action::LoadSession { path }
+            self.start_load_session(path);
+            return;
         } else if name.ends_with(".json") || name.ends_with(".vpm") {
             Action::LoadModel { path }
         } else if name.contains("label") {
@@ -574,8 +579,43 @@ impl ViewerUi {
         self.opening = Some(AppState::start_open_volume(path));
     }
 
+    /// Reads a session file (and its volume) on a worker thread.
+    fn start_load_session(&mut self, path: PathBuf) {
+        let options = self.app.options().clone();
+        let what = format!("opening session {}", path.display());
+        self.replacing = Some(Job::spawn(what, move |progress| {
+            progress.set_stage("reading the session and its volume", 0);
+            AppState::load_session(&path, options)
+        }));
+    }
+
     /// Picks up finished background jobs (open, apply); never blocks.
     fn poll_jobs(&mut self) {
+        if let Some(result) = self.replacing.as_mut().and_then(Job::poll) {
+            let job = self.replacing.take();
+            let what = job.as_ref().map(|j| j.what.clone()).unwrap_or_default();
+            // Reading a session has no cancel points: a cancelled one is
+            // dropped when it arrives.
+            let cancelled = job.is_some_and(|j| j.is_cancelled());
+            match result.and_then(|r| {
+                if cancelled {
+                    Err(AppError::Cancelled)
+                } else {
+                    Ok(r)
+                }
+            }) {
+                Ok((app, warnings)) => {
+                    self.app = app;
+                    self.reset_textures();
+                    let mut text = format!("{what}: done");
+                    for w in &warnings {
+                        text.push_str(&format!("; warning: {w}"));
+                    }
+                    self.message = Some((text, !warnings.is_empty()));
+                }
+                Err(e) => self.job_finished(&what, Err(e)),
+            }
+        }
         if let Some(result) = self.opening.as_mut().and_then(Job::poll) {
             let what = self
                 .opening
@@ -643,17 +683,20 @@ impl ViewerUi {
             self.applying
                 .as_ref()
                 .map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 1)),
+            self.replacing
+                .as_ref()
+                .map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 2)),
         ]
         .into_iter()
         .flatten()
         {
             let (what, p, cancelled, which) = job;
             if progress_row(ui, &what, &p, cancelled) {
-                if which == 0 {
-                    self.opening.as_ref().map(Job::cancel);
-                } else {
-                    self.applying.as_ref().map(Job::cancel);
-                }
+                match which {
+                    0 => self.opening.as_ref().map(Job::cancel),
+                    1 => self.applying.as_ref().map(Job::cancel),
+                    _ => self.replacing.as_ref().map(Job::cancel),
+                };
             }
         }
     }
@@ -824,8 +867,7 @@ impl ViewerUi {
                         ui.close();
                     }
                     if ui.button("session").clicked() {
-                        self.act(Action::LoadSession { path: path.clone() });
-                        self.reset_textures();
+                        self.start_load_session(path.clone());
                         ui.close();
                     }
                 });
@@ -1981,18 +2023,11 @@ impl ViewerUi {
                 });
             if let Some(i) = restore {
                 let entry = self.recovery.remove(i);
-                match entry.restore(self.app.options().clone()) {
-                    Ok((app, warnings)) => {
-                        self.app = app;
-                        self.reset_textures();
-                        let mut text = "restored the autosave".to_string();
-                        for w in warnings {
-                            text.push_str(&format!("; warning: {w}"));
-                        }
-                        self.message = Some((text, false));
-                    }
-                    Err(e) => self.message = Some((format!("restore failed: {e}"), true)),
-                }
+                let options = self.app.options().clone();
+                self.replacing = Some(Job::spawn("restoring the autosave", move |progress| {
+                    progress.set_stage("reading the autosave and its volume", 0);
+                    entry.restore(options)
+                }));
                 self.recovery.clear();
             }
             if dismiss {
