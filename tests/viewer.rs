@@ -32,9 +32,16 @@ fn display() -> Option<(String, Option<Xvfb>)> {
     let xvfb = ["/usr/bin/Xvfb", "/usr/local/bin/Xvfb"]
         .into_iter()
         .find(|p| Path::new(p).exists())?;
-    // A display number no other server (or parallel test run) holds.
+    // A display number no other server (or parallel test run) holds; tests
+    // of this process run in parallel and each takes numbers of its own
+    // (two servers racing for one number could both seem to start).
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let base = 90 + std::process::id() % 500;
-    for n in base..base + 50 {
+    loop {
+        let n = base + NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        if n >= base + 100 {
+            return None;
+        }
         if Path::new(&format!("/tmp/.X11-unix/X{n}")).exists()
             || Path::new(&format!("/tmp/.X{n}-lock")).exists()
         {
@@ -63,7 +70,6 @@ fn display() -> Option<(String, Option<Xvfb>)> {
         }
         let _ = server.child.kill();
     }
-    None
 }
 
 fn volpaint() -> Command {
@@ -344,4 +350,38 @@ fn follow_shows_a_served_model() {
     assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
     assert_eq!(ui["painted_voxels"], 0, "{ui:#}");
     server.stop();
+}
+
+#[test]
+fn a_script_opens_another_volume_through_the_background_reader() {
+    use volpaint::volume::phantom::PhantomParams;
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let other = volpaint::volume::phantom::generate(&PhantomParams {
+        size: 40,
+        ..PhantomParams::default()
+    })
+    .expect("phantom");
+    let path = dir.path().join("other.nii.gz");
+    volpaint::volume::nifti::write(&path, &other.volume).expect("write volume");
+    let script = format!(
+        r#"[
+        {{"action": "paint", "axis": "z", "points": [[10, 12], [18, 12]], "tool": "in"}},
+        {{"action": "paint", "axis": "z", "points": [[2, 2], [6, 2]], "tool": "out"}},
+        {{"action": "train", "ms": 100}},
+        {{"action": "open_volume", "path": {}}},
+        {{"action": "set_view_mode", "mode": "classification"}}
+    ]"#,
+        serde_json::to_string(&path).expect("path")
+    );
+    let run = run_script(&display, dir.path(), &script, &["--size", "32"]);
+    let ui = &run.report["ui"];
+    assert_eq!(ui["volume_dims"], serde_json::json!([40, 40, 40]), "{ui:#}");
+    assert_eq!(ui["errors"], serde_json::json!([]), "{ui:#}");
+    // The paint starts empty on the new volume; the classifier stays.
+    assert_eq!(ui["painted_voxels"], 0, "{ui:#}");
+    assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
 }

@@ -454,6 +454,11 @@ impl ViewerUi {
             }
             self.script_wait_until = None;
         }
+        // A script's open/session step runs as the UI's does: in the
+        // background, the script waiting for it.
+        if self.opening.is_some() || self.replacing.is_some() {
+            return Ok(false);
+        }
         if self.script_pos >= self.script.len() {
             return Ok(true);
         }
@@ -468,6 +473,14 @@ impl ViewerUi {
             // (the background trainer and the 3-D worker run on).
             Action::Wait { ms } => {
                 self.script_wait_until = Some(Instant::now() + Duration::from_millis(ms));
+                return Ok(false);
+            }
+            Action::OpenVolume { path } => {
+                self.start_open(path);
+                return Ok(false);
+            }
+            Action::LoadSession { path } => {
+                self.start_load_session(path);
                 return Ok(false);
             }
             Action::Resize { width, height } => {
@@ -728,6 +741,7 @@ impl ViewerUi {
             "last_classify_ms": status.last_classify_ms,
             "stroke_latencies": self.latencies,
             "followed_models": self.app.following().map(|f| f.received),
+            "volume_dims": self.app.volume().dims(),
             "errors": self.errors,
         })
     }
