@@ -1464,3 +1464,61 @@ fn follow_mode_shows_the_served_model_and_its_updates() {
     assert_eq!(mlp_weights(&viewer, MaterialId(1)), second);
     server.stop();
 }
+
+/// A model trained on a coarse pyramid level, applied from the session at
+/// full resolution through the bricked path as a job with progress.
+#[test]
+fn full_resolution_apply_of_a_coarse_level_session() {
+    use volpaint::app::{start_apply_full_resolution, VolumeSource};
+    use volpaint::bricks::VolumeChunks;
+    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
+    let ph = phantom(SIZE);
+    let dir = tempfile::tempdir().expect("dir");
+    let store = dir.path().join("ph.zarr");
+    zarr::write_pyramid(
+        &VolumeChunks {
+            volume: &ph.volume,
+            chunk: [16, 16, 16],
+        },
+        &store,
+        "phantom",
+        &PyramidOptions {
+            chunk: [16, 16, 16],
+            compression: Compression::default(),
+            max_levels: 2,
+            show_progress: false,
+        },
+    )
+    .expect("pyramid");
+    let source = VolumeSource::Zarr {
+        path: store.clone(),
+        level: 1,
+    };
+    let mut app = AppState::new(source.load().expect("level 1"), source, options()).expect("app");
+    // The half-size phantom's strokes fit the level-1 grid.
+    let small = phantom(SIZE / 2);
+    paint_brain(&mut app, &small);
+    app.train_for(Duration::from_millis(150));
+    let model = app.model_file(None).expect("model");
+
+    let out = dir.path().join("certainty.zarr");
+    let job = start_apply_full_resolution(model.clone(), store.clone(), out.clone(), 64 << 20);
+    let outcome = job.wait().expect("full-resolution apply");
+    let Outcome::Applied { voxels, .. } = outcome else {
+        panic!("{outcome:?}")
+    };
+    assert_eq!(voxels, SIZE * SIZE * SIZE);
+    assert!(out.join("zarr.json").exists() || out.join(".zgroup").exists() || out.is_dir());
+
+    let cancelled = start_apply_full_resolution(
+        model.clone(),
+        store.clone(),
+        dir.path().join("c.zarr"),
+        64 << 20,
+    );
+    cancelled.cancel();
+    assert!(matches!(cancelled.wait(), Err(AppError::Cancelled)));
+    // A NIfTI output is refused: level 0 may not fit in memory.
+    let nifti = start_apply_full_resolution(model, store, dir.path().join("c.nii.gz"), 64 << 20);
+    assert!(matches!(nifti.wait(), Err(AppError::Invalid(_))));
+}

@@ -154,3 +154,108 @@ impl<T> Drop for Job<T> {
         self.progress.request_cancel();
     }
 }
+
+/// Applies `model` (trained on a coarse pyramid level) to level 0 of the
+/// Zarr store at `store`, chunk by chunk within `memory_limit_bytes`
+/// (the path of `volpaint classify --memory-limit`, [`crate::bricks`]),
+/// writing the certainty as the Zarr store `output`; progress counts
+/// output chunks and Cancel stops after the brick in flight.
+pub fn start_apply_full_resolution(
+    model: crate::classify::model::ModelFile,
+    store: std::path::PathBuf,
+    output: std::path::PathBuf,
+    memory_limit_bytes: u64,
+) -> Job<super::Outcome> {
+    use crate::bricks::{self, BrickError, BrickOptions, ChunkSink, ChunkSource, Engine};
+    use crate::classify::Classifier;
+    use crate::volume::zarr::{self, Compression, ZarrCertaintySink, ZarrVolume};
+
+    /// Counts finished chunks for the bar; refuses more once cancelled.
+    struct Counting<'a> {
+        inner: &'a dyn ChunkSink,
+        progress: &'a JobProgress,
+    }
+    impl ChunkSink for Counting<'_> {
+        fn write_chunk(&self, c: [usize; 3], materials: &[&[f32]]) -> Result<(), BrickError> {
+            if self.progress.cancelled() {
+                return Err(BrickError::Volume(crate::volume::VolumeError::Invalid(
+                    "cancelled".into(),
+                )));
+            }
+            self.inner.write_chunk(c, materials)?;
+            self.progress.advance(1);
+            Ok(())
+        }
+    }
+
+    let what = format!("applying at full resolution to {}", store.display());
+    Job::spawn(what, move |progress| {
+        let start = Instant::now();
+        if !zarr::is_zarr_path(&output) {
+            return Err(AppError::Invalid(format!(
+                "{}: a full-resolution certainty is written as a Zarr store (name it *.zarr)",
+                output.display()
+            )));
+        }
+        let brick_error = |e: BrickError| AppError::Job(e.to_string());
+        let source = ZarrVolume::open_level(&store, 0)?;
+        let info = source.info();
+        let mut warnings = Vec::new();
+        if model.features.inputs.position == Some(crate::features::PositionMode::Grid)
+            && model.provenance.source.dims != info.dims
+        {
+            warnings.push(
+                crate::classify::model::ApplyWarning::PositionOnOtherGrid {
+                    trained: model.provenance.source.dims,
+                    found: info.dims,
+                }
+                .to_string(),
+            );
+        }
+        let names: Vec<String> = model.materials.iter().map(|m| m.name.clone()).collect();
+        let sink = ZarrCertaintySink::create(
+            &output,
+            &info,
+            source.chunk_shape(),
+            &names,
+            Compression::default(),
+            crate::volume::DType::F32,
+        )?;
+        let chunks = bricks::ChunkGrid::new(info.dims, source.chunk_shape())
+            .map_err(brick_error)?
+            .len();
+        progress.set_stage(
+            format!("classifying {} chunks of level 0", chunks),
+            chunks as u64,
+        );
+        let classifiers: Vec<&dyn Classifier> = model
+            .materials
+            .iter()
+            .map(|m| m.classifier.as_classifier())
+            .collect();
+        let counting = Counting {
+            inner: &sink,
+            progress,
+        };
+        let result = bricks::classify_chunked(
+            &source,
+            &model.features,
+            &classifiers,
+            &counting,
+            &BrickOptions {
+                memory_limit_bytes,
+                block: bricks::Block::ALL,
+                show_progress: false,
+            },
+            Engine::Cpu,
+        );
+        progress.check()?;
+        result.map_err(brick_error)?;
+        Ok(super::Outcome::Applied {
+            output,
+            voxels: info.dims.iter().product(),
+            seconds: start.elapsed().as_secs_f64(),
+            warnings,
+        })
+    })
+}

@@ -59,7 +59,7 @@ pub use image::{
     PaintPalette, SliceImage, SliceRect, Tick, CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB,
     MIN_CUE_UNCERTAINTY, PAINT_IN_RGB, PAINT_OUT_RGB, UNCERTAIN_RGB,
 };
-pub use job::{Job, JobProgress, ProgressSnapshot};
+pub use job::{start_apply_full_resolution, Job, JobProgress, ProgressSnapshot};
 pub use session::{
     default_recovery_dir, EmbeddedModel, MaterialRecord, Recovery, RecoveryEntry, SessionFile,
     SESSION_FORMAT, SESSION_VERSION,

@@ -32,6 +32,9 @@ pub struct FrameInfo<'a> {
     pub window_logical: [u32; 2],
 }
 
+/// Working-set budget of the full-resolution apply (the CLI's default).
+const FULL_RES_MEMORY_LIMIT: u64 = 1 << 30;
+
 /// Longest a script waits for the window to take a requested size.
 const RESIZE_TIMEOUT: Duration = Duration::from_secs(5);
 
@@ -205,6 +208,8 @@ pub struct ViewerUi {
     replacing: Option<Job<(AppState, Vec<String>)>>,
     /// The apply section's fields: model, volume, output.
     apply_paths: [String; 3],
+    /// Output store of the full-resolution apply (a coarse Zarr level open).
+    full_res_output: String,
     script: Vec<Action>,
     script_pos: usize,
     /// A `train`/`wait` step of the script still running (frames keep drawing).
@@ -319,6 +324,7 @@ impl ViewerUi {
             applying: None,
             replacing: None,
             apply_paths: Default::default(),
+            full_res_output: String::new(),
             view3d: View3d::start(Arc::clone(app.volume()), options.validation),
             volume3d: Arc::clone(app.volume()),
             validation: options.validation,
@@ -1047,6 +1053,38 @@ impl ViewerUi {
             self.applying = Some(start_apply_model(model, volume, output));
         }
         ui.small("the model's normalisation is checked against the volume (domain-shift warning)");
+        // A pyramid opened at a coarse level: the trained classifier on the
+        // full-resolution level, chunk by chunk (as `classify --memory-limit`).
+        if let VolumeSource::Zarr { path, level } = self.app.source().clone() {
+            if level > 0 {
+                ui.add(
+                    egui::TextEdit::singleline(&mut self.full_res_output)
+                        .hint_text("full-resolution output .zarr"),
+                );
+                let output = PathBuf::from(self.full_res_output.trim());
+                let ready = self.applying.is_none() && !self.full_res_output.trim().is_empty();
+                if ui
+                    .add_enabled(ready, egui::Button::new("Apply at full resolution"))
+                    .on_hover_text(format!(
+                        "level 0 of {} (painting on level {level})",
+                        path.display()
+                    ))
+                    .clicked()
+                {
+                    match self.app.model_file(None) {
+                        Ok(model) => {
+                            self.applying = Some(crate::app::start_apply_full_resolution(
+                                model,
+                                path,
+                                output,
+                                FULL_RES_MEMORY_LIMIT,
+                            ))
+                        }
+                        Err(e) => self.message = Some((format!("apply: {e}"), true)),
+                    }
+                }
+            }
+        }
     }
 
     fn materials_panel(&mut self, ui: &mut egui::Ui) {
