@@ -1299,3 +1299,226 @@ fn zarr_pyramid_opens_at_a_viewing_level_and_sessions_keep_it() {
     assert_eq!(back.volume().dims(), [SIZE / 2; 3]);
     assert!(back.source().display_name().contains("level 1"));
 }
+
+/// Opening a Zarr store on a worker reports slabs read and ends with the
+/// same voxels as a direct read; applying a model as a job reports the
+/// voxels classified, keeps the domain-shift warning, and can be cancelled.
+#[test]
+fn background_open_and_apply_report_progress_and_cancel() {
+    use volpaint::app::{start_apply_model, JobProgress, VolumeSource};
+    use volpaint::bricks::VolumeChunks;
+    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
+    let ph = phantom(SIZE);
+    let dir = tempfile::tempdir().expect("dir");
+    let store = dir.path().join("ph.zarr");
+    zarr::write_pyramid(
+        &VolumeChunks {
+            volume: &ph.volume,
+            chunk: [16, 16, 8],
+        },
+        &store,
+        "phantom",
+        &PyramidOptions {
+            chunk: [16, 16, 8],
+            compression: Compression::default(),
+            max_levels: 1,
+            show_progress: false,
+        },
+    )
+    .expect("store");
+
+    // The slab count is the progress total: 48 / 8 = 6 slabs, all done.
+    let progress = JobProgress::default();
+    let source = VolumeSource::Zarr {
+        path: store.clone(),
+        level: 0,
+    };
+    let read = source.load_with(&progress).expect("read with progress");
+    let p = progress.snapshot();
+    assert_eq!((p.done, p.total), (6, 6), "{p:?}");
+    assert_eq!(p.fraction(), Some(1.0));
+    assert!(p.stage.contains("slab 6 of 6"), "{p:?}");
+    for i in (0..read.voxel_count()).step_by(97) {
+        assert_eq!(
+            read.data().get_f32(i),
+            ph.volume.data().get_f32(i),
+            "voxel {i}"
+        );
+    }
+    // Cancelled before it starts: nothing is returned.
+    let cancelled = JobProgress::default();
+    cancelled.request_cancel();
+    assert!(matches!(
+        source.load_with(&cancelled),
+        Err(AppError::Cancelled)
+    ));
+
+    // The viewer's open: read on a worker, then switched to.
+    let mut app = app_with(&ph, options());
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(150));
+    let job = AppState::start_open_volume(store.clone());
+    let (source, volume) = job.wait().expect("open job");
+    let warnings = app.open_loaded_volume(source, volume).expect("switch");
+    assert!(warnings.is_empty(), "{warnings:?}");
+    assert!(matches!(app.source(), VolumeSource::Zarr { level: 0, .. }));
+    assert!(app.material(MaterialId(1)).unwrap().model.is_some());
+
+    // Apply as a job on a brighter scan: voxels counted, warning kept.
+    let model = dir.path().join("m.json");
+    app.save_model(&model, None).expect("save model");
+    let values: Vec<f32> = (0..ph.volume.voxel_count())
+        .map(|i| ph.volume.data().get_f32(i) * 1.6 + 20.0)
+        .collect();
+    let bright = Volume::from_f32(ph.volume.dims(), ph.volume.spacing_mm(), values).unwrap();
+    let vpath = dir.path().join("bright.nii");
+    volpaint::volume::nifti::write(&vpath, &bright).unwrap();
+    let output = dir.path().join("certainty.nii.gz");
+    let mut job = start_apply_model(model.clone(), vpath.clone(), output.clone());
+    let start = Instant::now();
+    let outcome = loop {
+        if let Some(r) = job.poll() {
+            break r.expect("apply job");
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "apply job hangs");
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    let p = job.progress();
+    assert_eq!((p.done, p.total), (0, 0), "ends in the write stage: {p:?}");
+    let Outcome::Applied {
+        warnings, voxels, ..
+    } = outcome
+    else {
+        panic!("{outcome:?}")
+    };
+    assert_eq!(voxels, ph.volume.voxel_count());
+    assert!(
+        warnings.iter().any(|w| w.contains("intensity")),
+        "{warnings:?}"
+    );
+    assert!(output.exists());
+
+    // Cancelled at once: Err(Cancelled), no output written.
+    let output2 = dir.path().join("never.nii.gz");
+    let job = start_apply_model(model, vpath, output2.clone());
+    job.cancel();
+    assert!(matches!(job.wait(), Err(AppError::Cancelled)));
+    assert!(!output2.exists());
+}
+
+/// `view --follow`: a session shows the model `serve-model` publishes,
+/// picks up a new version when the file changes, and refuses paint.
+#[test]
+fn follow_mode_shows_the_served_model_and_its_updates() {
+    use volpaint::remote::ModelServer;
+    let dir = tempfile::tempdir().expect("dir");
+    let ph = phantom(SIZE);
+    let mut trainer_app = app_with(&ph, options());
+    paint_brain(&mut trainer_app, &ph);
+    trainer_app.train_for(Duration::from_millis(100));
+    let model = dir.path().join("served.json");
+    trainer_app.save_model(&model, None).expect("save");
+    let first = mlp_weights(&trainer_app, MaterialId(1));
+    let server = ModelServer::bind(&model, "127.0.0.1:0".parse().unwrap())
+        .expect("bind")
+        .spawn();
+
+    let mut viewer = app_with(&ph, options());
+    viewer
+        .follow(server.url(), Duration::from_millis(20))
+        .expect("follow");
+    let wait_for = |viewer: &mut AppState, n: u64| {
+        let start = Instant::now();
+        while viewer.following().unwrap().received < n {
+            viewer.poll_follow();
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "no model {n} from the server: {:?}",
+                viewer.following().unwrap().last_error
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    };
+    wait_for(&mut viewer, 1);
+    assert_eq!(mlp_weights(&viewer, MaterialId(1)), first);
+    assert!(viewer.classified_slice(Axis::Z).is_some());
+    assert!(!viewer.has_unsaved_changes());
+    let err = viewer
+        .apply(Action::Paint {
+            axis: Axis::Z,
+            slice: None,
+            points: vec![[4.0, 4.0]],
+            coords: Default::default(),
+            tool: None,
+            radius_mm: None,
+        })
+        .unwrap_err();
+    assert!(err.to_string().contains("read-only"), "{err}");
+
+    // The trainer goes on and saves again: the viewer follows.
+    trainer_app.train_for(Duration::from_millis(100));
+    let second = mlp_weights(&trainer_app, MaterialId(1));
+    assert_ne!(first, second);
+    trainer_app.save_model(&model, None).expect("save again");
+    wait_for(&mut viewer, 2);
+    assert_eq!(mlp_weights(&viewer, MaterialId(1)), second);
+    server.stop();
+}
+
+/// A model trained on a coarse pyramid level, applied from the session at
+/// full resolution through the bricked path as a job with progress.
+#[test]
+fn full_resolution_apply_of_a_coarse_level_session() {
+    use volpaint::app::{start_apply_full_resolution, VolumeSource};
+    use volpaint::bricks::VolumeChunks;
+    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
+    let ph = phantom(SIZE);
+    let dir = tempfile::tempdir().expect("dir");
+    let store = dir.path().join("ph.zarr");
+    zarr::write_pyramid(
+        &VolumeChunks {
+            volume: &ph.volume,
+            chunk: [16, 16, 16],
+        },
+        &store,
+        "phantom",
+        &PyramidOptions {
+            chunk: [16, 16, 16],
+            compression: Compression::default(),
+            max_levels: 2,
+            show_progress: false,
+        },
+    )
+    .expect("pyramid");
+    let source = VolumeSource::Zarr {
+        path: store.clone(),
+        level: 1,
+    };
+    let mut app = AppState::new(source.load().expect("level 1"), source, options()).expect("app");
+    // The half-size phantom's strokes fit the level-1 grid.
+    let small = phantom(SIZE / 2);
+    paint_brain(&mut app, &small);
+    app.train_for(Duration::from_millis(150));
+    let model = app.model_file(None).expect("model");
+
+    let out = dir.path().join("certainty.zarr");
+    let job = start_apply_full_resolution(model.clone(), store.clone(), out.clone(), 64 << 20);
+    let outcome = job.wait().expect("full-resolution apply");
+    let Outcome::Applied { voxels, .. } = outcome else {
+        panic!("{outcome:?}")
+    };
+    assert_eq!(voxels, SIZE * SIZE * SIZE);
+    assert!(out.join("zarr.json").exists() || out.join(".zgroup").exists() || out.is_dir());
+
+    let cancelled = start_apply_full_resolution(
+        model.clone(),
+        store.clone(),
+        dir.path().join("c.zarr"),
+        64 << 20,
+    );
+    cancelled.cancel();
+    assert!(matches!(cancelled.wait(), Err(AppError::Cancelled)));
+    // A NIfTI output is refused: level 0 may not fit in memory.
+    let nifti = start_apply_full_resolution(model, store, dir.path().join("c.nii.gz"), 64 << 20);
+    assert!(matches!(nifti.wait(), Err(AppError::Invalid(_))));
+}

@@ -32,9 +32,16 @@ fn display() -> Option<(String, Option<Xvfb>)> {
     let xvfb = ["/usr/bin/Xvfb", "/usr/local/bin/Xvfb"]
         .into_iter()
         .find(|p| Path::new(p).exists())?;
-    // A display number no other server (or parallel test run) holds.
+    // A display number no other server (or parallel test run) holds; tests
+    // of this process run in parallel and each takes numbers of its own
+    // (two servers racing for one number could both seem to start).
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let base = 90 + std::process::id() % 500;
-    for n in base..base + 50 {
+    loop {
+        let n = base + NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        if n >= base + 100 {
+            return None;
+        }
         if Path::new(&format!("/tmp/.X11-unix/X{n}")).exists()
             || Path::new(&format!("/tmp/.X{n}-lock")).exists()
         {
@@ -63,7 +70,6 @@ fn display() -> Option<(String, Option<Xvfb>)> {
         }
         let _ = server.child.kill();
     }
-    None
 }
 
 fn volpaint() -> Command {
@@ -235,4 +241,147 @@ fn scripted_stroke_paints_trains_and_shows_the_colour_bar() {
         colour_distance(high, [high_rgb[0], high_rgb[1], high_rgb[2]]) < 40,
         "bar right end {high:?}, expected {high_rgb:?}"
     );
+}
+
+#[test]
+fn resize_rebuilds_the_swapchain_and_the_screenshot_has_the_new_size() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let script = r#"[
+        {"action": "paint", "axis": "z", "points": [[10, 12], [18, 12]], "tool": "in"},
+        {"action": "resize", "width": 900, "height": 620},
+        {"action": "set_view_mode", "mode": "overlay"}
+    ]"#;
+    let run = run_script(&display, dir.path(), script, &["--size", "32"]);
+    // Xvfb has scale factor 1: logical = physical pixels.
+    let img = &run.screenshot;
+    assert_eq!(
+        [img.width(), img.height()],
+        [900, 620],
+        "report: {:#}",
+        run.report
+    );
+    let extents = run.report["swapchain_extents"]
+        .as_array()
+        .expect("swapchain_extents");
+    assert!(
+        extents.len() >= 2 && extents[0] == serde_json::json!([1200, 760]),
+        "no swapchain rebuild: {extents:?}"
+    );
+    assert_eq!(extents.last(), Some(&serde_json::json!([900, 620])));
+    let mut colours = std::collections::HashSet::new();
+    for p in img.pixels().step_by(7) {
+        colours.insert([p[0], p[1], p[2]]);
+    }
+    assert!(colours.len() > 50, "only {} colours: blank?", colours.len());
+}
+
+#[test]
+fn a_volume_that_cannot_be_read_fails_with_its_path() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let script_path = dir.path().join("steps.json");
+    std::fs::write(&script_path, "[]").expect("write script");
+    let missing = dir.path().join("missing.nii.gz");
+    let out = volpaint()
+        .env("DISPLAY", &display)
+        .env_remove("WAYLAND_DISPLAY")
+        .env("XDG_RUNTIME_DIR", dir.path())
+        .env("HOME", dir.path())
+        .args(["view", "--validation", "--script"])
+        .arg(&script_path)
+        .arg(&missing)
+        .output()
+        .expect("run volpaint view");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("missing.nii.gz"), "{stderr}");
+}
+
+#[test]
+fn follow_shows_a_served_model() {
+    use volpaint::app::{AppOptions, AppState};
+    use volpaint::volume::phantom::PhantomParams;
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    // A model trained elsewhere on the same phantom, served over loopback.
+    let params = PhantomParams {
+        size: 32,
+        ..PhantomParams::default()
+    };
+    let ph = volpaint::volume::phantom::generate(&params).expect("phantom");
+    let options = AppOptions {
+        background_training: false,
+        autosave: false,
+        ..AppOptions::default()
+    };
+    let mut trainer = AppState::phantom(&params, options).expect("app");
+    for s in &ph.strokes {
+        trainer.paint_stroke(s).expect("stroke");
+    }
+    trainer.train_for(Duration::from_millis(100));
+    let model = dir.path().join("served.json");
+    trainer.save_model(&model, None).expect("save model");
+    let server = volpaint::remote::ModelServer::bind(&model, "127.0.0.1:0".parse().unwrap())
+        .expect("bind")
+        .spawn();
+    let script = r#"[
+        {"action": "wait", "ms": 1500},
+        {"action": "set_view_mode", "mode": "classification"}
+    ]"#;
+    let url = server.url().to_string();
+    let run = run_script(
+        &display,
+        dir.path(),
+        script,
+        &["--size", "32", "--follow", &url],
+    );
+    let ui = &run.report["ui"];
+    assert!(ui["followed_models"].as_u64().unwrap_or(0) >= 1, "{ui:#}");
+    assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
+    assert_eq!(ui["painted_voxels"], 0, "{ui:#}");
+    server.stop();
+}
+
+#[test]
+fn a_script_opens_another_volume_through_the_background_reader() {
+    use volpaint::volume::phantom::PhantomParams;
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let other = volpaint::volume::phantom::generate(&PhantomParams {
+        size: 40,
+        ..PhantomParams::default()
+    })
+    .expect("phantom");
+    let path = dir.path().join("other.nii.gz");
+    volpaint::volume::nifti::write(&path, &other.volume).expect("write volume");
+    let script = format!(
+        r#"[
+        {{"action": "paint", "axis": "z", "points": [[10, 12], [18, 12]], "tool": "in"}},
+        {{"action": "paint", "axis": "z", "points": [[2, 2], [6, 2]], "tool": "out"}},
+        {{"action": "train", "ms": 100}},
+        {{"action": "open_volume", "path": {}}},
+        {{"action": "set_view_mode", "mode": "classification"}}
+    ]"#,
+        serde_json::to_string(&path).expect("path")
+    );
+    let run = run_script(&display, dir.path(), &script, &["--size", "32"]);
+    let ui = &run.report["ui"];
+    assert_eq!(ui["volume_dims"], serde_json::json!([40, 40, 40]), "{ui:#}");
+    assert_eq!(ui["errors"], serde_json::json!([]), "{ui:#}");
+    // The paint starts empty on the new volume; the classifier stays.
+    assert_eq!(ui["painted_voxels"], 0, "{ui:#}");
+    assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
 }

@@ -347,21 +347,60 @@ impl VolumeSource {
 
     /// Loads or generates the volume.
     pub fn load(&self) -> Result<Volume> {
-        match self {
-            VolumeSource::File { path } => Ok(crate::volume::load(path)?),
-            VolumeSource::Zarr { path, level } => {
-                Ok(crate::volume::zarr::open_level(path, *level)?)
+        self.load_with(&super::JobProgress::default())
+    }
+
+    /// [`VolumeSource::load`] reporting stages to `progress` (Zarr: slabs
+    /// read) and stopping with `Err(Cancelled)` when it is cancelled.
+    pub fn load_with(&self, progress: &super::JobProgress) -> Result<Volume> {
+        let name = self.display_name();
+        let zarr = match self {
+            VolumeSource::Zarr { path, level } => Some((path, *level)),
+            VolumeSource::File { path } if crate::volume::zarr::is_zarr_path(path) => {
+                Some((path, 0))
+            }
+            _ => None,
+        };
+        if let Some((path, level)) = zarr {
+            let store = crate::volume::zarr::ZarrVolume::open_level(path, level)?;
+            progress.set_stage(format!("reading {name}"), 0);
+            let volume = store.load_observed(&mut |done, total| {
+                progress.set_stage(
+                    format!("reading {name} (slab {done} of {total})"),
+                    total as u64,
+                );
+                progress.advance(done as u64);
+                !progress.cancelled()
+            })?;
+            return volume.ok_or(AppError::Cancelled);
+        }
+        progress.set_stage(
+            match self {
+                VolumeSource::File { path } => {
+                    let mib = std::fs::metadata(path).map_or(0.0, |m| m.len() as f64 / 1048576.0);
+                    format!("reading {name} ({mib:.1} MiB)")
+                }
+                _ => format!("generating {name}"),
+            },
+            0,
+        );
+        let volume = match self {
+            // (Zarr sources were read above.)
+            VolumeSource::File { path } | VolumeSource::Zarr { path, .. } => {
+                crate::volume::load(path)?
             }
             VolumeSource::Phantom { size, seed, rgb } => {
-                Ok(crate::volume::phantom::generate(&PhantomParams {
+                crate::volume::phantom::generate(&PhantomParams {
                     size: *size,
                     seed: *seed,
                     rgb: *rgb,
                     ..PhantomParams::default()
                 })?
-                .volume)
+                .volume
             }
-        }
+        };
+        progress.check()?;
+        Ok(volume)
     }
     /// A short name for titles and recovery file names.
     pub fn display_name(&self) -> String {
@@ -540,6 +579,8 @@ pub struct AppState {
     pub(crate) restored_from: Option<PathBuf>,
     /// The newest input-pruning suggestion (its own thread while running).
     pub(crate) input_suggestion: Option<super::suggest::InputSuggestion>,
+    /// Follow mode: the served model shown read-only.
+    pub(crate) follow: Option<super::Follow>,
 }
 
 impl AppState {
@@ -594,6 +635,7 @@ impl AppState {
                 .map_or(0, |d| d.as_secs()),
             restored_from: None,
             input_suggestion: None,
+            follow: None,
         };
         app.add_material(None)?;
         app.dirty = Dirty::default();
@@ -607,6 +649,18 @@ impl AppState {
     pub fn open(path: &Path, options: AppOptions) -> Result<AppState> {
         let source = VolumeSource::for_path(path)?;
         let volume = source.load()?;
+        AppState::new(volume, source, options)
+    }
+
+    /// [`AppState::open`] from a [`VolumeSource`], reporting to `progress`
+    /// (on a worker thread: the viewer opens its window first).
+    pub fn open_source(
+        source: VolumeSource,
+        options: AppOptions,
+        progress: &super::JobProgress,
+    ) -> Result<AppState> {
+        let volume = source.load_with(progress)?;
+        progress.set_stage("preparing the session", 0);
         AppState::new(volume, source, options)
     }
 
@@ -1317,7 +1371,8 @@ impl AppState {
             let rgb = if Some(m.id) == self.view.selected {
                 Some(image::PAINT_IN_RGB)
             } else if m.visible {
-                Some(m.colour.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))
+                // Linear colour, sRGB-encoded as the picker shows it.
+                Some(m.colour.map(image::linear_to_srgb8))
             } else {
                 None
             };

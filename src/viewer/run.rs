@@ -11,7 +11,7 @@ use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::window::{Window, WindowId};
 
 use super::present::{Drawn, Presenter};
-use super::ui::{FrameInfo, ViewerUi};
+use super::ui::{FrameInfo, Loading, ViewerUi};
 use super::{display_available, ViewerError, ViewerOptions};
 use crate::gpu::{GpuContext, GpuOptions};
 
@@ -25,6 +25,9 @@ pub struct ViewerOutcome {
     pub validation_enabled: bool,
     pub validation_count: usize,
     pub validation_messages: Vec<String>,
+    /// Each swapchain extent the window presented with, in order (a
+    /// resize adds one).
+    pub swapchain_extents: Vec<[u32; 2]>,
     /// UI frame time over the run after the first [`WARMUP_FRAMES`]
     /// (window creation, first uploads), in milliseconds.
     pub frame_ms_mean: f64,
@@ -54,6 +57,8 @@ struct App {
     // Drop order: ui (its GPU worker), gpu, then the window the surface
     // belongs to.
     ui: Option<ViewerUi>,
+    /// The session being read until `ui` exists.
+    loading: Option<Loading>,
     egui_state: Option<egui_winit::State>,
     gpu: Option<Gpu>,
     window: Option<Arc<Window>>,
@@ -76,6 +81,7 @@ pub fn run(options: ViewerOptions) -> Result<ViewerOutcome, ViewerError> {
     let mut app = App {
         options,
         ui: None,
+        loading: None,
         egui_state: None,
         gpu: None,
         window: None,
@@ -133,8 +139,8 @@ impl App {
             None,
             None,
         );
-        let ui = ViewerUi::new(&self.options, &ctx)?;
-        self.ui = Some(ui);
+        // The window shows the reading's progress; the UI starts after it.
+        self.loading = Some(Loading::start(&self.options));
         self.egui_state = Some(egui_state);
         self.gpu = Some(Gpu { presenter, ctx });
         window.request_redraw();
@@ -142,7 +148,61 @@ impl App {
         Ok(())
     }
 
+    /// Starts the UI once the session is read; a failed read stays on
+    /// screen (a script fails at once).
+    fn poll_loading(&mut self) -> Result<(), ViewerError> {
+        let (Some(loading), Some(gpu)) = (self.loading.as_mut(), self.gpu.as_ref()) else {
+            return Ok(());
+        };
+        match loading.poll() {
+            None => Ok(()),
+            Some(Ok((app, warnings))) => {
+                self.ui = Some(ViewerUi::new(app, warnings, &self.options, &gpu.ctx)?);
+                self.loading = None;
+                Ok(())
+            }
+            Some(Err(e)) => {
+                loading.failed(&e);
+                let error = ViewerError::App(e.to_string());
+                if self.options.script.is_some() {
+                    return Err(error);
+                }
+                // Reported when the window closes.
+                self.error.get_or_insert(error);
+                Ok(())
+            }
+        }
+    }
+
     fn frame(&mut self, event_loop: &ActiveEventLoop) -> Result<(), ViewerError> {
+        self.poll_loading()?;
+        if let (Some(loading), Some(window), Some(state), Some(gpu)) = (
+            self.loading.as_mut(),
+            self.window.as_ref(),
+            self.egui_state.as_mut(),
+            self.gpu.as_mut(),
+        ) {
+            let raw_input = state.take_egui_input(window);
+            let output = self.egui_ctx.run_ui(raw_input, |root| loading.show(root));
+            state.handle_platform_output(window, output.platform_output);
+            let primitives = self
+                .egui_ctx
+                .tessellate(output.shapes, output.pixels_per_point);
+            let size = window.inner_size();
+            gpu.presenter.draw(
+                [size.width, size.height],
+                &output.textures_delta,
+                &primitives,
+                output.pixels_per_point,
+                false,
+            )?;
+            // Progress: redraw at 20 Hz while reading; a failure waits for input.
+            let wait = if loading.is_running() { 50 } else { 500 };
+            event_loop.set_control_flow(ControlFlow::WaitUntil(
+                Instant::now() + Duration::from_millis(wait),
+            ));
+            return Ok(());
+        }
         let (Some(window), Some(state), Some(gpu), Some(ui)) = (
             self.window.as_ref(),
             self.egui_state.as_mut(),
@@ -171,9 +231,14 @@ impl App {
         let want_screenshot =
             script_done && self.options.screenshot.is_some() && self.settle >= SETTLE_FRAMES;
         let raw_input = state.take_egui_input(window);
+        if let Some([w, h]) = ui.take_resize_request() {
+            let _ = window.request_inner_size(LogicalSize::new(f64::from(w), f64::from(h)));
+        }
+        let logical = window.inner_size().to_logical::<f64>(window.scale_factor());
         let info = FrameInfo {
             adapter: &gpu.ctx.adapter().name,
             frame_ms: self.frame_times_ms.last().copied(),
+            window_logical: [logical.width.round() as u32, logical.height.round() as u32],
         };
         let output = self.egui_ctx.run_ui(raw_input, |root| ui.show(root, &info));
         state.handle_platform_output(window, output.platform_output);
@@ -190,6 +255,11 @@ impl App {
         )?;
         if drawn == Drawn::Presented {
             self.outcome.frames += 1;
+            if let Some(extent) = gpu.presenter.extent() {
+                if self.outcome.swapchain_extents.last() != Some(&extent) {
+                    self.outcome.swapchain_extents.push(extent);
+                }
+            }
         }
         if let (Some(shot), Some(path)) = (shot, self.options.screenshot.as_ref()) {
             shot.save_png(path).map_err(|e| ViewerError::File {
@@ -245,6 +315,7 @@ impl App {
         }
         // Tear down in order: UI (and its 3-D worker), presenter, context.
         self.ui = None;
+        self.loading = None;
         self.egui_state = None;
         let ctx = self.gpu.take().map(|gpu| {
             let Gpu { presenter, ctx } = gpu;
@@ -328,6 +399,11 @@ impl ApplicationHandler for App {
     }
 
     fn about_to_wait(&mut self, _event_loop: &ActiveEventLoop) {
+        if let (Some(loading), Some(window)) = (self.loading.as_ref(), self.window.as_ref()) {
+            if loading.is_running() {
+                window.request_redraw();
+            }
+        }
         if let (Some(ui), Some(window)) = (self.ui.as_ref(), self.window.as_ref()) {
             let size = window.inner_size();
             // Minimised windows are redrawn on the 10 Hz timer only.

@@ -15,9 +15,9 @@ use egui::{Color32, Pos2, Rect, Sense, Stroke as UiStroke, Vec2};
 use super::view3d::{MaterialView, Request, View3d};
 use super::{ViewerError, ViewerOptions};
 use crate::app::{
-    colour_bar, Action, AppOptions, AppState, AxisClip, InputCost, InputsArg, Learner, MaterialId,
-    Outcome, Recovery, RecoveryEntry, RenderMode, Script, Tool, ViewMode, CERTAINTY_HIGH_RGB,
-    CERTAINTY_LOW_RGB,
+    colour_bar, start_apply_model, Action, AppError, AppOptions, AppState, AxisClip, InputCost,
+    InputsArg, Job, Learner, MaterialId, Outcome, ProgressSnapshot, Recovery, RecoveryEntry,
+    RenderMode, Script, Tool, ViewMode, VolumeSource, CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB,
 };
 use crate::features::PositionMode;
 use crate::gpu::{CuttingPlane, GpuContext, Material as GpuMaterial, RenderSettings};
@@ -28,7 +28,15 @@ use crate::volume::phantom::PhantomParams;
 pub struct FrameInfo<'a> {
     pub adapter: &'a str,
     pub frame_ms: Option<f64>,
+    /// The window's inner size in logical pixels.
+    pub window_logical: [u32; 2],
 }
+
+/// Working-set budget of the full-resolution apply (the CLI's default).
+const FULL_RES_MEMORY_LIMIT: u64 = 1 << 30;
+
+/// Longest a script waits for the window to take a requested size.
+const RESIZE_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Largest side of the 3-D render on a CPU adapter (lavapipe): ray casting
 /// costs per pixel, and the UI must stay responsive.
@@ -71,12 +79,146 @@ struct PendingLatency {
     latency: StrokeLatency,
 }
 
+/// The first volume (and `--labels`, `--model`) being read on a worker
+/// thread while the window already shows its progress; the viewer proper
+/// starts when it is there.
+pub struct Loading {
+    job: Job<(AppState, Vec<String>)>,
+    error: Option<String>,
+}
+
+/// The session options of a viewer run: scripts train synchronously
+/// (`train` steps, reproducible) and write no autosaves.
+fn app_options(options: &ViewerOptions) -> AppOptions {
+    let scripted = options.script.is_some();
+    AppOptions {
+        background_training: !scripted || options.live_training,
+        autosave: !scripted,
+        ..AppOptions::default()
+    }
+}
+
+impl Loading {
+    pub fn start(options: &ViewerOptions) -> Loading {
+        let app_options = app_options(options);
+        let source = match &options.volume {
+            Some(path) => Err(path.clone()),
+            None => Ok(VolumeSource::Phantom {
+                size: options.phantom_size,
+                seed: PhantomParams::default().seed,
+                rgb: false,
+            }),
+        };
+        let (labels, model) = (options.labels.clone(), options.model.clone());
+        let what = match &source {
+            Ok(s) => format!("generating {}", s.display_name()),
+            Err(path) => format!("opening {}", path.display()),
+        };
+        let job = Job::spawn(what, move |progress| {
+            let source = match source {
+                Ok(s) => s,
+                Err(path) => VolumeSource::for_path(&path)?,
+            };
+            let mut app = AppState::open_source(source, app_options, progress)?;
+            let mut warnings = Vec::new();
+            if let Some(path) = labels {
+                progress.set_stage(format!("reading labels {}", path.display()), 0);
+                app.apply(Action::LoadLabels { path })?;
+            }
+            if let Some(path) = model {
+                progress.set_stage(format!("reading model {}", path.display()), 0);
+                warnings.extend(app.load_model(&path)?);
+            }
+            Ok((app, warnings))
+        });
+        Loading { job, error: None }
+    }
+
+    /// The session once it is read (exactly once); never blocks.
+    pub fn poll(&mut self) -> Option<Result<(AppState, Vec<String>), AppError>> {
+        if self.error.is_some() {
+            return None;
+        }
+        self.job.poll()
+    }
+
+    /// Keeps a failed load's message on screen (until the window closes).
+    pub fn failed(&mut self, error: &AppError) {
+        self.error = Some(format!("{}: {error}", self.job.what));
+    }
+
+    pub fn is_running(&self) -> bool {
+        self.error.is_none()
+    }
+
+    pub fn show(&mut self, root: &mut egui::Ui) {
+        egui::CentralPanel::default().show(root, |ui| {
+            ui.vertical_centered(|ui| {
+                ui.add_space(ui.available_height() * 0.35);
+                ui.heading("volpaint");
+                match &self.error {
+                    Some(e) => {
+                        ui.colored_label(Color32::from_rgb(255, 120, 100), e);
+                        ui.label("Close the window and try another file.");
+                    }
+                    None => {
+                        ui.set_max_width(420.0);
+                        if progress_row(
+                            ui,
+                            &self.job.what,
+                            &self.job.progress(),
+                            self.job.is_cancelled(),
+                        ) {
+                            self.job.cancel();
+                        }
+                    }
+                }
+            });
+        });
+    }
+}
+
+/// A job's progress: what, stage, a bar (animated when the stage has no
+/// count) and a Cancel button; true when Cancel was clicked.
+fn progress_row(ui: &mut egui::Ui, what: &str, p: &ProgressSnapshot, cancelled: bool) -> bool {
+    let mut cancel = false;
+    ui.horizontal(|ui| {
+        ui.label(what);
+        let bar = match p.fraction() {
+            Some(f) => egui::ProgressBar::new(f).show_percentage(),
+            None => egui::ProgressBar::new(0.0).animate(true),
+        };
+        ui.add(bar.desired_width(160.0).text(p.stage.clone()));
+        if cancelled {
+            ui.label("cancelling…");
+        } else {
+            cancel = ui.button("Cancel").clicked();
+        }
+    });
+    cancel
+}
+
 pub struct ViewerUi {
     app: AppState,
+    /// Another volume being read (path field, drag-and-drop).
+    opening: Option<Job<(VolumeSource, crate::volume::Volume)>>,
+    /// A saved classifier being applied to a whole volume.
+    applying: Option<Job<Outcome>>,
+    /// A session (or an autosave) being read: it replaces the current one.
+    replacing: Option<Job<(AppState, Vec<String>)>>,
+    /// The apply section's fields: model, volume, output.
+    apply_paths: [String; 3],
+    /// Output store of the full-resolution apply (a coarse Zarr level open).
+    full_res_output: String,
     script: Vec<Action>,
     script_pos: usize,
     /// A `train`/`wait` step of the script still running (frames keep drawing).
     script_wait_until: Option<Instant>,
+    /// A script's `resize`: the size for the event loop to request, then
+    /// the size the script waits for (until the deadline).
+    resize_request: Option<[u32; 2]>,
+    resize_wait: Option<([u32; 2], Instant)>,
+    window_logical: [u32; 2],
     slices: [SliceTexture; 3],
     bar: Option<egui::TextureHandle>,
     view3d: View3d,
@@ -144,6 +286,17 @@ fn inputs_label(inputs: crate::features::Inputs, n_features: usize) -> String {
     format!("{} ({n_features} features)", parts.join("+"))
 }
 
+/// Whether a picker edit is a real change: egui's picker goes through HSV
+/// and back, which can move a colour by float rounding without the user
+/// changing it; one 8-bit sRGB step is the least visible change.
+fn picker_changed_colour(changed: bool, before: [f32; 3], after: [f32; 3]) -> bool {
+    changed
+        && before
+            .iter()
+            .zip(after)
+            .any(|(&b, a)| crate::app::linear_to_srgb8(b) != crate::app::linear_to_srgb8(a))
+}
+
 /// Net mouse-wheel movement this frame (positive: away from the user),
 /// from the raw events so one notch is one slice whatever the smoothing.
 fn wheel_notches(input: &egui::InputState) -> f32 {
@@ -158,26 +311,20 @@ fn wheel_notches(input: &egui::InputState) -> f32 {
 }
 
 impl ViewerUi {
-    pub fn new(options: &ViewerOptions, ctx: &Arc<GpuContext>) -> Result<ViewerUi, ViewerError> {
-        let scripted = options.script.is_some();
-        let app_options = AppOptions {
-            // Scripts train synchronously (`train` steps): reproducible.
-            background_training: !scripted || options.live_training,
-            autosave: !scripted,
-            ..AppOptions::default()
-        };
-        let app = match &options.volume {
-            Some(path) => AppState::open(path, app_options),
-            None => AppState::phantom(
-                &PhantomParams {
-                    size: options.phantom_size,
-                    ..PhantomParams::default()
-                },
-                app_options,
-            ),
-        }
-        .map_err(|e| ViewerError::App(e.to_string()))?;
+    /// The viewer on a session [`Loading`] read (`warnings`: about the
+    /// model it loaded).
+    pub fn new(
+        app: AppState,
+        warnings: Vec<String>,
+        options: &ViewerOptions,
+        ctx: &Arc<GpuContext>,
+    ) -> Result<ViewerUi, ViewerError> {
         let mut ui = ViewerUi {
+            opening: None,
+            applying: None,
+            replacing: None,
+            apply_paths: Default::default(),
+            full_res_output: String::new(),
             view3d: View3d::start(Arc::clone(app.volume()), options.validation),
             volume3d: Arc::clone(app.volume()),
             validation: options.validation,
@@ -185,6 +332,9 @@ impl ViewerUi {
             script: Vec::new(),
             script_pos: 0,
             script_wait_until: None,
+            resize_request: None,
+            resize_wait: None,
+            window_logical: [0, 0],
             slices: std::array::from_fn(|_| SliceTexture {
                 texture: None,
                 signature: 0,
@@ -214,11 +364,13 @@ impl ViewerUi {
             frames_3d: 0,
             errors: Vec::new(),
         };
-        if let Some(path) = &options.labels {
-            ui.apply_or_fail(Action::LoadLabels { path: path.clone() })?;
+        if !warnings.is_empty() {
+            ui.message = Some((warnings.join("; "), false));
         }
-        if let Some(path) = &options.model {
-            ui.apply_or_fail(Action::LoadModel { path: path.clone() })?;
+        if let Some(url) = &options.follow {
+            ui.app
+                .follow(url, crate::app::FOLLOW_INTERVAL)
+                .map_err(|e| ViewerError::App(format!("--follow: {e}")))?;
         }
         if let Some(path) = &options.script {
             let script = Script::load(path).map_err(|e| ViewerError::App(e.to_string()))?;
@@ -227,18 +379,6 @@ impl ViewerUi {
             ui.recovery = Recovery::find(ui.app.options().recovery_dir.as_deref());
         }
         Ok(ui)
-    }
-
-    fn apply_or_fail(&mut self, action: Action) -> Result<(), ViewerError> {
-        let name = action.name();
-        match self.app.apply(action) {
-            Ok(Outcome::Loaded { warnings, .. }) if !warnings.is_empty() => {
-                self.message = Some((warnings.join("; "), false));
-                Ok(())
-            }
-            Ok(_) => Ok(()),
-            Err(e) => Err(ViewerError::App(format!("{name}: {e}"))),
-        }
     }
 
     /// Applies a user action; errors go to the message line.
@@ -302,11 +442,28 @@ impl ViewerUi {
 
     /// Runs due script steps; true once the script is done (or absent).
     pub fn step_script(&mut self) -> Result<bool, ViewerError> {
+        if let Some((size, deadline)) = self.resize_wait {
+            if size != self.window_logical && Instant::now() < deadline {
+                return Ok(false);
+            }
+            if size != self.window_logical {
+                tracing::warn!(
+                    "the window did not take the size {size:?} (it is {:?})",
+                    self.window_logical
+                );
+            }
+            self.resize_wait = None;
+        }
         if let Some(until) = self.script_wait_until {
             if Instant::now() < until {
                 return Ok(false);
             }
             self.script_wait_until = None;
+        }
+        // A script's open/session step runs as the UI's does: in the
+        // background, the script waiting for it.
+        if self.opening.is_some() || self.replacing.is_some() {
+            return Ok(false);
         }
         if self.script_pos >= self.script.len() {
             return Ok(true);
@@ -324,6 +481,25 @@ impl ViewerUi {
                 self.script_wait_until = Some(Instant::now() + Duration::from_millis(ms));
                 return Ok(false);
             }
+            Action::OpenVolume { path } => {
+                self.start_open(path);
+                return Ok(false);
+            }
+            Action::LoadSession { path } => {
+                self.start_load_session(path);
+                return Ok(false);
+            }
+            Action::Resize { width, height } => {
+                if width == 0 || height == 0 {
+                    return Err(ViewerError::App(format!(
+                        "script step {} (resize): window size {width}x{height}",
+                        self.script_pos
+                    )));
+                }
+                self.resize_request = Some([width, height]);
+                self.resize_wait = Some(([width, height], Instant::now() + RESIZE_TIMEOUT));
+                return Ok(false);
+            }
             _ => {}
         }
         let painted = matches!(action, Action::Paint { .. });
@@ -336,6 +512,11 @@ impl ViewerUi {
         Ok(false)
     }
 
+    /// A window size (logical pixels) a script asked for, once.
+    pub fn take_resize_request(&mut self) -> Option<[u32; 2]> {
+        self.resize_request.take()
+    }
+
     pub fn script_steps_done(&self) -> usize {
         self.script_pos
     }
@@ -343,6 +524,9 @@ impl ViewerUi {
     /// Whether frames should keep coming (training, rendering, dragging).
     pub fn busy(&self) -> bool {
         self.app.is_busy()
+            || self.opening.is_some()
+            || self.applying.is_some()
+            || self.replacing.is_some()
             || self.view3d.busy()
             || self.stroke.is_some()
             || self.pending_latency.is_some()
@@ -394,16 +578,146 @@ impl ViewerUi {
             .map(|n| n.to_string_lossy().to_lowercase())
             .unwrap_or_default();
         let action = if name.ends_with(".json") && name.contains("session") {
-            Action::LoadSession { path }
+            self.start_load_session(path);
+            return;
         } else if name.ends_with(".json") || name.ends_with(".vpm") {
             Action::LoadModel { path }
         } else if name.contains("label") {
             Action::LoadLabels { path }
         } else {
-            Action::OpenVolume { path }
+            self.start_open(path);
+            return;
         };
         self.act(action);
         self.reset_textures();
+    }
+
+    /// Reads another volume on a worker thread (the current one stays
+    /// usable meanwhile); [`ViewerUi::poll_jobs`] switches when it is read.
+    fn start_open(&mut self, path: PathBuf) {
+        self.opening = Some(AppState::start_open_volume(path));
+    }
+
+    /// Reads a session file (and its volume) on a worker thread.
+    fn start_load_session(&mut self, path: PathBuf) {
+        let options = self.app.options().clone();
+        let what = format!("opening session {}", path.display());
+        self.replacing = Some(Job::spawn(what, move |progress| {
+            progress.set_stage("reading the session and its volume", 0);
+            AppState::load_session(&path, options)
+        }));
+    }
+
+    /// Picks up finished background jobs (open, apply); never blocks.
+    fn poll_jobs(&mut self) {
+        if let Some(result) = self.replacing.as_mut().and_then(Job::poll) {
+            let job = self.replacing.take();
+            let what = job.as_ref().map(|j| j.what.clone()).unwrap_or_default();
+            // Reading a session has no cancel points: a cancelled one is
+            // dropped when it arrives.
+            let cancelled = job.is_some_and(|j| j.is_cancelled());
+            match result.and_then(|r| {
+                if cancelled {
+                    Err(AppError::Cancelled)
+                } else {
+                    Ok(r)
+                }
+            }) {
+                Ok((app, warnings)) => {
+                    self.app = app;
+                    self.reset_textures();
+                    let mut text = format!("{what}: done");
+                    for w in &warnings {
+                        text.push_str(&format!("; warning: {w}"));
+                    }
+                    self.message = Some((text, !warnings.is_empty()));
+                }
+                Err(e) => self.job_finished(&what, Err(e)),
+            }
+        }
+        if let Some(result) = self.opening.as_mut().and_then(Job::poll) {
+            let what = self
+                .opening
+                .take()
+                .map(|j| j.what.clone())
+                .unwrap_or_default();
+            let opened = result.and_then(|(source, volume)| {
+                let path = match &source {
+                    VolumeSource::File { path } | VolumeSource::Zarr { path, .. } => path.clone(),
+                    VolumeSource::Phantom { .. } => PathBuf::new(),
+                };
+                let warnings = self.app.open_loaded_volume(source, volume)?;
+                Ok(Outcome::Loaded { path, warnings })
+            });
+            self.job_finished(&what, opened);
+            self.reset_textures();
+        }
+        if let Some(result) = self.applying.as_mut().and_then(Job::poll) {
+            let what = self
+                .applying
+                .take()
+                .map(|j| j.what.clone())
+                .unwrap_or_default();
+            self.job_finished(&what, result);
+        }
+    }
+
+    fn job_finished(&mut self, what: &str, result: Result<Outcome, AppError>) {
+        match result {
+            Ok(Outcome::Loaded { path, warnings }) => {
+                let mut text = format!("opened {}", path.display());
+                for w in &warnings {
+                    text.push_str(&format!("; warning: {w}"));
+                }
+                self.message = Some((text, !warnings.is_empty()));
+            }
+            Ok(Outcome::Applied {
+                output,
+                seconds,
+                warnings,
+                ..
+            }) => {
+                let mut text = format!("wrote {} in {seconds:.1} s", output.display());
+                for w in &warnings {
+                    text.push_str(&format!("; warning: {w}"));
+                }
+                self.message = Some((text, !warnings.is_empty()));
+            }
+            Ok(_) => {}
+            Err(AppError::Cancelled) => self.message = Some((format!("{what}: cancelled"), false)),
+            Err(e) => {
+                let text = format!("{what}: {e}");
+                self.errors.push(text.clone());
+                self.message = Some((text, true));
+            }
+        }
+    }
+
+    /// Progress bars of the running jobs, with Cancel.
+    fn job_rows(&mut self, ui: &mut egui::Ui) {
+        for job in [
+            self.opening
+                .as_ref()
+                .map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 0)),
+            self.applying
+                .as_ref()
+                .map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 1)),
+            self.replacing
+                .as_ref()
+                .map(|j| (j.what.clone(), j.progress(), j.is_cancelled(), 2)),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let (what, p, cancelled, which) = job;
+            if progress_row(ui, &what, &p, cancelled) {
+                match which {
+                    0 => self.opening.as_ref().map(Job::cancel),
+                    1 => self.applying.as_ref().map(Job::cancel),
+                    _ => self.replacing.as_ref().map(Job::cancel),
+                };
+            }
+        }
     }
 
     fn reset_textures(&mut self) {
@@ -432,6 +746,8 @@ impl ViewerUi {
             "classify3d_ms": self.classify3d_ms,
             "last_classify_ms": status.last_classify_ms,
             "stroke_latencies": self.latencies,
+            "followed_models": self.app.following().map(|f| f.received),
+            "volume_dims": self.app.volume().dims(),
             "errors": self.errors,
         })
     }
@@ -439,6 +755,7 @@ impl ViewerUi {
     pub fn show(&mut self, root: &mut egui::Ui, info: &FrameInfo<'_>) {
         let ctx = &root.ctx().clone();
         self.pixels_per_point = ctx.pixels_per_point();
+        self.window_logical = info.window_logical;
         self.app.poll_training();
         self.record_classified_hash();
         if let Err(e) = self.app.maybe_autosave(Instant::now()) {
@@ -452,8 +769,13 @@ impl ViewerUi {
         }
         self.keyboard(ctx);
         self.receive_3d(ctx);
+        self.poll_jobs();
+        self.app.poll_follow();
 
-        egui::Panel::top("files").show(root, |ui| self.file_row(ui));
+        egui::Panel::top("files").show(root, |ui| {
+            self.file_row(ui);
+            self.job_rows(ui);
+        });
         egui::Panel::bottom("status").show(root, |ui| self.status_bar(ui, info));
         egui::Panel::left("panels")
             .resizable(true)
@@ -553,8 +875,7 @@ impl ViewerUi {
             ui.add_enabled_ui(has_path, |ui| {
                 ui.menu_button("Open", |ui| {
                     if ui.button("volume").clicked() {
-                        self.act(Action::OpenVolume { path: path.clone() });
-                        self.reset_textures();
+                        self.start_open(path.clone());
                         ui.close();
                     }
                     if ui.button("labels").clicked() {
@@ -566,8 +887,7 @@ impl ViewerUi {
                         ui.close();
                     }
                     if ui.button("session").clicked() {
-                        self.act(Action::LoadSession { path: path.clone() });
-                        self.reset_textures();
+                        self.start_load_session(path.clone());
                         ui.close();
                     }
                 });
@@ -654,6 +974,16 @@ impl ViewerUi {
                 ui.separator();
                 ui.label("unsaved");
             }
+            if let Some(f) = self.app.following() {
+                ui.separator();
+                ui.label(format!(
+                    "following {} ({} received, read-only)",
+                    f.url, f.received
+                ));
+                if let Some(e) = &f.last_error {
+                    ui.colored_label(Color32::from_rgb(255, 120, 100), e);
+                }
+            }
         });
     }
 
@@ -701,6 +1031,60 @@ impl ViewerUi {
         self.view_panel(ui);
         ui.separator();
         self.render_panel(ui);
+        ui.separator();
+        self.apply_panel(ui);
+    }
+
+    /// Apply a saved classifier to a whole volume (another scan) and write
+    /// the certainty as NIfTI, on a worker thread with progress.
+    fn apply_panel(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Apply a saved classifier");
+        for (field, hint) in
+            self.apply_paths
+                .iter_mut()
+                .zip(["model file", "volume", "output .nii.gz"])
+        {
+            ui.add(egui::TextEdit::singleline(field).hint_text(hint));
+        }
+        let [model, volume, output] = self.apply_paths.clone().map(|p| PathBuf::from(p.trim()));
+        let ready =
+            self.applying.is_none() && self.apply_paths.iter().all(|p| !p.trim().is_empty());
+        if ui.add_enabled(ready, egui::Button::new("Apply")).clicked() {
+            self.applying = Some(start_apply_model(model, volume, output));
+        }
+        ui.small("the model's normalisation is checked against the volume (domain-shift warning)");
+        // A pyramid opened at a coarse level: the trained classifier on the
+        // full-resolution level, chunk by chunk (as `classify --memory-limit`).
+        if let VolumeSource::Zarr { path, level } = self.app.source().clone() {
+            if level > 0 {
+                ui.add(
+                    egui::TextEdit::singleline(&mut self.full_res_output)
+                        .hint_text("full-resolution output .zarr"),
+                );
+                let output = PathBuf::from(self.full_res_output.trim());
+                let ready = self.applying.is_none() && !self.full_res_output.trim().is_empty();
+                if ui
+                    .add_enabled(ready, egui::Button::new("Apply at full resolution"))
+                    .on_hover_text(format!(
+                        "level 0 of {} (painting on level {level})",
+                        path.display()
+                    ))
+                    .clicked()
+                {
+                    match self.app.model_file(None) {
+                        Ok(model) => {
+                            self.applying = Some(crate::app::start_apply_full_resolution(
+                                model,
+                                path,
+                                output,
+                                FULL_RES_MEMORY_LIMIT,
+                            ))
+                        }
+                        Err(e) => self.message = Some((format!("apply: {e}"), true)),
+                    }
+                }
+            }
+        }
     }
 
     fn materials_panel(&mut self, ui: &mut egui::Ui) {
@@ -714,8 +1098,11 @@ impl ViewerUi {
             .collect();
         for (id, name, colour, visible, trained) in materials {
             ui.horizontal(|ui| {
+                // Material colours are linear; egui's `_rgb` picker takes
+                // linear RGB and shows it sRGB-encoded (as the paint overlay,
+                // app::linear_to_srgb8).
                 let mut c = colour;
-                if ui.color_edit_button_rgb(&mut c).changed() {
+                if picker_changed_colour(ui.color_edit_button_rgb(&mut c).changed(), colour, c) {
                     self.act(Action::RecolourMaterial {
                         material: id,
                         colour: c,
@@ -1688,18 +2075,11 @@ impl ViewerUi {
                 });
             if let Some(i) = restore {
                 let entry = self.recovery.remove(i);
-                match entry.restore(self.app.options().clone()) {
-                    Ok((app, warnings)) => {
-                        self.app = app;
-                        self.reset_textures();
-                        let mut text = "restored the autosave".to_string();
-                        for w in warnings {
-                            text.push_str(&format!("; warning: {w}"));
-                        }
-                        self.message = Some((text, false));
-                    }
-                    Err(e) => self.message = Some((format!("restore failed: {e}"), true)),
-                }
+                let options = self.app.options().clone();
+                self.replacing = Some(Job::spawn("restoring the autosave", move |progress| {
+                    progress.set_stage("reading the autosave and its volume", 0);
+                    entry.restore(options)
+                }));
                 self.recovery.clear();
             }
             if dismiss {
@@ -1708,5 +2088,45 @@ impl ViewerUi {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::app::{linear_to_srgb8, srgb8_to_linear};
+
+    /// The picker (egui `color_edit_button_rgb`, linear in and out) and the
+    /// paint overlay show a material's linear colour as the same sRGB bytes,
+    /// and every 8-bit colour the picker can produce survives the trip
+    /// linear → stored → shown unchanged.
+    #[test]
+    fn material_colour_round_trips_through_the_picker_space() {
+        for byte in 0..=255u8 {
+            let linear = srgb8_to_linear(byte);
+            assert_eq!(linear_to_srgb8(linear), byte, "sRGB {byte}");
+            let egui_linear = egui::Rgba::from_srgba_unmultiplied(byte, byte, byte, 255);
+            assert!(
+                (egui_linear.r() - linear).abs() < 1e-4,
+                "sRGB {byte}: egui {} vs {linear}",
+                egui_linear.r()
+            );
+            let shown = egui::Color32::from(egui::Rgba::from_rgb(linear, 0.0, 1.0));
+            assert_eq!(
+                shown.r(),
+                byte,
+                "egui shows linear {linear} as {}",
+                shown.r()
+            );
+        }
+        // Mid grey in linear light is sRGB 188, not 128.
+        assert_eq!(linear_to_srgb8(0.5), 188);
+        assert_eq!(linear_to_srgb8(f32::NAN), 0);
+        assert!(!super::picker_changed_colour(true, [0.5; 3], [0.500_01; 3]));
+        assert!(super::picker_changed_colour(
+            true,
+            [0.5; 3],
+            [0.52, 0.5, 0.5]
+        ));
+        assert!(!super::picker_changed_colour(false, [0.5; 3], [0.9; 3]));
     }
 }
