@@ -21,9 +21,10 @@ use std::time::{Duration, Instant};
 use crate::app::RenderMode;
 use crate::classify::model::AnyClassifier;
 use crate::features::FeatureSpec;
+use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
-    GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Image3d, Material, Occupancy,
-    RayCaster, RenderSettings, WeightSource,
+    BrickRanges, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Image3d,
+    Material, Occupancy, PostOccupancy, RayCaster, RenderSettings, WeightSource,
 };
 use crate::volume::Volume;
 
@@ -228,6 +229,16 @@ struct Worker {
     /// same images are shown twice (a still or orbiting view), not for the
     /// first frame after each retraining, whose grid might never be reused.
     last_pre: Vec<u64>,
+    /// 1 when the classifier shares the ray caster's volume image, else 2.
+    volume_copies: usize,
+    /// The shown volume (CPU copy): POST's brick ranges are computed from it.
+    volume: Arc<Volume>,
+    /// POST empty-space skipping: the volume's per-brick feature ranges
+    /// (built on the first POST frame, once per volume) ...
+    post_ranges: Option<BrickRanges>,
+    /// ... and the certified certainty bounds of the models shown
+    /// ((material key, model generation) in request order).
+    post_occupancy: Option<(Vec<(u8, u64)>, PostOccupancy)>,
 }
 
 fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation: bool) {
@@ -240,14 +251,27 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         .map_err(|e| e.to_string())?;
         let mut caster = RayCaster::new(&ctx).map_err(|e| e.to_string())?;
         caster.upload_volume(&volume).map_err(|e| e.to_string())?;
+        // The classifier reads the ray caster's copy (one upload, one copy
+        // in GPU memory) when the caster's texel format serves it.
         let mut classifier = GpuClassifier::new(&ctx);
-        classifier.upload(&volume).map_err(|e| e.to_string())?;
+        let mut volume_copies = 1;
+        match caster.shared_volume() {
+            Some(shared) => classifier.use_volume(&shared).map_err(|e| e.to_string())?,
+            None => {
+                classifier.upload(&volume).map_err(|e| e.to_string())?;
+                volume_copies = 2;
+            }
+        }
         Ok(Worker {
             caster,
             classifier,
+            volume_copies,
+            volume: Arc::clone(&volume),
             certainty: HashMap::new(),
             occupancy: None,
             last_pre: Vec::new(),
+            post_ranges: None,
+            post_occupancy: None,
             last_classify: None,
         })
     })();
@@ -256,7 +280,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             if let Ok(mut s) = lock.lock() {
                 s.adapter = w.caster.context().adapter().name.clone();
                 s.validation = Some(Arc::clone(w.caster.context().validation_log()));
-                s.gpu_bytes = 2 * w.caster.volume_bytes();
+                s.gpu_bytes = w.volume_copies * w.caster.volume_bytes();
             }
             w
         }
@@ -442,13 +466,50 @@ impl Worker {
         let classifiers: Vec<&AnyClassifier> =
             request.materials.iter().map(|m| &*m.classifier).collect();
         let materials: Vec<Material> = request.materials.iter().map(|m| m.material).collect();
+        // Certified bounds per weight update (milliseconds); SVMs have none
+        // and render without skipping.
+        let shown: Vec<(u8, u64)> = request
+            .materials
+            .iter()
+            .map(|m| (m.key, m.model_generation))
+            .collect();
+        let all_mlp = classifiers
+            .iter()
+            .all(|c| matches!(c, AnyClassifier::Mlp(_)));
+        if self
+            .post_occupancy
+            .as_ref()
+            .is_some_and(|(of, _)| *of != shown)
+            || !all_mlp
+        {
+            self.post_occupancy = None;
+        }
+        if all_mlp && self.post_occupancy.is_none() {
+            if self.post_ranges.is_none() {
+                self.post_ranges =
+                    Some(BrickRanges::new(&self.volume, BRICK_VOXELS).map_err(|e| e.to_string())?);
+            }
+            if let Some(ranges) = &self.post_ranges {
+                let grid = self
+                    .caster
+                    .build_post_occupancy(
+                        ranges,
+                        &classifiers,
+                        &first.spec,
+                        FullBricks::NeighbourShading,
+                    )
+                    .map_err(|e| e.to_string())?;
+                self.post_occupancy = Some((shown, grid));
+            }
+        }
         self.caster
-            .render_post(
+            .render_post_with(
                 &classifiers,
                 &first.spec,
                 &materials,
                 &request.settings,
                 WeightSource::Auto,
+                self.post_occupancy.as_ref().map(|(_, grid)| grid),
             )
             .map(Some)
             .map_err(|e| e.to_string())
