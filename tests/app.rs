@@ -192,6 +192,10 @@ fn undo_redo_through_actions() {
     assert_eq!(app.status().painted_in, n1);
     // A new stroke clears redo.
     app.apply(stroke(Tool::Out)).unwrap();
+    // The status counts come from the paint index: they match a scan.
+    let s = app.status();
+    assert!(s.painted_out > 0);
+    assert_eq!(s.painted_in + s.painted_out, app.labels().painted_count());
     assert_eq!(
         app.apply(Action::Redo).unwrap(),
         Outcome::Redone { voxels: 0 }

@@ -185,7 +185,8 @@ fn scripted_stroke_paints_trains_and_shows_the_colour_bar() {
         {"action": "train", "ms": 300},
         {"action": "paint", "axis": "z", "points": [[24, 16], [24, 30]], "tool": "in", "radius_mm": 2.0},
         {"action": "train", "ms": 300},
-        {"action": "set_view_mode", "axis": "z", "mode": "classification"}
+        {"action": "set_view_mode", "axis": "z", "mode": "classification"},
+        {"action": "wait", "ms": 300}
     ]"#;
     let run = run_script(&display, dir.path(), script, &["--size", "48"]);
     let ui = &run.report["ui"];
@@ -193,6 +194,23 @@ fn scripted_stroke_paints_trains_and_shows_the_colour_bar() {
         run.report["frames"].as_u64().unwrap_or(0) >= 5,
         "{:#}",
         run.report
+    );
+    // Slice textures are rebuilt when what they show changes, not every
+    // frame: at most the three slicers at start and after each step.
+    let rebuilds = ui["slice_rebuilds"].as_u64().expect("slice_rebuilds");
+    assert!(
+        (3..=3 * 9).contains(&rebuilds),
+        "{rebuilds} rebuilds: {ui:#}"
+    );
+    // Frames that only show background work (the script) are capped at
+    // 30 Hz, and the report says where the frame time went.
+    let frame_ms = run.report["frame_ms_mean"].as_f64().expect("frame_ms_mean");
+    assert!(frame_ms >= 30.0, "frames every {frame_ms} ms: no cap?");
+    let parts = &run.report["frame_parts_ms"];
+    assert!(
+        parts["present_ms"].as_f64().is_some_and(|ms| ms > 0.0)
+            && parts["ui_ms"].as_f64().is_some_and(|ms| ms > 0.0),
+        "{parts:#}"
     );
     // The stroke changed the label volume, and training changed the slice.
     assert!(ui["painted_voxels"].as_u64().unwrap_or(0) > 0, "{ui:#}");

@@ -7,7 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 sizes=("${@:-128 256}")
 [[ $# -eq 0 ]] && sizes=(128 256)
-bin=target/release/volpaint
+bin=${VOLPAINT_BIN:-target/release/volpaint}
 [[ -x $bin ]] || cargo build --release --bin volpaint
 out=target/bench-viewer
 mkdir -p "$out"

@@ -39,6 +39,7 @@
 
 mod action;
 mod image;
+pub mod priority;
 mod session;
 mod slice;
 mod state;

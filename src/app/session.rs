@@ -386,6 +386,7 @@ impl AppState {
         let job = std::thread::Builder::new()
             .name("volpaint-autosave".into())
             .spawn(move || {
+                super::priority::lower_current_thread_priority();
                 std::fs::create_dir_all(&dir).map_err(|source| AppError::Io {
                     path: dir.clone(),
                     source,

@@ -241,6 +241,7 @@ impl Drop for SliceWorker {
 }
 
 fn slice_loop(shared: &SliceShared, volume: &Volume) {
+    super::priority::lower_current_thread_priority();
     loop {
         let (req, count) = {
             let mut pending = lock(&shared.request);

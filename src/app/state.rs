@@ -491,6 +491,11 @@ impl PaintIndex {
     pub(crate) fn count(&self, label: u8) -> usize {
         self.by_label[label as usize].len()
     }
+    /// Painted voxels of any label (what `LabelVolume::painted_count` scans
+    /// the whole volume for).
+    pub(crate) fn total(&self) -> usize {
+        self.by_label.iter().skip(1).map(BTreeSet::len).sum()
+    }
     /// ("in", "out") voxels of the material with paint `label`: every other
     /// painted voxel is "out" (as [`crate::paint::gather_sample_indices`]).
     fn split(&self, label: u8) -> (Vec<usize>, Vec<usize>) {
@@ -693,12 +698,15 @@ impl AppState {
     }
 
     pub fn status(&self) -> StatusInfo {
+        // From the paint index, not a scan of the labels: the viewer asks
+        // several times a frame, and a 256³ scan costs milliseconds.
+        let painted = self.painted.total();
         let (painted_in, painted_out) = match self.selected() {
             Some(m) => {
                 let n_in = self.painted.count(m.id.label());
-                (n_in, self.labels().painted_count() - n_in)
+                (n_in, painted - n_in)
             }
-            None => (0, self.labels().painted_count()),
+            None => (0, painted),
         };
         StatusInfo {
             training: self.trainer.stats(),

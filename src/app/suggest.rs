@@ -90,6 +90,7 @@ impl InputSuggestion {
         let handle = std::thread::Builder::new()
             .name("volpaint-suggest".into())
             .spawn(move || {
+                super::priority::lower_current_thread_priority();
                 let result =
                     suggest_inputs(&volume, &labels, material.0, inputs, &learner, &options)
                         .map_err(|e| e.to_string());

@@ -386,6 +386,8 @@ impl Shared {
 }
 
 fn worker_loop(shared: &Shared) {
+    // Training yields to the UI thread whenever both want a core.
+    super::priority::lower_current_thread_priority();
     loop {
         let commands = {
             let mut inbox = lock(&shared.inbox);

@@ -85,6 +85,23 @@ struct Swapchain {
     render_finished: Vec<vk::Semaphore>,
 }
 
+/// Where one [`Presenter::draw`] spent its time (the viewer's `--report`).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct DrawStats {
+    /// Applying egui's texture changes.
+    pub upload_ms: f64,
+    /// Texture deltas applied, and their RGBA8 bytes.
+    pub uploads: usize,
+    pub upload_bytes: usize,
+    /// Waiting for the frame slot's fence and acquiring the swapchain image.
+    pub wait_ms: f64,
+    /// Recording the egui draw, submitting and presenting.
+    pub submit_ms: f64,
+    /// Of that, vkQueuePresentKHR (on lavapipe: waits for the frame to be
+    /// rasterised, then copies it to the X server).
+    pub present_ms: f64,
+}
+
 /// What one [`Presenter::draw`] did.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Drawn {
@@ -109,6 +126,10 @@ pub struct Presenter {
     pending_free: Vec<(u64, TextureId)>,
     rebuild: bool,
     screenshot_supported: bool,
+    stats: DrawStats,
+    /// What the render pass clears to (UNORM target: gamma-encoded, as egui
+    /// colours are).
+    clear_rgba: [f32; 4],
 }
 
 impl Presenter {
@@ -143,6 +164,8 @@ impl Presenter {
             pending_free: Vec::new(),
             rebuild: false,
             screenshot_supported: false,
+            stats: DrawStats::default(),
+            clear_rgba: [0.08, 0.08, 0.09, 1.0],
         };
         // From here on `presenter`'s Drop cleans up whatever exists.
         let can_present = unsafe {
@@ -189,6 +212,17 @@ impl Presenter {
         self.swapchain
             .as_ref()
             .map(|s| [s.extent.width, s.extent.height])
+    }
+
+    /// Timings of the last [`Presenter::draw`].
+    pub fn last_stats(&self) -> DrawStats {
+        self.stats
+    }
+
+    /// The background of the next frames (the viewer clears to egui's
+    /// panel colour and lets the panels skip their fills).
+    pub fn set_clear_colour(&mut self, colour: egui::Color32) {
+        self.clear_rgba = colour.to_normalized_gamma_f32();
     }
 
     /// Asks for a new swapchain before the next frame (window resized).
@@ -464,6 +498,8 @@ impl Presenter {
                 adapter: self.ctx.adapter().name.clone(),
             });
         }
+        self.stats = DrawStats::default();
+        let upload_start = std::time::Instant::now();
         // egui expects its texture changes applied whether or not we draw.
         if !textures.set.is_empty() {
             // The renderer replaces or rewrites textures in place; none of
@@ -476,9 +512,13 @@ impl Presenter {
                 for delta in deltas {
                     self.ctx
                         .with_queue(|queue| renderer.set_texture(queue, pool, *id, delta))?;
+                    self.stats.uploads += 1;
+                    self.stats.upload_bytes +=
+                        delta.image.bytes_per_pixel() * delta.image.width() * delta.image.height();
                 }
             }
         }
+        self.stats.upload_ms = upload_start.elapsed().as_secs_f64() * 1e3;
         self.pending_free
             .extend(textures.free.iter().map(|id| (self.frame_number, *id)));
 
@@ -500,6 +540,7 @@ impl Presenter {
             let slot = &self.frames[slot_index];
             (slot.in_flight, slot.image_available, slot.cmd, slot.pool)
         };
+        let wait_start = std::time::Instant::now();
         unsafe { device.wait_for_fences(&[fence], true, u64::MAX) }
             .map_err(vk_fail("vkWaitForFences (frame slot)"))?;
         // The frame last submitted from this slot is done, and with it every
@@ -528,6 +569,8 @@ impl Presenter {
             }
             Err(e) => return Err(vk_fail("vkAcquireNextImageKHR")(e)),
         };
+        self.stats.wait_ms = wait_start.elapsed().as_secs_f64() * 1e3;
+        let submit_start = std::time::Instant::now();
         let swapchain = self.swapchain.as_ref().expect("checked above");
         let framebuffer = swapchain.framebuffers[image_index];
         let image = swapchain.images[image_index];
@@ -543,7 +586,7 @@ impl Presenter {
             .map_err(vk_fail("vkBeginCommandBuffer"))?;
         let clear = [vk::ClearValue {
             color: vk::ClearColorValue {
-                float32: [0.08, 0.08, 0.09, 1.0],
+                float32: self.clear_rgba,
             },
         }];
         let rp_begin = vk::RenderPassBeginInfo::default()
@@ -584,18 +627,25 @@ impl Presenter {
             .swapchains(&swapchains)
             .image_indices(&indices);
         let swapchain_fn = &self.swapchain_fn;
-        let (submitted, presented) = self.ctx.with_queue(|queue| unsafe {
+        let (submitted, presented, present_ms) = self.ctx.with_queue(|queue| unsafe {
             let submitted = device.queue_submit(queue, &[submit], fence);
+            let present_start = std::time::Instant::now();
             let presented = if submitted.is_ok() {
                 swapchain_fn.queue_present(queue, &present)
             } else {
                 Ok(false)
             };
-            (submitted, presented)
+            (
+                submitted,
+                presented,
+                present_start.elapsed().as_secs_f64() * 1e3,
+            )
         });
+        self.stats.present_ms = present_ms;
         submitted.map_err(vk_fail("vkQueueSubmit (frame)"))?;
         self.frames[slot_index].frame = self.frame_number;
         self.frame_number += 1;
+        self.stats.submit_ms = submit_start.elapsed().as_secs_f64() * 1e3;
         match presented {
             Ok(false) => {}
             Ok(true) | Err(vk::Result::ERROR_OUT_OF_DATE_KHR) => self.rebuild = true,

@@ -10,7 +10,7 @@ use winit::event::WindowEvent;
 use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::window::{Window, WindowId};
 
-use super::present::{Drawn, Presenter};
+use super::present::{DrawStats, Drawn, Presenter};
 use super::ui::{FrameInfo, ViewerUi};
 use super::{display_available, ViewerError, ViewerOptions};
 use crate::gpu::{GpuContext, GpuOptions};
@@ -30,8 +30,60 @@ pub struct ViewerOutcome {
     pub frame_ms_mean: f64,
     pub frame_ms_p95: f64,
     pub frame_ms_max: f64,
+    /// Mean time per frame of each part of the frame (same frames as
+    /// `frame_ms_mean`): where the UI thread's time goes.
+    pub frame_parts_ms: FrameParts,
     /// Facts the UI reports about its state at exit (see ViewerUi::report).
     pub ui: serde_json::Value,
+}
+
+/// One frame's parts on the UI thread, in milliseconds (means in the
+/// report). What the frame time leaves over is the event loop and the
+/// wait for the next redraw.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct FrameParts {
+    /// The app step and the egui layout (`ViewerUi::show`, slice images).
+    pub ui_ms: f64,
+    pub tessellate_ms: f64,
+    /// Texture uploads, their number and KiB per frame.
+    pub upload_ms: f64,
+    pub uploads: f64,
+    pub upload_kib: f64,
+    /// Frame-slot fence and swapchain acquire.
+    pub wait_ms: f64,
+    /// Draw recording, submit and present; of that, the present.
+    pub submit_ms: f64,
+    pub present_ms: f64,
+}
+
+impl FrameParts {
+    fn of(ui_ms: f64, tessellate_ms: f64, draw: DrawStats) -> FrameParts {
+        FrameParts {
+            ui_ms,
+            tessellate_ms,
+            upload_ms: draw.upload_ms,
+            uploads: draw.uploads as f64,
+            upload_kib: draw.upload_bytes as f64 / 1024.0,
+            wait_ms: draw.wait_ms,
+            submit_ms: draw.submit_ms,
+            present_ms: draw.present_ms,
+        }
+    }
+
+    fn mean(parts: &[FrameParts]) -> FrameParts {
+        let n = parts.len().max(1) as f64;
+        let sum = |f: fn(&FrameParts) -> f64| parts.iter().map(f).sum::<f64>() / n;
+        FrameParts {
+            ui_ms: sum(|p| p.ui_ms),
+            tessellate_ms: sum(|p| p.tessellate_ms),
+            upload_ms: sum(|p| p.upload_ms),
+            uploads: sum(|p| p.uploads),
+            upload_kib: sum(|p| p.upload_kib),
+            wait_ms: sum(|p| p.wait_ms),
+            submit_ms: sum(|p| p.submit_ms),
+            present_ms: sum(|p| p.present_ms),
+        }
+    }
 }
 
 /// Frames drawn after the script ends before the screenshot, so that the
@@ -39,6 +91,11 @@ pub struct ViewerOutcome {
 const SETTLE_FRAMES: u32 = 3;
 /// Frames left out of the frame-time statistics.
 pub const WARMUP_FRAMES: usize = 5;
+/// Shortest frame interval while frames come only for background work
+/// (training, 3-D renders, a script): 30 Hz shows training live, and the
+/// time left between frames goes to the workers instead of redrawing an
+/// unchanged window. Input still redraws at once.
+const BUSY_FRAME_INTERVAL: Duration = Duration::from_millis(33);
 /// Longest wait for the 3-D view before the screenshot is taken anyway.
 const SETTLE_TIMEOUT: Duration = Duration::from_secs(120);
 
@@ -63,7 +120,14 @@ struct App {
     settle: u32,
     script_done_at: Option<Instant>,
     frame_times_ms: Vec<f64>,
+    frame_parts: Vec<FrameParts>,
     last_frame: Option<Instant>,
+    /// When the next frame is due without new input (busy: the frame cap;
+    /// idle: the 10 Hz poll of the workers); about_to_wait asks for it.
+    next_frame_at: Option<Instant>,
+    /// egui's panel colour per theme (dark, light): the frame is cleared to
+    /// it and the panels draw no fill of their own (see `start`).
+    panel_fill: [egui::Color32; 2],
 }
 
 /// Opens the window and runs until it is closed, the script finished (with
@@ -85,7 +149,10 @@ pub fn run(options: ViewerOptions) -> Result<ViewerOutcome, ViewerError> {
         settle: 0,
         script_done_at: None,
         frame_times_ms: Vec::new(),
+        frame_parts: Vec::new(),
         last_frame: None,
+        next_frame_at: None,
+        panel_fill: [egui::Color32::from_gray(27); 2],
     };
     event_loop
         .run_app(&mut app)
@@ -133,6 +200,13 @@ impl App {
             None,
             None,
         );
+        // The panels cover the whole window, so their fills equal a clear
+        // of the frame to their colour; on lavapipe each filled pixel is
+        // shaded (a texture fetch and a pow per pixel), the clear is not.
+        self.panel_fill = [egui::Theme::Dark, egui::Theme::Light]
+            .map(|t| self.egui_ctx.style_of(t).visuals.panel_fill);
+        self.egui_ctx
+            .all_styles_mut(|s| s.visuals.panel_fill = egui::Color32::TRANSPARENT);
         let ui = ViewerUi::new(&self.options, &ctx)?;
         self.ui = Some(ui);
         self.egui_state = Some(egui_state);
@@ -175,12 +249,19 @@ impl App {
             adapter: &gpu.ctx.adapter().name,
             frame_ms: self.frame_times_ms.last().copied(),
         };
+        let ui_start = Instant::now();
         let output = self.egui_ctx.run_ui(raw_input, |root| ui.show(root, &info));
+        let ui_ms = ui_start.elapsed().as_secs_f64() * 1e3;
         state.handle_platform_output(window, output.platform_output);
+        let tessellate_start = Instant::now();
         let primitives = self
             .egui_ctx
             .tessellate(output.shapes, output.pixels_per_point);
+        let tessellate_ms = tessellate_start.elapsed().as_secs_f64() * 1e3;
         let size = window.inner_size();
+        gpu.presenter.set_clear_colour(
+            self.panel_fill[usize::from(self.egui_ctx.theme() == egui::Theme::Light)],
+        );
         let (drawn, shot) = gpu.presenter.draw(
             [size.width, size.height],
             &output.textures_delta,
@@ -191,6 +272,11 @@ impl App {
         if drawn == Drawn::Presented {
             self.outcome.frames += 1;
         }
+        self.frame_parts.push(FrameParts::of(
+            ui_ms,
+            tessellate_ms,
+            gpu.presenter.last_stats(),
+        ));
         if let (Some(shot), Some(path)) = (shot, self.options.screenshot.as_ref()) {
             shot.save_png(path).map_err(|e| ViewerError::File {
                 path: path.clone(),
@@ -214,17 +300,19 @@ impl App {
             .map_or(Duration::ZERO, |v| v.repaint_delay);
         if drawn == Drawn::Skipped && size.width.min(size.height) == 0 {
             // Minimised: nothing to show; poll the workers at 10 Hz only.
-            event_loop.set_control_flow(ControlFlow::WaitUntil(
-                Instant::now() + Duration::from_millis(100),
-            ));
+            let at = Instant::now() + Duration::from_millis(100);
+            self.next_frame_at = Some(at);
+            event_loop.set_control_flow(ControlFlow::WaitUntil(at));
         } else if busy || repaint.is_zero() {
-            window.request_redraw();
-            event_loop.set_control_flow(ControlFlow::Poll);
+            let at = now + BUSY_FRAME_INTERVAL;
+            self.next_frame_at = Some(at);
+            event_loop.set_control_flow(ControlFlow::WaitUntil(at));
         } else {
             // Idle: wake for egui's next animation or at 10 Hz for the
             // trainer and the 3-D worker, whichever is sooner.
-            let wait = repaint.min(Duration::from_millis(100));
-            event_loop.set_control_flow(ControlFlow::WaitUntil(Instant::now() + wait));
+            let at = Instant::now() + repaint.min(Duration::from_millis(100));
+            self.next_frame_at = Some(at);
+            event_loop.set_control_flow(ControlFlow::WaitUntil(at));
         }
         Ok(())
     }
@@ -265,6 +353,15 @@ impl App {
             .skip(WARMUP_FRAMES)
             .copied()
             .collect();
+        // times[i] runs from frame i's start to frame i + 1's: it holds
+        // frame_parts[i].
+        let parts: Vec<FrameParts> = self
+            .frame_parts
+            .iter()
+            .skip(WARMUP_FRAMES)
+            .copied()
+            .collect();
+        self.outcome.frame_parts_ms = FrameParts::mean(&parts);
         if !times.is_empty() {
             let n = times.len() as f64;
             self.outcome.frame_ms_mean = times.iter().sum::<f64>() / n;
@@ -330,8 +427,17 @@ impl ApplicationHandler for App {
     fn about_to_wait(&mut self, _event_loop: &ActiveEventLoop) {
         if let (Some(ui), Some(window)) = (self.ui.as_ref(), self.window.as_ref()) {
             let size = window.inner_size();
-            // Minimised windows are redrawn on the 10 Hz timer only.
-            if ui.needs_redraw() && size.width.min(size.height) > 0 {
+            let now = Instant::now();
+            // The frame scheduled by the last one (frame cap, 10 Hz poll),
+            // or one for work that started since (never sooner than the
+            // cap). Minimised windows are redrawn on the 10 Hz timer only.
+            let scheduled = self.next_frame_at.is_some_and(|t| now >= t);
+            let due = self
+                .last_frame
+                .is_none_or(|t| now.duration_since(t) >= BUSY_FRAME_INTERVAL);
+            let minimised = size.width.min(size.height) == 0;
+            if scheduled || (due && ui.needs_redraw() && !minimised) {
+                self.next_frame_at = None;
                 window.request_redraw();
             }
         }

@@ -109,6 +109,9 @@ pub struct ViewerUi {
     latencies: Vec<StrokeLatency>,
     pending_latency: Option<PendingLatency>,
     frames_3d: u64,
+    /// Slice textures rebuilt (image made and uploaded) and their UI-thread ms.
+    slice_rebuilds: u64,
+    slice_rebuild_ms: f64,
     errors: Vec<String>,
 }
 
@@ -116,6 +119,31 @@ fn hash_of(value: impl Hash) -> u64 {
     let mut h = DefaultHasher::new();
     value.hash(&mut h);
     h.finish()
+}
+
+/// Fills `area` outside `hole` (up to four bands; nothing where `hole`
+/// covers it all).
+fn fill_around(painter: &egui::Painter, area: Rect, hole: Rect, colour: Color32) {
+    let hole = hole.intersect(area);
+    if !hole.is_positive() {
+        painter.rect_filled(area, 0.0, colour);
+        return;
+    }
+    let bands = [
+        Rect::from_min_max(area.min, Pos2::new(area.max.x, hole.min.y)),
+        Rect::from_min_max(Pos2::new(area.min.x, hole.max.y), area.max),
+        Rect::from_min_max(
+            Pos2::new(area.min.x, hole.min.y),
+            Pos2::new(hole.min.x, hole.max.y),
+        ),
+        Rect::from_min_max(
+            Pos2::new(hole.max.x, hole.min.y),
+            Pos2::new(area.max.x, hole.max.y),
+        ),
+    ];
+    for band in bands.into_iter().filter(|b| b.is_positive()) {
+        painter.rect_filled(band, 0.0, colour);
+    }
 }
 
 fn axis_name(axis: Axis) -> &'static str {
@@ -177,6 +205,9 @@ impl ViewerUi {
             ),
         }
         .map_err(|e| ViewerError::App(e.to_string()))?;
+        // rayon's pool (the X slice, training batches) works for the
+        // background threads: it yields to the UI thread like they do.
+        rayon::broadcast(|_| crate::app::priority::lower_current_thread_priority());
         let mut ui = ViewerUi {
             view3d: View3d::start(Arc::clone(app.volume()), options.validation),
             volume3d: Arc::clone(app.volume()),
@@ -212,6 +243,8 @@ impl ViewerUi {
             latencies: Vec::new(),
             pending_latency: None,
             frames_3d: 0,
+            slice_rebuilds: 0,
+            slice_rebuild_ms: 0.0,
             errors: Vec::new(),
         };
         if let Some(path) = &options.labels {
@@ -432,6 +465,8 @@ impl ViewerUi {
             "classify3d_ms": self.classify3d_ms,
             "last_classify_ms": status.last_classify_ms,
             "stroke_latencies": self.latencies,
+            "slice_rebuilds": self.slice_rebuilds,
+            "slice_rebuild_ms": self.slice_rebuild_ms,
             "errors": self.errors,
         })
     }
@@ -1196,6 +1231,7 @@ impl ViewerUi {
         // Texture, re-uploaded only when what it shows changed.
         let signature = self.slice_signature(axis);
         if self.slices[a].signature != signature || self.slices[a].texture.is_none() {
+            let rebuild_start = Instant::now();
             let img = self.app.slice_image(axis);
             let color =
                 egui::ColorImage::from_rgba_unmultiplied([img.width, img.height], &img.rgba);
@@ -1214,6 +1250,8 @@ impl ViewerUi {
                 }
             }
             self.slices[a].signature = signature;
+            self.slice_rebuilds += 1;
+            self.slice_rebuild_ms += rebuild_start.elapsed().as_secs_f64() * 1e3;
             if let Some(p) = self.pending_latency.as_mut() {
                 if p.latency.to_slice_ms.is_none() {
                     p.latency.to_slice_ms = Some(p.released.elapsed().as_secs_f64() * 1e3);
@@ -1258,7 +1296,9 @@ impl ViewerUi {
             Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0))
         };
         let painter = ui.painter_at(area);
-        painter.rect_filled(area, 0.0, Color32::from_gray(12));
+        // Only around the (opaque) slice: on lavapipe every covered pixel
+        // is shaded, so a fill under the image costs frame time for nothing.
+        fill_around(&painter, area, image_rect, Color32::from_gray(12));
         if let Some(t) = &self.slices[a].texture {
             painter.image(t.id(), image_rect, uv, Color32::WHITE);
         }

@@ -225,6 +225,10 @@ struct Worker {
 
 fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation: bool) {
     let (lock, cv) = &*shared;
+    // Before the context exists: its rasteriser threads (lavapipe) inherit
+    // the lower priority, so a long ray cast or compute pass never takes a
+    // core from the UI thread.
+    crate::app::priority::lower_current_thread_priority();
     let started = (|| -> Result<Worker, String> {
         let ctx = GpuContext::new(&GpuOptions {
             validation,
