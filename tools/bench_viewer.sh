@@ -2,7 +2,9 @@
 # Viewer frame times and stroke latencies on the phantom, in a real window
 # (Xvfb unless DISPLAY is set), lavapipe unless VOLPAINT_REAL_GPU is set.
 # Usage: tools/bench_viewer.sh [size ...]   (default: 128 256)
-# Writes target/bench-viewer/<size>-{paint,train}.json and prints a table.
+# Writes target/bench-viewer/<size>-{idle,paint,train}.json and prints two tables
+# (frame times and latencies; the parts of the UI frame). VOLPAINT_BIN picks the
+# binary (e.g. an older build, for before/after runs side by side).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 sizes=("${@:-128 256}")
@@ -69,5 +71,18 @@ for s in "${sizes[@]}"; do
        ([.ui.stroke_latencies[].to_3d_ms // empty] | med | if . then floor else "-" end),
        (.ui.render_ms // "-" | if type == "number" then floor else . end)]
       | @tsv' "$out/$s-$kind.json"
+  done
+done
+
+# Where the UI thread's frame went (report's frame_parts_ms, means per frame).
+echo
+printf '%-6s %-6s %8s %7s %7s %7s %8s %8s %7s %8s %9s %9s\n' size phase frame_ms ui_ms tess_ms upl_ms uploads upl_KiB wait_ms present rebuilds rebuild_ms
+for s in "${sizes[@]}"; do
+  for kind in idle paint train; do
+    jq -r --arg s "$s" --arg k "$kind" '
+      def r: (. // 0) * 10 | floor / 10;
+      [$s, $k, (.frame_ms_mean | r), (.frame_parts_ms | .ui_ms, .tessellate_ms, .upload_ms, .uploads | r),
+       (.frame_parts_ms.upload_kib // 0 | floor), (.frame_parts_ms | .wait_ms, .present_ms | r),
+       .ui.slice_rebuilds, (.ui.slice_rebuild_ms // 0 | floor)] | @tsv' "$out/$s-$kind.json"
   done
 done
