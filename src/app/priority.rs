@@ -26,35 +26,46 @@ pub fn background_nice_increment() -> i32 {
         .unwrap_or(BACKGROUND_NICE_INCREMENT)
 }
 
-/// Lowers the calling thread's priority by [`background_nice_increment`]
-/// (relative to what it has, never raising it). Threads it creates later
+/// Lowers the calling thread's priority to the main thread's nice value
+/// plus [`background_nice_increment`] (at most 19). Idempotent, and never
+/// raises a priority: a thread that inherited a lowered value from its
+/// creator (or was lowered already) keeps it. Threads it creates later
 /// inherit the new value (Linux), e.g. the rasteriser threads of a Vulkan
 /// device created on it. Best effort: a failure is logged and ignored, and
 /// on other systems this does nothing.
 pub fn lower_current_thread_priority() {
     #[cfg(target_os = "linux")]
     {
+        let increment = background_nice_increment();
         // On Linux the nice value is per thread: PRIO_PROCESS with a thread
-        // id affects that thread only (setpriority(2), NOTES).
-        // SAFETY: plain syscalls on the calling thread; errno is read right
-        // after the call that may set it.
-        unsafe {
-            let tid = libc::gettid() as libc::id_t;
-            *libc::__errno_location() = 0;
-            let current = libc::getpriority(libc::PRIO_PROCESS, tid);
-            if current == -1 && *libc::__errno_location() != 0 {
-                tracing::debug!("getpriority: {}", std::io::Error::last_os_error());
-                return;
-            }
-            let increment = background_nice_increment();
-            if increment == 0 {
-                return;
-            }
-            let nice = (current + increment).min(19);
-            if libc::setpriority(libc::PRIO_PROCESS, tid, nice) != 0 {
-                tracing::debug!("setpriority({nice}): {}", std::io::Error::last_os_error());
-            }
+        // id affects that thread only (setpriority(2), NOTES); the main
+        // thread's id is the process id.
+        // SAFETY: getpid/gettid cannot fail.
+        let (pid, tid) = unsafe { (libc::getpid() as libc::id_t, libc::gettid() as libc::id_t) };
+        let (Some(main), Some(current)) = (nice_of(pid), nice_of(tid)) else {
+            tracing::debug!("getpriority: {}", std::io::Error::last_os_error());
+            return;
+        };
+        let nice = (main + increment).min(19);
+        if increment == 0 || current >= nice {
+            return;
         }
+        // SAFETY: a plain syscall on the calling thread.
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) } != 0 {
+            tracing::debug!("setpriority({nice}): {}", std::io::Error::last_os_error());
+        }
+    }
+}
+
+/// Nice value of thread `id` (getpriority returns -1 both as a value and
+/// as the error, so errno tells them apart).
+#[cfg(target_os = "linux")]
+fn nice_of(id: libc::id_t) -> Option<i32> {
+    // SAFETY: errno is thread-local; it is cleared and read around the call.
+    unsafe {
+        *libc::__errno_location() = 0;
+        let nice = libc::getpriority(libc::PRIO_PROCESS, id);
+        (nice != -1 || *libc::__errno_location() == 0).then_some(nice)
     }
 }
 
@@ -62,16 +73,8 @@ pub fn lower_current_thread_priority() {
 pub fn current_thread_nice() -> Option<i32> {
     #[cfg(target_os = "linux")]
     {
-        // SAFETY: as above.
-        unsafe {
-            let tid = libc::gettid() as libc::id_t;
-            *libc::__errno_location() = 0;
-            let current = libc::getpriority(libc::PRIO_PROCESS, tid);
-            if current == -1 && *libc::__errno_location() != 0 {
-                return None;
-            }
-            Some(current)
-        }
+        // SAFETY: gettid cannot fail.
+        nice_of(unsafe { libc::gettid() } as libc::id_t)
     }
     #[cfg(not(target_os = "linux"))]
     {
