@@ -41,6 +41,9 @@ const AXIS_COLOURS: [Color32; 3] = [
     Color32::from_rgb(90, 140, 255),
 ];
 const CUE_COLOUR: Color32 = Color32::from_rgb(255, 140, 0);
+/// Grey level behind the 3-D view; its frames are composited over it on
+/// arrival, so they are opaque and nothing is drawn under them.
+const VIEW3D_BACKGROUND: u8 = 6;
 
 struct SliceTexture {
     texture: Option<egui::TextureHandle>,
@@ -1562,7 +1565,16 @@ impl ViewerUi {
         for (mode, frame) in &result.frames {
             self.frame3d_s[usize::from(*mode == RenderMode::Post)] = Some(frame.wall_s);
         }
-        for (i, (mode, frame)) in result.frames.into_iter().enumerate() {
+        for (i, (mode, mut frame)) in result.frames.into_iter().enumerate() {
+            // Premultiplied over the background: c + (1 − a)·bg, opaque.
+            let bg = u16::from(VIEW3D_BACKGROUND);
+            for p in frame.rgba.chunks_exact_mut(4) {
+                let under = (u16::from(255 - p[3]) * bg + 127) / 255;
+                for c in &mut p[..3] {
+                    *c = (u16::from(*c) + under).min(255) as u8;
+                }
+                p[3] = 255;
+            }
             let image = egui::ColorImage::from_rgba_premultiplied(
                 [frame.width as usize, frame.height as usize],
                 &frame.rgba,
@@ -1600,7 +1612,6 @@ impl ViewerUi {
         let area = ui.available_rect_before_wrap();
         let response = ui.allocate_rect(area, Sense::click_and_drag());
         let painter = ui.painter_at(area);
-        painter.rect_filled(area, 0.0, Color32::from_gray(6));
         let panes = if view.compare { 2 } else { 1 };
         let pane_w = area.width() / panes as f32;
         let cap = if self.cpu_adapter {
@@ -1616,14 +1627,26 @@ impl ViewerUi {
         let request = self.render_request(w_px as u32, h_px as u32);
         let nothing = request.materials.is_empty();
         self.view3d.request(request);
-        for (i, (mode, tex)) in self.textures3d.iter().enumerate().take(panes) {
-            let pane = Rect::from_min_size(
-                Pos2::new(area.min.x + i as f32 * pane_w, area.min.y),
-                Vec2::new(pane_w, area.height()),
-            );
-            let size = tex.size_vec2();
-            let s = (pane.width() / size.x).min(pane.height() / size.y);
-            let r = Rect::from_center_size(pane.center(), size * s);
+        let shown: Vec<(Rect, Rect)> = (0..panes.min(self.textures3d.len()))
+            .map(|i| {
+                let pane = Rect::from_min_size(
+                    Pos2::new(area.min.x + i as f32 * pane_w, area.min.y),
+                    Vec2::new(pane_w, area.height()),
+                );
+                let size = self.textures3d[i].1.size_vec2();
+                let s = (pane.width() / size.x).min(pane.height() / size.y);
+                (pane, Rect::from_center_size(pane.center(), size * s))
+            })
+            .collect();
+        // The frames are opaque: the background only around them.
+        let bg = Color32::from_gray(VIEW3D_BACKGROUND);
+        match shown.as_slice() {
+            [(_, r)] => fill_around(&painter, area, *r, bg),
+            _ => {
+                painter.rect_filled(area, 0.0, bg);
+            }
+        }
+        for (&(pane, r), (mode, tex)) in shown.iter().zip(&self.textures3d) {
             painter.image(
                 tex.id(),
                 r,
