@@ -70,18 +70,17 @@ impl FrameParts {
         }
     }
 
-    fn mean(parts: &[FrameParts]) -> FrameParts {
-        let n = parts.len().max(1) as f64;
-        let sum = |f: fn(&FrameParts) -> f64| parts.iter().map(f).sum::<f64>() / n;
+    /// `self + other * scale`, field by field (sums and means).
+    fn add_scaled(self, other: FrameParts, scale: f64) -> FrameParts {
         FrameParts {
-            ui_ms: sum(|p| p.ui_ms),
-            tessellate_ms: sum(|p| p.tessellate_ms),
-            upload_ms: sum(|p| p.upload_ms),
-            uploads: sum(|p| p.uploads),
-            upload_kib: sum(|p| p.upload_kib),
-            wait_ms: sum(|p| p.wait_ms),
-            submit_ms: sum(|p| p.submit_ms),
-            present_ms: sum(|p| p.present_ms),
+            ui_ms: self.ui_ms + other.ui_ms * scale,
+            tessellate_ms: self.tessellate_ms + other.tessellate_ms * scale,
+            upload_ms: self.upload_ms + other.upload_ms * scale,
+            uploads: self.uploads + other.uploads * scale,
+            upload_kib: self.upload_kib + other.upload_kib * scale,
+            wait_ms: self.wait_ms + other.wait_ms * scale,
+            submit_ms: self.submit_ms + other.submit_ms * scale,
+            present_ms: self.present_ms + other.present_ms * scale,
         }
     }
 }
@@ -120,7 +119,9 @@ struct App {
     settle: u32,
     script_done_at: Option<Instant>,
     frame_times_ms: Vec<f64>,
-    frame_parts: Vec<FrameParts>,
+    /// Sum of the frame parts after the warm-up, and frames drawn so far.
+    frame_parts_sum: FrameParts,
+    frame_parts_frames: usize,
     last_frame: Option<Instant>,
     /// When the next frame is due without new input (busy: the frame cap;
     /// idle: the 10 Hz poll of the workers); about_to_wait asks for it.
@@ -149,7 +150,8 @@ pub fn run(options: ViewerOptions) -> Result<ViewerOutcome, ViewerError> {
         settle: 0,
         script_done_at: None,
         frame_times_ms: Vec::new(),
-        frame_parts: Vec::new(),
+        frame_parts_sum: FrameParts::default(),
+        frame_parts_frames: 0,
         last_frame: None,
         next_frame_at: None,
         panel_fill: [egui::Color32::from_gray(27); 2],
@@ -272,11 +274,13 @@ impl App {
         if drawn == Drawn::Presented {
             self.outcome.frames += 1;
         }
-        self.frame_parts.push(FrameParts::of(
-            ui_ms,
-            tessellate_ms,
-            gpu.presenter.last_stats(),
-        ));
+        // Frame i's time (frame_times_ms[i]) runs from its start to the
+        // next frame's: the same frames are left out of both.
+        if self.frame_parts_frames >= WARMUP_FRAMES {
+            let parts = FrameParts::of(ui_ms, tessellate_ms, gpu.presenter.last_stats());
+            self.frame_parts_sum = self.frame_parts_sum.add_scaled(parts, 1.0);
+        }
+        self.frame_parts_frames += 1;
         if let (Some(shot), Some(path)) = (shot, self.options.screenshot.as_ref()) {
             shot.save_png(path).map_err(|e| ViewerError::File {
                 path: path.clone(),
@@ -353,15 +357,9 @@ impl App {
             .skip(WARMUP_FRAMES)
             .copied()
             .collect();
-        // times[i] runs from frame i's start to frame i + 1's: it holds
-        // frame_parts[i].
-        let parts: Vec<FrameParts> = self
-            .frame_parts
-            .iter()
-            .skip(WARMUP_FRAMES)
-            .copied()
-            .collect();
-        self.outcome.frame_parts_ms = FrameParts::mean(&parts);
+        let counted = self.frame_parts_frames.saturating_sub(WARMUP_FRAMES).max(1);
+        self.outcome.frame_parts_ms =
+            FrameParts::default().add_scaled(self.frame_parts_sum, 1.0 / counted as f64);
         if !times.is_empty() {
             let n = times.len() as f64;
             self.outcome.frame_ms_mean = times.iter().sum::<f64>() / n;
@@ -389,7 +387,10 @@ impl ApplicationHandler for App {
     fn window_event(&mut self, event_loop: &ActiveEventLoop, _id: WindowId, event: WindowEvent) {
         if let (Some(state), Some(window)) = (self.egui_state.as_mut(), self.window.as_ref()) {
             let response = state.on_window_event(window, &event);
-            if response.repaint {
+            // egui asks for a repaint on every RedrawRequested; following
+            // that would redraw flat out forever. frame() schedules the
+            // next frame itself (frame cap, egui's repaint delay).
+            if response.repaint && !matches!(event, WindowEvent::RedrawRequested) {
                 window.request_redraw();
             }
         }
