@@ -97,7 +97,11 @@ impl<T: Send + 'static> Job<T> {
         let what = what.into();
         let handle = std::thread::Builder::new()
             .name("volpaint-job".into())
-            .spawn(move || work(&shared))
+            .spawn(move || {
+                // Reading and classifying yield to the UI thread.
+                super::priority::lower_current_thread_priority();
+                work(&shared)
+            })
             .map_err(|e| tracing::error!("cannot start a worker thread: {e}"))
             .ok();
         Job {

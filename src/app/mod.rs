@@ -41,6 +41,7 @@ mod action;
 mod follow;
 mod image;
 mod job;
+pub mod priority;
 mod session;
 mod slice;
 mod state;

@@ -10,7 +10,7 @@ use winit::event::WindowEvent;
 use winit::event_loop::{ActiveEventLoop, ControlFlow, EventLoop};
 use winit::window::{Window, WindowId};
 
-use super::present::{Drawn, Presenter};
+use super::present::{DrawStats, Drawn, Presenter};
 use super::ui::{FrameInfo, Loading, ViewerUi};
 use super::{display_available, ViewerError, ViewerOptions};
 use crate::gpu::{GpuContext, GpuOptions};
@@ -33,8 +33,59 @@ pub struct ViewerOutcome {
     pub frame_ms_mean: f64,
     pub frame_ms_p95: f64,
     pub frame_ms_max: f64,
+    /// Mean time per frame of each part of the frame (same frames as
+    /// `frame_ms_mean`): where the UI thread's time goes.
+    pub frame_parts_ms: FrameParts,
     /// Facts the UI reports about its state at exit (see ViewerUi::report).
     pub ui: serde_json::Value,
+}
+
+/// One frame's parts on the UI thread, in milliseconds (means in the
+/// report). What the frame time leaves over is the event loop and the
+/// wait for the next redraw.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct FrameParts {
+    /// The app step and the egui layout (`ViewerUi::show`, slice images).
+    pub ui_ms: f64,
+    pub tessellate_ms: f64,
+    /// Texture uploads, their number and KiB per frame.
+    pub upload_ms: f64,
+    pub uploads: f64,
+    pub upload_kib: f64,
+    /// Frame-slot fence and swapchain acquire.
+    pub wait_ms: f64,
+    /// Draw recording, submit and present; of that, the present.
+    pub submit_ms: f64,
+    pub present_ms: f64,
+}
+
+impl FrameParts {
+    fn of(ui_ms: f64, tessellate_ms: f64, draw: DrawStats) -> FrameParts {
+        FrameParts {
+            ui_ms,
+            tessellate_ms,
+            upload_ms: draw.upload_ms,
+            uploads: draw.uploads as f64,
+            upload_kib: draw.upload_bytes as f64 / 1024.0,
+            wait_ms: draw.wait_ms,
+            submit_ms: draw.submit_ms,
+            present_ms: draw.present_ms,
+        }
+    }
+
+    /// `self + other * scale`, field by field (sums and means).
+    fn add_scaled(self, other: FrameParts, scale: f64) -> FrameParts {
+        FrameParts {
+            ui_ms: self.ui_ms + other.ui_ms * scale,
+            tessellate_ms: self.tessellate_ms + other.tessellate_ms * scale,
+            upload_ms: self.upload_ms + other.upload_ms * scale,
+            uploads: self.uploads + other.uploads * scale,
+            upload_kib: self.upload_kib + other.upload_kib * scale,
+            wait_ms: self.wait_ms + other.wait_ms * scale,
+            submit_ms: self.submit_ms + other.submit_ms * scale,
+            present_ms: self.present_ms + other.present_ms * scale,
+        }
+    }
 }
 
 /// Frames drawn after the script ends before the screenshot, so that the
@@ -42,6 +93,11 @@ pub struct ViewerOutcome {
 const SETTLE_FRAMES: u32 = 3;
 /// Frames left out of the frame-time statistics.
 pub const WARMUP_FRAMES: usize = 5;
+/// Shortest frame interval while frames come only for background work
+/// (training, 3-D renders, a script): 30 Hz shows training live, and the
+/// time left between frames goes to the workers instead of redrawing an
+/// unchanged window. Input still redraws at once.
+const BUSY_FRAME_INTERVAL: Duration = Duration::from_millis(33);
 /// Longest wait for the 3-D view before the screenshot is taken anyway.
 const SETTLE_TIMEOUT: Duration = Duration::from_secs(120);
 
@@ -68,7 +124,16 @@ struct App {
     settle: u32,
     script_done_at: Option<Instant>,
     frame_times_ms: Vec<f64>,
+    /// Sum of the frame parts after the warm-up, and frames drawn so far.
+    frame_parts_sum: FrameParts,
+    frame_parts_frames: usize,
     last_frame: Option<Instant>,
+    /// When the next frame is due without new input (busy: the frame cap;
+    /// idle: the 10 Hz poll of the workers); about_to_wait asks for it.
+    next_frame_at: Option<Instant>,
+    /// egui's panel colour per theme (dark, light): the frame is cleared to
+    /// it and the panels draw no fill of their own (see `start`).
+    panel_fill: [egui::Color32; 2],
 }
 
 /// Opens the window and runs until it is closed, the script finished (with
@@ -91,7 +156,11 @@ pub fn run(options: ViewerOptions) -> Result<ViewerOutcome, ViewerError> {
         settle: 0,
         script_done_at: None,
         frame_times_ms: Vec::new(),
+        frame_parts_sum: FrameParts::default(),
+        frame_parts_frames: 0,
         last_frame: None,
+        next_frame_at: None,
+        panel_fill: [egui::Color32::from_gray(27); 2],
     };
     event_loop
         .run_app(&mut app)
@@ -139,6 +208,13 @@ impl App {
             None,
             None,
         );
+        // The panels cover the whole window, so their fills equal a clear
+        // of the frame to their colour; on lavapipe each filled pixel is
+        // shaded (a texture fetch and a pow per pixel), the clear is not.
+        self.panel_fill = [egui::Theme::Dark, egui::Theme::Light]
+            .map(|t| self.egui_ctx.style_of(t).visuals.panel_fill);
+        self.egui_ctx
+            .all_styles_mut(|s| s.visuals.panel_fill = egui::Color32::TRANSPARENT);
         // The window shows the reading's progress; the UI starts after it.
         self.loading = Some(Loading::start(&self.options));
         self.egui_state = Some(egui_state);
@@ -240,12 +316,19 @@ impl App {
             frame_ms: self.frame_times_ms.last().copied(),
             window_logical: [logical.width.round() as u32, logical.height.round() as u32],
         };
+        let ui_start = Instant::now();
         let output = self.egui_ctx.run_ui(raw_input, |root| ui.show(root, &info));
+        let ui_ms = ui_start.elapsed().as_secs_f64() * 1e3;
         state.handle_platform_output(window, output.platform_output);
+        let tessellate_start = Instant::now();
         let primitives = self
             .egui_ctx
             .tessellate(output.shapes, output.pixels_per_point);
+        let tessellate_ms = tessellate_start.elapsed().as_secs_f64() * 1e3;
         let size = window.inner_size();
+        gpu.presenter.set_clear_colour(
+            self.panel_fill[usize::from(self.egui_ctx.theme() == egui::Theme::Light)],
+        );
         let (drawn, shot) = gpu.presenter.draw(
             [size.width, size.height],
             &output.textures_delta,
@@ -261,6 +344,13 @@ impl App {
                 }
             }
         }
+        // Frame i's time (frame_times_ms[i]) runs from its start to the
+        // next frame's: the same frames are left out of both.
+        if self.frame_parts_frames >= WARMUP_FRAMES {
+            let parts = FrameParts::of(ui_ms, tessellate_ms, gpu.presenter.last_stats());
+            self.frame_parts_sum = self.frame_parts_sum.add_scaled(parts, 1.0);
+        }
+        self.frame_parts_frames += 1;
         if let (Some(shot), Some(path)) = (shot, self.options.screenshot.as_ref()) {
             shot.save_png(path).map_err(|e| ViewerError::File {
                 path: path.clone(),
@@ -284,17 +374,19 @@ impl App {
             .map_or(Duration::ZERO, |v| v.repaint_delay);
         if drawn == Drawn::Skipped && size.width.min(size.height) == 0 {
             // Minimised: nothing to show; poll the workers at 10 Hz only.
-            event_loop.set_control_flow(ControlFlow::WaitUntil(
-                Instant::now() + Duration::from_millis(100),
-            ));
+            let at = Instant::now() + Duration::from_millis(100);
+            self.next_frame_at = Some(at);
+            event_loop.set_control_flow(ControlFlow::WaitUntil(at));
         } else if busy || repaint.is_zero() {
-            window.request_redraw();
-            event_loop.set_control_flow(ControlFlow::Poll);
+            let at = now + BUSY_FRAME_INTERVAL;
+            self.next_frame_at = Some(at);
+            event_loop.set_control_flow(ControlFlow::WaitUntil(at));
         } else {
             // Idle: wake for egui's next animation or at 10 Hz for the
             // trainer and the 3-D worker, whichever is sooner.
-            let wait = repaint.min(Duration::from_millis(100));
-            event_loop.set_control_flow(ControlFlow::WaitUntil(Instant::now() + wait));
+            let at = Instant::now() + repaint.min(Duration::from_millis(100));
+            self.next_frame_at = Some(at);
+            event_loop.set_control_flow(ControlFlow::WaitUntil(at));
         }
         Ok(())
     }
@@ -336,6 +428,9 @@ impl App {
             .skip(WARMUP_FRAMES)
             .copied()
             .collect();
+        let counted = self.frame_parts_frames.saturating_sub(WARMUP_FRAMES).max(1);
+        self.outcome.frame_parts_ms =
+            FrameParts::default().add_scaled(self.frame_parts_sum, 1.0 / counted as f64);
         if !times.is_empty() {
             let n = times.len() as f64;
             self.outcome.frame_ms_mean = times.iter().sum::<f64>() / n;
@@ -363,7 +458,10 @@ impl ApplicationHandler for App {
     fn window_event(&mut self, event_loop: &ActiveEventLoop, _id: WindowId, event: WindowEvent) {
         if let (Some(state), Some(window)) = (self.egui_state.as_mut(), self.window.as_ref()) {
             let response = state.on_window_event(window, &event);
-            if response.repaint {
+            // egui asks for a repaint on every RedrawRequested; following
+            // that would redraw flat out forever. frame() schedules the
+            // next frame itself (frame cap, egui's repaint delay).
+            if response.repaint && !matches!(event, WindowEvent::RedrawRequested) {
                 window.request_redraw();
             }
         }
@@ -406,8 +504,17 @@ impl ApplicationHandler for App {
         }
         if let (Some(ui), Some(window)) = (self.ui.as_ref(), self.window.as_ref()) {
             let size = window.inner_size();
-            // Minimised windows are redrawn on the 10 Hz timer only.
-            if ui.needs_redraw() && size.width.min(size.height) > 0 {
+            let now = Instant::now();
+            // The frame scheduled by the last one (frame cap, 10 Hz poll),
+            // or one for work that started since (never sooner than the
+            // cap). Minimised windows are redrawn on the 10 Hz timer only.
+            let scheduled = self.next_frame_at.is_some_and(|t| now >= t);
+            let due = self
+                .last_frame
+                .is_none_or(|t| now.duration_since(t) >= BUSY_FRAME_INTERVAL);
+            let minimised = size.width.min(size.height) == 0;
+            if scheduled || (due && ui.needs_redraw() && !minimised) {
+                self.next_frame_at = None;
                 window.request_redraw();
             }
         }

@@ -49,6 +49,9 @@ const AXIS_COLOURS: [Color32; 3] = [
     Color32::from_rgb(90, 140, 255),
 ];
 const CUE_COLOUR: Color32 = Color32::from_rgb(255, 140, 0);
+/// Grey level behind the 3-D view; its frames are composited over it on
+/// arrival, so they are opaque and nothing is drawn under them.
+const VIEW3D_BACKGROUND: u8 = 6;
 
 struct SliceTexture {
     texture: Option<egui::TextureHandle>,
@@ -251,6 +254,9 @@ pub struct ViewerUi {
     latencies: Vec<StrokeLatency>,
     pending_latency: Option<PendingLatency>,
     frames_3d: u64,
+    /// Slice textures rebuilt (image made and uploaded) and their UI-thread ms.
+    slice_rebuilds: u64,
+    slice_rebuild_ms: f64,
     errors: Vec<String>,
 }
 
@@ -258,6 +264,31 @@ fn hash_of(value: impl Hash) -> u64 {
     let mut h = DefaultHasher::new();
     value.hash(&mut h);
     h.finish()
+}
+
+/// Fills `area` outside `hole` (up to four bands; nothing where `hole`
+/// covers it all).
+fn fill_around(painter: &egui::Painter, area: Rect, hole: Rect, colour: Color32) {
+    let hole = hole.intersect(area);
+    if !hole.is_positive() {
+        painter.rect_filled(area, 0.0, colour);
+        return;
+    }
+    let bands = [
+        Rect::from_min_max(area.min, Pos2::new(area.max.x, hole.min.y)),
+        Rect::from_min_max(Pos2::new(area.min.x, hole.max.y), area.max),
+        Rect::from_min_max(
+            Pos2::new(area.min.x, hole.min.y),
+            Pos2::new(hole.min.x, hole.max.y),
+        ),
+        Rect::from_min_max(
+            Pos2::new(hole.max.x, hole.min.y),
+            Pos2::new(area.max.x, hole.max.y),
+        ),
+    ];
+    for band in bands.into_iter().filter(|b| b.is_positive()) {
+        painter.rect_filled(band, 0.0, colour);
+    }
 }
 
 fn axis_name(axis: Axis) -> &'static str {
@@ -319,6 +350,9 @@ impl ViewerUi {
         options: &ViewerOptions,
         ctx: &Arc<GpuContext>,
     ) -> Result<ViewerUi, ViewerError> {
+        // rayon's pool (the X slice, training batches) works for the
+        // background threads: it yields to the UI thread like they do.
+        rayon::broadcast(|_| crate::app::priority::lower_current_thread_priority());
         let mut ui = ViewerUi {
             opening: None,
             applying: None,
@@ -362,6 +396,8 @@ impl ViewerUi {
             latencies: Vec::new(),
             pending_latency: None,
             frames_3d: 0,
+            slice_rebuilds: 0,
+            slice_rebuild_ms: 0.0,
             errors: Vec::new(),
         };
         if !warnings.is_empty() {
@@ -748,6 +784,8 @@ impl ViewerUi {
             "stroke_latencies": self.latencies,
             "followed_models": self.app.following().map(|f| f.received),
             "volume_dims": self.app.volume().dims(),
+            "slice_rebuilds": self.slice_rebuilds,
+            "slice_rebuild_ms": self.slice_rebuild_ms,
             "errors": self.errors,
         })
     }
@@ -1583,6 +1621,7 @@ impl ViewerUi {
         // Texture, re-uploaded only when what it shows changed.
         let signature = self.slice_signature(axis);
         if self.slices[a].signature != signature || self.slices[a].texture.is_none() {
+            let rebuild_start = Instant::now();
             let img = self.app.slice_image(axis);
             let color =
                 egui::ColorImage::from_rgba_unmultiplied([img.width, img.height], &img.rgba);
@@ -1601,6 +1640,8 @@ impl ViewerUi {
                 }
             }
             self.slices[a].signature = signature;
+            self.slice_rebuilds += 1;
+            self.slice_rebuild_ms += rebuild_start.elapsed().as_secs_f64() * 1e3;
             if let Some(p) = self.pending_latency.as_mut() {
                 if p.latency.to_slice_ms.is_none() {
                     p.latency.to_slice_ms = Some(p.released.elapsed().as_secs_f64() * 1e3);
@@ -1645,7 +1686,9 @@ impl ViewerUi {
             Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0))
         };
         let painter = ui.painter_at(area);
-        painter.rect_filled(area, 0.0, Color32::from_gray(12));
+        // Only around the (opaque) slice: on lavapipe every covered pixel
+        // is shaded, so a fill under the image costs frame time for nothing.
+        fill_around(&painter, area, image_rect, Color32::from_gray(12));
         if let Some(t) = &self.slices[a].texture {
             painter.image(t.id(), image_rect, uv, Color32::WHITE);
         }
@@ -1909,7 +1952,16 @@ impl ViewerUi {
         for (mode, frame) in &result.frames {
             self.frame3d_s[usize::from(*mode == RenderMode::Post)] = Some(frame.wall_s);
         }
-        for (i, (mode, frame)) in result.frames.into_iter().enumerate() {
+        for (i, (mode, mut frame)) in result.frames.into_iter().enumerate() {
+            // Premultiplied over the background: c + (1 − a)·bg, opaque.
+            let bg = u16::from(VIEW3D_BACKGROUND);
+            for p in frame.rgba.chunks_exact_mut(4) {
+                let under = (u16::from(255 - p[3]) * bg + 127) / 255;
+                for c in &mut p[..3] {
+                    *c = (u16::from(*c) + under).min(255) as u8;
+                }
+                p[3] = 255;
+            }
             let image = egui::ColorImage::from_rgba_premultiplied(
                 [frame.width as usize, frame.height as usize],
                 &frame.rgba,
@@ -1947,7 +1999,6 @@ impl ViewerUi {
         let area = ui.available_rect_before_wrap();
         let response = ui.allocate_rect(area, Sense::click_and_drag());
         let painter = ui.painter_at(area);
-        painter.rect_filled(area, 0.0, Color32::from_gray(6));
         let panes = if view.compare { 2 } else { 1 };
         let pane_w = area.width() / panes as f32;
         let cap = if self.cpu_adapter {
@@ -1963,14 +2014,26 @@ impl ViewerUi {
         let request = self.render_request(w_px as u32, h_px as u32);
         let nothing = request.materials.is_empty();
         self.view3d.request(request);
-        for (i, (mode, tex)) in self.textures3d.iter().enumerate().take(panes) {
-            let pane = Rect::from_min_size(
-                Pos2::new(area.min.x + i as f32 * pane_w, area.min.y),
-                Vec2::new(pane_w, area.height()),
-            );
-            let size = tex.size_vec2();
-            let s = (pane.width() / size.x).min(pane.height() / size.y);
-            let r = Rect::from_center_size(pane.center(), size * s);
+        let shown: Vec<(Rect, Rect)> = (0..panes.min(self.textures3d.len()))
+            .map(|i| {
+                let pane = Rect::from_min_size(
+                    Pos2::new(area.min.x + i as f32 * pane_w, area.min.y),
+                    Vec2::new(pane_w, area.height()),
+                );
+                let size = self.textures3d[i].1.size_vec2();
+                let s = (pane.width() / size.x).min(pane.height() / size.y);
+                (pane, Rect::from_center_size(pane.center(), size * s))
+            })
+            .collect();
+        // The frames are opaque: the background only around them.
+        let bg = Color32::from_gray(VIEW3D_BACKGROUND);
+        match shown.as_slice() {
+            [(_, r)] => fill_around(&painter, area, *r, bg),
+            _ => {
+                painter.rect_filled(area, 0.0, bg);
+            }
+        }
+        for (&(pane, r), (mode, tex)) in shown.iter().zip(&self.textures3d) {
             painter.image(
                 tex.id(),
                 r,
