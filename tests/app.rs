@@ -1460,9 +1460,30 @@ fn follow_mode_shows_the_served_model_and_its_updates() {
     assert!(err.to_string().contains("read-only"), "{err}");
 
     // The trainer goes on and saves again: the viewer follows.
-    trainer_app.train_for(Duration::from_millis(100));
-    let second = mlp_weights(&trainer_app, MaterialId(1));
-    assert_ne!(first, second);
+    // New paint first: a trainer that has converged on the old paint
+    // rightly stops changing its weights. Then train until it publishes.
+    let extra = ph
+        .strokes
+        .iter()
+        .find(|s| s.label != Tissue::Brain.paint_label() && s.label != LABEL_OUT)
+        .map(|s| Stroke {
+            label: LABEL_OUT,
+            ..s.clone()
+        })
+        .expect("a stroke on another tissue");
+    trainer_app.paint_stroke(&extra).expect("extra stroke");
+    let start = Instant::now();
+    let second = loop {
+        trainer_app.train_for(Duration::from_millis(100));
+        let w = mlp_weights(&trainer_app, MaterialId(1));
+        if w != first {
+            break w;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "training published no new weights in 10 s"
+        );
+    };
     trainer_app.save_model(&model, None).expect("save again");
     wait_for(&mut viewer, 2);
     assert_eq!(mlp_weights(&viewer, MaterialId(1)), second);

@@ -230,6 +230,19 @@ int post_brick_kind(ivec3 b, out vec4 alpha) {
 }
 #endif
 
+// The frame is stored sRGB-encoded, as PNG viewers and egui read 8-bit
+// colour; compositing and shading happen on linear colour (material colours
+// are linear, like egui's colour picker edits them), so the data's own 8-bit
+// colours (RGB volumes, the greyscale slicer planes) are decoded first.
+vec3 linear_from_srgb(vec3 c) {
+    return mix(c / 12.92, pow((c + 0.055) / 1.055, vec3(2.4)), greaterThan(c, vec3(0.04045)));
+}
+
+vec3 srgb_from_linear(vec3 c) {
+    c = clamp(c, 0.0, 1.0);
+    return mix(c * 12.92, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, greaterThan(c, vec3(0.0031308)));
+}
+
 // Material m's opacity for certainty c: the linear ramp from lo to hi,
 // scaled by the maximum opacity; 0 when the material is disabled.
 float ramp_opacity(int m, float c) {
@@ -342,7 +355,7 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    vec3 rgb = RC_COLOUR_FROM_DATA != 0 ? centre.rgb : colour_sum / alpha_sum;
+    vec3 rgb = RC_COLOUR_FROM_DATA != 0 ? linear_from_srgb(centre.rgb) : colour_sum / alpha_sum;
     if (RC_SHADE != 0) {
         // Normalised values (the CPU's FeatureSpec::shading_gradient): raw
         // texels made the shading depend on the units (no shading for data
@@ -370,7 +383,7 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     // One material: its colour (the weighted mean without the division).
     vec3 rgb = RC_MATERIALS == 1 ? u_render.material_colour[0].rgb : colour_sum / alpha_sum;
     if (RC_COLOUR_FROM_DATA != 0) {
-        rgb = texture(u_volume, tc).rgb;
+        rgb = linear_from_srgb(texture(u_volume, tc).rgb);
     }
     if (RC_SHADE != 0) {
         // Interpolated unit normals; a flat voxel stores 0 (decoded with
@@ -400,7 +413,7 @@ vec4 sample_rgba_known(vec3 tc, vec3 dir, vec4 alpha) {
     }
     vec3 rgb = colour_sum / alpha_sum;
     if (RC_COLOUR_FROM_DATA != 0) {
-        rgb = texture(u_volume, tc).rgb;
+        rgb = linear_from_srgb(texture(u_volume, tc).rgb);
     }
     if (RC_SHADE != 0 && RC_FULL_NORMALS != 0) {
         // As PRE: interpolated unit normals, below 0.05 homogeneous.
@@ -624,12 +637,17 @@ void main() {
             float v = dot(texture(u_volume, tc).xyz, u_render.luminance.xyz);
             float grey = clamp((v - u_render.slice_window.x) * u_render.slice_window.y, 0.0, 1.0);
             float a = u_render.slice_mm.w;
-            acc.rgb += (1.0 - acc.a) * a * vec3(grey);
+            acc.rgb += (1.0 - acc.a) * a * linear_from_srgb(vec3(grey));
             acc.a += (1.0 - acc.a) * a;
             if (acc.a > u_render.texel_size.w) {
                 break;
             }
         }
+    }
+    // Premultiplied sRGB: the straight colour encoded, then premultiplied
+    // again (what egui's textures and Frame::straight_rgba expect).
+    if (acc.a > 0.0) {
+        acc.rgb = srgb_from_linear(acc.rgb / acc.a) * acc.a;
     }
     o_colour = acc;
 }

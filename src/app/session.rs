@@ -9,7 +9,7 @@
 //! { "format": "volpaint-session", "version": 1, "saved_unix_s": 1765000000,
 //!   "volume": { "kind": "file", "path": "/data/head.nii.gz" },
 //!   "labels": "head.session.labels.nii.gz",
-//!   "materials": [ { "id": 1, "name": "brain", "colour": [1, 0.45, 0.7], "visible": true,
+//!   "materials": [ { "id": 1, "name": "brain", "colour": [1, 0.171, 0.448], "visible": true,
 //!                    "learner": { "kind": "mlp", "hidden": 8 }, "inputs": { ... },
 //!                    "model": { "features": { ... }, "classifier": { "kind": "mlp", ... } } } ],
 //!   "view": { "slices": [64, 64, 64], ... } }

@@ -99,15 +99,18 @@ pub fn train_material(
     })
 }
 
-/// Distinct default colours per material (linear RGB).
+/// Distinct default colours per material, linear RGB: the linear values of
+/// the sRGB colours pink ff73b3, sky 4dccff, amber ffcc33, green 66ff66,
+/// violet cc80ff and orange ff804d, which the colour picker, the paint
+/// overlay and the 3-D view show.
 pub fn default_colour(material: u8) -> [f32; 3] {
     const PALETTE: [[f32; 3]; 6] = [
-        [1.0, 0.45, 0.7],
-        [0.3, 0.8, 1.0],
-        [1.0, 0.8, 0.2],
-        [0.4, 1.0, 0.4],
-        [0.8, 0.5, 1.0],
-        [1.0, 0.5, 0.3],
+        [1.0, 0.171, 0.448],
+        [0.073, 0.604, 1.0],
+        [1.0, 0.604, 0.033],
+        [0.133, 1.0, 0.133],
+        [0.604, 0.214, 1.0],
+        [1.0, 0.214, 0.073],
     ];
     PALETTE[(material.max(1) as usize - 1) % PALETTE.len()]
 }

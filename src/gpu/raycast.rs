@@ -452,7 +452,9 @@ impl RaySpecialization {
     }
 }
 
-/// A rendered frame: RGBA8, premultiplied alpha, rows top to bottom.
+/// A rendered frame: RGBA8, sRGB-encoded colour with premultiplied alpha
+/// (the straight colour encoded, then multiplied by α: what egui textures
+/// take), rows top to bottom. Compositing and shading ran on linear colour.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Frame {
     pub width: u32,
