@@ -30,6 +30,8 @@ pub struct ViewerOutcome {
     pub swapchain_extents: Vec<[u32; 2]>,
     /// UI frame time over the run after the first [`WARMUP_FRAMES`]
     /// (window creation, first uploads), in milliseconds.
+    /// Frame times (start to start) while the script runs (or, without a
+    /// script, the whole session), after the first few frames.
     pub frame_ms_mean: f64,
     pub frame_ms_p95: f64,
     pub frame_ms_max: f64,
@@ -288,7 +290,10 @@ impl App {
             return Ok(());
         };
         let now = Instant::now();
-        if let Some(last) = self.last_frame.replace(now) {
+        // Frames after the script's last step only wait for the screenshot
+        // (settling, the swapchain readback): not the UI's frame rate.
+        let settling = self.options.script.is_some() && self.script_done_at.is_some();
+        if let (Some(last), false) = (self.last_frame.replace(now), settling) {
             self.frame_times_ms
                 .push(now.duration_since(last).as_secs_f64() * 1e3);
         }
