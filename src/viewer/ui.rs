@@ -772,6 +772,9 @@ impl ViewerUi {
             "trained": self.app.selected().is_some_and(|m| m.model.is_some()),
             "training_samples": status.training.samples,
             "training_error": status.training.error,
+            // Epochs (MLP) or SMO iterations (SVM) and the seconds they took.
+            "training_iterations": status.training.iterations_total,
+            "training_seconds": status.training.train_seconds,
             "classified_slice_hash_first": self.classified_hashes.first(),
             "classified_slice_hash_last": self.classified_hashes.last(),
             "colour_bar_px": self.colour_bar_px,
