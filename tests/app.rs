@@ -658,16 +658,21 @@ fn training_thread_does_not_block_apply() {
     let z = app.view().slices[2];
     app.paint_polyline(Axis::Z, z, vec![[24.0, 24.0]], Tool::In, 1.0)
         .unwrap();
+    // The note about this paint (an older one, from before it reached the
+    // worker, may still be shown for a moment).
     let start = Instant::now();
-    while app.status().training.note.is_none() {
-        assert!(start.elapsed() < Duration::from_secs(10), "no note");
+    loop {
+        let stats = app.status().training;
+        if stats.note.as_deref().is_some_and(|n| n.contains("'out'")) {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "no note asking for 'out' paint: {stats:?}"
+        );
         std::thread::sleep(Duration::from_millis(2));
     }
     let stats = app.status().training;
-    assert!(
-        stats.note.as_deref().unwrap().contains("'out'"),
-        "{stats:?}"
-    );
     assert!(!stats.active && !app.is_busy());
     paint_brain(&mut app, &ph);
     // Wait for the first snapshot (the worker is running).
