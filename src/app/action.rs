@@ -205,6 +205,10 @@ pub enum Action {
     SetCompare {
         compare: bool,
     },
+    /// Show the slicer planes in the 3-D view.
+    SetSlicesIn3d {
+        show: bool,
+    },
     Orbit {
         d_azimuth_deg: f32,
         d_elevation_deg: f32,
@@ -540,6 +544,10 @@ impl AppState {
             }
             A::SetCompare { compare } => {
                 self.view.compare = compare;
+                Outcome::Done
+            }
+            A::SetSlicesIn3d { show } => {
+                self.view.slices_in_3d = show;
                 Outcome::Done
             }
             A::Orbit {

@@ -269,6 +269,8 @@ pub struct ViewState {
     pub render_mode: RenderMode,
     /// Show PRE and POST side by side.
     pub compare: bool,
+    /// Draw the three slicer planes (greyscale, windowed) into the 3-D view.
+    pub slices_in_3d: bool,
     pub clip: [AxisClip; 3],
     pub selected: Option<MaterialId>,
 }
@@ -292,6 +294,7 @@ impl Default for ViewState {
             camera: CameraState::default(),
             render_mode: RenderMode::Pre,
             compare: false,
+            slices_in_3d: false,
             clip: [AxisClip::default(); 3],
             selected: None,
         }

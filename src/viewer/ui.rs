@@ -17,10 +17,11 @@ use super::{ViewerError, ViewerOptions};
 use crate::app::{
     colour_bar, start_apply_model, Action, AppError, AppOptions, AppState, AxisClip, InputCost,
     InputsArg, Job, Learner, MaterialId, Outcome, ProgressSnapshot, Recovery, RecoveryEntry,
-    RenderMode, Script, Tool, ViewMode, VolumeSource, CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB,
+    RenderMode, Script, Tool, ViewMode, ViewState, VolumeSource, CERTAINTY_HIGH_RGB,
+    CERTAINTY_LOW_RGB,
 };
 use crate::features::PositionMode;
-use crate::gpu::{CuttingPlane, GpuContext, Material as GpuMaterial, RenderSettings};
+use crate::gpu::{CuttingPlane, GpuContext, Material as GpuMaterial, RenderSettings, SlicerPlanes};
 use crate::paint::Axis;
 use crate::volume::phantom::PhantomParams;
 
@@ -1439,6 +1440,16 @@ impl ViewerUi {
                 self.act(Action::SetCompare { compare });
             }
         });
+        let mut show = view.slices_in_3d;
+        if ui
+            .checkbox(&mut show, "slicer planes in 3-D")
+            .on_hover_text(
+                "the three slices, windowed like the slicers, drawn where they cut the volume",
+            )
+            .changed()
+        {
+            self.act(Action::SetSlicesIn3d { show });
+        }
         self.auto_path_hint(ui);
         ui.label("Cutting planes:");
         for axis in Axis::ALL {
@@ -1915,6 +1926,7 @@ impl ViewerUi {
                 height,
                 camera: view.camera.into(),
                 planes,
+                slices: slicer_planes(view, spacing),
                 ..RenderSettings::default()
             },
             mode: view.render_mode,
@@ -2157,9 +2169,48 @@ impl ViewerUi {
     }
 }
 
+/// The slicer planes of the 3-D view: at the shown slices' voxel centres,
+/// windowed like the 2-D slicers (off unless `slices_in_3d`).
+fn slicer_planes(view: &ViewState, spacing_mm: [f32; 3]) -> SlicerPlanes {
+    let wl = view.window_level;
+    let half = 0.5 * wl.window.max(f32::MIN_POSITIVE);
+    SlicerPlanes {
+        position_mm: std::array::from_fn(|a| (view.slices[a] as f32 + 0.5) * spacing_mm[a]),
+        enabled: [view.slices_in_3d; 3],
+        opacity: 1.0,
+        window: (wl.window.is_finite() && wl.level.is_finite())
+            .then_some((wl.level - half, wl.level + half)),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use crate::app::{linear_to_srgb8, srgb8_to_linear};
+
+    /// The 3-D slicer planes sit at the shown slices' voxel centres, take the
+    /// slicers' window, and follow the view flag (set by its script action).
+    #[test]
+    fn slicer_planes_follow_the_view() {
+        use crate::app::{Action, ViewState, WindowLevel};
+        let mut view = ViewState {
+            slices: [10, 20, 30],
+            window_level: WindowLevel {
+                window: 100.0,
+                level: 50.0,
+            },
+            ..ViewState::default()
+        };
+        let off = super::slicer_planes(&view, [1.0, 2.0, 0.5]);
+        assert!(!off.any());
+        let action: Action =
+            serde_json::from_str(r#"{"action": "set_slices_in3d", "show": true}"#).unwrap();
+        assert!(matches!(action, Action::SetSlicesIn3d { show: true }));
+        view.slices_in_3d = true;
+        let on = super::slicer_planes(&view, [1.0, 2.0, 0.5]);
+        assert_eq!(on.enabled, [true; 3]);
+        assert_eq!(on.position_mm, [10.5, 41.0, 15.25]);
+        assert_eq!(on.window, Some((0.0, 100.0)));
+    }
 
     /// The picker (egui `color_edit_button_rgb`, linear in and out) and the
     /// paint overlay show a material's linear colour as the same sRGB bytes,
