@@ -54,6 +54,33 @@ fn paint_brain(app: &mut AppState, ph: &Phantom) -> usize {
         .sum()
 }
 
+/// Writes `ph`'s volume as a Zarr pyramid of at most `max_levels` levels
+/// with `chunk`-sized chunks; returns the number of levels written.
+fn write_phantom_pyramid(
+    ph: &Phantom,
+    store: &Path,
+    chunk: [usize; 3],
+    max_levels: usize,
+) -> usize {
+    use volpaint::bricks::VolumeChunks;
+    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
+    zarr::write_pyramid(
+        &VolumeChunks {
+            volume: &ph.volume,
+            chunk,
+        },
+        store,
+        "phantom",
+        &PyramidOptions {
+            chunk,
+            compression: Compression::default(),
+            max_levels,
+            show_progress: false,
+        },
+    )
+    .expect("pyramid")
+}
+
 fn mlp_weights(app: &AppState, id: MaterialId) -> Vec<f32> {
     match app.material(id).and_then(|m| m.model.as_ref()) {
         Some(t) => match t.classifier.as_ref() {
@@ -1263,26 +1290,11 @@ fn input_suggestion_runs_off_the_ui_thread_and_applies() {
 /// path), and a session reopens the same level.
 #[test]
 fn zarr_pyramid_opens_at_a_viewing_level_and_sessions_keep_it() {
-    use volpaint::bricks::VolumeChunks;
-    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
+    use volpaint::volume::zarr;
     let ph = phantom(SIZE);
     let dir = tempfile::tempdir().expect("dir");
     let store = dir.path().join("ph.zarr");
-    let levels = zarr::write_pyramid(
-        &VolumeChunks {
-            volume: &ph.volume,
-            chunk: [16, 16, 16],
-        },
-        &store,
-        "phantom",
-        &PyramidOptions {
-            chunk: [16, 16, 16],
-            compression: Compression::default(),
-            max_levels: 3,
-            show_progress: false,
-        },
-    )
-    .expect("pyramid");
+    let levels = write_phantom_pyramid(&ph, &store, [16, 16, 16], 3);
     assert_eq!(levels, 3);
     // 48³ = 110 592 voxels: level 0 fits the default budget, level 1 (24³)
     // is the finest under 20 000.
@@ -1315,26 +1327,10 @@ fn zarr_pyramid_opens_at_a_viewing_level_and_sessions_keep_it() {
 #[test]
 fn background_open_and_apply_report_progress_and_cancel() {
     use volpaint::app::{start_apply_model, JobProgress, VolumeSource};
-    use volpaint::bricks::VolumeChunks;
-    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
     let ph = phantom(SIZE);
     let dir = tempfile::tempdir().expect("dir");
     let store = dir.path().join("ph.zarr");
-    zarr::write_pyramid(
-        &VolumeChunks {
-            volume: &ph.volume,
-            chunk: [16, 16, 8],
-        },
-        &store,
-        "phantom",
-        &PyramidOptions {
-            chunk: [16, 16, 8],
-            compression: Compression::default(),
-            max_levels: 1,
-            show_progress: false,
-        },
-    )
-    .expect("store");
+    write_phantom_pyramid(&ph, &store, [16, 16, 8], 1);
 
     // The slab count is the progress total: 48 / 8 = 6 slabs, all done.
     let progress = JobProgress::default();
@@ -1500,26 +1496,10 @@ fn follow_mode_shows_the_served_model_and_its_updates() {
 #[test]
 fn full_resolution_apply_of_a_coarse_level_session() {
     use volpaint::app::{start_apply_full_resolution, VolumeSource};
-    use volpaint::bricks::VolumeChunks;
-    use volpaint::volume::zarr::{self, Compression, PyramidOptions};
     let ph = phantom(SIZE);
     let dir = tempfile::tempdir().expect("dir");
     let store = dir.path().join("ph.zarr");
-    zarr::write_pyramid(
-        &VolumeChunks {
-            volume: &ph.volume,
-            chunk: [16, 16, 16],
-        },
-        &store,
-        "phantom",
-        &PyramidOptions {
-            chunk: [16, 16, 16],
-            compression: Compression::default(),
-            max_levels: 2,
-            show_progress: false,
-        },
-    )
-    .expect("pyramid");
+    write_phantom_pyramid(&ph, &store, [16, 16, 16], 2);
     let source = VolumeSource::Zarr {
         path: store.clone(),
         level: 1,
