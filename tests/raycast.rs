@@ -13,7 +13,7 @@ use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
     CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, Material,
-    OrbitCamera, RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource,
+    OrbitCamera, PostFetch, RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource,
     DEFAULT_STAGING_BYTES,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
@@ -829,7 +829,8 @@ fn model_11_8_1() -> AnyClassifier {
 /// bricks only, "+skip" also composites full bricks without the MLP,
 /// "+normals" shades those from the normals texture), `VOLPAINT_BENCH_NETS` (POST
 /// networks: 11-2-1 (the PRE model), 11-8-1; both), `VOLPAINT_BENCH_FRAMES`
-/// (frames per mode, best reported; 2), `VOLPAINT_BENCH_OUT` (folder: one
+/// (frames per mode, best reported; 2), `VOLPAINT_BENCH_OPACITIES` (maximum
+/// opacities, comma-separated; 0.05,1), `VOLPAINT_BENCH_OUT` (folder: one
 /// PNG per mode and opacity, plus certainty.raw, the certainty as u16 LE
 /// x fastest, for tools/bench_vtk.py).
 #[test]
@@ -850,6 +851,12 @@ fn bench_render() {
     let mut scene = Scene::new(size);
     let mut s = settings(512);
     s.shading.enabled = env("VOLPAINT_BENCH_SHADING").is_none_or(|v| v != "0");
+    s.post_fetch = match env("VOLPAINT_BENCH_POST_FETCH").as_deref() {
+        None | Some("auto") => PostFetch::Auto,
+        Some("packed") => PostFetch::Packed,
+        Some("trilinear") => PostFetch::Trilinear,
+        Some(other) => panic!("VOLPAINT_BENCH_POST_FETCH={other:?}: auto, packed or trilinear"),
+    };
     let m = model(4.0);
     let mut certainty = scene
         .classifier
@@ -921,7 +928,14 @@ fn bench_render() {
             (full, empty_only, normals)
         })
         .collect();
-    for max_opacity in [0.05f32, 1.0] {
+    let opacities: Vec<f32> = env("VOLPAINT_BENCH_OPACITIES")
+        .map(|v| {
+            v.split(',')
+                .map(|o| o.trim().parse().expect("opacity"))
+                .collect()
+        })
+        .unwrap_or_else(|| vec![0.05, 1.0]);
+    for &max_opacity in &opacities {
         let mat = Material {
             max_opacity,
             ..material()

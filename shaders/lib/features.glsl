@@ -43,12 +43,17 @@ layout(std140, set = 0, binding = 2) uniform FeatureParams {
     vec4 decode;                 // x: raw scale, y: raw offset
 } u_features;
 
-// ChannelNorm::apply: NaN -> 0, otherwise clamp to [NORM_MIN, NORM_MAX].
-float normalise(float raw, int c) {
-    precise float t = (raw - u_features.norm_offset[c]) * u_features.norm_scale[c];
+// ChannelNorm::apply with the channel's offset and scale: NaN -> 0,
+// otherwise clamp to [NORM_MIN, NORM_MAX].
+float normalise_with(float raw, float offset, float scale) {
+    precise float t = (raw - offset) * scale;
     // NaN test on the bits: immune to fast-math folding of isnan.
     uint bits = floatBitsToUint(t) & 0x7fffffffu;
     return bits > 0x7f800000u ? 0.0 : clamp(t, NORM_MIN, NORM_MAX);
+}
+
+float normalise(float raw, int c) {
+    return normalise_with(raw, u_features.norm_offset[c], u_features.norm_scale[c]);
 }
 
 // Normalised channels of an in-range voxel (unused channels 0).

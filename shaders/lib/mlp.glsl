@@ -41,9 +41,18 @@ float mlp_hidden_sum(int h, float x[MAX_FEATURES]) {
     return acc;
 }
 
+// Hidden units 0-31 with literal indices (MLP_TERM's reason: every weight
+// index folds to a constant), a loop for the rest.
+#define MLP_UNIT(h) if (h < N_HIDDEN) { o = fma(mlp_weight(MLP_W2 + h), sigmoid_safe(mlp_hidden_sum(h, x)), o); }
+
 float mlp_forward(float x[MAX_FEATURES]) {
     float o = mlp_weight(MLP_B2);
-    for (int h = 0; h < N_HIDDEN; ++h) {
+    MLP_UNIT(0) MLP_UNIT(1) MLP_UNIT(2) MLP_UNIT(3) MLP_UNIT(4) MLP_UNIT(5) MLP_UNIT(6) MLP_UNIT(7)
+    MLP_UNIT(8) MLP_UNIT(9) MLP_UNIT(10) MLP_UNIT(11) MLP_UNIT(12) MLP_UNIT(13) MLP_UNIT(14)
+    MLP_UNIT(15) MLP_UNIT(16) MLP_UNIT(17) MLP_UNIT(18) MLP_UNIT(19) MLP_UNIT(20) MLP_UNIT(21)
+    MLP_UNIT(22) MLP_UNIT(23) MLP_UNIT(24) MLP_UNIT(25) MLP_UNIT(26) MLP_UNIT(27) MLP_UNIT(28)
+    MLP_UNIT(29) MLP_UNIT(30) MLP_UNIT(31)
+    for (int h = 32; h < N_HIDDEN; ++h) {
         o = fma(mlp_weight(MLP_W2 + h), sigmoid_safe(mlp_hidden_sum(h, x)), o);
     }
     return sigmoid_safe(o);

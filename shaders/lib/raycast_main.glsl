@@ -37,6 +37,9 @@ layout(constant_id = 21) const int RC_SLICES = 0;
 layout(constant_id = 22) const int RC_SPECULAR_SQUARINGS = 0;
 // POST: 1 = full bricks shade from the normals texture (binding 5).
 layout(constant_id = 23) const int RC_FULL_NORMALS = 0;
+// POST: 8 or 16 = a sample reads the neighbourhood image of 8- or 16-bit
+// texels (binding 7, fetch_packed); 0 = seven trilinear volume lookups.
+layout(constant_id = 24) const int RC_PACKED_BITS = 0;
 
 // Mirrored by gpu::raycast::RenderParams.
 layout(std140, set = 0, binding = 1) uniform RenderParams {
@@ -59,12 +62,68 @@ layout(std140, set = 0, binding = 1) uniform RenderParams {
     vec4 slice_window;      // x: texel value shown black; y: 1 / (white - black)
 } u_render;
 
+// The frame constants a sample reads, copied once per fragment by
+// hoist_render_params. Lavapipe (Mesa 22) reads a uniform or storage block
+// value as a per-lane gather (eight scalar loads behind a bounds test)
+// even at a constant offset, so reading u_render at every sample cost more
+// than the arithmetic; these live in registers or on the stack instead.
+vec4 g_ramp[MAX_MATERIALS];   // material_ramp
+vec4 g_colour[MAX_MATERIALS]; // material_colour
+vec4 g_light;
+vec3 g_luminance;
+vec3 g_box_mm;
+float g_ref_step_mm;          // box_mm.w
+vec3 g_texel;                 // texel_size.xyz
+float g_opaque;               // texel_size.w: early-termination opacity
+
+// Literal indices throughout, so the arrays stay registers.
+void hoist_render_params() {
+    g_ramp[0] = u_render.material_ramp[0];
+    g_ramp[1] = u_render.material_ramp[1];
+    g_ramp[2] = u_render.material_ramp[2];
+    g_ramp[3] = u_render.material_ramp[3];
+    g_colour[0] = u_render.material_colour[0];
+    g_colour[1] = u_render.material_colour[1];
+    g_colour[2] = u_render.material_colour[2];
+    g_colour[3] = u_render.material_colour[3];
+    g_light = u_render.light;
+    g_luminance = u_render.luminance.xyz;
+    g_box_mm = u_render.box_mm.xyz;
+    g_ref_step_mm = u_render.box_mm.w;
+    g_texel = u_render.texel_size.xyz;
+    g_opaque = u_render.texel_size.w;
+}
+
 #if defined(MODE_POST)
 
 #include "features.glsl"
 
 // First weight (MLP) or vec4 (SVM) of the material being evaluated.
 int g_weight_base = 0;
+// The material being evaluated (a literal after inlining, see post_material).
+int g_material = 0;
+
+// FeatureParams as a sample reads them, copied once per fragment (see
+// hoist_render_params for why).
+vec2 g_decode;
+vec4 g_norm_offset;
+vec4 g_norm_scale;
+vec4 g_half_inv_spacing;
+vec3 g_dims;
+vec4 g_position0;
+vec4 g_position1;
+vec4 g_position2;
+
+void hoist_feature_params() {
+    g_decode = u_features.decode.xy;
+    g_norm_offset = u_features.norm_offset;
+    g_norm_scale = u_features.norm_scale;
+    g_half_inv_spacing = u_features.half_inv_spacing;
+    g_dims = vec3(u_features.dims.xyz);
+    g_position0 = u_features.position_from_voxel[0];
+    g_position1 = u_features.position_from_voxel[1];
+    g_position2 = u_features.position_from_voxel[2];
+}
 
 #if defined(CLASSIFIER_SVM)
 #define SVM_CENTER_ARRAY svm_center
@@ -132,10 +191,41 @@ float classifier_forward(float feat[MAX_FEATURES]) {
 // One material only with WEIGHTS_PUSH (32 floats).
 #include "mlp_weights.glsl"
 
-// Materials' nets are concatenated; mlp.glsl indexes from 0.
-float mlp_weight(int i) { return mlp_raw_weight(g_weight_base + i); }
+float mlp_weight(int i); // after mlp.glsl, which sizes the nets
 
 #include "mlp.glsl"
+
+// Every material's net has this many weights; they are concatenated
+// (weight_base[m] = m * MLP_COUNT).
+const int MLP_COUNT = MLP_B2 + 1;
+// Nets of up to MLP_HOIST_MAX weights in all are copied into registers once
+// per fragment (load_weights): read from the block per sample, each weight
+// was a per-lane gather (hoist_render_params), most of an 11-8-1 sample.
+const int MLP_HOIST_MAX = 256;
+const bool MLP_HOISTED = RC_MATERIALS * MLP_COUNT <= MLP_HOIST_MAX && N_HIDDEN <= 32;
+float g_weights[MLP_HOIST_MAX];
+
+float mlp_weight(int i) {
+    return MLP_HOISTED ? g_weights[g_material * MLP_COUNT + i] : mlp_raw_weight(g_weight_base + i);
+}
+
+#define MLP_LOAD(k) if (k < RC_MATERIALS * MLP_COUNT) { g_weights[k] = mlp_raw_weight(k); }
+#define MLP_LOAD8(k) MLP_LOAD(k) MLP_LOAD(k + 1) MLP_LOAD(k + 2) MLP_LOAD(k + 3) \
+    MLP_LOAD(k + 4) MLP_LOAD(k + 5) MLP_LOAD(k + 6) MLP_LOAD(k + 7)
+#define MLP_LOAD64(k) MLP_LOAD8(k) MLP_LOAD8(k + 8) MLP_LOAD8(k + 16) MLP_LOAD8(k + 24) \
+    MLP_LOAD8(k + 32) MLP_LOAD8(k + 40) MLP_LOAD8(k + 48) MLP_LOAD8(k + 56)
+
+// Literal indices past the block's end must not appear even in dead code
+// (the validation layer checks them), hence the #if.
+void load_weights() {
+    if (MLP_HOISTED) {
+        MLP_LOAD8(0) MLP_LOAD8(8) MLP_LOAD8(16) MLP_LOAD8(24)
+#if MLP_WEIGHT_SLOTS > 32
+        MLP_LOAD8(32) MLP_LOAD8(40) MLP_LOAD8(48) MLP_LOAD8(56)
+        MLP_LOAD64(64) MLP_LOAD64(128) MLP_LOAD64(192)
+#endif
+    }
+}
 
 float classifier_forward(float feat[MAX_FEATURES]) { return mlp_forward(feat); }
 #endif
@@ -145,14 +235,18 @@ float classifier_forward(float feat[MAX_FEATURES]) { return mlp_forward(feat); }
 layout(set = 0, binding = 4) uniform sampler3D u_occupancy_lo;
 // Per-voxel shading normals as PRE's (read only with RC_FULL_NORMALS).
 layout(set = 0, binding = 5) uniform sampler3D u_normals;
+// Each voxel's texel and its six face neighbours', one-voxel apron
+// (shaders/neighbourhood.comp; read only with RC_PACKED_BITS).
+layout(set = 0, binding = 7) uniform usampler3D u_neighbourhood;
 
 // Normalised channels of an interpolated texel. No rounding: between voxel
 // centres the decoded value is not an integer.
 vec4 normalise_texel(vec4 texel) {
     vec4 n = vec4(0.0);
-    for (int c = 0; c < CHANNELS; ++c) {
-        float raw = texel[c] * u_features.decode.x + u_features.decode.y;
-        n[c] = normalise(raw, c);
+    n.x = normalise_with(texel.x * g_decode.x + g_decode.y, g_norm_offset.x, g_norm_scale.x);
+    if (CHANNELS == 3) {
+        n.y = normalise_with(texel.y * g_decode.x + g_decode.y, g_norm_offset.y, g_norm_scale.y);
+        n.z = normalise_with(texel.z * g_decode.x + g_decode.y, g_norm_offset.z, g_norm_scale.z);
     }
     return n;
 }
@@ -196,7 +290,7 @@ layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
 bool brick_occupied(ivec3 b) {
     vec4 mx = texelFetch(u_occupancy, b, 0);
     for (int m = 0; m < RC_MATERIALS; ++m) {
-        vec4 ramp = u_render.material_ramp[m];
+        vec4 ramp = g_ramp[m];
         if (ramp.z != 0.0 && mx[m] > ramp.x) {
             return true;
         }
@@ -217,13 +311,13 @@ int post_brick_kind(ivec3 b, out vec4 alpha) {
     bool decided = true;
     alpha = vec4(0.0);
     for (int m = 0; m < RC_MATERIALS; ++m) {
-        vec4 ramp = u_render.material_ramp[m];
+        vec4 ramp = g_ramp[m];
         if (ramp.z != 0.0 && hi[m] > ramp.x) {
             visible = true;
             // The same expression as ramp_opacity: past 1 it clamps to 1.
             bool saturated = (lo[m] - ramp.x) * ramp.y >= 1.0;
             decided = decided && saturated;
-            alpha[m] = u_render.material_colour[m].a;
+            alpha[m] = g_colour[m].a;
         }
     }
     return visible ? (decided ? 1 : 2) : 0;
@@ -246,11 +340,11 @@ vec3 srgb_from_linear(vec3 c) {
 // Material m's opacity for certainty c: the linear ramp from lo to hi,
 // scaled by the maximum opacity; 0 when the material is disabled.
 float ramp_opacity(int m, float c) {
-    vec4 ramp = u_render.material_ramp[m];
+    vec4 ramp = g_ramp[m];
     if (ramp.z == 0.0) {
         return 0.0;
     }
-    return clamp((c - ramp.x) * ramp.y, 0.0, 1.0) * u_render.material_colour[m].a;
+    return clamp((c - ramp.x) * ramp.y, 0.0, 1.0) * g_colour[m].a;
 }
 
 // Blinn-Phong with the light at the eye: L = V = -dir, so H = -dir too.
@@ -258,7 +352,7 @@ float ramp_opacity(int m, float c) {
 // `min_len`: shorter gradients count as a homogeneous region (no normal,
 // lit as if facing the light).
 vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
-    vec4 k = u_render.light;
+    vec4 k = g_light;
     float len = length(gradient);
     float ndv = len > min_len ? abs(dot(gradient / len, dir)) : 1.0;
     float lit = k.x + k.y * ndv;
@@ -273,15 +367,15 @@ vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
 // Shading gradient (per mm) from the six face neighbours, normalised
 // (features::ChannelNorm), so shading does not depend on the data's units.
 vec3 shading_gradient(vec4 nb[6]) {
-    vec3 w = u_render.luminance.xyz;
-    vec3 spacing = u_render.box_mm.xyz * u_render.texel_size.xyz;
+    vec3 w = g_luminance;
+    vec3 spacing = g_box_mm * g_texel;
     return vec3(dot(nb[1].xyz - nb[0].xyz, w) / (2.0 * spacing.x),
                 dot(nb[3].xyz - nb[2].xyz, w) / (2.0 * spacing.y),
                 dot(nb[5].xyz - nb[4].xyz, w) / (2.0 * spacing.z));
 }
 
 void fetch_neighbours(vec3 tc, out vec4 nb[6]) {
-    vec3 d = u_render.texel_size.xyz;
+    vec3 d = g_texel;
     nb[0] = texture(u_volume, tc - vec3(d.x, 0.0, 0.0));
     nb[1] = texture(u_volume, tc + vec3(d.x, 0.0, 0.0));
     nb[2] = texture(u_volume, tc - vec3(0.0, d.y, 0.0));
@@ -289,6 +383,71 @@ void fetch_neighbours(vec3 tc, out vec4 nb[6]) {
     nb[4] = texture(u_volume, tc - vec3(0.0, 0.0, d.z));
     nb[5] = texture(u_volume, tc + vec3(0.0, 0.0, d.z));
 }
+
+#if defined(MODE_POST)
+// The volume at tc and at tc ± one voxel along each axis, as texture()
+// returns them (clamp-to-edge trilinear; unused channels 0): from the eight
+// neighbourhood texels around tc with RC_PACKED_BITS, else seven lookups.
+// The eight texels hold the 32 voxels those lookups read, so on lavapipe,
+// where every lookup gathers its eight texels lane by lane, this reads 8
+// texels instead of 56.
+// Corner k of the eight around the sample (literal k: constant offsets).
+#define PACKED_CORNER(k) { \
+        ivec3 o = ivec3(k & 1, (k >> 1) & 1, k >> 2); \
+        uvec4 t = texelFetch(u_neighbourhood, a + o, 0); \
+        vec3 w3 = mix(1.0 - f, f, vec3(o)); \
+        vec4 w = vec4(w3.x * w3.y * w3.z); \
+        if (RC_PACKED_BITS == 8) { \
+            s0 = fma(w, unpackUnorm4x8(t.x), s0); \
+            s1 = fma(w, unpackUnorm4x8(t.y), s1); \
+        } else { \
+            s0 = fma(w, vec4(unpackUnorm2x16(t.x), unpackUnorm2x16(t.y)), s0); \
+            s1 = fma(w, vec4(unpackUnorm2x16(t.z), unpackUnorm2x16(t.w)), s1); \
+        } \
+    }
+
+void fetch_sample(vec3 tc, out vec4 centre, out vec4 nb[6]) {
+    if (RC_PACKED_BITS == 0) {
+        centre = texture(u_volume, tc);
+        fetch_neighbours(tc, nb);
+        return;
+    }
+    vec3 g = tc * g_dims - 0.5;
+    vec3 lower = floor(g);
+    vec3 f = g - lower;
+    // Voxel lower + 1 in apron coordinates; a sample a rounding error
+    // outside the box still reads inside the image.
+    ivec3 a = clamp(ivec3(lower) + 1, ivec3(0), ivec3(g_dims));
+    vec4 s0 = vec4(0.0);
+    vec4 s1 = vec4(0.0);
+    PACKED_CORNER(0) PACKED_CORNER(1) PACKED_CORNER(2) PACKED_CORNER(3)
+    PACKED_CORNER(4) PACKED_CORNER(5) PACKED_CORNER(6) PACKED_CORNER(7)
+    centre = vec4(s0.x, 0.0, 0.0, 0.0);
+    nb[0] = vec4(s0.y, 0.0, 0.0, 0.0);
+    nb[1] = vec4(s0.z, 0.0, 0.0, 0.0);
+    nb[2] = vec4(s0.w, 0.0, 0.0, 0.0);
+    nb[3] = vec4(s1.x, 0.0, 0.0, 0.0);
+    nb[4] = vec4(s1.y, 0.0, 0.0, 0.0);
+    nb[5] = vec4(s1.z, 0.0, 0.0, 0.0);
+}
+#endif
+
+#if defined(MODE_POST)
+// Material m's classifier at the sample, composited into the layers'
+// sums (see sample_rgba); nothing for m >= RC_MATERIALS or a disabled one.
+void post_material(int m, float feat[MAX_FEATURES], inout float transmit, inout float alpha_sum,
+                   inout vec3 colour_sum) {
+    if (m >= RC_MATERIALS || g_ramp[m].z == 0.0) {
+        return;
+    }
+    g_material = m;
+    g_weight_base = u_render.weight_base[m];
+    float a = ramp_opacity(m, classifier_forward(feat));
+    transmit *= 1.0 - a;
+    alpha_sum += a;
+    colour_sum += a * g_colour[m].rgb;
+}
+#endif
 
 // Straight (not premultiplied) colour and opacity of the sample at tc:
 // materials combine as independent layers, alpha = 1 - prod(1 - a_m), colour
@@ -298,9 +457,9 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     float alpha_sum = 0.0;
     vec3 colour_sum = vec3(0.0);
 #if defined(MODE_POST)
-    vec4 centre = texture(u_volume, tc);
+    vec4 centre;
     vec4 nb[6];
-    fetch_neighbours(tc, nb);
+    fetch_sample(tc, centre, nb);
     float feat[MAX_FEATURES];
     for (int k = 0; k < MAX_FEATURES; ++k) {
         feat[k] = 0.0;
@@ -317,11 +476,11 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
             nn[j] = normalise_texel(nb[j]);
         }
         if (USE_GRADIENT != 0) {
-            vec3 h = u_features.half_inv_spacing.xyz;
+            vec3 h = g_half_inv_spacing.xyz;
             float gx = (nn[1].x - nn[0].x) * h.x;
             float gy = (nn[3].x - nn[2].x) * h.y;
             float gz = (nn[5].x - nn[4].x) * h.z;
-            feat[OFF_GRADIENT] = sqrt((gx * gx + gy * gy) + gz * gz) * u_features.half_inv_spacing.w;
+            feat[OFF_GRADIENT] = sqrt((gx * gx + gy * gy) + gz * gz) * g_half_inv_spacing.w;
         }
         if (USE_NEIGHBORS != 0) {
             for (int j = 0; j < 6; ++j) {
@@ -335,23 +494,19 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
         // Continuous voxel index of the sample (voxel i's centre is at
         // tc = (i + 0.5) / n), clamped like the clamp-to-edge value fetches,
         // then the CPU's position affine (Grid: i / (n - 1)).
-        vec3 dims = vec3(u_features.dims.xyz);
-        vec3 v = clamp(tc * dims - 0.5, vec3(0.0), dims - 1.0);
-        for (int a = 0; a < 3; ++a) {
-            vec4 m = u_features.position_from_voxel[a];
-            feat[OFF_POSITION + a] = ((m.x * v.x + m.y * v.y) + m.z * v.z) + m.w;
-        }
+        vec3 v = clamp(tc * g_dims - 0.5, vec3(0.0), g_dims - 1.0);
+        vec4 m0 = g_position0;
+        vec4 m1 = g_position1;
+        vec4 m2 = g_position2;
+        feat[OFF_POSITION] = ((m0.x * v.x + m0.y * v.y) + m0.z * v.z) + m0.w;
+        feat[OFF_POSITION + 1] = ((m1.x * v.x + m1.y * v.y) + m1.z * v.z) + m1.w;
+        feat[OFF_POSITION + 2] = ((m2.x * v.x + m2.y * v.y) + m2.z * v.z) + m2.w;
     }
-    for (int m = 0; m < RC_MATERIALS; ++m) {
-        if (u_render.material_ramp[m].z == 0.0) {
-            continue;
-        }
-        g_weight_base = u_render.weight_base[m];
-        float a = ramp_opacity(m, classifier_forward(feat));
-        transmit *= 1.0 - a;
-        alpha_sum += a;
-        colour_sum += a * u_render.material_colour[m].rgb;
-    }
+    // Literal material indices (weights and constants index by them).
+    post_material(0, feat, transmit, alpha_sum, colour_sum);
+    post_material(1, feat, transmit, alpha_sum, colour_sum);
+    post_material(2, feat, transmit, alpha_sum, colour_sum);
+    post_material(3, feat, transmit, alpha_sum, colour_sum);
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
@@ -375,13 +530,13 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
         float a = ramp_opacity(m, c);
         transmit *= 1.0 - a;
         alpha_sum += a;
-        colour_sum += a * u_render.material_colour[m].rgb;
+        colour_sum += a * g_colour[m].rgb;
     }
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
     // One material: its colour (the weighted mean without the division).
-    vec3 rgb = RC_MATERIALS == 1 ? u_render.material_colour[0].rgb : colour_sum / alpha_sum;
+    vec3 rgb = RC_MATERIALS == 1 ? g_colour[0].rgb : colour_sum / alpha_sum;
     if (RC_COLOUR_FROM_DATA != 0) {
         rgb = linear_from_srgb(texture(u_volume, tc).rgb);
     }
@@ -406,7 +561,7 @@ vec4 sample_rgba_known(vec3 tc, vec3 dir, vec4 alpha) {
         float a = alpha[m];
         transmit *= 1.0 - a;
         alpha_sum += a;
-        colour_sum += a * u_render.material_colour[m].rgb;
+        colour_sum += a * g_colour[m].rgb;
     }
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
@@ -420,8 +575,9 @@ vec4 sample_rgba_known(vec3 tc, vec3 dir, vec4 alpha) {
         vec3 n = texture(u_normals, tc).xyz * 2.0 - 1.0;
         rgb = shade(rgb, n, dir, 0.05);
     } else if (RC_SHADE != 0) {
+        vec4 centre;
         vec4 nb[6];
-        fetch_neighbours(tc, nb);
+        fetch_sample(tc, centre, nb);
         vec4 nn[6];
         for (int j = 0; j < 6; ++j) {
             nn[j] = normalise_texel(nb[j]);
@@ -442,11 +598,11 @@ bool composite(vec4 s, float seg_mm, bool full, inout vec4 acc) {
     } else if (full && RC_STEP_KIND == 2) {
         a = 1.0 - sqrt(keep);
     } else {
-        a = 1.0 - pow(keep, seg_mm / u_render.box_mm.w);
+        a = 1.0 - pow(keep, seg_mm / g_ref_step_mm);
     }
     acc.rgb += (1.0 - acc.a) * a * s.rgb;
     acc.a += (1.0 - acc.a) * a;
-    return acc.a > u_render.texel_size.w;
+    return acc.a > g_opaque;
 }
 
 // Composites sample i of the ray, whose segment is seg_mm long, into acc;
@@ -458,7 +614,7 @@ bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 
                   vec3 dir, inout vec4 acc) {
     // The sample sits at the middle of its segment.
     float t = t0 + float(i) * step_mm + 0.5 * seg_mm;
-    vec4 s = sample_rgba((origin + dir * t) / u_render.box_mm.xyz, dir);
+    vec4 s = sample_rgba((origin + dir * t) / g_box_mm, dir);
     return composite(s, seg_mm, full, acc);
 }
 
@@ -467,12 +623,19 @@ bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 
 bool march_sample_known(int i, float t0, float step_mm, vec3 origin, vec3 dir, vec4 alpha,
                         inout vec4 acc) {
     float t = t0 + float(i) * step_mm + 0.5 * step_mm;
-    vec4 s = sample_rgba_known((origin + dir * t) / u_render.box_mm.xyz, dir, alpha);
+    vec4 s = sample_rgba_known((origin + dir * t) / g_box_mm, dir, alpha);
     return composite(s, step_mm, true, acc);
 }
 #endif
 
 void main() {
+    hoist_render_params();
+#if defined(MODE_POST)
+    hoist_feature_params();
+#if !defined(CLASSIFIER_SVM)
+    load_weights();
+#endif
+#endif
     // Vulkan clip space on both sides (y down, like framebuffer rows).
     vec4 near_h = u_render.world_from_clip * vec4(v_ndc, 0.0, 1.0);
     vec4 far_h = u_render.world_from_clip * vec4(v_ndc, 1.0, 1.0);
@@ -610,7 +773,7 @@ void main() {
                         }
                     }
 #endif
-                    if (acc.a > u_render.texel_size.w) {
+                    if (acc.a > g_opaque) {
                         break;
                     }
                     i = i_next;
@@ -624,22 +787,22 @@ void main() {
             }
             // The short last sample, in the range it belongs to (outside the
             // occupied box or in an empty brick it is exactly transparent).
-            if (!last_done && i_end >= n && acc.a <= u_render.texel_size.w) {
+            if (!last_done && i_end >= n && acc.a <= g_opaque) {
                 march_sample(n - 1, seg_last, false, t0, step_mm, origin, dir, acc);
                 last_done = true;
             }
-            if (acc.a > u_render.texel_size.w || range >= n_hits) {
+            if (acc.a > g_opaque || range >= n_hits) {
                 break;
             }
             i = max(i, i_end);
             // The plane: greyscale of the data (luminance for RGB), windowed.
-            vec3 tc = (origin + dir * hit_t[range]) / u_render.box_mm.xyz;
+            vec3 tc = (origin + dir * hit_t[range]) / g_box_mm;
             float v = dot(texture(u_volume, tc).xyz, u_render.luminance.xyz);
             float grey = clamp((v - u_render.slice_window.x) * u_render.slice_window.y, 0.0, 1.0);
             float a = u_render.slice_mm.w;
             acc.rgb += (1.0 - acc.a) * a * linear_from_srgb(vec3(grey));
             acc.a += (1.0 - acc.a) * a;
-            if (acc.a > u_render.texel_size.w) {
+            if (acc.a > g_opaque) {
                 break;
             }
         }

@@ -167,6 +167,10 @@ pub enum TexelFormat {
     R16Unorm,
     R32Float,
     Rgba8Unorm,
+    /// Packed integers (the POST neighbourhood image of 8-bit volumes).
+    Rg32Uint,
+    /// Packed integers (the POST neighbourhood image of 16-bit volumes).
+    Rgba32Uint,
 }
 
 impl TexelFormat {
@@ -176,6 +180,8 @@ impl TexelFormat {
             TexelFormat::R16Unorm => vk::Format::R16_UNORM,
             TexelFormat::R32Float => vk::Format::R32_SFLOAT,
             TexelFormat::Rgba8Unorm => vk::Format::R8G8B8A8_UNORM,
+            TexelFormat::Rg32Uint => vk::Format::R32G32_UINT,
+            TexelFormat::Rgba32Uint => vk::Format::R32G32B32A32_UINT,
         }
     }
 
@@ -184,6 +190,8 @@ impl TexelFormat {
             TexelFormat::R8Unorm => 1,
             TexelFormat::R16Unorm => 2,
             TexelFormat::R32Float | TexelFormat::Rgba8Unorm => 4,
+            TexelFormat::Rg32Uint => 8,
+            TexelFormat::Rgba32Uint => 16,
         }
     }
 }

@@ -44,5 +44,5 @@ pub use raycast::{
     CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
     Shading, SlicerPlanes,
 };
-pub use raycast::{FullBricks, PostBrickCounts, PostOccupancy};
+pub use raycast::{FullBricks, PostBrickCounts, PostFetch, PostOccupancy};
 pub use volume_texture::SharedVolume;

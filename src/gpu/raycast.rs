@@ -264,6 +264,28 @@ pub struct RenderSettings {
     pub colour_from_data: bool,
     /// Slicer planes shown in 3-D (default: none).
     pub slices: SlicerPlanes,
+    /// How POST reads a sample's value and six neighbours.
+    pub post_fetch: PostFetch,
+}
+
+/// How a POST ray sample reads the volume at itself and its six ±1 voxel
+/// neighbours. Both give the same features (the packed path interpolates
+/// with full f32 weights, the sampler with the device's sub-texel
+/// precision: 8 bits on lavapipe), so the choice is speed against memory.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum PostFetch {
+    /// Packed on CPU devices (lavapipe) for 8- and 16-bit scalar volumes,
+    /// trilinear elsewhere.
+    #[default]
+    Auto,
+    /// Seven trilinear lookups of the volume texture (56 texels).
+    Trilinear,
+    /// Eight texel fetches of the neighbourhood image
+    /// (shaders/neighbourhood.comp): each texel holds a voxel and its six
+    /// face neighbours, 8 bytes a voxel for 8-bit data, 16 for 16-bit,
+    /// built once per volume. Falls back to trilinear for other volumes
+    /// (R32F, RGB).
+    Packed,
 }
 
 impl Default for RenderSettings {
@@ -278,6 +300,7 @@ impl Default for RenderSettings {
             early_termination_alpha: 0.99,
             colour_from_data: false,
             slices: SlicerPlanes::default(),
+            post_fetch: PostFetch::Auto,
         }
     }
 }
@@ -398,9 +421,12 @@ pub struct RaySpecialization {
     /// 23 `RC_FULL_NORMALS`: POST full bricks shade from the per-volume
     /// normals texture ([`FullBricks::NormalShading`]).
     pub full_normals: u32,
+    /// 24 `RC_PACKED_BITS`: POST reads the neighbourhood image of 8- or
+    /// 16-bit texels ([`PostFetch::Packed`]); 0: trilinear lookups.
+    pub packed_bits: u32,
 }
 
-const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 32);
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 36);
 
 /// The k ≤ 8 with `shininess` = 2^k exactly, if any: the specular power by
 /// k squarings instead of `pow`, which lavapipe evaluates as exp2(y log2 x)
@@ -437,6 +463,7 @@ impl RaySpecialization {
             slices: settings.slices.any().into(),
             specular_squarings: specular_squarings(settings.shading.shininess),
             full_normals: 0,
+            packed_bits: 0,
         }
     }
 
@@ -841,6 +868,17 @@ pub struct PackParams {
 
 const _: () = assert!(std::mem::size_of::<PackParams>() == 16);
 
+/// `layout(push_constant) uniform NeighbourhoodParams` in
+/// shaders/neighbourhood.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct NeighbourhoodParams {
+    /// `ivec4 dims`: xyz volume voxels, w bits per texel (8 or 16).
+    pub dims: [i32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<NeighbourhoodParams>() == 16);
+
 /// The PRE shading texture read and written in place by
 /// shaders/pack_certainty.comp (imageLoad + imageStore of the same texel).
 const COMPUTE_READ_WRITE: ImageState = ImageState {
@@ -863,6 +901,8 @@ struct RenderVolume {
     /// [`Image3d::contents_version`] of the certainty image whose values
     /// are in `normals`' alpha (None: not packed yet).
     packed_certainty: Option<u64>,
+    /// POST neighbourhood image ([`PostFetch::Packed`]), built on first use.
+    neighbourhood: Option<Image3d>,
     /// Per-channel normalisation of the volume's own statistics, for the
     /// normals (offset, scale; unused channels 0, 1).
     norm_offset: [f32; 4],
@@ -1164,6 +1204,11 @@ impl RayPipeline {
                     image_view: *view,
                     image_layout: vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL,
                 },
+                Binding::SampledNearest(view) => vk::DescriptorImageInfo {
+                    sampler: self.ctx.nearest_sampler(),
+                    image_view: *view,
+                    image_layout: vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL,
+                },
                 _ => vk::DescriptorImageInfo::default(),
             })
             .collect();
@@ -1175,7 +1220,9 @@ impl RayPipeline {
                     offset: 0,
                     range: vk::WHOLE_SIZE,
                 },
-                Binding::Sampled(_) => vk::DescriptorBufferInfo::default(),
+                Binding::Sampled(_) | Binding::SampledNearest(_) => {
+                    vk::DescriptorBufferInfo::default()
+                }
             })
             .collect();
         let writes: Vec<_> = resources
@@ -1186,7 +1233,7 @@ impl RayPipeline {
                     .dst_set(set)
                     .dst_binding(i as u32);
                 match r {
-                    Binding::Sampled(_) => write
+                    Binding::Sampled(_) | Binding::SampledNearest(_) => write
                         .descriptor_type(vk::DescriptorType::COMBINED_IMAGE_SAMPLER)
                         .image_info(std::slice::from_ref(&image_infos[i])),
                     Binding::Uniform(_) => write
@@ -1205,7 +1252,10 @@ impl RayPipeline {
 }
 
 enum Binding<'a> {
+    /// With the ray caster's trilinear sampler.
     Sampled(vk::ImageView),
+    /// With the context's nearest sampler (integer formats).
+    SampledNearest(vk::ImageView),
     Uniform(&'a Buffer),
     Storage(&'a Buffer),
 }
@@ -1213,7 +1263,9 @@ enum Binding<'a> {
 impl Binding<'_> {
     fn descriptor_type(&self) -> vk::DescriptorType {
         match self {
-            Binding::Sampled(_) => vk::DescriptorType::COMBINED_IMAGE_SAMPLER,
+            Binding::Sampled(_) | Binding::SampledNearest(_) => {
+                vk::DescriptorType::COMBINED_IMAGE_SAMPLER
+            }
             Binding::Uniform(_) => vk::DescriptorType::UNIFORM_BUFFER,
             Binding::Storage(_) => vk::DescriptorType::STORAGE_BUFFER,
         }
@@ -1230,6 +1282,9 @@ pub struct RayCaster {
     target: Option<Target>,
     volume: Option<RenderVolume>,
     pipelines: std::collections::HashMap<PipelineKey, RayPipeline>,
+    /// A 1-voxel RG32UI image bound as the neighbourhood image when POST
+    /// reads trilinearly (the binding exists in every POST pipeline).
+    unused_uint: Option<Image3d>,
 }
 
 impl std::fmt::Debug for RayCaster {
@@ -1245,6 +1300,7 @@ impl Drop for RayCaster {
     fn drop(&mut self) {
         self.target = None;
         self.pipelines.clear();
+        self.unused_uint = None;
         // SAFETY: every submission was waited on; nothing uses these now.
         unsafe {
             self.ctx
@@ -1324,6 +1380,7 @@ impl RayCaster {
             target: None,
             volume: None,
             pipelines: std::collections::HashMap::new(),
+            unused_uint: None,
         })
     }
 
@@ -1344,6 +1401,108 @@ impl RayCaster {
             .as_ref()
             .and_then(|v| v.normals.as_ref())
             .map_or(0, Image3d::byte_len)
+    }
+
+    /// Bytes of the POST neighbourhood image (0 until a packed POST render).
+    pub fn neighbourhood_bytes(&self) -> usize {
+        self.volume
+            .as_ref()
+            .and_then(|v| v.neighbourhood.as_ref())
+            .map_or(0, Image3d::byte_len)
+    }
+
+    /// The neighbourhood image's bits per texel if `fetch` packs the
+    /// uploaded volume (8- or 16-bit scalar data; [`PostFetch::Auto`] only
+    /// on CPU devices, where a texel fetch is cheap and a filtered lookup
+    /// is not), else None.
+    fn packed_bits(&self, fetch: PostFetch) -> Option<u32> {
+        let volume = self.volume.as_ref()?;
+        let wanted = match fetch {
+            PostFetch::Trilinear => false,
+            PostFetch::Packed => true,
+            PostFetch::Auto => self.ctx.adapter().device_type == vk::PhysicalDeviceType::CPU,
+        };
+        if !wanted || volume.texture.channels != 1 {
+            return None;
+        }
+        match volume.texture.image.format() {
+            TexelFormat::R8Unorm => Some(8),
+            TexelFormat::R16Unorm => Some(16),
+            _ => None,
+        }
+    }
+
+    /// Builds the POST neighbourhood image once per uploaded volume
+    /// (shaders/neighbourhood.comp): dims + 2 per axis (the apron), RG32UI
+    /// for 8-bit texels, RGBA32UI for 16-bit.
+    fn ensure_neighbourhood(&mut self, bits: u32) -> Result<(), RenderError> {
+        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+        if volume.neighbourhood.is_some() {
+            return Ok(());
+        }
+        let dims = volume.texture.image.dims();
+        let format = if bits == 8 {
+            TexelFormat::Rg32Uint
+        } else {
+            TexelFormat::Rgba32Uint
+        };
+        let mut packed = Image3d::new(
+            &self.ctx,
+            "raycast POST neighbourhood",
+            format,
+            dims.map(|d| d + 2),
+            vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
+        )?;
+        let pipeline = ComputePipeline::new(
+            &self.ctx,
+            "raycast POST neighbourhood",
+            &shaders::NEIGHBOURHOOD,
+            &[BindingKind::SampledImage, BindingKind::StorageImage],
+            std::mem::size_of::<NeighbourhoodParams>() as u32,
+            1,
+        )?;
+        let set = pipeline.create_set(&[
+            Descriptor::SampledImage(&volume.texture.image),
+            Descriptor::StorageImage(&packed),
+        ])?;
+        let push = NeighbourhoodParams {
+            // Dims fit i32: Image3d::new checked them against max3DImageDimension.
+            dims: [dims[0] as i32, dims[1] as i32, dims[2] as i32, bits as i32],
+        };
+        self.ctx
+            .submit_one_shot("raycast POST neighbourhood", |cmd| {
+                packed.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
+                pipeline.cmd_dispatch(
+                    cmd,
+                    Some(set),
+                    bytemuck::bytes_of(&push),
+                    workgroup_count(dims.map(|d| d + 2), [8, 8, 4]),
+                )?;
+                packed.cmd_transition(cmd, ImageState::SHADER_READ);
+                Ok::<_, GpuError>(())
+            })??;
+        volume.neighbourhood = Some(packed);
+        Ok(())
+    }
+
+    /// The placeholder for the neighbourhood binding (see `unused_uint`).
+    fn ensure_unused_uint(&mut self) -> Result<(), RenderError> {
+        if self.unused_uint.is_none() {
+            let mut image = Image3d::new(
+                &self.ctx,
+                "raycast unused neighbourhood",
+                TexelFormat::Rg32Uint,
+                [1, 1, 1],
+                vk::ImageUsageFlags::SAMPLED,
+            )?;
+            self.ctx
+                .submit_one_shot("raycast unused neighbourhood", |cmd| {
+                    image.cmd_transition(cmd, ImageState::SHADER_READ);
+                    Ok::<_, GpuError>(())
+                })??;
+            self.unused_uint = Some(image);
+        }
+        Ok(())
     }
 
     /// Builds the PRE shading normals once per uploaded volume: one
@@ -1470,6 +1629,7 @@ impl RayCaster {
             texture: Arc::new(texture),
             normals: None,
             packed_certainty: None,
+            neighbourhood: None,
             norm_offset,
             norm_scale,
         });
@@ -1508,6 +1668,7 @@ impl RayCaster {
             texture: volume.image(),
             normals: None,
             packed_certainty: None,
+            neighbourhood: None,
             norm_offset,
             norm_scale,
         });
@@ -1900,6 +2061,11 @@ impl RayCaster {
         if full_normals {
             self.ensure_normals()?;
         }
+        let packed_bits = self.packed_bits(settings.post_fetch);
+        match packed_bits {
+            Some(bits) => self.ensure_neighbourhood(bits)?,
+            None => self.ensure_unused_uint()?,
+        }
         if classifiers.len() != materials.len() {
             return Err(RenderError::Invalid(format!(
                 "{} classifiers for {} materials",
@@ -2081,6 +2247,15 @@ impl RayCaster {
         bindings.push(Binding::Sampled(lower));
         bindings.push(Binding::Sampled(normals));
         bindings.push(Binding::Sampled(upper));
+        // Binding 7: the neighbourhood image (integer texels: fetched, never
+        // filtered, so bound with the nearest sampler).
+        let neighbourhood = volume
+            .neighbourhood
+            .as_ref()
+            .filter(|_| packed_bits.is_some())
+            .or(self.unused_uint.as_ref())
+            .ok_or(RenderError::NoVolume)?;
+        bindings.push(Binding::SampledNearest(neighbourhood.view()));
         let spec_consts = ClassifySpecialization {
             channels: spec.channels as u32,
             use_value: spec.inputs.value.into(),
@@ -2096,6 +2271,7 @@ impl RayCaster {
         let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
         let ray_spec = RaySpecialization {
             full_normals: full_normals.into(),
+            packed_bits: packed_bits.unwrap_or(0),
             ..RaySpecialization::new(
                 materials.len(),
                 settings,

@@ -137,3 +137,10 @@ embed_spirv!(
     PACK_CERTAINTY,
     "pack_certainty.comp"
 );
+
+embed_spirv!(
+    /// Each voxel's texel and its six face neighbours' in one texel, for
+    /// the POST ray caster's packed fetch.
+    NEIGHBOURHOOD,
+    "neighbourhood.comp"
+);
