@@ -75,6 +75,11 @@ vec3 g_box_mm;
 float g_ref_step_mm;          // box_mm.w
 vec3 g_texel;                 // texel_size.xyz
 float g_opaque;               // texel_size.w: early-termination opacity
+vec3 g_half_inv_spacing_mm;   // 0.5 / spacing (shading gradient)
+// The ray in texture coordinates, tc = g_tc_origin + g_tc_dir * t: no
+// division per sample (lavapipe's vdivps is the slowest op a sample has).
+vec3 g_tc_origin;
+vec3 g_tc_dir;
 
 // Literal indices throughout, so the arrays stay registers.
 void hoist_render_params() {
@@ -92,6 +97,7 @@ void hoist_render_params() {
     g_ref_step_mm = u_render.box_mm.w;
     g_texel = u_render.texel_size.xyz;
     g_opaque = u_render.texel_size.w;
+    g_half_inv_spacing_mm = 0.5 / (g_box_mm * g_texel);
 }
 
 #if defined(MODE_POST)
@@ -354,7 +360,7 @@ float ramp_opacity(int m, float c) {
 vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
     vec4 k = g_light;
     float len = length(gradient);
-    float ndv = len > min_len ? abs(dot(gradient / len, dir)) : 1.0;
+    float ndv = len > min_len ? abs(dot(gradient, dir)) / len : 1.0;
     float lit = k.x + k.y * ndv;
     float power = ndv;
     for (int j = 0; j < RC_SPECULAR_SQUARINGS; ++j) {
@@ -368,10 +374,8 @@ vec3 shade(vec3 rgb, vec3 gradient, vec3 dir, float min_len) {
 // (features::ChannelNorm), so shading does not depend on the data's units.
 vec3 shading_gradient(vec4 nb[6]) {
     vec3 w = g_luminance;
-    vec3 spacing = g_box_mm * g_texel;
-    return vec3(dot(nb[1].xyz - nb[0].xyz, w) / (2.0 * spacing.x),
-                dot(nb[3].xyz - nb[2].xyz, w) / (2.0 * spacing.y),
-                dot(nb[5].xyz - nb[4].xyz, w) / (2.0 * spacing.z));
+    return vec3(dot(nb[1].xyz - nb[0].xyz, w), dot(nb[3].xyz - nb[2].xyz, w),
+                dot(nb[5].xyz - nb[4].xyz, w)) * g_half_inv_spacing_mm;
 }
 
 void fetch_neighbours(vec3 tc, out vec4 nb[6]) {
@@ -433,34 +437,22 @@ void fetch_sample(vec3 tc, out vec4 centre, out vec4 nb[6]) {
 #endif
 
 #if defined(MODE_POST)
-// Material m's classifier at the sample, composited into the layers'
-// sums (see sample_rgba); nothing for m >= RC_MATERIALS or a disabled one.
-void post_material(int m, float feat[MAX_FEATURES], inout float transmit, inout float alpha_sum,
-                   inout vec3 colour_sum) {
+// Material m's opacity at the sample: 0 for m >= RC_MATERIALS or a
+// disabled material (m a literal: the weights and constants it indexes
+// stay registers).
+float post_opacity(int m, float feat[MAX_FEATURES]) {
     if (m >= RC_MATERIALS || g_ramp[m].z == 0.0) {
-        return;
+        return 0.0;
     }
     g_material = m;
     g_weight_base = u_render.weight_base[m];
-    float a = ramp_opacity(m, classifier_forward(feat));
-    transmit *= 1.0 - a;
-    alpha_sum += a;
-    colour_sum += a * g_colour[m].rgb;
+    return ramp_opacity(m, classifier_forward(feat));
 }
 #endif
 
-// Straight (not premultiplied) colour and opacity of the sample at tc:
-// materials combine as independent layers, alpha = 1 - prod(1 - a_m), colour
-// the opacity-weighted mean of the materials' colours.
-vec4 sample_rgba(vec3 tc, vec3 dir) {
-    float transmit = 1.0;
-    float alpha_sum = 0.0;
-    vec3 colour_sum = vec3(0.0);
 #if defined(MODE_POST)
-    vec4 centre;
-    vec4 nb[6];
-    fetch_sample(tc, centre, nb);
-    float feat[MAX_FEATURES];
+// The feature vector of the sample at tc from its fetched values.
+void post_features(vec3 tc, vec4 centre, vec4 nb[6], out float feat[MAX_FEATURES]) {
     for (int k = 0; k < MAX_FEATURES; ++k) {
         feat[k] = 0.0;
     }
@@ -502,15 +494,38 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
         feat[OFF_POSITION + 1] = ((m1.x * v.x + m1.y * v.y) + m1.z * v.z) + m1.w;
         feat[OFF_POSITION + 2] = ((m2.x * v.x + m2.y * v.y) + m2.z * v.z) + m2.w;
     }
+}
+
+// Each material's opacity at the sample (0 for disabled or absent ones).
+vec4 post_opacities(vec3 tc, vec4 centre, vec4 nb[6]) {
+    float feat[MAX_FEATURES];
+    post_features(tc, centre, nb, feat);
     // Literal material indices (weights and constants index by them).
-    post_material(0, feat, transmit, alpha_sum, colour_sum);
-    post_material(1, feat, transmit, alpha_sum, colour_sum);
-    post_material(2, feat, transmit, alpha_sum, colour_sum);
-    post_material(3, feat, transmit, alpha_sum, colour_sum);
+    return vec4(post_opacity(0, feat), post_opacity(1, feat), post_opacity(2, feat),
+                post_opacity(3, feat));
+}
+
+// Straight colour and opacity of a sample whose materials have opacities
+// `alpha`: layers combine as in sample_rgba; shaded from the normals
+// texture when `from_normals` (as PRE), else from the neighbours.
+vec4 post_rgba(vec3 dir, vec4 centre, vec4 nb[6], vec4 alpha, bool from_normals, vec3 tc) {
+    float transmit = 1.0;
+    float alpha_sum = 0.0;
+    vec3 colour_sum = vec3(0.0);
+    for (int m = 0; m < RC_MATERIALS; ++m) {
+        float a = alpha[m];
+        transmit *= 1.0 - a;
+        alpha_sum += a;
+        colour_sum += a * g_colour[m].rgb;
+    }
     if (alpha_sum <= 0.0) {
         return vec4(0.0);
     }
-    vec3 rgb = RC_COLOUR_FROM_DATA != 0 ? linear_from_srgb(centre.rgb) : colour_sum / alpha_sum;
+    // One material: its colour (the weighted mean without the division).
+    vec3 rgb = RC_MATERIALS == 1 ? g_colour[0].rgb : colour_sum / alpha_sum;
+    if (RC_COLOUR_FROM_DATA != 0) {
+        rgb = linear_from_srgb(centre.rgb);
+    }
     if (RC_SHADE != 0) {
         // Normalised values (the CPU's FeatureSpec::shading_gradient): raw
         // texels made the shading depend on the units (no shading for data
@@ -519,9 +534,32 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
         for (int j = 0; j < 6; ++j) {
             nn[j] = normalise_texel(nb[j]);
         }
-        rgb = shade(rgb, shading_gradient(nn), dir, 1e-6);
+        vec3 gradient = shading_gradient(nn);
+        float min_len = 1e-6;
+        if (RC_FULL_NORMALS != 0 && from_normals) {
+            // As PRE: interpolated unit normals, below 0.05 homogeneous.
+            gradient = texture(u_normals, tc).xyz * 2.0 - 1.0;
+            min_len = 0.05;
+        }
+        rgb = shade(rgb, gradient, dir, min_len);
     }
+    return vec4(rgb, 1.0 - transmit);
+}
+#endif
+
+// Straight (not premultiplied) colour and opacity of the sample at tc:
+// materials combine as independent layers, alpha = 1 - prod(1 - a_m), colour
+// the opacity-weighted mean of the materials' colours.
+vec4 sample_rgba(vec3 tc, vec3 dir) {
+#if defined(MODE_POST)
+    vec4 centre;
+    vec4 nb[6];
+    fetch_sample(tc, centre, nb);
+    return post_rgba(dir, centre, nb, post_opacities(tc, centre, nb), false, tc);
 #else
+    float transmit = 1.0;
+    float alpha_sum = 0.0;
+    vec3 colour_sum = vec3(0.0);
     // Shaded: one fetch gives the normal and material 0's certainty (RGBA8,
     // 1/255 steps); unshaded, material 0 samples its own certainty image.
     vec4 shading = RC_SHADE != 0 ? texture(u_normals, tc) : vec4(0.0);
@@ -546,45 +584,30 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
         vec3 n = shading.xyz * 2.0 - 1.0;
         rgb = shade(rgb, n, dir, 0.05);
     }
-#endif
     return vec4(rgb, 1.0 - transmit);
+#endif
 }
 
 #if defined(MODE_POST)
-// sample_rgba in a full brick: material opacities `alpha` known (no
-// features, no MLP); colour and shading as there, from the same fetches.
-vec4 sample_rgba_known(vec3 tc, vec3 dir, vec4 alpha) {
-    float transmit = 1.0;
-    float alpha_sum = 0.0;
-    vec3 colour_sum = vec3(0.0);
-    for (int m = 0; m < RC_MATERIALS; ++m) {
-        float a = alpha[m];
-        transmit *= 1.0 - a;
-        alpha_sum += a;
-        colour_sum += a * g_colour[m].rgb;
+// sample_rgba with the brick's verdict: lanes in a mixed brick run the
+// classifier, lanes in a full one take the opacities `known` (no features,
+// no MLP). Each part is a loop run once or not at all, as llvmpipe skips a
+// loop no lane enters but runs both sides of every branch.
+vec4 sample_rgba_brick(vec3 tc, vec3 dir, bool mixed, vec4 known) {
+    vec4 centre = vec4(0.0);
+    vec4 nb[6];
+    for (int j = 0; j < 6; ++j) {
+        nb[j] = vec4(0.0);
     }
-    if (alpha_sum <= 0.0) {
-        return vec4(0.0);
-    }
-    vec3 rgb = colour_sum / alpha_sum;
-    if (RC_COLOUR_FROM_DATA != 0) {
-        rgb = linear_from_srgb(texture(u_volume, tc).rgb);
-    }
-    if (RC_SHADE != 0 && RC_FULL_NORMALS != 0) {
-        // As PRE: interpolated unit normals, below 0.05 homogeneous.
-        vec3 n = texture(u_normals, tc).xyz * 2.0 - 1.0;
-        rgb = shade(rgb, n, dir, 0.05);
-    } else if (RC_SHADE != 0) {
-        vec4 centre;
-        vec4 nb[6];
+    bool fetch = mixed || RC_COLOUR_FROM_DATA != 0 || (RC_SHADE != 0 && RC_FULL_NORMALS == 0);
+    for (int k = fetch ? 0 : 1; k < 1; ++k) {
         fetch_sample(tc, centre, nb);
-        vec4 nn[6];
-        for (int j = 0; j < 6; ++j) {
-            nn[j] = normalise_texel(nb[j]);
-        }
-        rgb = shade(rgb, shading_gradient(nn), dir, 1e-6);
     }
-    return vec4(rgb, 1.0 - transmit);
+    vec4 alpha = known;
+    for (int k = mixed ? 0 : 1; k < 1; ++k) {
+        alpha = post_opacities(tc, centre, nb);
+    }
+    return post_rgba(dir, centre, nb, alpha, !mixed, tc);
 }
 #endif
 
@@ -614,19 +637,35 @@ bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 
                   vec3 dir, inout vec4 acc) {
     // The sample sits at the middle of its segment.
     float t = t0 + float(i) * step_mm + 0.5 * seg_mm;
-    vec4 s = sample_rgba((origin + dir * t) / g_box_mm, dir);
+    vec4 s = sample_rgba(g_tc_origin + g_tc_dir * t, dir);
     return composite(s, seg_mm, full, acc);
 }
 
 #if defined(MODE_POST)
-// march_sample in a full brick (opacities `alpha`, no MLP).
-bool march_sample_known(int i, float t0, float step_mm, vec3 origin, vec3 dir, vec4 alpha,
+// march_sample with the brick's verdict (sample_rgba_brick).
+bool march_sample_brick(int i, float t0, float step_mm, vec3 dir, bool mixed, vec4 known,
                         inout vec4 acc) {
     float t = t0 + float(i) * step_mm + 0.5 * step_mm;
-    vec4 s = sample_rgba_known((origin + dir * t) / g_box_mm, dir, alpha);
+    vec4 s = sample_rgba_brick(g_tc_origin + g_tc_dir * t, dir, mixed, known);
     return composite(s, step_mm, true, acc);
 }
 #endif
+
+// The brick b holding sample i and the first sample at or past its exit
+// (at least i + 1, at most i_to).
+int brick_of_sample(int i, float t0, float step_mm, vec3 origin, vec3 dir, vec3 inv,
+                    vec3 brick_mm, ivec3 last_brick, int i_to, out ivec3 b) {
+    // Sample i's own position (march_sample), so its brick is the one
+    // that holds it.
+    vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * step_mm);
+    b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
+    vec3 lo = vec3(b) * brick_mm;
+    vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
+    float t_exit = min(min(exits.x, exits.y), exits.z);
+    // A sample a rounding error past the exit reads only voxels of this
+    // brick's apron, so the bound covers it.
+    return clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, i_to);
+}
 
 void main() {
     hoist_render_params();
@@ -641,6 +680,9 @@ void main() {
     vec4 far_h = u_render.world_from_clip * vec4(v_ndc, 1.0, 1.0);
     vec3 origin = u_render.eye_mm.xyz;
     vec3 dir = normalize(far_h.xyz / far_h.w - near_h.xyz / near_h.w);
+    vec3 inv_box_mm = 1.0 / g_box_mm;
+    g_tc_origin = origin * inv_box_mm;
+    g_tc_dir = dir * inv_box_mm;
 
     // Slab test against [0, box]; a zero direction component becomes a tiny
     // one of the same sign, so no 0 * inf appears.
@@ -732,52 +774,57 @@ void main() {
             i = max(i, i_lo);
             int i_to = min(min(i_end, i_hi), n_full);
             if (RC_SKIP != 0) {
+#if defined(MODE_POST)
+                // One sample per lane per iteration whatever its brick, so
+                // lanes in short or different bricks do not wait on each
+                // other (llvmpipe runs a loop until its last lane leaves);
+                // a brick lookup only for lanes that left theirs, empty
+                // bricks skipped inside the lookup loop.
+                int i_brick_end = i;
+                bool mixed = false;
+                vec4 known = vec4(0.0);
+                while (i < i_to) {
+                    while (i >= i_brick_end && i < i_to) {
+                        ivec3 b;
+                        int i_next = brick_of_sample(i, t0, step_mm, origin, dir, inv, brick_mm,
+                                                     last_brick, i_to, b);
+                        vec4 alpha;
+                        int kind = post_brick_kind(b, alpha);
+                        mixed = kind == 2;
+                        known = alpha;
+                        i_brick_end = i_next;
+                        if (kind == 0) {
+                            i = i_next;
+                        }
+                    }
+                    if (i >= i_to) {
+                        break;
+                    }
+                    if (march_sample_brick(i, t0, step_mm, dir, mixed, known, acc)) {
+                        break;
+                    }
+                    ++i;
+                }
+#else
                 // One grid lookup per brick the ray crosses, then the
                 // brick's samples without tests (a loop, which lavapipe
                 // leaves early, unlike a branch).
                 while (i < i_to) {
-                    // Sample i's own position (march_sample), so its brick
-                    // is the one that holds it.
-                    vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * step_mm);
-                    ivec3 b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
-                    vec3 lo = vec3(b) * brick_mm;
-                    vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
-                    float t_exit = min(min(exits.x, exits.y), exits.z);
-                    // First sample at or past the exit (at least one step on).
-                    // A sample a rounding error past the exit reads only
-                    // voxels of this brick's apron, so the bound covers it.
-                    int i_next = clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, i_to);
-#if defined(MODE_POST)
-                    // Two loops, at most one of which runs: mixed bricks
-                    // with the MLP, full ones without (llvmpipe skips a
-                    // loop all lanes leave, never one side of a branch).
-                    vec4 alpha;
-                    int kind = post_brick_kind(b, alpha);
-                    int i_mixed = kind == 2 ? i_next : i;
-                    int i_full = kind == 1 ? i_next : i;
-                    for (; i < i_mixed; ++i) {
-                        if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
-                            break;
-                        }
-                    }
-                    for (; i < i_full; ++i) {
-                        if (march_sample_known(i, t0, step_mm, origin, dir, alpha, acc)) {
-                            break;
-                        }
-                    }
-#else
+                    ivec3 b;
+                    int i_next = brick_of_sample(i, t0, step_mm, origin, dir, inv, brick_mm,
+                                                 last_brick, i_to, b);
                     int i_stop = brick_occupied(b) ? i_next : i;
                     for (; i < i_stop; ++i) {
                         if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
                             break;
                         }
                     }
-#endif
                     if (acc.a > g_opaque) {
                         break;
                     }
                     i = i_next;
                 }
+#endif
             } else {
                 for (; i < i_to; ++i) {
                     if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
