@@ -249,6 +249,12 @@ layout(set = 0, binding = 7) uniform usampler3D u_neighbourhood;
 // centres the decoded value is not an integer.
 vec4 normalise_texel(vec4 texel) {
     vec4 n = vec4(0.0);
+    if (RC_PACKED_BITS != 0) {
+        // Integer texels (8/16-bit data): no NaN to test for.
+        float raw = texel.x * g_decode.x + g_decode.y;
+        n.x = clamp((raw - g_norm_offset.x) * g_norm_scale.x, NORM_MIN, NORM_MAX);
+        return n;
+    }
     n.x = normalise_with(texel.x * g_decode.x + g_decode.y, g_norm_offset.x, g_norm_scale.x);
     if (CHANNELS == 3) {
         n.y = normalise_with(texel.y * g_decode.x + g_decode.y, g_norm_offset.y, g_norm_scale.y);
@@ -402,11 +408,11 @@ void fetch_neighbours(vec3 tc, out vec4 nb[6]) {
         vec3 w3 = mix(1.0 - f, f, vec3(o)); \
         vec4 w = vec4(w3.x * w3.y * w3.z); \
         if (RC_PACKED_BITS == 8) { \
-            s0 = fma(w, unpackUnorm4x8(t.x), s0); \
-            s1 = fma(w, unpackUnorm4x8(t.y), s1); \
+            s0 = fma(w, vec4((t.xxxx >> uvec4(0u, 8u, 16u, 24u)) & 0xffu), s0); \
+            s1 = fma(w.xyz, vec3((t.yyy >> uvec3(0u, 8u, 16u)) & 0xffu), s1); \
         } else { \
-            s0 = fma(w, vec4(unpackUnorm2x16(t.x), unpackUnorm2x16(t.y)), s0); \
-            s1 = fma(w, vec4(unpackUnorm2x16(t.z), unpackUnorm2x16(t.w)), s1); \
+            s0 = fma(w, vec4((t.xxyy >> uvec4(0u, 16u, 0u, 16u)) & 0xffffu), s0); \
+            s1 = fma(w.xyz, vec3((t.zzw >> uvec3(0u, 16u, 0u)) & 0xffffu), s1); \
         } \
     }
 
@@ -422,10 +428,14 @@ void fetch_sample(vec3 tc, out vec4 centre, out vec4 nb[6]) {
     // Voxel lower + 1 in apron coordinates; a sample a rounding error
     // outside the box still reads inside the image.
     ivec3 a = clamp(ivec3(lower) + 1, ivec3(0), ivec3(g_dims));
+    // Sums of weight × stored integer; UNORM scaling once at the end.
     vec4 s0 = vec4(0.0);
-    vec4 s1 = vec4(0.0);
+    vec3 s1 = vec3(0.0);
     PACKED_CORNER(0) PACKED_CORNER(1) PACKED_CORNER(2) PACKED_CORNER(3)
     PACKED_CORNER(4) PACKED_CORNER(5) PACKED_CORNER(6) PACKED_CORNER(7)
+    float unorm = RC_PACKED_BITS == 8 ? 1.0 / 255.0 : 1.0 / 65535.0;
+    s0 *= unorm;
+    s1 *= unorm;
     centre = vec4(s0.x, 0.0, 0.0, 0.0);
     nb[0] = vec4(s0.y, 0.0, 0.0, 0.0);
     nb[1] = vec4(s0.z, 0.0, 0.0, 0.0);
@@ -451,22 +461,18 @@ float post_opacity(int m, float feat[MAX_FEATURES]) {
 #endif
 
 #if defined(MODE_POST)
-// The feature vector of the sample at tc from its fetched values.
-void post_features(vec3 tc, vec4 centre, vec4 nb[6], out float feat[MAX_FEATURES]) {
+// The feature vector of the sample at tc from its normalised value nc and
+// normalised neighbours nn.
+void post_features(vec3 tc, vec4 nc, vec4 nn[6], out float feat[MAX_FEATURES]) {
     for (int k = 0; k < MAX_FEATURES; ++k) {
         feat[k] = 0.0;
     }
-    vec4 nc = normalise_texel(centre);
     if (USE_VALUE != 0) {
         for (int c = 0; c < CHANNELS; ++c) {
             feat[c] = nc[c];
         }
     }
     if (USE_GRADIENT != 0 || USE_NEIGHBORS != 0) {
-        vec4 nn[6];
-        for (int j = 0; j < 6; ++j) {
-            nn[j] = normalise_texel(nb[j]);
-        }
         if (USE_GRADIENT != 0) {
             vec3 h = g_half_inv_spacing.xyz;
             float gx = (nn[1].x - nn[0].x) * h.x;
@@ -497,9 +503,9 @@ void post_features(vec3 tc, vec4 centre, vec4 nb[6], out float feat[MAX_FEATURES
 }
 
 // Each material's opacity at the sample (0 for disabled or absent ones).
-vec4 post_opacities(vec3 tc, vec4 centre, vec4 nb[6]) {
+vec4 post_opacities(vec3 tc, vec4 nc, vec4 nn[6]) {
     float feat[MAX_FEATURES];
-    post_features(tc, centre, nb, feat);
+    post_features(tc, nc, nn, feat);
     // Literal material indices (weights and constants index by them).
     return vec4(post_opacity(0, feat), post_opacity(1, feat), post_opacity(2, feat),
                 post_opacity(3, feat));
@@ -508,7 +514,8 @@ vec4 post_opacities(vec3 tc, vec4 centre, vec4 nb[6]) {
 // Straight colour and opacity of a sample whose materials have opacities
 // `alpha`: layers combine as in sample_rgba; shaded from the normals
 // texture when `from_normals` (as PRE), else from the neighbours.
-vec4 post_rgba(vec3 dir, vec4 centre, vec4 nb[6], vec4 alpha, bool from_normals, vec3 tc) {
+// `centre`: the raw texel (colour from data); `nn`: normalised neighbours.
+vec4 post_rgba(vec3 dir, vec4 centre, vec4 nn[6], vec4 alpha, bool from_normals, vec3 tc) {
     float transmit = 1.0;
     float alpha_sum = 0.0;
     vec3 colour_sum = vec3(0.0);
@@ -530,10 +537,6 @@ vec4 post_rgba(vec3 dir, vec4 centre, vec4 nb[6], vec4 alpha, bool from_normals,
         // Normalised values (the CPU's FeatureSpec::shading_gradient): raw
         // texels made the shading depend on the units (no shading for data
         // ~1e-30, |g|² overflowing for data ~1e30) and NaN voxels poison it.
-        vec4 nn[6];
-        for (int j = 0; j < 6; ++j) {
-            nn[j] = normalise_texel(nb[j]);
-        }
         vec3 gradient = shading_gradient(nn);
         float min_len = 1e-6;
         if (RC_FULL_NORMALS != 0 && from_normals) {
@@ -555,7 +558,11 @@ vec4 sample_rgba(vec3 tc, vec3 dir) {
     vec4 centre;
     vec4 nb[6];
     fetch_sample(tc, centre, nb);
-    return post_rgba(dir, centre, nb, post_opacities(tc, centre, nb), false, tc);
+    vec4 nn[6];
+    for (int j = 0; j < 6; ++j) {
+        nn[j] = normalise_texel(nb[j]);
+    }
+    return post_rgba(dir, centre, nn, post_opacities(tc, normalise_texel(centre), nn), false, tc);
 #else
     float transmit = 1.0;
     float alpha_sum = 0.0;
@@ -603,11 +610,15 @@ vec4 sample_rgba_brick(vec3 tc, vec3 dir, bool mixed, vec4 known) {
     for (int k = fetch ? 0 : 1; k < 1; ++k) {
         fetch_sample(tc, centre, nb);
     }
+    vec4 nn[6];
+    for (int j = 0; j < 6; ++j) {
+        nn[j] = normalise_texel(nb[j]);
+    }
     vec4 alpha = known;
     for (int k = mixed ? 0 : 1; k < 1; ++k) {
-        alpha = post_opacities(tc, centre, nb);
+        alpha = post_opacities(tc, normalise_texel(centre), nn);
     }
-    return post_rgba(dir, centre, nb, alpha, !mixed, tc);
+    return post_rgba(dir, centre, nn, alpha, !mixed, tc);
 }
 #endif
 
