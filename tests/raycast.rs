@@ -17,7 +17,7 @@ use volpaint::gpu::{
     DEFAULT_STAGING_BYTES,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
-use volpaint::volume::Volume;
+use volpaint::volume::{Volume, VoxelData};
 
 const N_FEATURES: usize = 11; // value, gradient, 6 neighbours, 3 position
 
@@ -1176,6 +1176,101 @@ fn cli_render_and_compare() {
     for name in ["pre.png", "post.png", "diff.png"] {
         assert!(dir.path().join(name).is_file(), "{name} missing");
     }
+}
+
+/// POST from the packed neighbourhood image (8 texel fetches of each
+/// voxel's value and six face neighbours) draws what seven trilinear lookups
+/// of the volume draw, for 8-bit (RG32UI) and 16-bit (RGBA32UI) data, with
+/// and without certified skipping, and shading included. Tolerance: the
+/// packed path interpolates with f32 weights, lavapipe's sampler with 8-bit
+/// sub-texel weights (an error of up to 1/512 of the step between two
+/// neighbouring texels). The 11-8-1 net's tissue unit has a gain of 30 per
+/// normalised unit, so at its threshold that error moves the certainty by
+/// up to ~0.03: a few silhouette pixels change by up to ~10/255 (measured
+/// 10/255 at most), the mean stays below 0.5/255 (measured 0.18/255).
+#[test]
+fn packed_and_trilinear_post_draw_the_same() {
+    let ctx = gpu_support::context();
+    let (u8_volume, spec) = phantom(40);
+    let VoxelData::U8(bytes) = u8_volume.data() else {
+        panic!("the phantom is u8")
+    };
+    // The same values, 16-bit: ×257 maps u8 onto u16 exactly (v/255 = 257v/65535).
+    let u16_volume = Volume::new(
+        u8_volume.dims(),
+        u8_volume.spacing_mm(),
+        u8_volume.world_from_voxel(),
+        1,
+        VoxelData::U16(bytes.iter().map(|&b| u16::from(b) * 257).collect()),
+    )
+    .expect("u16 volume");
+    let net = model_11_8_1();
+    let mut s = settings(96);
+    s.planes = vec![CuttingPlane::axis(2, 18.0, false)];
+    for volume in [&u8_volume, &u16_volume] {
+        let spec = FeatureSpec::for_volume(volume, Inputs::all(1)).expect("spec");
+        let mut caster = RayCaster::new(&ctx).expect("ray caster");
+        caster.upload_volume(volume).expect("upload");
+        let ranges = volpaint::gpu::BrickRanges::new(volume, volpaint::gpu::raycast::BRICK_VOXELS)
+            .expect("ranges");
+        let occ = caster
+            .build_post_occupancy(&ranges, &[&net], &spec, FullBricks::NeighbourShading)
+            .expect("bounds");
+        for skip in [None, Some(&occ)] {
+            let mut render = |fetch| {
+                let settings = RenderSettings {
+                    post_fetch: fetch,
+                    ..s.clone()
+                };
+                caster
+                    .render_post_with(
+                        &[&net],
+                        &spec,
+                        &[material()],
+                        &settings,
+                        WeightSource::Auto,
+                        skip,
+                    )
+                    .expect("render")
+            };
+            let packed = render(PostFetch::Packed);
+            let trilinear = render(PostFetch::Trilinear);
+            assert_eq!(packed.post_fetch, Some(PostFetch::Packed));
+            assert_eq!(trilinear.post_fetch, Some(PostFetch::Trilinear));
+            assert!(packed.coverage() > 1000, "{}", packed.coverage());
+            let d = packed.diff(&trilinear, 4.0 / 255.0).expect("diff");
+            eprintln!(
+                "{:?} skip={}: packed vs trilinear mean {:.5} max {:.4} over {} ssim {:.5}",
+                volume.data().dtype(),
+                skip.is_some(),
+                d.mean,
+                d.max,
+                d.pixels_over,
+                d.ssim
+            );
+            assert!(d.mean < 0.5 / 255.0, "mean {}", d.mean);
+            assert!(d.max <= 16.0 / 255.0, "max {}", d.max);
+            assert!(
+                d.pixels_over * 100 <= packed.coverage(),
+                "{} of {} pixels differ by more than 4/255",
+                d.pixels_over,
+                packed.coverage()
+            );
+            assert!(d.ssim > 0.999, "ssim {}", d.ssim);
+        }
+        assert_eq!(caster.neighbourhood_bytes(), {
+            let [x, y, z] = volume.dims().map(|d| d + 2);
+            x * y
+                * z
+                * if volume.data().dtype() == volpaint::volume::DType::U8 {
+                    8
+                } else {
+                    16
+                }
+        });
+        drop(caster);
+    }
+    gpu_support::assert_no_validation_messages(ctx.validation_log());
 }
 
 /// The Rust mirror `RenderParams` matches the `RenderParams` block (binding

@@ -940,7 +940,12 @@ fn gpu_rows(
                 train_s: None,
                 classify_s: None,
                 render_ms: Some(frame_s * 1e3),
-                gpu_bytes: Some(caster.volume_bytes() + caster.normals_bytes() + weight_bytes),
+                gpu_bytes: Some(
+                    caster.volume_bytes()
+                        + caster.normals_bytes()
+                        + caster.neighbourhood_bytes()
+                        + weight_bytes,
+                ),
                 // POST evaluates the same network per ray sample: its Dice is
                 // the CPU row's (the per-sample certainty is not read back).
                 accuracy: base.accuracy,

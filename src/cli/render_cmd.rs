@@ -16,11 +16,19 @@ use crate::features::FeatureSpec;
 use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
     BrickRanges, CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext,
-    GpuOptions, Material, OrbitCamera, RayCaster, RenderSettings, Shading, SlicerPlanes,
+    GpuOptions, Material, OrbitCamera, PostFetch, RayCaster, RenderSettings, Shading, SlicerPlanes,
     WeightSource,
 };
 use crate::remote::{FollowOptions, ModelFollower};
 use crate::volume::Volume;
+
+/// `--post-fetch` ([`PostFetch`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PostFetchArg {
+    Auto,
+    Packed,
+    Trilinear,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Mode {
@@ -82,6 +90,12 @@ pub struct ViewArgs {
     /// Where the POST shader reads the MLP weights.
     #[arg(long, value_enum, default_value_t = GpuWeightsArg::Auto)]
     pub gpu_weights: GpuWeightsArg,
+    /// How POST reads a sample and its six neighbours: `packed` from a
+    /// per-volume neighbourhood image (8 texel fetches; 8 bytes a voxel for
+    /// 8-bit data, 16 for 16-bit), `trilinear` from seven filtered lookups
+    /// of the volume; `auto` packs on CPU devices (lavapipe). Same image.
+    #[arg(long, value_enum, default_value_t = PostFetchArg::Auto)]
+    pub post_fetch: PostFetchArg,
     #[arg(long, value_enum, default_value_t = Normalise::Trained)]
     pub normalise: Normalise,
     /// Vulkan adapter (substring of its name); default: the best one.
@@ -339,6 +353,11 @@ fn load(view: &ViewArgs, volume: Volume) -> Result<Loaded> {
             Some(slices) => slicer_planes(slices, view.slice_opacity, &volume)?,
             None => SlicerPlanes::default(),
         },
+        post_fetch: match view.post_fetch {
+            PostFetchArg::Auto => PostFetch::Auto,
+            PostFetchArg::Packed => PostFetch::Packed,
+            PostFetchArg::Trilinear => PostFetch::Trilinear,
+        },
         ..RenderSettings::default()
     };
     let weights = match view.gpu_weights {
@@ -484,6 +503,7 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
         frame,
         classify_s,
         gpu_bytes: caster.volume_bytes()
+            + caster.neighbourhood_bytes()
             + weight_bytes
             + occupancy.as_ref().map_or(0, |o| o.byte_len()),
     })
@@ -494,8 +514,13 @@ fn describe(mode: &str, r: &Rendered) -> String {
         .frame
         .gpu_s
         .map_or("n/a".to_string(), |s| format!("{s:.3} s"));
+    let fetch = match r.frame.post_fetch {
+        Some(PostFetch::Packed) => " (packed neighbourhood fetch)",
+        Some(_) => " (trilinear fetch)",
+        None => "",
+    };
     format!(
-        "{mode}: classify (+ skipping grid) {:.3} s + render {:.3} s (draw {gpu}) = {:.3} s; GPU memory {:.1} MiB; {} of {} pixels covered",
+        "{mode}: classify (+ skipping grid) {:.3} s + render {:.3} s (draw {gpu}) = {:.3} s; GPU memory {:.1} MiB{fetch}; {} of {} pixels covered",
         r.classify_s,
         r.render_s,
         r.classify_s + r.render_s,

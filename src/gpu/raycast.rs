@@ -493,6 +493,9 @@ pub struct Frame {
     pub wall_s: f64,
     /// POST: where the MLP weights came from.
     pub weights: Option<ShaderPath>,
+    /// POST: how samples read the volume ([`PostFetch::Trilinear`] or
+    /// [`PostFetch::Packed`], `Auto` resolved).
+    pub post_fetch: Option<PostFetch>,
 }
 
 /// Per-pixel difference of two frames: the largest channel difference of a
@@ -593,6 +596,7 @@ impl Frame {
             gpu_s: None,
             wall_s: 0.0,
             weights: None,
+            post_fetch: None,
         }
     }
 
@@ -671,6 +675,7 @@ impl Frame {
                 gpu_s: None,
                 wall_s: 0.0,
                 weights: None,
+                post_fetch: None,
             },
         })
     }
@@ -2306,6 +2311,11 @@ impl RayCaster {
             &mut [],
         )?;
         frame.weights = Some(path);
+        frame.post_fetch = Some(if packed_bits.is_some() {
+            PostFetch::Packed
+        } else {
+            PostFetch::Trilinear
+        });
         frame.wall_s = start.elapsed().as_secs_f64();
         Ok(frame)
     }
@@ -2453,6 +2463,7 @@ fn draw(
             gpu_s,
             wall_s: 0.0,
             weights: None,
+            post_fetch: None,
         })
     }
 }

@@ -334,6 +334,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         s.rendered += 1;
         s.gpu_bytes = 2 * worker.caster.volume_bytes()
             + worker.caster.normals_bytes()
+            + worker.caster.neighbourhood_bytes()
             + worker
                 .certainty
                 .values()
