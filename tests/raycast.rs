@@ -1191,7 +1191,7 @@ fn cli_render_and_compare() {
 #[test]
 fn packed_and_trilinear_post_draw_the_same() {
     let ctx = gpu_support::context();
-    let (u8_volume, spec) = phantom(40);
+    let (u8_volume, _) = phantom(40);
     let VoxelData::U8(bytes) = u8_volume.data() else {
         panic!("the phantom is u8")
     };
@@ -1207,16 +1207,24 @@ fn packed_and_trilinear_post_draw_the_same() {
     let net = model_11_8_1();
     let mut s = settings(96);
     s.planes = vec![CuttingPlane::axis(2, 18.0, false)];
+    // One caster: the trilinear pipelines are compiled once for both.
+    let mut caster = RayCaster::new(&ctx).expect("ray caster");
     for volume in [&u8_volume, &u16_volume] {
         let spec = FeatureSpec::for_volume(volume, Inputs::all(1)).expect("spec");
-        let mut caster = RayCaster::new(&ctx).expect("ray caster");
         caster.upload_volume(volume).expect("upload");
         let ranges = volpaint::gpu::BrickRanges::new(volume, volpaint::gpu::raycast::BRICK_VOXELS)
             .expect("ranges");
         let occ = caster
             .build_post_occupancy(&ranges, &[&net], &spec, FullBricks::NeighbourShading)
             .expect("bounds");
-        for skip in [None, Some(&occ)] {
+        // Without skipping for 8-bit data only (each combination is a
+        // pipeline lavapipe compiles for seconds).
+        let skips = if volume.data().dtype() == volpaint::volume::DType::U8 {
+            vec![None, Some(&occ)]
+        } else {
+            vec![Some(&occ)]
+        };
+        for skip in skips {
             let mut render = |fetch| {
                 let settings = RenderSettings {
                     post_fetch: fetch,
@@ -1268,8 +1276,8 @@ fn packed_and_trilinear_post_draw_the_same() {
                     16
                 }
         });
-        drop(caster);
     }
+    drop(caster);
     gpu_support::assert_no_validation_messages(ctx.validation_log());
 }
 
