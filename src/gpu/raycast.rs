@@ -1451,42 +1451,19 @@ impl RayCaster {
         } else {
             TexelFormat::Rgba32Uint
         };
-        let mut packed = Image3d::new(
-            &self.ctx,
-            "raycast POST neighbourhood",
-            format,
-            dims.map(|d| d + 2),
-            vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
-        )?;
-        let pipeline = ComputePipeline::new(
-            &self.ctx,
-            "raycast POST neighbourhood",
-            &shaders::NEIGHBOURHOOD,
-            &[BindingKind::SampledImage, BindingKind::StorageImage],
-            std::mem::size_of::<NeighbourhoodParams>() as u32,
-            1,
-        )?;
-        let set = pipeline.create_set(&[
-            Descriptor::SampledImage(&volume.texture.image),
-            Descriptor::StorageImage(&packed),
-        ])?;
         let push = NeighbourhoodParams {
             // Dims fit i32: Image3d::new checked them against max3DImageDimension.
             dims: [dims[0] as i32, dims[1] as i32, dims[2] as i32, bits as i32],
         };
-        self.ctx
-            .submit_one_shot("raycast POST neighbourhood", |cmd| {
-                packed.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
-                pipeline.cmd_dispatch(
-                    cmd,
-                    Some(set),
-                    bytemuck::bytes_of(&push),
-                    workgroup_count(dims.map(|d| d + 2), [8, 8, 4]),
-                )?;
-                packed.cmd_transition(cmd, ImageState::SHADER_READ);
-                Ok::<_, GpuError>(())
-            })??;
-        volume.neighbourhood = Some(packed);
+        volume.neighbourhood = Some(derive_volume_image(
+            &self.ctx,
+            &volume.texture.image,
+            "raycast POST neighbourhood",
+            format,
+            dims.map(|d| d + 2),
+            &shaders::NEIGHBOURHOOD,
+            bytemuck::bytes_of(&push),
+        )?);
         Ok(())
     }
 
@@ -1518,25 +1495,6 @@ impl RayCaster {
             return Ok(());
         }
         let dims = volume.texture.image.dims();
-        let mut normals = Image3d::new(
-            &self.ctx,
-            "raycast normals",
-            TexelFormat::Rgba8Unorm,
-            dims,
-            vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
-        )?;
-        let pipeline = ComputePipeline::new(
-            &self.ctx,
-            "raycast normals",
-            &shaders::NORMALS,
-            &[BindingKind::SampledImage, BindingKind::StorageImage],
-            std::mem::size_of::<NormalsParams>() as u32,
-            1,
-        )?;
-        let set = pipeline.create_set(&[
-            Descriptor::SampledImage(&volume.texture.image),
-            Descriptor::StorageImage(&normals),
-        ])?;
         let luminance = if volume.texture.channels == 3 {
             LUMINANCE
         } else {
@@ -1557,18 +1515,15 @@ impl RayCaster {
                 0.0,
             ],
         };
-        self.ctx.submit_one_shot("raycast normals", |cmd| {
-            normals.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
-            pipeline.cmd_dispatch(
-                cmd,
-                Some(set),
-                bytemuck::bytes_of(&push),
-                workgroup_count(dims, [8, 8, 4]),
-            )?;
-            normals.cmd_transition(cmd, ImageState::SHADER_READ);
-            Ok::<_, GpuError>(())
-        })??;
-        volume.normals = Some(normals);
+        volume.normals = Some(derive_volume_image(
+            &self.ctx,
+            &volume.texture.image,
+            "raycast normals",
+            TexelFormat::Rgba8Unorm,
+            dims,
+            &shaders::NORMALS,
+            bytemuck::bytes_of(&push),
+        )?);
         volume.packed_certainty = None;
         Ok(())
     }
@@ -2469,6 +2424,47 @@ fn draw(
 }
 
 /// What makes two ray-casting pipelines interchangeable.
+/// An image of `dims` computed from the volume image `source` by one
+/// compute pass of `shader` (binding 0 the volume, 1 the image written;
+/// `push` its push constants, one invocation per texel in 8×8×4 groups),
+/// left readable by the ray-casting shaders.
+fn derive_volume_image(
+    ctx: &Arc<GpuContext>,
+    source: &Image3d,
+    name: &str,
+    format: TexelFormat,
+    dims: [u32; 3],
+    shader: &Spirv,
+    push: &[u8],
+) -> Result<Image3d, RenderError> {
+    let mut image = Image3d::new(
+        ctx,
+        name,
+        format,
+        dims,
+        vk::ImageUsageFlags::STORAGE | vk::ImageUsageFlags::SAMPLED,
+    )?;
+    let pipeline = ComputePipeline::new(
+        ctx,
+        name,
+        shader,
+        &[BindingKind::SampledImage, BindingKind::StorageImage],
+        push.len() as u32,
+        1,
+    )?;
+    let set = pipeline.create_set(&[
+        Descriptor::SampledImage(source),
+        Descriptor::StorageImage(&image),
+    ])?;
+    ctx.submit_one_shot(name, |cmd| {
+        image.cmd_transition(cmd, ImageState::COMPUTE_WRITE);
+        pipeline.cmd_dispatch(cmd, Some(set), push, workgroup_count(dims, [8, 8, 4]))?;
+        image.cmd_transition(cmd, ImageState::SHADER_READ);
+        Ok::<_, GpuError>(())
+    })??;
+    Ok(image)
+}
+
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 struct PipelineKey {
     shader: &'static str,
