@@ -284,7 +284,9 @@ pub enum PostFetch {
     /// (shaders/neighbourhood.comp): each texel holds a voxel and its six
     /// face neighbours, 8 bytes a voxel for 8-bit data, 16 for 16-bit,
     /// built once per volume. Falls back to trilinear for other volumes
-    /// (R32F, RGB).
+    /// (R32F, RGB), sides within 2 of max3DImageDimension and devices
+    /// without shaderStorageImageWriteWithoutFormat; [`PostFetch::Auto`]
+    /// also where the image cannot be allocated.
     Packed,
 }
 
@@ -1430,6 +1432,21 @@ impl RayCaster {
         if !wanted || volume.texture.channels != 1 {
             return None;
         }
+        // The image has a one-voxel apron, and its builder writes without a
+        // format qualifier.
+        let max = self.ctx.adapter().max_image_dimension_3d;
+        if volume.texture.image.dims().iter().any(|&d| d > max - 2) {
+            return None;
+        }
+        // SAFETY: plain query on the context's own physical device.
+        let features = unsafe {
+            self.ctx
+                .instance()
+                .get_physical_device_features(self.ctx.physical_device())
+        };
+        if features.shader_storage_image_write_without_format != vk::TRUE {
+            return None;
+        }
         match volume.texture.image.format() {
             TexelFormat::R8Unorm => Some(8),
             TexelFormat::R16Unorm => Some(16),
@@ -2021,10 +2038,22 @@ impl RayCaster {
         if full_normals {
             self.ensure_normals()?;
         }
-        let packed_bits = self.packed_bits(settings.post_fetch);
-        match packed_bits {
-            Some(bits) => self.ensure_neighbourhood(bits)?,
-            None => self.ensure_unused_uint()?,
+        let mut packed_bits = self.packed_bits(settings.post_fetch);
+        if let Some(bits) = packed_bits {
+            if let Err(e) = self.ensure_neighbourhood(bits) {
+                // Auto only chose it for speed: without the memory for it,
+                // the trilinear lookups draw the same image.
+                if settings.post_fetch != PostFetch::Auto {
+                    return Err(e);
+                }
+                tracing::warn!(
+                    "POST neighbourhood image unavailable ({e}); sampling the volume trilinearly"
+                );
+                packed_bits = None;
+            }
+        }
+        if packed_bits.is_none() {
+            self.ensure_unused_uint()?;
         }
         if classifiers.len() != materials.len() {
             return Err(RenderError::Invalid(format!(
