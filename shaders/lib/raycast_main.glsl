@@ -622,16 +622,39 @@ vec4 sample_rgba_brick(vec3 tc, vec3 dir, bool mixed, vec4 known) {
 }
 #endif
 
-// Composites the straight colour s of a segment seg_mm long into acc (see
-// march_sample); true once the ray is opaque.
-bool composite(vec4 s, float seg_mm, bool full, inout vec4 acc) {
+// The ray's sample grid, set once per fragment in main: sample i sits at
+// the middle of its segment, [t0 + i step, t0 + (i + 1) step], except that
+// the last segment ends where the ray leaves (seg_last_mm <= step).
+float g_t0;
+float g_step_mm;
+int g_last_sample;
+float g_seg_last_mm;
+
+float segment_mm(int i) {
+    return i == g_last_sample ? g_seg_last_mm : g_step_mm;
+}
+
+float sample_t(int i) {
+    return g_t0 + float(i) * g_step_mm + 0.5 * segment_mm(i);
+}
+
+// Composites the straight colour s of a segment seg_mm long into acc;
+// true once the ray is opaque. Opacities are defined per reference step.
+// A full step has a cheap correction for RC_STEP_KIND 1 and 2; the one
+// short last segment takes the general pow in a loop only its lanes enter
+// (llvmpipe runs both sides of a branch: a pow at every sample was ~30 %
+// of an opaque frame).
+bool composite(vec4 s, float seg_mm, inout vec4 acc) {
     float keep = max(1.0 - s.a, 0.0);
     float a;
-    if (full && RC_STEP_KIND == 1) {
+    if (RC_STEP_KIND == 1) {
         a = s.a;
-    } else if (full && RC_STEP_KIND == 2) {
+    } else if (RC_STEP_KIND == 2) {
         a = 1.0 - sqrt(keep);
     } else {
+        a = 1.0 - pow(keep, seg_mm / g_ref_step_mm);
+    }
+    for (int k = RC_STEP_KIND != 0 && seg_mm < g_step_mm ? 0 : 1; k < 1; ++k) {
         a = 1.0 - pow(keep, seg_mm / g_ref_step_mm);
     }
     acc.rgb += (1.0 - acc.a) * a * s.rgb;
@@ -639,43 +662,39 @@ bool composite(vec4 s, float seg_mm, bool full, inout vec4 acc) {
     return acc.a > g_opaque;
 }
 
-// Composites sample i of the ray, whose segment is seg_mm long, into acc;
-// true once the ray is opaque. Opacities are defined per reference step.
-// `full`: seg_mm is the step, where the correction has a cheap form for
-// RC_STEP_KIND 1 and 2 (no pow: llvmpipe would evaluate a pow for the one
-// short last segment at every sample, ~30 % of an opaque frame).
-bool march_sample(int i, float seg_mm, bool full, float t0, float step_mm, vec3 origin,
-                  vec3 dir, inout vec4 acc) {
-    // The sample sits at the middle of its segment.
-    float t = t0 + float(i) * step_mm + 0.5 * seg_mm;
-    vec4 s = sample_rgba(g_tc_origin + g_tc_dir * t, dir);
-    return composite(s, seg_mm, full, acc);
+// Composites sample i of the ray into acc; true once the ray is opaque.
+// Every sample, the short last one included, goes through the one call
+// site of its loop: each sample_rgba inlined is a copy of the fetch,
+// features, classifier and shading that lavapipe JIT-compiles.
+bool march_sample(int i, vec3 dir, inout vec4 acc) {
+    vec4 s = sample_rgba(g_tc_origin + g_tc_dir * sample_t(i), dir);
+    return composite(s, segment_mm(i), acc);
 }
 
 #if defined(MODE_POST)
 // march_sample with the brick's verdict (sample_rgba_brick).
-bool march_sample_brick(int i, float t0, float step_mm, vec3 dir, bool mixed, vec4 known,
-                        inout vec4 acc) {
-    float t = t0 + float(i) * step_mm + 0.5 * step_mm;
-    vec4 s = sample_rgba_brick(g_tc_origin + g_tc_dir * t, dir, mixed, known);
-    return composite(s, step_mm, true, acc);
+bool march_sample_brick(int i, vec3 dir, bool mixed, vec4 known, inout vec4 acc) {
+    vec4 s = sample_rgba_brick(g_tc_origin + g_tc_dir * sample_t(i), dir, mixed, known);
+    return composite(s, segment_mm(i), acc);
 }
 #endif
 
 // The brick b holding sample i and the first sample at or past its exit
 // (at least i + 1, at most i_to).
-int brick_of_sample(int i, float t0, float step_mm, vec3 origin, vec3 dir, vec3 inv,
-                    vec3 brick_mm, ivec3 last_brick, int i_to, out ivec3 b) {
+int brick_of_sample(int i, vec3 origin, vec3 dir, vec3 inv, vec3 brick_mm, ivec3 last_brick,
+                    int i_to, out ivec3 b) {
     // Sample i's own position (march_sample), so its brick is the one
-    // that holds it.
-    vec3 p = origin + dir * (t0 + float(i) * step_mm + 0.5 * step_mm);
+    // that holds it. The last sample may sit before its grid position: if
+    // that puts it in the previous brick, the clamp to i + 1 below hands
+    // it to this lookup again, which then finds that brick.
+    vec3 p = origin + dir * sample_t(i);
     b = clamp(ivec3(floor(p / brick_mm)), ivec3(0), last_brick);
     vec3 lo = vec3(b) * brick_mm;
     vec3 exits = max((lo - origin) * inv, (lo + brick_mm - origin) * inv);
     float t_exit = min(min(exits.x, exits.y), exits.z);
     // A sample a rounding error past the exit reads only voxels of this
     // brick's apron, so the bound covers it.
-    return clamp(int(ceil((t_exit - t0) / step_mm - 0.5)), i + 1, i_to);
+    return clamp(int(ceil((t_exit - g_t0) / g_step_mm - 0.5)), i + 1, i_to);
 }
 
 void main() {
@@ -731,13 +750,11 @@ void main() {
     if (len > 0.0) {
         float step_mm = u_render.eye_mm.w;
         int n = min(int(ceil(len / step_mm)), u_render.counts.z);
-        // The last segment may be shorter than a step: that sample is
-        // composited on its own (march_sample's `full`), the loops take
-        // the full ones [0, n_full).
-        float seg_last = min(step_mm, len - float(n - 1) * step_mm);
-        bool partial = seg_last < step_mm;
-        int n_full = partial ? n - 1 : n;
-        bool last_done = !partial;
+        // The last segment may be shorter than a step (segment_mm).
+        g_t0 = t0;
+        g_step_mm = step_mm;
+        g_last_sample = n - 1;
+        g_seg_last_mm = min(step_mm, len - float(n - 1) * step_mm);
         // Samples [i_lo, i_hi) can be visible.
         int i_lo = 0;
         int i_hi = n;
@@ -783,7 +800,7 @@ void main() {
                 ? clamp(int(ceil((hit_t[range] - t0) / step_mm - 0.5)), 0, n)
                 : n;
             i = max(i, i_lo);
-            int i_to = min(min(i_end, i_hi), n_full);
+            int i_to = min(i_end, i_hi);
             if (RC_SKIP != 0) {
 #if defined(MODE_POST)
                 // One sample per lane per iteration whatever its brick, so
@@ -797,8 +814,8 @@ void main() {
                 while (i < i_to) {
                     while (i >= i_brick_end && i < i_to) {
                         ivec3 b;
-                        int i_next = brick_of_sample(i, t0, step_mm, origin, dir, inv, brick_mm,
-                                                     last_brick, i_to, b);
+                        int i_next = brick_of_sample(i, origin, dir, inv, brick_mm, last_brick,
+                                                     i_to, b);
                         vec4 alpha;
                         int kind = post_brick_kind(b, alpha);
                         mixed = kind == 2;
@@ -811,7 +828,7 @@ void main() {
                     if (i >= i_to) {
                         break;
                     }
-                    if (march_sample_brick(i, t0, step_mm, dir, mixed, known, acc)) {
+                    if (march_sample_brick(i, dir, mixed, known, acc)) {
                         break;
                     }
                     ++i;
@@ -822,11 +839,11 @@ void main() {
                 // leaves early, unlike a branch).
                 while (i < i_to) {
                     ivec3 b;
-                    int i_next = brick_of_sample(i, t0, step_mm, origin, dir, inv, brick_mm,
-                                                 last_brick, i_to, b);
+                    int i_next = brick_of_sample(i, origin, dir, inv, brick_mm, last_brick, i_to,
+                                                 b);
                     int i_stop = brick_occupied(b) ? i_next : i;
                     for (; i < i_stop; ++i) {
-                        if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
+                        if (march_sample(i, dir, acc)) {
                             break;
                         }
                     }
@@ -838,16 +855,10 @@ void main() {
 #endif
             } else {
                 for (; i < i_to; ++i) {
-                    if (march_sample(i, step_mm, true, t0, step_mm, origin, dir, acc)) {
+                    if (march_sample(i, dir, acc)) {
                         break;
                     }
                 }
-            }
-            // The short last sample, in the range it belongs to (outside the
-            // occupied box or in an empty brick it is exactly transparent).
-            if (!last_done && i_end >= n && acc.a <= g_opaque) {
-                march_sample(n - 1, seg_last, false, t0, step_mm, origin, dir, acc);
-                last_done = true;
             }
             if (acc.a > g_opaque || range >= n_hits) {
                 break;
