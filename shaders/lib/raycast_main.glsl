@@ -630,8 +630,25 @@ float g_step_mm;
 int g_last_sample;
 float g_seg_last_mm;
 
+// POST: the short last sample goes through the sample loops, so the
+// shader holds one inlined copy of sample_rgba (fetch, features,
+// classifier, shading) instead of two: half the JIT compile time, at an
+// unchanged frame rate. PRE: a sample is one fetch, and the loops' test
+// for the last segment cost 25-35 % of a frame, so the last sample is
+// composited on its own after its range (march_last_sample).
+#if defined(MODE_POST)
+const bool RC_LAST_IN_LOOP = true;
+#else
+const bool RC_LAST_IN_LOOP = false;
+#endif
+
+// Whether sample i spans a whole step (a constant true in PRE's loops).
+bool full_step(int i) {
+    return !RC_LAST_IN_LOOP || i != g_last_sample || g_seg_last_mm >= g_step_mm;
+}
+
 float segment_mm(int i) {
-    return i == g_last_sample ? g_seg_last_mm : g_step_mm;
+    return full_step(i) ? g_step_mm : g_seg_last_mm;
 }
 
 float sample_t(int i) {
@@ -640,11 +657,11 @@ float sample_t(int i) {
 
 // Composites the straight colour s of a segment seg_mm long into acc;
 // true once the ray is opaque. Opacities are defined per reference step.
-// A full step has a cheap correction for RC_STEP_KIND 1 and 2; the one
+// A full step (`full`) has a cheap correction for RC_STEP_KIND 1 and 2; a
 // short last segment takes the general pow in a loop only its lanes enter
 // (llvmpipe runs both sides of a branch: a pow at every sample was ~30 %
 // of an opaque frame).
-bool composite(vec4 s, float seg_mm, inout vec4 acc) {
+bool composite(vec4 s, float seg_mm, bool full, inout vec4 acc) {
     float keep = max(1.0 - s.a, 0.0);
     float a;
     if (RC_STEP_KIND == 1) {
@@ -654,7 +671,7 @@ bool composite(vec4 s, float seg_mm, inout vec4 acc) {
     } else {
         a = 1.0 - pow(keep, seg_mm / g_ref_step_mm);
     }
-    for (int k = RC_STEP_KIND != 0 && seg_mm < g_step_mm ? 0 : 1; k < 1; ++k) {
+    for (int k = RC_STEP_KIND != 0 && !full ? 0 : 1; k < 1; ++k) {
         a = 1.0 - pow(keep, seg_mm / g_ref_step_mm);
     }
     acc.rgb += (1.0 - acc.a) * a * s.rgb;
@@ -663,19 +680,23 @@ bool composite(vec4 s, float seg_mm, inout vec4 acc) {
 }
 
 // Composites sample i of the ray into acc; true once the ray is opaque.
-// Every sample, the short last one included, goes through the one call
-// site of its loop: each sample_rgba inlined is a copy of the fetch,
-// features, classifier and shading that lavapipe JIT-compiles.
 bool march_sample(int i, vec3 dir, inout vec4 acc) {
     vec4 s = sample_rgba(g_tc_origin + g_tc_dir * sample_t(i), dir);
-    return composite(s, segment_mm(i), acc);
+    return composite(s, segment_mm(i), full_step(i), acc);
+}
+
+// PRE: the short last sample, after the loops (RC_LAST_IN_LOOP).
+void march_last_sample(vec3 dir, inout vec4 acc) {
+    int i = g_last_sample;
+    float t = g_t0 + float(i) * g_step_mm + 0.5 * g_seg_last_mm;
+    composite(sample_rgba(g_tc_origin + g_tc_dir * t, dir), g_seg_last_mm, false, acc);
 }
 
 #if defined(MODE_POST)
 // march_sample with the brick's verdict (sample_rgba_brick).
 bool march_sample_brick(int i, vec3 dir, bool mixed, vec4 known, inout vec4 acc) {
     vec4 s = sample_rgba_brick(g_tc_origin + g_tc_dir * sample_t(i), dir, mixed, known);
-    return composite(s, segment_mm(i), acc);
+    return composite(s, segment_mm(i), full_step(i), acc);
 }
 #endif
 
@@ -755,6 +776,9 @@ void main() {
         g_step_mm = step_mm;
         g_last_sample = n - 1;
         g_seg_last_mm = min(step_mm, len - float(n - 1) * step_mm);
+        // PRE's loops take the full steps [0, n_loop), its last sample after.
+        bool last_done = RC_LAST_IN_LOOP || g_seg_last_mm >= step_mm;
+        int n_loop = last_done ? n : n - 1;
         // Samples [i_lo, i_hi) can be visible.
         int i_lo = 0;
         int i_hi = n;
@@ -800,7 +824,7 @@ void main() {
                 ? clamp(int(ceil((hit_t[range] - t0) / step_mm - 0.5)), 0, n)
                 : n;
             i = max(i, i_lo);
-            int i_to = min(i_end, i_hi);
+            int i_to = min(min(i_end, i_hi), n_loop);
             if (RC_SKIP != 0) {
 #if defined(MODE_POST)
                 // One sample per lane per iteration whatever its brick, so
@@ -859,6 +883,12 @@ void main() {
                         break;
                     }
                 }
+            }
+            // The short last sample, in the range it belongs to (outside the
+            // occupied box or in an empty brick it is exactly transparent).
+            if (!last_done && i_end >= n && acc.a <= g_opaque) {
+                march_last_sample(dir, acc);
+                last_done = true;
             }
             if (acc.a > g_opaque || range >= n_hits) {
                 break;
