@@ -632,10 +632,10 @@ float g_seg_last_mm;
 
 // POST: the short last sample goes through the sample loops, so the
 // shader holds one inlined copy of sample_rgba (fetch, features,
-// classifier, shading) instead of two: half the JIT compile time, at an
-// unchanged frame rate. PRE: a sample is one fetch, and the loops' test
-// for the last segment cost 25-35 % of a frame, so the last sample is
-// composited on its own after its range (march_last_sample).
+// classifier, shading) instead of two: half the JIT compile time, the
+// frame rate the same within noise. PRE: a sample is one fetch, and the
+// loops' test for the last segment cost 11-24 % of a frame, so the last
+// sample is composited on its own after its range (march_last_sample).
 #if defined(MODE_POST)
 const bool RC_LAST_IN_LOOP = true;
 #else
