@@ -333,13 +333,7 @@ impl GpuClassifier {
         // The shaders write the certainty image without a format qualifier
         // (one shader for R16 and R32F); GpuContext enables the feature
         // wherever the device has it.
-        // SAFETY: plain query on the context's own physical device.
-        let features = unsafe {
-            self.ctx
-                .instance()
-                .get_physical_device_features(self.ctx.physical_device())
-        };
-        if features.shader_storage_image_write_without_format != vk::TRUE {
+        if !self.ctx.adapter().storage_image_write_without_format {
             return Err(GpuClassifyError::Unsupported(format!(
                 "{} lacks shaderStorageImageWriteWithoutFormat; use --device cpu",
                 self.ctx.adapter().name

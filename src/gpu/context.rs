@@ -184,6 +184,9 @@ pub struct AdapterInfo {
     pub timestamp_period_ns: f32,
     /// Valid bits of timestamps on the chosen queue family; 0 = unsupported.
     pub timestamp_valid_bits: u32,
+    /// shaderStorageImageWriteWithoutFormat: supported, and then enabled on
+    /// the device (imageStore to an image declared without a format).
+    pub storage_image_write_without_format: bool,
 }
 
 /// The queue and the pool its one-shot command buffers come from; both need
@@ -720,6 +723,8 @@ fn choose_physical_device(
             continue;
         };
         let limits = props.limits;
+        // SAFETY: plain query on an enumerated physical device.
+        let features = unsafe { instance.get_physical_device_features(physical_device) };
         let info = AdapterInfo {
             name,
             device_type: props.device_type,
@@ -744,6 +749,8 @@ fn choose_physical_device(
             max_compute_work_group_count: limits.max_compute_work_group_count,
             timestamp_period_ns: limits.timestamp_period,
             timestamp_valid_bits: family.timestamp_valid_bits,
+            storage_image_write_without_format: features.shader_storage_image_write_without_format
+                == vk::TRUE,
         };
         candidates.push(ChosenDevice {
             physical_device,

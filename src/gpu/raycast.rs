@@ -1438,13 +1438,7 @@ impl RayCaster {
         if volume.texture.image.dims().iter().any(|&d| d > max - 2) {
             return None;
         }
-        // SAFETY: plain query on the context's own physical device.
-        let features = unsafe {
-            self.ctx
-                .instance()
-                .get_physical_device_features(self.ctx.physical_device())
-        };
-        if features.shader_storage_image_write_without_format != vk::TRUE {
+        if !self.ctx.adapter().storage_image_write_without_format {
             return None;
         }
         match volume.texture.image.format() {
@@ -2452,7 +2446,6 @@ fn draw(
     }
 }
 
-/// What makes two ray-casting pipelines interchangeable.
 /// An image of `dims` computed from the volume image `source` by one
 /// compute pass of `shader` (binding 0 the volume, 1 the image written;
 /// `push` its push constants, one invocation per texel in 8×8×4 groups),
@@ -2494,6 +2487,7 @@ fn derive_volume_image(
     Ok(image)
 }
 
+/// What makes two ray-casting pipelines interchangeable.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 struct PipelineKey {
     shader: &'static str,
