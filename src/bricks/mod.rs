@@ -381,23 +381,51 @@ struct Plan {
     cache_min_bytes: u64,
 }
 
+/// Halo voxels a brick needs on each axis: one for the paper's neighbours
+/// and gradient, the bank's largest kernel reach where it has one.
+fn brick_halo(spec: &FeatureSpec, info: &SourceInfo) -> [usize; 3] {
+    let bank = spec
+        .bank
+        .as_ref()
+        .map_or([0; 3], |b| b.halo_voxels(info.spacing_mm, info.dims));
+    bank.map(|h| h.max(1))
+}
+
+/// What feature extraction costs per brick voxel.
+struct FeatureCost {
+    n_features: usize,
+    /// Bank planes (f32 per brick voxel each), plus the filters' transients.
+    n_bank: usize,
+    halo: [usize; 3],
+}
+
 fn plan(
     grid: &ChunkGrid,
     info: &SourceInfo,
     chunk_bytes: u64,
-    n_features: usize,
+    cost: FeatureCost,
     n_materials: usize,
     gpu: bool,
     limit: u64,
 ) -> Result<Plan, BrickError> {
+    let n_features = cost.n_features;
+    let [h0, h1, h2] = cost.halo.map(|h| 2 * h as u64);
     let bpv = (info.channels * info.dtype.size_bytes()) as u64;
     let threads = rayon::current_num_threads() as u64;
     let [c0, c1, c2] = grid.chunk.map(|c| c as u64);
     let chunk_vox = c0 * c1 * c2;
     let need = |r: u64| -> (u64, u64) {
-        let nx = r * c0 + 2;
-        let box_vox = nx * (c1 + 2) * (c2 + 2);
+        let nx = r * c0 + h0;
+        let box_vox = nx * (c1 + h1) * (c2 + h2);
+        // The bank: its planes, the normalised channels and up to nine
+        // intermediate planes while filtering (the Hessian's passes).
+        let bank_planes = if cost.n_bank > 0 {
+            (cost.n_bank as u64 + info.channels as u64 + 9) * box_vox * 4
+        } else {
+            0
+        };
         let mut bytes = box_vox * bpv // the brick
+            + bank_planes
             + r * chunk_vox * 4 * n_materials as u64 // its certainties
             // per thread: features, normalised source rows, predictions,
             // one padded output chunk and its encoding
@@ -409,7 +437,12 @@ fn plan(
             // a Volume copy to upload, its texels, the read-back certainty
             bytes += box_vox * (2 * bpv + 8);
         }
-        let cache_min = 9 * (r + 2).min(grid.counts[0] as u64 + 2) * chunk_bytes;
+        // Chunk layers a brick overlaps: the window's, plus those its halo
+        // reaches on each side (one for the paper's one-voxel halo).
+        let reach = |h: u64, c: u64| (h / 2).div_ceil(c.max(1));
+        let (ry, rz) = (1 + 2 * reach(h1, c1), 1 + 2 * reach(h2, c2));
+        let rx = 2 * reach(h0, c0);
+        let cache_min = ry * rz * (r + rx).min(grid.counts[0] as u64 + rx) * chunk_bytes;
         (bytes, cache_min)
     };
     let avail = limit.saturating_sub(BASE_BYTES);
@@ -546,11 +579,16 @@ pub fn classify_chunked(
     }
     let grid = ChunkGrid::new(info.dims, source.chunk_shape())?;
     let is_gpu = matches!(engine, Engine::Gpu(_));
+    let halo = brick_halo(spec, &info);
     let plan = plan(
         &grid,
         &info,
         source.chunk_bytes(),
-        spec.len(),
+        FeatureCost {
+            n_features: spec.len(),
+            n_bank: spec.bank_len(),
+            halo,
+        },
         materials.len(),
         is_gpu,
         options.memory_limit_bytes,
@@ -627,8 +665,9 @@ fn classify_window(
         ((first[1] + 1) * grid.chunk[1]).min(dims[1]),
         ((first[2] + 1) * grid.chunk[2]).min(dims[2]),
     ];
-    let b0 = w0.map(|v| v.saturating_sub(1));
-    let b1 = [0, 1, 2].map(|a| (w1[a] + 1).min(dims[a]));
+    let halo = brick_halo(spec, info);
+    let b0 = [0, 1, 2].map(|a| w0[a].saturating_sub(halo[a]));
+    let b1 = [0, 1, 2].map(|a| (w1[a] + halo[a]).min(dims[a]));
     let bdims = [0, 1, 2].map(|a| b1[a] - b0[a]);
     // Every chunk overlapping the brick.
     let c_lo = [0, 1, 2].map(|a| b0[a] / grid.chunk[a]);

@@ -24,7 +24,9 @@ use crate::features::{ChannelNorm, FeatureSpec};
 use crate::volume::{IntensityStats, Volume};
 
 pub const FORMAT: &str = "volpaint-model";
-pub const VERSION: u32 = 1;
+/// 2: the feature spec may carry a multi-scale `bank`. Version 1 files
+/// (no bank) load unchanged.
+pub const VERSION: u32 = 2;
 
 /// A model file larger than this is refused before parsing (a corrupt or
 /// hostile file must not exhaust memory). 64 MiB holds ~1M SVs of 11 floats.
@@ -48,6 +50,8 @@ pub enum ModelError {
     TooLarge { path: String, bytes: u64 },
     #[error("inconsistent model: {0}")]
     Inconsistent(String),
+    #[error("{0}")]
+    Unsupported(String),
     #[error(transparent)]
     Features(#[from] crate::features::FeatureError),
 }

@@ -172,7 +172,7 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
         block,
         show_progress: true,
     };
-    let ctx = select_device(&args)?;
+    let ctx = select_device(&args, &spec)?;
     let mut gpu_bricks = ctx.map(|ctx| {
         bricks::gpu::GpuBricks::new(
             &ctx,

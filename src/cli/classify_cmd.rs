@@ -138,7 +138,7 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         Normalise::Trained => model.features.clone(),
         Normalise::Percentile => model.spec_with_percentile_normalisation(&volume),
     };
-    let gpu = select_device(&args)?;
+    let gpu = select_device(&args, &spec)?;
     let mut channels = Vec::new();
     match gpu {
         None => {
@@ -217,7 +217,17 @@ pub(crate) fn gpu_options(args: &ClassifyArgs) -> GpuClassifyOptions {
 }
 
 /// The Vulkan context `--device` asks for (None: the CPU), saying which.
-pub(crate) fn select_device(args: &ClassifyArgs) -> Result<Option<std::sync::Arc<GpuContext>>> {
+pub(crate) fn select_device(
+    args: &ClassifyArgs,
+    spec: &crate::features::FeatureSpec,
+) -> Result<Option<std::sync::Arc<GpuContext>>> {
+    if spec.bank.is_some() {
+        if args.device == Device::Gpu {
+            bail!("--device gpu: models with feature-bank inputs are classified on the CPU in this release (the Vulkan path computes the paper's inputs only); use --device cpu or auto");
+        }
+        eprintln!("device: cpu (the model's feature bank is computed on the CPU)");
+        return Ok(None);
+    }
     Ok(match args.device {
         Device::Cpu => {
             eprintln!("device: cpu");

@@ -9,8 +9,8 @@ use super::RawArgs;
 use crate::classify::mlp::MlpParams;
 use crate::classify::model::{ModelFile, SourceInfo};
 use crate::classify::svm::{Gamma, SvmParams};
-use crate::classify::train::{train_material, LearnerChoice};
-use crate::features::{FeatureSpec, Inputs};
+use crate::classify::train::{train_material_with_bank, LearnerChoice};
+use crate::features::{FeatureChoice, FeatureSpec};
 use crate::paint::LabelVolume;
 use crate::volume::Volume;
 
@@ -25,9 +25,16 @@ pub struct LearnerArgs {
     /// Learner: a 3-layer neural network or an RBF support-vector machine.
     #[arg(long, value_enum, default_value_t = ClassifierKind::Mlp)]
     pub classifier: ClassifierKind,
-    /// Inputs, comma-separated: value, gradient, neighbors, position (grid) or position-mm; or all.
+    /// Inputs, comma-separated: the paper's value, gradient, neighbors,
+    /// position (grid) or position-mm, or all; and/or the multi-scale bank:
+    /// bank (= value plus smooth, gradient-magnitude, laplacian, hessian at
+    /// every scale), or its groups smooth, gradient-magnitude, laplacian,
+    /// hessian, structure-tensor, dog. E.g. `bank,position`.
     #[arg(long, default_value = "all")]
     pub features: String,
+    /// Bank scales σ in mm, comma-separated (default 0.7,1,1.6,3.5,5).
+    #[arg(long)]
+    pub scales: Option<String>,
     /// MLP hidden-layer size.
     #[arg(long, default_value_t = 8)]
     pub hidden: usize,
@@ -47,6 +54,15 @@ pub struct LearnerArgs {
 }
 
 impl LearnerArgs {
+    /// `--features` and `--scales`.
+    pub fn feature_choice(&self, channels: usize) -> Result<FeatureChoice> {
+        Ok(FeatureChoice::parse(
+            &self.features,
+            self.scales.as_deref(),
+            channels,
+        )?)
+    }
+
     pub fn learner(&self) -> Result<LearnerChoice> {
         Ok(match self.classifier {
             ClassifierKind::Mlp => {
@@ -112,18 +128,24 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let volume = super::load_volume(&args.volume, &args.raw)?;
     let labels = load_labels(&args.labels, &volume)?;
     let base = args.base.as_deref().map(ModelFile::load).transpose()?;
-    let spec = match &base {
+    let (spec, bank_planes) = match &base {
         Some(b) => {
             for w in b.check_volume(&volume)? {
                 eprintln!("warning: {w}");
             }
-            b.features.clone()
+            (b.features.clone(), None)
         }
-        None => FeatureSpec::for_volume(
-            &volume,
-            Inputs::parse(&args.learner.features, volume.channels())?,
-        )?,
+        None => {
+            let choice = args.learner.feature_choice(volume.channels())?;
+            let spin = crate::progress::spinner("features", choice.bank.is_some());
+            let made = FeatureSpec::for_volume_with_bank(&volume, choice.inputs, choice.bank)?;
+            spin.finish_and_clear();
+            made
+        }
     };
+    if spec.bank.is_some() {
+        println!("inputs: {} ({})", spec.len(), spec.names().join(", "));
+    }
     let learner = args.learner.learner()?;
     let fixed: Vec<u8> = base
         .iter()
@@ -158,10 +180,11 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     for &m in &materials {
         let spin = crate::progress::spinner(&format!("training material {m}"), true);
-        let t = train_material(
+        let t = train_material_with_bank(
             &volume,
             &labels,
             &spec,
+            bank_planes.as_deref(),
             m,
             &learner,
             args.learner.max_samples.map(|m| m as usize),

@@ -3,6 +3,8 @@
 //! volume ([`NormalisedVolume`]) used to classify whole volumes. Both run
 //! the same f32 operations in the same order, so they agree bit for bit.
 
+use std::sync::Arc;
+
 use glam::DMat4;
 use rayon::prelude::*;
 
@@ -15,6 +17,151 @@ use crate::volume::{Volume, VoxelData};
 /// 256 rows (an 11 MiB feature buffer, far beyond L2) are ~50% slower. 16
 /// rows keep the buffer in L2 and give `predict_soa` batches of 16 · nx voxels.
 pub const DEFAULT_CHUNK_ROWS: usize = 16;
+
+/// The feature bank's normalised responses on one grid (a whole volume, or
+/// a brick with its halo), one plane per bank feature, x fastest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BankPlanes {
+    dims: [usize; 3],
+    planes: Vec<Vec<f32>>,
+}
+
+impl BankPlanes {
+    pub(crate) fn from_planes(dims: [usize; 3], planes: Vec<Vec<f32>>) -> BankPlanes {
+        BankPlanes { dims, planes }
+    }
+
+    /// The spec's bank on `vol` (normalised with the spec's fitted bank
+    /// normalisation).
+    pub fn for_volume(spec: &FeatureSpec, vol: &Volume) -> Result<BankPlanes, FeatureError> {
+        spec.check_volume(vol)?;
+        let bank = spec.bank.as_ref().ok_or(FeatureError::InvalidSpec(
+            "the feature spec has no bank".into(),
+        ))?;
+        let mut raw = Self::raw_for_volume(spec, bank, vol)?;
+        bank.normalise(&mut raw);
+        Ok(BankPlanes::from_planes(vol.dims(), raw))
+    }
+
+    /// Raw responses of `bank` on a whole volume normalised with `spec`'s
+    /// channel normalisation.
+    pub(crate) fn raw_for_volume(
+        spec: &FeatureSpec,
+        bank: &super::BankSpec,
+        vol: &Volume,
+    ) -> Result<Vec<Vec<f32>>, FeatureError> {
+        Self::raw_for_grid(
+            spec,
+            bank,
+            vol.data(),
+            vol.dims(),
+            vol.spacing_mm(),
+            vol.dims(),
+        )
+    }
+
+    fn raw_for_grid(
+        spec: &FeatureSpec,
+        bank: &super::BankSpec,
+        data: &VoxelData,
+        dims: [usize; 3],
+        spacing_mm: [f32; 3],
+        volume_dims: [usize; 3],
+    ) -> Result<Vec<Vec<f32>>, FeatureError> {
+        let n: usize = dims.iter().product();
+        let count = bank.len(spec.channels) + spec.channels;
+        // The planes, the channels and the filters' two or three transients.
+        crate::volume::check_allocation(
+            (count as u64 + 8) * n as u64 * 4,
+            "the feature bank's planes",
+        )
+        .map_err(|e| FeatureError::InvalidSpec(e.to_string()))?;
+        let ch = spec.channels;
+        let planes: Vec<Vec<f32>> = (0..ch)
+            .map(|c| {
+                let mut plane = vec![0.0f32; n];
+                plane
+                    .par_chunks_mut(NORMALISE_CHUNK)
+                    .enumerate()
+                    .for_each(|(k, chunk)| {
+                        normalise_run(data, ch, c, k * NORMALISE_CHUNK, spec.norm[c], chunk)
+                    });
+                plane
+            })
+            .collect();
+        let refs: Vec<&[f32]> = planes.iter().map(Vec::as_slice).collect();
+        Ok(bank.compute_raw(&refs, dims, spacing_mm, volume_dims))
+    }
+
+    /// The bank on a brick of a larger volume (see
+    /// [`RowExtractor::for_brick`]); the brick needs
+    /// [`super::BankSpec::halo_voxels`] of halo where its faces are not the
+    /// volume's for its interior to match the whole volume bit for bit.
+    pub fn for_brick(
+        spec: &FeatureSpec,
+        data: &VoxelData,
+        brick: &BrickPlacement,
+    ) -> Result<BankPlanes, FeatureError> {
+        let bank = spec.bank.as_ref().ok_or(FeatureError::InvalidSpec(
+            "the feature spec has no bank".into(),
+        ))?;
+        let mut raw = Self::raw_for_grid(
+            spec,
+            bank,
+            data,
+            brick.dims,
+            brick.spacing_mm,
+            brick.volume_dims,
+        )?;
+        bank.normalise(&mut raw);
+        Ok(BankPlanes::from_planes(brick.dims, raw))
+    }
+
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+
+    /// Plane `f` (bank feature `f` in [`super::BankSpec::names`] order).
+    pub fn plane(&self, f: usize) -> &[f32] {
+        &self.planes[f]
+    }
+
+    pub fn len(&self) -> usize {
+        self.planes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.planes.is_empty()
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> u64 {
+        self.planes.iter().map(|p| p.len() as u64 * 4).sum()
+    }
+
+    /// Copies the bank features of the x-row starting at voxel `start`
+    /// into the feature-major chunk `out` of `n` voxels at voxel `i0`.
+    #[inline(always)]
+    fn copy_row(&self, first_feature: usize, start: usize, out: &mut [f32], n: usize, i0: usize) {
+        let nx = self.dims[0];
+        for (f, plane) in self.planes.iter().enumerate() {
+            let at = (first_feature + f) * n + i0;
+            out[at..at + nx].copy_from_slice(&plane[start..start + nx]);
+        }
+    }
+
+    fn check(&self, spec: &FeatureSpec, dims: [usize; 3]) -> Result<(), FeatureError> {
+        if self.dims != dims || self.planes.len() != spec.bank_len() {
+            return Err(FeatureError::InvalidSpec(format!(
+                "bank planes of {:?} voxels × {} features for a {dims:?} grid with {} bank features",
+                self.dims,
+                self.planes.len(),
+                spec.bank_len()
+            )));
+        }
+        Ok(())
+    }
+}
 
 /// The per-volume constants feature extraction needs besides the spec (the
 /// GPU shader receives the same numbers as uniforms).
@@ -69,7 +216,12 @@ impl FeatureSpec {
         let consts = self.grid_constants(vol);
         let fetch =
             |x: usize, y: usize, z: usize, c: usize| self.norm[c].apply(vol.get(x, y, z, c));
+        let bank = self
+            .bank
+            .as_ref()
+            .map(|_| BankPlanes::for_volume(self, vol).expect("check_volume first"));
         voxel_features(self, &self.layout(), &consts, fetch, [x, y, z], out);
+        fill_bank(&self.layout(), bank.as_ref(), [x, y, z], out);
     }
 
     /// Features of the voxels at linear `voxel_indices`, row-major
@@ -79,7 +231,23 @@ impl FeatureSpec {
         vol: &Volume,
         voxel_indices: &[usize],
     ) -> Result<Vec<f32>, FeatureError> {
+        let bank = match self.bank {
+            Some(_) => Some(BankPlanes::for_volume(self, vol)?),
+            None => None,
+        };
+        self.extract_samples_with_bank(vol, bank.as_ref(), voxel_indices)
+    }
+
+    /// [`FeatureSpec::extract_samples`] with the bank's planes for `vol`
+    /// already computed (required when the spec has a bank).
+    pub fn extract_samples_with_bank(
+        &self,
+        vol: &Volume,
+        bank: Option<&BankPlanes>,
+        voxel_indices: &[usize],
+    ) -> Result<Vec<f32>, FeatureError> {
         self.check_volume(vol)?;
+        check_bank_given(self, bank, vol.dims())?;
         let count = vol.voxel_count();
         if let Some(&index) = voxel_indices.iter().find(|&&i| i >= count) {
             return Err(FeatureError::VoxelOutOfRange { index, count });
@@ -95,6 +263,7 @@ impl FeatureSpec {
         {
             let voxel = [i % nx, (i / nx) % ny, i / (nx * ny)];
             voxel_features(self, &layout, &consts, fetch, voxel, row);
+            fill_bank(&layout, bank, voxel, row);
         }
         Ok(out)
     }
@@ -237,6 +406,33 @@ fn voxel_features(
         for a in 0..3 {
             out[s + a] = position(&consts.position_from_voxel[a], xf, yf, zf);
         }
+    }
+}
+
+/// Writes the bank features of one voxel into its feature vector.
+#[inline(always)]
+fn fill_bank(layout: &Layout, bank: Option<&BankPlanes>, [x, y, z]: [usize; 3], out: &mut [f32]) {
+    if let (Some(s), Some(b)) = (layout.bank, bank) {
+        let [nx, ny, _] = b.dims;
+        let i = (z * ny + y) * nx + x;
+        for (f, plane) in b.planes.iter().enumerate() {
+            out[s + f] = plane[i];
+        }
+    }
+}
+
+/// A bank-carrying spec needs its planes on the grid's dims.
+fn check_bank_given(
+    spec: &FeatureSpec,
+    bank: Option<&BankPlanes>,
+    dims: [usize; 3],
+) -> Result<(), FeatureError> {
+    match (spec.bank.is_some(), bank) {
+        (false, _) => Ok(()),
+        (true, Some(b)) => b.check(spec, dims),
+        (true, None) => Err(FeatureError::InvalidSpec(
+            "the spec has a feature bank but no bank planes were given".into(),
+        )),
     }
 }
 
@@ -448,6 +644,7 @@ pub struct NormalisedVolume {
     spec: FeatureSpec,
     plan: RowPlan,
     planes: Vec<Vec<f32>>,
+    bank: Option<Arc<BankPlanes>>,
     world_from_voxel: DMat4,
 }
 
@@ -469,10 +666,15 @@ impl NormalisedVolume {
                 plane
             })
             .collect();
+        let bank = match spec.bank {
+            Some(_) => Some(Arc::new(BankPlanes::for_volume(spec, vol)?)),
+            None => None,
+        };
         Ok(NormalisedVolume {
             spec: spec.clone(),
             plan: RowPlan::new(spec, spec.grid_constants(vol)),
             planes,
+            bank,
             world_from_voxel: vol.world_from_voxel(),
         })
     }
@@ -541,6 +743,7 @@ impl NormalisedVolume {
             [x, y, z],
             out,
         );
+        fill_bank(&self.plan.layout, self.bank.as_deref(), [x, y, z], out);
     }
 
     /// Features of the x-row (y, z), feature-major: `out[f * nx + x]`.
@@ -571,6 +774,9 @@ impl NormalisedVolume {
             }
             self.plan
                 .assemble(&src[..self.plan.channels], y, z, out, n, k * nx);
+            if let (Some(s), Some(b)) = (self.plan.layout.bank, &self.bank) {
+                b.copy_row(s, starts[0], out, n, k * nx);
+            }
         }
     }
 
@@ -624,12 +830,32 @@ pub struct RowExtractor<'a> {
     plan: RowPlan,
     /// Channel c, source row j (centre, -y, +y, -z, +z) at (c * 5 + j) * nx.
     scratch: Vec<f32>,
+    /// The bank's planes on this extractor's grid (when the spec has one).
+    bank: Option<Arc<BankPlanes>>,
 }
 
 impl<'a> RowExtractor<'a> {
     /// An extractor for `vol` (checked against `spec`).
+    /// With a feature bank this filters the whole volume first (seconds for
+    /// large volumes): keep the planes and use [`RowExtractor::with_bank`]
+    /// to extract from the same volume again.
     pub fn new(spec: &'a FeatureSpec, vol: &'a Volume) -> Result<RowExtractor<'a>, FeatureError> {
+        let bank = match spec.bank {
+            Some(_) => Some(Arc::new(BankPlanes::for_volume(spec, vol)?)),
+            None => None,
+        };
+        Self::with_bank(spec, vol, bank)
+    }
+
+    /// An extractor for `vol` with its bank planes already computed
+    /// (`None` for a spec without a bank).
+    pub fn with_bank(
+        spec: &'a FeatureSpec,
+        vol: &'a Volume,
+        bank: Option<Arc<BankPlanes>>,
+    ) -> Result<RowExtractor<'a>, FeatureError> {
         spec.check_volume(vol)?;
+        check_bank_given(spec, bank.as_deref(), vol.dims())?;
         let plan = RowPlan::new(spec, spec.grid_constants(vol));
         let scratch = vec![0.0; spec.channels * 5 * vol.dims()[0]];
         Ok(RowExtractor {
@@ -637,6 +863,7 @@ impl<'a> RowExtractor<'a> {
             data: vol.data(),
             plan,
             scratch,
+            bank: bank.filter(|_| spec.bank.is_some()),
         })
     }
 
@@ -669,11 +896,16 @@ impl<'a> RowExtractor<'a> {
         let mut consts =
             spec.grid_constants_for(brick.volume_dims, brick.spacing_mm, &brick.world_from_voxel);
         consts.dims = brick.dims;
+        let bank = match spec.bank {
+            Some(_) => Some(Arc::new(BankPlanes::for_brick(spec, data, brick)?)),
+            None => None,
+        };
         Ok(RowExtractor {
             spec,
             data,
             plan: RowPlan::with_origin(spec, consts, brick.origin),
             scratch: vec![0.0; spec.channels * 5 * nx],
+            bank,
         })
     }
 
@@ -701,6 +933,9 @@ impl<'a> RowExtractor<'a> {
                 }
             }
             self.plan.assemble(&src[..ch], y, z, out, n, k * nx);
+            if let (Some(s), Some(b)) = (self.plan.layout.bank, &self.bank) {
+                b.copy_row(s, starts[0], out, n, k * nx);
+            }
         }
     }
 }

@@ -57,8 +57,9 @@ use thiserror::Error;
 
 use crate::volume::{IntensityStats, Volume};
 
+pub use bank::{BankGroup, BankSpec, DEFAULT_GROUPS, DEFAULT_SCALES_MM};
 pub use extract::{
-    BrickPlacement, GridConstants, NormalisedVolume, RowExtractor, DEFAULT_CHUNK_ROWS,
+    BankPlanes, BrickPlacement, GridConstants, NormalisedVolume, RowExtractor, DEFAULT_CHUNK_ROWS,
 };
 
 /// Normalised values are clamped to this range (robust to outliers and to
@@ -77,8 +78,12 @@ pub enum FeatureError {
     GradientOnRgb,
     #[error("the model expects {expected}-channel data, the volume has {found} channel(s)")]
     ChannelMismatch { expected: usize, found: usize },
-    #[error("unknown input '{0}' (expected value, gradient, neighbors, position or position-mm)")]
+    #[error("unknown input '{0}' (expected value, gradient, neighbors, position or position-mm; or all)")]
     UnknownInput(String),
+    #[error("unknown feature '{0}' (the paper's inputs: value, gradient, neighbors, position, position-mm, all; the bank: bank (= value,smooth,gradient-magnitude,laplacian,hessian), smooth, gradient-magnitude, laplacian, hessian, structure-tensor, dog)")]
+    UnknownFeature(String),
+    #[error("bad --scales '{0}': give scales in mm, comma-separated, each > 0 and <= {max}, at most {count} (e.g. 0.7,1,1.6,3.5,5)", max = bank::MAX_SCALE_MM, count = bank::MAX_SCALES)]
+    BadScales(String),
     #[error("invalid feature specification: {0}")]
     InvalidSpec(String),
     #[error("voxel index {index} is outside the volume ({count} voxels)")]
@@ -141,6 +146,81 @@ impl Inputs {
     }
 }
 
+/// What the user asked for on the command line or in the viewer: the
+/// paper's inputs and, optionally, bank groups at some scales.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureChoice {
+    pub inputs: Inputs,
+    /// Not yet normalised (see [`FeatureSpec::for_volume_with_bank`]).
+    pub bank: Option<BankSpec>,
+}
+
+impl FeatureChoice {
+    /// Parses `--features` (paper input names, bank group names, `bank`
+    /// for the default bank) and `--scales` (mm, comma-separated; default
+    /// [`DEFAULT_SCALES_MM`]). Scales without bank groups are an error.
+    pub fn parse(
+        list: &str,
+        scales: Option<&str>,
+        channels: usize,
+    ) -> Result<FeatureChoice, FeatureError> {
+        let mut paper = Vec::new();
+        let mut groups = Vec::new();
+        for item in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let lower = item.to_ascii_lowercase();
+            if lower == "bank" {
+                paper.push("value".to_string());
+                groups.extend(DEFAULT_GROUPS);
+            } else if let Some(g) = BankGroup::parse(&lower) {
+                groups.push(g);
+            } else {
+                paper.push(lower);
+            }
+        }
+        let inputs = Inputs::parse(&paper.join(","), channels).map_err(|e| match e {
+            FeatureError::UnknownInput(s) => FeatureError::UnknownFeature(s),
+            e => e,
+        })?;
+        let scales_mm = match scales {
+            None => DEFAULT_SCALES_MM.to_vec(),
+            Some(text) => parse_scales(text)?,
+        };
+        if groups.is_empty() {
+            if scales.is_some() {
+                return Err(FeatureError::InvalidSpec(
+                    "--scales needs bank features (e.g. --features bank)".into(),
+                ));
+            }
+            return Ok(FeatureChoice { inputs, bank: None });
+        }
+        let bank = BankSpec::new(&groups, &scales_mm)
+            .map_err(|_| FeatureError::BadScales(scales.unwrap_or_default().to_string()))?;
+        Ok(FeatureChoice {
+            inputs,
+            bank: Some(bank),
+        })
+    }
+}
+
+fn parse_scales(text: &str) -> Result<Vec<f32>, FeatureError> {
+    let bad = || FeatureError::BadScales(text.to_string());
+    let scales: Vec<f32> = text
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.trim_end_matches("mm").parse::<f32>().map_err(|_| bad()))
+        .collect::<Result<_, _>>()?;
+    if scales.is_empty()
+        || scales.len() > bank::MAX_SCALES
+        || scales
+            .iter()
+            .any(|s| !(s.is_finite() && *s > 0.0 && *s <= bank::MAX_SCALE_MM))
+    {
+        return Err(bad());
+    }
+    Ok(scales)
+}
+
 impl Inputs {
     /// True when no input is selected.
     pub fn is_empty(&self) -> bool {
@@ -199,6 +279,9 @@ pub struct FeatureSpec {
     pub gradient_scale: f32,
     pub world_offset_mm: [f32; 3],
     pub world_scale_per_mm: f32,
+    /// The multi-scale filter bank (absent in models of format version 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bank: Option<BankSpec>,
 }
 
 /// Where each input group starts in the feature vector (None when off).
@@ -207,6 +290,8 @@ pub(crate) struct Layout {
     pub value: Option<usize>,
     pub gradient: Option<usize>,
     pub neighbors: Option<usize>,
+    /// The bank's features, contiguous, in [`BankSpec::names`] order.
+    pub bank: Option<usize>,
     pub position: Option<usize>,
     pub len: usize,
 }
@@ -215,8 +300,24 @@ impl FeatureSpec {
     /// The spec for a training volume: normalisation from its percentiles,
     /// gradient scale and world frame from its geometry.
     pub fn for_volume(volume: &Volume, inputs: Inputs) -> Result<FeatureSpec, FeatureError> {
-        let channels = volume.channels();
         if inputs.is_empty() {
+            return Err(FeatureError::Empty);
+        }
+        Self::for_volume_with_bank(volume, inputs, None).map(|(spec, _)| spec)
+    }
+
+    /// [`FeatureSpec::for_volume`] with a feature bank (groups and scales;
+    /// its normalisation is fitted here to `volume`'s responses). Returns
+    /// the bank's normalised planes too, so that a caller extracting from
+    /// the same volume need not filter it again.
+    pub fn for_volume_with_bank(
+        volume: &Volume,
+        inputs: Inputs,
+        bank: Option<BankSpec>,
+    ) -> Result<(FeatureSpec, Option<std::sync::Arc<BankPlanes>>), FeatureError> {
+        let channels = volume.channels();
+        let bank = bank.filter(|b| !b.is_empty());
+        if inputs.is_empty() && bank.is_none() {
             return Err(FeatureError::Empty);
         }
         if inputs.gradient && channels != 1 {
@@ -242,16 +343,31 @@ impl FeatureSpec {
             .fold(0.0f64, f64::max);
         // The affine is invertible, so every column is non-zero and fov_mm > 0.
         let world_scale_per_mm = (1.0 / fov_mm) as f32;
-        let spec = FeatureSpec {
+        let mut spec = FeatureSpec {
             inputs,
             channels,
             norm,
             gradient_scale,
             world_offset_mm: [c.x as f32, c.y as f32, c.z as f32],
             world_scale_per_mm,
+            bank: None,
         };
+        let Some(mut bank) = bank else {
+            spec.validate()?;
+            return Ok((spec, None));
+        };
+        let mut raw = BankPlanes::raw_for_volume(&spec, &bank, volume)?;
+        bank.fit_norm(&raw);
+        bank.normalise(&mut raw);
+        spec.bank = Some(bank);
         spec.validate()?;
-        Ok(spec)
+        let planes = BankPlanes::from_planes(volume.dims(), raw);
+        Ok((spec, Some(std::sync::Arc::new(planes))))
+    }
+
+    /// Number of bank features (0 without a bank).
+    pub fn bank_len(&self) -> usize {
+        self.bank.as_ref().map_or(0, |b| b.len(self.channels))
     }
 
     pub(crate) fn layout(&self) -> Layout {
@@ -265,11 +381,14 @@ impl FeatureSpec {
         let value = take(self.inputs.value, self.channels);
         let gradient = take(self.inputs.gradient, 1);
         let neighbors = take(self.inputs.neighbors, 6 * self.channels);
+        let bank_len = self.bank_len();
+        let bank = take(bank_len > 0, bank_len);
         let position = take(self.inputs.position.is_some(), 3);
         Layout {
             value,
             gradient,
             neighbors,
+            bank,
             position,
             len: k,
         }
@@ -310,6 +429,9 @@ impl FeatureSpec {
                 }
             }
         }
+        if let Some(bank) = &self.bank {
+            names.extend(bank.names(self.channels));
+        }
         if self.inputs.position.is_some() {
             names.extend(["pos-x", "pos-y", "pos-z"].map(String::from));
         }
@@ -319,7 +441,7 @@ impl FeatureSpec {
     /// Checks the spec itself (a model file may have been edited or corrupted).
     pub fn validate(&self) -> Result<(), FeatureError> {
         let bad = |why: String| Err(FeatureError::InvalidSpec(why));
-        if self.inputs.is_empty() {
+        if self.inputs.is_empty() && self.bank.is_none() {
             return Err(FeatureError::Empty);
         }
         if self.channels != 1 && self.channels != 3 {
@@ -357,6 +479,9 @@ impl FeatureSpec {
                 self.world_offset_mm, self.world_scale_per_mm
             ));
         }
+        if let Some(bank) = &self.bank {
+            bank.validate(self.channels)?;
+        }
         Ok(())
     }
 
@@ -374,4 +499,7 @@ impl FeatureSpec {
     }
 }
 
+pub mod bank;
+pub mod eigen;
 pub mod extract;
+pub mod filters;

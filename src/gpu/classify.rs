@@ -317,6 +317,12 @@ impl GpuClassifier {
         let setup_start = Instant::now();
         let volume = self.volume.as_ref().ok_or(GpuClassifyError::NoVolume)?;
         volume.check_spec(spec)?;
+        if spec.bank.is_some() {
+            return Err(GpuClassifyError::Unsupported(
+                "feature-bank inputs are computed on the CPU only in this release; use --device cpu"
+                    .into(),
+            ));
+        }
         let n_features = spec.len();
         if classifier.n_inputs() != n_features {
             return Err(FeatureError::InvalidSpec(format!(

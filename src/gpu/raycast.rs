@@ -2058,6 +2058,11 @@ impl RayCaster {
         }
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         volume.texture.check_spec(spec)?;
+        if spec.bank.is_some() {
+            return Err(RenderError::Unsupported(
+                "POST cannot evaluate feature-bank inputs per ray sample in this release (the bank is computed on the CPU); render with --mode pre".into(),
+            ));
+        }
         let n_features = spec.len();
         if n_features > MAX_GPU_FEATURES {
             return Err(RenderError::Unsupported(format!(

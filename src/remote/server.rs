@@ -72,6 +72,20 @@ pub struct ModelServer {
     unreadable: bool,
 }
 
+/// A model the weights wire format can carry: the paper's inputs only (the
+/// feature bank's groups, scales and normalisation are not in version 1 of
+/// the wire format).
+fn load_servable(path: &Path) -> Result<ModelFile, crate::classify::model::ModelError> {
+    let file = ModelFile::load(path)?;
+    if file.features.bank.is_some() {
+        return Err(crate::classify::model::ModelError::Unsupported(format!(
+            "{}: models with feature-bank inputs cannot be served yet (the weights wire format carries the paper's inputs only); train with --features value,gradient,neighbors[,position]",
+            path.display()
+        )));
+    }
+    Ok(file)
+}
+
 impl ModelServer {
     /// Loads `model` (it must exist and be valid now) and listens on `addr`
     /// (port 0 picks a free port; see [`ModelServer::local_addr`]). Warns
@@ -83,7 +97,7 @@ impl ModelServer {
                 source,
             })
         })?;
-        let file = ModelFile::load(model)?;
+        let file = load_servable(model)?;
         let body = encode(&file);
         let published = Published {
             etag: wire::etag(&body),
@@ -221,7 +235,7 @@ impl ModelServer {
                 return;
             }
         }
-        match ModelFile::load(&self.path) {
+        match load_servable(&self.path) {
             Ok(file) => {
                 self.loaded = key;
                 self.failed = None;

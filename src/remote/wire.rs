@@ -198,6 +198,7 @@ pub fn decode(body: &[u8]) -> Result<WireModel, WireError> {
         gradient_scale,
         world_offset_mm,
         world_scale_per_mm,
+        bank: None,
     };
     features
         .validate()
@@ -355,6 +356,7 @@ mod tests {
             gradient_scale: 1.0,
             world_offset_mm: [1.0, 2.0, 3.0],
             world_scale_per_mm: 0.004,
+            bank: None,
         }
     }
 

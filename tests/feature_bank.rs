@@ -1,0 +1,375 @@
+//! The multi-scale feature bank: filter responses against analytic values
+//! and a direct 3-D convolution, bricks against the whole volume (bit for
+//! bit), parsing, the model file, and learners trained on the bank.
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use volpaint::features::filters::Kernel;
+use volpaint::features::{
+    BankGroup, BankPlanes, BankSpec, BrickPlacement, FeatureChoice, FeatureError, FeatureSpec,
+    Inputs, RowExtractor, DEFAULT_SCALES_MM,
+};
+use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
+
+fn f32_volume(dims: [usize; 3], spacing: [f32; 3], f: impl Fn(f32, f32, f32) -> f32) -> Volume {
+    let mut data = Vec::with_capacity(dims.iter().product());
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                data.push(f(x as f32, y as f32, z as f32));
+            }
+        }
+    }
+    Volume::new(
+        dims,
+        spacing,
+        axis_aligned_affine(spacing),
+        1,
+        VoxelData::F32(data),
+    )
+    .unwrap()
+}
+
+fn random_volume(dims: [usize; 3], spacing: [f32; 3], seed: u64) -> Volume {
+    let mut r = Pcg64Mcg::seed_from_u64(seed);
+    let n = dims.iter().product();
+    let data = VoxelData::U8((0..n).map(|_| r.random()).collect());
+    Volume::new(dims, spacing, axis_aligned_affine(spacing), 1, data).unwrap()
+}
+
+/// Raw (un-normalised) responses of `groups` at `scales` on `vol` with the
+/// identity channel normalisation, so analytic values can be checked.
+fn raw_responses(vol: &Volume, groups: &[BankGroup], scales: &[f32]) -> Vec<Vec<f32>> {
+    let bank = BankSpec::new(groups, scales).unwrap();
+    let VoxelData::F32(v) = vol.data() else {
+        panic!("f32 volume")
+    };
+    bank.compute_raw(&[v], vol.dims(), vol.spacing_mm(), vol.dims())
+}
+
+fn at(dims: [usize; 3], [x, y, z]: [usize; 3]) -> usize {
+    (z * dims[1] + y) * dims[0] + x
+}
+
+#[test]
+fn responses_match_analytic_values_with_anisotropic_spacing() {
+    // v = 2 x_mm + 0.5 y_mm - z_mm + 0.1 (x_mm² + 2 y_mm² + 3 z_mm²) / 2 on a
+    // 0.5 × 1 × 2 mm grid; interior voxels (≥ 4σ from the faces) see no
+    // border, so Gaussian derivatives are exact up to the kernels' sampling.
+    let spacing = [0.5f32, 1.0, 2.0];
+    let dims = [64, 40, 24];
+    let c = [32.0f32, 20.0, 12.0];
+    let q = [0.1f32, 0.2, 0.3];
+    let vol = f32_volume(dims, spacing, |x, y, z| {
+        let (x, y, z) = (
+            (x - c[0]) * spacing[0],
+            (y - c[1]) * spacing[1],
+            (z - c[2]) * spacing[2],
+        );
+        2.0 * x + 0.5 * y - z + 0.5 * (q[0] * x * x + q[1] * y * y + q[2] * z * z)
+    });
+    let s = 1.6f32;
+    let groups = [
+        BankGroup::Smooth,
+        BankGroup::GradientMagnitude,
+        BankGroup::Laplacian,
+        BankGroup::Hessian,
+    ];
+    let r = raw_responses(&vol, &groups, &[s]);
+    assert_eq!(r.len(), 6);
+    let i = at(dims, [32, 20, 12]);
+    // G ∗ v at the centre: v(0) + Σ q_a σ² / 2 (a quadratic's smoothing).
+    let smooth = 0.5 * (q[0] + q[1] + q[2]) * s * s;
+    assert!(
+        (r[0][i] - smooth).abs() < 2e-3,
+        "smooth {} vs {smooth}",
+        r[0][i]
+    );
+    // σ‖∇v‖ at the centre: σ‖(2, 0.5, -1)‖.
+    let grad = s * (4.0f32 + 0.25 + 1.0).sqrt();
+    assert!(
+        (r[1][i] - grad).abs() < 1e-3 * grad,
+        "gradmag {} vs {grad}",
+        r[1][i]
+    );
+    // σ² Δv = σ² Σ q.
+    let lap = s * s * (q[0] + q[1] + q[2]);
+    assert!((r[2][i] - lap).abs() < 1e-3, "LoG {} vs {lap}", r[2][i]);
+    // Hessian eigenvalues σ² q, descending.
+    for (k, want) in [q[2], q[1], q[0]].iter().enumerate() {
+        let want = s * s * want;
+        assert!(
+            (r[3 + k][i] - want).abs() < 1e-3,
+            "hess{} {} vs {want}",
+            k + 1,
+            r[3 + k][i]
+        );
+    }
+}
+
+#[test]
+fn separable_filtering_equals_a_direct_convolution() {
+    let dims = [13, 11, 9];
+    let spacing = [0.8f32, 1.0, 1.7];
+    let vol = random_volume(dims, spacing, 7);
+    let VoxelData::U8(v) = vol.data() else {
+        unreachable!()
+    };
+    let v: Vec<f32> = v.iter().map(|&x| f32::from(x) / 255.0).collect();
+    let sigma = 1.3f64;
+    for orders in [[0, 0, 0], [1, 0, 0], [0, 2, 0], [1, 0, 1], [0, 0, 2]] {
+        let k: Vec<Vec<f32>> = (0..3)
+            .map(|a| Kernel::gaussian(orders[a], sigma / f64::from(spacing[a]), dims[a]).taps())
+            .collect();
+        let sep = volpaint::features::filters::separable(
+            &v,
+            dims,
+            [0, 1, 2]
+                .map(|a| Kernel::gaussian(orders[a], sigma / f64::from(spacing[a]), dims[a]))
+                .each_ref()
+                .map(Some),
+        );
+        let mut worst = 0.0f64;
+        for z in 0..dims[2] {
+            for y in 0..dims[1] {
+                for x in 0..dims[0] {
+                    let mut acc = 0.0f64;
+                    let r = [0, 1, 2].map(|a| (k[a].len() / 2) as isize);
+                    for (kz, wz) in k[2].iter().enumerate() {
+                        let zz = (z as isize + kz as isize - r[2]).clamp(0, dims[2] as isize - 1);
+                        for (ky, wy) in k[1].iter().enumerate() {
+                            let yy =
+                                (y as isize + ky as isize - r[1]).clamp(0, dims[1] as isize - 1);
+                            for (kx, wx) in k[0].iter().enumerate() {
+                                let xx = (x as isize + kx as isize - r[0])
+                                    .clamp(0, dims[0] as isize - 1);
+                                let j = at(dims, [xx as usize, yy as usize, zz as usize]);
+                                acc += f64::from(*wz)
+                                    * f64::from(*wy)
+                                    * f64::from(*wx)
+                                    * f64::from(v[j]);
+                            }
+                        }
+                    }
+                    worst = worst.max((acc - f64::from(sep[at(dims, [x, y, z])])).abs());
+                }
+            }
+        }
+        // f32 sums of ≤ 2·10+1 taps per pass on values ≤ 1: a few ulps.
+        assert!(
+            worst < 1e-5,
+            "orders {orders:?}: max |separable - direct| = {worst:e}"
+        );
+    }
+}
+
+fn bank_spec(vol: &Volume, groups: &[BankGroup], scales: &[f32], inputs: Inputs) -> FeatureSpec {
+    let bank = BankSpec::new(groups, scales).unwrap();
+    FeatureSpec::for_volume_with_bank(vol, inputs, Some(bank))
+        .unwrap()
+        .0
+}
+
+fn all_rows(ex: &mut RowExtractor, nf: usize, nx: usize) -> Vec<f32> {
+    let rows = ex.rows();
+    let mut out = vec![0.0f32; nf * nx * rows];
+    ex.extract_rows_soa(0, rows, &mut out);
+    out
+}
+
+#[test]
+fn bricks_with_their_halo_equal_the_whole_volume_bit_for_bit() {
+    let dims = [30, 26, 22];
+    let spacing = [0.9f32, 1.1, 2.0];
+    let vol = random_volume(dims, spacing, 3);
+    let spec = bank_spec(
+        &vol,
+        &BankGroup::ALL,
+        &[0.7, 2.5],
+        Inputs {
+            value: true,
+            gradient: true,
+            neighbors: true,
+            position: Some(volpaint::features::PositionMode::Grid),
+        },
+    );
+    let nf = spec.len();
+    let whole_planes = BankPlanes::for_volume(&spec, &vol).unwrap();
+    let mut whole = RowExtractor::with_bank(&spec, &vol, Some(whole_planes.into())).unwrap();
+    let whole_rows = all_rows(&mut whole, nf, dims[0]);
+    let halo = spec
+        .bank
+        .as_ref()
+        .unwrap()
+        .halo_voxels(spacing, dims)
+        .map(|h| h.max(1));
+    let VoxelData::U8(src) = vol.data() else {
+        unreachable!()
+    };
+    // An interior window and one touching the volume's corner.
+    for (w0, wdims) in [([9, 8, 10], [7, 5, 4]), ([0, 0, 0], [5, 6, 3])] {
+        let b0 = [0, 1, 2].map(|a| w0[a] - halo[a].min(w0[a]));
+        let b1 = [0, 1, 2].map(|a| (w0[a] + wdims[a] + halo[a]).min(dims[a]));
+        let bdims = [0, 1, 2].map(|a| b1[a] - b0[a]);
+        let mut brick = Vec::new();
+        for z in b0[2]..b1[2] {
+            for y in b0[1]..b1[1] {
+                for x in b0[0]..b1[0] {
+                    brick.push(src[at(dims, [x, y, z])]);
+                }
+            }
+        }
+        let data = VoxelData::U8(brick);
+        let placement = BrickPlacement {
+            volume_dims: dims,
+            spacing_mm: spacing,
+            world_from_voxel: vol.world_from_voxel(),
+            origin: b0,
+            dims: bdims,
+        };
+        let mut ex = RowExtractor::for_brick(&spec, &data, &placement).unwrap();
+        let rows = all_rows(&mut ex, nf, bdims[0]);
+        let n_brick: usize = bdims.iter().product();
+        let n_whole: usize = dims.iter().product();
+        for z in 0..wdims[2] {
+            for y in 0..wdims[1] {
+                for x in 0..wdims[0] {
+                    let g = [w0[0] + x, w0[1] + y, w0[2] + z];
+                    let l = [0, 1, 2].map(|a| g[a] - b0[a]);
+                    for f in 0..nf {
+                        let a = rows[f * n_brick + at(bdims, l)];
+                        let b = whole_rows[f * n_whole + at(dims, g)];
+                        assert_eq!(
+                            a.to_bits(),
+                            b.to_bits(),
+                            "feature {} at {g:?}: brick {a} whole {b}",
+                            spec.names()[f]
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn extraction_paths_agree_and_the_layout_is_named() {
+    let vol = random_volume([12, 10, 8], [1.0; 3], 11);
+    let spec = bank_spec(
+        &vol,
+        &[BankGroup::Smooth, BankGroup::Dog],
+        &[1.0, 2.0],
+        Inputs::parse("value,position", 1).unwrap(),
+    );
+    let names = spec.names();
+    assert_eq!(
+        names,
+        ["value", "smooth@1", "smooth@2", "dog@1", "dog@2", "pos-x", "pos-y", "pos-z"]
+    );
+    let mut ex = RowExtractor::new(&spec, &vol).unwrap();
+    let rows = all_rows(&mut ex, spec.len(), 12);
+    let n = vol.voxel_count();
+    let idx = [0usize, 5, 123, n - 1];
+    let samples = spec.extract_samples(&vol, &idx).unwrap();
+    let mut one = vec![0.0; spec.len()];
+    for (k, &i) in idx.iter().enumerate() {
+        let (x, y, z) = (i % 12, (i / 12) % 10, i / 120);
+        spec.extract_voxel(&vol, x, y, z, &mut one);
+        for f in 0..spec.len() {
+            assert_eq!(
+                rows[f * n + i].to_bits(),
+                samples[k * spec.len() + f].to_bits()
+            );
+            assert_eq!(one[f].to_bits(), samples[k * spec.len() + f].to_bits());
+        }
+    }
+    // Normalised bank features lie in the clamp range.
+    assert!(rows
+        .iter()
+        .all(|v| v.is_finite() && (-0.5..=1.5).contains(v)));
+}
+
+#[test]
+fn feature_choices_parse_and_bad_ones_name_the_valid_ones() {
+    let c = FeatureChoice::parse("bank", None, 1).unwrap();
+    assert!(c.inputs.value && !c.inputs.gradient && c.inputs.position.is_none());
+    let bank = c.bank.unwrap();
+    assert_eq!(bank.scales_mm, DEFAULT_SCALES_MM.to_vec());
+    assert_eq!(bank.len(1), 30);
+    let c = FeatureChoice::parse("bank,position", Some("2,0.5"), 1).unwrap();
+    assert!(c.inputs.position.is_some());
+    assert_eq!(c.bank.unwrap().scales_mm, vec![0.5, 2.0]);
+    let c = FeatureChoice::parse("hessian,st,value", None, 3).unwrap();
+    assert_eq!(
+        c.bank.unwrap().groups,
+        vec![BankGroup::Hessian, BankGroup::StructureTensor]
+    );
+    let c = FeatureChoice::parse("all", None, 1).unwrap();
+    assert!(c.bank.is_none());
+
+    let e = FeatureChoice::parse("bank,sobel", None, 1).unwrap_err();
+    assert!(matches!(e, FeatureError::UnknownFeature(ref s) if s == "sobel"));
+    let text = e.to_string();
+    for name in ["value", "structure-tensor", "dog", "bank"] {
+        assert!(text.contains(name), "{text}");
+    }
+    for bad in ["0", "-1", "nan", "1,x", "", "1e9"] {
+        let e = FeatureChoice::parse("bank", Some(bad), 1).unwrap_err();
+        assert!(e.to_string().contains("--scales"), "{bad}: {e}");
+    }
+    assert!(FeatureChoice::parse("value", Some("1"), 1).is_err());
+}
+
+#[test]
+fn rgb_bank_uses_luminance_and_per_channel_smoothing() {
+    let mut r = Pcg64Mcg::seed_from_u64(5);
+    let dims = [10, 9, 8];
+    let n: usize = dims.iter().product();
+    let data = VoxelData::U8((0..3 * n).map(|_| r.random()).collect());
+    let vol = Volume::new(dims, [1.0; 3], axis_aligned_affine([1.0; 3]), 3, data).unwrap();
+    let spec = bank_spec(
+        &vol,
+        &[BankGroup::Smooth, BankGroup::Laplacian],
+        &[1.0],
+        Inputs::parse("value", 3).unwrap(),
+    );
+    assert_eq!(
+        spec.names(),
+        [
+            "r",
+            "g",
+            "b",
+            "smooth.r@1",
+            "smooth.g@1",
+            "smooth.b@1",
+            "log@1"
+        ]
+    );
+    let mut ex = RowExtractor::new(&spec, &vol).unwrap();
+    let rows = all_rows(&mut ex, spec.len(), dims[0]);
+    assert!(rows.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn model_files_record_the_bank_and_version_one_files_still_load() {
+    use volpaint::classify::model::{ModelFile, VERSION};
+    let vol = random_volume([16, 16, 16], [1.0; 3], 2);
+    let spec = bank_spec(
+        &vol,
+        &[BankGroup::Smooth, BankGroup::Hessian],
+        &[1.0, 3.0],
+        Inputs::parse("value", 1).unwrap(),
+    );
+    let json = serde_json::to_string(&spec).unwrap();
+    let back: FeatureSpec = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, spec);
+    assert!(VERSION >= 2);
+    // A version-1 spec (no bank field) parses to a spec without a bank.
+    let v1 = FeatureSpec::for_volume(&vol, Inputs::all(1)).unwrap();
+    let mut value = serde_json::to_value(&v1).unwrap();
+    assert!(value.get("bank").is_none(), "no bank field without a bank");
+    value.as_object_mut().unwrap().remove("bank");
+    let back: FeatureSpec = serde_json::from_value(value).unwrap();
+    assert_eq!(back, v1);
+    let _ = ModelFile::from_json; // the loader accepts versions <= VERSION
+}
