@@ -4,6 +4,7 @@ mod bench_cmd;
 mod bricked;
 pub(crate) mod classify_cmd;
 mod demo;
+mod features_cmd;
 mod info;
 mod phantom_cmd;
 mod prune_cmd;
@@ -42,6 +43,8 @@ pub enum Command {
     Train(train_cmd::TrainArgs),
     /// Classify a whole volume with a saved model into a certainty volume.
     Classify(classify_cmd::ClassifyArgs),
+    /// Compute a volume's multi-scale feature bank: timing, names, optional 4-D NIfTI.
+    Features(features_cmd::FeaturesArgs),
     /// Show a volume's header and statistics, or a model file's summary.
     Info(info::InfoArgs),
     /// Write the procedural phantom, its ground truth and its built-in strokes.
@@ -67,6 +70,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Demo(a) => demo::run(a),
         Command::Train(a) => train_cmd::run(a),
         Command::Classify(a) => classify_cmd::run(a),
+        Command::Features(a) => features_cmd::run(a),
         Command::Info(a) => info::run(a),
         Command::Phantom(a) => phantom_cmd::run(a),
         Command::Render(a) => render_cmd::run_render(a),

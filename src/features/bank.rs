@@ -28,7 +28,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::eigen::eigenvalues_sym3;
+use super::eigen::eigenvalues_sym3_f32;
 use super::filters::{convolve_axis, kernel_radius, Kernel};
 use super::{ChannelNorm, FeatureError, LUMINANCE};
 use crate::volume::IntensityStats;
@@ -262,31 +262,102 @@ impl BankSpec {
             lum_owned = luminance(channels);
             &lum_owned
         };
-        let mut out = Vec::with_capacity(self.len(channels.len()));
-        for &g in &self.groups {
-            for &s in &self.scales_mm {
-                let f = Filters::new(dims, spacing_mm, volume_dims, f64::from(s));
+        // Per scale, every derivative the groups need is filtered once
+        // (shared z and y passes), then each group combines them pointwise.
+        let mut per_group: Vec<Vec<Vec<f32>>> = vec![Vec::new(); self.groups.len()];
+        let has = |g: BankGroup| self.groups.contains(&g);
+        for &s in &self.scales_mm {
+            let f = Filters::new(dims, spacing_mm, volume_dims, f64::from(s));
+            let mut orders: Vec<[usize; 3]> = Vec::new();
+            if has(BankGroup::Dog) || (has(BankGroup::Smooth) && channels.len() == 1) {
+                orders.push([0, 0, 0]);
+            }
+            if has(BankGroup::GradientMagnitude) || has(BankGroup::StructureTensor) {
+                orders.extend([[1, 0, 0], [0, 1, 0], [0, 0, 1]]);
+            }
+            if has(BankGroup::Laplacian) || has(BankGroup::Hessian) {
+                orders.extend([[2, 0, 0], [0, 2, 0], [0, 0, 2]]);
+            }
+            if has(BankGroup::Hessian) {
+                orders.extend([[1, 1, 0], [1, 0, 1], [0, 1, 1]]);
+            }
+            let d = f.derivatives(lum, &orders);
+            let get = |o: [usize; 3]| -> &[f32] {
+                let k = orders
+                    .iter()
+                    .position(|&x| x == o)
+                    .expect("derivative filtered");
+                &d[k]
+            };
+            let k = f.sigma_per_spacing;
+            for (gi, &g) in self.groups.iter().enumerate() {
+                let out = &mut per_group[gi];
                 match g {
+                    BankGroup::Smooth if channels.len() == 1 => out.push(get([0, 0, 0]).to_vec()),
                     BankGroup::Smooth => {
                         for c in channels {
                             out.push(f.apply(c, [0, 0, 0]));
                         }
                     }
-                    BankGroup::GradientMagnitude => out.push(f.gradient_magnitude(lum)),
-                    BankGroup::Laplacian => out.push(f.laplacian(lum)),
-                    BankGroup::Hessian => out.extend(f.hessian_eigenvalues(lum)),
-                    BankGroup::StructureTensor => out.extend(f.structure_tensor_eigenvalues(lum)),
+                    BankGroup::GradientMagnitude => {
+                        let g3 = [get([1, 0, 0]), get([0, 1, 0]), get([0, 0, 1])];
+                        out.push(pointwise(n, |j| {
+                            let (x, y, z) = (k[0] * g3[0][j], k[1] * g3[1][j], k[2] * g3[2][j]);
+                            ((x * x + y * y) + z * z).sqrt()
+                        }));
+                    }
+                    BankGroup::Laplacian => {
+                        let h = [get([2, 0, 0]), get([0, 2, 0]), get([0, 0, 2])];
+                        let kk = k.map(|v| v * v);
+                        out.push(pointwise(n, |j| {
+                            (kk[0] * h[0][j] + kk[1] * h[1][j]) + kk[2] * h[2][j]
+                        }));
+                    }
+                    BankGroup::Hessian => {
+                        let h = [
+                            get([2, 0, 0]),
+                            get([0, 2, 0]),
+                            get([0, 0, 2]),
+                            get([1, 1, 0]),
+                            get([1, 0, 1]),
+                            get([0, 1, 1]),
+                        ];
+                        let fac = [
+                            k[0] * k[0],
+                            k[1] * k[1],
+                            k[2] * k[2],
+                            k[0] * k[1],
+                            k[0] * k[2],
+                            k[1] * k[2],
+                        ];
+                        out.extend(eigen_planes(h, fac));
+                    }
+                    BankGroup::StructureTensor => {
+                        let g3 = [get([1, 0, 0]), get([0, 1, 0]), get([0, 0, 1])];
+                        let outer =
+                            Filters::new(dims, spacing_mm, volume_dims, f64::from(s) * ST_OUTER);
+                        let pairs = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)];
+                        let t: Vec<Vec<f32>> = pairs
+                            .iter()
+                            .map(|&(p, q)| {
+                                let prod = pointwise(n, |j| (k[p] * g3[p][j]) * (k[q] * g3[q][j]));
+                                outer.apply(&prod, [0, 0, 0])
+                            })
+                            .collect();
+                        let t6: [&[f32]; 6] = std::array::from_fn(|p| t[p].as_slice());
+                        out.extend(eigen_planes(t6, [1.0; 6]));
+                    }
                     BankGroup::Dog => {
                         let inner =
                             Filters::new(dims, spacing_mm, volume_dims, f64::from(s) * DOG_INNER);
                         let a = inner.apply(lum, [0, 0, 0]);
-                        let b = f.apply(lum, [0, 0, 0]);
-                        out.push(zip_map(&a, &b, |x, y| x - y));
+                        let b = get([0, 0, 0]);
+                        out.push(pointwise(n, |j| a[j] - b[j]));
                     }
                 }
             }
         }
-        out
+        per_group.into_iter().flatten().collect()
     }
 
     /// Applies the fitted normalisation to raw responses, in place.
@@ -317,10 +388,10 @@ fn check_scales(scales_mm: &[f32]) -> Result<(), FeatureError> {
 }
 
 /// Normalisation of one feature plane from its percentiles (a strided
-/// subsample of at most 2^20 values: deterministic, and the percentiles of
+/// subsample of at most 2^18 values: deterministic, and the percentiles of
 /// smooth responses barely move with more).
 fn norm_of(plane: &[f32]) -> ChannelNorm {
-    let step = plane.len().div_ceil(1 << 20).max(1);
+    let step = plane.len().div_ceil(1 << 18).max(1);
     let mut v: Vec<f32> = plane
         .iter()
         .step_by(step)
@@ -361,17 +432,6 @@ fn luminance(ch: &[&[f32]]) -> Vec<f32> {
     out
 }
 
-fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
-    let mut out = vec![0.0f32; a.len()];
-    out.par_chunks_mut(1 << 14).enumerate().for_each(|(k, o)| {
-        let s = k << 14;
-        for (i, o) in o.iter_mut().enumerate() {
-            *o = f(a[s + i], b[s + i]);
-        }
-    });
-    out
-}
-
 /// Gaussian-derivative kernels of one scale on one grid.
 struct Filters {
     dims: [usize; 3],
@@ -380,9 +440,6 @@ struct Filters {
     /// Per-axis factor turning a per-voxel derivative into per-mm and
     /// scale-normalising it: σ_mm / spacing_a.
     sigma_per_spacing: [f32; 3],
-    spacing_mm: [f32; 3],
-    volume_dims: [usize; 3],
-    sigma_mm: f64,
 }
 
 impl Filters {
@@ -400,9 +457,6 @@ impl Filters {
             dims,
             kernels: [k(0), k(1), k(2)],
             sigma_per_spacing: spacing_mm.map(|s| (sigma_mm / f64::from(s)) as f32),
-            spacing_mm,
-            volume_dims,
-            sigma_mm,
         }
     }
 
@@ -451,93 +505,11 @@ impl Filters {
             })
             .collect()
     }
-
-    fn gradient(&self, src: &[f32]) -> Vec<Vec<f32>> {
-        let mut g = self.derivatives(src, &[[1, 0, 0], [0, 1, 0], [0, 0, 1]]);
-        for (a, plane) in g.iter_mut().enumerate() {
-            let f = self.sigma_per_spacing[a];
-            plane.par_iter_mut().for_each(|v| *v *= f);
-        }
-        g
-    }
-
-    fn gradient_magnitude(&self, src: &[f32]) -> Vec<f32> {
-        let g = self.gradient(src);
-        let mut out = vec![0.0f32; src.len()];
-        out.par_chunks_mut(1 << 14).enumerate().for_each(|(k, o)| {
-            let s = k << 14;
-            for (i, o) in o.iter_mut().enumerate() {
-                let j = s + i;
-                *o = ((g[0][j] * g[0][j] + g[1][j] * g[1][j]) + g[2][j] * g[2][j]).sqrt();
-            }
-        });
-        out
-    }
-
-    /// Second derivatives scaled to σ²·∂²/∂a∂b per mm², in the order
-    /// xx, yy, zz, xy, xz, yz.
-    fn hessian(&self, src: &[f32], full: bool) -> Vec<Vec<f32>> {
-        let mut wanted = vec![[2, 0, 0], [0, 2, 0], [0, 0, 2]];
-        if full {
-            wanted.extend([[1, 1, 0], [1, 0, 1], [0, 1, 1]]);
-        }
-        let mut h = self.derivatives(src, &wanted);
-        let f = self.sigma_per_spacing;
-        let factors = [
-            f[0] * f[0],
-            f[1] * f[1],
-            f[2] * f[2],
-            f[0] * f[1],
-            f[0] * f[2],
-            f[1] * f[2],
-        ];
-        for (plane, &fac) in h.iter_mut().zip(&factors) {
-            plane.par_iter_mut().for_each(|v| *v *= fac);
-        }
-        h
-    }
-
-    fn laplacian(&self, src: &[f32]) -> Vec<f32> {
-        let h = self.hessian(src, false);
-        let mut out = vec![0.0f32; src.len()];
-        out.par_chunks_mut(1 << 14).enumerate().for_each(|(k, o)| {
-            let s = k << 14;
-            for (i, o) in o.iter_mut().enumerate() {
-                let j = s + i;
-                *o = (h[0][j] + h[1][j]) + h[2][j];
-            }
-        });
-        out
-    }
-
-    fn hessian_eigenvalues(&self, src: &[f32]) -> Vec<Vec<f32>> {
-        let h = self.hessian(src, true);
-        eigen_planes(&h)
-    }
-
-    fn structure_tensor_eigenvalues(&self, src: &[f32]) -> Vec<Vec<f32>> {
-        let g = self.gradient(src);
-        let pairs = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)];
-        let outer = Filters::new(
-            self.dims,
-            self.spacing_mm,
-            self.volume_dims,
-            self.sigma_mm * ST_OUTER,
-        );
-        let t: Vec<Vec<f32>> = pairs
-            .iter()
-            .map(|&(p, q)| {
-                let prod = zip_map(&g[p], &g[q], |x, y| x * y);
-                outer.apply(&prod, [0, 0, 0])
-            })
-            .collect();
-        eigen_planes(&t)
-    }
 }
 
-/// Descending eigenvalues of per-voxel symmetric matrices given as six
-/// planes (xx, yy, zz, xy, xz, yz).
-fn eigen_planes(m: &[Vec<f32>]) -> Vec<Vec<f32>> {
+/// Descending eigenvalues of every voxel's symmetric matrix, given as six
+/// planes (xx, yy, zz, xy, xz, yz) scaled by `factor`, as three planes.
+fn eigen_planes(m: [&[f32]; 6], factor: [f32; 6]) -> Vec<Vec<f32>> {
     let n = m[0].len();
     let mut out = vec![vec![0.0f32; n]; 3];
     let [l0, l1, l2] = &mut out[..] else {
@@ -550,13 +522,20 @@ fn eigen_planes(m: &[Vec<f32>]) -> Vec<Vec<f32>> {
         .enumerate()
         .for_each(|(k, ((a, b), c))| {
             let s = k * CHUNK;
-            for i in 0..a.len() {
-                let j = s + i;
-                let e = eigenvalues_sym3(std::array::from_fn(|p| f64::from(m[p][j])));
-                a[i] = e[0] as f32;
-                b[i] = e[1] as f32;
-                c[i] = e[2] as f32;
-            }
+            let part = m.map(|p| &p[s..s + a.len()]);
+            eigenvalues_sym3_f32(part, factor, [a, b, c]);
         });
+    out
+}
+
+/// `f(j)` for every voxel j < n, in parallel.
+fn pointwise(n: usize, f: impl Fn(usize) -> f32 + Sync) -> Vec<f32> {
+    let mut out = vec![0.0f32; n];
+    out.par_chunks_mut(1 << 14).enumerate().for_each(|(k, o)| {
+        let s = k << 14;
+        for (i, o) in o.iter_mut().enumerate() {
+            *o = f(s + i);
+        }
+    });
     out
 }

@@ -156,12 +156,11 @@ pub fn convolve_axis(src: &[f32], dims: [usize; 3], k: &Kernel, axis: usize, out
         return;
     }
     let r = k.radius();
-    let sign = if k.antisymmetric { -1.0f32 } else { 1.0 };
     out.par_chunks_mut(nx * ROWS_PER_TASK)
         .enumerate()
         .for_each_init(
-            || vec![0.0f32; nx + 2 * r],
-            |pad, (task, chunk)| {
+            || (vec![0.0f32; nx + 2 * r], vec![0usize; r], vec![0usize; r]),
+            |(pad, plus, minus), (task, chunk)| {
                 for (j, o) in chunk.chunks_exact_mut(nx).enumerate() {
                     let row = task * ROWS_PER_TASK + j;
                     let (y, z) = (row % ny, row / ny);
@@ -170,51 +169,53 @@ pub fn convolve_axis(src: &[f32], dims: [usize; 3], k: &Kernel, axis: usize, out
                         pad[..r].fill(line[0]);
                         pad[r..r + nx].copy_from_slice(line);
                         pad[r + nx..].fill(line[nx - 1]);
-                        let c = &pad[r..r + nx];
-                        for (o, &v) in o.iter_mut().zip(c) {
-                            *o = k.centre * v;
+                        for d in 1..=r {
+                            plus[d - 1] = r + d;
+                            minus[d - 1] = r - d;
                         }
-                        for (i, &w) in k.side.iter().enumerate() {
-                            let d = i + 1;
-                            let (a, b) = (&pad[r + d..r + d + nx], &pad[r - d..r - d + nx]);
-                            axpy_pair(o, w, a, b, sign);
-                        }
+                        conv_row(o, pad, r, k, plus, minus);
                     } else {
-                        let at = |d: isize| -> &[f32] {
-                            let start = if axis == 1 {
+                        // Start of the row `d` voxels away along the axis (clamped).
+                        let start = |d: isize| -> usize {
+                            if axis == 1 {
                                 let yy = (y as isize + d).clamp(0, ny as isize - 1) as usize;
                                 (z * ny + yy) * nx
                             } else {
                                 let zz = (z as isize + d).clamp(0, nz as isize - 1) as usize;
                                 (zz * ny + y) * nx
-                            };
-                            &src[start..start + nx]
+                            }
                         };
-                        for (o, &v) in o.iter_mut().zip(at(0)) {
-                            *o = k.centre * v;
+                        for d in 1..=r {
+                            plus[d - 1] = start(d as isize);
+                            minus[d - 1] = start(-(d as isize));
                         }
-                        for (i, &w) in k.side.iter().enumerate() {
-                            let d = (i + 1) as isize;
-                            axpy_pair(o, w, at(d), at(-d), sign);
-                        }
+                        conv_row(o, src, start(0), k, plus, minus);
                     }
                 }
             },
         );
 }
 
-/// `o[i] += w * (a[i] + sign * b[i])`: one tap pair of a kernel.
-#[inline(always)]
-fn axpy_pair(o: &mut [f32], w: f32, a: &[f32], b: &[f32], sign: f32) {
+/// One output row: `o[i] = centre·src[c + i] + Σ_k side[k]·(src[plus[k] + i]
+/// ± src[minus[k] + i])`, taps in order. Multiply then add (no FMA), so
+/// every target gives the same bits.
+#[multiversion::multiversion(targets("x86_64+avx2+avx", "x86_64+avx", "aarch64+neon"))]
+fn conv_row(o: &mut [f32], src: &[f32], c: usize, k: &Kernel, plus: &[usize], minus: &[usize]) {
     let n = o.len();
-    let (a, b) = (&a[..n], &b[..n]);
-    if sign > 0.0 {
-        for i in 0..n {
-            o[i] += w * (a[i] + b[i]);
-        }
-    } else {
-        for i in 0..n {
-            o[i] += w * (a[i] - b[i]);
+    let centre = &src[c..c + n];
+    for i in 0..n {
+        o[i] = k.centre * centre[i];
+    }
+    for ((&w, &p), &m) in k.side.iter().zip(plus).zip(minus) {
+        let (a, b) = (&src[p..p + n], &src[m..m + n]);
+        if k.antisymmetric {
+            for i in 0..n {
+                o[i] += w * (a[i] - b[i]);
+            }
+        } else {
+            for i in 0..n {
+                o[i] += w * (a[i] + b[i]);
+            }
         }
     }
 }
