@@ -160,9 +160,9 @@ fn strokes_in(
         .collect()
 }
 
-#[test]
-fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
-    let Some(dir) = fetch() else { return };
+/// Colin27, its truth (ch2bet > 0) and the simulated user's paint (see the
+/// module doc).
+fn colin27_painted(dir: &std::path::Path) -> (Volume, Vec<bool>, PaintSession) {
     let volume: Volume = nifti::read(&dir.join("ch2.nii.gz")).expect("ch2.nii.gz loads");
     let bet: Volume = nifti::read(&dir.join("ch2bet.nii.gz")).expect("ch2bet.nii.gz loads");
     assert_eq!(volume.dims(), [181, 217, 181]);
@@ -256,7 +256,13 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
         strokes.len(),
         paint.labels().painted_count()
     );
+    (volume, truth, paint)
+}
 
+#[test]
+fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
+    let Some(dir) = fetch() else { return };
+    let (volume, truth, paint) = colin27_painted(&dir);
     let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).unwrap();
     assert_eq!(spec.len(), 11);
     let values: Vec<f32> = (0..volume.voxel_count())
@@ -356,5 +362,135 @@ fn colin27_brain_vs_rest_both_learners_reach_dice_093() {
             d > baseline + 0.05,
             "{name} must clearly beat the best interval ({baseline:.4})"
         );
+    }
+}
+
+/// Where a segmentation's errors lie: within 2 voxels of the truth's
+/// boundary ("border"), deeper inside the brain (ventricles, deep grey
+/// matter), or farther outside (scalp, skull, neck).
+fn error_regions(pred: &[bool], truth: &[bool], dims: [usize; 3]) -> String {
+    let at = |x: i64, y: i64, z: i64| -> Option<usize> {
+        (x >= 0
+            && y >= 0
+            && z >= 0
+            && (x as usize) < dims[0]
+            && (y as usize) < dims[1]
+            && (z as usize) < dims[2])
+            .then(|| (z as usize * dims[1] + y as usize) * dims[0] + x as usize)
+    };
+    let (mut border, mut inside, mut outside) = ([0usize; 2], [0usize; 2], [0usize; 2]);
+    for z in 0..dims[2] as i64 {
+        for y in 0..dims[1] as i64 {
+            for x in 0..dims[0] as i64 {
+                let i = at(x, y, z).unwrap();
+                if pred[i] == truth[i] {
+                    continue;
+                }
+                let near = (-2..=2).any(|d: i64| {
+                    [(d, 0, 0), (0, d, 0), (0, 0, d)].iter().any(|&(a, b, c)| {
+                        at(x + a, y + b, z + c).is_some_and(|j| truth[j] != truth[i])
+                    })
+                });
+                let k = usize::from(pred[i]); // 1: false positive, 0: false negative
+                if near {
+                    border[k] += 1;
+                } else if truth[i] {
+                    inside[k] += 1;
+                } else {
+                    outside[k] += 1;
+                }
+            }
+        }
+    }
+    format!(
+        "errors (FN/FP voxels): border {}/{}, inside {}/{}, outside (scalp, skull) {}/{}",
+        border[0], border[1], inside[0], inside[1], outside[0], outside[1]
+    )
+}
+
+/// The feature bank against the paper's inputs on the same paint, with and
+/// without position, both learners. Numbers go to BENCHMARKS.md; the
+/// assertions hold the measured gains (see there for the targets).
+#[test]
+fn colin27_feature_bank_beats_the_paper_inputs() {
+    use volpaint::classify::apply::classify_volume_with_bank;
+    use volpaint::classify::train::train_material_with_bank;
+    use volpaint::features::FeatureChoice;
+    let Some(dir) = fetch() else { return };
+    let (volume, truth, paint) = colin27_painted(&dir);
+    let mut dice_of = std::collections::BTreeMap::new();
+    // The default bank, the same with ilastik's 10 mm scale added, and the
+    // paper's inputs with and without position.
+    let wide = Some("0.7,1,1.6,3.5,5,10");
+    let list = [
+        ("value,gradient,neighbors", None),
+        ("bank", None),
+        ("bank", wide),
+        ("all", None),
+        ("bank,position", None),
+    ];
+    for &(features, scales) in &list {
+        let choice = FeatureChoice::parse(features, scales, 1).unwrap();
+        let t = Instant::now();
+        let (spec, bank) =
+            FeatureSpec::for_volume_with_bank(&volume, choice.inputs, choice.bank).unwrap();
+        let bank_s = t.elapsed().as_secs_f64();
+        for learner in [
+            LearnerChoice::Mlp(MlpParams::default()),
+            LearnerChoice::Svm(SvmParams::default()),
+        ] {
+            let t = Instant::now();
+            let trained = train_material_with_bank(
+                &volume,
+                paint.labels(),
+                &spec,
+                bank.as_deref(),
+                1,
+                &learner,
+                None,
+            )
+            .unwrap();
+            let train_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let certainty = classify_volume_with_bank(
+                trained.material.classifier.as_classifier(),
+                &spec,
+                &volume,
+                bank.clone(),
+                &|_| true,
+            )
+            .unwrap();
+            let pred = certainty_to_mask(&certainty, 0.5);
+            let d = dice(&pred, &truth);
+            println!(
+                "{features} (scales {}): {} ({} inputs): bank {bank_s:.2} s, train {train_s:.2} s, classify {:.2} s, Dice {d:.4}; {}",
+                scales.unwrap_or("default"),
+                trained.material.classifier.summary(),
+                spec.len(),
+                t.elapsed().as_secs_f64(),
+                error_regions(&pred, &truth, volume.dims())
+            );
+            let kind = if matches!(learner, LearnerChoice::Mlp(_)) {
+                "mlp"
+            } else {
+                "svm"
+            };
+            dice_of.insert((features, scales.is_some(), kind), d);
+        }
+    }
+    for kind in ["mlp", "svm"] {
+        let paper = dice_of[&("value,gradient,neighbors", false, kind)];
+        let bank = dice_of[&("bank", false, kind)];
+        let wide = dice_of[&("bank", true, kind)];
+        // Measured (2026-12-22): paper 0.749/0.782, bank 0.863/0.860,
+        // bank with 10 mm 0.874/0.889 (MLP/SVM).
+        for (what, d) in [("the default bank", bank), ("the bank with 10 mm", wide)] {
+            assert!(
+                d >= paper + 0.05,
+                "{kind}: {what} ({d:.4}) must beat the paper's inputs without position ({paper:.4})"
+            );
+        }
+        let with_pos = dice_of[&("bank,position", false, kind)];
+        assert!(with_pos >= 0.85, "{kind}: bank,position Dice {with_pos:.4}");
     }
 }

@@ -970,7 +970,27 @@ impl FeatureSpec {
         T: Send,
         F: Fn(&[f32], usize, &mut [T]) + Sync,
     {
-        let proto = RowExtractor::new(self, vol)?;
+        self.par_apply_with_bank(vol, None, rows_per_chunk, out, f)
+    }
+
+    /// [`FeatureSpec::par_apply`] with `vol`'s bank planes already computed
+    /// (`None`: computed here when the spec has a bank).
+    pub fn par_apply_with_bank<T, F>(
+        &self,
+        vol: &Volume,
+        bank: Option<Arc<BankPlanes>>,
+        rows_per_chunk: usize,
+        out: &mut [T],
+        f: F,
+    ) -> Result<(), FeatureError>
+    where
+        T: Send,
+        F: Fn(&[f32], usize, &mut [T]) + Sync,
+    {
+        let proto = match (bank, &self.bank) {
+            (Some(b), Some(_)) => RowExtractor::with_bank(self, vol, Some(b))?,
+            _ => RowExtractor::new(self, vol)?,
+        };
         par_apply_rows(
             &proto.plan,
             rows_per_chunk,
