@@ -1439,3 +1439,133 @@ fn gpu_paths_agree_on_extreme_models() {
     assert!(d <= TOL_R32F, "svm γ 1e9 storage: GPU off by {d}");
     gpu.finish();
 }
+
+// ---- the multi-scale feature bank ------------------------------------------
+
+/// Every bank group at scales from far below to far above the spacing.
+fn full_bank(vol: &Volume, scales: &[f32]) -> FeatureSpec {
+    use volpaint::features::{BankGroup, BankSpec};
+    let bank = BankSpec::new(&BankGroup::ALL, scales).expect("bank");
+    FeatureSpec::for_volume_with_bank(vol, Inputs::parse("value", 1).unwrap(), Some(bank))
+        .expect("bank spec")
+        .0
+}
+
+/// The bank's features of `vol` (all rows), checked finite, twice: the
+/// second run must give the same bits (deterministic, whatever the thread
+/// schedule).
+fn bank_features_finite_and_deterministic(vol: &Volume, scales: &[f32], what: &str) -> Vec<f32> {
+    let spec = full_bank(vol, scales);
+    let a = all_features(&spec, vol);
+    let b = all_features(&full_bank(vol, scales), vol);
+    let names = spec.names();
+    for (i, v) in a.iter().enumerate() {
+        assert!(
+            v.is_finite(),
+            "{what}: feature {} is {v}",
+            names[i % names.len()]
+        );
+    }
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+        "{what}: two runs differ"
+    );
+    a
+}
+
+#[test]
+fn bank_sigma_larger_than_the_volume() {
+    let (values, _) = base([6, 5, 4]);
+    let vol = f32_volume([6, 5, 4], [1.0; 3], values);
+    // 1000 mm on a 6 mm volume: every smoothed value tends to the mean.
+    let f = bank_features_finite_and_deterministic(&vol, &[0.5, 50.0, 1000.0], "σ ≫ volume");
+    assert!(f.iter().all(|v| (NORM_MIN..=NORM_MAX).contains(v)));
+}
+
+#[test]
+fn bank_on_one_voxel_thick_and_single_voxel_volumes() {
+    for dims in [[12, 10, 1], [1, 9, 1], [1, 1, 1]] {
+        let n = dims.iter().product();
+        let values: Vec<f32> = (0..n).map(|i| (i % 7) as f32).collect();
+        let vol = f32_volume(dims, [1.0; 3], values);
+        bank_features_finite_and_deterministic(&vol, &[0.7, 3.5], &format!("{dims:?}"));
+    }
+}
+
+#[test]
+fn bank_on_a_constant_volume_is_constant() {
+    let vol = f32_volume([9, 8, 7], [1.0; 3], vec![42.0; 9 * 8 * 7]);
+    let spec = full_bank(&vol, &[1.0, 5.0]);
+    let f = bank_features_finite_and_deterministic(&vol, &[1.0, 5.0], "constant");
+    // Every feature is one value over the volume (derivatives and
+    // eigenvalues 0); rows are voxel-major.
+    let nf = spec.len();
+    for (k, name) in spec.names().iter().enumerate() {
+        let first = f[k];
+        assert!(
+            f.iter().skip(k).step_by(nf).all(|v| *v == first),
+            "{name} varies on a constant volume"
+        );
+    }
+}
+
+#[test]
+fn bank_with_nan_and_inf_voxels() {
+    let (mut values, _) = base([10, 9, 8]);
+    values[3] = f32::NAN;
+    values[100] = f32::INFINITY;
+    values[200] = f32::NEG_INFINITY;
+    values[300] = f32::MAX;
+    let vol = f32_volume([10, 9, 8], [1.0; 3], values);
+    bank_features_finite_and_deterministic(&vol, &[0.7, 1.6, 5.0], "NaN/Inf voxels");
+}
+
+#[test]
+fn bank_with_extreme_spacing() {
+    for spacing in [[0.01f32; 3], [50.0; 3], [0.01, 1.0, 50.0]] {
+        let (values, _) = base([8, 7, 6]);
+        let vol = f32_volume([8, 7, 6], spacing, values);
+        bank_features_finite_and_deterministic(&vol, &[0.7, 5.0], &format!("spacing {spacing:?}"));
+    }
+}
+
+#[test]
+fn bad_feature_and_scale_choices_name_the_valid_ones() {
+    let bin = env!("CARGO_BIN_EXE_volpaint");
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(bin)
+        .args(["phantom", "--size", "16", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    for (features, scales, expect) in [
+        ("bank,wavelets", None, "unknown feature 'wavelets'"),
+        ("bank", Some("0.7,-1"), "--scales"),
+        ("bank", Some("fast"), "--scales"),
+        ("value", Some("1,2"), "--scales needs bank features"),
+    ] {
+        let mut cmd = std::process::Command::new(bin);
+        cmd.arg("train")
+            .arg("--volume")
+            .arg(dir.path().join("phantom.nii.gz"))
+            .arg("--labels")
+            .arg(dir.path().join("labels.nii.gz"))
+            .args(["--features", features])
+            .arg("--out")
+            .arg(dir.path().join("m.json"));
+        if let Some(s) = scales {
+            cmd.args(["--scales", s]);
+        }
+        let out = cmd.output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{features} {scales:?} was accepted");
+        assert!(err.contains(expect), "{features} {scales:?}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        if expect.starts_with("unknown") {
+            for valid in ["value", "position", "bank", "hessian", "structure-tensor", "dog"] {
+                assert!(err.contains(valid), "the error names {valid}: {err}");
+            }
+        }
+    }
+}
