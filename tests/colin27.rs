@@ -494,3 +494,172 @@ fn colin27_feature_bank_beats_the_paper_inputs() {
         assert!(with_pos >= 0.85, "{kind}: bank,position Dice {with_pos:.4}");
     }
 }
+
+/// A simulated second scan of the same head: the head moved rigidly (3° about
+/// z, 2° about x, (2.5, -1.5, 3) mm), resampled trilinearly on a 1.25 mm
+/// grid over the same field of view, stored as uint16 with gain 1.3, offset
+/// 40, a smooth multiplicative bias field of ±10 % and Gaussian noise of
+/// σ = 2 (on the original 0..255 scale). Returns the rescan and its truth
+/// (nearest-neighbour resampling of the brain mask).
+fn simulated_rescan(volume: &Volume, truth: &[bool]) -> (Volume, Vec<bool>) {
+    use glam::{DMat4, DQuat, DVec3};
+    let dims = volume.dims();
+    let spacing = volume.spacing_mm();
+    let world_from_voxel = volume.world_from_voxel();
+    let voxel_from_world = world_from_voxel.inverse();
+    let step = 1.25f64;
+    let new_dims =
+        [0, 1, 2].map(|a| ((dims[a] as f64 * f64::from(spacing[a])) / step).floor() as usize);
+    let origin = world_from_voxel.transform_point3(DVec3::ZERO);
+    let new_world_from_voxel =
+        DMat4::from_translation(origin) * DMat4::from_scale(DVec3::splat(step));
+    // The head moved by `motion`: the rescan at world p shows the original
+    // at motion⁻¹(p), rotating about the volume's centre.
+    let centre = world_from_voxel.transform_point3(DVec3::new(
+        dims[0] as f64 / 2.0,
+        dims[1] as f64 / 2.0,
+        dims[2] as f64 / 2.0,
+    ));
+    let rotation =
+        DQuat::from_rotation_z(3f64.to_radians()) * DQuat::from_rotation_x(2f64.to_radians());
+    let motion = DMat4::from_translation(centre + DVec3::new(2.5, -1.5, 3.0))
+        * DMat4::from_quat(rotation)
+        * DMat4::from_translation(-centre);
+    let source_from_new = voxel_from_world * motion.inverse() * new_world_from_voxel;
+    let get = |x: i64, y: i64, z: i64| -> f64 {
+        let c = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
+        let i = (c(z, dims[2]) * dims[1] + c(y, dims[1])) * dims[0] + c(x, dims[0]);
+        f64::from(volume.data().get_f32(i))
+    };
+    let mut rng = Pcg64::seed_from_u64(1225);
+    // Box-Muller: N(0, 2²).
+    let mut noise = move || {
+        let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
+        2.0 * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    };
+    let n: usize = new_dims.iter().product();
+    let mut values = Vec::with_capacity(n);
+    let mut new_truth = Vec::with_capacity(n);
+    for z in 0..new_dims[2] {
+        for y in 0..new_dims[1] {
+            for x in 0..new_dims[0] {
+                let p = source_from_new.transform_point3(DVec3::new(x as f64, y as f64, z as f64));
+                let (fx, fy, fz) = (p.x.floor(), p.y.floor(), p.z.floor());
+                let (tx, ty, tz) = (p.x - fx, p.y - fy, p.z - fz);
+                let (ix, iy, iz) = (fx as i64, fy as i64, fz as i64);
+                let mut v = 0.0;
+                for (dz, wz) in [(0, 1.0 - tz), (1, tz)] {
+                    for (dy, wy) in [(0, 1.0 - ty), (1, ty)] {
+                        for (dx, wx) in [(0, 1.0 - tx), (1, tx)] {
+                            v += wx * wy * wz * get(ix + dx, iy + dy, iz + dz);
+                        }
+                    }
+                }
+                let inside = |a: f64, n: usize| a >= -0.5 && a < n as f64 - 0.5;
+                let t = inside(p.x, dims[0]) && inside(p.y, dims[1]) && inside(p.z, dims[2]) && {
+                    let r = |a: f64| a.round() as usize;
+                    truth[(r(p.z) * dims[1] + r(p.y)) * dims[0] + r(p.x)]
+                };
+                // A smooth ±10 % bias field across the field of view.
+                let u = [x, y, z].map(|c| c as f64);
+                let bias = 1.0
+                    + 0.1
+                        * (std::f64::consts::PI * u[0] / new_dims[0] as f64).sin()
+                        * (std::f64::consts::PI
+                            * (u[1] / new_dims[1] as f64 + 0.5 * u[2] / new_dims[2] as f64))
+                            .cos();
+                let s = ((1.3 * v + 40.0) * bias + noise()).clamp(0.0, 65535.0);
+                values.push(s.round() as u16);
+                new_truth.push(t);
+            }
+        }
+    }
+    let step32 = step as f32;
+    let rescan = Volume::new(
+        new_dims,
+        [step32; 3],
+        new_world_from_voxel,
+        1,
+        volpaint::volume::VoxelData::U16(values),
+    )
+    .unwrap();
+    (rescan, new_truth)
+}
+
+/// A model trained on Colin27 applied, with no flags (`--normalise auto`),
+/// to the simulated rescan: the bank's features are in mm and its
+/// normalisation follows the rescan's percentiles, so it carries over.
+#[test]
+fn colin27_model_reused_on_a_simulated_rescan() {
+    use volpaint::classify::model::{ModelFile, NormaliseMode, SourceInfo};
+    use volpaint::features::FeatureChoice;
+    let Some(dir) = fetch() else { return };
+    let (volume, truth, paint) = colin27_painted(&dir);
+    let (rescan, rescan_truth) = simulated_rescan(&volume, &truth);
+    println!(
+        "rescan {:?} at 1.25 mm, {} brain voxels",
+        rescan.dims(),
+        rescan_truth.iter().filter(|t| **t).count()
+    );
+    let mut results = Vec::new();
+    for (features, scales) in [
+        ("value,gradient,neighbors", None),
+        ("bank", None),
+        ("bank", Some("0.7,1,1.6,3.5,5,10")),
+    ] {
+        let choice = FeatureChoice::parse(features, scales, 1).unwrap();
+        let (spec, _) =
+            FeatureSpec::for_volume_with_bank(&volume, choice.inputs, choice.bank).unwrap();
+        for learner in [
+            LearnerChoice::Mlp(MlpParams::default()),
+            LearnerChoice::Svm(SvmParams::default()),
+        ] {
+            let trained =
+                train_material(&volume, paint.labels(), &spec, 1, &learner, None).unwrap();
+            let summary = trained.material.classifier.summary();
+            let file = ModelFile::new(
+                spec.clone(),
+                vec![trained.material],
+                SourceInfo::of(&volume, None),
+            );
+            let file = ModelFile::from_json(&file.to_json(), "model.json").unwrap();
+            let (applied, percentile) =
+                file.spec_for_stats(rescan.all_stats(), NormaliseMode::Auto);
+            assert!(percentile, "auto must see the gain and offset");
+            let certainty = classify_volume(
+                file.materials[0].classifier.as_classifier(),
+                &applied,
+                &rescan,
+                false,
+            )
+            .unwrap();
+            let d = dice(&certainty_to_mask(&certainty, 0.5), &rescan_truth);
+            let (trained_only, _) = file.spec_for_stats(rescan.all_stats(), NormaliseMode::Trained);
+            let d_trained = dice(
+                &certainty_to_mask(
+                    &classify_volume(
+                        file.materials[0].classifier.as_classifier(),
+                        &trained_only,
+                        &rescan,
+                        false,
+                    )
+                    .unwrap(),
+                    0.5,
+                ),
+                &rescan_truth,
+            );
+            println!(
+                "rescan, {features} (scales {}), {summary}: Dice {d:.4} with auto (percentile), {d_trained:.4} with the trained normalisation",
+                scales.unwrap_or("default")
+            );
+            results.push((features, scales, d, d_trained));
+        }
+    }
+    for &(features, scales, d, _) in &results {
+        if features == "bank" {
+            // Measured 2026-12-22: 0.841/0.835 (MLP/SVM), 0.831/0.858 with
+            // 10 mm; the paper's inputs 0.727/0.774 (target 0.85).
+            assert!(d >= 0.80, "{features} {scales:?}: rescan Dice {d:.4}");
+        }
+    }
+}

@@ -1563,7 +1563,14 @@ fn bad_feature_and_scale_choices_name_the_valid_ones() {
         assert!(err.contains(expect), "{features} {scales:?}: {err}");
         assert!(!err.contains("panicked"), "{err}");
         if expect.starts_with("unknown") {
-            for valid in ["value", "position", "bank", "hessian", "structure-tensor", "dog"] {
+            for valid in [
+                "value",
+                "position",
+                "bank",
+                "hessian",
+                "structure-tensor",
+                "dog",
+            ] {
                 assert!(err.contains(valid), "the error names {valid}: {err}");
             }
         }

@@ -27,7 +27,6 @@ use super::state::{
 };
 use super::trainer::{weights_only, TrainStats};
 use super::{AppError, Result, Tool};
-use crate::classify::apply::classify_volume_observed;
 use crate::classify::model::{AnyClassifier, MaterialModel, ModelFile, SourceInfo};
 use crate::classify::svm::Gamma;
 use crate::features::Inputs;
@@ -730,13 +729,23 @@ impl AppState {
     /// Loads a model file's materials (replacing materials with the same
     /// label), seeds the trainer with them, and returns the warnings about
     /// applying it to this volume.
+    /// Normalisation as `classify --normalise auto`: percentile when this
+    /// volume's intensities differ from the training volume's.
     pub fn load_model(&mut self, path: &Path) -> Result<Vec<String>> {
-        let file = ModelFile::load(path)?;
-        let warnings: Vec<String> = file
+        let mut file = ModelFile::load(path)?;
+        let mut warnings: Vec<String> = file
             .check_volume(&self.volume)?
             .iter()
             .map(ToString::to_string)
             .collect();
+        let (spec, percentile) = file.spec_for_stats(
+            self.volume.all_stats(),
+            crate::classify::model::NormaliseMode::Auto,
+        );
+        if percentile {
+            warnings.push(AUTO_PERCENTILE_NOTE.to_string());
+            file.features = spec;
+        }
         self.install_models(&file);
         self.dirty.models = false;
         Ok(warnings)
@@ -876,6 +885,9 @@ pub fn start_apply_model(model: PathBuf, volume: PathBuf, output: PathBuf) -> Jo
     })
 }
 
+/// What the app says when `auto` normalisation switched to percentiles.
+const AUTO_PERCENTILE_NOTE: &str = "normalise auto: applied this volume's own percentile normalisation (its intensities differ from the training volume's by more than 10 % of its range)";
+
 /// Classifies `volume_path` with the model at `model_path`; writes one f32
 /// certainty channel per material to `output` (NIfTI).
 fn apply_model_file(
@@ -891,11 +903,28 @@ fn apply_model_file(
         path: volume_path.to_path_buf(),
     }
     .load_with(progress)?;
-    let warnings: Vec<String> = file
+    let mut warnings: Vec<String> = file
         .check_volume(&volume)?
         .iter()
         .map(ToString::to_string)
         .collect();
+    let (spec, percentile) = file.spec_for_stats(
+        volume.all_stats(),
+        crate::classify::model::NormaliseMode::Auto,
+    );
+    if percentile {
+        warnings.push(AUTO_PERCENTILE_NOTE.to_string());
+    }
+    let bank = match spec.bank {
+        Some(_) => {
+            progress.set_stage("computing the feature bank", 0);
+            Some(Arc::new(crate::features::BankPlanes::for_volume(
+                &spec, &volume,
+            )?))
+        }
+        None => None,
+    };
+    progress.check()?;
     let n = file.materials.len();
     let mut channels = Vec::with_capacity(n);
     for (i, m) in file.materials.iter().enumerate() {
@@ -903,10 +932,16 @@ fn apply_model_file(
             format!("classifying '{}' ({} of {n})", m.name, i + 1),
             volume.voxel_count() as u64,
         );
-        let certainty = classify_volume_observed(&m.classifier, &file.features, &volume, &|v| {
-            progress.advance(v as u64);
-            !progress.cancelled()
-        })?;
+        let certainty = crate::classify::apply::classify_volume_with_bank(
+            m.classifier.as_classifier(),
+            &spec,
+            &volume,
+            bank.clone(),
+            &|v| {
+                progress.advance(v as u64);
+                !progress.cancelled()
+            },
+        )?;
         progress.check()?;
         channels.push(certainty);
     }

@@ -168,6 +168,24 @@ pub struct ModelFile {
     pub provenance: Provenance,
 }
 
+/// How a model's intensity normalisation meets a new volume.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum NormaliseMode {
+    /// The training volume's normalisation, as recorded.
+    Trained,
+    /// The new volume's own 1st/99th percentiles.
+    Percentile,
+    /// Percentile where the statistics differ from the training volume's
+    /// by more than [`AUTO_SHIFT_FRACTION`] of its range, else trained.
+    #[default]
+    Auto,
+}
+
+/// A percentile shift beyond this fraction of the trained 1st–99th
+/// percentile range counts as a different intensity scale.
+pub const AUTO_SHIFT_FRACTION: f64 = 0.1;
+
 /// Something the user should know before applying a model to a volume.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ApplyWarning {
@@ -345,29 +363,7 @@ impl ModelFile {
     /// What the user should be told before applying this model to `volume`.
     pub fn check_volume(&self, volume: &Volume) -> Result<Vec<ApplyWarning>, ModelError> {
         self.features.check_volume(volume)?;
-        let mut warnings = Vec::new();
-        for (c, trained) in self
-            .provenance
-            .source
-            .stats
-            .iter()
-            .enumerate()
-            .take(volume.channels())
-        {
-            let found = volume.stats(c);
-            let range = (trained.p99 - trained.p01).abs().max(f64::MIN_POSITIVE);
-            let shift = (found.p01 - trained.p01)
-                .abs()
-                .max((found.p99 - trained.p99).abs());
-            // NaN shift (non-finite statistics) also warns.
-            if shift.is_nan() || shift > 0.1 * range {
-                warnings.push(ApplyWarning::IntensityShift {
-                    channel: c,
-                    trained: (trained.p01, trained.p99),
-                    found: (found.p01, found.p99),
-                });
-            }
-        }
+        let mut warnings = self.intensity_shifts(volume.all_stats());
         if self.features.inputs.position == Some(crate::features::PositionMode::Grid)
             && self.provenance.source.dims != volume.dims()
         {
@@ -379,6 +375,37 @@ impl ModelFile {
         Ok(warnings)
     }
 
+    /// Channels whose 1st–99th percentile range (`found`, per channel)
+    /// differs from the training volume's by more than 10 % of the trained
+    /// range ([`AUTO_SHIFT_FRACTION`]).
+    pub fn intensity_shifts(&self, found: &[IntensityStats]) -> Vec<ApplyWarning> {
+        intensity_shifts(&self.provenance.source.stats, found)
+    }
+
+    /// The spec to apply to a volume with statistics `found` under `mode`,
+    /// and whether percentile normalisation was chosen. `Auto` chooses it
+    /// exactly when [`ModelFile::intensity_shifts`] reports a shift.
+    pub fn spec_for_stats(
+        &self,
+        found: &[IntensityStats],
+        mode: NormaliseMode,
+    ) -> (FeatureSpec, bool) {
+        let percentile = match mode {
+            NormaliseMode::Trained => false,
+            NormaliseMode::Percentile => true,
+            NormaliseMode::Auto => !self.intensity_shifts(found).is_empty(),
+        };
+        let mut spec = self.features.clone();
+        if percentile {
+            spec.norm = found
+                .iter()
+                .take(spec.channels)
+                .map(ChannelNorm::from_stats)
+                .collect();
+        }
+        (spec, percentile)
+    }
+
     /// The feature spec with its intensity normalisation re-derived from
     /// `volume`'s own 1st/99th percentiles (for scans whose intensities are
     /// scaled differently from the training scan). Gradient and position
@@ -386,6 +413,27 @@ impl ModelFile {
     pub fn spec_with_percentile_normalisation(&self, volume: &Volume) -> FeatureSpec {
         percentile_normalised(&self.features, volume)
     }
+}
+
+/// Channels whose 1st–99th percentile range differs between `trained` and
+/// `found` by more than [`AUTO_SHIFT_FRACTION`] of the trained range.
+pub fn intensity_shifts(trained: &[IntensityStats], found: &[IntensityStats]) -> Vec<ApplyWarning> {
+    let mut warnings = Vec::new();
+    for (c, (trained, found)) in trained.iter().zip(found).enumerate() {
+        let range = (trained.p99 - trained.p01).abs().max(f64::MIN_POSITIVE);
+        let shift = (found.p01 - trained.p01)
+            .abs()
+            .max((found.p99 - trained.p99).abs());
+        // NaN shift (non-finite statistics) also counts.
+        if shift.is_nan() || shift > AUTO_SHIFT_FRACTION * range {
+            warnings.push(ApplyWarning::IntensityShift {
+                channel: c,
+                trained: (trained.p01, trained.p99),
+                found: (found.p01, found.p99),
+            });
+        }
+    }
+    warnings
 }
 
 /// `spec` with its intensity normalisation re-derived from `volume`'s own

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 
 use super::classify_cmd::{gpu_options, load_truth_mask, select_device, ClassifyArgs, Normalise};
 use crate::bricks::{
@@ -13,7 +13,7 @@ use crate::bricks::{
 use crate::classify::metrics;
 use crate::classify::model::{ApplyWarning, ModelFile};
 use crate::classify::Classifier;
-use crate::features::{ChannelNorm, PositionMode};
+use crate::features::PositionMode;
 use crate::volume::zarr::{self, ZarrCertaintySink, ZarrVolume};
 use crate::volume::Volume;
 
@@ -94,7 +94,7 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
     // percentile normalisation needs them (a streaming pass).
     let stats = match (&source, args.normalise) {
         (Source::Memory(v), _) => Some(v.all_stats().to_vec()),
-        (Source::Zarr(_), Normalise::Percentile) => {
+        (Source::Zarr(_), Normalise::Percentile | Normalise::Auto) => {
             let spin = crate::progress::spinner("volume statistics (streaming pass)", true);
             let s = bricks::stream_stats(chunked);
             spin.finish_and_clear();
@@ -102,31 +102,37 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
         }
         (Source::Zarr(_), Normalise::Trained) => None,
     };
-    match &source {
-        Source::Memory(v) => {
-            for w in model.check_volume(v)? {
-                eprintln!("warning: {w}");
-            }
-        }
+    let mut warnings = match &source {
+        Source::Memory(v) => model.check_volume(v)?,
         Source::Zarr(_) => {
+            let mut w = stats
+                .as_deref()
+                .map(|s| model.intensity_shifts(s))
+                .unwrap_or_default();
             if model.features.inputs.position == Some(PositionMode::Grid)
                 && model.provenance.source.dims != info.dims
             {
-                let w = ApplyWarning::PositionOnOtherGrid {
+                w.push(ApplyWarning::PositionOnOtherGrid {
                     trained: model.provenance.source.dims,
                     found: info.dims,
-                };
+                });
+            }
+            w
+        }
+    };
+    let spec = match &stats {
+        Some(stats) => {
+            let (spec, percentile) = model.spec_for_stats(stats, args.normalise.into());
+            super::classify_cmd::report_normalisation(&warnings, args.normalise, percentile);
+            spec
+        }
+        None => {
+            for w in warnings.drain(..) {
                 eprintln!("warning: {w}");
             }
+            model.features.clone()
         }
-    }
-    let mut spec = model.features.clone();
-    if args.normalise == Normalise::Percentile {
-        let stats = stats
-            .as_ref()
-            .context("statistics for --normalise percentile")?;
-        spec.norm = stats.iter().map(ChannelNorm::from_stats).collect();
-    }
+    };
     let limit = args.memory_limit.unwrap_or(DEFAULT_LIMIT);
     let names: Vec<String> = model.materials.iter().map(|m| m.name.clone()).collect();
     let truth_mask = match (&args.truth, &source) {

@@ -9,7 +9,7 @@ use clap::{Args, ValueEnum};
 use super::RawArgs;
 use crate::classify::apply::classify_volume_with_bank;
 use crate::classify::metrics;
-use crate::classify::model::ModelFile;
+use crate::classify::model::{ApplyWarning, ModelFile, NormaliseMode};
 use crate::gpu::{
     CertaintyFormat, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, WeightSource,
 };
@@ -46,6 +46,47 @@ pub enum Normalise {
     Trained,
     /// This volume's own 1st/99th percentiles (for differently scaled scans).
     Percentile,
+    /// Percentile when this volume's 1st/99th percentiles differ from the
+    /// training volume's by more than 10 % of its range, else trained.
+    Auto,
+}
+
+impl From<Normalise> for NormaliseMode {
+    fn from(n: Normalise) -> NormaliseMode {
+        match n {
+            Normalise::Trained => NormaliseMode::Trained,
+            Normalise::Percentile => NormaliseMode::Percentile,
+            Normalise::Auto => NormaliseMode::Auto,
+        }
+    }
+}
+
+/// Prints `warnings`, and under `auto` what it chose (an intensity shift
+/// is then reported as the choice, not as advice).
+pub(crate) fn report_normalisation(
+    warnings: &[ApplyWarning],
+    mode: Normalise,
+    percentile_chosen: bool,
+) {
+    for w in warnings {
+        if mode == Normalise::Auto && matches!(w, ApplyWarning::IntensityShift { .. }) {
+            continue;
+        }
+        eprintln!("warning: {w}");
+    }
+    if mode == Normalise::Auto && percentile_chosen {
+        let detail = warnings
+            .iter()
+            .find_map(|w| match w {
+                ApplyWarning::IntensityShift { channel, trained, found } => Some(format!(
+                    "channel {channel}: 1st-99th percentile {:.4}..{:.4} here, {:.4}..{:.4} when trained",
+                    found.0, found.1, trained.0, trained.1
+                )),
+                _ => None,
+            })
+            .unwrap_or_default();
+        eprintln!("normalise auto: the intensities differ from the training volume's by more than 10 % of its range ({detail}); applying this volume's percentile normalisation (--normalise trained keeps the trained one)");
+    }
 }
 
 #[derive(Debug, Args)]
@@ -72,7 +113,7 @@ pub struct ClassifyArgs {
     /// else a uniform block, else a storage buffer).
     #[arg(long, value_enum, default_value_t = GpuWeightsArg::Auto)]
     pub gpu_weights: GpuWeightsArg,
-    #[arg(long, value_enum, default_value_t = Normalise::Trained)]
+    #[arg(long, value_enum, default_value_t = Normalise::Auto)]
     pub normalise: Normalise,
     /// Ground truth (NIfTI) to score the first material against.
     #[arg(long)]
@@ -131,13 +172,9 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         Some(t) => Some(load_truth_mask(t, &volume, args.truth_label)?),
         None => None,
     };
-    for w in model.check_volume(&volume)? {
-        eprintln!("warning: {w}");
-    }
-    let spec = match args.normalise {
-        Normalise::Trained => model.features.clone(),
-        Normalise::Percentile => model.spec_with_percentile_normalisation(&volume),
-    };
+    let warnings = model.check_volume(&volume)?;
+    let (spec, percentile) = model.spec_for_stats(volume.all_stats(), args.normalise.into());
+    report_normalisation(&warnings, args.normalise, percentile);
     let gpu = select_device(&args, &spec)?;
     let mut channels = Vec::new();
     match gpu {

@@ -96,7 +96,7 @@ pub struct ViewArgs {
     /// of the volume; `auto` packs on CPU devices (lavapipe). Same image.
     #[arg(long, value_enum, default_value_t = PostFetchArg::Auto)]
     pub post_fetch: PostFetchArg,
-    #[arg(long, value_enum, default_value_t = Normalise::Trained)]
+    #[arg(long, value_enum, default_value_t = Normalise::Auto)]
     pub normalise: Normalise,
     /// Vulkan adapter (substring of its name); default: the best one.
     #[arg(long)]
@@ -289,15 +289,26 @@ fn load_model(path: &Path, volume: &Volume) -> Result<ModelFile> {
 }
 
 /// The materials `view` selects from `models`, with the spec they need.
+/// `trained_stats`: the training volume's intensity statistics, for
+/// `--normalise auto` (empty when unknown, e.g. a followed model: auto then
+/// keeps the trained normalisation).
 fn scene(
     view: &ViewArgs,
     features: &FeatureSpec,
     models: &[MaterialModel],
     volume: &Volume,
+    trained_stats: &[crate::volume::IntensityStats],
 ) -> Result<Scene> {
+    let shifted =
+        || !crate::classify::model::intensity_shifts(trained_stats, volume.all_stats()).is_empty();
     let spec = match view.normalise {
         Normalise::Trained => features.clone(),
         Normalise::Percentile => percentile_normalised(features, volume),
+        Normalise::Auto if shifted() => {
+            eprintln!("normalise auto: the intensities differ from the training volume's; applying this volume's percentile normalisation (--normalise trained keeps the trained one)");
+            percentile_normalised(features, volume)
+        }
+        Normalise::Auto => features.clone(),
     };
     let selected: Vec<usize> = match &view.materials {
         Some(list) => list.clone(),
@@ -554,7 +565,13 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
     let model_path = model_path(&args.view)?;
     let volume = super::load_volume(&args.view.volume, &args.view.raw)?;
     let model = load_model(model_path, &volume)?;
-    let scene = scene(&args.view, &model.features, &model.materials, &volume)?;
+    let scene = scene(
+        &args.view,
+        &model.features,
+        &model.materials,
+        &volume,
+        &model.provenance.source.stats,
+    )?;
     let l = load(&args.view, volume)?;
     let mut caster = RayCaster::new(&l.ctx)?;
     caster.upload_volume(&l.volume)?;
@@ -569,7 +586,13 @@ pub fn run_compare(args: CompareArgs) -> Result<()> {
     let model_path = model_path(&args.view)?;
     let volume = super::load_volume(&args.view.volume, &args.view.raw)?;
     let model = load_model(model_path, &volume)?;
-    let scene = scene(&args.view, &model.features, &model.materials, &volume)?;
+    let scene = scene(
+        &args.view,
+        &model.features,
+        &model.materials,
+        &volume,
+        &model.provenance.source.stats,
+    )?;
     let l = load(&args.view, volume)?;
     let mut caster = RayCaster::new(&l.ctx)?;
     caster.upload_volume(&l.volume)?;
@@ -646,8 +669,8 @@ fn run_follow(args: &RenderArgs, url: &str) -> Result<()> {
         match follower.poll() {
             Ok(Some(model)) => {
                 last_new = Instant::now();
-                let rendered =
-                    scene(view, &model.features, &model.materials, &l.volume).and_then(|scene| {
+                let rendered = scene(view, &model.features, &model.materials, &l.volume, &[])
+                    .and_then(|scene| {
                         render_mode(args.mode, &l, &scene, &mut caster, classifier.as_mut())
                     });
                 match rendered {
