@@ -1276,6 +1276,7 @@ fn input_suggestion_runs_off_the_ui_thread_and_applies() {
     app.apply(Action::SetInputs {
         material: None,
         inputs: volpaint::app::InputsArg::List(other.into()),
+        scales: None,
     })
     .expect("set inputs");
     assert_ne!(app.material(id).expect("material").inputs, ready.inputs);
@@ -1531,4 +1532,90 @@ fn full_resolution_apply_of_a_coarse_level_session() {
     // A NIfTI output is refused: level 0 may not fit in memory.
     let nifti = start_apply_full_resolution(model, store, dir.path().join("c.nii.gz"), 64 << 20);
     assert!(matches!(nifti.wait(), Err(AppError::Invalid(_))));
+}
+
+/// The feature bank from the viewer's Inputs panel (the `set_inputs` action
+/// with a list and scales): training, slices, the session and a saved model
+/// all carry it, and the brain comes out.
+#[test]
+fn feature_bank_trains_classifies_and_round_trips_in_the_app() {
+    let dir = tempfile::tempdir().unwrap();
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    app.apply(Action::SetInputs {
+        material: None,
+        inputs: volpaint::app::InputsArg::List("value,smooth,hessian".into()),
+        scales: Some("1,3".into()),
+    })
+    .unwrap();
+    let m = app.material(MaterialId(1)).unwrap();
+    let bank = m.bank.clone().expect("the bank is set");
+    assert_eq!(bank.scales_mm, vec![1.0, 3.0]);
+    assert!(m.inputs.value && !m.inputs.gradient);
+    paint_brain(&mut app, &ph);
+    app.train_for(Duration::from_millis(1500));
+    let model = app
+        .material(MaterialId(1))
+        .unwrap()
+        .model
+        .clone()
+        .expect("trained");
+    assert_eq!(model.spec.len(), 1 + 2 * (1 + 3));
+    assert!(model.spec.bank.as_ref().is_some_and(|b| b.norm.len() == 8));
+    let brain = mean_on(&app, &ph, Tissue::Brain);
+    let background = mean_on(&app, &ph, Tissue::Background);
+    assert!(
+        brain > 0.6 && background < 0.3,
+        "brain {brain}, background {background}"
+    );
+    // X slices go through the per-voxel path: the same bank features.
+    app.apply(Action::SetSlice {
+        axis: Axis::X,
+        slice: SIZE / 2,
+    })
+    .unwrap();
+    assert!(app.classified_slice(Axis::X).is_some());
+
+    // Session round trip keeps the choice and the model.
+    let path = dir.path().join("s.json");
+    app.apply(Action::SaveSession { path: path.clone() })
+        .unwrap();
+    let (back, warnings) = AppState::load_session(&path, options()).unwrap();
+    assert!(warnings.is_empty(), "{warnings:?}");
+    let b = back.material(MaterialId(1)).unwrap();
+    assert_eq!(b.bank.as_ref().map(|x| &x.scales_mm), Some(&bank.scales_mm));
+    assert_eq!(
+        back.classified_slice(Axis::Z).unwrap().certainty,
+        app.classified_slice(Axis::Z).unwrap().certainty
+    );
+
+    // A saved model records the bank; applying it to a file gives the same
+    // certainty as the CLI path would (the bank fitted on the training volume).
+    let model_path = dir.path().join("m.json");
+    app.apply(Action::SaveModel {
+        path: model_path.clone(),
+        material: None,
+    })
+    .unwrap();
+    let file = volpaint::classify::model::ModelFile::load(&model_path).unwrap();
+    assert_eq!(file.features.bank, model.spec.bank);
+
+    // Switching the bank off returns to the paper's inputs.
+    app.apply(Action::SetInputs {
+        material: None,
+        inputs: volpaint::app::InputsArg::List("all".into()),
+        scales: None,
+    })
+    .unwrap();
+    assert!(app.material(MaterialId(1)).unwrap().bank.is_none());
+    // Scales without bank groups are refused with a clear message.
+    let err = app
+        .apply(Action::SetInputs {
+            material: None,
+            inputs: volpaint::app::InputsArg::List("value".into()),
+            scales: Some("1".into()),
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--scales needs bank features"), "{err}");
 }

@@ -195,7 +195,7 @@ fn bricks_with_their_halo_equal_the_whole_volume_bit_for_bit() {
     );
     let nf = spec.len();
     let whole_planes = BankPlanes::for_volume(&spec, &vol).unwrap();
-    let mut whole = RowExtractor::with_bank(&spec, &vol, Some(whole_planes.into())).unwrap();
+    let mut whole = RowExtractor::with_bank(&spec, &vol, Some(whole_planes)).unwrap();
     let whole_rows = all_rows(&mut whole, nf, dims[0]);
     let halo = spec
         .bank

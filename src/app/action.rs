@@ -121,10 +121,15 @@ pub enum Action {
         material: Option<MaterialId>,
         learner: Learner,
     },
+    /// `inputs`: flags, or a list as `train --features` takes (paper
+    /// inputs and bank groups, e.g. "bank,position"); `scales` (mm, e.g.
+    /// "0.7,1,1.6,3.5,5") go with a list that names bank groups.
     SetInputs {
         #[serde(default)]
         material: Option<MaterialId>,
         inputs: InputsArg,
+        #[serde(default)]
+        scales: Option<String>,
     },
     /// Find the smallest input set for the selected material within
     /// `tolerance` (default 0.01) of its accuracy, on a background thread;
@@ -431,12 +436,30 @@ impl AppState {
                 self.set_learner(id, learner)?;
                 Outcome::Done
             }
-            A::SetInputs { material, inputs } => {
+            A::SetInputs {
+                material,
+                inputs,
+                scales,
+            } => {
                 let id = self.target(material)?;
                 let inputs = match inputs {
                     InputsArg::Flags(i) => i,
-                    InputsArg::List(s) => Inputs::parse(&s, self.volume.channels())?,
+                    InputsArg::List(list) => {
+                        let c = crate::features::FeatureChoice::parse(
+                            &list,
+                            scales.as_deref(),
+                            self.volume.channels(),
+                        )?;
+                        self.set_features(id, c.inputs, c.bank)?;
+                        return Ok(Outcome::Done);
+                    }
                 };
+                if scales.is_some() {
+                    return Err(crate::features::FeatureError::InvalidSpec(
+                        "scales go with an input list naming bank groups (e.g. \"bank\")".into(),
+                    )
+                    .into());
+                }
                 self.set_inputs(id, inputs)?;
                 Outcome::Done
             }
@@ -753,6 +776,16 @@ impl AppState {
 
     pub(crate) fn install_models(&mut self, file: &ModelFile) {
         let spec = Arc::new(file.features.clone());
+        // The model's bank stays fitted as trained: later training on this
+        // volume with the same choice keeps its normalisation.
+        if let Some(fitted) = &file.features.bank {
+            let mut choice = fitted.clone();
+            choice.norm.clear();
+            let vol_id = self.volume.content_id();
+            self.fitted_banks
+                .retain(|(v, c, _)| *v == vol_id && *c != choice);
+            self.fitted_banks.push((vol_id, choice, fitted.clone()));
+        }
         let mut last = None;
         for mm in &file.materials {
             let id = MaterialId(mm.label - 1);
@@ -765,6 +798,10 @@ impl AppState {
                 m.colour = mm.colour;
                 m.learner = learner.clone();
                 m.inputs = file.features.inputs;
+                m.bank = file.features.bank.clone().map(|mut b| {
+                    b.norm.clear();
+                    b
+                });
                 m.model = Some(TrainedModel {
                     classifier: Arc::new(weights_only(&mm.classifier)),
                     spec: Arc::clone(&spec),
@@ -918,9 +955,7 @@ fn apply_model_file(
     let bank = match spec.bank {
         Some(_) => {
             progress.set_stage("computing the feature bank", 0);
-            Some(Arc::new(crate::features::BankPlanes::for_volume(
-                &spec, &volume,
-            )?))
+            Some(crate::features::BankPlanes::for_volume(&spec, &volume)?)
         }
         None => None,
     };

@@ -62,6 +62,9 @@ pub struct MaterialRecord {
     pub visible: bool,
     pub learner: Learner,
     pub inputs: Inputs,
+    /// The material's feature-bank choice (groups and scales).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bank: Option<crate::features::BankSpec>,
     #[serde(default)]
     pub model: Option<EmbeddedModel>,
 }
@@ -178,6 +181,7 @@ impl AppState {
                     visible: m.visible,
                     learner: m.learner.clone(),
                     inputs: m.inputs,
+                    bank: m.bank.clone(),
                     model: m.model.as_ref().map(|t| EmbeddedModel {
                         features: (*t.spec).clone(),
                         classifier: (*t.classifier).clone(),
@@ -271,6 +275,30 @@ impl AppState {
                 },
                 None => None,
             };
+            // A bank choice from the file is re-checked (groups, scales).
+            let bank = match &r.bank {
+                Some(b) => match crate::features::BankSpec::new(&b.groups, &b.scales_mm) {
+                    Ok(b) => Some(b),
+                    Err(e) => {
+                        warnings.push(format!(
+                            "material '{}': its feature bank is not usable ({e}); using the paper's inputs",
+                            r.name
+                        ));
+                        None
+                    }
+                },
+                None => None,
+            };
+            // An embedded model's fitted bank serves later training too.
+            if let (Some(choice), Some(m)) = (&bank, &model) {
+                if let Some(fitted) = &m.spec.bank {
+                    let vol_id = app.volume.content_id();
+                    app.fitted_banks
+                        .retain(|(v, c, _)| *v == vol_id && c != choice);
+                    app.fitted_banks
+                        .push((vol_id, choice.clone(), fitted.clone()));
+                }
+            }
             let at = app.materials.partition_point(|m| m.id < r.id);
             app.materials.insert(
                 at,
@@ -287,6 +315,7 @@ impl AppState {
                     visible: r.visible,
                     learner: r.learner.clone(),
                     inputs: r.inputs,
+                    bank,
                     model,
                 },
             );

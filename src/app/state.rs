@@ -18,7 +18,7 @@ use crate::classify::mlp::MlpParams;
 use crate::classify::model::AnyClassifier;
 use crate::classify::svm::{Gamma, SvmParams};
 use crate::classify::train::{default_colour, LearnerChoice};
-use crate::features::{FeatureSpec, Inputs};
+use crate::features::{BankSpec, FeatureSpec, Inputs};
 use crate::paint::{material_label, Axis, LabelVolume, PaintSession, Stroke, LABEL_OUT};
 use crate::volume::phantom::PhantomParams;
 use crate::volume::Volume;
@@ -115,6 +115,9 @@ pub struct Material {
     pub visible: bool,
     pub learner: Learner,
     pub inputs: Inputs,
+    /// The multi-scale feature bank the material uses beside `inputs`
+    /// (groups and scales; fitted to the volume when training starts).
+    pub bank: Option<BankSpec>,
     pub model: Option<TrainedModel>,
 }
 
@@ -587,6 +590,9 @@ pub struct AppState {
     pub(crate) restored_from: Option<PathBuf>,
     /// The newest input-pruning suggestion (its own thread while running).
     pub(crate) input_suggestion: Option<super::suggest::InputSuggestion>,
+    /// Banks fitted to a volume: (volume content id, the choice, the
+    /// fitted bank), so a choice is filtered and fitted once per volume.
+    pub(crate) fitted_banks: Vec<(u64, BankSpec, BankSpec)>,
     /// Follow mode: the served model shown read-only.
     pub(crate) follow: Option<super::Follow>,
 }
@@ -643,6 +649,7 @@ impl AppState {
                 .map_or(0, |d| d.as_secs()),
             restored_from: None,
             input_suggestion: None,
+            fitted_banks: Vec::new(),
             follow: None,
         };
         app.add_material(None)?;
@@ -1058,6 +1065,7 @@ impl AppState {
             visible: true,
             learner: Learner::default_for(channels),
             inputs: Inputs::all(channels),
+            bank: None,
             model: None,
         };
         let at = self.materials.partition_point(|m| m.id < id);
@@ -1156,17 +1164,63 @@ impl AppState {
         Ok(())
     }
 
-    /// Changes a material's inputs; its classifier restarts.
+    /// Changes a material's inputs (its bank stays); its classifier restarts.
     pub fn set_inputs(&mut self, id: MaterialId, inputs: Inputs) -> Result<()> {
-        FeatureSpec::for_volume(&self.volume, inputs)?;
+        let bank = self.material(id).and_then(|m| m.bank.clone());
+        self.set_features(id, inputs, bank)
+    }
+
+    /// Changes a material's inputs and feature bank (groups and scales; the
+    /// volume is filtered here, seconds for large volumes, once per choice);
+    /// its classifier restarts.
+    pub fn set_features(
+        &mut self,
+        id: MaterialId,
+        inputs: Inputs,
+        bank: Option<BankSpec>,
+    ) -> Result<()> {
+        let bank = bank.filter(|b| !b.is_empty()).map(|mut b| {
+            b.norm.clear();
+            b
+        });
+        self.material_mut(id)?;
+        self.spec_for(inputs, bank.as_ref())?;
         let m = self.material_mut(id)?;
-        if m.inputs != inputs {
+        if m.inputs != inputs || m.bank != bank {
             m.inputs = inputs;
+            m.bank = bank;
             m.model = None;
             self.trainer.forget(id);
             self.after_model_reset(id);
         }
         Ok(())
+    }
+
+    /// The feature spec for `inputs` and a bank choice on this volume; the
+    /// bank is fitted (filtered, normalisation from its responses) the first
+    /// time a choice is seen for this volume.
+    pub(crate) fn spec_for(
+        &mut self,
+        inputs: Inputs,
+        bank: Option<&BankSpec>,
+    ) -> Result<FeatureSpec, crate::features::FeatureError> {
+        let Some(choice) = bank else {
+            return FeatureSpec::for_volume(&self.volume, inputs);
+        };
+        let vol_id = self.volume.content_id();
+        if let Some((_, _, fitted)) = self
+            .fitted_banks
+            .iter()
+            .find(|(v, c, _)| *v == vol_id && c == choice)
+        {
+            return FeatureSpec::for_volume_with_fitted_bank(&self.volume, inputs, fitted.clone());
+        }
+        let (spec, _) =
+            FeatureSpec::for_volume_with_bank(&self.volume, inputs, Some(choice.clone()))?;
+        let fitted = spec.bank.clone().expect("a bank was asked for");
+        self.fitted_banks.retain(|(v, _, _)| *v == vol_id);
+        self.fitted_banks.push((vol_id, choice.clone(), fitted));
+        Ok(spec)
     }
 
     fn after_model_reset(&mut self, id: MaterialId) {
@@ -1212,10 +1266,12 @@ impl AppState {
         if self.submitted == Some((id, self.paint_generation)) {
             return;
         }
-        let (Ok(choice), Ok(spec)) = (
-            m.learner.choice(),
-            FeatureSpec::for_volume(&self.volume, m.inputs),
-        ) else {
+        let (learner, inputs, bank) = (m.learner.clone(), m.inputs, m.bank.clone());
+        let (Ok(choice), Ok(spec)) = (learner.choice(), self.spec_for(inputs, bank.as_ref()))
+        else {
+            return;
+        };
+        let Some(m) = self.selected() else {
             return;
         };
         let (inside, outside) = self.painted.split(id.label());

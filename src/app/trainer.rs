@@ -479,6 +479,7 @@ impl Core {
         let fits = |l: &Live| {
             l.learner_key == job.learner_key
                 && l.spec.inputs == job.spec.inputs
+                && l.spec.bank == job.spec.bank
                 && l.spec.channels == job.spec.channels
                 && l.classifier.n_inputs() == job.spec.len()
         };

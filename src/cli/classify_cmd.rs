@@ -190,7 +190,7 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
                         planes.len(),
                         t.elapsed().as_secs_f64()
                     );
-                    Some(std::sync::Arc::new(planes))
+                    Some(planes)
                 }
                 None => None,
             };

@@ -18,6 +18,39 @@ use crate::volume::{Volume, VoxelData};
 /// rows keep the buffer in L2 and give `predict_soa` batches of 16 · nx voxels.
 pub const DEFAULT_CHUNK_ROWS: usize = 16;
 
+/// Banks kept by [`BankPlanes::cached`]: the viewer alternates between at
+/// most a couple of banks (a material's, a suggestion's), and each entry
+/// holds `features × voxels × 4` bytes.
+pub const CACHE_ENTRIES: usize = 2;
+
+#[derive(PartialEq)]
+struct CacheKey {
+    volume: u64,
+    norm: Vec<(u32, u32)>,
+    bank: String,
+}
+
+impl CacheKey {
+    fn new(spec: &FeatureSpec, bank: &super::BankSpec, vol: &Volume) -> CacheKey {
+        CacheKey {
+            volume: vol.content_id(),
+            norm: spec
+                .norm
+                .iter()
+                .map(|n| (n.offset.to_bits(), n.scale.to_bits()))
+                .collect(),
+            bank: serde_json::to_string(bank).expect("a bank serialises"),
+        }
+    }
+}
+
+type BankCache = std::sync::Mutex<Vec<(CacheKey, Arc<BankPlanes>)>>;
+
+fn bank_cache() -> &'static BankCache {
+    static CACHE: std::sync::OnceLock<BankCache> = std::sync::OnceLock::new();
+    CACHE.get_or_init(Default::default)
+}
+
 /// The feature bank's normalised responses on one grid (a whole volume, or
 /// a brick with its halo), one plane per bank feature, x fastest.
 #[derive(Debug, Clone, PartialEq)]
@@ -32,9 +65,57 @@ impl BankPlanes {
     }
 
     /// The spec's bank on `vol` (normalised with the spec's fitted bank
-    /// normalisation).
-    pub fn for_volume(spec: &FeatureSpec, vol: &Volume) -> Result<BankPlanes, FeatureError> {
+    /// normalisation), from the process-wide cache when this volume's
+    /// planes for this spec were computed recently (see [`BankPlanes::cached`]).
+    pub fn for_volume(spec: &FeatureSpec, vol: &Volume) -> Result<Arc<BankPlanes>, FeatureError> {
+        Self::cached(spec, vol)
+    }
+
+    /// The spec's bank on `vol`, shared: the last [`CACHE_ENTRIES`] results
+    /// are kept per (volume, channel normalisation, bank), so that the
+    /// viewer's slices, the trainer and whole-volume classification filter a
+    /// volume once. Computing happens outside the cache's lock.
+    pub fn cached(spec: &FeatureSpec, vol: &Volume) -> Result<Arc<BankPlanes>, FeatureError> {
         spec.check_volume(vol)?;
+        let bank = spec.bank.as_ref().ok_or(FeatureError::InvalidSpec(
+            "the feature spec has no bank".into(),
+        ))?;
+        let key = CacheKey::new(spec, bank, vol);
+        if let Some(hit) = bank_cache()
+            .lock()
+            .expect("cache lock")
+            .iter()
+            .find(|(k, _)| *k == key)
+        {
+            return Ok(Arc::clone(&hit.1));
+        }
+        let planes = Arc::new(Self::compute(spec, vol)?);
+        Self::remember(key, &planes);
+        Ok(planes)
+    }
+
+    /// Records planes computed elsewhere (when fitting a spec) in the cache.
+    pub(crate) fn remember_for(spec: &FeatureSpec, vol: &Volume, planes: &Arc<BankPlanes>) {
+        if let Some(bank) = &spec.bank {
+            Self::remember(CacheKey::new(spec, bank, vol), planes);
+        }
+    }
+
+    fn remember(key: CacheKey, planes: &Arc<BankPlanes>) {
+        let mut cache = bank_cache().lock().expect("cache lock");
+        cache.retain(|(k, _)| *k != key);
+        cache.push((key, Arc::clone(planes)));
+        if cache.len() > CACHE_ENTRIES {
+            cache.remove(0);
+        }
+    }
+
+    /// Drops every cached bank (frees their memory once no one holds them).
+    pub fn clear_cache() {
+        bank_cache().lock().expect("cache lock").clear();
+    }
+
+    fn compute(spec: &FeatureSpec, vol: &Volume) -> Result<BankPlanes, FeatureError> {
         let bank = spec.bank.as_ref().ok_or(FeatureError::InvalidSpec(
             "the feature spec has no bank".into(),
         ))?;
@@ -221,7 +302,7 @@ impl FeatureSpec {
             .as_ref()
             .map(|_| BankPlanes::for_volume(self, vol).expect("check_volume first"));
         voxel_features(self, &self.layout(), &consts, fetch, [x, y, z], out);
-        fill_bank(&self.layout(), bank.as_ref(), [x, y, z], out);
+        fill_bank(&self.layout(), bank.as_deref(), [x, y, z], out);
     }
 
     /// Features of the voxels at linear `voxel_indices`, row-major
@@ -235,7 +316,7 @@ impl FeatureSpec {
             Some(_) => Some(BankPlanes::for_volume(self, vol)?),
             None => None,
         };
-        self.extract_samples_with_bank(vol, bank.as_ref(), voxel_indices)
+        self.extract_samples_with_bank(vol, bank.as_deref(), voxel_indices)
     }
 
     /// [`FeatureSpec::extract_samples`] with the bank's planes for `vol`
@@ -667,7 +748,7 @@ impl NormalisedVolume {
             })
             .collect();
         let bank = match spec.bank {
-            Some(_) => Some(Arc::new(BankPlanes::for_volume(spec, vol)?)),
+            Some(_) => Some(BankPlanes::for_volume(spec, vol)?),
             None => None,
         };
         Ok(NormalisedVolume {
@@ -841,7 +922,7 @@ impl<'a> RowExtractor<'a> {
     /// to extract from the same volume again.
     pub fn new(spec: &'a FeatureSpec, vol: &'a Volume) -> Result<RowExtractor<'a>, FeatureError> {
         let bank = match spec.bank {
-            Some(_) => Some(Arc::new(BankPlanes::for_volume(spec, vol)?)),
+            Some(_) => Some(BankPlanes::for_volume(spec, vol)?),
             None => None,
         };
         Self::with_bank(spec, vol, bank)

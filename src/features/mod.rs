@@ -361,8 +361,29 @@ impl FeatureSpec {
         bank.normalise(&mut raw);
         spec.bank = Some(bank);
         spec.validate()?;
-        let planes = BankPlanes::from_planes(volume.dims(), raw);
-        Ok((spec, Some(std::sync::Arc::new(planes))))
+        let planes = std::sync::Arc::new(BankPlanes::from_planes(volume.dims(), raw));
+        BankPlanes::remember_for(&spec, volume, &planes);
+        Ok((spec, Some(planes)))
+    }
+
+    /// [`FeatureSpec::for_volume`] with a bank already fitted (e.g. to this
+    /// volume earlier): nothing is filtered here.
+    pub fn for_volume_with_fitted_bank(
+        volume: &Volume,
+        inputs: Inputs,
+        fitted: BankSpec,
+    ) -> Result<FeatureSpec, FeatureError> {
+        // Build the geometry and normalisation for some non-empty input set,
+        // then put the requested inputs and the bank in place.
+        let probe = Inputs {
+            value: true,
+            ..inputs
+        };
+        let (mut spec, _) = Self::for_volume_with_bank(volume, probe, None)?;
+        spec.inputs = inputs;
+        spec.bank = Some(fitted);
+        spec.validate()?;
+        Ok(spec)
     }
 
     /// Number of bank features (0 without a bank).

@@ -230,6 +230,8 @@ pub struct ViewerUi {
     volume3d: Arc<crate::volume::Volume>,
     validation: bool,
     textures3d: Vec<(RenderMode, egui::TextureHandle)>,
+    /// The feature-bank scales text while the user edits it.
+    bank_scales_edit: Option<String>,
     view3d_note: Option<String>,
     render_ms: Option<f64>,
     classify3d_ms: Option<f64>,
@@ -298,6 +300,26 @@ fn axis_name(axis: Axis) -> &'static str {
         Axis::Y => "Y",
         Axis::Z => "Z",
     }
+}
+
+/// The paper's inputs as a `--features` list ("value,gradient,...").
+fn paper_list(inputs: crate::features::Inputs) -> Vec<&'static str> {
+    let mut list = Vec::new();
+    for (on, name) in [
+        (inputs.value, "value"),
+        (inputs.gradient, "gradient"),
+        (inputs.neighbors, "neighbors"),
+    ] {
+        if on {
+            list.push(name);
+        }
+    }
+    match inputs.position {
+        Some(PositionMode::Grid) => list.push("position"),
+        Some(PositionMode::WorldMm) => list.push("position-mm"),
+        None => {}
+    }
+    list
 }
 
 /// "value+gradient (2 features)": the input set as the cost list names it.
@@ -376,6 +398,7 @@ impl ViewerUi {
             }),
             bar: None,
             textures3d: Vec::new(),
+            bank_scales_edit: None,
             view3d_note: None,
             render_ms: None,
             classify3d_ms: None,
@@ -1198,7 +1221,7 @@ impl ViewerUi {
             ui.label("no material selected");
             return;
         };
-        let (learner, inputs) = (m.learner.clone(), m.inputs);
+        let (learner, inputs, bank) = (m.learner.clone(), m.inputs, m.bank.clone());
         let mut is_mlp = matches!(learner, Learner::Mlp { .. });
         ui.horizontal(|ui| {
             let was = is_mlp;
@@ -1280,6 +1303,51 @@ impl ViewerUi {
             self.act(Action::SetInputs {
                 material: None,
                 inputs: InputsArg::Flags(next),
+                scales: None,
+            });
+        }
+        // The multi-scale feature bank: groups and scales (mm). Choosing it
+        // filters the volume once (seconds for a large volume).
+        ui.label("Feature bank (scales in mm):");
+        let groups = bank.as_ref().map(|b| b.groups.clone()).unwrap_or_default();
+        let mut next_groups = groups.clone();
+        ui.horizontal_wrapped(|ui| {
+            for g in crate::features::BankGroup::ALL {
+                let mut on = next_groups.contains(&g);
+                if ui.checkbox(&mut on, g.name()).changed() {
+                    if on {
+                        next_groups.push(g);
+                    } else {
+                        next_groups.retain(|x| *x != g);
+                    }
+                }
+            }
+        });
+        let scales_now = bank
+            .as_ref()
+            .map_or(crate::features::DEFAULT_SCALES_MM.to_vec(), |b| {
+                b.scales_mm.clone()
+            })
+            .iter()
+            .map(|s| s.to_string())
+            .collect::<Vec<_>>()
+            .join(",");
+        let text = self
+            .bank_scales_edit
+            .get_or_insert_with(|| scales_now.clone());
+        let edit = ui.add(egui::TextEdit::singleline(text).desired_width(160.0));
+        let scales_done = edit.lost_focus() && *text != scales_now && !next_groups.is_empty();
+        let scales_text = text.clone();
+        if !edit.has_focus() {
+            self.bank_scales_edit = None;
+        }
+        if next_groups != groups || scales_done {
+            let mut list = paper_list(inputs);
+            list.extend(next_groups.iter().map(|g| g.name()));
+            self.act(Action::SetInputs {
+                material: None,
+                inputs: InputsArg::List(list.join(",")),
+                scales: (!next_groups.is_empty()).then_some(scales_text),
             });
         }
         for c in costs.iter().rev().take(4) {

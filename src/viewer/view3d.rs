@@ -412,13 +412,28 @@ impl Worker {
                 continue;
             }
             let t = Instant::now();
-            let out = self
-                .classifier
-                .classify_to_image(&m.classifier, &m.spec, &GpuClassifyOptions::default())
+            let image = if m.spec.bank.is_some() {
+                // The feature bank is computed on the CPU (the process-wide
+                // bank cache holds this volume's planes): classify there and
+                // upload the certainty.
+                let values = crate::classify::apply::classify_volume(
+                    m.classifier.as_classifier(),
+                    &m.spec,
+                    &self.volume,
+                    false,
+                )
                 .map_err(|e| e.to_string())?;
+                self.caster
+                    .upload_certainty(&values)
+                    .map_err(|e| e.to_string())?
+            } else {
+                self.classifier
+                    .classify_to_image(&m.classifier, &m.spec, &GpuClassifyOptions::default())
+                    .map_err(|e| e.to_string())?
+                    .image
+            };
             *classify_ms = Some(classify_ms.unwrap_or(0.0) + t.elapsed().as_secs_f64() * 1e3);
-            self.certainty
-                .insert(m.key, (m.model_generation, out.image));
+            self.certainty.insert(m.key, (m.model_generation, image));
             ran = true;
         }
         if ran {

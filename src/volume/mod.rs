@@ -244,9 +244,18 @@ pub struct Volume {
     channels: usize,
     data: VoxelData,
     stats: Vec<IntensityStats>,
+    /// Unique per constructed volume (clones share it: a volume never
+    /// changes after construction), so caches of derived data can key on it.
+    id: u64,
 }
 
 impl Volume {
+    /// An identifier unique to this volume's contents in this process
+    /// (shared by its clones).
+    pub fn content_id(&self) -> u64 {
+        self.id
+    }
+
     /// Builds a volume, validating everything and computing per-channel statistics.
     pub fn new(
         dims: [usize; 3],
@@ -290,6 +299,7 @@ impl Volume {
         let stats = (0..channels)
             .map(|c| IntensityStats::compute(&data, channels, c))
             .collect();
+        static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
         Ok(Volume {
             dims,
             spacing_mm,
@@ -297,6 +307,7 @@ impl Volume {
             channels,
             data,
             stats,
+            id: NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
         })
     }
 
