@@ -352,6 +352,7 @@ fn rgb_bank_uses_luminance_and_per_channel_smoothing() {
 
 #[test]
 fn model_files_record_the_bank_and_version_one_files_still_load() {
+    use volpaint::classify::apply::classify_volume;
     use volpaint::classify::model::{ModelFile, VERSION};
     let vol = random_volume([16, 16, 16], [1.0; 3], 2);
     let spec = bank_spec(
@@ -363,13 +364,139 @@ fn model_files_record_the_bank_and_version_one_files_still_load() {
     let json = serde_json::to_string(&spec).unwrap();
     let back: FeatureSpec = serde_json::from_str(&json).unwrap();
     assert_eq!(back, spec);
-    assert!(VERSION >= 2);
-    // A version-1 spec (no bank field) parses to a spec without a bank.
+    // A spec without a bank writes no bank field (version-1 readers'
+    // layout).
     let v1 = FeatureSpec::for_volume(&vol, Inputs::all(1)).unwrap();
-    let mut value = serde_json::to_value(&v1).unwrap();
-    assert!(value.get("bank").is_none(), "no bank field without a bank");
-    value.as_object_mut().unwrap().remove("bank");
-    let back: FeatureSpec = serde_json::from_value(value).unwrap();
-    assert_eq!(back, v1);
-    let _ = ModelFile::from_json; // the loader accepts versions <= VERSION
+    assert!(serde_json::to_value(&v1).unwrap().get("bank").is_none());
+
+    // A model file of format version 1 (written by the previous release,
+    // on the 24³ phantom) loads, and classifies exactly as the same model
+    // saved again in the current version.
+    let fixture =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/model_v1.json");
+    let old = ModelFile::load(&fixture).unwrap();
+    assert_eq!(old.version, 1);
+    assert!(old.features.bank.is_none());
+    let dir = tempfile::tempdir().unwrap();
+    let resaved = dir.path().join("m.json");
+    let mut again = old.clone();
+    again.version = VERSION;
+    again.save(&resaved).unwrap();
+    let new = ModelFile::load(&resaved).unwrap();
+    assert_eq!(new.version, 2);
+    let ph = volpaint::volume::phantom::generate(&volpaint::volume::phantom::PhantomParams {
+        size: 24,
+        ..Default::default()
+    })
+    .unwrap();
+    let a = classify_volume(
+        old.materials[0].classifier.as_classifier(),
+        &old.features,
+        &ph.volume,
+        false,
+    )
+    .unwrap();
+    let b = classify_volume(
+        new.materials[0].classifier.as_classifier(),
+        &new.features,
+        &ph.volume,
+        false,
+    )
+    .unwrap();
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+    assert!(a.iter().any(|&c| c > 0.5) && a.iter().any(|&c| c < 0.5));
+}
+
+/// A bank model through the command line: in memory, and out-of-core in
+/// bricks whose halo is the bank's reach (chunks of 64³ on a 96³ volume, so
+/// every brick's halo crosses chunk borders): the same certainty, bit for bit.
+#[test]
+fn bricked_classification_with_a_bank_equals_the_whole_volume() {
+    let bin = env!("CARGO_BIN_EXE_volpaint");
+    let dir = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| -> String {
+        let out = std::process::Command::new(bin).args(args).output().unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(out.status.success(), "volpaint {args:?}: {text}");
+        text
+    };
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    run(&["phantom", "--size", "96", "--out", &p("")]);
+    let text = run(&[
+        "train",
+        "--volume",
+        &p("phantom.nii.gz"),
+        "--labels",
+        &p("labels.nii.gz"),
+        "--features",
+        "value,smooth,hessian",
+        "--scales",
+        "1,3",
+        "--out",
+        &p("m.json"),
+    ]);
+    assert!(text.contains("inputs: 9 (value, smooth@1"), "{text}");
+    run(&[
+        "classify",
+        "--model",
+        &p("m.json"),
+        "--volume",
+        &p("phantom.nii.gz"),
+        "--out",
+        &p("whole.nii"),
+        "--device",
+        "auto",
+    ]);
+    let text = run(&[
+        "classify",
+        "--model",
+        &p("m.json"),
+        "--volume",
+        &p("phantom.nii.gz"),
+        "--out",
+        &p("bricked.nii"),
+        "--memory-limit",
+        "256M",
+    ]);
+    assert!(text.contains("brick(s)"), "{text}");
+    let read = |name: &str| {
+        volpaint::volume::nifti::read_f32_channels(std::path::Path::new(&p(name)))
+            .unwrap()
+            .1
+    };
+    let (a, b) = (read("whole.nii"), read("bricked.nii"));
+    assert_eq!(a.len(), 2, "brain and lesion");
+    for (a, b) in a.iter().zip(&b) {
+        assert_eq!(a.len(), 96 * 96 * 96);
+        let differ = a
+            .iter()
+            .zip(b)
+            .filter(|(x, y)| x.to_bits() != y.to_bits())
+            .count();
+        assert_eq!(
+            differ, 0,
+            "{differ} voxels differ between bricked and whole"
+        );
+    }
+    // --device gpu says why it cannot, and nothing panics.
+    let out = std::process::Command::new(bin)
+        .args([
+            "classify",
+            "--model",
+            &p("m.json"),
+            "--volume",
+            &p("phantom.nii.gz"),
+        ])
+        .args(["--out", &p("gpu.nii"), "--device", "gpu"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("feature-bank"),
+        "{err}"
+    );
 }

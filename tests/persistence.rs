@@ -92,7 +92,12 @@ fn bad_model_files_are_refused_with_reasons() {
             .unwrap_err()
             .to_string()
     };
-    assert!(err(&json.replace("\"version\": 1", "\"version\": 7")).contains("version 7"));
+    let current = format!("\"version\": {}", volpaint::classify::model::VERSION);
+    assert!(
+        json.contains(&current),
+        "the file records the current version"
+    );
+    assert!(err(&json.replace(&current, "\"version\": 7")).contains("version 7"));
     assert!(err(&json.replace("volpaint-model", "other-model")).contains("format"));
     assert!(err(&json[..json.len() / 2]).contains("m.json"));
     // A classifier whose input count disagrees with the feature spec.

@@ -38,6 +38,10 @@ use crate::volume::Volume;
 pub struct SweepGrid {
     pub hidden: Vec<usize>,
     pub input_sets: Vec<Inputs>,
+    /// Feature-bank configurations (paper inputs plus bank groups and
+    /// scales, as `train --features` / `--scales` take them), each for both
+    /// learners on the CPU; the filtering time counts in classify_s.
+    pub banks: Vec<(String, Option<String>)>,
     /// (C, γ as a multiple of scikit-learn's "scale").
     pub svm: Vec<(f64, f64)>,
     /// Fractions of the trained SVM's support vectors to keep (largest |α|).
@@ -80,10 +84,24 @@ impl SweepGrid {
         sets
     }
 
+    /// Bank sizes from 4 to 37 inputs: three cheap groups at one, two and
+    /// five scales, the default bank, and the default bank with 10 mm.
+    pub fn banks() -> Vec<(String, Option<String>)> {
+        let cheap = "value,smooth,gradient-magnitude,laplacian";
+        vec![
+            (cheap.into(), Some("1.6".into())),
+            (cheap.into(), Some("1,3.5".into())),
+            (cheap.into(), None),
+            ("bank".into(), None),
+            ("bank".into(), Some("0.7,1,1.6,3.5,5,10".into())),
+        ]
+    }
+
     pub fn full(channels: usize) -> SweepGrid {
         SweepGrid {
             hidden: vec![2, 4, 8, 16, 32],
             input_sets: SweepGrid::input_sets(channels),
+            banks: SweepGrid::banks(),
             svm: vec![(0.1, 1.0), (1.0, 0.3), (1.0, 1.0), (1.0, 3.0), (10.0, 1.0)],
             sv_fractions: vec![0.5, 0.25, 0.1],
             curve_samples: vec![16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192],
@@ -99,6 +117,7 @@ impl SweepGrid {
         SweepGrid {
             hidden: vec![2, 8],
             input_sets: vec![sets[0], sets[sets.len() - 1]],
+            banks: vec![("value,smooth,laplacian".into(), Some("1,3".into()))],
             svm: vec![(1.0, 1.0)],
             sv_fractions: vec![0.5],
             curve_samples: vec![32, 128],
@@ -429,6 +448,35 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
             &svm_items,
         )?;
         rows.push(row);
+    }
+
+    // The feature bank by size: filtering + classification against Dice.
+    for (features, scales) in &grid.banks {
+        let choice = crate::features::FeatureChoice::parse(features, scales.as_deref(), channels)?;
+        let label = format!(
+            "{features}{}",
+            scales
+                .as_deref()
+                .map_or(String::new(), |s| format!(" @ {s} mm"))
+        );
+        ctx.log(&format!("bank {label}"));
+        let t = Instant::now();
+        let (spec, planes) = FeatureSpec::for_volume_with_bank(volume, choice.inputs, choice.bank)?;
+        let filter_s = t.elapsed().as_secs_f64();
+        for (learner, items) in [
+            (LearnerChoice::Mlp(mlp_default.clone()), &all_items),
+            (LearnerChoice::Svm(SvmParams::default()), &svm_items),
+        ] {
+            let set = training_set(&spec, volume, items)?;
+            let (classifier, train_s) = fit(&learner, &set)?;
+            let mut row = ctx.measure(&classifier, &spec, set.len(), Some(train_s))?;
+            row.inputs = label.clone();
+            row.classify_s = row.classify_s.map(|c| c + filter_s);
+            row.cost_s += filter_s;
+            rows.push(row);
+        }
+        drop(planes);
+        crate::features::BankPlanes::clear_cache();
     }
 
     // SVM C / γ on all inputs; the default one is pruned by |α|.

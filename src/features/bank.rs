@@ -176,14 +176,12 @@ impl BankSpec {
         for &g in &self.groups {
             for &s in &self.scales_mm {
                 let n = g.per_scale(channels);
-                for c in 0..n {
-                    let base = g.short();
-                    names.push(match (g, n) {
-                        (_, 1) => format!("{base}@{s}"),
-                        (BankGroup::Smooth, _) => format!("{base}.{}@{s}", RGB[c]),
-                        _ => format!("{base}{}@{s}", c + 1),
-                    });
-                }
+                let base = g.short();
+                names.extend((0..n).map(|c| match (g, n) {
+                    (_, 1) => format!("{base}@{s}"),
+                    (BankGroup::Smooth, _) => format!("{base}.{}@{s}", RGB[c % 3]),
+                    _ => format!("{base}{}@{s}", c + 1),
+                }));
             }
         }
         names
@@ -483,11 +481,11 @@ impl Filters {
             });
         }
         for o in wanted {
-            if !zy_pass.contains_key(&(o[2], o[1])) {
+            zy_pass.entry((o[2], o[1])).or_insert_with(|| {
                 let mut t = vec![0.0f32; src.len()];
                 convolve_axis(&z_pass[&o[2]], self.dims, &self.kernels[1][o[1]], 1, &mut t);
-                zy_pass.insert((o[2], o[1]), t);
-            }
+                t
+            });
         }
         drop(z_pass);
         wanted
