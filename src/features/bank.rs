@@ -263,6 +263,7 @@ impl BankSpec {
         // Per scale, every derivative the groups need is filtered once
         // (shared z and y passes), then each group combines them pointwise.
         let mut per_group: Vec<Vec<Vec<f32>>> = vec![Vec::new(); self.groups.len()];
+        let mut pool = Pool::default();
         let has = |g: BankGroup| self.groups.contains(&g);
         for &s in &self.scales_mm {
             let f = Filters::new(dims, spacing_mm, volume_dims, f64::from(s));
@@ -279,7 +280,7 @@ impl BankSpec {
             if has(BankGroup::Hessian) {
                 orders.extend([[1, 1, 0], [1, 0, 1], [0, 1, 1]]);
             }
-            let d = f.derivatives(lum, &orders);
+            let d = f.derivatives(lum, &orders, &mut pool);
             let get = |o: [usize; 3]| -> &[f32] {
                 let k = orders
                     .iter()
@@ -354,6 +355,7 @@ impl BankSpec {
                     }
                 }
             }
+            pool.give(d);
         }
         per_group.into_iter().flatten().collect()
     }
@@ -469,39 +471,61 @@ impl Filters {
     }
 
     /// The z and y passes once, then the x passes for each wanted order.
-    fn derivatives(&self, src: &[f32], wanted: &[[usize; 3]]) -> Vec<Vec<f32>> {
-        use std::collections::HashMap;
-        let mut z_pass: HashMap<usize, Vec<f32>> = HashMap::new();
-        let mut zy_pass: HashMap<(usize, usize), Vec<f32>> = HashMap::new();
+    /// Buffers come from and go back to `pool` (every element of a pass's
+    /// output is written, so recycled buffers need no clearing): fresh
+    /// planes cost a page fault per 4 KiB, a quarter of the time otherwise.
+    fn derivatives(&self, src: &[f32], wanted: &[[usize; 3]], pool: &mut Pool) -> Vec<Vec<f32>> {
+        let mut z_pass: Vec<(usize, Vec<f32>)> = Vec::new();
         for o in wanted {
-            z_pass.entry(o[2]).or_insert_with(|| {
-                let mut t = vec![0.0f32; src.len()];
+            if !z_pass.iter().any(|(k, _)| *k == o[2]) {
+                let mut t = pool.take(src.len());
                 convolve_axis(src, self.dims, &self.kernels[2][o[2]], 2, &mut t);
-                t
-            });
+                z_pass.push((o[2], t));
+            }
         }
+        let mut zy_pass: Vec<((usize, usize), Vec<f32>)> = Vec::new();
         for o in wanted {
-            zy_pass.entry((o[2], o[1])).or_insert_with(|| {
-                let mut t = vec![0.0f32; src.len()];
-                convolve_axis(&z_pass[&o[2]], self.dims, &self.kernels[1][o[1]], 1, &mut t);
-                t
-            });
+            if !zy_pass.iter().any(|(k, _)| *k == (o[2], o[1])) {
+                let z = &z_pass.iter().find(|(k, _)| *k == o[2]).expect("z pass").1;
+                let mut t = pool.take(src.len());
+                convolve_axis(z, self.dims, &self.kernels[1][o[1]], 1, &mut t);
+                zy_pass.push(((o[2], o[1]), t));
+            }
         }
-        drop(z_pass);
-        wanted
+        pool.give(z_pass.into_iter().map(|(_, v)| v));
+        let out = wanted
             .iter()
             .map(|o| {
-                let mut t = vec![0.0f32; src.len()];
-                convolve_axis(
-                    &zy_pass[&(o[2], o[1])],
-                    self.dims,
-                    &self.kernels[0][o[0]],
-                    0,
-                    &mut t,
-                );
+                let zy = &zy_pass
+                    .iter()
+                    .find(|(k, _)| *k == (o[2], o[1]))
+                    .expect("zy pass")
+                    .1;
+                let mut t = pool.take(src.len());
+                convolve_axis(zy, self.dims, &self.kernels[0][o[0]], 0, &mut t);
                 t
             })
-            .collect()
+            .collect();
+        pool.give(zy_pass.into_iter().map(|(_, v)| v));
+        out
+    }
+}
+
+/// Reusable plane buffers for the filter passes.
+#[derive(Default)]
+struct Pool(Vec<Vec<f32>>);
+
+impl Pool {
+    /// A buffer of `n` values with unspecified contents.
+    fn take(&mut self, n: usize) -> Vec<f32> {
+        match self.0.iter().position(|v| v.len() == n) {
+            Some(i) => self.0.swap_remove(i),
+            None => vec![0.0f32; n],
+        }
+    }
+
+    fn give(&mut self, bufs: impl IntoIterator<Item = Vec<f32>>) {
+        self.0.extend(bufs);
     }
 }
 
