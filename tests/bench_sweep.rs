@@ -64,16 +64,25 @@ fn quick_bench_writes_json_csv_and_png() {
         String::from_utf8_lossy(&out.stderr)
     );
     // The quick grid: MLP hidden 2 and 8 on all inputs, MLP and SVM on value
-    // only, one SVM (C 1, γ scale) on all inputs and that SVM cut to half its
-    // support vectors.
+    // only, MLP and SVM on a small feature bank, one SVM (C 1, γ scale) on
+    // all inputs and that SVM cut to half its support vectors.
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&json).expect("json")).expect("valid JSON");
     let rows = report["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 6, "{stdout}");
+    assert_eq!(rows.len(), 8, "{stdout}");
     let count = |f: &dyn Fn(&serde_json::Value) -> bool| rows.iter().filter(|r| f(r)).count();
-    assert_eq!(count(&|r| r["learner"] == "mlp"), 3);
-    assert_eq!(count(&|r| r["learner"] == "svm"), 3);
+    assert_eq!(count(&|r| r["learner"] == "mlp"), 4);
+    assert_eq!(count(&|r| r["learner"] == "svm"), 4);
     assert_eq!(count(&|r| r["inputs"] == "value"), 2);
+    // The bank rows: value plus smooth and LoG at 1 and 3 mm, 5 inputs,
+    // labelled by their configuration, filtering included in the cost.
+    let bank = |r: &serde_json::Value| r["inputs"] == "value+smooth+laplacian @ 1/3 mm";
+    assert_eq!(count(&bank), 2, "{stdout}");
+    assert!(rows.iter().filter(|r| bank(r)).all(|r| r["features"] == 5));
+    assert!(
+        stdout.contains("value+smooth+laplacian @ 1/3 mm"),
+        "{stdout}"
+    );
     assert!(rows.iter().all(|r| r["path"] == "cpu"));
     for r in rows {
         let acc = r["accuracy"].as_f64().expect("accuracy");

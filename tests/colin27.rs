@@ -418,6 +418,13 @@ fn colin27_feature_bank_beats_the_paper_inputs() {
     use volpaint::features::FeatureChoice;
     let Some(dir) = fetch() else { return };
     let (volume, truth, paint) = colin27_painted(&dir);
+    // The same strokes for tools/bench_features.py --sklearn.
+    if let Ok(out) = std::env::var("VOLPAINT_STROKES_OUT") {
+        paint
+            .labels()
+            .save_nifti(std::path::Path::new(&out), &volume)
+            .unwrap();
+    }
     let mut dice_of = std::collections::BTreeMap::new();
     // The default bank, the same with ilastik's 10 mm scale added, and the
     // paper's inputs with and without position.

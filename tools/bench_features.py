@@ -126,7 +126,14 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--volpaint", default="target/release/volpaint")
+    ap.add_argument("--sklearn", metavar="LABELS",
+                    help="instead of timing: train scikit-learn's RandomForest and RBF SVC on volpaint's "
+                         "bank (value + the bank as `volpaint features --out` writes it) at the painted voxels "
+                         "of LABELS (1 out, 2 in) and report Dice against --truth")
+    ap.add_argument("--truth", help="truth mask (> 0) for --sklearn")
     a = ap.parse_args()
+    if a.sklearn:
+        return sklearn_on_bank(a)
     import nibabel as nib
 
     img = nib.load(a.volume)
@@ -144,6 +151,60 @@ def main():
     print(f"volpaint features: {count_vp} features, best of {a.repeat}: {vp:.3f} s")
     print(f"scipy.ndimage ({a.threads} threads): {count_sp} features, best of {a.repeat}: {sp:.3f} s")
     print(f"ratio scipy / volpaint: {sp / vp:.1f}x   (load average now {os.getloadavg()[0]:.2f})")
+
+
+def sklearn_on_bank(a):
+    """RandomForest (100 trees) and SVC (RBF, gamma 'scale') on the same bank
+    features and strokes the Rust learners get."""
+    import tempfile
+
+    import nibabel as nib
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.svm import SVC
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "bank.nii")
+        subprocess.run([a.volpaint, "features", "--volume", a.volume, "--features", a.groups,
+                        "--scales", a.scales, "--out", out], check=True, capture_output=True)
+        bank = np.asarray(nib.load(out).dataobj, dtype=np.float32)
+    v = normalised(np.asarray(nib.load(a.volume).dataobj, dtype=np.float32))
+    if bank.ndim == 3:
+        bank = bank[..., None]
+    x = np.concatenate([v[..., None], bank], axis=-1).reshape(-1, bank.shape[-1] + 1)
+    labels = np.asarray(nib.load(a.sklearn).dataobj).reshape(-1)
+    truth = (np.asarray(nib.load(a.truth).dataobj) > 0).reshape(-1)
+    painted = labels > 0
+    y = labels[painted] >= 2
+    print(f"# {datetime.date.today()} {platform.node()}: {x.shape[1]} inputs (value + bank), "
+          f"{painted.sum()} painted voxels ({y.sum()} in)")
+    rng = np.random.default_rng(0)
+    idx = np.flatnonzero(painted)
+    for name, model, cap in [("RandomForest(100)", RandomForestClassifier(100, n_jobs=2, random_state=0), None),
+                             ("SVC(rbf, gamma=scale)", SVC(C=1.0, gamma="scale"), 4000)]:
+        sel = idx if cap is None or idx.size <= cap else np.sort(rng.choice(idx, cap, replace=False))
+        t = time.perf_counter()
+        model.fit(x[sel], labels[sel] >= 2)
+        fit_s = time.perf_counter() - t
+        t = time.perf_counter()
+        pred = np.zeros(x.shape[0], bool)
+        if isinstance(model, SVC):
+            # The fitted decision function in numpy (sklearn's predict is
+            # per-sample slow on 7 M voxels): Σ αy·exp(-γ‖x - sv‖²) + b.
+            sv = model.support_vectors_.astype(np.float64)
+            coef = model.dual_coef_[0]
+            gamma = model._gamma
+            sv2 = np.sum(sv * sv, axis=1)
+            for s0 in range(0, x.shape[0], 1 << 16):
+                xc = x[s0:s0 + (1 << 16)].astype(np.float64)
+                d2 = np.sum(xc * xc, axis=1)[:, None] + sv2[None, :] - 2.0 * xc @ sv.T
+                dec = np.exp(-gamma * np.maximum(d2, 0.0)) @ coef + model.intercept_[0]
+                pred[s0:s0 + (1 << 16)] = dec > 0
+        else:
+            for s0 in range(0, x.shape[0], 1 << 20):
+                pred[s0:s0 + (1 << 20)] = model.predict(x[s0:s0 + (1 << 20)])
+        dice = 2 * np.sum(pred & truth) / (pred.sum() + truth.sum())
+        print(f"{name}: train {fit_s:.2f} s on {sel.size} samples, classify {time.perf_counter() - t:.1f} s, "
+              f"Dice {dice:.4f}")
 
 
 if __name__ == "__main__":

@@ -453,11 +453,13 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
     // The feature bank by size: filtering + classification against Dice.
     for (features, scales) in &grid.banks {
         let choice = crate::features::FeatureChoice::parse(features, scales.as_deref(), channels)?;
+        // Comma-free (CSV): "value+smooth+laplacian @ 1/3 mm".
         let label = format!(
-            "{features}{}",
+            "{}{}",
+            features.replace(',', "+"),
             scales
                 .as_deref()
-                .map_or(String::new(), |s| format!(" @ {s} mm"))
+                .map_or(String::new(), |s| format!(" @ {} mm", s.replace(',', "/")))
         );
         ctx.log(&format!("bank {label}"));
         let t = Instant::now();
