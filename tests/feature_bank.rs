@@ -500,3 +500,49 @@ fn bricked_classification_with_a_bank_equals_the_whole_volume() {
         "{err}"
     );
 }
+
+/// `prune` over the bank's groups and scales: the suggestion stays within
+/// the tolerance on held-out paint and keeps the scene; every step says why.
+#[test]
+fn bank_pruning_keeps_accuracy_and_the_scene() {
+    use volpaint::classify::prune::PruneOptions;
+    use volpaint::classify::prune_bank::suggest_bank;
+    use volpaint::classify::svm::SvmParams;
+    use volpaint::classify::train::LearnerChoice;
+    use volpaint::paint::PaintSession;
+    let ph = volpaint::volume::phantom::generate(&volpaint::volume::phantom::PhantomParams {
+        size: 48,
+        ..Default::default()
+    })
+    .unwrap();
+    let mut paint = PaintSession::for_volume(&ph.volume);
+    for s in &ph.strokes {
+        paint.apply(s).unwrap();
+    }
+    let choice = FeatureChoice::parse("value,smooth,laplacian,hessian", Some("1,2,4"), 1).unwrap();
+    let options = PruneOptions::default();
+    let s = suggest_bank(
+        &ph.volume,
+        &paint.into_labels(),
+        1,
+        choice.inputs,
+        choice.bank.unwrap(),
+        &LearnerChoice::Svm(SvmParams::default()),
+        &options,
+    )
+    .unwrap();
+    println!("{}", s.summary());
+    assert_eq!(s.full_features, 1 + 3 * 5);
+    assert!(s.features <= s.full_features && !s.groups.is_empty() && !s.scales_mm.is_empty());
+    assert!(s.accuracy >= s.full_accuracy - options.tolerance);
+    assert!(!s.steps.is_empty());
+    for step in &s.steps {
+        let keeps = step.accuracy >= s.full_accuracy - options.tolerance
+            && step.agreement >= 1.0 - options.agreement_tolerance;
+        assert_eq!(step.accepted, keeps, "{step:?}");
+    }
+    // The last accepted step is the suggestion.
+    if let Some(last) = s.steps.iter().rev().find(|st| st.accepted) {
+        assert_eq!(last.features, s.features);
+    }
+}

@@ -11,6 +11,7 @@ pub mod metrics;
 pub mod mlp;
 pub mod model;
 pub mod prune;
+pub mod prune_bank;
 pub mod region;
 pub mod svm;
 pub mod train;

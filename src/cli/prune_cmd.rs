@@ -11,7 +11,7 @@ use super::train_cmd::LearnerArgs;
 use super::RawArgs;
 use crate::classify::prune::{self, PaintSplit, PruneOptions};
 use crate::classify::train::LearnerChoice;
-use crate::features::{FeatureSpec, Inputs};
+use crate::features::FeatureSpec;
 use crate::paint::PaintSession;
 use crate::volume::phantom::{self, PhantomParams};
 
@@ -76,7 +76,8 @@ pub fn run(args: PruneArgs) -> Result<()> {
             (ph.volume, paint.into_labels())
         }
     };
-    let inputs = Inputs::parse(&args.learner.features, volume.channels())?;
+    let choice = args.learner.feature_choice(volume.channels())?;
+    let inputs = choice.inputs;
     let learner = args.learner.learner()?;
     let options = PruneOptions {
         tolerance: args.tolerance,
@@ -85,6 +86,38 @@ pub fn run(args: PruneArgs) -> Result<()> {
         agreement_tolerance: args.agreement_tolerance,
         ..PruneOptions::default()
     };
+    if let Some(bank) = choice.bank {
+        // The bank: eliminate groups and scales (the paper's inputs stay).
+        let s = crate::classify::prune_bank::suggest_bank(
+            &volume,
+            &labels,
+            args.material,
+            inputs,
+            bank,
+            &learner,
+            &options,
+        )?;
+        println!("{}", s.summary());
+        for step in &s.steps {
+            println!(
+                "  without {:<22} -> {} inputs: held-out {:.4}, scene agreement {:.4} ({})",
+                step.removed,
+                step.features,
+                step.accuracy,
+                step.agreement,
+                if step.accepted {
+                    "accepted"
+                } else {
+                    "rejected"
+                }
+            );
+        }
+        if let Some(path) = &args.json {
+            crate::volume::write_atomic(path, serde_json::to_string_pretty(&s)?.as_bytes())?;
+            println!("wrote {}", path.display());
+        }
+        return Ok(());
+    }
     let suggestion =
         prune::suggest_inputs(&volume, &labels, args.material, inputs, &learner, &options)?;
     println!("{}", suggestion.summary());

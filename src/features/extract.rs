@@ -110,6 +110,16 @@ impl BankPlanes {
         }
     }
 
+    /// Bytes held by the cached banks (the viewer's status bar shows it).
+    pub fn cached_bytes() -> u64 {
+        bank_cache()
+            .lock()
+            .expect("cache lock")
+            .iter()
+            .map(|(_, p)| p.bytes())
+            .sum()
+    }
+
     /// Drops every cached bank (frees their memory once no one holds them).
     pub fn clear_cache() {
         bank_cache().lock().expect("cache lock").clear();

@@ -1032,6 +1032,14 @@ impl ViewerUi {
                 "GPU {:.1} MiB",
                 self.gpu_bytes as f64 / (1024.0 * 1024.0)
             ));
+            // The feature bank's planes live in host memory (CPU extraction).
+            let bank_bytes = crate::features::BankPlanes::cached_bytes();
+            if bank_bytes > 0 {
+                ui.label(format!(
+                    "feature bank {:.0} MiB (CPU)",
+                    bank_bytes as f64 / (1024.0 * 1024.0)
+                ));
+            }
             if self.view3d.busy() {
                 ui.add(egui::Spinner::new());
             }
