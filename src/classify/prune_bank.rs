@@ -70,6 +70,16 @@ impl BankSuggestion {
     }
 }
 
+/// One removal tried in an elimination round.
+struct Candidate {
+    accuracy: f64,
+    features: usize,
+    agreement: f64,
+    groups: Vec<BankGroup>,
+    scales: Vec<f32>,
+    what: String,
+}
+
 /// Columns of `full`'s features that a bank of `groups` × `scales` (and
 /// `full`'s paper inputs) keeps, in the smaller spec's order.
 fn columns(full: &FeatureSpec, groups: &[BankGroup], scales: &[f32]) -> Vec<usize> {
@@ -156,7 +166,7 @@ pub fn suggest_bank(
     let (mut accuracy, mut features) = (full_accuracy, full_features);
     let mut steps = Vec::new();
     loop {
-        let mut best: Option<(f64, usize, f64, Vec<BankGroup>, Vec<f32>, String)> = None;
+        let mut best: Option<Candidate> = None;
         let candidates = groups
             .iter()
             .filter(|_| groups.len() > 1)
@@ -175,14 +185,29 @@ pub fn suggest_bank(
             // Among the removals that keep the scene, the most accurate.
             let keeps = agreement >= 1.0 - options.agreement_tolerance;
             let better = best.as_ref().is_none_or(|b| {
-                let b_keeps = b.2 >= 1.0 - options.agreement_tolerance;
-                (keeps, acc) > (b_keeps, b.0)
+                let b_keeps = b.agreement >= 1.0 - options.agreement_tolerance;
+                (keeps, acc) > (b_keeps, b.accuracy)
             });
             if better {
-                best = Some((acc, n, agreement, gs, ss, what));
+                best = Some(Candidate {
+                    accuracy: acc,
+                    features: n,
+                    agreement,
+                    groups: gs,
+                    scales: ss,
+                    what,
+                });
             }
         }
-        let Some((acc, n, agreement, gs, ss, what)) = best else {
+        let Some(Candidate {
+            accuracy: acc,
+            features: n,
+            agreement,
+            groups: gs,
+            scales: ss,
+            what,
+        }) = best
+        else {
             break;
         };
         let accepted = acc >= full_accuracy - options.tolerance
