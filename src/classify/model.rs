@@ -395,14 +395,11 @@ impl ModelFile {
             NormaliseMode::Percentile => true,
             NormaliseMode::Auto => !self.intensity_shifts(found).is_empty(),
         };
-        let mut spec = self.features.clone();
-        if percentile {
-            spec.norm = found
-                .iter()
-                .take(spec.channels)
-                .map(ChannelNorm::from_stats)
-                .collect();
-        }
+        let spec = if percentile {
+            normalised_to(&self.features, found)
+        } else {
+            self.features.clone()
+        };
         (spec, percentile)
     }
 
@@ -439,9 +436,16 @@ pub fn intensity_shifts(trained: &[IntensityStats], found: &[IntensityStats]) ->
 /// `spec` with its intensity normalisation re-derived from `volume`'s own
 /// 1st/99th percentiles (see [`ModelFile::spec_with_percentile_normalisation`]).
 pub fn percentile_normalised(spec: &FeatureSpec, volume: &Volume) -> FeatureSpec {
+    normalised_to(spec, volume.all_stats())
+}
+
+/// `spec` with its intensity normalisation from the per-channel `stats`.
+fn normalised_to(spec: &FeatureSpec, stats: &[IntensityStats]) -> FeatureSpec {
     let mut spec = spec.clone();
-    spec.norm = (0..spec.channels)
-        .map(|c| ChannelNorm::from_stats(volume.stats(c)))
+    spec.norm = stats
+        .iter()
+        .take(spec.channels)
+        .map(ChannelNorm::from_stats)
         .collect();
     spec
 }

@@ -199,30 +199,22 @@ pub fn suggest_bank(
                 });
             }
         }
-        let Some(Candidate {
-            accuracy: acc,
-            features: n,
-            agreement,
-            groups: gs,
-            scales: ss,
-            what,
-        }) = best
-        else {
+        let Some(c) = best else {
             break;
         };
-        let accepted = acc >= full_accuracy - options.tolerance
-            && agreement >= 1.0 - options.agreement_tolerance;
+        let accepted = c.accuracy >= full_accuracy - options.tolerance
+            && c.agreement >= 1.0 - options.agreement_tolerance;
         steps.push(BankStep {
-            removed: what,
-            features: n,
-            accuracy: acc,
-            agreement,
+            removed: c.what,
+            features: c.features,
+            accuracy: c.accuracy,
+            agreement: c.agreement,
             accepted,
         });
         if !accepted {
             break;
         }
-        (groups, scales, accuracy, features) = (gs, ss, acc, n);
+        (groups, scales, accuracy, features) = (c.groups, c.scales, c.accuracy, c.features);
     }
     let t = Instant::now();
     FeatureSpec::for_volume_with_bank(volume, inputs, Some(BankSpec::new(&groups, &scales)?))?;

@@ -91,10 +91,15 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
         );
     }
     // Statistics: the in-memory volume has them; a store only when
-    // percentile normalisation needs them (a streaming pass).
+    // percentile normalisation needs them (a streaming pass). `auto` does
+    // not pay for that pass on a store: it keeps the trained normalisation.
     let stats = match (&source, args.normalise) {
         (Source::Memory(v), _) => Some(v.all_stats().to_vec()),
-        (Source::Zarr(_), Normalise::Percentile | Normalise::Auto) => {
+        (Source::Zarr(_), Normalise::Auto) => {
+            eprintln!("normalise auto: a Zarr store's statistics need a streaming pass, so the trained normalisation is kept (--normalise percentile computes them)");
+            None
+        }
+        (Source::Zarr(_), Normalise::Percentile) => {
             let spin = crate::progress::spinner("volume statistics (streaming pass)", true);
             let s = bricks::stream_stats(chunked);
             spin.finish_and_clear();

@@ -1,63 +1,14 @@
 //! Eigenvalues of symmetric 3×3 matrices (Hessian and structure tensor
-//! features): the closed trigonometric form, evaluated in f64 so that
-//! near-repeated and tiny eigenvalues keep f32 precision. Tested against
-//! a cyclic Jacobi reference on random and degenerate matrices.
-
-/// A symmetric matrix as `[xx, yy, zz, xy, xz, yz]`.
-pub type Sym3 = [f64; 6];
-
-/// Eigenvalues in descending order. Finite for finite input; a matrix
-/// with a non-finite entry gives `[0, 0, 0]` (features must stay finite).
-pub fn eigenvalues_sym3(m: Sym3) -> [f64; 3] {
-    if !m.iter().all(|v| v.is_finite()) {
-        return [0.0; 3];
-    }
-    let [a, b, c, d, e, f] = m;
-    // Scale to O(1) so that squares and cubes neither overflow nor underflow.
-    let scale = m.iter().fold(0.0f64, |s, v| s.max(v.abs()));
-    if scale == 0.0 {
-        return [0.0; 3];
-    }
-    let (a, b, c, d, e, f) = (
-        a / scale,
-        b / scale,
-        c / scale,
-        d / scale,
-        e / scale,
-        f / scale,
-    );
-    let p1 = d * d + e * e + f * f;
-    let q = (a + b + c) / 3.0;
-    let (a0, b0, c0) = (a - q, b - q, c - q);
-    let p2 = a0 * a0 + b0 * b0 + c0 * c0 + 2.0 * p1;
-    if p2 <= 1e-30 {
-        // A multiple of the identity.
-        return [q * scale; 3];
-    }
-    let p = (p2 / 6.0).sqrt();
-    // det((A - qI) / p) / 2, clamped against rounding.
-    let (ba, bb, bc, bd, be, bf) = (a0 / p, b0 / p, c0 / p, d / p, e / p, f / p);
-    let det = ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be);
-    let r = (det / 2.0).clamp(-1.0, 1.0);
-    // φ in [0, π/3]: cos φ gives the largest root, cos(φ + 2π/3) =
-    // −cos φ / 2 − (√3/2) sin φ the smallest; one acos and one cos.
-    let phi = r.acos() / 3.0;
-    let c = phi.cos();
-    let s = (1.0 - c * c).max(0.0).sqrt();
-    let l1 = q + 2.0 * p * c;
-    let l3 = q + 2.0 * p * (-0.5 * c - 0.866_025_403_784_438_6 * s);
-    let l2 = 3.0 * q - l1 - l3;
-    // Rounding can swap near-equal roots by an ulp: order them.
-    let (hi, lo) = (l1.max(l3), l1.min(l3));
-    let mid = l2.max(lo).min(hi);
-    [hi * scale, mid * scale, lo * scale]
-}
+//! features): the closed trigonometric form, scaled to the largest entry and
+//! evaluated in f64 so that near-repeated and tiny eigenvalues keep f32
+//! precision, with polynomial acos and cos so that the loop over voxels
+//! vectorises. Tested against a cyclic Jacobi reference on random and
+//! degenerate matrices.
 
 /// Descending eigenvalues of n symmetric matrices given as six planes
 /// (xx, yy, zz, xy, xz, yz), each entry multiplied by its factor first, into
-/// three planes; branch-free (polynomial acos and cos), so the loop
-/// vectorises. Agrees with [`eigenvalues_sym3`] to 1e-5 of the
-/// matrix's largest entry (tested against Jacobi). Non-finite matrices give 0.
+/// three planes: within 1e-5 of the matrix's largest entry of Jacobi's
+/// (tested); a non-finite matrix gives zeros (features stay finite).
 #[multiversion::multiversion(targets("x86_64+avx2+avx", "x86_64+avx", "aarch64+neon"))]
 pub fn eigenvalues_sym3_f32(m: [&[f32]; 6], factor: [f32; 6], out: [&mut [f32]; 3]) {
     let n = out[0].len();
@@ -90,6 +41,8 @@ pub fn eigen_one_f32(m: [f32; 6]) -> [f32; 3] {
     let (ba, bb, bc, bd, be, bf) = (a0 * ip, b0 * ip, c0 * ip, d * ip, e * ip, f * ip);
     let det = ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be);
     let r = (det * 0.5).clamp(-1.0, 1.0);
+    // φ in [0, π/3]: cos φ gives the largest root, cos(φ + 2π/3) =
+    // −cos φ / 2 − (√3/2) sin φ the smallest, the trace the middle one.
     let phi = acos_poly(r) * (1.0 / 3.0);
     let cs = cos_poly(phi);
     let sn = (1.0 - cs * cs).max(0.0).sqrt();
@@ -143,7 +96,7 @@ mod tests {
     use super::*;
 
     /// Cyclic Jacobi rotations to convergence: slow, accurate reference.
-    fn jacobi(m: Sym3) -> [f64; 3] {
+    fn jacobi(m: [f64; 6]) -> [f64; 3] {
         let [a, b, c, d, e, f] = m;
         let mut s = [[a, d, e], [d, b, f], [e, f, c]];
         for _ in 0..100 {
@@ -188,44 +141,6 @@ mod tests {
 
     #[test]
     fn closed_form_matches_jacobi() {
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut rnd = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
-        let mut cases: Vec<Sym3> = (0..2000)
-            .map(|_| [rnd(), rnd(), rnd(), rnd(), rnd(), rnd()])
-            .collect();
-        // Degenerate: zero, identity multiples, repeated pairs, rank one,
-        // tiny and huge magnitudes.
-        cases.extend([
-            [0.0; 6],
-            [2.0, 2.0, 2.0, 0.0, 0.0, 0.0],
-            [1.0, 1.0, 3.0, 0.0, 0.0, 0.0],
-            [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
-            [1e-30, 1e-30, 1e-30, 1e-31, 0.0, 0.0],
-            [1e30, -1e30, 0.0, 1e29, 0.0, 0.0],
-            [1.0, 1.0 + 1e-12, 1.0, 1e-13, 0.0, 0.0],
-        ]);
-        for m in cases {
-            let (got, want) = (eigenvalues_sym3(m), jacobi(m));
-            let scale = m
-                .iter()
-                .fold(0.0f64, |s, v| s.max(v.abs()))
-                .max(f64::MIN_POSITIVE);
-            for k in 0..3 {
-                assert!(
-                    (got[k] - want[k]).abs() <= 1e-7 * scale,
-                    "{m:?}: {got:?} vs {want:?}"
-                );
-            }
-        }
-    }
-
-    #[test]
-    fn f32_form_matches_jacobi() {
         let mut state = 0x1234_5678_9abc_def1u64;
         let mut rnd = || {
             state ^= state << 13;
@@ -266,18 +181,6 @@ mod tests {
         assert_eq!(
             eigen_one_f32([f32::MAX, f32::MAX, 0.0, f32::MAX, 0.0, 0.0]).map(f32::is_finite),
             [true; 3]
-        );
-    }
-
-    #[test]
-    fn non_finite_gives_zeros() {
-        assert_eq!(
-            eigenvalues_sym3([f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0]),
-            [0.0; 3]
-        );
-        assert_eq!(
-            eigenvalues_sym3([f64::INFINITY, 0.0, 0.0, 0.0, 0.0, 0.0]),
-            [0.0; 3]
         );
     }
 }

@@ -65,17 +65,11 @@ impl BankPlanes {
     }
 
     /// The spec's bank on `vol` (normalised with the spec's fitted bank
-    /// normalisation), from the process-wide cache when this volume's
-    /// planes for this spec were computed recently (see [`BankPlanes::cached`]).
+    /// normalisation), shared: the last [`CACHE_ENTRIES`] results are kept
+    /// per (volume, channel normalisation, bank), so that the viewer's
+    /// slices, the trainer and whole-volume classification filter a volume
+    /// once. Computing happens outside the cache's lock.
     pub fn for_volume(spec: &FeatureSpec, vol: &Volume) -> Result<Arc<BankPlanes>, FeatureError> {
-        Self::cached(spec, vol)
-    }
-
-    /// The spec's bank on `vol`, shared: the last [`CACHE_ENTRIES`] results
-    /// are kept per (volume, channel normalisation, bank), so that the
-    /// viewer's slices, the trainer and whole-volume classification filter a
-    /// volume once. Computing happens outside the cache's lock.
-    pub fn cached(spec: &FeatureSpec, vol: &Volume) -> Result<Arc<BankPlanes>, FeatureError> {
         spec.check_volume(vol)?;
         let bank = spec.bank.as_ref().ok_or(FeatureError::InvalidSpec(
             "the feature spec has no bank".into(),
