@@ -1600,6 +1600,25 @@ fn feature_bank_trains_classifies_and_round_trips_in_the_app() {
     let file = volpaint::classify::model::ModelFile::load(&model_path).unwrap();
     assert_eq!(file.features.bank, model.spec.bank);
 
+    // "Suggest inputs" on a bank material prunes its groups and scales,
+    // off the UI thread; applying it keeps the paper's inputs.
+    app.apply(Action::SuggestInputs {
+        tolerance: Some(0.02),
+        wait: true,
+    })
+    .unwrap();
+    let described = app.input_suggestion().unwrap().describe();
+    assert!(described.starts_with("suggested bank:"), "{described}");
+    app.apply(Action::ApplySuggestedInputs).unwrap();
+    let m = app.material(MaterialId(1)).unwrap();
+    let suggested = m.bank.clone().expect("still a bank");
+    assert!(suggested.groups.iter().all(|g| bank.groups.contains(g)));
+    assert!(suggested
+        .scales_mm
+        .iter()
+        .all(|s| bank.scales_mm.contains(s)));
+    assert!(m.inputs.value);
+
     // Switching the bank off returns to the paper's inputs.
     app.apply(Action::SetInputs {
         material: None,

@@ -877,6 +877,7 @@ impl AppState {
             labels: self.paint.labels().clone(),
             material: m.id,
             inputs: m.inputs,
+            bank: m.bank.clone(),
             learner: m.learner.choice()?,
             paint_generation: self.paint_generation,
             tolerance,
@@ -904,19 +905,27 @@ impl AppState {
             .input_suggestion
             .as_ref()
             .ok_or_else(|| AppError::Invalid("no input suggestion was made yet".into()))?;
-        let SuggestionState::Ready(ready) = s.state() else {
-            return Err(AppError::Invalid(format!(
-                "the input suggestion is not ready: {}",
-                s.describe()
-            )));
+        let (inputs, bank) = match s.state() {
+            SuggestionState::Ready(ready) => (ready.inputs, s.from_bank.clone()),
+            SuggestionState::ReadyBank(ready) => (
+                ready.inputs,
+                Some(BankSpec::new(&ready.groups, &ready.scales_mm)?),
+            ),
+            _ => {
+                return Err(AppError::Invalid(format!(
+                    "the input suggestion is not ready: {}",
+                    s.describe()
+                )))
+            }
         };
-        let (id, from, inputs) = (s.material, s.from_inputs, ready.inputs);
-        if self.material(id).map(|m| m.inputs) != Some(from) {
+        let id = s.material;
+        let from = (s.from_inputs, s.from_bank.clone());
+        if self.material(id).map(|m| (m.inputs, m.bank.clone())) != Some(from) {
             return Err(AppError::Invalid(
                 "the material's inputs changed since the suggestion was made: ask again".into(),
             ));
         }
-        self.set_inputs(id, inputs)?;
+        self.set_features(id, inputs, bank)?;
         Ok(inputs)
     }
 

@@ -11,8 +11,9 @@ use std::thread::JoinHandle;
 use std::time::Instant;
 
 use crate::classify::prune::{suggest_inputs, PruneOptions, PruneSuggestion};
+use crate::classify::prune_bank::{suggest_bank, BankSuggestion};
 use crate::classify::train::LearnerChoice;
-use crate::features::Inputs;
+use crate::features::{BankSpec, Inputs};
 use crate::paint::LabelVolume;
 use crate::volume::Volume;
 
@@ -26,13 +27,31 @@ pub enum SuggestionState {
         started: Instant,
     },
     Ready(Arc<PruneSuggestion>),
+    /// For a material with a feature bank: the bank's groups and scales
+    /// ([`crate::classify::prune_bank`]); its paper inputs stay.
+    ReadyBank(Arc<BankSuggestion>),
     /// Why no suggestion could be made (e.g. too little paint to hold some
     /// out), in words for the status line.
     Failed(String),
 }
 
+/// What a finished job found.
+enum Found {
+    Inputs(PruneSuggestion),
+    Bank(BankSuggestion),
+}
+
+impl Found {
+    fn into_state(self) -> SuggestionState {
+        match self {
+            Found::Inputs(s) => SuggestionState::Ready(Arc::new(s)),
+            Found::Bank(s) => SuggestionState::ReadyBank(Arc::new(s)),
+        }
+    }
+}
+
 /// The running job: its result channel and thread.
-type Job = (Receiver<Result<PruneSuggestion, String>>, JoinHandle<()>);
+type Job = (Receiver<Result<Found, String>>, JoinHandle<()>);
 
 /// One suggestion job and its result.
 pub struct InputSuggestion {
@@ -40,6 +59,8 @@ pub struct InputSuggestion {
     /// The inputs the suggestion started from (applying it is only offered
     /// while the material still uses them).
     pub from_inputs: Inputs,
+    /// ... and the bank choice it started from.
+    pub from_bank: Option<BankSpec>,
     /// Paint generation the suggestion was computed on (stale after edits).
     pub paint_generation: u64,
     pub tolerance: f64,
@@ -63,6 +84,9 @@ pub(crate) struct SuggestionRequest {
     pub labels: LabelVolume,
     pub material: MaterialId,
     pub inputs: Inputs,
+    /// The material's bank choice: the suggestion then prunes its groups
+    /// and scales.
+    pub bank: Option<BankSpec>,
     pub learner: LearnerChoice,
     pub paint_generation: u64,
     pub tolerance: f64,
@@ -76,10 +100,12 @@ impl InputSuggestion {
             labels,
             material,
             inputs,
+            bank,
             learner,
             paint_generation,
             tolerance,
         } = req;
+        let from_bank = bank.clone();
         let options = PruneOptions {
             tolerance,
             // Whole-volume timing would take longer than the search on big
@@ -91,9 +117,17 @@ impl InputSuggestion {
             .name("volpaint-suggest".into())
             .spawn(move || {
                 super::priority::lower_current_thread_priority();
-                let result =
-                    suggest_inputs(&volume, &labels, material.0, inputs, &learner, &options)
-                        .map_err(|e| e.to_string());
+                let result = match bank {
+                    Some(bank) => suggest_bank(
+                        &volume, &labels, material.0, inputs, bank, &learner, &options,
+                    )
+                    .map(Found::Bank),
+                    None => {
+                        suggest_inputs(&volume, &labels, material.0, inputs, &learner, &options)
+                            .map(Found::Inputs)
+                    }
+                }
+                .map_err(|e| e.to_string());
                 // The receiver is gone when the UI dropped the job; nothing to do.
                 let _ = tx.send(result);
             });
@@ -112,6 +146,7 @@ impl InputSuggestion {
         InputSuggestion {
             material,
             from_inputs: inputs,
+            from_bank,
             paint_generation,
             tolerance,
             state,
@@ -125,7 +160,7 @@ impl InputSuggestion {
             return false;
         };
         let next = match rx.try_recv() {
-            Ok(Ok(s)) => SuggestionState::Ready(Arc::new(s)),
+            Ok(Ok(s)) => s.into_state(),
             Ok(Err(e)) => SuggestionState::Failed(e),
             Err(TryRecvError::Empty) => return false,
             Err(TryRecvError::Disconnected) => {
@@ -143,7 +178,7 @@ impl InputSuggestion {
     pub fn wait(&mut self) {
         if let Some((rx, handle)) = self.job.take() {
             self.state = match rx.recv() {
-                Ok(Ok(s)) => SuggestionState::Ready(Arc::new(s)),
+                Ok(Ok(s)) => s.into_state(),
                 Ok(Err(e)) => SuggestionState::Failed(e),
                 Err(_) => {
                     SuggestionState::Failed("the suggestion thread stopped without a result".into())
@@ -170,6 +205,7 @@ impl InputSuggestion {
                 started.elapsed().as_secs_f64()
             ),
             SuggestionState::Ready(s) => s.summary(),
+            SuggestionState::ReadyBank(s) => s.summary(),
             SuggestionState::Failed(e) => format!("no suggestion: {e}"),
         }
     }

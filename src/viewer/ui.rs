@@ -322,22 +322,22 @@ fn paper_list(inputs: crate::features::Inputs) -> Vec<&'static str> {
     list
 }
 
-/// "value+gradient (2 features)": the input set as the cost list names it.
-fn inputs_label(inputs: crate::features::Inputs, n_features: usize) -> String {
-    let mut parts = Vec::new();
-    if inputs.value {
-        parts.push("value");
+/// "value+gradient (2 features)", "value+smooth+hessian @ 1/3.5 mm (9
+/// features)": the input set as the cost list names it.
+fn inputs_label(inputs: crate::features::Inputs, spec: &crate::features::FeatureSpec) -> String {
+    // Display names ("neighbours"), as the app's own cost labels.
+    let mut parts: Vec<&str> = paper_list(inputs)
+        .into_iter()
+        .map(|p| if p == "neighbors" { "neighbours" } else { p })
+        .collect();
+    if let Some(bank) = &spec.bank {
+        parts.extend(bank.groups.iter().map(|g| g.name()));
     }
-    if inputs.gradient {
-        parts.push("gradient");
-    }
-    if inputs.neighbors {
-        parts.push("neighbours");
-    }
-    if inputs.position.is_some() {
-        parts.push("position");
-    }
-    format!("{} ({n_features} features)", parts.join("+"))
+    let scales = spec.bank.as_ref().map_or(String::new(), |b| {
+        let s: Vec<String> = b.scales_mm.iter().map(|s| s.to_string()).collect();
+        format!(" @ {} mm", s.join("/"))
+    });
+    format!("{}{scales} ({} features)", parts.join("+"), spec.len())
 }
 
 /// Whether a picker edit is a real change: egui's picker goes through HSV
@@ -1373,7 +1373,11 @@ impl ViewerUi {
         let (running, ready) = match self.app.input_suggestion() {
             Some(s) => (
                 s.is_running(),
-                matches!(s.state(), crate::app::SuggestionState::Ready(_)),
+                matches!(
+                    s.state(),
+                    crate::app::SuggestionState::Ready(_)
+                        | crate::app::SuggestionState::ReadyBank(_)
+                ),
             ),
             None => (false, false),
         };
@@ -2031,7 +2035,7 @@ impl ViewerUi {
             if let Some(model) = &m.model {
                 let cost = InputCost {
                     inputs: m.inputs,
-                    label: inputs_label(m.inputs, model.spec.len()),
+                    label: inputs_label(m.inputs, &model.spec),
                     classify_ms,
                     render_fps: (render_ms > 0.0).then(|| 1e3 / render_ms),
                 };
