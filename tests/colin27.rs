@@ -413,8 +413,6 @@ fn error_regions(pred: &[bool], truth: &[bool], dims: [usize; 3]) -> String {
 /// assertions hold the measured gains (see there for the targets).
 #[test]
 fn colin27_feature_bank_beats_the_paper_inputs() {
-    use volpaint::classify::apply::classify_volume_with_bank;
-    use volpaint::classify::train::train_material_with_bank;
     use volpaint::features::FeatureChoice;
     let Some(dir) = fetch() else { return };
     let (volume, truth, paint) = colin27_painted(&dir);
@@ -439,7 +437,7 @@ fn colin27_feature_bank_beats_the_paper_inputs() {
     for &(features, scales) in &list {
         let choice = FeatureChoice::parse(features, scales, 1).unwrap();
         let t = Instant::now();
-        let (spec, bank) =
+        let (spec, _bank) =
             FeatureSpec::for_volume_with_bank(&volume, choice.inputs, choice.bank).unwrap();
         let bank_s = t.elapsed().as_secs_f64();
         for learner in [
@@ -447,24 +445,17 @@ fn colin27_feature_bank_beats_the_paper_inputs() {
             LearnerChoice::Svm(SvmParams::default()),
         ] {
             let t = Instant::now();
-            let trained = train_material_with_bank(
-                &volume,
-                paint.labels(),
-                &spec,
-                bank.as_deref(),
-                1,
-                &learner,
-                None,
-            )
-            .unwrap();
+            // The planes from fitting stay cached: training and
+            // classification below filter nothing again.
+            let trained =
+                train_material(&volume, paint.labels(), &spec, 1, &learner, None).unwrap();
             let train_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let certainty = classify_volume_with_bank(
+            let certainty = classify_volume(
                 trained.material.classifier.as_classifier(),
                 &spec,
                 &volume,
-                bank.clone(),
-                &|_| true,
+                false,
             )
             .unwrap();
             let pred = certainty_to_mask(&certainty, 0.5);

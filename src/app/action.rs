@@ -27,6 +27,7 @@ use super::state::{
 };
 use super::trainer::{weights_only, TrainStats};
 use super::{AppError, Result, Tool};
+use crate::classify::apply::classify_volume_observed;
 use crate::classify::model::{AnyClassifier, MaterialModel, ModelFile, SourceInfo};
 use crate::classify::svm::Gamma;
 use crate::features::Inputs;
@@ -952,13 +953,11 @@ fn apply_model_file(
     if percentile {
         warnings.push(AUTO_PERCENTILE_NOTE.to_string());
     }
-    let bank = match spec.bank {
-        Some(_) => {
-            progress.set_stage("computing the feature bank", 0);
-            Some(crate::features::BankPlanes::for_volume(&spec, &volume)?)
-        }
-        None => None,
-    };
+    if spec.bank.is_some() {
+        // Filtered once; every material reads the cached planes.
+        progress.set_stage("computing the feature bank", 0);
+        crate::features::BankPlanes::for_volume(&spec, &volume)?;
+    }
     progress.check()?;
     let n = file.materials.len();
     let mut channels = Vec::with_capacity(n);
@@ -967,16 +966,11 @@ fn apply_model_file(
             format!("classifying '{}' ({} of {n})", m.name, i + 1),
             volume.voxel_count() as u64,
         );
-        let certainty = crate::classify::apply::classify_volume_with_bank(
-            m.classifier.as_classifier(),
-            &spec,
-            &volume,
-            bank.clone(),
-            &|v| {
+        let certainty =
+            classify_volume_observed(m.classifier.as_classifier(), &spec, &volume, &|v| {
                 progress.advance(v as u64);
                 !progress.cancelled()
-            },
-        )?;
+            })?;
         progress.check()?;
         channels.push(certainty);
     }

@@ -4,7 +4,7 @@
 //! voxel: one feature buffer per worker.
 
 use super::Classifier;
-use crate::features::{BankPlanes, FeatureError, FeatureSpec, DEFAULT_CHUNK_ROWS};
+use crate::features::{FeatureError, FeatureSpec, DEFAULT_CHUNK_ROWS};
 use crate::volume::Volume;
 
 /// Certainty in [0, 1] for every voxel of `volume` (x fastest), computed
@@ -36,19 +36,6 @@ pub fn classify_volume_observed(
     volume: &Volume,
     on_voxels: &(dyn Fn(usize) -> bool + Sync),
 ) -> Result<Vec<f32>, FeatureError> {
-    classify_volume_with_bank(classifier, spec, volume, None, on_voxels)
-}
-
-/// [`classify_volume_observed`] with `volume`'s bank planes already
-/// computed (`None`: computed here when the spec has a bank), e.g. to
-/// classify several materials or learners after one filtering.
-pub fn classify_volume_with_bank(
-    classifier: &dyn Classifier,
-    spec: &FeatureSpec,
-    volume: &Volume,
-    bank: Option<std::sync::Arc<BankPlanes>>,
-    on_voxels: &(dyn Fn(usize) -> bool + Sync),
-) -> Result<Vec<f32>, FeatureError> {
     if classifier.n_inputs() != spec.len() {
         return Err(FeatureError::InvalidSpec(format!(
             "the classifier takes {} inputs, the feature spec defines {}",
@@ -60,7 +47,7 @@ pub fn classify_volume_with_bank(
         .map_err(|e| FeatureError::InvalidSpec(e.to_string()))?;
     let stopped = std::sync::atomic::AtomicBool::new(false);
     let mut out = vec![0.0f32; volume.voxel_count()];
-    spec.par_apply_with_bank(volume, bank, DEFAULT_CHUNK_ROWS, &mut out, |x, n, o| {
+    spec.par_apply(volume, DEFAULT_CHUNK_ROWS, &mut out, |x, n, o| {
         use std::sync::atomic::Ordering::Relaxed;
         if stopped.load(Relaxed) {
             return;

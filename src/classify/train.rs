@@ -9,8 +9,8 @@ use super::mlp::{Mlp, MlpParams};
 use super::model::{AnyClassifier, MaterialModel};
 use super::svm::{Svm, SvmParams};
 use super::{Classifier, TrainReport, TrainingSet};
-use crate::features::{BankPlanes, FeatureSpec};
-use crate::paint::{gather_samples_with_bank, LabelVolume};
+use crate::features::FeatureSpec;
+use crate::paint::{gather_samples, LabelVolume};
 use crate::volume::Volume;
 
 #[derive(Debug, Error)]
@@ -64,23 +64,9 @@ pub fn train_material(
     learner: &LearnerChoice,
     max_samples: Option<usize>,
 ) -> Result<Trained, TrainError> {
-    train_material_with_bank(volume, labels, spec, None, material, learner, max_samples)
-}
-
-/// [`train_material`] reusing `volume`'s bank planes (when the spec has a
-/// bank; `None`: computed here).
-pub fn train_material_with_bank(
-    volume: &Volume,
-    labels: &LabelVolume,
-    spec: &FeatureSpec,
-    bank: Option<&BankPlanes>,
-    material: u8,
-    learner: &LearnerChoice,
-    max_samples: Option<usize>,
-) -> Result<Trained, TrainError> {
     labels.check_grid(volume)?;
     let max = max_samples.unwrap_or_else(|| learner.default_max_samples());
-    let set = gather_samples_with_bank(labels, volume, spec, bank, material, Some(max))?;
+    let set = gather_samples(labels, volume, spec, material, Some(max))?;
     let n_in = set.count_in();
     if n_in == 0 {
         return Err(TrainError::NoInPaint {

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 
 use super::RawArgs;
-use crate::classify::apply::classify_volume_with_bank;
+use crate::classify::apply::classify_volume;
 use crate::classify::metrics;
 use crate::classify::model::{ApplyWarning, ModelFile, NormaliseMode};
 use crate::gpu::{
@@ -179,35 +179,22 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
     let mut channels = Vec::new();
     match gpu {
         None => {
-            let bank = match spec.bank {
-                Some(_) => {
-                    let t = Instant::now();
-                    let spin = crate::progress::spinner("feature bank", true);
-                    let planes = crate::features::BankPlanes::for_volume(&spec, &volume)?;
-                    spin.finish_and_clear();
-                    println!(
-                        "feature bank: {} features in {:.3} s",
-                        planes.len(),
-                        t.elapsed().as_secs_f64()
-                    );
-                    Some(planes)
-                }
-                None => None,
-            };
+            if spec.bank.is_some() {
+                // Filtered once here (and timed); the materials below read
+                // the cached planes.
+                let t = Instant::now();
+                let spin = crate::progress::spinner("feature bank", true);
+                let planes = crate::features::BankPlanes::for_volume(&spec, &volume)?;
+                spin.finish_and_clear();
+                println!(
+                    "feature bank: {} features in {:.3} s",
+                    planes.len(),
+                    t.elapsed().as_secs_f64()
+                );
+            }
             for m in &model.materials {
                 let t = Instant::now();
-                let bar = crate::progress::bar(volume.voxel_count() as u64, "classify", true);
-                let c = classify_volume_with_bank(
-                    m.classifier.as_classifier(),
-                    &spec,
-                    &volume,
-                    bank.clone(),
-                    &|n| {
-                        bar.inc(n as u64);
-                        true
-                    },
-                )?;
-                bar.finish_and_clear();
+                let c = classify_volume(m.classifier.as_classifier(), &spec, &volume, true)?;
                 println!(
                     "material '{}' ({}): classified {} voxels in {:.3} s",
                     m.name,

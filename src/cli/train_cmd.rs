@@ -9,7 +9,7 @@ use super::RawArgs;
 use crate::classify::mlp::MlpParams;
 use crate::classify::model::{ModelFile, SourceInfo};
 use crate::classify::svm::{Gamma, SvmParams};
-use crate::classify::train::{train_material_with_bank, LearnerChoice};
+use crate::classify::train::{train_material, LearnerChoice};
 use crate::features::{FeatureChoice, FeatureSpec};
 use crate::paint::LabelVolume;
 use crate::volume::Volume;
@@ -128,7 +128,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let volume = super::load_volume(&args.volume, &args.raw)?;
     let labels = load_labels(&args.labels, &volume)?;
     let base = args.base.as_deref().map(ModelFile::load).transpose()?;
-    let (spec, bank_planes) = match &base {
+    // The bank's planes stay cached for training (one filtering).
+    let (spec, _bank_planes) = match &base {
         Some(b) => {
             for w in b.check_volume(&volume)? {
                 eprintln!("warning: {w}");
@@ -180,11 +181,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     for &m in &materials {
         let spin = crate::progress::spinner(&format!("training material {m}"), true);
-        let t = train_material_with_bank(
+        let t = train_material(
             &volume,
             &labels,
             &spec,
-            bank_planes.as_deref(),
             m,
             &learner,
             args.learner.max_samples.map(|m| m as usize),

@@ -921,9 +921,9 @@ pub struct RowExtractor<'a> {
 
 impl<'a> RowExtractor<'a> {
     /// An extractor for `vol` (checked against `spec`).
-    /// With a feature bank this filters the whole volume first (seconds for
-    /// large volumes): keep the planes and use [`RowExtractor::with_bank`]
-    /// to extract from the same volume again.
+    /// With a feature bank the planes come from [`BankPlanes::for_volume`]
+    /// (the whole volume is filtered the first time, seconds for a large
+    /// one; later extractors share the cached planes).
     pub fn new(spec: &'a FeatureSpec, vol: &'a Volume) -> Result<RowExtractor<'a>, FeatureError> {
         let bank = match spec.bank {
             Some(_) => Some(BankPlanes::for_volume(spec, vol)?),
@@ -1055,27 +1055,7 @@ impl FeatureSpec {
         T: Send,
         F: Fn(&[f32], usize, &mut [T]) + Sync,
     {
-        self.par_apply_with_bank(vol, None, rows_per_chunk, out, f)
-    }
-
-    /// [`FeatureSpec::par_apply`] with `vol`'s bank planes already computed
-    /// (`None`: computed here when the spec has a bank).
-    pub fn par_apply_with_bank<T, F>(
-        &self,
-        vol: &Volume,
-        bank: Option<Arc<BankPlanes>>,
-        rows_per_chunk: usize,
-        out: &mut [T],
-        f: F,
-    ) -> Result<(), FeatureError>
-    where
-        T: Send,
-        F: Fn(&[f32], usize, &mut [T]) + Sync,
-    {
-        let proto = match (bank, &self.bank) {
-            (Some(b), Some(_)) => RowExtractor::with_bank(self, vol, Some(b))?,
-            _ => RowExtractor::new(self, vol)?,
-        };
+        let proto = RowExtractor::new(self, vol)?;
         par_apply_rows(
             &proto.plan,
             rows_per_chunk,

@@ -14,7 +14,7 @@ use thiserror::Error;
 pub use brush::{paint_stroke, StrokeDiff, VoxelChange};
 pub use history::PaintSession;
 pub use labels::LabelVolume;
-pub use samples::{gather_sample_indices, gather_samples, gather_samples_with_bank, SampleIndices};
+pub use samples::{gather_sample_indices, gather_samples, SampleIndices};
 
 use crate::features::FeatureError;
 

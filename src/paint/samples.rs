@@ -6,7 +6,7 @@ use rand_pcg::Pcg64Mcg;
 
 use super::{material_label, LabelVolume, PaintError, LABEL_OUT};
 use crate::classify::TrainingSet;
-use crate::features::{BankPlanes, FeatureSpec};
+use crate::features::FeatureSpec;
 use crate::volume::Volume;
 
 /// Fixed seed of the subsampling, so the same paint gives the same set.
@@ -96,19 +96,6 @@ pub fn gather_samples(
     material: u8,
     max_samples: Option<usize>,
 ) -> Result<TrainingSet, PaintError> {
-    gather_samples_with_bank(labels, vol, spec, None, material, max_samples)
-}
-
-/// [`gather_samples`] reusing the bank planes of `vol` when the spec has a
-/// bank (`None`: they are computed here).
-pub fn gather_samples_with_bank(
-    labels: &LabelVolume,
-    vol: &Volume,
-    spec: &FeatureSpec,
-    bank: Option<&BankPlanes>,
-    material: u8,
-    max_samples: Option<usize>,
-) -> Result<TrainingSet, PaintError> {
     labels.check_grid(vol)?;
     spec.check_volume(vol)?;
     let set = gather_sample_indices(labels, material, max_samples)?;
@@ -121,10 +108,7 @@ pub fn gather_samples_with_bank(
         .collect();
     order.sort_unstable_by_key(|&(i, _)| i);
     let indices: Vec<usize> = order.iter().map(|&(i, _)| i).collect();
-    let x = match (bank, &spec.bank) {
-        (Some(b), Some(_)) => spec.extract_samples_with_bank(vol, Some(b), &indices)?,
-        _ => spec.extract_samples(vol, &indices)?,
-    };
+    let x = spec.extract_samples(vol, &indices)?;
     Ok(TrainingSet {
         n_features: spec.len(),
         x,
