@@ -161,19 +161,7 @@ impl BankPlanes {
             "the feature bank's planes",
         )
         .map_err(|e| FeatureError::InvalidSpec(e.to_string()))?;
-        let ch = spec.channels;
-        let planes: Vec<Vec<f32>> = (0..ch)
-            .map(|c| {
-                let mut plane = vec![0.0f32; n];
-                plane
-                    .par_chunks_mut(NORMALISE_CHUNK)
-                    .enumerate()
-                    .for_each(|(k, chunk)| {
-                        normalise_run(data, ch, c, k * NORMALISE_CHUNK, spec.norm[c], chunk)
-                    });
-                plane
-            })
-            .collect();
+        let planes = normalised_planes(data, n, &spec.norm);
         let refs: Vec<&[f32]> = planes.iter().map(Vec::as_slice).collect();
         Ok(bank.compute_raw(&refs, dims, spacing_mm, volume_dims))
     }
@@ -737,20 +725,7 @@ impl NormalisedVolume {
     /// Normalises `vol` with `spec` (in parallel).
     pub fn new(spec: &FeatureSpec, vol: &Volume) -> Result<NormalisedVolume, FeatureError> {
         spec.check_volume(vol)?;
-        let ch = spec.channels;
-        let n = vol.voxel_count();
-        let planes = (0..ch)
-            .map(|c| {
-                let mut plane = vec![0.0f32; n];
-                plane
-                    .par_chunks_mut(NORMALISE_CHUNK)
-                    .enumerate()
-                    .for_each(|(k, chunk)| {
-                        normalise_run(vol.data(), ch, c, k * NORMALISE_CHUNK, spec.norm[c], chunk)
-                    });
-                plane
-            })
-            .collect();
+        let planes = normalised_planes(vol.data(), vol.voxel_count(), &spec.norm);
         let bank = match spec.bank {
             Some(_) => Some(BankPlanes::for_volume(spec, vol)?),
             None => None,
@@ -1071,6 +1046,24 @@ impl FeatureSpec {
 /// Voxels per parallel task when normalising (large enough to amortise
 /// rayon's overhead, small enough to balance two to many cores).
 const NORMALISE_CHUNK: usize = 1 << 16;
+
+/// One normalised f32 plane per channel of the `n` voxels of interleaved
+/// `data` (in parallel).
+fn normalised_planes(data: &VoxelData, n: usize, norm: &[ChannelNorm]) -> Vec<Vec<f32>> {
+    let ch = norm.len();
+    (0..ch)
+        .map(|c| {
+            let mut plane = vec![0.0f32; n];
+            plane
+                .par_chunks_mut(NORMALISE_CHUNK)
+                .enumerate()
+                .for_each(|(k, chunk)| {
+                    normalise_run(data, ch, c, k * NORMALISE_CHUNK, norm[c], chunk)
+                });
+            plane
+        })
+        .collect()
+}
 
 /// Normalises `out.len()` consecutive voxels of channel `c` starting at
 /// voxel `start` of interleaved `data` with `channels` channels.
