@@ -62,7 +62,7 @@ fn write_phantom_pyramid(
     chunk: [usize; 3],
     max_levels: usize,
 ) -> usize {
-    use volpaint::bricks::VolumeChunks;
+    use volpaint::volume::chunks::VolumeChunks;
     use volpaint::volume::zarr::{self, Compression, PyramidOptions};
     zarr::write_pyramid(
         &VolumeChunks {

@@ -9,15 +9,14 @@ use std::process::Command;
 use glam::{DMat4, DVec3};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-use volpaint::bricks::{
-    self, Block, BrickError, BrickOptions, ChunkSource, Engine, MemorySink, VolumeChunks,
-};
+use volpaint::bricks::{self, Block, BrickError, BrickOptions, Engine};
 use volpaint::classify::apply::classify_volume;
 use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::{AnyClassifier, MaterialModel, ModelFile, SourceInfo};
 use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
 use volpaint::classify::Classifier;
 use volpaint::features::{FeatureSpec, Inputs, PositionMode};
+use volpaint::volume::chunks::{ChunkGrid, ChunkSource, MemorySink, VolumeChunks};
 use volpaint::volume::zarr::{self, Compression, ZarrVolume};
 use volpaint::volume::{Volume, VoxelData};
 
@@ -116,7 +115,7 @@ fn bricks_equal_the_in_memory_path_bit_for_bit() {
                 Engine::Cpu,
             )
             .unwrap();
-            let grid = bricks::ChunkGrid::new(vol.dims(), chunk).unwrap();
+            let grid = ChunkGrid::new(vol.dims(), chunk).unwrap();
             assert_eq!(report.chunks_written, grid.len());
             for (m, (got, want)) in sink.into_inner().iter().zip(&expected).enumerate() {
                 assert!(
@@ -138,7 +137,7 @@ fn memory_limit_bounds_the_window_and_the_cache_reuses_halos() {
         volume: &vol,
         chunk: [8, 8, 8],
     };
-    let grid = bricks::ChunkGrid::new(vol.dims(), [8, 8, 8]).unwrap();
+    let grid = ChunkGrid::new(vol.dims(), [8, 8, 8]).unwrap();
     let want = classify_volume(refs[0], &spec, &vol, false).unwrap();
     let mut windows = Vec::new();
     for limit in [41 << 20, 48 << 20, 256 << 20] {

@@ -9,15 +9,14 @@ mod gpu_support;
 
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-use volpaint::bricks::{
-    self, gpu::GpuBricks, Block, BrickOptions, Engine, MemorySink, VolumeChunks,
-};
+use volpaint::bricks::{self, gpu::GpuBricks, Block, BrickOptions, Engine};
 use volpaint::classify::apply::classify_volume;
 use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
 use volpaint::classify::Classifier;
 use volpaint::features::{FeatureSpec, Inputs, PositionMode};
 use volpaint::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, WeightSource};
+use volpaint::volume::chunks::{MemorySink, VolumeChunks};
 use volpaint::volume::{Volume, VoxelData};
 
 use gpu_support::{assert_no_validation_messages, context};

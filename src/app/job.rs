@@ -170,9 +170,11 @@ pub fn start_apply_full_resolution(
     output: std::path::PathBuf,
     memory_limit_bytes: u64,
 ) -> Job<super::Outcome> {
-    use crate::bricks::{self, BrickError, BrickOptions, ChunkSink, ChunkSource, Engine};
+    use crate::bricks::{self, BrickError, BrickOptions, Engine};
     use crate::classify::Classifier;
+    use crate::volume::chunks::{ChunkGrid, ChunkSink, ChunkSource};
     use crate::volume::zarr::{self, Compression, ZarrCertaintySink, ZarrVolume};
+    use crate::volume::VolumeError;
 
     /// Counts finished chunks for the bar; refuses more once cancelled.
     struct Counting<'a> {
@@ -180,11 +182,9 @@ pub fn start_apply_full_resolution(
         progress: &'a JobProgress,
     }
     impl ChunkSink for Counting<'_> {
-        fn write_chunk(&self, c: [usize; 3], materials: &[&[f32]]) -> Result<(), BrickError> {
+        fn write_chunk(&self, c: [usize; 3], materials: &[&[f32]]) -> crate::volume::Result<()> {
             if self.progress.cancelled() {
-                return Err(BrickError::Volume(crate::volume::VolumeError::Invalid(
-                    "cancelled".into(),
-                )));
+                return Err(VolumeError::Invalid("cancelled".into()));
             }
             self.inner.write_chunk(c, materials)?;
             self.progress.advance(1);
@@ -225,9 +225,7 @@ pub fn start_apply_full_resolution(
             Compression::default(),
             crate::volume::DType::F32,
         )?;
-        let chunks = bricks::ChunkGrid::new(info.dims, source.chunk_shape())
-            .map_err(brick_error)?
-            .len();
+        let chunks = ChunkGrid::new(info.dims, source.chunk_shape())?.len();
         progress.set_stage(
             format!("classifying {} chunks of level 0", chunks),
             chunks as u64,

@@ -6,14 +6,12 @@ use std::path::Path;
 use anyhow::{bail, Result};
 
 use super::classify_cmd::{gpu_options, load_truth_mask, select_device, ClassifyArgs, Normalise};
-use crate::bricks::{
-    self, Block, BrickOptions, ChunkSink, ChunkSource, Engine, MemorySink, VolumeChunks,
-    DEFAULT_CHUNK,
-};
+use crate::bricks::{self, Block, BrickOptions, Engine, DEFAULT_CHUNK};
 use crate::classify::metrics;
 use crate::classify::model::{ApplyWarning, ModelFile};
 use crate::classify::Classifier;
 use crate::features::PositionMode;
+use crate::volume::chunks::{ChunkGrid, ChunkSink, ChunkSource, MemorySink, VolumeChunks};
 use crate::volume::zarr::{self, ZarrCertaintySink, ZarrVolume};
 use crate::volume::Volume;
 
@@ -201,7 +199,7 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
     };
     let report = bricks::classify_chunked(chunked, &spec, &classifiers, sink, &options, engine)?;
     let voxels: usize = report.chunks_written * info.dims.iter().product::<usize>()
-        / bricks::ChunkGrid::new(info.dims, chunked.chunk_shape())?
+        / ChunkGrid::new(info.dims, chunked.chunk_shape())?
             .len()
             .max(1);
     println!(
@@ -276,7 +274,7 @@ pub fn write_phantom_zarr(
         compression,
     };
     let array = zarr::create_array(&path, "0", &spec, false)?;
-    let grid = bricks::ChunkGrid::new(dims, chunk)?;
+    let grid = ChunkGrid::new(dims, chunk)?;
     let fill = |origin: [usize; 3], size: [usize; 3]| -> crate::volume::Result<VoxelData> {
         Ok(VoxelData::U8(gen.region(origin, size).0))
     };

@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::Args;
 
 use super::RawArgs;
-use crate::bricks::VolumeChunks;
+use crate::volume::chunks::VolumeChunks;
 use crate::volume::zarr::{self, Compression, PyramidOptions, ZarrVolume};
 
 #[derive(Debug, Args)]

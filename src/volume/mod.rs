@@ -2,6 +2,7 @@
 //! geometry (spacing, `world_from_voxel`) and the intensity statistics the
 //! feature normalisation needs. Loaders live in submodules, one per format.
 
+pub mod chunks;
 mod decode;
 pub mod nifti;
 pub mod nrrd;
@@ -88,6 +89,10 @@ pub enum VolumeError {
     BadAffine(String),
     #[error("{0}")]
     Invalid(String),
+    #[error("invalid chunk shape {0:?}: every edge must be at least 1")]
+    BadChunk([usize; 3]),
+    #[error("output: {0}")]
+    Output(String),
     #[error("{path}: unknown file type (expected .nii, .nii.gz, .nrrd, .nhdr or .raw)")]
     UnknownFormat { path: String },
 }

@@ -24,10 +24,8 @@ use serde_json::{json, Value};
 use zarrs::array::{Array, ArrayBuilder};
 use zarrs::filesystem::FilesystemStore;
 
+use super::chunks::{copy_region, ChunkData, ChunkGrid, ChunkSink, ChunkSource, SourceInfo};
 use super::{DType, Result, Volume, VolumeError, VoxelData};
-use crate::bricks::{
-    copy_region, BrickError, ChunkData, ChunkGrid, ChunkSink, ChunkSource, SourceInfo,
-};
 
 const FORMAT: &str = "Zarr";
 
@@ -525,11 +523,9 @@ impl ChunkSource for ZarrVolume {
     fn chunk_shape(&self) -> [usize; 3] {
         self.chunk
     }
-    fn read_chunk(&self, c: [usize; 3]) -> std::result::Result<ChunkData, BrickError> {
+    fn read_chunk(&self, c: [usize; 3]) -> Result<ChunkData> {
         let idx = self.chunk_index(c);
-        let err = |e: zarrs::array::ArrayError| {
-            BrickError::Volume(bad(&self.path, format!("chunk {c:?}: {e}")))
-        };
+        let err = |e: zarrs::array::ArrayError| bad(&self.path, format!("chunk {c:?}: {e}"));
         let data = match self.info.dtype {
             DType::U8 => VoxelData::U8(self.array.retrieve_chunk(&idx).map_err(err)?),
             DType::U16 => VoxelData::U16(self.array.retrieve_chunk(&idx).map_err(err)?),
@@ -840,11 +836,7 @@ fn certainty_max(dtype: DType) -> Option<f64> {
 }
 
 impl ChunkSink for ZarrCertaintySink {
-    fn write_chunk(
-        &self,
-        c: [usize; 3],
-        materials: &[&[f32]],
-    ) -> std::result::Result<(), BrickError> {
+    fn write_chunk(&self, c: [usize; 3], materials: &[&[f32]]) -> Result<()> {
         let size = self.grid.bounded(c);
         for (m, values) in materials.iter().enumerate() {
             let mut idx: Vec<u64> = Vec::with_capacity(4);
@@ -873,7 +865,7 @@ impl ChunkSink for ZarrCertaintySink {
                     .store_chunk(&idx, pad_chunk(values, size, self.grid.chunk).as_slice()),
             };
             stored.map_err(|e| {
-                BrickError::Output(format!("{}: chunk {c:?}: {e}", self.store.display()))
+                VolumeError::Output(format!("{}: chunk {c:?}: {e}", self.store.display()))
             })?;
         }
         Ok(())
@@ -1004,7 +996,7 @@ pub fn write_pyramid(
     let src_grid = ChunkGrid::new(info.dims, source.chunk_shape())
         .map_err(|e| VolumeError::Invalid(e.to_string()))?;
     let copy = |origin: [usize; 3], size: [usize; 3]| -> Result<VoxelData> {
-        let mut out = crate::bricks::empty_of(info.dtype, size, 1);
+        let mut out = super::chunks::empty_of(info.dtype, size, 1);
         let lo = [0, 1, 2].map(|a| origin[a] / src_grid.chunk[a]);
         let hi = [0, 1, 2].map(|a| (origin[a] + size[a] - 1) / src_grid.chunk[a]);
         for cz in lo[2]..=hi[2] {
@@ -1105,7 +1097,7 @@ pub fn write_volume(
     chunk: [usize; 3],
     compression: Compression,
 ) -> Result<()> {
-    let source = crate::bricks::VolumeChunks { volume, chunk };
+    let source = super::chunks::VolumeChunks { volume, chunk };
     write_pyramid(
         &source,
         path,
