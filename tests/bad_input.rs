@@ -7,7 +7,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::{Duration, Instant};
 
 use common::{bad_corpus, Reader, CORPUS_LIMIT_BYTES};
-use volpaint::volume::{nifti, nrrd, raw};
+use volpaint::volume::{mgh, nifti, nrrd, raw};
 
 /// Each case must fail this fast: no case should read or allocate more than
 /// a few hundred bytes, so even a slow machine finishes in far less.
@@ -27,6 +27,7 @@ fn every_bad_file_is_refused_with_a_clear_message() {
         let start = Instant::now();
         let result = catch_unwind(AssertUnwindSafe(|| match &case.reader {
             Reader::Nifti => nifti::read_with_limit(&case.path, CORPUS_LIMIT_BYTES).map(|_| ()),
+            Reader::Mgh => mgh::read_with_limit(&case.path, CORPUS_LIMIT_BYTES).map(|_| ()),
             Reader::Nrrd => nrrd::read_with_limit(&case.path, CORPUS_LIMIT_BYTES).map(|_| ()),
             Reader::Raw(p) => raw::read_with_limit(&case.path, p, CORPUS_LIMIT_BYTES).map(|_| ()),
         }));
@@ -119,40 +120,46 @@ fn random_corruption_never_panics() {
         vec![1u8; 48],
     ]
     .concat();
+    let nii2 = common::fixture_bytes("n2_i16_oblique_ext.nii");
+    let mgh_file = common::fixture_bytes("mgh_u8.mgh");
+    // (base, name, bytes of header that mutations hit)
+    let bases: [(&Vec<u8>, &str, usize); 4] = [
+        (&nii, "m.nii", 360),
+        (&nrrd, "m.nrrd", 360),
+        (&nii2, "m2.nii", 560),
+        (&mgh_file, "m.mgh", 290),
+    ];
     let mut rng = rand_pcg::Pcg64::seed_from_u64(0x5eed);
-    let mut outcomes = [0usize; 2]; // [accepted, refused]
-    for i in 0..2000 {
-        let (base, is_nifti) = if i % 2 == 0 {
-            (&nii, true)
-        } else {
-            (&nrrd, false)
-        };
+    let mut outcomes = [[0usize; 2]; 4]; // per base: [accepted, refused]
+    for i in 0..4000 {
+        let (base, name, reach) = bases[i % 4];
         let mut bytes = base.clone();
         for _ in 0..rng.random_range(1..=4) {
-            let at = rng.random_range(0..bytes.len().min(360));
+            let at = rng.random_range(0..bytes.len().min(reach));
             bytes[at] = rng.random();
         }
         if rng.random_bool(0.2) {
             bytes.truncate(rng.random_range(0..bytes.len()));
         }
-        let gz = is_nifti && rng.random_bool(0.3);
+        let gz = name != "m.nrrd" && rng.random_bool(0.3);
         if gz {
             bytes = common::gzip(&bytes);
         }
-        let name = if is_nifti { "m.nii" } else { "m.nrrd" };
         let path = common::put(dir.path(), name, &bytes);
-        let result = catch_unwind(AssertUnwindSafe(|| {
-            if is_nifti {
-                nifti::read_with_limit(&path, CORPUS_LIMIT_BYTES).is_ok()
-            } else {
-                nrrd::read_with_limit(&path, CORPUS_LIMIT_BYTES).is_ok()
-            }
+        let result = catch_unwind(AssertUnwindSafe(|| match name {
+            "m.nrrd" => nrrd::read_with_limit(&path, CORPUS_LIMIT_BYTES).is_ok(),
+            "m.mgh" => mgh::read_with_limit(&path, CORPUS_LIMIT_BYTES).is_ok(),
+            _ => nifti::read_with_limit(&path, CORPUS_LIMIT_BYTES).is_ok(),
         }));
         match result {
-            Ok(ok) => outcomes[usize::from(!ok)] += 1,
+            Ok(ok) => outcomes[i % 4][usize::from(!ok)] += 1,
             Err(_) => panic!("case {i} ({name}, gzip {gz}) panicked; bytes: {bytes:?}"),
         }
     }
-    // Both outcomes must occur, or the mutations are not exercising the readers.
-    assert!(outcomes[0] > 0 && outcomes[1] > 0, "{outcomes:?}");
+    // Both outcomes must occur for every format, or the mutations are not
+    // exercising that reader.
+    assert!(
+        outcomes.iter().all(|o| o[0] > 0 && o[1] > 0),
+        "{outcomes:?}"
+    );
 }

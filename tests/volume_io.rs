@@ -316,15 +316,28 @@ fn json_affine(v: &serde_json::Value) -> DMat4 {
 fn nibabel_fixtures_match_nibabel() {
     let exp = expected();
     let map = exp.as_object().unwrap();
-    assert!(map.len() >= 8);
+    assert!(map.len() >= 20);
+    // Both header versions, both NIfTI containers and MGH/MGZ are covered.
+    for part in ["n2_", "_pair.hdr", ".mgz", ".mgh"] {
+        assert!(
+            map.keys().any(|k| k.contains(part)),
+            "no fixture with {part}"
+        );
+    }
     for (name, e) in map {
         let path = fixture(name);
         let want_affine = json_affine(&e["affine"]);
         let zooms: Vec<f32> = serde_json::from_value(e["zooms"].clone()).unwrap();
         let want: Vec<f64> = serde_json::from_value(e["values"].clone()).unwrap();
         let shape: Vec<usize> = serde_json::from_value(e["shape"].clone()).unwrap();
+        let is_mgh = volume::mgh::is_mgh_path(&path);
         let (affine, spacing, got): (DMat4, [f32; 3], Vec<f64>) = if shape.len() == 4 {
-            let (g, ch) = nifti::read_f32_channels(&path).unwrap();
+            let (g, ch) = if is_mgh {
+                volume::mgh::read_f32_channels(&path)
+            } else {
+                nifti::read_f32_channels(&path)
+            }
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(ch.len(), shape[3], "{name}");
             (
                 g.world_from_voxel,
@@ -332,7 +345,8 @@ fn nibabel_fixtures_match_nibabel() {
                 ch.concat().iter().map(|&v| v as f64).collect(),
             )
         } else {
-            let v = nifti::read(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+            // volume::load picks the reader from the name, as the CLI does.
+            let v = volume::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(v.dims().to_vec(), shape, "{name}");
             let n = v.voxel_count() * v.channels();
             (
@@ -363,6 +377,250 @@ fn nibabel_fixtures_match_nibabel() {
         DType::U16
     );
     assert_eq!(nifti::read(&fixture("rgb24.nii")).unwrap().channels(), 3);
+}
+
+/// nibabel's own test images (tools/fetch_nibabel_data.sh) read as nibabel
+/// reads them (tests/fixtures/nibabel_data.json, tools/make_nibabel_expectations.py):
+/// NIfTI-1, NIfTI-2 and MGZ, 3-D and 4-D. Skipped, loudly, when PyPI cannot
+/// be reached.
+#[test]
+fn nibabel_test_data_reads_as_nibabel_reads_it() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::process::Command::new("bash")
+        .arg(root.join("tools/fetch_nibabel_data.sh"))
+        .output();
+    let dir = match out {
+        Ok(o) if o.status.success() => {
+            std::path::PathBuf::from(String::from_utf8_lossy(&o.stdout).trim().to_string())
+        }
+        other => {
+            eprintln!("\n\n**** SKIPPING nibabel test data: tools/fetch_nibabel_data.sh failed: {other:?} ****\n\n");
+            return;
+        }
+    };
+    let text = std::fs::read_to_string(root.join("tests/fixtures/nibabel_data.json")).unwrap();
+    let exp: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let files = exp["files"].as_object().unwrap();
+    for must in ["example_nifti2.nii.gz", "test.mgz", "anatomical.nii"] {
+        assert!(
+            files.contains_key(must),
+            "{must} missing from the expectations"
+        );
+    }
+    for (name, e) in files {
+        let path = dir.join(name);
+        let shape: Vec<usize> = serde_json::from_value(e["shape"].clone()).unwrap();
+        if e.get("unreadable").is_some() {
+            // A lone .hdr: its .img is not in nibabel's data either.
+            let err = volume::load(&path).unwrap_err().to_string();
+            assert!(err.contains(".img"), "{name}: {err}");
+            continue;
+        }
+        let is_mgh = volume::mgh::is_mgh_path(&path);
+        let (affine, spacing, got) = if shape.len() == 4 {
+            let (g, ch) = if is_mgh {
+                volume::mgh::read_f32_channels(&path)
+            } else {
+                nifti::read_f32_channels(&path)
+            }
+            .unwrap_or_else(|err| panic!("{name}: {err}"));
+            assert_eq!(ch.len(), shape[3], "{name}: channels");
+            (g.world_from_voxel, g.spacing_mm, ch.concat())
+        } else {
+            let v = volume::load(&path).unwrap_or_else(|err| panic!("{name}: {err}"));
+            assert_eq!(v.dims().to_vec(), shape, "{name}");
+            let n = v.voxel_count();
+            (
+                v.world_from_voxel(),
+                v.spacing_mm(),
+                (0..n).map(|i| v.data().get_f32(i)).collect::<Vec<f32>>(),
+            )
+        };
+        assert_affine_close(affine, json_affine(&e["affine"]), name);
+        let zooms: Vec<f64> = serde_json::from_value(e["zooms"].clone()).unwrap();
+        for (a, z) in spacing.iter().zip(&zooms) {
+            assert!(
+                (*a as f64 - z).abs() <= 1e-6 * z,
+                "{name}: spacing {spacing:?} vs {zooms:?}"
+            );
+        }
+        let count = e["count"].as_u64().unwrap() as usize;
+        assert_eq!(got.len(), count, "{name}: value count");
+        let got64: Vec<f64> = got.iter().map(|&v| v as f64).collect();
+        // Values are stored integers (exact in f32) or f32; the sums are
+        // over ≤ 600k values, so f64 accumulation agrees to ~1e-12.
+        let close = |a: f64, b: f64, what: &str| {
+            assert!(
+                (a - b).abs() <= 1e-6 * (1.0 + b.abs()),
+                "{name}: {what} {a} vs nibabel {b}"
+            )
+        };
+        close(got64.iter().sum(), e["sum"].as_f64().unwrap(), "sum");
+        close(
+            got64.iter().map(|v| v * v).sum(),
+            e["sumsq"].as_f64().unwrap(),
+            "sum of squares",
+        );
+        close(
+            got64.iter().cloned().fold(f64::INFINITY, f64::min),
+            e["min"].as_f64().unwrap(),
+            "min",
+        );
+        close(
+            got64.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+            e["max"].as_f64().unwrap(),
+            "max",
+        );
+        let idx: Vec<usize> = serde_json::from_value(e["sample_index"].clone()).unwrap();
+        let sample: Vec<f64> = serde_json::from_value(e["sample"].clone()).unwrap();
+        for (i, want) in idx.iter().zip(&sample) {
+            close(got64[*i], *want, &format!("value [{i}]"));
+        }
+    }
+}
+
+/// A dimension past NIfTI-1's i16 limit is written as NIfTI-2 (which the
+/// reader takes back), in every container: .nii, .nii.gz and .hdr/.img.
+#[test]
+fn nifti2_is_written_when_a_dimension_needs_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let dims = [40_000, 2, 1];
+    assert_eq!(nifti::version_for(dims, 1), nifti::Version::Two);
+    assert_eq!(nifti::version_for([32_767, 2, 1], 1), nifti::Version::One);
+    assert_eq!(nifti::version_for([4, 4, 4], 40_000), nifti::Version::Two);
+    let n = dims.iter().product::<usize>();
+    let values: Vec<f32> = (0..n).map(|i| (i % 1000) as f32 / 999.0).collect();
+    let affine = oblique_affine([0.5, 0.75, 2.0], true);
+    for name in ["wide.nii", "wide.nii.gz", "wide.hdr"] {
+        let path = dir.path().join(name);
+        nifti::write_f32_channels(&path, dims, [0.5, 0.75, 2.0], affine, &[&values]).unwrap();
+        let head = if name.ends_with(".gz") {
+            let mut d = flate2::read::MultiGzDecoder::new(std::fs::File::open(&path).unwrap());
+            let mut b = vec![0u8; 4];
+            std::io::Read::read_exact(&mut d, &mut b).unwrap();
+            b
+        } else {
+            std::fs::read(&path).unwrap()[..4].to_vec()
+        };
+        assert_eq!(
+            i32::from_le_bytes(head.try_into().unwrap()),
+            540,
+            "{name}: sizeof_hdr"
+        );
+        let v = nifti::read(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(v.dims(), dims, "{name}");
+        assert_eq!(v.data(), &VoxelData::F32(values.clone()), "{name}");
+        assert_affine_close(v.world_from_voxel(), affine, name);
+        assert_eq!(v.spacing_mm(), [0.5, 0.75, 2.0], "{name}");
+    }
+    assert!(dir.path().join("wide.img").exists());
+}
+
+/// .hdr/.img pairs are written for NIfTI-1 too, for every volume type.
+#[test]
+fn nifti1_pairs_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    for dtype in [DType::U8, DType::I16, DType::U16, DType::F32] {
+        let affine = oblique_affine([0.9, 1.1, 1.3], dtype == DType::I16);
+        let v = volume_of(dtype, [5, 4, 3], 1, affine);
+        let path = dir.path().join(format!("{dtype:?}.hdr"));
+        nifti::write(&path, &v).unwrap();
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), 352);
+        let img = dir.path().join(format!("{dtype:?}.img"));
+        assert_eq!(
+            std::fs::metadata(&img).unwrap().len() as usize,
+            60 * dtype.size_bytes()
+        );
+        let back = nifti::read(&path).unwrap();
+        assert_eq!(back.data(), v.data(), "{dtype:?}");
+        assert_affine_close(back.world_from_voxel(), affine, "pair");
+    }
+}
+
+/// Certainty stored as u16/u8 with scl_slope reads back as floats in [0, 1]
+/// within the stated quantisation error: rounding to the nearest of 65535
+/// or 255 levels is off by at most half a level, plus the f32 rounding of
+/// the slope (relative 6e-8).
+#[test]
+fn quantised_certainty_reads_back_within_half_a_level() {
+    let dir = tempfile::tempdir().unwrap();
+    let dims = [17, 9, 5];
+    let n = dims.iter().product::<usize>();
+    // Every level boundary region, 0, 1, and values outside [0, 1] (clamped).
+    let a: Vec<f32> = (0..n)
+        .map(|i| match i {
+            0 => -0.25,
+            1 => 1.5,
+            2 => 0.0,
+            3 => 1.0,
+            _ => (i as f32 * 0.618_034) % 1.0,
+        })
+        .collect();
+    let b: Vec<f32> = a.iter().map(|x| 1.0 - x.clamp(0.0, 1.0)).collect();
+    let affine = oblique_affine([1.0, 1.0, 1.0], false);
+    for (dtype, levels, bytes) in [
+        (nifti::CertaintyDtype::U16, 65535.0f64, 2),
+        (nifti::CertaintyDtype::U8, 255.0, 1),
+        (nifti::CertaintyDtype::F32, f64::INFINITY, 4),
+    ] {
+        for name in ["c.nii", "c.nii.gz"] {
+            let path = dir.path().join(name);
+            nifti::write_certainty(&path, dims, [1.0; 3], affine, &[&a, &b], dtype).unwrap();
+            if name == "c.nii" {
+                let len = std::fs::metadata(&path).unwrap().len() as usize;
+                assert_eq!(len, 352 + 2 * n * bytes, "{dtype:?}");
+            }
+            let (g, ch) = nifti::read_f32_channels(&path).unwrap();
+            assert_eq!(g.dims, dims);
+            let bound = 0.5 / levels + 1e-7;
+            for (c, (got, want)) in ch.iter().zip([&a, &b]).enumerate() {
+                for (i, (g, w)) in got.iter().zip(want.iter()).enumerate() {
+                    // f32 is stored as is; quantising clamps to [0, 1].
+                    let quantised = levels.is_finite();
+                    let w = if quantised { w.clamp(0.0, 1.0) } else { *w } as f64;
+                    let err = (*g as f64 - w).abs();
+                    assert!(
+                        err <= bound,
+                        "{dtype:?} {name} channel {c} [{i}]: {g} vs {w} (error {err}, bound {bound})"
+                    );
+                    assert!(
+                        !quantised || (0.0..=1.0).contains(g),
+                        "{dtype:?}: {g} outside [0, 1]"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// A .nii.gz written by the parallel compressor has several gzip members
+/// (a 9 MiB payload: the header and at least three blocks); it reads back,
+/// and so does a single-member file from another compressor.
+#[test]
+fn parallel_gzip_output_is_multi_member_and_reads_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let dims = [160, 120, 120];
+    let n = dims.iter().product::<usize>();
+    let values: Vec<f32> = (0..n)
+        .map(|i| ((i * 7919) % 10007) as f32 / 10007.0)
+        .collect();
+    let path = dir.path().join("big.nii.gz");
+    let affine = volume::axis_aligned_affine([1.0; 3]);
+    nifti::write_f32_channels(&path, dims, [1.0; 3], affine, &[&values]).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let members = bytes
+        .windows(3)
+        .filter(|w| w == &[0x1f, 0x8b, 0x08])
+        .count();
+    assert!(members >= 4, "{members} gzip members");
+    let v = nifti::read(&path).unwrap();
+    assert_eq!(v.data(), &VoxelData::F32(values.clone()));
+    // Re-compressed as one member (as gzip(1) would), it reads the same.
+    let mut raw = Vec::new();
+    std::io::Read::read_to_end(&mut flate2::read::MultiGzDecoder::new(&bytes[..]), &mut raw)
+        .unwrap();
+    let single = put(dir.path(), "single.nii.gz", &gzip(&raw));
+    assert_eq!(nifti::read(&single).unwrap().data(), v.data());
 }
 
 // ---------------------------------------------------------------------- NRRD
@@ -641,20 +899,44 @@ fn unknown_extension_is_refused() {
     assert!(err.contains("unknown file type"), "{err}");
 }
 
-/// Writes one file per writer entry point and has nibabel check them
-/// (tools/check_with_nibabel.py). Needs python3 with nibabel, hence ignored:
-/// `cargo test --test volume_io -- --ignored written_files_open_in_nibabel`.
+/// True when python3 can import nibabel (the cross-checks below need it).
+fn have_nibabel() -> bool {
+    let ok = std::process::Command::new("python3")
+        .args(["-c", "import nibabel"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        eprintln!("\n\n**** SKIPPING: python3 with nibabel is not installed (pip install nibabel) ****\n\n");
+    }
+    ok
+}
+
+/// Writes one file per writer entry point (NIfTI-1 and -2, .nii, .nii.gz
+/// and .hdr/.img, f32 and quantised certainty) and has nibabel check them
+/// (tools/check_with_nibabel.py). Skipped when nibabel is not installed.
 #[test]
-#[ignore]
 fn written_files_open_in_nibabel() {
+    if !have_nibabel() {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let mut spec = serde_json::Map::new();
+    let mut record_tol =
+        |path: &Path, affine: DMat4, shape: Vec<usize>, values: Vec<f64>, atol: f64| {
+            let rows: Vec<Vec<f64>> = (0..4).map(|r| affine.row(r).to_array().to_vec()).collect();
+            let version = if shape.iter().any(|&d| d > 32_767) {
+                2
+            } else {
+                1
+            };
+            spec.insert(
+                path.display().to_string(),
+                serde_json::json!({ "affine": rows, "shape": shape, "values": values,
+                                    "atol": atol, "version": version }),
+            );
+        };
     let mut record = |path: &Path, affine: DMat4, shape: Vec<usize>, values: Vec<f64>| {
-        let rows: Vec<Vec<f64>> = (0..4).map(|r| affine.row(r).to_array().to_vec()).collect();
-        spec.insert(
-            path.display().to_string(),
-            serde_json::json!({ "affine": rows, "shape": shape, "values": values }),
-        );
+        record_tol(path, affine, shape, values, 0.0)
     };
     for (i, dtype) in [DType::U8, DType::I16, DType::U16, DType::F32]
         .into_iter()
@@ -697,6 +979,42 @@ fn written_files_open_in_nibabel() {
         vec![4, 3, 2],
         labels.iter().map(|&x| x as f64).collect(),
     );
+
+    // Pairs, NIfTI-2 and quantised certainty: nibabel applies scl_slope.
+    let affine = oblique_affine([0.8, 0.9, 2.0], true);
+    let v = volume_of(DType::I16, [5, 4, 3], 1, affine);
+    let path = dir.path().join("pair.hdr");
+    nifti::write(&path, &v).unwrap();
+    let vals = (0..60).map(|k| v.data().get_f32(k) as f64).collect();
+    record(&path, affine, vec![5, 4, 3], vals);
+    let wide: Vec<f32> = (0..40_000).map(|i| (i % 97) as f32 / 96.0).collect();
+    for name in ["wide.nii.gz", "wide2.hdr"] {
+        let path = dir.path().join(name);
+        nifti::write_f32_channels(&path, [40_000, 1, 1], [0.8, 0.9, 2.0], affine, &[&wide])
+            .unwrap();
+        record(
+            &path,
+            affine,
+            vec![40_000, 1, 1],
+            wide.iter().map(|&x| x as f64).collect(),
+        );
+    }
+    for (dtype, levels) in [
+        (nifti::CertaintyDtype::U16, 65535.0),
+        (nifti::CertaintyDtype::U8, 255.0),
+    ] {
+        let path = dir.path().join(format!("certainty_{dtype:?}.nii.gz"));
+        let affine = oblique_affine([1.0, 2.0, 3.0], false);
+        nifti::write_certainty(&path, [4, 3, 2], [1.0, 2.0, 3.0], affine, &[&a, &b], dtype)
+            .unwrap();
+        record_tol(
+            &path,
+            affine,
+            vec![4, 3, 2, 2],
+            a.iter().chain(&b).map(|&x| x as f64).collect(),
+            0.5 / levels + 1e-7,
+        );
+    }
 
     let spec_path = dir.path().join("expected.json");
     std::fs::write(&spec_path, serde_json::to_string(&spec).unwrap()).unwrap();

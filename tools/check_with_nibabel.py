@@ -36,7 +36,10 @@ def main():
             "sform": np.allclose(sform, want, rtol=1e-5, atol=1e-5),
             "qform": np.allclose(qform, want, rtol=1e-5, atol=1e-5),
             "shape": list(img.shape) == exp["shape"],
-            "values": np.allclose(values.astype(np.float64), exp["values"], rtol=1e-7, atol=0),
+            "values": np.allclose(
+                values.astype(np.float64), exp["values"], rtol=1e-7, atol=exp.get("atol", 0.0)
+            ),
+            "version": int(hdr["sizeof_hdr"]) == {1: 348, 2: 540}[exp.get("version", 1)],
         }
         failed = [k for k, ok in checks.items() if not ok]
         print(f"{path}: {'ok' if not failed else 'FAILED ' + ', '.join(failed)}")

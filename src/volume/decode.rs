@@ -2,7 +2,11 @@
 //! checks done before any allocation, bounded reads, and the conversion of
 //! raw bytes to [`VoxelData`] (byte order, scaling, range checks).
 
-use std::io::Read;
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom};
+use std::path::Path;
+
+use flate2::read::MultiGzDecoder;
 
 use super::{checked_len_with_limit, DType, Result, VolumeError, VoxelData};
 
@@ -256,4 +260,38 @@ pub(crate) fn verify_gzip_tail<R: Read>(
     skip(reader, u64::MAX)
         .map(|_| ())
         .map_err(|e| stream_error(path, format, true, e))
+}
+
+/// Opens `path` as a byte stream (plain or gzip, told apart by the magic
+/// bytes). Returns the stream, whether it is gzip, and the length of a plain file.
+pub(crate) fn open_stream(path: &Path) -> Result<(Box<dyn Read>, bool, Option<u64>)> {
+    let io_err = |e| VolumeError::Io {
+        path: path.display().to_string(),
+        source: e,
+    };
+    let mut file = File::open(path).map_err(io_err)?;
+    let len = file.metadata().map_err(io_err)?.len();
+    let mut magic = [0u8; 2];
+    let got = read_fully(&mut file, &mut magic).map_err(io_err)?;
+    file.seek(SeekFrom::Start(0)).map_err(io_err)?;
+    let file = BufReader::new(file);
+    if is_gzip(&magic[..got]) {
+        Ok((Box::new(MultiGzDecoder::new(file)), true, None))
+    } else {
+        Ok((Box::new(file), false, Some(len)))
+    }
+}
+
+/// Like `read_exact`, but returns how many bytes there were instead of failing.
+pub(crate) fn read_fully<R: Read>(r: &mut R, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match r.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(n)
 }

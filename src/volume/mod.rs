@@ -4,6 +4,8 @@
 
 pub mod chunks;
 mod decode;
+pub mod gzip;
+pub mod mgh;
 pub mod nifti;
 pub mod nrrd;
 pub mod phantom;
@@ -93,7 +95,7 @@ pub enum VolumeError {
     BadChunk([usize; 3]),
     #[error("output: {0}")]
     Output(String),
-    #[error("{path}: unknown file type (expected .nii, .nii.gz, .nrrd, .nhdr or .raw)")]
+    #[error("{path}: unknown file type (expected .nii, .nii.gz, .hdr, .mgh, .mgz, .nrrd, .nhdr, .zarr or .raw)")]
     UnknownFormat { path: String },
 }
 
@@ -426,8 +428,14 @@ pub fn load(path: &Path) -> Result<Volume> {
         .file_name()
         .map(|n| n.to_string_lossy().to_ascii_lowercase())
         .unwrap_or_default();
-    if name.ends_with(".nii") || name.ends_with(".nii.gz") || name.ends_with(".hdr") {
+    if name.ends_with(".nii")
+        || name.ends_with(".nii.gz")
+        || name.ends_with(".hdr")
+        || name.ends_with(".hdr.gz")
+    {
         nifti::read(path)
+    } else if mgh::is_mgh_path(path) {
+        mgh::read(path)
     } else if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
         nrrd::read(path)
     } else if zarr::is_zarr_path(path) {
@@ -447,6 +455,15 @@ pub fn load(path: &Path) -> Result<Volume> {
 /// one was, and concurrent saves never share a temporary file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     use std::io::Write;
+    write_atomic_with(path, |f| f.write_all(bytes))
+}
+
+/// [`write_atomic`] for content produced by `fill`, which writes to the
+/// temporary file (so large outputs need not be assembled in memory first).
+pub fn write_atomic_with(
+    path: &Path,
+    fill: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
+) -> std::io::Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -462,7 +479,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         builder.permissions(std::fs::Permissions::from_mode(0o666));
     }
     let mut tmp = builder.tempfile_in(dir)?;
-    tmp.write_all(bytes)?;
+    fill(tmp.as_file_mut())?;
     tmp.as_file().sync_all()?;
     tmp.persist(path).map_err(|e| e.error)?;
     // Make the rename itself durable (best effort: not every platform can

@@ -144,6 +144,7 @@ pub const CORPUS_LIMIT_BYTES: u64 = 1 << 20;
 #[derive(Debug, Clone)]
 pub enum Reader {
     Nifti,
+    Mgh,
     Nrrd,
     Raw(RawParams),
 }
@@ -372,6 +373,15 @@ pub fn bad_corpus(dir: &Path) -> Vec<BadCase> {
     ));
     for (name, bytes, expect) in nii {
         add(&name, bytes, Reader::Nifti, &expect);
+    }
+
+    // ---- NIfTI-2: nibabel's 5x4x3 int16 file (with an extension) to break.
+    for (name, bytes, expect) in nifti2_cases() {
+        add(&name, bytes, Reader::Nifti, &expect);
+    }
+    // ---- MGH / MGZ: nibabel's 4x3x2 uint8 file to break.
+    for (name, bytes, expect) in mgh_cases() {
+        add(&name, bytes, Reader::Mgh, &expect);
     }
 
     // ---- NRRD: a valid header to break; data are 4x3x2 shorts.
@@ -742,4 +752,191 @@ fn with_lines<'a>(lines: &[&'a str], i: usize, by: &'a str) -> Vec<&'a str> {
     let mut v = lines.to_vec();
     v[i] = by;
     v
+}
+
+/// A committed fixture written by nibabel (tests/fixtures/nifti).
+pub fn fixture_bytes(name: &str) -> Vec<u8> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/nifti")
+        .join(name);
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn patched(base: &[u8], at: usize, bytes: &[u8]) -> Vec<u8> {
+    let mut b = base.to_vec();
+    b[at..at + bytes.len()].copy_from_slice(bytes);
+    b
+}
+
+/// Broken NIfTI-2 files (little-endian; offsets of the 540-byte header).
+fn nifti2_cases() -> Vec<(String, Vec<u8>, String)> {
+    let good = fixture_bytes("n2_i16_oblique_ext.nii");
+    let vox_offset = i64::from_le_bytes(good[168..176].try_into().unwrap()) as usize;
+    let dims = |d: [i64; 3]| -> Vec<u8> { d.iter().flat_map(|v| v.to_le_bytes()).collect() };
+    let c =
+        |name: &str, bytes: Vec<u8>, expect: &str| (name.to_string(), bytes, expect.to_string());
+    vec![
+        c(
+            "n2_truncated_header.nii",
+            good[..300].to_vec(),
+            "NIfTI-2 header truncated: 300 of 540",
+        ),
+        c(
+            "n2_eol_check.nii",
+            patched(&good, 8, &[0x0d, 0x0a, 0x0a, 0x0a]),
+            "text-mode transfer",
+        ),
+        c("n2_bad_magic.nii", patched(&good, 4, b"n+3\0"), "bad magic"),
+        c(
+            "n2_zero_dim.nii",
+            patched(&good, 24, &dims([0, 4, 3])),
+            "must be at least 1",
+        ),
+        c(
+            "n2_negative_dim.nii",
+            patched(&good, 24, &dims([5, -4, 3])),
+            "must be at least 1",
+        ),
+        c(
+            "n2_ndim_9.nii",
+            patched(&good, 16, &9i64.to_le_bytes()),
+            "dim[0] = 9",
+        ),
+        c(
+            "n2_overflowing_dims.nii",
+            patched(&good, 24, &dims([1 << 40, 1 << 40, 1 << 40])),
+            "overflows",
+        ),
+        c(
+            "n2_huge_dims.nii",
+            patched(&good, 24, &dims([1 << 20, 1 << 20, 4])),
+            "more than the limit",
+        ),
+        c(
+            "n2_nan_spacing.nii",
+            patched(&good, 112, &f64::NAN.to_le_bytes()),
+            "must be finite",
+        ),
+        c(
+            "n2_zero_spacing.nii",
+            patched(&good, 120, &0f64.to_le_bytes()),
+            "must be finite",
+        ),
+        c(
+            "n2_vox_offset_small.nii",
+            patched(&good, 168, &100i64.to_le_bytes()),
+            "vox_offset 100",
+        ),
+        c(
+            "n2_vox_offset_negative.nii",
+            patched(&good, 168, &(-8i64).to_le_bytes()),
+            "vox_offset -8",
+        ),
+        c(
+            "n2_vox_offset_past_end.nii",
+            patched(&good, 168, &(1i64 << 40).to_le_bytes()),
+            "past the end",
+        ),
+        c(
+            "n2_bitpix.nii",
+            patched(&good, 14, &8i16.to_le_bytes()),
+            "bitpix 8 does not match",
+        ),
+        c(
+            "n2_complex.nii",
+            patched(&good, 12, &1792i16.to_le_bytes()),
+            "complex128",
+        ),
+        c(
+            "n2_sform_nan.nii",
+            patched(&good, 400, &f64::NAN.to_le_bytes()),
+            "non-finite",
+        ),
+        c(
+            "n2_truncated_data.nii",
+            good[..vox_offset + 20].to_vec(),
+            "expected 120 bytes of voxel data, found 20",
+        ),
+        c(
+            "n2_truncated_data.nii.gz",
+            gzip(&good[..vox_offset + 20]),
+            "expected 120 bytes of voxel data, found 20",
+        ),
+    ]
+}
+
+/// Broken MGH files (big-endian; offsets of the 284-byte header).
+fn mgh_cases() -> Vec<(String, Vec<u8>, String)> {
+    let good = fixture_bytes("mgh_u8.mgh");
+    let be = |v: i32| v.to_be_bytes();
+    let c =
+        |name: &str, bytes: Vec<u8>, expect: &str| (name.to_string(), bytes, expect.to_string());
+    let dims = |d: [i32; 4]| -> Vec<u8> { d.iter().flat_map(|v| v.to_be_bytes()).collect() };
+    vec![
+        c("mgh_empty.mgh", vec![], "header truncated: 0 of 284"),
+        c(
+            "mgh_truncated_header.mgh",
+            good[..50].to_vec(),
+            "header truncated: 50 of 284",
+        ),
+        c("mgh_version.mgh", patched(&good, 0, &be(2)), "version 2"),
+        c(
+            "mgh_little_endian.mgh",
+            patched(&good, 0, &1i32.to_le_bytes()),
+            "version 16777216",
+        ),
+        c("mgh_zero_width.mgh", patched(&good, 4, &be(0)), "width = 0"),
+        c(
+            "mgh_negative_depth.mgh",
+            patched(&good, 12, &be(-2)),
+            "depth = -2",
+        ),
+        c("mgh_two_frames.mgh", patched(&good, 16, &be(2)), "2 frames"),
+        c(
+            "mgh_overflowing_dims.mgh",
+            patched(&good, 4, &dims([i32::MAX, i32::MAX, i32::MAX, 1])),
+            "overflows",
+        ),
+        c(
+            "mgh_huge.mgh",
+            patched(&good, 4, &dims([1024, 1024, 1024, 1])),
+            "more than the limit",
+        ),
+        c("mgh_type.mgh", patched(&good, 20, &be(2)), "MGH type 2"),
+        c(
+            "mgh_nan_delta.mgh",
+            patched(&good, 30, &f32::NAN.to_be_bytes()),
+            "must be finite",
+        ),
+        c(
+            "mgh_zero_delta.mgh",
+            patched(&good, 38, &0f32.to_be_bytes()),
+            "must be finite",
+        ),
+        c(
+            "mgh_singular_mdc.mgh",
+            patched(&good, 42, &[0u8; 36]),
+            "singular",
+        ),
+        c(
+            "mgh_inf_centre.mgh",
+            patched(&good, 78, &f32::INFINITY.to_be_bytes()),
+            "non-finite",
+        ),
+        c(
+            "mgh_truncated_data.mgh",
+            good[..284 + 10].to_vec(),
+            "expected 24 bytes of voxel data, found 10",
+        ),
+        c(
+            "mgh_truncated_data.mgz",
+            gzip(&good[..284 + 10]),
+            "expected 24 bytes of voxel data, found 10",
+        ),
+        c(
+            "mgh_truncated_gzip.mgz",
+            gzip(&good)[..40].to_vec(),
+            "truncated",
+        ),
+    ]
 }

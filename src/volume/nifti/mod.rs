@@ -1,35 +1,37 @@
-//! NIfTI-1 reader and writer (.nii, .nii.gz, and .hdr/.img pairs for reading).
+//! NIfTI-1 and NIfTI-2 reader and writer (.nii, .nii.gz and .hdr/.img pairs).
 //!
 //! A small reader of our own: every header field we use is validated before
 //! it is trusted (sizes, dims, bitpix against datatype, spacing, vox_offset,
 //! quaternion), the payload size is checked against the byte limit before
 //! anything is allocated, gzip is detected from the magic bytes and read
 //! through a multi-member decoder, and the voxels are read from `vox_offset`.
+//! Both header versions decode into one [`header::Header`]; everything after
+//! that is shared.
 //!
 //! World coordinates are the file's (RAS+ mm for NIfTI): the sform when
 //! `sform_code > 0`, else the qform, else a plain pixdim scaling. Spatial
 //! units of metres or microns (`xyzt_units`) are converted to mm.
+//!
+//! The writer emits NIfTI-1 unless a dimension exceeds its i16 limit
+//! ([`version_for`]), a .hdr name as a .hdr/.img pair, and `.gz` names as
+//! multi-member gzip compressed in parallel ([`super::gzip`]).
 
-use std::fs::File;
-use std::io::{BufReader, Read, Seek, SeekFrom, Write};
+mod header;
+
+use std::borrow::Cow;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-use flate2::read::MultiGzDecoder;
 use glam::{DMat3, DMat4, DVec3, DVec4};
 
-use super::decode::{self, ElemType, Scaling};
-use super::{max_bytes, write_atomic, DType, Result, Volume, VolumeError, VoxelData};
+use super::decode::{self, open_stream, read_fully, ElemType, Scaling};
+use super::{max_bytes, DType, Result, Volume, VolumeError, VoxelData};
+use header::Header;
+pub use header::{version_for, Version, NIFTI1_MAX_DIM};
 
-const FORMAT: &str = "NIfTI-1";
-const HEADER_BYTES: usize = 348;
-/// Header plus the 4-byte extension flag: the first legal data offset in a .nii.
-const MIN_VOX_OFFSET: u64 = 352;
-/// NIfTI-1 stores dims as i16.
-const MAX_DIM: usize = i16::MAX as usize;
+const FORMAT: &str = "NIfTI";
 /// `intent_code` NIFTI_INTENT_RGB_VECTOR (u8 RGB stored as a 4th/5th axis of 3).
-const INTENT_RGB_VECTOR: i16 = 2003;
-/// `xform_code` NIFTI_XFORM_ALIGNED_ANAT, what the writer declares.
-const XFORM_ALIGNED: i16 = 2;
+const INTENT_RGB_VECTOR: i32 = 2003;
 /// b² + c² + d² may exceed 1 by this much (float32 storage of a unit quaternion).
 const QUATERN_EPS: f64 = 1e-6;
 
@@ -97,8 +99,53 @@ pub fn read_f32_channels_with_limit(
     Ok((layout.geometry, channels))
 }
 
-/// Writes `volume` as .nii, or .nii.gz when the name ends in `.gz`, keeping
-/// its `world_from_voxel` as sform and qform (both code 2, "aligned").
+/// How certainty values are stored: f32, or quantised to u16/u8 with
+/// `scl_slope` = 1/65535 or 1/255 so that readers that apply the scaling
+/// (nibabel, ITK, Slicer, volpaint) get floats in [0, 1] back. Rounding to the
+/// nearest level keeps the error ≤ 0.5/65535 or ≤ 0.5/255 (plus f32 rounding
+/// of the slope, ~1e-7 relative).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CertaintyDtype {
+    #[default]
+    F32,
+    U16,
+    U8,
+}
+
+impl CertaintyDtype {
+    /// The largest stored level (1.0 maps to it); `None` for f32.
+    pub fn levels(self) -> Option<f64> {
+        match self {
+            CertaintyDtype::F32 => None,
+            CertaintyDtype::U16 => Some(65535.0),
+            CertaintyDtype::U8 => Some(255.0),
+        }
+    }
+    pub fn size_bytes(self) -> usize {
+        match self {
+            CertaintyDtype::F32 => 4,
+            CertaintyDtype::U16 => 2,
+            CertaintyDtype::U8 => 1,
+        }
+    }
+}
+
+impl std::str::FromStr for CertaintyDtype {
+    type Err = VolumeError;
+    fn from_str(s: &str) -> Result<CertaintyDtype> {
+        match s.to_ascii_lowercase().as_str() {
+            "f32" | "float32" => Ok(CertaintyDtype::F32),
+            "u16" | "uint16" => Ok(CertaintyDtype::U16),
+            "u8" | "uint8" => Ok(CertaintyDtype::U8),
+            other => Err(VolumeError::UnsupportedDtype(format!(
+                "certainty type '{other}' (expected f32, u16 or u8)"
+            ))),
+        }
+    }
+}
+
+/// Writes `volume` as .nii, .nii.gz (a `.gz` name) or a .hdr/.img pair,
+/// keeping its `world_from_voxel` as sform and qform (both code 2, "aligned").
 pub fn write(path: &Path, volume: &Volume) -> Result<()> {
     let (datatype, bitpix) = match (volume.channels(), volume.dtype()) {
         (3, DType::U8) => (DT_RGB24, 24),
@@ -112,21 +159,25 @@ pub fn write(path: &Path, volume: &Volume) -> Result<()> {
             )))
         }
     };
-    let payload: Vec<u8> = match volume.data() {
-        VoxelData::U8(v) => v.clone(),
-        VoxelData::I16(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        VoxelData::U16(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        VoxelData::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    let payload = match volume.data() {
+        VoxelData::U8(v) => Cow::Borrowed(v.as_slice()),
+        VoxelData::I16(v) => le_bytes(v),
+        VoxelData::U16(v) => le_bytes(v),
+        VoxelData::F32(v) => le_bytes(v),
     };
-    let header = build_header(
-        volume.dims(),
-        1,
-        datatype,
-        bitpix,
-        volume.spacing_mm(),
-        volume.world_from_voxel(),
-    )?;
-    save(path, header, &payload)
+    let grid = Grid {
+        dims: volume.dims(),
+        spacing_mm: volume.spacing_mm(),
+        world_from_voxel: volume.world_from_voxel(),
+    };
+    save(path, &grid, 1, datatype, bitpix, (1.0, 0.0), &[payload])
+}
+
+/// The grid a writer describes.
+struct Grid {
+    dims: [usize; 3],
+    spacing_mm: [f32; 3],
+    world_from_voxel: DMat4,
 }
 
 /// Writes float32 channels on one grid: a 3-D image for one channel, a 4-D
@@ -138,6 +189,27 @@ pub fn write_f32_channels(
     world_from_voxel: DMat4,
     channels: &[&[f32]],
 ) -> Result<()> {
+    write_certainty(
+        path,
+        dims,
+        spacing_mm,
+        world_from_voxel,
+        channels,
+        CertaintyDtype::F32,
+    )
+}
+
+/// [`write_f32_channels`] for certainties in [0, 1], stored as `dtype`
+/// (values outside [0, 1] are clamped when quantising).
+pub fn write_certainty(
+    path: &Path,
+    dims: [usize; 3],
+    spacing_mm: [f32; 3],
+    world_from_voxel: DMat4,
+    channels: &[&[f32]],
+    dtype: CertaintyDtype,
+) -> Result<()> {
+    use rayon::prelude::*;
     if channels.is_empty() {
         return Err(VolumeError::Invalid("no channels to write".into()));
     }
@@ -148,19 +220,40 @@ pub fn write_f32_channels(
             c.len()
         )));
     }
-    let header = build_header(
+    let (datatype, bitpix) = match dtype {
+        CertaintyDtype::F32 => (DT_FLOAT32, 32),
+        CertaintyDtype::U16 => (DT_UINT16, 16),
+        CertaintyDtype::U8 => (DT_UINT8, 8),
+    };
+    let scaling = dtype.levels().map_or((1.0, 0.0), |l| (1.0 / l, 0.0));
+    let quantise = |v: f32, levels: f32| (v.clamp(0.0, 1.0) * levels).round();
+    let payload: Vec<Cow<[u8]>> = channels
+        .iter()
+        .map(|c| match dtype {
+            CertaintyDtype::F32 => le_bytes(c),
+            CertaintyDtype::U16 => {
+                let q: Vec<u16> = c.par_iter().map(|&v| quantise(v, 65535.0) as u16).collect();
+                Cow::Owned(le_bytes(&q).into_owned())
+            }
+            CertaintyDtype::U8 => {
+                Cow::Owned(c.par_iter().map(|&v| quantise(v, 255.0) as u8).collect())
+            }
+        })
+        .collect();
+    let grid = Grid {
         dims,
-        channels.len(),
-        DT_FLOAT32,
-        32,
         spacing_mm,
         world_from_voxel,
-    )?;
-    let payload: Vec<u8> = channels
-        .iter()
-        .flat_map(|c| c.iter().flat_map(|x| x.to_le_bytes()))
-        .collect();
-    save(path, header, &payload)
+    };
+    save(
+        path,
+        &grid,
+        channels.len(),
+        datatype,
+        bitpix,
+        scaling,
+        &payload,
+    )
 }
 
 /// Writes a u8 label volume (0 unpainted, 1 background, k ≥ 2 material k−1).
@@ -178,9 +271,42 @@ pub fn write_u8_labels(
             labels.len()
         )));
     }
-    let header = build_header(dims, 1, DT_UINT8, 8, spacing_mm, world_from_voxel)?;
-    save(path, header, labels)
+    let grid = Grid {
+        dims,
+        spacing_mm,
+        world_from_voxel,
+    };
+    save(
+        path,
+        &grid,
+        1,
+        DT_UINT8,
+        8,
+        (1.0, 0.0),
+        &[Cow::Borrowed(labels)],
+    )
 }
+
+/// Little-endian bytes of `values`: borrowed on little-endian hosts.
+fn le_bytes<T: bytemuck::Pod + LeBytes>(values: &[T]) -> Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        Cow::Borrowed(bytemuck::cast_slice(values))
+    } else {
+        Cow::Owned(values.iter().flat_map(|v| v.le()).collect())
+    }
+}
+
+trait LeBytes {
+    fn le(&self) -> Vec<u8>;
+}
+macro_rules! le_impl {
+    ($($t:ty),*) => {$(impl LeBytes for $t {
+        fn le(&self) -> Vec<u8> {
+            self.to_le_bytes().to_vec()
+        }
+    })*};
+}
+le_impl!(i16, u16, f32);
 
 // ---------------------------------------------------------------- datatypes
 
@@ -237,29 +363,7 @@ fn datatype_kind(datatype: i16) -> Result<(Kind, i16)> {
     }
 }
 
-// ------------------------------------------------------------------- header
-
-/// The header fields volpaint uses, decoded in the file's byte order.
-#[derive(Debug, Clone)]
-struct Header {
-    big_endian: bool,
-    dim: [i16; 8],
-    intent_code: i16,
-    datatype: i16,
-    bitpix: i16,
-    pixdim: [f32; 8],
-    vox_offset: f32,
-    scl_slope: f32,
-    scl_inter: f32,
-    xyzt_units: u8,
-    qform_code: i16,
-    sform_code: i16,
-    quatern: [f32; 3],
-    qoffset: [f32; 3],
-    srow: [[f32; 4]; 3],
-    /// True for "n+1" (voxels in this file), false for "ni1" (.hdr/.img pair).
-    single_file: bool,
-}
+// ------------------------------------------------------------------- layout
 
 /// The validated interpretation of a header.
 #[derive(Debug, Clone)]
@@ -275,88 +379,12 @@ struct Layout {
     scaling: Option<Scaling>,
 }
 
-struct Fields<'a> {
-    b: &'a [u8],
-    be: bool,
-}
-
-impl Fields<'_> {
-    fn bytes<const N: usize>(&self, off: usize) -> [u8; N] {
-        let mut a = [0u8; N];
-        a.copy_from_slice(&self.b[off..off + N]);
-        if self.be {
-            a.reverse();
-        }
-        a
-    }
-    fn i16(&self, off: usize) -> i16 {
-        i16::from_le_bytes(self.bytes(off))
-    }
-    fn f32(&self, off: usize) -> f32 {
-        f32::from_le_bytes(self.bytes(off))
-    }
-    fn i16s<const N: usize>(&self, off: usize) -> [i16; N] {
-        std::array::from_fn(|i| self.i16(off + 2 * i))
-    }
-    fn f32s<const N: usize>(&self, off: usize) -> [f32; N] {
-        std::array::from_fn(|i| self.f32(off + 4 * i))
-    }
-}
-
 fn format_err(path: &Path, reason: impl Into<String>) -> VolumeError {
     VolumeError::Format {
         path: path.display().to_string(),
         format: FORMAT,
         reason: reason.into(),
     }
-}
-
-fn parse_header(path: &Path, b: &[u8; HEADER_BYTES]) -> Result<Header> {
-    let sizeof_le = i32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-    let big_endian = if sizeof_le == HEADER_BYTES as i32 {
-        false
-    } else if sizeof_le.swap_bytes() == HEADER_BYTES as i32 {
-        true
-    } else if sizeof_le == 540 || sizeof_le.swap_bytes() == 540 {
-        return Err(format_err(path, "NIfTI-2 files are not supported"));
-    } else {
-        return Err(format_err(
-            path,
-            format!("sizeof_hdr is {sizeof_le}, expected 348 (in either byte order)"),
-        ));
-    };
-    let single_file = match &b[344..348] {
-        b"n+1\0" => true,
-        b"ni1\0" => false,
-        m => {
-            return Err(format_err(
-                path,
-                format!(
-                "bad magic {:?}: expected \"n+1\" or \"ni1\" (plain Analyze 7.5 is not supported)",
-                String::from_utf8_lossy(m)
-            ),
-            ))
-        }
-    };
-    let f = Fields { b, be: big_endian };
-    Ok(Header {
-        big_endian,
-        dim: f.i16s(40),
-        intent_code: f.i16(68),
-        datatype: f.i16(70),
-        bitpix: f.i16(72),
-        pixdim: f.f32s(76),
-        vox_offset: f.f32(108),
-        scl_slope: f.f32(112),
-        scl_inter: f.f32(116),
-        xyzt_units: b[123],
-        qform_code: f.i16(252),
-        sform_code: f.i16(254),
-        quatern: f.f32s(256),
-        qoffset: f.f32s(268),
-        srow: [f.f32s(280), f.f32s(296), f.f32s(312)],
-        single_file,
-    })
 }
 
 /// Checks the header and works out the layout and geometry.
@@ -370,7 +398,7 @@ fn validate(path: &Path, h: &Header, allow_channels: bool, limit: u64) -> Result
         ));
     }
     let ndim = ndim as usize;
-    let used: Vec<i64> = h.dim[1..=ndim].iter().map(|&d| d as i64).collect();
+    let used: Vec<i64> = h.dim[1..=ndim].to_vec();
     if let Some(i) = used.iter().position(|&d| d < 1) {
         return Err(VolumeError::BadDims {
             dims: used.clone(),
@@ -432,11 +460,12 @@ fn validate(path: &Path, h: &Header, allow_channels: bool, limit: u64) -> Result
     let (values, payload_bytes) = decode::payload_size(dims, value_channels, elem, memory, limit)?;
 
     let vox_offset = h.vox_offset;
-    let min_offset = if h.single_file { MIN_VOX_OFFSET } else { 0 };
-    if !vox_offset.is_finite()
-        || vox_offset.fract() != 0.0
-        || (vox_offset as f64) < min_offset as f64
-    {
+    let min_offset = if h.single_file {
+        h.version.min_vox_offset()
+    } else {
+        0
+    };
+    if !vox_offset.is_finite() || vox_offset.fract() != 0.0 || vox_offset < min_offset as f64 {
         return Err(format_err(
             path,
             format!("vox_offset {vox_offset} is invalid: it must be a whole number ≥ {min_offset}"),
@@ -458,12 +487,12 @@ fn validate(path: &Path, h: &Header, allow_channels: bool, limit: u64) -> Result
 /// The scaling to apply, if any: slope 0 or non-finite means none (as in
 /// nibabel), a non-finite intercept counts as 0, and 1/0 is the identity.
 fn scaling(h: &Header) -> Option<Scaling> {
-    let slope = h.scl_slope as f64;
+    let slope = h.scl_slope;
     if slope == 0.0 || !slope.is_finite() {
         return None;
     }
     let inter = if h.scl_inter.is_finite() {
-        h.scl_inter as f64
+        h.scl_inter
     } else {
         0.0
     };
@@ -479,7 +508,7 @@ fn geometry(path: &Path, h: &Header, dims: [usize; 3]) -> Result<NiftiGeometry> 
     };
     let mut spacing = [1.0f64; 3];
     for (i, s) in spacing.iter_mut().enumerate() {
-        let p = h.pixdim[i + 1] as f64;
+        let p = h.pixdim[i + 1];
         if i < ndim {
             if !(p.is_finite() && p > 0.0) {
                 return Err(format_err(
@@ -499,7 +528,7 @@ fn geometry(path: &Path, h: &Header, dims: [usize; 3]) -> Result<NiftiGeometry> 
     super::check_spacing(spacing)?;
     let spacing_mm = spacing.map(|s| s as f32);
 
-    let code_ok = |c: i16| (0..=5).contains(&c);
+    let code_ok = |c: i32| (0..=5).contains(&c);
     if !code_ok(h.qform_code) || !code_ok(h.sform_code) {
         return Err(format_err(
             path,
@@ -510,7 +539,7 @@ fn geometry(path: &Path, h: &Header, dims: [usize; 3]) -> Result<NiftiGeometry> 
         ));
     }
     let world_from_voxel = if h.sform_code > 0 {
-        let rows = h.srow.map(|r| r.map(|v| v as f64));
+        let rows = h.srow;
         if !rows.iter().flatten().all(|v| v.is_finite()) {
             return Err(format_err(
                 path,
@@ -547,8 +576,8 @@ fn geometry(path: &Path, h: &Header, dims: [usize; 3]) -> Result<NiftiGeometry> 
 
 /// The qform affine (NIfTI "method 2"), after checking the quaternion.
 fn qform_affine(path: &Path, h: &Header, spacing_mm: [f64; 3]) -> Result<DMat4> {
-    let [b, c, d] = h.quatern.map(|v| v as f64);
-    let offset = h.qoffset.map(|v| v as f64);
+    let [b, c, d] = h.quatern;
+    let offset = h.qoffset;
     if ![b, c, d].iter().chain(&offset).all(|v| v.is_finite()) {
         return Err(format_err(
             path,
@@ -618,40 +647,6 @@ fn qform_affine(path: &Path, h: &Header, spacing_mm: [f64; 3]) -> Result<DMat4> 
 
 // -------------------------------------------------------------------- input
 
-/// Opens `path` as a byte stream (plain or gzip, told apart by the magic
-/// bytes). Returns the stream, whether it is gzip, and the length of a plain file.
-fn open_stream(path: &Path) -> Result<(Box<dyn Read>, bool, Option<u64>)> {
-    let io_err = |e| VolumeError::Io {
-        path: path.display().to_string(),
-        source: e,
-    };
-    let mut file = File::open(path).map_err(io_err)?;
-    let len = file.metadata().map_err(io_err)?.len();
-    let mut magic = [0u8; 2];
-    let got = read_fully(&mut file, &mut magic).map_err(io_err)?;
-    file.seek(SeekFrom::Start(0)).map_err(io_err)?;
-    let file = BufReader::new(file);
-    if decode::is_gzip(&magic[..got]) {
-        Ok((Box::new(MultiGzDecoder::new(file)), true, None))
-    } else {
-        Ok((Box::new(file), false, Some(len)))
-    }
-}
-
-/// Like `read_exact`, but returns how many bytes there were instead of failing.
-fn read_fully<R: Read>(r: &mut R, buf: &mut [u8]) -> std::io::Result<usize> {
-    let mut n = 0;
-    while n < buf.len() {
-        match r.read(&mut buf[n..]) {
-            Ok(0) => break,
-            Ok(k) => n += k,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
-        }
-    }
-    Ok(n)
-}
-
 /// An open image: the header and the stream positioned just after it.
 struct OpenHeader {
     header: Header,
@@ -662,17 +657,26 @@ struct OpenHeader {
 
 fn open_header(path: &Path, allow_channels: bool, limit: u64) -> Result<(OpenHeader, Layout)> {
     let (mut stream, gzip, file_len) = open_stream(path)?;
-    let mut raw = [0u8; HEADER_BYTES];
     let p = path.display().to_string();
-    let got =
-        read_fully(&mut stream, &mut raw).map_err(|e| decode::stream_error(&p, FORMAT, gzip, e))?;
-    if got < HEADER_BYTES {
+    let mut raw = vec![0u8; header::V2_BYTES];
+    let stream_err = |e| decode::stream_error(&p, FORMAT, gzip, e);
+    let got = read_fully(&mut stream, &mut raw[..4]).map_err(stream_err)?;
+    if got < 4 {
         return Err(format_err(
             path,
-            format!("header truncated: {got} of {HEADER_BYTES} bytes"),
+            format!("header truncated: {got} of 348 bytes (NIfTI-1) or 540 (NIfTI-2)"),
         ));
     }
-    let header = parse_header(path, &raw)?;
+    let (version, big_endian) = header::sniff(path, [raw[0], raw[1], raw[2], raw[3]])?;
+    let size = version.header_bytes();
+    let got = 4 + read_fully(&mut stream, &mut raw[4..size]).map_err(stream_err)?;
+    if got < size {
+        return Err(format_err(
+            path,
+            format!("{} header truncated: {got} of {size} bytes", version.name()),
+        ));
+    }
+    let header = header::parse(path, &raw[..size], version, big_endian)?;
     let layout = validate(path, &header, allow_channels, limit)?;
     Ok((
         OpenHeader {
@@ -709,7 +713,7 @@ fn read_payload(path: &Path, open: OpenHeader, layout: &Layout) -> Result<Vec<u8
             open.gzip,
             open.file_len,
             path.to_path_buf(),
-            HEADER_BYTES as u64,
+            open.header.version.header_bytes() as u64,
         )
     } else {
         let img = image_path(path)?;
@@ -772,172 +776,71 @@ fn interleave_planar(planar: &[u8], channels: usize) -> Result<Vec<u8>> {
 
 // ------------------------------------------------------------------- output
 
-/// The 352-byte header (348 + empty extension flag) for a little-endian .nii.
-fn build_header(
-    dims: [usize; 3],
+/// Writes header and payload to `path` (a .nii, .nii.gz, or the .hdr of a
+/// pair, whose voxels go to the .img beside it), gzip-compressed for `.gz`
+/// names, each file atomically. NIfTI-2 when a dimension needs it.
+fn save(
+    path: &Path,
+    grid: &Grid,
     channels: usize,
     datatype: i16,
     bitpix: i16,
-    spacing_mm: [f32; 3],
-    world_from_voxel: DMat4,
-) -> Result<Vec<u8>> {
-    if let Some(&d) = dims
-        .iter()
-        .chain([&channels])
-        .find(|&&d| d == 0 || d > MAX_DIM)
-    {
-        return Err(VolumeError::BadDims {
-            dims: dims.iter().map(|&d| d as i64).collect(),
-            reason: format!("NIfTI-1 dimensions must be 1 to {MAX_DIM}, got {d}"),
-        });
+    (scl_slope, scl_inter): (f64, f64),
+    payload: &[Cow<[u8]>],
+) -> Result<()> {
+    let lower = path.to_string_lossy().to_ascii_lowercase();
+    let gz = lower.ends_with(".gz");
+    let pair = lower.ends_with(".hdr") || lower.ends_with(".hdr.gz");
+    let head = header::build(&header::Written {
+        version: version_for(grid.dims, channels),
+        single_file: !pair,
+        dims: grid.dims,
+        channels,
+        datatype,
+        bitpix,
+        spacing_mm: grid.spacing_mm,
+        world_from_voxel: grid.world_from_voxel,
+        scl_slope,
+        scl_inter,
+    })?;
+    let voxels = payload.iter().map(|p| p.as_ref());
+    if pair {
+        // The voxels first: a crash in between leaves the old header (if
+        // any) next to new voxels of the same size, never a header without
+        // its image.
+        let segments: Vec<&[u8]> = voxels.collect();
+        write_segments(&image_path(path)?, &segments, gz)?;
+        write_segments(path, &[&head], gz)
+    } else {
+        let segments: Vec<&[u8]> = std::iter::once(head.as_slice()).chain(voxels).collect();
+        write_segments(path, &segments, gz)
     }
-    super::check_spacing(spacing_mm.map(|s| s as f64))?;
-    let m = world_from_voxel;
-    if !m.to_cols_array().iter().all(|v| v.is_finite()) {
-        return Err(VolumeError::BadAffine("non-finite entry".into()));
-    }
-    let linear = DMat3::from_mat4(m);
-    let (quatern, qfac) = quaternion_from_linear(linear)?;
-
-    let mut h = vec![0u8; MIN_VOX_OFFSET as usize];
-    let put = |h: &mut Vec<u8>, off: usize, bytes: &[u8]| {
-        h[off..off + bytes.len()].copy_from_slice(bytes)
-    };
-    put(&mut h, 0, &(HEADER_BYTES as i32).to_le_bytes());
-    let ndim: i16 = if channels > 1 { 4 } else { 3 };
-    let dim: [i16; 8] = [
-        ndim,
-        dims[0] as i16,
-        dims[1] as i16,
-        dims[2] as i16,
-        channels as i16,
-        1,
-        1,
-        1,
-    ];
-    for (i, d) in dim.iter().enumerate() {
-        put(&mut h, 40 + 2 * i, &d.to_le_bytes());
-    }
-    put(&mut h, 70, &datatype.to_le_bytes());
-    put(&mut h, 72, &bitpix.to_le_bytes());
-    let pixdim = [
-        qfac,
-        spacing_mm[0],
-        spacing_mm[1],
-        spacing_mm[2],
-        1.0,
-        1.0,
-        1.0,
-        1.0,
-    ];
-    for (i, p) in pixdim.iter().enumerate() {
-        put(&mut h, 76 + 4 * i, &p.to_le_bytes());
-    }
-    put(&mut h, 108, &(MIN_VOX_OFFSET as f32).to_le_bytes());
-    put(&mut h, 112, &1.0f32.to_le_bytes()); // scl_slope: identity
-    h[123] = 2; // xyzt_units: mm (time unknown)
-    let descrip = b"volpaint";
-    put(&mut h, 148, descrip);
-    put(&mut h, 252, &XFORM_ALIGNED.to_le_bytes());
-    put(&mut h, 254, &XFORM_ALIGNED.to_le_bytes());
-    for (i, q) in quatern.iter().enumerate() {
-        put(&mut h, 256 + 4 * i, &(*q as f32).to_le_bytes());
-    }
-    let t = m.w_axis;
-    for (i, o) in [t.x, t.y, t.z].iter().enumerate() {
-        put(&mut h, 268 + 4 * i, &(*o as f32).to_le_bytes());
-    }
-    for row in 0..3 {
-        let r = m.row(row);
-        for (i, v) in [r.x, r.y, r.z, r.w].iter().enumerate() {
-            put(&mut h, 280 + 16 * row + 4 * i, &(*v as f32).to_le_bytes());
-        }
-    }
-    put(&mut h, 344, b"n+1\0");
-    Ok(h)
 }
 
-/// The qform quaternion (b, c, d) and qfac of the rotation closest to the
-/// linear part `m` (polar decomposition, as nifti1_io's `mat44_to_quatern`).
-fn quaternion_from_linear(m: DMat3) -> Result<([f64; 3], f32)> {
-    let det = m.determinant();
-    if !det.is_finite() || det.abs() < 1e-12 {
-        return Err(VolumeError::BadAffine(format!(
-            "determinant {det} (singular)"
-        )));
-    }
-    // Normalise the columns, then iterate Q <- (Q + Q^-T) / 2 to the nearest
-    // orthogonal matrix; converges quadratically, 1e-12 is far below f32.
-    let mut q = DMat3::from_cols(
-        m.x_axis.normalize(),
-        m.y_axis.normalize(),
-        m.z_axis.normalize(),
-    );
-    for _ in 0..50 {
-        let next = (q + q.inverse().transpose()) * 0.5;
-        let delta = (next - q)
-            .to_cols_array()
-            .iter()
-            .fold(0.0f64, |a, v| a.max(v.abs()));
-        q = next;
-        if delta < 1e-12 {
-            break;
-        }
-    }
-    let qfac = if q.determinant() < 0.0 {
-        q.z_axis = -q.z_axis;
-        -1.0
-    } else {
-        1.0
-    };
-    // r[i][j]: row i, column j.
-    let r = |i: usize, j: usize| q.col(j)[i];
-    let trace = r(0, 0) + r(1, 1) + r(2, 2) + 1.0;
-    let (a, b, c, d);
-    if trace > 0.5 {
-        a = 0.5 * trace.sqrt();
-        b = 0.25 * (r(2, 1) - r(1, 2)) / a;
-        c = 0.25 * (r(0, 2) - r(2, 0)) / a;
-        d = 0.25 * (r(1, 0) - r(0, 1)) / a;
-    } else {
-        let xd = 1.0 + r(0, 0) - (r(1, 1) + r(2, 2));
-        let yd = 1.0 + r(1, 1) - (r(0, 0) + r(2, 2));
-        let zd = 1.0 + r(2, 2) - (r(0, 0) + r(1, 1));
-        if xd > 1.0 {
-            b = 0.5 * xd.sqrt();
-            c = 0.25 * (r(0, 1) + r(1, 0)) / b;
-            d = 0.25 * (r(0, 2) + r(2, 0)) / b;
-            a = 0.25 * (r(2, 1) - r(1, 2)) / b;
-        } else if yd > 1.0 {
-            c = 0.5 * yd.sqrt();
-            b = 0.25 * (r(0, 1) + r(1, 0)) / c;
-            d = 0.25 * (r(1, 2) + r(2, 1)) / c;
-            a = 0.25 * (r(0, 2) - r(2, 0)) / c;
-        } else {
-            d = 0.5 * zd.sqrt();
-            b = 0.25 * (r(0, 2) + r(2, 0)) / d;
-            c = 0.25 * (r(1, 2) + r(2, 1)) / d;
-            a = 0.25 * (r(1, 0) - r(0, 1)) / d;
-        }
-    }
-    // q and -q are the same rotation; NIfTI stores the one with a ≥ 0
-    // (a itself is implied by b, c, d).
-    let sign = if a < 0.0 { -1.0 } else { 1.0 };
-    Ok(([sign * b, sign * c, sign * d], qfac))
-}
-
-/// Appends the payload, gzips for `.gz` names, and writes atomically.
-fn save(path: &Path, mut bytes: Vec<u8>, payload: &[u8]) -> Result<()> {
+/// The concatenation of `segments`, gzip-compressed (in parallel, as
+/// several members) when `gz`, written atomically.
+fn write_segments(path: &Path, segments: &[&[u8]], gz: bool) -> Result<()> {
     let io_err = |e| VolumeError::Io {
         path: path.display().to_string(),
         source: e,
     };
-    bytes.extend_from_slice(payload);
-    let gz = path.to_string_lossy().to_ascii_lowercase().ends_with(".gz");
-    if gz {
-        let mut enc = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
-        enc.write_all(&bytes).map_err(io_err)?;
-        bytes = enc.finish().map_err(io_err)?;
-    }
-    write_atomic(path, &bytes).map_err(io_err)
+    let members = if gz {
+        super::gzip::compress(segments, super::gzip::LEVEL)
+    } else {
+        Vec::new()
+    };
+    super::write_atomic_with(path, |file| {
+        let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+        if gz {
+            for m in &members {
+                out.write_all(m)?;
+            }
+        } else {
+            for s in segments {
+                out.write_all(s)?;
+            }
+        }
+        out.flush()
+    })
+    .map_err(io_err)
 }
