@@ -36,38 +36,86 @@ fn run() -> Result<(), String> {
         println!("cargo:rerun-if-changed={}", lib.display());
     }
 
-    let compiler = shaderc::Compiler::new().map_err(|e| format!("shaderc: {e}"))?;
-    let mut compiled = 0;
+    let mut jobs = Vec::new();
     for path in list_files(&shader_dir)? {
         println!("cargo:rerun-if-changed={}", path.display());
-        let Some(kind) = shader_kind(&path) else {
-            continue;
-        };
-        let name = path
-            .file_name()
-            .and_then(|n| n.to_str())
-            .ok_or_else(|| format!("non-UTF-8 shader file name {}", path.display()))?;
-        let source = std::fs::read_to_string(&path)
-            .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-        let options = compile_options(include_dir.clone())?;
-        let artifact = compiler
-            .compile_into_spirv(
-                &source,
-                kind,
-                &path.display().to_string(),
-                "main",
-                Some(&options),
-            )
-            .map_err(|e| format!("shader {name} failed to compile:\n{e}"))?;
-        let spv = out_dir.join(format!("{name}.spv"));
-        std::fs::write(&spv, artifact.as_binary_u8())
-            .map_err(|e| format!("cannot write {}: {e}", spv.display()))?;
-        compiled += 1;
+        if let Some(kind) = shader_kind(&path) {
+            jobs.push((path, kind));
+        }
+    }
+    // Largest first, so the last shader to finish is a short one.
+    jobs.sort_by_key(|(path, _)| std::cmp::Reverse(std::fs::metadata(path).map_or(0, |m| m.len())));
+    // Optimised compiles take seconds each and are the longest step of a
+    // fresh build's critical path: spread them over the jobs cargo gives
+    // this script (one compiler per thread; each shader is independent).
+    let threads = std::env::var("NUM_JOBS")
+        .ok()
+        .and_then(|n| n.parse::<usize>().ok())
+        .unwrap_or(1)
+        .clamp(1, jobs.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<Result<usize, String>> = std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| -> Result<usize, String> {
+                    let compiler = shaderc::Compiler::new().map_err(|e| format!("shaderc: {e}"))?;
+                    let mut done = 0;
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some((path, kind)) = jobs.get(i) else {
+                            return Ok(done);
+                        };
+                        compile(&compiler, path, *kind, &include_dir, &out_dir)?;
+                        done += 1;
+                    }
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .map(|w| {
+                w.join()
+                    .unwrap_or_else(|_| Err("shader thread panicked".into()))
+            })
+            .collect()
+    });
+    let mut compiled = 0;
+    for r in results {
+        compiled += r?;
     }
     if compiled == 0 {
         return Err(format!("no shaders found under {}", shader_dir.display()));
     }
     Ok(())
+}
+
+/// Compiles one shader to `out_dir/<file name>.spv`.
+fn compile(
+    compiler: &shaderc::Compiler,
+    path: &Path,
+    kind: shaderc::ShaderKind,
+    include_dir: &Path,
+    out_dir: &Path,
+) -> Result<(), String> {
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| format!("non-UTF-8 shader file name {}", path.display()))?;
+    let source = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let options = compile_options(include_dir.to_path_buf())?;
+    let artifact = compiler
+        .compile_into_spirv(
+            &source,
+            kind,
+            &path.display().to_string(),
+            "main",
+            Some(&options),
+        )
+        .map_err(|e| format!("shader {name} failed to compile:\n{e}"))?;
+    let spv = out_dir.join(format!("{name}.spv"));
+    std::fs::write(&spv, artifact.as_binary_u8())
+        .map_err(|e| format!("cannot write {}: {e}", spv.display()))
 }
 
 /// Sorted regular files directly inside `dir` (the shader tree is flat).
