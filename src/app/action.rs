@@ -976,12 +976,13 @@ fn apply_model_file(
     }
     progress.set_stage(format!("writing {}", output.display()), 0);
     let refs: Vec<&[f32]> = channels.iter().map(Vec::as_slice).collect();
-    crate::volume::nifti::write_f32_channels(
+    crate::volume::nifti::write_certainty(
         output,
         volume.dims(),
         volume.spacing_mm(),
         volume.world_from_voxel(),
         &refs,
+        crate::volume::nifti::CertaintyDtype::for_path(output),
     )?;
     Ok(Outcome::Applied {
         output: output.to_path_buf(),

@@ -234,6 +234,7 @@ struct FeatureCost {
     halo: [usize; 3],
 }
 
+#[allow(clippy::too_many_arguments)]
 fn plan(
     grid: &ChunkGrid,
     info: &SourceInfo,
@@ -242,6 +243,7 @@ fn plan(
     n_materials: usize,
     gpu: bool,
     limit: u64,
+    resident: u64,
 ) -> Result<Plan, BrickError> {
     let n_features = cost.n_features;
     let [h0, h1, h2] = cost.halo.map(|h| 2 * h as u64);
@@ -280,12 +282,12 @@ fn plan(
         let cache_min = ry * rz * (r + rx).min(grid.counts[0] as u64 + rx) * chunk_bytes;
         (bytes, cache_min)
     };
-    let avail = limit.saturating_sub(BASE_BYTES);
+    let avail = limit.saturating_sub(BASE_BYTES + resident);
     let (b1, m1) = need(1);
     if b1 + m1 > avail {
         return Err(BrickError::MemoryTooSmall {
             limit,
-            needed: BASE_BYTES + b1 + m1,
+            needed: BASE_BYTES + resident + b1 + m1,
             chunk: grid.chunk,
         });
     }
@@ -316,6 +318,55 @@ fn plan(
         cache_bytes,
         cache_min_bytes,
     })
+}
+
+/// The deepest slab, in z-planes (at most `max_planes`), for a source of
+/// whole-plane chunks (streamed NIfTI) whose brick and the chunk cache it
+/// needs take at most half of `limit`, so the rest caches and pays for
+/// slack. `kept_slabs` are slabs the source itself holds (a gzip stream).
+/// 1 when even that does not fit ([`classify_chunked`] then says how much
+/// memory one slab needs).
+pub fn slab_planes(
+    info: &SourceInfo,
+    spec: &FeatureSpec,
+    materials: usize,
+    gpu: bool,
+    limit: u64,
+    kept_slabs: usize,
+    max_planes: usize,
+) -> usize {
+    let [nx, ny, nz] = info.dims;
+    let plane_bytes = (nx * ny * info.channels * info.dtype.size_bytes()) as u64;
+    let cost = || FeatureCost {
+        n_features: spec.len(),
+        n_bank: spec.bank_len(),
+        halo: brick_halo(spec, info),
+    };
+    (1..=max_planes.min(nz).max(1))
+        .rev()
+        .find(|&p| {
+            let chunk_bytes = plane_bytes * p as u64;
+            let resident = kept_slabs as u64 * chunk_bytes;
+            ChunkGrid::new(info.dims, [nx, ny, p])
+                .ok()
+                .and_then(|grid| {
+                    plan(
+                        &grid,
+                        info,
+                        chunk_bytes,
+                        cost(),
+                        materials,
+                        gpu,
+                        limit,
+                        resident,
+                    )
+                    .ok()
+                })
+                .is_some_and(|pl| {
+                    BASE_BYTES + resident + pl.window_bytes + pl.cache_min_bytes <= limit / 2
+                })
+        })
+        .unwrap_or(1)
 }
 
 /// Decoded chunks, least recently used evicted first.
@@ -360,10 +411,13 @@ impl ChunkCache {
                 self.bytes -= self.chunk_bytes;
             }
         }
-        let decoded: Vec<([usize; 3], ChunkData)> = missing
-            .par_iter()
-            .map(|&c| source.read_chunk(c).map(|d| (c, d)))
-            .collect::<Result<_, _>>()?;
+        let read = |&c: &[usize; 3]| source.read_chunk(c).map(|d| (c, d));
+        let decoded: Vec<([usize; 3], ChunkData)> = if source.sequential() {
+            // `needed` is in storage order: the stream only goes forward.
+            missing.iter().map(read).collect::<Result<_, _>>()?
+        } else {
+            missing.par_iter().map(read).collect::<Result<_, _>>()?
+        };
         self.decoded += decoded.len();
         for (c, d) in decoded {
             self.map.insert(c, (Arc::new(d), self.clock));
@@ -427,6 +481,7 @@ pub fn classify_chunked(
         materials.len(),
         is_gpu,
         options.memory_limit_bytes,
+        source.resident_bytes(),
     )?;
     tracing::info!(
         "bricks: window of {} chunk(s) ({} bytes), chunk cache {} bytes (at least {})",
@@ -447,7 +502,7 @@ pub fn classify_chunked(
     let bar = crate::progress::bar(part.len() as u64, "classify chunks", options.show_progress);
     let mut report = BrickReport {
         window_chunks: plan.window,
-        planned_bytes: BASE_BYTES + plan.window_bytes + plan.cache_bytes,
+        planned_bytes: BASE_BYTES + source.resident_bytes() + plan.window_bytes + plan.cache_bytes,
         cache_bytes: plan.cache_bytes,
         ..BrickReport::default()
     };
@@ -657,8 +712,13 @@ pub fn stream_stats(source: &dyn ChunkSource) -> Result<Vec<IntensityStats>, Bri
                 a.start_second_pass();
             }
         }
-        // A few chunks at a time: bounded memory, parallel decoding.
-        let batch = rayon::current_num_threads().max(1) * 2;
+        // A few chunks at a time: bounded memory, parallel decoding (one at
+        // a time, in order, from a sequential source).
+        let batch = if source.sequential() {
+            1
+        } else {
+            rayon::current_num_threads().max(1) * 2
+        };
         let mut l = 0;
         while l < grid.len() {
             let end = (l + batch).min(grid.len());

@@ -21,14 +21,28 @@ impl Confusion {
         assert_eq!(pred.len(), truth.len(), "masks differ in length");
         let mut c = Confusion::default();
         for (&p, &t) in pred.iter().zip(truth) {
-            match (p, t) {
-                (true, true) => c.tp += 1,
-                (true, false) => c.fp += 1,
-                (false, false) => c.tn += 1,
-                (false, true) => c.fn_ += 1,
-            }
+            c.add(p, t);
         }
         c
+    }
+
+    /// Counts one voxel predicted `p` whose truth is `t`.
+    #[inline]
+    pub fn add(&mut self, p: bool, t: bool) {
+        match (p, t) {
+            (true, true) => self.tp += 1,
+            (true, false) => self.fp += 1,
+            (false, false) => self.tn += 1,
+            (false, true) => self.fn_ += 1,
+        }
+    }
+
+    /// Adds the counts of `other` (e.g. of another chunk).
+    pub fn merge(&mut self, other: &Confusion) {
+        self.tp += other.tp;
+        self.fp += other.fp;
+        self.tn += other.tn;
+        self.fn_ += other.fn_;
     }
 
     pub fn total(&self) -> u64 {

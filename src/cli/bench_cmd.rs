@@ -111,7 +111,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
             let truth = match &args.truth {
                 Some(t) => Some(super::classify_cmd::load_truth_mask(
                     t,
-                    &volume,
+                    volume.dims(),
+                    volume.world_from_voxel(),
                     args.truth_label,
                 )?),
                 None => None,

@@ -2,6 +2,8 @@
 //! `--block i/n`) and `phantom --format zarr`: see [`crate::bricks`].
 
 use std::path::Path;
+use std::sync::Mutex;
+use std::time::Instant;
 
 use anyhow::{bail, Result};
 
@@ -11,7 +13,8 @@ use crate::classify::metrics;
 use crate::classify::model::{ApplyWarning, ModelFile};
 use crate::classify::Classifier;
 use crate::features::PositionMode;
-use crate::volume::chunks::{ChunkGrid, ChunkSink, ChunkSource, MemorySink, VolumeChunks};
+use crate::volume::chunks::{ChunkGrid, ChunkSink, ChunkSource, VolumeChunks};
+use crate::volume::nifti::{CertaintyDtype, NiftiCertaintySink, NiftiSlabs};
 use crate::volume::zarr::{self, ZarrCertaintySink, ZarrVolume};
 use crate::volume::Volume;
 
@@ -28,12 +31,25 @@ pub fn wants_bricks(args: &ClassifyArgs) -> bool {
         || args.block.is_some()
         || zarr::is_zarr_path(&args.volume)
         || zarr::is_zarr_path(&args.out)
-        || args.certainty_type != "f32"
 }
 
 enum Source {
     Zarr(Box<ZarrVolume>),
+    /// A NIfTI image read slab by slab (`--memory-limit`).
+    Slabs(Box<NiftiSlabs>),
     Memory(Box<Volume>),
+}
+
+/// The deepest slab a streamed NIfTI source gets (deeper slabs only save
+/// halo copies; the plan shrinks them to fit the limit).
+const MAX_SLAB_PLANES: usize = 32;
+
+/// Whether `path` names a NIfTI file (read slab by slab under a limit).
+fn is_nifti_path(path: &Path) -> bool {
+    let name = path.to_string_lossy().to_ascii_lowercase();
+    [".nii", ".nii.gz", ".hdr", ".hdr.gz"]
+        .iter()
+        .any(|e| name.ends_with(e))
 }
 
 pub fn classify(args: ClassifyArgs) -> Result<()> {
@@ -51,26 +67,24 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
             "--block needs a Zarr volume and a Zarr output (--volume data.zarr --out certainty.zarr): parts of a NIfTI file cannot be read or written independently"
         );
     }
-    if args.certainty_type != "f32" && !zarr_out {
-        bail!(
-            "--certainty-type {} applies to a Zarr output; NIfTI certainty is float32",
-            args.certainty_type
-        );
-    }
     if args.truth.is_some() && zarr_out {
         bail!(
             "--truth scores a NIfTI output; with a Zarr output, score the merged store afterwards"
         );
     }
     let model = ModelFile::load(&args.model)?;
+    let limit = args.memory_limit.unwrap_or(DEFAULT_LIMIT);
     let source = if zarr_in {
         Source::Zarr(Box::new(ZarrVolume::open(&args.volume)?))
+    } else if args.memory_limit.is_some() && is_nifti_path(&args.volume) {
+        Source::Slabs(Box::new(open_slabs(&args, &model, limit)?))
     } else {
         Source::Memory(Box::new(super::load_volume(&args.volume, &args.raw)?))
     };
     let memory_chunks;
     let chunked: &dyn ChunkSource = match &source {
         Source::Zarr(z) => z.as_ref(),
+        Source::Slabs(s) => s.as_ref(),
         Source::Memory(v) => {
             memory_chunks = VolumeChunks {
                 volume: v,
@@ -88,11 +102,19 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
             info.channels
         );
     }
-    // Statistics: the in-memory volume has them; a store only when
-    // percentile normalisation needs them (a streaming pass). `auto` does
-    // not pay for that pass on a store: it keeps the trained normalisation.
+    // Statistics: the in-memory volume has them; a streamed NIfTI image
+    // gets a streaming pass (so the result is the in-memory one); a store
+    // only when percentile normalisation needs them. `auto` does not pay
+    // for that pass on a store: it keeps the trained normalisation.
     let stats = match (&source, args.normalise) {
         (Source::Memory(v), _) => Some(v.all_stats().to_vec()),
+        (Source::Slabs(_), Normalise::Trained) => None,
+        (Source::Slabs(_), _) => {
+            let spin = crate::progress::spinner("volume statistics (streaming pass)", true);
+            let s = bricks::stream_stats(chunked);
+            spin.finish_and_clear();
+            Some(s?)
+        }
         (Source::Zarr(_), Normalise::Auto) => {
             eprintln!("normalise auto: a Zarr store's statistics need a streaming pass, so the trained normalisation is kept (--normalise percentile computes them)");
             None
@@ -107,7 +129,7 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
     };
     let mut warnings = match &source {
         Source::Memory(v) => model.check_volume(v)?,
-        Source::Zarr(_) => {
+        Source::Zarr(_) | Source::Slabs(_) => {
             let mut w = stats
                 .as_deref()
                 .map(|s| model.intensity_shifts(s))
@@ -136,18 +158,20 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
             model.features.clone()
         }
     };
-    let limit = args.memory_limit.unwrap_or(DEFAULT_LIMIT);
     let names: Vec<String> = model.materials.iter().map(|m| m.name.clone()).collect();
-    let truth_mask = match (&args.truth, &source) {
-        (Some(t), Source::Memory(v)) => Some(load_truth_mask(t, v, args.truth_label)?),
-        (Some(t), Source::Zarr(z)) => {
-            let v = z.load()?;
-            Some(load_truth_mask(t, &v, args.truth_label)?)
-        }
-        (None, _) => None,
+    // The truth mask is held in memory (one byte per voxel, outside the
+    // limit); the sink below scores each chunk as it is written.
+    let truth_mask = match &args.truth {
+        Some(t) => Some(load_truth_mask(
+            t,
+            info.dims,
+            info.world_from_voxel,
+            args.truth_label,
+        )?),
+        None => None,
     };
     let zarr_sink;
-    let mut memory_sink = None;
+    let mut nifti_sink = None;
     let sink: &dyn ChunkSink = if zarr_out {
         zarr_sink = ZarrCertaintySink::create(
             &args.out,
@@ -155,21 +179,38 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
             chunked.chunk_shape(),
             &names,
             args.compression,
-            match args.certainty_type.as_str() {
-                "u16" => crate::volume::DType::U16,
-                "u8" => crate::volume::DType::U8,
-                _ => crate::volume::DType::F32,
+            match out_dtype(&args) {
+                CertaintyDtype::U16 => crate::volume::DType::U16,
+                CertaintyDtype::U8 => crate::volume::DType::U8,
+                CertaintyDtype::F32 => crate::volume::DType::F32,
             },
         )?;
         &zarr_sink
     } else {
-        let n = info.dims.iter().product::<usize>() as u64;
-        crate::volume::check_allocation(n * 4 * names.len() as u64, "the certainty volume")?;
-        memory_sink.insert(MemorySink::new(
+        super::classify_cmd::note_nifti2(info.dims, names.len());
+        nifti_sink.insert(NiftiCertaintySink::create(
+            &args.out,
             info.dims,
             chunked.chunk_shape(),
+            info.spacing_mm,
+            info.world_from_voxel,
             names.len(),
-        ))
+            out_dtype(&args),
+        )?)
+    };
+    let scoring = match &truth_mask {
+        Some(mask) => Some(ScoringSink::new(
+            sink,
+            mask,
+            info.dims,
+            chunked.chunk_shape(),
+            args.threshold,
+        )?),
+        None => None,
+    };
+    let sink: &dyn ChunkSink = match &scoring {
+        Some(s) => s,
+        None => sink,
     };
     let classifiers: Vec<&dyn Classifier> = model
         .materials
@@ -224,25 +265,119 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
         );
     }
     drop(gpu_bricks);
-    let Some(memory_sink) = memory_sink else {
-        println!("wrote {}", args.out.display());
-        return Ok(());
-    };
-    let channels = memory_sink.into_inner();
-    let refs: Vec<&[f32]> = channels.iter().map(|c| c.as_slice()).collect();
-    crate::volume::nifti::write_f32_channels(
-        &args.out,
-        info.dims,
-        info.spacing_mm,
-        info.world_from_voxel,
-        &refs,
-    )?;
-    println!("wrote {}", args.out.display());
-    if let Some(truth_mask) = &truth_mask {
-        let pred = metrics::certainty_to_mask(&channels[0], args.threshold);
-        println!("dice vs truth: {:.4}", metrics::dice(&pred, truth_mask));
+    if let Source::Slabs(s) = &source {
+        if s.restarts() > 0 {
+            eprintln!(
+                "note: the gzip input was decoded {} more time(s) from the top (the chunk cache held too few slabs; a larger --memory-limit avoids it)",
+                s.restarts()
+            );
+        }
+    }
+    let dice = scoring.as_ref().map(ScoringSink::dice);
+    let t = Instant::now();
+    if let Some(sink) = nifti_sink {
+        sink.finish()?;
+    }
+    println!(
+        "wrote {} ({:?}) in {:.3} s",
+        args.out.display(),
+        out_dtype(&args),
+        t.elapsed().as_secs_f64()
+    );
+    if let Some(dice) = dice {
+        println!("dice vs truth: {dice:.4}");
     }
     Ok(())
+}
+
+/// The output's certainty type: `--out-dtype`, else per extension for
+/// NIfTI (see [`CertaintyDtype::for_path`]), f32 for Zarr.
+fn out_dtype(args: &ClassifyArgs) -> CertaintyDtype {
+    args.out_dtype.unwrap_or_else(|| {
+        if zarr::is_zarr_path(&args.out) {
+            CertaintyDtype::F32
+        } else {
+            CertaintyDtype::for_path(&args.out)
+        }
+    })
+}
+
+/// Opens a NIfTI volume as slabs deep enough to be cheap and shallow
+/// enough for the limit.
+fn open_slabs(args: &ClassifyArgs, model: &ModelFile, limit: u64) -> Result<NiftiSlabs> {
+    // The header first (geometry and type), then the slab depth.
+    let probe = NiftiSlabs::open(&args.volume, 1)?;
+    let kept = if probe.is_sequential() {
+        crate::volume::nifti::KEPT_SLABS
+    } else {
+        0
+    };
+    let planes = bricks::slab_planes(
+        &probe.info(),
+        &model.features,
+        model.materials.len(),
+        args.device == super::classify_cmd::Device::Gpu,
+        limit,
+        kept,
+        MAX_SLAB_PLANES,
+    );
+    drop(probe);
+    Ok(NiftiSlabs::open(&args.volume, planes)?)
+}
+
+/// Passes chunks on to a sink and counts them against a truth mask, so a
+/// streamed output is scored without holding the certainty.
+struct ScoringSink<'a> {
+    inner: &'a dyn ChunkSink,
+    truth: &'a [bool],
+    grid: ChunkGrid,
+    threshold: f32,
+    counts: Mutex<metrics::Confusion>,
+}
+
+impl<'a> ScoringSink<'a> {
+    fn new(
+        inner: &'a dyn ChunkSink,
+        truth: &'a [bool],
+        dims: [usize; 3],
+        chunk: [usize; 3],
+        threshold: f32,
+    ) -> Result<ScoringSink<'a>> {
+        Ok(ScoringSink {
+            inner,
+            truth,
+            grid: ChunkGrid::new(dims, chunk)?,
+            threshold,
+            counts: Mutex::new(metrics::Confusion::default()),
+        })
+    }
+    /// Dice of the first material over the chunks written so far.
+    fn dice(&self) -> f64 {
+        self.counts.lock().unwrap_or_else(|e| e.into_inner()).dice()
+    }
+}
+
+impl ChunkSink for ScoringSink<'_> {
+    fn write_chunk(&self, c: [usize; 3], materials: &[&[f32]]) -> crate::volume::Result<()> {
+        let (origin, size) = (self.grid.origin(c), self.grid.bounded(c));
+        let [nx, ny, _] = self.grid.dims;
+        let mut counts = metrics::Confusion::default();
+        if let Some(first) = materials.first() {
+            for (r, row) in first.chunks_exact(size[0]).enumerate() {
+                let (y, z) = (origin[1] + r % size[1], origin[2] + r / size[1]);
+                let t0 = (z * ny + y) * nx + origin[0];
+                let truth = &self.truth[t0..t0 + size[0]];
+                for (&v, &t) in row.iter().zip(truth) {
+                    counts.add(v >= self.threshold, t);
+                }
+            }
+        }
+        self.counts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .merge(&counts);
+        self.inner.write_chunk(c, materials)
+    }
 }
 
 /// `phantom --format zarr`: streams the phantom into `dir/phantom.zarr`

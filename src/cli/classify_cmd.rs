@@ -13,7 +13,7 @@ use crate::classify::model::{ApplyWarning, ModelFile, NormaliseMode};
 use crate::gpu::{
     CertaintyFormat, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, WeightSource,
 };
-use crate::volume::Volume;
+use crate::volume::nifti::{self, CertaintyDtype};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Device {
@@ -95,7 +95,8 @@ pub struct ClassifyArgs {
     pub model: PathBuf,
     #[arg(long)]
     pub volume: PathBuf,
-    /// Certainty volume to write (float32 NIfTI, 4-D when several materials).
+    /// Certainty volume to write: NIfTI (.nii, .nii.gz, .hdr) or Zarr
+    /// (.zarr); 4-D when several materials. Its value type: --out-dtype.
     #[arg(long)]
     pub out: PathBuf,
     /// cpu, gpu (Vulkan compute), or auto: a hardware GPU when there is
@@ -138,10 +139,18 @@ pub struct ClassifyArgs {
     /// Compression of a Zarr output: zstd[:level], gzip[:level] or none.
     #[arg(long, default_value = "zstd")]
     pub compression: crate::volume::zarr::Compression,
-    /// Value type of a Zarr output: f32, or certainty quantised to u16
-    /// (× 65535) or u8 (× 255) for a half or a quarter of the bytes.
-    #[arg(long, default_value = "f32", value_parser = ["f32", "u16", "u8"])]
-    pub certainty_type: String,
+    /// Value type of the certainty: f32, or quantised to u16 (error ≤
+    /// 0.5/65535) or u8 (≤ 0.5/255) for a half or a quarter of the bytes.
+    /// NIfTI stores u16/u8 with scl_slope, so nibabel, ITK and Slicer read
+    /// floats in [0, 1]. Default: u16 for .nii.gz, f32 for .nii and Zarr.
+    #[arg(long, alias = "certainty-type")]
+    pub out_dtype: Option<CertaintyDtype>,
+    /// Do not fsync the output before renaming it into place. The rename
+    /// stays atomic for other processes, but after a power loss the output
+    /// may be empty. For scratch outputs of large batches: the sync is
+    /// ~20 % of a 256³ classify (BENCHMARKS.md, "Batch output").
+    #[arg(long)]
+    pub no_sync: bool,
     #[command(flatten)]
     pub raw: RawArgs,
 }
@@ -156,6 +165,7 @@ fn open_gpu(adapter: Option<&str>) -> Result<std::sync::Arc<GpuContext>> {
 
 pub fn run(args: ClassifyArgs) -> Result<()> {
     super::check_output_not_input(&args.out, &[&args.volume, &args.model])?;
+    crate::volume::set_sync_writes(!args.no_sync);
     if !(0.0..=1.0).contains(&args.threshold) {
         bail!(
             "--threshold must be a certainty between 0 and 1, got {}",
@@ -169,7 +179,12 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
     let volume = super::load_volume(&args.volume, &args.raw)?;
     // Validate the truth before the (long) classification, not after.
     let truth_mask = match &args.truth {
-        Some(t) => Some(load_truth_mask(t, &volume, args.truth_label)?),
+        Some(t) => Some(load_truth_mask(
+            t,
+            volume.dims(),
+            volume.world_from_voxel(),
+            args.truth_label,
+        )?),
         None => None,
     };
     let warnings = model.check_volume(&volume)?;
@@ -234,19 +249,58 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         }
     }
     let refs: Vec<&[f32]> = channels.iter().map(|c| c.as_slice()).collect();
-    crate::volume::nifti::write_f32_channels(
-        &args.out,
+    write_certainty_nifti(
+        &args,
         volume.dims(),
         volume.spacing_mm(),
         volume.world_from_voxel(),
         &refs,
     )?;
-    println!("wrote {}", args.out.display());
     if let Some(truth_mask) = &truth_mask {
         let pred = metrics::certainty_to_mask(&channels[0], args.threshold);
         println!("dice vs truth: {:.4}", metrics::dice(&pred, truth_mask));
     }
     Ok(())
+}
+
+/// Writes the certainty channels to the NIfTI output with the chosen type,
+/// saying when the file has to be NIfTI-2 and what was written.
+pub(crate) fn write_certainty_nifti(
+    args: &ClassifyArgs,
+    dims: [usize; 3],
+    spacing_mm: [f32; 3],
+    world_from_voxel: glam::DMat4,
+    channels: &[&[f32]],
+) -> Result<()> {
+    let dtype = args
+        .out_dtype
+        .unwrap_or_else(|| CertaintyDtype::for_path(&args.out));
+    note_nifti2(dims, channels.len());
+    let t = Instant::now();
+    nifti::write_certainty(
+        &args.out,
+        dims,
+        spacing_mm,
+        world_from_voxel,
+        channels,
+        dtype,
+    )?;
+    println!(
+        "wrote {} ({dtype:?}) in {:.3} s",
+        args.out.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Says so when an output of `dims` × `channels` has to be NIfTI-2.
+pub(crate) fn note_nifti2(dims: [usize; 3], channels: usize) {
+    if nifti::version_for(dims, channels) == nifti::Version::Two {
+        println!(
+            "note: {dims:?} × {channels} exceeds NIfTI-1's {} per axis: writing NIfTI-2 (nibabel, ITK ≥ 5 and FSL ≥ 6 read it)",
+            nifti::NIFTI1_MAX_DIM
+        );
+    }
 }
 
 /// The GPU options the arguments ask for.
@@ -311,18 +365,22 @@ pub(crate) fn select_device(
 
 /// A truth volume as a mask on `volume`'s grid: voxels equal to `label`, or
 /// any value > 0 when no label is given.
-pub fn load_truth_mask(path: &Path, volume: &Volume, label: Option<u8>) -> Result<Vec<bool>> {
+pub fn load_truth_mask(
+    path: &Path,
+    dims: [usize; 3],
+    world_from_voxel: glam::DMat4,
+    label: Option<u8>,
+) -> Result<Vec<bool>> {
     let truth = crate::volume::nifti::read(path)
         .with_context(|| format!("reading truth {}", path.display()))?;
     if truth.channels() != 1 {
         bail!("{}: a truth volume has one channel", path.display());
     }
-    if !volume.same_grid(truth.dims(), truth.world_from_voxel()) {
+    if !truth.same_grid(dims, world_from_voxel) {
         bail!(
-            "{}: truth is on a different grid ({:?} voxels) than the volume ({:?})",
+            "{}: truth is on a different grid ({:?} voxels) than the volume ({dims:?})",
             path.display(),
             truth.dims(),
-            volume.dims()
         );
     }
     Ok((0..truth.voxel_count())

@@ -100,12 +100,13 @@ pub fn run(args: DemoArgs) -> Result<()> {
         let dice = metrics::dice(&metrics::certainty_to_mask(&certainty, 0.5), &truth);
         let file = args.out.join(format!("certainty_{file_tag}.nii.gz"));
         std::fs::create_dir_all(&args.out)?;
-        nifti::write_f32_channels(
+        nifti::write_certainty(
             &file,
             v.dims(),
             v.spacing_mm(),
             v.world_from_voxel(),
             &[&certainty],
+            nifti::CertaintyDtype::for_path(&file),
         )?;
         if *file_tag == "mlp" {
             mlp_result = Some((trained.material.clone(), certainty.clone()));

@@ -10,7 +10,8 @@ use crate::classify::model::ModelFile;
 
 #[derive(Debug, Args)]
 pub struct InfoArgs {
-    /// A volume (.nii, .nii.gz, .nrrd, .nhdr, .raw) or a model file (.json).
+    /// A volume (.nii, .nii.gz, .hdr/.img, .mgh, .mgz, .nrrd, .nhdr, .raw,
+    /// .zarr) or a model file (.json).
     pub path: PathBuf,
     #[command(flatten)]
     pub raw: RawArgs,
@@ -28,8 +29,13 @@ pub fn run(args: InfoArgs) -> Result<()> {
     }
     let v = match super::load_volume(&args.path, &args.raw) {
         Ok(v) => v,
-        // volpaint's own certainty output is 4-D (one channel per material).
-        Err(e) => match crate::volume::nifti::read_f32_channels(&args.path) {
+        // volpaint's own certainty output is 4-D (one channel per material);
+        // an MGH file with several frames is read the same way.
+        Err(e) => match if crate::volume::mgh::is_mgh_path(&args.path) {
+            crate::volume::mgh::read_f32_channels(&args.path)
+        } else {
+            crate::volume::nifti::read_f32_channels(&args.path)
+        } {
             Ok((geometry, channels)) if channels.len() > 1 => {
                 return print_channels(&args.path, &geometry, &channels)
             }

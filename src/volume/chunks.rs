@@ -76,6 +76,16 @@ pub trait ChunkSource: Sync {
     fn chunk_shape(&self) -> [usize; 3];
     /// The voxels of chunk `c` (at least its part inside the volume).
     fn read_chunk(&self, c: [usize; 3]) -> Result<ChunkData>;
+    /// True when chunks can only be read efficiently in storage order (a
+    /// gzip stream): readers then ask for them one at a time, in order.
+    fn sequential(&self) -> bool {
+        false
+    }
+    /// Memory the source itself holds while reading (decoder state, slabs
+    /// it keeps), counted against the budget.
+    fn resident_bytes(&self) -> u64 {
+        0
+    }
     /// Bytes one decoded chunk occupies (for the budget).
     fn chunk_bytes(&self) -> u64 {
         let info = self.info();

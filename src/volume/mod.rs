@@ -464,10 +464,37 @@ pub fn write_atomic_with(
     path: &Path,
     fill: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
 ) -> std::io::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
+    let mut tmp = temp_file_beside(path)?;
+    fill(tmp.as_file_mut())?;
+    if sync_writes() {
+        tmp.as_file().sync_all()?;
+    }
+    tmp.persist(path).map_err(|e| e.error)?;
+    sync_parent(path);
+    Ok(())
+}
+
+static SYNC_WRITES: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Whether saves flush the file to disk before renaming it into place and
+/// then flush the folder (the default: after a crash or power loss the
+/// output is the old file or the complete new one). `classify --no-sync`
+/// turns this off for its process: the rename stays atomic for other
+/// processes, but after a power loss the new file may be empty. Measured:
+/// fsync of a 67 MB certainty is ~20 % of a 256³ classify (BENCHMARKS.md,
+/// "Batch output").
+pub fn set_sync_writes(on: bool) {
+    SYNC_WRITES.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// See [`set_sync_writes`].
+pub fn sync_writes() -> bool {
+    SYNC_WRITES.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// A uniquely named temporary file in `path`'s folder (removed when dropped
+/// unless persisted), with the permissions any other new file gets.
+pub(crate) fn temp_file_beside(path: &Path) -> std::io::Result<tempfile::NamedTempFile> {
     let mut builder = tempfile::Builder::new();
     builder.prefix(".volpaint-").suffix(".tmp");
     // tempfile creates 0600 files; a saved volume, label or model file should
@@ -478,14 +505,22 @@ pub fn write_atomic_with(
         use std::os::unix::fs::PermissionsExt;
         builder.permissions(std::fs::Permissions::from_mode(0o666));
     }
-    let mut tmp = builder.tempfile_in(dir)?;
-    fill(tmp.as_file_mut())?;
-    tmp.as_file().sync_all()?;
-    tmp.persist(path).map_err(|e| e.error)?;
-    // Make the rename itself durable (best effort: not every platform can
-    // open a directory).
-    if let Ok(d) = std::fs::File::open(dir) {
+    builder.tempfile_in(parent_dir(path))
+}
+
+/// Makes a rename into `path`'s folder durable (best effort: not every
+/// platform can open a directory).
+pub(crate) fn sync_parent(path: &Path) {
+    if !sync_writes() {
+        return;
+    }
+    if let Ok(d) = std::fs::File::open(parent_dir(path)) {
         let _ = d.sync_all();
     }
-    Ok(())
+}
+
+fn parent_dir(path: &Path) -> &Path {
+    path.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
 }

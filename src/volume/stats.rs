@@ -23,22 +23,14 @@ impl IntensityStats {
     /// Statistics of channel `c` of interleaved `data` with `channels` channels.
     pub fn compute(data: &VoxelData, channels: usize, c: usize) -> IntensityStats {
         match data {
-            VoxelData::U8(v) => from_histogram(
-                v.iter().skip(c).step_by(channels).map(|&x| x as usize),
-                256,
-                0.0,
-            ),
-            VoxelData::U16(v) => from_histogram(
-                v.iter().skip(c).step_by(channels).map(|&x| x as usize),
-                65536,
-                0.0,
-            ),
-            VoxelData::I16(v) => from_histogram(
-                v.iter()
-                    .skip(c)
-                    .step_by(channels)
-                    .map(|&x| (x as i32 + 32768) as usize),
-                65536,
+            VoxelData::U8(v) => {
+                stats_of_histogram(&par_histogram(v, channels, c, 256, |&x| x as usize), 0.0)
+            }
+            VoxelData::U16(v) => {
+                stats_of_histogram(&par_histogram(v, channels, c, 65536, |&x| x as usize), 0.0)
+            }
+            VoxelData::I16(v) => stats_of_histogram(
+                &par_histogram(v, channels, c, 65536, |&x| (x as i32 + 32768) as usize),
                 -32768.0,
             ),
             VoxelData::F32(v) => from_floats(v.iter().skip(c).step_by(channels).copied()),
@@ -46,12 +38,38 @@ impl IntensityStats {
     }
 }
 
-fn from_histogram(values: impl Iterator<Item = usize>, bins: usize, offset: f64) -> IntensityStats {
-    let mut hist = vec![0u64; bins];
-    for b in values {
-        hist[b] += 1;
-    }
-    stats_of_histogram(&hist, offset)
+/// Histogram of channel `c` of interleaved `values`, counted in parallel
+/// (exact: the counts do not depend on the split).
+fn par_histogram<T: Sync>(
+    values: &[T],
+    channels: usize,
+    c: usize,
+    bins: usize,
+    bin: impl Fn(&T) -> usize + Sync,
+) -> Vec<u64> {
+    use rayon::prelude::*;
+    // 1 Mi voxels per task: a 65536-bin histogram per task stays cheap.
+    const TASK_VOXELS: usize = 1 << 20;
+    values
+        .par_chunks(TASK_VOXELS * channels)
+        .fold(
+            || vec![0u64; bins],
+            |mut hist, chunk| {
+                for x in chunk.iter().skip(c).step_by(channels) {
+                    hist[bin(x)] += 1;
+                }
+                hist
+            },
+        )
+        .reduce(
+            || vec![0u64; bins],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            },
+        )
 }
 
 /// Statistics of integer values whose histogram is `hist` (bin b holds

@@ -12,14 +12,20 @@
 //! `sform_code > 0`, else the qform, else a plain pixdim scaling. Spatial
 //! units of metres or microns (`xyzt_units`) are converted to mm.
 //!
+//! [`NiftiSlabs`] reads an image a slab of z-planes at a time and
+//! [`NiftiCertaintySink`] writes certainty by offset, for out-of-core
+//! classification (see their modules).
+//!
 //! The writer emits NIfTI-1 unless a dimension exceeds its i16 limit
 //! ([`version_for`]), a .hdr name as a .hdr/.img pair, and `.gz` names as
 //! multi-member gzip compressed in parallel ([`super::gzip`]).
 
 mod header;
+mod sink;
+mod stream;
 
 use std::borrow::Cow;
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use glam::{DMat3, DMat4, DVec3, DVec4};
@@ -28,6 +34,8 @@ use super::decode::{self, open_stream, read_fully, ElemType, Scaling};
 use super::{max_bytes, DType, Result, Volume, VolumeError, VoxelData};
 use header::Header;
 pub use header::{version_for, Version, NIFTI1_MAX_DIM};
+pub use sink::NiftiCertaintySink;
+pub use stream::{NiftiSlabs, KEPT_SLABS};
 
 const FORMAT: &str = "NIfTI";
 /// `intent_code` NIFTI_INTENT_RGB_VECTOR (u8 RGB stored as a 4th/5th axis of 3).
@@ -121,6 +129,27 @@ impl CertaintyDtype {
             CertaintyDtype::U8 => Some(255.0),
         }
     }
+    /// The type an output gets when the user names none: u16 for
+    /// compressed outputs (`.gz`: half the bytes to deflate, error ≤ 0.5/65535),
+    /// f32 otherwise (an uncompressed write is already cheap, and the file
+    /// keeps the classifier's exact values). BENCHMARKS.md "Batch output" has
+    /// the measurements behind this.
+    pub fn for_path(path: &Path) -> CertaintyDtype {
+        let name = path.to_string_lossy().to_ascii_lowercase();
+        if name.ends_with(".gz") {
+            CertaintyDtype::U16
+        } else {
+            CertaintyDtype::F32
+        }
+    }
+    /// NIfTI datatype, bitpix and (scl_slope, scl_inter).
+    fn header_fields(self) -> (i16, i16, (f64, f64)) {
+        match self {
+            CertaintyDtype::F32 => (DT_FLOAT32, 32, (1.0, 0.0)),
+            CertaintyDtype::U16 => (DT_UINT16, 16, (1.0 / 65535.0, 0.0)),
+            CertaintyDtype::U8 => (DT_UINT8, 8, (1.0 / 255.0, 0.0)),
+        }
+    }
     pub fn size_bytes(self) -> usize {
         match self {
             CertaintyDtype::F32 => 4,
@@ -209,7 +238,6 @@ pub fn write_certainty(
     channels: &[&[f32]],
     dtype: CertaintyDtype,
 ) -> Result<()> {
-    use rayon::prelude::*;
     if channels.is_empty() {
         return Err(VolumeError::Invalid("no channels to write".into()));
     }
@@ -220,26 +248,8 @@ pub fn write_certainty(
             c.len()
         )));
     }
-    let (datatype, bitpix) = match dtype {
-        CertaintyDtype::F32 => (DT_FLOAT32, 32),
-        CertaintyDtype::U16 => (DT_UINT16, 16),
-        CertaintyDtype::U8 => (DT_UINT8, 8),
-    };
-    let scaling = dtype.levels().map_or((1.0, 0.0), |l| (1.0 / l, 0.0));
-    let quantise = |v: f32, levels: f32| (v.clamp(0.0, 1.0) * levels).round();
-    let payload: Vec<Cow<[u8]>> = channels
-        .iter()
-        .map(|c| match dtype {
-            CertaintyDtype::F32 => le_bytes(c),
-            CertaintyDtype::U16 => {
-                let q: Vec<u16> = c.par_iter().map(|&v| quantise(v, 65535.0) as u16).collect();
-                Cow::Owned(le_bytes(&q).into_owned())
-            }
-            CertaintyDtype::U8 => {
-                Cow::Owned(c.par_iter().map(|&v| quantise(v, 255.0) as u8).collect())
-            }
-        })
-        .collect();
+    let (datatype, bitpix, scaling) = dtype.header_fields();
+    let payload: Vec<Cow<[u8]>> = channels.iter().map(|c| certainty_bytes(c, dtype)).collect();
     let grid = Grid {
         dims,
         spacing_mm,
@@ -254,6 +264,29 @@ pub fn write_certainty(
         scaling,
         &payload,
     )
+}
+
+/// The stored little-endian bytes of certainties `c` as `dtype`: f32 as is
+/// (borrowed on little-endian hosts), u16/u8 rounded to the nearest level
+/// of [0, 1] (values outside are clamped), in parallel.
+pub(crate) fn certainty_bytes(c: &[f32], dtype: CertaintyDtype) -> Cow<'_, [u8]> {
+    use rayon::prelude::*;
+    let quantise = |v: f32, levels: f32| (v.clamp(0.0, 1.0) * levels).round();
+    match dtype {
+        CertaintyDtype::F32 => le_bytes(c),
+        CertaintyDtype::U16 => {
+            // Quantised straight into the little-endian payload: one pass.
+            let mut bytes = vec![0u8; c.len() * 2];
+            bytes
+                .par_chunks_exact_mut(2)
+                .zip(c.par_iter())
+                .for_each(|(b, &v)| {
+                    b.copy_from_slice(&(quantise(v, 65535.0) as u16).to_le_bytes())
+                });
+            Cow::Owned(bytes)
+        }
+        CertaintyDtype::U8 => Cow::Owned(c.par_iter().map(|&v| quantise(v, 255.0) as u8).collect()),
+    }
 }
 
 /// Writes a u8 label volume (0 unpainted, 1 background, k ≥ 2 material k−1).
@@ -817,6 +850,56 @@ fn save(
     }
 }
 
+/// Writes the concatenation of `segments` into `file` with positioned
+/// writes of up to [`WRITE_PIECE_BYTES`] spread over rayon's threads:
+/// copying into the page cache runs at about 0.6 GB/s per core here, a
+/// quarter of a 256³ classify when done on one.
+fn write_parallel(file: &std::fs::File, segments: &[&[u8]]) -> std::io::Result<()> {
+    use rayon::prelude::*;
+    use std::os::unix::fs::FileExt;
+    let mut pieces = Vec::new();
+    let mut offset = 0u64;
+    for s in segments {
+        for p in s.chunks(WRITE_PIECE_BYTES) {
+            pieces.push((offset, p));
+            offset += p.len() as u64;
+        }
+    }
+    file.set_len(offset)?;
+    let sync = super::sync_writes();
+    pieces.par_iter().try_for_each(|&(at, p)| {
+        file.write_all_at(p, at)?;
+        if sync {
+            start_writeback(file, at, p.len() as u64);
+        }
+        Ok(())
+    })
+}
+
+/// Starts writing a range back to disk without waiting (Linux), so the
+/// fsync before the rename finds most of the file already written.
+fn start_writeback(file: &std::fs::File, at: u64, len: u64) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::fd::AsRawFd;
+        // SAFETY: a valid open descriptor and a plain range; the call only
+        // schedules I/O. A failure is harmless (the fsync still follows).
+        unsafe {
+            libc::sync_file_range(
+                file.as_raw_fd(),
+                at as libc::off64_t,
+                len as libc::off64_t,
+                libc::SYNC_FILE_RANGE_WRITE,
+            );
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (file, at, len);
+}
+
+/// Bytes per positioned write of [`write_parallel`].
+const WRITE_PIECE_BYTES: usize = 8 << 20;
+
 /// The concatenation of `segments`, gzip-compressed (in parallel, as
 /// several members) when `gz`, written atomically.
 fn write_segments(path: &Path, segments: &[&[u8]], gz: bool) -> Result<()> {
@@ -830,17 +913,12 @@ fn write_segments(path: &Path, segments: &[&[u8]], gz: bool) -> Result<()> {
         Vec::new()
     };
     super::write_atomic_with(path, |file| {
-        let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
         if gz {
-            for m in &members {
-                out.write_all(m)?;
-            }
+            let members: Vec<&[u8]> = members.iter().map(Vec::as_slice).collect();
+            write_parallel(file, &members)
         } else {
-            for s in segments {
-                out.write_all(s)?;
-            }
+            write_parallel(file, segments)
         }
-        out.flush()
     })
     .map_err(io_err)
 }
