@@ -866,35 +866,11 @@ fn write_parallel(file: &std::fs::File, segments: &[&[u8]]) -> std::io::Result<(
         }
     }
     file.set_len(offset)?;
-    let sync = super::sync_writes();
-    pieces.par_iter().try_for_each(|&(at, p)| {
-        file.write_all_at(p, at)?;
-        if sync {
-            start_writeback(file, at, p.len() as u64);
-        }
-        Ok(())
-    })
-}
-
-/// Starts writing a range back to disk without waiting (Linux), so the
-/// fsync before the rename finds most of the file already written.
-fn start_writeback(file: &std::fs::File, at: u64, len: u64) {
-    #[cfg(target_os = "linux")]
-    {
-        use std::os::fd::AsRawFd;
-        // SAFETY: a valid open descriptor and a plain range; the call only
-        // schedules I/O. A failure is harmless (the fsync still follows).
-        unsafe {
-            libc::sync_file_range(
-                file.as_raw_fd(),
-                at as libc::off64_t,
-                len as libc::off64_t,
-                libc::SYNC_FILE_RANGE_WRITE,
-            );
-        }
-    }
-    #[cfg(not(target_os = "linux"))]
-    let _ = (file, at, len);
+    // (Starting write-back per piece with sync_file_range did not shorten
+    // the fsync that follows: BENCHMARKS.md, "Batch output".)
+    pieces
+        .par_iter()
+        .try_for_each(|&(at, p)| file.write_all_at(p, at))
 }
 
 /// Bytes per positioned write of [`write_parallel`].
