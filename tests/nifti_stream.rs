@@ -150,7 +150,7 @@ fn slabs_equal_the_in_memory_volume_in_every_layout() {
     check_slabs(&d.join("grey.nii"), 4, &order);
     let s = check_slabs(&d.join("grey.nii.gz"), 2, &[0, 1, 2, 1, 0, 3, 4, 8, 0, 1]);
     assert_eq!(s.restarts(), 0);
-    assert!(KEPT_SLABS <= 3, "the sequence below assumes at most 3 kept");
+    const { assert!(KEPT_SLABS <= 3, "the sequence below assumes at most 3 kept") };
     let s = check_slabs(&d.join("grey.nii.gz"), 2, &[0, 1, 2, 3, 4, 5, 1, 8]);
     assert_eq!(s.restarts(), 1);
     // Outside the grid.
