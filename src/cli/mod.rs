@@ -5,6 +5,7 @@ mod bricked;
 pub(crate) mod classify_cmd;
 mod demo;
 mod features_cmd;
+mod gpu_report_cmd;
 mod info;
 mod phantom_cmd;
 mod prune_cmd;
@@ -55,6 +56,8 @@ pub enum Command {
     Compare(render_cmd::CompareArgs),
     /// Measure training and classification time and accuracy of each learner.
     Bench(bench_cmd::BenchArgs),
+    /// Adapter, GPU classification and PRE/POST frame times: report.json and report.md (tools/gpu-check.sh).
+    GpuReport(gpu_report_cmd::GpuReportArgs),
     /// Publish the newest model over HTTP for renderers started with --follow URL.
     ServeModel(serve_cmd::ServeArgs),
     /// Suggest the smallest input set / network / SV count within an accuracy tolerance.
@@ -76,6 +79,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render_cmd::run_render(a),
         Command::Compare(a) => render_cmd::run_compare(a),
         Command::Bench(a) => bench_cmd::run(a),
+        Command::GpuReport(a) => gpu_report_cmd::run(a),
         Command::ServeModel(a) => serve_cmd::run(a),
         Command::Prune(a) => prune_cmd::run(a),
         Command::Pyramid(a) => pyramid_cmd::run(a),
