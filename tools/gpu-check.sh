@@ -91,8 +91,10 @@ if [ -f "$BUNDLE/bin/volpaint.xz" ]; then
         ln -s "$ROOT" "$built_at"
     fi
     # Tests spawn the CLI from the crate's target folder.
-    mkdir -p target/release
-    cp "$BIN/volpaint" target/release/volpaint
+    if [ ! -x target/release/volpaint ]; then
+        mkdir -p target/release
+        cp "$BIN/volpaint" target/release/volpaint
+    fi
 else
     if [ -n "${VOLPAINT:-}" ]; then
         cp "$VOLPAINT" "$BIN/volpaint"
