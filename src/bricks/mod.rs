@@ -604,6 +604,12 @@ fn classify_window(
         Engine::Gpu(g) => g.classify_brick(spec, &brick, &placement, interior_lo, wdims)?,
     };
     drop(brick);
+    if run == 1 && grid.bounded(first) == wdims {
+        // The window is one chunk (a slab of a NIfTI image, say): its
+        // certainties are already in the chunk's layout.
+        let refs: Vec<&[f32]> = results.iter().map(Vec::as_slice).collect();
+        return Ok(sink.write_chunk(first, &refs)?);
+    }
     // Hand out the window's chunks (in parallel: encoding is the work).
     (0..run).into_par_iter().try_for_each(|k| {
         let c = [first[0] + k, first[1], first[2]];

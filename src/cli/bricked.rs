@@ -74,6 +74,7 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
     }
     let model = ModelFile::load(&args.model)?;
     let limit = args.memory_limit.unwrap_or(DEFAULT_LIMIT);
+    keep_freed_buffers();
     let source = if zarr_in {
         Source::Zarr(Box::new(ZarrVolume::open(&args.volume)?))
     } else if args.memory_limit.is_some() && is_nifti_path(&args.volume) {
@@ -288,6 +289,24 @@ pub fn classify(args: ClassifyArgs) -> Result<()> {
         println!("dice vs truth: {dice:.4}");
     }
     Ok(())
+}
+
+/// Every brick allocates buffers of the same few sizes (the brick, its
+/// certainties, the chunks handed out). glibc returns freed ones of more
+/// than a few MiB to the system (munmap, or trimming the heap top), so
+/// each brick page-faulted them in again: at 1024³ a third of the CPU time
+/// was the kernel zeroing pages and flushing TLBs (BENCHMARKS.md,
+/// "Streamed NIfTI"). Serving them from the heap (up to the largest
+/// threshold mallopt allows) and never trimming keeps them for the next
+/// brick; the plan's allocator slack covers what stays mapped.
+fn keep_freed_buffers() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters (thread-safe in
+    // glibc); a value it refuses leaves the default.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
 }
 
 /// The output's certainty type: `--out-dtype`, else per extension for
