@@ -344,7 +344,7 @@ pub(crate) fn select_device(
             Some(ctx)
         }
         Device::Auto => match open_gpu(args.adapter.as_deref()) {
-            Ok(ctx) if ctx.adapter().device_type != ash::vk::PhysicalDeviceType::CPU => {
+            Ok(ctx) if auto_uses(ctx.adapter().device_type) => {
                 eprintln!("device: gpu ({}, auto)", ctx.adapter().name);
                 Some(ctx)
             }
@@ -361,6 +361,13 @@ pub(crate) fn select_device(
             }
         },
     })
+}
+
+/// Whether `--device auto` classifies on an adapter of this type: any
+/// hardware or virtual GPU, not a CPU driver (lavapipe is slower than the
+/// CPU path on the same cores).
+fn auto_uses(device_type: ash::vk::PhysicalDeviceType) -> bool {
+    device_type != ash::vk::PhysicalDeviceType::CPU
 }
 
 /// A truth volume as a mask on `volume`'s grid: voxels equal to `label`, or
@@ -392,4 +399,17 @@ pub fn load_truth_mask(
             }
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use ash::vk::PhysicalDeviceType as T;
+
+    #[test]
+    fn auto_takes_any_gpu_and_leaves_a_cpu_driver() {
+        for t in [T::DISCRETE_GPU, T::INTEGRATED_GPU, T::VIRTUAL_GPU] {
+            assert!(super::auto_uses(t), "{t:?}");
+        }
+        assert!(!super::auto_uses(T::CPU));
+    }
 }

@@ -759,39 +759,60 @@ fn choose_physical_device(
             info,
         });
     }
-    if let Some(wanted) = wanted {
-        let needle = wanted.to_lowercase();
-        let available = candidates
-            .iter()
-            .map(|c| c.info.name.clone())
-            .chain(rejected.iter().cloned())
-            .collect::<Vec<_>>()
-            .join(", ");
-        return candidates
-            .into_iter()
-            .find(|c| c.info.name.to_lowercase().contains(&needle))
-            .ok_or_else(|| GpuError::AdapterNotFound {
-                wanted: wanted.to_owned(),
-                origin,
-                available: if available.is_empty() {
-                    "none".into()
+    let listed: Vec<(&str, vk::PhysicalDeviceType)> = candidates
+        .iter()
+        .map(|c| (c.info.name.as_str(), c.info.device_type))
+        .collect();
+    let Some(i) = pick_adapter(&listed, wanted) else {
+        return Err(match wanted {
+            Some(wanted) => {
+                let available = candidates
+                    .iter()
+                    .map(|c| c.info.name.clone())
+                    .chain(rejected.iter().cloned())
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                GpuError::AdapterNotFound {
+                    wanted: wanted.to_owned(),
+                    origin,
+                    available: if available.is_empty() {
+                        "none".into()
+                    } else {
+                        available
+                    },
+                }
+            }
+            None => GpuError::NoDevice {
+                detail: if rejected.is_empty() {
+                    String::new()
                 } else {
-                    available
+                    format!(" (found but unusable: {})", rejected.join(", "))
                 },
-            });
-    }
-    // max_by_key returns the last maximum; reverse so the first listed wins ties.
-    candidates
-        .into_iter()
-        .rev()
-        .max_by_key(|c| type_rank(c.info.device_type))
-        .ok_or_else(|| GpuError::NoDevice {
-            detail: if rejected.is_empty() {
-                String::new()
-            } else {
-                format!(" (found but unusable: {})", rejected.join(", "))
             },
-        })
+        });
+    };
+    Ok(candidates.swap_remove(i))
+}
+
+/// Which of the usable adapters (name, type, in the loader's order) to
+/// open: the first whose name contains `wanted` (any case), else the best
+/// type by [`type_rank`], the first listed among equals.
+fn pick_adapter(
+    adapters: &[(&str, vk::PhysicalDeviceType)],
+    wanted: Option<&str>,
+) -> Option<usize> {
+    match wanted {
+        Some(wanted) => {
+            let needle = wanted.to_lowercase();
+            adapters
+                .iter()
+                .position(|(name, _)| name.to_lowercase().contains(&needle))
+        }
+        // max_by_key returns the last maximum; reverse so the first wins ties.
+        None => (0..adapters.len())
+            .rev()
+            .max_by_key(|&i| type_rank(adapters[i].1)),
+    }
 }
 
 fn messenger_create_info<'a>(user_data: *mut c_void) -> vk::DebugUtilsMessengerCreateInfoEXT<'a> {
@@ -843,4 +864,41 @@ fn lock_ignoring_poison<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     mutex
         .lock()
         .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vk::PhysicalDeviceType as T;
+
+    #[test]
+    fn the_best_device_type_wins_and_the_first_among_equals() {
+        // A GPU machine whose loader also lists lavapipe, in either order.
+        let h100 = ("NVIDIA H100 80GB HBM3", T::DISCRETE_GPU);
+        let lvp = ("llvmpipe (LLVM 15.0.6, 256 bits)", T::CPU);
+        assert_eq!(pick_adapter(&[lvp, h100], None), Some(1));
+        assert_eq!(pick_adapter(&[h100, lvp], None), Some(0));
+        // Discrete > integrated > virtual > CPU.
+        let igpu = ("Intel(R) UHD Graphics 770", T::INTEGRATED_GPU);
+        let virt = ("Virtio-GPU Venus", T::VIRTUAL_GPU);
+        assert_eq!(pick_adapter(&[lvp, virt, igpu], None), Some(2));
+        assert_eq!(pick_adapter(&[lvp, igpu, h100], None), Some(2));
+        assert_eq!(pick_adapter(&[lvp, virt], None), Some(1));
+        // Two equal GPUs: the loader's first.
+        let second = ("NVIDIA H100 (second)", T::DISCRETE_GPU);
+        assert_eq!(pick_adapter(&[lvp, h100, second], None), Some(1));
+        // Only lavapipe: it is chosen (the callers decide whether a CPU
+        // driver is worth it); nothing usable: none.
+        assert_eq!(pick_adapter(&[lvp], None), Some(0));
+        assert_eq!(pick_adapter(&[], None), None);
+    }
+
+    #[test]
+    fn a_named_adapter_matches_by_substring_in_any_case() {
+        let h100 = ("NVIDIA H100 80GB HBM3", T::DISCRETE_GPU);
+        let lvp = ("llvmpipe (LLVM 15.0.6, 256 bits)", T::CPU);
+        assert_eq!(pick_adapter(&[h100, lvp], Some("LLVMpipe")), Some(1));
+        assert_eq!(pick_adapter(&[lvp, h100], Some("h100")), Some(1));
+        assert_eq!(pick_adapter(&[lvp, h100], Some("radeon")), None);
+    }
 }
