@@ -76,11 +76,12 @@ mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 START=$(date +%s)
 
-# Binaries: the bundle, else target/ (VOLPAINT overrides the main one).
+# Binaries: the bundle, else target/; VOLPAINT (the main binary) and
+# VOLPAINT_TEST_BINS, when set, win over the bundle.
 # Not under DIR: the device tool brings back only a few small files.
 BIN=$(mktemp -d /tmp/volpaint-gpucheck.XXXXXX)
 trap 'rm -rf "$BIN"' EXIT
-if [ -f "$BUNDLE/bin/volpaint.xz" ]; then
+if [ -z "${VOLPAINT:-}" ] && [ -f "$BUNDLE/bin/volpaint.xz" ]; then
     for f in "$BUNDLE"/bin/*.xz; do
         xz -dc "$f" > "$BIN/$(basename "$f" .xz)"
         chmod +x "$BIN/$(basename "$f" .xz)"
