@@ -3,6 +3,8 @@
 //! run as separate processes merge into the single-process result; pyramids;
 //! error messages for bad stores and options.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -11,7 +13,6 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use volpaint::bricks::{self, Block, BrickError, BrickOptions, Engine};
 use volpaint::classify::apply::classify_volume;
-use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::{AnyClassifier, MaterialModel, ModelFile, SourceInfo};
 use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
 use volpaint::classify::Classifier;
@@ -46,15 +47,7 @@ fn volume(dims: [usize; 3], seed: u64) -> Volume {
 }
 
 fn mlp(n_inputs: usize, seed: u64) -> AnyClassifier {
-    let mut r = Pcg64::seed_from_u64(seed);
-    let hidden = 8;
-    let mut draw =
-        |n: usize| -> Vec<f32> { (0..n).map(|_| r.random_range(-2.0f32..2.0)).collect() };
-    let (w1, b1, w2) = (draw(hidden * n_inputs), draw(hidden), draw(hidden));
-    let b2 = draw(1)[0];
-    AnyClassifier::Mlp(
-        Mlp::from_weights(n_inputs, &w1, &b1, &w2, b2, MlpParams::default()).unwrap(),
-    )
+    common::random_mlp(n_inputs, 8, seed)
 }
 
 fn svm(n_features: usize, seed: u64) -> AnyClassifier {

@@ -15,8 +15,7 @@ use common::{put, NiftiHeader, DT_UINT8};
 use glam::{DMat4, DVec3};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-use volpaint::classify::mlp::{Mlp, MlpParams};
-use volpaint::classify::model::{AnyClassifier, MaterialModel, ModelFile, SourceInfo};
+use volpaint::classify::model::{MaterialModel, ModelFile, SourceInfo};
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::volume::chunks::ChunkSource;
 use volpaint::volume::nifti::{self, NiftiSlabs, KEPT_SLABS};
@@ -225,18 +224,6 @@ fn truncated_and_corrupt_streams_fail_clearly() {
     assert!(e.contains("gunzip"), "{e}");
 }
 
-fn mlp(n_inputs: usize, seed: u64) -> AnyClassifier {
-    let mut r = Pcg64::seed_from_u64(seed);
-    let hidden = 6;
-    let mut draw =
-        |n: usize| -> Vec<f32> { (0..n).map(|_| r.random_range(-2.0f32..2.0)).collect() };
-    let (w1, b1, w2) = (draw(hidden * n_inputs), draw(hidden), draw(hidden));
-    let b2 = draw(1)[0];
-    AnyClassifier::Mlp(
-        Mlp::from_weights(n_inputs, &w1, &b1, &w2, b2, MlpParams::default()).unwrap(),
-    )
-}
-
 fn write_model(path: &Path, vol: &Volume, materials: usize) {
     let spec = FeatureSpec::for_volume(vol, Inputs::all(vol.channels())).unwrap();
     let materials = (0..materials)
@@ -244,7 +231,7 @@ fn write_model(path: &Path, vol: &Volume, materials: usize) {
             name: format!("m{i}"),
             label: 2 + i as u8,
             colour: [1.0, 0.5, 0.2],
-            classifier: mlp(spec.len(), 40 + i as u64),
+            classifier: common::random_mlp(spec.len(), 6, 40 + i as u64),
             samples_in: 1,
             samples_out: 1,
             training_seconds: 0.0,

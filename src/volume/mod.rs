@@ -99,6 +99,16 @@ pub enum VolumeError {
     UnknownFormat { path: String },
 }
 
+impl VolumeError {
+    /// An I/O error on `path`.
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> VolumeError {
+        VolumeError::Io {
+            path: path.display().to_string(),
+            source,
+        }
+    }
+}
+
 pub type Result<T, E = VolumeError> = std::result::Result<T, E>;
 
 /// How voxels are stored in memory (and on the GPU later: R8/R16 UNORM, R32F).

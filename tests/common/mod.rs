@@ -7,6 +7,26 @@ use std::path::{Path, PathBuf};
 
 use volpaint::volume::{RawDtype, RawParams};
 
+/// An MLP with `hidden` units and weights drawn uniformly from [-2, 2)
+/// (a classifier whose certainty varies over any volume, for tests that
+/// compare two paths bit for bit).
+pub fn random_mlp(
+    n_inputs: usize,
+    hidden: usize,
+    seed: u64,
+) -> volpaint::classify::model::AnyClassifier {
+    use rand::{Rng, SeedableRng};
+    use volpaint::classify::mlp::{Mlp, MlpParams};
+    let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
+    let mut draw =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| r.random_range(-2.0f32..2.0)).collect() };
+    let (w1, b1, w2) = (draw(hidden * n_inputs), draw(hidden), draw(hidden));
+    let b2 = draw(1)[0];
+    volpaint::classify::model::AnyClassifier::Mlp(
+        Mlp::from_weights(n_inputs, &w1, &b1, &w2, b2, MlpParams::default()).expect("random MLP"),
+    )
+}
+
 /// A NIfTI-1 header with the fields the tests vary; everything else is zero.
 #[derive(Debug, Clone)]
 pub struct NiftiHeader {

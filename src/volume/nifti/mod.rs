@@ -879,10 +879,7 @@ const WRITE_PIECE_BYTES: usize = 8 << 20;
 /// The concatenation of `segments`, gzip-compressed (in parallel, as
 /// several members) when `gz`, written atomically.
 fn write_segments(path: &Path, segments: &[&[u8]], gz: bool) -> Result<()> {
-    let io_err = |e| VolumeError::Io {
-        path: path.display().to_string(),
-        source: e,
-    };
+    let io_err = |e| VolumeError::io(path, e);
     let members = if gz {
         super::gzip::compress(segments, super::gzip::LEVEL)
     } else {

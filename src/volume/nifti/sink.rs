@@ -77,7 +77,7 @@ impl NiftiCertaintySink {
         } else {
             path.to_path_buf()
         };
-        let io = |e| io_err(path, e);
+        let io = |e| VolumeError::io(path, e);
         let data = crate::volume::temp_file_beside(&target).map_err(io)?;
         data.as_file().set_len(total).map_err(io)?;
         if !pair {
@@ -100,7 +100,7 @@ impl NiftiCertaintySink {
     /// Makes the written chunks the output (see the module doc). Chunks
     /// never written read as certainty 0.
     pub fn finish(self) -> Result<()> {
-        let io = |e| io_err(&self.path, e);
+        let io = |e| VolumeError::io(&self.path, e);
         let data_target = if self.pair {
             image_path(&self.path)?
         } else {
@@ -144,7 +144,7 @@ impl ChunkSink for NiftiCertaintySink {
         let [nx, ny, _] = g.dims;
         let voxels: u64 = g.dims.iter().map(|&d| d as u64).product();
         let esize = self.dtype.size_bytes() as u64;
-        let io = |e| io_err(&self.path, e);
+        let io = |e| VolumeError::io(&self.path, e);
         // Runs of voxels contiguous in the file: whole planes when the chunk
         // spans them, else x-rows.
         let whole_planes = size[0] == nx && size[1] == ny;
@@ -183,7 +183,7 @@ impl ChunkSink for NiftiCertaintySink {
 /// of parallel gzip members: memory stays at a few blocks per thread.
 fn compress_file(src: &File, target: &Path) -> Result<()> {
     use std::io::{Seek, SeekFrom, Write};
-    let io = |e| io_err(target, e);
+    let io = |e| VolumeError::io(target, e);
     let mut reader = src.try_clone().map_err(io)?;
     reader.seek(SeekFrom::Start(0)).map_err(io)?;
     let batch = gzip::BLOCK_BYTES * 2 * rayon::current_num_threads().max(1);
@@ -205,11 +205,4 @@ fn compress_file(src: &File, target: &Path) -> Result<()> {
         out.flush()
     })
     .map_err(io)
-}
-
-fn io_err(path: &Path, source: std::io::Error) -> VolumeError {
-    VolumeError::Io {
-        path: path.display().to_string(),
-        source,
-    }
 }

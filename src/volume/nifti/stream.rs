@@ -119,7 +119,7 @@ impl NiftiSlabs {
                     found: len - data_start,
                 });
             }
-            Access::Plain(File::open(&data_path).map_err(|e| io_err(&data_path, e))?)
+            Access::Plain(File::open(&data_path).map_err(|e| VolumeError::io(&data_path, e))?)
         };
         Ok(NiftiSlabs {
             info: SourceInfo {
@@ -180,7 +180,7 @@ impl NiftiSlabs {
         let n = (z1 - z0) as u64 * self.plane_bytes;
         let read = |offset: u64, buf: &mut [u8]| {
             file.read_exact_at(buf, offset)
-                .map_err(|e| io_err(&self.data_path, e))
+                .map_err(|e| VolumeError::io(&self.data_path, e))
         };
         let at = self.data_start + z0 as u64 * self.plane_bytes;
         let bytes = if self.kind == Kind::RgbPlanar {
@@ -256,7 +256,7 @@ impl NiftiSlabs {
 /// Reopens the gzip stream and skips to the voxels.
 fn rewind(data_path: &Path, data_start: u64, st: &mut GzipState) -> Result<()> {
     let p = data_path.display().to_string();
-    let file = File::open(data_path).map_err(|e| io_err(data_path, e))?;
+    let file = File::open(data_path).map_err(|e| VolumeError::io(data_path, e))?;
     let mut reader: Box<dyn Read + Send> = Box::new(flate2::read::MultiGzDecoder::new(
         std::io::BufReader::with_capacity(1 << 20, file),
     ));
@@ -272,13 +272,6 @@ fn rewind(data_path: &Path, data_start: u64, st: &mut GzipState) -> Result<()> {
     st.next = 0;
     st.kept.clear();
     Ok(())
-}
-
-fn io_err(path: &Path, source: std::io::Error) -> VolumeError {
-    VolumeError::Io {
-        path: path.display().to_string(),
-        source,
-    }
 }
 
 impl ChunkSource for NiftiSlabs {
