@@ -22,14 +22,27 @@ layout(constant_id = 4) const int USE_POSITION = 1;  // 0 or 1
 // (exact for integer data); 0: raw = texel * scale + offset (R32F, scale 1).
 layout(constant_id = 5) const int DECODE_ROUND = 0;
 
-const int MAX_FEATURES = 24;
+// BANK_FEATURES (the classify_bank_*.comp shaders): the feature bank's
+// images follow the paper's inputs, four slots per RGBA image in
+// gpu::bank's packing order (the model's inputs are permuted to match).
+#ifdef BANK_FEATURES
+// gpu::bank::MAX_BANK_IMAGES RGBA images after the paper's 24.
+#define VOLPAINT_MAX_FEATURES 88
+layout(constant_id = 11) const int N_BANK_IMAGES = 1; // 1..=16
+// 1: RGBA16 UNORM holding (v - NORM_MIN) / (NORM_MAX - NORM_MIN); 0: float.
+layout(constant_id = 12) const int BANK_UNORM = 0;
+#else
+#define VOLPAINT_MAX_FEATURES 24
+const int N_BANK_IMAGES = 0;
+#endif
+const int MAX_FEATURES = VOLPAINT_MAX_FEATURES;
 const int OFF_GRADIENT = USE_VALUE * CHANNELS;
 const int OFF_NEIGHBORS = OFF_GRADIENT + USE_GRADIENT;
 const int OFF_POSITION = OFF_NEIGHBORS + USE_NEIGHBORS * 6 * CHANNELS;
-const int N_FEATURES = OFF_POSITION + USE_POSITION * 3;
+const int OFF_BANK = OFF_POSITION + USE_POSITION * 3;
+const int N_FEATURES = OFF_BANK + 4 * N_BANK_IMAGES;
 
-const float NORM_MIN = -0.5; // features::NORM_MIN
-const float NORM_MAX = 1.5;  // features::NORM_MAX
+#include "normalise.glsl"
 
 layout(set = 0, binding = 0) uniform sampler3D u_volume;
 
@@ -43,14 +56,36 @@ layout(std140, set = 0, binding = 2) uniform FeatureParams {
     vec4 decode;                 // x: raw scale, y: raw offset
 } u_features;
 
-// ChannelNorm::apply with the channel's offset and scale: NaN -> 0,
-// otherwise clamp to [NORM_MIN, NORM_MAX].
-float normalise_with(float raw, float offset, float scale) {
-    precise float t = (raw - offset) * scale;
-    // NaN test on the bits: immune to fast-math folding of isnan.
-    uint bits = floatBitsToUint(t) & 0x7fffffffu;
-    return bits > 0x7f800000u ? 0.0 : clamp(t, NORM_MIN, NORM_MAX);
-}
+#ifdef BANK_FEATURES
+// Bindings 5..=20 (gpu::bank::BANK_IMAGE_BINDING_0): the bank's images
+// (unused ones bound to a 1-voxel image).
+layout(set = 0, binding = 5) uniform sampler3D u_bank0;
+layout(set = 0, binding = 6) uniform sampler3D u_bank1;
+layout(set = 0, binding = 7) uniform sampler3D u_bank2;
+layout(set = 0, binding = 8) uniform sampler3D u_bank3;
+layout(set = 0, binding = 9) uniform sampler3D u_bank4;
+layout(set = 0, binding = 10) uniform sampler3D u_bank5;
+layout(set = 0, binding = 11) uniform sampler3D u_bank6;
+layout(set = 0, binding = 12) uniform sampler3D u_bank7;
+layout(set = 0, binding = 13) uniform sampler3D u_bank8;
+layout(set = 0, binding = 14) uniform sampler3D u_bank9;
+layout(set = 0, binding = 15) uniform sampler3D u_bank10;
+layout(set = 0, binding = 16) uniform sampler3D u_bank11;
+layout(set = 0, binding = 17) uniform sampler3D u_bank12;
+layout(set = 0, binding = 18) uniform sampler3D u_bank13;
+layout(set = 0, binding = 19) uniform sampler3D u_bank14;
+layout(set = 0, binding = 20) uniform sampler3D u_bank15;
+
+// Image i's four slots at the voxel, decoded to normalised feature values.
+#define BANK_FETCH(i) if (i < N_BANK_IMAGES) { \
+        vec4 t = texelFetch(u_bank##i, voxel, 0); \
+        if (BANK_UNORM != 0) { t = t * (NORM_MAX - NORM_MIN) + NORM_MIN; } \
+        feat[OFF_BANK + 4 * i] = t.x; \
+        feat[OFF_BANK + 4 * i + 1] = t.y; \
+        feat[OFF_BANK + 4 * i + 2] = t.z; \
+        feat[OFF_BANK + 4 * i + 3] = t.w; \
+    }
+#endif
 
 float normalise(float raw, int c) {
     return normalise_with(raw, u_features.norm_offset[c], u_features.norm_scale[c]);
@@ -117,6 +152,12 @@ void extract_features(ivec3 voxel, out float feat[MAX_FEATURES]) {
             feat[OFF_POSITION + a] = pos;
         }
     }
+#ifdef BANK_FEATURES
+    BANK_FETCH(0) BANK_FETCH(1) BANK_FETCH(2) BANK_FETCH(3)
+    BANK_FETCH(4) BANK_FETCH(5) BANK_FETCH(6) BANK_FETCH(7)
+    BANK_FETCH(8) BANK_FETCH(9) BANK_FETCH(10) BANK_FETCH(11)
+    BANK_FETCH(12) BANK_FETCH(13) BANK_FETCH(14) BANK_FETCH(15)
+#endif
 }
 
 #endif

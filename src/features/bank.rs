@@ -123,9 +123,9 @@ pub const MAX_SCALE_MM: f32 = 1000.0;
 pub const MAX_SCALES: usize = 16;
 
 /// DoG's inner scale as a fraction of σ (ilastik's 0.66).
-const DOG_INNER: f64 = 0.66;
+pub(crate) const DOG_INNER: f64 = 0.66;
 /// The structure tensor's outer (integration) scale as a fraction of σ.
-const ST_OUTER: f64 = 0.5;
+pub(crate) const ST_OUTER: f64 = 0.5;
 
 /// Which bank features a spec holds, and their normalisation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

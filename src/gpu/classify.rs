@@ -33,10 +33,11 @@ use std::time::Instant;
 use ash::vk;
 use gpu_allocator::MemoryLocation;
 
+use super::bank::{self, BankFormat, BankMemory, GpuBankImages, MAX_BANK_IMAGES};
 use super::gpu_data::{
-    svm_record_vec4s, ClassifySpecialization, FeatureParams, MlpPushWeights, SvmChunkParams,
-    SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_CENTER_VEC4S, SVM_TILE,
-    SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
+    svm_record_vec4s, BankClassifySpecialization, ClassifySpecialization, FeatureParams,
+    MlpPushWeights, SvmChunkParams, SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
+    SVM_CENTER_VEC4S, SVM_TILE, SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
 };
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
@@ -44,7 +45,6 @@ use super::{
     GpuError, Image3d, ImageState, Spirv, Staging, TexelFormat, Timestamps, TransferTiming,
     DEFAULT_STAGING_BYTES,
 };
-use crate::classify::mlp::Mlp;
 use crate::classify::model::AnyClassifier;
 use crate::classify::svm::SvmModel;
 use crate::classify::Classifier;
@@ -57,6 +57,8 @@ use crate::volume::Volume;
 pub const DEFAULT_LOCAL_SIZE: [u32; 3] = [8, 8, 4];
 /// Longest feature vector the shaders hold (`MAX_FEATURES`): 24 for RGB.
 pub const MAX_GPU_FEATURES: usize = 24;
+/// The same with a feature bank: the paper's 24 and 64 bank slots.
+pub const MAX_GPU_BANK_FEATURES: usize = MAX_GPU_FEATURES + 4 * MAX_BANK_IMAGES;
 
 #[derive(Debug, thiserror::Error)]
 pub enum GpuClassifyError {
@@ -121,6 +123,8 @@ pub struct GpuClassifyOptions {
     /// Workgroup size; the product must not exceed
     /// maxComputeWorkGroupInvocations.
     pub local_size: [u32; 3],
+    /// Texel format of the feature bank's images (bank models only).
+    pub bank_format: BankFormat,
 }
 
 impl Default for GpuClassifyOptions {
@@ -129,6 +133,7 @@ impl Default for GpuClassifyOptions {
             format: CertaintyFormat::default(),
             weights: WeightSource::Auto,
             local_size: DEFAULT_LOCAL_SIZE,
+            bank_format: BankFormat::default(),
         }
     }
 }
@@ -165,6 +170,10 @@ pub struct GpuTiming {
     /// Certainty image readback and conversion to f32 (0 when the
     /// certainty stays on the GPU).
     pub readback_wall_s: f64,
+    /// Feature-bank extraction (host wall time, and its passes from
+    /// timestamps); 0 / None without a bank.
+    pub bank_wall_s: f64,
+    pub bank_gpu_s: Option<f64>,
     /// The readback's copy commands, summed over staging slabs.
     pub readback_gpu_s: Option<f64>,
 }
@@ -176,6 +185,8 @@ pub struct GpuCertainty {
     pub values: Vec<f32>,
     pub path: ShaderPath,
     pub timing: GpuTiming,
+    /// GPU memory the feature bank took (bank models only).
+    pub bank_memory: Option<BankMemory>,
 }
 
 /// The certainty still on the GPU (for the renderer).
@@ -184,6 +195,8 @@ pub struct GpuCertaintyImage {
     pub image: Image3d,
     pub path: ShaderPath,
     pub timing: GpuTiming,
+    /// GPU memory the feature bank took (freed after the dispatch).
+    pub bank_memory: Option<BankMemory>,
 }
 
 /// Uploads a volume once and classifies it with any number of models.
@@ -277,6 +290,37 @@ impl GpuClassifier {
         Ok(self.upload.wall_s)
     }
 
+    /// The feature bank of `spec` filtered on the GPU from the uploaded
+    /// volume, read back in [`crate::features::BankSpec::names`] order (for
+    /// tests and format measurements; classification keeps them on the GPU).
+    pub fn bank_features(
+        &mut self,
+        spec: &FeatureSpec,
+        format: BankFormat,
+    ) -> Result<(Vec<Vec<f32>>, GpuBankImages), GpuClassifyError> {
+        let volume = self.volume.as_ref().ok_or(GpuClassifyError::NoVolume)?;
+        volume.check_spec(spec)?;
+        let mut params = feature_params(spec, volume);
+        if let Some(p) = &self.placement {
+            params.position_from_voxel = brick_position_from_voxel(spec, p);
+        }
+        let volume_dims = self
+            .placement
+            .as_ref()
+            .map_or(volume.dims, |p| p.volume_dims);
+        let mut images = bank::extract(
+            &self.ctx,
+            &mut self.staging,
+            volume,
+            &params,
+            spec,
+            volume_dims,
+            format,
+        )?;
+        let features = images.read_back(&mut self.staging)?;
+        Ok((features, images))
+    }
+
     /// Classifies the uploaded volume and reads the certainty back as f32.
     pub fn classify(
         &mut self,
@@ -303,6 +347,7 @@ impl GpuClassifier {
             values,
             path: out.path,
             timing: out.timing,
+            bank_memory: out.bank_memory,
         })
     }
 
@@ -317,12 +362,6 @@ impl GpuClassifier {
         let setup_start = Instant::now();
         let volume = self.volume.as_ref().ok_or(GpuClassifyError::NoVolume)?;
         volume.check_spec(spec)?;
-        if spec.bank.is_some() {
-            return Err(GpuClassifyError::Unsupported(
-                "feature-bank inputs are computed on the CPU only in this release; use --device cpu"
-                    .into(),
-            ));
-        }
         let n_features = spec.len();
         if classifier.n_inputs() != n_features {
             return Err(FeatureError::InvalidSpec(format!(
@@ -331,10 +370,17 @@ impl GpuClassifier {
             ))
             .into());
         }
-        if n_features > MAX_GPU_FEATURES {
+        if spec.bank.is_none() && n_features > MAX_GPU_FEATURES {
             return Err(GpuClassifyError::Unsupported(format!(
                 "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
             )));
+        }
+        if spec.bank.is_some() {
+            if let AnyClassifier::Svm(_) = classifier {
+                return Err(GpuClassifyError::Unsupported(
+                    "an SVM on feature-bank inputs classifies on the CPU in this release (the GPU path takes MLPs); use --device cpu".into(),
+                ));
+            }
         }
         // The shaders write the certainty image without a format qualifier
         // (one shader for R16 and R32F); GpuContext enables the feature
@@ -361,6 +407,35 @@ impl GpuClassifier {
         if let Some(p) = &self.placement {
             params.position_from_voxel = brick_position_from_voxel(spec, p);
         }
+        // The bank's images first (the kernels follow the whole volume's
+        // dims when this is a brick), and the model's input order for them.
+        let bank_images: Option<GpuBankImages> = match &spec.bank {
+            Some(_) => {
+                let volume_dims = self
+                    .placement
+                    .as_ref()
+                    .map_or(volume.dims, |p| p.volume_dims);
+                Some(bank::extract(
+                    &self.ctx,
+                    &mut self.staging,
+                    volume,
+                    &params,
+                    spec,
+                    volume_dims,
+                    options.bank_format,
+                )?)
+            }
+            None => None,
+        };
+        let gpu_order = bank_images
+            .as_ref()
+            .map(|b| bank::gpu_input_order(spec, &b.packing));
+        let n_gpu_inputs = gpu_order.as_ref().map_or(n_features, Vec::len);
+        if n_gpu_inputs > MAX_GPU_BANK_FEATURES {
+            return Err(GpuClassifyError::Unsupported(format!(
+                "{n_gpu_inputs} GPU inputs with the bank's padding (the shaders hold at most {MAX_GPU_BANK_FEATURES})"
+            )));
+        }
         let mut params_buffer = Buffer::new(
             &self.ctx,
             "classify feature params",
@@ -385,7 +460,21 @@ impl GpuClassifier {
         let model = match classifier {
             AnyClassifier::Mlp(mlp) => {
                 spec_consts.hidden = mlp.hidden() as u32;
-                mlp_model(&self.ctx, &mut self.staging, mlp, options.weights)?
+                let theta = match &gpu_order {
+                    Some(order) => bank::permute_mlp_parameters(
+                        mlp.parameters(),
+                        mlp.n_inputs(),
+                        mlp.hidden(),
+                        order,
+                    ),
+                    None => mlp.parameters().to_vec(),
+                };
+                let net = NetShape {
+                    inputs: mlp.n_inputs(),
+                    hidden: mlp.hidden(),
+                    bank: bank_images.is_some(),
+                };
+                mlp_model(&self.ctx, &mut self.staging, &theta, net, options.weights)?
             }
             AnyClassifier::Svm(svm) => {
                 spec_consts.svm_direct = svm.model().direct_distance().into();
@@ -403,13 +492,18 @@ impl GpuClassifier {
         )?;
         // Running sums between SVM chunk dispatches (1 voxel when unused:
         // the binding must still hold an image).
-        let mut partial = match model.partial {
+        // The bank shaders declare binding 4 whatever the model.
+        let partial_kind = match model.partial {
+            PartialSums::Unused if bank_images.is_some() => PartialSums::Dummy,
+            kind => kind,
+        };
+        let mut partial = match partial_kind {
             PartialSums::Unused => None,
             PartialSums::Dummy | PartialSums::Full => Some(Image3d::new(
                 &self.ctx,
                 "SVM partial sums",
                 TexelFormat::R32Float,
-                if model.partial == PartialSums::Full {
+                if partial_kind == PartialSums::Full {
                     dims_u32
                 } else {
                     [1, 1, 1]
@@ -426,6 +520,34 @@ impl GpuClassifier {
         if partial.is_some() {
             bindings.push(BindingKind::StorageImage);
         }
+        // Unused bank bindings sample a 1-voxel image.
+        let mut bank_dummy = None;
+        let spec_words: Vec<u32> = match &bank_images {
+            Some(b) => {
+                debug_assert_eq!(bindings.len(), bank::BANK_IMAGE_BINDING_0);
+                bindings.extend([BindingKind::SampledImage; MAX_BANK_IMAGES]);
+                let mut d = Image3d::new(
+                    &self.ctx,
+                    "bank unused image",
+                    TexelFormat::Rgba16Float,
+                    [1, 1, 1],
+                    vk::ImageUsageFlags::SAMPLED,
+                )?;
+                self.ctx
+                    .submit_one_shot("bank unused image layout", |cmd| {
+                        d.cmd_transition(cmd, ImageState::SHADER_READ)
+                    })?;
+                bank_dummy = Some(d);
+                BankClassifySpecialization {
+                    base: spec_consts,
+                    n_bank_images: b.images.len() as u32,
+                    bank_unorm: u32::from(b.format == BankFormat::R16Unorm),
+                }
+                .words()
+                .to_vec()
+            }
+            None => spec_consts.words().to_vec(),
+        };
         let pipeline = ComputePipeline::new_specialized(
             &self.ctx,
             model.shader.name,
@@ -433,7 +555,7 @@ impl GpuClassifier {
             &bindings,
             model.passes.first().map_or(0, |p| p.push.len() as u32),
             model.passes.len() as u32,
-            spec_consts.words(),
+            &spec_words,
         )?;
         let mut sets = Vec::with_capacity(model.passes.len());
         for pass in &model.passes {
@@ -451,6 +573,11 @@ impl GpuClassifier {
             }
             if let Some(image) = &partial {
                 resources.push(Descriptor::StorageImage(image));
+            }
+            if let (Some(b), Some(d)) = (&bank_images, &bank_dummy) {
+                for i in 0..MAX_BANK_IMAGES {
+                    resources.push(Descriptor::SampledImage(b.images.get(i).unwrap_or(d)));
+                }
             }
             sets.push(pipeline.create_set(&resources)?);
         }
@@ -500,26 +627,53 @@ impl GpuClassifier {
                 dispatch_gpu_s,
                 readback_wall_s: 0.0,
                 readback_gpu_s: None,
+                bank_wall_s: bank_images.as_ref().map_or(0.0, |b| b.wall_s),
+                bank_gpu_s: bank_images.as_ref().and_then(|b| b.gpu_s),
             },
+            bank_memory: bank_images.as_ref().map(|b| b.memory),
         })
     }
+}
+
+/// An MLP's shape as the shaders see it (errors name the CPU net).
+#[derive(Clone, Copy, Debug)]
+struct NetShape {
+    inputs: usize,
+    hidden: usize,
+    /// The `classify_bank_mlp_*` shaders (no push-constant variant: a bank
+    /// net never has 32 parameters or fewer).
+    bank: bool,
 }
 
 fn mlp_model(
     ctx: &Arc<GpuContext>,
     staging: &mut Staging,
-    mlp: &Mlp,
+    theta: &[f32],
+    net: NetShape,
     source: WeightSource,
 ) -> Result<Model, GpuClassifyError> {
-    let theta = mlp.parameters();
     let n = theta.len();
-    match source.for_mlp(n) {
+    let source = match source.for_mlp(n) {
+        WeightSource::PushConstants if net.bank => WeightSource::Uniform,
+        s => s,
+    };
+    let (uniform_shader, storage_shader) = if net.bank {
+        (
+            &shaders::CLASSIFY_BANK_MLP_UNIFORM,
+            &shaders::CLASSIFY_BANK_MLP_STORAGE,
+        )
+    } else {
+        (
+            &shaders::CLASSIFY_MLP_UNIFORM,
+            &shaders::CLASSIFY_MLP_STORAGE,
+        )
+    };
+    match source {
         WeightSource::PushConstants => {
             if n > MLP_PUSH_WEIGHTS {
                 return Err(GpuClassifyError::Unsupported(format!(
                     "MLP {}-{}-1 has {n} parameters; push constants hold {MLP_PUSH_WEIGHTS}",
-                    mlp.n_inputs(),
-                    mlp.hidden()
+                    net.inputs, net.hidden
                 )));
             }
             let mut push = MlpPushWeights {
@@ -537,8 +691,8 @@ fn mlp_model(
             if n > 4 * MLP_UNIFORM_VEC4S {
                 return Err(GpuClassifyError::Unsupported(format!(
                     "MLP {}-{}-1 has {n} parameters; the uniform block holds {}",
-                    mlp.n_inputs(),
-                    mlp.hidden(),
+                    net.inputs,
+                    net.hidden,
                     4 * MLP_UNIFORM_VEC4S
                 )));
             }
@@ -553,7 +707,7 @@ fn mlp_model(
                 vk::BufferUsageFlags::UNIFORM_BUFFER,
             )?;
             Ok(Model::single(
-                &shaders::CLASSIFY_MLP_UNIFORM,
+                uniform_shader,
                 ShaderPath::MlpUniform,
                 Vec::new(),
                 Some((buffer, BindingKind::UniformBuffer)),
@@ -576,7 +730,7 @@ fn mlp_model(
                 vk::BufferUsageFlags::STORAGE_BUFFER,
             )?;
             Ok(Model::single(
-                &shaders::CLASSIFY_MLP_STORAGE,
+                storage_shader,
                 ShaderPath::MlpStorage,
                 Vec::new(),
                 Some((buffer, BindingKind::StorageBuffer)),

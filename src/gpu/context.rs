@@ -178,6 +178,10 @@ pub struct AdapterInfo {
     pub max_storage_buffer_range_bytes: u32,
     pub max_uniform_buffer_range_bytes: u32,
     pub max_image_dimension_3d: u32,
+    /// maxPerStageDescriptorStorageImages / SampledImages: the feature
+    /// bank's passes bind up to 19 of one kind (gpu::bank).
+    pub max_per_stage_storage_images: u32,
+    pub max_per_stage_sampled_images: u32,
     pub max_compute_work_group_invocations: u32,
     pub max_compute_work_group_count: [u32; 3],
     /// Nanoseconds per timestamp tick.
@@ -745,6 +749,10 @@ fn choose_physical_device(
             max_storage_buffer_range_bytes: limits.max_storage_buffer_range,
             max_uniform_buffer_range_bytes: limits.max_uniform_buffer_range,
             max_image_dimension_3d: limits.max_image_dimension3_d,
+            max_per_stage_storage_images: limits.max_per_stage_descriptor_storage_images,
+            max_per_stage_sampled_images: limits
+                .max_per_stage_descriptor_sampled_images
+                .min(limits.max_per_stage_descriptor_samplers),
             max_compute_work_group_invocations: limits.max_compute_work_group_invocations,
             max_compute_work_group_count: limits.max_compute_work_group_count,
             timestamp_period_ns: limits.timestamp_period,

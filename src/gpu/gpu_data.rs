@@ -95,6 +95,104 @@ impl ClassifySpecialization {
     }
 }
 
+/// Specialization constants 11 and 12 of the `classify_bank_*.comp`
+/// shaders (shaders/lib/features.glsl, BANK_FEATURES), after
+/// [`ClassifySpecialization`]'s 0..=10.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct BankClassifySpecialization {
+    pub base: ClassifySpecialization,
+    /// 11 `N_BANK_IMAGES`: 1..=[`crate::gpu::bank::MAX_BANK_IMAGES`].
+    pub n_bank_images: u32,
+    /// 12 `BANK_UNORM`: 1 when the images are RGBA16 UNORM.
+    pub bank_unorm: u32,
+}
+
+const _: () = assert!(size_of::<BankClassifySpecialization>() == 52);
+const _: () = assert!(offset_of!(BankClassifySpecialization, n_bank_images) == 44);
+
+impl BankClassifySpecialization {
+    pub fn words(&self) -> &[u32; 13] {
+        bytemuck::cast_ref(self)
+    }
+}
+
+/// `layout(push_constant) uniform BankPrepareParams` in shaders/bank_prepare.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct BankPrepareParams {
+    /// `int what`: channel 0..=2, or 3 for the luminance.
+    pub what: i32,
+}
+
+const _: () = assert!(size_of::<BankPrepareParams>() == 4);
+
+/// `layout(push_constant) uniform BankConvParams` in shaders/bank_conv.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct BankConvParams {
+    /// `ivec4 dims`: xyz grid voxels, w the axis (1 = y, 2 = z).
+    pub dims: [i32; 4],
+    /// `int tap_offset`: the kernel's centre tap in the taps buffer.
+    pub tap_offset: i32,
+    /// `int radius`.
+    pub radius: i32,
+    /// `int antisymmetric`: 0 or 1.
+    pub antisymmetric: i32,
+    pub pad: i32,
+}
+
+const _: () = assert!(size_of::<BankConvParams>() == 32);
+const _: () = assert!(offset_of!(BankConvParams, tap_offset) == 16);
+const _: () = assert!(offset_of!(BankConvParams, radius) == 20);
+const _: () = assert!(offset_of!(BankConvParams, antisymmetric) == 24);
+
+/// `layout(push_constant) uniform BankProductsParams` in shaders/bank_products.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
+pub struct BankProductsParams {
+    /// `ivec4 dims`: xyz grid voxels.
+    pub dims: [i32; 4],
+    /// `vec4 k`: xyz σ_mm / spacing_mm per axis.
+    pub k: [f32; 4],
+    /// `int x_order0`, `int x_order1`: tap offsets of the x kernels at σ.
+    pub x_order0: i32,
+    pub x_order1: i32,
+    /// `int radius`.
+    pub radius: i32,
+    pub pad: i32,
+}
+
+const _: () = assert!(size_of::<BankProductsParams>() == 48);
+const _: () = assert!(offset_of!(BankProductsParams, k) == 16);
+const _: () = assert!(offset_of!(BankProductsParams, x_order0) == 32);
+const _: () = assert!(offset_of!(BankProductsParams, radius) == 40);
+
+/// `layout(push_constant) uniform BankCombineParams` in shaders/bank_combine.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Pod, Zeroable)]
+pub struct BankCombineParams {
+    /// `ivec4 dims`: xyz grid voxels.
+    pub dims: [i32; 4],
+    /// `vec4 k`: xyz σ_mm / spacing_mm per axis.
+    pub k: [f32; 4],
+    /// `ivec4 x_taps`: tap offsets of the x kernels at σ of orders 0, 1, 2;
+    /// w their radius.
+    pub x_taps: [i32; 4],
+    /// `ivec4 x_extra`: DoG's inner Gaussian (offset, radius), the
+    /// structure tensor's outer Gaussian (offset, radius).
+    pub x_extra: [i32; 4],
+    /// `int norm_base`: this scale's first normalisation.
+    pub norm_base: i32,
+    pub pad: [i32; 3],
+}
+
+const _: () = assert!(size_of::<BankCombineParams>() == 80);
+const _: () = assert!(offset_of!(BankCombineParams, k) == 16);
+const _: () = assert!(offset_of!(BankCombineParams, x_taps) == 32);
+const _: () = assert!(offset_of!(BankCombineParams, x_extra) == 48);
+const _: () = assert!(offset_of!(BankCombineParams, norm_base) == 64);
+
 /// Floats in `layout(push_constant) uniform MlpPushWeights { float w[32]; }`
 /// (shaders/lib/classify_mlp_main.glsl, WEIGHTS_PUSH): 128 bytes, the
 /// Vulkan-guaranteed minimum of maxPushConstantsSize.
@@ -351,7 +449,9 @@ mod tests {
     /// Binding of `uniform FeatureParams` in every classify shader.
     const FEATURES: Block = Block::Binding(2);
 
-    const CLASSIFY_SHADERS: [&shaders::Spirv; 5] = [
+    const CLASSIFY_SHADERS: [&shaders::Spirv; 7] = [
+        &shaders::CLASSIFY_BANK_MLP_UNIFORM,
+        &shaders::CLASSIFY_BANK_MLP_STORAGE,
         &shaders::CLASSIFY_MLP_PUSH,
         &shaders::CLASSIFY_MLP_UNIFORM,
         &shaders::CLASSIFY_MLP_STORAGE,
@@ -395,12 +495,70 @@ mod tests {
             } else {
                 expected.push((10, 0));
             }
+            if shader.name.contains("bank") {
+                expected.extend([(11, 1), (12, 0)]);
+            }
             assert_eq!(spec, expected, "{}", shader.name);
         }
         assert_eq!(offset_of!(ClassifySpecialization, decode_round), 5 * 4);
         assert_eq!(offset_of!(ClassifySpecialization, local_size), 6 * 4);
         assert_eq!(offset_of!(ClassifySpecialization, hidden), 9 * 4);
         assert_eq!(offset_of!(ClassifySpecialization, svm_direct), 10 * 4);
+    }
+
+    #[test]
+    fn bank_blocks_match_spirv() {
+        let r = Reflection::new(shaders::BANK_CONV.words());
+        assert_eq!(
+            r.offsets(Block::Push),
+            vec![
+                offset_of!(BankConvParams, dims) as u32,
+                offset_of!(BankConvParams, tap_offset) as u32,
+                offset_of!(BankConvParams, radius) as u32,
+                offset_of!(BankConvParams, antisymmetric) as u32,
+                offset_of!(BankConvParams, pad) as u32,
+            ]
+        );
+        assert_eq!(r.size(Block::Push) as usize, size_of::<BankConvParams>());
+        let r = Reflection::new(shaders::BANK_PREPARE.words());
+        assert_eq!(r.size(Block::Push) as usize, size_of::<BankPrepareParams>());
+        let r = Reflection::new(shaders::BANK_PRODUCTS.words());
+        assert_eq!(
+            r.offsets(Block::Push),
+            vec![
+                offset_of!(BankProductsParams, dims) as u32,
+                offset_of!(BankProductsParams, k) as u32,
+                offset_of!(BankProductsParams, x_order0) as u32,
+                offset_of!(BankProductsParams, x_order1) as u32,
+                offset_of!(BankProductsParams, radius) as u32,
+                offset_of!(BankProductsParams, pad) as u32,
+            ]
+        );
+        assert_eq!(
+            r.size(Block::Push) as usize,
+            size_of::<BankProductsParams>()
+        );
+        let r = Reflection::new(shaders::BANK_COMBINE.words());
+        let pads = offset_of!(BankCombineParams, pad) as u32;
+        assert_eq!(
+            r.offsets(Block::Push),
+            vec![
+                offset_of!(BankCombineParams, dims) as u32,
+                offset_of!(BankCombineParams, k) as u32,
+                offset_of!(BankCombineParams, x_taps) as u32,
+                offset_of!(BankCombineParams, x_extra) as u32,
+                offset_of!(BankCombineParams, norm_base) as u32,
+                pads,
+                pads + 4,
+                pads + 8,
+            ]
+        );
+        assert_eq!(r.size(Block::Push) as usize, size_of::<BankCombineParams>());
+        assert_eq!(
+            offset_of!(BankClassifySpecialization, n_bank_images),
+            11 * 4
+        );
+        assert_eq!(offset_of!(BankClassifySpecialization, bank_unorm), 12 * 4);
     }
 
     #[test]

@@ -171,6 +171,10 @@ pub enum TexelFormat {
     Rg32Uint,
     /// Packed integers (the POST neighbourhood image of 16-bit volumes).
     Rgba32Uint,
+    /// Four feature-bank features per texel (gpu::bank::BankFormat).
+    Rgba16Float,
+    Rgba16Unorm,
+    Rgba32Float,
 }
 
 impl TexelFormat {
@@ -182,6 +186,9 @@ impl TexelFormat {
             TexelFormat::Rgba8Unorm => vk::Format::R8G8B8A8_UNORM,
             TexelFormat::Rg32Uint => vk::Format::R32G32_UINT,
             TexelFormat::Rgba32Uint => vk::Format::R32G32B32A32_UINT,
+            TexelFormat::Rgba16Float => vk::Format::R16G16B16A16_SFLOAT,
+            TexelFormat::Rgba16Unorm => vk::Format::R16G16B16A16_UNORM,
+            TexelFormat::Rgba32Float => vk::Format::R32G32B32A32_SFLOAT,
         }
     }
 
@@ -190,8 +197,8 @@ impl TexelFormat {
             TexelFormat::R8Unorm => 1,
             TexelFormat::R16Unorm => 2,
             TexelFormat::R32Float | TexelFormat::Rgba8Unorm => 4,
-            TexelFormat::Rg32Uint => 8,
-            TexelFormat::Rgba32Uint => 16,
+            TexelFormat::Rg32Uint | TexelFormat::Rgba16Float | TexelFormat::Rgba16Unorm => 8,
+            TexelFormat::Rgba32Uint | TexelFormat::Rgba32Float => 16,
         }
     }
 }

@@ -12,6 +12,7 @@
 //! [`GpuClassifier::classify_to_image`] (certainty image for the renderer)
 //! per model; [`bench::bench_gpu`] times it against the CPU path.
 
+pub mod bank;
 pub mod bench;
 pub mod classify;
 pub mod context;

@@ -81,7 +81,55 @@ pub static ALL: &[&Spirv] = &[
     &CLASSIFY_MLP_STORAGE,
     &CLASSIFY_SVM,
     &CLASSIFY_SVM_STORAGE,
+    &CLASSIFY_BANK_MLP_UNIFORM,
+    &CLASSIFY_BANK_MLP_STORAGE,
+    &BANK_PREPARE,
+    &BANK_CONV,
+    &BANK_PRODUCTS,
+    &BANK_COMBINE,
 ];
+
+embed_spirv!(
+    /// MLP preclassification of a feature-bank model, weights in a uniform
+    /// block (see [`super::bank`]).
+    CLASSIFY_BANK_MLP_UNIFORM,
+    "classify_bank_mlp_uniform.comp"
+);
+
+embed_spirv!(
+    /// MLP preclassification of a feature-bank model, weights in a storage
+    /// buffer.
+    CLASSIFY_BANK_MLP_STORAGE,
+    "classify_bank_mlp_storage.comp"
+);
+
+embed_spirv!(
+    /// Feature bank: a normalised channel or the luminance into an R32F
+    /// plane ([`super::gpu_data::BankPrepareParams`]).
+    BANK_PREPARE,
+    "bank_prepare.comp"
+);
+
+embed_spirv!(
+    /// Feature bank: one separable pass along y or z through shared memory
+    /// ([`super::gpu_data::BankConvParams`]).
+    BANK_CONV,
+    "bank_conv.comp"
+);
+
+embed_spirv!(
+    /// Feature bank: the structure tensor's gradient products
+    /// ([`super::gpu_data::BankProductsParams`]).
+    BANK_PRODUCTS,
+    "bank_products.comp"
+);
+
+embed_spirv!(
+    /// Feature bank: x passes, group formulas, normalisation and packing
+    /// of one scale ([`super::gpu_data::BankCombineParams`]).
+    BANK_COMBINE,
+    "bank_combine.comp"
+);
 
 embed_spirv!(
     /// Ray caster: full-screen triangle (see [`super::raycast`]).

@@ -1,0 +1,7 @@
+#version 450
+// MLP preclassification of a feature-bank model, weights from the uniform
+// variant: the paper's inputs computed here, the bank's read from the
+// images gpu::bank made (see lib/features.glsl, BANK_FEATURES).
+#define WEIGHTS_UNIFORM
+#define BANK_FEATURES
+#include "classify_mlp_main.glsl"

@@ -1,0 +1,291 @@
+//! The feature bank filtered on the GPU (gpu::bank) against the CPU's
+//! (features::bank), and bank models preclassified on the GPU against
+//! `classify_volume`, on lavapipe with validation (synchronisation
+//! included where the layer has it) on: any message fails the test.
+//!
+//! Tolerances, in normalised feature units (features lie in [−0.5, 1.5]):
+//! * smooth, gradient magnitude, Laplacian, DoG in R32F: 1e-6. The shaders
+//!   use the CPU's kernels, tap order and separate roundings, so these are
+//!   the CPU's bits up to `sqrt` (gradient magnitude: Vulkan allows a few
+//!   ulp) times the normalisation's scale;
+//! * Hessian and structure-tensor eigenvalues: 2e-4. The GPU rotates
+//!   (cyclic Jacobi, f32) where the CPU uses the closed form in f64; both
+//!   are within a few 1e-7 of the largest matrix entry, which the
+//!   normalisation (scale ≈ 1 / the feature's 1–99 % range) enlarges:
+//!   near-degenerate structure tensors have small ranges (measured: ~2e-5);
+//! * storage: + 1/65535 for RGBA16 UNORM (half a step of 2/65535), + 2⁻¹⁰
+//!   for RGBA16F (one ulp at |v| < 2: lavapipe's conversion truncates).
+//!
+//! Certainty (random MLPs on the paper's inputs + bank): 1e-4 in R32F, as
+//! for the paper's inputs (tests/gpu_classify.rs): the feature errors
+//! above enter through the first layer (|w| ≤ 1 over ≤ 40 inputs, only
+//! eigenvalue features carry errors above 1e-6, and each logistic has a
+//! slope ≤ 1/4).
+
+mod gpu_support;
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use volpaint::classify::apply::classify_volume;
+use volpaint::classify::mlp::{Mlp, MlpParams};
+use volpaint::classify::model::AnyClassifier;
+use volpaint::features::{BankGroup, BankPlanes, BankSpec, FeatureSpec, Inputs, PositionMode};
+use volpaint::gpu::bank::{BankFormat, BankMemory, BankPacking};
+use volpaint::gpu::classify::GpuClassifyError;
+use volpaint::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, WeightSource};
+use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
+
+use gpu_support::{assert_no_validation_messages, context};
+
+const TOL_EXACT: f32 = 1e-6;
+const TOL_EIGEN: f32 = 2e-4;
+const TOL_CERTAINTY: f32 = 1e-4;
+
+fn storage_tolerance(format: BankFormat) -> f32 {
+    match format {
+        BankFormat::R32Float => 0.0,
+        BankFormat::R16Unorm => 1.0 / 65535.0,
+        BankFormat::R16Float => 1.0 / 1024.0,
+    }
+}
+
+/// A smooth blob, a ramp and noise, so every filter has something to see.
+fn volume(dims: [usize; 3], spacing: [f32; 3], channels: usize, seed: u64) -> Volume {
+    let mut r = Pcg64::seed_from_u64(seed);
+    let c = dims.map(|d| (d as f64 - 1.0) / 2.0);
+    let mut data = Vec::with_capacity(dims.iter().product::<usize>() * channels);
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let d2: f64 = [x, y, z]
+                    .iter()
+                    .zip(c)
+                    .zip(dims)
+                    .map(|((&p, c), d)| ((p as f64 - c) / d as f64).powi(2))
+                    .sum();
+                for ch in 0..channels {
+                    let v = (-5.0 * d2).exp() * 0.7
+                        + 0.1 * (x as f64 / dims[0] as f64) * (ch + 1) as f64
+                        + r.random_range(0.0..0.15);
+                    data.push((v * 250.0).clamp(0.0, 255.0) as u8);
+                }
+            }
+        }
+    }
+    Volume::new(
+        dims,
+        spacing,
+        axis_aligned_affine(spacing),
+        channels,
+        VoxelData::U8(data),
+    )
+    .unwrap()
+}
+
+fn bank_spec(vol: &Volume, groups: &[BankGroup], scales: &[f32], inputs: Inputs) -> FeatureSpec {
+    let bank = BankSpec::new(groups, scales).unwrap();
+    FeatureSpec::for_volume_with_bank(vol, inputs, Some(bank))
+        .unwrap()
+        .0
+}
+
+fn no_inputs() -> Inputs {
+    Inputs {
+        value: false,
+        gradient: false,
+        neighbors: false,
+        position: None,
+    }
+}
+
+/// Max |GPU − CPU| per feature, checked against the tolerances; returns
+/// (max over exact features, max over eigenvalue features).
+fn compare_bank(
+    gpu: &mut GpuClassifier,
+    spec: &FeatureSpec,
+    vol: &Volume,
+    format: BankFormat,
+) -> (f32, f32) {
+    let (features, images) = gpu.bank_features(spec, format).expect("GPU bank");
+    let cpu = BankPlanes::for_volume(spec, vol).expect("CPU bank");
+    let names = spec.bank.as_ref().unwrap().names(spec.channels);
+    assert_eq!(features.len(), names.len());
+    assert_eq!(cpu.len(), names.len());
+    let planned = BankMemory::plan(
+        spec.bank.as_ref().unwrap(),
+        spec.channels,
+        vol.dims(),
+        format,
+    );
+    assert_eq!(images.memory, planned);
+    let (mut exact, mut eigen) = (0.0f32, 0.0f32);
+    for (f, name) in names.iter().enumerate() {
+        let diff = features[f]
+            .iter()
+            .zip(cpu.plane(f))
+            .map(|(g, c)| {
+                assert!(g.is_finite(), "{name}: GPU value {g}");
+                (g - c).abs()
+            })
+            .fold(0.0f32, f32::max);
+        let is_eigen = name.starts_with("hess") || name.starts_with("st");
+        let tol = if is_eigen { TOL_EIGEN } else { TOL_EXACT } + storage_tolerance(format);
+        assert!(
+            diff <= tol,
+            "{name} ({format:?}): max |GPU - CPU| {diff} > {tol}"
+        );
+        if is_eigen {
+            eigen = eigen.max(diff);
+        } else {
+            exact = exact.max(diff);
+        }
+    }
+    (exact, eigen)
+}
+
+#[test]
+fn every_group_matches_the_cpu_on_an_anisotropic_grid() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    // 70 voxels along y: 20 mm there has a radius of 69 taps, past the
+    // shared-memory apron, so both conv paths run; x and z clamp theirs.
+    let vol = volume([37, 70, 21], [0.8, 1.0, 2.5], 1, 1);
+    gpu.upload(&vol).unwrap();
+    let spec = bank_spec(&vol, &BankGroup::ALL, &[0.7, 1.6, 3.5, 20.0], no_inputs());
+    for format in BankFormat::ALL {
+        let (exact, eigen) = compare_bank(&mut gpu, &spec, &vol, format);
+        println!(
+            "{}: max |GPU - CPU| {exact:.2e} (filters), {eigen:.2e} (eigenvalues)",
+            format.name()
+        );
+    }
+    assert_no_validation_messages(ctx.validation_log());
+}
+
+#[test]
+fn rgb_banks_smooth_each_channel_and_filter_the_luminance() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let vol = volume([24, 19, 17], [1.0, 1.0, 1.0], 3, 2);
+    gpu.upload(&vol).unwrap();
+    let spec = bank_spec(&vol, &BankGroup::ALL, &[1.0, 2.5], no_inputs());
+    // 3 smoothed channels + 9 luminance features per scale: 3 images each.
+    let packing = BankPacking::new(spec.bank.as_ref().unwrap(), 3);
+    assert_eq!((packing.slots_per_scale, packing.images_per_scale), (12, 3));
+    compare_bank(&mut gpu, &spec, &vol, BankFormat::R32Float);
+    assert_no_validation_messages(ctx.validation_log());
+}
+
+fn random_mlp(n_inputs: usize, hidden: usize, seed: u64) -> AnyClassifier {
+    let mut r = Pcg64::seed_from_u64(seed);
+    let mut draw =
+        |n: usize| -> Vec<f32> { (0..n).map(|_| r.random_range(-1.0f32..1.0)).collect() };
+    let w1 = draw(hidden * n_inputs);
+    let b1 = draw(hidden);
+    let w2 = draw(hidden);
+    let b2 = draw(1)[0];
+    AnyClassifier::Mlp(
+        Mlp::from_weights(n_inputs, &w1, &b1, &w2, b2, MlpParams::default()).unwrap(),
+    )
+}
+
+#[test]
+fn bank_mlps_classify_as_the_cpu() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let vol = volume([33, 29, 23], [0.9, 0.9, 1.8], 1, 3);
+    gpu.upload(&vol).unwrap();
+    let cases = [
+        // The default bank with the paper's value (`bank`).
+        (
+            crate_default_groups(),
+            vec![0.7, 1.0, 1.6, 3.5, 5.0],
+            Inputs {
+                value: true,
+                gradient: false,
+                neighbors: false,
+                position: None,
+            },
+            8,
+            WeightSource::Auto,
+        ),
+        // Every paper input beside two groups, storage weights.
+        (
+            vec![BankGroup::StructureTensor, BankGroup::Dog],
+            vec![1.2, 4.0],
+            Inputs::all(1),
+            12,
+            WeightSource::Storage,
+        ),
+        // The bank alone with position (grid), a uniform block.
+        (
+            vec![BankGroup::Smooth, BankGroup::Laplacian],
+            vec![2.0],
+            Inputs {
+                value: false,
+                gradient: false,
+                neighbors: false,
+                position: Some(PositionMode::Grid),
+            },
+            4,
+            WeightSource::Uniform,
+        ),
+    ];
+    for (i, (groups, scales, inputs, hidden, weights)) in cases.into_iter().enumerate() {
+        let spec = bank_spec(&vol, &groups, &scales, inputs);
+        let model = random_mlp(spec.len(), hidden, 10 + i as u64);
+        let cpu = classify_volume(model.as_classifier(), &spec, &vol, false).unwrap();
+        let options = GpuClassifyOptions {
+            format: CertaintyFormat::R32Float,
+            weights,
+            bank_format: BankFormat::R32Float,
+            ..GpuClassifyOptions::default()
+        };
+        let out = gpu.classify(&model, &spec, &options).expect("GPU classify");
+        let diff = out
+            .values
+            .iter()
+            .zip(&cpu)
+            .map(|(g, c)| (g - c).abs())
+            .fold(0.0f32, f32::max);
+        println!(
+            "case {i}: {} inputs, {:?}: max |GPU - CPU| certainty {diff:.2e}, bank {:.1} ms wall",
+            spec.len(),
+            out.path,
+            out.timing.bank_wall_s * 1e3
+        );
+        assert!(diff <= TOL_CERTAINTY, "case {i}: {diff}");
+        assert!(out.bank_memory.is_some() && out.timing.bank_wall_s > 0.0);
+    }
+    assert_no_validation_messages(ctx.validation_log());
+}
+
+fn crate_default_groups() -> Vec<BankGroup> {
+    volpaint::features::DEFAULT_GROUPS.to_vec()
+}
+
+#[test]
+fn banks_past_the_binding_limit_are_refused_clearly() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let vol = volume([12, 10, 9], [1.0; 3], 1, 4);
+    gpu.upload(&vol).unwrap();
+    // 10 features per scale → 3 images per scale; 6 scales need 18 > 16.
+    let spec = bank_spec(
+        &vol,
+        &BankGroup::ALL,
+        &[1.0, 1.5, 2.0, 3.0, 4.0, 5.0],
+        no_inputs(),
+    );
+    let model = random_mlp(spec.len(), 4, 1);
+    match gpu.classify(&model, &spec, &GpuClassifyOptions::default()) {
+        Err(GpuClassifyError::Unsupported(why)) => {
+            assert!(
+                why.contains("18 feature images") && why.contains("--device cpu"),
+                "{why}"
+            )
+        }
+        other => panic!("expected a clear refusal, got {other:?}"),
+    }
+    assert_no_validation_messages(ctx.validation_log());
+}
