@@ -482,7 +482,9 @@ fn bricked_classification_with_a_bank_equals_the_whole_volume() {
             "{differ} voxels differ between bricked and whole"
         );
     }
-    // --device gpu says why it cannot, and nothing panics.
+    // --device gpu filters the bank on the GPU (lavapipe) and agrees with
+    // the CPU within the GPU tolerance: R16 certainty (1/65535) and RGBA16
+    // UNORM features (≤ 1.5e-5, tests/gpu_bank.rs) through the learners.
     let out = std::process::Command::new(bin)
         .args([
             "classify",
@@ -495,10 +497,15 @@ fn bricked_classification_with_a_bank_equals_the_whole_volume() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("feature-bank"),
-        "{err}"
-    );
+    assert!(out.status.success() && err.contains("device: gpu"), "{err}");
+    for (g, c) in read("gpu.nii").iter().zip(&a) {
+        let diff = g
+            .iter()
+            .zip(c)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(diff <= 1e-3, "GPU vs CPU certainty {diff}");
+    }
 }
 
 /// `prune` over the bank's groups and scales: the suggestion stays within

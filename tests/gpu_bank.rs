@@ -20,7 +20,11 @@
 //! for the paper's inputs (tests/gpu_classify.rs): the feature errors
 //! above enter through the first layer (|w| ≤ 1 over ≤ 40 inputs, only
 //! eigenvalue features carry errors above 1e-6, and each logistic has a
-//! slope ≤ 1/4).
+//! slope ≤ 1/4). An SVM (γ = 0.05, Σ|α| ≤ 300, Platt slope 2.5) on bank
+//! features stored in 16 bits: 1e-4 (RGBA16 UNORM, feature error ≤ 1.5e-5)
+//! and 2e-3 (RGBA16F, ≤ 9.8e-4), about twice the feature error: the
+//! certainty's slope in any feature stays below 1 for this model (measured
+//! 4.6e-7 and 2.1e-5).
 
 mod gpu_support;
 
@@ -29,10 +33,11 @@ use rand_pcg::Pcg64;
 use volpaint::classify::apply::classify_volume;
 use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
+use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
 use volpaint::features::{BankGroup, BankPlanes, BankSpec, FeatureSpec, Inputs, PositionMode};
 use volpaint::gpu::bank::{BankFormat, BankMemory, BankPacking};
 use volpaint::gpu::classify::GpuClassifyError;
-use volpaint::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, WeightSource};
+use volpaint::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, ShaderPath, WeightSource};
 use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
 
 use gpu_support::{assert_no_validation_messages, context};
@@ -40,6 +45,8 @@ use gpu_support::{assert_no_validation_messages, context};
 const TOL_EXACT: f32 = 1e-6;
 const TOL_EIGEN: f32 = 2e-4;
 const TOL_CERTAINTY: f32 = 1e-4;
+const TOL_SVM_R16: f32 = 1e-4;
+const TOL_SVM_R16F: f32 = 2e-3;
 
 fn storage_tolerance(format: BankFormat) -> f32 {
     match format {
@@ -256,6 +263,68 @@ fn bank_mlps_classify_as_the_cpu() {
         );
         assert!(diff <= TOL_CERTAINTY, "case {i}: {diff}");
         assert!(out.bank_memory.is_some() && out.timing.bank_wall_s > 0.0);
+    }
+    assert_no_validation_messages(ctx.validation_log());
+}
+
+/// An SVM with `n_sv` random support vectors in the normalised feature box.
+fn random_svm(n_features: usize, n_sv: usize, gamma: f64, seed: u64) -> AnyClassifier {
+    let mut r = Pcg64::seed_from_u64(seed);
+    let support_vectors: Vec<f32> = (0..n_sv * n_features)
+        .map(|_| r.random_range(-0.3f32..1.2))
+        .collect();
+    let dual_coef: Vec<f64> = (0..n_sv).map(|_| r.random_range(-1.0..1.0)).collect();
+    let json = serde_json::json!({
+        "n_features": n_features,
+        "gamma": gamma,
+        "support_vectors": support_vectors,
+        "dual_coef": dual_coef,
+        "bias": r.random_range(-0.3..0.3),
+        "platt_slope": 2.5,
+    });
+    let model: SvmModel = serde_json::from_value(json).unwrap();
+    AnyClassifier::Svm(Svm::from_model(model, SvmParams::default()).unwrap())
+}
+
+#[test]
+fn bank_svms_classify_as_the_cpu_in_every_format() {
+    let ctx = context();
+    let mut gpu = GpuClassifier::new(&ctx);
+    let vol = volume([29, 26, 21], [1.0, 1.0, 1.5], 1, 5);
+    gpu.upload(&vol).unwrap();
+    let inputs = Inputs {
+        value: true,
+        gradient: false,
+        neighbors: false,
+        position: None,
+    };
+    let spec = bank_spec(&vol, &crate_default_groups(), &[0.7, 1.6, 3.5], inputs);
+    // 300 support vectors of 19 inputs: several uniform chunks.
+    let model = random_svm(spec.len(), 300, 0.05, 7);
+    let cpu = classify_volume(model.as_classifier(), &spec, &vol, false).unwrap();
+    for (format, tol) in [
+        (BankFormat::R32Float, TOL_CERTAINTY),
+        (BankFormat::R16Unorm, TOL_SVM_R16),
+        (BankFormat::R16Float, TOL_SVM_R16F),
+    ] {
+        let options = GpuClassifyOptions {
+            format: CertaintyFormat::R32Float,
+            bank_format: format,
+            ..GpuClassifyOptions::default()
+        };
+        let out = gpu.classify(&model, &spec, &options).expect("GPU classify");
+        assert_eq!(out.path, ShaderPath::SvmUniform);
+        let diff = out
+            .values
+            .iter()
+            .zip(&cpu)
+            .map(|(g, c)| (g - c).abs())
+            .fold(0.0f32, f32::max);
+        println!(
+            "SVM, bank in {}: max |GPU - CPU| certainty {diff:.2e}",
+            format.name()
+        );
+        assert!(diff <= tol, "{format:?}: {diff} > {tol}");
     }
     assert_no_validation_messages(ctx.validation_log());
 }

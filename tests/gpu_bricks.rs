@@ -14,7 +14,8 @@ use volpaint::classify::apply::classify_volume;
 use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
 use volpaint::classify::Classifier;
-use volpaint::features::{FeatureSpec, Inputs, PositionMode};
+use volpaint::features::{BankSpec, FeatureSpec, Inputs, PositionMode};
+use volpaint::gpu::bank::BankFormat;
 use volpaint::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, WeightSource};
 use volpaint::volume::chunks::{MemorySink, VolumeChunks};
 use volpaint::volume::{Volume, VoxelData};
@@ -114,5 +115,70 @@ fn gpu_bricks_match_the_whole_volume_gpu_and_cpu_paths() {
             "{vs_whole} {vs_cpu}"
         );
     }
+    assert_no_validation_messages(ctx.validation_log());
+}
+
+/// Bank models through GPU bricks: each brick carries the bank's halo and
+/// filters with the whole volume's kernel radii, so its interior gets the
+/// whole volume's features (R32F: the CPU's bits, eigenvalues aside).
+#[test]
+fn gpu_bricks_of_a_bank_model_match_the_whole_volume() {
+    let ctx = context();
+    let vol = volume([30, 21, 17]);
+    let bank = BankSpec::new(&volpaint::features::DEFAULT_GROUPS, &[1.0, 2.5]).unwrap();
+    let inputs = Inputs {
+        value: true,
+        gradient: false,
+        neighbors: false,
+        position: Some(PositionMode::Grid),
+    };
+    let spec = FeatureSpec::for_volume_with_bank(&vol, inputs, Some(bank))
+        .unwrap()
+        .0;
+    let options = GpuClassifyOptions {
+        format: CertaintyFormat::R32Float,
+        bank_format: BankFormat::R32Float,
+        ..GpuClassifyOptions::default()
+    };
+    let net = mlp(spec.len());
+    let cpu = classify_volume(net.as_classifier(), &spec, &vol, false).unwrap();
+    let mut whole = GpuClassifier::new(&ctx);
+    whole.upload(&vol).unwrap();
+    let first = whole.classify(&net, &spec, &options).unwrap();
+    // The same bank again: its images are reused, the result is the same.
+    let again = whole.classify(&net, &spec, &options).unwrap();
+    assert!(first.timing.bank_wall_s > 0.0 && again.timing.bank_wall_s == 0.0);
+    assert_eq!(first.values, again.values);
+    assert!(whole.bank_bytes() > 0);
+    let chunk = [8, 8, 8];
+    let source = VolumeChunks {
+        volume: &vol,
+        chunk,
+    };
+    let sink = MemorySink::new(vol.dims(), chunk, 1);
+    let mut engine = GpuBricks::new(&ctx, vec![net.clone()], options);
+    let refs: Vec<&dyn Classifier> = vec![net.as_classifier()];
+    let opts = BrickOptions {
+        memory_limit_bytes: 64 << 20,
+        block: Block::ALL,
+        show_progress: false,
+    };
+    let report = bricks::classify_chunked(
+        &source,
+        &spec,
+        &refs,
+        &sink,
+        &opts,
+        Engine::Gpu(&mut engine),
+    )
+    .unwrap();
+    assert!(report.bricks > 1, "several bricks: {report:?}");
+    let bricked = sink.into_inner().remove(0);
+    let (vs_whole, vs_cpu) = (max_diff(&bricked, &first.values), max_diff(&bricked, &cpu));
+    eprintln!("bank: |bricked - whole GPU| {vs_whole:.2e}, |bricked - CPU| {vs_cpu:.2e}");
+    assert!(
+        vs_whole <= TOL_R32F && vs_cpu <= TOL_R32F,
+        "{vs_whole} {vs_cpu}"
+    );
     assert_no_validation_messages(ctx.validation_log());
 }

@@ -19,7 +19,11 @@
 layout(constant_id = 10) const int SVM_DIRECT = 0;
 
 const int SVM_TILE = 128;     // support vectors per shared-memory tile
-const int SVM_MAX_VEC4 = 7;   // ceil((24 + 2) / 4)
+// ceil((MAX_FEATURES + 2) / 4): 7, or 23 with a feature bank.
+const int SVM_MAX_VEC4 = (VOLPAINT_MAX_FEATURES + 2 + 3) / 4;
+// vec4s of the centroid in the model blocks (gpu::gpu_data::SVM_CENTER_VEC4S
+// and SVM_BANK_CENTER_VEC4S).
+#define SVM_CENTER_VEC4 ((VOLPAINT_MAX_FEATURES + 3) / 4)
 const int SV_VEC4 = (N_FEATURES + 2 + 3) / 4;
 const int KS_LANE = N_FEATURES;
 const int COEF_LANE = N_FEATURES + 1;

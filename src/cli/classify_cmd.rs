@@ -156,7 +156,7 @@ pub struct ClassifyArgs {
 }
 
 /// A Vulkan context without validation (the user's run, not a test).
-fn open_gpu(adapter: Option<&str>) -> Result<std::sync::Arc<GpuContext>> {
+pub(crate) fn open_gpu(adapter: Option<&str>) -> Result<std::sync::Arc<GpuContext>> {
     Ok(GpuContext::new(&GpuOptions {
         validation: false,
         adapter: adapter.map(str::to_owned),
@@ -325,11 +325,12 @@ pub(crate) fn select_device(
     args: &ClassifyArgs,
     spec: &crate::features::FeatureSpec,
 ) -> Result<Option<std::sync::Arc<GpuContext>>> {
-    if spec.bank.is_some() {
+    // A bank the GPU path cannot bind is classified on the CPU.
+    if let Err(why) = crate::gpu::bank::fits_gpu(spec) {
         if args.device == Device::Gpu {
-            bail!("--device gpu: models with feature-bank inputs are classified on the CPU in this release (the Vulkan path computes the paper's inputs only); use --device cpu or auto");
+            bail!("--device gpu: {why}; use --device cpu or auto");
         }
-        eprintln!("device: cpu (the model's feature bank is computed on the CPU)");
+        eprintln!("device: cpu ({why})");
         return Ok(None);
     }
     Ok(match args.device {

@@ -9,7 +9,10 @@ use anyhow::{bail, Result};
 use clap::Args;
 
 use super::RawArgs;
-use crate::features::{FeatureChoice, FeatureSpec};
+use crate::features::{BankPlanes, FeatureChoice, FeatureSpec};
+use crate::gpu::bank::BankFormat;
+use crate::gpu::GpuClassifier;
+use crate::volume::Volume;
 
 #[derive(Debug, Args)]
 pub struct FeaturesArgs {
@@ -28,6 +31,14 @@ pub struct FeaturesArgs {
     /// Write the normalised bank features, one 4-D channel each, here.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also filter the bank on the GPU (Vulkan compute), in each storage
+    /// format of its feature images, and report the time, the GPU memory
+    /// and the max |GPU − CPU| per feature kind.
+    #[arg(long)]
+    pub gpu: bool,
+    /// Vulkan adapter for --gpu (substring of its name).
+    #[arg(long)]
+    pub adapter: Option<String>,
     #[command(flatten)]
     pub raw: RawArgs,
 }
@@ -64,6 +75,9 @@ pub fn run(args: FeaturesArgs) -> Result<()> {
         .map(|b| b.names(spec.channels))
         .unwrap_or_default();
     println!("features: {}", names.join(", "));
+    if args.gpu {
+        gpu_runs(&args, &volume, &spec, &planes, &names)?;
+    }
     if let Some(out) = &args.out {
         let refs: Vec<&[f32]> = (0..planes.len()).map(|f| planes.plane(f)).collect();
         crate::volume::nifti::write_f32_channels(
@@ -78,6 +92,55 @@ pub fn run(args: FeaturesArgs) -> Result<()> {
             out.display(),
             refs.len()
         );
+    }
+    Ok(())
+}
+
+/// The bank on the GPU in every storage format, against the CPU's planes.
+fn gpu_runs(
+    args: &FeaturesArgs,
+    volume: &Volume,
+    spec: &FeatureSpec,
+    cpu: &BankPlanes,
+    names: &[String],
+) -> Result<()> {
+    let ctx = super::classify_cmd::open_gpu(args.adapter.as_deref())?;
+    let mut gpu = GpuClassifier::new(&ctx);
+    let upload_s = gpu.upload(volume)?;
+    println!(
+        "gpu: {} (volume upload {upload_s:.3} s)",
+        ctx.adapter().name
+    );
+    let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+    for format in BankFormat::ALL {
+        for run in 0..args.repeat.max(1) {
+            let (features, images) = gpu.bank_features(spec, format)?;
+            let (mut filters, mut eigen) = (0.0f32, 0.0f32);
+            for (f, name) in names.iter().enumerate() {
+                let d = features[f]
+                    .iter()
+                    .zip(cpu.plane(f))
+                    .map(|(g, c)| (g - c).abs())
+                    .fold(0.0f32, f32::max);
+                if name.starts_with("hess") || name.starts_with("st") {
+                    eigen = eigen.max(d);
+                } else {
+                    filters = filters.max(d);
+                }
+            }
+            let gpu_s = images
+                .gpu_s
+                .map_or("no timestamps".to_string(), |s| format!("{s:.3} s GPU"));
+            println!(
+                "gpu {} run {}: {} features in {:.3} s wall ({gpu_s}); images {:.0} MiB, pass planes {:.0} MiB; max |GPU - CPU| {filters:.2e} (filters), {eigen:.2e} (eigenvalues)",
+                format.name(),
+                run + 1,
+                features.len(),
+                images.wall_s,
+                mib(images.memory.images_bytes),
+                mib(images.memory.planes_bytes),
+            );
+        }
     }
     Ok(())
 }

@@ -89,6 +89,14 @@ impl BankFormat {
         }
     }
 
+    /// What the classify shaders read in a padding slot (stored as 0).
+    pub fn pad_value(self) -> f32 {
+        match self {
+            BankFormat::R16Unorm => -0.5,
+            BankFormat::R16Float | BankFormat::R32Float => 0.0,
+        }
+    }
+
     /// Bytes per feature slot.
     pub fn bytes_per_slot(self) -> u64 {
         self.texel().bytes_per_texel() as u64 / 4
@@ -399,6 +407,24 @@ const SAMPLED_BY_COMPUTE: ImageState = ImageState {
     access: vk::AccessFlags::SHADER_READ,
 };
 
+/// Whether `spec`'s bank fits the GPU path's bindings (Ok without a bank);
+/// the reason otherwise.
+pub fn fits_gpu(spec: &FeatureSpec) -> Result<(), String> {
+    let Some(bank) = &spec.bank else {
+        return Ok(());
+    };
+    let packing = BankPacking::new(bank, spec.channels);
+    if packing.n_images() > MAX_BANK_IMAGES {
+        return Err(format!(
+            "the bank needs {} feature images ({} features at {} scales); the GPU path binds at most {MAX_BANK_IMAGES}: use fewer scales or groups",
+            packing.n_images(),
+            packing.slots_per_scale,
+            packing.n_scales
+        ));
+    }
+    Ok(())
+}
+
 /// Checks what the bank's shaders need of the device.
 pub fn check_device(ctx: &GpuContext) -> Result<(), GpuClassifyError> {
     let a = ctx.adapter();
@@ -440,15 +466,9 @@ pub(crate) fn extract(
         .ok_or_else(|| GpuClassifyError::Unsupported("the spec has no feature bank".into()))?;
     check_device(ctx)?;
     let channels = spec.channels;
+    fits_gpu(spec)
+        .map_err(|why| GpuClassifyError::Unsupported(format!("{why}, or --device cpu")))?;
     let packing = BankPacking::new(bank, channels);
-    if packing.n_images() > MAX_BANK_IMAGES {
-        return Err(GpuClassifyError::Unsupported(format!(
-            "the bank needs {} feature images ({} features at {} scales); the GPU path binds at most {MAX_BANK_IMAGES}: use fewer scales or groups, or --device cpu",
-            packing.n_images(),
-            packing.slots_per_scale,
-            packing.n_scales
-        )));
-    }
     let dims = volume.image.dims();
     let grid = volume.dims;
     let roles = Roles::new(bank, channels);

@@ -37,7 +37,7 @@ use super::bank::{self, BankFormat, BankMemory, GpuBankImages, MAX_BANK_IMAGES};
 use super::gpu_data::{
     svm_record_vec4s, BankClassifySpecialization, ClassifySpecialization, FeatureParams,
     MlpPushWeights, SvmChunkParams, SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
-    SVM_CENTER_VEC4S, SVM_TILE, SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
+    SVM_BANK_CENTER_VEC4S, SVM_CENTER_VEC4S, SVM_TILE, SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
 };
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
@@ -209,6 +209,16 @@ pub struct GpuClassifier {
     /// then come from whole-volume indices.
     placement: Option<BrickPlacement>,
     upload: TransferTiming,
+    /// The last bank's feature images on this volume (dropped with it).
+    bank_cache: Option<(BankKey, GpuBankImages)>,
+}
+
+/// What a bank's feature images depend on besides the volume.
+#[derive(Debug, Clone, PartialEq)]
+struct BankKey {
+    bank: crate::features::BankSpec,
+    norm: Vec<crate::features::ChannelNorm>,
+    format: BankFormat,
 }
 
 impl std::fmt::Debug for GpuClassifier {
@@ -228,6 +238,7 @@ impl GpuClassifier {
             volume: None,
             placement: None,
             upload: TransferTiming::default(),
+            bank_cache: None,
         }
     }
 
@@ -257,6 +268,13 @@ impl GpuClassifier {
         &self.ctx
     }
 
+    /// GPU bytes of the feature-bank images kept for reuse (0 without).
+    pub fn bank_bytes(&self) -> u64 {
+        self.bank_cache
+            .as_ref()
+            .map_or(0, |(_, b)| b.memory.images_bytes)
+    }
+
     /// Uploads `volume` (replacing any earlier one); returns the wall seconds
     /// taken (GPU seconds are in each result's [`GpuTiming`]).
     /// The uploaded volume as a handle a [`super::RayCaster`] (or another
@@ -271,6 +289,7 @@ impl GpuClassifier {
     /// of the same context) instead of an own copy; replaces any earlier one.
     pub fn use_volume(&mut self, volume: &SharedVolume) -> Result<(), GpuClassifyError> {
         volume.check_context(&self.ctx)?;
+        self.bank_cache = None;
         self.volume = Some(volume.image());
         self.upload = TransferTiming::default();
         Ok(())
@@ -281,6 +300,7 @@ impl GpuClassifier {
         let texels = VolumeTexels::new(volume).map_err(|e| GpuClassifyError::Unsupported(e.0))?;
         self.volume = None; // free the old image first
         self.placement = None;
+        self.bank_cache = None;
         let (image, transfer) = texels.upload(&self.ctx, &mut self.staging, "classify volume")?;
         self.volume = Some(Arc::new(image));
         self.upload = TransferTiming {
@@ -375,13 +395,7 @@ impl GpuClassifier {
                 "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
             )));
         }
-        if spec.bank.is_some() {
-            if let AnyClassifier::Svm(_) = classifier {
-                return Err(GpuClassifyError::Unsupported(
-                    "an SVM on feature-bank inputs classifies on the CPU in this release (the GPU path takes MLPs); use --device cpu".into(),
-                ));
-            }
-        }
+
         // The shaders write the certainty image without a format qualifier
         // (one shader for R16 and R32F); GpuContext enables the feature
         // wherever the device has it.
@@ -409,22 +423,36 @@ impl GpuClassifier {
         }
         // The bank's images first (the kernels follow the whole volume's
         // dims when this is a brick), and the model's input order for them.
-        let bank_images: Option<GpuBankImages> = match &spec.bank {
-            Some(_) => {
-                let volume_dims = self
-                    .placement
-                    .as_ref()
-                    .map_or(volume.dims, |p| p.volume_dims);
-                Some(bank::extract(
-                    &self.ctx,
-                    &mut self.staging,
-                    volume,
-                    &params,
-                    spec,
-                    volume_dims,
-                    options.bank_format,
-                )?)
-            }
+        // Images of the same bank on the same volume are reused (a model
+        // retrained on the same inputs keeps its bank and normalisation).
+        let bank_key = spec.bank.as_ref().map(|bank| BankKey {
+            bank: bank.clone(),
+            norm: spec.norm.clone(),
+            format: options.bank_format,
+        });
+        let mut bank_reused = false;
+        let bank_images: Option<GpuBankImages> = match &bank_key {
+            Some(key) => match self.bank_cache.take() {
+                Some((k, images)) if k == *key => {
+                    bank_reused = true;
+                    Some(images)
+                }
+                _ => {
+                    let volume_dims = self
+                        .placement
+                        .as_ref()
+                        .map_or(volume.dims, |p| p.volume_dims);
+                    Some(bank::extract(
+                        &self.ctx,
+                        &mut self.staging,
+                        volume,
+                        &params,
+                        spec,
+                        volume_dims,
+                        options.bank_format,
+                    )?)
+                }
+            },
             None => None,
         };
         let gpu_order = bank_images
@@ -478,7 +506,21 @@ impl GpuClassifier {
             }
             AnyClassifier::Svm(svm) => {
                 spec_consts.svm_direct = svm.model().direct_distance().into();
-                svm_model(&self.ctx, &mut self.staging, svm.model(), options.weights)?
+                let bank_inputs =
+                    gpu_order
+                        .as_deref()
+                        .zip(bank_images.as_ref())
+                        .map(|(order, b)| BankInputs {
+                            order,
+                            pad_value: b.format.pad_value(),
+                        });
+                svm_model(
+                    &self.ctx,
+                    &mut self.staging,
+                    svm.model(),
+                    options.weights,
+                    bank_inputs,
+                )?
             }
         };
 
@@ -616,7 +658,7 @@ impl GpuClassifier {
             None => None,
         };
         // Buffers and pipeline are dropped here, after the fenced submission.
-        Ok(GpuCertaintyImage {
+        let result = Ok(GpuCertaintyImage {
             image: out,
             path: model.path,
             timing: GpuTiming {
@@ -627,11 +669,21 @@ impl GpuClassifier {
                 dispatch_gpu_s,
                 readback_wall_s: 0.0,
                 readback_gpu_s: None,
-                bank_wall_s: bank_images.as_ref().map_or(0.0, |b| b.wall_s),
-                bank_gpu_s: bank_images.as_ref().and_then(|b| b.gpu_s),
+                bank_wall_s: match &bank_images {
+                    Some(b) if !bank_reused => b.wall_s,
+                    _ => 0.0,
+                },
+                bank_gpu_s: bank_images
+                    .as_ref()
+                    .filter(|_| !bank_reused)
+                    .and_then(|b| b.gpu_s),
             },
             bank_memory: bank_images.as_ref().map(|b| b.memory),
-        })
+        });
+        if let (Some(key), Some(images)) = (bank_key, bank_images) {
+            self.bank_cache = Some((key, images));
+        }
+        result
     }
 }
 
@@ -739,23 +791,50 @@ fn mlp_model(
     }
 }
 
+/// A bank model's GPU input order ([`bank::gpu_input_order`]) and the
+/// value the shaders see in padding slots.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct BankInputs<'a> {
+    pub order: &'a [Option<usize>],
+    pub pad_value: f32,
+}
+
 fn svm_model(
     ctx: &Arc<GpuContext>,
     staging: &mut Staging,
     svm: &SvmModel,
     source: WeightSource,
+    bank: Option<BankInputs>,
 ) -> Result<Model, GpuClassifyError> {
     let log2e = std::f64::consts::LOG2_E;
     let neg_gamma_log2e = (-svm.gamma() * log2e) as f32;
     let bias = svm.bias() as f32;
     let slope_log2e = (svm.platt_slope() * log2e) as f32;
-    let prepared = svm_prepare(svm);
+    let (center_vec4s, record_vec4s, shader) = match bank {
+        Some(_) => (
+            SVM_BANK_CENTER_VEC4S,
+            SVM_UNIFORM_VEC4S - SVM_BANK_CENTER_VEC4S,
+            &shaders::CLASSIFY_BANK_SVM,
+        ),
+        None => (
+            SVM_CENTER_VEC4S,
+            SVM_UNIFORM_RECORD_VEC4S,
+            &shaders::CLASSIFY_SVM,
+        ),
+    };
+    let prepared = svm_prepare(svm, center_vec4s, bank);
+    let source = match source {
+        // The bank shaders have the uniform-chunk variant only (a shared
+        // tile of 128 records of 88 inputs would pass 32 KiB).
+        WeightSource::Storage if bank.is_some() => WeightSource::Uniform,
+        s => s,
+    };
     match source {
         WeightSource::PushConstants => Err(GpuClassifyError::Unsupported(
             "SVM support vectors cannot live in push constants; use uniform or storage".into(),
         )),
         WeightSource::Auto | WeightSource::Uniform => {
-            let per_chunk = SVM_UNIFORM_RECORD_VEC4S / prepared.record_floats * 4;
+            let per_chunk = record_vec4s / prepared.record_floats * 4;
             let n_sv = svm.n_support();
             // At least one pass, even for a model without support vectors.
             let n_chunks = n_sv.div_ceil(per_chunk).max(1);
@@ -764,10 +843,10 @@ fn svm_model(
                 let first = chunk * per_chunk;
                 let count = per_chunk.min(n_sv - first.min(n_sv));
                 let mut block = vec![0.0f32; 4 * SVM_UNIFORM_VEC4S];
-                block[..4 * SVM_CENTER_VEC4S].copy_from_slice(&prepared.center);
+                block[..4 * center_vec4s].copy_from_slice(&prepared.center);
                 let records = &prepared.records
                     [first * prepared.record_floats..(first + count) * prepared.record_floats];
-                block[4 * SVM_CENTER_VEC4S..][..records.len()].copy_from_slice(records);
+                block[4 * center_vec4s..][..records.len()].copy_from_slice(records);
                 let buffer = device_buffer(
                     ctx,
                     staging,
@@ -788,7 +867,7 @@ fn svm_model(
                 });
             }
             Ok(Model {
-                shader: &shaders::CLASSIFY_SVM,
+                shader,
                 path: ShaderPath::SvmUniform,
                 passes,
                 model_binding: Some(BindingKind::UniformBuffer),
@@ -980,7 +1059,7 @@ pub(crate) fn feature_params_for(
 
 /// Support vectors prepared for the shaders (see shaders/lib/svm.glsl).
 pub(crate) struct SvmPrepared {
-    /// `4 * SVM_CENTER_VEC4S` floats: the centroid, zero-padded.
+    /// `4 * center_vec4s` floats: the centroid, zero-padded.
     pub center: Vec<f32>,
     /// `n_support * record_floats`: s', ks, αᵢyᵢ, zero padding per record.
     pub records: Vec<f32>,
@@ -991,12 +1070,28 @@ pub(crate) struct SvmPrepared {
 /// fast.rs: centroid in f64, s' = 2γ log2(e) (s − c), ks = −γ log2(e) |s − c|²;
 /// direct form for extreme γ: s' = s − c in f32 from the f32 centroid,
 /// ks = −γ log2(e)), so both sides sum the same numbers.
-pub(crate) fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
-    let nf = svm.n_features();
+///
+/// With `bank`, the support vectors are first permuted into the shaders'
+/// input order, padding slots set to the value the voxel vectors have
+/// there: the centroid then equals it too, so padding adds nothing.
+pub(crate) fn svm_prepare(
+    svm: &SvmModel,
+    center_vec4s: usize,
+    bank: Option<BankInputs>,
+) -> SvmPrepared {
+    let cpu_nf = svm.n_features();
+    let permuted: Option<Vec<f32>> = bank.map(|b| {
+        svm.support_vectors()
+            .chunks_exact(cpu_nf.max(1))
+            .flat_map(|row| b.order.iter().map(|f| f.map_or(b.pad_value, |f| row[f])))
+            .collect()
+    });
+    let nf = bank.map_or(cpu_nf, |b| b.order.len());
+    let support_vectors = permuted.as_deref().unwrap_or(svm.support_vectors());
     let n_sv = svm.n_support();
     let rec = 4 * svm_record_vec4s(nf);
     let mut center = vec![0.0f64; nf];
-    for row in svm.support_vectors().chunks_exact(nf.max(1)) {
+    for row in support_vectors.chunks_exact(nf.max(1)) {
         for (c, &v) in center.iter_mut().zip(row) {
             *c += f64::from(v);
         }
@@ -1006,14 +1101,13 @@ pub(crate) fn svm_prepare(svm: &SvmModel) -> SvmPrepared {
     }
     let gamma = svm.gamma();
     let log2e = std::f64::consts::LOG2_E;
-    let mut center_f32 = vec![0.0f32; 4 * SVM_CENTER_VEC4S];
+    let mut center_f32 = vec![0.0f32; 4 * center_vec4s];
     for (dst, &c) in center_f32.iter_mut().zip(&center) {
         *dst = c as f32;
     }
     let direct = svm.direct_distance();
     let mut records = vec![0.0f32; n_sv * rec];
-    for ((row, &coef), r) in svm
-        .support_vectors()
+    for ((row, &coef), r) in support_vectors
         .chunks_exact(nf.max(1))
         .zip(svm.dual_coef())
         .zip(records.chunks_exact_mut(rec))

@@ -267,6 +267,9 @@ pub const SVM_TILE: usize = 128;
 /// same way); the records follow at byte [`SVM_RECORD_OFFSET`].
 pub const SVM_CENTER_VEC4S: usize = 6;
 pub const SVM_RECORD_OFFSET: usize = SVM_CENTER_VEC4S * 16;
+/// The centroid's vec4s in `classify_bank_svm.comp` (88 inputs: the
+/// paper's 24 and the bank's 64 slots); its records follow.
+pub const SVM_BANK_CENTER_VEC4S: usize = 22;
 
 /// vec4s per support-vector record for `n_features` inputs (`SV_VEC4` in
 /// shaders/lib/svm.glsl): s' lanes, then ks, then αᵢyᵢ.
@@ -449,7 +452,8 @@ mod tests {
     /// Binding of `uniform FeatureParams` in every classify shader.
     const FEATURES: Block = Block::Binding(2);
 
-    const CLASSIFY_SHADERS: [&shaders::Spirv; 7] = [
+    const CLASSIFY_SHADERS: [&shaders::Spirv; 8] = [
+        &shaders::CLASSIFY_BANK_SVM,
         &shaders::CLASSIFY_BANK_MLP_UNIFORM,
         &shaders::CLASSIFY_BANK_MLP_STORAGE,
         &shaders::CLASSIFY_MLP_PUSH,
@@ -599,6 +603,24 @@ mod tests {
             (SVM_UNIFORM_RECORD_VEC4S as u32, 16)
         );
         assert_eq!(r.size(Block::Binding(3)) as usize, 16 * SVM_UNIFORM_VEC4S);
+    }
+
+    #[test]
+    fn bank_svm_uniform_block_matches_spirv() {
+        let r = Reflection::new(shaders::CLASSIFY_BANK_SVM.words());
+        assert_eq!(
+            r.offsets(Block::Binding(3)),
+            vec![0, 16 * SVM_BANK_CENTER_VEC4S as u32]
+        );
+        assert_eq!(
+            r.array(Block::Binding(3), 0),
+            (SVM_BANK_CENTER_VEC4S as u32, 16)
+        );
+        assert_eq!(r.size(Block::Binding(3)) as usize, 16 * SVM_UNIFORM_VEC4S);
+        assert_eq!(
+            4 * SVM_BANK_CENTER_VEC4S,
+            crate::gpu::classify::MAX_GPU_BANK_FEATURES
+        );
     }
 
     #[test]

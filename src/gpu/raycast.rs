@@ -2543,7 +2543,7 @@ fn svm_blocks(svms: &[&SvmModel]) -> (Vec<f32>, [i32; 4]) {
     let mut bases = [0i32; 4];
     for (m, svm) in svms.iter().enumerate().take(MAX_MATERIALS) {
         bases[m] = i32::try_from(floats.len() / 4).unwrap_or(i32::MAX);
-        let prepared = super::classify::svm_prepare(svm);
+        let prepared = super::classify::svm_prepare(svm, super::gpu_data::SVM_CENTER_VEC4S, None);
         let n_sv = i32::try_from(svm.n_support()).unwrap_or(i32::MAX);
         floats.extend_from_slice(&[
             (-svm.gamma() * log2e) as f32,

@@ -83,6 +83,7 @@ pub static ALL: &[&Spirv] = &[
     &CLASSIFY_SVM_STORAGE,
     &CLASSIFY_BANK_MLP_UNIFORM,
     &CLASSIFY_BANK_MLP_STORAGE,
+    &CLASSIFY_BANK_SVM,
     &BANK_PREPARE,
     &BANK_CONV,
     &BANK_PRODUCTS,
@@ -101,6 +102,13 @@ embed_spirv!(
     /// buffer.
     CLASSIFY_BANK_MLP_STORAGE,
     "classify_bank_mlp_storage.comp"
+);
+
+embed_spirv!(
+    /// RBF-SVM preclassification of a feature-bank model, support vectors
+    /// in uniform-block chunks.
+    CLASSIFY_BANK_SVM,
+    "classify_bank_svm.comp"
 );
 
 embed_spirv!(

@@ -1032,7 +1032,8 @@ impl ViewerUi {
                 "GPU {:.1} MiB",
                 self.gpu_bytes as f64 / (1024.0 * 1024.0)
             ));
-            // The feature bank's planes live in host memory (CPU extraction).
+            // The CPU feature bank's planes live in host memory (training and
+            // the slices use them; the GPU's images are in "GPU" above).
             let bank_bytes = crate::features::BankPlanes::cached_bytes();
             if bank_bytes > 0 {
                 ui.label(format!(

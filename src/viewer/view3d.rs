@@ -335,6 +335,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         s.gpu_bytes = 2 * worker.caster.volume_bytes()
             + worker.caster.normals_bytes()
             + worker.caster.neighbourhood_bytes()
+            + worker.classifier.bank_bytes() as usize
             + worker
                 .certainty
                 .values()
@@ -412,10 +413,18 @@ impl Worker {
                 continue;
             }
             let t = Instant::now();
-            let image = if m.spec.bank.is_some() {
-                // The feature bank is computed on the CPU (the process-wide
-                // bank cache holds this volume's planes): classify there and
-                // upload the certainty.
+            // A bank model on a CPU Vulkan driver (lavapipe), or one whose
+            // bank the GPU path cannot bind, classifies on the CPU: the
+            // process-wide bank cache already holds this volume's planes
+            // (training filtered them), so only the learner runs, and the
+            // certainty is uploaded. On a GPU the bank is filtered there once
+            // per spec (GpuClassifier keeps its images) and reclassifying
+            // after training is one dispatch.
+            let bank_on_cpu = m.spec.bank.is_some()
+                && (self.classifier.context().adapter().device_type
+                    == ash::vk::PhysicalDeviceType::CPU
+                    || crate::gpu::bank::fits_gpu(&m.spec).is_err());
+            let image = if bank_on_cpu {
                 let values = crate::classify::apply::classify_volume(
                     m.classifier.as_classifier(),
                     &m.spec,
