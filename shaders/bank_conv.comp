@@ -7,7 +7,8 @@
 // CPU's bit for bit. A workgroup is 32 columns (x) by TILE outputs along the
 // axis; the TILE + 2r source values of each column go through workgroup
 // shared memory once, instead of 2r + 1 image loads per output. Radii past
-// MAX_APRON (sigma > ~14 voxels) read the image directly.
+// MAX_APRON (sigma > ~14 voxels), and `tiled = 0` (CPU drivers, where
+// barriers are emulated), read the image directly.
 #include "common.glsl"
 
 layout(local_size_x = 32, local_size_y = 8, local_size_z = 1) in;
@@ -25,7 +26,7 @@ layout(push_constant) uniform BankConvParams {
     int tap_offset; // index of the kernel's centre tap in s_taps
     int radius;     // side taps
     int antisymmetric;
-    int pad;
+    int tiled;      // 1: through shared memory (when radius <= MAX_APRON)
 } pc;
 
 const int TILE = 8;
@@ -52,7 +53,7 @@ void main() {
     int r = pc.radius;
     float centre_w = s_taps.taps[pc.tap_offset];
     precise float o;
-    if (r <= MAX_APRON) {
+    if (pc.tiled != 0 && r <= MAX_APRON) {
         // Uniform branch (push constant): every invocation reaches the barrier.
         for (int i = ly; i < TILE + 2 * r; i += TILE) {
             s_tile[i][lx] = imageLoad(u_src, at(xc, base - r + i, other)).x;

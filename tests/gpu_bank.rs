@@ -35,7 +35,7 @@ use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
 use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
 use volpaint::features::{BankGroup, BankPlanes, BankSpec, FeatureSpec, Inputs, PositionMode};
-use volpaint::gpu::bank::{BankFormat, BankMemory, BankPacking};
+use volpaint::gpu::bank::{BankFormat, BankMemory, BankOptions, BankPacking};
 use volpaint::gpu::classify::GpuClassifyError;
 use volpaint::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, ShaderPath, WeightSource};
 use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
@@ -113,7 +113,25 @@ fn compare_bank(
     vol: &Volume,
     format: BankFormat,
 ) -> (f32, f32) {
-    let (features, images) = gpu.bank_features(spec, format).expect("GPU bank");
+    compare_bank_with(
+        gpu,
+        spec,
+        vol,
+        BankOptions {
+            format,
+            tiled: None,
+        },
+    )
+}
+
+fn compare_bank_with(
+    gpu: &mut GpuClassifier,
+    spec: &FeatureSpec,
+    vol: &Volume,
+    options: BankOptions,
+) -> (f32, f32) {
+    let format = options.format;
+    let (features, images) = gpu.bank_features(spec, options).expect("GPU bank");
     let cpu = BankPlanes::for_volume(spec, vol).expect("CPU bank");
     let names = spec.bank.as_ref().unwrap().names(spec.channels);
     assert_eq!(features.len(), names.len());
@@ -165,6 +183,14 @@ fn every_group_matches_the_cpu_on_an_anisotropic_grid() {
             "{}: max |GPU - CPU| {exact:.2e} (filters), {eigen:.2e} (eigenvalues)",
             format.name()
         );
+    }
+    // Both z/y pass variants, whatever the adapter picks by default.
+    for tiled in [true, false] {
+        let options = BankOptions {
+            format: BankFormat::R32Float,
+            tiled: Some(tiled),
+        };
+        compare_bank_with(&mut gpu, &spec, &vol, options);
     }
     assert_no_validation_messages(ctx.validation_log());
 }
@@ -245,7 +271,10 @@ fn bank_mlps_classify_as_the_cpu() {
         let options = GpuClassifyOptions {
             format: CertaintyFormat::R32Float,
             weights,
-            bank_format: BankFormat::R32Float,
+            bank: BankOptions {
+                format: BankFormat::R32Float,
+                tiled: None,
+            },
             ..GpuClassifyOptions::default()
         };
         let out = gpu.classify(&model, &spec, &options).expect("GPU classify");
@@ -309,7 +338,10 @@ fn bank_svms_classify_as_the_cpu_in_every_format() {
     ] {
         let options = GpuClassifyOptions {
             format: CertaintyFormat::R32Float,
-            bank_format: format,
+            bank: BankOptions {
+                format,
+                tiled: None,
+            },
             ..GpuClassifyOptions::default()
         };
         let out = gpu.classify(&model, &spec, &options).expect("GPU classify");

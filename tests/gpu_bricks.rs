@@ -15,7 +15,7 @@ use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
 use volpaint::classify::Classifier;
 use volpaint::features::{BankSpec, FeatureSpec, Inputs, PositionMode};
-use volpaint::gpu::bank::BankFormat;
+use volpaint::gpu::bank::{BankFormat, BankOptions};
 use volpaint::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, WeightSource};
 use volpaint::volume::chunks::{MemorySink, VolumeChunks};
 use volpaint::volume::{Volume, VoxelData};
@@ -137,7 +137,10 @@ fn gpu_bricks_of_a_bank_model_match_the_whole_volume() {
         .0;
     let options = GpuClassifyOptions {
         format: CertaintyFormat::R32Float,
-        bank_format: BankFormat::R32Float,
+        bank: BankOptions {
+            format: BankFormat::R32Float,
+            tiled: None,
+        },
         ..GpuClassifyOptions::default()
     };
     let net = mlp(spec.len());

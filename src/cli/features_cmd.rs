@@ -10,7 +10,7 @@ use clap::Args;
 
 use super::RawArgs;
 use crate::features::{BankPlanes, FeatureChoice, FeatureSpec};
-use crate::gpu::bank::BankFormat;
+use crate::gpu::bank::{BankFormat, BankOptions};
 use crate::gpu::GpuClassifier;
 use crate::volume::Volume;
 
@@ -39,6 +39,10 @@ pub struct FeaturesArgs {
     /// Vulkan adapter for --gpu (substring of its name).
     #[arg(long)]
     pub adapter: Option<String>,
+    /// --gpu: z/y passes through shared memory (true) or image loads
+    /// (false); default by adapter (shared memory on GPUs).
+    #[arg(long)]
+    pub gpu_tiled: Option<bool>,
     #[command(flatten)]
     pub raw: RawArgs,
 }
@@ -114,7 +118,11 @@ fn gpu_runs(
     let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
     for format in BankFormat::ALL {
         for run in 0..args.repeat.max(1) {
-            let (features, images) = gpu.bank_features(spec, format)?;
+            let options = BankOptions {
+                format,
+                tiled: args.gpu_tiled,
+            };
+            let (features, images) = gpu.bank_features(spec, options)?;
             let (mut filters, mut eigen) = (0.0f32, 0.0f32);
             for (f, name) in names.iter().enumerate() {
                 let d = features[f]

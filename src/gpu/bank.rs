@@ -116,6 +116,25 @@ impl BankFormat {
     }
 }
 
+/// How the bank is filtered on the GPU.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BankOptions {
+    pub format: BankFormat,
+    /// The z/y passes through workgroup shared memory (`Some(true)`) or
+    /// straight image loads (`Some(false)`); `None`: shared memory on
+    /// GPUs, loads on CPU drivers, where lavapipe's emulated barriers made
+    /// the tiled passes 1.4× slower (Colin27, default bank: 16.0 s against
+    /// 11.5 s; BENCHMARKS.md).
+    pub tiled: Option<bool>,
+}
+
+impl BankOptions {
+    fn tiled_on(&self, ctx: &GpuContext) -> bool {
+        self.tiled
+            .unwrap_or(ctx.adapter().device_type != vk::PhysicalDeviceType::CPU)
+    }
+}
+
 /// Where each bank feature lives on the GPU: the features of one scale in
 /// slot order (groups in [`BankGroup`] order, components within a group),
 /// four slots per RGBA image, `images_per_scale` images per scale, scales
@@ -457,9 +476,11 @@ pub(crate) fn extract(
     params: &FeatureParams,
     spec: &FeatureSpec,
     volume_dims: [usize; 3],
-    format: BankFormat,
+    options: BankOptions,
 ) -> Result<GpuBankImages, GpuClassifyError> {
     let start = Instant::now();
+    let format = options.format;
+    let tiled = i32::from(options.tiled_on(ctx));
     let bank = spec
         .bank
         .as_ref()
@@ -669,7 +690,7 @@ pub(crate) fn extract(
                 tap_offset: k.offset,
                 radius: k.radius,
                 antisymmetric: k.antisymmetric.into(),
-                pad: 0,
+                tiled,
             };
             // x columns in 32s, the axis in tiles of 8, the other axis whole.
             let along = dims[axis];

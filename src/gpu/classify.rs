@@ -33,7 +33,7 @@ use std::time::Instant;
 use ash::vk;
 use gpu_allocator::MemoryLocation;
 
-use super::bank::{self, BankFormat, BankMemory, GpuBankImages, MAX_BANK_IMAGES};
+use super::bank::{self, BankFormat, BankMemory, BankOptions, GpuBankImages, MAX_BANK_IMAGES};
 use super::gpu_data::{
     svm_record_vec4s, BankClassifySpecialization, ClassifySpecialization, FeatureParams,
     MlpPushWeights, SvmChunkParams, SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
@@ -123,8 +123,8 @@ pub struct GpuClassifyOptions {
     /// Workgroup size; the product must not exceed
     /// maxComputeWorkGroupInvocations.
     pub local_size: [u32; 3],
-    /// Texel format of the feature bank's images (bank models only).
-    pub bank_format: BankFormat,
+    /// How the feature bank is filtered and stored (bank models only).
+    pub bank: BankOptions,
 }
 
 impl Default for GpuClassifyOptions {
@@ -133,7 +133,7 @@ impl Default for GpuClassifyOptions {
             format: CertaintyFormat::default(),
             weights: WeightSource::Auto,
             local_size: DEFAULT_LOCAL_SIZE,
-            bank_format: BankFormat::default(),
+            bank: BankOptions::default(),
         }
     }
 }
@@ -218,7 +218,7 @@ pub struct GpuClassifier {
 struct BankKey {
     bank: crate::features::BankSpec,
     norm: Vec<crate::features::ChannelNorm>,
-    format: BankFormat,
+    options: BankOptions,
 }
 
 impl std::fmt::Debug for GpuClassifier {
@@ -316,7 +316,7 @@ impl GpuClassifier {
     pub fn bank_features(
         &mut self,
         spec: &FeatureSpec,
-        format: BankFormat,
+        options: BankOptions,
     ) -> Result<(Vec<Vec<f32>>, GpuBankImages), GpuClassifyError> {
         let volume = self.volume.as_ref().ok_or(GpuClassifyError::NoVolume)?;
         volume.check_spec(spec)?;
@@ -335,7 +335,7 @@ impl GpuClassifier {
             &params,
             spec,
             volume_dims,
-            format,
+            options,
         )?;
         let features = images.read_back(&mut self.staging)?;
         Ok((features, images))
@@ -428,7 +428,7 @@ impl GpuClassifier {
         let bank_key = spec.bank.as_ref().map(|bank| BankKey {
             bank: bank.clone(),
             norm: spec.norm.clone(),
-            format: options.bank_format,
+            options: options.bank,
         });
         let mut bank_reused = false;
         let bank_images: Option<GpuBankImages> = match &bank_key {
@@ -449,7 +449,7 @@ impl GpuClassifier {
                         &params,
                         spec,
                         volume_dims,
-                        options.bank_format,
+                        options.bank,
                     )?)
                 }
             },

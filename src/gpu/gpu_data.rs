@@ -139,7 +139,8 @@ pub struct BankConvParams {
     pub radius: i32,
     /// `int antisymmetric`: 0 or 1.
     pub antisymmetric: i32,
-    pub pad: i32,
+    /// `int tiled`: 1 = through workgroup shared memory (radius ≤ 56).
+    pub tiled: i32,
 }
 
 const _: () = assert!(size_of::<BankConvParams>() == 32);
@@ -520,7 +521,7 @@ mod tests {
                 offset_of!(BankConvParams, tap_offset) as u32,
                 offset_of!(BankConvParams, radius) as u32,
                 offset_of!(BankConvParams, antisymmetric) as u32,
-                offset_of!(BankConvParams, pad) as u32,
+                offset_of!(BankConvParams, tiled) as u32,
             ]
         );
         assert_eq!(r.size(Block::Push) as usize, size_of::<BankConvParams>());
