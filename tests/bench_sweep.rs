@@ -11,7 +11,7 @@ use std::process::Command;
 
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-use volpaint::bench::sweep::{run_sweep, SweepGrid, SweepInput, SweepOptions};
+use volpaint::bench::sweep::{run_sweep, SweepGrid, SweepInput, SweepOptions, SweepRow};
 use volpaint::classify::apply::classify_volume;
 use volpaint::classify::metrics::{certainty_to_mask, dice};
 use volpaint::classify::mlp::MlpParams;
@@ -144,7 +144,31 @@ fn quick_sweep_with_gpu_paths_on_lavapipe() {
     };
     let report = run_sweep(&input, &options).expect("sweep");
     gpu_support::assert_no_validation_messages(ctx.validation_log());
-    let gpu: Vec<_> = report.rows.iter().filter(|r| r.path != "cpu").collect();
+    let is_bank = |r: &&SweepRow| r.inputs.contains('@');
+    // The bank's MLP and SVM, GPU-PRE (the bank filtered on the GPU): the
+    // same Dice as their CPU rows to well under 1 % (RGBA16 UNORM features
+    // ≤ 1.5e-5 and R16 certainty from the CPU's, tests/gpu_bank.rs).
+    let bank_gpu: Vec<_> = report
+        .rows
+        .iter()
+        .filter(|r| r.path == "gpu-pre" && is_bank(r))
+        .collect();
+    assert_eq!(bank_gpu.len(), 2, "{bank_gpu:#?}");
+    for r in &bank_gpu {
+        let cpu = report
+            .rows
+            .iter()
+            .find(|c| c.path == "cpu" && c.inputs == r.inputs && c.learner == r.learner)
+            .expect("the CPU row of the bank model");
+        assert!((r.accuracy - cpu.accuracy).abs() < 0.01, "{r:?} vs {cpu:?}");
+        assert!(r.classify_s.expect("classify time") > 0.0 && r.render_ms.is_none());
+        assert!(r.gpu_bytes.expect("GPU bytes") > volume.voxel_count());
+    }
+    let gpu: Vec<_> = report
+        .rows
+        .iter()
+        .filter(|r| r.path != "cpu" && !is_bank(r))
+        .collect();
     // MLP hidden 8: PRE R16, PRE R32F, POST; the SVM: PRE R16.
     assert_eq!(gpu.len(), 4, "{gpu:#?}");
     let cpu_mlp8 = report

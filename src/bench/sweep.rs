@@ -450,7 +450,16 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
         rows.push(row);
     }
 
-    // The feature bank by size: filtering + classification against Dice.
+    // The feature bank by size: filtering + classification against Dice,
+    // on the CPU and (with a GPU) GPU-PRE: the bank filtered there too.
+    let mut bank_gpu = match &options.gpu {
+        Some(gpu) => {
+            let mut c = GpuClassifier::new(gpu);
+            c.upload(volume).map_err(gpu_err)?;
+            Some(c)
+        }
+        None => None,
+    };
     for (features, scales) in &grid.banks {
         let choice = crate::features::FeatureChoice::parse(features, scales.as_deref(), channels)?;
         // Comma-free (CSV): "value+smooth+laplacian @ 1/3 mm".
@@ -475,6 +484,9 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
             row.inputs = label.clone();
             row.classify_s = row.classify_s.map(|c| c + filter_s);
             row.cost_s += filter_s;
+            if let Some(gpu) = &mut bank_gpu {
+                rows.push(gpu_bank_row(&ctx, gpu, &classifier, &spec, &row)?);
+            }
             rows.push(row);
         }
         drop(planes);
@@ -820,6 +832,46 @@ fn auto_choices(costs: Option<PathCosts>) -> Vec<(String, PathChoice)> {
             }),
         ),
     ]
+}
+
+/// GPU-PRE of a bank model: the bank filtered on the GPU, then the compute
+/// classification and readback (best of `repeats`, each filtering afresh,
+/// as the CPU row's time includes its filtering).
+fn gpu_bank_row(
+    ctx: &Ctx,
+    gpu: &mut GpuClassifier,
+    classifier: &AnyClassifier,
+    spec: &FeatureSpec,
+    cpu_row: &SweepRow,
+) -> Result<SweepRow, BenchError> {
+    if let Err(why) = crate::gpu::bank::fits_gpu(spec) {
+        return Err(BenchError::Other(format!("GPU-PRE bank row: {why}")));
+    }
+    let opts = GpuClassifyOptions::default();
+    let (classify_s, out) = best_of(ctx.repeats.clamp(1, 2), || {
+        gpu.forget_bank();
+        gpu.classify(classifier, spec, &opts)
+    });
+    let out = out.map_err(gpu_err)?;
+    let accuracy = ctx.score(classifier.as_classifier(), spec, Some(&out.values))?;
+    let bank = out.bank_memory.unwrap_or_default();
+    let voxels = ctx.input.volume.voxel_count();
+    Ok(SweepRow {
+        path: "gpu-pre".into(),
+        certainty_format: Some(format_name(opts.format).into()),
+        classify_s: Some(classify_s),
+        // Volume texture, the bank's images and pass planes at their peak,
+        // the R16 certainty.
+        gpu_bytes: Some(
+            gpu.shared_volume().map_or(0, |v| v.byte_len())
+                + bank.peak_bytes() as usize
+                + 2 * voxels,
+        ),
+        accuracy,
+        cost_s: classify_s,
+        pareto: false,
+        ..cpu_row.clone()
+    })
 }
 
 fn format_name(f: CertaintyFormat) -> &'static str {

@@ -268,6 +268,12 @@ impl GpuClassifier {
         &self.ctx
     }
 
+    /// Drops the feature-bank images kept for reuse (the next bank model
+    /// filters afresh; for timing).
+    pub fn forget_bank(&mut self) {
+        self.bank_cache = None;
+    }
+
     /// GPU bytes of the feature-bank images kept for reuse (0 without).
     pub fn bank_bytes(&self) -> u64 {
         self.bank_cache
