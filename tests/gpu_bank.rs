@@ -390,3 +390,96 @@ fn banks_past_the_binding_limit_are_refused_clearly() {
     }
     assert_no_validation_messages(ctx.validation_log());
 }
+
+/// POST of a bank MLP samples the bank's images trilinearly per ray
+/// sample; PRE interpolates the certainty of the voxels. For a model that
+/// varies smoothly with its (smooth, Gaussian-filtered) inputs the two
+/// images agree closely, as for the paper's inputs (tests/raycast.rs).
+#[test]
+fn post_samples_the_bank_per_ray_sample() {
+    use volpaint::gpu::raycast::{Material, RayCaster, RenderSettings};
+    use volpaint::gpu::OrbitCamera;
+    use volpaint::volume::phantom::{generate, PhantomParams};
+    let ctx = context();
+    let phantom = generate(&PhantomParams {
+        size: 40,
+        ..PhantomParams::default()
+    })
+    .unwrap();
+    let vol = phantom.volume;
+    let inputs = Inputs {
+        value: true,
+        gradient: false,
+        neighbors: false,
+        position: None,
+    };
+    let spec = bank_spec(
+        &vol,
+        &[BankGroup::Smooth, BankGroup::Laplacian, BankGroup::Hessian],
+        &[1.5, 3.0],
+        inputs,
+    );
+    let model = random_mlp(spec.len(), 6, 21);
+    let mut caster = RayCaster::new(&ctx).unwrap();
+    caster.upload_volume(&vol).unwrap();
+    let mut classifier = GpuClassifier::new(&ctx);
+    classifier
+        .use_volume(&caster.shared_volume().unwrap())
+        .unwrap();
+    let material = Material {
+        max_opacity: 0.3,
+        ..Material::new([1.0, 0.6, 0.3])
+    };
+    let mut settings = RenderSettings {
+        width: 96,
+        height: 96,
+        camera: OrbitCamera::new(30.0, 20.0, 3.0),
+        ..RenderSettings::default()
+    };
+    settings.shading.enabled = false;
+    let mut certainty = classifier
+        .classify_to_image(&model, &spec, &GpuClassifyOptions::default())
+        .unwrap();
+    let pre = caster
+        .render_pre(&mut [&mut certainty.image], None, &[material], &settings)
+        .unwrap();
+    assert_eq!(caster.planned_bank_bytes(&spec) as u64, {
+        let b = spec.bank.as_ref().unwrap();
+        BankMemory::plan(b, 1, vol.dims(), BankFormat::default()).images_bytes
+    });
+    let post = caster
+        .render_post(&[&model], &spec, &[material], &settings, WeightSource::Auto)
+        .unwrap();
+    let bank_bytes = caster.bank_bytes();
+    assert_eq!(bank_bytes, caster.planned_bank_bytes(&spec));
+    // Rendering again reuses the filtered images (and the pipeline; each
+    // POST pipeline takes lavapipe ~30 s to build): the same frame.
+    let again = caster
+        .render_post(&[&model], &spec, &[material], &settings, WeightSource::Auto)
+        .unwrap();
+    let covered = post.rgba.chunks_exact(4).filter(|p| p[3] > 8).count();
+    assert!(covered * 5 > 96 * 96, "only {covered} pixels drawn");
+    assert_eq!(caster.bank_bytes(), bank_bytes);
+    let d = pre.diff(&post, 8.0 / 255.0).unwrap();
+    let same = post.diff(&again, 1.0 / 255.0).unwrap();
+    println!(
+        "bank PRE vs POST: mean {:.4} max {:.4}, {} of {} pixels over 8/255, SSIM {:.4}; {covered} pixels drawn",
+        d.mean,
+        d.max,
+        d.pixels_over,
+        96 * 96,
+        d.ssim,
+    );
+    assert_eq!(same.max, 0.0);
+    assert!(d.mean < 2.0 / 255.0 && d.ssim > 0.9, "{d:?}");
+    // An SVM on bank inputs has no POST shader: a clear refusal.
+    let svm = random_svm(spec.len(), 10, 0.1, 3);
+    match caster.render_post(&[&svm], &spec, &[material], &settings, WeightSource::Auto) {
+        Err(e) => assert!(e.to_string().contains("--mode pre"), "{e}"),
+        Ok(_) => panic!("POST of a bank SVM should be refused"),
+    }
+    drop(certainty);
+    drop(classifier);
+    drop(caster);
+    assert_no_validation_messages(ctx.validation_log());
+}

@@ -57,28 +57,42 @@ layout(std140, set = 0, binding = 2) uniform FeatureParams {
 } u_features;
 
 #ifdef BANK_FEATURES
-// Bindings 5..=20 (gpu::bank::BANK_IMAGE_BINDING_0): the bank's images
-// (unused ones bound to a 1-voxel image).
-layout(set = 0, binding = 5) uniform sampler3D u_bank0;
-layout(set = 0, binding = 6) uniform sampler3D u_bank1;
-layout(set = 0, binding = 7) uniform sampler3D u_bank2;
-layout(set = 0, binding = 8) uniform sampler3D u_bank3;
-layout(set = 0, binding = 9) uniform sampler3D u_bank4;
-layout(set = 0, binding = 10) uniform sampler3D u_bank5;
-layout(set = 0, binding = 11) uniform sampler3D u_bank6;
-layout(set = 0, binding = 12) uniform sampler3D u_bank7;
-layout(set = 0, binding = 13) uniform sampler3D u_bank8;
-layout(set = 0, binding = 14) uniform sampler3D u_bank9;
-layout(set = 0, binding = 15) uniform sampler3D u_bank10;
-layout(set = 0, binding = 16) uniform sampler3D u_bank11;
-layout(set = 0, binding = 17) uniform sampler3D u_bank12;
-layout(set = 0, binding = 18) uniform sampler3D u_bank13;
-layout(set = 0, binding = 19) uniform sampler3D u_bank14;
-layout(set = 0, binding = 20) uniform sampler3D u_bank15;
+// Bindings VOLPAINT_BANK_BINDING + 0..=15: the bank's images (unused ones
+// bound to a 1-voxel image); 5 in the classify shaders
+// (gpu::bank::BANK_IMAGE_BINDING_0), 8 in the ray caster's POST
+// (gpu::raycast::POST_BANK_BINDING_0).
+#ifndef VOLPAINT_BANK_BINDING
+#define VOLPAINT_BANK_BINDING 5
+#endif
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 0) uniform sampler3D u_bank0;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 1) uniform sampler3D u_bank1;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 2) uniform sampler3D u_bank2;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 3) uniform sampler3D u_bank3;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 4) uniform sampler3D u_bank4;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 5) uniform sampler3D u_bank5;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 6) uniform sampler3D u_bank6;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 7) uniform sampler3D u_bank7;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 8) uniform sampler3D u_bank8;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 9) uniform sampler3D u_bank9;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 10) uniform sampler3D u_bank10;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 11) uniform sampler3D u_bank11;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 12) uniform sampler3D u_bank12;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 13) uniform sampler3D u_bank13;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 14) uniform sampler3D u_bank14;
+layout(set = 0, binding = VOLPAINT_BANK_BINDING + 15) uniform sampler3D u_bank15;
 
 // Image i's four slots at the voxel, decoded to normalised feature values.
 #define BANK_FETCH(i) if (i < N_BANK_IMAGES) { \
         vec4 t = texelFetch(u_bank##i, voxel, 0); \
+        if (BANK_UNORM != 0) { t = t * (NORM_MAX - NORM_MIN) + NORM_MIN; } \
+        feat[OFF_BANK + 4 * i] = t.x; \
+        feat[OFF_BANK + 4 * i + 1] = t.y; \
+        feat[OFF_BANK + 4 * i + 2] = t.z; \
+        feat[OFF_BANK + 4 * i + 3] = t.w; \
+    }
+// The same at texture coordinate TC, interpolated trilinearly (POST).
+#define BANK_SAMPLE(i, TC) if (i < N_BANK_IMAGES) { \
+        vec4 t = texture(u_bank##i, TC); \
         if (BANK_UNORM != 0) { t = t * (NORM_MAX - NORM_MIN) + NORM_MIN; } \
         feat[OFF_BANK + 4 * i] = t.x; \
         feat[OFF_BANK + 4 * i + 1] = t.y; \

@@ -500,6 +500,13 @@ void post_features(vec3 tc, vec4 nc, vec4 nn[6], out float feat[MAX_FEATURES]) {
         feat[OFF_POSITION + 1] = ((m1.x * v.x + m1.y * v.y) + m1.z * v.z) + m1.w;
         feat[OFF_POSITION + 2] = ((m2.x * v.x + m2.y * v.y) + m2.z * v.z) + m2.w;
     }
+#ifdef BANK_FEATURES
+    // The bank's features interpolated at the sample, as the volume is.
+    BANK_SAMPLE(0, tc) BANK_SAMPLE(1, tc) BANK_SAMPLE(2, tc) BANK_SAMPLE(3, tc)
+    BANK_SAMPLE(4, tc) BANK_SAMPLE(5, tc) BANK_SAMPLE(6, tc) BANK_SAMPLE(7, tc)
+    BANK_SAMPLE(8, tc) BANK_SAMPLE(9, tc) BANK_SAMPLE(10, tc) BANK_SAMPLE(11, tc)
+    BANK_SAMPLE(12, tc) BANK_SAMPLE(13, tc) BANK_SAMPLE(14, tc) BANK_SAMPLE(15, tc)
+#endif
 }
 
 // Each material's opacity at the sample (0 for disabled or absent ones).

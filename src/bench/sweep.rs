@@ -1067,6 +1067,8 @@ fn gpu_rows(
                     post_frame_s: Some(frame_s),
                     weights_change_every_s: None,
                     frame_every_s: None,
+                    post_extra_bytes: caster.planned_bank_bytes(spec) as u64,
+                    gpu_budget_bytes: Some(caster.context().adapter().device_local_heap_bytes),
                 });
             }
         }

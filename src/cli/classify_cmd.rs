@@ -235,8 +235,18 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
                     .timing
                     .dispatch_gpu_s
                     .map_or("n/a".to_string(), |s| format!("{s:.3} s"));
+                // The bank is filtered once per run (later materials reuse it).
+                let bank = match (out.bank_memory, out.timing.bank_wall_s) {
+                    (Some(mem), s) if s > 0.0 => format!(
+                        ", feature bank filtered in {s:.3} s ({:.0} MiB of images, {:.0} MiB of pass planes)",
+                        mem.images_bytes as f64 / (1024.0 * 1024.0),
+                        mem.planes_bytes as f64 / (1024.0 * 1024.0)
+                    ),
+                    (Some(_), _) => ", feature bank reused".to_string(),
+                    (None, _) => String::new(),
+                };
                 println!(
-                    "material '{}' ({}): classified {} voxels in {:.3} s on the GPU ({:?}; dispatch {dispatch}, readback {:.3} s)",
+                    "material '{}' ({}): classified {} voxels in {:.3} s on the GPU ({:?}; dispatch {dispatch}, readback {:.3} s{bank})",
                     m.name,
                     m.classifier.summary(),
                     volume.voxel_count(),

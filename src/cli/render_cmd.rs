@@ -411,7 +411,12 @@ struct Rendered {
     frame: Frame,
     classify_s: f64,
     render_s: f64,
+    /// Resident while rendering.
     gpu_bytes: usize,
+    /// PRE of a bank model: the feature bank's images and pass planes at
+    /// their peak during classification (freed before ray casting unless a
+    /// follower keeps its classifier).
+    bank_peak_bytes: usize,
 }
 
 /// PRE: classify with `cached` (a classifier holding the volume, kept by a
@@ -429,10 +434,16 @@ fn render_pre(
         None => temporary.insert(upload_classifier(l, caster)?),
     };
     let mut images = Vec::new();
+    let mut bank_peak_bytes = 0;
     for c in &scene.classifiers {
         let out = classifier.classify_to_image(c, &scene.spec, &GpuClassifyOptions::default())?;
+        if let Some(m) = out.bank_memory {
+            bank_peak_bytes = m.peak_bytes() as usize;
+        }
         images.push(out.image);
     }
+    // A kept classifier keeps the bank's images too.
+    let kept_bank = classifier.bank_bytes() as usize * usize::from(temporary.is_none());
     // The temporary classifier's copy of the volume is no longer needed.
     drop(temporary);
     let mut refs: Vec<&mut crate::gpu::Image3d> = images.iter_mut().collect();
@@ -443,6 +454,7 @@ fn render_pre(
     };
     let classify_s = start.elapsed().as_secs_f64();
     let gpu_bytes = caster.volume_bytes()
+        + kept_bank
         + refs.iter().map(|i| i.byte_len()).sum::<usize>()
         + occupancy.as_ref().map_or(0, |o| {
             4 * o.bricks().iter().map(|&b| b as usize).product::<usize>()
@@ -453,6 +465,7 @@ fn render_pre(
         render_s: frame.wall_s,
         frame,
         classify_s,
+        bank_peak_bytes,
         gpu_bytes,
     })
 }
@@ -471,9 +484,10 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
             "warning: POST with SVM models evaluates all {n_sv} support vectors at every ray sample; this is far slower than --mode pre (which classifies each voxel once)"
         );
     }
-    // Certified brick bounds need MLPs; SVM models render without skipping.
+    // Certified brick bounds need MLPs on the paper's inputs; SVM and
+    // feature-bank models render without skipping.
     let start = Instant::now();
-    let occupancy = if l.skipping && n_sv == 0 {
+    let occupancy = if l.skipping && n_sv == 0 && scene.spec.bank.is_none() {
         if l.post_ranges.get().is_none() {
             let _ = l
                 .post_ranges
@@ -513,8 +527,10 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
         render_s: frame.wall_s,
         frame,
         classify_s,
+        bank_peak_bytes: 0,
         gpu_bytes: caster.volume_bytes()
             + caster.neighbourhood_bytes()
+            + caster.bank_bytes()
             + weight_bytes
             + occupancy.as_ref().map_or(0, |o| o.byte_len()),
     })
@@ -530,8 +546,16 @@ fn describe(mode: &str, r: &Rendered) -> String {
         Some(_) => " (trilinear fetch)",
         None => "",
     };
+    let bank = if r.bank_peak_bytes > 0 {
+        format!(
+            " (feature bank: {:.1} MiB while classifying)",
+            r.bank_peak_bytes as f64 / (1u64 << 20) as f64
+        )
+    } else {
+        String::new()
+    };
     format!(
-        "{mode}: classify (+ skipping grid) {:.3} s + render {:.3} s (draw {gpu}) = {:.3} s; GPU memory {:.1} MiB{fetch}; {} of {} pixels covered",
+        "{mode}: classify (+ skipping grid) {:.3} s + render {:.3} s (draw {gpu}) = {:.3} s; GPU memory {:.1} MiB{bank}{fetch}; {} of {} pixels covered",
         r.classify_s,
         r.render_s,
         r.classify_s + r.render_s,

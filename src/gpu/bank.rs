@@ -253,7 +253,27 @@ impl BankMemory {
     }
 }
 
-/// The bank's feature images, sampled by the classify shaders.
+/// What a bank's feature images depend on besides the volume they were
+/// filtered from (a cache of them is dropped with its volume).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct BankKey {
+    bank: BankSpec,
+    norm: Vec<crate::features::ChannelNorm>,
+    options: BankOptions,
+}
+
+impl BankKey {
+    /// None when `spec` has no bank.
+    pub(crate) fn new(spec: &FeatureSpec, options: BankOptions) -> Option<BankKey> {
+        spec.bank.as_ref().map(|bank| BankKey {
+            bank: bank.clone(),
+            norm: spec.norm.clone(),
+            options,
+        })
+    }
+}
+
+/// The bank's feature images, sampled by the classify and POST shaders.
 pub struct GpuBankImages {
     /// In [`ImageState::SHADER_READ`], `packing.n_images()` of them.
     pub images: Vec<Image3d>,
@@ -415,13 +435,6 @@ impl ScaleKernels {
 /// Read as a storage image by compute shaders (GENERAL layout).
 const COMPUTE_READ: ImageState = ImageState {
     layout: vk::ImageLayout::GENERAL,
-    stage: vk::PipelineStageFlags::COMPUTE_SHADER,
-    access: vk::AccessFlags::SHADER_READ,
-};
-
-/// Sampled by the classify shaders.
-const SAMPLED_BY_COMPUTE: ImageState = ImageState {
-    layout: vk::ImageLayout::SHADER_READ_ONLY_OPTIMAL,
     stage: vk::PipelineStageFlags::COMPUTE_SHADER,
     access: vk::AccessFlags::SHADER_READ,
 };
@@ -798,8 +811,9 @@ pub(crate) fn extract(
                 pad: [0; 3],
             };
             combine.cmd_dispatch(cmd, Some(set), bytemuck::bytes_of(&push), row_groups)?;
+            // Sampled next by the classify (compute) or POST (fragment) shaders.
             for o in outs.iter_mut() {
-                o.cmd_transition(cmd, SAMPLED_BY_COMPUTE);
+                o.cmd_transition(cmd, ImageState::SHADER_READ);
             }
         }
         if let Some(t) = &timestamps {

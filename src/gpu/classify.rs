@@ -33,7 +33,9 @@ use std::time::Instant;
 use ash::vk;
 use gpu_allocator::MemoryLocation;
 
-use super::bank::{self, BankFormat, BankMemory, BankOptions, GpuBankImages, MAX_BANK_IMAGES};
+use super::bank::{
+    self, BankFormat, BankKey, BankMemory, BankOptions, GpuBankImages, MAX_BANK_IMAGES,
+};
 use super::gpu_data::{
     svm_record_vec4s, BankClassifySpecialization, ClassifySpecialization, FeatureParams,
     MlpPushWeights, SvmChunkParams, SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
@@ -211,14 +213,6 @@ pub struct GpuClassifier {
     upload: TransferTiming,
     /// The last bank's feature images on this volume (dropped with it).
     bank_cache: Option<(BankKey, GpuBankImages)>,
-}
-
-/// What a bank's feature images depend on besides the volume.
-#[derive(Debug, Clone, PartialEq)]
-struct BankKey {
-    bank: crate::features::BankSpec,
-    norm: Vec<crate::features::ChannelNorm>,
-    options: BankOptions,
 }
 
 impl std::fmt::Debug for GpuClassifier {
@@ -431,11 +425,7 @@ impl GpuClassifier {
         // dims when this is a brick), and the model's input order for them.
         // Images of the same bank on the same volume are reused (a model
         // retrained on the same inputs keeps its bank and normalisation).
-        let bank_key = spec.bank.as_ref().map(|bank| BankKey {
-            bank: bank.clone(),
-            norm: spec.norm.clone(),
-            options: options.bank,
-        });
+        let bank_key = BankKey::new(spec, options.bank);
         let mut bank_reused = false;
         let bank_images: Option<GpuBankImages> = match &bank_key {
             Some(key) => match self.bank_cache.take() {

@@ -178,6 +178,9 @@ pub struct AdapterInfo {
     pub max_storage_buffer_range_bytes: u32,
     pub max_uniform_buffer_range_bytes: u32,
     pub max_image_dimension_3d: u32,
+    /// The largest device-local memory heap (lavapipe: 2 GiB): what the
+    /// PRE/POST choice weighs the feature bank's images against.
+    pub device_local_heap_bytes: u64,
     /// maxPerStageDescriptorStorageImages / SampledImages: the feature
     /// bank's passes bind up to 19 of one kind (gpu::bank).
     pub max_per_stage_storage_images: u32,
@@ -728,6 +731,15 @@ fn choose_physical_device(
         };
         let limits = props.limits;
         // SAFETY: plain query on an enumerated physical device.
+        let memory = unsafe { instance.get_physical_device_memory_properties(physical_device) };
+        let device_local_heap_bytes = memory.memory_heaps
+            [..memory.memory_heap_count.min(vk::MAX_MEMORY_HEAPS as u32) as usize]
+            .iter()
+            .filter(|h| h.flags.contains(vk::MemoryHeapFlags::DEVICE_LOCAL))
+            .map(|h| h.size)
+            .max()
+            .unwrap_or(0);
+        // SAFETY: plain query on an enumerated physical device.
         let features = unsafe { instance.get_physical_device_features(physical_device) };
         let info = AdapterInfo {
             name,
@@ -749,6 +761,7 @@ fn choose_physical_device(
             max_storage_buffer_range_bytes: limits.max_storage_buffer_range,
             max_uniform_buffer_range_bytes: limits.max_uniform_buffer_range,
             max_image_dimension_3d: limits.max_image_dimension3_d,
+            device_local_heap_bytes,
             max_per_stage_storage_images: limits.max_per_stage_descriptor_storage_images,
             max_per_stage_sampled_images: limits
                 .max_per_stage_descriptor_sampled_images

@@ -34,6 +34,12 @@ pub struct PathCosts {
     /// Seconds between the frames the view asks for (camera moving); None
     /// for a still camera (one frame per weight change).
     pub frame_every_s: Option<f64>,
+    /// GPU memory POST needs beyond PRE's (a bank model's feature images,
+    /// kept for every frame; PRE frees them after its classify pass).
+    pub post_extra_bytes: u64,
+    /// What the device can hold (its largest device-local heap); None:
+    /// unknown, not weighed.
+    pub gpu_budget_bytes: Option<u64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -69,6 +75,20 @@ pub fn choose_path(costs: &PathCosts) -> PathChoice {
             f64::NAN,
             None,
         );
+    }
+    if let Some(budget) = costs.gpu_budget_bytes {
+        if costs.post_extra_bytes > budget {
+            let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+            return pre(
+                format!(
+                    "PRE: POST would keep {:.0} MiB of feature-bank images, more than the device's {:.0} MiB",
+                    mib(costs.post_extra_bytes),
+                    mib(budget)
+                ),
+                costs.pre_frame_s,
+                None,
+            );
+        }
     }
     let Some(post_frame) = costs.post_frame_s.filter(|&s| valid(s)) else {
         return pre(
@@ -162,7 +182,31 @@ mod tests {
             post_frame_s: Some(0.2),
             weights_change_every_s: None,
             frame_every_s: None,
+            post_extra_bytes: 0,
+            gpu_budget_bytes: Some(2 << 30),
         }
+    }
+
+    #[test]
+    fn post_past_the_device_memory_chooses_pre_and_says_so() {
+        // POST would be chosen on time (weights change every 100 ms) ...
+        let fast = PathCosts {
+            weights_change_every_s: Some(0.1),
+            post_extra_bytes: 1 << 30,
+            ..costs()
+        };
+        assert_eq!(choose_path(&fast).path, RenderPath::Post);
+        // ... but its bank images do not fit.
+        let c = choose_path(&PathCosts {
+            post_extra_bytes: 3 << 30,
+            ..fast
+        });
+        assert_eq!(c.path, RenderPath::Pre);
+        assert!(
+            c.reason.contains("3072 MiB") && c.reason.contains("2048 MiB"),
+            "{}",
+            c.reason
+        );
     }
 
     #[test]

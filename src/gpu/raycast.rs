@@ -57,11 +57,13 @@ use glam::Vec3;
 use gpu_allocator::vulkan::{Allocation, AllocationCreateDesc, AllocationScheme};
 use gpu_allocator::MemoryLocation;
 
+use super::bank::{BankFormat, BankKey, BankMemory, BankOptions, GpuBankImages, MAX_BANK_IMAGES};
 use super::camera::{CameraError, OrbitCamera};
 use super::classify::{ShaderPath, WeightSource, MAX_GPU_FEATURES};
 use super::context::vk_err;
 use super::gpu_data::{
-    ClassifySpecialization, FeatureParams, MlpPushWeights, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
+    BankClassifySpecialization, ClassifySpecialization, FeatureParams, MlpPushWeights,
+    MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
 use super::post_bounds::BrickRanges;
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
@@ -914,7 +916,15 @@ struct RenderVolume {
     /// normals (offset, scale; unused channels 0, 1).
     norm_offset: [f32; 4],
     norm_scale: [f32; 4],
+    /// POST of a bank model: the feature bank's images of this volume,
+    /// filtered on first use, kept while the bank and its normalisation
+    /// stay (a retrained model keeps them).
+    bank: Option<(BankKey, GpuBankImages)>,
 }
+
+/// First binding of the feature bank's images in the POST bank shaders
+/// (`VOLPAINT_BANK_BINDING` in shaders/raycast_post_bank_*.frag).
+pub const POST_BANK_BINDING_0: usize = 8;
 
 /// Per-channel normalisation (offset, scale) of `volume`'s own statistics,
 /// for the shading normals; unused channels 0, 1.
@@ -1411,6 +1421,97 @@ impl RayCaster {
     }
 
     /// Bytes of the POST neighbourhood image (0 until a packed POST render).
+    /// POST of a bank model: filters the feature bank of the uploaded
+    /// volume on the GPU unless this bank's images are already there.
+    fn ensure_post_bank(
+        &mut self,
+        spec: &FeatureSpec,
+        classifiers: &[&AnyClassifier],
+        skipping: bool,
+    ) -> Result<(), RenderError> {
+        if classifiers
+            .iter()
+            .any(|c| matches!(c, AnyClassifier::Svm(_)))
+        {
+            return Err(RenderError::Unsupported(
+                "POST of an SVM on feature-bank inputs is not built (MLPs only); render with --mode pre".into(),
+            ));
+        }
+        if skipping {
+            return Err(RenderError::Unsupported(
+                "POST skipping bounds are certified for the paper's inputs only; render a bank model without occupancy".into(),
+            ));
+        }
+        super::bank::fits_gpu(spec).map_err(|why| {
+            RenderError::Unsupported(format!(
+                "POST: {why}; render with --mode pre or train on fewer bank features"
+            ))
+        })?;
+        let options = BankOptions::default();
+        let Some(key) = BankKey::new(spec, options) else {
+            return Ok(());
+        };
+        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+        if volume.bank.as_ref().is_some_and(|(k, _)| *k == key) {
+            return Ok(());
+        }
+        volume.bank = None; // free the old images first
+        let texture = Arc::clone(&volume.texture);
+        // Trilinear sampling of the feature images.
+        self.check_linear(match options.format {
+            BankFormat::R16Unorm => TexelFormat::Rgba16Unorm,
+            BankFormat::R16Float => TexelFormat::Rgba16Float,
+            BankFormat::R32Float => TexelFormat::Rgba32Float,
+        })?;
+        let params = super::classify::feature_params_for(
+            spec,
+            texture.dims,
+            texture.spacing_mm,
+            &texture.world_from_voxel,
+            [texture.decode_scale, texture.decode_offset],
+        );
+        let images = super::bank::extract(
+            &self.ctx,
+            &mut self.staging,
+            &texture,
+            &params,
+            spec,
+            texture.dims,
+            options,
+        )
+        .map_err(|e| RenderError::Unsupported(format!("POST feature bank: {e}")))?;
+        if let Some(v) = self.volume.as_mut() {
+            v.bank = Some((key, images));
+        }
+        Ok(())
+    }
+
+    /// GPU bytes of the POST feature-bank images (0 without a bank model).
+    pub fn bank_bytes(&self) -> usize {
+        self.volume
+            .as_ref()
+            .and_then(|v| v.bank.as_ref())
+            .map_or(0, |(_, b)| b.memory.images_bytes as usize)
+    }
+
+    /// What POST of `spec` would add in feature-bank images on the
+    /// uploaded volume (0 without a bank), before filtering anything: for
+    /// the PRE/POST choice and the memory reports.
+    pub fn planned_bank_bytes(&self, spec: &FeatureSpec) -> usize {
+        match (&spec.bank, &self.volume) {
+            (Some(bank), Some(v)) => {
+                let plan = BankMemory::plan(
+                    bank,
+                    spec.channels,
+                    v.texture.dims,
+                    BankOptions::default().format,
+                );
+                plan.images_bytes as usize
+            }
+            _ => 0,
+        }
+    }
+
     pub fn neighbourhood_bytes(&self) -> usize {
         self.volume
             .as_ref()
@@ -1603,6 +1704,7 @@ impl RayCaster {
             neighbourhood: None,
             norm_offset,
             norm_scale,
+            bank: None,
         });
         Ok(start.elapsed().as_secs_f64())
     }
@@ -1642,6 +1744,7 @@ impl RayCaster {
             neighbourhood: None,
             norm_offset,
             norm_scale,
+            bank: None,
         });
         Ok(())
     }
@@ -2056,19 +2159,20 @@ impl RayCaster {
                 materials.len()
             )));
         }
+        let bank = spec.bank.is_some();
+        if bank {
+            self.ensure_post_bank(spec, classifiers, occupancy.is_some())?;
+        }
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         volume.texture.check_spec(spec)?;
-        if spec.bank.is_some() {
-            return Err(RenderError::Unsupported(
-                "POST cannot evaluate feature-bank inputs per ray sample in this release (the bank is computed on the CPU); render with --mode pre".into(),
-            ));
-        }
         let n_features = spec.len();
-        if n_features > MAX_GPU_FEATURES {
+        if !bank && n_features > MAX_GPU_FEATURES {
             return Err(RenderError::Unsupported(format!(
                 "{n_features} features (the shaders hold at most {MAX_GPU_FEATURES})"
             )));
         }
+        let bank_images = volume.bank.as_ref().map(|(_, b)| b).filter(|_| bank);
+        let gpu_order = bank_images.map(|b| super::bank::gpu_input_order(spec, &b.packing));
         for (m, classifier) in classifiers.iter().enumerate() {
             if classifier.n_inputs() != n_features {
                 return Err(FeatureError::InvalidSpec(format!(
@@ -2141,10 +2245,34 @@ impl RayCaster {
                 }
                 hidden = Some(mlp.hidden());
                 base[m] = i32::try_from(theta.len()).unwrap_or(i32::MAX);
-                theta.extend_from_slice(mlp.parameters());
+                match &gpu_order {
+                    Some(order) => theta.extend(super::bank::permute_mlp_parameters(
+                        mlp.parameters(),
+                        mlp.n_inputs(),
+                        mlp.hidden(),
+                        order,
+                    )),
+                    None => theta.extend_from_slice(mlp.parameters()),
+                }
             }
             let n = theta.len();
-            match weights.for_mlp(n) {
+            let source = match weights.for_mlp(n) {
+                // The bank shaders have no push-constant variant.
+                WeightSource::PushConstants if bank => WeightSource::Uniform,
+                s => s,
+            };
+            let (uniform_shader, storage_shader) = if bank {
+                (
+                    &shaders::RAYCAST_POST_BANK_UNIFORM,
+                    &shaders::RAYCAST_POST_BANK_STORAGE,
+                )
+            } else {
+                (
+                    &shaders::RAYCAST_POST_UNIFORM,
+                    &shaders::RAYCAST_POST_STORAGE,
+                )
+            };
+            match source {
                 WeightSource::PushConstants => {
                     if n > MLP_PUSH_WEIGHTS {
                         return Err(RenderError::Unsupported(format!(
@@ -2178,7 +2306,7 @@ impl RayCaster {
                         )?,
                         true,
                     ));
-                    (&shaders::RAYCAST_POST_UNIFORM, ShaderPath::MlpUniform)
+                    (uniform_shader, ShaderPath::MlpUniform)
                 }
                 WeightSource::Storage | WeightSource::Auto => {
                     weight_buffer = Some((
@@ -2190,7 +2318,7 @@ impl RayCaster {
                         )?,
                         false,
                     ));
-                    (&shaders::RAYCAST_POST_STORAGE, ShaderPath::MlpStorage)
+                    (storage_shader, ShaderPath::MlpStorage)
                 }
             }
         };
@@ -2244,6 +2372,17 @@ impl RayCaster {
             .or(self.unused_uint.as_ref())
             .ok_or(RenderError::NoVolume)?;
         bindings.push(Binding::SampledNearest(neighbourhood.view()));
+        // Bindings 8..=23: the bank's images (unused ones: the volume).
+        if let Some(b) = bank_images {
+            debug_assert_eq!(bindings.len(), POST_BANK_BINDING_0);
+            for i in 0..MAX_BANK_IMAGES {
+                let view = b
+                    .images
+                    .get(i)
+                    .map_or(volume.texture.image.view(), Image3d::view);
+                bindings.push(Binding::Sampled(view));
+            }
+        }
         let spec_consts = ClassifySpecialization {
             channels: spec.channels as u32,
             use_value: spec.inputs.value.into(),
@@ -2267,11 +2406,20 @@ impl RayCaster {
                 occupancy.is_some(),
             )
         };
+        let mut specialization = ray_spec.words(Some(&spec_consts));
+        if let Some(b) = bank_images {
+            let words = BankClassifySpecialization {
+                base: spec_consts,
+                n_bank_images: b.images.len() as u32,
+                bank_unorm: u32::from(b.format == BankFormat::R16Unorm),
+            };
+            specialization[..13].copy_from_slice(words.words());
+        }
         let key = PipelineKey {
             shader: shader.name,
             bindings: types,
             push_constant_bytes: push.len() as u32,
-            specialization: ray_spec.words(Some(&spec_consts)),
+            specialization,
         };
         let pipeline = pipeline_for(
             &self.ctx,

@@ -105,6 +105,20 @@ embed_spirv!(
 );
 
 embed_spirv!(
+    /// Ray caster, postclassified, of a feature-bank MLP; weights in a
+    /// uniform block (the bank's images at bindings 8..=23).
+    RAYCAST_POST_BANK_UNIFORM,
+    "raycast_post_bank_uniform.frag"
+);
+
+embed_spirv!(
+    /// Ray caster, postclassified, of a feature-bank MLP; weights in a
+    /// storage buffer.
+    RAYCAST_POST_BANK_STORAGE,
+    "raycast_post_bank_storage.frag"
+);
+
+embed_spirv!(
     /// RBF-SVM preclassification of a feature-bank model, support vectors
     /// in uniform-block chunks.
     CLASSIFY_BANK_SVM,

@@ -1479,12 +1479,15 @@ impl ViewerUi {
             ui.small("auto PRE/POST: measuring (a PRE frame is needed first)");
             return;
         };
+        let (post_bank_bytes, gpu_budget_bytes) = self.view3d.post_memory();
         let choice = choose_path(&PathCosts {
             pre_classify_s: classify_ms / 1e3,
             pre_frame_s,
             post_frame_s: self.frame3d_s[1],
             weights_change_every_s: if training { self.model_every_s } else { None },
             frame_every_s: None,
+            post_extra_bytes: post_bank_bytes,
+            gpu_budget_bytes: (gpu_budget_bytes > 0).then_some(gpu_budget_bytes),
         });
         let mode = match choice.path {
             RenderPath::Pre => RenderMode::Pre,

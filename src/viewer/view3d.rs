@@ -88,6 +88,10 @@ struct Shared {
     busy: bool,
     adapter: String,
     gpu_bytes: usize,
+    /// POST's feature-bank images for the last request's first material
+    /// (0 without a bank), and the device's largest device-local heap.
+    post_bank_bytes: u64,
+    gpu_budget_bytes: u64,
     /// The worker context's validation log (tests count its messages too).
     validation: Option<Arc<crate::gpu::ValidationLog>>,
     /// Requests rendered so far.
@@ -190,6 +194,16 @@ impl View3d {
                     && (s.rendered > 0 || s.result.is_some() || !s.adapter.is_empty())
             })
             .unwrap_or(true)
+    }
+
+    /// GPU memory POST would add for the shown bank model, and what the
+    /// device holds (for the PRE/POST choice).
+    pub fn post_memory(&self) -> (u64, u64) {
+        self.shared
+            .0
+            .lock()
+            .map(|s| (s.post_bank_bytes, s.gpu_budget_bytes))
+            .unwrap_or_default()
     }
 
     /// The worker's adapter name and GPU bytes of its volume textures.
@@ -326,6 +340,10 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         };
         let (request, requested_at) = job;
         let (rendered, stale) = worker.render(&request, requested_at);
+        let post_bank_bytes = request
+            .materials
+            .first()
+            .map_or(0, |m| worker.caster.planned_bank_bytes(&m.spec) as u64);
         if stale {
             retry = Some((request, requested_at));
         }
@@ -336,11 +354,14 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             + worker.caster.normals_bytes()
             + worker.caster.neighbourhood_bytes()
             + worker.classifier.bank_bytes() as usize
+            + worker.caster.bank_bytes()
             + worker
                 .certainty
                 .values()
                 .map(|(_, i)| i.byte_len())
                 .sum::<usize>();
+        s.post_bank_bytes = post_bank_bytes;
+        s.gpu_budget_bytes = worker.caster.context().adapter().device_local_heap_bytes;
         s.result = Some(rendered);
     }
 }
@@ -502,9 +523,11 @@ impl Worker {
             .iter()
             .map(|m| (m.key, m.model_generation))
             .collect();
-        let all_mlp = classifiers
-            .iter()
-            .all(|c| matches!(c, AnyClassifier::Mlp(_)));
+        // Certified bounds need MLPs on the paper's inputs.
+        let all_mlp = first.spec.bank.is_none()
+            && classifiers
+                .iter()
+                .all(|c| matches!(c, AnyClassifier::Mlp(_)));
         if self
             .post_occupancy
             .as_ref()

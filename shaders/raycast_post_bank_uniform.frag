@@ -1,0 +1,9 @@
+#version 450
+// Postclassified ray casting of a feature-bank MLP, weights from the uniform
+// variant: the paper's inputs from the interpolated volume, the bank's
+// interpolated from gpu::bank's images (bindings 8..=23).
+#define MODE_POST
+#define WEIGHTS_UNIFORM
+#define BANK_FEATURES
+#define VOLPAINT_BANK_BINDING 8
+#include "raycast_main.glsl"
