@@ -56,6 +56,15 @@ fn gpu_check_writes_a_report_on_lavapipe() {
         .collect();
     assert!(names.iter().any(|n| n.contains("11-32-1")), "{names:?}");
     assert!(names.iter().any(|n| n.contains("800")), "{names:?}");
+    // The default bank filtered both ways, and classified from its images.
+    let bank = report["bank_ms"].as_array().unwrap();
+    assert_eq!(bank.len(), 2, "shared-memory tile and image loads");
+    for b in bank {
+        assert_eq!(b["features"], 30, "{b}");
+        let ms = b["extract_wall_ms"].as_f64().unwrap();
+        assert!(ms > 0.0 && ms.is_finite(), "{b}");
+        assert!(b["images_mib"].as_f64().unwrap() > 0.0, "{b}");
+    }
     let render = report["render"].as_array().unwrap();
     // One frame size × translucent/opaque × PRE/POST.
     assert_eq!(render.len(), 4, "{render:?}");

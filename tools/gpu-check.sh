@@ -26,7 +26,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
 BUNDLE=$ROOT/.gpucheck
-TESTS=(gpu_context gpu_classify gpu_bricks raycast)
+TESTS=(gpu_context gpu_classify gpu_bricks gpu_bank raycast)
 LOADER_DEBS=(libvulkan1)
 LAYER_DEBS=(vulkan-validationlayers)
 

@@ -70,6 +70,23 @@ struct ClassifyRow {
     call_wall_ms: f64,
 }
 
+/// The default feature bank filtered on the device, and a bank MLP
+/// classified from its images.
+#[derive(Debug, Serialize)]
+struct BankRow {
+    /// "shared-memory tile" or "image loads" (z/y passes).
+    passes: String,
+    features: usize,
+    voxels: usize,
+    /// The extraction's passes (GPU timestamps) and its host wall time.
+    extract_gpu_ms: Option<f64>,
+    extract_wall_ms: f64,
+    /// MLP (value + bank)-8-1 with the bank's images kept: the dispatch.
+    classify_gpu_ms: Option<f64>,
+    images_mib: f64,
+    planes_mib: f64,
+}
+
 #[derive(Debug, Serialize)]
 struct RenderRow {
     mode: String,
@@ -94,6 +111,7 @@ struct Report {
     adapter: AdapterReport,
     volume: String,
     classify_ms: Vec<ClassifyRow>,
+    bank_ms: Vec<BankRow>,
     render: Vec<RenderRow>,
     seconds: f64,
 }
@@ -159,11 +177,13 @@ pub fn run(args: GpuReportArgs) -> Result<()> {
         .with_context(|| format!("cannot create {}", args.out.display()))?;
 
     let classify_ms = classify_rows(&ctx, size)?;
+    let bank_ms = bank_rows(&ctx, size)?;
     let render = render_rows(&ctx, size, frames, &sizes)?;
     let report = Report {
         adapter,
         volume: format!("phantom {size}³ u8"),
         classify_ms,
+        bank_ms,
         render,
         seconds: start.elapsed().as_secs_f64(),
     };
@@ -201,6 +221,80 @@ fn classify_rows(ctx: &Arc<GpuContext>, size: usize) -> Result<Vec<ClassifyRow>>
             call_wall_ms: 1e3 * r.gpu_wall_s,
         })
         .collect())
+}
+
+/// The default bank on the phantom, both z/y pass variants, best of 3
+/// extractions each; then a value + bank MLP 31-8-1 from the kept images.
+fn bank_rows(ctx: &Arc<GpuContext>, size: usize) -> Result<Vec<BankRow>> {
+    use crate::features::{BankPlanes, BankSpec, DEFAULT_GROUPS, DEFAULT_SCALES_MM};
+    use crate::gpu::bank::BankOptions;
+    let spin = crate::progress::spinner("feature bank timings", true);
+    let volume = phantom::generate(&PhantomParams {
+        size,
+        ..PhantomParams::default()
+    })?
+    .volume;
+    let inputs = Inputs {
+        value: true,
+        gradient: false,
+        neighbors: false,
+        position: None,
+    };
+    let bank = BankSpec::new(&DEFAULT_GROUPS, &DEFAULT_SCALES_MM)?;
+    let (spec, _) = FeatureSpec::for_volume_with_bank(&volume, inputs, Some(bank))?;
+    BankPlanes::clear_cache();
+    let n = spec.len();
+    let net = crate::classify::mlp::Mlp::from_weights(
+        n,
+        &vec![0.01; 8 * n],
+        &[0.0; 8],
+        &[0.1; 8],
+        0.0,
+        MlpParams::default(),
+    )?;
+    let net = AnyClassifier::Mlp(net);
+    let mut classifier = GpuClassifier::new(ctx);
+    classifier.upload(&volume)?;
+    let mut rows = Vec::new();
+    for tiled in [true, false] {
+        let options = GpuClassifyOptions {
+            bank: BankOptions {
+                tiled: Some(tiled),
+                ..BankOptions::default()
+            },
+            ..GpuClassifyOptions::default()
+        };
+        let (mut gpu, mut wall) = (Vec::new(), Vec::new());
+        let mut memory = None;
+        for _ in 0..3 {
+            classifier.forget_bank();
+            let out = classifier.classify_to_image(&net, &spec, &options)?;
+            wall.push(out.timing.bank_wall_s);
+            gpu.extend(out.timing.bank_gpu_s);
+            memory = out.bank_memory;
+        }
+        // The bank kept: classification alone.
+        let kept = classifier.classify_to_image(&net, &spec, &options)?;
+        let memory = memory.unwrap_or_default();
+        let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+        rows.push(BankRow {
+            passes: if tiled {
+                "shared-memory tile"
+            } else {
+                "image loads"
+            }
+            .into(),
+            features: spec.bank_len(),
+            voxels: volume.voxel_count(),
+            extract_gpu_ms: (!gpu.is_empty()).then(|| 1e3 * best_median(&mut gpu).0),
+            extract_wall_ms: 1e3 * best_median(&mut wall).0,
+            classify_gpu_ms: kept.timing.dispatch_gpu_s.map(|s| 1e3 * s),
+            images_mib: mib(memory.images_bytes),
+            planes_mib: mib(memory.planes_bytes),
+        });
+    }
+    spin.finish_and_clear();
+    Ok(rows)
 }
 
 /// PRE and POST (both with empty-space skipping), translucent and opaque,
@@ -354,6 +448,26 @@ fn markdown(r: &Report) -> String {
             s,
             "| {} | {} | {gpu} | {:.2} | {:.1} |",
             c.model, c.shader_path, c.dispatch_wall_ms, c.call_wall_ms
+        );
+    }
+    let _ = writeln!(s, "\n## Feature bank (default, on the phantom)\n");
+    let _ = writeln!(
+        s,
+        "| z/y passes | features | voxels | extract (GPU) ms | extract (wall) ms | classify 31-8-1 (GPU) ms | images MiB | pass planes MiB |\n|---|---|---|---|---|---|---|---|"
+    );
+    let opt = |v: Option<f64>| v.map_or("–".to_string(), |m| format!("{m:.2}"));
+    for b in &r.bank_ms {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {:.1} | {} | {:.0} | {:.0} |",
+            b.passes,
+            b.features,
+            b.voxels,
+            opt(b.extract_gpu_ms),
+            b.extract_wall_ms,
+            opt(b.classify_gpu_ms),
+            b.images_mib,
+            b.planes_mib
         );
     }
     let _ = writeln!(s, "\n## Ray casting\n");
