@@ -13,6 +13,7 @@ use super::classify_cmd::{GpuWeightsArg, Normalise};
 use super::RawArgs;
 use crate::classify::model::{percentile_normalised, AnyClassifier, MaterialModel, ModelFile};
 use crate::features::FeatureSpec;
+use crate::gpu::progressive::{upscale, CostModel, LEVELS};
 use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
     BrickRanges, CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext,
@@ -111,6 +112,12 @@ pub struct RenderArgs {
     pub view: ViewArgs,
     #[arg(long, value_enum, default_value_t = Mode::Pre)]
     pub mode: Mode,
+    /// Render at the progressive level (½–¼ resolution, a longer ray step;
+    /// see `view --budget-ms`) whose predicted frame time meets this many
+    /// ms, upscaled to --size, and say which; a frame at the cheapest level
+    /// first predicts the full frame's time.
+    #[arg(long, conflicts_with = "follow")]
+    pub budget_ms: Option<f64>,
     /// PNG to write (straight alpha; transparent where no material is).
     #[arg(long, required_unless_present = "follow")]
     pub out: Option<PathBuf>,
@@ -596,13 +603,62 @@ pub fn run_render(args: RenderArgs) -> Result<()> {
         &volume,
         &model.provenance.source.stats,
     )?;
-    let l = load(&args.view, volume)?;
+    let mut l = load(&args.view, volume)?;
     let mut caster = RayCaster::new(&l.ctx)?;
     caster.upload_volume(&l.volume)?;
-    let (name, r) = render_mode(args.mode, &l, &scene, &mut caster, None)?;
-    r.frame.save_png(out)?;
+    let Some(budget_ms) = args.budget_ms else {
+        let (name, r) = render_mode(args.mode, &l, &scene, &mut caster, None)?;
+        r.frame.save_png(out)?;
+        println!("{}", describe(name, &r));
+        println!("wrote {}", out.display());
+        return Ok(());
+    };
+    if !(budget_ms.is_finite() && budget_ms > 0.0) {
+        bail!("--budget-ms must be a positive number of milliseconds, got {budget_ms}");
+    }
+    let full = l.settings.clone();
+    // The two cheapest levels first predict the others (fixed costs and a
+    // part that scales with rays × samples, gpu::progressive::CostModel);
+    // the first frame builds the pipeline (seconds on lavapipe) and is not
+    // timed.
+    let mut costs = CostModel::default();
+    let (cheapest, next) = (LEVELS[LEVELS.len() - 1], LEVELS[LEVELS.len() - 2]);
+    l.settings = cheapest.apply(&full);
+    render_mode(args.mode, &l, &scene, &mut caster, None)?;
+    let mut probes = Vec::new();
+    for probe in [cheapest, next] {
+        l.settings = probe.apply(&full);
+        let (name, r) = render_mode(args.mode, &l, &scene, &mut caster, None)?;
+        costs.record(probe, r.render_s * 1e3);
+        probes.push((probe, name, r));
+    }
+    let level = costs.best_within(budget_ms);
+    let predicted = costs.predict(level).unwrap_or(f64::NAN);
+    let (name, r) = match probes.into_iter().find(|(p, ..)| *p == level) {
+        Some((_, name, r)) => (name, r),
+        None => {
+            l.settings = level.apply(&full);
+            render_mode(args.mode, &l, &scene, &mut caster, None)?
+        }
+    };
+    println!(
+        "budget {budget_ms:.0} ms: level {} ({}), predicted {predicted:.1} ms, rendered in {:.1} ms (full quality predicted {:.1} ms)",
+        level.index,
+        level.label(),
+        r.render_s * 1e3,
+        costs.predict(LEVELS[0]).unwrap_or(f64::NAN),
+    );
+    let shown = upscale(&r.frame, full.width, full.height);
+    shown.save_png(out)?;
     println!("{}", describe(name, &r));
-    println!("wrote {}", out.display());
+    println!(
+        "wrote {} ({}×{} upscaled from {}×{})",
+        out.display(),
+        full.width,
+        full.height,
+        r.frame.width,
+        r.frame.height
+    );
     Ok(())
 }
 

@@ -38,6 +38,11 @@ pub struct ViewArgs {
     /// With --script: train in the background as interactively (benchmarks).
     #[arg(long)]
     pub live: bool,
+    /// 3-D frame budget while you orbit, paint or retrain, in ms: frames
+    /// drop to ½–¼ resolution (and a longer ray step) to meet it, and the
+    /// full-quality frame follows once the view is still; 0 = always full.
+    #[arg(long, default_value_t = crate::gpu::progressive::DEFAULT_BUDGET_MS)]
+    pub budget_ms: f64,
     /// Show the model `volpaint serve-model` publishes at URL (e.g. http://host:7878/model), updated when it changes; read-only.
     #[arg(long, value_name = "URL")]
     pub follow: Option<String>,
@@ -55,6 +60,7 @@ pub fn run(args: ViewArgs) -> Result<()> {
         validation: args.validation,
         window_size: args.window,
         live_training: args.live,
+        budget_ms: Some(args.budget_ms),
         follow: args.follow,
     };
     run_options(options, args.report)

@@ -38,6 +38,7 @@ pub use shaders::Spirv;
 // Ray casting (graphics pipeline, offscreen).
 pub mod camera;
 pub mod post_bounds;
+pub mod progressive;
 pub mod raycast;
 pub use camera::{CameraError, OrbitCamera};
 pub use post_bounds::BrickRanges;

@@ -41,6 +41,9 @@ pub struct ViewerOptions {
     /// use (scripts' `wait` steps give it time) instead of only in `train`
     /// steps. For benchmarks; results then depend on timing.
     pub live_training: bool,
+    /// 3-D frame budget while the view changes, ms (None: the default 66;
+    /// 0: always full quality). See gpu::progressive.
+    pub budget_ms: Option<f64>,
     /// Follow the model `volpaint serve-model` publishes at this URL
     /// (read-only: shown, updated when it changes, never trained here).
     pub follow: Option<String>,

@@ -21,6 +21,7 @@ use crate::app::{
     CERTAINTY_LOW_RGB,
 };
 use crate::features::PositionMode;
+use crate::gpu::progressive::{Level, LevelChooser, LEVELS};
 use crate::gpu::{CuttingPlane, GpuContext, Material as GpuMaterial, RenderSettings, SlicerPlanes};
 use crate::paint::Axis;
 use crate::volume::phantom::PhantomParams;
@@ -250,6 +251,11 @@ pub struct ViewerUi {
     quit_confirmed: bool,
     recovery: Vec<RecoveryEntry>,
     cpu_adapter: bool,
+    /// Progressive 3-D rendering: the level of each request, from the
+    /// view's changes and the measured frame times.
+    progressive: LevelChooser,
+    /// The level of the 3-D frame shown.
+    level3d: Level,
     pixels_per_point: f32,
     // Facts for the report.
     colour_bar_px: Option<[f32; 4]>,
@@ -414,6 +420,12 @@ impl ViewerUi {
             quit_confirmed: false,
             recovery: Vec::new(),
             cpu_adapter: ctx.adapter().device_type == ash::vk::PhysicalDeviceType::CPU,
+            progressive: LevelChooser::new(
+                options
+                    .budget_ms
+                    .unwrap_or(crate::gpu::progressive::DEFAULT_BUDGET_MS),
+            ),
+            level3d: LEVELS[0],
             pixels_per_point: 1.0,
             colour_bar_px: None,
             classified_hashes: Vec::new(),
@@ -1024,7 +1036,11 @@ impl ViewerUi {
             let ui_fps = info.frame_ms.map_or(0.0, |ms| 1e3 / ms.max(1e-3));
             ui.label(format!("UI {ui_fps:.0} fps"));
             ui.label(match self.render_ms {
-                Some(ms) => format!("3-D {:.1} fps", 1e3 / ms.max(1e-3)),
+                Some(ms) => format!(
+                    "3-D {:.1} fps · {}",
+                    1e3 / ms.max(1e-3),
+                    self.level3d.label()
+                ),
                 None => "3-D –".into(),
             });
             ui.separator();
@@ -2016,6 +2032,7 @@ impl ViewerUi {
             mode: view.render_mode,
             compare: view.compare,
             materials,
+            level: LEVELS[0],
         }
     }
 
@@ -2032,6 +2049,12 @@ impl ViewerUi {
         if result.classify_ms.is_some() {
             self.classify3d_ms = result.classify_ms;
         }
+        // The frames' time without the PRE pass: what the level changes.
+        self.progressive.record(
+            result.level,
+            result.total_ms - result.classify_ms.unwrap_or(0.0),
+        );
+        self.level3d = result.level;
         // The cost of the selected material's inputs, shown next to the
         // input checkboxes: whole-volume classify ms and 3-D frame rate.
         let render_ms = result.total_ms - result.classify_ms.unwrap_or(0.0);
@@ -2110,7 +2133,19 @@ impl ViewerUi {
         let shrink = (cap as f32 / w_px.max(h_px)).min(1.0);
         w_px *= shrink;
         h_px *= shrink;
-        let request = self.render_request(w_px as u32, h_px as u32);
+        let mut request = self.render_request(w_px as u32, h_px as u32);
+        // Reduced while the view changes (budget 0: never), full when still.
+        let level = if self.progressive.budget_ms > 0.0 {
+            self.progressive.level(&request.signature(), Instant::now())
+        } else {
+            LEVELS[0]
+        };
+        request.settings = level.apply(&request.settings);
+        request.level = level;
+        if self.progressive.refine_pending() {
+            // Come back for the full-quality frame once the view is still.
+            _ctx.request_repaint_after(crate::gpu::progressive::STILL_AFTER);
+        }
         let nothing = request.materials.is_empty();
         self.view3d.request(request);
         let shown: Vec<(Rect, Rect)> = (0..panes.min(self.textures3d.len()))

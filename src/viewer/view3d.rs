@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 use crate::app::RenderMode;
 use crate::classify::model::AnyClassifier;
 use crate::features::FeatureSpec;
+use crate::gpu::progressive::{Level, LEVELS};
 use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
     BrickRanges, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Image3d,
@@ -50,11 +51,14 @@ pub struct Request {
     /// Render PRE and POST side by side.
     pub compare: bool,
     pub materials: Vec<MaterialView>,
+    /// The progressive level `settings` were reduced to (gpu::progressive);
+    /// both halves of a compare use it.
+    pub level: Level,
 }
 
 impl Request {
     /// Cheap identity of what the request would draw (to skip re-renders).
-    fn signature(&self) -> String {
+    pub(crate) fn signature(&self) -> String {
         let mats: Vec<_> = self
             .materials
             .iter()
@@ -78,6 +82,8 @@ pub struct Rendered {
     pub error: Option<String>,
     /// When the request was posted (latency measurements).
     pub requested_at: Instant,
+    /// The request's progressive level.
+    pub level: Level,
 }
 
 #[derive(Default)]
@@ -123,6 +129,7 @@ impl View3d {
                         classify_ms: None,
                         error: Some(format!("3-D view unavailable: no worker thread ({e})")),
                         requested_at: Instant::now(),
+                        level: LEVELS[0],
                     });
                 }
                 None
@@ -310,6 +317,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
                     classify_ms: None,
                     error: Some(format!("3-D view unavailable: {e}")),
                     requested_at: Instant::now(),
+                    level: LEVELS[0],
                 });
             }
             return;
@@ -400,6 +408,7 @@ impl Worker {
                 classify_ms,
                 error,
                 requested_at,
+                level: request.level,
             },
             stale,
         )
