@@ -504,6 +504,7 @@ fn session_save_load_round_trip() {
     app.apply(Action::Orbit {
         d_azimuth_deg: 15.0,
         d_elevation_deg: -5.0,
+        over_ms: 0,
     })
     .unwrap();
     app.apply(Action::SelectMaterial {

@@ -214,9 +214,15 @@ pub enum Action {
     SetSlicesIn3d {
         show: bool,
     },
+    /// Turn the camera by these angles; with `over_ms` the viewer replays
+    /// it as a continuous drag over that time (progressive rendering is
+    /// measured on it: `ui.view3d` in the report). The core applies it at
+    /// once.
     Orbit {
         d_azimuth_deg: f32,
         d_elevation_deg: f32,
+        #[serde(default, skip_serializing_if = "is_zero")]
+        over_ms: u64,
     },
     /// Multiply the camera distance (< 1 zooms in).
     Zoom {
@@ -576,6 +582,7 @@ impl AppState {
             A::Orbit {
                 d_azimuth_deg,
                 d_elevation_deg,
+                ..
             } => {
                 let c = &mut self.view.camera;
                 c.azimuth_deg =
@@ -1092,4 +1099,8 @@ impl Script {
             })
             .collect()
     }
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }

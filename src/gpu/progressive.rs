@@ -25,8 +25,10 @@ pub struct Level {
     pub step_factor: f32,
 }
 
-/// The levels, cheapest last: full; ½ resolution; ⅓ resolution and 1.5×
-/// the step; ¼ resolution and twice the step.
+/// The levels, cheapest last: full; ½ resolution; ⅓ and ¼ resolution with
+/// twice the step. Both reduced steps are the same factor so that they
+/// share one ray-casting pipeline (the step's opacity correction is a
+/// specialization constant; a new pipeline costs ~0.5 s on lavapipe).
 pub const LEVELS: [Level; 4] = [
     Level {
         index: 0,
@@ -41,7 +43,7 @@ pub const LEVELS: [Level; 4] = [
     Level {
         index: 2,
         sample_distance: 3,
-        step_factor: 1.5,
+        step_factor: 2.0,
     },
     Level {
         index: 3,
@@ -75,7 +77,7 @@ impl Level {
         }
     }
 
-    /// For the status bar: "full", "½ res", "⅓ res · 1.5× step", ...
+    /// For the status bar: "full", "½ res", "⅓ res · 2× step", ...
     pub fn label(&self) -> String {
         let res = match self.sample_distance {
             1 => return "full".into(),
@@ -158,8 +160,8 @@ pub struct LevelChooser {
     view: Option<String>,
     changed_at: Option<Instant>,
     costs: CostModel,
-    /// Whether the last frame handed out was full quality for this view.
-    refined: bool,
+    /// The last frame delivered was reduced: a full-quality one is owed.
+    owed: bool,
 }
 
 impl LevelChooser {
@@ -169,7 +171,7 @@ impl LevelChooser {
             view: None,
             changed_at: None,
             costs: CostModel::default(),
-            refined: false,
+            owed: false,
         }
     }
 
@@ -183,7 +185,6 @@ impl LevelChooser {
                 self.changed_at = Some(now);
             }
             self.view = Some(view.to_owned());
-            self.refined = false;
         }
         let interacting = self
             .changed_at
@@ -195,18 +196,16 @@ impl LevelChooser {
         }
     }
 
-    /// Whether a full-quality frame of the current view is still owed (the
-    /// viewer keeps repainting until it is delivered).
+    /// Whether the last frame delivered was reduced, so a full-quality
+    /// one is owed (the viewer keeps repainting until it is delivered).
     pub fn refine_pending(&self) -> bool {
-        !self.refined
+        self.owed
     }
 
     /// Records a delivered frame: its level and its render time.
     pub fn record(&mut self, level: Level, frame_ms: f64) {
         self.costs.record(level, frame_ms);
-        if level.index == 0 {
-            self.refined = true;
-        }
+        self.owed = level.index != 0;
     }
 }
 
@@ -249,20 +248,20 @@ mod tests {
     fn the_budget_picks_the_best_level_that_fits() {
         let mut m = CostModel::default();
         assert_eq!(m.best_within(66.0).index, 0, "nothing measured");
-        // One full frame of 400 ms: proportional, ½ res 100, ⅓·1.5× 30 ms.
+        // One full frame of 400 ms: proportional, ½ res 100, ⅓·2× 22 ms.
         m.record(LEVELS[0], 400.0);
         assert_eq!(m.best_within(66.0).index, 2);
         assert_eq!(m.best_within(1000.0).index, 0);
         assert_eq!(m.best_within(1.0).index, 3, "nothing fits: the cheapest");
         // A ¼-res 2×-step frame (cost 1/32) of 40 ms: the line through
         // both, 28.4 ms fixed + 371.6 ms per full cost, so ½ res is
-        // predicted 121 ms and ⅓·1.5× (cost 1/13.5) 56 ms.
+        // predicted 121 ms and ⅓·2× (cost 1/18) 49 ms.
         m.record(LEVELS[3], 40.0);
         let per = 360.0 / (1.0 - 1.0 / 32.0);
         let fixed = 400.0 - per;
         assert!((m.predict(LEVELS[1]).unwrap() - (fixed + per / 4.0)).abs() < 1e-9);
         assert_eq!(m.best_within(66.0).index, 2);
-        assert_eq!(m.best_within(50.0).index, 3);
+        assert_eq!(m.best_within(45.0).index, 3);
     }
 
     #[test]
@@ -277,8 +276,8 @@ mod tests {
         let t1 = t0 + Duration::from_millis(500);
         let l = c.level("b", t1);
         assert_eq!(l.index, 2);
-        assert!(c.refine_pending());
         c.record(l, 30.0);
+        assert!(c.refine_pending());
         // Still the same view, soon after: still reduced ...
         assert_eq!(c.level("b", t1 + Duration::from_millis(50)).index, 2);
         // ... and once still, full quality, then nothing owed.

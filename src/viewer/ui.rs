@@ -256,6 +256,12 @@ pub struct ViewerUi {
     progressive: LevelChooser,
     /// The level of the 3-D frame shown.
     level3d: Level,
+    /// A script's continuous orbit in progress, and what the last one
+    /// measured (report `view3d`).
+    drag: Option<ScriptedDrag>,
+    drag_stats: Option<DragStats>,
+    /// 3-D frames delivered per progressive level label.
+    levels_used: std::collections::BTreeMap<String, u64>,
     pixels_per_point: f32,
     // Facts for the report.
     colour_bar_px: Option<[f32; 4]>,
@@ -426,6 +432,9 @@ impl ViewerUi {
                     .unwrap_or(crate::gpu::progressive::DEFAULT_BUDGET_MS),
             ),
             level3d: LEVELS[0],
+            drag: None,
+            drag_stats: None,
+            levels_used: std::collections::BTreeMap::new(),
             pixels_per_point: 1.0,
             colour_bar_px: None,
             classified_hashes: Vec::new(),
@@ -512,8 +521,41 @@ impl ViewerUi {
         });
     }
 
+    /// Advances a scripted drag by the time elapsed; true while it runs.
+    fn step_drag(&mut self) -> Result<bool, ViewerError> {
+        let Some(d) = &mut self.drag else {
+            return Ok(false);
+        };
+        let t = (d.start.elapsed().as_secs_f64() / d.over.as_secs_f64().max(1e-9)).min(1.0) as f32;
+        let (az, el) = (d.d_azimuth_deg * t, d.d_elevation_deg * t);
+        let step = Action::Orbit {
+            d_azimuth_deg: az - d.applied[0],
+            d_elevation_deg: el - d.applied[1],
+            over_ms: 0,
+        };
+        d.applied = [az, el];
+        let done = t >= 1.0;
+        let stats = done.then(|| DragStats {
+            frames: self.frames_3d - d.frames_at_start,
+            seconds: d.start.elapsed().as_secs_f64(),
+            ended: Instant::now(),
+            refine_ms: None,
+        });
+        self.app
+            .apply(step)
+            .map_err(|e| ViewerError::App(format!("script orbit: {e}")))?;
+        if let Some(s) = stats {
+            self.drag = None;
+            self.drag_stats = Some(s);
+        }
+        Ok(!done)
+    }
+
     /// Runs due script steps; true once the script is done (or absent).
     pub fn step_script(&mut self) -> Result<bool, ViewerError> {
+        if self.step_drag()? {
+            return Ok(false);
+        }
         if let Some((size, deadline)) = self.resize_wait {
             if size != self.window_logical && Instant::now() < deadline {
                 return Ok(false);
@@ -551,6 +593,21 @@ impl ViewerUi {
             // (the background trainer and the 3-D worker run on).
             Action::Wait { ms } => {
                 self.script_wait_until = Some(Instant::now() + Duration::from_millis(ms));
+                return Ok(false);
+            }
+            Action::Orbit {
+                d_azimuth_deg,
+                d_elevation_deg,
+                over_ms,
+            } if over_ms > 0 => {
+                self.drag = Some(ScriptedDrag {
+                    start: Instant::now(),
+                    over: Duration::from_millis(over_ms),
+                    d_azimuth_deg,
+                    d_elevation_deg,
+                    applied: [0.0, 0.0],
+                    frames_at_start: self.frames_3d,
+                });
                 return Ok(false);
             }
             Action::OpenVolume { path } => {
@@ -602,6 +659,8 @@ impl ViewerUi {
             || self.view3d.busy()
             || self.stroke.is_some()
             || self.pending_latency.is_some()
+            || self.drag.is_some()
+            || self.progressive.refine_pending()
     }
 
     /// Everything the last script step changed is on screen: the 3-D
@@ -825,6 +884,16 @@ impl ViewerUi {
             "volume_dims": self.app.volume().dims(),
             "slice_rebuilds": self.slice_rebuilds,
             "slice_rebuild_ms": self.slice_rebuild_ms,
+            // Progressive 3-D: frames per second delivered during the last
+            // scripted drag, ms from its end to the full-quality frame,
+            // frames per level.
+            "view3d": {
+                "budget_ms": self.progressive.budget_ms,
+                "interactive_fps": self.drag_stats.as_ref().map(|s| s.frames as f64 / s.seconds.max(1e-9)),
+                "drag_frames": self.drag_stats.as_ref().map(|s| s.frames),
+                "refine_ms": self.drag_stats.as_ref().and_then(|s| s.refine_ms),
+                "levels": self.levels_used,
+            },
             "errors": self.errors,
         })
     }
@@ -2055,6 +2124,12 @@ impl ViewerUi {
             result.total_ms - result.classify_ms.unwrap_or(0.0),
         );
         self.level3d = result.level;
+        *self.levels_used.entry(result.level.label()).or_default() += 1;
+        if let Some(s) = &mut self.drag_stats {
+            if s.refine_ms.is_none() && result.level.index == 0 && result.requested_at >= s.ended {
+                s.refine_ms = Some(s.ended.elapsed().as_secs_f64() * 1e3);
+            }
+        }
         // The cost of the selected material's inputs, shown next to the
         // input checkboxes: whole-volume classify ms and 3-D frame rate.
         let render_ms = result.total_ms - result.classify_ms.unwrap_or(0.0);
@@ -2196,6 +2271,7 @@ impl ViewerUi {
             self.act(Action::Orbit {
                 d_azimuth_deg: -d.x * 0.5,
                 d_elevation_deg: d.y * 0.5,
+                over_ms: 0,
             });
         }
         if response.dragged_by(egui::PointerButton::Secondary)
@@ -2365,4 +2441,28 @@ mod tests {
         ));
         assert!(!super::picker_changed_colour(false, [0.5; 3], [0.9; 3]));
     }
+}
+
+/// A script's `orbit` with `over_ms`: applied in pieces, frame by frame.
+#[derive(Debug, Clone)]
+struct ScriptedDrag {
+    start: Instant,
+    over: Duration,
+    d_azimuth_deg: f32,
+    d_elevation_deg: f32,
+    /// Degrees applied so far (azimuth, elevation).
+    applied: [f32; 2],
+    frames_at_start: u64,
+}
+
+/// What a scripted drag measured.
+#[derive(Debug, Clone)]
+struct DragStats {
+    /// 3-D frames delivered during the drag, and its length.
+    frames: u64,
+    seconds: f64,
+    ended: Instant,
+    /// From the end of the drag to the first full-quality frame requested
+    /// after it.
+    refine_ms: Option<f64>,
 }
