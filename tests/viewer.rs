@@ -403,3 +403,45 @@ fn a_script_opens_another_volume_through_the_background_reader() {
     assert_eq!(ui["painted_voxels"], 0, "{ui:#}");
     assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
 }
+
+/// A scripted continuous orbit: frames keep coming during the drag, the
+/// report says how many per second and at which progressive levels, and
+/// the full-quality frame follows once the view is still.
+#[test]
+fn a_scripted_orbit_is_measured_with_its_progressive_levels() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let script = r#"[
+        {"action": "paint", "axis": "z", "points": [[10, 12], [18, 12]], "tool": "in"},
+        {"action": "paint", "axis": "z", "points": [[1, 1], [30, 1]], "tool": "out"},
+        {"action": "train", "ms": 300},
+        {"action": "wait", "ms": 1500},
+        {"action": "orbit", "d_azimuth_deg": 90, "d_elevation_deg": 10, "over_ms": 1500},
+        {"action": "wait", "ms": 1500}
+    ]"#;
+    // A budget of 1 ms: every interactive frame is reduced.
+    let run = run_script(
+        &display,
+        dir.path(),
+        script,
+        &["--size", "32", "--budget-ms", "1"],
+    );
+    let v = &run.report["ui"]["view3d"];
+    let fps = v["interactive_fps"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{v:#}"));
+    assert!(
+        fps > 0.0 && v["drag_frames"].as_u64().unwrap() >= 1,
+        "{v:#}"
+    );
+    let levels = v["levels"].as_object().expect("levels");
+    assert!(
+        levels.keys().any(|k| k != "full"),
+        "no reduced frame during the drag: {v:#}"
+    );
+    assert!(levels.contains_key("full"), "{v:#}");
+    assert!(v["refine_ms"].as_f64().is_some(), "never refined: {v:#}");
+}
