@@ -26,14 +26,13 @@
 //! certainty's slope in any feature stays below 1 for this model (measured
 //! 4.6e-7 and 2.1e-5).
 
+mod common;
 mod gpu_support;
 
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use volpaint::classify::apply::classify_volume;
-use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
-use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
 use volpaint::features::{BankGroup, BankPlanes, BankSpec, FeatureSpec, Inputs, PositionMode};
 use volpaint::gpu::bank::{BankFormat, BankMemory, BankOptions, BankPacking};
 use volpaint::gpu::classify::GpuClassifyError;
@@ -209,17 +208,9 @@ fn rgb_banks_smooth_each_channel_and_filter_the_luminance() {
     assert_no_validation_messages(ctx.validation_log());
 }
 
+/// Weights in [-1, 1) (the certainty tolerance above assumes |w| ≤ 1).
 fn random_mlp(n_inputs: usize, hidden: usize, seed: u64) -> AnyClassifier {
-    let mut r = Pcg64::seed_from_u64(seed);
-    let mut draw =
-        |n: usize| -> Vec<f32> { (0..n).map(|_| r.random_range(-1.0f32..1.0)).collect() };
-    let w1 = draw(hidden * n_inputs);
-    let b1 = draw(hidden);
-    let w2 = draw(hidden);
-    let b2 = draw(1)[0];
-    AnyClassifier::Mlp(
-        Mlp::from_weights(n_inputs, &w1, &b1, &w2, b2, MlpParams::default()).unwrap(),
-    )
+    common::random_mlp_scaled(n_inputs, hidden, 1.0, seed)
 }
 
 #[test]
@@ -296,25 +287,6 @@ fn bank_mlps_classify_as_the_cpu() {
     assert_no_validation_messages(ctx.validation_log());
 }
 
-/// An SVM with `n_sv` random support vectors in the normalised feature box.
-fn random_svm(n_features: usize, n_sv: usize, gamma: f64, seed: u64) -> AnyClassifier {
-    let mut r = Pcg64::seed_from_u64(seed);
-    let support_vectors: Vec<f32> = (0..n_sv * n_features)
-        .map(|_| r.random_range(-0.3f32..1.2))
-        .collect();
-    let dual_coef: Vec<f64> = (0..n_sv).map(|_| r.random_range(-1.0..1.0)).collect();
-    let json = serde_json::json!({
-        "n_features": n_features,
-        "gamma": gamma,
-        "support_vectors": support_vectors,
-        "dual_coef": dual_coef,
-        "bias": r.random_range(-0.3..0.3),
-        "platt_slope": 2.5,
-    });
-    let model: SvmModel = serde_json::from_value(json).unwrap();
-    AnyClassifier::Svm(Svm::from_model(model, SvmParams::default()).unwrap())
-}
-
 #[test]
 fn bank_svms_classify_as_the_cpu_in_every_format() {
     let ctx = context();
@@ -329,7 +301,7 @@ fn bank_svms_classify_as_the_cpu_in_every_format() {
     };
     let spec = bank_spec(&vol, &crate_default_groups(), &[0.7, 1.6, 3.5], inputs);
     // 300 support vectors of 19 inputs: several uniform chunks.
-    let model = random_svm(spec.len(), 300, 0.05, 7);
+    let model = common::random_svm(spec.len(), 300, 0.05, 7);
     let cpu = classify_volume(model.as_classifier(), &spec, &vol, false).unwrap();
     for (format, tol) in [
         (BankFormat::R32Float, TOL_CERTAINTY),
@@ -473,7 +445,7 @@ fn post_samples_the_bank_per_ray_sample() {
     assert_eq!(same.max, 0.0);
     assert!(d.mean < 2.0 / 255.0 && d.ssim > 0.9, "{d:?}");
     // An SVM on bank inputs has no POST shader: a clear refusal.
-    let svm = random_svm(spec.len(), 10, 0.1, 3);
+    let svm = common::random_svm(spec.len(), 10, 0.1, 3);
     match caster.render_post(&[&svm], &spec, &[material], &settings, WeightSource::Auto) {
         Err(e) => assert!(e.to_string().contains("--mode pre"), "{e}"),
         Ok(_) => panic!("POST of a bank SVM should be refused"),

@@ -59,6 +59,32 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0, f32::max)
 }
 
+/// `net` on `vol` through GPU bricks of 8³ chunks (several bricks, each
+/// with the spec's halo), the certainty of the whole volume.
+fn bricked_on_gpu(
+    ctx: &std::sync::Arc<volpaint::gpu::GpuContext>,
+    vol: &Volume,
+    spec: &FeatureSpec,
+    net: &AnyClassifier,
+    options: GpuClassifyOptions,
+) -> Vec<f32> {
+    let chunk = [8, 8, 8];
+    let source = VolumeChunks { volume: vol, chunk };
+    let sink = MemorySink::new(vol.dims(), chunk, 1);
+    let mut engine = GpuBricks::new(ctx, vec![net.clone()], options);
+    let refs: Vec<&dyn Classifier> = vec![net.as_classifier()];
+    let opts = BrickOptions {
+        memory_limit_bytes: 64 << 20,
+        block: Block::ALL,
+        show_progress: false,
+    };
+    let report =
+        bricks::classify_chunked(&source, spec, &refs, &sink, &opts, Engine::Gpu(&mut engine))
+            .unwrap();
+    assert!(report.bricks > 1, "several bricks: {report:?}");
+    sink.into_inner().remove(0)
+}
+
 #[test]
 fn gpu_bricks_match_the_whole_volume_gpu_and_cpu_paths() {
     let ctx = context();
@@ -82,30 +108,7 @@ fn gpu_bricks_match_the_whole_volume_gpu_and_cpu_paths() {
         let mut whole = GpuClassifier::new(&ctx);
         whole.upload(&vol).unwrap();
         let gpu_whole = whole.classify(&net, &spec, &options).unwrap().values;
-        let chunk = [8, 8, 8];
-        let source = VolumeChunks {
-            volume: &vol,
-            chunk,
-        };
-        let sink = MemorySink::new(vol.dims(), chunk, 1);
-        let mut engine = GpuBricks::new(&ctx, vec![net.clone()], options);
-        let refs: Vec<&dyn Classifier> = vec![net.as_classifier()];
-        let opts = BrickOptions {
-            memory_limit_bytes: 64 << 20,
-            block: Block::ALL,
-            show_progress: false,
-        };
-        let report = bricks::classify_chunked(
-            &source,
-            &spec,
-            &refs,
-            &sink,
-            &opts,
-            Engine::Gpu(&mut engine),
-        )
-        .unwrap();
-        assert!(report.bricks > 1, "several bricks: {report:?}");
-        let bricked = sink.into_inner().remove(0);
+        let bricked = bricked_on_gpu(&ctx, &vol, &spec, &net, options);
         let (vs_whole, vs_cpu) = (max_diff(&bricked, &gpu_whole), max_diff(&bricked, &cpu));
         eprintln!(
             "{position:?}: |bricked - whole GPU| {vs_whole:.2e}, |bricked - CPU| {vs_cpu:.2e}"
@@ -153,30 +156,7 @@ fn gpu_bricks_of_a_bank_model_match_the_whole_volume() {
     assert!(first.timing.bank_wall_s > 0.0 && again.timing.bank_wall_s == 0.0);
     assert_eq!(first.values, again.values);
     assert!(whole.bank_bytes() > 0);
-    let chunk = [8, 8, 8];
-    let source = VolumeChunks {
-        volume: &vol,
-        chunk,
-    };
-    let sink = MemorySink::new(vol.dims(), chunk, 1);
-    let mut engine = GpuBricks::new(&ctx, vec![net.clone()], options);
-    let refs: Vec<&dyn Classifier> = vec![net.as_classifier()];
-    let opts = BrickOptions {
-        memory_limit_bytes: 64 << 20,
-        block: Block::ALL,
-        show_progress: false,
-    };
-    let report = bricks::classify_chunked(
-        &source,
-        &spec,
-        &refs,
-        &sink,
-        &opts,
-        Engine::Gpu(&mut engine),
-    )
-    .unwrap();
-    assert!(report.bricks > 1, "several bricks: {report:?}");
-    let bricked = sink.into_inner().remove(0);
+    let bricked = bricked_on_gpu(&ctx, &vol, &spec, &net, options);
     let (vs_whole, vs_cpu) = (max_diff(&bricked, &first.values), max_diff(&bricked, &cpu));
     eprintln!("bank: |bricked - whole GPU| {vs_whole:.2e}, |bricked - CPU| {vs_cpu:.2e}");
     assert!(

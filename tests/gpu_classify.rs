@@ -17,6 +17,7 @@
 //!   nearest, ≤ 0.5/65535; one full step allowed for a driver that
 //!   truncates).
 
+mod common;
 mod gpu_support;
 
 use std::sync::Arc;
@@ -26,7 +27,6 @@ use rand_pcg::Pcg64;
 use volpaint::classify::apply::classify_volume;
 use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
-use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
 use volpaint::features::{FeatureSpec, Inputs, PositionMode};
 use volpaint::gpu::classify::GpuClassifyError;
 use volpaint::gpu::{
@@ -112,21 +112,7 @@ fn mlp(n_inputs: usize, hidden: usize, scale: f32, seed: u64) -> AnyClassifier {
 
 /// An SVM with `n_sv` random support vectors in the normalised feature box.
 fn svm(n_features: usize, n_sv: usize, gamma: f64, seed: u64) -> AnyClassifier {
-    let mut r = rng(seed);
-    let support_vectors: Vec<f32> = (0..n_sv * n_features)
-        .map(|_| r.random_range(-0.3f32..1.2))
-        .collect();
-    let dual_coef: Vec<f64> = (0..n_sv).map(|_| r.random_range(-1.0..1.0)).collect();
-    let json = serde_json::json!({
-        "n_features": n_features,
-        "gamma": gamma,
-        "support_vectors": support_vectors,
-        "dual_coef": dual_coef,
-        "bias": r.random_range(-0.3..0.3),
-        "platt_slope": 2.5,
-    });
-    let model: SvmModel = serde_json::from_value(json).unwrap();
-    AnyClassifier::Svm(Svm::from_model(model, SvmParams::default()).unwrap())
+    common::random_svm(n_features, n_sv, gamma, seed)
 }
 
 fn options(format: CertaintyFormat, weights: WeightSource) -> GpuClassifyOptions {

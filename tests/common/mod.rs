@@ -15,15 +15,55 @@ pub fn random_mlp(
     hidden: usize,
     seed: u64,
 ) -> volpaint::classify::model::AnyClassifier {
+    random_mlp_scaled(n_inputs, hidden, 2.0, seed)
+}
+
+/// [`random_mlp`] with weights from [-scale, scale).
+pub fn random_mlp_scaled(
+    n_inputs: usize,
+    hidden: usize,
+    scale: f32,
+    seed: u64,
+) -> volpaint::classify::model::AnyClassifier {
     use rand::{Rng, SeedableRng};
     use volpaint::classify::mlp::{Mlp, MlpParams};
     let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
     let mut draw =
-        |n: usize| -> Vec<f32> { (0..n).map(|_| r.random_range(-2.0f32..2.0)).collect() };
+        |n: usize| -> Vec<f32> { (0..n).map(|_| r.random_range(-scale..scale)).collect() };
     let (w1, b1, w2) = (draw(hidden * n_inputs), draw(hidden), draw(hidden));
     let b2 = draw(1)[0];
     volpaint::classify::model::AnyClassifier::Mlp(
         Mlp::from_weights(n_inputs, &w1, &b1, &w2, b2, MlpParams::default()).expect("random MLP"),
+    )
+}
+
+/// An RBF-SVM with `n_sv` random support vectors in the normalised feature
+/// box ([-0.3, 1.2) per feature), random dual coefficients and bias, Platt
+/// slope 2.5.
+pub fn random_svm(
+    n_features: usize,
+    n_sv: usize,
+    gamma: f64,
+    seed: u64,
+) -> volpaint::classify::model::AnyClassifier {
+    use rand::{Rng, SeedableRng};
+    use volpaint::classify::svm::{Svm, SvmModel, SvmParams};
+    let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
+    let support_vectors: Vec<f32> = (0..n_sv * n_features)
+        .map(|_| r.random_range(-0.3f32..1.2))
+        .collect();
+    let dual_coef: Vec<f64> = (0..n_sv).map(|_| r.random_range(-1.0..1.0)).collect();
+    let json = serde_json::json!({
+        "n_features": n_features,
+        "gamma": gamma,
+        "support_vectors": support_vectors,
+        "dual_coef": dual_coef,
+        "bias": r.random_range(-0.3..0.3),
+        "platt_slope": 2.5,
+    });
+    let model: SvmModel = serde_json::from_value(json).expect("random SVM model");
+    volpaint::classify::model::AnyClassifier::Svm(
+        Svm::from_model(model, SvmParams::default()).expect("random SVM"),
     )
 }
 
