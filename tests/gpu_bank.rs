@@ -95,6 +95,15 @@ fn bank_spec(vol: &Volume, groups: &[BankGroup], scales: &[f32], inputs: Inputs)
         .0
 }
 
+/// Max |a − b| over two equally long value lists.
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max)
+}
+
 fn no_inputs() -> Inputs {
     Inputs {
         value: false,
@@ -269,12 +278,7 @@ fn bank_mlps_classify_as_the_cpu() {
             ..GpuClassifyOptions::default()
         };
         let out = gpu.classify(&model, &spec, &options).expect("GPU classify");
-        let diff = out
-            .values
-            .iter()
-            .zip(&cpu)
-            .map(|(g, c)| (g - c).abs())
-            .fold(0.0f32, f32::max);
+        let diff = max_diff(&out.values, &cpu);
         println!(
             "case {i}: {} inputs, {:?}: max |GPU - CPU| certainty {diff:.2e}, bank {:.1} ms wall",
             spec.len(),
@@ -318,12 +322,7 @@ fn bank_svms_classify_as_the_cpu_in_every_format() {
         };
         let out = gpu.classify(&model, &spec, &options).expect("GPU classify");
         assert_eq!(out.path, ShaderPath::SvmUniform);
-        let diff = out
-            .values
-            .iter()
-            .zip(&cpu)
-            .map(|(g, c)| (g - c).abs())
-            .fold(0.0f32, f32::max);
+        let diff = max_diff(&out.values, &cpu);
         println!(
             "SVM, bank in {}: max |GPU - CPU| certainty {diff:.2e}",
             format.name()

@@ -320,21 +320,15 @@ impl GpuClassifier {
     ) -> Result<(Vec<Vec<f32>>, GpuBankImages), GpuClassifyError> {
         let volume = self.volume.as_ref().ok_or(GpuClassifyError::NoVolume)?;
         volume.check_spec(spec)?;
-        let mut params = feature_params(spec, volume);
-        if let Some(p) = &self.placement {
-            params.position_from_voxel = brick_position_from_voxel(spec, p);
-        }
-        let volume_dims = self
-            .placement
-            .as_ref()
-            .map_or(volume.dims, |p| p.volume_dims);
-        let mut images = bank::extract(
+        let placement = self.placement.as_ref();
+        let params = placed_feature_params(spec, volume, placement);
+        let mut images = extract_bank(
             &self.ctx,
             &mut self.staging,
             volume,
             &params,
+            placement,
             spec,
-            volume_dims,
             options,
         )?;
         let features = images.read_back(&mut self.staging)?;
@@ -417,10 +411,7 @@ impl GpuClassifier {
             .into());
         }
 
-        let mut params = feature_params(spec, volume);
-        if let Some(p) = &self.placement {
-            params.position_from_voxel = brick_position_from_voxel(spec, p);
-        }
+        let params = placed_feature_params(spec, volume, self.placement.as_ref());
         // The bank's images first (the kernels follow the whole volume's
         // dims when this is a brick), and the model's input order for them.
         // Images of the same bank on the same volume are reused (a model
@@ -433,21 +424,15 @@ impl GpuClassifier {
                     bank_reused = true;
                     Some(images)
                 }
-                _ => {
-                    let volume_dims = self
-                        .placement
-                        .as_ref()
-                        .map_or(volume.dims, |p| p.volume_dims);
-                    Some(bank::extract(
-                        &self.ctx,
-                        &mut self.staging,
-                        volume,
-                        &params,
-                        spec,
-                        volume_dims,
-                        options.bank,
-                    )?)
-                }
+                _ => Some(extract_bank(
+                    &self.ctx,
+                    &mut self.staging,
+                    volume,
+                    &params,
+                    self.placement.as_ref(),
+                    spec,
+                    options.bank,
+                )?),
             },
             None => None,
         };
@@ -1006,6 +991,36 @@ pub fn brick_position_from_voxel(spec: &FeatureSpec, p: &BrickPlacement) -> [[f3
             + f64::from(row[2]) * o[2];
         [row[0], row[1], row[2], t as f32]
     })
+}
+
+/// [`feature_params`] of an uploaded volume that may be a brick of a larger
+/// one (`placement`): positions then follow whole-volume indices.
+fn placed_feature_params(
+    spec: &FeatureSpec,
+    volume: &GpuVolumeImage,
+    placement: Option<&BrickPlacement>,
+) -> FeatureParams {
+    let mut params = feature_params(spec, volume);
+    if let Some(p) = placement {
+        params.position_from_voxel = brick_position_from_voxel(spec, p);
+    }
+    params
+}
+
+/// The bank of `spec` on `volume`; a brick (`placement`) filters with the
+/// whole volume's kernel radii, so its interior gets the whole volume's
+/// features.
+fn extract_bank(
+    ctx: &Arc<GpuContext>,
+    staging: &mut Staging,
+    volume: &GpuVolumeImage,
+    params: &FeatureParams,
+    placement: Option<&BrickPlacement>,
+    spec: &FeatureSpec,
+    options: BankOptions,
+) -> Result<GpuBankImages, GpuClassifyError> {
+    let volume_dims = placement.map_or(volume.dims, |p| p.volume_dims);
+    bank::extract(ctx, staging, volume, params, spec, volume_dims, options)
 }
 
 fn feature_params(spec: &FeatureSpec, volume: &GpuVolumeImage) -> FeatureParams {
