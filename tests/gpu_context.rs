@@ -11,6 +11,7 @@ use gpu_allocator::MemoryLocation;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use volpaint::gpu::gpu_data::CopyParams;
+use volpaint::gpu::pipeline_cache::{self, DriverKey, PipelineCacheLocation};
 use volpaint::gpu::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
     GpuError, GpuOptions, Image3d, ImageState, Staging, TexelFormat, Timestamps,
@@ -111,6 +112,7 @@ fn unknown_adapter_is_a_clear_error() {
     let options = GpuOptions {
         validation: true,
         adapter: Some("no-such-adapter-xyz".into()),
+        ..Default::default()
     };
     match GpuContext::new(&options) {
         Err(e @ GpuError::AdapterNotFound { .. }) => {
@@ -131,6 +133,7 @@ fn unknown_adapter_is_a_clear_error() {
     let ctx = GpuContext::new(&GpuOptions {
         validation: true,
         adapter: Some(wanted),
+        ..Default::default()
     })
     .expect("adapter chosen by name prefix");
     assert_eq!(ctx.adapter().name, name);
@@ -536,4 +539,95 @@ fn timing_256_cubed() {
     let log = Arc::clone(ctx.validation_log());
     drop((volume, staging, ctx));
     assert_no_validation_messages(&log);
+}
+
+/// A context on `dir`'s cache file that builds one compute pipeline.
+fn context_with_cache(dir: &std::path::Path) -> Arc<GpuContext> {
+    gpu_support::init();
+    let ctx = GpuContext::new(&GpuOptions {
+        validation: true,
+        pipeline_cache: PipelineCacheLocation::Dir(dir.to_owned()),
+        ..Default::default()
+    })
+    .expect("context");
+    ComputePipeline::new(
+        &ctx,
+        "cache test",
+        &shaders::COPY_TEST,
+        &[BindingKind::SampledImage, BindingKind::StorageImage],
+        std::mem::size_of::<CopyParams>() as u32,
+        1,
+    )
+    .expect("pipeline");
+    ctx
+}
+
+/// Vulkan's version-one pipeline-cache header for `key`, as a driver
+/// writes it at the start of its data.
+fn vulkan_header(key: &DriverKey) -> Vec<u8> {
+    let mut d = Vec::new();
+    for word in [32u32, 1, key.vendor_id, key.device_id] {
+        d.extend_from_slice(&word.to_le_bytes());
+    }
+    d.extend_from_slice(&key.pipeline_cache_uuid);
+    d
+}
+
+#[test]
+fn pipeline_cache_file_is_used_only_when_intact_and_for_this_driver() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = context_with_cache(dir.path());
+    let stats = ctx.pipeline_cache_stats();
+    let key = ctx.adapter().driver_key;
+    let file = dir.path().join(key.file_name());
+    assert_eq!(stats.file.as_deref(), Some(file.as_path()));
+    assert_eq!(stats.pipelines_built, 1);
+    assert!(stats.build_seconds > 0.0);
+    assert_eq!(stats.loaded_bytes, 0, "nothing on disk yet");
+    let keeps = stats.driver_keeps_pipelines();
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+    // A driver that caches pipelines gets them back on the next start; one
+    // that reports only its header (lavapipe 22) gets no file at all.
+    assert_eq!(file.exists(), keeps, "driver_bytes {}", stats.driver_bytes);
+    if keeps {
+        let ctx = context_with_cache(dir.path());
+        assert!(ctx.pipeline_cache_stats().loaded_bytes > 32);
+    }
+
+    // A well-formed file for this driver reaches it (header-only data is
+    // what every driver must accept) ...
+    let valid = pipeline_cache::encode(&vulkan_header(&key));
+    std::fs::write(&file, &valid).unwrap();
+    let ctx = context_with_cache(dir.path());
+    assert_eq!(ctx.pipeline_cache_stats().loaded_bytes, 32);
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+
+    // ... while damaged files and other drivers' data never do, and the
+    // context still works.
+    let mut flipped = valid.clone();
+    *flipped.last_mut().unwrap() ^= 0x40;
+    let mut other_driver_key = key;
+    other_driver_key.pipeline_cache_uuid[15] ^= 1;
+    let other_driver = pipeline_cache::encode(&vulkan_header(&other_driver_key));
+    let damaged: [(&str, &[u8]); 5] = [
+        ("truncated", &valid[..valid.len() - 5]),
+        ("bit flip", &flipped),
+        ("another driver's data", &other_driver),
+        ("raw driver data", &vulkan_header(&key)),
+        ("empty", b""),
+    ];
+    for (what, bytes) in damaged {
+        std::fs::write(&file, bytes).unwrap();
+        let ctx = context_with_cache(dir.path());
+        let stats = ctx.pipeline_cache_stats();
+        assert_eq!(stats.loaded_bytes, 0, "{what}");
+        assert_eq!(stats.pipelines_built, 1, "{what}");
+        let log = Arc::clone(ctx.validation_log());
+        drop(ctx);
+        assert_no_validation_messages(&log);
+    }
 }

@@ -156,6 +156,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let ctx = crate::gpu::GpuContext::new(&crate::gpu::GpuOptions {
             validation: false,
             adapter: args.adapter.clone(),
+            ..Default::default()
         })?;
         let n = args.gpu_size;
         let gpu_rows = crate::gpu::bench::bench_gpu(
@@ -183,6 +184,7 @@ fn gpu_context(args: &BenchArgs) -> Result<std::sync::Arc<crate::gpu::GpuContext
     Ok(crate::gpu::GpuContext::new(&crate::gpu::GpuOptions {
         validation: false,
         adapter: args.adapter.clone(),
+        ..Default::default()
     })?)
 }
 

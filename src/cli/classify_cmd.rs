@@ -160,6 +160,7 @@ pub(crate) fn open_gpu(adapter: Option<&str>) -> Result<std::sync::Arc<GpuContex
     Ok(GpuContext::new(&GpuOptions {
         validation: false,
         adapter: adapter.map(str::to_owned),
+        ..Default::default()
     })?)
 }
 

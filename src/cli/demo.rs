@@ -180,6 +180,7 @@ fn render_pngs(
     let ctx = crate::gpu::GpuContext::new(&crate::gpu::GpuOptions {
         validation: false,
         adapter: None,
+        ..Default::default()
     })?;
     let mut caster = RayCaster::new(&ctx)?;
     caster.upload_volume(v)?;

@@ -19,10 +19,11 @@ use crate::gpu::bench::{bench_gpu, STANDARD_MODELS};
 use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
     BrickRanges, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Material,
-    OrbitCamera, RayCaster, RenderSettings, WeightSource,
+    OrbitCamera, PipelineCacheLocation, RayCaster, RenderSettings, WeightSource,
 };
 use crate::paint::PaintSession;
 use crate::volume::phantom::{self, PhantomParams};
+use crate::volume::Volume;
 
 #[derive(Debug, clap::Args)]
 pub struct GpuReportArgs {
@@ -106,6 +107,24 @@ struct RenderRow {
     median_wall_ms: f64,
 }
 
+/// The first POST frame of a fresh context, without and with the pipeline
+/// cache file the previous context wrote (issue: first POST frame after a
+/// restart).
+#[derive(Debug, Serialize)]
+struct PipelineCacheRow {
+    case: &'static str,
+    /// Context creation to the first POST frame read back: pipeline builds,
+    /// upload, classification-free POST draw.
+    first_post_frame_ms: f64,
+    /// Pipelines built by the context and their total time.
+    pipelines_built: u32,
+    pipeline_build_ms: f64,
+    loaded_bytes: usize,
+    /// What the driver keeps in the cache after the frame (a header-only
+    /// 32 bytes: the driver caches nothing through Vulkan, e.g. lavapipe 22).
+    driver_bytes: usize,
+}
+
 #[derive(Debug, Serialize)]
 struct Report {
     adapter: AdapterReport,
@@ -113,6 +132,7 @@ struct Report {
     classify_ms: Vec<ClassifyRow>,
     bank_ms: Vec<BankRow>,
     render: Vec<RenderRow>,
+    pipeline_cache: Vec<PipelineCacheRow>,
     seconds: f64,
 }
 
@@ -152,6 +172,7 @@ pub fn run(args: GpuReportArgs) -> Result<()> {
     let ctx = GpuContext::new(&GpuOptions {
         validation: false,
         adapter: args.adapter.clone(),
+        ..Default::default()
     })?;
     let a = ctx.adapter();
     let adapter = AdapterReport {
@@ -179,12 +200,14 @@ pub fn run(args: GpuReportArgs) -> Result<()> {
     let classify_ms = classify_rows(&ctx, size)?;
     let bank_ms = bank_rows(&ctx, size)?;
     let render = render_rows(&ctx, size, frames, &sizes)?;
+    let pipeline_cache = pipeline_cache_rows(args.adapter.as_deref(), sizes[0])?;
     let report = Report {
         adapter,
         volume: format!("phantom {size}³ u8"),
         classify_ms,
         bank_ms,
         render,
+        pipeline_cache,
         seconds: start.elapsed().as_secs_f64(),
     };
     let json = args.out.join("report.json");
@@ -306,23 +329,8 @@ fn render_rows(
     sizes: &[(u32, u32)],
 ) -> Result<Vec<RenderRow>> {
     let spin = crate::progress::spinner("phantom, training, upload", true);
-    let ph = phantom::generate(&PhantomParams {
-        size,
-        ..PhantomParams::default()
-    })?;
-    let volume = &ph.volume;
-    let mut paint = PaintSession::for_volume(volume);
-    for s in &ph.strokes {
-        paint.apply(s)?;
-    }
-    let spec = FeatureSpec::for_volume(volume, Inputs::all(1))?;
-    let learner = LearnerChoice::Mlp(MlpParams {
-        hidden: 8,
-        ..MlpParams::default()
-    });
-    let net: AnyClassifier = train_material(volume, paint.labels(), &spec, 1, &learner, None)?
-        .material
-        .classifier;
+    let (volume, spec, net) = trained_phantom(size)?;
+    let volume = &volume;
     let model = net.summary();
     let mut caster = RayCaster::new(ctx)?;
     caster.upload_volume(volume)?;
@@ -414,6 +422,81 @@ fn render_rows(
     Ok(rows)
 }
 
+/// The phantom at `size`³ with an 11-8-1 MLP trained on its strokes.
+fn trained_phantom(size: usize) -> Result<(Volume, FeatureSpec, AnyClassifier)> {
+    let ph = phantom::generate(&PhantomParams {
+        size,
+        ..PhantomParams::default()
+    })?;
+    let volume = ph.volume;
+    let mut paint = PaintSession::for_volume(&volume);
+    for s in &ph.strokes {
+        paint.apply(s)?;
+    }
+    let spec = FeatureSpec::for_volume(&volume, Inputs::all(1))?;
+    let learner = LearnerChoice::Mlp(MlpParams {
+        hidden: 8,
+        ..MlpParams::default()
+    });
+    let net = train_material(&volume, paint.labels(), &spec, 1, &learner, None)?
+        .material
+        .classifier;
+    Ok((volume, spec, net))
+}
+
+/// Two fresh contexts sharing a temporary cache folder: the first builds
+/// its POST pipeline from nothing and saves the cache on drop, the second
+/// starts from that file. The driver's own disk caches (Mesa's, NVIDIA's)
+/// help both alike.
+fn pipeline_cache_rows(
+    adapter: Option<&str>,
+    (width, height): (u32, u32),
+) -> Result<Vec<PipelineCacheRow>> {
+    let spin = crate::progress::spinner("pipeline cache: first POST frame, twice", true);
+    let (volume, spec, net) = trained_phantom(48)?;
+    let dir = tempfile::tempdir().context("temporary pipeline-cache folder")?;
+    let settings = RenderSettings {
+        width,
+        height,
+        camera: OrbitCamera::new(30.0, 20.0, 3.0),
+        ..RenderSettings::default()
+    };
+    let mut rows = Vec::new();
+    for case in ["no cache file", "cache file of the previous run"] {
+        let started = Instant::now();
+        let ctx = GpuContext::new(&GpuOptions {
+            adapter: adapter.map(str::to_owned),
+            pipeline_cache: PipelineCacheLocation::Dir(dir.path().to_owned()),
+            ..Default::default()
+        })?;
+        let mut caster = RayCaster::new(&ctx)?;
+        caster.upload_volume(&volume)?;
+        caster.render_post_with(
+            &[&net],
+            &spec,
+            &[Material::new([1.0, 0.6, 0.3])],
+            &settings,
+            WeightSource::Auto,
+            None,
+        )?;
+        let first_post_frame_ms = 1e3 * started.elapsed().as_secs_f64();
+        let stats = ctx.pipeline_cache_stats();
+        rows.push(PipelineCacheRow {
+            case,
+            first_post_frame_ms,
+            pipelines_built: stats.pipelines_built,
+            pipeline_build_ms: 1e3 * stats.build_seconds,
+            loaded_bytes: stats.loaded_bytes,
+            driver_bytes: stats.driver_bytes,
+        });
+        // Dropping the context writes the cache for the next case.
+        drop(caster);
+        drop(ctx);
+    }
+    spin.finish_and_clear();
+    Ok(rows)
+}
+
 fn caster_has_timestamps(ctx: &GpuContext) -> bool {
     ctx.adapter().timestamp_valid_bits > 0
 }
@@ -468,6 +551,26 @@ fn markdown(r: &Report) -> String {
             opt(b.classify_gpu_ms),
             b.images_mib,
             b.planes_mib
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n## First POST frame of a fresh context (pipeline cache)\n"
+    );
+    let _ = writeln!(
+        s,
+        "| case | first POST frame ms | pipelines | build ms | loaded bytes | driver bytes |\n|---|---|---|---|---|---|"
+    );
+    for c in &r.pipeline_cache {
+        let _ = writeln!(
+            s,
+            "| {} | {:.0} | {} | {:.0} | {} | {} |",
+            c.case,
+            c.first_post_frame_ms,
+            c.pipelines_built,
+            c.pipeline_build_ms,
+            c.loaded_bytes,
+            c.driver_bytes
         );
     }
     let _ = writeln!(s, "\n## Ray casting\n");

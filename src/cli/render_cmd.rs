@@ -387,6 +387,7 @@ fn load(view: &ViewArgs, volume: Volume) -> Result<Loaded> {
     let ctx = GpuContext::new(&GpuOptions {
         validation: false,
         adapter: view.adapter.clone(),
+        ..Default::default()
     })
     .context("rendering needs Vulkan (run tools/setup.sh for the lavapipe CPU driver)")?;
     eprintln!("device: {}", ctx.adapter().name);

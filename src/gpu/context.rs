@@ -14,6 +14,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use ash::vk;
 use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 
+use super::pipeline_cache::{DriverKey, PipelineCache, PipelineCacheLocation, PipelineCacheStats};
+
 /// Environment variable selecting the adapter by a substring of its name
 /// (case-insensitive), e.g. `VOLPAINT_ADAPTER=llvmpipe`.
 pub const ADAPTER_ENV: &str = "VOLPAINT_ADAPTER";
@@ -66,6 +68,11 @@ pub enum GpuError {
     TimestampsUnsupported { adapter: String },
     #[error("{what} belongs to another GpuContext (device)")]
     WrongContext { what: String },
+    #[error("could not save the pipeline cache {}: {source} (set VOLPAINT_PIPELINE_CACHE=off or to a writable folder)", path.display())]
+    PipelineCacheSave {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
 }
 
 impl GpuError {
@@ -115,6 +122,8 @@ pub struct GpuOptions {
     /// Substring of the adapter name to use (case-insensitive). Takes
     /// precedence over the `VOLPAINT_ADAPTER` environment variable.
     pub adapter: Option<String>,
+    /// Where compiled pipelines are kept between runs.
+    pub pipeline_cache: PipelineCacheLocation,
 }
 
 /// Environment variable: `1` turns validation on for every context of the
@@ -194,6 +203,9 @@ pub struct AdapterInfo {
     /// shaderStorageImageWriteWithoutFormat: supported, and then enabled on
     /// the device (imageStore to an image declared without a format).
     pub storage_image_write_without_format: bool,
+    /// Vendor, device and pipelineCacheUUID: what pipeline-cache data is
+    /// valid for (a driver update changes the UUID).
+    pub driver_key: DriverKey,
 }
 
 /// The queue and the pool its one-shot command buffers come from; both need
@@ -207,6 +219,7 @@ pub struct GpuContext {
     // Field order is not relied on for destruction: Drop below is explicit.
     allocator: ManuallyDrop<Mutex<Allocator>>,
     submission: Mutex<Submission>,
+    pipeline_cache: PipelineCache,
     nearest_sampler: vk::Sampler,
     device_debug: Option<ash::ext::debug_utils::Device>,
     device: ash::Device,
@@ -432,12 +445,24 @@ impl GpuContext {
                 return Err(GpuError::from_allocation("allocator", e));
             },
         };
+        let pipeline_cache =
+            match PipelineCache::create(&device, adapter.driver_key, &options.pipeline_cache) {
+                Ok(cache) => cache,
+                Err(e) => unsafe {
+                    drop(allocator);
+                    device.destroy_sampler(nearest_sampler, None);
+                    device.destroy_command_pool(pool, None);
+                    cleanup_device(&device);
+                    return Err(e);
+                },
+            };
 
         let messenger = partial.messenger.take();
         let instance = partial.instance.take().unwrap_or(instance);
         let context = GpuContext {
             allocator: ManuallyDrop::new(Mutex::new(allocator)),
             submission: Mutex::new(Submission { queue, pool }),
+            pipeline_cache,
             nearest_sampler,
             device_debug,
             device,
@@ -498,6 +523,30 @@ impl GpuContext {
     /// Counted debug-messenger warnings and errors.
     pub fn validation_log(&self) -> &Arc<ValidationLog> {
         &self.validation
+    }
+
+    /// The context's pipeline cache: pass it to every vkCreate*Pipelines,
+    /// then [`GpuContext::record_pipeline_build`].
+    pub fn pipeline_cache(&self) -> vk::PipelineCache {
+        self.pipeline_cache.handle()
+    }
+
+    /// Counts a pipeline built through [`GpuContext::pipeline_cache`] (and
+    /// saves the cache at once when the build was slow).
+    pub fn record_pipeline_build(&self, name: &str, elapsed: std::time::Duration) {
+        self.pipeline_cache
+            .record_build(&self.device, name, elapsed);
+    }
+
+    /// Cache file, bytes loaded at start-up, pipelines built and their time.
+    pub fn pipeline_cache_stats(&self) -> PipelineCacheStats {
+        self.pipeline_cache.stats(&self.device)
+    }
+
+    /// Writes the pipeline cache now (it is also written on drop). Returns
+    /// the bytes written, `None` when there was nothing new to write.
+    pub fn save_pipeline_cache(&self) -> Result<Option<usize>, GpuError> {
+        self.pipeline_cache.save(&self.device)
     }
 
     /// Nearest-filter, clamp-to-edge sampler for `texelFetch`-style reads.
@@ -622,6 +671,7 @@ impl Drop for GpuContext {
             self.device.destroy_command_pool(submission.pool, None);
             drop(submission);
             self.device.destroy_sampler(self.nearest_sampler, None);
+            self.pipeline_cache.destroy(&self.device);
             self.device.destroy_device(None);
             if let Some((loader, messenger)) = self.messenger.take() {
                 loader.destroy_debug_utils_messenger(messenger, None);
@@ -772,6 +822,11 @@ fn choose_physical_device(
             timestamp_valid_bits: family.timestamp_valid_bits,
             storage_image_write_without_format: features.shader_storage_image_write_without_format
                 == vk::TRUE,
+            driver_key: DriverKey {
+                vendor_id: props.vendor_id,
+                device_id: props.device_id,
+                pipeline_cache_uuid: props.pipeline_cache_uuid,
+            },
         };
         candidates.push(ChosenDevice {
             physical_device,

@@ -7,6 +7,9 @@
 //! [`GpuContext::submit_one_shot`] with [`ComputePipeline::cmd_dispatch`] →
 //! [`Staging::readback_image_3d`].
 //!
+//! Every pipeline is built through the context's one `VkPipelineCache`
+//! ([`GpuContext::pipeline_cache`], kept on disk by [`pipeline_cache`]).
+//!
 //! Whole-volume preclassification: [`GpuClassifier::upload`] once, then
 //! [`GpuClassifier::classify`] (certainty as `Vec<f32>`) or
 //! [`GpuClassifier::classify_to_image`] (certainty image for the renderer)
@@ -20,6 +23,7 @@ pub mod gpu_data;
 pub mod memory;
 pub mod path_choice;
 pub mod pipeline;
+pub mod pipeline_cache;
 pub mod shaders;
 mod volume_texture;
 
@@ -33,6 +37,7 @@ pub use memory::{
     DEFAULT_STAGING_BYTES,
 };
 pub use pipeline::{workgroup_count, BindingKind, ComputePipeline, Descriptor};
+pub use pipeline_cache::{PipelineCacheLocation, PipelineCacheStats, PIPELINE_CACHE_ENV};
 pub use shaders::Spirv;
 
 // Ray casting (graphics pipeline, offscreen).

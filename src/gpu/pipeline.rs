@@ -157,8 +157,10 @@ impl ComputePipeline {
         let create = vk::ComputePipelineCreateInfo::default()
             .stage(stage)
             .layout(pipeline.layout);
+        let started = std::time::Instant::now();
         let created =
-            unsafe { device.create_compute_pipelines(vk::PipelineCache::null(), &[create], None) };
+            unsafe { device.create_compute_pipelines(ctx.pipeline_cache(), &[create], None) };
+        ctx.record_pipeline_build(name, started.elapsed());
         // The module is only needed during pipeline creation.
         unsafe { device.destroy_shader_module(module, None) };
         pipeline.pipeline =

@@ -1173,8 +1173,10 @@ impl RayPipeline {
             .layout(p.layout)
             .render_pass(render_pass)
             .subpass(0);
+        let started = std::time::Instant::now();
         let created =
-            unsafe { device.create_graphics_pipelines(vk::PipelineCache::null(), &[create], None) };
+            unsafe { device.create_graphics_pipelines(ctx.pipeline_cache(), &[create], None) };
+        ctx.record_pipeline_build(fragment.name, started.elapsed());
         unsafe {
             device.destroy_shader_module(vert, None);
             device.destroy_shader_module(frag, None);

@@ -195,6 +195,7 @@ impl App {
             &GpuOptions {
                 validation: self.options.validation,
                 adapter: None,
+                ..Default::default()
             },
             extensions,
         )?;

@@ -272,6 +272,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         let ctx = GpuContext::new(&GpuOptions {
             validation,
             adapter: None,
+            ..Default::default()
         })
         .map_err(|e| e.to_string())?;
         let mut caster = RayCaster::new(&ctx).map_err(|e| e.to_string())?;

@@ -72,6 +72,7 @@ pub fn context() -> Arc<GpuContext> {
     let options = GpuOptions {
         validation: true,
         adapter: None,
+        ..Default::default()
     };
     let ctx = GpuContext::new(&options).unwrap_or_else(|e| {
         panic!("GPU tests need Vulkan with lavapipe and the validation layer: {e} (run tools/setup.sh)")
