@@ -631,3 +631,54 @@ fn pipeline_cache_file_is_used_only_when_intact_and_for_this_driver() {
         assert_no_validation_messages(&log);
     }
 }
+
+#[test]
+fn identical_compute_pipelines_are_compiled_once_per_context() {
+    let ctx = context();
+    let make = |specialization: &[u32]| {
+        ComputePipeline::new_specialized(
+            &ctx,
+            "copy test",
+            &shaders::COPY_TEST,
+            &[BindingKind::SampledImage, BindingKind::StorageImage],
+            std::mem::size_of::<CopyParams>() as u32,
+            1,
+            specialization,
+        )
+        .expect("pipeline")
+    };
+    let before = ctx.pipeline_cache_stats();
+    let first = make(&[]);
+    let again = make(&[]);
+    let other = make(&[7]);
+    let after = ctx.pipeline_cache_stats();
+    assert_eq!(
+        after.pipelines_built - before.pipelines_built,
+        2,
+        "[] once, [7] once"
+    );
+    assert_eq!(after.pipelines_reused - before.pipelines_reused, 1);
+    drop((first, again, other));
+    // A pipeline whose users all dropped is still served from the store,
+    // and the shared pipeline computes what a fresh one does.
+    let dims = [5, 3, 2];
+    let values = random_f32(voxel_count(dims), 9);
+    let (out, _) = run_copy_test(
+        &ctx,
+        TexelFormat::R32Float,
+        dims,
+        bytemuck::cast_slice(&values),
+        0,
+        DEFAULT_STAGING_BYTES,
+    );
+    assert_eq!(
+        ctx.pipeline_cache_stats().pipelines_built,
+        after.pipelines_built
+    );
+    for (o, v) in out.iter().zip(&values) {
+        assert_eq!(o.to_bits(), (v * 2.0).to_bits());
+    }
+    let log = Arc::clone(ctx.validation_log());
+    drop(ctx);
+    assert_no_validation_messages(&log);
+}

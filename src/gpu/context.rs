@@ -14,6 +14,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use ash::vk;
 use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 
+use super::pipeline::ComputePipelineStore;
 use super::pipeline_cache::{DriverKey, PipelineCache, PipelineCacheLocation, PipelineCacheStats};
 
 /// Environment variable selecting the adapter by a substring of its name
@@ -220,6 +221,7 @@ pub struct GpuContext {
     allocator: ManuallyDrop<Mutex<Allocator>>,
     submission: Mutex<Submission>,
     pipeline_cache: PipelineCache,
+    compute_pipelines: Mutex<ComputePipelineStore>,
     nearest_sampler: vk::Sampler,
     device_debug: Option<ash::ext::debug_utils::Device>,
     device: ash::Device,
@@ -463,6 +465,7 @@ impl GpuContext {
             allocator: ManuallyDrop::new(Mutex::new(allocator)),
             submission: Mutex::new(Submission { queue, pool }),
             pipeline_cache,
+            compute_pipelines: Mutex::default(),
             nearest_sampler,
             device_debug,
             device,
@@ -540,7 +543,15 @@ impl GpuContext {
 
     /// Cache file, bytes loaded at start-up, pipelines built and their time.
     pub fn pipeline_cache_stats(&self) -> PipelineCacheStats {
-        self.pipeline_cache.stats(&self.device)
+        PipelineCacheStats {
+            pipelines_reused: lock_ignoring_poison(&self.compute_pipelines).hits(),
+            ..self.pipeline_cache.stats(&self.device)
+        }
+    }
+
+    /// Compiled compute pipelines shared by every pass of this context.
+    pub(crate) fn compute_pipelines(&self) -> MutexGuard<'_, ComputePipelineStore> {
+        lock_ignoring_poison(&self.compute_pipelines)
     }
 
     /// Writes the pipeline cache now (it is also written on drop). Returns
@@ -671,6 +682,7 @@ impl Drop for GpuContext {
             self.device.destroy_command_pool(submission.pool, None);
             drop(submission);
             self.device.destroy_sampler(self.nearest_sampler, None);
+            lock_ignoring_poison(&self.compute_pipelines).clear();
             self.pipeline_cache.destroy(&self.device);
             self.device.destroy_device(None);
             if let Some((loader, messenger)) = self.messenger.take() {

@@ -10,7 +10,7 @@ use super::memory::{Buffer, Image3d};
 use super::shaders::Spirv;
 
 /// What one binding of set 0 holds (binding numbers are the slice indices).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum BindingKind {
     /// `sampler3D`, read in SHADER_READ_ONLY_OPTIMAL with the context's
     /// nearest clamp-to-edge sampler.
@@ -52,15 +52,113 @@ impl Descriptor<'_> {
     }
 }
 
+/// A compute pipeline and the pool its descriptor sets come from. The
+/// compiled part is shared through the context's store
+/// ([`ComputePipelineStore`]): asking again for the same shader, bindings,
+/// push-constant size and specialization (a retrained model of the same
+/// shape, the next material) costs a hash lookup, not a driver compile.
 pub struct ComputePipeline {
     ctx: Arc<GpuContext>,
     name: String,
     bindings: Vec<BindingKind>,
     push_constant_bytes: u32,
+    compiled: Arc<CompiledPipeline>,
+    /// This object's own: sets are never shared between users.
+    pool: vk::DescriptorPool,
+}
+
+/// Set layout, pipeline layout and pipeline of one build. Destroyed when the
+/// last user and the store let go; the store is emptied before the device
+/// is destroyed, and every submission using a pipeline is waited on before
+/// its `ComputePipeline` drops (see `gpu` module docs).
+pub(crate) struct CompiledPipeline {
+    device: ash::Device,
     set_layout: vk::DescriptorSetLayout,
     layout: vk::PipelineLayout,
     pipeline: vk::Pipeline,
-    pool: vk::DescriptorPool,
+}
+
+impl Drop for CompiledPipeline {
+    fn drop(&mut self) {
+        // SAFETY: no user is left (Arc), so no recording or pending
+        // submission refers to these handles; null handles are no-ops.
+        unsafe {
+            self.device.destroy_pipeline(self.pipeline, None);
+            self.device.destroy_pipeline_layout(self.layout, None);
+            self.device
+                .destroy_descriptor_set_layout(self.set_layout, None);
+        }
+    }
+}
+
+/// What makes two compute pipelines interchangeable. The SPIR-V is
+/// identified by its embedded words (name, address, length): shaders are
+/// `'static` data compiled into the binary.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub(crate) struct ComputeKey {
+    shader: &'static str,
+    code: (usize, usize),
+    bindings: Vec<BindingKind>,
+    push_constant_bytes: u32,
+    specialization: Vec<u32>,
+}
+
+/// The context's compiled compute pipelines, least recently used evicted
+/// past [`ComputePipelineStore::CAPACITY`] (an evicted pipeline lives on
+/// while a user holds it).
+#[derive(Default)]
+pub(crate) struct ComputePipelineStore {
+    entries: std::collections::HashMap<ComputeKey, (Arc<CompiledPipeline>, u64)>,
+    tick: u64,
+    hits: u64,
+}
+
+impl ComputePipelineStore {
+    const CAPACITY: usize = 64;
+
+    fn get(&mut self, key: &ComputeKey) -> Option<Arc<CompiledPipeline>> {
+        self.tick += 1;
+        let tick = self.tick;
+        let (compiled, used) = self.entries.get_mut(key)?;
+        *used = tick;
+        self.hits += 1;
+        Some(Arc::clone(compiled))
+    }
+
+    /// Keeps `compiled` unless another thread stored the same key first
+    /// (then that one is returned and this one dropped).
+    fn insert(
+        &mut self,
+        key: ComputeKey,
+        compiled: Arc<CompiledPipeline>,
+    ) -> Arc<CompiledPipeline> {
+        if let Some(existing) = self.get(&key) {
+            return existing;
+        }
+        if self.entries.len() >= Self::CAPACITY {
+            let oldest = self
+                .entries
+                .iter()
+                .min_by_key(|(_, (_, used))| *used)
+                .map(|(k, _)| k.clone());
+            if let Some(oldest) = oldest {
+                self.entries.remove(&oldest);
+            }
+        }
+        self.tick += 1;
+        self.entries.insert(key, (Arc::clone(&compiled), self.tick));
+        compiled
+    }
+
+    /// Requests answered from the store so far.
+    pub(crate) fn hits(&self) -> u64 {
+        self.hits
+    }
+
+    /// Drops every entry (the context does it before destroying the device).
+    pub(crate) fn clear(&mut self) {
+        self.entries.clear();
+    }
 }
 
 impl std::fmt::Debug for ComputePipeline {
@@ -117,62 +215,46 @@ impl ComputePipeline {
                 ),
             });
         }
+        let types: Vec<_> = bindings.iter().map(|k| k.descriptor_type()).collect();
+        let key = ComputeKey {
+            shader: shader.name,
+            code: (shader.words().as_ptr() as usize, shader.words().len()),
+            bindings: bindings.to_vec(),
+            push_constant_bytes,
+            specialization: specialization.to_vec(),
+        };
+        let cached = ctx.compute_pipelines().get(&key);
+        let compiled = match cached {
+            Some(compiled) => compiled,
+            None => {
+                // Built without holding the store's lock: a slow compile must
+                // not stall other threads' cache hits.
+                let built = Arc::new(build_compute(
+                    ctx,
+                    name,
+                    shader,
+                    &types,
+                    push_constant_bytes,
+                    specialization,
+                )?);
+                ctx.compute_pipelines().insert(key, built)
+            }
+        };
         let mut pipeline = ComputePipeline {
             ctx: Arc::clone(ctx),
             name: name.to_owned(),
             bindings: bindings.to_vec(),
             push_constant_bytes,
-            set_layout: vk::DescriptorSetLayout::null(),
-            layout: vk::PipelineLayout::null(),
-            pipeline: vk::Pipeline::null(),
+            compiled,
             pool: vk::DescriptorPool::null(),
         };
-        // Objects are stored as they are made so Drop cleans up on failure.
-        let device = ctx.device();
-        let types: Vec<_> = bindings.iter().map(|k| k.descriptor_type()).collect();
-        let stage = vk::ShaderStageFlags::COMPUTE;
-        pipeline.set_layout = create_set_layout(ctx, &types, stage)?;
-        ctx.set_name(pipeline.set_layout, &format!("{name} set layout"));
-
-        pipeline.layout =
-            create_pipeline_layout(ctx, pipeline.set_layout, stage, push_constant_bytes)?;
-        ctx.set_name(pipeline.layout, &format!("{name} layout"));
-
-        // SAFETY (all calls below): create infos are valid and outlive the calls.
-        let module_info = vk::ShaderModuleCreateInfo::default().code(shader.words());
-        let module = unsafe { device.create_shader_module(&module_info, None) }
-            .map_err(vk_err("vkCreateShaderModule"))?;
-        ctx.set_name(module, shader.name);
-        let entries = specialization_entries(specialization.len());
-        let spec_info = vk::SpecializationInfo::default()
-            .map_entries(&entries)
-            .data(bytemuck::cast_slice(specialization));
-        let mut stage = vk::PipelineShaderStageCreateInfo::default()
-            .stage(vk::ShaderStageFlags::COMPUTE)
-            .module(module)
-            .name(c"main");
-        if !specialization.is_empty() {
-            stage = stage.specialization_info(&spec_info);
-        }
-        let create = vk::ComputePipelineCreateInfo::default()
-            .stage(stage)
-            .layout(pipeline.layout);
-        let started = std::time::Instant::now();
-        let created =
-            unsafe { device.create_compute_pipelines(ctx.pipeline_cache(), &[create], None) };
-        ctx.record_pipeline_build(name, started.elapsed());
-        // The module is only needed during pipeline creation.
-        unsafe { device.destroy_shader_module(module, None) };
-        pipeline.pipeline =
-            created.map_err(|(_, e)| GpuError::from_vk("vkCreateComputePipelines", e))?[0];
-        ctx.set_name(pipeline.pipeline, name);
-
         let sizes = descriptor_pool_sizes(&types, max_sets);
         if !sizes.is_empty() {
             let pool_info = vk::DescriptorPoolCreateInfo::default()
                 .max_sets(max_sets.max(1))
                 .pool_sizes(&sizes);
-            pipeline.pool = unsafe { device.create_descriptor_pool(&pool_info, None) }
+            // SAFETY: the create info is valid and outlives the call.
+            pipeline.pool = unsafe { ctx.device().create_descriptor_pool(&pool_info, None) }
                 .map_err(vk_err("vkCreateDescriptorPool"))?;
             ctx.set_name(pipeline.pool, &format!("{name} descriptor pool"));
         }
@@ -200,7 +282,7 @@ impl ComputePipeline {
                 ),
             });
         }
-        let layouts = [self.set_layout];
+        let layouts = [self.compiled.set_layout];
         let info = vk::DescriptorSetAllocateInfo::default()
             .descriptor_pool(self.pool)
             .set_layouts(&layouts);
@@ -296,12 +378,12 @@ impl ComputePipeline {
         let device = self.ctx.device();
         // SAFETY: cmd is recording; all handles belong to this device.
         unsafe {
-            device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, self.pipeline);
+            device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, self.compiled.pipeline);
             if let Some(set) = set {
                 device.cmd_bind_descriptor_sets(
                     cmd,
                     vk::PipelineBindPoint::COMPUTE,
-                    self.layout,
+                    self.compiled.layout,
                     0,
                     &[set],
                     &[],
@@ -310,7 +392,7 @@ impl ComputePipeline {
             if !push_constants.is_empty() {
                 device.cmd_push_constants(
                     cmd,
-                    self.layout,
+                    self.compiled.layout,
                     vk::ShaderStageFlags::COMPUTE,
                     0,
                     push_constants,
@@ -328,15 +410,65 @@ pub fn workgroup_count(dims: [u32; 3], local_size: [u32; 3]) -> [u32; 3] {
     [0, 1, 2].map(|i| dims[i].div_ceil(local_size[i].max(1)))
 }
 
+/// Compiles `shader` into a compute pipeline with set-0 bindings `types`.
+fn build_compute(
+    ctx: &GpuContext,
+    name: &str,
+    shader: &Spirv,
+    types: &[vk::DescriptorType],
+    push_constant_bytes: u32,
+    specialization: &[u32],
+) -> Result<CompiledPipeline, GpuError> {
+    let device = ctx.device();
+    // Handles are stored as they are made so Drop cleans up on failure.
+    let mut compiled = CompiledPipeline {
+        device: device.clone(),
+        set_layout: vk::DescriptorSetLayout::null(),
+        layout: vk::PipelineLayout::null(),
+        pipeline: vk::Pipeline::null(),
+    };
+    let stage = vk::ShaderStageFlags::COMPUTE;
+    compiled.set_layout = create_set_layout(ctx, types, stage)?;
+    ctx.set_name(compiled.set_layout, &format!("{name} set layout"));
+    compiled.layout = create_pipeline_layout(ctx, compiled.set_layout, stage, push_constant_bytes)?;
+    ctx.set_name(compiled.layout, &format!("{name} layout"));
+
+    // SAFETY (all calls below): create infos are valid and outlive the calls.
+    let module_info = vk::ShaderModuleCreateInfo::default().code(shader.words());
+    let module = unsafe { device.create_shader_module(&module_info, None) }
+        .map_err(vk_err("vkCreateShaderModule"))?;
+    ctx.set_name(module, shader.name);
+    let entries = specialization_entries(specialization.len());
+    let spec_info = vk::SpecializationInfo::default()
+        .map_entries(&entries)
+        .data(bytemuck::cast_slice(specialization));
+    let mut stage_info = vk::PipelineShaderStageCreateInfo::default()
+        .stage(stage)
+        .module(module)
+        .name(c"main");
+    if !specialization.is_empty() {
+        stage_info = stage_info.specialization_info(&spec_info);
+    }
+    let create = vk::ComputePipelineCreateInfo::default()
+        .stage(stage_info)
+        .layout(compiled.layout);
+    let started = std::time::Instant::now();
+    let created = unsafe { device.create_compute_pipelines(ctx.pipeline_cache(), &[create], None) };
+    ctx.record_pipeline_build(name, started.elapsed());
+    // The module is only needed during pipeline creation.
+    unsafe { device.destroy_shader_module(module, None) };
+    compiled.pipeline =
+        created.map_err(|(_, e)| GpuError::from_vk("vkCreateComputePipelines", e))?[0];
+    ctx.set_name(compiled.pipeline, name);
+    Ok(compiled)
+}
+
 impl Drop for ComputePipeline {
     fn drop(&mut self) {
-        destroy_pipeline_objects(
-            &self.ctx,
-            self.pool,
-            self.pipeline,
-            self.layout,
-            self.set_layout,
-        );
+        // SAFETY: the owner waited for every submission that used this
+        // pipeline's sets (module docs); the compiled part is released with
+        // the Arc.
+        unsafe { self.ctx.device().destroy_descriptor_pool(self.pool, None) };
     }
 }
 

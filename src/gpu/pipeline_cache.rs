@@ -176,6 +176,9 @@ pub struct PipelineCacheStats {
     pub pipelines_built: u32,
     /// Their total build time.
     pub build_seconds: f64,
+    /// Compute-pipeline requests answered by an already-built pipeline of
+    /// this context (no driver call).
+    pub pipelines_reused: u64,
     /// Bytes the driver holds now; a driver that keeps nothing across runs
     /// (lavapipe 22) reports only its header.
     pub driver_bytes: usize,
@@ -271,6 +274,7 @@ impl PipelineCache {
             loaded_bytes: self.loaded_bytes,
             pipelines_built: self.builds.load(Ordering::Relaxed),
             build_seconds: self.build_micros.load(Ordering::Relaxed) as f64 * 1e-6,
+            pipelines_reused: 0,
             driver_bytes,
         }
     }

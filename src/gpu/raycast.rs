@@ -1300,7 +1300,7 @@ pub struct RayCaster {
     render_pass: vk::RenderPass,
     target: Option<Target>,
     volume: Option<RenderVolume>,
-    pipelines: std::collections::HashMap<PipelineKey, RayPipeline>,
+    pipelines: RayPipelines,
     /// A 1-voxel RG32UI image bound as the neighbourhood image when POST
     /// reads trilinearly (the binding exists in every POST pipeline).
     unused_uint: Option<Image3d>,
@@ -1398,7 +1398,7 @@ impl RayCaster {
             render_pass,
             target: None,
             volume: None,
-            pipelines: std::collections::HashMap::new(),
+            pipelines: RayPipelines::default(),
             unused_uint: None,
         })
     }
@@ -2651,22 +2651,44 @@ struct PipelineKey {
     specialization: Vec<u32>,
 }
 
-/// Pipelines kept per [`RayCaster`]: lavapipe JIT-compiles a pipeline's
-/// shaders on first use, far longer than a frame at small sizes, so an
-/// orbiting viewer must not rebuild them per frame.
-const MAX_CACHED_PIPELINES: usize = 16;
+/// Pipelines kept per [`RayCaster`], least recently used evicted past
+/// [`RayPipelines::CAPACITY`]: lavapipe compiles a pipeline for seconds, so
+/// an orbiting viewer must never rebuild one per frame, and toggling
+/// PRE/POST/compare or a material must not throw away the others.
+#[derive(Default)]
+struct RayPipelines {
+    entries: std::collections::HashMap<PipelineKey, (RayPipeline, u64)>,
+    tick: u64,
+}
+
+impl RayPipelines {
+    const CAPACITY: usize = 16;
+
+    fn clear(&mut self) {
+        self.entries.clear();
+    }
+}
 
 fn pipeline_for<'a>(
     ctx: &Arc<GpuContext>,
     render_pass: vk::RenderPass,
-    cache: &'a mut std::collections::HashMap<PipelineKey, RayPipeline>,
+    cache: &'a mut RayPipelines,
     key: PipelineKey,
     fragment: &Spirv,
 ) -> Result<&'a mut RayPipeline, GpuError> {
-    if !cache.contains_key(&key) {
-        if cache.len() >= MAX_CACHED_PIPELINES {
-            // Nothing is in flight between renders: any entry may go.
-            cache.clear();
+    cache.tick += 1;
+    let tick = cache.tick;
+    if !cache.entries.contains_key(&key) {
+        if cache.entries.len() >= RayPipelines::CAPACITY {
+            // Nothing is in flight between renders: the oldest may go.
+            let oldest = cache
+                .entries
+                .iter()
+                .min_by_key(|(_, (_, used))| *used)
+                .map(|(k, _)| k.clone());
+            if let Some(oldest) = oldest {
+                cache.entries.remove(&oldest);
+            }
         }
         let pipeline = RayPipeline::new(
             ctx,
@@ -2676,11 +2698,14 @@ fn pipeline_for<'a>(
             key.push_constant_bytes,
             &key.specialization,
         )?;
-        cache.insert(key.clone(), pipeline);
+        cache.entries.insert(key.clone(), (pipeline, tick));
     }
-    cache.get_mut(&key).ok_or_else(|| GpuError::OutOfMemory {
-        during: "caching a ray-casting pipeline".into(),
-    })
+    let (pipeline, used) = cache
+        .entries
+        .get_mut(&key)
+        .expect("the entry was inserted above");
+    *used = tick;
+    Ok(pipeline)
 }
 
 /// Every SVM as one block of vec4s for the POST SVM shader (layout in
