@@ -4,6 +4,7 @@
 
 use std::path::Path;
 use std::time::{Duration, Instant};
+use volpaint::paint::{phantom_strokes, tissue_paint_label};
 
 use volpaint::app::{
     classify_slice, colour_bar, colour_map, least_certain_region, slice_voxel_index, Action,
@@ -47,9 +48,9 @@ fn app_with(ph: &Phantom, opts: AppOptions) -> AppState {
 
 /// The phantom's brain ("in" for material 1) and "out" strokes.
 fn paint_brain(app: &mut AppState, ph: &Phantom) -> usize {
-    ph.strokes
+    phantom_strokes(ph)
         .iter()
-        .filter(|s| s.label == Tissue::Brain.paint_label() || s.label == LABEL_OUT)
+        .filter(|s| s.label == tissue_paint_label(Tissue::Brain) || s.label == LABEL_OUT)
         .map(|s| app.paint_stroke(s).expect("stroke"))
         .sum()
 }
@@ -371,7 +372,7 @@ fn only_the_selected_material_trains() {
         name: Some("lesion".into()),
     })
     .unwrap();
-    for s in &ph.strokes {
+    for s in &phantom_strokes(&ph) {
         app.paint_stroke(s).unwrap();
     }
     assert!(
@@ -1465,10 +1466,9 @@ fn follow_mode_shows_the_served_model_and_its_updates() {
     // The trainer goes on and saves again: the viewer follows.
     // New paint first: a trainer that has converged on the old paint
     // rightly stops changing its weights. Then train until it publishes.
-    let extra = ph
-        .strokes
+    let extra = phantom_strokes(&ph)
         .iter()
-        .find(|s| s.label != Tissue::Brain.paint_label() && s.label != LABEL_OUT)
+        .find(|s| s.label != tissue_paint_label(Tissue::Brain) && s.label != LABEL_OUT)
         .map(|s| Stroke {
             label: LABEL_OUT,
             ..s.clone()

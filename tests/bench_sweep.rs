@@ -8,6 +8,7 @@
 mod gpu_support;
 
 use std::process::Command;
+use volpaint::paint::phantom_strokes;
 
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
@@ -21,9 +22,9 @@ use volpaint::classify::region::{classify_bricks, BrickGrid};
 use volpaint::classify::svm::{Svm, SvmParams};
 use volpaint::classify::train::LearnerChoice;
 use volpaint::features::{FeatureSpec, Inputs};
-use volpaint::gpu::raycast::CuttingPlane;
 use volpaint::paint::{LabelVolume, PaintSession, LABEL_OUT};
 use volpaint::volume::phantom::{self, PhantomParams, Tissue};
+use volpaint::volume::CuttingPlane;
 use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
 
 fn painted_phantom(size: usize) -> (Volume, LabelVolume, Vec<bool>) {
@@ -33,7 +34,7 @@ fn painted_phantom(size: usize) -> (Volume, LabelVolume, Vec<bool>) {
     })
     .expect("phantom");
     let mut paint = PaintSession::for_volume(&ph.volume);
-    for s in &ph.strokes {
+    for s in &phantom_strokes(&ph) {
         paint.apply(s).expect("stroke");
     }
     let truth = ph.truth_mask(Tissue::Brain);

@@ -9,6 +9,7 @@ use volpaint::features::{
     BankGroup, BankPlanes, BankSpec, BrickPlacement, FeatureChoice, FeatureError, FeatureSpec,
     Inputs, RowExtractor, DEFAULT_SCALES_MM,
 };
+use volpaint::paint::phantom_strokes;
 use volpaint::volume::{axis_aligned_affine, Volume, VoxelData};
 
 fn f32_volume(dims: [usize; 3], spacing: [f32; 3], f: impl Fn(f32, f32, f32) -> f32) -> Volume {
@@ -523,7 +524,7 @@ fn bank_pruning_keeps_accuracy_and_the_scene() {
     })
     .unwrap();
     let mut paint = PaintSession::for_volume(&ph.volume);
-    for s in &ph.strokes {
+    for s in &phantom_strokes(&ph) {
         paint.apply(s).unwrap();
     }
     let choice = FeatureChoice::parse("value,smooth,laplacian,hessian", Some("1,2,4"), 1).unwrap();

@@ -7,6 +7,7 @@ use volpaint::classify::model::{ApplyWarning, ModelFile, SourceInfo};
 use volpaint::classify::svm::SvmParams;
 use volpaint::classify::train::{train_material, LearnerChoice};
 use volpaint::features::{FeatureSpec, Inputs, PositionMode};
+use volpaint::paint::phantom_strokes;
 use volpaint::paint::{LabelVolume, PaintSession};
 use volpaint::volume::phantom::{generate, PhantomParams};
 use volpaint::volume::{Volume, VoxelData};
@@ -18,7 +19,7 @@ fn painted(size: usize) -> (Volume, LabelVolume) {
     })
     .unwrap();
     let mut paint = PaintSession::for_volume(&ph.volume);
-    for s in &ph.strokes {
+    for s in &phantom_strokes(&ph) {
         paint.apply(s).unwrap();
     }
     (ph.volume, paint.into_labels())

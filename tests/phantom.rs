@@ -4,6 +4,7 @@
 
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
+use volpaint::paint::phantom_strokes;
 
 use volpaint::classify::metrics::{best_interval_dice, dice};
 use volpaint::paint::{material_label, Axis, Stroke, LABEL_OUT};
@@ -63,7 +64,7 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
     let b = small(7, false);
     assert_eq!(bytes(&a.volume), bytes(&b.volume));
     assert_eq!(a.truth, b.truth);
-    assert_eq!(a.strokes, b.strokes);
+    assert_eq!(phantom_strokes(&a), phantom_strokes(&b));
 
     let c = small(8, false);
     let differing = bytes(&a.volume)
@@ -76,7 +77,7 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
         differing > bytes(&a.volume).len() / 2,
         "only {differing} voxels differ between seeds"
     );
-    assert_ne!(a.strokes, c.strokes);
+    assert_ne!(phantom_strokes(&a), phantom_strokes(&c));
 }
 
 #[test]
@@ -254,7 +255,7 @@ fn check_strokes(p: &Phantom) -> [usize; 5] {
     let dims = p.volume.dims();
     let spacing = p.volume.spacing_mm();
     let mut painted_per_tissue = [0usize; 5];
-    for s in &p.strokes {
+    for s in &phantom_strokes(p) {
         let axis_index = match s.axis {
             Axis::X => 0,
             Axis::Y => 1,
@@ -291,16 +292,17 @@ fn check_strokes(p: &Phantom) -> [usize; 5] {
 fn strokes_paint_only_their_own_tissue() {
     let (p, _) = default_phantom();
     let painted = check_strokes(p);
+    let strokes = phantom_strokes(p);
     println!(
         "{} strokes; painted voxels by tissue {painted:?}",
-        p.strokes.len()
+        strokes.len()
     );
-    assert!(p.strokes.len() >= 30, "only {} strokes", p.strokes.len());
+    assert!(strokes.len() >= 30, "only {} strokes", strokes.len());
     for t in Tissue::ALL {
         assert!(painted[t as usize] > 0, "no stroke on {t:?}");
     }
     for axis in [Axis::X, Axis::Y, Axis::Z] {
-        assert!(p.strokes.iter().any(|s| s.axis == axis && s.label == 2));
+        assert!(strokes.iter().any(|s| s.axis == axis && s.label == 2));
     }
     // Smaller and anisotropic grids keep the guarantee (the lesion may be
     // too small for a stroke there, the rest must be painted).

@@ -8,6 +8,7 @@ use volpaint::classify::mlp::MlpParams;
 use volpaint::classify::svm::SvmParams;
 use volpaint::classify::train::{train_material, LearnerChoice};
 use volpaint::features::{FeatureSpec, Inputs};
+use volpaint::paint::phantom_strokes;
 use volpaint::paint::PaintSession;
 use volpaint::volume::phantom::{generate, PhantomParams, Tissue};
 
@@ -20,7 +21,7 @@ fn check(rgb: bool) {
     .unwrap();
     let v = &ph.volume;
     let mut paint = PaintSession::for_volume(v);
-    for s in &ph.strokes {
+    for s in &phantom_strokes(&ph) {
         paint.apply(s).unwrap();
     }
     let truth = ph.truth_mask(Tissue::Brain);

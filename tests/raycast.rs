@@ -12,11 +12,12 @@ use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
-    CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, Material,
-    OrbitCamera, PostFetch, RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource,
+    Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
+    PostFetch, RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource,
     DEFAULT_STAGING_BYTES,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
+use volpaint::volume::CuttingPlane;
 use volpaint::volume::{Volume, VoxelData};
 
 const N_FEATURES: usize = 11; // value, gradient, 6 neighbours, 3 position

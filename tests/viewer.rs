@@ -6,6 +6,7 @@
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+use volpaint::paint::phantom_strokes;
 
 const LAVAPIPE_ICD: &str = "/usr/share/vulkan/icd.d/lvp_icd.x86_64.json";
 
@@ -343,7 +344,7 @@ fn follow_shows_a_served_model() {
         ..AppOptions::default()
     };
     let mut trainer = AppState::phantom(&params, options).expect("app");
-    for s in &ph.strokes {
+    for s in &phantom_strokes(&ph) {
         trainer.paint_stroke(s).expect("stroke");
     }
     trainer.train_for(Duration::from_millis(100));

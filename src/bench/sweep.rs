@@ -28,9 +28,10 @@ use crate::classify::train::LearnerChoice;
 use crate::classify::{Classifier, TrainingSet};
 use crate::features::{FeatureSpec, Inputs, PositionMode};
 use crate::gpu::path_choice::{choose_path, PathChoice, PathCosts};
-use crate::gpu::raycast::{CuttingPlane, Frame, Material, RayCaster, RenderSettings};
+use crate::gpu::raycast::{Frame, Material, RayCaster, RenderSettings};
 use crate::gpu::{CertaintyFormat, GpuClassifier, GpuClassifyOptions, GpuContext, WeightSource};
 use crate::paint::LabelVolume;
+use crate::volume::CuttingPlane;
 use crate::volume::Volume;
 
 /// What to sweep.

@@ -12,8 +12,7 @@ use rayon::prelude::*;
 
 use super::Classifier;
 use crate::features::{FeatureError, FeatureSpec, RowExtractor};
-use crate::gpu::raycast::CuttingPlane;
-use crate::volume::Volume;
+use crate::volume::{CuttingPlane, Volume};
 
 /// A grid of `brick`³ voxel bricks over a volume of `dims` voxels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -3,6 +3,7 @@
 //! [`crate::bench::sweep`] (table, JSON, CSV, Pareto PNG), or with
 //! `--classic` the earlier fixed learner table.
 
+use crate::paint::phantom_strokes;
 use std::path::PathBuf;
 
 use anyhow::Result;
@@ -127,7 +128,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 ..PhantomParams::default()
             })?;
             let mut paint = PaintSession::for_volume(&ph.volume);
-            for s in &ph.strokes {
+            for s in &phantom_strokes(&ph) {
                 paint.apply(s)?;
             }
             let truth = ph.truth_mask(Tissue::Brain);

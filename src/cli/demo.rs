@@ -3,6 +3,7 @@
 //! whole volume, scores against the truth next to the best 1-D transfer
 //! function, reports timings and writes the certainty volumes.
 
+use crate::paint::phantom_strokes;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -70,14 +71,14 @@ pub fn run(args: DemoArgs) -> Result<()> {
         t.elapsed().as_secs_f64()
     );
     let mut paint = PaintSession::for_volume(v);
-    for s in &ph.strokes {
+    for s in &phantom_strokes(&ph) {
         paint.apply(s)?;
     }
     let spec = FeatureSpec::for_volume(v, Inputs::all(v.channels()))?;
     let truth = ph.truth_mask(Tissue::Brain);
     println!(
         "{} built-in strokes, {} painted voxels, {} inputs: {}",
-        ph.strokes.len(),
+        phantom_strokes(&ph).len(),
         paint.labels().painted_count(),
         spec.len(),
         spec.names().join(", ")

@@ -4,6 +4,7 @@
 //! sizes, written as `report.json` and `report.md`. Timing only: the
 //! correctness checks against the CPU are the GPU tests'.
 
+use crate::paint::phantom_strokes;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -428,9 +429,10 @@ fn trained_phantom(size: usize) -> Result<(Volume, FeatureSpec, AnyClassifier)> 
         size,
         ..PhantomParams::default()
     })?;
+    let strokes = phantom_strokes(&ph);
     let volume = ph.volume;
     let mut paint = PaintSession::for_volume(&volume);
-    for s in &ph.strokes {
+    for s in &strokes {
         paint.apply(s)?;
     }
     let spec = FeatureSpec::for_volume(&volume, Inputs::all(1))?;

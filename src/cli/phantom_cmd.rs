@@ -1,5 +1,6 @@
 //! `volpaint phantom`: write the default data set, its truth and its strokes.
 
+use crate::paint::phantom_strokes;
 use std::path::PathBuf;
 
 use anyhow::Result;
@@ -77,7 +78,7 @@ pub fn run(args: PhantomArgs) -> Result<()> {
         &ph.truth,
     )?;
     let mut paint = PaintSession::for_volume(v);
-    for stroke in &ph.strokes {
+    for stroke in &phantom_strokes(&ph) {
         paint.apply(stroke)?;
     }
     let labels_path = super::out_path(&args.out, "labels.nii.gz")?;
@@ -90,7 +91,7 @@ pub fn run(args: PhantomArgs) -> Result<()> {
     println!(
         "wrote {} ({} built-in strokes; 1 = out, 2 = brain, 3 = lesion)",
         labels_path.display(),
-        ph.strokes.len()
+        phantom_strokes(&ph).len()
     );
     Ok(())
 }

@@ -2,6 +2,7 @@
 //! vectors) within an accuracy tolerance on held-out paint, and the
 //! classification time it saves.
 
+use crate::paint::phantom_strokes;
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
@@ -70,7 +71,7 @@ pub fn run(args: PruneArgs) -> Result<()> {
                 ..PhantomParams::default()
             })?;
             let mut paint = PaintSession::for_volume(&ph.volume);
-            for s in &ph.strokes {
+            for s in &phantom_strokes(&ph) {
                 paint.apply(s)?;
             }
             (ph.volume, paint.into_labels())

@@ -16,12 +16,12 @@ use crate::features::FeatureSpec;
 use crate::gpu::progressive::{upscale, CostModel, LEVELS};
 use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
-    BrickRanges, CuttingPlane, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext,
-    GpuOptions, Material, OrbitCamera, PostFetch, RayCaster, RenderSettings, Shading, SlicerPlanes,
+    BrickRanges, Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions,
+    Material, OrbitCamera, PostFetch, RayCaster, RenderSettings, Shading, SlicerPlanes,
     WeightSource,
 };
 use crate::remote::{FollowOptions, ModelFollower};
-use crate::volume::Volume;
+use crate::volume::{CuttingPlane, Volume};
 
 /// `--post-fetch` ([`PostFetch`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

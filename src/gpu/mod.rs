@@ -48,8 +48,8 @@ pub mod raycast;
 pub use camera::{CameraError, OrbitCamera};
 pub use post_bounds::BrickRanges;
 pub use raycast::{
-    CuttingPlane, Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings,
-    Shading, SlicerPlanes,
+    Frame, FrameDiff, Material, Occupancy, RayCaster, RenderError, RenderSettings, Shading,
+    SlicerPlanes,
 };
 pub use raycast::{FullBricks, PostBrickCounts, PostFetch, PostOccupancy};
 pub use volume_texture::SharedVolume;

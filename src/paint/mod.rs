@@ -6,6 +6,7 @@ mod brush;
 mod history;
 mod label_file;
 mod labels;
+mod phantom_strokes;
 mod samples;
 
 use serde::{Deserialize, Serialize};
@@ -14,6 +15,7 @@ use thiserror::Error;
 pub use brush::{paint_stroke, StrokeDiff, VoxelChange};
 pub use history::PaintSession;
 pub use labels::LabelVolume;
+pub use phantom_strokes::{phantom_strokes, tissue_paint_label};
 pub use samples::{gather_sample_indices, gather_samples, SampleIndices};
 
 use crate::features::FeatureError;

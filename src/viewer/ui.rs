@@ -22,9 +22,10 @@ use crate::app::{
 };
 use crate::features::PositionMode;
 use crate::gpu::progressive::{Level, LevelChooser, LEVELS};
-use crate::gpu::{CuttingPlane, GpuContext, Material as GpuMaterial, RenderSettings, SlicerPlanes};
+use crate::gpu::{GpuContext, Material as GpuMaterial, RenderSettings, SlicerPlanes};
 use crate::paint::Axis;
 use crate::volume::phantom::PhantomParams;
+use crate::volume::CuttingPlane;
 
 /// Per-frame facts from the event loop that the panels show.
 pub struct FrameInfo<'a> {

@@ -3,6 +3,7 @@
 //! feature normalisation needs. Loaders live in submodules, one per format.
 
 pub mod chunks;
+mod cutting_plane;
 mod decode;
 pub mod gzip;
 pub mod mgh;
@@ -19,6 +20,7 @@ use glam::{DMat4, DVec3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+pub use cutting_plane::CuttingPlane;
 pub use stats::{IntensityStats, StatsAccumulator};
 
 /// Largest voxel payload we agree to allocate for one volume (bytes). Files
