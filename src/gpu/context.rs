@@ -69,6 +69,10 @@ pub enum GpuError {
     TimestampsUnsupported { adapter: String },
     #[error("{what} belongs to another GpuContext (device)")]
     WrongContext { what: String },
+    /// An invariant of volpaint's own code broke (a bug, not the user's
+    /// input or the device): reported instead of a misleading variant.
+    #[error("internal error in volpaint ({0}); please report it with the log (-vv)")]
+    Internal(String),
     #[error("could not save the pipeline cache {}: {source} (set VOLPAINT_PIPELINE_CACHE=off or to a writable folder)", path.display())]
     PipelineCacheSave {
         path: std::path::PathBuf,

@@ -127,9 +127,10 @@ impl Buffer {
     pub fn write(&mut self, offset_bytes: usize, data: &[u8]) -> Result<(), GpuError> {
         let name = self.name.clone();
         let size = self.size_bytes;
-        let mapped = self.mapped_mut().ok_or_else(|| GpuError::LimitExceeded {
-            what: format!("host write to buffer {name:?}"),
-            detail: "buffer is not host-visible".into(),
+        let mapped = self.mapped_mut().ok_or_else(|| {
+            GpuError::Internal(format!(
+                "host write to buffer {name:?}, which is not host-visible"
+            ))
         })?;
         let target = offset_bytes
             .checked_add(data.len())
@@ -713,9 +714,8 @@ impl Staging {
             };
             *slot = Some(Buffer::new(&self.ctx, name, size, usage, location)?);
         }
-        slot.as_mut().ok_or_else(|| GpuError::OutOfMemory {
-            during: "staging buffer creation".into(),
-        })
+        slot.as_mut()
+            .ok_or_else(|| GpuError::Internal("staging buffer missing after creation".into()))
     }
 
     /// Uploads a whole image (`data` tightly packed, x fastest) and leaves it
@@ -819,8 +819,8 @@ impl Staging {
                 }
             })?;
             let staging = self.buffer(false, row_bytes)?;
-            let mapped = staging.mapped().ok_or_else(|| GpuError::OutOfMemory {
-                during: "mapping the readback staging buffer".into(),
+            let mapped = staging.mapped().ok_or_else(|| {
+                GpuError::Internal("readback staging buffer is not host-mapped".into())
             })?;
             out[range.clone()].copy_from_slice(&mapped[..range.len()]);
         }
@@ -944,12 +944,9 @@ impl Staging {
                 device.cmd_copy_buffer(cmd, src.raw(), staging_raw, &[region]);
                 cmd_transfer_to_host(&ctx, cmd, staging_raw);
             })?;
-            let mapped = self
-                .buffer(false, 0)?
-                .mapped()
-                .ok_or_else(|| GpuError::OutOfMemory {
-                    during: "mapping the readback staging buffer".into(),
-                })?;
+            let mapped = self.buffer(false, 0)?.mapped().ok_or_else(|| {
+                GpuError::Internal("readback staging buffer is not host-mapped".into())
+            })?;
             piece.copy_from_slice(&mapped[..piece.len()]);
         }
         Ok(out)

@@ -267,20 +267,17 @@ impl ComputePipeline {
     /// created. The resources must outlive every dispatch that uses the set.
     pub fn create_set(&self, resources: &[Descriptor<'_>]) -> Result<vk::DescriptorSet, GpuError> {
         if self.bindings.is_empty() {
-            return Err(GpuError::LimitExceeded {
-                what: format!("descriptor set for pipeline {:?}", self.name),
-                detail: "the pipeline declares no bindings; dispatch with set None".into(),
-            });
+            return Err(GpuError::Internal(format!(
+                "descriptor set for pipeline {:?}, which declares no bindings",
+                self.name
+            )));
         }
         let kinds: Vec<_> = resources.iter().map(Descriptor::kind).collect();
         if kinds != self.bindings {
-            return Err(GpuError::LimitExceeded {
-                what: format!("descriptor set for pipeline {:?}", self.name),
-                detail: format!(
-                    "resources {kinds:?} do not match bindings {:?}",
-                    self.bindings
-                ),
-            });
+            return Err(GpuError::Internal(format!(
+                "descriptor set for pipeline {:?}: resources {kinds:?} do not match bindings {:?}",
+                self.name, self.bindings
+            )));
         }
         let layouts = [self.compiled.set_layout];
         let info = vk::DescriptorSetAllocateInfo::default()
@@ -359,14 +356,12 @@ impl ComputePipeline {
             });
         }
         if set.is_none() != self.bindings.is_empty() {
-            return Err(GpuError::LimitExceeded {
-                what: format!("dispatch of pipeline {:?}", self.name),
-                detail: format!(
-                    "descriptor set given: {}, bindings declared: {}",
-                    set.is_some(),
-                    self.bindings.len()
-                ),
-            });
+            return Err(GpuError::Internal(format!(
+                "dispatch of pipeline {:?}: descriptor set given: {}, bindings declared: {}",
+                self.name,
+                set.is_some(),
+                self.bindings.len()
+            )));
         }
         let limit = self.ctx.adapter().max_compute_work_group_count;
         if groups.iter().zip(limit).any(|(&g, max)| g > max) {

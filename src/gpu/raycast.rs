@@ -1624,7 +1624,10 @@ impl RayCaster {
         if volume.packed_certainty == Some(version) {
             return Ok(());
         }
-        let normals = volume.normals.as_mut().ok_or(RenderError::NoVolume)?;
+        let normals = volume
+            .normals
+            .as_mut()
+            .ok_or_else(|| GpuError::Internal("normals missing before packing".into()))?;
         let dims = normals.dims();
         let pipeline = ComputePipeline::new(
             &self.ctx,
@@ -2343,7 +2346,7 @@ impl RayCaster {
             .as_ref()
             .filter(|_| packed_bits.is_some())
             .or(self.unused_uint.as_ref())
-            .ok_or(RenderError::NoVolume)?;
+            .ok_or_else(|| GpuError::Internal("POST neighbourhood placeholder missing".into()))?;
         bindings.push(Binding::SampledNearest(neighbourhood.view()));
         // Bindings 8..=23: the bank's images (unused ones: the volume).
         if let Some(b) = bank_images {
@@ -2445,7 +2448,7 @@ fn draw(
             *target = Some(Target::new(ctx, render_pass, width, height)?);
         }
         let Some(target) = target.as_ref() else {
-            return Err(RenderError::NoVolume);
+            return Err(GpuError::Internal("render target missing after creation".into()).into());
         };
         let timestamps = match Timestamps::new(ctx, "raycast timestamps", 2) {
             Ok(t) => Some(t),
@@ -2556,8 +2559,8 @@ fn draw(
         let rgba = target
             .readback
             .mapped()
-            .ok_or_else(|| GpuError::OutOfMemory {
-                during: "mapping the raycast readback buffer".into(),
+            .ok_or_else(|| {
+                GpuError::Internal("ray-cast readback buffer is not host-mapped".into())
             })?
             .to_vec();
         Ok(Frame {
