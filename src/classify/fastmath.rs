@@ -42,7 +42,8 @@ const LOG2_E: f32 = std::f32::consts::LOG2_E;
 const LN2_HI: f32 = 0.693_359_4;
 const LN2_LO: f32 = -2.121_944_4e-4;
 // 1.5·2^23: adding it rounds a float with |t| < 2^22 to the nearest integer
-// (ties to even) without a `round` instruction, which SSE2 lacks.
+// (ties to even) without a `round` instruction, which SSE2 lacks, and leaves
+// that integer in the low mantissa bits.
 const ROUND_MAGIC: f32 = 12_582_912.0;
 
 /// e^x, finite for every input; see the module doc for the error bound.
@@ -132,6 +133,45 @@ pub fn sigmoid_with<const FUSED: bool>(z: f32) -> f32 {
     // NaN → -SIGMOID_Z_LIMIT (max returns the non-NaN operand) → ≈ 0.
     let z = z.max(-SIGMOID_Z_LIMIT).min(SIGMOID_Z_LIMIT);
     1.0 / (1.0 + exp_in_range::<FUSED>(-z))
+}
+
+// ------------------------------------------- exp2 for the RBF kernel --
+
+// ---------------------------------------------------------------------------
+
+/// Below this the result is flushed to exactly 0: 2⁻¹⁰⁰ ≈ 7.9e-31 is
+/// negligible in any kernel sum, and the margin above f32's smallest normal
+/// (2⁻¹²⁶) keeps products with coefficients down to ~1e-8 out of the
+/// subnormal range, which costs ~100 cycles per operation on x86.
+const EXP2_MIN_ARG: f32 = -100.0;
+
+/// 2^x for x ≤ 0 (positive x is not supported; callers clamp). Maximum
+/// relative error 3e-7 over [−100, 0] (measured in `svm::fast`'s test against
+/// f64, with and without FMA); exactly 0 for x < −100; NaN in, NaN out.
+/// Range reduction x = n + r with n = round(x), |r| ≤ ½, then 2^r from the
+/// degree-6 minimax polynomial of Moshier's Cephes `exp2f` (in fused
+/// multiply-adds when `FMA`), and 2^n built from the exponent bits.
+// Coefficients quoted as published (Cephes), rounded to f32 by the compiler.
+#[allow(clippy::excessive_precision)]
+#[inline(always)]
+pub fn exp2_nonpos_with<const FMA: bool>(x: f32) -> f32 {
+    let xc = if x < EXP2_MIN_ARG { EXP2_MIN_ARG } else { x };
+    let t = xc + ROUND_MAGIC;
+    let n_int = (t.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
+    let r = xc - (t - ROUND_MAGIC);
+    let p = 1.535_336_2e-4_f32;
+    let p = madd::<FMA>(p, r, 1.339_887_4e-3);
+    let p = madd::<FMA>(p, r, 9.618_437_4e-3);
+    let p = madd::<FMA>(p, r, 5.550_332_5e-2);
+    let p = madd::<FMA>(p, r, 2.402_264_8e-1);
+    let p = madd::<FMA>(p, r, 6.931_472e-1);
+    let p = madd::<FMA>(p, r, 1.0);
+    let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
+    if x < EXP2_MIN_ARG {
+        0.0
+    } else {
+        p * scale
+    }
 }
 
 #[cfg(test)]

@@ -334,7 +334,7 @@ impl Image3d {
                 .image(raw)
                 .view_type(vk::ImageViewType::TYPE_3D)
                 .format(format.vk())
-                .subresource_range(color_range());
+                .subresource_range(colour_range());
             unsafe { device.create_image_view(&view_info, None) }
         });
         let view = match view {
@@ -420,7 +420,7 @@ impl Image3d {
             .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
             .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
             .image(self.raw)
-            .subresource_range(color_range());
+            .subresource_range(colour_range());
         // SAFETY: cmd is in the recording state (caller contract of
         // submit_one_shot) and the image belongs to this device.
         unsafe {
@@ -459,7 +459,9 @@ impl Drop for Image3d {
     }
 }
 
-fn color_range() -> vk::ImageSubresourceRange {
+/// The one mip level and array layer of a colour image (every image volpaint
+/// makes).
+pub(crate) fn colour_range() -> vk::ImageSubresourceRange {
     vk::ImageSubresourceRange {
         aspect_mask: vk::ImageAspectFlags::COLOR,
         base_mip_level: 0,

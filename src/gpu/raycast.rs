@@ -65,6 +65,7 @@ use super::gpu_data::{
     BankClassifySpecialization, ClassifySpecialization, FeatureParams, MlpPushWeights,
     MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
 };
+use super::memory::colour_range;
 use super::post_bounds::BrickRanges;
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
@@ -1021,16 +1022,6 @@ impl Drop for Target {
                 tracing::warn!("freeing the raycast target: {e}");
             }
         }
-    }
-}
-
-fn colour_range() -> vk::ImageSubresourceRange {
-    vk::ImageSubresourceRange {
-        aspect_mask: vk::ImageAspectFlags::COLOR,
-        base_mip_level: 0,
-        level_count: 1,
-        base_array_layer: 0,
-        layer_count: 1,
     }
 }
 

@@ -23,6 +23,7 @@ use egui_ash_renderer::{Options, RenderMode, Renderer};
 use gpu_allocator::MemoryLocation;
 use raw_window_handle::{RawDisplayHandle, RawWindowHandle};
 
+use crate::gpu::memory::colour_range;
 use crate::gpu::{Buffer, GpuContext, GpuError};
 
 /// Frames the CPU may record ahead of the GPU.
@@ -810,15 +811,5 @@ impl Drop for Presenter {
             device.destroy_render_pass(self.render_pass, None);
             self.surface_fn.destroy_surface(self.surface, None);
         }
-    }
-}
-
-fn colour_range() -> vk::ImageSubresourceRange {
-    vk::ImageSubresourceRange {
-        aspect_mask: vk::ImageAspectFlags::COLOR,
-        base_mip_level: 0,
-        level_count: 1,
-        base_array_layer: 0,
-        layer_count: 1,
     }
 }

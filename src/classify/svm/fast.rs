@@ -28,55 +28,14 @@ use multiversion::multiversion;
 use multiversion::target::target_cfg_f;
 use rayon::prelude::*;
 
+use crate::classify::fastmath::{exp2_nonpos_with, madd};
+
 /// Voxels per register block.
 const W: usize = 16;
 /// Support vectors per register block (8 measured faster than 4 at 800 SVs).
 const SB: usize = 8;
 /// Voxels per rayon task (a multiple of `W`).
 const CHUNK: usize = 4096;
-
-// ---------------------------------------------------------------------------
-// fastmath (private to the SVM for now; the lead may move it to a shared
-// module). exp2 for non-positive arguments.
-// ---------------------------------------------------------------------------
-
-/// 1.5 · 2²³: adding it rounds an f32 in (−2²², 2²²) to the nearest integer
-/// (ties to even) and leaves that integer in the low mantissa bits.
-const ROUND_MAGIC: f32 = 12_582_912.0;
-/// Below this the result is flushed to exactly 0: 2⁻¹⁰⁰ ≈ 7.9e-31 is
-/// negligible in any kernel sum, and the margin above f32's smallest normal
-/// (2⁻¹²⁶) keeps products with coefficients down to ~1e-8 out of the
-/// subnormal range, which costs ~100 cycles per operation on x86.
-const EXP2_MIN_ARG: f32 = -100.0;
-
-/// 2^x for x ≤ 0 (positive x is not supported; callers clamp). Maximum
-/// relative error 3e-7 over [−100, 0] (measured in the test below against
-/// f64, with and without FMA); exactly 0 for x < −100; NaN in, NaN out.
-/// Range reduction x = n + r with n = round(x), |r| ≤ ½, then 2^r from the
-/// degree-6 minimax polynomial of Moshier's Cephes `exp2f` (in fused
-/// multiply-adds when `FMA`), and 2^n built from the exponent bits.
-// Coefficients quoted as published (Cephes), rounded to f32 by the compiler.
-#[allow(clippy::excessive_precision)]
-#[inline(always)]
-pub(crate) fn exp2_nonpos_impl<const FMA: bool>(x: f32) -> f32 {
-    let xc = if x < EXP2_MIN_ARG { EXP2_MIN_ARG } else { x };
-    let t = xc + ROUND_MAGIC;
-    let n_int = (t.to_bits() as i32).wrapping_sub(ROUND_MAGIC.to_bits() as i32);
-    let r = xc - (t - ROUND_MAGIC);
-    let p = 1.535_336_2e-4_f32;
-    let p = madd::<FMA>(p, r, 1.339_887_4e-3);
-    let p = madd::<FMA>(p, r, 9.618_437_4e-3);
-    let p = madd::<FMA>(p, r, 5.550_332_5e-2);
-    let p = madd::<FMA>(p, r, 2.402_264_8e-1);
-    let p = madd::<FMA>(p, r, 6.931_472e-1);
-    let p = madd::<FMA>(p, r, 1.0);
-    let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
-    if x < EXP2_MIN_ARG {
-        0.0
-    } else {
-        p * scale
-    }
-}
 
 /// Next f32 above 0.5 and next below it: a positive decision must map to a
 /// certainty strictly above 0.5 even when the logistic rounds to 0.5.
@@ -109,7 +68,7 @@ fn certainty_f32(f: f32, slope_log2e: f32) -> f32 {
 fn certainty_impl<const FMA: bool>(f: f32, slope_log2e: f32) -> f32 {
     let t = f * slope_log2e;
     let neg_abs = if t > 0.0 { -t } else { t };
-    let e = exp2_nonpos_impl::<FMA>(neg_abs);
+    let e = exp2_nonpos_with::<FMA>(neg_abs);
     let inv = 1.0 / (1.0 + e);
     let pos = if inv > HALF_UP { inv } else { HALF_UP };
     let neg_v = e * inv;
@@ -122,15 +81,6 @@ fn certainty_impl<const FMA: bool>(f: f32, slope_log2e: f32) -> f32 {
         0.5
     } else {
         0.0
-    }
-}
-
-#[inline(always)]
-pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA {
-        a.mul_add(b, c)
-    } else {
-        a * b + c
     }
 }
 
@@ -315,7 +265,7 @@ fn block_sum_impl<const FMA: bool, const SUB: usize, const DIRECT: bool>(
                     } else {
                         acc[k][l]
                     };
-                    sums[k][l] = madd::<FMA>(cf[k], exp2_nonpos_impl::<FMA>(a), sums[k][l]);
+                    sums[k][l] = madd::<FMA>(cf[k], exp2_nonpos_with::<FMA>(a), sums[k][l]);
                 }
             }
         }
@@ -415,8 +365,8 @@ mod tests {
 
     #[test]
     fn exp2_relative_error_bound() {
-        check_exp2(exp2_nonpos_impl::<false>);
-        check_exp2(exp2_nonpos_impl::<true>);
+        check_exp2(exp2_nonpos_with::<false>);
+        check_exp2(exp2_nonpos_with::<true>);
     }
 
     fn check_exp2(exp2_nonpos: fn(f32) -> f32) {

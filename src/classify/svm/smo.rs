@@ -15,7 +15,7 @@ use std::time::Instant;
 use multiversion::multiversion;
 use multiversion::target::target_cfg_f;
 
-use super::fast::exp2_nonpos_impl;
+use crate::classify::fastmath::exp2_nonpos_with;
 
 /// libsvm's guard for non-positive curvature (duplicate samples with opposite
 /// labels give a quadratic coefficient of exactly 0).
@@ -27,7 +27,7 @@ const DEADLINE_CHECK_EVERY: usize = 256;
 
 /// RBF kernel over `f32` samples. Distances use the expanded form
 /// ‖a‖² + ‖b‖² − 2a·b in f64 (squared norms precomputed), clamped at 0; the
-/// exponential is the f32 [`exp2_nonpos_impl`] (relative error 3e-7), since
+/// exponential is the f32 [`exp2_nonpos_with`] (relative error 3e-7), since
 /// columns are cached as f32 anyway (as libsvm's `Qfloat`).
 pub(crate) struct RbfKernel {
     n: usize,
@@ -92,7 +92,7 @@ fn rbf_column(k: &RbfKernel, xi: &[f32], sq_i: f64, out: &mut [f32]) {
     let exponent = |dot: f64, sq_j: f64| {
         let d2 = sq_i + sq_j - 2.0 * dot;
         let d2 = if d2 > 0.0 { d2 } else { 0.0 };
-        exp2_nonpos_impl::<FMA>((d2 * k.neg_gamma_log2e) as f32)
+        exp2_nonpos_with::<FMA>((d2 * k.neg_gamma_log2e) as f32)
     };
     for j0 in (0..lanes_end).step_by(COL_LANES) {
         let mut dot = [0.0f64; COL_LANES];
