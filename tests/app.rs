@@ -8,8 +8,9 @@ use volpaint::paint::{phantom_strokes, tissue_paint_label};
 
 use volpaint::app::{
     classify_slice, colour_bar, colour_map, least_certain_region, slice_voxel_index, Action,
-    AppError, AppOptions, AppState, Learner, MaterialId, Outcome, Recovery, RenderMode, Script,
-    ScriptError, Tool, ViewMode, CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB, PAINT_IN_RGB,
+    AppError, AppOptions, AppState, HostStep, Learner, MaterialId, Outcome, Played, Recovery,
+    RenderMode, Script, ScriptError, ScriptRunner, Tool, ViewMode, CERTAINTY_HIGH_RGB,
+    CERTAINTY_LOW_RGB, PAINT_IN_RGB,
 };
 use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
@@ -666,6 +667,85 @@ fn script_parse_errors_are_clear() {
         e.contains("step 2") && e.contains("set_slice") && e.contains("999"),
         "{e}"
     );
+}
+
+/// The viewer plays scripts through the same runner in hosted mode: its own
+/// steps come back (validated by the core first), everything else is
+/// applied exactly as headless, and errors read the same.
+#[test]
+fn hosted_runner_returns_the_window_steps_and_applies_the_rest() {
+    let text = r#"[
+        {"action": "set_slice", "axis": "z", "slice": 20},
+        {"action": "wait", "ms": 5},
+        {"action": "orbit", "d_azimuth_deg": 30, "d_elevation_deg": 0, "over_ms": 400},
+        {"action": "orbit", "d_azimuth_deg": 10, "d_elevation_deg": 0},
+        {"action": "resize", "width": 800, "height": 600},
+        {"action": "open_volume", "path": "other.nii.gz"},
+        {"action": "screenshot", "path": "out.png"},
+        {"action": "resize", "width": 0, "height": 600}
+    ]"#;
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    let azimuth = app.view().camera.azimuth_deg;
+    let mut runner = ScriptRunner::new(Script::from_json(text).unwrap());
+    let mut played = Vec::new();
+    let err = loop {
+        match runner.play_next(&mut app, true) {
+            Ok(Some(p)) => played.push(p),
+            Ok(None) => panic!("the last step must fail"),
+            Err(e) => break e.to_string(),
+        }
+    };
+    assert!(matches!(
+        &played[0],
+        Played::Applied {
+            outcome: Outcome::Done,
+            ..
+        }
+    ));
+    assert_eq!(app.view().slices[2], 20);
+    let hosts: Vec<_> = played
+        .iter()
+        .filter_map(|p| match p {
+            Played::Host(h) => Some(h.clone()),
+            Played::Applied { .. } => None,
+        })
+        .collect();
+    assert_eq!(
+        hosts,
+        [
+            HostStep::Wait { ms: 5 },
+            HostStep::Drag {
+                d_azimuth_deg: 30.0,
+                d_elevation_deg: 0.0,
+                over_ms: 400
+            },
+            HostStep::Resize {
+                width: 800,
+                height: 600
+            },
+            HostStep::OpenVolume {
+                path: "other.nii.gz".into()
+            },
+            HostStep::Screenshot,
+        ]
+    );
+    // The instant orbit went to the core; the drag is the host's to play.
+    assert!(matches!(&played[3], Played::Applied { .. }));
+    assert!((app.view().camera.azimuth_deg - (azimuth + 10.0).rem_euclid(360.0)).abs() < 1e-4);
+    assert_eq!(runner.steps_done(), 8);
+    assert!(runner.is_done());
+    // The core checks the host's resize: the same message as headless.
+    assert!(
+        err.contains("step 8") && err.contains("resize") && err.contains("0x600"),
+        "{err}"
+    );
+    let headless = Script::from_json(r#"[{"action": "resize", "width": 0, "height": 600}]"#)
+        .unwrap()
+        .run(&mut app)
+        .unwrap_err()
+        .to_string();
+    assert_eq!(err.replace("step 8", "step 1"), headless);
 }
 
 /// The worker thread trains in steps of `step_budget`; apply() must never

@@ -19,7 +19,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use thiserror::Error;
 
 use super::job::{Job, JobProgress};
 use super::state::{
@@ -997,108 +996,6 @@ fn apply_model_file(
         seconds: start.elapsed().as_secs_f64(),
         warnings,
     })
-}
-
-/// A list of actions, e.g. the viewer's `--script steps.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Script {
-    pub steps: Vec<Action>,
-}
-
-#[derive(Debug, Error)]
-pub enum ScriptError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("script is not valid JSON (line {line}, column {column}): {reason}")]
-    Json {
-        line: usize,
-        column: usize,
-        reason: String,
-    },
-    #[error("script must be a JSON array of actions or an object {{\"steps\": [...]}}")]
-    Shape,
-    #[error("script step {step}{}: {reason}", .action.as_ref().map(|a| format!(" ('{a}')")).unwrap_or_default())]
-    Step {
-        /// 1-based.
-        step: usize,
-        action: Option<String>,
-        reason: String,
-    },
-    #[error("script step {step} ('{action}') failed: {source}")]
-    Failed {
-        step: usize,
-        action: String,
-        #[source]
-        source: AppError,
-    },
-}
-
-impl Script {
-    /// Parses a script: a JSON array of actions, or `{"steps": [...]}`.
-    /// Errors name the step (1-based) and the field.
-    pub fn from_json(text: &str) -> std::result::Result<Script, ScriptError> {
-        let value: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| ScriptError::Json {
-                line: e.line(),
-                column: e.column(),
-                reason: e.to_string(),
-            })?;
-        let items = match value {
-            serde_json::Value::Array(items) => items,
-            serde_json::Value::Object(mut o) => match o.remove("steps") {
-                Some(serde_json::Value::Array(items)) if o.is_empty() => items,
-                _ => return Err(ScriptError::Shape),
-            },
-            _ => return Err(ScriptError::Shape),
-        };
-        let steps = items
-            .into_iter()
-            .enumerate()
-            .map(|(i, item)| {
-                let action = item
-                    .get("action")
-                    .and_then(|a| a.as_str())
-                    .map(String::from);
-                serde_json::from_value::<Action>(item).map_err(|e| ScriptError::Step {
-                    step: i + 1,
-                    action,
-                    reason: e.to_string(),
-                })
-            })
-            .collect::<std::result::Result<_, _>>()?;
-        Ok(Script { steps })
-    }
-
-    pub fn load(path: &Path) -> std::result::Result<Script, ScriptError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScriptError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Script::from_json(&text)
-    }
-
-    pub fn to_json(&self) -> String {
-        serde_json::to_string_pretty(&self.steps).unwrap_or_else(|_| "[]".into())
-    }
-
-    /// Applies every step in order; stops at the first failure.
-    pub fn run(&self, app: &mut AppState) -> std::result::Result<Vec<Outcome>, ScriptError> {
-        self.steps
-            .iter()
-            .enumerate()
-            .map(|(i, a)| {
-                app.apply(a.clone()).map_err(|source| ScriptError::Failed {
-                    step: i + 1,
-                    action: a.name(),
-                    source,
-                })
-            })
-            .collect()
-    }
 }
 
 fn is_zero(v: &u64) -> bool {

@@ -42,6 +42,7 @@ mod follow;
 mod image;
 mod job;
 pub mod priority;
+mod script;
 mod session;
 mod slice;
 mod state;
@@ -52,7 +53,7 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
-pub use action::{start_apply_model, Action, Coords, InputsArg, Outcome, Script, ScriptError};
+pub use action::{start_apply_model, Action, Coords, InputsArg, Outcome};
 pub use follow::{Follow, FOLLOW_INTERVAL};
 pub use image::{
     classification_image, colour_bar, colour_map, data_image, least_certain_region,
@@ -61,6 +62,7 @@ pub use image::{
     MIN_CUE_UNCERTAINTY, PAINT_IN_RGB, PAINT_OUT_RGB, UNCERTAIN_RGB,
 };
 pub use job::{start_apply_full_resolution, Job, JobProgress, ProgressSnapshot};
+pub use script::{HostStep, Played, Script, ScriptError, ScriptRunner};
 pub use session::{
     default_recovery_dir, EmbeddedModel, MaterialRecord, Recovery, RecoveryEntry, SessionFile,
     SESSION_FORMAT, SESSION_VERSION,

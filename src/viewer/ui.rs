@@ -15,10 +15,10 @@ use egui::{Color32, Pos2, Rect, Sense, Stroke as UiStroke, Vec2};
 use super::view3d::{MaterialView, Request, View3d};
 use super::{ViewerError, ViewerOptions};
 use crate::app::{
-    colour_bar, start_apply_model, Action, AppError, AppOptions, AppState, AxisClip, InputCost,
-    InputsArg, Job, Learner, MaterialId, Outcome, ProgressSnapshot, Recovery, RecoveryEntry,
-    RenderMode, Script, Tool, ViewMode, ViewState, VolumeSource, CERTAINTY_HIGH_RGB,
-    CERTAINTY_LOW_RGB,
+    colour_bar, start_apply_model, Action, AppError, AppOptions, AppState, AxisClip, HostStep,
+    InputCost, InputsArg, Job, Learner, MaterialId, Outcome, Played, ProgressSnapshot, Recovery,
+    RecoveryEntry, RenderMode, Script, ScriptRunner, Tool, ViewMode, ViewState, VolumeSource,
+    CERTAINTY_HIGH_RGB, CERTAINTY_LOW_RGB,
 };
 use crate::features::PositionMode;
 use crate::gpu::progressive::{Level, LevelChooser, LEVELS};
@@ -216,8 +216,7 @@ pub struct ViewerUi {
     apply_paths: [String; 3],
     /// Output store of the full-resolution apply (a coarse Zarr level open).
     full_res_output: String,
-    script: Vec<Action>,
-    script_pos: usize,
+    script: Option<ScriptRunner>,
     /// A `train`/`wait` step of the script still running (frames keep drawing).
     script_wait_until: Option<Instant>,
     /// A script's `resize`: the size for the event loop to request, then
@@ -399,8 +398,7 @@ impl ViewerUi {
             volume3d: Arc::clone(app.volume()),
             validation: options.validation,
             app,
-            script: Vec::new(),
-            script_pos: 0,
+            script: None,
             script_wait_until: None,
             resize_request: None,
             resize_wait: None,
@@ -456,7 +454,7 @@ impl ViewerUi {
         }
         if let Some(path) = &options.script {
             let script = Script::load(path).map_err(|e| ViewerError::App(e.to_string()))?;
-            ui.script = script.steps;
+            ui.script = Some(ScriptRunner::new(script));
         } else {
             ui.recovery = Recovery::find(ui.app.options().recovery_dir.as_deref());
         }
@@ -580,27 +578,31 @@ impl ViewerUi {
         if self.opening.is_some() || self.replacing.is_some() {
             return Ok(false);
         }
-        if self.script_pos >= self.script.len() {
+        let Some(runner) = &mut self.script else {
             return Ok(true);
-        }
-        // One step per frame, so every step is drawn.
-        let action = self.script[self.script_pos].clone();
-        self.script_pos += 1;
-        let name = action.name();
-        match action {
-            // The viewer takes the final screenshot (--screenshot).
-            Action::Screenshot { .. } => return Ok(false),
-            // The core's `wait` sleeps; here frames keep coming meanwhile
-            // (the background trainer and the 3-D worker run on).
-            Action::Wait { ms } => {
-                self.script_wait_until = Some(Instant::now() + Duration::from_millis(ms));
-                return Ok(false);
+        };
+        // One step per frame, so every step is drawn; the steps a window
+        // plays over frames come back to it (app::script).
+        let played = runner
+            .play_next(&mut self.app, true)
+            .map_err(|e| ViewerError::App(e.to_string()))?;
+        match played {
+            None => return Ok(true),
+            Some(Played::Applied { action, .. }) => {
+                if matches!(action, Action::Paint { .. }) {
+                    self.start_latency();
+                }
             }
-            Action::Orbit {
+            // The viewer takes the final screenshot (--screenshot).
+            Some(Played::Host(HostStep::Screenshot)) => {}
+            Some(Played::Host(HostStep::Wait { ms })) => {
+                self.script_wait_until = Some(Instant::now() + Duration::from_millis(ms));
+            }
+            Some(Played::Host(HostStep::Drag {
                 d_azimuth_deg,
                 d_elevation_deg,
                 over_ms,
-            } if over_ms > 0 => {
+            })) => {
                 self.drag = Some(ScriptedDrag {
                     start: Instant::now(),
                     over: Duration::from_millis(over_ms),
@@ -609,35 +611,13 @@ impl ViewerUi {
                     applied: [0.0, 0.0],
                     frames_at_start: self.frames_3d,
                 });
-                return Ok(false);
             }
-            Action::OpenVolume { path } => {
-                self.start_open(path);
-                return Ok(false);
-            }
-            Action::LoadSession { path } => {
-                self.start_load_session(path);
-                return Ok(false);
-            }
-            Action::Resize { width, height } => {
-                if width == 0 || height == 0 {
-                    return Err(ViewerError::App(format!(
-                        "script step {} (resize): window size {width}x{height}",
-                        self.script_pos
-                    )));
-                }
+            Some(Played::Host(HostStep::OpenVolume { path })) => self.start_open(path),
+            Some(Played::Host(HostStep::LoadSession { path })) => self.start_load_session(path),
+            Some(Played::Host(HostStep::Resize { width, height })) => {
                 self.resize_request = Some([width, height]);
                 self.resize_wait = Some(([width, height], Instant::now() + RESIZE_TIMEOUT));
-                return Ok(false);
             }
-            _ => {}
-        }
-        let painted = matches!(action, Action::Paint { .. });
-        self.app.apply(action).map_err(|e| {
-            ViewerError::App(format!("script step {} ({name}): {e}", self.script_pos))
-        })?;
-        if painted {
-            self.start_latency();
         }
         Ok(false)
     }
@@ -648,7 +628,7 @@ impl ViewerUi {
     }
 
     pub fn script_steps_done(&self) -> usize {
-        self.script_pos
+        self.script.as_ref().map_or(0, ScriptRunner::steps_done)
     }
 
     /// Whether frames should keep coming (training, rendering, dragging).
