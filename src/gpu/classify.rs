@@ -780,6 +780,19 @@ pub(crate) struct BankInputs<'a> {
     pub pad_value: f32,
 }
 
+/// The header every RBF-SVM shader reads (compute pass push constants, the
+/// POST SVM block's first vec4): −γ log2 e, bias, Platt slope × log2 e and
+/// `n_records` support-vector records.
+pub(crate) fn svm_header(svm: &SvmModel, n_records: usize) -> SvmParams {
+    let log2e = std::f64::consts::LOG2_E;
+    SvmParams {
+        neg_gamma_log2e: (-svm.gamma() * log2e) as f32,
+        bias: svm.bias() as f32,
+        slope_log2e: (svm.platt_slope() * log2e) as f32,
+        n_records: u32::try_from(n_records).unwrap_or(u32::MAX),
+    }
+}
+
 fn svm_model(
     ctx: &Arc<GpuContext>,
     staging: &mut Staging,
@@ -787,10 +800,6 @@ fn svm_model(
     source: WeightSource,
     bank: Option<BankInputs>,
 ) -> Result<Model, GpuClassifyError> {
-    let log2e = std::f64::consts::LOG2_E;
-    let neg_gamma_log2e = (-svm.gamma() * log2e) as f32;
-    let bias = svm.bias() as f32;
-    let slope_log2e = (svm.platt_slope() * log2e) as f32;
     let (center_vec4s, record_vec4s, shader) = match bank {
         Some(_) => (
             SVM_BANK_CENTER_VEC4S,
@@ -835,11 +844,12 @@ fn svm_model(
                     bytemuck::cast_slice(&block),
                     vk::BufferUsageFlags::UNIFORM_BUFFER,
                 )?;
+                let header = svm_header(svm, count);
                 let push = SvmChunkParams {
-                    neg_gamma_log2e,
-                    bias,
-                    slope_log2e,
-                    n_records: count as u32,
+                    neg_gamma_log2e: header.neg_gamma_log2e,
+                    bias: header.bias,
+                    slope_log2e: header.slope_log2e,
+                    n_records: header.n_records,
                     flags: u32::from(chunk == 0) | (u32::from(chunk + 1 == n_chunks) << 1),
                 };
                 passes.push(Pass {
@@ -887,12 +897,7 @@ fn svm_model(
                 bytes,
                 vk::BufferUsageFlags::STORAGE_BUFFER,
             )?;
-            let push = SvmParams {
-                neg_gamma_log2e,
-                bias,
-                slope_log2e,
-                n_records: u32::try_from(n_records).unwrap_or(u32::MAX),
-            };
+            let push = svm_header(svm, n_records);
             Ok(Model::single(
                 &shaders::CLASSIFY_SVM_STORAGE,
                 ShaderPath::SvmStorage,

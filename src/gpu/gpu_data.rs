@@ -278,6 +278,149 @@ pub const fn svm_record_vec4s(n_features: usize) -> usize {
     (n_features + 2).div_ceil(4)
 }
 
+// ------------------------------------------------------------ ray casting --
+
+/// Materials composited in one pass (bindings / uniform slots in the shader).
+pub const MAX_MATERIALS: usize = 4;
+/// Cutting planes per render.
+pub const MAX_PLANES: usize = 3;
+
+/// `layout(std140) uniform RenderParams` in shaders/lib/raycast_main.glsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RenderParams {
+    /// `mat4 world_from_clip`, column-major.
+    pub world_from_clip: [[f32; 4]; 4],
+    /// `vec4 eye_mm`: xyz eye, w step in mm.
+    pub eye_mm: [f32; 4],
+    /// `vec4 box_mm`: xyz box size, w reference step in mm.
+    pub box_mm: [f32; 4],
+    /// `vec4 texel_size`: xyz 1/dims, w early-termination opacity.
+    pub texel_size: [f32; 4],
+    /// `vec4 light`: ambient, diffuse, specular, shininess.
+    pub light: [f32; 4],
+    /// `vec4 luminance`: xyz gradient (and slicer grey) channel weights, w 1 =
+    /// shading on (the shader reads [`RaySpecialization::shade`]).
+    pub luminance: [f32; 4],
+    /// `vec4 planes[3]`.
+    pub planes: [[f32; 4]; MAX_PLANES],
+    /// `vec4 material_colour[4]`: rgb, a max opacity.
+    pub material_colour: [[f32; 4]; MAX_MATERIALS],
+    /// `vec4 material_ramp[4]`: lo, 1/(hi − lo), enabled, unused.
+    pub material_ramp: [[f32; 4]; MAX_MATERIALS],
+    /// `ivec4 counts`: planes, materials, max steps, colour from data (the
+    /// shader reads materials and colour source as specialization constants).
+    pub counts: [i32; 4],
+    /// `ivec4 weight_base`: POST, first weight of each material.
+    pub weight_base: [i32; 4],
+    /// `vec4 brick`: skipping, xyz brick counts, w brick side (0 = off).
+    pub brick: [f32; 4],
+    /// `vec4 occupied_lo_mm`: skipping, xyz corner of the bounding box of
+    /// the occupied bricks (box mm).
+    pub occupied_lo_mm: [f32; 4],
+    /// `vec4 occupied_hi_mm`: its opposite corner; lo > hi when no brick is
+    /// occupied.
+    pub occupied_hi_mm: [f32; 4],
+    /// `vec4 slice_mm`: xyz slicer plane positions, w their opacity.
+    pub slice_mm: [f32; 4],
+    /// `vec4 slice_on`: xyz 1 = drawn.
+    pub slice_on: [f32; 4],
+    /// `vec4 slice_window`: x texel value shown black, y 1 / (white − black).
+    pub slice_window: [f32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<RenderParams>() == 448);
+const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
+const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
+
+/// Specialization constants 16..=23 of the ray-casting shaders
+/// (`RC_*` in shaders/lib/raycast_main.glsl): everything uniform over a
+/// frame that would otherwise be a per-sample branch.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct RaySpecialization {
+    /// 16 `RC_MATERIALS`: 1..=4.
+    pub materials: u32,
+    /// 17 `RC_SHADE`: 0 or 1.
+    pub shade: u32,
+    /// 18 `RC_COLOUR_FROM_DATA`: 0 or 1.
+    pub colour_from_data: u32,
+    /// 19 `RC_SKIP`: 1 when a brick grid is bound.
+    pub skip: u32,
+    /// 20 `RC_STEP_KIND`: 0 general, 1 step = reference, 2 step = ½ reference.
+    pub step_kind: u32,
+    /// 21 `RC_SLICES`: 1 when slicer planes are drawn.
+    pub slices: u32,
+    /// 22 `RC_SPECULAR_SQUARINGS`: k ≥ 1 when the shininess is 2^k
+    /// (the power by k squarings), 0 for a general `pow`.
+    pub specular_squarings: u32,
+    /// 23 `RC_FULL_NORMALS`: POST full bricks shade from the per-volume
+    /// normals texture ([`crate::gpu::raycast::FullBricks::NormalShading`]).
+    pub full_normals: u32,
+    /// 24 `RC_PACKED_BITS`: POST reads the neighbourhood image of 8- or
+    /// 16-bit texels ([`crate::gpu::raycast::PostFetch::Packed`]); 0: trilinear lookups.
+    pub packed_bits: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 36);
+
+/// `layout(push_constant) uniform OccupancyParams` in shaders/occupancy.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct OccupancyParams {
+    /// `ivec4 dims`: xyz volume voxels, w materials.
+    pub dims: [i32; 4],
+    /// `ivec4 bricks`: xyz brick counts, w brick side in voxels.
+    pub bricks: [i32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<OccupancyParams>() == 32);
+const _: () = assert!(std::mem::offset_of!(OccupancyParams, bricks) == 16);
+
+/// `layout(push_constant) uniform NormalsParams` in shaders/normals.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct NormalsParams {
+    /// `ivec4 dims`: xyz volume voxels.
+    pub dims: [i32; 4],
+    /// `vec4 half_inv_spacing`: xyz 0.5 / spacing_mm.
+    pub half_inv_spacing: [f32; 4],
+    /// `vec4 luminance`: xyz channel weights.
+    pub luminance: [f32; 4],
+    /// `vec4 norm_offset`: per channel, [`crate::features::ChannelNorm`] of the volume's own
+    /// statistics (the gradient is taken of normalised values).
+    pub norm_offset: [f32; 4],
+    /// `vec4 norm_scale`: per channel (1 for unused channels).
+    pub norm_scale: [f32; 4],
+    /// `vec4 decode`: x raw scale, y raw offset, z 1 = round(texel × scale).
+    pub decode: [f32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<NormalsParams>() == 96);
+const _: () = assert!(std::mem::offset_of!(NormalsParams, norm_offset) == 48);
+const _: () = assert!(std::mem::offset_of!(NormalsParams, decode) == 80);
+
+/// `layout(push_constant) uniform PackParams` in shaders/pack_certainty.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct PackParams {
+    /// `ivec4 dims`: xyz volume voxels.
+    pub dims: [i32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<PackParams>() == 16);
+
+/// `layout(push_constant) uniform NeighbourhoodParams` in
+/// shaders/neighbourhood.comp.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct NeighbourhoodParams {
+    /// `ivec4 dims`: xyz volume voxels, w bits per texel (8 or 16).
+    pub dims: [i32; 4],
+}
+
+const _: () = assert!(std::mem::size_of::<NeighbourhoodParams>() == 16);
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -655,6 +798,100 @@ mod tests {
             let words = shader.words();
             assert_eq!(words.first(), Some(&0x0723_0203), "{} magic", shader.name);
             rspirv::dr::load_words(words).unwrap_or_else(|e| panic!("{}: {e}", shader.name));
+        }
+    }
+
+    /// Offsets of `T`'s fields, in GLSL member order.
+    macro_rules! offsets {
+        ($t:ty; $($f:ident),+) => { vec![$(offset_of!($t, $f) as u32),+] };
+    }
+
+    /// `uniform RenderParams` (binding 1) of every ray-casting fragment
+    /// shader, PRE and POST, paper inputs and bank.
+    #[test]
+    fn render_params_match_every_ray_casting_shader() {
+        let expected = offsets!(RenderParams; world_from_clip, eye_mm, box_mm, texel_size,
+            light, luminance, planes, material_colour, material_ramp, counts, weight_base,
+            brick, occupied_lo_mm, occupied_hi_mm, slice_mm, slice_on, slice_window);
+        for shader in [
+            &shaders::RAYCAST_PRE,
+            &shaders::RAYCAST_POST_PUSH,
+            &shaders::RAYCAST_POST_UNIFORM,
+            &shaders::RAYCAST_POST_STORAGE,
+            &shaders::RAYCAST_POST_SVM,
+            &shaders::RAYCAST_POST_BANK_UNIFORM,
+            &shaders::RAYCAST_POST_BANK_STORAGE,
+        ] {
+            let r = Reflection::new(shader.words());
+            let block = Block::Binding(1);
+            assert_eq!(r.offsets(block), expected, "{}", shader.name);
+            assert_eq!(
+                r.size(block) as usize,
+                size_of::<RenderParams>(),
+                "{}",
+                shader.name
+            );
+            // planes, material_colour, material_ramp: std140 vec4 arrays.
+            assert_eq!(
+                r.array(block, 6),
+                (MAX_PLANES as u32, 16),
+                "{}",
+                shader.name
+            );
+            assert_eq!(
+                r.array(block, 7),
+                (MAX_MATERIALS as u32, 16),
+                "{}",
+                shader.name
+            );
+            assert_eq!(
+                r.array(block, 8),
+                (MAX_MATERIALS as u32, 16),
+                "{}",
+                shader.name
+            );
+            // RaySpecialization's words go to constant ids 16.. in field
+            // order; every id a shader declares there must have a field.
+            let words = size_of::<RaySpecialization>() as u32 / 4;
+            for (id, _) in r.spec_constants() {
+                assert!(
+                    id < 16 + words,
+                    "{}: constant_id {id} past RaySpecialization",
+                    shader.name
+                );
+            }
+        }
+    }
+
+    /// The push-constant blocks of the ray caster's compute passes.
+    #[test]
+    fn ray_caster_compute_blocks_match_spirv() {
+        let cases: [(&shaders::Spirv, Vec<u32>, usize); 4] = [
+            (
+                &shaders::OCCUPANCY,
+                offsets!(OccupancyParams; dims, bricks),
+                size_of::<OccupancyParams>(),
+            ),
+            (
+                &shaders::NORMALS,
+                offsets!(NormalsParams; dims, half_inv_spacing, luminance, norm_offset, norm_scale, decode),
+                size_of::<NormalsParams>(),
+            ),
+            (
+                &shaders::PACK_CERTAINTY,
+                offsets!(PackParams; dims),
+                size_of::<PackParams>(),
+            ),
+            (
+                &shaders::NEIGHBOURHOOD,
+                offsets!(NeighbourhoodParams; dims),
+                size_of::<NeighbourhoodParams>(),
+            ),
+        ];
+        for (shader, expected, size) in cases {
+            let r = Reflection::new(shader.words());
+            assert_eq!(r.offsets(Block::Push), expected, "{}", shader.name);
+            assert_eq!(r.size(Block::Push) as usize, size, "{}", shader.name);
         }
     }
 }

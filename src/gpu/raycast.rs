@@ -78,10 +78,11 @@ use crate::classify::Classifier;
 use crate::features::{ChannelNorm, FeatureError, FeatureSpec, LUMINANCE};
 use crate::volume::{CuttingPlane, Volume};
 
-/// Materials composited in one pass (bindings / uniform slots in the shader).
-pub const MAX_MATERIALS: usize = 4;
-/// Cutting planes per render.
-pub const MAX_PLANES: usize = 3;
+pub use super::gpu_data::{
+    NeighbourhoodParams, NormalsParams, OccupancyParams, PackParams, RaySpecialization,
+    RenderParams, MAX_MATERIALS, MAX_PLANES,
+};
+
 /// Largest frame side accepted (far below maxFramebufferWidth on any device,
 /// and 16384² RGBA8 is already 1 GiB of readback).
 pub const MAX_FRAME_SIDE: u32 = 16384;
@@ -324,85 +325,6 @@ impl RenderSettings {
         Ok(())
     }
 }
-
-/// `layout(std140) uniform RenderParams` in shaders/lib/raycast_main.glsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct RenderParams {
-    /// `mat4 world_from_clip`, column-major.
-    pub world_from_clip: [[f32; 4]; 4],
-    /// `vec4 eye_mm`: xyz eye, w step in mm.
-    pub eye_mm: [f32; 4],
-    /// `vec4 box_mm`: xyz box size, w reference step in mm.
-    pub box_mm: [f32; 4],
-    /// `vec4 texel_size`: xyz 1/dims, w early-termination opacity.
-    pub texel_size: [f32; 4],
-    /// `vec4 light`: ambient, diffuse, specular, shininess.
-    pub light: [f32; 4],
-    /// `vec4 luminance`: xyz gradient (and slicer grey) channel weights, w 1 =
-    /// shading on (the shader reads [`RaySpecialization::shade`]).
-    pub luminance: [f32; 4],
-    /// `vec4 planes[3]`.
-    pub planes: [[f32; 4]; MAX_PLANES],
-    /// `vec4 material_colour[4]`: rgb, a max opacity.
-    pub material_colour: [[f32; 4]; MAX_MATERIALS],
-    /// `vec4 material_ramp[4]`: lo, 1/(hi − lo), enabled, unused.
-    pub material_ramp: [[f32; 4]; MAX_MATERIALS],
-    /// `ivec4 counts`: planes, materials, max steps, colour from data (the
-    /// shader reads materials and colour source as specialization constants).
-    pub counts: [i32; 4],
-    /// `ivec4 weight_base`: POST, first weight of each material.
-    pub weight_base: [i32; 4],
-    /// `vec4 brick`: skipping, xyz brick counts, w brick side (0 = off).
-    pub brick: [f32; 4],
-    /// `vec4 occupied_lo_mm`: skipping, xyz corner of the bounding box of
-    /// the occupied bricks (box mm).
-    pub occupied_lo_mm: [f32; 4],
-    /// `vec4 occupied_hi_mm`: its opposite corner; lo > hi when no brick is
-    /// occupied.
-    pub occupied_hi_mm: [f32; 4],
-    /// `vec4 slice_mm`: xyz slicer plane positions, w their opacity.
-    pub slice_mm: [f32; 4],
-    /// `vec4 slice_on`: xyz 1 = drawn.
-    pub slice_on: [f32; 4],
-    /// `vec4 slice_window`: x texel value shown black, y 1 / (white − black).
-    pub slice_window: [f32; 4],
-}
-
-const _: () = assert!(std::mem::size_of::<RenderParams>() == 448);
-const _: () = assert!(std::mem::offset_of!(RenderParams, planes) == 144);
-const _: () = assert!(std::mem::offset_of!(RenderParams, counts) == 320);
-
-/// Specialization constants 16..=23 of the ray-casting shaders
-/// (`RC_*` in shaders/lib/raycast_main.glsl): everything uniform over a
-/// frame that would otherwise be a per-sample branch.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct RaySpecialization {
-    /// 16 `RC_MATERIALS`: 1..=4.
-    pub materials: u32,
-    /// 17 `RC_SHADE`: 0 or 1.
-    pub shade: u32,
-    /// 18 `RC_COLOUR_FROM_DATA`: 0 or 1.
-    pub colour_from_data: u32,
-    /// 19 `RC_SKIP`: 1 when a brick grid is bound.
-    pub skip: u32,
-    /// 20 `RC_STEP_KIND`: 0 general, 1 step = reference, 2 step = ½ reference.
-    pub step_kind: u32,
-    /// 21 `RC_SLICES`: 1 when slicer planes are drawn.
-    pub slices: u32,
-    /// 22 `RC_SPECULAR_SQUARINGS`: k ≥ 1 when the shininess is 2^k
-    /// (the power by k squarings), 0 for a general `pow`.
-    pub specular_squarings: u32,
-    /// 23 `RC_FULL_NORMALS`: POST full bricks shade from the per-volume
-    /// normals texture ([`FullBricks::NormalShading`]).
-    pub full_normals: u32,
-    /// 24 `RC_PACKED_BITS`: POST reads the neighbourhood image of 8- or
-    /// 16-bit texels ([`PostFetch::Packed`]); 0: trilinear lookups.
-    pub packed_bits: u32,
-}
-
-const _: () = assert!(std::mem::size_of::<RaySpecialization>() == 36);
 
 /// The k ≤ 8 with `shininess` = 2^k exactly, if any: the specular power by
 /// k squarings instead of `pow`, which lavapipe evaluates as exp2(y log2 x)
@@ -662,16 +584,6 @@ impl Frame {
 /// the voxels the build reads.
 pub const BRICK_VOXELS: u32 = 8;
 
-/// `layout(push_constant) uniform OccupancyParams` in shaders/occupancy.comp.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct OccupancyParams {
-    /// `ivec4 dims`: xyz volume voxels, w materials.
-    pub dims: [i32; 4],
-    /// `ivec4 bricks`: xyz brick counts, w brick side in voxels.
-    pub bricks: [i32; 4],
-}
-
 /// Coarse grid for PRE empty-space skipping: per brick of
 /// [`BRICK_VOXELS`]³ voxels, each material's largest certainty (over the
 /// brick and a one-voxel apron, rounded up to 1/255). A ray skips a brick in
@@ -815,50 +727,6 @@ pub struct PostBrickCounts {
     /// The MLP runs at every sample.
     pub mixed: usize,
 }
-
-/// `layout(push_constant) uniform NormalsParams` in shaders/normals.comp.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct NormalsParams {
-    /// `ivec4 dims`: xyz volume voxels.
-    pub dims: [i32; 4],
-    /// `vec4 half_inv_spacing`: xyz 0.5 / spacing_mm.
-    pub half_inv_spacing: [f32; 4],
-    /// `vec4 luminance`: xyz channel weights.
-    pub luminance: [f32; 4],
-    /// `vec4 norm_offset`: per channel, [`ChannelNorm`] of the volume's own
-    /// statistics (the gradient is taken of normalised values).
-    pub norm_offset: [f32; 4],
-    /// `vec4 norm_scale`: per channel (1 for unused channels).
-    pub norm_scale: [f32; 4],
-    /// `vec4 decode`: x raw scale, y raw offset, z 1 = round(texel × scale).
-    pub decode: [f32; 4],
-}
-
-const _: () = assert!(std::mem::size_of::<NormalsParams>() == 96);
-const _: () = assert!(std::mem::offset_of!(NormalsParams, norm_offset) == 48);
-const _: () = assert!(std::mem::offset_of!(NormalsParams, decode) == 80);
-
-/// `layout(push_constant) uniform PackParams` in shaders/pack_certainty.comp.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct PackParams {
-    /// `ivec4 dims`: xyz volume voxels.
-    pub dims: [i32; 4],
-}
-
-const _: () = assert!(std::mem::size_of::<PackParams>() == 16);
-
-/// `layout(push_constant) uniform NeighbourhoodParams` in
-/// shaders/neighbourhood.comp.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct NeighbourhoodParams {
-    /// `ivec4 dims`: xyz volume voxels, w bits per texel (8 or 16).
-    pub dims: [i32; 4],
-}
-
-const _: () = assert!(std::mem::size_of::<NeighbourhoodParams>() == 16);
 
 /// The PRE shading texture read and written in place by
 /// shaders/pack_certainty.comp (imageLoad + imageStore of the same texel).
@@ -2678,19 +2546,14 @@ fn pipeline_for<'a>(
 /// the records of `classify::svm_prepare` (the compute pass's numbers).
 /// Returns the floats and each material's first vec4.
 fn svm_blocks(svms: &[&SvmModel]) -> (Vec<f32>, [i32; 4]) {
-    let log2e = std::f64::consts::LOG2_E;
     let mut floats = Vec::new();
     let mut bases = [0i32; 4];
     for (m, svm) in svms.iter().enumerate().take(MAX_MATERIALS) {
         bases[m] = i32::try_from(floats.len() / 4).unwrap_or(i32::MAX);
         let prepared = super::classify::svm_prepare(svm, super::gpu_data::SVM_CENTER_VEC4S, None);
-        let n_sv = i32::try_from(svm.n_support()).unwrap_or(i32::MAX);
-        floats.extend_from_slice(&[
-            (-svm.gamma() * log2e) as f32,
-            svm.bias() as f32,
-            (svm.platt_slope() * log2e) as f32,
-            f32::from_bits(n_sv as u32),
-        ]);
+        // The compute pass's header, as one vec4 (w: the count's bits).
+        let header = super::classify::svm_header(svm, svm.n_support());
+        floats.extend_from_slice(&bytemuck::cast::<_, [f32; 4]>(header));
         floats.extend_from_slice(&prepared.center);
         floats.extend_from_slice(&prepared.records);
     }
