@@ -2,11 +2,18 @@
 # Viewer frame times and stroke latencies on the phantom, in a real window
 # (Xvfb unless DISPLAY is set), lavapipe unless VOLPAINT_REAL_GPU is set.
 # Usage: tools/bench_viewer.sh [size ...]   (default: 128 256)
+#        tools/bench_viewer.sh --orbit VOLUME  (orbit while painted and trained,
+#        compare off and on: interactive 3-D fps, refine time, levels)
 # Writes target/bench-viewer/<size>-{idle,paint,train}.json and prints two tables
 # (frame times and latencies; the parts of the UI frame). VOLPAINT_BIN picks the
 # binary (e.g. an older build, for before/after runs side by side).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+orbit_volume=
+if [[ ${1:-} == --orbit ]]; then
+  orbit_volume=${2:?usage: tools/bench_viewer.sh --orbit VOLUME}
+  shift 2
+fi
 sizes=("${@:-128 256}")
 [[ $# -eq 0 ]] && sizes=(128 256)
 bin=${VOLPAINT_BIN:-target/release/volpaint}
@@ -55,6 +62,36 @@ script() { # size kind
   fi
   echo "[$steps]"
 }
+
+# Orbit: paint strokes in (brain) and out (background, scalp) on the mid axial slice (positions as
+# fractions of the grid), train, then drag 120° in azimuth over 3 s and wait
+# for the refined frame; once with compare off, once on.
+if [[ -n $orbit_volume ]]; then
+  dims=$("$bin" info "$orbit_volume" 2>/dev/null | grep -oE '[0-9]+ ?[x×] ?[0-9]+ ?[x×] ?[0-9]+' | head -1 | tr -c '0-9\n' ' ')
+  read -r nx ny nz <<<"$dims"
+  c=$(( nz / 2 ))
+  printf '%-8s %9s %10s %11s %9s  %s\n' compare drag_fps drag_frames refine_ms frame_ms levels
+  for compare in false true; do
+    steps="{\"action\":\"set_slice\",\"axis\":\"z\",\"slice\":$c}"
+    steps+=",{\"action\":\"set_compare\",\"compare\":$compare}"
+    steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$((nx / 16)),$((ny / 16))],[$((nx - nx / 16)),$((ny / 16))]],\"tool\":\"out\",\"radius_mm\":3}"
+    steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$((nx / 16)),$((ny / 8))],[$((nx / 16)),$((ny - ny / 8))]],\"tool\":\"out\",\"radius_mm\":3}"
+    steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$((nx * 2 / 5)),$((ny * 2 / 25))],[$((nx * 3 / 5)),$((ny * 2 / 25))]],\"tool\":\"out\",\"radius_mm\":2}"
+    steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$((nx * 3 / 8)),$((ny / 2))],[$((nx * 5 / 8)),$((ny / 2))]],\"tool\":\"in\",\"radius_mm\":3}"
+    steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$((nx * 3 / 10)),$((ny / 3))],[$((nx * 3 / 10)),$((ny * 2 / 3))]],\"tool\":\"in\",\"radius_mm\":3}"
+    steps+=",{\"action\":\"train\",\"ms\":1500},{\"action\":\"wait\",\"ms\":4000}"
+    steps+=",{\"action\":\"orbit\",\"d_azimuth_deg\":120,\"d_elevation_deg\":10,\"over_ms\":3000}"
+    steps+=",{\"action\":\"wait\",\"ms\":3000}"
+    echo "[$steps]" > "$out/orbit-$compare-steps.json"
+    "$bin" view "$orbit_volume" --live --script "$out/orbit-$compare-steps.json" \
+      --screenshot "$out/orbit-$compare.png" --report "$out/orbit-$compare.json" 2>/dev/null
+    jq -r --arg c "$compare" '
+      [$c, (.ui.view3d.interactive_fps * 10 | floor / 10), .ui.view3d.drag_frames,
+       (.ui.view3d.refine_ms // "-" | if type == "number" then floor else . end),
+       (.frame_ms_mean | floor), (.ui.view3d.levels | tostring)] | @tsv' "$out/orbit-$compare.json"
+  done
+  exit 0
+fi
 
 printf '%-6s %-6s %8s %8s %8s %8s %10s %12s %12s %10s %10s\n' size phase frames mean_ms p95_ms max_ms 3d_frames stroke_slice trained_slc stroke_3d 3d_frame_ms
 for s in "${sizes[@]}"; do

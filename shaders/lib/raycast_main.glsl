@@ -13,7 +13,10 @@
 #ifndef VOLPAINT_RAYCAST_MAIN_GLSL
 #define VOLPAINT_RAYCAST_MAIN_GLSL
 
-layout(location = 0) in vec2 v_ndc;
+// The ray from raycast.vert (see there why the camera is applied per vertex).
+layout(location = 0) noperspective in vec4 v_near_h;
+layout(location = 1) noperspective in vec4 v_far_h;
+layout(location = 2) flat in vec3 v_eye_mm;
 layout(location = 0) out vec4 o_colour; // premultiplied alpha
 
 const int MAX_MATERIALS = 4;
@@ -734,9 +737,9 @@ void main() {
 #endif
 #endif
     // Vulkan clip space on both sides (y down, like framebuffer rows).
-    vec4 near_h = u_render.world_from_clip * vec4(v_ndc, 0.0, 1.0);
-    vec4 far_h = u_render.world_from_clip * vec4(v_ndc, 1.0, 1.0);
-    vec3 origin = u_render.eye_mm.xyz;
+    vec4 near_h = v_near_h;
+    vec4 far_h = v_far_h;
+    vec3 origin = v_eye_mm;
     vec3 dir = normalize(far_h.xyz / far_h.w - near_h.xyz / near_h.w);
     vec3 inv_box_mm = 1.0 / g_box_mm;
     g_tc_origin = origin * inv_box_mm;

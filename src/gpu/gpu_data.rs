@@ -863,6 +863,67 @@ mod tests {
         }
     }
 
+    /// Members of the block at `binding` that the shader's code indexes
+    /// (OpAccessChain with a constant first index).
+    fn members_read(shader: &shaders::Spirv, binding: u32) -> Vec<u32> {
+        let r = Reflection::new(shader.words());
+        let var = r
+            .module
+            .types_global_values
+            .iter()
+            .find(|i| {
+                i.class.opcode == Op::Variable
+                    && r.decoration(i.result_id.unwrap_or(0), Decoration::Binding) == Some(binding)
+            })
+            .and_then(|i| i.result_id)
+            .expect("the block's variable");
+        let mut read: Vec<u32> = r
+            .module
+            .functions
+            .iter()
+            .flat_map(|f| &f.blocks)
+            .flat_map(|b| &b.instructions)
+            .filter(|i| {
+                matches!(i.class.opcode, Op::AccessChain | Op::InBoundsAccessChain)
+                    && i.operands[0].unwrap_id_ref() == var
+            })
+            .map(|i| r.constant(i.operands[1].unwrap_id_ref()))
+            .collect();
+        read.sort();
+        read.dedup();
+        read
+    }
+
+    /// Lavapipe inlines uniform values that decide branches into a shader
+    /// and recompiles it when they change; a camera read by the fragment
+    /// shader made every orbit frame a 0.3 s compile. So the camera
+    /// (RenderParams members 0 and 1: world_from_clip, eye_mm) is read by
+    /// raycast.vert only and reaches the fragment shaders as varyings.
+    #[test]
+    fn only_the_vertex_shader_reads_the_camera() {
+        let camera = [
+            offset_of!(RenderParams, world_from_clip),
+            offset_of!(RenderParams, eye_mm),
+        ];
+        assert_eq!(camera, [0, 64], "camera members first, as raycast.vert declares them");
+        assert_eq!(members_read(&shaders::RAYCAST_VERT, 1), vec![0, 1]);
+        for shader in [
+            &shaders::RAYCAST_PRE,
+            &shaders::RAYCAST_POST_PUSH,
+            &shaders::RAYCAST_POST_UNIFORM,
+            &shaders::RAYCAST_POST_STORAGE,
+            &shaders::RAYCAST_POST_SVM,
+            &shaders::RAYCAST_POST_BANK_UNIFORM,
+            &shaders::RAYCAST_POST_BANK_STORAGE,
+        ] {
+            let read = members_read(shader, 1);
+            assert!(!read.is_empty(), "{}", shader.name);
+            // eye_mm.w (the step) is the one camera-block value a fragment
+            // shader may read: it decides no branch by itself.
+            assert!(!read.contains(&0), "{} reads world_from_clip", shader.name);
+        }
+    }
+
     /// The push-constant blocks of the ray caster's compute passes.
     #[test]
     fn ray_caster_compute_blocks_match_spirv() {

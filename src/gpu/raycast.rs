@@ -935,7 +935,12 @@ impl RayPipeline {
             push_constant_bytes,
         };
         let stage = vk::ShaderStageFlags::FRAGMENT;
-        p.set_layout = super::pipeline::create_set_layout(ctx, bindings, stage)?;
+        // raycast.vert reads the camera from binding 1 (see there why).
+        p.set_layout = super::pipeline::create_set_layout(
+            ctx,
+            bindings,
+            vk::ShaderStageFlags::VERTEX | vk::ShaderStageFlags::FRAGMENT,
+        )?;
         p.layout =
             super::pipeline::create_pipeline_layout(ctx, p.set_layout, stage, push_constant_bytes)?;
 

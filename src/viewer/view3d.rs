@@ -349,6 +349,18 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         };
         let (request, requested_at) = job;
         let (rendered, stale) = worker.render(&request, requested_at);
+        for (mode, f) in &rendered.frames {
+            tracing::debug!(
+                "3-D {mode:?} {}x{} {}: waited {:.1} ms, render call {:.1} ms (draw {:.1} ms GPU), job {:.1} ms",
+                f.width,
+                f.height,
+                rendered.level.index,
+                (Instant::now() - requested_at).as_secs_f64() * 1e3 - rendered.total_ms,
+                f.wall_s * 1e3,
+                f.gpu_s.unwrap_or(0.0) * 1e3,
+                rendered.total_ms
+            );
+        }
         let post_bank_bytes = request
             .materials
             .first()
