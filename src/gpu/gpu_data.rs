@@ -905,7 +905,11 @@ mod tests {
             offset_of!(RenderParams, world_from_clip),
             offset_of!(RenderParams, eye_mm),
         ];
-        assert_eq!(camera, [0, 64], "camera members first, as raycast.vert declares them");
+        assert_eq!(
+            camera,
+            [0, 64],
+            "camera members first, as raycast.vert declares them"
+        );
         assert_eq!(members_read(&shaders::RAYCAST_VERT, 1), vec![0, 1]);
         for shader in [
             &shaders::RAYCAST_PRE,

@@ -103,26 +103,86 @@ pub(crate) struct ComputeKey {
     specialization: Vec<u32>,
 }
 
+/// A map that evicts its least recently used entry past `capacity`: the
+/// pipeline caches of the context and of the ray caster.
+pub(crate) struct LruMap<K, V> {
+    entries: std::collections::HashMap<K, (V, u64)>,
+    capacity: usize,
+    tick: u64,
+}
+
+impl<K: std::hash::Hash + Eq + Clone, V> LruMap<K, V> {
+    pub(crate) fn new(capacity: usize) -> Self {
+        LruMap {
+            entries: std::collections::HashMap::new(),
+            capacity: capacity.max(1),
+            tick: 0,
+        }
+    }
+
+    /// The entry for `key`, marked as used now.
+    pub(crate) fn get_mut(&mut self, key: &K) -> Option<&mut V> {
+        self.tick += 1;
+        let tick = self.tick;
+        self.entries.get_mut(key).map(|(value, used)| {
+            *used = tick;
+            value
+        })
+    }
+
+    /// Stores `value` under `key` (replacing any), evicting the least
+    /// recently used entry when full.
+    pub(crate) fn insert(&mut self, key: K, value: V) -> &mut V {
+        if !self.entries.contains_key(&key) && self.entries.len() >= self.capacity {
+            let oldest = self
+                .entries
+                .iter()
+                .min_by_key(|(_, (_, used))| *used)
+                .map(|(k, _)| k.clone());
+            if let Some(oldest) = oldest {
+                self.entries.remove(&oldest);
+            }
+        }
+        self.tick += 1;
+        let slot = match self.entries.entry(key) {
+            std::collections::hash_map::Entry::Occupied(mut o) => {
+                o.insert((value, self.tick));
+                o.into_mut()
+            }
+            std::collections::hash_map::Entry::Vacant(v) => v.insert((value, self.tick)),
+        };
+        &mut slot.0
+    }
+
+    pub(crate) fn clear(&mut self) {
+        self.entries.clear();
+    }
+}
+
 /// The context's compiled compute pipelines, least recently used evicted
 /// past [`ComputePipelineStore::CAPACITY`] (an evicted pipeline lives on
 /// while a user holds it).
-#[derive(Default)]
 pub(crate) struct ComputePipelineStore {
-    entries: std::collections::HashMap<ComputeKey, (Arc<CompiledPipeline>, u64)>,
-    tick: u64,
+    entries: LruMap<ComputeKey, Arc<CompiledPipeline>>,
     hits: u64,
+}
+
+impl Default for ComputePipelineStore {
+    fn default() -> Self {
+        ComputePipelineStore {
+            entries: LruMap::new(Self::CAPACITY),
+            hits: 0,
+        }
+    }
 }
 
 impl ComputePipelineStore {
     const CAPACITY: usize = 64;
 
     fn get(&mut self, key: &ComputeKey) -> Option<Arc<CompiledPipeline>> {
-        self.tick += 1;
-        let tick = self.tick;
-        let (compiled, used) = self.entries.get_mut(key)?;
-        *used = tick;
+        let compiled = Arc::clone(self.entries.get_mut(key)?);
         self.hits += 1;
-        Some(Arc::clone(compiled))
+        Some(compiled)
     }
 
     /// Keeps `compiled` unless another thread stored the same key first
@@ -135,19 +195,7 @@ impl ComputePipelineStore {
         if let Some(existing) = self.get(&key) {
             return existing;
         }
-        if self.entries.len() >= Self::CAPACITY {
-            let oldest = self
-                .entries
-                .iter()
-                .min_by_key(|(_, (_, used))| *used)
-                .map(|(k, _)| k.clone());
-            if let Some(oldest) = oldest {
-                self.entries.remove(&oldest);
-            }
-        }
-        self.tick += 1;
-        self.entries.insert(key, (Arc::clone(&compiled), self.tick));
-        compiled
+        Arc::clone(self.entries.insert(key, compiled))
     }
 
     /// Requests answered from the store so far.
@@ -158,15 +206,6 @@ impl ComputePipelineStore {
     /// Drops every entry (the context does it before destroying the device).
     pub(crate) fn clear(&mut self) {
         self.entries.clear();
-    }
-}
-
-impl std::fmt::Debug for ComputePipeline {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ComputePipeline")
-            .field("name", &self.name)
-            .field("bindings", &self.bindings)
-            .finish_non_exhaustive()
     }
 }
 
@@ -563,4 +602,25 @@ pub(crate) fn specialization_entries(count: usize) -> Vec<vk::SpecializationMapE
             size: 4,
         })
         .collect()
+}
+
+#[cfg(test)]
+mod lru_tests {
+    use super::LruMap;
+
+    #[test]
+    fn evicts_the_least_recently_used() {
+        let mut m = LruMap::new(2);
+        m.insert("a", 1);
+        m.insert("b", 2);
+        assert_eq!(m.get_mut(&"a"), Some(&mut 1)); // b is now the oldest
+        m.insert("c", 3);
+        assert_eq!(m.get_mut(&"b"), None);
+        assert_eq!(m.get_mut(&"a"), Some(&mut 1));
+        assert_eq!(m.get_mut(&"c"), Some(&mut 3));
+        // Replacing a key never evicts another.
+        m.insert("c", 4);
+        assert_eq!(m.get_mut(&"a"), Some(&mut 1));
+        assert_eq!(m.get_mut(&"c"), Some(&mut 4));
+    }
 }

@@ -12,9 +12,11 @@
 //! header does not match.
 //!
 //! Writes are atomic (temporary file in the same folder, then rename), so
-//! processes that share the folder never read half a file; the last writer
-//! wins. The cache is saved after any pipeline build that took long (a
-//! viewer killed later still keeps it) and when the context is dropped.
+//! processes that share the folder never read half a file, and a save first
+//! merges in what the file holds by then (another context or process may
+//! have added pipelines), so the last writer keeps everyone's. The cache
+//! is saved after any pipeline build that took long (a viewer killed later
+//! still keeps it) and when the context is dropped.
 //!
 //! [`GpuContext::pipeline_cache`]: super::GpuContext::pipeline_cache
 
@@ -295,17 +297,63 @@ impl PipelineCache {
         if *saved == Some(crc) || data.len() <= VULKAN_HEADER_BYTES || !self.key.matches(&data) {
             return Ok(None);
         }
-        write_atomically(path, &encode(&data)).map_err(|source| GpuError::PipelineCacheSave {
+        let merged = self.merged_with_file(device, path, &data)?;
+        let written = merged.as_deref().unwrap_or(&data);
+        write_atomically(path, &encode(written)).map_err(|source| GpuError::PipelineCacheSave {
             path: path.clone(),
             source,
         })?;
+        // What this context contributed, so an unchanged cache is not
+        // written again.
         *saved = Some(crc);
         tracing::debug!(
             "pipeline cache {}: {} bytes saved",
             path.display(),
-            data.len()
+            written.len()
         );
-        Ok(Some(data.len()))
+        Ok(Some(written.len()))
+    }
+
+    /// `ours` merged with what the file holds now, when another context
+    /// (the viewer has two) or process wrote pipelines there since this one
+    /// loaded it: the last writer then keeps everyone's. `None`: the file
+    /// has nothing to add. The merge goes into a fresh cache seeded from
+    /// the file, because a merge's destination must not be in use by other
+    /// threads, and ours may be building pipelines right now.
+    fn merged_with_file(
+        &self,
+        device: &ash::Device,
+        path: &Path,
+        ours: &[u8],
+    ) -> Result<Option<Vec<u8>>, GpuError> {
+        let Some(bytes) = std::fs::read(path).ok() else {
+            return Ok(None);
+        };
+        let Ok(theirs) = decode(&bytes, &self.key) else {
+            return Ok(None);
+        };
+        if theirs == ours || theirs.len() <= VULKAN_HEADER_BYTES {
+            return Ok(None);
+        }
+        let info = vk::PipelineCacheCreateInfo::default().initial_data(theirs);
+        // SAFETY: the data carries this driver's header (decode checked it);
+        // `merged` is used by this function only and destroyed before it
+        // returns; the source cache needs no external synchronisation.
+        unsafe {
+            let merged = device
+                .create_pipeline_cache(&info, None)
+                .map_err(vk_err("vkCreatePipelineCache"))?;
+            let result = device
+                .merge_pipeline_caches(merged, &[self.handle])
+                .map_err(vk_err("vkMergePipelineCaches"))
+                .and_then(|()| {
+                    device
+                        .get_pipeline_cache_data(merged)
+                        .map_err(vk_err("vkGetPipelineCacheData"))
+                });
+            device.destroy_pipeline_cache(merged, None);
+            result.map(Some)
+        }
     }
 
     /// # Safety

@@ -1233,7 +1233,7 @@ impl RayCaster {
             render_pass,
             target: None,
             volume: None,
-            pipelines: RayPipelines::default(),
+            pipelines: RayPipelines::new(RAY_PIPELINES),
             unused_uint: None,
         })
     }
@@ -2490,22 +2490,11 @@ struct PipelineKey {
 }
 
 /// Pipelines kept per [`RayCaster`], least recently used evicted past
-/// [`RayPipelines::CAPACITY`]: lavapipe compiles a pipeline for seconds, so
-/// an orbiting viewer must never rebuild one per frame, and toggling
+/// [`RAY_PIPELINES`]: lavapipe compiles a pipeline for seconds, so an
+/// orbiting viewer must never rebuild one per frame, and toggling
 /// PRE/POST/compare or a material must not throw away the others.
-#[derive(Default)]
-struct RayPipelines {
-    entries: std::collections::HashMap<PipelineKey, (RayPipeline, u64)>,
-    tick: u64,
-}
-
-impl RayPipelines {
-    const CAPACITY: usize = 16;
-
-    fn clear(&mut self) {
-        self.entries.clear();
-    }
-}
+type RayPipelines = super::pipeline::LruMap<PipelineKey, RayPipeline>;
+const RAY_PIPELINES: usize = 16;
 
 fn pipeline_for<'a>(
     ctx: &Arc<GpuContext>,
@@ -2514,20 +2503,8 @@ fn pipeline_for<'a>(
     key: PipelineKey,
     fragment: &Spirv,
 ) -> Result<&'a mut RayPipeline, GpuError> {
-    cache.tick += 1;
-    let tick = cache.tick;
-    if !cache.entries.contains_key(&key) {
-        if cache.entries.len() >= RayPipelines::CAPACITY {
-            // Nothing is in flight between renders: the oldest may go.
-            let oldest = cache
-                .entries
-                .iter()
-                .min_by_key(|(_, (_, used))| *used)
-                .map(|(k, _)| k.clone());
-            if let Some(oldest) = oldest {
-                cache.entries.remove(&oldest);
-            }
-        }
+    // Nothing is in flight between renders, so an evicted pipeline may go.
+    if cache.get_mut(&key).is_none() {
         let pipeline = RayPipeline::new(
             ctx,
             render_pass,
@@ -2536,14 +2513,9 @@ fn pipeline_for<'a>(
             key.push_constant_bytes,
             &key.specialization,
         )?;
-        cache.entries.insert(key.clone(), (pipeline, tick));
+        return Ok(cache.insert(key, pipeline));
     }
-    let (pipeline, used) = cache
-        .entries
-        .get_mut(&key)
-        .expect("the entry was inserted above");
-    *used = tick;
-    Ok(pipeline)
+    Ok(cache.get_mut(&key).expect("present: checked above"))
 }
 
 /// Every SVM as one block of vec4s for the POST SVM shader (layout in
