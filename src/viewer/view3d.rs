@@ -365,6 +365,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             .materials
             .first()
             .map_or(0, |m| worker.caster.planned_bank_bytes(&m.spec) as u64);
+        let warm_from = (request.level.index == 0 && !stale).then(|| request.clone());
         if stale {
             retry = Some((request, requested_at));
         }
@@ -384,10 +385,57 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         s.post_bank_bytes = post_bank_bytes;
         s.gpu_budget_bytes = worker.caster.context().adapter().device_local_heap_bytes;
         s.result = Some(rendered);
+        drop(s);
+        if let Some(full) = warm_from {
+            worker.warm_reduced_levels(&full, lock);
+        }
     }
 }
 
+/// A side of the tiny frames that build a level's pipelines.
+const WARM_FRAME_PX: u32 = 8;
+
 impl Worker {
+    /// After a full frame, while nothing else is asked for: one tiny frame
+    /// at each other ray step of the progressive levels, so that their
+    /// pipelines (a specialization per step) exist before the first drag
+    /// needs them; a POST pipeline takes ~2 s to build on lavapipe, which
+    /// stalled the first reduced frames of a drag. Cheap once built.
+    fn warm_reduced_levels(&mut self, full: &Request, lock: &Mutex<Shared>) {
+        let mut steps_done = vec![LEVELS[0].step_factor];
+        for level in &LEVELS[1..] {
+            if steps_done.contains(&level.step_factor) {
+                continue;
+            }
+            steps_done.push(level.step_factor);
+            if lock
+                .lock()
+                .map_or(true, |s| s.request.is_some() || s.shutdown)
+            {
+                return;
+            }
+            let mut settings = level.apply(&full.settings);
+            settings.width = WARM_FRAME_PX;
+            settings.height = WARM_FRAME_PX;
+            let warm = Request {
+                settings,
+                level: *level,
+                ..full.clone()
+            };
+            let started = Instant::now();
+            let (rendered, _) = self.render(&warm, started);
+            tracing::debug!(
+                "3-D: warmed the {} pipelines in {:.0} ms{}",
+                level.label(),
+                rendered.total_ms,
+                rendered
+                    .error
+                    .map(|e| format!(" ({e})"))
+                    .unwrap_or_default()
+            );
+        }
+    }
+
     /// Renders `request`; the flag says PRE used a certainty image older
     /// than its model (rate-limited) and should be redone.
     fn render(&mut self, request: &Request, requested_at: Instant) -> (Rendered, bool) {
