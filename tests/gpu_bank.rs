@@ -368,7 +368,7 @@ fn banks_past_the_binding_limit_are_refused_clearly() {
 /// images agree closely, as for the paper's inputs (tests/raycast.rs).
 #[test]
 fn post_samples_the_bank_per_ray_sample() {
-    use volpaint::gpu::raycast::{Material, RayCaster, RenderSettings};
+    use volpaint::gpu::raycast::{Material, RenderSettings};
     use volpaint::gpu::OrbitCamera;
     use volpaint::volume::phantom::{generate, PhantomParams};
     let ctx = context();
@@ -391,12 +391,7 @@ fn post_samples_the_bank_per_ray_sample() {
         inputs,
     );
     let model = random_mlp(spec.len(), 6, 21);
-    let mut caster = RayCaster::new(&ctx).unwrap();
-    caster.upload_volume(&vol).unwrap();
-    let mut classifier = GpuClassifier::new(&ctx);
-    classifier
-        .use_volume(&caster.shared_volume().unwrap())
-        .unwrap();
+    let (mut caster, mut classifier) = gpu_support::caster_and_classifier(&ctx, &vol);
     let material = Material {
         max_opacity: 0.3,
         ..Material::new([1.0, 0.6, 0.3])

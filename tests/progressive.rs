@@ -11,7 +11,7 @@ use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::progressive::{upscale, LEVELS};
 use volpaint::gpu::raycast::{Material, RayCaster, RenderSettings};
-use volpaint::gpu::{GpuClassifier, GpuClassifyOptions, OrbitCamera, WeightSource};
+use volpaint::gpu::{GpuClassifyOptions, OrbitCamera, WeightSource};
 use volpaint::volume::phantom::{generate, PhantomParams};
 
 /// Brain-like tissue: the normalised value and its neighbours above 0.5.
@@ -42,12 +42,7 @@ fn reduced_levels_keep_the_structure_and_full_is_the_plain_frame() {
     let vol = phantom.volume;
     let spec = FeatureSpec::for_volume(&vol, Inputs::all(1)).unwrap();
     let net = model(spec.len());
-    let mut caster = RayCaster::new(&ctx).unwrap();
-    caster.upload_volume(&vol).unwrap();
-    let mut classifier = GpuClassifier::new(&ctx);
-    classifier
-        .use_volume(&caster.shared_volume().unwrap())
-        .unwrap();
+    let (mut caster, mut classifier) = gpu_support::caster_and_classifier(&ctx, &vol);
     let material = Material {
         max_opacity: 0.4,
         ..Material::new([1.0, 0.6, 0.3])

@@ -326,7 +326,7 @@ impl PipelineCache {
         path: &Path,
         ours: &[u8],
     ) -> Result<Option<Vec<u8>>, GpuError> {
-        let Some(bytes) = std::fs::read(path).ok() else {
+        let Some(bytes) = read_file(path) else {
             return Ok(None);
         };
         let Ok(theirs) = decode(&bytes, &self.key) else {

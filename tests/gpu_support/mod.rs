@@ -10,7 +10,8 @@
 use std::io::Write;
 use std::sync::{Arc, Mutex, Once, OnceLock};
 
-use volpaint::gpu::{GpuContext, GpuOptions, ValidationLog};
+use volpaint::gpu::{GpuClassifier, GpuContext, GpuOptions, RayCaster, ValidationLog};
+use volpaint::volume::Volume;
 
 pub const LAVAPIPE_ICD: &str = "/usr/share/vulkan/icd.d/lvp_icd.x86_64.json";
 
@@ -92,4 +93,16 @@ pub fn assert_no_validation_messages(log: &ValidationLog) {
         "Vulkan validation messages:\n{}",
         log.messages().join("\n")
     );
+}
+
+/// A ray caster with `volume` uploaded and a classifier reading the
+/// caster's copy of it (one upload, as the viewer does).
+pub fn caster_and_classifier(ctx: &Arc<GpuContext>, volume: &Volume) -> (RayCaster, GpuClassifier) {
+    let mut caster = RayCaster::new(ctx).expect("ray caster");
+    caster.upload_volume(volume).expect("upload");
+    let mut classifier = GpuClassifier::new(ctx);
+    classifier
+        .use_volume(&caster.shared_volume().expect("a shareable volume texture"))
+        .expect("classifier on the caster's volume");
+    (caster, classifier)
 }
