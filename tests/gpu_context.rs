@@ -682,3 +682,220 @@ fn identical_compute_pipelines_are_compiled_once_per_context() {
     drop(ctx);
     assert_no_validation_messages(&log);
 }
+
+/// A timeline semaphore the test signals from the host, so a submission
+/// that waits on it stays in flight for as long as the test wants.
+struct HostGate {
+    ctx: Arc<GpuContext>,
+    semaphore: vk::Semaphore,
+}
+
+impl HostGate {
+    fn new(ctx: &Arc<GpuContext>) -> HostGate {
+        let mut timeline = vk::SemaphoreTypeCreateInfo::default()
+            .semaphore_type(vk::SemaphoreType::TIMELINE)
+            .initial_value(0);
+        let info = vk::SemaphoreCreateInfo::default().push_next(&mut timeline);
+        // SAFETY: valid create info on the context's device.
+        let semaphore = unsafe { ctx.device().create_semaphore(&info, None) }.expect("semaphore");
+        ctx.set_name(semaphore, "host gate");
+        HostGate {
+            ctx: Arc::clone(ctx),
+            semaphore,
+        }
+    }
+
+    fn wait(&self) -> volpaint::gpu::SemaphoreWait {
+        volpaint::gpu::SemaphoreWait {
+            semaphore: self.semaphore,
+            value: 1,
+            stage: vk::PipelineStageFlags::TRANSFER,
+        }
+    }
+
+    fn open(&self) {
+        let info = vk::SemaphoreSignalInfo::default()
+            .semaphore(self.semaphore)
+            .value(1);
+        // SAFETY: the semaphore is ours; 1 is above its value of 0.
+        unsafe { self.ctx.device().signal_semaphore(&info) }.expect("host signal");
+    }
+}
+
+impl Drop for HostGate {
+    fn drop(&mut self) {
+        // Opened here too when an assertion failed first, so that a failing
+        // test fails instead of waiting forever; then everything waiting on
+        // the gate must be done before it goes.
+        // SAFETY: the semaphore is ours.
+        if unsafe {
+            self.ctx
+                .device()
+                .get_semaphore_counter_value(self.semaphore)
+        } == Ok(0)
+        {
+            self.open();
+        }
+        let _ = self.ctx.wait_all();
+        // SAFETY: no submission waits on the semaphore any more.
+        unsafe { self.ctx.device().destroy_semaphore(self.semaphore, None) };
+    }
+}
+
+/// Records a copy of `from` into `to` and makes it visible to the host.
+fn cmd_copy_for_host(ctx: &GpuContext, cmd: vk::CommandBuffer, from: &Buffer, to: &Buffer) {
+    let region = vk::BufferCopy::default().size(from.size_bytes());
+    let to_host = vk::BufferMemoryBarrier::default()
+        .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
+        .dst_access_mask(vk::AccessFlags::HOST_READ)
+        .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+        .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+        .buffer(to.raw())
+        .size(vk::WHOLE_SIZE);
+    // SAFETY: cmd is recording; both buffers belong to ctx and are big enough.
+    unsafe {
+        ctx.device()
+            .cmd_copy_buffer(cmd, from.raw(), to.raw(), &[region]);
+        ctx.device().cmd_pipeline_barrier(
+            cmd,
+            vk::PipelineStageFlags::TRANSFER,
+            vk::PipelineStageFlags::HOST,
+            vk::DependencyFlags::empty(),
+            &[],
+            &[to_host],
+            &[],
+        );
+    }
+}
+
+fn host_buffer(ctx: &Arc<GpuContext>, name: &str, data: &[u8], location: MemoryLocation) -> Buffer {
+    let usage = vk::BufferUsageFlags::TRANSFER_SRC | vk::BufferUsageFlags::TRANSFER_DST;
+    let mut buffer = Buffer::new(ctx, name, data.len() as u64, usage, location).expect("buffer");
+    buffer.write(0, data).expect("write");
+    buffer
+}
+
+/// The lifetime rule of `gpu::submission`: a buffer dropped while the
+/// submission that reads it is in flight is destroyed only after that
+/// submission completes (the validation layer reports a destroyed in-use
+/// buffer, and the copy would read freed memory, if it were destroyed at
+/// once).
+#[test]
+fn a_buffer_dropped_in_flight_is_destroyed_after_its_submission() {
+    let ctx = context();
+    let gate = HostGate::new(&ctx);
+    let data = random_bytes(4096, 11);
+    let source = host_buffer(&ctx, "in-flight source", &data, MemoryLocation::CpuToGpu);
+    let target = host_buffer(
+        &ctx,
+        "in-flight target",
+        &[0; 4096],
+        MemoryLocation::GpuToCpu,
+    );
+    let before = ctx.deferred_destructions();
+    let ((), id) = ctx
+        .submit("copy behind the gate", &[gate.wait()], |cmd| {
+            cmd_copy_for_host(&ctx, cmd, &source, &target)
+        })
+        .expect("submit");
+    drop(source);
+    assert!(!ctx.is_done(id), "the copy waits for the host gate");
+    assert_eq!(
+        ctx.deferred_destructions(),
+        before + 1,
+        "the dropped source waits for the submission"
+    );
+    gate.open();
+    ctx.wait("copy behind the gate", id).expect("wait");
+    assert!(ctx.is_done(id));
+    assert_eq!(
+        ctx.deferred_destructions(),
+        0,
+        "destroyed once it completed"
+    );
+    assert!(
+        target.mapped().expect("mapped") == data,
+        "the copy read the source"
+    );
+    // With nothing in flight, a drop destroys at once.
+    drop(host_buffer(
+        &ctx,
+        "idle drop",
+        &[1; 16],
+        MemoryLocation::CpuToGpu,
+    ));
+    assert_eq!(ctx.deferred_destructions(), 0);
+    let log = Arc::clone(ctx.validation_log());
+    drop((gate, target, ctx));
+    assert_no_validation_messages(&log);
+}
+
+/// A thread waiting for a submission holds no lock: another thread records
+/// and submits meanwhile (with the queue lock held while waiting, the second
+/// submit would block until the first completed, here: forever).
+#[test]
+fn waiting_for_a_submission_does_not_block_other_submissions() {
+    use std::sync::mpsc;
+    use std::time::Duration;
+    let ctx = context();
+    let gate = HostGate::new(&ctx);
+    let first_source = host_buffer(&ctx, "first source", &[3; 256], MemoryLocation::CpuToGpu);
+    let first_target = host_buffer(&ctx, "first target", &[0; 256], MemoryLocation::GpuToCpu);
+    let ((), first) = ctx
+        .submit("first, behind the gate", &[gate.wait()], |cmd| {
+            cmd_copy_for_host(&ctx, cmd, &first_source, &first_target)
+        })
+        .expect("submit");
+    let (waited_tx, waited_rx) = mpsc::channel();
+    let waiter = {
+        let ctx = Arc::clone(&ctx);
+        std::thread::spawn(move || {
+            let result = ctx.wait("first, behind the gate", first);
+            let _ = waited_tx.send(result.is_ok());
+        })
+    };
+    // Give the waiter time to block inside the wait.
+    std::thread::sleep(Duration::from_millis(100));
+    let (submitted_tx, submitted_rx) = mpsc::channel();
+    let submitter = {
+        let ctx = Arc::clone(&ctx);
+        std::thread::spawn(move || {
+            let source = host_buffer(&ctx, "second source", &[5; 256], MemoryLocation::CpuToGpu);
+            let target = host_buffer(&ctx, "second target", &[0; 256], MemoryLocation::GpuToCpu);
+            let submitted = ctx
+                .submit("second", &[], |cmd| {
+                    cmd_copy_for_host(&ctx, cmd, &source, &target)
+                })
+                .map(|((), id)| id);
+            let _ = submitted_tx.send(submitted.is_ok());
+            // Queue order: the second completes after the first.
+            if let Ok(id) = submitted {
+                ctx.wait("second", id).expect("wait second");
+                assert!(target.mapped().expect("mapped").iter().all(|&b| b == 5));
+            }
+        })
+    };
+    let submitted = submitted_rx.recv_timeout(Duration::from_secs(20));
+    let still_waiting = waited_rx.try_recv().is_err();
+    gate.open();
+    assert_eq!(
+        submitted,
+        Ok(true),
+        "the second submit returned while the first was waited on"
+    );
+    assert!(
+        still_waiting,
+        "the first was still in flight while the second was submitted"
+    );
+    assert_eq!(waited_rx.recv_timeout(Duration::from_secs(20)), Ok(true));
+    waiter.join().expect("waiter");
+    submitter.join().expect("submitter");
+    assert!(first_target
+        .mapped()
+        .expect("mapped")
+        .iter()
+        .all(|&b| b == 3));
+    let log = Arc::clone(ctx.validation_log());
+    drop((gate, first_source, first_target, ctx));
+    assert_no_validation_messages(&log);
+}

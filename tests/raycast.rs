@@ -251,6 +251,86 @@ fn cutting_plane_removes_exactly_its_half() {
 /// Skipped bricks hold no sample with opacity > 0 (their maximum
 /// certainty, apron included, is at or below the ramp start), so empty-space
 /// skipping must not change a single pixel, with one material or two.
+/// Frames in flight: three frames (PRE and POST, two views) submitted
+/// before any is read back, then finished out of order, equal the frames
+/// rendered one at a time; the certainty image they read is dropped while
+/// they are pending (its destruction is deferred, and validation with
+/// synchronisation stays silent). A fourth pending frame
+/// takes the oldest's slot, and finishing that one is then a clear error.
+#[test]
+fn frames_in_flight_match_frames_rendered_one_at_a_time() {
+    let mut scene = Scene::new(32);
+    let near = settings(64);
+    let far = RenderSettings {
+        camera: OrbitCamera::new(-60.0, 10.0, 4.0),
+        ..settings(64)
+    };
+    let mlp = model(4.0);
+    let expected = [
+        scene.pre(&mlp, &near),
+        scene.pre(&mlp, &far),
+        scene.post(&mlp, &near, WeightSource::Storage),
+    ];
+    let mut certainty = scene
+        .classifier
+        .classify_to_image(&mlp, &scene.spec, &GpuClassifyOptions::default())
+        .expect("classify");
+    let caster = &mut scene.caster;
+    let first = caster
+        .submit_pre(&mut [&mut certainty.image], None, &[material()], &near)
+        .expect("submit");
+    let second = caster
+        .submit_pre(&mut [&mut certainty.image], None, &[material()], &far)
+        .expect("submit");
+    let third = caster
+        .submit_post_with(
+            &[&mlp],
+            &scene.spec,
+            &[material()],
+            &near,
+            WeightSource::Storage,
+            None,
+        )
+        .expect("submit");
+    assert!(first.submission() < second.submission() && second.submission() < third.submission());
+    drop(certainty);
+    let got_second = caster.finish(second).expect("finish");
+    let got_third = caster.finish(third).expect("finish");
+    let got_first = caster.finish(first).expect("finish");
+    for (name, got, want) in [
+        ("PRE near", &got_first, &expected[0]),
+        ("PRE far", &got_second, &expected[1]),
+        ("POST near", &got_third, &expected[2]),
+    ] {
+        assert!(want.coverage() > 100, "{name}: the view shows the phantom");
+        assert_eq!(got.rgba, want.rgba, "{name}: in flight vs one at a time");
+    }
+    assert_ne!(got_first.rgba, got_second.rgba, "the two views differ");
+
+    // Four pending frames with three slots: the oldest slot is reused.
+    let mut certainty = scene
+        .classifier
+        .classify_to_image(&mlp, &scene.spec, &GpuClassifyOptions::default())
+        .expect("classify");
+    let caster = &mut scene.caster;
+    let mut pending: Vec<_> = (0..4)
+        .map(|_| {
+            caster
+                .submit_pre(&mut [&mut certainty.image], None, &[material()], &near)
+                .expect("submit")
+        })
+        .collect();
+    let newest = pending.split_off(1);
+    let oldest = pending.pop().expect("oldest");
+    let stale = caster.finish(oldest);
+    assert!(stale.is_err(), "the overwritten frame is refused");
+    for frame in newest {
+        assert_eq!(caster.finish(frame).expect("finish").rgba, expected[0].rgba);
+    }
+    drop(certainty);
+    scene.finish();
+}
+
 #[test]
 fn empty_space_skipping_leaves_the_image_unchanged() {
     let mut scene = Scene::new(48);

@@ -38,9 +38,10 @@ use super::bank::{
 };
 use super::gpu_data::{
     svm_record_vec4s, BankClassifySpecialization, ClassifySpecialization, FeatureParams,
-    MlpPushWeights, SvmChunkParams, SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
-    SVM_BANK_CENTER_VEC4S, SVM_CENTER_VEC4S, SVM_TILE, SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
+    SvmChunkParams, SvmParams, MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S, SVM_BANK_CENTER_VEC4S,
+    SVM_CENTER_VEC4S, SVM_TILE, SVM_UNIFORM_RECORD_VEC4S, SVM_UNIFORM_VEC4S,
 };
+use super::gpu_model::{mlp_weights, storage_block, MlpBlock, ModelBlockError};
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
@@ -72,6 +73,15 @@ pub enum GpuClassifyError {
     NoVolume,
     #[error("GPU classification: {0}")]
     Unsupported(String),
+}
+
+impl From<ModelBlockError> for GpuClassifyError {
+    fn from(e: ModelBlockError) -> Self {
+        match e {
+            ModelBlockError::Unsupported(why) => GpuClassifyError::Unsupported(why),
+            ModelBlockError::Gpu(e) => GpuClassifyError::Gpu(e),
+        }
+    }
 }
 
 /// Texel format of the certainty image.
@@ -685,11 +695,9 @@ fn mlp_model(
     net: NetShape,
     source: WeightSource,
 ) -> Result<Model, GpuClassifyError> {
-    let n = theta.len();
-    let source = match source.for_mlp(n) {
-        WeightSource::PushConstants if net.bank => WeightSource::Uniform,
-        s => s,
-    };
+    let name = format!("MLP {}-{}-1", net.inputs, net.hidden);
+    let storage_range = ctx.adapter().max_storage_buffer_range_bytes;
+    let weights = mlp_weights(storage_range, theta, &name, source, !net.bank)?;
     let (uniform_shader, storage_shader) = if net.bank {
         (
             &shaders::CLASSIFY_BANK_MLP_UNIFORM,
@@ -701,75 +709,41 @@ fn mlp_model(
             &shaders::CLASSIFY_MLP_STORAGE,
         )
     };
-    match source {
-        WeightSource::PushConstants => {
-            if n > MLP_PUSH_WEIGHTS {
-                return Err(GpuClassifyError::Unsupported(format!(
-                    "MLP {}-{}-1 has {n} parameters; push constants hold {MLP_PUSH_WEIGHTS}",
-                    net.inputs, net.hidden
-                )));
-            }
-            let mut push = MlpPushWeights {
-                w: [0.0; MLP_PUSH_WEIGHTS],
-            };
-            push.w[..n].copy_from_slice(theta);
-            Ok(Model::single(
-                &shaders::CLASSIFY_MLP_PUSH,
-                ShaderPath::MlpPushConstants,
-                bytemuck::bytes_of(&push).to_vec(),
-                None,
-            ))
+    Ok(match weights.block {
+        MlpBlock::Push(push) => {
+            Model::single(&shaders::CLASSIFY_MLP_PUSH, weights.path, push, None)
         }
-        WeightSource::Uniform => {
-            if n > 4 * MLP_UNIFORM_VEC4S {
-                return Err(GpuClassifyError::Unsupported(format!(
-                    "MLP {}-{}-1 has {n} parameters; the uniform block holds {}",
-                    net.inputs,
-                    net.hidden,
-                    4 * MLP_UNIFORM_VEC4S
-                )));
-            }
-            // The whole declared block, so the binding covers it.
-            let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
-            padded[..n].copy_from_slice(theta);
+        MlpBlock::Uniform(bytes) => {
             let buffer = device_buffer(
                 ctx,
                 staging,
                 "MLP uniform weights",
-                bytemuck::cast_slice(&padded),
+                &bytes,
                 vk::BufferUsageFlags::UNIFORM_BUFFER,
             )?;
-            Ok(Model::single(
+            Model::single(
                 uniform_shader,
-                ShaderPath::MlpUniform,
+                weights.path,
                 Vec::new(),
                 Some((buffer, BindingKind::UniformBuffer)),
-            ))
+            )
         }
-        WeightSource::Storage | WeightSource::Auto => {
-            let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
-            if n * 4 > limit {
-                return Err(GpuError::LimitExceeded {
-                    what: format!("MLP weights ({} bytes)", n * 4),
-                    detail: format!("maxStorageBufferRange = {limit}"),
-                }
-                .into());
-            }
+        MlpBlock::Storage(bytes) => {
             let buffer = device_buffer(
                 ctx,
                 staging,
                 "MLP storage weights",
-                bytemuck::cast_slice(theta),
+                &bytes,
                 vk::BufferUsageFlags::STORAGE_BUFFER,
             )?;
-            Ok(Model::single(
+            Model::single(
                 storage_shader,
-                ShaderPath::MlpStorage,
+                weights.path,
                 Vec::new(),
                 Some((buffer, BindingKind::StorageBuffer)),
-            ))
+            )
         }
-    }
+    })
 }
 
 /// A bank model's GPU input order ([`bank::gpu_input_order`]) and the
@@ -877,24 +851,16 @@ fn svm_model(
                 4 * SVM_CENTER_VEC4S + n_records * prepared.record_floats,
                 0.0,
             );
-            let bytes: &[u8] = bytemuck::cast_slice(&floats);
-            let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
-            if bytes.len() > limit {
-                return Err(GpuError::LimitExceeded {
-                    what: format!(
-                        "{} support vectors ({} bytes)",
-                        svm.n_support(),
-                        bytes.len()
-                    ),
-                    detail: format!("maxStorageBufferRange = {limit}"),
-                }
-                .into());
-            }
+            let bytes = storage_block(
+                ctx.adapter().max_storage_buffer_range_bytes,
+                &format!("{} support vectors", svm.n_support()),
+                &floats,
+            )?;
             let buffer = device_buffer(
                 ctx,
                 staging,
                 "SVM support vectors",
-                bytes,
+                &bytes,
                 vk::BufferUsageFlags::STORAGE_BUFFER,
             )?;
             let push = svm_header(svm, n_records);

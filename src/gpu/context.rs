@@ -16,6 +16,7 @@ use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 
 use super::pipeline::ComputePipelineStore;
 use super::pipeline_cache::{DriverKey, PipelineCache, PipelineCacheLocation, PipelineCacheStats};
+use super::submission::{SemaphoreWait, SubmissionId, Submissions};
 
 /// Environment variable selecting the adapter by a substring of its name
 /// (case-insensitive), e.g. `VOLPAINT_ADAPTER=llvmpipe`.
@@ -213,17 +214,10 @@ pub struct AdapterInfo {
     pub driver_key: DriverKey,
 }
 
-/// The queue and the pool its one-shot command buffers come from; both need
-/// external synchronisation, so they share one lock.
-pub(crate) struct Submission {
-    pub(crate) queue: vk::Queue,
-    pub(crate) pool: vk::CommandPool,
-}
-
 pub struct GpuContext {
     // Field order is not relied on for destruction: Drop below is explicit.
     allocator: ManuallyDrop<Mutex<Allocator>>,
-    submission: Mutex<Submission>,
+    submissions: Submissions,
     pipeline_cache: PipelineCache,
     compute_pipelines: Mutex<ComputePipelineStore>,
     nearest_sampler: vk::Sampler,
@@ -393,10 +387,14 @@ impl GpuContext {
         } else {
             Vec::new()
         };
+        // Every submission signals the context's timeline (core in 1.2,
+        // and required by adapter selection).
+        let mut vulkan12 = vk::PhysicalDeviceVulkan12Features::default().timeline_semaphore(true);
         let device_info = vk::DeviceCreateInfo::default()
             .queue_create_infos(&queue_infos)
             .enabled_extension_names(&device_extensions)
-            .enabled_features(&features);
+            .enabled_features(&features)
+            .push_next(&mut vulkan12);
         // SAFETY: physical_device comes from this instance; infos outlive the call.
         let device = unsafe { instance.create_device(chosen.physical_device, &device_info, None) }
             .map_err(vk_err("vkCreateDevice"))?;
@@ -409,13 +407,29 @@ impl GpuContext {
 
         let pool_info = vk::CommandPoolCreateInfo::default()
             .queue_family_index(chosen.queue_family_index)
-            .flags(vk::CommandPoolCreateFlags::TRANSIENT);
+            .flags(
+                vk::CommandPoolCreateFlags::TRANSIENT
+                    | vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER,
+            );
         let pool = match unsafe { device.create_command_pool(&pool_info, None) } {
             Ok(pool) => pool,
             Err(e) => {
                 cleanup_device(&device);
                 return Err(GpuError::from_vk("vkCreateCommandPool", e));
             }
+        };
+        let submissions = match Submissions::new(&device, queue, pool) {
+            Ok(submissions) => submissions,
+            Err(e) => unsafe {
+                device.destroy_command_pool(pool, None);
+                cleanup_device(&device);
+                return Err(e);
+            },
+        };
+        // Undoes the above on a later failure (the semaphore and the pool).
+        let cleanup_submissions = |device: &ash::Device| unsafe {
+            device.destroy_semaphore(submissions.timeline(), None);
+            device.destroy_command_pool(pool, None);
         };
         // texelFetch ignores filtering; clamp-to-edge matches the CPU feature
         // extraction for any normalised-coordinate lookups.
@@ -429,11 +443,11 @@ impl GpuContext {
             .max_lod(0.0);
         let nearest_sampler = match unsafe { device.create_sampler(&sampler_info, None) } {
             Ok(sampler) => sampler,
-            Err(e) => unsafe {
-                device.destroy_command_pool(pool, None);
+            Err(e) => {
+                cleanup_submissions(&device);
                 cleanup_device(&device);
                 return Err(GpuError::from_vk("vkCreateSampler", e));
-            },
+            }
         };
         let allocator = match Allocator::new(&AllocatorCreateDesc {
             instance: instance.clone(),
@@ -446,7 +460,7 @@ impl GpuContext {
             Ok(allocator) => allocator,
             Err(e) => unsafe {
                 device.destroy_sampler(nearest_sampler, None);
-                device.destroy_command_pool(pool, None);
+                cleanup_submissions(&device);
                 cleanup_device(&device);
                 return Err(GpuError::from_allocation("allocator", e));
             },
@@ -457,7 +471,7 @@ impl GpuContext {
                 Err(e) => unsafe {
                     drop(allocator);
                     device.destroy_sampler(nearest_sampler, None);
-                    device.destroy_command_pool(pool, None);
+                    cleanup_submissions(&device);
                     cleanup_device(&device);
                     return Err(e);
                 },
@@ -467,7 +481,7 @@ impl GpuContext {
         let instance = partial.instance.take().unwrap_or(instance);
         let context = GpuContext {
             allocator: ManuallyDrop::new(Mutex::new(allocator)),
-            submission: Mutex::new(Submission { queue, pool }),
+            submissions,
             pipeline_cache,
             compute_pipelines: Mutex::default(),
             nearest_sampler,
@@ -502,8 +516,7 @@ impl GpuContext {
     /// that submit or present themselves (the viewer's frame loop). Vulkan
     /// requires external synchronisation of every queue operation.
     pub fn with_queue<R>(&self, f: impl FnOnce(vk::Queue) -> R) -> R {
-        let submission = lock_ignoring_poison(&self.submission);
-        f(submission.queue)
+        self.submissions.with_queue(f)
     }
 
     pub fn instance(&self) -> &ash::Instance {
@@ -613,63 +626,98 @@ impl GpuContext {
     }
 
     /// Records commands with `record`, submits them and waits for them to
-    /// finish. Holds the queue lock for the duration, so one-shot submissions
-    /// from several threads serialise.
+    /// finish. The queue lock is held while recording and submitting, not
+    /// while waiting, so other threads submit meanwhile.
     pub fn submit_one_shot<R>(
         &self,
         label: &str,
         record: impl FnOnce(vk::CommandBuffer) -> R,
     ) -> Result<R, GpuError> {
-        let submission = lock_ignoring_poison(&self.submission);
-        let alloc_info = vk::CommandBufferAllocateInfo::default()
-            .command_pool(submission.pool)
-            .level(vk::CommandBufferLevel::PRIMARY)
-            .command_buffer_count(1);
-        // SAFETY: the pool belongs to this device and is locked.
-        let cmd = unsafe { self.device.allocate_command_buffers(&alloc_info) }
-            .map_err(vk_err("vkAllocateCommandBuffers"))?[0];
-        self.set_name(cmd, label);
-        let fence = match unsafe {
-            self.device
-                .create_fence(&vk::FenceCreateInfo::default(), None)
-        } {
-            Ok(fence) => fence,
-            Err(e) => {
-                unsafe { self.device.free_command_buffers(submission.pool, &[cmd]) };
-                return Err(GpuError::from_vk("vkCreateFence", e));
-            }
-        };
-        self.set_name(fence, label);
+        let (value, id) = self.submit(label, &[], record)?;
+        self.wait(label, id)?;
+        Ok(value)
+    }
 
-        let result = (|| {
-            let begin = vk::CommandBufferBeginInfo::default()
-                .flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
-            // SAFETY: cmd is freshly allocated from the locked pool.
-            unsafe { self.device.begin_command_buffer(cmd, &begin) }
-                .map_err(vk_err("vkBeginCommandBuffer"))?;
-            let value = record(cmd);
-            unsafe { self.device.end_command_buffer(cmd) }.map_err(vk_err("vkEndCommandBuffer"))?;
-            let cmds = [cmd];
-            let submit = vk::SubmitInfo::default().command_buffers(&cmds);
-            // SAFETY: the queue is externally synchronised by the lock.
-            unsafe { self.device.queue_submit(submission.queue, &[submit], fence) }
-                .map_err(|e| GpuError::from_vk(&format!("vkQueueSubmit ({label})"), e))?;
-            unsafe { self.device.wait_for_fences(&[fence], true, u64::MAX) }
-                .map_err(|e| GpuError::from_vk(&format!("vkWaitForFences ({label})"), e))?;
-            Ok(value)
-        })();
-        // SAFETY: either the fence signalled (work done) or the submission
-        // never happened / the device is lost; in all cases nothing pending
-        // references cmd or fence any more.
-        unsafe {
-            if result.is_err() {
-                // Best effort: make sure nothing still runs before freeing.
-                let _ = self.device.queue_wait_idle(submission.queue);
+    /// Records commands with `record` and submits them after `waits`,
+    /// without waiting: the returned id says when they are done
+    /// ([`GpuContext::wait`], [`GpuContext::is_done`]). Resources used by
+    /// the commands may be dropped at once; they are destroyed after the
+    /// submission completes (module `submission`).
+    pub fn submit<R>(
+        &self,
+        label: &str,
+        waits: &[SemaphoreWait],
+        record: impl FnOnce(vk::CommandBuffer) -> R,
+    ) -> Result<(R, SubmissionId), GpuError> {
+        self.submissions.submit(
+            &self.device,
+            &self.allocator,
+            label,
+            waits,
+            |cmd| self.set_name(cmd, label),
+            record,
+        )
+    }
+
+    /// Blocks until submission `id` has completed (holding no lock).
+    pub fn wait(&self, label: &str, id: SubmissionId) -> Result<(), GpuError> {
+        self.submissions
+            .wait(&self.device, &self.allocator, label, id)
+    }
+
+    /// Whether submission `id` has completed.
+    pub fn is_done(&self, id: SubmissionId) -> bool {
+        self.submissions.is_done(&self.device, id)
+    }
+
+    /// Blocks until every submission so far has completed, and destroys
+    /// what waited for them.
+    pub fn wait_all(&self) -> Result<(), GpuError> {
+        self.submissions.wait_all(&self.device, &self.allocator)
+    }
+
+    /// The timeline semaphore every submission of this context signals
+    /// with its [`SubmissionId`] (for other queues or devices to wait on).
+    pub fn timeline_semaphore(&self) -> vk::Semaphore {
+        self.submissions.timeline()
+    }
+
+    /// Destroys what `destroy` captures once every submission issued so
+    /// far has completed (at once when none is in flight). Resource drops
+    /// go through here.
+    pub(crate) fn defer_destroy(
+        &self,
+        destroy: impl FnOnce(&ash::Device, &mut Allocator) + Send + 'static,
+    ) {
+        self.submissions
+            .defer(&self.device, &self.allocator, Box::new(destroy));
+    }
+
+    /// Resources dropped while a submission that may use them is in flight.
+    pub fn deferred_destructions(&self) -> usize {
+        self.submissions.deferred_count()
+    }
+
+    /// Allocates device memory; destroys what completed submissions freed
+    /// first, and when memory runs out, waits for the submissions in flight
+    /// (their dropped resources) once and retries.
+    pub(crate) fn allocate(
+        &self,
+        desc: &gpu_allocator::vulkan::AllocationCreateDesc<'_>,
+    ) -> Result<gpu_allocator::vulkan::Allocation, gpu_allocator::AllocationError> {
+        self.submissions.collect(&self.device, &self.allocator);
+        let first = self.allocator().allocate(desc);
+        match first {
+            Err(gpu_allocator::AllocationError::OutOfMemory)
+                if self.deferred_destructions() > 0 =>
+            {
+                if let Err(e) = self.wait_all() {
+                    tracing::warn!("waiting for submissions before retrying an allocation: {e}");
+                }
+                self.allocator().allocate(desc)
             }
-            self.device.destroy_fence(fence, None);
-            self.device.free_command_buffers(submission.pool, &[cmd]);
+            other => other,
         }
-        result
     }
 }
 
@@ -681,10 +729,9 @@ impl Drop for GpuContext {
         // messenger -> instance.
         unsafe {
             let _ = self.device.device_wait_idle();
+            // What waited for submissions goes before the allocator.
+            self.submissions.destroy(&self.device, &self.allocator);
             ManuallyDrop::drop(&mut self.allocator);
-            let submission = lock_ignoring_poison(&self.submission);
-            self.device.destroy_command_pool(submission.pool, None);
-            drop(submission);
             self.device.destroy_sampler(self.nearest_sampler, None);
             lock_ignoring_poison(&self.compute_pipelines).clear();
             self.pipeline_cache.destroy(&self.device);
@@ -781,6 +828,14 @@ fn choose_physical_device(
             .unwrap_or_else(|_| "<unnamed>".into());
         if props.api_version < vk::API_VERSION_1_2 {
             rejected.push(format!("{name} (Vulkan < 1.2)"));
+            continue;
+        }
+        let mut vulkan12 = vk::PhysicalDeviceVulkan12Features::default();
+        let mut features2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut vulkan12);
+        // SAFETY: Vulkan 1.1+ core query on an enumerated physical device.
+        unsafe { instance.get_physical_device_features2(physical_device, &mut features2) };
+        if vulkan12.timeline_semaphore != vk::TRUE {
+            rejected.push(format!("{name} (no timeline semaphores)"));
             continue;
         }
         let families =
@@ -950,7 +1005,7 @@ unsafe extern "system" fn debug_callback(
     vk::FALSE
 }
 
-fn lock_ignoring_poison<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+pub(crate) fn lock_ignoring_poison<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     // A panic while holding one of these locks leaves no broken invariant
     // (the data is handles / a message list), so keep going.
     mutex

@@ -64,7 +64,7 @@ impl Buffer {
         let raw = unsafe { device.create_buffer(&info, None) }.map_err(vk_err("vkCreateBuffer"))?;
         ctx.set_name(raw, name);
         let requirements = unsafe { device.get_buffer_memory_requirements(raw) };
-        let allocation = ctx.allocator().allocate(&AllocationCreateDesc {
+        let allocation = ctx.allocate(&AllocationCreateDesc {
             name,
             requirements,
             location,
@@ -150,14 +150,18 @@ impl Buffer {
 
 impl Drop for Buffer {
     fn drop(&mut self) {
-        // SAFETY: submissions are waited on before they return, so the
-        // buffer is not in use; memory is freed before the handle goes.
-        unsafe { self.ctx.device().destroy_buffer(self.raw, None) };
-        if let Some(allocation) = self.allocation.take() {
-            if let Err(e) = self.ctx.allocator().free(allocation) {
-                tracing::warn!("freeing buffer {:?}: {e}", self.name);
+        let (raw, allocation) = (self.raw, self.allocation.take());
+        let name = std::mem::take(&mut self.name);
+        // Destroyed once the submissions that may use it completed.
+        self.ctx.defer_destroy(move |device, allocator| {
+            // SAFETY: no submission in flight uses the buffer any more.
+            unsafe { device.destroy_buffer(raw, None) };
+            if let Some(allocation) = allocation {
+                if let Err(e) = allocator.free(allocation) {
+                    tracing::warn!("freeing buffer {name:?}: {e}");
+                }
             }
-        }
+        });
     }
 }
 
@@ -314,7 +318,7 @@ impl Image3d {
         let raw = unsafe { device.create_image(&info, None) }.map_err(vk_err("vkCreateImage"))?;
         ctx.set_name(raw, name);
         let requirements = unsafe { device.get_image_memory_requirements(raw) };
-        let allocation = match ctx.allocator().allocate(&AllocationCreateDesc {
+        let allocation = match ctx.allocate(&AllocationCreateDesc {
             name,
             requirements,
             location: MemoryLocation::GpuOnly,
@@ -446,16 +450,21 @@ impl Image3d {
 
 impl Drop for Image3d {
     fn drop(&mut self) {
-        // SAFETY: no submission is pending (all are waited on).
-        unsafe {
-            self.ctx.device().destroy_image_view(self.view, None);
-            self.ctx.device().destroy_image(self.raw, None);
-        }
-        if let Some(allocation) = self.allocation.take() {
-            if let Err(e) = self.ctx.allocator().free(allocation) {
-                tracing::warn!("freeing image {:?}: {e}", self.name);
+        let (raw, view, allocation) = (self.raw, self.view, self.allocation.take());
+        let name = std::mem::take(&mut self.name);
+        // Destroyed once the submissions that may use it completed.
+        self.ctx.defer_destroy(move |device, allocator| {
+            // SAFETY: no submission in flight uses the image any more.
+            unsafe {
+                device.destroy_image_view(view, None);
+                device.destroy_image(raw, None);
             }
-        }
+            if let Some(allocation) = allocation {
+                if let Err(e) = allocator.free(allocation) {
+                    tracing::warn!("freeing image {name:?}: {e}");
+                }
+            }
+        });
     }
 }
 
@@ -1097,8 +1106,10 @@ impl Timestamps {
 
 impl Drop for Timestamps {
     fn drop(&mut self) {
-        // SAFETY: no pending submission uses the pool.
-        unsafe { self.ctx.device().destroy_query_pool(self.pool, None) };
+        let pool = self.pool;
+        // SAFETY (in the closure): no submission in flight uses the pool.
+        self.ctx
+            .defer_destroy(move |device, _| unsafe { device.destroy_query_pool(pool, None) });
     }
 }
 

@@ -1,7 +1,7 @@
 //! Compute pipelines: shader module, descriptor set layout, push-constant
 //! range, pipeline, and a small descriptor pool for its sets.
 
-use std::sync::Arc;
+use std::sync::{Arc, Weak};
 
 use ash::vk;
 
@@ -58,20 +58,23 @@ impl Descriptor<'_> {
 /// push-constant size and specialization (a retrained model of the same
 /// shape, the next material) costs a hash lookup, not a driver compile.
 pub struct ComputePipeline {
+    /// Declared before `ctx`, so it is released while the context lives.
+    compiled: Arc<CompiledPipeline>,
     ctx: Arc<GpuContext>,
     name: String,
     bindings: Vec<BindingKind>,
     push_constant_bytes: u32,
-    compiled: Arc<CompiledPipeline>,
     /// This object's own: sets are never shared between users.
     pool: vk::DescriptorPool,
 }
 
-/// Set layout, pipeline layout and pipeline of one build. Destroyed when the
-/// last user and the store let go; the store is emptied before the device
-/// is destroyed, and every submission using a pipeline is waited on before
-/// its `ComputePipeline` drops (see `gpu` module docs).
+/// Set layout, pipeline layout and pipeline of one build. Released when the
+/// last user and the store let go, and destroyed after the submissions in
+/// flight by then (`gpu::submission`). The store lives in the context, so
+/// this holds a weak reference: when the context itself is being dropped
+/// (device idle), it destroys at once.
 pub(crate) struct CompiledPipeline {
+    ctx: Weak<GpuContext>,
     device: ash::Device,
     set_layout: vk::DescriptorSetLayout,
     layout: vk::PipelineLayout,
@@ -80,13 +83,17 @@ pub(crate) struct CompiledPipeline {
 
 impl Drop for CompiledPipeline {
     fn drop(&mut self) {
-        // SAFETY: no user is left (Arc), so no recording or pending
-        // submission refers to these handles; null handles are no-ops.
-        unsafe {
-            self.device.destroy_pipeline(self.pipeline, None);
-            self.device.destroy_pipeline_layout(self.layout, None);
-            self.device
-                .destroy_descriptor_set_layout(self.set_layout, None);
+        let (pipeline, layout, set_layout) = (self.pipeline, self.layout, self.set_layout);
+        // SAFETY: no user is left (Arc) and no submission in flight refers
+        // to the handles when this runs; null handles are no-ops.
+        let destroy = move |device: &ash::Device| unsafe {
+            device.destroy_pipeline(pipeline, None);
+            device.destroy_pipeline_layout(layout, None);
+            device.destroy_descriptor_set_layout(set_layout, None);
+        };
+        match self.ctx.upgrade() {
+            Some(ctx) => ctx.defer_destroy(move |device, _| destroy(device)),
+            None => destroy(&self.device),
         }
     }
 }
@@ -446,7 +453,7 @@ pub fn workgroup_count(dims: [u32; 3], local_size: [u32; 3]) -> [u32; 3] {
 
 /// Compiles `shader` into a compute pipeline with set-0 bindings `types`.
 fn build_compute(
-    ctx: &GpuContext,
+    ctx: &Arc<GpuContext>,
     name: &str,
     shader: &Spirv,
     types: &[vk::DescriptorType],
@@ -456,6 +463,7 @@ fn build_compute(
     let device = ctx.device();
     // Handles are stored as they are made so Drop cleans up on failure.
     let mut compiled = CompiledPipeline {
+        ctx: Arc::downgrade(ctx),
         device: device.clone(),
         set_layout: vk::DescriptorSetLayout::null(),
         layout: vk::PipelineLayout::null(),
@@ -499,16 +507,17 @@ fn build_compute(
 
 impl Drop for ComputePipeline {
     fn drop(&mut self) {
-        // SAFETY: the owner waited for every submission that used this
-        // pipeline's sets (module docs); the compiled part is released with
-        // the Arc.
-        unsafe { self.ctx.device().destroy_descriptor_pool(self.pool, None) };
+        let pool = self.pool;
+        // SAFETY (in the closure): runs after the submissions in flight now,
+        // the last that can use this pool's sets; the compiled part is
+        // released with the Arc.
+        self.ctx
+            .defer_destroy(move |device, _| unsafe { device.destroy_descriptor_pool(pool, None) });
     }
 }
 
 /// Destroys what a pipeline owns, in dependency order (pool and its sets,
-/// pipeline, layout, set layout); shared by the compute and ray-casting
-/// pipelines. The caller guarantees no pending submission uses them; null
+/// pipeline, layout, set layout), after the submissions in flight now; null
 /// handles are no-ops.
 pub(crate) fn destroy_pipeline_objects(
     ctx: &GpuContext,
@@ -517,14 +526,14 @@ pub(crate) fn destroy_pipeline_objects(
     layout: vk::PipelineLayout,
     set_layout: vk::DescriptorSetLayout,
 ) {
-    // SAFETY: see above; every handle belongs to ctx's device.
-    unsafe {
-        let device = ctx.device();
+    // SAFETY: every handle belongs to ctx's device, and no submission in
+    // flight uses them when the closure runs.
+    ctx.defer_destroy(move |device, _| unsafe {
         device.destroy_descriptor_pool(pool, None);
         device.destroy_pipeline(pipeline, None);
         device.destroy_pipeline_layout(layout, None);
         device.destroy_descriptor_set_layout(set_layout, None);
-    }
+    });
 }
 
 /// A descriptor set layout with binding `i` of type `types[i]` (one

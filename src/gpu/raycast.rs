@@ -61,12 +61,12 @@ use super::bank::{BankFormat, BankKey, BankMemory, BankOptions, GpuBankImages, M
 use super::camera::{CameraError, OrbitCamera};
 use super::classify::{ShaderPath, WeightSource, MAX_GPU_FEATURES};
 use super::context::vk_err;
-use super::gpu_data::{
-    BankClassifySpecialization, ClassifySpecialization, FeatureParams, MlpPushWeights,
-    MLP_PUSH_WEIGHTS, MLP_UNIFORM_VEC4S,
-};
+use super::frames::{BufferRange, DescriptorBudget, FrameSlots, FrameTicket};
+use super::gpu_data::{BankClassifySpecialization, ClassifySpecialization, FeatureParams};
+use super::gpu_model::{mlp_weights, storage_block, MlpBlock, ModelBlockError};
 use super::memory::colour_range;
 use super::post_bounds::BrickRanges;
+use super::submission::SubmissionId;
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
     shaders, workgroup_count, BindingKind, Buffer, ComputePipeline, Descriptor, GpuContext,
@@ -107,6 +107,15 @@ pub enum RenderError {
         path: String,
         source: image::ImageError,
     },
+}
+
+impl From<ModelBlockError> for RenderError {
+    fn from(e: ModelBlockError) -> Self {
+        match e {
+            ModelBlockError::Unsupported(why) => RenderError::Unsupported(why),
+            ModelBlockError::Gpu(e) => RenderError::Gpu(e),
+        }
+    }
 }
 
 /// How one material looks.
@@ -842,7 +851,6 @@ impl Target {
         ctx.set_name(image, "raycast target");
         let requirements = unsafe { device.get_image_memory_requirements(image) };
         let allocation = ctx
-            .allocator()
             .allocate(&AllocationCreateDesc {
                 name: "raycast target",
                 requirements,
@@ -878,37 +886,40 @@ impl Target {
 
 impl Drop for Target {
     fn drop(&mut self) {
-        // SAFETY: every submission using the target was waited on.
-        unsafe {
-            let device = self.ctx.device();
-            device.destroy_framebuffer(self.framebuffer, None);
-            device.destroy_image_view(self.view, None);
-            device.destroy_image(self.image, None);
-        }
-        if let Some(allocation) = self.allocation.take() {
-            if let Err(e) = self.ctx.allocator().free(allocation) {
-                tracing::warn!("freeing the raycast target: {e}");
+        let (framebuffer, view, image) = (self.framebuffer, self.view, self.image);
+        let allocation = self.allocation.take();
+        self.ctx.defer_destroy(move |device, allocator| {
+            // SAFETY: no submission in flight uses the target any more.
+            unsafe {
+                device.destroy_framebuffer(framebuffer, None);
+                device.destroy_image_view(view, None);
+                device.destroy_image(image, None);
             }
-        }
+            if let Some(allocation) = allocation {
+                if let Err(e) = allocator.free(allocation) {
+                    tracing::warn!("freeing the raycast target: {e}");
+                }
+            }
+        });
     }
 }
 
-/// One graphics pipeline with its set layout and a pool for one set.
+/// One graphics pipeline with its set layout (sets come from the frame
+/// slots' pools).
 struct RayPipeline {
     ctx: Arc<GpuContext>,
     set_layout: vk::DescriptorSetLayout,
     layout: vk::PipelineLayout,
     pipeline: vk::Pipeline,
-    pool: vk::DescriptorPool,
     push_constant_bytes: u32,
 }
 
 impl Drop for RayPipeline {
     fn drop(&mut self) {
-        // No pending submission uses these: every render waits for its own.
+        // Destroyed after the submissions in flight now.
         super::pipeline::destroy_pipeline_objects(
             &self.ctx,
-            self.pool,
+            vk::DescriptorPool::null(),
             self.pipeline,
             self.layout,
             self.set_layout,
@@ -931,7 +942,6 @@ impl RayPipeline {
             set_layout: vk::DescriptorSetLayout::null(),
             layout: vk::PipelineLayout::null(),
             pipeline: vk::Pipeline::null(),
-            pool: vk::DescriptorPool::null(),
             push_constant_bytes,
         };
         let stage = vk::ShaderStageFlags::FRAGMENT;
@@ -1019,35 +1029,23 @@ impl RayPipeline {
         p.pipeline =
             created.map_err(|(_, e)| GpuError::from_vk("vkCreateGraphicsPipelines", e))?[0];
         ctx.set_name(p.pipeline, fragment.name);
-
-        let sizes = super::pipeline::descriptor_pool_sizes(bindings, 1);
-        let pool_info = vk::DescriptorPoolCreateInfo::default()
-            .max_sets(1)
-            .pool_sizes(&sizes);
-        p.pool = unsafe { device.create_descriptor_pool(&pool_info, None) }
-            .map_err(vk_err("vkCreateDescriptorPool"))?;
         Ok(p)
     }
 
-    /// Allocates the one set and writes `resources` (binding order).
+    /// Allocates a set from a frame slot's `pool` and writes `resources`
+    /// (binding order).
     fn create_set(
         &self,
+        pool: vk::DescriptorPool,
         sampler: vk::Sampler,
-        resources: &[Binding<'_>],
+        resources: &[Binding],
     ) -> Result<vk::DescriptorSet, GpuError> {
         let layouts = [self.set_layout];
         let info = vk::DescriptorSetAllocateInfo::default()
-            .descriptor_pool(self.pool)
+            .descriptor_pool(pool)
             .set_layouts(&layouts);
-        // SAFETY: pool and layout belong to this pipeline; the previous
-        // frame's set (freed by the reset) is no longer in use, every render
-        // waits for its submission.
-        unsafe {
-            self.ctx
-                .device()
-                .reset_descriptor_pool(self.pool, vk::DescriptorPoolResetFlags::empty())
-        }
-        .map_err(vk_err("vkResetDescriptorPool"))?;
+        // SAFETY: the pool was reset when its frame slot was acquired, and
+        // the layout belongs to this pipeline.
         let set = unsafe { self.ctx.device().allocate_descriptor_sets(&info) }
             .map_err(vk_err("vkAllocateDescriptorSets"))?[0];
         let image_infos: Vec<_> = resources
@@ -1070,9 +1068,9 @@ impl RayPipeline {
             .iter()
             .map(|r| match r {
                 Binding::Uniform(b) | Binding::Storage(b) => vk::DescriptorBufferInfo {
-                    buffer: b.raw(),
-                    offset: 0,
-                    range: vk::WHOLE_SIZE,
+                    buffer: b.buffer,
+                    offset: b.offset,
+                    range: b.range,
                 },
                 Binding::Sampled(_) | Binding::SampledNearest(_) => {
                     vk::DescriptorBufferInfo::default()
@@ -1105,16 +1103,17 @@ impl RayPipeline {
     }
 }
 
-enum Binding<'a> {
+enum Binding {
     /// With the ray caster's trilinear sampler.
     Sampled(vk::ImageView),
     /// With the context's nearest sampler (integer formats).
     SampledNearest(vk::ImageView),
-    Uniform(&'a Buffer),
-    Storage(&'a Buffer),
+    /// Blocks of the frame slot's arena.
+    Uniform(BufferRange),
+    Storage(BufferRange),
 }
 
-impl Binding<'_> {
+impl Binding {
     fn descriptor_type(&self) -> vk::DescriptorType {
         match self {
             Binding::Sampled(_) | Binding::SampledNearest(_) => {
@@ -1133,7 +1132,8 @@ pub struct RayCaster {
     staging: Staging,
     sampler: vk::Sampler,
     render_pass: vk::RenderPass,
-    target: Option<Target>,
+    /// Per-frame target, readback, uniform arena, descriptors, timestamps.
+    frames: FrameSlots<Target>,
     volume: Option<RenderVolume>,
     pipelines: RayPipelines,
     /// A 1-voxel RG32UI image bound as the neighbourhood image when POST
@@ -1152,16 +1152,15 @@ impl std::fmt::Debug for RayCaster {
 
 impl Drop for RayCaster {
     fn drop(&mut self) {
-        self.target = None;
+        self.frames.clear_outputs();
         self.pipelines.clear();
         self.unused_uint = None;
-        // SAFETY: every submission was waited on; nothing uses these now.
-        unsafe {
-            self.ctx
-                .device()
-                .destroy_render_pass(self.render_pass, None);
-            self.ctx.device().destroy_sampler(self.sampler, None);
-        }
+        let (render_pass, sampler) = (self.render_pass, self.sampler);
+        // SAFETY (in the closure): no submission in flight uses them then.
+        self.ctx.defer_destroy(move |device, _| unsafe {
+            device.destroy_render_pass(render_pass, None);
+            device.destroy_sampler(sampler, None);
+        });
     }
 }
 
@@ -1231,7 +1230,7 @@ impl RayCaster {
             staging: Staging::new(ctx, DEFAULT_STAGING_BYTES),
             sampler,
             render_pass,
-            target: None,
+            frames: FrameSlots::new(ctx, "raycast", FRAME_DESCRIPTORS, 2),
             volume: None,
             pipelines: RayPipelines::new(RAY_PIPELINES),
             unused_uint: None,
@@ -1637,7 +1636,23 @@ impl RayCaster {
         materials: &[Material],
         settings: &RenderSettings,
     ) -> Result<Frame, RenderError> {
-        let start = Instant::now();
+        let pending = self.submit_pre(certainty, occupancy, materials, settings)?;
+        self.finish(pending)
+    }
+
+    /// [`RayCaster::render_pre`] without waiting: the frame is read back by
+    /// [`RayCaster::finish`], and up to
+    /// [`MAX_FRAMES_IN_FLIGHT`](super::frames::MAX_FRAMES_IN_FLIGHT) may be
+    /// pending at once. The images may change or drop meanwhile (later
+    /// submissions are ordered after this one; drops are deferred).
+    pub fn submit_pre(
+        &mut self,
+        certainty: &mut [&mut Image3d],
+        occupancy: Option<&Occupancy>,
+        materials: &[Material],
+        settings: &RenderSettings,
+    ) -> Result<PendingFrame, RenderError> {
+        let started = Instant::now();
         settings.validate()?;
         check_materials(materials)?;
         if certainty.len() != materials.len() {
@@ -1685,10 +1700,11 @@ impl RayCaster {
             params.counts[3] != 0,
             occupancy.is_some(),
         );
-        let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
+        let slot = self.frames.acquire()?;
+        let blocks = self.frames.upload(slot, &[bytemuck::bytes_of(&params)])?;
         let mut bindings = vec![
             Binding::Sampled(volume.texture.image.view()),
-            Binding::Uniform(&params_buffer),
+            Binding::Uniform(blocks[0]),
         ];
         for m in 0..MAX_MATERIALS {
             let image = certainty.get(m).unwrap_or(&certainty[0]);
@@ -1719,21 +1735,25 @@ impl RayCaster {
             key,
             &shaders::RAYCAST_PRE,
         )?;
-        let set = pipeline.create_set(self.sampler, &bindings)?;
-        drop(bindings);
-        let pipeline = &*pipeline;
-        let mut frame = draw(
+        let pool = self.frames.slot_mut(slot).pool;
+        let set = pipeline.create_set(pool, self.sampler, &bindings)?;
+        let ticket = submit_draw(
             &self.ctx,
             self.render_pass,
-            &mut self.target,
+            &mut self.frames,
+            slot,
             pipeline,
             set,
             &[],
             settings,
             certainty,
         )?;
-        frame.wall_s = start.elapsed().as_secs_f64();
-        Ok(frame)
+        Ok(PendingFrame {
+            ticket,
+            started,
+            weights: None,
+            post_fetch: None,
+        })
     }
 
     /// Builds the empty-space-skipping grid of `certainty` (one image per
@@ -1967,7 +1987,23 @@ impl RayCaster {
         weights: WeightSource,
         occupancy: Option<&PostOccupancy>,
     ) -> Result<Frame, RenderError> {
-        let start = Instant::now();
+        let pending =
+            self.submit_post_with(classifiers, spec, materials, settings, weights, occupancy)?;
+        self.finish(pending)
+    }
+
+    /// [`RayCaster::render_post_with`] without waiting (as
+    /// [`RayCaster::submit_pre`]).
+    pub fn submit_post_with(
+        &mut self,
+        classifiers: &[&AnyClassifier],
+        spec: &FeatureSpec,
+        materials: &[Material],
+        settings: &RenderSettings,
+        weights: WeightSource,
+        occupancy: Option<&PostOccupancy>,
+    ) -> Result<PendingFrame, RenderError> {
+        let started = Instant::now();
         settings.validate()?;
         check_materials(materials)?;
         let full_normals = settings.shading.enabled
@@ -2040,7 +2076,8 @@ impl RayCaster {
         let mut base = [0i32; 4];
         let mut hidden = None;
         let mut push = Vec::new();
-        let weight_buffer;
+        // The weights' bytes, and whether they are a uniform block.
+        let weight_block: Option<(Vec<u8>, bool)>;
         let (shader, path) = if !svms.is_empty() {
             if svms.len() != classifiers.len() {
                 return Err(RenderError::Unsupported(
@@ -2055,13 +2092,9 @@ impl RayCaster {
             );
             let (floats, bases) = svm_blocks(&svms);
             base = bases;
-            weight_buffer = Some((
-                storage_buffer(
-                    &self.ctx,
-                    "raycast SVM support vectors",
-                    "SVM support vectors",
-                    &floats,
-                )?,
+            let storage_range = self.ctx.adapter().max_storage_buffer_range_bytes;
+            weight_block = Some((
+                storage_block(storage_range, "SVM support vectors", &floats)?,
                 false,
             ));
             (&shaders::RAYCAST_POST_SVM, ShaderPath::SvmStorage)
@@ -2095,12 +2128,14 @@ impl RayCaster {
                     None => theta.extend_from_slice(mlp.parameters()),
                 }
             }
-            let n = theta.len();
-            let source = match weights.for_mlp(n) {
-                // The bank shaders have no push-constant variant.
-                WeightSource::PushConstants if bank => WeightSource::Uniform,
-                s => s,
+            let shape = format!("{n_features}-{}-1", hidden.unwrap_or(0));
+            let name = match classifiers.len() {
+                1 => format!("MLP {shape}"),
+                k => format!("{k} MLPs {shape}"),
             };
+            let storage_range = self.ctx.adapter().max_storage_buffer_range_bytes;
+            // The bank shaders have no push-constant variant.
+            let placed = mlp_weights(storage_range, &theta, &name, weights, !bank)?;
             let (uniform_shader, storage_shader) = if bank {
                 (
                     &shaders::RAYCAST_POST_BANK_UNIFORM,
@@ -2112,55 +2147,22 @@ impl RayCaster {
                     &shaders::RAYCAST_POST_STORAGE,
                 )
             };
-            match source {
-                WeightSource::PushConstants => {
-                    if n > MLP_PUSH_WEIGHTS {
-                        return Err(RenderError::Unsupported(format!(
-                            "{n} MLP weights; push constants hold {MLP_PUSH_WEIGHTS}"
-                        )));
-                    }
-                    let mut block = MlpPushWeights {
-                        w: [0.0; MLP_PUSH_WEIGHTS],
-                    };
-                    block.w[..n].copy_from_slice(&theta);
-                    push = bytemuck::bytes_of(&block).to_vec();
-                    weight_buffer = None;
-                    (&shaders::RAYCAST_POST_PUSH, ShaderPath::MlpPushConstants)
+            let shader = match placed.block {
+                MlpBlock::Push(bytes) => {
+                    push = bytes;
+                    weight_block = None;
+                    &shaders::RAYCAST_POST_PUSH
                 }
-                WeightSource::Uniform => {
-                    if n > 4 * MLP_UNIFORM_VEC4S {
-                        return Err(RenderError::Unsupported(format!(
-                            "{n} MLP weights; the uniform block holds {}",
-                            4 * MLP_UNIFORM_VEC4S
-                        )));
-                    }
-                    // The whole declared block, so the binding covers it.
-                    let mut padded = vec![0.0f32; 4 * MLP_UNIFORM_VEC4S];
-                    padded[..n].copy_from_slice(&theta);
-                    weight_buffer = Some((
-                        host_buffer(
-                            &self.ctx,
-                            "raycast MLP uniform weights",
-                            bytemuck::cast_slice(&padded),
-                            vk::BufferUsageFlags::UNIFORM_BUFFER,
-                        )?,
-                        true,
-                    ));
-                    (uniform_shader, ShaderPath::MlpUniform)
+                MlpBlock::Uniform(bytes) => {
+                    weight_block = Some((bytes, true));
+                    uniform_shader
                 }
-                WeightSource::Storage | WeightSource::Auto => {
-                    weight_buffer = Some((
-                        storage_buffer(
-                            &self.ctx,
-                            "raycast MLP storage weights",
-                            "MLP weights",
-                            &theta,
-                        )?,
-                        false,
-                    ));
-                    (storage_shader, ShaderPath::MlpStorage)
+                MlpBlock::Storage(bytes) => {
+                    weight_block = Some((bytes, false));
+                    storage_shader
                 }
-            }
+            };
+            (shader, placed.path)
         };
         if let Some(occ) = occupancy {
             if occ.upper.materials != materials.len() {
@@ -2175,17 +2177,21 @@ impl RayCaster {
         if let Some(occ) = occupancy {
             set_occupancy_params(&mut params, &occ.upper, materials, volume);
         }
-        let params_buffer = uniform_buffer(&self.ctx, "raycast params", &params)?;
         let features = feature_params(spec, volume);
-        let features_buffer = uniform_buffer(&self.ctx, "raycast feature params", &features)?;
+        let slot = self.frames.acquire()?;
+        let mut block_bytes = vec![bytemuck::bytes_of(&params), bytemuck::bytes_of(&features)];
+        if let Some((bytes, _)) = &weight_block {
+            block_bytes.push(bytes);
+        }
+        let blocks = self.frames.upload(slot, &block_bytes)?;
         let mut bindings = vec![
             Binding::Sampled(volume.texture.image.view()),
-            Binding::Uniform(&params_buffer),
-            Binding::Uniform(&features_buffer),
+            Binding::Uniform(blocks[0]),
+            Binding::Uniform(blocks[1]),
         ];
-        match &weight_buffer {
-            Some((buffer, true)) => bindings.push(Binding::Uniform(buffer)),
-            Some((buffer, false)) => bindings.push(Binding::Storage(buffer)),
+        match &weight_block {
+            Some((_, true)) => bindings.push(Binding::Uniform(blocks[2])),
+            Some((_, false)) => bindings.push(Binding::Storage(blocks[2])),
             // Not declared by the push variant: any valid descriptor.
             None => bindings.push(Binding::Sampled(volume.texture.image.view())),
         }
@@ -2268,156 +2274,42 @@ impl RayCaster {
             key,
             shader,
         )?;
-        let set = pipeline.create_set(self.sampler, &bindings)?;
-        drop(bindings);
-        let pipeline = &*pipeline;
-        let mut frame = draw(
+        let pool = self.frames.slot_mut(slot).pool;
+        let set = pipeline.create_set(pool, self.sampler, &bindings)?;
+        let ticket = submit_draw(
             &self.ctx,
             self.render_pass,
-            &mut self.target,
+            &mut self.frames,
+            slot,
             pipeline,
             set,
             &push,
             settings,
             &mut [],
         )?;
-        frame.weights = Some(path);
-        frame.post_fetch = Some(if packed_bits.is_some() {
-            PostFetch::Packed
-        } else {
-            PostFetch::Trilinear
-        });
-        frame.wall_s = start.elapsed().as_secs_f64();
-        Ok(frame)
+        Ok(PendingFrame {
+            ticket,
+            started,
+            weights: Some(path),
+            post_fetch: Some(if packed_bits.is_some() {
+                PostFetch::Packed
+            } else {
+                PostFetch::Trilinear
+            }),
+        })
     }
-}
 
-/// Records the draw and the readback in one submission and waits
-/// (`target` is (re)made for the frame size).
-#[allow(clippy::too_many_arguments)]
-fn draw(
-    ctx: &Arc<GpuContext>,
-    render_pass: vk::RenderPass,
-    target: &mut Option<Target>,
-    pipeline: &RayPipeline,
-    set: vk::DescriptorSet,
-    push: &[u8],
-    settings: &RenderSettings,
-    sampled: &mut [&mut Image3d],
-) -> Result<Frame, RenderError> {
-    {
-        let (width, height) = (settings.width, settings.height);
-        if target.as_ref().map(|t| t.size) != Some((width, height)) {
-            *target = None;
-            *target = Some(Target::new(ctx, render_pass, width, height)?);
-        }
-        let Some(target) = target.as_ref() else {
-            return Err(GpuError::Internal("render target missing after creation".into()).into());
-        };
-        let timestamps = match Timestamps::new(ctx, "raycast timestamps", 2) {
-            Ok(t) => Some(t),
-            Err(GpuError::TimestampsUnsupported { .. }) => None,
-            Err(e) => return Err(e.into()),
-        };
-        let ctx = Arc::clone(ctx);
-        ctx.submit_one_shot("raycast", |cmd| {
-            let device = ctx.device();
-            if let Some(t) = &timestamps {
-                t.cmd_reset(cmd);
-            }
-            for image in sampled.iter_mut() {
-                if image.state() != ImageState::SHADER_READ {
-                    image.cmd_transition(cmd, ImageState::SHADER_READ);
-                }
-            }
-            if let Some(t) = &timestamps {
-                t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
-            }
-            let clear = [vk::ClearValue {
-                color: vk::ClearColorValue { float32: [0.0; 4] },
-            }];
-            let area = vk::Rect2D {
-                offset: vk::Offset2D { x: 0, y: 0 },
-                extent: vk::Extent2D { width, height },
-            };
-            let begin = vk::RenderPassBeginInfo::default()
-                .render_pass(render_pass)
-                .framebuffer(target.framebuffer)
-                .render_area(area)
-                .clear_values(&clear);
-            let viewport = vk::Viewport {
-                x: 0.0,
-                y: 0.0,
-                width: width as f32,
-                height: height as f32,
-                min_depth: 0.0,
-                max_depth: 1.0,
-            };
-            // SAFETY: cmd is recording; every handle belongs to this device
-            // and outlives the fenced submission.
-            unsafe {
-                device.cmd_begin_render_pass(cmd, &begin, vk::SubpassContents::INLINE);
-                device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::GRAPHICS, pipeline.pipeline);
-                device.cmd_set_viewport(cmd, 0, &[viewport]);
-                device.cmd_set_scissor(cmd, 0, &[area]);
-                device.cmd_bind_descriptor_sets(
-                    cmd,
-                    vk::PipelineBindPoint::GRAPHICS,
-                    pipeline.layout,
-                    0,
-                    &[set],
-                    &[],
-                );
-                if pipeline.push_constant_bytes > 0 {
-                    device.cmd_push_constants(
-                        cmd,
-                        pipeline.layout,
-                        vk::ShaderStageFlags::FRAGMENT,
-                        0,
-                        push,
-                    );
-                }
-                device.cmd_draw(cmd, 3, 1, 0, 0);
-                device.cmd_end_render_pass(cmd);
-            }
-            if let Some(t) = &timestamps {
-                t.cmd_write(cmd, vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT, 1);
-            }
-            let region = super::memory::tight_copy_region([0; 3], [width, height, 1]);
-            let to_host = vk::BufferMemoryBarrier::default()
-                .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
-                .dst_access_mask(vk::AccessFlags::HOST_READ)
-                .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-                .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-                .buffer(target.readback.raw())
-                .offset(0)
-                .size(vk::WHOLE_SIZE);
-            // SAFETY: the render pass left the image in TRANSFER_SRC_OPTIMAL
-            // (its final layout, ordered by the outgoing dependency).
-            unsafe {
-                device.cmd_copy_image_to_buffer(
-                    cmd,
-                    target.image,
-                    vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
-                    target.readback.raw(),
-                    &[region],
-                );
-                device.cmd_pipeline_barrier(
-                    cmd,
-                    vk::PipelineStageFlags::TRANSFER,
-                    vk::PipelineStageFlags::HOST,
-                    vk::DependencyFlags::empty(),
-                    &[],
-                    &[to_host],
-                    &[],
-                );
-            }
-        })?;
-        let gpu_s = match &timestamps {
-            Some(t) => {
-                let ns = t.read_ns()?;
-                Some((ns[1] - ns[0]) * 1e-9)
-            }
+    /// Waits for a frame of [`RayCaster::submit_pre`] or
+    /// [`RayCaster::submit_post_with`] and reads it back. Its `wall_s` runs
+    /// from the submit call to now.
+    pub fn finish(&mut self, pending: PendingFrame) -> Result<Frame, RenderError> {
+        let slot = self.frames.finish(pending.ticket)?;
+        let target = slot
+            .output
+            .as_ref()
+            .ok_or_else(|| GpuError::Internal("a finished frame has no render target".into()))?;
+        let gpu_s = match &slot.timestamps {
+            Some(t) => Some(t.elapsed_s(0, 1)?),
             None => None,
         };
         let rgba = target
@@ -2428,15 +2320,163 @@ fn draw(
             })?
             .to_vec();
         Ok(Frame {
-            width,
-            height,
+            width: target.size.0,
+            height: target.size.1,
             rgba,
             gpu_s,
-            wall_s: 0.0,
-            weights: None,
-            post_fetch: None,
+            wall_s: pending.started.elapsed().as_secs_f64(),
+            weights: pending.weights,
+            post_fetch: pending.post_fetch,
         })
     }
+}
+
+/// Descriptors of one frame's set, at most: the POST bank layout (volume,
+/// three uniform blocks or two and a storage buffer, four images before the
+/// bank's, the bank images) or the PRE layout (one certainty image per
+/// material, the grid, the normals), whichever is larger.
+const FRAME_DESCRIPTORS: DescriptorBudget = DescriptorBudget {
+    sets: 1,
+    combined_image_samplers: (POST_BANK_BINDING_0 + MAX_BANK_IMAGES + MAX_MATERIALS) as u32,
+    uniform_buffers: 3,
+    storage_buffers: 1,
+};
+
+/// A frame submitted and not yet read back ([`RayCaster::finish`]).
+#[must_use = "a pending frame is read back with RayCaster::finish"]
+#[derive(Debug)]
+pub struct PendingFrame {
+    ticket: FrameTicket,
+    started: Instant,
+    weights: Option<ShaderPath>,
+    post_fetch: Option<PostFetch>,
+}
+
+impl PendingFrame {
+    /// The submission that draws the frame.
+    pub fn submission(&self) -> SubmissionId {
+        self.ticket.submission
+    }
+}
+
+/// Records the draw and the readback into frame slot `slot` (its target
+/// (re)made for the frame size) and submits them without waiting.
+#[allow(clippy::too_many_arguments)]
+fn submit_draw(
+    ctx: &Arc<GpuContext>,
+    render_pass: vk::RenderPass,
+    frames: &mut FrameSlots<Target>,
+    slot: usize,
+    pipeline: &RayPipeline,
+    set: vk::DescriptorSet,
+    push: &[u8],
+    settings: &RenderSettings,
+    sampled: &mut [&mut Image3d],
+) -> Result<FrameTicket, RenderError> {
+    let (width, height) = (settings.width, settings.height);
+    let frame = frames.slot_mut(slot);
+    if frame.output.as_ref().map(|t| t.size) != Some((width, height)) {
+        frame.output = None;
+        frame.output = Some(Target::new(ctx, render_pass, width, height)?);
+    }
+    let Some(target) = frame.output.as_ref() else {
+        return Err(GpuError::Internal("render target missing after creation".into()).into());
+    };
+    let timestamps = frame.timestamps.as_ref();
+    let ((), submission) = ctx.submit("raycast", &[], |cmd| {
+        let device = ctx.device();
+        if let Some(t) = timestamps {
+            t.cmd_reset(cmd);
+        }
+        for image in sampled.iter_mut() {
+            if image.state() != ImageState::SHADER_READ {
+                image.cmd_transition(cmd, ImageState::SHADER_READ);
+            }
+        }
+        if let Some(t) = timestamps {
+            t.cmd_write(cmd, vk::PipelineStageFlags::TOP_OF_PIPE, 0);
+        }
+        let clear = [vk::ClearValue {
+            color: vk::ClearColorValue { float32: [0.0; 4] },
+        }];
+        let area = vk::Rect2D {
+            offset: vk::Offset2D { x: 0, y: 0 },
+            extent: vk::Extent2D { width, height },
+        };
+        let begin = vk::RenderPassBeginInfo::default()
+            .render_pass(render_pass)
+            .framebuffer(target.framebuffer)
+            .render_area(area)
+            .clear_values(&clear);
+        let viewport = vk::Viewport {
+            x: 0.0,
+            y: 0.0,
+            width: width as f32,
+            height: height as f32,
+            min_depth: 0.0,
+            max_depth: 1.0,
+        };
+        // SAFETY: cmd is recording; every handle belongs to this device and
+        // outlives the submission (drops are deferred past it).
+        unsafe {
+            device.cmd_begin_render_pass(cmd, &begin, vk::SubpassContents::INLINE);
+            device.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::GRAPHICS, pipeline.pipeline);
+            device.cmd_set_viewport(cmd, 0, &[viewport]);
+            device.cmd_set_scissor(cmd, 0, &[area]);
+            device.cmd_bind_descriptor_sets(
+                cmd,
+                vk::PipelineBindPoint::GRAPHICS,
+                pipeline.layout,
+                0,
+                &[set],
+                &[],
+            );
+            if pipeline.push_constant_bytes > 0 {
+                device.cmd_push_constants(
+                    cmd,
+                    pipeline.layout,
+                    vk::ShaderStageFlags::FRAGMENT,
+                    0,
+                    push,
+                );
+            }
+            device.cmd_draw(cmd, 3, 1, 0, 0);
+            device.cmd_end_render_pass(cmd);
+        }
+        if let Some(t) = timestamps {
+            t.cmd_write(cmd, vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT, 1);
+        }
+        let region = super::memory::tight_copy_region([0; 3], [width, height, 1]);
+        let to_host = vk::BufferMemoryBarrier::default()
+            .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
+            .dst_access_mask(vk::AccessFlags::HOST_READ)
+            .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
+            .buffer(target.readback.raw())
+            .offset(0)
+            .size(vk::WHOLE_SIZE);
+        // SAFETY: the render pass left the image in TRANSFER_SRC_OPTIMAL
+        // (its final layout, ordered by the outgoing dependency).
+        unsafe {
+            device.cmd_copy_image_to_buffer(
+                cmd,
+                target.image,
+                vk::ImageLayout::TRANSFER_SRC_OPTIMAL,
+                target.readback.raw(),
+                &[region],
+            );
+            device.cmd_pipeline_barrier(
+                cmd,
+                vk::PipelineStageFlags::TRANSFER,
+                vk::PipelineStageFlags::HOST,
+                vk::DependencyFlags::empty(),
+                &[],
+                &[to_host],
+                &[],
+            );
+        }
+    })?;
+    Ok(frames.submitted(slot, submission))
 }
 
 /// An image of `dims` computed from the volume image `source` by one
@@ -2677,62 +2717,6 @@ fn feature_params(spec: &FeatureSpec, volume: &RenderVolume) -> FeatureParams {
         &volume.texture.world_from_voxel,
         [volume.texture.decode_scale, volume.texture.decode_offset],
     )
-}
-
-fn uniform_buffer<T: bytemuck::Pod>(
-    ctx: &Arc<GpuContext>,
-    name: &str,
-    value: &T,
-) -> Result<Buffer, GpuError> {
-    host_buffer(
-        ctx,
-        name,
-        bytemuck::bytes_of(value),
-        vk::BufferUsageFlags::UNIFORM_BUFFER,
-    )
-}
-
-/// A host-visible buffer holding `data` (host writes before a submission are
-/// visible to it without a barrier).
-/// A host-visible storage buffer holding `floats`, refused with a clear
-/// error beyond the adapter's maxStorageBufferRange (`what` names it).
-fn storage_buffer(
-    ctx: &Arc<GpuContext>,
-    name: &str,
-    what: &str,
-    floats: &[f32],
-) -> Result<Buffer, GpuError> {
-    let bytes = std::mem::size_of_val(floats);
-    let limit = ctx.adapter().max_storage_buffer_range_bytes as usize;
-    if bytes > limit {
-        return Err(GpuError::LimitExceeded {
-            what: format!("{what} ({bytes} bytes)"),
-            detail: format!("maxStorageBufferRange = {limit}"),
-        });
-    }
-    host_buffer(
-        ctx,
-        name,
-        bytemuck::cast_slice(floats),
-        vk::BufferUsageFlags::STORAGE_BUFFER,
-    )
-}
-
-fn host_buffer(
-    ctx: &Arc<GpuContext>,
-    name: &str,
-    data: &[u8],
-    usage: vk::BufferUsageFlags,
-) -> Result<Buffer, GpuError> {
-    let mut buffer = Buffer::new(
-        ctx,
-        name,
-        data.len() as u64,
-        usage,
-        MemoryLocation::CpuToGpu,
-    )?;
-    buffer.write(0, data)?;
-    Ok(buffer)
 }
 
 #[cfg(test)]
