@@ -7,6 +7,7 @@ mod gpu_support;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Instant;
 
 use volpaint::classify::mlp::{Mlp, MlpParams};
 use volpaint::classify::model::AnyClassifier;
@@ -1469,5 +1470,86 @@ fn svm_in_direct_distance_form_per_sample_matches_pre() {
     assert!(pre.diff(&reference, 2.0 / 255.0).expect("diff").pixels_over == 0);
     assert!(d.mean < 1.0 / 255.0, "{}", d.mean);
     assert!(d.pixels_over * 100 <= (s.width * s.height) as usize);
+    scene.finish();
+}
+
+/// Frames in flight against one frame at a time, PRE at 256³ → 512² on
+/// lavapipe: `cargo test --release --test raycast -- --ignored --nocapture
+/// bench_frames_in_flight`. Both loops render the same orbit; "in flight"
+/// submits frame i + 1 before reading back frame i, so the host's readback
+/// copy and the next frame's setup overlap the draw. Rounds alternate;
+/// `VOLPAINT_BENCH_SIZE` (256), `VOLPAINT_BENCH_FRAMES` (24 per loop).
+#[test]
+#[ignore]
+fn bench_frames_in_flight() {
+    let env = |k: &str| std::env::var(k).ok().and_then(|s| s.parse().ok());
+    let size: usize = env("VOLPAINT_BENCH_SIZE").unwrap_or(256);
+    let frames: usize = env("VOLPAINT_BENCH_FRAMES").unwrap_or(24);
+    let mut scene = Scene::new(size);
+    let m = model(4.0);
+    let mut certainty = scene
+        .classifier
+        .classify_to_image(&m, &scene.spec, &GpuClassifyOptions::default())
+        .expect("classify");
+    let view = |i: usize| RenderSettings {
+        camera: OrbitCamera::new(30.0 + 3.0 * i as f32, 20.0, 3.0),
+        ..settings(512)
+    };
+    let caster = &mut scene.caster;
+    // Warm-up: the pipeline and both slots' targets exist before timing.
+    for i in 0..2 {
+        let _ = caster.render_pre(&mut [&mut certainty.image], None, &[material()], &view(i));
+    }
+    let mut one_at_a_time = Vec::new();
+    let mut in_flight = Vec::new();
+    for _round in 0..3 {
+        let started = Instant::now();
+        for i in 0..frames {
+            let frame = caster
+                .render_pre(&mut [&mut certainty.image], None, &[material()], &view(i))
+                .expect("render");
+            assert!(frame.coverage() > 0);
+        }
+        one_at_a_time.push(started.elapsed().as_secs_f64() / frames as f64);
+        let started = Instant::now();
+        let mut pending = std::collections::VecDeque::new();
+        for i in 0..frames {
+            pending.push_back(
+                caster
+                    .submit_pre(&mut [&mut certainty.image], None, &[material()], &view(i))
+                    .expect("submit"),
+            );
+            if pending.len() == 2 {
+                let frame = caster
+                    .finish(pending.pop_front().expect("pending"))
+                    .expect("finish");
+                assert!(frame.coverage() > 0);
+            }
+        }
+        for frame in pending {
+            assert!(caster.finish(frame).expect("finish").coverage() > 0);
+        }
+        in_flight.push(started.elapsed().as_secs_f64() / frames as f64);
+    }
+    let best = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    eprintln!(
+        "adapter {}; PRE {size}³ → 512², {frames} frames per loop, 3 rounds\n\
+         one at a time: {:?} ms/frame (best {:.1})\n\
+         two in flight: {:?} ms/frame (best {:.1})\n\
+         ratio (one at a time / in flight, best): {:.2}",
+        scene.ctx.adapter().name,
+        one_at_a_time
+            .iter()
+            .map(|s| (s * 1e4).round() / 10.0)
+            .collect::<Vec<_>>(),
+        best(&one_at_a_time) * 1e3,
+        in_flight
+            .iter()
+            .map(|s| (s * 1e4).round() / 10.0)
+            .collect::<Vec<_>>(),
+        best(&in_flight) * 1e3,
+        best(&one_at_a_time) / best(&in_flight),
+    );
+    drop(certainty);
     scene.finish();
 }
