@@ -495,6 +495,7 @@ fn session_save_load_round_trip() {
     app.apply(Action::SetSlice {
         axis: Axis::X,
         slice: 7,
+        over_ms: 0,
     })
     .unwrap();
     app.apply(Action::SetViewMode {
@@ -748,6 +749,40 @@ fn hosted_runner_returns_the_window_steps_and_applies_the_rest() {
     assert_eq!(err.replace("step 8", "step 1"), headless);
 }
 
+/// A slice sweep (`set_slice` with `over_ms`): headless it moves at once;
+/// hosted it is the window's to play, its end checked by the core first.
+#[test]
+fn a_slice_sweep_is_the_hosts_to_play_and_checked_first() {
+    let ph = phantom(SIZE);
+    let mut app = app_with(&ph, options());
+    let sweep = r#"[{"action": "set_slice", "axis": "y", "slice": 3, "over_ms": 500}]"#;
+    Script::from_json(sweep).unwrap().run(&mut app).unwrap();
+    assert_eq!(app.view().slices[1], 3, "headless: at once");
+    let sweep = r#"[{"action": "set_slice", "axis": "y", "slice": 9, "over_ms": 500}]"#;
+    let mut runner = ScriptRunner::new(Script::from_json(sweep).unwrap());
+    let played = runner.play_next(&mut app, true).unwrap();
+    assert!(
+        matches!(
+            played,
+            Some(Played::Host(HostStep::SliceSweep {
+                axis: Axis::Y,
+                to: 9,
+                over_ms: 500
+            }))
+        ),
+        "{played:?}"
+    );
+    assert_eq!(app.view().slices[1], 3, "hosted: the window moves it");
+    let past_end = format!(
+        r#"[{{"action": "set_slice", "axis": "y", "slice": {}, "over_ms": 500}}]"#,
+        SIZE
+    );
+    let mut runner = ScriptRunner::new(Script::from_json(&past_end).unwrap());
+    let e = runner.play_next(&mut app, true).unwrap_err().to_string();
+    assert!(e.contains("step 1") && e.contains("set_slice"), "{e}");
+    assert_eq!(app.view().slices[1], 3);
+}
+
 /// The worker thread trains in steps of `step_budget`; apply() must never
 /// wait for one. With 200 ms steps, an apply() that waited would take ~100
 /// ms on average; the bound is a tenth of that for the median and half a
@@ -897,11 +932,13 @@ fn slice_images_colour_bar_and_cue() {
     app.apply(Action::SetSlice {
         axis: Axis::X,
         slice: 10,
+        over_ms: 0,
     })
     .unwrap();
     app.apply(Action::SetSlice {
         axis: Axis::Y,
         slice: 14,
+        over_ms: 0,
     })
     .unwrap();
     let in_rgb = PAINT_IN_RGB;
@@ -958,6 +995,7 @@ fn slice_images_colour_bar_and_cue() {
     app.apply(Action::SetSlice {
         axis: Axis::X,
         slice: 20,
+        over_ms: 0,
     })
     .unwrap();
     assert_eq!(app.classified_slice(Axis::X).unwrap().slice, 20);
@@ -1653,6 +1691,7 @@ fn feature_bank_trains_classifies_and_round_trips_in_the_app() {
     app.apply(Action::SetSlice {
         axis: Axis::X,
         slice: SIZE / 2,
+        over_ms: 0,
     })
     .unwrap();
     assert!(app.classified_slice(Axis::X).is_some());

@@ -405,6 +405,38 @@ fn a_script_opens_another_volume_through_the_background_reader() {
     assert!(ui["trained"].as_bool().unwrap_or(false), "{ui:#}");
 }
 
+/// A scripted slice sweep with the slicers shown in 3-D: the slice images
+/// and the 3-D view follow during the sweep, and the report says so.
+#[test]
+fn a_scripted_slice_sweep_is_measured() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let script = r#"[
+        {"action": "paint", "axis": "z", "points": [[10, 12], [18, 12]], "tool": "in"},
+        {"action": "paint", "axis": "z", "points": [[1, 1], [30, 1]], "tool": "out"},
+        {"action": "train", "ms": 300},
+        {"action": "set_slices_in3d", "show": true},
+        {"action": "set_slice", "axis": "z", "slice": 0},
+        {"action": "wait", "ms": 500},
+        {"action": "set_slice", "axis": "z", "slice": 31, "over_ms": 1500},
+        {"action": "wait", "ms": 1000}
+    ]"#;
+    let run = run_script(&display, dir.path(), script, &["--size", "32"]);
+    let v = &run.report["ui"]["view3d"];
+    assert_eq!(v["drag_kind"], "slice_sweep", "{v:#}");
+    let slice_fps = v["drag_slice_fps"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{v:#}"));
+    assert!(slice_fps > 0.0, "{v:#}");
+    assert!(
+        v["drag_frames"].as_u64().unwrap() >= 1,
+        "3-D followed: {v:#}"
+    );
+}
+
 /// A scripted continuous orbit: frames keep coming during the drag, the
 /// report says how many per second and at which progressive levels, and
 /// the full-quality frame follows once the view is still.

@@ -10,6 +10,7 @@
 //!   {"action": "paint", "axis": "z", "points": [[10, 10]], "tool": "out", "radius_mm": 3},
 //!   {"action": "train", "ms": 500},
 //!   {"action": "set_view_mode", "mode": "overlay"},
+//!   {"action": "set_slice", "axis": "z", "slice": 120, "over_ms": 2000},
 //!   {"action": "screenshot", "path": "out.png"} ]
 //! ```
 //! Unknown actions and unknown or missing fields are errors naming the step.
@@ -57,9 +58,15 @@ pub enum InputsArg {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "action", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Action {
+    /// Show slice `slice` of `axis`. With `over_ms` (scripts), the viewer
+    /// sweeps there from the current slice, slice by slice, over that time
+    /// (measured like an orbit drag: `ui.view3d` in the report); the core
+    /// applies it at once.
     SetSlice {
         axis: Axis,
         slice: usize,
+        #[serde(default, skip_serializing_if = "is_zero")]
+        over_ms: u64,
     },
     /// Scroll wheel / keys: move by `delta` slices, clamped to the volume.
     MoveSlice {
@@ -346,7 +353,7 @@ impl AppState {
         use Action as A;
         self.check_follow_allows(&action)?;
         let outcome = match action {
-            A::SetSlice { axis, slice } => {
+            A::SetSlice { axis, slice, .. } => {
                 self.set_slice(axis, slice)?;
                 Outcome::Done
             }

@@ -15,6 +15,7 @@ use thiserror::Error;
 
 use super::action::{Action, Outcome};
 use super::{AppError, AppState};
+use crate::paint::Axis;
 
 /// A list of actions, e.g. the viewer's `--script steps.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -141,6 +142,12 @@ pub enum HostStep {
         d_elevation_deg: f32,
         over_ms: u64,
     },
+    /// A slice sweep from the current slice to `to`, spread over `over_ms`.
+    SliceSweep {
+        axis: Axis,
+        to: usize,
+        over_ms: u64,
+    },
     /// Open in the background, the script waiting for it.
     OpenVolume {
         path: PathBuf,
@@ -168,6 +175,15 @@ impl HostStep {
             } if *over_ms > 0 => HostStep::Drag {
                 d_azimuth_deg: *d_azimuth_deg,
                 d_elevation_deg: *d_elevation_deg,
+                over_ms: *over_ms,
+            },
+            Action::SetSlice {
+                axis,
+                slice,
+                over_ms,
+            } if *over_ms > 0 => HostStep::SliceSweep {
+                axis: *axis,
+                to: *slice,
                 over_ms: *over_ms,
             },
             Action::OpenVolume { path } => HostStep::OpenVolume { path: path.clone() },
@@ -232,6 +248,18 @@ impl ScriptRunner {
             if let Some(host) = HostStep::of(&action) {
                 if host.checked_by_core() {
                     app.apply(action.clone()).map_err(failed)?;
+                }
+                // The sweep's end must exist; the host moves there itself.
+                if let HostStep::SliceSweep { axis, to, .. } = host {
+                    let size = app.volume().dims()[axis.index()];
+                    if to >= size {
+                        let e = crate::paint::PaintError::SliceOutOfRange {
+                            axis,
+                            slice: to,
+                            size,
+                        };
+                        return Err(failed(e.into()));
+                    }
                 }
                 return Ok(Some(Played::Host(host)));
             }

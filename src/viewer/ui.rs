@@ -525,24 +525,47 @@ impl ViewerUi {
         let Some(d) = &mut self.drag else {
             return Ok(false);
         };
-        let t = (d.start.elapsed().as_secs_f64() / d.over.as_secs_f64().max(1e-9)).min(1.0) as f32;
-        let (az, el) = (d.d_azimuth_deg * t, d.d_elevation_deg * t);
-        let step = Action::Orbit {
-            d_azimuth_deg: az - d.applied[0],
-            d_elevation_deg: el - d.applied[1],
-            over_ms: 0,
+        let t = (d.start.elapsed().as_secs_f64() / d.over.as_secs_f64().max(1e-9)).min(1.0);
+        let step = match &mut d.motion {
+            Motion::Orbit {
+                d_azimuth_deg,
+                d_elevation_deg,
+                applied,
+            } => {
+                let (az, el) = (*d_azimuth_deg * t as f32, *d_elevation_deg * t as f32);
+                let step = Action::Orbit {
+                    d_azimuth_deg: az - applied[0],
+                    d_elevation_deg: el - applied[1],
+                    over_ms: 0,
+                };
+                *applied = [az, el];
+                Some(step)
+            }
+            Motion::Slice { axis, from, to } => {
+                let at = *from as f64 + (*to as f64 - *from as f64) * t;
+                let slice = at.round() as usize;
+                (slice != self.app.view().slices[axis.index()]).then_some(Action::SetSlice {
+                    axis: *axis,
+                    slice,
+                    over_ms: 0,
+                })
+            }
         };
-        d.applied = [az, el];
         let done = t >= 1.0;
+        let kind = d.motion.kind();
         let stats = done.then(|| DragStats {
+            kind,
             frames: self.frames_3d - d.frames_at_start,
+            slice_updates: self.slice_rebuilds - d.slice_updates_at_start,
             seconds: d.start.elapsed().as_secs_f64(),
             ended: Instant::now(),
             refine_ms: None,
         });
-        self.app
-            .apply(step)
-            .map_err(|e| ViewerError::App(format!("script orbit: {e}")))?;
+        if let Some(step) = step {
+            self.app
+                .apply(step)
+                .map_err(|e| ViewerError::App(format!("script {kind}: {e}")))?;
+        }
         if let Some(s) = stats {
             self.drag = None;
             self.drag_stats = Some(s);
@@ -606,10 +629,26 @@ impl ViewerUi {
                 self.drag = Some(ScriptedDrag {
                     start: Instant::now(),
                     over: Duration::from_millis(over_ms),
-                    d_azimuth_deg,
-                    d_elevation_deg,
-                    applied: [0.0, 0.0],
+                    motion: Motion::Orbit {
+                        d_azimuth_deg,
+                        d_elevation_deg,
+                        applied: [0.0, 0.0],
+                    },
                     frames_at_start: self.frames_3d,
+                    slice_updates_at_start: self.slice_rebuilds,
+                });
+            }
+            Some(Played::Host(HostStep::SliceSweep { axis, to, over_ms })) => {
+                self.drag = Some(ScriptedDrag {
+                    start: Instant::now(),
+                    over: Duration::from_millis(over_ms),
+                    motion: Motion::Slice {
+                        axis,
+                        from: self.app.view().slices[axis.index()],
+                        to,
+                    },
+                    frames_at_start: self.frames_3d,
+                    slice_updates_at_start: self.slice_rebuilds,
                 });
             }
             Some(Played::Host(HostStep::OpenVolume { path })) => self.start_open(path),
@@ -872,6 +911,10 @@ impl ViewerUi {
                 "budget_ms": self.progressive.budget_ms,
                 "interactive_fps": self.drag_stats.as_ref().map(|s| s.frames as f64 / s.seconds.max(1e-9)),
                 "drag_frames": self.drag_stats.as_ref().map(|s| s.frames),
+                "drag_kind": self.drag_stats.as_ref().map(|s| s.kind),
+                // Slice images per second during the drag (a slice sweep's
+                // own rate; the 3-D view follows only with slicers shown).
+                "drag_slice_fps": self.drag_stats.as_ref().map(|s| s.slice_updates as f64 / s.seconds.max(1e-9)),
                 "refine_ms": self.drag_stats.as_ref().and_then(|s| s.refine_ms),
                 "levels": self.levels_used,
             },
@@ -1758,7 +1801,11 @@ impl ViewerUi {
             );
             let r = ui.add(egui::Slider::new(&mut slice, 0..=dims[a] - 1).integer());
             if r.changed() {
-                self.act(Action::SetSlice { axis, slice });
+                self.act(Action::SetSlice {
+                    axis,
+                    slice,
+                    over_ms: 0,
+                });
             }
             let mode = self.app.view().modes[a];
             egui::ComboBox::from_id_salt(("mode", a))
@@ -2429,18 +2476,44 @@ mod tests {
 struct ScriptedDrag {
     start: Instant,
     over: Duration,
-    d_azimuth_deg: f32,
-    d_elevation_deg: f32,
-    /// Degrees applied so far (azimuth, elevation).
-    applied: [f32; 2],
+    motion: Motion,
     frames_at_start: u64,
+    slice_updates_at_start: u64,
+}
+
+/// What a scripted drag moves.
+#[derive(Debug, Clone)]
+enum Motion {
+    Orbit {
+        d_azimuth_deg: f32,
+        d_elevation_deg: f32,
+        /// Degrees applied so far (azimuth, elevation).
+        applied: [f32; 2],
+    },
+    Slice {
+        axis: Axis,
+        from: usize,
+        to: usize,
+    },
+}
+
+impl Motion {
+    fn kind(&self) -> &'static str {
+        match self {
+            Motion::Orbit { .. } => "orbit",
+            Motion::Slice { .. } => "slice_sweep",
+        }
+    }
 }
 
 /// What a scripted drag measured.
 #[derive(Debug, Clone)]
 struct DragStats {
+    kind: &'static str,
     /// 3-D frames delivered during the drag, and its length.
     frames: u64,
+    /// Slice images rebuilt during the drag (any of the three).
+    slice_updates: u64,
     seconds: f64,
     ended: Instant,
     /// From the end of the drag to the first full-quality frame requested
