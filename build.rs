@@ -32,6 +32,10 @@ fn run() -> Result<(), String> {
     // Watch the folders (new files) and every file (edits).
     println!("cargo:rerun-if-changed={}", shader_dir.display());
     println!("cargo:rerun-if-changed={}", include_dir.display());
+    println!(
+        "cargo:rerun-if-changed={}",
+        manifest_dir.join("src/gpu/bindings.rs").display()
+    );
     for lib in list_files(&include_dir)? {
         println!("cargo:rerun-if-changed={}", lib.display());
     }
@@ -144,8 +148,17 @@ fn shader_kind(path: &Path) -> Option<shaderc::ShaderKind> {
     }
 }
 
+/// The binding numbers shared with Rust (each a `BINDING_<name>` macro).
+mod bindings {
+    #![allow(dead_code)]
+    include!("src/gpu/bindings.rs");
+}
+
 fn compile_options(include_dir: PathBuf) -> Result<shaderc::CompileOptions<'static>, String> {
     let mut options = shaderc::CompileOptions::new().map_err(|e| format!("shaderc: {e}"))?;
+    for (name, number) in bindings::BINDINGS {
+        options.add_macro_definition(&format!("BINDING_{name}"), Some(&number.to_string()));
+    }
     options.set_source_language(shaderc::SourceLanguage::GLSL);
     options.set_forced_version_profile(450, shaderc::GlslProfile::None);
     options.set_target_env(

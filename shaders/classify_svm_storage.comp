@@ -8,7 +8,7 @@
 
 layout(local_size_x_id = 6, local_size_y_id = 7, local_size_z_id = 8) in;
 
-layout(set = 0, binding = 1) writeonly uniform image3D u_certainty;
+layout(set = 0, binding = BINDING_CLASSIFY_OUTPUT) writeonly uniform image3D u_certainty;
 
 // Mirrored by gpu::gpu_data::SvmParams.
 layout(push_constant) uniform SvmParams {
@@ -19,7 +19,7 @@ layout(push_constant) uniform SvmParams {
 } pc;
 
 // Mirrored by gpu::gpu_data::SVM_CENTER_VEC4S / SVM_RECORD_OFFSET.
-layout(std430, set = 0, binding = 3) readonly restrict buffer SvmModel {
+layout(std430, set = 0, binding = BINDING_MODEL) readonly restrict buffer SvmModel {
     vec4 center[6];  // support-vector centroid c, 24 lanes
     vec4 records[];  // n_records × SV_VEC4
 } s_model;

@@ -10,7 +10,7 @@
 
 // The leading members of the fragment shaders' RenderParams (binding 1,
 // mirrored by gpu::gpu_data::RenderParams).
-layout(std140, set = 0, binding = 1) uniform RenderParams {
+layout(std140, set = 0, binding = BINDING_RAY_PARAMS) uniform RenderParams {
     mat4 world_from_clip;   // inverse of projection * view (Vulkan clip space, y down)
     vec4 eye_mm;            // xyz: eye; w: step length in mm
 } u_render;

@@ -5,5 +5,5 @@
 #define MODE_POST
 #define WEIGHTS_UNIFORM
 #define BANK_FEATURES
-#define VOLPAINT_BANK_BINDING 8
+#define VOLPAINT_BANK_BINDING BINDING_RAY_POST_BANK_0
 #include "raycast_main.glsl"

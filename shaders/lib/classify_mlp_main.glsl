@@ -7,7 +7,7 @@ layout(local_size_x_id = 6, local_size_y_id = 7, local_size_z_id = 8) in;
 
 // R16_UNORM or R32_SFLOAT: written without a format qualifier
 // (shaderStorageImageWriteWithoutFormat), so one shader serves both.
-layout(set = 0, binding = 1) writeonly uniform image3D u_certainty;
+layout(set = 0, binding = BINDING_CLASSIFY_OUTPUT) writeonly uniform image3D u_certainty;
 
 #include "mlp_weights.glsl"
 float mlp_weight(int i) { return mlp_raw_weight(i); }

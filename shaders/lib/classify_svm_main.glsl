@@ -12,7 +12,7 @@
 
 layout(local_size_x_id = 6, local_size_y_id = 7, local_size_z_id = 8) in;
 
-layout(set = 0, binding = 1) writeonly uniform image3D u_certainty;
+layout(set = 0, binding = BINDING_CLASSIFY_OUTPUT) writeonly uniform image3D u_certainty;
 
 // Mirrored by gpu::gpu_data::SvmChunkParams.
 layout(push_constant) uniform SvmChunkParams {
@@ -25,13 +25,13 @@ layout(push_constant) uniform SvmChunkParams {
 
 // Mirrored by gpu::gpu_data::SVM_UNIFORM_VEC4S: 16 KiB, the guaranteed
 // maxUniformBufferRange. Same record layout as the storage variant.
-layout(std140, set = 0, binding = 3) uniform SvmChunk {
+layout(std140, set = 0, binding = BINDING_MODEL) uniform SvmChunk {
     vec4 center[SVM_CENTER_VEC4];
     vec4 records[1024 - SVM_CENTER_VEC4];
 } u_chunk;
 
 // Running decision sums between chunks (R32F, voxel-aligned).
-layout(set = 0, binding = 4, r32f) uniform image3D u_partial;
+layout(set = 0, binding = BINDING_CLASSIFY_SVM_PARTIAL, r32f) uniform image3D u_partial;
 
 void main() {
     ivec3 voxel = ivec3(gl_GlobalInvocationID);

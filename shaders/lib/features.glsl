@@ -44,10 +44,10 @@ const int N_FEATURES = OFF_BANK + 4 * N_BANK_IMAGES;
 
 #include "normalise.glsl"
 
-layout(set = 0, binding = 0) uniform sampler3D u_volume;
+layout(set = 0, binding = BINDING_VOLUME) uniform sampler3D u_volume;
 
 // Mirrored by gpu::gpu_data::FeatureParams (checked against this SPIR-V).
-layout(std140, set = 0, binding = 2) uniform FeatureParams {
+layout(std140, set = 0, binding = BINDING_FEATURE_PARAMS) uniform FeatureParams {
     ivec4 dims;                  // xyz: volume size in voxels
     vec4 half_inv_spacing;       // xyz: 0.5 / spacing_mm; w: gradient_scale
     vec4 position_from_voxel[3]; // row a: pos_a = ((m.x*x + m.y*y) + m.z*z) + m.w
@@ -58,11 +58,11 @@ layout(std140, set = 0, binding = 2) uniform FeatureParams {
 
 #ifdef BANK_FEATURES
 // Bindings VOLPAINT_BANK_BINDING + 0..=15: the bank's images (unused ones
-// bound to a 1-voxel image); 5 in the classify shaders
-// (gpu::bank::BANK_IMAGE_BINDING_0), 8 in the ray caster's POST
-// (gpu::raycast::POST_BANK_BINDING_0).
+// bound to a 1-voxel image); BINDING_CLASSIFY_BANK_0 in the classify
+// shaders, BINDING_RAY_POST_BANK_0 in the ray caster's POST (which define
+// it so). Numbers in src/gpu/bindings.rs.
 #ifndef VOLPAINT_BANK_BINDING
-#define VOLPAINT_BANK_BINDING 5
+#define VOLPAINT_BANK_BINDING BINDING_CLASSIFY_BANK_0
 #endif
 layout(set = 0, binding = VOLPAINT_BANK_BINDING + 0) uniform sampler3D u_bank0;
 layout(set = 0, binding = VOLPAINT_BANK_BINDING + 1) uniform sampler3D u_bank1;

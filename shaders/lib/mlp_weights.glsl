@@ -17,13 +17,13 @@ float mlp_raw_weight(int i) { return pc.w[i]; }
 #elif defined(WEIGHTS_UNIFORM)
 // Mirrored by gpu::gpu_data::MLP_UNIFORM_VEC4S. 16 KiB: the guaranteed
 // maxUniformBufferRange; std140 arrays of float would stride 16, so vec4.
-layout(std140, set = 0, binding = 3) uniform MlpUniformWeights {
+layout(std140, set = 0, binding = BINDING_MODEL) uniform MlpUniformWeights {
     vec4 w[1024];
 } u_weights;
 float mlp_raw_weight(int i) { return u_weights.w[i >> 2][i & 3]; }
 #define MLP_WEIGHT_SLOTS 4096
 #elif defined(WEIGHTS_STORAGE)
-layout(std430, set = 0, binding = 3) readonly restrict buffer MlpStorageWeights {
+layout(std430, set = 0, binding = BINDING_MODEL) readonly restrict buffer MlpStorageWeights {
     float w[];
 } s_weights;
 float mlp_raw_weight(int i) { return s_weights.w[i]; }

@@ -45,7 +45,7 @@ layout(constant_id = 23) const int RC_FULL_NORMALS = 0;
 layout(constant_id = 24) const int RC_PACKED_BITS = 0;
 
 // Mirrored by gpu::raycast::RenderParams.
-layout(std140, set = 0, binding = 1) uniform RenderParams {
+layout(std140, set = 0, binding = BINDING_RAY_PARAMS) uniform RenderParams {
     mat4 world_from_clip;   // inverse of projection * view (Vulkan clip space, y down)
     vec4 eye_mm;            // xyz: eye; w: step length in mm
     vec4 box_mm;            // xyz: box size (spacing * dims); w: reference step in mm
@@ -142,7 +142,7 @@ void hoist_feature_params() {
 // header (−γ log2 e, bias, Platt slope × log2 e, support-vector count as
 // int bits), the centroid (6 vec4), then SV_VEC4 vec4s per support vector
 // as in svm.glsl. Built by gpu::raycast::svm_blocks.
-layout(std430, set = 0, binding = 3) readonly restrict buffer SvmModels {
+layout(std430, set = 0, binding = BINDING_MODEL) readonly restrict buffer SvmModels {
     vec4 v[];
 } s_svm;
 
@@ -241,12 +241,12 @@ float classifier_forward(float feat[MAX_FEATURES]) { return mlp_forward(feat); }
 
 // POST skipping: per-brick certified lower bound of each material's MLP
 // certainty (gpu::raycast::PostOccupancy; the upper bound is binding 6).
-layout(set = 0, binding = 4) uniform sampler3D u_occupancy_lo;
+layout(set = 0, binding = BINDING_RAY_POST_LOWER_BOUNDS) uniform sampler3D u_occupancy_lo;
 // Per-voxel shading normals as PRE's (read only with RC_FULL_NORMALS).
-layout(set = 0, binding = 5) uniform sampler3D u_normals;
+layout(set = 0, binding = BINDING_RAY_POST_NORMALS) uniform sampler3D u_normals;
 // Each voxel's texel and its six face neighbours', one-voxel apron
 // (shaders/neighbourhood.comp; read only with RC_PACKED_BITS).
-layout(set = 0, binding = 7) uniform usampler3D u_neighbourhood;
+layout(set = 0, binding = BINDING_RAY_POST_NEIGHBOURHOOD) uniform usampler3D u_neighbourhood;
 
 // Normalised channels of an interpolated texel. No rounding: between voxel
 // centres the decoded value is not an integer.
@@ -268,16 +268,16 @@ vec4 normalise_texel(vec4 texel) {
 
 #elif defined(MODE_PRE)
 
-layout(set = 0, binding = 0) uniform sampler3D u_volume;
+layout(set = 0, binding = BINDING_VOLUME) uniform sampler3D u_volume;
 // One binding per material (constant indices: no descriptor-indexing feature
 // needed). Unused slots repeat the first image.
-layout(set = 0, binding = 2) uniform sampler3D u_certainty0;
-layout(set = 0, binding = 3) uniform sampler3D u_certainty1;
-layout(set = 0, binding = 4) uniform sampler3D u_certainty2;
-layout(set = 0, binding = 5) uniform sampler3D u_certainty3;
+layout(set = 0, binding = BINDING_RAY_PRE_CERTAINTY_0 + 0) uniform sampler3D u_certainty0;
+layout(set = 0, binding = BINDING_RAY_PRE_CERTAINTY_0 + 1) uniform sampler3D u_certainty1;
+layout(set = 0, binding = BINDING_RAY_PRE_CERTAINTY_0 + 2) uniform sampler3D u_certainty2;
+layout(set = 0, binding = BINDING_RAY_PRE_CERTAINTY_0 + 3) uniform sampler3D u_certainty3;
 // Shading texture: rgb the per-voxel normal, 0.5 + 0.5 n (shaders/normals.comp),
 // a material 0's certainty (shaders/pack_certainty.comp). Bound when RC_SHADE = 1.
-layout(set = 0, binding = 7) uniform sampler3D u_normals;
+layout(set = 0, binding = BINDING_RAY_PRE_NORMALS) uniform sampler3D u_normals;
 
 // m is a constant after unrolling: the other branches fold away.
 float certainty(int m, vec3 tc) {
@@ -298,7 +298,7 @@ float certainty(int m, vec3 tc) {
 // Per-brick upper bound of each material's certainty (gpu::raycast::Occupancy;
 // PRE: the maximum over the brick, POST: an interval-arithmetic bound of
 // the MLP). Read only when RC_SKIP = 1.
-layout(set = 0, binding = 6) uniform sampler3D u_occupancy;
+layout(set = 0, binding = BINDING_RAY_OCCUPANCY) uniform sampler3D u_occupancy;
 
 // Whether any enabled material can be visible in brick b: its maximum
 // certainty there (rounded up) exceeds the ramp start.

@@ -18,7 +18,7 @@ use crate::volume::{Volume, VoxelData};
 /// rows keep the buffer in L2 and give `predict_soa` batches of 16 · nx voxels.
 pub const DEFAULT_CHUNK_ROWS: usize = 16;
 
-/// Banks kept by [`BankPlanes::cached`]: the viewer alternates between at
+/// Banks kept by [`BankPlanes::for_volume`]: the viewer alternates between at
 /// most a couple of banks (a material's, a suggestion's), and each entry
 /// holds `features × voxels × 4` bytes.
 pub const CACHE_ENTRIES: usize = 2;

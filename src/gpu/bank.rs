@@ -49,7 +49,7 @@ use crate::features::FeatureSpec;
 /// Feature images one classify pipeline binds (`N_BANK_IMAGES`, 64 slots).
 pub const MAX_BANK_IMAGES: usize = 16;
 /// Binding of the first feature image in the `classify_bank_*` shaders.
-pub const BANK_IMAGE_BINDING_0: usize = 5;
+pub const BANK_IMAGE_BINDING_0: usize = super::bindings::CLASSIFY_BANK_0 as usize;
 /// Storage images `bank_combine.comp` binds (16 planes, 3 outputs).
 const COMBINE_STORAGE_IMAGES: u32 = 19;
 

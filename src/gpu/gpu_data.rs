@@ -899,6 +899,86 @@ mod tests {
     /// shader made every orbit frame a 0.3 s compile. So the camera
     /// (RenderParams members 0 and 1: world_from_clip, eye_mm) is read by
     /// raycast.vert only and reaches the fragment shaders as varyings.
+    /// Every binding a ray-casting shader declares is one its mode names
+    /// in gpu::bindings (the Rust side builds its lists by those names, with
+    /// debug assertions at each), and the types fit: the neighbourhood image
+    /// is the only unsigned-integer sampler.
+    #[test]
+    fn ray_shaders_declare_only_their_modes_named_bindings() {
+        use crate::gpu::bindings as b;
+        let shared = [b::VOLUME, b::RAY_PARAMS, b::RAY_OCCUPANCY];
+        let pre: Vec<u32> = shared
+            .into_iter()
+            .chain((0..MAX_MATERIALS as u32).map(|m| b::RAY_PRE_CERTAINTY_0 + m))
+            .chain([b::RAY_PRE_NORMALS])
+            .collect();
+        let post: Vec<u32> = shared
+            .into_iter()
+            .chain([
+                b::FEATURE_PARAMS,
+                b::MODEL,
+                b::RAY_POST_LOWER_BOUNDS,
+                b::RAY_POST_NORMALS,
+                b::RAY_POST_NEIGHBOURHOOD,
+            ])
+            .chain((0..crate::gpu::bank::MAX_BANK_IMAGES as u32).map(|i| b::RAY_POST_BANK_0 + i))
+            .collect();
+        let cases = [
+            (&shaders::RAYCAST_PRE, &pre),
+            (&shaders::RAYCAST_POST_PUSH, &post),
+            (&shaders::RAYCAST_POST_UNIFORM, &post),
+            (&shaders::RAYCAST_POST_STORAGE, &post),
+            (&shaders::RAYCAST_POST_SVM, &post),
+            (&shaders::RAYCAST_POST_BANK_UNIFORM, &post),
+            (&shaders::RAYCAST_POST_BANK_STORAGE, &post),
+        ];
+        for (shader, named) in cases {
+            let r = Reflection::new(shader.words());
+            let declared: Vec<(u32, u32)> = r
+                .module
+                .annotations
+                .iter()
+                .filter(|a| {
+                    a.class.opcode == Op::Decorate
+                        && a.operands[1] == Operand::Decoration(Decoration::Binding)
+                })
+                .map(|a| {
+                    (
+                        a.operands[0].unwrap_id_ref(),
+                        a.operands[2].unwrap_literal_bit32(),
+                    )
+                })
+                .collect();
+            assert!(declared.len() >= 3, "{}: {declared:?}", shader.name);
+            for &(var, binding) in &declared {
+                assert!(
+                    named.contains(&binding),
+                    "{}: binding {binding} is not one of its mode's named bindings",
+                    shader.name
+                );
+                // Variable → pointer → (sampled image →) image type; an
+                // image's sampled type is operand 0.
+                let var = r.def(var);
+                let pointee =
+                    r.def(r.def(var.result_type.expect("typed")).operands[1].unwrap_id_ref());
+                let image = match pointee.class.opcode {
+                    Op::TypeSampledImage => Some(r.def(pointee.operands[0].unwrap_id_ref())),
+                    _ => None,
+                };
+                let unsigned = image.is_some_and(|i| {
+                    let sampled = r.def(i.operands[0].unwrap_id_ref());
+                    sampled.class.opcode == Op::TypeInt
+                });
+                assert_eq!(
+                    unsigned,
+                    binding == b::RAY_POST_NEIGHBOURHOOD && named == &post,
+                    "{}: binding {binding}",
+                    shader.name
+                );
+            }
+        }
+    }
+
     #[test]
     fn only_the_vertex_shader_reads_the_camera() {
         let camera = [

@@ -43,6 +43,7 @@
 
 pub mod bank;
 pub mod bench;
+pub mod bindings;
 pub mod classify;
 pub mod context;
 pub mod frames;

@@ -54,7 +54,7 @@ impl Descriptor<'_> {
 
 /// A compute pipeline and the pool its descriptor sets come from. The
 /// compiled part is shared through the context's store
-/// ([`ComputePipelineStore`]): asking again for the same shader, bindings,
+/// (`ComputePipelineStore`): asking again for the same shader, bindings,
 /// push-constant size and specialization (a retrained model of the same
 /// shape, the next material) costs a hash lookup, not a driver compile.
 pub struct ComputePipeline {

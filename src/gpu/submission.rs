@@ -7,7 +7,7 @@
 //! never while waiting.
 //!
 //! A resource (buffer, image, query pool, descriptor pool, pipeline) that
-//! drops hands its handles to [`Submissions::defer`]: they are destroyed
+//! drops hands its handles to the context (`Submissions::defer`): they are destroyed
 //! once every submission handed out by then has completed, which includes
 //! one being recorded at that moment. Nothing is destroyed while in flight,
 //! and a resource needs no record of which submission used it last.

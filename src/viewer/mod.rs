@@ -1,6 +1,6 @@
 //! The desktop viewer: one winit window, egui drawn by egui-ash-renderer into
 //! our own Vulkan swapchain ([`present`]), the three slicers and panels
-//! ([`ui`]) on top of the windowless application core ([`crate::app`]), and
+//! (`ui`) on top of the windowless application core ([`crate::app`]), and
 //! the 3-D view rendered offscreen by [`crate::gpu::RayCaster`] on a worker
 //! thread ([`view3d`]).
 //!

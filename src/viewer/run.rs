@@ -28,7 +28,7 @@ pub struct ViewerOutcome {
     /// Each swapchain extent the window presented with, in order (a
     /// resize adds one).
     pub swapchain_extents: Vec<[u32; 2]>,
-    /// UI frame time over the run after the first [`WARMUP_FRAMES`]
+    /// UI frame time over the run after the first `WARMUP_FRAMES`
     /// (window creation, first uploads), in milliseconds.
     /// Frame times (start to start) while the script runs (or, without a
     /// script, the whole session), after the first few frames.

@@ -1,10 +1,8 @@
 //! The 3-D view's worker thread: our [`RayCaster`] rendering offscreen.
 //!
 //! The worker owns its own headless [`GpuContext`] (a second logical device
-//! on the same adapter): ray casting a 256³ volume on lavapipe takes up to a
-//! second, and every render is one fenced submission holding that context's
-//! queue lock, so sharing the window's device would stall the frame loop.
-//! The finished [`Frame`] (RGBA8, premultiplied) goes back to the UI thread
+//! on the same adapter). The finished [`crate::gpu::Frame`] (RGBA8,
+//! premultiplied) goes back to the UI thread
 //! and is uploaded as an egui texture, i.e. one CPU round trip per rendered
 //! frame. Requests are "latest wins": the UI posts the view it wants every
 //! frame and the worker renders the newest one when it is free.

@@ -5,7 +5,7 @@
 //! quaternion), the payload size is checked against the byte limit before
 //! anything is allocated, gzip is detected from the magic bytes and read
 //! through a multi-member decoder, and the voxels are read from `vox_offset`.
-//! Both header versions decode into one [`header::Header`]; everything after
+//! Both header versions decode into one `header::Header`; everything after
 //! that is shared.
 //!
 //! World coordinates are the file's (RAS+ mm for NIfTI): the sform when
