@@ -207,16 +207,9 @@ pub(super) fn submit_draw(
             t.cmd_write(cmd, vk::PipelineStageFlags::COLOR_ATTACHMENT_OUTPUT, 1);
         }
         let region = crate::gpu::memory::tight_copy_region([0; 3], [width, height, 1]);
-        let to_host = vk::BufferMemoryBarrier::default()
-            .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
-            .dst_access_mask(vk::AccessFlags::HOST_READ)
-            .src_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-            .dst_queue_family_index(vk::QUEUE_FAMILY_IGNORED)
-            .buffer(target.readback.raw())
-            .offset(0)
-            .size(vk::WHOLE_SIZE);
         // SAFETY: the render pass left the image in TRANSFER_SRC_OPTIMAL
-        // (its final layout, ordered by the outgoing dependency).
+        // (its final layout, ordered by the outgoing dependency); the
+        // readback buffer belongs to this device.
         unsafe {
             device.cmd_copy_image_to_buffer(
                 cmd,
@@ -225,15 +218,7 @@ pub(super) fn submit_draw(
                 target.readback.raw(),
                 &[region],
             );
-            device.cmd_pipeline_barrier(
-                cmd,
-                vk::PipelineStageFlags::TRANSFER,
-                vk::PipelineStageFlags::HOST,
-                vk::DependencyFlags::empty(),
-                &[],
-                &[to_host],
-                &[],
-            );
+            crate::gpu::memory::cmd_transfer_to_host(ctx, cmd, target.readback.raw());
         }
     })?;
     Ok(frames.submitted(slot, submission))
