@@ -968,7 +968,11 @@ impl Staging {
 ///
 /// # Safety
 /// `cmd` must be recording and `buffer` belong to `ctx`'s device.
-pub(crate) unsafe fn cmd_transfer_to_host(ctx: &GpuContext, cmd: vk::CommandBuffer, buffer: vk::Buffer) {
+pub(crate) unsafe fn cmd_transfer_to_host(
+    ctx: &GpuContext,
+    cmd: vk::CommandBuffer,
+    buffer: vk::Buffer,
+) {
     let barrier = vk::BufferMemoryBarrier::default()
         .src_access_mask(vk::AccessFlags::TRANSFER_WRITE)
         .dst_access_mask(vk::AccessFlags::HOST_READ)
