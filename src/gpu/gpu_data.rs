@@ -428,6 +428,17 @@ mod tests {
     use rspirv::dr::{Instruction, Module, Operand};
     use rspirv::spirv::{Decoration, Op, StorageClass};
 
+    /// Every ray-casting fragment shader: PRE first, then the POST variants.
+    const RAY_FRAGMENT_SHADERS: [&shaders::Spirv; 7] = [
+        &shaders::RAYCAST_PRE,
+        &shaders::RAYCAST_POST_PUSH,
+        &shaders::RAYCAST_POST_UNIFORM,
+        &shaders::RAYCAST_POST_STORAGE,
+        &shaders::RAYCAST_POST_SVM,
+        &shaders::RAYCAST_POST_BANK_UNIFORM,
+        &shaders::RAYCAST_POST_BANK_STORAGE,
+    ];
+
     /// Layout facts read from a compiled shader.
     struct Reflection {
         module: Module,
@@ -813,15 +824,7 @@ mod tests {
         let expected = offsets!(RenderParams; world_from_clip, eye_mm, box_mm, texel_size,
             light, luminance, planes, material_colour, material_ramp, counts, weight_base,
             brick, occupied_lo_mm, occupied_hi_mm, slice_mm, slice_on, slice_window);
-        for shader in [
-            &shaders::RAYCAST_PRE,
-            &shaders::RAYCAST_POST_PUSH,
-            &shaders::RAYCAST_POST_UNIFORM,
-            &shaders::RAYCAST_POST_STORAGE,
-            &shaders::RAYCAST_POST_SVM,
-            &shaders::RAYCAST_POST_BANK_UNIFORM,
-            &shaders::RAYCAST_POST_BANK_STORAGE,
-        ] {
+        for shader in RAY_FRAGMENT_SHADERS {
             let r = Reflection::new(shader.words());
             let block = Block::Binding(1);
             assert_eq!(r.offsets(block), expected, "{}", shader.name);
@@ -923,16 +926,12 @@ mod tests {
             ])
             .chain((0..crate::gpu::bank::MAX_BANK_IMAGES as u32).map(|i| b::RAY_POST_BANK_0 + i))
             .collect();
-        let cases = [
-            (&shaders::RAYCAST_PRE, &pre),
-            (&shaders::RAYCAST_POST_PUSH, &post),
-            (&shaders::RAYCAST_POST_UNIFORM, &post),
-            (&shaders::RAYCAST_POST_STORAGE, &post),
-            (&shaders::RAYCAST_POST_SVM, &post),
-            (&shaders::RAYCAST_POST_BANK_UNIFORM, &post),
-            (&shaders::RAYCAST_POST_BANK_STORAGE, &post),
-        ];
-        for (shader, named) in cases {
+        for shader in RAY_FRAGMENT_SHADERS {
+            let named = if shader.name == shaders::RAYCAST_PRE.name {
+                &pre
+            } else {
+                &post
+            };
             let r = Reflection::new(shader.words());
             let declared: Vec<(u32, u32)> = r
                 .module
@@ -991,15 +990,7 @@ mod tests {
             "camera members first, as raycast.vert declares them"
         );
         assert_eq!(members_read(&shaders::RAYCAST_VERT, 1), vec![0, 1]);
-        for shader in [
-            &shaders::RAYCAST_PRE,
-            &shaders::RAYCAST_POST_PUSH,
-            &shaders::RAYCAST_POST_UNIFORM,
-            &shaders::RAYCAST_POST_STORAGE,
-            &shaders::RAYCAST_POST_SVM,
-            &shaders::RAYCAST_POST_BANK_UNIFORM,
-            &shaders::RAYCAST_POST_BANK_STORAGE,
-        ] {
+        for shader in RAY_FRAGMENT_SHADERS {
             let read = members_read(shader, 1);
             assert!(!read.is_empty(), "{}", shader.name);
             // eye_mm.w (the step) is the one camera-block value a fragment
