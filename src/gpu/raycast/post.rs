@@ -290,7 +290,6 @@ impl RayCaster {
             hidden: hidden.unwrap_or(1) as u32,
             svm_direct: svm_direct.into(),
         };
-        let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
         let ray_spec = RaySpecialization {
             full_normals: full_normals.into(),
             packed_bits: packed_bits.unwrap_or(0),
@@ -310,29 +309,12 @@ impl RayCaster {
             };
             specialization[..13].copy_from_slice(words.words());
         }
-        let key = PipelineKey {
-            shader: shader.name,
-            bindings: types,
-            push_constant_bytes: push.len() as u32,
-            specialization,
-        };
-        let pipeline = pipeline_for(
-            &self.ctx,
-            self.render_pass,
-            &mut self.pipelines,
-            key,
-            shader,
-        )?;
-        let pool = self.frames.slot_mut(slot).pool;
-        let set = pipeline.create_set(pool, self.sampler, &bindings)?;
-        let ticket = submit_draw(
-            &self.ctx,
-            self.render_pass,
-            &mut self.frames,
+        let ticket = self.submit_frame(
             slot,
-            pipeline,
-            set,
+            shader,
+            &bindings,
             &push,
+            specialization,
             settings,
             &mut [],
         )?;

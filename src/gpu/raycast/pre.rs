@@ -102,30 +102,12 @@ impl RayCaster {
                 .as_ref()
                 .map_or(certainty[0].view(), Image3d::view),
         ));
-        let types: Vec<_> = bindings.iter().map(Binding::descriptor_type).collect();
-        let key = PipelineKey {
-            shader: shaders::RAYCAST_PRE.name,
-            bindings: types,
-            push_constant_bytes: 0,
-            specialization: spec.words(None),
-        };
-        let pipeline = pipeline_for(
-            &self.ctx,
-            self.render_pass,
-            &mut self.pipelines,
-            key,
-            &shaders::RAYCAST_PRE,
-        )?;
-        let pool = self.frames.slot_mut(slot).pool;
-        let set = pipeline.create_set(pool, self.sampler, &bindings)?;
-        let ticket = submit_draw(
-            &self.ctx,
-            self.render_pass,
-            &mut self.frames,
+        let ticket = self.submit_frame(
             slot,
-            pipeline,
-            set,
+            &shaders::RAYCAST_PRE,
+            &bindings,
             &[],
+            spec.words(None),
             settings,
             certainty,
         )?;

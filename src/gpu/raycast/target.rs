@@ -119,6 +119,50 @@ impl PendingFrame {
     }
 }
 
+impl RayCaster {
+    /// The PRE and POST tail: the pipeline of `shader` for these bindings,
+    /// push constants and specialization (cached), the frame's set from
+    /// slot `slot`'s pool, and the draw submitted ([`submit_draw`]).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn submit_frame(
+        &mut self,
+        slot: usize,
+        shader: &Spirv,
+        bindings: &[Binding],
+        push: &[u8],
+        specialization: Vec<u32>,
+        settings: &RenderSettings,
+        sampled: &mut [&mut Image3d],
+    ) -> Result<FrameTicket, RenderError> {
+        let key = PipelineKey {
+            shader: shader.name,
+            bindings: bindings.iter().map(Binding::descriptor_type).collect(),
+            push_constant_bytes: push.len() as u32,
+            specialization,
+        };
+        let pipeline = pipeline_for(
+            &self.ctx,
+            self.render_pass,
+            &mut self.pipelines,
+            key,
+            shader,
+        )?;
+        let pool = self.frames.slot_mut(slot).pool;
+        let set = pipeline.create_set(pool, self.sampler, bindings)?;
+        submit_draw(
+            &self.ctx,
+            self.render_pass,
+            &mut self.frames,
+            slot,
+            pipeline,
+            set,
+            push,
+            settings,
+            sampled,
+        )
+    }
+}
+
 /// Records the draw and the readback into frame slot `slot` (its target
 /// (re)made for the frame size) and submits them without waiting.
 #[allow(clippy::too_many_arguments)]

@@ -27,6 +27,21 @@ pub(super) fn own_normalisation(volume: &Volume) -> ([f32; 4], [f32; 4]) {
 }
 
 impl RenderVolume {
+    /// `texture` as uploaded from `source` (whose statistics normalise the
+    /// shading normals); derived images are built on first use.
+    pub(super) fn new(texture: Arc<GpuVolumeImage>, source: &Volume) -> RenderVolume {
+        let (norm_offset, norm_scale) = own_normalisation(source);
+        RenderVolume {
+            texture,
+            normals: None,
+            packed_certainty: None,
+            neighbourhood: None,
+            norm_offset,
+            norm_scale,
+            bank: None,
+        }
+    }
+
     pub(super) fn box_mm(&self) -> Vec3 {
         Vec3::from_array(
             [0, 1, 2].map(|a| self.texture.dims[a] as f32 * self.texture.spacing_mm[a]),
@@ -370,16 +385,7 @@ impl RayCaster {
         self.check_linear(texels.format)?;
         self.volume = None;
         let (texture, _) = texels.upload(&self.ctx, &mut self.staging, "raycast volume")?;
-        let (norm_offset, norm_scale) = own_normalisation(volume);
-        self.volume = Some(RenderVolume {
-            texture: Arc::new(texture),
-            normals: None,
-            packed_certainty: None,
-            neighbourhood: None,
-            norm_offset,
-            norm_scale,
-            bank: None,
-        });
+        self.volume = Some(RenderVolume::new(Arc::new(texture), volume));
         Ok(start.elapsed().as_secs_f64())
     }
 
@@ -410,16 +416,7 @@ impl RayCaster {
                 source.dims()
             )));
         }
-        let (norm_offset, norm_scale) = own_normalisation(source);
-        self.volume = Some(RenderVolume {
-            texture: volume.image(),
-            normals: None,
-            packed_certainty: None,
-            neighbourhood: None,
-            norm_offset,
-            norm_scale,
-            bank: None,
-        });
+        self.volume = Some(RenderVolume::new(volume.image(), source));
         Ok(())
     }
 
