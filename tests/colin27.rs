@@ -488,8 +488,16 @@ fn colin27_feature_bank_beats_the_paper_inputs() {
                 "{kind}: {what} ({d:.4}) must beat the paper's inputs without position ({paper:.4})"
             );
         }
+        // With position weighted beside the bank (features::position_weight_for)
+        // the SVM is level with the paper's inputs with position: measured
+        // 2026-12-24 0.939 (0.888 unweighted; the paper's inputs 0.942). The
+        // 8-unit MLP gains less and varies with its seed (0.87-0.92).
         let with_pos = dice_of[&("bank,position", false, kind)];
-        assert!(with_pos >= 0.85, "{kind}: bank,position Dice {with_pos:.4}");
+        let floor = if kind == "svm" { 0.92 } else { 0.85 };
+        assert!(
+            with_pos >= floor,
+            "{kind}: bank,position Dice {with_pos:.4}"
+        );
     }
 }
 

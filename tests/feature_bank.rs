@@ -384,7 +384,7 @@ fn model_files_record_the_bank_and_version_one_files_still_load() {
     again.version = VERSION;
     again.save(&resaved).unwrap();
     let new = ModelFile::load(&resaved).unwrap();
-    assert_eq!(new.version, 2);
+    assert_eq!(new.version, VERSION);
     let ph = volpaint::volume::phantom::generate(&volpaint::volume::phantom::PhantomParams {
         size: 24,
         ..Default::default()
@@ -406,6 +406,89 @@ fn model_files_record_the_bank_and_version_one_files_still_load() {
     .unwrap();
     assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
     assert!(a.iter().any(|&c| c > 0.5) && a.iter().any(|&c| c < 0.5));
+}
+
+/// A `bank,position` model saved by the release before the position weight
+/// (format version 2, trained by `volpaint train --features bank,position
+/// --scales 1,2` on the 24³ phantom) loads with weight 1 and classifies the
+/// phantom exactly as that release did (its certainty, f32, is the fixture
+/// beside it). A spec fitted now weighs position by `position_weight_for`.
+#[test]
+fn version_two_bank_models_classify_as_before_and_new_ones_weigh_position() {
+    use volpaint::classify::apply::classify_volume;
+    use volpaint::classify::model::ModelFile;
+    use volpaint::features::position_weight_for;
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let old = ModelFile::load(&fixtures.join("model_v2_bank_position.json")).unwrap();
+    assert_eq!(old.version, 2);
+    assert_eq!(old.features.position_weight, 1.0);
+    assert!(old.features.bank.is_some() && old.features.inputs.position.is_some());
+    let ph = volpaint::volume::phantom::generate(&volpaint::volume::phantom::PhantomParams {
+        size: 24,
+        ..Default::default()
+    })
+    .unwrap();
+    let now = classify_volume(
+        old.materials[0].classifier.as_classifier(),
+        &old.features,
+        &ph.volume,
+        false,
+    )
+    .unwrap();
+    let then: Volume =
+        volpaint::volume::nifti::read(&fixtures.join("certainty_v2_bank_position.nii.gz")).unwrap();
+    assert_eq!(then.voxel_count(), now.len());
+    let differ = (0..now.len())
+        .filter(|&i| then.data().get_f32(i).to_bits() != now[i].to_bits())
+        .count();
+    assert_eq!(
+        differ, 0,
+        "{differ} voxels differ from the version-2 release"
+    );
+
+    // Refitted now: the same inputs get the weight, and it reaches the
+    // position features (and nothing else).
+    let fitted = FeatureSpec::for_volume_with_fitted_bank(
+        &ph.volume,
+        old.features.inputs,
+        old.features.bank.clone().unwrap(),
+    )
+    .unwrap();
+    let w = position_weight_for(fitted.len() - 3, 1);
+    assert_eq!(fitted.position_weight, w);
+    assert!(w > 1.2, "13 other inputs: sqrt(13 / 8) = {w}");
+    let (mut a, mut b) = (vec![0.0; fitted.len()], vec![0.0; fitted.len()]);
+    old.features.extract_voxel(&ph.volume, 20, 3, 17, &mut a);
+    fitted.extract_voxel(&ph.volume, 20, 3, 17, &mut b);
+    let n = fitted.len();
+    assert_eq!(a[..n - 3], b[..n - 3]);
+    for k in n - 3..n {
+        assert!(
+            (b[k] - w * a[k]).abs() <= 1e-6 * w,
+            "pos {k}: {} vs {w} × {}",
+            b[k],
+            a[k]
+        );
+    }
+    // Written as version 3 with the weight; read back the same.
+    let mut again = old.clone();
+    again.features = fitted.clone();
+    let back = ModelFile::from_json(&again.to_json(), "m.json").unwrap();
+    assert_eq!(back.features.position_weight, w);
+    // The paper's inputs keep weight 1, and write no weight field.
+    let paper = FeatureSpec::for_volume(&ph.volume, Inputs::all(1)).unwrap();
+    assert_eq!(paper.position_weight, 1.0);
+    assert!(serde_json::to_value(&paper)
+        .unwrap()
+        .get("position_weight")
+        .is_none());
+    // An edited file with a bad weight is refused with the reason.
+    let mut bad = serde_json::to_value(&again).unwrap();
+    bad["features"]["position_weight"] = serde_json::json!(-2.0);
+    let e = ModelFile::from_json(&bad.to_string(), "m.json")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("position weight"), "{e}");
 }
 
 /// A bank model through the command line: in memory, and out-of-core in

@@ -24,9 +24,10 @@ use crate::features::{ChannelNorm, FeatureSpec};
 use crate::volume::{IntensityStats, Volume};
 
 pub const FORMAT: &str = "volpaint-model";
-/// 2: the feature spec may carry a multi-scale `bank`. Version 1 files
-/// (no bank) load unchanged.
-pub const VERSION: u32 = 2;
+/// 2: the feature spec may carry a multi-scale `bank`. 3: it may carry a
+/// `position_weight` (written only when it is not 1). Files of versions 1
+/// and 2 load unchanged and classify as before (weight 1).
+pub const VERSION: u32 = 3;
 
 /// A model file larger than this is refused before parsing (a corrupt or
 /// hostile file must not exhaust memory). 64 MiB holds ~1M SVs of 11 floats.

@@ -21,7 +21,7 @@ use super::prune::{
 };
 use super::train::LearnerChoice;
 use super::TrainingSet;
-use crate::features::{BankGroup, BankSpec, FeatureSpec, Inputs};
+use crate::features::{position_weight_for, BankGroup, BankSpec, FeatureSpec, Inputs};
 use crate::paint::LabelVolume;
 use crate::volume::Volume;
 
@@ -105,11 +105,25 @@ fn columns(full: &FeatureSpec, groups: &[BankGroup], scales: &[f32]) -> Vec<usiz
     keep
 }
 
-fn select(set: &TrainingSet, cols: &[usize]) -> TrainingSet {
-    let mut x = Vec::with_capacity(set.len() * cols.len());
+/// The rows of `set` (features of `full`) restricted to `cols`. With
+/// position on, its three columns (last) are rescaled from `full`'s weight to
+/// the smaller spec's [`position_weight_for`], so that each candidate is
+/// scored as the spec it would become.
+fn select(full: &FeatureSpec, set: &TrainingSet, cols: &[usize]) -> TrainingSet {
+    let n = cols.len();
+    let rescale = if full.inputs.position.is_some() && n >= 3 {
+        position_weight_for(n - 3, full.channels) / full.position_weight
+    } else {
+        1.0
+    };
+    let mut x = Vec::with_capacity(set.len() * n);
     for i in 0..set.len() {
         let row = set.row(i);
         x.extend(cols.iter().map(|&c| row[c]));
+        if rescale != 1.0 {
+            let len = x.len();
+            x[len - 3..].iter_mut().for_each(|v| *v *= rescale);
+        }
     }
     TrainingSet {
         n_features: cols.len(),
@@ -150,13 +164,13 @@ pub fn suggest_bank(
     let score =
         |groups: &[BankGroup], scales: &[f32]| -> Result<(f64, usize, Vec<bool>), PruneError> {
             let cols = columns(&full, groups, scales);
-            let (c, _) = fit(learner, &select(&train, &cols))?;
-            let s = select(&scene, &cols);
+            let (c, _) = fit(learner, &select(&full, &train, &cols))?;
+            let s = select(&full, &scene, &cols);
             let inside = (0..s.len())
                 .map(|i| c.as_classifier().predict_one(s.row(i)) >= 0.5)
                 .collect();
             Ok((
-                balanced_accuracy(c.as_classifier(), &select(&held, &cols)),
+                balanced_accuracy(c.as_classifier(), &select(&full, &held, &cols)),
                 cols.len(),
                 inside,
             ))

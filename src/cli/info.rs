@@ -86,6 +86,12 @@ fn print_model(model: &ModelFile, bytes: u64) {
         model.features.len(),
         model.features.names().join(", ")
     );
+    if model.features.position_weight != 1.0 {
+        println!(
+            "position   weighted ×{:.3} beside the bank",
+            model.features.position_weight
+        );
+    }
     let src = &model.provenance.source;
     println!(
         "trained on {:?} voxels, spacing {:?} mm{}",

@@ -245,9 +245,9 @@ pub struct GridConstants {
     pub half_inv_spacing: [f32; 3],
     /// Position features from voxel indices: feature a =
     /// `((m[a][0] * x + m[a][1] * y) + m[a][2] * z) + m[a][3]` in f32.
-    /// `Grid`: diag(1 / (dim - 1)) (0 for a dimension of 1); `WorldMm`:
-    /// `world_scale_per_mm * (world_from_voxel - world_offset_mm)`, composed
-    /// in f64 and rounded to f32.
+    /// `Grid`: diag(w / (dim - 1)) in f32 (0 for a dimension of 1); `WorldMm`:
+    /// `w * world_scale_per_mm * (world_from_voxel - world_offset_mm)`,
+    /// composed in f64 and rounded to f32; w = `FeatureSpec::position_weight`.
     pub position_from_voxel: [[f32; 4]; 3],
 }
 
@@ -375,7 +375,7 @@ fn position_matrix(
     let mut m = [[0.0f32; 4]; 3];
     match mode {
         PositionMode::WorldMm => {
-            let s = spec.world_scale_per_mm as f64;
+            let s = spec.world_scale_per_mm as f64 * spec.position_weight as f64;
             for (a, row) in m.iter_mut().enumerate() {
                 let r = world_from_voxel.row(a);
                 *row = [
@@ -388,8 +388,9 @@ fn position_matrix(
         }
         PositionMode::Grid => {
             for (a, row) in m.iter_mut().enumerate() {
+                // f32 like the weight-1 models before it: `1.0 / (d - 1)`.
                 row[a] = if dims[a] > 1 {
-                    1.0 / (dims[a] - 1) as f32
+                    spec.position_weight / (dims[a] - 1) as f32
                 } else {
                     0.0
                 };

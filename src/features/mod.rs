@@ -37,10 +37,12 @@
 //!
 //! Position: one affine from voxel indices per axis a, applied in f32 as
 //! `pos_a = ((m[a][0] * x + m[a][1] * y) + m[a][2] * z) + m[a][3]` (see
-//! [`GridConstants::position_from_voxel`]). `Grid`: m = diag(1 / (dim - 1))
-//! with the reciprocal rounded to f32 (0 when dim is 1), i.e. index / (dim - 1)
-//! in [0, 1]. `WorldMm`: m = world_scale_per_mm · (world_from_voxel − world_offset_mm),
-//! composed in f64 from the volume's affine and rounded to f32.
+//! [`GridConstants::position_from_voxel`]). `Grid`: m = diag(w / (dim - 1))
+//! with the quotient rounded to f32 (0 when dim is 1), i.e. w · index / (dim - 1)
+//! in [0, w]. `WorldMm`: m = w · world_scale_per_mm · (world_from_voxel − world_offset_mm),
+//! composed in f64 from the volume's affine and rounded to f32. The weight w
+//! is [`FeatureSpec::position_weight`]: 1 for the paper's inputs, larger
+//! beside a feature bank ([`position_weight_for`]).
 //! `world_offset_mm` is the world position of the centre of the training
 //! grid (voxel ((nx-1)/2, (ny-1)/2, (nz-1)/2)) and `world_scale_per_mm` =
 //! 1 / (largest field of view in mm, i.e. the maximum over grid axes a of
@@ -282,6 +284,41 @@ pub struct FeatureSpec {
     /// The multi-scale filter bank (absent in models of format version 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bank: Option<BankSpec>,
+    /// Multiplies the three position features (folded into
+    /// [`GridConstants::position_from_voxel`]): 1 for the paper's inputs and
+    /// in models before format version 3; see [`position_weight_for`].
+    ///
+    /// [`GridConstants::position_from_voxel`]: extract::GridConstants::position_from_voxel
+    #[serde(default = "unit_weight", skip_serializing_if = "is_unit_weight")]
+    pub position_weight: f32,
+}
+
+fn unit_weight() -> f32 {
+    1.0
+}
+
+fn is_unit_weight(w: &f32) -> bool {
+    *w == 1.0
+}
+
+/// Largest position weight a spec may hold (a model file may be edited).
+pub const MAX_POSITION_WEIGHT: f32 = 100.0;
+
+/// The position weight for a spec with `other_inputs` non-position features
+/// on `channels` channels: `sqrt(other_inputs / paper)`, at least 1, where
+/// `paper` is the count of the paper's non-position inputs (8 scalar, 21 RGB).
+///
+/// Why: every feature is normalised to a unit range, so in the RBF distance
+/// (and in the MLP's first layer under weight decay) three position inputs
+/// beside 31 bank features carry a tenth of the weight they carry beside the
+/// paper's 8. Scaling them by this factor gives the position group the
+/// paper's share of the squared distance again. On Colin27 with the tests'
+/// strokes (BENCHMARKS.md, "Position beside the bank") `bank,position` went
+/// from below the paper's 11 inputs to about level with them; the paper's
+/// inputs themselves keep weight 1, unchanged.
+pub fn position_weight_for(other_inputs: usize, channels: usize) -> f32 {
+    let paper = if channels == 1 { 8.0 } else { 21.0 };
+    ((other_inputs as f64 / paper).sqrt().max(1.0) as f32).min(MAX_POSITION_WEIGHT)
 }
 
 /// Where each input group starts in the feature vector (None when off).
@@ -351,6 +388,7 @@ impl FeatureSpec {
             world_offset_mm: [c.x as f32, c.y as f32, c.z as f32],
             world_scale_per_mm,
             bank: None,
+            position_weight: 1.0,
         };
         let Some(mut bank) = bank else {
             spec.validate()?;
@@ -360,6 +398,7 @@ impl FeatureSpec {
         bank.fit_norm(&raw);
         bank.normalise(&mut raw);
         spec.bank = Some(bank);
+        spec.weigh_position_beside_bank();
         spec.validate()?;
         let planes = std::sync::Arc::new(BankPlanes::from_planes(volume.dims(), raw));
         BankPlanes::remember_for(&spec, volume, &planes);
@@ -382,8 +421,19 @@ impl FeatureSpec {
         let (mut spec, _) = Self::for_volume_with_bank(volume, probe, None)?;
         spec.inputs = inputs;
         spec.bank = Some(fitted);
+        spec.weigh_position_beside_bank();
         spec.validate()?;
         Ok(spec)
+    }
+
+    /// Sets [`FeatureSpec::position_weight`]: [`position_weight_for`] when
+    /// the bank and position are both on, 1 otherwise (the paper's inputs).
+    fn weigh_position_beside_bank(&mut self) {
+        self.position_weight = if self.bank.is_some() && self.inputs.position.is_some() {
+            position_weight_for(self.len() - 3, self.channels)
+        } else {
+            1.0
+        };
     }
 
     /// Number of bank features (0 without a bank).
@@ -498,6 +548,15 @@ impl FeatureSpec {
             return bad(format!(
                 "world offset {:?} mm / scale {} per mm",
                 self.world_offset_mm, self.world_scale_per_mm
+            ));
+        }
+        if !(self.position_weight.is_finite()
+            && self.position_weight > 0.0
+            && self.position_weight <= MAX_POSITION_WEIGHT)
+        {
+            return bad(format!(
+                "position weight {} (need finite, in (0, {MAX_POSITION_WEIGHT}])",
+                self.position_weight
             ));
         }
         if let Some(bank) = &self.bank {

@@ -199,6 +199,9 @@ pub fn decode(body: &[u8]) -> Result<WireModel, WireError> {
         world_offset_mm,
         world_scale_per_mm,
         bank: None,
+        // Weights other than 1 come only with a bank, which the server
+        // refuses (server::load_servable).
+        position_weight: 1.0,
     };
     features
         .validate()
@@ -357,6 +360,7 @@ mod tests {
             world_offset_mm: [1.0, 2.0, 3.0],
             world_scale_per_mm: 0.004,
             bank: None,
+            position_weight: 1.0,
         }
     }
 
