@@ -164,6 +164,83 @@ fn separable_filtering_equals_a_direct_convolution() {
     }
 }
 
+/// The bank's x pass is fused with the products (gradient magnitude,
+/// Laplacian, Hessian eigenvalues, row by row): the same bits as filtering
+/// each derivative as a whole plane with `filters::separable` and combining
+/// the planes with the module's formulas.
+#[test]
+fn fused_products_equal_plane_by_plane_filtering_bit_for_bit() {
+    use volpaint::features::eigen::eigenvalues_sym3_f32;
+    let dims = [29, 13, 7];
+    let spacing = [0.7f32, 1.0, 1.9];
+    let vol = random_volume(dims, spacing, 11);
+    let VoxelData::U8(v) = vol.data() else {
+        unreachable!()
+    };
+    let v: Vec<f32> = v.iter().map(|&x| f32::from(x) / 255.0).collect();
+    let n = v.len();
+    let scales = [0.8f32, 2.5];
+    let groups = [
+        BankGroup::Smooth,
+        BankGroup::GradientMagnitude,
+        BankGroup::Laplacian,
+        BankGroup::Hessian,
+    ];
+    let fused = BankSpec::new(&groups, &scales)
+        .unwrap()
+        .compute_raw(&[&v], dims, spacing, dims);
+    let mut expected: Vec<Vec<Vec<f32>>> = vec![Vec::new(); groups.len()];
+    for &s in &scales {
+        let sv = |a: usize| f64::from(s) / f64::from(spacing[a]);
+        let d = |o: [u8; 3]| {
+            let k = [0, 1, 2].map(|a| Kernel::gaussian(o[a], sv(a), dims[a]));
+            volpaint::features::filters::separable(&v, dims, k.each_ref().map(Some))
+        };
+        let k = [0, 1, 2].map(|a| sv(a) as f32);
+        expected[0].push(d([0, 0, 0]));
+        let g = [d([1, 0, 0]), d([0, 1, 0]), d([0, 0, 1])];
+        expected[1].push(
+            (0..n)
+                .map(|j| {
+                    let (x, y, z) = (k[0] * g[0][j], k[1] * g[1][j], k[2] * g[2][j]);
+                    ((x * x + y * y) + z * z).sqrt()
+                })
+                .collect(),
+        );
+        let h = [
+            d([2, 0, 0]),
+            d([0, 2, 0]),
+            d([0, 0, 2]),
+            d([1, 1, 0]),
+            d([1, 0, 1]),
+            d([0, 1, 1]),
+        ];
+        let kk = k.map(|x| x * x);
+        expected[2].push(
+            (0..n)
+                .map(|j| (kk[0] * h[0][j] + kk[1] * h[1][j]) + kk[2] * h[2][j])
+                .collect(),
+        );
+        let fac = [kk[0], kk[1], kk[2], k[0] * k[1], k[0] * k[2], k[1] * k[2]];
+        let mut e = vec![vec![0.0f32; n]; 3];
+        let [e0, e1, e2] = &mut e[..] else {
+            unreachable!()
+        };
+        eigenvalues_sym3_f32(std::array::from_fn(|c| h[c].as_slice()), fac, [e0, e1, e2]);
+        expected[3].extend(e);
+    }
+    let expected: Vec<Vec<f32>> = expected.into_iter().flatten().collect();
+    assert_eq!(fused.len(), expected.len());
+    for (f, (a, b)) in fused.iter().zip(&expected).enumerate() {
+        let differ = a
+            .iter()
+            .zip(b)
+            .filter(|(x, y)| x.to_bits() != y.to_bits())
+            .count();
+        assert_eq!(differ, 0, "feature {f}: {differ} voxels differ");
+    }
+}
+
 fn bank_spec(vol: &Volume, groups: &[BankGroup], scales: &[f32], inputs: Inputs) -> FeatureSpec {
     let bank = BankSpec::new(groups, scales).unwrap();
     FeatureSpec::for_volume_with_bank(vol, inputs, Some(bank))

@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use super::eigen::eigenvalues_sym3_f32;
 use super::filters::{convolve_axis, kernel_radius, Kernel};
+use super::fused_x::{x_pass_with_products, Product};
 use super::{ChannelNorm, FeatureError, LUMINANCE};
 use crate::volume::IntensityStats;
 
@@ -280,59 +281,79 @@ impl BankSpec {
             if has(BankGroup::Hessian) {
                 orders.extend([[1, 1, 0], [1, 0, 1], [0, 1, 1]]);
             }
-            let d = f.derivatives(lum, &orders, &mut pool);
-            let get = |o: [usize; 3]| -> &[f32] {
-                let k = orders
+            let idx = |o: [usize; 3]| -> usize {
+                orders
                     .iter()
                     .position(|&x| x == o)
-                    .expect("derivative filtered");
-                &d[k]
+                    .expect("derivative filtered")
             };
+            // What the fused x pass writes: the groups' outputs, and the
+            // derivative planes that the structure tensor and the DoG filter
+            // further (each derivative once).
+            let mut products: Vec<Product> = Vec::new();
+            let mut product = |p: Product| -> usize {
+                products.iter().position(|&q| q == p).unwrap_or_else(|| {
+                    products.push(p);
+                    products.len() - 1
+                })
+            };
+            let g1 = || [[1, 0, 0], [0, 1, 0], [0, 0, 1]].map(idx);
+            let at_of: Vec<Vec<usize>> = self
+                .groups
+                .iter()
+                .map(|&g| match g {
+                    BankGroup::Smooth if channels.len() == 1 => {
+                        vec![product(Product::Derivative(idx([0, 0, 0])))]
+                    }
+                    BankGroup::Smooth => Vec::new(),
+                    BankGroup::GradientMagnitude => {
+                        vec![product(Product::GradientMagnitude(g1()))]
+                    }
+                    BankGroup::Laplacian => vec![product(Product::Laplacian(
+                        [[2, 0, 0], [0, 2, 0], [0, 0, 2]].map(idx),
+                    ))],
+                    BankGroup::Hessian => vec![product(Product::HessianEigen(
+                        [
+                            [2, 0, 0],
+                            [0, 2, 0],
+                            [0, 0, 2],
+                            [1, 1, 0],
+                            [1, 0, 1],
+                            [0, 1, 1],
+                        ]
+                        .map(idx),
+                    ))],
+                    BankGroup::StructureTensor => g1()
+                        .iter()
+                        .map(|&i| product(Product::Derivative(i)))
+                        .collect(),
+                    BankGroup::Dog => vec![product(Product::Derivative(idx([0, 0, 0])))],
+                })
+                .collect();
+            let first_plane: Vec<usize> = products
+                .iter()
+                .scan(0, |at, p| {
+                    let first = *at;
+                    *at += p.planes();
+                    Some(first)
+                })
+                .collect();
+            let mut planes = f.derivative_products(lum, &orders, &products, &mut pool);
             let k = f.sigma_per_spacing;
+            // Groups that filter the derivatives further read them first;
+            // the others then move their planes out.
             for (gi, &g) in self.groups.iter().enumerate() {
+                let plane = |j: usize| -> &[f32] { &planes[first_plane[at_of[gi][j]]] };
                 let out = &mut per_group[gi];
                 match g {
-                    BankGroup::Smooth if channels.len() == 1 => out.push(get([0, 0, 0]).to_vec()),
+                    BankGroup::Smooth if channels.len() == 1 => {}
                     BankGroup::Smooth => {
                         for c in channels {
                             out.push(f.apply(c, [0, 0, 0]));
                         }
                     }
-                    BankGroup::GradientMagnitude => {
-                        let g3 = [get([1, 0, 0]), get([0, 1, 0]), get([0, 0, 1])];
-                        out.push(pointwise(n, |j| {
-                            let (x, y, z) = (k[0] * g3[0][j], k[1] * g3[1][j], k[2] * g3[2][j]);
-                            ((x * x + y * y) + z * z).sqrt()
-                        }));
-                    }
-                    BankGroup::Laplacian => {
-                        let h = [get([2, 0, 0]), get([0, 2, 0]), get([0, 0, 2])];
-                        let kk = k.map(|v| v * v);
-                        out.push(pointwise(n, |j| {
-                            (kk[0] * h[0][j] + kk[1] * h[1][j]) + kk[2] * h[2][j]
-                        }));
-                    }
-                    BankGroup::Hessian => {
-                        let h = [
-                            get([2, 0, 0]),
-                            get([0, 2, 0]),
-                            get([0, 0, 2]),
-                            get([1, 1, 0]),
-                            get([1, 0, 1]),
-                            get([0, 1, 1]),
-                        ];
-                        let fac = [
-                            k[0] * k[0],
-                            k[1] * k[1],
-                            k[2] * k[2],
-                            k[0] * k[1],
-                            k[0] * k[2],
-                            k[1] * k[2],
-                        ];
-                        out.extend(eigen_planes(h, fac));
-                    }
                     BankGroup::StructureTensor => {
-                        let g3 = [get([1, 0, 0]), get([0, 1, 0]), get([0, 0, 1])];
+                        let g3 = [plane(0), plane(1), plane(2)];
                         let outer =
                             Filters::new(dims, spacing_mm, volume_dims, f64::from(s) * ST_OUTER);
                         let pairs = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)];
@@ -350,12 +371,27 @@ impl BankSpec {
                         let inner =
                             Filters::new(dims, spacing_mm, volume_dims, f64::from(s) * DOG_INNER);
                         let a = inner.apply(lum, [0, 0, 0]);
-                        let b = get([0, 0, 0]);
+                        let b = plane(0);
                         out.push(pointwise(n, |j| a[j] - b[j]));
+                    }
+                    BankGroup::GradientMagnitude | BankGroup::Laplacian | BankGroup::Hessian => {}
+                }
+            }
+            for (gi, &g) in self.groups.iter().enumerate() {
+                let moved = match g {
+                    BankGroup::Smooth if channels.len() == 1 => 1,
+                    BankGroup::GradientMagnitude | BankGroup::Laplacian => 1,
+                    BankGroup::Hessian => 3,
+                    _ => 0,
+                };
+                if moved > 0 {
+                    let first = first_plane[at_of[gi][0]];
+                    for plane in &mut planes[first..first + moved] {
+                        per_group[gi].push(std::mem::take(plane));
                     }
                 }
             }
-            pool.give(d);
+            pool.give(planes.into_iter().filter(|p| !p.is_empty()));
         }
         per_group.into_iter().flatten().collect()
     }
@@ -470,11 +506,18 @@ impl Filters {
         a
     }
 
-    /// The z and y passes once, then the x passes for each wanted order.
-    /// Buffers come from and go back to `pool` (every element of a pass's
-    /// output is written, so recycled buffers need no clearing): fresh
-    /// planes cost a page fault per 4 KiB, a quarter of the time otherwise.
-    fn derivatives(&self, src: &[f32], wanted: &[[usize; 3]], pool: &mut Pool) -> Vec<Vec<f32>> {
+    /// The z and y passes once per distinct (z, y) order pair, then the x
+    /// pass fused with `products` (see [`super::fused_x`]): the products'
+    /// planes, in order. Buffers come from and go back to `pool` (every
+    /// element of a pass's output is written, so recycled buffers need no
+    /// clearing): fresh planes cost a page fault per 4 KiB.
+    fn derivative_products(
+        &self,
+        src: &[f32],
+        wanted: &[[usize; 3]],
+        products: &[Product],
+        pool: &mut Pool,
+    ) -> Vec<Vec<f32>> {
         let mut z_pass: Vec<(usize, Vec<f32>)> = Vec::new();
         for o in wanted {
             if !z_pass.iter().any(|(k, _)| *k == o[2]) {
@@ -493,19 +536,28 @@ impl Filters {
             }
         }
         pool.give(z_pass.into_iter().map(|(_, v)| v));
-        let out = wanted
+        let source_of: Vec<usize> = wanted
             .iter()
             .map(|o| {
-                let zy = &zy_pass
+                zy_pass
                     .iter()
-                    .find(|(k, _)| *k == (o[2], o[1]))
+                    .position(|(k, _)| *k == (o[2], o[1]))
                     .expect("zy pass")
-                    .1;
-                let mut t = pool.take(src.len());
-                convolve_axis(zy, self.dims, &self.kernels[0][o[0]], 0, &mut t);
-                t
             })
             .collect();
+        let sources: Vec<&[f32]> = zy_pass.iter().map(|(_, v)| v.as_slice()).collect();
+        let x_kernels: Vec<&Kernel> = wanted.iter().map(|o| &self.kernels[0][o[0]]).collect();
+        let count: usize = products.iter().map(|p| p.planes()).sum();
+        let mut out: Vec<Vec<f32>> = (0..count).map(|_| pool.take(src.len())).collect();
+        x_pass_with_products(
+            self.dims,
+            &sources,
+            &source_of,
+            &x_kernels,
+            self.sigma_per_spacing,
+            products,
+            &mut out,
+        );
         pool.give(zy_pass.into_iter().map(|(_, v)| v));
         out
     }

@@ -155,9 +155,11 @@ impl BankPlanes {
     ) -> Result<Vec<Vec<f32>>, FeatureError> {
         let n: usize = dims.iter().product();
         let count = bank.len(spec.channels) + spec.channels;
-        // The planes, the channels and the filters' two or three transients.
+        // The channels, the bank's planes and the filters' transients: the
+        // three z and six zy passes of a scale (kept for the next scale),
+        // or the structure tensor's products and passes, at most 12.
         crate::volume::check_allocation(
-            (count as u64 + 8) * n as u64 * 4,
+            (count as u64 + 12) * n as u64 * 4,
             "the feature bank's planes",
         )
         .map_err(|e| FeatureError::InvalidSpec(e.to_string()))?;

@@ -156,6 +156,36 @@ pub fn convolve_axis(src: &[f32], dims: [usize; 3], k: &Kernel, axis: usize, out
         return;
     }
     let r = k.radius();
+    if axis == 2 {
+        // A task is a slab of output planes walked y outer, z inner: each
+        // output row shares all but one source row with the one before, so
+        // the 2r + 1 rows stay in L2. (Tasks of consecutive rows in y read
+        // 2r + 1 rows from memory per output row: at σ = 5 voxels, 41.)
+        let slab = (nz / (4 * rayon::current_num_threads())).clamp(1, 16);
+        out.par_chunks_mut(nx * ny * slab)
+            .enumerate()
+            .for_each_init(
+                || (vec![0usize; r], vec![0usize; r]),
+                |(plus, minus), (task, chunk)| {
+                    for y in 0..ny {
+                        for dz in 0..chunk.len() / (nx * ny) {
+                            let z = task * slab + dz;
+                            let start = |d: isize| -> usize {
+                                let zz = (z as isize + d).clamp(0, nz as isize - 1) as usize;
+                                (zz * ny + y) * nx
+                            };
+                            for d in 1..=r {
+                                plus[d - 1] = start(d as isize);
+                                minus[d - 1] = start(-(d as isize));
+                            }
+                            let o = &mut chunk[(dz * ny + y) * nx..(dz * ny + y + 1) * nx];
+                            conv_row(o, src, start(0), k, plus, minus);
+                        }
+                    }
+                },
+            );
+        return;
+    }
     out.par_chunks_mut(nx * ROWS_PER_TASK)
         .enumerate()
         .for_each_init(
@@ -175,15 +205,10 @@ pub fn convolve_axis(src: &[f32], dims: [usize; 3], k: &Kernel, axis: usize, out
                         }
                         conv_row(o, pad, r, k, plus, minus);
                     } else {
-                        // Start of the row `d` voxels away along the axis (clamped).
+                        // Start of the row `d` voxels away along y (clamped).
                         let start = |d: isize| -> usize {
-                            if axis == 1 {
-                                let yy = (y as isize + d).clamp(0, ny as isize - 1) as usize;
-                                (z * ny + yy) * nx
-                            } else {
-                                let zz = (z as isize + d).clamp(0, nz as isize - 1) as usize;
-                                (zz * ny + y) * nx
-                            }
+                            let yy = (y as isize + d).clamp(0, ny as isize - 1) as usize;
+                            (z * ny + yy) * nx
                         };
                         for d in 1..=r {
                             plus[d - 1] = start(d as isize);
@@ -200,7 +225,14 @@ pub fn convolve_axis(src: &[f32], dims: [usize; 3], k: &Kernel, axis: usize, out
 /// ± src[minus[k] + i])`, taps in order. Multiply then add (no FMA), so
 /// every target gives the same bits.
 #[multiversion::multiversion(targets("x86_64+avx2+avx", "x86_64+avx", "aarch64+neon"))]
-fn conv_row(o: &mut [f32], src: &[f32], c: usize, k: &Kernel, plus: &[usize], minus: &[usize]) {
+pub(crate) fn conv_row(
+    o: &mut [f32],
+    src: &[f32],
+    c: usize,
+    k: &Kernel,
+    plus: &[usize],
+    minus: &[usize],
+) {
     let n = o.len();
     let centre = &src[c..c + n];
     for i in 0..n {

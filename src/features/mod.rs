@@ -583,3 +583,4 @@ pub mod bank;
 pub mod eigen;
 pub mod extract;
 pub mod filters;
+mod fused_x;
