@@ -371,6 +371,68 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
     scene.finish();
 }
 
+/// The occupancy grid built on the host from certainty values (the
+/// viewer's path when it classifies on the CPU) equals the compute pass's
+/// grid from the same values uploaded, for one and two materials, and
+/// renders the same image. A 45³ phantom: bricks clipped at the far faces.
+#[test]
+fn occupancy_from_host_values_equals_the_compute_pass() {
+    let mut scene = Scene::new(45);
+    let s = settings(80);
+    let values: Vec<Vec<f32>> = [model(4.0), model_at(40.0, 0.3)]
+        .iter()
+        .map(|m| {
+            volpaint::classify::apply::classify_volume(
+                m.as_classifier(),
+                &scene.spec,
+                &scene.volume,
+                false,
+            )
+            .expect("classify")
+        })
+        .collect();
+    let mut a = scene.caster.upload_certainty(&values[0]).expect("upload");
+    let mut b = scene.caster.upload_certainty(&values[1]).expect("upload");
+    let two = [
+        material(),
+        Material {
+            ramp_lo: 0.6,
+            ..Material::new([0.2, 0.4, 1.0])
+        },
+    ];
+    for n in [1, 2] {
+        let mut images: Vec<&mut volpaint::gpu::Image3d> = vec![&mut a, &mut b];
+        images.truncate(n);
+        let gpu = scene.caster.build_occupancy(&mut images).expect("grid");
+        let planes: Vec<&[f32]> = values[..n].iter().map(Vec::as_slice).collect();
+        let host = scene.caster.occupancy_from_host(&planes).expect("grid");
+        assert_eq!(host.bricks(), gpu.bricks());
+        assert_eq!(host.bounds(), gpu.bounds(), "{n} material(s)");
+        // Both empty-looking and occupied bricks, so the grid is a test.
+        let low = gpu.bounds().iter().filter(|b| b[0] <= 25).count();
+        let high = gpu.bounds().iter().filter(|b| b[0] >= 200).count();
+        assert!(low > 0 && high > 0, "{low} low, {high} high bricks");
+        let with_gpu = scene
+            .caster
+            .render_pre(&mut images, Some(&gpu), &two[..n], &s)
+            .expect("render");
+        let with_host = scene
+            .caster
+            .render_pre(&mut images, Some(&host), &two[..n], &s)
+            .expect("render");
+        assert!(with_gpu.coverage() > 500);
+        assert_eq!(with_gpu.rgba, with_host.rgba);
+    }
+    // Wrong sizes are refused with the reason.
+    let e = scene
+        .caster
+        .occupancy_from_host(&[&values[0][1..]])
+        .unwrap_err();
+    assert!(e.to_string().contains("certainty values"), "{e}");
+    drop((a, b));
+    scene.finish();
+}
+
 /// POST skipping with certified per-brick MLP bounds: skipped bricks are
 /// exactly transparent and full bricks exactly saturated (their lower bound
 /// is at or past the ramp end, so the MLP path would clamp to the same

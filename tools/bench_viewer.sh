@@ -4,14 +4,20 @@
 # Usage: tools/bench_viewer.sh [size ...]   (default: 128 256)
 #        tools/bench_viewer.sh --orbit VOLUME  (orbit while painted and trained,
 #        compare off and on: interactive 3-D fps, refine time, levels)
+#        tools/bench_viewer.sh --strokes VOLUME  (--live, PRE: a stroke every
+#        1.5 s while the trainer runs; stroke -> updated 3-D view per stroke)
 # Writes target/bench-viewer/<size>-{idle,paint,train}.json and prints two tables
 # (frame times and latencies; the parts of the UI frame). VOLPAINT_BIN picks the
 # binary (e.g. an older build, for before/after runs side by side).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 orbit_volume=
+strokes_volume=
 if [[ ${1:-} == --orbit ]]; then
   orbit_volume=${2:?usage: tools/bench_viewer.sh --orbit VOLUME}
+  shift 2
+elif [[ ${1:-} == --strokes ]]; then
+  strokes_volume=${2:?usage: tools/bench_viewer.sh --strokes VOLUME}
   shift 2
 fi
 sizes=("${@:-128 256}")
@@ -62,6 +68,37 @@ script() { # size kind
   fi
   echo "[$steps]"
 }
+
+# Strokes: two strokes, 3 s, then eight more 1.5 s apart (in on the brain,
+# every third out at the left edge) on the mid axial slice, while --live
+# training runs; prints each stroke's latency to the updated 3-D view (the
+# first includes building pipelines) and the median of the others.
+if [[ -n $strokes_volume ]]; then
+  dims=$("$bin" info "$strokes_volume" 2>/dev/null | grep -oE '[0-9]+ ?[x×] ?[0-9]+ ?[x×] ?[0-9]+' | head -1 | tr -c '0-9\n' ' ')
+  read -r nx ny nz <<<"$dims"
+  steps="{\"action\":\"set_slice\",\"axis\":\"z\",\"slice\":$(( nz / 2 ))}"
+  steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$(( nx / 16 )),$(( ny / 16 ))],[$(( nx - nx / 16 )),$(( ny / 16 ))]],\"tool\":\"out\",\"radius_mm\":3}"
+  steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":[[$(( nx * 3 / 8 )),$(( ny / 2 ))],[$(( nx * 5 / 8 )),$(( ny / 2 ))]],\"tool\":\"in\",\"radius_mm\":3}"
+  steps+=",{\"action\":\"wait\",\"ms\":3000}"
+  for i in 0 1 2 3 4 5 6 7; do
+    if (( i % 3 )); then
+      y=$(( ny / 3 + i * ny / 24 ))
+      pts="[[$(( nx * 3 / 8 )),$y],[$(( nx * 5 / 8 )),$y]]"; tool=in
+    else
+      pts="[[$(( nx / 16 )),$(( ny / 8 + i * 5 ))],[$(( nx / 16 )),$(( ny - ny / 8 - i * 5 ))]]"; tool=out
+    fi
+    steps+=",{\"action\":\"paint\",\"axis\":\"z\",\"points\":$pts,\"tool\":\"$tool\",\"radius_mm\":2}"
+    steps+=",{\"action\":\"wait\",\"ms\":1500}"
+  done
+  echo "[$steps]" > "$out/strokes-steps.json"
+  "$bin" view "$strokes_volume" --live --script "$out/strokes-steps.json" \
+    --screenshot "$out/strokes.png" --report "$out/strokes.json" 2>/dev/null
+  jq -r '[.ui.stroke_latencies[].to_3d_ms // empty | floor] as $l
+    | ($l[1:] | sort) as $s
+    | "stroke_to_3d_ms \($l | map(tostring) | join(" ")); median after the first \($s[($s | length) / 2 | floor])"' \
+    "$out/strokes.json"
+  exit 0
+fi
 
 # Orbit: paint strokes in (brain) and out (background, scalp) on the mid axial slice (positions as
 # fractions of the grid), train, then drag 120° in azimuth over 3 s and wait

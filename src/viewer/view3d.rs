@@ -240,13 +240,18 @@ struct Worker {
     classifier: GpuClassifier,
     /// PRE certainty image per material key, with its model generation.
     certainty: HashMap<u8, (u64, Image3d)>,
+    /// The values of the certainty images classified on the CPU, with the
+    /// image's contents version: the occupancy grid is built from them on
+    /// the host at once (milliseconds) instead of by a compute pass.
+    host_certainty: HashMap<u8, (u64, Vec<f32>)>,
     last_classify: Option<Instant>,
     /// PRE empty-space skipping: the brick grid and the contents versions
     /// of the certainty images it was built from, in request order.
     occupancy: Option<(Vec<u64>, Occupancy)>,
-    /// The images the previous PRE frame showed: the grid is built when the
-    /// same images are shown twice (a still or orbiting view), not for the
-    /// first frame after each retraining, whose grid might never be reused.
+    /// The images the previous PRE frame showed: a compute-pass grid is
+    /// built when the same images are shown twice (a still or orbiting
+    /// view), not for the first frame after each retraining, whose grid
+    /// might never be reused; a grid from host values is built at once.
     last_pre: Vec<u64>,
     /// 1 when the classifier shares the ray caster's volume image, else 2.
     volume_copies: usize,
@@ -292,6 +297,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             volume_copies,
             volume: Arc::clone(&volume),
             certainty: HashMap::new(),
+            host_certainty: HashMap::new(),
             occupancy: None,
             last_pre: Vec::new(),
             post_ranges: None,
@@ -349,11 +355,12 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         let (rendered, stale) = worker.render(&request, requested_at);
         for (mode, f) in &rendered.frames {
             tracing::debug!(
-                "3-D {mode:?} {}x{} {}: waited {:.1} ms, render call {:.1} ms (draw {:.1} ms GPU), job {:.1} ms",
+                "3-D {mode:?} {}x{} {}: waited {:.1} ms, classify {:.1} ms, render call {:.1} ms (draw {:.1} ms GPU), job {:.1} ms",
                 f.width,
                 f.height,
                 rendered.level.index,
                 (Instant::now() - requested_at).as_secs_f64() * 1e3 - rendered.total_ms,
+                rendered.classify_ms.unwrap_or(0.0),
                 f.wall_s * 1e3,
                 f.gpu_s.unwrap_or(0.0) * 1e3,
                 rendered.total_ms
@@ -484,6 +491,8 @@ impl Worker {
         }
         self.certainty
             .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
+        self.host_certainty
+            .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
         let may_classify = self
             .last_classify
             .is_none_or(|t| t.elapsed() >= PRE_RECLASSIFY_INTERVAL);
@@ -502,18 +511,20 @@ impl Worker {
                 continue;
             }
             let t = Instant::now();
-            // A bank model on a CPU Vulkan driver (lavapipe), or one whose
-            // bank the GPU path cannot bind, classifies on the CPU: the
-            // process-wide bank cache already holds this volume's planes
-            // (training filtered them), so only the learner runs, and the
-            // certainty is uploaded. On a GPU the bank is filtered there once
-            // per spec (GpuClassifier keeps its images) and reclassifying
-            // after training is one dispatch.
-            let bank_on_cpu = m.spec.bank.is_some()
-                && (self.classifier.context().adapter().device_type
-                    == ash::vk::PhysicalDeviceType::CPU
-                    || crate::gpu::bank::fits_gpu(&m.spec).is_err());
-            let image = if bank_on_cpu {
+            // On a CPU Vulkan driver (lavapipe) every model classifies on
+            // the CPU and the certainty is uploaded, as `classify --device
+            // auto` does: the driver runs the same shaders on the same cores
+            // several times slower (Colin27, 11-8-1: ~40 ms on the CPU
+            // against 300-800 ms through lavapipe; BENCHMARKS.md), and a bank
+            // model's planes are in the process-wide cache already (training
+            // filtered them). So does a bank the GPU path cannot bind. On a
+            // GPU the bank is filtered there once per spec (GpuClassifier
+            // keeps its images) and reclassifying after training is one
+            // dispatch.
+            let on_cpu = self.classifier.context().adapter().device_type
+                == ash::vk::PhysicalDeviceType::CPU
+                || (m.spec.bank.is_some() && crate::gpu::bank::fits_gpu(&m.spec).is_err());
+            let image = if on_cpu {
                 let values = crate::classify::apply::classify_volume(
                     m.classifier.as_classifier(),
                     &m.spec,
@@ -521,10 +532,15 @@ impl Worker {
                     false,
                 )
                 .map_err(|e| e.to_string())?;
-                self.caster
+                let image = self
+                    .caster
                     .upload_certainty(&values)
-                    .map_err(|e| e.to_string())?
+                    .map_err(|e| e.to_string())?;
+                self.host_certainty
+                    .insert(m.key, (image.contents_version(), values));
+                image
             } else {
+                self.host_certainty.remove(&m.key);
                 self.classifier
                     .classify_to_image(&m.classifier, &m.spec, &GpuClassifyOptions::default())
                     .map_err(|e| e.to_string())?
@@ -553,12 +569,25 @@ impl Worker {
         if self.occupancy.as_ref().is_some_and(|(of, _)| *of != shown) {
             self.occupancy = None;
         }
-        if self.occupancy.is_none() && shown == self.last_pre {
-            let grid = self
-                .caster
-                .build_occupancy(&mut images)
-                .map_err(|e| e.to_string())?;
-            self.occupancy = Some((shown.clone(), grid));
+        let host: Option<Vec<&[f32]>> = keys
+            .iter()
+            .zip(&shown)
+            .map(|(key, version)| {
+                self.host_certainty
+                    .get(key)
+                    .filter(|(v, _)| v == version)
+                    .map(|(_, values)| values.as_slice())
+            })
+            .collect();
+        if self.occupancy.is_none() {
+            let grid = match host {
+                Some(planes) => Some(self.caster.occupancy_from_host(&planes)),
+                None if shown == self.last_pre => Some(self.caster.build_occupancy(&mut images)),
+                None => None,
+            };
+            if let Some(grid) = grid {
+                self.occupancy = Some((shown.clone(), grid.map_err(|e| e.to_string())?));
+            }
         }
         self.last_pre = shown;
         let occupancy = self.occupancy.as_ref().map(|(_, grid)| grid);

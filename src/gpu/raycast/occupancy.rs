@@ -1,6 +1,8 @@
 //! Empty-space skipping: the PRE occupancy grid and the POST per-brick
 //! certainty bounds, and building both.
 
+use rayon::prelude::*;
+
 use super::*;
 
 /// Side of an empty-space-skipping brick in voxels. 8: a 256³ volume has
@@ -32,6 +34,11 @@ pub struct Occupancy {
 impl Occupancy {
     pub fn bricks(&self) -> [u32; 3] {
         self.bricks
+    }
+
+    /// The grid: per brick (x fastest), each material's bound in 1/255.
+    pub fn bounds(&self) -> &[[u8; 4]] {
+        &self.host
     }
 
     /// Bounding box in box millimetres of the bricks in which some enabled
@@ -273,6 +280,87 @@ impl RayCaster {
             materials: certainty.len(),
             host,
             build_s,
+        })
+    }
+
+    /// [`RayCaster::build_occupancy`] from certainty values on the host
+    /// (x fastest, the volume's voxels, one slice per material): the same
+    /// grid, bit for bit, from one pass over the values instead of a compute
+    /// pass. For certainty classified on the CPU (a CPU Vulkan driver),
+    /// where the compute pass costs 250-450 ms a build on Colin27 and this
+    /// about 10 ms; the grid is then uploaded.
+    pub fn occupancy_from_host(&mut self, certainty: &[&[f32]]) -> Result<Occupancy, RenderError> {
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        if certainty.is_empty() || certainty.len() > MAX_MATERIALS {
+            return Err(RenderError::Invalid(format!(
+                "{} certainty planes (1..={MAX_MATERIALS})",
+                certainty.len()
+            )));
+        }
+        let dims = volume.texture.image.dims();
+        let [nx, ny, nz] = dims.map(|d| d as usize);
+        if let Some(c) = certainty.iter().find(|c| c.len() != nx * ny * nz) {
+            return Err(RenderError::Invalid(format!(
+                "{} certainty values for a volume of {dims:?} voxels",
+                c.len()
+            )));
+        }
+        let bricks = dims.map(|d| d.div_ceil(BRICK_VOXELS));
+        let [bx, by, bz] = bricks.map(|b| b as usize);
+        let side = BRICK_VOXELS as usize;
+        let mut host = vec![[0u8; 4]; bx * by * bz];
+        // As shaders/occupancy.comp: the brick and a one-voxel apron, the
+        // maximum rounded up to the next 1/255 (f32 arithmetic; RGBA8 UNORM
+        // stores round(v · 255), which is that integer).
+        host.par_chunks_mut(bx * by)
+            .enumerate()
+            .for_each(|(zb, plane)| {
+                let (z0, z1) = (
+                    (zb * side).saturating_sub(1),
+                    (zb * side + side).min(nz - 1),
+                );
+                for yb in 0..by {
+                    let (y0, y1) = (
+                        (yb * side).saturating_sub(1),
+                        (yb * side + side).min(ny - 1),
+                    );
+                    for xb in 0..bx {
+                        let (x0, x1) = (
+                            (xb * side).saturating_sub(1),
+                            (xb * side + side).min(nx - 1),
+                        );
+                        let cell = &mut plane[yb * bx + xb];
+                        for (m, values) in certainty.iter().enumerate() {
+                            let mut max = 0.0f32;
+                            for z in z0..=z1 {
+                                for y in y0..=y1 {
+                                    let row = (z * ny + y) * nx;
+                                    for &v in &values[row + x0..=row + x1] {
+                                        max = max.max(v);
+                                    }
+                                }
+                            }
+                            cell[m] = (max * 255.0).ceil().min(255.0) as u8;
+                        }
+                    }
+                }
+            });
+        let mut image = Image3d::new(
+            &self.ctx,
+            "raycast occupancy (host)",
+            TexelFormat::Rgba8Unorm,
+            bricks,
+            vk::ImageUsageFlags::SAMPLED,
+        )?;
+        self.staging
+            .upload_image_3d(&mut image, bytemuck::cast_slice(&host))?;
+        Ok(Occupancy {
+            image,
+            bricks,
+            side: BRICK_VOXELS,
+            materials: certainty.len(),
+            host,
+            build_s: None,
         })
     }
 
