@@ -514,10 +514,10 @@ impl Worker {
             // On a CPU Vulkan driver (lavapipe) every model classifies on
             // the CPU and the certainty is uploaded, as `classify --device
             // auto` does: the driver runs the same shaders on the same cores
-            // several times slower (Colin27, 11-8-1: ~40 ms on the CPU
-            // against 300-800 ms through lavapipe; BENCHMARKS.md), and a bank
-            // model's planes are in the process-wide cache already (training
-            // filtered them). So does a bank the GPU path cannot bind. On a
+            // several times slower (BENCHMARKS.md, "Stroke to 3-D on
+            // Colin27"), and a bank model's planes are in the process-wide
+            // cache already (training filtered them). So does a bank the
+            // GPU path cannot bind. On a
             // GPU the bank is filtered there once per spec (GpuClassifier
             // keeps its images) and reclassifying after training is one
             // dispatch.

@@ -171,12 +171,7 @@ impl RayCaster {
         certainty: &mut [&mut Image3d],
     ) -> Result<Occupancy, RenderError> {
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
-        if certainty.is_empty() || certainty.len() > MAX_MATERIALS {
-            return Err(RenderError::Invalid(format!(
-                "{} certainty images (1..={MAX_MATERIALS})",
-                certainty.len()
-            )));
-        }
+        check_material_count(certainty.len(), "certainty images")?;
         let dims = volume.texture.image.dims();
         if let Some(image) = certainty.iter().find(|i| i.dims() != dims) {
             return Err(RenderError::Invalid(format!(
@@ -286,17 +281,12 @@ impl RayCaster {
     /// [`RayCaster::build_occupancy`] from certainty values on the host
     /// (x fastest, the volume's voxels, one slice per material): the same
     /// grid, bit for bit, from one pass over the values instead of a compute
-    /// pass. For certainty classified on the CPU (a CPU Vulkan driver),
-    /// where the compute pass costs 250-450 ms a build on Colin27 and this
-    /// about 10 ms; the grid is then uploaded.
+    /// pass, then uploaded. For certainty classified on the CPU (under a CPU
+    /// Vulkan driver, where the compute pass was most of a 3-D update after
+    /// a stroke: BENCHMARKS.md, "Stroke to 3-D on Colin27").
     pub fn occupancy_from_host(&mut self, certainty: &[&[f32]]) -> Result<Occupancy, RenderError> {
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
-        if certainty.is_empty() || certainty.len() > MAX_MATERIALS {
-            return Err(RenderError::Invalid(format!(
-                "{} certainty planes (1..={MAX_MATERIALS})",
-                certainty.len()
-            )));
-        }
+        check_material_count(certainty.len(), "certainty planes")?;
         let dims = volume.texture.image.dims();
         let [nx, ny, nz] = dims.map(|d| d as usize);
         if let Some(c) = certainty.iter().find(|c| c.len() != nx * ny * nz) {
@@ -380,12 +370,7 @@ impl RayCaster {
         let full_bricks = full != FullBricks::Off;
         let start = Instant::now();
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
-        if classifiers.is_empty() || classifiers.len() > MAX_MATERIALS {
-            return Err(RenderError::Invalid(format!(
-                "{} classifiers (1..={MAX_MATERIALS})",
-                classifiers.len()
-            )));
-        }
+        check_material_count(classifiers.len(), "classifiers")?;
         if ranges.dims() != volume.texture.dims {
             return Err(RenderError::Invalid(format!(
                 "brick ranges of {:?} voxels, the volume has {:?}",
@@ -446,4 +431,14 @@ impl RayCaster {
             build_s: start.elapsed().as_secs_f64(),
         })
     }
+}
+
+/// 1..=[`MAX_MATERIALS`] per-material inputs to a grid or bounds build.
+fn check_material_count(n: usize, what: &str) -> Result<(), RenderError> {
+    if n == 0 || n > MAX_MATERIALS {
+        return Err(RenderError::Invalid(format!(
+            "{n} {what} (1..={MAX_MATERIALS})"
+        )));
+    }
+    Ok(())
 }
