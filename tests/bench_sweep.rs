@@ -165,6 +165,35 @@ fn quick_sweep_with_gpu_paths_on_lavapipe() {
         assert!(r.classify_s.expect("classify time") > 0.0 && r.render_ms.is_none());
         assert!(r.gpu_bytes.expect("GPU bytes") > volume.voxel_count());
     }
+    // The bank's MLP, GPU-POST: the bank's images sampled per ray sample,
+    // the CPU row's Dice, the bank's images counted in its memory, and an
+    // image close to PRE's (same structure; POST classifies interpolated
+    // features).
+    let bank_post: Vec<_> = report
+        .rows
+        .iter()
+        .filter(|r| r.path == "gpu-post" && is_bank(r))
+        .collect();
+    assert_eq!(bank_post.len(), 1, "{bank_post:#?}");
+    let r = bank_post[0];
+    let cpu = report
+        .rows
+        .iter()
+        .find(|c| c.path == "cpu" && c.inputs == r.inputs && c.learner == r.learner)
+        .expect("the CPU row of the bank MLP");
+    assert_eq!(r.accuracy, cpu.accuracy);
+    assert!(r.render_ms.expect("frame time") > 0.0 && r.classify_s.is_none());
+    let pre_bytes = bank_gpu
+        .iter()
+        .find(|p| p.learner == r.learner)
+        .and_then(|p| p.gpu_bytes)
+        .expect("PRE bytes");
+    // The quick grid's bank (value, smooth, Laplacian at 1 and 3 mm): one
+    // RGBA16 image, 8 bytes a voxel, beside the volume and its normals.
+    let post_bytes = r.gpu_bytes.expect("GPU bytes");
+    eprintln!("GPU-POST bank row: {post_bytes} bytes (PRE {pre_bytes})");
+    assert!(post_bytes >= 8 * volume.voxel_count() + volume.voxel_count());
+    assert!(r.pre_post_diff_mean.expect("diff") < 0.1, "{r:?}");
     let gpu: Vec<_> = report
         .rows
         .iter()

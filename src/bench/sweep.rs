@@ -452,12 +452,15 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
     }
 
     // The feature bank by size: filtering + classification against Dice,
-    // on the CPU and (with a GPU) GPU-PRE: the bank filtered there too.
+    // on the CPU and (with a GPU) GPU-PRE, the bank filtered there too, and
+    // for the MLP GPU-POST, the bank's images sampled per ray sample.
     let mut bank_gpu = match &options.gpu {
         Some(gpu) => {
             let mut c = GpuClassifier::new(gpu);
             c.upload(volume).map_err(gpu_err)?;
-            Some(c)
+            let mut caster = RayCaster::new(gpu).map_err(gpu_err)?;
+            caster.upload_volume(volume).map_err(gpu_err)?;
+            Some((c, caster))
         }
         None => None,
     };
@@ -485,8 +488,18 @@ pub fn run_sweep(input: &SweepInput, options: &SweepOptions) -> Result<SweepRepo
             row.inputs = label.clone();
             row.classify_s = row.classify_s.map(|c| c + filter_s);
             row.cost_s += filter_s;
-            if let Some(gpu) = &mut bank_gpu {
+            if let Some((gpu, caster)) = &mut bank_gpu {
                 rows.push(gpu_bank_row(&ctx, gpu, &classifier, &spec, &row)?);
+                if matches!(classifier, AnyClassifier::Mlp(_)) {
+                    rows.push(gpu_bank_post_row(
+                        &ctx,
+                        grid,
+                        (gpu, caster),
+                        &classifier,
+                        &spec,
+                        &row,
+                    )?);
+                }
             }
             rows.push(row);
         }
@@ -875,6 +888,93 @@ fn gpu_bank_row(
     })
 }
 
+/// GPU-POST of a bank MLP at the grid's first step: the bank filtered on
+/// the GPU into sampled images once (the first frame, logged), then the
+/// best of `repeats` frames. The difference is against a PRE frame of the
+/// same model (GPU-PRE certainty, no skipping on either side).
+fn gpu_bank_post_row(
+    ctx: &Ctx,
+    grid: &SweepGrid,
+    (gpu, caster): (&mut GpuClassifier, &mut RayCaster),
+    classifier: &AnyClassifier,
+    spec: &FeatureSpec,
+    cpu_row: &SweepRow,
+) -> Result<SweepRow, BenchError> {
+    let material = bench_material();
+    let step = grid.steps_voxels.first().copied().unwrap_or(1.0);
+    let settings = RenderSettings {
+        width: grid.frame_px,
+        height: grid.frame_px,
+        step_voxels: step,
+        ..RenderSettings::default()
+    };
+    let mut post = || {
+        caster.render_post(
+            &[classifier],
+            spec,
+            &[material],
+            &settings,
+            WeightSource::Auto,
+        )
+    };
+    let t = Instant::now();
+    post().map_err(gpu_err)?;
+    ctx.log(&format!(
+        "GPU-POST bank: first frame (filtering the bank, building the pipeline) {:.2} s",
+        t.elapsed().as_secs_f64()
+    ));
+    let mut frame_s = f64::INFINITY;
+    let mut frame = None;
+    for _ in 0..ctx.repeats.clamp(1, 2) {
+        let f = post().map_err(gpu_err)?;
+        frame_s = frame_s.min(f.wall_s);
+        frame = Some(f);
+    }
+    let frame = frame.ok_or_else(|| BenchError::Other("no frame".into()))?;
+    let mut image = gpu
+        .classify_to_image(classifier, spec, &GpuClassifyOptions::default())
+        .map_err(gpu_err)?
+        .image;
+    let pre = caster
+        .render_pre(&mut [&mut image], None, &[material], &settings)
+        .map_err(gpu_err)?;
+    let diff = frame.diff(&pre, 8.0 / 255.0).map_err(gpu_err)?;
+    let weight_bytes = match classifier {
+        AnyClassifier::Mlp(m) => 4 * m.parameters().len(),
+        AnyClassifier::Svm(_) => 0,
+    };
+    Ok(SweepRow {
+        path: "gpu-post".into(),
+        certainty_format: None,
+        step_voxels: Some(step),
+        classify_s: None,
+        render_ms: Some(frame_s * 1e3),
+        gpu_bytes: Some(
+            caster.volume_bytes()
+                + caster.normals_bytes()
+                + caster.neighbourhood_bytes()
+                + caster.bank_bytes()
+                + weight_bytes,
+        ),
+        // The same network per ray sample: the CPU row's Dice (as for the
+        // paper's inputs' POST rows).
+        accuracy: cpu_row.accuracy,
+        cost_s: frame_s,
+        pre_post_diff_mean: Some(diff.mean),
+        pre_post_diff_max: Some(diff.max),
+        pareto: false,
+        ..cpu_row.clone()
+    })
+}
+
+/// The material every GPU row renders with.
+fn bench_material() -> Material {
+    Material {
+        max_opacity: 0.3,
+        ..Material::new([1.0, 0.6, 0.4])
+    }
+}
+
 fn format_name(f: CertaintyFormat) -> &'static str {
     match f {
         CertaintyFormat::R16Unorm => "r16_unorm",
@@ -897,10 +997,7 @@ fn gpu_rows(
     classifier_gpu.upload(volume).map_err(gpu_err)?;
     let mut caster = RayCaster::new(gpu).map_err(gpu_err)?;
     caster.upload_volume(volume).map_err(gpu_err)?;
-    let material = Material {
-        max_opacity: 0.3,
-        ..Material::new([1.0, 0.6, 0.4])
-    };
+    let material = bench_material();
     let mut rows = Vec::new();
     let mut costs = None;
     let svm_classifier = svm.map(|s| AnyClassifier::Svm(s.clone()));
