@@ -371,12 +371,13 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
     scene.finish();
 }
 
-/// The occupancy grid built on the host from certainty values (the
-/// viewer's path when it classifies on the CPU) equals the compute pass's
+/// The occupancy grid assembled from per-material brick bounds of host
+/// certainty values (the viewer's path when it classifies on the CPU)
+/// equals the compute pass's
 /// grid from the same values uploaded, for one and two materials, and
 /// renders the same image. A 45³ phantom: bricks clipped at the far faces.
 #[test]
-fn occupancy_from_host_values_equals_the_compute_pass() {
+fn occupancy_from_host_bounds_equals_the_compute_pass() {
     let mut scene = Scene::new(45);
     let s = settings(80);
     let values: Vec<Vec<f32>> = [model(4.0), model_at(40.0, 0.3)]
@@ -404,8 +405,12 @@ fn occupancy_from_host_values_equals_the_compute_pass() {
         let mut images: Vec<&mut volpaint::gpu::Image3d> = vec![&mut a, &mut b];
         images.truncate(n);
         let gpu = scene.caster.build_occupancy(&mut images).expect("grid");
-        let planes: Vec<&[f32]> = values[..n].iter().map(Vec::as_slice).collect();
-        let host = scene.caster.occupancy_from_host(&planes).expect("grid");
+        let bounds: Vec<Vec<u8>> = values[..n]
+            .iter()
+            .map(|v| scene.caster.certainty_brick_bounds(v).expect("bounds"))
+            .collect();
+        let refs: Vec<&[u8]> = bounds.iter().map(Vec::as_slice).collect();
+        let host = scene.caster.occupancy_from_bounds(&refs).expect("grid");
         assert_eq!(host.bricks(), gpu.bricks());
         assert_eq!(host.bounds(), gpu.bounds(), "{n} material(s)");
         // Both empty-looking and occupied bricks, so the grid is a test.
@@ -426,9 +431,14 @@ fn occupancy_from_host_values_equals_the_compute_pass() {
     // Wrong sizes are refused with the reason.
     let e = scene
         .caster
-        .occupancy_from_host(&[&values[0][1..]])
+        .certainty_brick_bounds(&values[0][1..])
         .unwrap_err();
     assert!(e.to_string().contains("certainty values"), "{e}");
+    let e = scene
+        .caster
+        .occupancy_from_bounds(&[&[0u8; 3]])
+        .unwrap_err();
+    assert!(e.to_string().contains("brick bounds"), "{e}");
     drop((a, b));
     scene.finish();
 }

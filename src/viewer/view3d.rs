@@ -240,10 +240,10 @@ struct Worker {
     classifier: GpuClassifier,
     /// PRE certainty image per material key, with its model generation.
     certainty: HashMap<u8, (u64, Image3d)>,
-    /// The values of the certainty images classified on the CPU, with the
-    /// image's contents version: the occupancy grid is built from them on
-    /// the host at once (milliseconds) instead of by a compute pass.
-    host_certainty: HashMap<u8, (u64, Vec<f32>)>,
+    /// The occupancy grid's bounds of the certainty images classified on
+    /// the CPU (a byte per brick), with the image's contents version: the
+    /// grid is assembled from them at once instead of by a compute pass.
+    host_bounds: HashMap<u8, (u64, Vec<u8>)>,
     last_classify: Option<Instant>,
     /// PRE empty-space skipping: the brick grid and the contents versions
     /// of the certainty images it was built from, in request order.
@@ -297,7 +297,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             volume_copies,
             volume: Arc::clone(&volume),
             certainty: HashMap::new(),
-            host_certainty: HashMap::new(),
+            host_bounds: HashMap::new(),
             occupancy: None,
             last_pre: Vec::new(),
             post_ranges: None,
@@ -491,7 +491,7 @@ impl Worker {
         }
         self.certainty
             .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
-        self.host_certainty
+        self.host_bounds
             .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
         let may_classify = self
             .last_classify
@@ -536,11 +536,15 @@ impl Worker {
                     .caster
                     .upload_certainty(&values)
                     .map_err(|e| e.to_string())?;
-                self.host_certainty
-                    .insert(m.key, (image.contents_version(), values));
+                let bounds = self
+                    .caster
+                    .certainty_brick_bounds(&values)
+                    .map_err(|e| e.to_string())?;
+                self.host_bounds
+                    .insert(m.key, (image.contents_version(), bounds));
                 image
             } else {
-                self.host_certainty.remove(&m.key);
+                self.host_bounds.remove(&m.key);
                 self.classifier
                     .classify_to_image(&m.classifier, &m.spec, &GpuClassifyOptions::default())
                     .map_err(|e| e.to_string())?
@@ -569,19 +573,19 @@ impl Worker {
         if self.occupancy.as_ref().is_some_and(|(of, _)| *of != shown) {
             self.occupancy = None;
         }
-        let host: Option<Vec<&[f32]>> = keys
+        let host: Option<Vec<&[u8]>> = keys
             .iter()
             .zip(&shown)
             .map(|(key, version)| {
-                self.host_certainty
+                self.host_bounds
                     .get(key)
                     .filter(|(v, _)| v == version)
-                    .map(|(_, values)| values.as_slice())
+                    .map(|(_, bounds)| bounds.as_slice())
             })
             .collect();
         if self.occupancy.is_none() {
             let grid = match host {
-                Some(planes) => Some(self.caster.occupancy_from_host(&planes)),
+                Some(bounds) => Some(self.caster.occupancy_from_bounds(&bounds)),
                 None if shown == self.last_pre => Some(self.caster.build_occupancy(&mut images)),
                 None => None,
             };

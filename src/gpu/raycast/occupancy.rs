@@ -278,63 +278,84 @@ impl RayCaster {
         })
     }
 
-    /// [`RayCaster::build_occupancy`] from certainty values on the host
-    /// (x fastest, the volume's voxels, one slice per material): the same
-    /// grid, bit for bit, from one pass over the values instead of a compute
-    /// pass, then uploaded. For certainty classified on the CPU (under a CPU
-    /// Vulkan driver, where the compute pass was most of a 3-D update after
-    /// a stroke: BENCHMARKS.md, "Stroke to 3-D on Colin27").
-    pub fn occupancy_from_host(&mut self, certainty: &[&[f32]]) -> Result<Occupancy, RenderError> {
+    /// One material's column of the [`RayCaster::build_occupancy`] grid
+    /// from its certainty values on the host (x fastest, the volume's
+    /// voxels): per brick (x fastest) the largest value over the brick and
+    /// its one-voxel apron, in 1/255 rounded up, bit for bit what
+    /// shaders/occupancy.comp stores. One pass over the values instead of a
+    /// compute pass, for certainty classified on the CPU (under a CPU Vulkan
+    /// driver the compute pass was most of a 3-D update after a stroke:
+    /// BENCHMARKS.md, "Stroke to 3-D on Colin27"). A byte per brick, so a
+    /// caller keeps these rather than the values.
+    pub fn certainty_brick_bounds(&self, certainty: &[f32]) -> Result<Vec<u8>, RenderError> {
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
-        check_material_count(certainty.len(), "certainty planes")?;
         let dims = volume.texture.image.dims();
         let [nx, ny, nz] = dims.map(|d| d as usize);
-        if let Some(c) = certainty.iter().find(|c| c.len() != nx * ny * nz) {
+        if certainty.len() != nx * ny * nz {
             return Err(RenderError::Invalid(format!(
                 "{} certainty values for a volume of {dims:?} voxels",
-                c.len()
+                certainty.len()
             )));
         }
-        let bricks = dims.map(|d| d.div_ceil(BRICK_VOXELS));
-        let [bx, by, bz] = bricks.map(|b| b as usize);
+        let [bx, by, bz] = dims.map(|d| d.div_ceil(BRICK_VOXELS) as usize);
         let side = BRICK_VOXELS as usize;
-        let mut host = vec![[0u8; 4]; bx * by * bz];
-        // As shaders/occupancy.comp: the brick and a one-voxel apron, the
-        // maximum rounded up to the next 1/255 (f32 arithmetic; RGBA8 UNORM
-        // stores round(v · 255), which is that integer).
-        host.par_chunks_mut(bx * by)
+        let apron =
+            |b: usize, n: usize| ((b * side).saturating_sub(1), (b * side + side).min(n - 1));
+        let mut bounds = vec![0u8; bx * by * bz];
+        bounds
+            .par_chunks_mut(bx * by)
             .enumerate()
             .for_each(|(zb, plane)| {
-                let (z0, z1) = (
-                    (zb * side).saturating_sub(1),
-                    (zb * side + side).min(nz - 1),
-                );
+                let (z0, z1) = apron(zb, nz);
                 for yb in 0..by {
-                    let (y0, y1) = (
-                        (yb * side).saturating_sub(1),
-                        (yb * side + side).min(ny - 1),
-                    );
+                    let (y0, y1) = apron(yb, ny);
                     for xb in 0..bx {
-                        let (x0, x1) = (
-                            (xb * side).saturating_sub(1),
-                            (xb * side + side).min(nx - 1),
-                        );
-                        let cell = &mut plane[yb * bx + xb];
-                        for (m, values) in certainty.iter().enumerate() {
-                            let mut max = 0.0f32;
-                            for z in z0..=z1 {
-                                for y in y0..=y1 {
-                                    let row = (z * ny + y) * nx;
-                                    for &v in &values[row + x0..=row + x1] {
-                                        max = max.max(v);
-                                    }
+                        let (x0, x1) = apron(xb, nx);
+                        let mut max = 0.0f32;
+                        for z in z0..=z1 {
+                            for y in y0..=y1 {
+                                let row = (z * ny + y) * nx;
+                                for &v in &certainty[row + x0..=row + x1] {
+                                    max = max.max(v);
                                 }
                             }
-                            cell[m] = (max * 255.0).ceil().min(255.0) as u8;
                         }
+                        // f32 as the shader; RGBA8 UNORM stores
+                        // round(v · 255) of ceil(m · 255) / 255, that integer.
+                        plane[yb * bx + xb] = (max * 255.0).ceil().min(255.0) as u8;
                     }
                 }
             });
+        Ok(bounds)
+    }
+
+    /// The occupancy grid from each material's
+    /// [`RayCaster::certainty_brick_bounds`], uploaded: the grid
+    /// [`RayCaster::build_occupancy`] builds from the same values.
+    pub fn occupancy_from_bounds(&mut self, bounds: &[&[u8]]) -> Result<Occupancy, RenderError> {
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
+        check_material_count(bounds.len(), "materials' brick bounds")?;
+        let bricks = volume
+            .texture
+            .image
+            .dims()
+            .map(|d| d.div_ceil(BRICK_VOXELS));
+        let count = bricks.iter().map(|&b| b as usize).product::<usize>();
+        if let Some(b) = bounds.iter().find(|b| b.len() != count) {
+            return Err(RenderError::Invalid(format!(
+                "{} brick bounds for a grid of {bricks:?} bricks",
+                b.len()
+            )));
+        }
+        let host: Vec<[u8; 4]> = (0..count)
+            .map(|i| {
+                let mut cell = [0u8; 4];
+                for (m, b) in bounds.iter().enumerate() {
+                    cell[m] = b[i];
+                }
+                cell
+            })
+            .collect();
         let mut image = Image3d::new(
             &self.ctx,
             "raycast occupancy (host)",
@@ -348,7 +369,7 @@ impl RayCaster {
             image,
             bricks,
             side: BRICK_VOXELS,
-            materials: certainty.len(),
+            materials: bounds.len(),
             host,
             build_s: None,
         })
