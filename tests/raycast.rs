@@ -443,6 +443,69 @@ fn occupancy_from_host_bounds_equals_the_compute_pass() {
     scene.finish();
 }
 
+/// Packing host certainty into the shading texture on the CPU (the
+/// viewer's path when it classifies on the CPU) draws what the compute
+/// pass's packing of the same values draws. The image packed is given other
+/// values than the host ones, so the frame shows which packing was drawn.
+#[test]
+fn certainty_packed_on_the_host_draws_as_the_compute_pass() {
+    let mut scene = Scene::new(40);
+    let s = settings(72);
+    assert!(s.shading.enabled, "the packed texture is the shaded path's");
+    let classify = |m: AnyClassifier, scene: &Scene| {
+        volpaint::classify::apply::classify_volume(
+            m.as_classifier(),
+            &scene.spec,
+            &scene.volume,
+            false,
+        )
+        .expect("classify")
+    };
+    let soft = classify(model(4.0), &scene);
+    let sharp = classify(model_at(40.0, 0.3), &scene);
+    let mat = [material()];
+    let render = |image: &mut volpaint::gpu::Image3d, scene: &mut Scene| {
+        scene
+            .caster
+            .render_pre(&mut [image], None, &mat, &s)
+            .expect("render")
+    };
+    let mut a = scene.caster.upload_certainty(&sharp).expect("upload");
+    let by_gpu = render(&mut a, &mut scene);
+    let mut b = scene.caster.upload_certainty(&soft).expect("upload");
+    let soft_frame = render(&mut b, &mut scene);
+    let mut c = scene.caster.upload_certainty(&soft).expect("upload");
+    scene
+        .caster
+        .pack_certainty_from_host(&c, &sharp)
+        .expect("pack");
+    let by_host = render(&mut c, &mut scene);
+    assert!(by_gpu.coverage() > 300);
+    let same = by_host.diff(&by_gpu, 2.0 / 255.0).expect("diff");
+    let other = by_host.diff(&soft_frame, 2.0 / 255.0).expect("diff");
+    eprintln!(
+        "host vs GPU packing: max {} (mean {}); vs the image's own values: max {}",
+        same.max, same.mean, other.max
+    );
+    // UNORM ties may round the other way: one step of 1/255 in alpha
+    // (lavapipe: identical).
+    assert!(same.max <= 2.0 / 255.0 + 1e-9, "max {}", same.max);
+    assert!(
+        other.max > 0.05,
+        "max {}: the host packing was not drawn",
+        other.max
+    );
+    // Wrong sizes are refused.
+    let d = scene.caster.upload_certainty(&soft).expect("upload");
+    let e = scene
+        .caster
+        .pack_certainty_from_host(&d, &soft[1..])
+        .unwrap_err();
+    assert!(e.to_string().contains("values for a volume"), "{e}");
+    drop((a, b, c, d));
+    scene.finish();
+}
+
 /// POST skipping with certified per-brick MLP bounds: skipped bricks are
 /// exactly transparent and full bricks exactly saturated (their lower bound
 /// is at or past the ramp end, so the MLP path would clamp to the same

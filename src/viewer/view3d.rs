@@ -497,7 +497,7 @@ impl Worker {
             .last_classify
             .is_none_or(|t| t.elapsed() >= PRE_RECLASSIFY_INTERVAL);
         let mut ran = false;
-        for m in &request.materials {
+        for (index, m) in request.materials.iter().enumerate() {
             let current = self
                 .certainty
                 .get(&m.key)
@@ -540,6 +540,14 @@ impl Worker {
                     .caster
                     .certainty_brick_bounds(&values)
                     .map_err(|e| e.to_string())?;
+                // The shaded path fetches the first material's certainty
+                // from the shading texture: packed here on the host rather
+                // than by a compute pass at the draw.
+                if index == 0 && request.settings.shading.enabled {
+                    self.caster
+                        .pack_certainty_from_host(&image, &values)
+                        .map_err(|e| e.to_string())?;
+                }
                 self.host_bounds
                     .insert(m.key, (image.contents_version(), bounds));
                 image

@@ -152,6 +152,9 @@ struct RenderVolume {
     /// [`Image3d::contents_version`] of the certainty image whose values
     /// are in `normals`' alpha (None: not packed yet).
     packed_certainty: Option<u64>,
+    /// `normals` read back once, for packing host certainty on the CPU
+    /// ([`RayCaster::pack_certainty_from_host`]).
+    normals_host: Option<Vec<u8>>,
     /// POST neighbourhood image ([`PostFetch::Packed`]), built on first use.
     neighbourhood: Option<Image3d>,
     /// Per-channel normalisation of the volume's own statistics, for the

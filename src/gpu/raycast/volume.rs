@@ -2,6 +2,8 @@
 //! images built on first use (shading normals, packed certainty, POST
 //! neighbourhood, feature bank).
 
+use rayon::prelude::*;
+
 use super::*;
 
 /// The PRE shading texture read and written in place by
@@ -35,6 +37,7 @@ impl RenderVolume {
             texture,
             normals: None,
             packed_certainty: None,
+            normals_host: None,
             neighbourhood: None,
             norm_offset,
             norm_scale,
@@ -323,6 +326,62 @@ impl RayCaster {
             bytemuck::bytes_of(&push),
         )?);
         volume.packed_certainty = None;
+        volume.normals_host = None;
+        Ok(())
+    }
+
+    /// [`RayCaster::ensure_packed`] for `certainty` (as uploaded by
+    /// [`RayCaster::upload_certainty`]) from its `values` on the host: the
+    /// normals are read back once per volume, and each packing writes the
+    /// RGBA8 texels on the CPU and uploads them instead of running the
+    /// compute pass (which under a CPU Vulkan driver was a large part of a
+    /// 3-D update after a stroke: BENCHMARKS.md, "Stroke to 3-D on
+    /// Colin27"). Alpha = round(clamp(c, 0, 1) · 255), the UNORM
+    /// conversion the pass's store makes (ties may round the other way on
+    /// some drivers: one step of 1/255).
+    pub fn pack_certainty_from_host(
+        &mut self,
+        certainty: &Image3d,
+        values: &[f32],
+    ) -> Result<(), RenderError> {
+        self.ensure_normals()?;
+        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+        if volume.packed_certainty == Some(certainty.contents_version()) {
+            return Ok(());
+        }
+        let dims = volume.texture.image.dims();
+        if certainty.dims() != dims
+            || values.len() != dims.iter().map(|&d| d as usize).product::<usize>()
+        {
+            return Err(RenderError::Invalid(format!(
+                "certainty {:?} with {} values for a volume of {dims:?} voxels",
+                certainty.dims(),
+                values.len()
+            )));
+        }
+        let normals = volume
+            .normals
+            .as_mut()
+            .ok_or_else(|| GpuError::Internal("normals missing before packing".into()))?;
+        if volume.normals_host.is_none() {
+            volume.normals_host = Some(self.staging.readback_image_3d(normals)?);
+        }
+        let host = volume
+            .normals_host
+            .as_ref()
+            .ok_or_else(|| GpuError::Internal("normals not read back".into()))?;
+        let mut packed = host.clone();
+        const CHUNK: usize = 1 << 14;
+        packed
+            .par_chunks_mut(4 * CHUNK)
+            .zip(values.par_chunks(CHUNK))
+            .for_each(|(texels, c)| {
+                for (t, &c) in texels.chunks_exact_mut(4).zip(c) {
+                    t[3] = (c.clamp(0.0, 1.0) * 255.0).round() as u8;
+                }
+            });
+        self.staging.upload_image_3d(normals, &packed)?;
+        volume.packed_certainty = Some(certainty.contents_version());
         Ok(())
     }
 
