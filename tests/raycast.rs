@@ -102,6 +102,18 @@ struct Scene {
 }
 
 impl Scene {
+    /// `model`'s certainty of the scene's volume, classified on the CPU
+    /// (the values the viewer uploads under a CPU Vulkan driver).
+    fn cpu_certainty(&self, model: &AnyClassifier) -> Vec<f32> {
+        volpaint::classify::apply::classify_volume(
+            model.as_classifier(),
+            &self.spec,
+            &self.volume,
+            false,
+        )
+        .expect("classify")
+    }
+
     fn new(size: usize) -> Scene {
         let ctx = gpu_support::context();
         let (volume, spec) = phantom(size);
@@ -373,25 +385,17 @@ fn empty_space_skipping_leaves_the_image_unchanged() {
 
 /// The occupancy grid assembled from per-material brick bounds of host
 /// certainty values (the viewer's path when it classifies on the CPU)
-/// equals the compute pass's
-/// grid from the same values uploaded, for one and two materials, and
-/// renders the same image. A 45³ phantom: bricks clipped at the far faces.
+/// equals the compute pass's grid from the same values uploaded, for one
+/// and two materials, and renders the same image. A 45³ phantom: bricks
+/// clipped at the far faces.
 #[test]
 fn occupancy_from_host_bounds_equals_the_compute_pass() {
     let mut scene = Scene::new(45);
     let s = settings(80);
-    let values: Vec<Vec<f32>> = [model(4.0), model_at(40.0, 0.3)]
-        .iter()
-        .map(|m| {
-            volpaint::classify::apply::classify_volume(
-                m.as_classifier(),
-                &scene.spec,
-                &scene.volume,
-                false,
-            )
-            .expect("classify")
-        })
-        .collect();
+    let values = [
+        scene.cpu_certainty(&model(4.0)),
+        scene.cpu_certainty(&model_at(40.0, 0.3)),
+    ];
     let mut a = scene.caster.upload_certainty(&values[0]).expect("upload");
     let mut b = scene.caster.upload_certainty(&values[1]).expect("upload");
     let two = [
@@ -452,17 +456,8 @@ fn certainty_packed_on_the_host_draws_as_the_compute_pass() {
     let mut scene = Scene::new(40);
     let s = settings(72);
     assert!(s.shading.enabled, "the packed texture is the shaded path's");
-    let classify = |m: AnyClassifier, scene: &Scene| {
-        volpaint::classify::apply::classify_volume(
-            m.as_classifier(),
-            &scene.spec,
-            &scene.volume,
-            false,
-        )
-        .expect("classify")
-    };
-    let soft = classify(model(4.0), &scene);
-    let sharp = classify(model_at(40.0, 0.3), &scene);
+    let soft = scene.cpu_certainty(&model(4.0));
+    let sharp = scene.cpu_certainty(&model_at(40.0, 0.3));
     let mat = [material()];
     let render = |image: &mut volpaint::gpu::Image3d, scene: &mut Scene| {
         scene

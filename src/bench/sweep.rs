@@ -939,23 +939,13 @@ fn gpu_bank_post_row(
         .render_pre(&mut [&mut image], None, &[material], &settings)
         .map_err(gpu_err)?;
     let diff = frame.diff(&pre, 8.0 / 255.0).map_err(gpu_err)?;
-    let weight_bytes = match classifier {
-        AnyClassifier::Mlp(m) => 4 * m.parameters().len(),
-        AnyClassifier::Svm(_) => 0,
-    };
     Ok(SweepRow {
         path: "gpu-post".into(),
         certainty_format: None,
         step_voxels: Some(step),
         classify_s: None,
         render_ms: Some(frame_s * 1e3),
-        gpu_bytes: Some(
-            caster.volume_bytes()
-                + caster.normals_bytes()
-                + caster.neighbourhood_bytes()
-                + caster.bank_bytes()
-                + weight_bytes,
-        ),
+        gpu_bytes: Some(post_gpu_bytes(caster, classifier)),
         // The same network per ray sample: the CPU row's Dice (as for the
         // paper's inputs' POST rows).
         accuracy: cpu_row.accuracy,
@@ -965,6 +955,20 @@ fn gpu_bank_post_row(
         pareto: false,
         ..cpu_row.clone()
     })
+}
+
+/// GPU memory of a POST frame: the volume, the images derived from it
+/// (normals, neighbourhood, a bank's images) and the weights.
+fn post_gpu_bytes(caster: &RayCaster, classifier: &AnyClassifier) -> usize {
+    let weights = match classifier {
+        AnyClassifier::Mlp(m) => 4 * m.parameters().len(),
+        AnyClassifier::Svm(_) => 0,
+    };
+    caster.volume_bytes()
+        + caster.normals_bytes()
+        + caster.neighbourhood_bytes()
+        + caster.bank_bytes()
+        + weights
 }
 
 /// The material every GPU row renders with.
@@ -1129,10 +1133,6 @@ fn gpu_rows(
                 Some(pre) => Some(frame.diff(pre, 8.0 / 255.0).map_err(gpu_err)?),
                 None => None,
             };
-            let weight_bytes = match classifier {
-                AnyClassifier::Mlp(m) => 4 * m.parameters().len(),
-                AnyClassifier::Svm(_) => 0,
-            };
             rows.push(SweepRow {
                 path: "gpu-post".into(),
                 step_voxels: Some(step),
@@ -1140,12 +1140,7 @@ fn gpu_rows(
                 train_s: None,
                 classify_s: None,
                 render_ms: Some(frame_s * 1e3),
-                gpu_bytes: Some(
-                    caster.volume_bytes()
-                        + caster.normals_bytes()
-                        + caster.neighbourhood_bytes()
-                        + weight_bytes,
-                ),
+                gpu_bytes: Some(post_gpu_bytes(&caster, classifier)),
                 // POST evaluates the same network per ray sample: its Dice is
                 // the CPU row's (the per-sample certainty is not read back).
                 accuracy: base.accuracy,
