@@ -170,16 +170,11 @@ pub fn convolve_axis(src: &[f32], dims: [usize; 3], k: &Kernel, axis: usize, out
                     for y in 0..ny {
                         for dz in 0..chunk.len() / (nx * ny) {
                             let z = task * slab + dz;
-                            let start = |d: isize| -> usize {
+                            let o = &mut chunk[(dz * ny + y) * nx..(dz * ny + y + 1) * nx];
+                            conv_rows_at(o, src, k, plus, minus, |d| {
                                 let zz = (z as isize + d).clamp(0, nz as isize - 1) as usize;
                                 (zz * ny + y) * nx
-                            };
-                            for d in 1..=r {
-                                plus[d - 1] = start(d as isize);
-                                minus[d - 1] = start(-(d as isize));
-                            }
-                            let o = &mut chunk[(dz * ny + y) * nx..(dz * ny + y + 1) * nx];
-                            conv_row(o, src, start(0), k, plus, minus);
+                            });
                         }
                     }
                 },
@@ -195,30 +190,46 @@ pub fn convolve_axis(src: &[f32], dims: [usize; 3], k: &Kernel, axis: usize, out
                     let row = task * ROWS_PER_TASK + j;
                     let (y, z) = (row % ny, row / ny);
                     if axis == 0 {
-                        let line = &src[row * nx..(row + 1) * nx];
-                        pad[..r].fill(line[0]);
-                        pad[r..r + nx].copy_from_slice(line);
-                        pad[r + nx..].fill(line[nx - 1]);
-                        for d in 1..=r {
-                            plus[d - 1] = r + d;
-                            minus[d - 1] = r - d;
-                        }
-                        conv_row(o, pad, r, k, plus, minus);
+                        pad_row(pad, &src[row * nx..(row + 1) * nx], r);
+                        // The padded row's taps: r ± d.
+                        conv_rows_at(o, pad, k, plus, minus, |d| (r as isize + d) as usize);
                     } else {
-                        // Start of the row `d` voxels away along y (clamped).
-                        let start = |d: isize| -> usize {
+                        // The row `d` voxels away along y (clamped).
+                        conv_rows_at(o, src, k, plus, minus, |d| {
                             let yy = (y as isize + d).clamp(0, ny as isize - 1) as usize;
                             (z * ny + yy) * nx
-                        };
-                        for d in 1..=r {
-                            plus[d - 1] = start(d as isize);
-                            minus[d - 1] = start(-(d as isize));
-                        }
-                        conv_row(o, src, start(0), k, plus, minus);
+                        });
                     }
                 }
             },
         );
+}
+
+/// `o` from the rows of `src` that start at `start(d)` for d in −r..=r (r
+/// = `plus.len()`, the kernel's radius; clamping is the caller's): fills
+/// the tap offsets and runs [`conv_row`].
+fn conv_rows_at(
+    o: &mut [f32],
+    src: &[f32],
+    k: &Kernel,
+    plus: &mut [usize],
+    minus: &mut [usize],
+    start: impl Fn(isize) -> usize,
+) {
+    for d in 1..=plus.len() {
+        plus[d - 1] = start(d as isize);
+        minus[d - 1] = start(-(d as isize));
+    }
+    conv_row(o, src, start(0), k, plus, minus);
+}
+
+/// `line` into `pad` with `r` copies of its edge values on either side
+/// (clamp to edge); `pad.len() == line.len() + 2r`.
+pub(crate) fn pad_row(pad: &mut [f32], line: &[f32], r: usize) {
+    let n = line.len();
+    pad[..r].fill(line[0]);
+    pad[r..r + n].copy_from_slice(line);
+    pad[r + n..].fill(line[n - 1]);
 }
 
 /// One output row: `o[i] = centre·src[c + i] + Σ_k side[k]·(src[plus[k] + i]

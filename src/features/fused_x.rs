@@ -15,7 +15,7 @@
 use rayon::prelude::*;
 
 use super::eigen::eigenvalues_sym3_f32;
-use super::filters::{conv_row, Kernel};
+use super::filters::{conv_row, pad_row, Kernel};
 
 /// A per-voxel output of one scale, from derivatives given by their index in
 /// the scale's list of derivative orders.
@@ -102,10 +102,7 @@ pub(crate) fn x_pass_with_products(
                     if !source_of.contains(&s) {
                         continue;
                     }
-                    let line = &plane[row * nx..(row + 1) * nx];
-                    pad[..r].fill(line[0]);
-                    pad[r..r + nx].copy_from_slice(line);
-                    pad[r + nx..].fill(line[nx - 1]);
+                    pad_row(pad, &plane[row * nx..(row + 1) * nx], r);
                     for (i, kernel) in x_kernels.iter().enumerate() {
                         if source_of[i] == s {
                             conv_row(&mut d[i], pad, r, kernel, &plus, &minus);
