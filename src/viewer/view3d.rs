@@ -517,10 +517,9 @@ impl Worker {
             // several times slower (BENCHMARKS.md, "Stroke to 3-D on
             // Colin27"), and a bank model's planes are in the process-wide
             // cache already (training filtered them). So does a bank the
-            // GPU path cannot bind. On a
-            // GPU the bank is filtered there once per spec (GpuClassifier
-            // keeps its images) and reclassifying after training is one
-            // dispatch.
+            // GPU path cannot bind. On a GPU the bank is filtered there once
+            // per spec (GpuClassifier keeps its images) and reclassifying
+            // after training is one dispatch.
             let on_cpu = self.classifier.context().adapter().device_type
                 == ash::vk::PhysicalDeviceType::CPU
                 || (m.spec.bank.is_some() && crate::gpu::bank::fits_gpu(&m.spec).is_err());

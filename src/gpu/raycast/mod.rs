@@ -153,7 +153,8 @@ struct RenderVolume {
     /// are in `normals`' alpha (None: not packed yet).
     packed_certainty: Option<u64>,
     /// `normals` read back once, for packing host certainty on the CPU
-    /// ([`RayCaster::pack_certainty_from_host`]).
+    /// ([`RayCaster::pack_certainty_from_host`]; its alphas hold the last
+    /// certainty packed there).
     normals_host: Option<Vec<u8>>,
     /// POST neighbourhood image ([`PostFetch::Packed`]), built on first use.
     neighbourhood: Option<Image3d>,

@@ -333,7 +333,7 @@ impl RayCaster {
     /// [`RayCaster::ensure_packed`] for `certainty` (as uploaded by
     /// [`RayCaster::upload_certainty`]) from its `values` on the host: the
     /// normals are read back once per volume, and each packing writes the
-    /// RGBA8 texels on the CPU and uploads them instead of running the
+    /// alphas of that copy on the CPU and uploads it instead of running the
     /// compute pass (which under a CPU Vulkan driver was a large part of a
     /// 3-D update after a stroke: BENCHMARKS.md, "Stroke to 3-D on
     /// Colin27"). Alpha = round(clamp(c, 0, 1) · 255), the UNORM
@@ -366,11 +366,11 @@ impl RayCaster {
         if volume.normals_host.is_none() {
             volume.normals_host = Some(self.staging.readback_image_3d(normals)?);
         }
-        let host = volume
+        // Every alpha is overwritten, so the host copy is packed in place.
+        let packed = volume
             .normals_host
-            .as_ref()
+            .as_mut()
             .ok_or_else(|| GpuError::Internal("normals not read back".into()))?;
-        let mut packed = host.clone();
         const CHUNK: usize = 1 << 14;
         packed
             .par_chunks_mut(4 * CHUNK)
@@ -380,7 +380,7 @@ impl RayCaster {
                     t[3] = (c.clamp(0.0, 1.0) * 255.0).round() as u8;
                 }
             });
-        self.staging.upload_image_3d(normals, &packed)?;
+        self.staging.upload_image_3d(normals, packed)?;
         volume.packed_certainty = Some(certainty.contents_version());
         Ok(())
     }
