@@ -14,8 +14,8 @@ use volpaint::classify::model::AnyClassifier;
 use volpaint::features::{FeatureSpec, Inputs};
 use volpaint::gpu::{
     Frame, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, Material, OrbitCamera,
-    PostFetch, RayCaster, RenderSettings, SlicerPlanes, Staging, WeightSource,
-    DEFAULT_STAGING_BYTES,
+    PipelineWait, PostFetch, RayCaster, RenderError, RenderSettings, Shading, SlicerPlanes,
+    Staging, WeightSource, DEFAULT_STAGING_BYTES,
 };
 use volpaint::volume::phantom::{generate, PhantomParams};
 use volpaint::volume::CuttingPlane;
@@ -866,6 +866,85 @@ fn weight_sources_give_the_same_image() {
     // Identical arithmetic, only the weight load differs: bit-identical.
     assert_eq!(push.rgba, uniform.rgba);
     assert_eq!(push.rgba, storage.rgba);
+    scene.finish();
+}
+
+/// A render that may not wait queues its missing pipeline on the caster's
+/// builder thread and says so at once, while pipelines at hand still draw;
+/// a render that waits joins the pending build instead of building again;
+/// the pipeline built there draws what a fresh caster that waited draws
+/// (the same pipeline: bit-identical); a caster dropped mid-build is clean
+/// (validation counts every message).
+#[test]
+fn background_pipeline_builds_draw_what_waiting_draws() {
+    let mut scene = Scene::new(24);
+    let m = model(4.0);
+    let s = settings(32);
+    let at_hand = scene.post(&m, &s, WeightSource::Uniform);
+    assert!(at_hand.coverage() > 50);
+    // Another ray step: another specialization of the opacity correction.
+    let longer = RenderSettings {
+        step_voxels: 1.0,
+        ..s.clone()
+    };
+    let built_before = scene.ctx.pipeline_cache_stats().pipelines_built;
+    scene.caster.set_pipeline_wait(PipelineWait::Background);
+    let queued = scene.caster.render_post(
+        &[&m],
+        &scene.spec,
+        &[material()],
+        &longer,
+        WeightSource::Uniform,
+    );
+    assert!(
+        matches!(queued, Err(RenderError::PipelineBuilding { .. })),
+        "{queued:?}"
+    );
+    assert_eq!(scene.caster.pipelines_building(), 1);
+    let again = scene.post(&m, &s, WeightSource::Uniform);
+    assert_eq!(
+        again.rgba, at_hand.rgba,
+        "the pipeline at hand draws meanwhile"
+    );
+    scene.caster.set_pipeline_wait(PipelineWait::Build);
+    let background = scene.post(&m, &longer, WeightSource::Uniform);
+    assert_eq!(scene.caster.pipelines_building(), 0);
+    assert_eq!(
+        scene.ctx.pipeline_cache_stats().pipelines_built - built_before,
+        1,
+        "waiting joined the background build"
+    );
+    let mut fresh = RayCaster::new(&scene.ctx).expect("ray caster");
+    fresh.upload_volume(&scene.volume).expect("upload");
+    let waited = fresh
+        .render_post(
+            &[&m],
+            &scene.spec,
+            &[material()],
+            &longer,
+            WeightSource::Uniform,
+        )
+        .expect("render post");
+    assert!(waited.coverage() > 50);
+    assert_eq!(background.rgba, waited.rgba);
+    drop(fresh);
+    // Unshaded: one more pipeline, still building when the caster goes.
+    let unshaded = RenderSettings {
+        shading: Shading {
+            enabled: false,
+            ..longer.shading
+        },
+        ..longer
+    };
+    scene.caster.set_pipeline_wait(PipelineWait::Background);
+    let queued = scene.caster.render_post(
+        &[&m],
+        &scene.spec,
+        &[material()],
+        &unshaded,
+        WeightSource::Uniform,
+    );
+    assert!(matches!(queued, Err(RenderError::PipelineBuilding { .. })));
     scene.finish();
 }
 

@@ -478,3 +478,30 @@ fn a_scripted_orbit_is_measured_with_its_progressive_levels() {
     assert!(levels.contains_key("full"), "{v:#}");
     assert!(v["refine_ms"].as_f64().is_some(), "never refined: {v:#}");
 }
+
+/// PRE|POST compare while POST's first pipeline builds (seconds on
+/// lavapipe): the drag keeps delivering frames (PRE alone until POST's
+/// pipeline is ready, built on the ray caster's own thread), and once the
+/// view is still both halves are drawn.
+#[test]
+fn a_compare_orbit_keeps_drawing_while_post_builds() {
+    let Some((display, _xvfb)) = display() else {
+        eprintln!("SKIPPED: no DISPLAY and no Xvfb (tools/setup.sh installs xvfb)");
+        return;
+    };
+    let dir = temp_dir();
+    let script = r#"[
+        {"action": "set_compare", "compare": true},
+        {"action": "paint", "axis": "z", "points": [[10, 12], [18, 12]], "tool": "in"},
+        {"action": "paint", "axis": "z", "points": [[1, 1], [30, 1]], "tool": "out"},
+        {"action": "train", "ms": 300},
+        {"action": "orbit", "d_azimuth_deg": 90, "d_elevation_deg": 10, "over_ms": 1500},
+        {"action": "wait", "ms": 300}
+    ]"#;
+    let run = run_script(&display, dir.path(), script, &["--size", "32"]);
+    let v = &run.report["ui"]["view3d"];
+    let drag = &v["drags"][0];
+    assert!(drag["frames"].as_u64().unwrap_or(0) >= 3, "{v:#}");
+    assert!(drag["partial_frames"].as_u64().is_some(), "{v:#}");
+    assert_eq!(v["last_partial"], false, "POST never followed: {v:#}");
+}

@@ -107,7 +107,10 @@ if [[ -n $orbit_volume ]]; then
   dims=$("$bin" info "$orbit_volume" 2>/dev/null | grep -oE '[0-9]+ ?[x×] ?[0-9]+ ?[x×] ?[0-9]+' | head -1 | tr -c '0-9\n' ' ')
   read -r nx ny nz <<<"$dims"
   c=$(( nz / 2 ))
-  printf '%-8s %9s %10s %11s %9s  %s\n' compare drag_fps drag_frames refine_ms frame_ms levels
+  # complete_fps counts only frames with both halves of a compare (POST is
+  # left out while its first pipeline builds in the background); drag 2 is
+  # what every drag after a session's first gets.
+  printf '%-8s %5s %9s %12s %10s %11s %9s  %s\n' compare drag drag_fps complete_fps drag_frames refine_ms frame_ms levels
   for compare in false true; do
     steps="{\"action\":\"set_slice\",\"axis\":\"z\",\"slice\":$c}"
     steps+=",{\"action\":\"set_compare\",\"compare\":$compare}"
@@ -119,13 +122,18 @@ if [[ -n $orbit_volume ]]; then
     steps+=",{\"action\":\"train\",\"ms\":1500},{\"action\":\"wait\",\"ms\":4000}"
     steps+=",{\"action\":\"orbit\",\"d_azimuth_deg\":120,\"d_elevation_deg\":10,\"over_ms\":3000}"
     steps+=",{\"action\":\"wait\",\"ms\":3000}"
+    # A second drag: what every drag after the first of a session gets.
+    steps+=",{\"action\":\"orbit\",\"d_azimuth_deg\":-120,\"d_elevation_deg\":-10,\"over_ms\":3000}"
+    steps+=",{\"action\":\"wait\",\"ms\":3000}"
     echo "[$steps]" > "$out/orbit-$compare-steps.json"
     "$bin" view "$orbit_volume" --live --script "$out/orbit-$compare-steps.json" \
       --screenshot "$out/orbit-$compare.png" --report "$out/orbit-$compare.json" 2>/dev/null
     jq -r --arg c "$compare" '
-      [$c, (.ui.view3d.interactive_fps * 10 | floor / 10), .ui.view3d.drag_frames,
-       (.ui.view3d.refine_ms // "-" | if type == "number" then floor else . end),
-       (.frame_ms_mean | floor), (.ui.view3d.levels | tostring)] | @tsv' "$out/orbit-$compare.json"
+      . as $r | .ui.view3d.drags | to_entries[] |
+      [$c, (.key + 1), (.value.interactive_fps * 10 | floor / 10),
+       (.value.complete_fps * 10 | floor / 10), .value.frames,
+       (.value.refine_ms // "-" | if type == "number" then floor else . end),
+       ($r.frame_ms_mean | floor), ($r.ui.view3d.levels | tostring)] | @tsv' "$out/orbit-$compare.json"
   done
   exit 0
 fi

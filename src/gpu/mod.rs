@@ -82,5 +82,5 @@ pub use raycast::{
     Frame, FrameDiff, Material, Occupancy, PendingFrame, RayCaster, RenderError, RenderSettings,
     Shading, SlicerPlanes,
 };
-pub use raycast::{FullBricks, PostBrickCounts, PostFetch, PostOccupancy};
+pub use raycast::{FullBricks, PipelineWait, PostBrickCounts, PostFetch, PostOccupancy};
 pub use volume_texture::SharedVolume;

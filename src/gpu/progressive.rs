@@ -28,7 +28,8 @@ pub struct Level {
 /// The levels, cheapest last: full; ½ resolution; ⅓ and ¼ resolution with
 /// twice the step. Both reduced steps are the same factor so that they
 /// share one ray-casting pipeline (the step's opacity correction is a
-/// specialization constant; a new pipeline costs ~0.5 s on lavapipe).
+/// specialization constant; a POST pipeline takes seconds to build on
+/// lavapipe, on the caster's builder thread while the viewer drags).
 pub const LEVELS: [Level; 4] = [
     Level {
         index: 0,

@@ -23,7 +23,8 @@ use crate::gpu::progressive::{Level, LEVELS};
 use crate::gpu::raycast::BRICK_VOXELS;
 use crate::gpu::{
     BrickRanges, FullBricks, GpuClassifier, GpuClassifyOptions, GpuContext, GpuOptions, Image3d,
-    Material, Occupancy, PostOccupancy, RayCaster, RenderSettings, WeightSource,
+    Material, Occupancy, PipelineWait, PostOccupancy, RayCaster, RenderError, RenderSettings,
+    WeightSource,
 };
 use crate::volume::Volume;
 
@@ -52,6 +53,11 @@ pub struct Request {
     /// The progressive level `settings` were reduced to (gpu::progressive);
     /// both halves of a compare use it.
     pub level: Level,
+    /// Nothing is shown yet: `materials` holds an untrained stand-in of the
+    /// model training will make, and the worker only queues the POST
+    /// pipelines that model will need ([`Worker::prewarm`]), so that the
+    /// first PRE|POST compare does not wait seconds for them.
+    pub warm_only: bool,
 }
 
 impl Request {
@@ -63,8 +69,8 @@ impl Request {
             .map(|m| (m.key, m.model_generation, format!("{:?}", m.material)))
             .collect();
         format!(
-            "{:?}|{:?}|{}|{:?}",
-            self.settings, self.mode, self.compare, mats
+            "{:?}|{:?}|{}|{:?}|{}",
+            self.settings, self.mode, self.compare, mats, self.warm_only
         )
     }
 }
@@ -82,6 +88,12 @@ pub struct Rendered {
     pub requested_at: Instant,
     /// The request's progressive level.
     pub level: Level,
+    /// Ray-casting pipelines building in the background after this job:
+    /// meanwhile a reduced level draws with the full level's ray step.
+    pub pipelines_building: usize,
+    /// A mode asked for is missing (a compare's POST while its pipeline
+    /// builds); it follows once built.
+    pub partial: bool,
 }
 
 #[derive(Default)]
@@ -100,6 +112,9 @@ struct Shared {
     validation: Option<Arc<crate::gpu::ValidationLog>>,
     /// Requests rendered so far.
     rendered: u64,
+    /// The last request lacked a mode and is redone once its pipeline is
+    /// built: not idle yet.
+    awaiting_pipeline: bool,
 }
 
 pub struct View3d {
@@ -128,6 +143,8 @@ impl View3d {
                         error: Some(format!("3-D view unavailable: no worker thread ({e})")),
                         requested_at: Instant::now(),
                         level: LEVELS[0],
+                        pipelines_building: 0,
+                        partial: false,
                     });
                 }
                 None
@@ -195,6 +212,7 @@ impl View3d {
             .lock()
             .map(|s| {
                 !s.busy
+                    && !s.awaiting_pipeline
                     && s.request.is_none()
                     && (s.rendered > 0 || s.result.is_some() || !s.adapter.is_empty())
             })
@@ -323,13 +341,19 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
                     error: Some(format!("3-D view unavailable: {e}")),
                     requested_at: Instant::now(),
                     level: LEVELS[0],
+                    pipelines_building: 0,
+                    partial: false,
                 });
             }
             return;
         }
     };
-    // A PRE render that used stale certainty (rate limit) is redone later.
+    // A PRE render that used stale certainty (rate limit) is redone later;
+    // a compare that lacked POST (its pipeline building) once that is built.
     let mut retry: Option<(Request, Instant)> = None;
+    // (the job, and how many pipelines were building after it: one
+    // finishing may be the one it lacked).
+    let mut awaiting: Option<((Request, Instant), usize)> = None;
     loop {
         let job = {
             let Ok(mut s) = lock.lock() else { return };
@@ -339,11 +363,21 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
                 }
                 if let Some(job) = s.request.take() {
                     s.busy = true;
+                    awaiting = None;
+                    s.awaiting_pipeline = false;
                     break job;
                 }
                 if let Some(r) = retry.take() {
                     s.busy = true;
                     break r;
+                }
+                let building = worker.caster.pipelines_building();
+                if awaiting.as_ref().is_some_and(|(_, was)| building < *was) {
+                    if let Some((r, _)) = awaiting.take() {
+                        s.busy = true;
+                        s.awaiting_pipeline = false;
+                        break r;
+                    }
                 }
                 s = match cv.wait_timeout(s, Duration::from_millis(100)) {
                     Ok((s, _)) => s,
@@ -352,7 +386,20 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             }
         };
         let (request, requested_at) = job;
-        let (rendered, stale) = worker.render(&request, requested_at);
+        if request.warm_only {
+            worker.prewarm(&request);
+            if let Ok(mut s) = lock.lock() {
+                s.busy = false;
+            }
+            continue;
+        }
+        let (
+            rendered,
+            Redo {
+                stale,
+                lacked_pipeline,
+            },
+        ) = worker.render(&request, requested_at);
         for (mode, f) in &rendered.frames {
             tracing::debug!(
                 "3-D {mode:?} {}x{} {}: waited {:.1} ms, classify {:.1} ms, render call {:.1} ms (draw {:.1} ms GPU), job {:.1} ms",
@@ -373,10 +420,13 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         let warm_from = (request.level.index == 0 && !stale).then(|| request.clone());
         if stale {
             retry = Some((request, requested_at));
+        } else if lacked_pipeline {
+            awaiting = Some(((request, requested_at), rendered.pipelines_building));
         }
         let Ok(mut s) = lock.lock() else { return };
         s.busy = false;
         s.rendered += 1;
+        s.awaiting_pipeline = awaiting.is_some();
         s.gpu_bytes = 2 * worker.caster.volume_bytes()
             + worker.caster.normals_bytes()
             + worker.caster.neighbourhood_bytes()
@@ -402,10 +452,10 @@ const WARM_FRAME_PX: u32 = 8;
 
 impl Worker {
     /// After a full frame, while nothing else is asked for: one tiny frame
-    /// at each other ray step of the progressive levels, so that their
-    /// pipelines (a specialization per step) exist before the first drag
-    /// needs them; a POST pipeline takes ~2 s to build on lavapipe, which
-    /// stalled the first reduced frames of a drag. Cheap once built.
+    /// at each other ray step of the progressive levels, which queues
+    /// their pipelines (a specialization per step) on the caster's builder
+    /// thread before the first drag needs them (a POST pipeline takes
+    /// seconds to build on lavapipe). Cheap: nothing waits for the builds.
     fn warm_reduced_levels(&mut self, full: &Request, lock: &Mutex<Shared>) {
         let mut steps_done = vec![LEVELS[0].step_factor];
         for level in &LEVELS[1..] {
@@ -430,9 +480,10 @@ impl Worker {
             let started = Instant::now();
             let (rendered, _) = self.render(&warm, started);
             tracing::debug!(
-                "3-D: warmed the {} pipelines in {:.0} ms{}",
+                "3-D: warmed the {} pipelines in {:.0} ms ({} building){}",
                 level.label(),
                 rendered.total_ms,
+                rendered.pipelines_building,
                 rendered
                     .error
                     .map(|e| format!(" ({e})"))
@@ -441,14 +492,45 @@ impl Worker {
         }
     }
 
-    /// Renders `request`; the flag says PRE used a certainty image older
-    /// than its model (rate-limited) and should be redone.
-    fn render(&mut self, request: &Request, requested_at: Instant) -> (Rendered, bool) {
+    /// Queues the POST pipelines of `request`'s stand-in model at every ray
+    /// step of the progressive levels (tiny frames; nothing waits, nothing
+    /// is shown). Already built, each costs a tiny frame.
+    fn prewarm(&mut self, request: &Request) {
+        let mut steps_done = Vec::new();
+        self.caster.set_pipeline_wait(PipelineWait::Background);
+        for level in &LEVELS {
+            if steps_done.contains(&level.step_factor) {
+                continue;
+            }
+            steps_done.push(level.step_factor);
+            let mut settings = level.apply(&request.settings);
+            settings.width = WARM_FRAME_PX;
+            settings.height = WARM_FRAME_PX;
+            let warm = Request {
+                settings,
+                level: *level,
+                ..request.clone()
+            };
+            match self.render_post(&warm) {
+                Ok(_) | Err(ViewError::Building) => {}
+                Err(e) => tracing::debug!("3-D: no POST pipeline to prewarm ({e})"),
+            }
+        }
+        self.caster.set_pipeline_wait(PipelineWait::Build);
+        tracing::debug!(
+            "3-D: POST pipelines prewarmed ({} building)",
+            self.caster.pipelines_building()
+        );
+    }
+
+    /// Renders `request`, and says whether and when to render it again.
+    fn render(&mut self, request: &Request, requested_at: Instant) -> (Rendered, Redo) {
         let start = Instant::now();
         let mut frames = Vec::new();
         let mut error = None;
         let mut classify_ms = None;
         let mut stale = false;
+        let mut lacked_pipeline = false;
         let modes: &[RenderMode] = if request.compare {
             &[RenderMode::Pre, RenderMode::Post]
         } else if request.mode == RenderMode::Pre {
@@ -456,15 +538,41 @@ impl Worker {
         } else {
             &[RenderMode::Post]
         };
+        // A reduced level never waits seconds for its pipeline (a ray step
+        // of its own is a specialization): it is queued on the caster's
+        // builder thread and the frame takes the full level's step, whose
+        // pipeline the full frames before built. A compare draws PRE while
+        // POST's pipeline builds, and POST once it is built (BENCHMARKS.md
+        // "Compare while orbiting").
+        let reduced = request.level.index > 0;
         for &mode in modes {
-            let result = match mode {
-                RenderMode::Pre => self.render_pre(request, &mut classify_ms, &mut stale),
-                RenderMode::Post => self.render_post(request),
+            let may_lack = request.compare && mode == RenderMode::Post;
+            let wait = |background: bool| {
+                if background {
+                    PipelineWait::Background
+                } else {
+                    PipelineWait::Build
+                }
             };
+            self.caster.set_pipeline_wait(wait(reduced || may_lack));
+            let mut result = self.render_mode(mode, request, &mut classify_ms, &mut stale);
+            if reduced && matches!(result, Err(ViewError::Building)) {
+                let full_step = Request {
+                    settings: RenderSettings {
+                        step_voxels: request.settings.step_voxels / request.level.step_factor,
+                        ..request.settings.clone()
+                    },
+                    ..request.clone()
+                };
+                self.caster.set_pipeline_wait(wait(may_lack));
+                result = self.render_mode(mode, &full_step, &mut classify_ms, &mut stale);
+            }
+            self.caster.set_pipeline_wait(PipelineWait::Build);
             match result {
                 Ok(Some(frame)) => frames.push((mode, frame)),
                 Ok(None) => {}
-                Err(e) => error = Some(e),
+                Err(ViewError::Building) => lacked_pipeline = true,
+                Err(e) => error = Some(e.to_string()),
             }
         }
         (
@@ -475,9 +583,27 @@ impl Worker {
                 error,
                 requested_at,
                 level: request.level,
+                pipelines_building: self.caster.pipelines_building(),
+                partial: lacked_pipeline,
             },
-            stale,
+            Redo {
+                stale,
+                lacked_pipeline,
+            },
         )
+    }
+
+    fn render_mode(
+        &mut self,
+        mode: RenderMode,
+        request: &Request,
+        classify_ms: &mut Option<f64>,
+        stale: &mut bool,
+    ) -> Result<Option<crate::gpu::Frame>, ViewError> {
+        match mode {
+            RenderMode::Pre => self.render_pre(request, classify_ms, stale),
+            RenderMode::Post => self.render_post(request),
+        }
     }
 
     fn render_pre(
@@ -485,7 +611,7 @@ impl Worker {
         request: &Request,
         classify_ms: &mut Option<f64>,
         stale: &mut bool,
-    ) -> Result<Option<crate::gpu::Frame>, String> {
+    ) -> Result<Option<crate::gpu::Frame>, ViewError> {
         if request.materials.is_empty() {
             return Ok(None);
         }
@@ -605,10 +731,10 @@ impl Worker {
         self.caster
             .render_pre(&mut images, occupancy, &materials, &request.settings)
             .map(Some)
-            .map_err(|e| e.to_string())
+            .map_err(ViewError::from)
     }
 
-    fn render_post(&mut self, request: &Request) -> Result<Option<crate::gpu::Frame>, String> {
+    fn render_post(&mut self, request: &Request) -> Result<Option<crate::gpu::Frame>, ViewError> {
         let Some(first) = request.materials.first() else {
             return Ok(None);
         };
@@ -617,9 +743,9 @@ impl Worker {
             .iter()
             .any(|m| m.spec.names() != first.spec.names())
         {
-            return Err(
+            return Err(ViewError::Failed(
                 "POST needs every shown material to use the same inputs; use PRE".to_string(),
-            );
+            ));
         }
         let classifiers: Vec<&AnyClassifier> =
             request.materials.iter().map(|m| &*m.classifier).collect();
@@ -672,6 +798,47 @@ impl Worker {
                 self.post_occupancy.as_ref().map(|(_, grid)| grid),
             )
             .map(Some)
-            .map_err(|e| e.to_string())
+            .map_err(ViewError::from)
+    }
+}
+
+/// Why a job is rendered again.
+struct Redo {
+    /// PRE used a certainty image older than its model (rate-limited): at
+    /// once.
+    stale: bool,
+    /// A mode was left out while its pipeline builds: once nothing builds.
+    lacked_pipeline: bool,
+}
+
+/// Why a mode drew no frame.
+#[derive(Debug)]
+enum ViewError {
+    /// Its pipeline is building in the background ([`PipelineWait`]).
+    Building,
+    Failed(String),
+}
+
+impl std::fmt::Display for ViewError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ViewError::Building => f.write_str("building the ray-casting pipeline"),
+            ViewError::Failed(why) => f.write_str(why),
+        }
+    }
+}
+
+impl From<RenderError> for ViewError {
+    fn from(e: RenderError) -> Self {
+        match e {
+            RenderError::PipelineBuilding { .. } => ViewError::Building,
+            e => ViewError::Failed(e.to_string()),
+        }
+    }
+}
+
+impl From<String> for ViewError {
+    fn from(why: String) -> Self {
+        ViewError::Failed(why)
     }
 }

@@ -94,6 +94,7 @@ mod volume;
 
 pub use frame::*;
 pub use occupancy::*;
+pub use pipelines::PipelineWait;
 pub use settings::*;
 
 use params::*;
@@ -124,6 +125,10 @@ pub enum RenderError {
     Invalid(String),
     #[error("ray casting: {0}")]
     Unsupported(String),
+    /// Only with [`PipelineWait::Background`]: retry later, or draw with a
+    /// pipeline at hand.
+    #[error("the ray-casting pipeline of {shader} is being built")]
+    PipelineBuilding { shader: &'static str },
     #[error("cannot write {path}: {source}")]
     Image {
         path: String,
@@ -214,6 +219,9 @@ pub struct RayCaster {
     frames: FrameSlots<Target>,
     volume: Option<RenderVolume>,
     pipelines: RayPipelines,
+    /// Builds what [`PipelineWait::Background`] renders queue.
+    builder: PipelineBuilder,
+    pipeline_wait: PipelineWait,
     /// A 1-voxel RG32UI image bound as the neighbourhood image when POST
     /// reads trilinearly (the binding exists in every POST pipeline).
     unused_uint: Option<Image3d>,
@@ -231,6 +239,8 @@ impl std::fmt::Debug for RayCaster {
 impl Drop for RayCaster {
     fn drop(&mut self) {
         self.frames.clear_outputs();
+        // Joined before the render pass its builds name is destroyed.
+        drop(std::mem::take(&mut self.builder));
         self.pipelines.clear();
         self.unused_uint = None;
         let (render_pass, sampler) = (self.render_pass, self.sampler);
@@ -311,12 +321,26 @@ impl RayCaster {
             frames: FrameSlots::new(ctx, "raycast", FRAME_DESCRIPTORS, 2),
             volume: None,
             pipelines: RayPipelines::new(RAY_PIPELINES),
+            builder: PipelineBuilder::default(),
+            pipeline_wait: PipelineWait::Build,
             unused_uint: None,
         })
     }
 
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
+    }
+
+    /// Whether the next renders wait for a pipeline they lack (the
+    /// default) or queue it on the builder thread and fail with
+    /// [`RenderError::PipelineBuilding`].
+    pub fn set_pipeline_wait(&mut self, wait: PipelineWait) {
+        self.pipeline_wait = wait;
+    }
+
+    /// Ray-casting pipelines queued or building in the background.
+    pub fn pipelines_building(&self) -> usize {
+        self.builder.pending()
     }
 }
 

@@ -1,7 +1,10 @@
 //! The ray-casting graphics pipelines, their descriptor bindings and the
 //! pipeline cache of the caster.
 
+use std::sync::{Condvar, Mutex};
+
 use super::*;
+use crate::gpu::context::lock_ignoring_poison;
 
 impl Drop for RayPipeline {
     fn drop(&mut self) {
@@ -225,26 +228,208 @@ pub(super) type RayPipelines = crate::gpu::pipeline::LruMap<PipelineKey, RayPipe
 
 pub(super) const RAY_PIPELINES: usize = 16;
 
+/// Whether a render may wait for a pipeline that is not built yet.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum PipelineWait {
+    /// Build it now (or wait for its background build): the render draws.
+    #[default]
+    Build,
+    /// Queue it on the caster's builder thread and fail the render with
+    /// [`RenderError::PipelineBuilding`] at once, so that an interactive
+    /// caller draws with a pipeline it has (a POST pipeline takes seconds
+    /// to build on lavapipe; see BENCHMARKS.md "Compare while orbiting").
+    Background,
+}
+
+/// The cached pipeline for `key`: `Ok(None)` when `wait` is
+/// [`PipelineWait::Background`] and it is being built there.
 pub(super) fn pipeline_for<'a>(
     ctx: &Arc<GpuContext>,
     render_pass: vk::RenderPass,
     cache: &'a mut RayPipelines,
+    builder: &mut PipelineBuilder,
     key: PipelineKey,
-    fragment: &Spirv,
-) -> Result<&'a mut RayPipeline, GpuError> {
-    // Nothing is in flight between renders, so an evicted pipeline may go.
+    fragment: &'static Spirv,
+    wait: PipelineWait,
+) -> Result<Option<&'a mut RayPipeline>, GpuError> {
+    builder.collect(cache);
     if cache.get_mut(&key).is_none() {
-        let pipeline = RayPipeline::new(
+        let waited = match wait {
+            PipelineWait::Background if builder.queue(ctx, render_pass, &key, fragment) => {
+                return Ok(None)
+            }
+            _ => builder.wait_for(&key, cache),
+        };
+        // Evicted pipelines are destroyed after the submissions in flight.
+        if !waited {
+            let pipeline = RayPipeline::new(
+                ctx,
+                render_pass,
+                fragment,
+                &key.bindings,
+                key.push_constant_bytes,
+                &key.specialization,
+            )?;
+            return Ok(Some(cache.insert(key, pipeline)));
+        }
+    }
+    Ok(cache.get_mut(&key))
+}
+
+/// A thread of the caster's own that builds the pipelines queued by
+/// [`PipelineWait::Background`] renders, one at a time (creating a pipeline
+/// needs no queue and is thread-safe on a device; the driver's pipeline
+/// cache is internally synchronised). Dropped, it skips what is still
+/// queued and joins the thread after the build in progress, before the
+/// caster destroys the render pass the builds name.
+#[derive(Default)]
+pub(super) struct PipelineBuilder {
+    shared: Arc<BuilderShared>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+#[derive(Default)]
+struct BuilderShared {
+    state: Mutex<BuilderState>,
+    /// Signalled when a job is queued or on shutdown (the thread waits).
+    queued: Condvar,
+    /// Signalled when a build finished (renders that wait for it).
+    built: Condvar,
+}
+
+#[derive(Default)]
+struct BuilderState {
+    jobs: std::collections::VecDeque<(PipelineKey, &'static Spirv)>,
+    /// Queued or building, not yet collected.
+    pending: Vec<PipelineKey>,
+    done: Vec<(PipelineKey, Result<RayPipeline, GpuError>)>,
+    /// Failed in the background: a render that needs one builds it itself
+    /// and so reports the error.
+    failed: Vec<PipelineKey>,
+    shutdown: bool,
+}
+
+impl PipelineBuilder {
+    /// Moves finished builds into `cache`.
+    fn collect(&mut self, cache: &mut RayPipelines) {
+        let done = std::mem::take(&mut lock_ignoring_poison(&self.shared.state).done);
+        for (key, built) in done {
+            match built {
+                Ok(pipeline) => {
+                    cache.insert(key, pipeline);
+                }
+                Err(e) => {
+                    tracing::warn!("background build of {:?} failed: {e}", key.shader);
+                    lock_ignoring_poison(&self.shared.state).failed.push(key);
+                }
+            }
+        }
+    }
+
+    /// Queues `key` unless it failed before; true when it is (or already
+    /// was) pending.
+    fn queue(
+        &mut self,
+        ctx: &Arc<GpuContext>,
+        render_pass: vk::RenderPass,
+        key: &PipelineKey,
+        fragment: &'static Spirv,
+    ) -> bool {
+        let mut state = lock_ignoring_poison(&self.shared.state);
+        if state.failed.contains(key) {
+            return false;
+        }
+        if !state.pending.contains(key) {
+            if self.thread.is_none() {
+                let shared = Arc::clone(&self.shared);
+                let ctx = Arc::clone(ctx);
+                match std::thread::Builder::new()
+                    .name("volpaint pipelines".into())
+                    .spawn(move || build_queued(&shared, &ctx, render_pass))
+                {
+                    Ok(thread) => self.thread = Some(thread),
+                    Err(e) => {
+                        tracing::warn!("no pipeline builder thread ({e}); building in place");
+                        return false;
+                    }
+                }
+            }
+            state.pending.push(key.clone());
+            state.jobs.push_back((key.clone(), fragment));
+            self.shared.queued.notify_all();
+        }
+        true
+    }
+
+    /// Waits for `key`'s background build when one is pending and moves
+    /// it into `cache`; false when there was none (or it failed).
+    fn wait_for(&mut self, key: &PipelineKey, cache: &mut RayPipelines) -> bool {
+        let mut state = lock_ignoring_poison(&self.shared.state);
+        if !state.pending.contains(key) {
+            return false;
+        }
+        while state.pending.contains(key) {
+            state = match self.shared.built.wait(state) {
+                Ok(s) => s,
+                Err(poisoned) => poisoned.into_inner(),
+            };
+        }
+        drop(state);
+        self.collect(cache);
+        cache.get_mut(key).is_some()
+    }
+
+    /// Pipelines queued or building now.
+    pub(super) fn pending(&self) -> usize {
+        lock_ignoring_poison(&self.shared.state).pending.len()
+    }
+}
+
+impl Drop for PipelineBuilder {
+    fn drop(&mut self) {
+        {
+            let mut state = lock_ignoring_poison(&self.shared.state);
+            state.shutdown = true;
+            state.jobs.clear();
+            self.shared.queued.notify_all();
+        }
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+        // Built but never collected: destroyed (deferred) with the state.
+        lock_ignoring_poison(&self.shared.state).done.clear();
+    }
+}
+
+fn build_queued(shared: &BuilderShared, ctx: &Arc<GpuContext>, render_pass: vk::RenderPass) {
+    // As the 3-D worker: a build never takes a core from the UI thread.
+    crate::app::priority::lower_current_thread_priority();
+    let mut state = lock_ignoring_poison(&shared.state);
+    loop {
+        if state.shutdown {
+            return;
+        }
+        let Some((key, fragment)) = state.jobs.pop_front() else {
+            state = match shared.queued.wait(state) {
+                Ok(s) => s,
+                Err(poisoned) => poisoned.into_inner(),
+            };
+            continue;
+        };
+        drop(state);
+        let built = RayPipeline::new(
             ctx,
             render_pass,
             fragment,
             &key.bindings,
             key.push_constant_bytes,
             &key.specialization,
-        )?;
-        return Ok(cache.insert(key, pipeline));
+        );
+        state = lock_ignoring_poison(&shared.state);
+        state.pending.retain(|k| *k != key);
+        state.done.push((key, built));
+        shared.built.notify_all();
     }
-    Ok(cache.get_mut(&key).expect("present: checked above"))
 }
 
 /// Checks that the next binding pushed onto `bindings` (built in binding

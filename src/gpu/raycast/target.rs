@@ -127,7 +127,7 @@ impl RayCaster {
     pub(super) fn submit_frame(
         &mut self,
         slot: usize,
-        shader: &Spirv,
+        shader: &'static Spirv,
         bindings: &[Binding],
         push: &[u8],
         specialization: Vec<u32>,
@@ -144,9 +144,14 @@ impl RayCaster {
             &self.ctx,
             self.render_pass,
             &mut self.pipelines,
+            &mut self.builder,
             key,
             shader,
-        )?;
+            self.pipeline_wait,
+        )?
+        .ok_or(RenderError::PipelineBuilding {
+            shader: shader.name,
+        })?;
         let pool = self.frames.slot_mut(slot).pool;
         let set = pipeline.create_set(pool, self.sampler, bindings)?;
         submit_draw(

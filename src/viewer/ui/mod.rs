@@ -268,10 +268,16 @@ pub struct ViewerUi {
     progressive: LevelChooser,
     /// The level of the 3-D frame shown.
     level3d: Level,
+    /// Ray-casting pipelines the 3-D worker builds in the background.
+    pipelines_building3d: usize,
+    /// The untrained model [`Request::warm_only`] renders, by material,
+    /// inputs and hidden units.
+    post_stand_in: Option<((u8, crate::features::Inputs, usize), MaterialView)>,
     /// A script's continuous orbit in progress, and what the last one
     /// measured (report `view3d`).
     drag: Option<ScriptedDrag>,
-    drag_stats: Option<DragStats>,
+    /// Every scripted drag so far, in order.
+    drags: Vec<DragStats>,
     /// 3-D frames delivered per progressive level label.
     levels_used: std::collections::BTreeMap<String, u64>,
     pixels_per_point: f32,
@@ -281,6 +287,10 @@ pub struct ViewerUi {
     latencies: Vec<StrokeLatency>,
     pending_latency: Option<PendingLatency>,
     frames_3d: u64,
+    /// Of those, frames lacking a mode asked for ([`super::view3d::Rendered::partial`]).
+    frames_3d_partial: u64,
+    /// Whether the newest 3-D frame lacked one.
+    last_partial_3d: bool,
     /// Slice textures rebuilt (image made and uploaded) and their UI-thread ms.
     slice_rebuilds: u64,
     slice_rebuild_ms: f64,
@@ -443,8 +453,10 @@ impl ViewerUi {
                     .unwrap_or(crate::gpu::progressive::DEFAULT_BUDGET_MS),
             ),
             level3d: LEVELS[0],
+            pipelines_building3d: 0,
+            post_stand_in: None,
             drag: None,
-            drag_stats: None,
+            drags: Vec::new(),
             levels_used: std::collections::BTreeMap::new(),
             pixels_per_point: 1.0,
             colour_bar_px: None,
@@ -452,6 +464,8 @@ impl ViewerUi {
             latencies: Vec::new(),
             pending_latency: None,
             frames_3d: 0,
+            frames_3d_partial: 0,
+            last_partial_3d: false,
             slice_rebuilds: 0,
             slice_rebuild_ms: 0.0,
             errors: Vec::new(),
@@ -737,6 +751,7 @@ struct ScriptedDrag {
     over: Duration,
     motion: Motion,
     frames_at_start: u64,
+    partial_at_start: u64,
     slice_updates_at_start: u64,
 }
 
@@ -771,6 +786,8 @@ struct DragStats {
     kind: &'static str,
     /// 3-D frames delivered during the drag, and its length.
     frames: u64,
+    /// Of those, frames lacking a mode (a compare's POST while it builds).
+    partial_frames: u64,
     /// Slice images rebuilt during the drag (any of the three).
     slice_updates: u64,
     seconds: f64,
@@ -778,4 +795,34 @@ struct DragStats {
     /// From the end of the drag to the first full-quality frame requested
     /// after it.
     refine_ms: Option<f64>,
+}
+
+impl DragStats {
+    fn fps(&self) -> f64 {
+        self.frames as f64 / self.seconds.max(1e-9)
+    }
+
+    /// Frames with every mode asked for (a compare's both halves).
+    fn complete_fps(&self) -> f64 {
+        (self.frames - self.partial_frames) as f64 / self.seconds.max(1e-9)
+    }
+
+    /// Slice images per second during the drag (a slice sweep's own rate;
+    /// the 3-D view follows only with slicers shown).
+    fn slice_fps(&self) -> f64 {
+        self.slice_updates as f64 / self.seconds.max(1e-9)
+    }
+
+    fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "kind": self.kind,
+            "seconds": self.seconds,
+            "frames": self.frames,
+            "interactive_fps": self.fps(),
+            "complete_fps": self.complete_fps(),
+            "partial_frames": self.partial_frames,
+            "slice_fps": self.slice_fps(),
+            "refine_ms": self.refine_ms,
+        })
+    }
 }

@@ -101,9 +101,14 @@ impl ViewerUi {
             ui.label(format!("UI {ui_fps:.0} fps"));
             ui.label(match self.render_ms {
                 Some(ms) => format!(
-                    "3-D {:.1} fps · {}",
+                    "3-D {:.1} fps · {}{}",
                     1e3 / ms.max(1e-3),
-                    self.level3d.label()
+                    self.level3d.label(),
+                    if self.pipelines_building3d > 0 {
+                        " · building shaders"
+                    } else {
+                        ""
+                    }
                 ),
                 None => "3-D –".into(),
             });

@@ -29,18 +29,21 @@ impl ViewerUi {
             "volume_dims": self.app.volume().dims(),
             "slice_rebuilds": self.slice_rebuilds,
             "slice_rebuild_ms": self.slice_rebuild_ms,
-            // Progressive 3-D: frames per second delivered during the last
-            // scripted drag, ms from its end to the full-quality frame,
-            // frames per level.
+            // Progressive 3-D: the last scripted drag's frames per second
+            // delivered, ms from its end to the full-quality frame; frames
+            // per level; each drag's figures in `drags`.
             "view3d": {
                 "budget_ms": self.progressive.budget_ms,
-                "interactive_fps": self.drag_stats.as_ref().map(|s| s.frames as f64 / s.seconds.max(1e-9)),
-                "drag_frames": self.drag_stats.as_ref().map(|s| s.frames),
-                "drag_kind": self.drag_stats.as_ref().map(|s| s.kind),
-                // Slice images per second during the drag (a slice sweep's
-                // own rate; the 3-D view follows only with slicers shown).
-                "drag_slice_fps": self.drag_stats.as_ref().map(|s| s.slice_updates as f64 / s.seconds.max(1e-9)),
-                "refine_ms": self.drag_stats.as_ref().and_then(|s| s.refine_ms),
+                "interactive_fps": self.drags.last().map(DragStats::fps),
+                "drag_frames": self.drags.last().map(|s| s.frames),
+                "complete_fps": self.drags.last().map(DragStats::complete_fps),
+                "partial_frames": self.drags.last().map(|s| s.partial_frames),
+                "drag_kind": self.drags.last().map(|s| s.kind),
+                "drag_slice_fps": self.drags.last().map(DragStats::slice_fps),
+                "refine_ms": self.drags.last().and_then(|s| s.refine_ms),
+                // The newest frame lacked a mode asked for (POST building).
+                "last_partial": self.last_partial_3d,
+                "drags": self.drags.iter().map(DragStats::to_json).collect::<Vec<_>>(),
                 "levels": self.levels_used,
             },
             "errors": self.errors,

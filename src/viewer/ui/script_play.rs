@@ -40,6 +40,7 @@ impl ViewerUi {
         let stats = done.then(|| DragStats {
             kind,
             frames: self.frames_3d - d.frames_at_start,
+            partial_frames: self.frames_3d_partial - d.partial_at_start,
             slice_updates: self.slice_rebuilds - d.slice_updates_at_start,
             seconds: d.start.elapsed().as_secs_f64(),
             ended: Instant::now(),
@@ -52,7 +53,7 @@ impl ViewerUi {
         }
         if let Some(s) = stats {
             self.drag = None;
-            self.drag_stats = Some(s);
+            self.drags.push(s);
         }
         Ok(!done)
     }
@@ -119,6 +120,7 @@ impl ViewerUi {
                         applied: [0.0, 0.0],
                     },
                     frames_at_start: self.frames_3d,
+                    partial_at_start: self.frames_3d_partial,
                     slice_updates_at_start: self.slice_rebuilds,
                 });
             }
@@ -132,6 +134,7 @@ impl ViewerUi {
                         to,
                     },
                     frames_at_start: self.frames_3d,
+                    partial_at_start: self.frames_3d_partial,
                     slice_updates_at_start: self.slice_rebuilds,
                 });
             }

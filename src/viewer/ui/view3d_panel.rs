@@ -1,6 +1,9 @@
 //! The 3-D view: what is asked of the worker, and showing what it delivers.
 
 use super::*;
+use crate::classify::mlp::{Mlp, MlpParams};
+use crate::classify::model::AnyClassifier;
+use crate::features::FeatureSpec;
 
 impl ViewerUi {
     pub(super) fn render_request(&self, width: u32, height: u32) -> Request {
@@ -52,7 +55,49 @@ impl ViewerUi {
             compare: view.compare,
             materials,
             level: LEVELS[0],
+            warm_only: false,
         }
+    }
+
+    /// An untrained model of the selected material's learner and inputs,
+    /// for [`Request::warm_only`] (MLPs on the paper's inputs: a bank is
+    /// fitted, and an SVM's pipeline depends on its support vectors, only
+    /// once training ran).
+    fn post_stand_in(&mut self) -> Option<MaterialView> {
+        let m = self
+            .app
+            .selected()
+            .or_else(|| self.app.materials().first())?;
+        let Learner::Mlp { hidden } = m.learner else {
+            return None;
+        };
+        if m.bank.is_some() {
+            return None;
+        }
+        let key = (m.id.0, m.inputs, hidden);
+        if let Some((k, view)) = &self.post_stand_in {
+            if *k == key {
+                return Some(view.clone());
+            }
+        }
+        let colour = m.colour;
+        let spec = FeatureSpec::for_volume(self.app.volume(), m.inputs).ok()?;
+        let params = MlpParams {
+            hidden,
+            ..MlpParams::default()
+        };
+        let mlp = Mlp::new(spec.len(), params).ok()?;
+        let view = MaterialView {
+            key: key.0,
+            material: GpuMaterial::new(colour),
+            classifier: Arc::new(AnyClassifier::Mlp(mlp)),
+            spec: Arc::new(spec),
+            // No trainer or file model has it: the worker's caches keyed by
+            // generation (POST's skipping grid) never mistake the two.
+            model_generation: u64::MAX,
+        };
+        self.post_stand_in = Some((key, view.clone()));
+        Some(view)
     }
 
     pub(super) fn receive_3d(&mut self, ctx: &egui::Context) {
@@ -74,8 +119,9 @@ impl ViewerUi {
             result.total_ms - result.classify_ms.unwrap_or(0.0),
         );
         self.level3d = result.level;
+        self.pipelines_building3d = result.pipelines_building;
         *self.levels_used.entry(result.level.label()).or_default() += 1;
-        if let Some(s) = &mut self.drag_stats {
+        if let Some(s) = self.drags.last_mut() {
             if s.refine_ms.is_none() && result.level.index == 0 && result.requested_at >= s.ended {
                 s.refine_ms = Some(s.ended.elapsed().as_secs_f64() * 1e3);
             }
@@ -95,6 +141,8 @@ impl ViewerUi {
             }
         }
         self.frames_3d += 1;
+        self.frames_3d_partial += u64::from(result.partial);
+        self.last_partial_3d = result.partial;
         let mut textures = Vec::new();
         for (mode, frame) in &result.frames {
             self.frame3d_s[usize::from(*mode == RenderMode::Post)] = Some(frame.wall_s);
@@ -172,6 +220,12 @@ impl ViewerUi {
             _ctx.request_repaint_after(crate::gpu::progressive::STILL_AFTER);
         }
         let nothing = request.materials.is_empty();
+        if nothing && (view.compare || view.render_mode == RenderMode::Post) {
+            if let Some(stand_in) = self.post_stand_in() {
+                request.materials = vec![stand_in];
+                request.warm_only = true;
+            }
+        }
         self.view3d.request(request);
         let shown: Vec<(Rect, Rect)> = (0..panes.min(self.textures3d.len()))
             .map(|i| {
@@ -205,6 +259,15 @@ impl ViewerUi {
                 format!("{mode:?}").to_uppercase(),
                 egui::FontId::proportional(12.0),
                 Color32::LIGHT_GRAY,
+            );
+        }
+        if view.compare && shown.len() == 1 && self.pipelines_building3d > 0 {
+            painter.text(
+                Pos2::new(area.min.x + 1.5 * pane_w, area.center().y),
+                egui::Align2::CENTER_CENTER,
+                "POST: building its shaders…",
+                egui::FontId::proportional(14.0),
+                Color32::GRAY,
             );
         }
         if nothing {
