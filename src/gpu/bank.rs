@@ -130,8 +130,7 @@ pub struct BankOptions {
 
 impl BankOptions {
     fn tiled_on(&self, ctx: &GpuContext) -> bool {
-        self.tiled
-            .unwrap_or(ctx.adapter().device_type != vk::PhysicalDeviceType::CPU)
+        self.tiled.unwrap_or(!ctx.adapter().is_cpu())
     }
 }
 

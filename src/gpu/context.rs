@@ -214,6 +214,16 @@ pub struct AdapterInfo {
     pub driver_key: DriverKey,
 }
 
+impl AdapterInfo {
+    /// A CPU Vulkan driver (lavapipe, SwiftShader): it runs the shaders on
+    /// the cores the CPU paths use, so those paths are chosen where they
+    /// are faster (classification, host-side occupancy, packed POST
+    /// fetches, the feature bank).
+    pub fn is_cpu(&self) -> bool {
+        self.device_type == vk::PhysicalDeviceType::CPU
+    }
+}
+
 pub struct GpuContext {
     // Field order is not relied on for destruction: Drop below is explicit.
     allocator: ManuallyDrop<Mutex<Allocator>>,

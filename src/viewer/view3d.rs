@@ -646,8 +646,7 @@ impl Worker {
             // GPU path cannot bind. On a GPU the bank is filtered there once
             // per spec (GpuClassifier keeps its images) and reclassifying
             // after training is one dispatch.
-            let on_cpu = self.classifier.context().adapter().device_type
-                == ash::vk::PhysicalDeviceType::CPU
+            let on_cpu = self.classifier.context().adapter().is_cpu()
                 || (m.spec.bank.is_some() && crate::gpu::bank::fits_gpu(&m.spec).is_err());
             let image = if on_cpu {
                 let values = crate::classify::apply::classify_volume(

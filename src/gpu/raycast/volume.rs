@@ -217,7 +217,7 @@ impl RayCaster {
         let wanted = match fetch {
             PostFetch::Trilinear => false,
             PostFetch::Packed => true,
-            PostFetch::Auto => self.ctx.adapter().device_type == vk::PhysicalDeviceType::CPU,
+            PostFetch::Auto => self.ctx.adapter().is_cpu(),
         };
         if !wanted || volume.texture.channels != 1 {
             return None;

@@ -446,7 +446,7 @@ impl ViewerUi {
             quit_prompt: false,
             quit_confirmed: false,
             recovery: Vec::new(),
-            cpu_adapter: ctx.adapter().device_type == ash::vk::PhysicalDeviceType::CPU,
+            cpu_adapter: ctx.adapter().is_cpu(),
             progressive: LevelChooser::new(
                 options
                     .budget_ms
