@@ -177,7 +177,19 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
         return super::bricked::classify(args);
     }
     let model = ModelFile::load(&args.model)?;
-    let volume = super::load_volume(&args.volume, &args.raw)?;
+    // The volume is read (a .nii.gz decoded) on a worker while Vulkan
+    // starts for `--device`: the two are 30-150 ms each on Colin27 and
+    // 256³ (BENCHMARKS.md, "Batch output"). The device depends on the
+    // bank's layout only, which the model's spec already has.
+    let (volume, gpu) = std::thread::scope(|scope| {
+        let reading = scope.spawn(|| super::load_volume(&args.volume, &args.raw));
+        let gpu = select_device(&args, &model.features);
+        let volume = reading
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        (volume, gpu)
+    });
+    let volume = volume?;
     // Validate the truth before the (long) classification, not after.
     let truth_mask = match &args.truth {
         Some(t) => Some(load_truth_mask(
@@ -191,7 +203,7 @@ pub fn run(args: ClassifyArgs) -> Result<()> {
     let warnings = model.check_volume(&volume)?;
     let (spec, percentile) = model.spec_for_stats(volume.all_stats(), args.normalise.into());
     report_normalisation(&warnings, args.normalise, percentile);
-    let gpu = select_device(&args, &spec)?;
+    let gpu = gpu?;
     let mut channels = Vec::new();
     match gpu {
         None => {
