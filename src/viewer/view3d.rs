@@ -298,6 +298,12 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
         .map_err(|e| e.to_string())?;
         let mut caster = RayCaster::new(&ctx).map_err(|e| e.to_string())?;
         caster.upload_volume(&volume).map_err(|e| e.to_string())?;
+        // While the user paints the first strokes, not after the first:
+        // PRE is the default mode and shades; a CPU driver's PRE packs the
+        // certainty on the host (render_pre below).
+        caster
+            .prepare_shading(ctx.adapter().is_cpu())
+            .map_err(|e| e.to_string())?;
         // The classifier reads the ray caster's copy (one upload, one copy
         // in GPU memory) when the caster's texel format serves it.
         let mut classifier = GpuClassifier::new(&ctx);

@@ -330,6 +330,24 @@ impl RayCaster {
         Ok(())
     }
 
+    /// Builds what the first shaded PRE frame would: the normals, and with
+    /// `host_packing` (for [`RayCaster::pack_certainty_from_host`]) their
+    /// host copy. The viewer calls it when a volume opens, so that the
+    /// first stroke's 3-D update does not pay for them (BENCHMARKS.md,
+    /// "Stroke to 3-D on Colin27").
+    pub fn prepare_shading(&mut self, host_packing: bool) -> Result<(), RenderError> {
+        self.ensure_normals()?;
+        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+        if host_packing && volume.normals_host.is_none() {
+            let normals = volume
+                .normals
+                .as_mut()
+                .ok_or_else(|| GpuError::Internal("normals missing after building".into()))?;
+            volume.normals_host = Some(self.staging.readback_image_3d(normals)?);
+        }
+        Ok(())
+    }
+
     /// [`RayCaster::ensure_packed`] for `certainty` (as uploaded by
     /// [`RayCaster::upload_certainty`]) from its `values` on the host: the
     /// normals are read back once per volume, and each packing writes the
