@@ -32,6 +32,10 @@
 //!   comes from queue order plus the barriers each recording makes (image
 //!   states tracked in [`Image3d`]). Synchronisation validation checks this
 //!   in every test.
+//! - Building a pipeline needs no queue: the ray caster may build one on a
+//!   thread of its own ([`raycast::PipelineWait::Background`]) while its
+//!   owner records and submits. That thread is joined before the caster
+//!   destroys the render pass its builds name.
 //! - The context is dropped last (every resource holds an `Arc` to it): it
 //!   waits for the device, runs the deferred destructions, then frees the
 //!   allocator and the device.

@@ -456,38 +456,46 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
 /// A side of the tiny frames that build a level's pipelines.
 const WARM_FRAME_PX: u32 = 8;
 
+/// `base` as a tiny frame at the first level of each ray step (a
+/// specialization per step) that `levels` has, skipping `done` steps.
+fn tiny_frame_per_step(base: &Request, levels: &[Level], mut done: Vec<f32>) -> Vec<Request> {
+    let mut tiny = Vec::new();
+    for level in levels {
+        if done.contains(&level.step_factor) {
+            continue;
+        }
+        done.push(level.step_factor);
+        let mut settings = level.apply(&base.settings);
+        settings.width = WARM_FRAME_PX;
+        settings.height = WARM_FRAME_PX;
+        tiny.push(Request {
+            settings,
+            level: *level,
+            ..base.clone()
+        });
+    }
+    tiny
+}
+
 impl Worker {
     /// After a full frame, while nothing else is asked for: one tiny frame
     /// at each other ray step of the progressive levels, which queues
-    /// their pipelines (a specialization per step) on the caster's builder
-    /// thread before the first drag needs them (a POST pipeline takes
-    /// seconds to build on lavapipe). Cheap: nothing waits for the builds.
+    /// their pipelines on the caster's builder thread before the first
+    /// drag needs them (a POST pipeline takes seconds to build on
+    /// lavapipe). Cheap: nothing waits for the builds.
     fn warm_reduced_levels(&mut self, full: &Request, lock: &Mutex<Shared>) {
-        let mut steps_done = vec![LEVELS[0].step_factor];
-        for level in &LEVELS[1..] {
-            if steps_done.contains(&level.step_factor) {
-                continue;
-            }
-            steps_done.push(level.step_factor);
+        for warm in tiny_frame_per_step(full, &LEVELS[1..], vec![LEVELS[0].step_factor]) {
             if lock
                 .lock()
                 .map_or(true, |s| s.request.is_some() || s.shutdown)
             {
                 return;
             }
-            let mut settings = level.apply(&full.settings);
-            settings.width = WARM_FRAME_PX;
-            settings.height = WARM_FRAME_PX;
-            let warm = Request {
-                settings,
-                level: *level,
-                ..full.clone()
-            };
             let started = Instant::now();
             let (rendered, _) = self.render(&warm, started);
             tracing::debug!(
                 "3-D: warmed the {} pipelines in {:.0} ms ({} building){}",
-                level.label(),
+                warm.level.label(),
                 rendered.total_ms,
                 rendered.pipelines_building,
                 rendered
@@ -502,21 +510,8 @@ impl Worker {
     /// step of the progressive levels (tiny frames; nothing waits, nothing
     /// is shown). Already built, each costs a tiny frame.
     fn prewarm(&mut self, request: &Request) {
-        let mut steps_done = Vec::new();
         self.caster.set_pipeline_wait(PipelineWait::Background);
-        for level in &LEVELS {
-            if steps_done.contains(&level.step_factor) {
-                continue;
-            }
-            steps_done.push(level.step_factor);
-            let mut settings = level.apply(&request.settings);
-            settings.width = WARM_FRAME_PX;
-            settings.height = WARM_FRAME_PX;
-            let warm = Request {
-                settings,
-                level: *level,
-                ..request.clone()
-            };
+        for warm in tiny_frame_per_step(request, &LEVELS, Vec::new()) {
             match self.render_post(&warm) {
                 Ok(_) | Err(ViewError::Building) => {}
                 Err(e) => tracing::debug!("3-D: no POST pipeline to prewarm ({e})"),

@@ -128,6 +128,22 @@ impl RayPipeline {
         Ok(p)
     }
 
+    fn for_key(
+        ctx: &Arc<GpuContext>,
+        render_pass: vk::RenderPass,
+        key: &PipelineKey,
+        fragment: &Spirv,
+    ) -> Result<RayPipeline, GpuError> {
+        RayPipeline::new(
+            ctx,
+            render_pass,
+            fragment,
+            &key.bindings,
+            key.push_constant_bytes,
+            &key.specialization,
+        )
+    }
+
     /// Allocates a set from a frame slot's `pool` and writes `resources`
     /// (binding order).
     pub(super) fn create_set(
@@ -262,14 +278,7 @@ pub(super) fn pipeline_for<'a>(
         };
         // Evicted pipelines are destroyed after the submissions in flight.
         if !waited {
-            let pipeline = RayPipeline::new(
-                ctx,
-                render_pass,
-                fragment,
-                &key.bindings,
-                key.push_constant_bytes,
-                &key.specialization,
-            )?;
+            let pipeline = RayPipeline::for_key(ctx, render_pass, &key, fragment)?;
             return Ok(Some(cache.insert(key, pipeline)));
         }
     }
@@ -417,14 +426,7 @@ fn build_queued(shared: &BuilderShared, ctx: &Arc<GpuContext>, render_pass: vk::
             continue;
         };
         drop(state);
-        let built = RayPipeline::new(
-            ctx,
-            render_pass,
-            fragment,
-            &key.bindings,
-            key.push_constant_bytes,
-            &key.specialization,
-        );
+        let built = RayPipeline::for_key(ctx, render_pass, &key, fragment);
         state = lock_ignoring_poison(&shared.state);
         state.pending.retain(|k| *k != key);
         state.done.push((key, built));
