@@ -449,3 +449,115 @@ fn post_samples_the_bank_per_ray_sample() {
     drop(caster);
     assert_no_validation_messages(ctx.validation_log());
 }
+
+/// POST skipping for a bank MLP: the per-brick bounds take the bank's
+/// slots from its images as the GPU stored them (read back once), so the
+/// skipped bricks are certified empty and the frame is the plain frame to
+/// within one step of 1/255; the background's bricks are skipped.
+#[test]
+fn post_skipping_with_a_bank_leaves_the_image_unchanged() {
+    use volpaint::classify::mlp::{Mlp, MlpParams};
+    use volpaint::gpu::raycast::{Material, RenderSettings, BRICK_VOXELS};
+    use volpaint::gpu::{BrickRanges, FullBricks, OrbitCamera};
+    use volpaint::volume::phantom::{generate, PhantomParams};
+    let ctx = context();
+    let phantom = generate(&PhantomParams {
+        size: 40,
+        ..PhantomParams::default()
+    })
+    .unwrap();
+    let vol = phantom.volume;
+    let inputs = Inputs {
+        value: true,
+        gradient: false,
+        neighbors: false,
+        position: None,
+    };
+    let spec = bank_spec(
+        &vol,
+        &[BankGroup::Smooth, BankGroup::Laplacian],
+        &[1.5, 3.0],
+        inputs,
+    );
+    // Certainty high where the value and its 1.5 mm smoothing are bright:
+    // σ(8 σ(20 (value + smooth) − 12) − 4), under 0.02 in the background.
+    let names = spec.names();
+    let smooth = names
+        .iter()
+        .position(|n| n.contains("smooth"))
+        .expect("a smooth feature");
+    let value = names
+        .iter()
+        .position(|n| n == "value")
+        .expect("the value input");
+    let n = spec.len();
+    let mut w1 = vec![0.0f32; 2 * n];
+    w1[value] = 20.0;
+    w1[smooth] = 20.0;
+    w1[n + smooth] = 0.5;
+    let mlp = Mlp::from_weights(
+        n,
+        &w1,
+        &[-12.0, 0.0],
+        &[8.0, 0.5],
+        -4.25,
+        MlpParams::default(),
+    )
+    .unwrap();
+    let model = AnyClassifier::Mlp(mlp);
+    let (mut caster, classifier) = gpu_support::caster_and_classifier(&ctx, &vol);
+    drop(classifier);
+    let material = Material {
+        max_opacity: 0.3,
+        ..Material::new([1.0, 0.6, 0.3])
+    };
+    let settings = RenderSettings {
+        width: 80,
+        height: 80,
+        camera: OrbitCamera::new(30.0, 20.0, 3.0),
+        ..RenderSettings::default()
+    };
+    let ranges = BrickRanges::new(&vol, BRICK_VOXELS).unwrap();
+    // Built before any POST frame: the bounds filter the bank themselves.
+    let occ = caster
+        .build_post_occupancy(&ranges, &[&model], &spec, FullBricks::NeighbourShading)
+        .unwrap();
+    let counts = occ.brick_counts(&[material]);
+    assert!(counts.empty > 0 && counts.mixed > 0, "{counts:?}");
+    assert_eq!(counts.full, 0, "a bank model marks no full bricks");
+    let plain = caster
+        .render_post(&[&model], &spec, &[material], &settings, WeightSource::Auto)
+        .unwrap();
+    assert!(
+        plain.coverage() > 200,
+        "only {} pixels drawn",
+        plain.coverage()
+    );
+    let skipped = caster
+        .render_post_with(
+            &[&model],
+            &spec,
+            &[material],
+            &settings,
+            WeightSource::Auto,
+            Some(&occ),
+        )
+        .unwrap();
+    let worst = plain
+        .rgba
+        .iter()
+        .zip(&skipped.rgba)
+        .map(|(a, b)| a.abs_diff(*b))
+        .max();
+    println!("bank POST skipping: {counts:?}, worst channel difference {worst:?}");
+    assert!(worst <= Some(1), "{worst:?}");
+    // The ranges are read back once per bank: a second build reuses them.
+    let again = caster
+        .build_post_occupancy(&ranges, &[&model], &spec, FullBricks::Off)
+        .unwrap();
+    assert_eq!(again.brick_counts(&[material]), counts);
+    drop(occ);
+    drop(again);
+    drop(caster);
+    assert_no_validation_messages(ctx.validation_log());
+}

@@ -492,10 +492,10 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
             "warning: POST with SVM models evaluates all {n_sv} support vectors at every ray sample; this is far slower than --mode pre (which classifies each voxel once)"
         );
     }
-    // Certified brick bounds need MLPs on the paper's inputs; SVM and
-    // feature-bank models render without skipping.
+    // Certified brick bounds need MLPs (on the paper's inputs or a bank);
+    // SVMs render without skipping.
     let start = Instant::now();
-    let occupancy = if l.skipping && n_sv == 0 && scene.spec.bank.is_none() {
+    let occupancy = if l.skipping && n_sv == 0 {
         if l.post_ranges.get().is_none() {
             let _ = l
                 .post_ranges
@@ -512,6 +512,15 @@ fn render_post(l: &Loaded, scene: &Scene, caster: &mut RayCaster) -> Result<Rend
         None
     };
     let classify_s = start.elapsed().as_secs_f64();
+    if let Some(o) = &occupancy {
+        let c = o.brick_counts(&scene.materials);
+        tracing::info!(
+            "POST skipping: {} empty, {} full, {} mixed bricks",
+            c.empty,
+            c.full,
+            c.mixed
+        );
+    }
     let frame = caster.render_post_with(
         &classifiers,
         &scene.spec,

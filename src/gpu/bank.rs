@@ -104,7 +104,7 @@ impl BankFormat {
 
     /// Decodes one stored component (little-endian bytes of the texel
     /// format) to the normalised feature value.
-    fn decode(self, bytes: &[u8]) -> f32 {
+    pub(crate) fn decode(self, bytes: &[u8]) -> f32 {
         match self {
             BankFormat::R16Unorm => {
                 let t = f32::from(u16::from_le_bytes([bytes[0], bytes[1]])) / 65535.0;

@@ -26,6 +26,12 @@
 //! check the bound against brute-force sampling of the shader's feature
 //! computation. SVMs get no bound (their RBF sums would need kernel-distance
 //! intervals per support vector): POST with SVMs does not skip.
+//!
+//! A feature-bank model's bank inputs are sampled trilinearly from the
+//! bank's images, so a sample sees a convex combination of the texels in
+//! its brick plus a 1-voxel apron: [`BankBrickRanges`] takes each slot's
+//! range over that window from the images as the GPU stored them (read
+//! back once per bank), decoded as features.glsl decodes them.
 
 use rayon::prelude::*;
 
@@ -299,6 +305,101 @@ fn brick_reduce(
     grid
 }
 
+/// Outward margin on a bank slot's range, relative to its magnitude: the
+/// driver's filtering weights (fixed point on some GPUs) and the f32 decode
+/// of 16-bit texels.
+const BANK_REL_MARGIN: f64 = 1e-4;
+
+/// Per-brick ranges of the feature bank's slots as the POST shader samples
+/// them ([`BankBrickRanges::add_image`], one image of four slots at a time,
+/// in the bank's packing order).
+#[derive(Clone, Debug)]
+pub struct BankBrickRanges {
+    dims: [usize; 3],
+    side: usize,
+    /// Per slot, per brick (x fastest): min / max over the 1-voxel apron.
+    slots: Vec<Vec<[f32; 2]>>,
+    /// Per brick: a non-finite texel within the apron (no useful bound).
+    non_finite: Vec<bool>,
+}
+
+impl BankBrickRanges {
+    pub fn new(dims: [usize; 3], side: u32) -> Result<BankBrickRanges, PostBoundsError> {
+        if !(1..=64).contains(&side) {
+            return Err(PostBoundsError::BrickSide(side));
+        }
+        let side = side as usize;
+        let n_bricks = dims.map(|d| d.div_ceil(side)).iter().product();
+        Ok(BankBrickRanges {
+            dims,
+            side,
+            slots: Vec::new(),
+            non_finite: vec![false; n_bricks],
+        })
+    }
+
+    /// Adds the four slots of one bank image: `texels` as read back (RGBA,
+    /// x fastest) in `format`.
+    pub fn add_image(
+        &mut self,
+        texels: &[u8],
+        format: super::bank::BankFormat,
+    ) -> Result<(), PostBoundsError> {
+        let n = self.dims.iter().product::<usize>();
+        let bytes = format.bytes_per_slot() as usize;
+        if texels.len() != n * 4 * bytes {
+            return Err(PostBoundsError::Mismatch(format!(
+                "a bank image of {} bytes for {n} RGBA texels of {bytes} bytes each",
+                texels.len()
+            )));
+        }
+        let mut field = vec![0.0f32; n];
+        for c in 0..4 {
+            field.par_iter_mut().enumerate().for_each(|(i, v)| {
+                let at = (i * 4 + c) * bytes;
+                *v = format.decode(&texels[at..at + bytes]);
+            });
+            if field.par_iter().any(|v| !v.is_finite()) {
+                let bad: Vec<f32> = field
+                    .par_iter()
+                    .map(|v| f32::from(u8::from(!v.is_finite())))
+                    .collect();
+                let flags = brick_reduce(&bad, self.dims, self.side, 1, 0.0, f32::max);
+                for (f, b) in self.non_finite.iter_mut().zip(flags) {
+                    *f |= b > 0.0;
+                }
+            }
+            let lo = brick_reduce(&field, self.dims, self.side, 1, f32::INFINITY, f32::min);
+            let hi = brick_reduce(&field, self.dims, self.side, 1, f32::NEG_INFINITY, f32::max);
+            self.slots
+                .push(lo.into_iter().zip(hi).map(|(l, h)| [l, h]).collect());
+        }
+        Ok(())
+    }
+
+    /// Slots added so far (four per image).
+    pub fn slots(&self) -> usize {
+        self.slots.len()
+    }
+
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+
+    pub fn brick_side(&self) -> usize {
+        self.side
+    }
+
+    fn push_intervals(&self, b: usize, out: &mut Vec<Interval>) {
+        for slot in &self.slots {
+            let [lo, hi] = slot[b];
+            let (lo, hi) = (f64::from(lo), f64::from(hi));
+            let by = BANK_REL_MARGIN * lo.abs().max(hi.abs()) + NORM_MARGIN;
+            out.push(Interval { lo, hi }.widen(by));
+        }
+    }
+}
+
 /// features.glsl's `normalise` over a raw interval (monotone: clamp of an
 /// affine map), widened for the shader's f32 rounding.
 fn normalise(raw: [f32; 2], offset: f32, scale: f32) -> Interval {
@@ -431,8 +532,13 @@ fn feature_intervals(
 /// Per brick (x fastest), `[lo, hi]` of the certainty `mlp` gives any POST
 /// ray sample in it (as f32, clamped to [0, 1]). `params` are the feature
 /// constants the shader gets (`gpu::classify::feature_params_for`).
+///
+/// With `bank` (a bank model), `mlp` takes the shader's inputs: the
+/// paper's inputs of `spec`, then the bank's slots in packing order
+/// (`gpu::bank::gpu_input_order`, padding slots with weight 0).
 pub fn mlp_certainty_bounds(
     ranges: &BrickRanges,
+    bank: Option<&BankBrickRanges>,
     spec: &FeatureSpec,
     params: &FeatureParams,
     mlp: &Mlp,
@@ -443,10 +549,27 @@ pub fn mlp_certainty_bounds(
             spec.channels, ranges.channels
         )));
     }
-    let n_features = spec.len();
+    let n_features = match bank {
+        Some(bank) => {
+            if bank.dims != ranges.dims || bank.side != ranges.side {
+                return Err(PostBoundsError::Mismatch(format!(
+                    "bank ranges for {:?} voxels in {}³ bricks, volume ranges for {:?} in {}³",
+                    bank.dims, bank.side, ranges.dims, ranges.side
+                )));
+            }
+            let i = spec.inputs;
+            let c = spec.channels;
+            usize::from(i.value) * c
+                + usize::from(i.gradient)
+                + usize::from(i.neighbors) * 6 * c
+                + usize::from(i.position.is_some()) * 3
+                + bank.slots()
+        }
+        None => spec.len(),
+    };
     if mlp.n_inputs() != n_features {
         return Err(PostBoundsError::Mismatch(format!(
-            "the MLP takes {} inputs, the feature spec defines {n_features}",
+            "the MLP takes {} inputs, the shader has {n_features}",
             mlp.n_inputs()
         )));
     }
@@ -466,11 +589,14 @@ pub fn mlp_certainty_bounds(
         .map_init(
             || (Vec::with_capacity(n_features), Vec::with_capacity(w2.len())),
             |(x, hidden), b| {
-                if !finite {
+                if !finite || bank.is_some_and(|k| k.non_finite[b]) {
                     // Inf − Inf sums are NaN, which the shader maps to 0.
                     return [0.0, 1.0];
                 }
                 feature_intervals(ranges, b, spec, params, x);
+                if let Some(bank) = bank {
+                    bank.push_intervals(b, x);
+                }
                 hidden.clear();
                 for (h, &bias) in b1.iter().enumerate() {
                     let row = &w1[h * n_features..(h + 1) * n_features];
@@ -611,7 +737,7 @@ mod tests {
         );
         let ranges = BrickRanges::new(&volume, 8).expect("ranges");
         let mlp = net();
-        let bounds = mlp_certainty_bounds(&ranges, &spec, &params, &mlp).expect("bounds");
+        let bounds = mlp_certainty_bounds(&ranges, None, &spec, &params, &mlp).expect("bounds");
         let [bx, by, bz] = ranges.bricks();
         assert_eq!(bounds.len(), bx * by * bz);
         // A fixed LCG: reproducible without a dependency.

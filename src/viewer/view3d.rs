@@ -757,11 +757,10 @@ impl Worker {
             .iter()
             .map(|m| (m.key, m.model_generation))
             .collect();
-        // Certified bounds need MLPs on the paper's inputs.
-        let all_mlp = first.spec.bank.is_none()
-            && classifiers
-                .iter()
-                .all(|c| matches!(c, AnyClassifier::Mlp(_)));
+        // Certified bounds need MLPs (on the paper's inputs or a bank).
+        let all_mlp = classifiers
+            .iter()
+            .all(|c| matches!(c, AnyClassifier::Mlp(_)));
         if self
             .post_occupancy
             .as_ref()

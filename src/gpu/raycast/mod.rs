@@ -69,7 +69,7 @@ use super::frames::{BufferRange, DescriptorBudget, FrameSlots, FrameTicket};
 use super::gpu_data::{BankClassifySpecialization, ClassifySpecialization, FeatureParams};
 use super::gpu_model::{mlp_weights, storage_block, MlpBlock, ModelBlockError};
 use super::memory::colour_range;
-use super::post_bounds::BrickRanges;
+use super::post_bounds::{BankBrickRanges, BrickRanges};
 use super::submission::SubmissionId;
 use super::volume_texture::{GpuVolumeImage, SharedVolume, VolumeTexels};
 use super::{
@@ -171,6 +171,9 @@ struct RenderVolume {
     /// filtered on first use, kept while the bank and its normalisation
     /// stay (a retrained model keeps them).
     bank: Option<(BankKey, GpuBankImages)>,
+    /// The per-brick ranges of `bank`'s images for POST skipping, by bank
+    /// and brick side ([`RayCaster::build_post_occupancy`]).
+    bank_ranges: Option<(BankKey, usize, Arc<BankBrickRanges>)>,
 }
 
 /// First binding of the feature bank's images in the POST bank shaders

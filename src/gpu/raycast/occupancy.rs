@@ -1,6 +1,7 @@
 //! Empty-space skipping: the PRE occupancy grid and the POST per-brick
 //! certainty bounds, and building both.
 
+use crate::classify::mlp::Mlp;
 use rayon::prelude::*;
 
 use super::*;
@@ -381,6 +382,9 @@ impl RayCaster {
     /// what bricks with every material decided do ([`FullBricks::Off`]
     /// stores no lower bounds: for measuring the gains apart). Cheap:
     /// bricks × MLP size on the CPU, so rebuild after every weight update.
+    /// A feature-bank model's bank is filtered here if POST has not yet,
+    /// and its images read back once for their per-brick ranges; its full
+    /// bricks are not marked (the normals shortcut is the paper inputs').
     pub fn build_post_occupancy(
         &mut self,
         ranges: &BrickRanges,
@@ -388,10 +392,19 @@ impl RayCaster {
         spec: &FeatureSpec,
         full: FullBricks,
     ) -> Result<PostOccupancy, RenderError> {
-        let full_bricks = full != FullBricks::Off;
         let start = Instant::now();
-        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         check_material_count(classifiers.len(), "classifiers")?;
+        let bank = match spec.bank {
+            Some(_) => Some(self.bank_brick_ranges(spec, classifiers, ranges)?),
+            None => None,
+        };
+        let full = if bank.is_some() {
+            FullBricks::Off
+        } else {
+            full
+        };
+        let full_bricks = full != FullBricks::Off;
+        let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         if ranges.dims() != volume.texture.dims {
             return Err(RenderError::Invalid(format!(
                 "brick ranges of {:?} voxels, the volume has {:?}",
@@ -400,6 +413,12 @@ impl RayCaster {
             )));
         }
         let params = feature_params(spec, volume);
+        // A bank model's weights in the shader's input order.
+        let gpu_order = volume
+            .bank
+            .as_ref()
+            .filter(|_| bank.is_some())
+            .map(|(_, b)| crate::gpu::bank::gpu_input_order(spec, &b.packing));
         let bricks = ranges.bricks();
         let n_bricks = bricks.iter().product::<usize>();
         let mut upper = vec![[0u8; 4]; n_bricks];
@@ -410,8 +429,22 @@ impl RayCaster {
                     "POST skipping needs MLPs (an RBF-SVM has no per-brick certainty bound here); render without skipping".into(),
                 ));
             };
-            let bounds = crate::gpu::post_bounds::mlp_certainty_bounds(ranges, spec, &params, mlp)
-                .map_err(|e| RenderError::Invalid(e.to_string()))?;
+            let shader_mlp;
+            let mlp = match &gpu_order {
+                Some(order) => {
+                    shader_mlp = shader_order_mlp(mlp, order)?;
+                    &shader_mlp
+                }
+                None => mlp,
+            };
+            let bounds = crate::gpu::post_bounds::mlp_certainty_bounds(
+                ranges,
+                bank.as_deref(),
+                spec,
+                &params,
+                mlp,
+            )
+            .map_err(|e| RenderError::Invalid(e.to_string()))?;
             for ((hi, lo), [b_lo, b_hi]) in upper.iter_mut().zip(&mut lower).zip(bounds) {
                 // Outward to the 1/255 grid (the bounds already carry margins).
                 hi[m] = (f64::from(b_hi) * 255.0).ceil().clamp(0.0, 255.0) as u8;
@@ -452,6 +485,56 @@ impl RayCaster {
             build_s: start.elapsed().as_secs_f64(),
         })
     }
+}
+
+impl RayCaster {
+    /// The per-brick ranges of `spec`'s bank images (filtered for POST
+    /// first if need be), read back once per bank and brick side.
+    fn bank_brick_ranges(
+        &mut self,
+        spec: &FeatureSpec,
+        classifiers: &[&AnyClassifier],
+        ranges: &BrickRanges,
+    ) -> Result<Arc<BankBrickRanges>, RenderError> {
+        self.ensure_post_bank(spec, classifiers)?;
+        let side = ranges.brick_side();
+        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+        let Some((key, images)) = volume.bank.as_mut() else {
+            return Err(
+                GpuError::Internal("POST bank images missing after filtering".into()).into(),
+            );
+        };
+        if let Some((k, s, cached)) = &volume.bank_ranges {
+            if k == key && *s == side {
+                return Ok(Arc::clone(cached));
+            }
+        }
+        let mut bank = BankBrickRanges::new(ranges.dims(), side as u32)
+            .map_err(|e| RenderError::Invalid(e.to_string()))?;
+        // One image at a time: the read-back copy of a whole bank would be
+        // 8 bytes per slot and voxel.
+        for image in &mut images.images {
+            let texels = self.staging.readback_image_3d(image)?;
+            bank.add_image(&texels, images.format)
+                .map_err(|e| RenderError::Invalid(e.to_string()))?;
+        }
+        let bank = Arc::new(bank);
+        volume.bank_ranges = Some((key.clone(), side, Arc::clone(&bank)));
+        Ok(bank)
+    }
+}
+
+/// `mlp` with its inputs in the POST bank shader's order (`order` from
+/// `gpu::bank::gpu_input_order`; padding inputs weigh 0).
+fn shader_order_mlp(mlp: &Mlp, order: &[Option<usize>]) -> Result<Mlp, RenderError> {
+    let (n, h) = (order.len(), mlp.hidden());
+    let theta =
+        crate::gpu::bank::permute_mlp_parameters(mlp.parameters(), mlp.n_inputs(), h, order);
+    let (w1, rest) = theta.split_at(h * n);
+    let (b1, rest) = rest.split_at(h);
+    let (w2, b2) = rest.split_at(h);
+    Mlp::from_weights(n, w1, b1, w2, b2[0], mlp.params().clone())
+        .map_err(|e| GpuError::Internal(format!("bank MLP in shader order: {e}")).into())
 }
 
 /// 1..=[`MAX_MATERIALS`] per-material inputs to a grid or bounds build.

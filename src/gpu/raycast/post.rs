@@ -82,7 +82,7 @@ impl RayCaster {
         }
         let bank = spec.bank.is_some();
         if bank {
-            self.ensure_post_bank(spec, classifiers, occupancy.is_some())?;
+            self.ensure_post_bank(spec, classifiers)?;
         }
         let volume = self.volume.as_ref().ok_or(RenderError::NoVolume)?;
         volume.texture.check_spec(spec)?;

@@ -42,6 +42,7 @@ impl RenderVolume {
             norm_offset,
             norm_scale,
             bank: None,
+            bank_ranges: None,
         }
     }
 
@@ -116,7 +117,6 @@ impl RayCaster {
         &mut self,
         spec: &FeatureSpec,
         classifiers: &[&AnyClassifier],
-        skipping: bool,
     ) -> Result<(), RenderError> {
         if classifiers
             .iter()
@@ -124,11 +124,6 @@ impl RayCaster {
         {
             return Err(RenderError::Unsupported(
                 "POST of an SVM on feature-bank inputs is not built (MLPs only); render with --mode pre".into(),
-            ));
-        }
-        if skipping {
-            return Err(RenderError::Unsupported(
-                "POST skipping bounds are certified for the paper's inputs only; render a bank model without occupancy".into(),
             ));
         }
         crate::gpu::bank::fits_gpu(spec).map_err(|why| {
@@ -145,6 +140,7 @@ impl RayCaster {
             return Ok(());
         }
         volume.bank = None; // free the old images first
+        volume.bank_ranges = None;
         let texture = Arc::clone(&volume.texture);
         // Trilinear sampling of the feature images.
         self.check_linear(match options.format {
