@@ -411,8 +411,9 @@ impl Drop for PipelineBuilder {
 }
 
 fn build_queued(shared: &BuilderShared, ctx: &Arc<GpuContext>, render_pass: vk::RenderPass) {
-    // As the 3-D worker: a build never takes a core from the UI thread.
-    crate::app::priority::lower_current_thread_priority();
+    // Runs at the priority of the thread that spawned it (Linux threads
+    // inherit the nice value): the viewer's 3-D worker, lowered, so a
+    // build never takes a core from the UI thread.
     let mut state = lock_ignoring_poison(&shared.state);
     loop {
         if state.shutdown {
