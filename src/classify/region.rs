@@ -223,10 +223,175 @@ pub fn classify_bricks(
     Ok(classified)
 }
 
+/// A model's certainty kept where cutting planes show it: after a weight
+/// update only the bricks the planes keep are classified, and a plane that
+/// uncovers bricks has those classified for the current model then. The
+/// viewer's PRE under a CPU Vulkan driver keeps one per material.
+#[derive(Debug, Clone)]
+pub struct ClippedCertainty {
+    grid: BrickGrid,
+    /// The model generation `values` hold in the `fresh` bricks.
+    generation: Option<u64>,
+    /// One certainty per voxel, x fastest; bricks not fresh hold an older
+    /// model's values (or 0), never shown: the planes cut them away.
+    values: Vec<f32>,
+    fresh: Vec<bool>,
+}
+
+impl ClippedCertainty {
+    /// Nothing classified yet, for a volume of `dims` in `brick`³ bricks.
+    pub fn new(dims: [usize; 3], brick: usize) -> ClippedCertainty {
+        let grid = BrickGrid::new(dims, brick);
+        ClippedCertainty {
+            grid,
+            generation: None,
+            values: vec![0.0; dims.iter().product()],
+            fresh: vec![false; grid.len()],
+        }
+    }
+
+    /// Whether [`ClippedCertainty::update`] has work for model
+    /// `generation` under `planes` (box millimetres).
+    pub fn needs_update(
+        &self,
+        generation: u64,
+        spacing_mm: [f32; 3],
+        planes: &[CuttingPlane],
+    ) -> bool {
+        self.generation != Some(generation)
+            || self
+                .grid
+                .kept_by_planes(spacing_mm, planes)
+                .iter()
+                .zip(&self.fresh)
+                .any(|(&kept, &fresh)| kept && !fresh)
+    }
+
+    /// Classifies, with `classifier` of model `generation`, the bricks
+    /// `planes` keep that do not hold it yet; returns the voxels classified.
+    /// The values of kept bricks are then [`super::apply::classify_volume`]'s.
+    pub fn update(
+        &mut self,
+        classifier: &dyn Classifier,
+        spec: &FeatureSpec,
+        volume: &Volume,
+        generation: u64,
+        planes: &[CuttingPlane],
+    ) -> Result<usize, FeatureError> {
+        if self.grid.dims != volume.dims() {
+            return Err(FeatureError::InvalidSpec(format!(
+                "certainty kept for {:?} voxels, the volume has {:?}",
+                self.grid.dims,
+                volume.dims()
+            )));
+        }
+        if self.generation != Some(generation) {
+            self.fresh.fill(false);
+            self.generation = Some(generation);
+        }
+        let active: Vec<bool> = self
+            .grid
+            .kept_by_planes(volume.spacing_mm(), planes)
+            .iter()
+            .zip(&self.fresh)
+            .map(|(&kept, &fresh)| kept && !fresh)
+            .collect();
+        let classified = classify_bricks(
+            classifier,
+            spec,
+            volume,
+            &self.grid,
+            &active,
+            &mut self.values,
+        )?;
+        for (fresh, active) in self.fresh.iter_mut().zip(active) {
+            *fresh |= active;
+        }
+        Ok(classified)
+    }
+
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use glam::Vec3;
+
+    /// Only what the planes show is classified, and it is the whole-volume
+    /// classification there; a moved plane classifies only what it
+    /// uncovers; a new model reclassifies only what is shown.
+    #[test]
+    fn clipped_certainty_classifies_what_the_planes_show() {
+        use crate::classify::mlp::{Mlp, MlpParams};
+        use crate::features::Inputs;
+        use crate::volume::phantom::{generate, PhantomParams};
+        let volume = generate(&PhantomParams {
+            size: 32,
+            ..PhantomParams::default()
+        })
+        .expect("phantom")
+        .volume;
+        let spec = FeatureSpec::for_volume(&volume, Inputs::all(1)).expect("spec");
+        let mlp = |seed| {
+            Mlp::new(
+                spec.len(),
+                MlpParams {
+                    seed,
+                    ..MlpParams::default()
+                },
+            )
+            .expect("mlp")
+        };
+        let (first, second) = (mlp(1), mlp(2));
+        let whole = |m: &Mlp| {
+            crate::classify::apply::classify_volume(m, &spec, &volume, false).expect("classify")
+        };
+        let (whole1, whole2) = (whole(&first), whole(&second));
+        let spacing = volume.spacing_mm();
+        let half = |mm: f32| vec![CuttingPlane::axis(0, mm * spacing[0], true)];
+        let kept_equal = |c: &ClippedCertainty, planes: &[CuttingPlane], truth: &[f32]| {
+            let kept = c.grid.kept_by_planes(spacing, planes);
+            let [nx, ny, _] = volume.dims();
+            c.values().iter().zip(truth).enumerate().all(|(i, (a, b))| {
+                let (x, y, z) = (i % nx, (i / nx) % ny, i / (nx * ny));
+                !kept[c.grid.brick_of(x, y, z)] || a == b
+            })
+        };
+        let mut c = ClippedCertainty::new(volume.dims(), 8);
+        let planes = half(16.0);
+        assert!(c.needs_update(1, spacing, &planes));
+        let n = c
+            .update(&first, &spec, &volume, 1, &planes)
+            .expect("update");
+        // Bricks 1..4 along x of 4 (brick 1 reaches the plane's voxel).
+        assert_eq!(n, 32 * 32 * 24);
+        assert!(kept_equal(&c, &planes, &whole1));
+        assert!(!c.needs_update(1, spacing, &planes));
+        // Nothing new to show: nothing classified.
+        assert_eq!(
+            c.update(&first, &spec, &volume, 1, &planes)
+                .expect("update"),
+            0
+        );
+        // The plane moves left by one brick: that brick only.
+        let wider = half(8.0);
+        assert!(c.needs_update(1, spacing, &wider));
+        let n = c.update(&first, &spec, &volume, 1, &wider).expect("update");
+        assert_eq!(n, 32 * 32 * 8);
+        assert!(kept_equal(&c, &wider, &whole1));
+        // A new model: what the planes show, not the rest.
+        let n = c
+            .update(&second, &spec, &volume, 2, &planes)
+            .expect("update");
+        assert_eq!(n, 32 * 32 * 24);
+        assert!(kept_equal(&c, &planes, &whole2));
+        // No plane: the whole volume, equal to classify_volume.
+        c.update(&second, &spec, &volume, 2, &[]).expect("update");
+        assert_eq!(c.values(), whole2.as_slice());
+    }
 
     #[test]
     fn planes_keep_the_right_bricks() {

@@ -18,6 +18,7 @@ use std::time::{Duration, Instant};
 
 use crate::app::RenderMode;
 use crate::classify::model::AnyClassifier;
+use crate::classify::region::ClippedCertainty;
 use crate::features::FeatureSpec;
 use crate::gpu::progressive::{Level, LEVELS};
 use crate::gpu::raycast::BRICK_VOXELS;
@@ -27,6 +28,10 @@ use crate::gpu::{
     WeightSource,
 };
 use crate::volume::Volume;
+
+/// Brick side of the CPU classification restricted to what the cutting
+/// planes keep (voxels).
+const CLIP_BRICK_VOXELS: usize = 16;
 
 /// Shortest time between two PRE compute passes while the weights change.
 pub const PRE_RECLASSIFY_INTERVAL: Duration = Duration::from_millis(300);
@@ -262,6 +267,9 @@ struct Worker {
     /// the CPU (a byte per brick), with the image's contents version: the
     /// grid is assembled from them at once instead of by a compute pass.
     host_bounds: HashMap<u8, (u64, Vec<u8>)>,
+    /// The certainty classified on the CPU per material key, where the
+    /// cutting planes show it.
+    host_certainty: HashMap<u8, ClippedCertainty>,
     last_classify: Option<Instant>,
     /// PRE empty-space skipping: the brick grid and the contents versions
     /// of the certainty images it was built from, in request order.
@@ -322,6 +330,7 @@ fn worker(shared: Arc<(Mutex<Shared>, Condvar)>, volume: Arc<Volume>, validation
             volume: Arc::clone(&volume),
             certainty: HashMap::new(),
             host_bounds: HashMap::new(),
+            host_certainty: HashMap::new(),
             occupancy: None,
             last_pre: Vec::new(),
             post_ranges: None,
@@ -620,24 +629,15 @@ impl Worker {
             .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
         self.host_bounds
             .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
+        self.host_certainty
+            .retain(|key, _| request.materials.iter().any(|m| m.key == *key));
         let may_classify = self
             .last_classify
             .is_none_or(|t| t.elapsed() >= PRE_RECLASSIFY_INTERVAL);
         let mut ran = false;
+        let planes = &request.settings.planes;
+        let spacing_mm = self.volume.spacing_mm();
         for (index, m) in request.materials.iter().enumerate() {
-            let current = self
-                .certainty
-                .get(&m.key)
-                .is_some_and(|(g, _)| *g == m.model_generation);
-            let missing = !self.certainty.contains_key(&m.key);
-            if current {
-                continue;
-            }
-            if !may_classify && !missing {
-                *stale = true;
-                continue;
-            }
-            let t = Instant::now();
             // On a CPU Vulkan driver (lavapipe) every model classifies on
             // the CPU and the certainty is uploaded, as `classify --device
             // auto` does: the driver runs the same shaders on the same cores
@@ -649,28 +649,57 @@ impl Worker {
             // after training is one dispatch.
             let on_cpu = self.classifier.context().adapter().is_cpu()
                 || (m.spec.bank.is_some() && crate::gpu::bank::fits_gpu(&m.spec).is_err());
+            let current = self
+                .certainty
+                .get(&m.key)
+                .is_some_and(|(g, _)| *g == m.model_generation);
+            let missing = !self.certainty.contains_key(&m.key);
+            // On the CPU only the bricks the cutting planes keep are
+            // classified: a plane that moves may uncover others.
+            let uncovered = on_cpu
+                && current
+                && self
+                    .host_certainty
+                    .get(&m.key)
+                    .is_some_and(|c| c.needs_update(m.model_generation, spacing_mm, planes));
+            if current && !uncovered {
+                continue;
+            }
+            if !current && !may_classify && !missing {
+                *stale = true;
+                continue;
+            }
+            let t = Instant::now();
             let image = if on_cpu {
-                let values = crate::classify::apply::classify_volume(
-                    m.classifier.as_classifier(),
-                    &m.spec,
-                    &self.volume,
-                    false,
-                )
-                .map_err(|e| e.to_string())?;
+                let dims = self.volume.dims();
+                let clipped = self
+                    .host_certainty
+                    .entry(m.key)
+                    .or_insert_with(|| ClippedCertainty::new(dims, CLIP_BRICK_VOXELS));
+                clipped
+                    .update(
+                        m.classifier.as_classifier(),
+                        &m.spec,
+                        &self.volume,
+                        m.model_generation,
+                        planes,
+                    )
+                    .map_err(|e| e.to_string())?;
+                let values = clipped.values();
                 let image = self
                     .caster
-                    .upload_certainty(&values)
+                    .upload_certainty(values)
                     .map_err(|e| e.to_string())?;
                 let bounds = self
                     .caster
-                    .certainty_brick_bounds(&values)
+                    .certainty_brick_bounds(values)
                     .map_err(|e| e.to_string())?;
                 // The shaded path fetches the first material's certainty
                 // from the shading texture: packed here on the host rather
                 // than by a compute pass at the draw.
                 if index == 0 && request.settings.shading.enabled {
                     self.caster
-                        .pack_certainty_from_host(&image, &values)
+                        .pack_certainty_from_host(&image, values)
                         .map_err(|e| e.to_string())?;
                 }
                 self.host_bounds
