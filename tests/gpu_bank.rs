@@ -366,30 +366,31 @@ fn banks_past_the_binding_limit_are_refused_clearly() {
 /// sample; PRE interpolates the certainty of the voxels. For a model that
 /// varies smoothly with its (smooth, Gaussian-filtered) inputs the two
 /// images agree closely, as for the paper's inputs (tests/raycast.rs).
+/// The 40³ phantom and a bank of `groups` at 1.5 and 3 mm beside the value
+/// (the POST tests' scene).
+fn phantom_with_bank(groups: &[BankGroup]) -> (Volume, FeatureSpec) {
+    use volpaint::volume::phantom::{generate, PhantomParams};
+    let vol = generate(&PhantomParams {
+        size: 40,
+        ..PhantomParams::default()
+    })
+    .unwrap()
+    .volume;
+    let inputs = Inputs {
+        value: true,
+        ..no_inputs()
+    };
+    let spec = bank_spec(&vol, groups, &[1.5, 3.0], inputs);
+    (vol, spec)
+}
+
 #[test]
 fn post_samples_the_bank_per_ray_sample() {
     use volpaint::gpu::raycast::{Material, RenderSettings};
     use volpaint::gpu::OrbitCamera;
-    use volpaint::volume::phantom::{generate, PhantomParams};
     let ctx = context();
-    let phantom = generate(&PhantomParams {
-        size: 40,
-        ..PhantomParams::default()
-    })
-    .unwrap();
-    let vol = phantom.volume;
-    let inputs = Inputs {
-        value: true,
-        gradient: false,
-        neighbors: false,
-        position: None,
-    };
-    let spec = bank_spec(
-        &vol,
-        &[BankGroup::Smooth, BankGroup::Laplacian, BankGroup::Hessian],
-        &[1.5, 3.0],
-        inputs,
-    );
+    let (vol, spec) =
+        phantom_with_bank(&[BankGroup::Smooth, BankGroup::Laplacian, BankGroup::Hessian]);
     let model = random_mlp(spec.len(), 6, 21);
     let (mut caster, mut classifier) = gpu_support::caster_and_classifier(&ctx, &vol);
     let material = Material {
@@ -459,26 +460,8 @@ fn post_skipping_with_a_bank_leaves_the_image_unchanged() {
     use volpaint::classify::mlp::{Mlp, MlpParams};
     use volpaint::gpu::raycast::{Material, RenderSettings, BRICK_VOXELS};
     use volpaint::gpu::{BrickRanges, FullBricks, OrbitCamera};
-    use volpaint::volume::phantom::{generate, PhantomParams};
     let ctx = context();
-    let phantom = generate(&PhantomParams {
-        size: 40,
-        ..PhantomParams::default()
-    })
-    .unwrap();
-    let vol = phantom.volume;
-    let inputs = Inputs {
-        value: true,
-        gradient: false,
-        neighbors: false,
-        position: None,
-    };
-    let spec = bank_spec(
-        &vol,
-        &[BankGroup::Smooth, BankGroup::Laplacian],
-        &[1.5, 3.0],
-        inputs,
-    );
+    let (vol, spec) = phantom_with_bank(&[BankGroup::Smooth, BankGroup::Laplacian]);
     // Certainty high where the value and its 1.5 mm smoothing are bright:
     // σ(8 σ(20 (value + smooth) − 12) − 4), under 0.02 in the background.
     let names = spec.names();
