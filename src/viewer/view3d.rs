@@ -60,7 +60,7 @@ pub struct Request {
     pub level: Level,
     /// Nothing is shown yet: `materials` holds an untrained stand-in of the
     /// model training will make, and the worker only queues the POST
-    /// pipelines that model will need ([`Worker::prewarm`]), so that the
+    /// pipelines that model will need (`Worker::prewarm`), so that the
     /// first PRE|POST compare does not wait seconds for them.
     pub warm_only: bool,
 }

@@ -344,7 +344,7 @@ impl RayCaster {
         Ok(())
     }
 
-    /// [`RayCaster::ensure_packed`] for `certainty` (as uploaded by
+    /// What `RayCaster::ensure_packed` does, for `certainty` (as uploaded by
     /// [`RayCaster::upload_certainty`]) from its `values` on the host: the
     /// normals are read back once per volume, and each packing writes the
     /// alphas of that copy on the CPU and uploads it instead of running the
