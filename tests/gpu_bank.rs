@@ -526,14 +526,10 @@ fn post_skipping_with_a_bank_leaves_the_image_unchanged() {
             Some(&occ),
         )
         .unwrap();
-    let worst = plain
-        .rgba
-        .iter()
-        .zip(&skipped.rgba)
-        .map(|(a, b)| a.abs_diff(*b))
-        .max();
-    println!("bank POST skipping: {counts:?}, worst channel difference {worst:?}");
-    assert!(worst <= Some(1), "{worst:?}");
+    // Frame::diff's max is the worst channel difference over 255.
+    let worst = plain.diff(&skipped, 1.0 / 255.0).unwrap().max * 255.0;
+    println!("bank POST skipping: {counts:?}, worst channel difference {worst:.0}/255");
+    assert!(worst <= 1.0 + 1e-9, "{worst}");
     // The ranges are read back once per bank: a second build reuses them.
     let again = caster
         .build_post_occupancy(&ranges, &[&model], &spec, FullBricks::Off)
