@@ -46,6 +46,18 @@ impl RenderVolume {
         }
     }
 
+    /// Reads the normals back into `normals_host` unless they are there
+    /// (the host packing's copy; once per volume).
+    fn read_back_normals(&mut self, staging: &mut Staging) -> Result<(), RenderError> {
+        if self.normals_host.is_none() {
+            let normals = self.normals.as_mut().ok_or_else(|| {
+                GpuError::Internal("normals missing before their read-back".into())
+            })?;
+            self.normals_host = Some(staging.readback_image_3d(normals)?);
+        }
+        Ok(())
+    }
+
     pub(super) fn box_mm(&self) -> Vec3 {
         Vec3::from_array(
             [0, 1, 2].map(|a| self.texture.dims[a] as f32 * self.texture.spacing_mm[a]),
@@ -333,13 +345,9 @@ impl RayCaster {
     /// "Stroke to 3-D on Colin27").
     pub fn prepare_shading(&mut self, host_packing: bool) -> Result<(), RenderError> {
         self.ensure_normals()?;
-        let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
-        if host_packing && volume.normals_host.is_none() {
-            let normals = volume
-                .normals
-                .as_mut()
-                .ok_or_else(|| GpuError::Internal("normals missing after building".into()))?;
-            volume.normals_host = Some(self.staging.readback_image_3d(normals)?);
+        if host_packing {
+            let volume = self.volume.as_mut().ok_or(RenderError::NoVolume)?;
+            volume.read_back_normals(&mut self.staging)?;
         }
         Ok(())
     }
@@ -373,13 +381,11 @@ impl RayCaster {
                 values.len()
             )));
         }
+        volume.read_back_normals(&mut self.staging)?;
         let normals = volume
             .normals
             .as_mut()
             .ok_or_else(|| GpuError::Internal("normals missing before packing".into()))?;
-        if volume.normals_host.is_none() {
-            volume.normals_host = Some(self.staging.readback_image_3d(normals)?);
-        }
         // Every alpha is overwritten, so the host copy is packed in place.
         let packed = volume
             .normals_host
